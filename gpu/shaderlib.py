@@ -1,0 +1,110 @@
+"""GLSL loading: `#include "x.glsl"` resolution with `#line` markers, variant
+`#define`s, and a per-context program cache.
+
+Each source file gets a numeric id in `#line N id`; `ShaderError` maps ids back
+to file names so a compile error points at the right file and line.
+"""
+
+from __future__ import annotations
+
+import re
+from importlib import resources
+from pathlib import Path
+
+import moderngl
+
+GLSL_VERSION = "#version 430 core"
+_INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$')
+
+
+class ShaderError(RuntimeError):
+    pass
+
+
+def shader_dir() -> Path:
+    return Path(str(resources.files("voxlight.shaders")))
+
+
+def _read(name: str) -> str:
+    path = shader_dir() / name
+    if not path.is_file():
+        raise ShaderError(f"shader source {name!r} not found in {shader_dir()}")
+    return path.read_text()
+
+
+def preprocess(name: str, defines: dict | None = None) -> tuple[str, list[str]]:
+    """Return (full source, file table).  Each include is pasted once."""
+    files: list[str] = []
+    seen: set[str] = set()
+
+    def expand(fname: str) -> list[str]:
+        if fname in seen:
+            return []
+        seen.add(fname)
+        files.append(fname)
+        fid = len(files) - 1
+        out = [f"// --- start of \"{fname}\" ---", f"#line 1 {fid}"]
+        for lineno, line in enumerate(_read(fname).splitlines(), start=1):
+            m = _INCLUDE.match(line)
+            if m:
+                inc = m.group(1) if "/" in m.group(1) else f"include/{m.group(1)}"
+                out.extend(expand(inc))
+                out.append(f"#line {lineno + 1} {fid}")
+            else:
+                out.append(line)
+        out.append(f"// --- end of \"{fname}\" ---")
+        return out
+
+    header = [GLSL_VERSION]
+    for key, value in sorted((defines or {}).items()):
+        header.append(f"#define {key} {int(value) if isinstance(value, bool) else value}")
+    body = expand(name)
+    return "\n".join(header + body) + "\n", files
+
+
+def _explain(exc: Exception, files: list[str]) -> ShaderError:
+    text = str(exc)
+    # Mesa and NVIDIA print "0:12(3)" / "0(12)"; replace the file id with its name.
+    def sub(m):
+        fid = int(m.group(1))
+        fname = files[fid] if fid < len(files) else f"<{fid}>"
+        return f"{fname}:{m.group(2)}"
+    return ShaderError(re.sub(r"\b(\d+)[:(](\d+)\)?", sub, text))
+
+
+class ProgramCache:
+    """Compiled programs per context, keyed by (sources, defines)."""
+
+    def __init__(self, ctx: moderngl.Context):
+        self.ctx = ctx
+        self._programs: dict[tuple, object] = {}
+
+    def compute(self, name: str, defines: dict | None = None) -> moderngl.ComputeShader:
+        key = ("compute", name, tuple(sorted((defines or {}).items())))
+        prog = self._programs.get(key)
+        if prog is None:
+            src, files = preprocess(name, defines)
+            try:
+                prog = self.ctx.compute_shader(src)
+            except Exception as exc:
+                raise _explain(exc, files) from exc
+            self._programs[key] = prog
+        return prog
+
+    def program(self, vertex: str, fragment: str, defines: dict | None = None) -> moderngl.Program:
+        key = ("program", vertex, fragment, tuple(sorted((defines or {}).items())))
+        prog = self._programs.get(key)
+        if prog is None:
+            vsrc, vfiles = preprocess(vertex, defines)
+            fsrc, ffiles = preprocess(fragment, defines)
+            try:
+                prog = self.ctx.program(vertex_shader=vsrc, fragment_shader=fsrc)
+            except Exception as exc:
+                raise _explain(exc, vfiles + ffiles) from exc
+            self._programs[key] = prog
+        return prog
+
+    def release(self) -> None:
+        for prog in self._programs.values():
+            prog.release()
+        self._programs.clear()

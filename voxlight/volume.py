@@ -1,0 +1,88 @@
+"""The one in-memory volume type every loader produces.
+
+Convention (see DESIGN.md "Conventions"): after loading, the voxel grid is
+brought to the patient frame LPS -- array axis x grows towards the patient's
+Left, y towards Posterior, z towards Superior.  `data` is indexed
+``data[z, y, x]`` (C order, x fastest), which is exactly the memory layout
+of an OpenGL 3D texture of size (nx, ny, nz).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class VolumeError(ValueError):
+    """A file or request describes a volume we cannot load (clear message)."""
+
+
+# Sanity limits: anything beyond is a corrupt header, not a scan.
+MAX_DIM = 4096
+MAX_VOXELS = 2048**3
+
+
+@dataclass(frozen=True, eq=False)
+class Volume:
+    data: np.ndarray
+    """Values in physical units (HU for CT), float32 or int16, indexed [z, y, x]."""
+    spacing: tuple[float, float, float]
+    """Voxel size (sx, sy, sz) in mm along the array's x, y, z axes."""
+    modality: str = "OT"
+    """DICOM-style modality: "CT", "MR" or "OT" (other/unknown)."""
+    direction: np.ndarray = field(default_factory=lambda: np.eye(3))
+    """The file's original direction cosines (columns = file i, j, k axes in LPS)."""
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """LPS position in mm of voxel (0, 0, 0) of `data`."""
+    source_orientation: str = "LPS"
+    """Three-letter code of the file's own axes before reorientation (e.g. "RAS")."""
+    name: str = "volume"
+
+    def __post_init__(self) -> None:
+        if self.data.ndim != 3:
+            raise VolumeError(f"a volume must be 3-D, got {self.data.ndim}-D data")
+        if any(s < 1 for s in self.data.shape):
+            raise VolumeError(f"volume has an empty axis: shape {self.shape}")
+        if any(s > MAX_DIM for s in self.data.shape) or self.data.size > MAX_VOXELS:
+            raise VolumeError(f"absurd volume dimensions {self.shape}")
+        if self.data.dtype not in (np.float32, np.int16):
+            raise VolumeError(f"volume data must be float32 or int16, got {self.data.dtype}")
+        if len(self.spacing) != 3 or not all(np.isfinite(s) and s > 0 for s in self.spacing):
+            raise VolumeError(f"voxel spacing must be three positive numbers, got {self.spacing}")
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(nx, ny, nz), the order every user-facing output uses."""
+        nz, ny, nx = self.data.shape
+        return (nx, ny, nz)
+
+    @property
+    def extent_mm(self) -> tuple[float, float, float]:
+        return tuple(float(n * s) for n, s in zip(self.shape, self.spacing))  # type: ignore[return-value]
+
+    @property
+    def value_range(self) -> tuple[float, float]:
+        # Cached on first use: volumes are immutable.
+        cached = self.__dict__.get("_range")
+        if cached is None:
+            cached = (float(self.data.min()), float(self.data.max()))
+            object.__setattr__(self, "_range", cached)
+        return cached
+
+    def info(self) -> dict:
+        """The fields of `voxlight info` and of the service's volume records."""
+        return {
+            "shape": list(self.shape),
+            "spacing": [round(float(s), 6) for s in self.spacing],
+            "extent_mm": [round(float(e), 4) for e in self.extent_mm],
+            "dtype": str(self.data.dtype),
+            "range": list(self.value_range),
+            "modality": self.modality,
+            "orientation": {
+                "frame": "LPS",
+                "source": self.source_orientation,
+                "direction": np.asarray(self.direction, float).round(6).tolist(),
+                "origin": [round(float(o), 4) for o in self.origin],
+            },
+        }
