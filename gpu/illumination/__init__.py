@@ -1,0 +1,1 @@
+"""View-independent illumination: LAO, shadow volume, first-order scattering."""

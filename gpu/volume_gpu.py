@@ -1,0 +1,100 @@
+"""A volume resident on the GPU: the normalised 16-bit value texture, its
+block table and per-TF lookup textures.
+
+Texture conventions shared by every pass (see shaders/include/volume.glsl):
+- `u_volume`: sampler3D, R16 normalised, t = (v - vmin) / (vmax - vmin),
+  linear filtering, clamp to edge; texture coordinate p_tex in [0,1]^3 with
+  voxel centres at (i + 0.5) / n.
+- `u_tf`: sampler2D of size (N, 1), RGBA32F: rgb colour and a = extinction
+  sigma in 1/mm (opacity over d mm is 1 - exp(-sigma d)), indexed by t.
+- `u_preint`: sampler2D (n, n) RGBA32F pre-integration table indexed by
+  (front t, back t): mean sigma*rgb and mean sigma along the segment.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import moderngl
+
+from ..volume import Volume
+from .blocks import BlockTable
+
+TF_TABLE_SIZE = 1024
+PREINT_SIZE = 256
+
+
+class VolumeGPU:
+    def __init__(self, ctx: moderngl.Context, volume: Volume, block: int = 16):
+        self.ctx = ctx
+        self.volume = volume
+        vmin, vmax = volume.value_range
+        if vmax <= vmin:
+            vmax = vmin + 1.0
+        self.vmin, self.vmax = float(vmin), float(vmax)
+        norm = (volume.data.astype(np.float32) - self.vmin) * (65535.0 / (self.vmax - self.vmin))
+        tex_data = np.clip(np.rint(norm), 0, 65535).astype(np.uint16)
+        self.texture = ctx.texture3d(volume.shape, 1, tex_data.tobytes(), dtype="nu2")
+        _linear_clamp(self.texture)
+        self.blocks = BlockTable.build(volume.data, block)
+        self._tf_textures: dict[str, tuple] = {}
+
+    # --- geometry -----------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return self.volume.shape
+
+    @property
+    def spacing(self) -> np.ndarray:
+        return np.asarray(self.volume.spacing, dtype=np.float64)
+
+    @property
+    def extent_mm(self) -> np.ndarray:
+        return np.asarray(self.volume.extent_mm, dtype=np.float64)
+
+    def normalise(self, value: float) -> float:
+        return (value - self.vmin) / (self.vmax - self.vmin)
+
+    # --- TF-dependent textures ----------------------------------------
+    def tf_textures(self, tf) -> tuple[moderngl.Texture, moderngl.Texture, moderngl.Texture, np.ndarray]:
+        """(lookup, pre-integration, block occupancy texture, occupancy array) for a TF, cached."""
+        entry = self._tf_textures.get(tf.key)
+        if entry is None:
+            table = np.ascontiguousarray(tf.lookup_table(self.vmin, self.vmax, TF_TABLE_SIZE), np.float32)
+            lut = self.ctx.texture((TF_TABLE_SIZE, 1), 4, table.tobytes(), dtype="f4")
+            _linear_clamp(lut)
+            pre = np.ascontiguousarray(tf.preintegration_table(self.vmin, self.vmax, PREINT_SIZE), np.float32)
+            preint = self.ctx.texture((PREINT_SIZE, PREINT_SIZE), 4, pre.tobytes(), dtype="f4")
+            _linear_clamp(preint)
+            occ = self.blocks.occupancy(tf)
+            occ_tex = self.ctx.texture3d(self.blocks.grid, 1, occ.astype(np.uint8).tobytes(), dtype="u1")
+            occ_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            entry = (lut, preint, occ_tex, occ)
+            self._tf_textures[tf.key] = entry
+        return entry
+
+    def drop_tf(self, tf_key: str) -> None:
+        entry = self._tf_textures.pop(tf_key, None)
+        if entry:
+            for tex in entry[:3]:
+                tex.release()
+
+    @property
+    def nbytes(self) -> int:
+        """GPU bytes held: the value texture plus TF textures."""
+        n = int(np.prod(self.shape)) * 2
+        for lut, preint, occ_tex, _ in self._tf_textures.values():
+            n += TF_TABLE_SIZE * 16 + PREINT_SIZE * PREINT_SIZE * 16 + int(np.prod(self.blocks.grid))
+        return n
+
+    def release(self) -> None:
+        for key in list(self._tf_textures):
+            self.drop_tf(key)
+        self.texture.release()
+
+
+def _linear_clamp(tex) -> None:
+    tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+    tex.repeat_x = False
+    tex.repeat_y = False
+    if hasattr(tex, "repeat_z"):
+        tex.repeat_z = False

@@ -1,0 +1,18 @@
+// Volume and transfer-function sampling shared by every pass.
+// Naming: *_tex = normalised texture coordinates [0,1]^3 (voxel centres at
+// (i+0.5)/n), *_world = millimetres in the LPS patient frame, volume centred.
+uniform sampler3D u_volume;   // R16 normalised value t
+uniform sampler2D u_tf;       // (N,1) rgb + extinction sigma [1/mm]
+uniform vec3 u_extent_mm;     // physical size of the volume box
+
+float sample_value(vec3 p_tex) { return texture(u_volume, p_tex).r; }
+
+// rgb colour and extinction coefficient sigma (1/mm) at normalised value t.
+vec4 tf_lookup(float t) { return texture(u_tf, vec2(t, 0.5)); }
+
+float sigma_at(vec3 p_tex) { return tf_lookup(sample_value(p_tex)).a; }
+
+vec3 world_to_tex(vec3 p_world) { return p_world / u_extent_mm + 0.5; }
+vec3 tex_to_world(vec3 p_tex) { return (p_tex - 0.5) * u_extent_mm; }
+
+bool inside_tex(vec3 p_tex) { return all(greaterThanEqual(p_tex, vec3(0.0))) && all(lessThanEqual(p_tex, vec3(1.0))); }
