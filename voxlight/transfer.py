@@ -1,0 +1,505 @@
+"""Transfer functions: piecewise-linear RGBA over physical values (HU for CT).
+
+A `TransferFunction` holds control points ``[value, r, g, b, alpha]``.  Colour
+and alpha vary linearly between points and are held constant (clamped)
+beyond the first and last point.  **alpha is opacity per millimetre of
+path**: a ray crossing 1 mm of material of constant value v accumulates
+opacity alpha(v).  The matching extinction coefficient is
+
+    sigma(v) = -ln(1 - min(alpha(v), 0.999))        [1/mm]
+
+so the opacity over d mm is ``1 - exp(-sigma d)``; the clamp keeps sigma
+finite (at most ln 1000 ~ 6.9/mm) for alpha = 1.
+
+GPU tables (both float32, RGBA):
+
+* `lookup_table(vmin, vmax, n)`: entry i belongs to the value
+  ``v_i = vmin + i/(n-1) * (vmax - vmin)`` (`table_values`).  ``a`` is the
+  extinction sigma; ``rgb`` the colour.  Each entry is the **average over
+  its bin** ``[v_i - h/2, v_i + h/2]`` (h = the entry spacing): a = mean sigma,
+  rgb = mean(sigma*rgb) / mean sigma (extinction-weighted colour; the point
+  colour where the bin is transparent).  Where the TF is linear this equals
+  the point value; narrow features between entries are not lost, their
+  integral is kept.  A shader that wants entry i exactly at texel centre uses
+  the texture coordinate ``(t*(n-1) + 0.5)/n`` for t = (v-vmin)/(vmax-vmin).
+* `preintegration_table(vmin, vmax, n)`: entry ``[b, f]`` (row = back value
+  bin, column = front value bin, same value mapping) holds the averages over
+  the value segment between v_f and v_b of ``(sigma r, sigma g, sigma b,
+  sigma)``; on the diagonal the point value.  A ray segment of length
+  Delta mm then has tau = Delta * a, alpha = 1 - exp(-tau) and premultiplied
+  colour (rgb_avg / a) * alpha (0 where a == 0).
+
+Both tables come from exact cumulative integrals: between adjacent nodes
+(control points, table values and the points where alpha crosses 0.999) the
+TF is linear, and sigma and sigma*rgb are integrated in closed form.
+
+Presets are 3D Slicer's volume rendering presets (see
+`presets/convert_slicer.py`), stored in the package's `presets/slicer.json`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "ALPHA_CLAMP",
+    "TransferFunction",
+    "TransferFunctionError",
+    "default_for",
+    "extinction",
+    "load_tf",
+    "preset",
+    "preset_names",
+    "table_values",
+]
+
+ALPHA_CLAMP = 0.999
+"""alpha per mm is clamped to this before the extinction (sigma <= ln 1000)."""
+
+_SIGMA_MAX = -math.log1p(-ALPHA_CLAMP)
+
+_SHADING_DEFAULTS = {"ambient": 0.2, "diffuse": 0.8, "specular": 0.2, "specular_power": 10.0}
+_JSON_KEYS = {"name", "points", "shade", *_SHADING_DEFAULTS}
+
+
+class TransferFunctionError(ValueError):
+    """A transfer function (inline, file or preset name) that cannot be used."""
+
+
+def extinction(alpha_per_mm: Any) -> np.ndarray:
+    """sigma = -ln(1 - min(alpha, 0.999)) in 1/mm, elementwise (float64)."""
+    a = np.clip(np.asarray(alpha_per_mm, dtype=np.float64), 0.0, ALPHA_CLAMP)
+    return -np.log1p(-a)
+
+
+def table_values(vmin: float, vmax: float, n: int) -> np.ndarray:
+    """The physical value of each table entry: vmin + i/(n-1) * (vmax - vmin)."""
+    vmin, vmax, n = _check_range(vmin, vmax, n)
+    if n == 1:
+        return np.array([vmin])
+    return vmin + (vmax - vmin) * (np.arange(n, dtype=np.float64) / (n - 1))
+
+
+def _check_range(vmin: float, vmax: float, n: int) -> tuple[float, float, int]:
+    vmin, vmax = float(vmin), float(vmax)
+    if not (math.isfinite(vmin) and math.isfinite(vmax)) or vmax < vmin:
+        raise TransferFunctionError(f"bad table value range [{vmin}, {vmax}]")
+    if int(n) != n or n < 1:
+        raise TransferFunctionError(f"table size must be a positive integer, got {n}")
+    return vmin, vmax, int(n)
+
+
+def _fmt(row) -> str:
+    try:
+        return "[" + ", ".join(f"{float(v):g}" for v in row) + "]"
+    except (TypeError, ValueError):
+        return repr(row)
+
+
+class TransferFunction:
+    """Immutable piecewise-linear RGBA transfer function (alpha per mm)."""
+
+    __slots__ = ("points", "name", "ambient", "diffuse", "specular", "specular_power", "shade",
+                 "_key", "_sparse")
+
+    def __init__(self, points, *, name: str | None = None, ambient: float = 0.2,
+                 diffuse: float = 0.8, specular: float = 0.2, specular_power: float = 10.0,
+                 shade: bool = True) -> None:
+        pts = _validate_points(points)
+        set_ = object.__setattr__
+        set_(self, "points", pts)
+        if name is not None and not isinstance(name, str):
+            raise TransferFunctionError(f"name must be a string, got {type(name).__name__}")
+        set_(self, "name", name)
+        for field, value in (("ambient", ambient), ("diffuse", diffuse), ("specular", specular),
+                             ("specular_power", specular_power)):
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                    or not math.isfinite(float(value)) or float(value) < 0:
+                raise TransferFunctionError(f"{field} must be a finite number >= 0, got {value!r}")
+            set_(self, field, float(value))
+        if not isinstance(shade, (bool, np.bool_, int)):
+            raise TransferFunctionError(f"shade must be true or false, got {shade!r}")
+        set_(self, "shade", bool(shade))
+        rounded = np.round(pts, 6) + 0.0  # + 0.0 turns -0.0 into 0.0
+        digest = hashlib.sha1(np.ascontiguousarray(rounded, dtype="<f8").tobytes()).hexdigest()
+        set_(self, "_key", digest[:16])
+        set_(self, "_sparse", None)
+
+    def __setattr__(self, name, value):
+        raise AttributeError("TransferFunction is immutable")
+
+    __delattr__ = __setattr__
+
+    # --- identity -------------------------------------------------------
+    @property
+    def key(self) -> str:
+        """Stable short hash of the control points (rounded to 1e-6)."""
+        return self._key
+
+    def _identity(self) -> tuple:
+        return (self._key, self.name, self.ambient, self.diffuse, self.specular,
+                self.specular_power, self.shade)
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, TransferFunction):
+            return NotImplemented
+        return self._identity() == other._identity()
+
+    def __hash__(self) -> int:
+        return hash(self._identity())
+
+    def __repr__(self) -> str:
+        label = self.name if self.name is not None else "inline"
+        lo, hi = self.points[0, 0], self.points[-1, 0]
+        return f"TransferFunction({label!r}, {len(self.points)} points over [{lo:g}, {hi:g}], key={self._key})"
+
+    # --- JSON -------------------------------------------------------------
+    @classmethod
+    def from_json(cls, obj: dict) -> "TransferFunction":
+        """From ``{"points": [[value, r, g, b, alpha], ...]}`` plus optional
+        "name", "ambient", "diffuse", "specular", "specular_power", "shade"."""
+        if not isinstance(obj, dict):
+            raise TransferFunctionError(
+                f'a transfer function must be a JSON object with "points", got {type(obj).__name__}')
+        unknown = sorted(set(obj) - _JSON_KEYS)
+        if unknown:
+            raise TransferFunctionError(
+                f"unknown transfer function field(s) {', '.join(map(repr, unknown))}; "
+                f"allowed: {', '.join(sorted(_JSON_KEYS))}")
+        if "points" not in obj:
+            raise TransferFunctionError('a transfer function needs "points": [[value, r, g, b, alpha], ...]')
+        kwargs = {k: obj[k] for k in (*_SHADING_DEFAULTS, "name", "shade") if k in obj}
+        return cls(obj["points"], **kwargs)
+
+    def to_json(self) -> dict:
+        out: dict[str, Any] = {}
+        if self.name is not None:
+            out["name"] = self.name
+        out["points"] = [[float(v) for v in row] for row in self.points]
+        out.update(ambient=self.ambient, diffuse=self.diffuse, specular=self.specular,
+                   specular_power=self.specular_power, shade=self.shade)
+        return out
+
+    # --- evaluation -------------------------------------------------------
+    @property
+    def value_range(self) -> tuple[float, float]:
+        """First and last control point values."""
+        return float(self.points[0, 0]), float(self.points[-1, 0])
+
+    def evaluate(self, values) -> np.ndarray:
+        """(..., 4) float64: rgb and alpha per mm at physical values (clamped ends)."""
+        v = np.asarray(values, dtype=np.float64)
+        xs = self.points[:, 0]
+        flat = v.ravel()
+        out = np.empty((flat.size, 4))
+        for c in range(4):
+            out[:, c] = np.interp(flat, xs, self.points[:, c + 1])
+        return out.reshape(v.shape + (4,))
+
+    def alpha(self, values) -> np.ndarray:
+        """alpha per mm at physical values."""
+        return np.interp(np.asarray(values, dtype=np.float64), self.points[:, 0], self.points[:, 4])
+
+    def sigma(self, values) -> np.ndarray:
+        """Extinction coefficient (1/mm) at physical values."""
+        return extinction(self.alpha(values))
+
+    @staticmethod
+    def extinction(alpha_per_mm) -> np.ndarray:
+        """sigma = -ln(1 - min(alpha, 0.999)) in 1/mm."""
+        return extinction(alpha_per_mm)
+
+    def is_transparent(self) -> bool:
+        return bool(np.all(self.points[:, 4] == 0))
+
+    # --- exact integrals --------------------------------------------------
+    def _cumulative(self, queries: np.ndarray) -> np.ndarray:
+        """(len(queries), 4): integral from queries[0] to each query of
+        (sigma r, sigma g, sigma b, sigma) dv, exact.  `queries` ascending."""
+        q = np.asarray(queries, dtype=np.float64)
+        lo, hi = q[0], q[-1]
+        xs, al = self.points[:, 0], self.points[:, 4]
+        extra = [xs[(xs > lo) & (xs < hi)]]
+        # Where alpha crosses the clamp, sigma has a kink: make it a node too.
+        a0, a1 = al[:-1], al[1:]
+        cross = (a0 - ALPHA_CLAMP) * (a1 - ALPHA_CLAMP) < 0
+        if np.any(cross):
+            s = (ALPHA_CLAMP - a0[cross]) / (a1[cross] - a0[cross])
+            xc = xs[:-1][cross] + s * (xs[1:][cross] - xs[:-1][cross])
+            extra.append(xc[(xc > lo) & (xc < hi)])
+        nodes = np.unique(np.concatenate([q, *extra]))
+        ev = self.evaluate(nodes)
+        seg = _segment_integrals(nodes[1:] - nodes[:-1], ev[:-1], ev[1:])
+        cum = np.zeros((len(nodes), 4))
+        np.cumsum(seg, axis=0, out=cum[1:])
+        idx = np.searchsorted(nodes, q)
+        return cum[idx]
+
+    # --- GPU tables -------------------------------------------------------
+    def lookup_table(self, vmin: float, vmax: float, n: int = 1024) -> np.ndarray:
+        """(n, 4) float32 1D TF texture: rgb and a = sigma (1/mm), bin-averaged.
+
+        Entry i is the value v_i = vmin + i/(n-1)*(vmax-vmin); see the module
+        docstring for the averaging and the texture coordinate."""
+        vmin, vmax, n = _check_range(vmin, vmax, n)
+        v = table_values(vmin, vmax, n)
+        point = self.evaluate(v)
+        out = np.empty((n, 4))
+        out[:, :3] = point[:, :3]
+        out[:, 3] = extinction(point[:, 3])
+        if n > 1 and vmax > vmin:
+            h = (vmax - vmin) / (n - 1)
+            edges = np.concatenate([v - 0.5 * h, [v[-1] + 0.5 * h]])
+            cum = self._cumulative(edges)
+            mean = (cum[1:] - cum[:-1]) / h
+            sig = mean[:, 3]
+            pos = sig > 0
+            out[:, 3] = sig
+            out[pos, :3] = np.clip(mean[pos, :3] / sig[pos, None], 0.0, 1.0)
+        return out.astype(np.float32)
+
+    def preintegration_table(self, vmin: float, vmax: float, n: int = 256) -> np.ndarray:
+        """(n, n, 4) float32; entry [back, front] = segment averages of
+        (sigma r, sigma g, sigma b, sigma); the diagonal holds point values."""
+        vmin, vmax, n = _check_range(vmin, vmax, n)
+        v = table_values(vmin, vmax, n)
+        point = self.evaluate(v)
+        sig = extinction(point[:, 3])
+        diag = np.concatenate([point[:, :3] * sig[:, None], sig[:, None]], axis=1)
+        if n == 1 or vmax == vmin:
+            return np.broadcast_to(diag[0], (n, n, 4)).astype(np.float32)  # every value the same
+        cum = self._cumulative(v)
+        dv = v[:, None] - v[None, :]  # [b, f] = v_b - v_f
+        same = dv == 0
+        dv[same] = 1.0
+        table = (cum[:, None, :] - cum[None, :, :]) / dv[..., None]
+        idx = np.arange(n)
+        table[idx, idx] = diag
+        # Rounding cannot make an average of non-negative terms negative.
+        np.maximum(table, 0.0, out=table)
+        return table.astype(np.float32)
+
+    # --- block emptiness --------------------------------------------------
+    def max_alpha_in(self, lo, hi, pad: float = 0.0) -> np.ndarray:
+        """Exact maximum of alpha (per mm) over each interval [lo_i, hi_i].
+
+        Piecewise linear, so the maximum is at an end point or at a control
+        point inside.  Intervals given reversed are swapped; NaN bounds give
+        the TF's global maximum (conservative).  `pad` widens every interval
+        by that much on both sides: the GPU reads sigma from the bin-averaged,
+        linearly filtered `lookup_table`, which is non-zero up to about 1.5
+        entry spacings ((vmax - vmin) / (n - 1)) outside the TF's opaque
+        range, so a caller that wants block emptiness to agree exactly with
+        the table passes pad = 1.5 * spacing (plus one texture quantum)."""
+        lo = np.asarray(lo, dtype=np.float64)
+        hi = np.asarray(hi, dtype=np.float64)
+        lo, hi = np.broadcast_arrays(lo, hi)
+        shape = lo.shape
+        pad = abs(float(pad))
+        a, b = np.minimum(lo, hi).ravel() - pad, np.maximum(lo, hi).ravel() + pad
+        xs, al = self.points[:, 0], self.points[:, 4]
+        bad = np.isnan(a) | np.isnan(b)
+        a = np.where(bad, -np.inf, a)
+        b = np.where(bad, np.inf, b)
+        out = np.maximum(self.alpha(a), self.alpha(b))
+        # control points strictly inside: index range [i0, i1)
+        i0 = np.searchsorted(xs, a, side="right")
+        i1 = np.searchsorted(xs, b, side="left")
+        has = i1 > i0
+        if np.any(has):
+            inner = _range_max(self._sparse_table(), i0[has], i1[has])
+            out[has] = np.maximum(out[has], inner)
+        return out.reshape(shape)
+
+    def _sparse_table(self) -> list[np.ndarray]:
+        if self._sparse is None:
+            levels = [self.points[:, 4].copy()]
+            k = 1
+            while 2 * k <= len(levels[0]):
+                prev = levels[-1]
+                levels.append(np.maximum(prev[:-k], prev[k:]))
+                k *= 2
+            object.__setattr__(self, "_sparse", levels)
+        return self._sparse
+
+
+def _range_max(levels: list[np.ndarray], i0: np.ndarray, i1: np.ndarray) -> np.ndarray:
+    """max(arr[i0:i1]) per query from a sparse table (i1 > i0)."""
+    length = i1 - i0
+    k = np.floor(np.log2(length)).astype(np.int64)
+    # guard against log2 rounding
+    k = np.where((1 << (k + 1)) <= length, k + 1, k)
+    k = np.where((1 << k) > length, k - 1, k)
+    out = np.empty(len(i0))
+    for lev in np.unique(k):
+        m = k == lev
+        tab = levels[lev]
+        out[m] = np.maximum(tab[i0[m]], tab[i1[m] - (1 << lev)])
+    return out
+
+
+def _segment_integrals(length: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    """Exact integrals of (sigma r, sigma g, sigma b, sigma) over segments on
+    which rgb and alpha are linear and alpha does not cross the clamp.
+
+    With s in [0, 1] along the segment, u = 1 - alpha linear from u0 to u1:
+    I0 = int sigma ds, I1 = int s sigma ds, and int sigma c ds = c0 I0 + (c1-c0) I1.
+    """
+    u0 = 1.0 - np.minimum(p0[:, 3], ALPHA_CLAMP)
+    u1 = 1.0 - np.minimum(p1[:, 3], ALPHA_CLAMP)
+    d = u1 - u0
+    um = 0.5 * (u0 + u1)
+    r = d / um
+    small = np.abs(r) < 1e-3
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # antiderivatives of -ln u and of -u ln u
+        F = lambda u: u - u * np.log(u)  # noqa: E731
+        G = lambda u: 0.25 * u * u - 0.5 * u * u * np.log(u)  # noqa: E731
+        I0 = (F(u1) - F(u0)) / d
+        I1 = ((G(u1) - u0 * F(u1)) - (G(u0) - u0 * F(u0))) / (d * d)
+    lnm = np.log(um)
+    I0s = -lnm + r * r / 24.0
+    I1s = -0.5 * lnm - r / 12.0 + r * r / 48.0
+    I0 = np.where(small, I0s, I0)
+    I1 = np.where(small, I1s, I1)
+    out = np.empty((len(length), 4))
+    for c in range(3):
+        out[:, c] = p0[:, c] * I0 + (p1[:, c] - p0[:, c]) * I1
+    out[:, 3] = I0
+    return np.maximum(out, 0.0) * length[:, None]
+
+
+def _validate_points(points) -> np.ndarray:
+    if isinstance(points, (str, bytes, dict)) or points is None:
+        raise TransferFunctionError(
+            f"points must be a list of [value, r, g, b, alpha], got {type(points).__name__}")
+    if isinstance(points, np.ndarray):
+        rows = list(points) if points.ndim >= 1 else None
+    else:
+        try:
+            rows = list(points)
+        except TypeError:
+            rows = None
+    if rows is None:
+        raise TransferFunctionError(
+            f"points must be a list of [value, r, g, b, alpha], got {type(points).__name__}")
+    if not rows:
+        raise TransferFunctionError("a transfer function needs at least one control point")
+    out = np.empty((len(rows), 5))
+    names = ("value", "r", "g", "b", "alpha")
+    for i, row in enumerate(rows):
+        if isinstance(row, (str, bytes, dict)):
+            raise TransferFunctionError(f"point {i} {row!r}: expected [value, r, g, b, alpha]")
+        try:
+            items = list(row)
+        except TypeError:
+            raise TransferFunctionError(f"point {i} {row!r}: expected [value, r, g, b, alpha]") from None
+        if len(items) != 5:
+            raise TransferFunctionError(
+                f"point {i} {_fmt(items)}: expected 5 numbers [value, r, g, b, alpha], got {len(items)}")
+        for j, item in enumerate(items):
+            if isinstance(item, (bool, np.bool_)) or not isinstance(item, (int, float, np.integer, np.floating)):
+                raise TransferFunctionError(f"point {i} {_fmt(items)}: {names[j]} {item!r} is not a number")
+            x = float(item)
+            if not math.isfinite(x):
+                raise TransferFunctionError(f"point {i} {_fmt(items)}: {names[j]} is {x} (must be finite)")
+            if j > 0 and not 0.0 <= x <= 1.0:
+                raise TransferFunctionError(f"point {i} {_fmt(items)}: {names[j]} {x:g} is outside 0..1")
+            out[i, j] = x
+    order = np.argsort(out[:, 0], kind="stable")
+    sorted_pts = out[order]
+    dup = np.flatnonzero(np.diff(sorted_pts[:, 0]) == 0)
+    if len(dup):
+        i, j = sorted(order[dup[0]:dup[0] + 2])
+        raise TransferFunctionError(
+            f"points {i} and {j} have the same value {sorted_pts[dup[0], 0]:g}; values must be distinct")
+    sorted_pts.setflags(write=False)
+    return sorted_pts
+
+
+# --- presets ---------------------------------------------------------------
+
+_PRESETS: dict[str, TransferFunction] | None = None
+_PRESET_SOURCE: str | None = None
+
+
+def _load_presets() -> dict[str, TransferFunction]:
+    global _PRESETS, _PRESET_SOURCE
+    if _PRESETS is None:
+        text = resources.files("voxlight").joinpath("presets/slicer.json").read_text(encoding="utf-8")
+        doc = json.loads(text)
+        loaded = {}
+        for name, entry in doc["presets"].items():
+            loaded[name] = TransferFunction.from_json({"name": name, **entry})
+        _PRESET_SOURCE = doc.get("source")
+        _PRESETS = loaded
+    return _PRESETS
+
+
+def __getattr__(name: str):
+    # PRESETS is loaded on first access (PEP 562), not at import time.
+    if name == "PRESETS":
+        return _load_presets()
+    if name == "PRESET_SOURCE":
+        _load_presets()
+        return _PRESET_SOURCE
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def preset_names() -> list[str]:
+    return list(_load_presets())
+
+
+def preset(name: str) -> TransferFunction:
+    """A preset by name, case-insensitive (e.g. "ct-bone")."""
+    presets = _load_presets()
+    if isinstance(name, str):
+        wanted = name.strip().casefold()
+        for key, tf in presets.items():
+            if key.casefold() == wanted:
+                return tf
+    raise TransferFunctionError(
+        f"unknown transfer function preset {name!r}; available: {', '.join(presets)}")
+
+
+def default_for(modality: str | None) -> TransferFunction:
+    """CT-Bone for CT, MR-Default for MR and anything else."""
+    if isinstance(modality, str) and modality.strip().upper() == "CT":
+        return preset("CT-Bone")
+    return preset("MR-Default")
+
+
+def load_tf(arg: str | Path) -> TransferFunction:
+    """A preset name, a path to a JSON file holding one transfer function, or
+    an inline JSON object (a string starting with "{")."""
+    if isinstance(arg, str):
+        text = arg.strip()
+        if text.startswith("{"):
+            try:
+                obj = json.loads(text)
+            except json.JSONDecodeError as e:
+                raise TransferFunctionError(f"inline transfer function is not valid JSON: {e}") from None
+            return TransferFunction.from_json(obj)
+        presets = _load_presets()
+        if any(k.casefold() == text.casefold() for k in presets):
+            return preset(text)
+    path = Path(arg)
+    if not path.is_file():
+        raise TransferFunctionError(
+            f"{str(arg)!r} is neither a transfer function preset nor a JSON file; "
+            f"presets: {', '.join(preset_names())}")
+    try:
+        obj = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise TransferFunctionError(f"cannot read transfer function file {str(path)!r}: {e}") from None
+    try:
+        return TransferFunction.from_json(obj)
+    except TransferFunctionError as e:
+        raise TransferFunctionError(f"{path}: {e}") from None
