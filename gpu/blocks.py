@@ -14,23 +14,23 @@ BLOCK = 16
 LODS = (1, 2, 4, 8)  # voxel stride of a block's illumination storage: full, 1/2, 1/4, 1/8
 
 
-def _block_reduce(data: np.ndarray, block: int, fn) -> np.ndarray:
-    nz, ny, nx = data.shape
-    bz, by, bx = (-(-n // block) for n in (nz, ny, nx))
-    pad = ((0, bz * block - nz), (0, by * block - ny), (0, bx * block - nx))
-    padded = np.pad(data, pad, mode="edge")
-    v = padded.reshape(bz, block, by, block, bx, block)
-    return fn(fn(fn(v, axis=5), axis=3), axis=1)
-
-
-def _dilate(a: np.ndarray, fn) -> np.ndarray:
-    """3x3x3 neighbourhood min/max: trilinear samples near a block face read the neighbour."""
-    p = np.pad(a, 1, mode="edge")
-    out = a.copy()
-    for dz in range(3):
-        for dy in range(3):
-            for dx in range(3):
-                out = fn(out, p[dz:dz + a.shape[0], dy:dy + a.shape[1], dx:dx + a.shape[2]])
+def _block_reduce(data: np.ndarray, block: int, fn, pair) -> np.ndarray:
+    """Per-block reduction with a one-voxel apron on every side, one axis at a
+    time (min/max over a box is separable): trilinear samples near a block
+    face read the neighbouring block's first voxel."""
+    out = data
+    for axis in range(3):
+        a = np.moveaxis(out, axis, 0)
+        n = a.shape[0]
+        nb = -(-n // block)
+        if nb * block > n:
+            a_pad = np.concatenate([a, np.repeat(a[-1:], nb * block - n, axis=0)])
+        else:
+            a_pad = a
+        red = fn(a_pad.reshape((nb, block) + a.shape[1:]), axis=1)
+        before = a[np.maximum(np.arange(nb) * block - 1, 0)]      # voxel B*b - 1
+        after = a[np.minimum((np.arange(nb) + 1) * block, n - 1)]  # voxel B*(b+1)
+        out = np.moveaxis(pair(pair(red, before), after), 0, axis)
     return out
 
 
@@ -42,8 +42,8 @@ class BlockTable:
 
     @classmethod
     def build(cls, data: np.ndarray, block: int = BLOCK) -> "BlockTable":
-        lo = _dilate(_block_reduce(data, block, np.min), np.minimum)
-        hi = _dilate(_block_reduce(data, block, np.max), np.maximum)
+        lo = _block_reduce(data, block, np.min, np.minimum)
+        hi = _block_reduce(data, block, np.max, np.maximum)
         return cls(block, lo.astype(np.float32), hi.astype(np.float32))
 
     @property
@@ -52,18 +52,22 @@ class BlockTable:
         bz, by, bx = self.vmin.shape
         return (bx, by, bz)
 
-    def occupancy(self, tf) -> np.ndarray:
-        """bool (bz, by, bx): True where the TF gives the block any opacity."""
-        return tf.max_alpha_in(self.vmin.ravel(), self.vmax.ravel()).reshape(self.vmin.shape) > 0
+    def occupancy(self, tf, margin: float = 0.0) -> np.ndarray:
+        """bool (bz, by, bx): True where the TF gives the block any opacity.
 
-    def levels_of_detail(self, tf, budget_voxels: int | None = None) -> np.ndarray:
+        `margin` widens each block's value range: the GPU's tables are sampled
+        with linear filtering, which spreads opacity by up to a table bin."""
+        lo, hi = self.vmin.ravel() - margin, self.vmax.ravel() + margin
+        return tf.max_alpha_in(lo, hi).reshape(self.vmin.shape) > 0
+
+    def levels_of_detail(self, tf, budget_voxels: int | None = None, margin: float = 0.0) -> np.ndarray:
         """Per-block voxel stride (1, 2, 4, 8; 0 = empty) for illumination storage.
 
         Blocks start at full resolution; when the non-empty blocks do not fit
         the budget, the least significant blocks (lowest peak opacity) are
         coarsened first, one level at a time.
         """
-        occ = self.occupancy(tf)
+        occ = self.occupancy(tf, margin)
         lod = np.where(occ, 1, 0).astype(np.int32)
         if budget_voxels is None:
             return lod

@@ -51,6 +51,11 @@ class VolumeGPU:
     def extent_mm(self) -> np.ndarray:
         return np.asarray(self.volume.extent_mm, dtype=np.float64)
 
+    @property
+    def table_margin(self) -> float:
+        """Value range (physical units) over which filtered table lookups spread opacity."""
+        return 2.0 * (self.vmax - self.vmin) / (min(PREINT_SIZE, TF_TABLE_SIZE) - 1)
+
     def normalise(self, value: float) -> float:
         return (value - self.vmin) / (self.vmax - self.vmin)
 
@@ -65,7 +70,7 @@ class VolumeGPU:
             pre = np.ascontiguousarray(tf.preintegration_table(self.vmin, self.vmax, PREINT_SIZE), np.float32)
             preint = self.ctx.texture((PREINT_SIZE, PREINT_SIZE), 4, pre.tobytes(), dtype="f4")
             _linear_clamp(preint)
-            occ = self.blocks.occupancy(tf)
+            occ = self.blocks.occupancy(tf, self.table_margin)
             occ_tex = self.ctx.texture3d(self.blocks.grid, 1, occ.astype(np.uint8).tobytes(), dtype="u1")
             occ_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
             entry = (lut, preint, occ_tex, occ)

@@ -7,8 +7,15 @@ uniform vec3 u_extent_mm;     // physical size of the volume box
 
 float sample_value(vec3 p_tex) { return texture(u_volume, p_tex).r; }
 
+// Table entry i holds value t_i = i/(n-1) (voxlight.transfer.table_values);
+// map t so that linear filtering interpolates between entries exactly.
+vec2 table_coord(vec2 t, vec2 n) { return (t * (n - 1.0) + 0.5) / n; }
+
 // rgb colour and extinction coefficient sigma (1/mm) at normalised value t.
-vec4 tf_lookup(float t) { return texture(u_tf, vec2(t, 0.5)); }
+vec4 tf_lookup(float t) {
+    float n = float(textureSize(u_tf, 0).x);
+    return texture(u_tf, vec2(table_coord(vec2(t), vec2(n)).x, 0.5));
+}
 
 float sigma_at(vec3 p_tex) { return tf_lookup(sample_value(p_tex)).a; }
 

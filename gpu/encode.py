@@ -1,0 +1,86 @@
+"""Image encoding with OpenImageIO: PNG (lossless, fast compression level),
+JPEG and WebP for interaction frames.
+
+OpenImageIO's Python bindings (3.2) expose no IOProxy, so frames cannot be
+encoded straight into memory; we write to a file in a memory-backed
+directory (/dev/shm when present) and read the bytes back.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import threading
+
+import numpy as np
+import OpenImageIO as oiio
+
+FORMATS = {"png": ".png", "jpeg": ".jpg", "jpg": ".jpg", "webp": ".webp"}
+MEDIA_TYPES = {"png": "image/png", "jpeg": "image/jpeg", "jpg": "image/jpeg", "webp": "image/webp"}
+PNG_COMPRESSION = 1  # zlib level: fast; diagnostic frames stay lossless
+
+_TMP_DIR = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+_counter = 0
+_lock = threading.Lock()
+
+
+class EncodeError(RuntimeError):
+    pass
+
+
+def _temp_path(ext: str) -> str:
+    global _counter
+    with _lock:
+        _counter += 1
+        n = _counter
+    return os.path.join(_TMP_DIR or tempfile.gettempdir(), f"voxlight-{os.getpid()}-{n}{ext}")
+
+
+def write_image(path: str, rgba: np.ndarray, fmt: str | None = None, quality: int = 90) -> None:
+    """Write an (h, w, 3|4) uint8 image; JPEG drops alpha."""
+    fmt = (fmt or os.path.splitext(path)[1].lstrip(".") or "png").lower()
+    if fmt not in FORMATS:
+        raise EncodeError(f"unsupported image format {fmt!r}; use png, jpeg or webp")
+    img = np.ascontiguousarray(rgba, dtype=np.uint8)
+    if fmt in ("jpeg", "jpg") and img.shape[2] == 4:
+        img = np.ascontiguousarray(img[:, :, :3])
+    h, w, c = img.shape
+    spec = oiio.ImageSpec(w, h, c, oiio.UINT8)
+    if fmt == "png":
+        spec.attribute("png:compressionLevel", PNG_COMPRESSION)
+    else:
+        spec.attribute("Compression", f"{'jpeg' if fmt != 'webp' else 'webp'}:{int(quality)}")
+    out = oiio.ImageOutput.create(path)
+    if out is None or not out.open(path, spec):
+        raise EncodeError(f"cannot open {path} for writing: {oiio.geterror()}")
+    ok = out.write_image(img)
+    out.close()
+    if not ok:
+        raise EncodeError(f"cannot encode {fmt}: {out.geterror()}")
+
+
+def encode_image(rgba: np.ndarray, fmt: str = "png", quality: int = 90) -> bytes:
+    fmt = fmt.lower()
+    if fmt not in FORMATS:
+        raise EncodeError(f"unsupported image format {fmt!r}; use png, jpeg or webp")
+    path = _temp_path(FORMATS[fmt])
+    try:
+        write_image(path, rgba, fmt, quality)
+        with open(path, "rb") as f:
+            return f.read()
+    finally:
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            pass
+
+
+def read_image(path: str) -> np.ndarray:
+    """Read an image as (h, w, c) uint8 (tests and references)."""
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise EncodeError(f"cannot read {path}: {oiio.geterror()}")
+    try:
+        return np.asarray(inp.read_image(format=oiio.UINT8))
+    finally:
+        inp.close()

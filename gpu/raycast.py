@@ -1,0 +1,137 @@
+"""The ray-casting pass and the gradient pass it shades with."""
+
+from __future__ import annotations
+
+import numpy as np
+import moderngl
+
+from ..camera import direction_from_angles
+from ..request import RenderRequest
+from .shaderlib import ProgramCache
+from .volume_gpu import VolumeGPU
+
+SHADING_MODES = {"emission": 0, "diffuse": 1, "lao": 2, "lao_diffuse": 3, "global": 4, "scattering": 5}
+COMPOSITES = {"dvr": 0, "mip": 1, "average": 2}
+GRADIENT_SCALE = 8.0  # |grad| of 1/8 normalised units per mm saturates the stored magnitude
+
+# Which illumination terms each mode samples.
+MODE_NEEDS = {
+    "emission": frozenset(),
+    "diffuse": frozenset(),
+    "lao": frozenset({"lao"}),
+    "lao_diffuse": frozenset({"lao"}),
+    "global": frozenset({"shadow"}),
+    "scattering": frozenset({"lao", "shadow", "scatter"}),
+}
+
+
+def set_uniform(program, name: str, value) -> None:
+    """Set a uniform if the compiler kept it (unused ones are optimised away)."""
+    if name in program:
+        program[name].value = value
+
+
+class GradientPass:
+    """Per-volume gradient texture (RGBA8: normal + magnitude), built once."""
+
+    def __init__(self, programs: ProgramCache):
+        self.programs = programs
+
+    def run(self, vgpu: VolumeGPU) -> moderngl.Texture3D:
+        ctx = self.programs.ctx
+        tex = ctx.texture3d(vgpu.shape, 4, dtype="f1")
+        tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        tex.repeat_x = tex.repeat_y = tex.repeat_z = False
+        prog = self.programs.compute("gradient.comp")
+        vgpu.texture.use(0)
+        set_uniform(prog, "u_volume", 0)
+        set_uniform(prog, "u_volume_size", tuple(vgpu.shape))
+        set_uniform(prog, "u_spacing_mm", tuple(float(s) for s in vgpu.spacing))
+        set_uniform(prog, "u_magnitude_scale", GRADIENT_SCALE)
+        tex.bind_to_image(0, read=False, write=True)
+        nx, ny, nz = vgpu.shape
+        prog.run(-(-nx // 4), -(-ny // 4), -(-nz // 4))
+        return tex
+
+
+class RaycastPass:
+    def __init__(self, programs: ProgramCache):
+        self.programs = programs
+        self._targets: dict[tuple[int, int], moderngl.Texture] = {}
+
+    def target(self, width: int, height: int) -> moderngl.Texture:
+        tex = self._targets.get((width, height))
+        if tex is None:
+            # Keep a few sizes (viewer drag frames and still frames).
+            if len(self._targets) >= 4:
+                self._targets.pop(next(iter(self._targets))).release()
+            tex = self.programs.ctx.texture((width, height), 4, dtype="f1")
+            self._targets[(width, height)] = tex
+        return tex
+
+    def run(self, vgpu: VolumeGPU, request: RenderRequest, gradient=None, illumination=None,
+            composite: str = "dvr", preintegrate: bool = True) -> moderngl.Texture:
+        defines = {"SHADING_MODE": SHADING_MODES[request.mode], "COMPOSITE": COMPOSITES[composite]}
+        if illumination is not None:
+            defines.update(illumination.defines())
+        prog = self.programs.compute("raycast.comp", defines)
+        lut, preint, occ_tex, _ = vgpu.tf_textures(request.tf)
+        vgpu.texture.use(0)
+        lut.use(1)
+        preint.use(2)
+        occ_tex.use(3)
+        unit = 4
+        if gradient is not None:
+            gradient.use(unit)
+            set_uniform(prog, "u_gradient", unit)
+            unit += 1
+        for name, u in (("u_volume", 0), ("u_tf", 1), ("u_preint", 2), ("u_occupancy", 3)):
+            set_uniform(prog, name, u)
+        if illumination is not None:
+            unit = illumination.bind(prog, unit)
+
+        w, h = request.width, request.height
+        rays = request.camera.rays(vgpu.extent_mm, w, h)
+        spacing = vgpu.spacing
+        s = request.shading
+        values = {
+            "u_size": (w, h),
+            "u_extent_mm": tuple(float(e) for e in vgpu.extent_mm),
+            "u_eye_world": tuple(float(v) for v in rays["eye"]),
+            "u_right_world": tuple(float(v) for v in rays["right"]),
+            "u_up_world": tuple(float(v) for v in rays["up"]),
+            "u_forward_world": tuple(float(v) for v in rays["forward"]),
+            "u_half": (float(rays["half_w"]), float(rays["half_h"])),
+            "u_orthographic": bool(rays["orthographic"]),
+            "u_clip_min_tex": tuple(float(c) for c in request.clip_min),
+            "u_clip_max_tex": tuple(float(c) for c in request.clip_max),
+            "u_step_mm": float(spacing.min() / max(request.samples_per_voxel, 1e-3)),
+            "u_seed": int(request.seed) & 0xFFFFFFFF,
+            "u_jitter": bool(request.jitter),
+            "u_skip_empty": bool(request.skip_empty),
+            "u_preintegrate": bool(preintegrate),
+            "u_volume_size": tuple(int(n) for n in vgpu.shape),
+            "u_block": int(vgpu.blocks.block),
+            "u_background": tuple(float(c) for c in request.background),
+            "u_light_world": tuple(float(v) for v in direction_from_angles(request.light_azimuth,
+                                                                             request.light_elevation)),
+            "u_ambient": s.ambient, "u_diffuse": s.diffuse, "u_specular": s.specular,
+            "u_shininess": s.shininess, "u_light_intensity": s.light_intensity,
+            "u_scattering": s.scattering, "u_emission": s.emission,
+        }
+        for name, value in values.items():
+            set_uniform(prog, name, value)
+        target = self.target(w, h)
+        target.bind_to_image(0, read=False, write=True)
+        prog.run(-(-w // 8), -(-h // 8))
+        return target
+
+    def release(self) -> None:
+        for tex in self._targets.values():
+            tex.release()
+        self._targets.clear()
+
+
+def read_rgba(texture: moderngl.Texture) -> np.ndarray:
+    w, h = texture.size
+    return np.frombuffer(texture.read(), np.uint8).reshape(h, w, 4)

@@ -1,0 +1,213 @@
+"""The renderer interface that the service, the CLI, tests and benchmarks use.
+
+One Renderer owns one GL context and must be used from the thread that
+created it (construction included).  It keeps volumes resident on the GPU
+under a memory budget (least recently used volumes are dropped first and
+re-uploaded on demand) and delegates view-independent illumination to the
+illumination cache.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import moderngl
+
+from ..camera import direction_from_angles
+from ..request import Frame, RefinementState, RenderRequest
+from ..volume import Volume
+from .context import create_context, describe
+from .raycast import MODE_NEEDS, GradientPass, RaycastPass, read_rgba
+from .shaderlib import ProgramCache
+from .volume_gpu import VolumeGPU
+
+CONVERGED = RefinementState(0, 0)
+
+
+@dataclass
+class _Resident:
+    volume: Volume
+    gpu: VolumeGPU | None = None
+    gradient: moderngl.Texture3D | None = None
+
+    @property
+    def nbytes(self) -> int:
+        n = self.gpu.nbytes if self.gpu else 0
+        if self.gradient is not None:
+            n += int(self.gradient.width * self.gradient.height * self.gradient.depth * 4)
+        return n
+
+
+class UnknownVolume(KeyError):
+    pass
+
+
+@dataclass
+class _Stats:
+    frames: int = 0
+    uploads: int = 0
+    volume_evictions: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+class Renderer:
+    def __init__(self, memory_budget_bytes: int = 2 << 30, backend: str | None = None,
+                 ctx: moderngl.Context | None = None):
+        self.ctx = ctx or create_context(backend)
+        self._own_ctx = ctx is None
+        self.programs = ProgramCache(self.ctx)
+        self.raycaster = RaycastPass(self.programs)
+        self.gradients = GradientPass(self.programs)
+        self.memory_budget = int(memory_budget_bytes)
+        self._volumes: OrderedDict[str, _Resident] = OrderedDict()
+        self._stats = _Stats()
+        self._recent = None  # the illumination state of the latest frame (idle refinement)
+        self._illumination = None
+
+    # --- volumes --------------------------------------------------------
+    def add_volume(self, key: str, volume: Volume) -> None:
+        self.remove_volume(key)
+        self._volumes[key] = _Resident(volume)
+
+    def remove_volume(self, key: str) -> None:
+        res = self._volumes.pop(key, None)
+        if res is not None:
+            self._unload(res)
+
+    def has_volume(self, key: str) -> bool:
+        return key in self._volumes
+
+    def _unload(self, res: _Resident) -> None:
+        if res.gpu is not None:
+            if self._illumination is not None:
+                self._illumination.drop_volume(res.gpu)
+            if self._recent is not None and getattr(self._recent, "vgpu", None) is res.gpu:
+                self._recent = None
+            res.gpu.release()
+            res.gpu = None
+        if res.gradient is not None:
+            res.gradient.release()
+            res.gradient = None
+
+    def _resident(self, key: str) -> _Resident:
+        res = self._volumes.get(key)
+        if res is None:
+            raise UnknownVolume(key)
+        self._volumes.move_to_end(key)
+        if res.gpu is None:
+            res.gpu = VolumeGPU(self.ctx, res.volume)
+            self._stats.uploads += 1
+            self._enforce_budget(keep=key)
+        return res
+
+    def _enforce_budget(self, keep: str) -> None:
+        """Drop least recently used volumes (never the one in use) past the budget."""
+        for other in list(self._volumes):
+            if self.gpu_bytes() <= self.memory_budget:
+                break
+            if other != keep and self._volumes[other].gpu is not None:
+                self._unload(self._volumes[other])
+                self._stats.volume_evictions += 1
+
+    def gpu(self, key: str) -> VolumeGPU:
+        """The resident GPU volume (uploading it if needed)."""
+        return self._resident(key).gpu
+
+    # --- illumination ---------------------------------------------------
+    @property
+    def illumination(self):
+        if self._illumination is None:
+            from .illumination.cache import IlluminationCache
+            self._illumination = IlluminationCache(self.ctx, self.programs, self.memory_budget // 2)
+        return self._illumination
+
+    def illumination_state(self, key: str, request: RenderRequest):
+        needs = MODE_NEEDS[request.mode]
+        if not needs:
+            return None
+        vgpu = self.gpu(key)
+        light = direction_from_angles(request.light_azimuth, request.light_elevation)
+        return self.illumination.state(vgpu, request.tf, request.illumination, light, needs)
+
+    # --- frames ---------------------------------------------------------
+    def render(self, key: str, request: RenderRequest, composite: str = "dvr",
+               preintegrate: bool = True) -> Frame:
+        timings: dict[str, float] = {}
+        res = self._resident(key)
+        t = time.perf_counter()
+        state = self.illumination_state(key, request)
+        if state is not None:
+            if request.converge:
+                state.converge()
+            else:
+                for _ in range(max(0, request.refine_steps)):
+                    if state.refinement.converged:
+                        break
+                    state.refine(request.time_budget_ms)
+            self._recent = state
+            self.ctx.finish()
+        timings["illumination"] = (time.perf_counter() - t) * 1e3
+
+        t = time.perf_counter()
+        gradient = None
+        if request.mode in ("diffuse", "lao_diffuse"):
+            if res.gradient is None:
+                res.gradient = self.gradients.run(res.gpu)
+                self.ctx.memory_barrier()
+                self._enforce_budget(keep=key)
+            gradient = res.gradient
+        target = self.raycaster.run(res.gpu, request, gradient=gradient, illumination=state,
+                                    composite=composite, preintegrate=preintegrate)
+        self.ctx.memory_barrier()
+        self.ctx.finish()
+        timings["raycast"] = (time.perf_counter() - t) * 1e3
+
+        t = time.perf_counter()
+        rgba = read_rgba(target).copy()
+        timings["readback"] = (time.perf_counter() - t) * 1e3
+        self._stats.frames += 1
+        refinement = state.refinement if state is not None else CONVERGED
+        return Frame(rgba=rgba, refinement=refinement, timings_ms=timings)
+
+    def refine_idle(self, budget_ms: float) -> bool:
+        """Refine the most recently used illumination state; False when nothing is left."""
+        state = self._recent
+        if state is None or state.refinement.converged:
+            return False
+        deadline = time.perf_counter() + budget_ms / 1e3
+        while not state.refinement.converged and time.perf_counter() < deadline:
+            state.refine(budget_ms)
+        self.ctx.finish()
+        return True
+
+    # --- bookkeeping ----------------------------------------------------
+    def gpu_bytes(self) -> int:
+        n = sum(r.nbytes for r in self._volumes.values())
+        if self._illumination is not None:
+            n += self._illumination.nbytes
+        return n
+
+    def stats(self) -> dict:
+        cache = self._illumination.stats() if self._illumination is not None else {}
+        return {
+            "gpu_bytes": self.gpu_bytes(),
+            "memory_budget": self.memory_budget,
+            "volumes": len(self._volumes),
+            "resident_volumes": sum(1 for r in self._volumes.values() if r.gpu is not None),
+            "frames": self._stats.frames,
+            "uploads": self._stats.uploads,
+            "volume_evictions": self._stats.volume_evictions,
+            "cache": cache,
+            "gl": describe(self.ctx),
+        }
+
+    def close(self) -> None:
+        for res in self._volumes.values():
+            self._unload(res)
+        self._volumes.clear()
+        self.raycaster.release()
+        self.programs.release()
+        if self._own_ctx:
+            self.ctx.release()

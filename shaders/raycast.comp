@@ -1,0 +1,191 @@
+// Ray caster: one invocation per pixel, front-to-back compositing in world
+// space (mm, LPS, volume centred), block-level empty-space skipping,
+// pre-integrated classification, early ray termination.
+//
+// Variant defines (compile time, few): SHADING_MODE (0 emission, 1 diffuse,
+// 2 lao, 3 lao_diffuse, 4 global, 5 scattering), COMPOSITE (0 dvr, 1 mip,
+// 2 average), HAS_LAO / HAS_SHADOW / HAS_SCATTER (from the illumination state).
+// Everything per request is a uniform.
+layout(local_size_x = 8, local_size_y = 8) in;
+
+#include "volume.glsl"
+#include "illumination.glsl"
+
+layout(rgba8, binding = 0) writeonly uniform image2D u_image;
+uniform sampler2D u_preint;          // (front t, back t) -> mean sigma*rgb, mean sigma
+uniform usampler3D u_occupancy;      // per block: 1 = TF gives opacity
+uniform sampler3D u_gradient;        // xyz = normal * 0.5 + 0.5, w = |grad| (scaled)
+
+uniform ivec2 u_size;
+uniform vec3 u_eye_world;
+uniform vec3 u_right_world, u_up_world, u_forward_world;
+uniform vec2 u_half;                 // image-plane half size (tan or mm)
+uniform bool u_orthographic;
+uniform vec3 u_clip_min_tex, u_clip_max_tex;
+uniform float u_step_mm;
+uniform uint u_seed;
+uniform bool u_jitter;
+uniform bool u_skip_empty;
+uniform bool u_preintegrate;
+uniform ivec3 u_volume_size;
+uniform int u_block;
+uniform vec4 u_background;
+uniform vec3 u_light_world;          // unit vector towards the light
+uniform float u_ambient, u_diffuse, u_specular, u_shininess;
+uniform float u_light_intensity, u_scattering, u_emission;
+
+const float OPAQUE = 0.995;
+
+// PCG hash: deterministic per pixel and seed (refinement step N reproducible).
+uint pcg(uint v) {
+    uint state = v * 747796405u + 2891336453u;
+    uint word = ((state >> ((state >> 28u) + 4u)) ^ state) * 277803737u;
+    return (word >> 22u) ^ word;
+}
+float jitter_at(ivec2 px) {
+    return float(pcg(uint(px.x) + pcg(uint(px.y) + pcg(u_seed)))) / 4294967296.0;
+}
+
+bool block_empty(vec3 p_tex) {
+    ivec3 b = ivec3(clamp(p_tex, 0.0, 0.99999) * vec3(u_volume_size)) / u_block;
+    return texelFetch(u_occupancy, b, 0).r == 0u;
+}
+
+// Distance along the ray from p to the exit of its block (world units).
+float block_exit(vec3 p_tex, vec3 dir_tex) {
+    vec3 bsize_tex = float(u_block) / vec3(u_volume_size);
+    vec3 lo = floor(p_tex / bsize_tex) * bsize_tex;
+    vec3 hi = lo + bsize_tex;
+    vec3 inv = 1.0 / dir_tex;
+    vec3 t = max((lo - p_tex) * inv, (hi - p_tex) * inv);
+    return min(min(t.x, t.y), t.z);
+}
+
+vec4 classify(float t_front, float t_back, float step_mm) {
+    // Returns premultiplied colour and opacity of one segment.
+    if (u_preintegrate) {
+        vec4 m = texture(u_preint, table_coord(vec2(t_front, t_back), vec2(textureSize(u_preint, 0))));
+        float alpha = 1.0 - exp(-m.a * step_mm);
+        vec3 rgb = m.a > 1e-8 ? m.rgb / m.a : vec3(0.0);
+        return vec4(rgb * alpha, alpha);
+    }
+    vec4 s = tf_lookup(t_back);
+    float alpha = 1.0 - exp(-s.a * step_mm);
+    return vec4(s.rgb * alpha, alpha);
+}
+
+vec3 shade(vec3 rgb, vec3 p_tex, vec3 view_dir) {
+#if SHADING_MODE == 0
+    return rgb * (1.0 + u_emission);
+#else
+    vec3 light = vec3(0.0);
+  #if SHADING_MODE == 1 || SHADING_MODE == 3
+    vec4 g = texture(u_gradient, p_tex);
+    vec3 n = normalize(g.xyz * 2.0 - 1.0 + 1e-6);
+    float weight = smoothstep(0.0, 0.15, g.w);  // no shading in homogeneous tissue
+    float ndl = abs(dot(n, u_light_world));
+    vec3 h = normalize(u_light_world + view_dir);
+    float spec = u_specular * pow(abs(dot(n, h)), u_shininess);
+    float lit = mix(u_ambient + u_diffuse, u_ambient + u_diffuse * ndl * u_light_intensity, weight);
+    #if SHADING_MODE == 1
+    return rgb * lit + weight * spec * u_light_intensity + rgb * u_emission;
+    #else
+    return ambient_at(p_tex) * (rgb * lit + weight * spec) + rgb * u_emission;
+    #endif
+  #elif SHADING_MODE == 2
+    return rgb * ambient_at(p_tex) * u_light_intensity + rgb * u_emission;
+  #elif SHADING_MODE == 4
+    vec3 amb = vec3(u_ambient);
+    #ifdef HAS_LAO
+    amb *= ambient_at(p_tex);
+    #endif
+    return rgb * (u_light_intensity * shadow_at(p_tex) + amb + u_emission);
+  #else  // scattering
+    vec3 amb = vec3(u_ambient);
+    #ifdef HAS_LAO
+    amb *= ambient_at(p_tex);
+    #endif
+    return rgb * (u_light_intensity * shadow_at(p_tex) + u_scattering * scatter_at(p_tex) + amb + u_emission);
+  #endif
+#endif
+}
+
+void main() {
+    ivec2 px = ivec2(gl_GlobalInvocationID.xy);
+    if (px.x >= u_size.x || px.y >= u_size.y) return;
+    vec2 ndc = (vec2(px) + 0.5) / vec2(u_size) * 2.0 - 1.0;
+    vec3 origin, dir;
+    if (u_orthographic) {
+        origin = u_eye_world + ndc.x * u_half.x * u_right_world + ndc.y * u_half.y * u_up_world;
+        dir = u_forward_world;
+    } else {
+        origin = u_eye_world;
+        dir = normalize(u_forward_world + ndc.x * u_half.x * u_right_world + ndc.y * u_half.y * u_up_world);
+    }
+    // Intersect the clip box (world).
+    vec3 box_lo = (u_clip_min_tex - 0.5) * u_extent_mm, box_hi = (u_clip_max_tex - 0.5) * u_extent_mm;
+    vec3 inv = 1.0 / dir;
+    vec3 ta = (box_lo - origin) * inv, tb = (box_hi - origin) * inv;
+    float t0 = max(max(min(ta.x, tb.x), min(ta.y, tb.y)), max(min(ta.z, tb.z), 0.0));
+    float t1 = min(min(max(ta.x, tb.x), max(ta.y, tb.y)), max(ta.z, tb.z));
+
+    vec4 acc = vec4(0.0);
+    float acc_value = 0.0;
+    int n_samples = 0;
+    if (t1 > t0) {
+        float offset = u_jitter ? jitter_at(px) : 0.5;
+        vec3 dir_tex = dir / u_extent_mm;
+        float step = u_step_mm;
+        // Sample k sits at t0 + (k + offset) * step, computed from k (not
+        // accumulated) so skipping lands on exactly the same samples.
+        float k = 0.0;
+        float t = t0 + offset * step;
+        vec3 p_tex;
+        float prev_value = sample_value(world_to_tex(origin + (t - step) * dir));
+        bool was_skipping = false;
+        while (t < t1) {
+            p_tex = world_to_tex(origin + t * dir);
+#if COMPOSITE == 0
+            if (u_skip_empty && block_empty(p_tex)) {
+                // Jump to the first sample beyond this block.
+                float t_exit = t + block_exit(p_tex, dir_tex);
+                k = max(k + 1.0, ceil((t_exit - t0) / step - offset + 1e-4));
+                t = t0 + (k + offset) * step;
+                was_skipping = true;
+                continue;
+            }
+            if (was_skipping) {
+                prev_value = sample_value(world_to_tex(origin + (t - step) * dir));
+                was_skipping = false;
+            }
+#endif
+            float value = sample_value(p_tex);
+#if COMPOSITE == 0
+            vec4 seg = classify(prev_value, value, step);
+            if (seg.a > 0.0) {
+                vec3 rgb = seg.rgb / seg.a;
+                rgb = shade(rgb, p_tex, -dir);
+                acc += (1.0 - acc.a) * vec4(rgb * seg.a, seg.a);
+                if (acc.a >= OPAQUE) break;
+            }
+#elif COMPOSITE == 1
+            acc_value = max(acc_value, value);
+#else
+            acc_value += value;
+#endif
+            n_samples += 1;
+            prev_value = value;
+            k += 1.0;
+            t = t0 + (k + offset) * step;
+        }
+    }
+#if COMPOSITE == 1
+    acc = vec4(vec3(acc_value), 1.0);
+#elif COMPOSITE == 2
+    acc = vec4(vec3(n_samples > 0 ? acc_value / float(n_samples) : 0.0), 1.0);
+#endif
+    vec4 outc = vec4(acc.rgb + (1.0 - acc.a) * u_background.rgb * u_background.a,
+                     acc.a + (1.0 - acc.a) * u_background.a);
+    // Row 0 of the image is the top of the view.
+    imageStore(u_image, ivec2(px.x, u_size.y - 1 - px.y), clamp(outc, 0.0, 1.0));
+}

@@ -1,0 +1,182 @@
+"""The GPU ray caster against numpy references and analytic oracles."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from voxlight.camera import Camera
+from voxlight.request import RenderRequest
+from voxlight.transfer import TransferFunction, preset
+from voxlight.volume import Volume
+
+import raycast_reference as ref
+
+
+def blobs(n=(40, 36, 32), spacing=(1.0, 1.0, 1.0), seed=1) -> Volume:
+    """Smooth random blobs in HU-like units: a varied, band-limited test volume."""
+    rng = np.random.default_rng(seed)
+    nx, ny, nz = n
+    z, y, x = np.mgrid[0:nz, 0:ny, 0:nx].astype(np.float32)
+    data = np.full((nz, ny, nx), -1000.0, np.float32)
+    for _ in range(6):
+        c = rng.uniform(0.2, 0.8, 3) * (nx, ny, nz)
+        r = rng.uniform(3, 9)
+        amp = rng.uniform(800, 2200)
+        data += amp * np.exp(-((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2) / (2 * r * r))
+    return Volume(data, spacing, "CT")
+
+
+SOFT_TF = TransferFunction([[-1000, 0, 0, 0, 0], [-400, 0.9, 0.5, 0.3, 0.0], [200, 1.0, 0.8, 0.6, 0.08],
+                            [1200, 1.0, 1.0, 0.9, 0.3]])
+
+
+def render(renderer, key, volume, **kw):
+    composite = kw.pop("composite", "dvr")
+    preint = kw.pop("preintegrate", True)
+    if not renderer.has_volume(key):
+        renderer.add_volume(key, volume)
+    req = RenderRequest(**{"tf": SOFT_TF, "mode": "emission", "width": 64, "height": 64, **kw})
+    return renderer.render(key, req, composite=composite, preintegrate=preint).rgba
+
+
+def test_emission_absorption_matches_numpy(renderer):
+    vol = blobs()
+    nx, ny, nz = vol.shape
+    for spv in (1.0, 2.0):
+        img = render(renderer, "blobs", vol, width=nx, height=nz, camera=ref.fitting_camera(vol),
+                     jitter=False, skip_empty=False, preintegrate=False, samples_per_voxel=spv)
+        expected = ref.emission_absorption(vol, SOFT_TF, samples_per_voxel=spv)
+        got = img.astype(np.float64) / 255
+        assert expected[..., :3].max() > 0.3, "test volume should be clearly visible"
+        np.testing.assert_allclose(got, expected, atol=2.5 / 255)
+
+
+def test_mip_and_average_oracles(renderer):
+    vol = blobs(seed=2)
+    nx, ny, nz = vol.shape
+    common = dict(width=nx, height=nz, camera=ref.fitting_camera(vol), jitter=False, skip_empty=False)
+    got_mip = render(renderer, "blobs2", vol, composite="mip", **common)[..., 0] / 255
+    np.testing.assert_allclose(got_mip, ref.mip(vol), atol=1.0 / 255)
+    # The oracle in the classic form: numpy's max over the ray axis of the data.
+    t = ref.normalised(vol)
+    np.testing.assert_allclose(got_mip, t.max(axis=1)[::-1], atol=1.0 / 255)
+    got_avg = render(renderer, "blobs2", vol, composite="average", **common)[..., 0] / 255
+    np.testing.assert_allclose(got_avg, ref.average(vol), atol=1.0 / 255)
+
+
+def test_transparent_tf_gives_exactly_the_background(renderer):
+    vol = blobs()
+    clear = TransferFunction([[-1000, 1, 1, 1, 0], [3000, 1, 1, 1, 0]])
+    bg = (0.2, 0.4, 0.6, 1.0)
+    for mode in ("emission", "diffuse"):
+        img = render(renderer, "blobs", vol, tf=clear, mode=mode, background=bg,
+                     camera=Camera(azimuth=33, elevation=12))
+        expected = np.rint(np.array(bg) * 255).astype(np.uint8)
+        assert (img == expected).all()
+
+
+def test_camera_moves_change_the_image_and_seed_is_reproducible(renderer):
+    vol = blobs()
+    a = render(renderer, "blobs", vol, seed=7, camera=Camera(azimuth=0))
+    b = render(renderer, "blobs", vol, seed=7, camera=Camera(azimuth=40))
+    c = render(renderer, "blobs", vol, seed=7, camera=Camera(azimuth=0, zoom=1.6))
+    again = render(renderer, "blobs", vol, seed=7, camera=Camera(azimuth=0))
+    other_seed = render(renderer, "blobs", vol, seed=8, camera=Camera(azimuth=0))
+    assert np.abs(a.astype(int) - b).mean() > 2
+    assert np.abs(a.astype(int) - c).mean() > 2
+    assert (a == again).all(), "same seed must give the identical frame"
+    assert (a != other_seed).any(), "jitter depends on the seed"
+
+
+def test_empty_space_skipping_gives_the_same_image(renderer):
+    from voxlight.demo import demo_volume
+
+    vol = demo_volume(96)
+    tf = preset("CT-Bone")
+    for mode, cam in (("emission", Camera(azimuth=20, elevation=10)),
+                      ("diffuse", Camera(azimuth=-70, elevation=30, projection="orthographic"))):
+        kw = dict(tf=tf, mode=mode, width=96, height=96, camera=cam, seed=3)
+        skip = render(renderer, "demo96", vol, skip_empty=True, **kw)
+        full = render(renderer, "demo96", vol, skip_empty=False, **kw)
+        assert skip[..., :3].mean() > 5, "the skull must be visible"
+        diff = np.abs(skip.astype(int) - full)
+        assert diff.max() <= 2, f"skipping changed the image by up to {diff.max()}"
+    occ = renderer.gpu("demo96").tf_textures(tf)[3]
+    assert 0.05 < occ.mean() < 0.9, "the demo has both empty and occupied blocks under CT-Bone"
+
+
+def test_preintegration_makes_coarse_steps_match_fine_ones(renderer):
+    # A thin, high-opacity TF band: point sampling at coarse steps misses it.
+    vol = blobs(seed=3)
+    band = TransferFunction([[-1000, 1, 1, 1, 0], [300, 1, 1, 1, 0], [350, 1, 0.7, 0.4, 0.9],
+                             [400, 1, 1, 1, 0], [3000, 1, 1, 1, 0]])
+    kw = dict(tf=band, camera=Camera(azimuth=15, elevation=5), jitter=False, width=48, height=48)
+    fine = render(renderer, "blobs3", vol, samples_per_voxel=8, **kw).astype(float)
+    coarse_pre = render(renderer, "blobs3", vol, samples_per_voxel=0.5, preintegrate=True, **kw)
+    coarse_point = render(renderer, "blobs3", vol, samples_per_voxel=0.5, preintegrate=False, **kw)
+    err_pre = np.abs(coarse_pre - fine).mean()
+    err_point = np.abs(coarse_point - fine).mean()
+    assert fine[..., :3].mean() > 5
+    assert err_pre < 0.5 * err_point, (err_pre, err_point)
+
+
+def test_opacity_is_per_millimetre(renderer):
+    """The same object sampled with a different voxel size looks the same."""
+    z, y, x = np.mgrid[0:32, 0:32, 0:32]
+    ball = np.where((x - 15.5) ** 2 + (y - 15.5) ** 2 + (z - 15.5) ** 2 < 10 ** 2, 500.0, -1000.0)
+    coarse = Volume(ball.astype(np.float32), (2.0, 2.0, 2.0), "CT")
+    z, y, x = np.mgrid[0:64, 0:64, 0:64]
+    ball2 = np.where((x - 31.5) ** 2 + (y - 31.5) ** 2 + (z - 31.5) ** 2 < 20 ** 2, 500.0, -1000.0)
+    fine = Volume(ball2.astype(np.float32), (1.0, 1.0, 1.0), "CT")
+    tf = TransferFunction([[-1000, 1, 1, 1, 0], [0, 1, 1, 1, 0], [400, 1, 1, 1, 0.02], [500, 1, 1, 1, 0.02]])
+    kw = dict(tf=tf, camera=Camera(projection="orthographic"), jitter=False, width=64, height=64)
+    a = render(renderer, "ball-coarse", coarse, **kw)[..., 0].astype(float)
+    b = render(renderer, "ball-fine", fine, **kw)[..., 0].astype(float)
+    centre = slice(24, 40)
+    assert a[centre, centre].mean() > 80
+    assert abs(a[centre, centre].mean() - b[centre, centre].mean()) < 4
+
+
+def test_anisotropic_spacing_keeps_the_physical_aspect_ratio(renderer):
+    data = np.full((20, 20, 20), 1000.0, np.float32)
+    vol = Volume(data, (1.0, 1.0, 3.0), "CT")  # 20 x 20 x 60 mm: three times taller than wide
+    tf = TransferFunction([[0, 1, 1, 1, 0.5], [2000, 1, 1, 1, 0.5]])
+    img = render(renderer, "tall", vol, tf=tf, width=128, height=128,
+                 camera=Camera(projection="orthographic"), jitter=False)
+    mask = img[..., 0] > 128
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    height, width = np.ptp(rows) + 1, np.ptp(cols) + 1
+    assert abs(height / width - 3.0) < 0.15, (height, width)
+
+
+def test_anterior_view_orientation(renderer):
+    """azimuth 0: the face towards the viewer, head up, patient's left on the viewer's right."""
+    n = 32
+    data = np.full((n, n, n), -1000.0, np.float32)
+    data[:, n - 6:, :] = 200.0          # posterior plate (high y) -> green
+    data[22:28, 2:6, 22:28] = 1000.0    # anterior, superior, patient-left marker -> red
+    vol = Volume(data, (1.0, 1.0, 1.0), "CT")
+    tf = TransferFunction([[-1000, 0, 0, 0, 0], [100, 0, 1, 0, 0], [200, 0, 1, 0, 1], [300, 0, 1, 0, 0],
+                           [900, 1, 0, 0, 0], [1000, 1, 0, 0, 1]])
+    kw = dict(tf=tf, width=64, height=64, jitter=False, camera=Camera(projection="orthographic"))
+    front = render(renderer, "orient", vol, **kw)
+    red = (front[..., 0] > 100) & (front[..., 1] < 60)
+    assert red.any(), "the anterior marker must be visible from the front"
+    rows, cols = np.nonzero(red)
+    assert rows.mean() < 32, "superior is up"
+    assert cols.mean() > 32, "patient's left is on the viewer's right"
+    back = render(renderer, "orient", vol, **{**kw, "camera": Camera(azimuth=180, projection="orthographic")})
+    assert not ((back[..., 0] > 100) & (back[..., 1] < 60)).any(), "from behind the plate hides the marker"
+    top = render(renderer, "orient", vol, **{**kw, "camera": Camera(elevation=90, projection="orthographic")})
+    assert ((top[..., 0] > 100) & (top[..., 1] < 60)).any(), "from above the superior marker is seen"
+
+
+def test_clip_box_cuts_the_volume(renderer):
+    vol = blobs()
+    kw = dict(camera=Camera(projection="orthographic"), jitter=False)
+    full = render(renderer, "blobs", vol, **kw)
+    clipped = render(renderer, "blobs", vol, clip_min=(0.5, 0.0, 0.0), **kw)
+    # The left half of the image (patient's right, x < 0.5) is cut away.
+    assert clipped[:, :28, :3].max() == 0
+    assert np.abs(clipped[:, 36:].astype(int) - full[:, 36:]).mean() < 1.0
