@@ -1,0 +1,293 @@
+"""DICOM series (a folder of single-frame slices, any nesting, any file names)
+via pydicom; compressed transfer syntaxes are decoded by the pylibjpeg
+plugins (JPEG 2000, JPEG-LS, JPEG).
+
+* Slices are sorted by their position along the slice normal
+  (ImagePositionPatient . (row x col)), never by name or z.
+* RescaleSlope/Intercept are applied per slice (CT -> HU).
+* One series only: different SeriesInstanceUID, matrix size, orientation or
+  pixel spacing is rejected.
+* A regular stack (equal gaps, positions along the normal) keeps its grid.
+  Gantry tilt (positions offset in the slice plane) or non-uniform gaps are
+  resampled -- linear in the slice plane between neighbouring slices and
+  linear across slices, i.e. trilinear on the acquired (sheared) grid -- onto
+  a regular grid with axes row, col, normal, in-plane spacing and the median
+  gap, covering the union of the slices.  Voxels that no slice covers get the
+  series' minimum value.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pydicom
+from pydicom.errors import InvalidDicomError
+
+from ..volume import MAX_DIM, MAX_VOXELS, Volume, VolumeError
+from ._common import check_dims, finish
+
+# Geometry tolerances, as fractions of a voxel.
+POS_TOL = 0.02
+DIR_TOL = 1e-4
+_DICOMDIR_UID = "1.2.840.10008.1.3.10"
+
+
+def _read_header(path: Path):
+    """A dataset without pixel data, or None when the file is not DICOM."""
+    try:
+        return pydicom.dcmread(str(path), stop_before_pixels=True)
+    except InvalidDicomError:
+        pass  # no preamble: maybe a raw data set
+    except Exception:
+        return None
+    try:
+        ds = pydicom.dcmread(str(path), stop_before_pixels=True, force=True)
+        # A forced read of a random file yields junk: require image attributes.
+        if "Rows" in ds and "Columns" in ds and ("SOPClassUID" in ds or "ImagePositionPatient" in ds):
+            return ds
+    except Exception:
+        pass
+    return None
+
+
+def _walk(folder: Path) -> list[Path]:
+    files = []
+    for root, dirs, names in os.walk(folder):
+        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and d != "__MACOSX")
+        for n in sorted(names):
+            if n.startswith("."):
+                continue
+            p = Path(root) / n
+            if p.is_file() and not p.is_symlink():
+                files.append(p)
+    return files
+
+
+def _floats(value, n: int, what: str, where: str) -> np.ndarray:
+    try:
+        arr = np.asarray([float(v) for v in value], float)
+    except (TypeError, ValueError):
+        raise VolumeError(f"{where}: invalid {what} {value!r}") from None
+    if arr.size != n or not np.all(np.isfinite(arr)):
+        raise VolumeError(f"{where}: invalid {what} {value!r}")
+    return arr
+
+
+def is_dicom_file(path: Path) -> bool:
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(132)
+        return len(head) == 132 and head[128:132] == b"DICM"
+    except OSError:
+        return False
+
+
+def load_dicom(paths: list[Path] | Path, name: str) -> Volume:
+    if isinstance(paths, Path):
+        where = paths.name or str(paths)
+        files = _walk(paths) if paths.is_dir() else [paths]
+    else:
+        files = list(paths)
+        where = name
+    if not files:
+        raise VolumeError(f"{where}: empty folder, no DICOM files")
+
+    headers = []
+    for f in files:
+        ds = _read_header(f)
+        if ds is None:
+            continue
+        msc = str(getattr(getattr(ds, "file_meta", None), "MediaStorageSOPClassUID", "") or "")
+        if msc == _DICOMDIR_UID or "Rows" not in ds or "Columns" not in ds:
+            continue  # DICOMDIR, structured reports, presentation states, ...
+        headers.append((f, ds))
+    if not headers:
+        raise VolumeError(f"{where}: no DICOM image files found ({len(files)} files, none readable as DICOM images)")
+
+    # Scouts/localizers sometimes share a series with the axial stack.
+    def _is_localizer(ds) -> bool:
+        it = ds.get("ImageType", [])
+        it = [str(x).upper() for x in (it if isinstance(it, (list, tuple, pydicom.multival.MultiValue)) else [it])]
+        return "LOCALIZER" in it
+    non_loc = [(f, ds) for f, ds in headers if not _is_localizer(ds)]
+    if non_loc:
+        headers = non_loc
+
+    series = {str(ds.get("SeriesInstanceUID", "")) for _, ds in headers}
+    if len(series) > 1:
+        raise VolumeError(
+            f"{where}: mixed series: {len(series)} different SeriesInstanceUIDs in one input; "
+            f"give one series per folder/zip"
+        )
+    sizes = {(int(ds.Rows), int(ds.Columns)) for _, ds in headers}
+    if len(sizes) > 1:
+        raise VolumeError(f"{where}: mixed series: slices have different rows/columns {sorted(sizes)}")
+    rows, cols = sizes.pop()
+    spp = {int(ds.get("SamplesPerPixel", 1)) for _, ds in headers}
+    if spp != {1}:
+        raise VolumeError(f"{where}: unsupported data type: colour/RGB DICOM (SamplesPerPixel {sorted(spp)})")
+    frames = {int(ds.get("NumberOfFrames", 1) or 1) for _, ds in headers}
+    if frames != {1}:
+        raise VolumeError(f"{where}: multi-frame DICOM (NumberOfFrames {sorted(frames)}) is not supported; "
+                          f"use single-frame slices")
+    n = len(headers)
+    check_dims((cols, rows, n), where)
+
+    # --- geometry ---------------------------------------------------------
+    first = headers[0][1]
+    have_geom = all("ImagePositionPatient" in ds and "ImageOrientationPatient" in ds for _, ds in headers)
+    ps = first.get("PixelSpacing") or first.get("ImagerPixelSpacing") or [1.0, 1.0]
+    ps = _floats(ps, 2, "PixelSpacing", where)
+    if np.any(ps <= 0):
+        raise VolumeError(f"{where}: invalid PixelSpacing {ps.tolist()}")
+    for f, ds in headers[1:]:
+        other = ds.get("PixelSpacing") or ds.get("ImagerPixelSpacing") or [1.0, 1.0]
+        if not np.allclose(_floats(other, 2, "PixelSpacing", f.name), ps, rtol=1e-4, atol=1e-5):
+            raise VolumeError(f"{where}: mixed series: slices have different PixelSpacing")
+    dj, di = float(ps[0]), float(ps[1])  # row spacing (between rows), column spacing
+
+    if have_geom:
+        iop = _floats(first.ImageOrientationPatient, 6, "ImageOrientationPatient", where)
+        r, c = iop[:3], iop[3:]
+        if np.linalg.norm(r) < 1e-6 or np.linalg.norm(c) < 1e-6:
+            raise VolumeError(f"{where}: invalid ImageOrientationPatient {iop.tolist()}")
+        r = r / np.linalg.norm(r)
+        c = c - r * float(r @ c)
+        c = c / np.linalg.norm(c)
+        for f, ds in headers[1:]:
+            o = _floats(ds.ImageOrientationPatient, 6, "ImageOrientationPatient", f.name)
+            o = np.concatenate([o[:3] / np.linalg.norm(o[:3]), o[3:] / np.linalg.norm(o[3:])])
+            if np.max(np.abs(o - np.concatenate([r, c]))) > 1e-3:
+                raise VolumeError(f"{where}: mixed series: slices have different orientations (ImageOrientationPatient)")
+        normal = np.cross(r, c)
+        pos = np.stack([_floats(ds.ImagePositionPatient, 3, "ImagePositionPatient", f.name) for f, ds in headers])
+        s = pos @ normal
+        order = np.argsort(s, kind="stable")
+    else:
+        # No patient geometry: instance order, nominal gap, axial LPS axes.
+        r, c, normal = np.eye(3)
+        order = np.argsort([int(ds.get("InstanceNumber", i) or i) for i, (_, ds) in enumerate(headers)], kind="stable")
+        gap = float(first.get("SpacingBetweenSlices") or first.get("SliceThickness") or 1.0)
+        gap = gap if gap > 0 else 1.0
+        pos = np.stack([normal * k * gap for k in range(n)])[np.argsort(order)]
+        s = pos @ normal
+
+    headers = [headers[i] for i in order]
+    pos = pos[order]
+    s = s[order]
+    if n > 1:
+        gaps = np.diff(s)
+        dz_min = max(di, dj) * 1e-3
+        if np.any(gaps < dz_min):
+            raise VolumeError(
+                f"{where}: mixed series: two slices at the same position (duplicate or multiple acquisitions)"
+            )
+
+    # --- pixels -------------------------------------------------------------
+    stack = np.empty((n, rows, cols), dtype=np.float32)
+    for k, (f, hdr) in enumerate(headers):
+        ts = getattr(getattr(hdr, "file_meta", None), "TransferSyntaxUID", None)
+        try:
+            ds = pydicom.dcmread(str(f), force=True)
+            px = ds.pixel_array
+        except MemoryError:
+            raise VolumeError(f"{where}: volume too large for memory") from None
+        except Exception as e:
+            tsname = f"{ts.name} " if ts is not None and hasattr(ts, "name") else ""
+            raise VolumeError(
+                f"{f.name}: cannot decode DICOM pixel data ({tsname}{ts}): {e} "
+                f"(truncated file or missing decoder)"
+            ) from None
+        if px.shape != (rows, cols):
+            raise VolumeError(f"{f.name}: pixel data shape {px.shape} does not match Rows/Columns {(rows, cols)}")
+        slope = float(ds.get("RescaleSlope", 1) or 1)
+        inter = float(ds.get("RescaleIntercept", 0) or 0)
+        stack[k] = px.astype(np.float32) * np.float32(slope) + np.float32(inter)
+
+    modality = str(first.get("Modality", "") or "").strip().upper() or None
+
+    if n == 1:
+        gap = float(first.get("SpacingBetweenSlices") or first.get("SliceThickness") or 1.0)
+        gap = gap if gap > 0 else 1.0
+        return _finish_grid(stack, r, c, normal, di, dj, gap, pos[0], name, modality)
+
+    # regular? equal gaps and every slice on the line through slice 0 along the normal
+    d_mean = (s[-1] - s[0]) / (n - 1)
+    dev_normal = np.abs(s - (s[0] + d_mean * np.arange(n)))
+    offs = pos - pos[0]
+    u = offs @ r
+    v = offs @ c
+    regular_gaps = np.max(dev_normal) <= POS_TOL * d_mean
+    no_tilt = np.max(np.abs(u)) <= POS_TOL * di and np.max(np.abs(v)) <= POS_TOL * dj
+    if regular_gaps and no_tilt:
+        return _finish_grid(stack, r, c, normal, di, dj, float(d_mean), pos[0], name, modality)
+    return _resample(stack, s - s[0], u, v, r, c, normal, di, dj, pos[0], name, modality,
+                     tilted=not no_tilt, irregular=not regular_gaps)
+
+
+def _finish_grid(stack_kji, r, c, normal, di, dj, dk, p0, name, modality) -> Volume:
+    aff = np.eye(4)
+    aff[:3, 0] = r * di
+    aff[:3, 1] = c * dj
+    aff[:3, 2] = normal * dk
+    aff[:3, 3] = p0
+    arr = stack_kji.transpose(2, 1, 0)  # [k, j, i] -> [i, j, k]
+    return finish(arr, aff, name=name, modality=modality, direction=np.stack([r, c, normal], axis=1))
+
+
+def _linear_weights(coord: np.ndarray, n: int):
+    """Indices/weights for linear interpolation at `coord` in [0, n-1];
+    `valid` is False outside (beyond a tiny tolerance)."""
+    valid = (coord >= -1e-4) & (coord <= n - 1 + 1e-4)
+    cc = np.clip(coord, 0, n - 1)
+    i0 = np.minimum(np.floor(cc).astype(np.intp), max(n - 2, 0))
+    w = cc - i0
+    i1 = np.minimum(i0 + 1, n - 1)
+    return i0, i1, w.astype(np.float32), valid
+
+
+def _resample(stack, s, u, v, r, c, normal, di, dj, p0, name, modality, *, tilted, irregular) -> Volume:
+    n, rows, cols = stack.shape
+    gaps = np.diff(s)
+    dz = float(np.median(gaps))
+    # Target grid in the (row, col, normal) frame, relative to slice 0's voxel 0.
+    u_lo, u_hi = float(u.min()), float(u.max() + (cols - 1) * di)
+    v_lo, v_hi = float(v.min()), float(v.max() + (rows - 1) * dj)
+    nx = int(np.floor((u_hi - u_lo) / di + 1e-6)) + 1
+    ny = int(np.floor((v_hi - v_lo) / dj + 1e-6)) + 1
+    nz = int(np.floor(s[-1] / dz + 1e-6)) + 1
+    if nx > MAX_DIM or ny > MAX_DIM or nz > MAX_DIM or nx * ny * nz > MAX_VOXELS:
+        raise VolumeError(f"{name}: resampled tilted/irregular series would have absurd dimensions {[nx, ny, nz]}")
+    check_dims((nx, ny, nz), name)
+    fill = np.float32(stack.min())
+
+    # 1) every slice resampled in its plane onto the target (x, y) grid: a pure
+    #    translation, bilinear.  Slice k's pixel (col, row) lies at u_k + col*di.
+    xs = u_lo + np.arange(nx) * di
+    ys = v_lo + np.arange(ny) * dj
+    plane = np.empty((n, ny, nx), dtype=np.float32)
+    for k in range(n):
+        x0, x1, wx, vx = _linear_weights((xs - u[k]) / di, cols)
+        y0, y1, wy, vy = _linear_weights((ys - v[k]) / dj, rows)
+        img = stack[k]
+        top = img[y0][:, x0] * (1 - wx) + img[y0][:, x1] * wx
+        bot = img[y1][:, x0] * (1 - wx) + img[y1][:, x1] * wx
+        out = top * (1 - wy)[:, None] + bot * wy[:, None]
+        out[~vy, :] = fill
+        out[:, ~vx] = fill
+        plane[k] = out
+
+    # 2) linear across slices at the regular normal positions.
+    zs = np.arange(nz) * dz
+    k0 = np.clip(np.searchsorted(s, zs, side="right") - 1, 0, n - 2)
+    t = np.clip((zs - s[k0]) / (s[k0 + 1] - s[k0]), 0.0, 1.0).astype(np.float32)
+    out = np.empty((nz, ny, nx), dtype=np.float32)
+    for z in range(nz):
+        a, b, w = plane[k0[z]], plane[k0[z] + 1], t[z]
+        out[z] = a * (1 - w) + b * w if w > 0 else a
+    del plane
+
+    origin = p0 + u_lo * r + v_lo * c
+    vol = _finish_grid(out, r, c, normal, di, dj, dz, origin, name, modality)
+    return vol

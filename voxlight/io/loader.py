@@ -1,0 +1,183 @@
+"""Dispatch by path: folder / .zip / file extension -> the format reader."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import stat
+import tempfile
+import zipfile
+from pathlib import Path, PurePosixPath
+
+from ..volume import Volume, VolumeError
+from ._common import stem
+
+SUPPORTED = (
+    "DICOM series (folder or .zip)", ".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd",
+    ".json (+ .raw)", ".raw (+ same-named .json)", ".zip of any of these",
+)
+
+# Extracted size limit of a .zip (zip-bomb guard).
+ZIP_MAX_BYTES = 8 << 30
+ZIP_MAX_MEMBERS = 100_000
+
+_PRIMARY = (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd")
+
+
+def _kind(p: Path) -> str | None:
+    n = p.name.lower()
+    if n.endswith((".nii.gz", ".nii")):
+        return "nifti"
+    if n.endswith((".nrrd", ".nhdr")):
+        return "nrrd"
+    if n.endswith((".mha", ".mhd")):
+        return "metaimage"
+    if n.endswith(".json"):
+        return "rawjson"
+    if n.endswith(".raw"):
+        return "raw"
+    if n.endswith(".zip"):
+        return "zip"
+    return None
+
+
+def _is_sidecar(p: Path) -> bool:
+    """A .json that describes raw voxels (not any metadata file)."""
+    try:
+        if p.stat().st_size > (1 << 20):
+            return False
+        meta = json.loads(p.read_text(encoding="utf-8"))
+    except Exception:
+        return False
+    return isinstance(meta, dict) and any(k in meta for k in ("shape", "dims_xyz", "dims", "size")) and (
+        "data_file" in meta or p.with_suffix(".raw").is_file()
+    )
+
+
+def _find_primary(folder: Path, where: str) -> Path | None:
+    """The one non-DICOM volume file in a folder (any depth), else None (-> DICOM)."""
+    cands = []
+    for root, dirs, names in os.walk(folder):
+        dirs[:] = [d for d in dirs if not d.startswith(".") and d != "__MACOSX"]
+        for n in names:
+            if n.startswith("."):
+                continue
+            p = Path(root) / n
+            low = n.lower()
+            if low.endswith(_PRIMARY) or (low.endswith(".json") and _is_sidecar(p)):
+                cands.append(p)
+    if len(cands) > 1:
+        shown = ", ".join(sorted(str(c.relative_to(folder)) for c in cands)[:5])
+        raise VolumeError(f"{where}: holds several volumes ({shown}); give one volume per upload")
+    return cands[0] if cands else None
+
+
+def _extract_zip(zpath: Path, dest: Path) -> None:
+    try:
+        zf = zipfile.ZipFile(zpath)
+    except zipfile.BadZipFile as e:
+        raise VolumeError(f"{zpath.name}: not a valid zip archive (bad header): {e}") from None
+    with zf:
+        infos = [i for i in zf.infolist() if not i.is_dir()]
+        if not infos:
+            raise VolumeError(f"{zpath.name}: empty zip archive")
+        if len(infos) > ZIP_MAX_MEMBERS:
+            raise VolumeError(f"{zpath.name}: too many files in the zip ({len(infos)})")
+        if sum(i.file_size for i in infos) > ZIP_MAX_BYTES:
+            raise VolumeError(f"{zpath.name}: zip would extract to more than {ZIP_MAX_BYTES >> 30} GiB")
+        root = dest.resolve()
+        budget = ZIP_MAX_BYTES
+        for info in infos:
+            name = info.filename
+            pp = PurePosixPath(name.replace("\\", "/"))
+            if pp.is_absolute() or ".." in pp.parts or (pp.parts and ":" in pp.parts[0]):
+                raise VolumeError(f"{zpath.name}: unsafe path in zip (path traversal): {name!r}")
+            mode = (info.external_attr >> 16) & 0o170000
+            if mode == stat.S_IFLNK:
+                raise VolumeError(f"{zpath.name}: zip holds a symbolic link {name!r}; refused")
+            target = (root / pp).resolve()
+            if root not in target.parents:
+                raise VolumeError(f"{zpath.name}: unsafe path in zip (path traversal): {name!r}")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                with zf.open(info) as src, open(target, "wb") as dst:
+                    while True:
+                        chunk = src.read(1 << 20)
+                        if not chunk:
+                            break
+                        budget -= len(chunk)
+                        if budget < 0:
+                            raise VolumeError(f"{zpath.name}: zip extracts to too much data")
+                        dst.write(chunk)
+            except VolumeError:
+                raise
+            except (zipfile.BadZipFile, RuntimeError, EOFError, OSError, ValueError, NotImplementedError) as e:
+                raise VolumeError(f"{zpath.name}: corrupt or truncated zip member {name!r}: {e}") from None
+
+
+def _load_folder(folder: Path, name: str, where: str) -> Volume:
+    primary = _find_primary(folder, where)
+    if primary is not None:
+        return _load_file(primary, name)
+    from .dicom import load_dicom
+
+    try:
+        return load_dicom(folder, name)
+    except VolumeError as e:
+        if str(e).startswith(f"{folder.name}: "):
+            raise VolumeError(f"{where}: " + str(e)[len(folder.name) + 2:]) from None
+        raise
+
+
+def _load_file(p: Path, name: str) -> Volume:
+    kind = _kind(p)
+    if kind == "nifti":
+        from .nifti import load_nifti
+        return load_nifti(p, name)
+    if kind == "nrrd":
+        from .nrrd_io import load_nrrd
+        return load_nrrd(p, name)
+    if kind == "metaimage":
+        from .metaimage import load_metaimage
+        return load_metaimage(p, name)
+    if kind in ("rawjson", "raw"):
+        from .rawjson import load_rawjson
+        return load_rawjson(p, name)
+    if kind == "zip":
+        with tempfile.TemporaryDirectory(prefix="voxlight-zip-") as tmp:
+            _extract_zip(p, Path(tmp))
+            return _load_folder(Path(tmp), name, p.name)
+    # .dcm or no/unknown extension: a single DICOM file?
+    from .dicom import _read_header, load_dicom
+    if p.suffix.lower() == ".dcm" or _read_header(p) is not None:
+        return load_dicom([p], name)
+    raise VolumeError(
+        f"{p.name}: unknown file type / extension {p.suffix or '(none)'!r}; supported: " + ", ".join(SUPPORTED)
+    )
+
+
+def load_volume(path: str | os.PathLike, name: str | None = None) -> Volume:
+    """Load a volume file, folder or zip and bring it to the LPS patient frame.
+
+    Raises VolumeError (a ValueError) with a clear message for anything that
+    is not a loadable volume.
+    """
+    try:
+        p = Path(path)
+    except TypeError:
+        raise VolumeError(f"not a path: {path!r}") from None
+    if not p.exists():
+        raise VolumeError(f"{p}: no such file or folder")
+    vname = name or (stem(p) if p.is_file() else p.name) or "volume"
+    try:
+        if p.is_dir():
+            return _load_folder(p, vname, p.name or str(p))
+        return _load_file(p, vname)
+    except VolumeError:
+        raise
+    except MemoryError:
+        raise VolumeError(f"{p.name}: volume too large for memory") from None
+    except RecursionError:
+        raise VolumeError(f"{p.name}: corrupt file (recursion)") from None
+    except Exception as e:  # any library failure becomes a clear VolumeError
+        raise VolumeError(f"{p.name}: cannot load ({type(e).__name__}: {e})") from None

@@ -1,0 +1,115 @@
+"""MetaImage (.mha, .mhd + data file) via SimpleITK.  ITK geometry is LPS:
+direction columns are the i, j, k axes."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import SimpleITK as sitk
+
+from ..volume import Volume, VolumeError
+from ._common import affine_from, check_dims, check_numeric_dtype, check_payload, finish, nvoxels
+
+_PIXEL_DTYPES = {
+    sitk.sitkUInt8: "u1", sitk.sitkInt8: "i1", sitk.sitkUInt16: "u2", sitk.sitkInt16: "i2",
+    sitk.sitkUInt32: "u4", sitk.sitkInt32: "i4", sitk.sitkUInt64: "u8", sitk.sitkInt64: "i8",
+    sitk.sitkFloat32: "f4", sitk.sitkFloat64: "f8",
+}
+
+
+def _header_keys(path: Path) -> dict[str, str]:
+    """Only a size guard before ITK allocates: the few 'Key = Value' lines of
+    the MetaImage header that say where the voxel bytes are.  ITK does the
+    real parsing and reading."""
+    keys: dict[str, str] = {}
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(65536)
+    except OSError:
+        return keys
+    offset = 0
+    for raw_line in head.split(b"\n"):
+        offset += len(raw_line) + 1
+        line = raw_line.decode("latin-1").strip()
+        if "=" in line:
+            k, v = line.split("=", 1)
+            keys[k.strip().lower()] = v.strip()
+            if k.strip().lower() == "elementdatafile":
+                keys["_header_bytes"] = str(offset)
+                break
+    return keys
+
+
+def load_metaimage(path: Path, name: str) -> Volume:
+    reader = sitk.ImageFileReader()
+    reader.SetImageIO("MetaImageIO")
+    reader.SetFileName(str(path))
+    try:
+        reader.ReadImageInformation()
+    except Exception as e:
+        msg = str(e).strip().splitlines()
+        raise VolumeError(
+            f"{path.name}: not a valid MetaImage file (bad header): {msg[-1] if msg else e}"
+        ) from None
+
+    if reader.GetNumberOfComponents() != 1:
+        raise VolumeError(
+            f"{path.name}: unsupported data type: {reader.GetNumberOfComponents()}-component "
+            f"(RGB/vector) pixels are not a scalar volume"
+        )
+    pid = reader.GetPixelID()
+    if pid not in _PIXEL_DTYPES:
+        raise VolumeError(f"{path.name}: unsupported data type {sitk.GetPixelIDValueAsString(pid)}")
+    dtype = check_numeric_dtype(_PIXEL_DTYPES[pid], path.name)
+    size = list(reader.GetSize())
+    ndim = reader.GetDimension()
+    if ndim not in (2, 3):
+        raise VolumeError(f"{path.name}: {ndim}-D MetaImage is not a 3-D volume")
+    check_dims(size, path.name)
+
+    keys = _header_keys(path)
+    edf = keys.get("elementdatafile", "")
+    compressed = keys.get("compresseddata", "false").lower() == "true"
+    needed = nvoxels(size) * dtype.itemsize
+    if edf.upper() == "LOCAL":
+        avail = path.stat().st_size - int(keys.get("_header_bytes", "0"))
+        check_payload(needed, avail, path.name, compressed=compressed)
+    elif edf and not edf.upper().startswith("LIST") and "%" not in edf and len(edf.split()) == 1:
+        df = Path(edf)
+        df = df if df.is_absolute() else path.parent / df
+        if not df.is_file():
+            raise VolumeError(f"{path.name}: data file {df.name!r} is missing")
+        check_payload(needed, df.stat().st_size, f"{path.name} ({df.name})", compressed=compressed)
+
+    try:
+        img = reader.Execute()
+    except Exception as e:
+        msg = str(e).strip().splitlines()
+        raise VolumeError(
+            f"{path.name}: truncated or corrupt MetaImage data: {msg[-1] if msg else e}"
+        ) from None
+
+    arr = sitk.GetArrayFromImage(img)  # [k, j, i] (or [j, i])
+    if arr.ndim == 2:
+        arr = arr[None]
+    arr = arr.transpose(2, 1, 0)  # -> [i, j, k]
+    spacing = list(img.GetSpacing())
+    origin = list(img.GetOrigin())
+    direction = np.asarray(img.GetDirection(), float).reshape(ndim, ndim)
+    if ndim == 2:
+        spacing.append(1.0)
+        origin.append(0.0)
+        d3 = np.eye(3)
+        d3[:2, :2] = direction
+        direction = d3
+    aff = affine_from(direction, spacing, origin)
+
+    texts = [path.name]
+    modality = None
+    if img.HasMetaDataKey("Modality"):
+        m = img.GetMetaData("Modality").upper()
+        if m.endswith("_CT"):
+            modality = "CT"
+        elif m.endswith("_MR"):
+            modality = "MR"
+    return finish(np.asarray(arr), aff, name=name, modality=modality, descriptions=tuple(texts))

@@ -1,0 +1,59 @@
+"""NIfTI-1/-2 (.nii, .nii.gz) via nibabel.  The affine is RAS; it is turned
+into LPS before reorientation.  Scaling (scl_slope/scl_inter) is applied by
+nibabel's array proxy."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+
+from ..volume import Volume, VolumeError
+from ._common import check_dims, check_numeric_dtype, check_payload, finish, nvoxels, ras_to_lps
+
+
+def load_nifti(path: Path, name: str) -> Volume:
+    try:
+        img = nib.load(str(path), mmap=False)
+    except nib.filebasedimages.ImageFileError as e:
+        raise VolumeError(f"{path.name}: not a valid NIfTI file (bad header): {e}") from None
+    except Exception as e:  # gzip/zlib/struct errors on garbage or cut headers
+        raise VolumeError(f"{path.name}: cannot read the NIfTI header (corrupt or truncated file): {e}") from None
+    if not isinstance(img, (nib.Nifti1Image, nib.Nifti2Image)):
+        raise VolumeError(f"{path.name}: not a NIfTI image ({type(img).__name__})")
+    hdr = img.header
+    check_numeric_dtype(hdr.get_data_dtype(), path.name)
+    shape = tuple(int(s) for s in img.shape)
+    if len(shape) > 3:
+        if nvoxels(shape[3:]) > 1:
+            raise VolumeError(
+                f"{path.name}: {len(shape)}-D data {list(shape)} (time series or vector image) is not a scalar volume"
+            )
+        shape = shape[:3]
+    while len(shape) < 3:
+        shape = shape + (1,)
+    check_dims(shape, path.name)
+
+    itemsize = np.dtype(hdr.get_data_dtype()).itemsize
+    needed = int(hdr.get_data_offset()) + nvoxels(shape) * itemsize
+    gz = path.name.lower().endswith(".gz")
+    check_payload(needed, path.stat().st_size, path.name, compressed=gz)
+
+    try:
+        data = np.asanyarray(img.dataobj)
+    except MemoryError:
+        raise VolumeError(f"{path.name}: volume too large for memory") from None
+    except Exception as e:  # EOFError, zlib.error, OSError, ValueError on truncated data
+        raise VolumeError(f"{path.name}: truncated or corrupt NIfTI voxel data: {e}") from None
+    data = np.asarray(data).reshape(shape)
+
+    affine = img.affine
+    if affine is None or not np.all(np.isfinite(affine)):
+        raise VolumeError(f"{path.name}: invalid NIfTI affine")
+    try:
+        descrip = bytes(hdr["descrip"].item() if hasattr(hdr["descrip"], "item") else hdr["descrip"]).decode(
+            "latin-1", "replace"
+        ).strip("\x00 ")
+    except Exception:
+        descrip = ""
+    return finish(data, ras_to_lps(affine), name=name, modality=None, descriptions=(path.name, descrip))

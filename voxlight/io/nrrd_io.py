@@ -1,0 +1,139 @@
+"""NRRD (.nrrd attached, .nhdr detached) via pynrrd.  "space directions" and
+"space origin" are honoured in the header's "space" (LPS, RAS or LAS);
+without them the axes are taken as LPS with the "spacings"."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import nrrd
+import numpy as np
+
+from ..volume import Volume, VolumeError
+from ._common import affine_from, check_dims, check_numeric_dtype, check_payload, finish, normalize_modality, nvoxels
+
+_TYPES = {
+    "signed char": "i1", "int8": "i1", "int8_t": "i1",
+    "uchar": "u1", "unsigned char": "u1", "uint8": "u1", "uint8_t": "u1",
+    "short": "i2", "short int": "i2", "signed short": "i2", "signed short int": "i2", "int16": "i2", "int16_t": "i2",
+    "ushort": "u2", "unsigned short": "u2", "unsigned short int": "u2", "uint16": "u2", "uint16_t": "u2",
+    "int": "i4", "signed int": "i4", "int32": "i4", "int32_t": "i4",
+    "uint": "u4", "unsigned int": "u4", "uint32": "u4", "uint32_t": "u4",
+    "longlong": "i8", "long long": "i8", "long long int": "i8", "signed long long": "i8",
+    "signed long long int": "i8", "int64": "i8", "int64_t": "i8",
+    "ulonglong": "u8", "unsigned long long": "u8", "unsigned long long int": "u8", "uint64": "u8", "uint64_t": "u8",
+    "float": "f4", "double": "f8",
+}
+
+# sign flips that take a NRRD "space" to LPS
+_SPACE_TO_LPS = {
+    "left-posterior-superior": (1, 1, 1), "lps": (1, 1, 1),
+    "right-anterior-superior": (-1, -1, 1), "ras": (-1, -1, 1),
+    "left-anterior-superior": (1, -1, 1), "las": (1, -1, 1),
+    "scanner-xyz": (1, 1, 1), "3d-right-handed": (1, 1, 1), "3d-left-handed": (1, 1, 1),
+}
+
+
+def _data_files(path: Path, header: dict) -> list[Path] | None:
+    df = header.get("data file") or header.get("datafile")
+    if df is None:
+        return None
+    df = str(df)
+    if df.upper().startswith("LIST") or len(df.split()) > 1:
+        return []  # multi-file data: pynrrd checks sizes itself
+    p = Path(df)
+    return [p if p.is_absolute() else path.parent / p]
+
+
+def load_nrrd(path: Path, name: str) -> Volume:
+    try:
+        header = nrrd.read_header(str(path))
+    except Exception as e:
+        raise VolumeError(f"{path.name}: not a valid NRRD file (bad header): {e}") from None
+
+    ttype = str(header.get("type", "")).strip().lower()
+    if ttype == "block":
+        raise VolumeError(f"{path.name}: unsupported NRRD data type 'block'")
+    if ttype not in _TYPES:
+        raise VolumeError(f"{path.name}: unsupported NRRD data type {ttype!r}")
+    dtype = check_numeric_dtype(_TYPES[ttype], path.name)
+
+    try:
+        sizes = [int(s) for s in np.atleast_1d(header["sizes"])]
+    except Exception:
+        raise VolumeError(f"{path.name}: NRRD header has no valid 'sizes'") from None
+    dim = len(sizes)
+    if dim < 2 or dim > 4:
+        raise VolumeError(f"{path.name}: {dim}-D NRRD data is not a 3-D scalar volume")
+    if dim == 4:
+        kinds = [str(k).lower() for k in header.get("kinds", [])]
+        nonspatial = [i for i, k in enumerate(kinds) if k not in ("domain", "space")] if kinds else []
+        raise VolumeError(
+            f"{path.name}: 4-D NRRD (vector/RGB or time series, kinds {kinds or '?'}; "
+            f"non-spatial axes {nonspatial}) is not a scalar volume"
+        )
+    check_dims(sizes, path.name)
+
+    encoding = str(header.get("encoding", "raw")).lower()
+    needed = nvoxels(sizes) * dtype.itemsize
+    files = _data_files(path, header)
+    if encoding in ("raw", "gzip", "gz", "bzip2", "bz2"):
+        compressed = encoding != "raw"
+        if files is None:
+            check_payload(needed, path.stat().st_size, path.name, compressed=compressed)
+        elif files:
+            f = files[0]
+            if not f.is_file():
+                raise VolumeError(f"{path.name}: detached data file {f.name!r} is missing")
+            check_payload(needed, f.stat().st_size, f"{path.name} ({f.name})", compressed=compressed)
+
+    try:
+        data, header = nrrd.read(str(path), index_order="F")
+    except MemoryError:
+        raise VolumeError(f"{path.name}: volume too large for memory") from None
+    except Exception as e:
+        raise VolumeError(f"{path.name}: truncated or corrupt NRRD data: {e}") from None
+    data = np.asarray(data)
+    orig_nd = data.ndim
+    if data.ndim == 2:
+        data = data[:, :, None]
+    if data.ndim != 3 or data.dtype.kind not in "uif":
+        raise VolumeError(f"{path.name}: unsupported NRRD data {data.dtype} {data.shape}")
+
+    space = str(header.get("space", "")).strip().lower()
+    if space and space not in _SPACE_TO_LPS:
+        raise VolumeError(f"{path.name}: unsupported NRRD space {space!r}")
+    flip = np.asarray(_SPACE_TO_LPS.get(space, (1, 1, 1)), float)
+
+    sd = header.get("space directions")
+    if sd is not None:
+        sd = np.asarray(sd, dtype=float)
+        if sd.ndim != 2 or sd.shape[0] != orig_nd:
+            raise VolumeError(f"{path.name}: 'space directions' do not match the dimension")
+        if not np.all(np.isfinite(sd)):
+            raise VolumeError(f"{path.name}: a non-spatial ('none') axis: vector/RGB NRRD is not a scalar volume")
+        if sd.shape[1] == 2:  # 2-D space: embed in 3-D
+            sd = np.hstack([sd, np.zeros((sd.shape[0], 1))])
+        if sd.shape[0] == 2:
+            sd = np.vstack([sd, [0.0, 0.0, 1.0]])
+        if sd.shape != (3, 3):
+            raise VolumeError(f"{path.name}: unsupported 'space directions' shape {sd.shape}")
+        lin = sd.T * flip[:, None]  # columns = axes, rows = LPS
+        origin = np.asarray(header.get("space origin", np.zeros(3)), float).reshape(-1)
+        if origin.size == 2:
+            origin = np.append(origin, 0.0)
+        if origin.size != 3 or not np.all(np.isfinite(origin)):
+            origin = np.zeros(3)
+        origin = origin * flip
+        aff = np.eye(4)
+        aff[:3, :3] = lin
+        aff[:3, 3] = origin
+    else:
+        sp = np.asarray(header.get("spacings", [1.0] * data.ndim), float).reshape(-1)
+        sp = np.where(np.isfinite(sp) & (sp > 0), sp, 1.0)
+        if sp.size < 3:
+            sp = np.append(sp, [1.0] * (3 - sp.size))
+        aff = affine_from(np.eye(3), np.abs(sp[:3]), np.zeros(3))
+
+    texts = [path.name] + [str(header[k]) for k in ("content", "modality", "description") if k in header]
+    modality = normalize_modality(header.get("modality"))
+    return finish(data, aff, name=name, modality=modality, descriptions=tuple(texts))
