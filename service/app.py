@@ -1,0 +1,247 @@
+"""The FastAPI application: `create_app(settings)`, `run(settings)`, `serve_main(argv)`.
+
+The lifespan loads the data directory, builds the demo volume and starts the
+render thread (which creates the renderer, and so the GL context, on
+itself); it fails start-up with the renderer's error when no GL context can
+be made, rather than serving a service that cannot render.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import re
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+import anyio
+from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
+
+from .. import __version__
+from .deps import AppState, key_ok, require_api_key
+from .metrics import Metrics
+from .routes import meta, render, volumes
+from .schemas import ParameterError
+from .settings import Settings, get_settings
+from .store import VolumeStore
+from .worker import QueueFull, RenderWorker, Superseded, WorkerStopped
+
+log = logging.getLogger("voxlight.service")
+STATIC = Path(__file__).resolve().parent / "static"
+STATIC_FILES = {"index.html": "text/html", "viewer.js": "text/javascript", "viewer.css": "text/css",
+                "favicon.svg": "image/svg+xml"}
+
+DESCRIPTION = """Direct volume rendering of CT and MR with local ambient occlusion, global
+shadows and first-order scattering, refined progressively.  Every frame answers
+with `X-Refinement-Step`, `X-Refinement-Total`, `X-Converged` and `Server-Timing`;
+repeat a request (or use `/stream`) until `X-Converged: true`.  With an API key
+configured, send `Authorization: Bearer <key>` (or `?api_key=`)."""
+
+
+def renderer_factory(settings: Settings):
+    if settings.renderer == "fake":
+        from .testing import FakeRenderer
+
+        return lambda: FakeRenderer()
+    if settings.renderer != "gpu":
+        raise ValueError(f"VOXLIGHT_RENDERER must be 'gpu' or 'fake', got {settings.renderer!r}")
+
+    def make():
+        from ..gpu.renderer import Renderer
+
+        return Renderer(memory_budget_bytes=settings.gpu_memory_budget, backend=settings.gl_backend)
+
+    return make
+
+
+class _RedactKey(logging.Filter):
+    """Access logs must not carry the API key given as ?api_key=."""
+
+    _pat = re.compile(r"(api_key=)[^&\s]*")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.args, tuple):
+            record.args = tuple(self._pat.sub(r"\1***", a) if isinstance(a, str) else a
+                                for a in record.args)
+        return True
+
+
+def _load_demo(store: VolumeStore) -> None:
+    try:
+        from ..demo import demo_volume
+    except ImportError as exc:
+        log.warning("demo volume unavailable: %s", exc)
+        return
+    store.add_demo(demo_volume())
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI):
+    state: AppState = app.state.voxlight
+    logging.getLogger("uvicorn.access").addFilter(_RedactKey())
+    s = state.settings
+    await anyio.to_thread.run_sync(state.store.load_all)
+    if s.demo:
+        await anyio.to_thread.run_sync(_load_demo, state.store)
+    await anyio.to_thread.run_sync(state.worker.start)
+    if state.worker.error:
+        raise RuntimeError(f"voxlight cannot render: {state.worker.error}")
+    state.loaded = True
+    log.info("voxlight ready: %d volume(s), queue %d", len(state.store.list()), s.queue_size)
+    try:
+        yield
+    finally:
+        await anyio.to_thread.run_sync(state.worker.stop)
+
+
+def _validation_detail(errors) -> str:
+    parts = []
+    for e in errors:
+        loc = [str(p) for p in e.get("loc", ()) if p not in ("query", "body", "path")]
+        where = ".".join(loc) or "request"
+        got = e.get("input")
+        suffix = "" if isinstance(got, (dict, list)) or got is None else f" (got {str(got)[:60]!r})"
+        parts.append(f"{where}: {e.get('msg', 'invalid')}{suffix}")
+    return "; ".join(parts)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    metrics = Metrics()
+    store = VolumeStore(settings.data_dir, max_voxels=settings.max_voxels,
+                        max_extracted_bytes=settings.max_extracted_bytes)
+    worker = RenderWorker(renderer_factory(settings), queue_size=settings.queue_size,
+                          idle_refine=settings.idle_refine, idle_budget_ms=settings.idle_budget_ms)
+    metrics.bind(worker)
+
+    app = FastAPI(title="voxlight", version=__version__, description=DESCRIPTION, lifespan=lifespan)
+    app.state.voxlight = AppState(settings, store, worker, metrics)
+
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
+                           allow_methods=["GET", "POST", "DELETE", "OPTIONS"],
+                           allow_headers=["Authorization", "Content-Type"],
+                           expose_headers=["X-Refinement-Step", "X-Refinement-Total", "X-Converged",
+                                           "Server-Timing", "Retry-After"])
+
+    auth = [Depends(require_api_key)]
+    app.include_router(meta.health_router)
+    app.include_router(meta.router, dependencies=auth)
+    app.include_router(volumes.router, dependencies=auth)
+    app.include_router(render.router, dependencies=auth)  # the WebSocket checks ?api_key= itself
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError):
+        return JSONResponse({"detail": _validation_detail(exc.errors())}, status_code=422)
+
+    @app.exception_handler(ParameterError)
+    async def _bad_param(request: Request, exc: ParameterError):
+        return JSONResponse({"detail": str(exc)}, status_code=422)
+
+    @app.exception_handler(QueueFull)
+    async def _full(request: Request, exc: QueueFull):
+        return JSONResponse({"detail": f"{exc}; retry shortly"}, status_code=503,
+                            headers={"Retry-After": "1"})
+
+    @app.exception_handler(Superseded)
+    async def _superseded(request: Request, exc: Superseded):
+        return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(WorkerStopped)
+    async def _stopped(request: Request, exc: WorkerStopped):
+        return JSONResponse({"detail": str(exc)}, status_code=503, headers={"Retry-After": "5"})
+
+    @app.exception_handler(ValueError)
+    async def _value(request: Request, exc: ValueError):  # the renderer's own checks of a request
+        return JSONResponse({"detail": str(exc)}, status_code=422)
+
+    # --- the viewer (also behind the key; it may come as ?api_key= and is then kept in a cookie)
+    def _viewer_auth(request: Request) -> None:
+        if settings.api_key and not (key_ok(request, settings) or
+                                     request.cookies.get("voxlight_api_key") == settings.api_key):
+            raise HTTPException(401, "missing or wrong API key")
+
+    @app.get("/", include_in_schema=False)
+    async def index(request: Request):
+        try:
+            _viewer_auth(request)
+        except HTTPException:
+            return HTMLResponse(_KEY_FORM, status_code=401)
+        resp = FileResponse(STATIC / "index.html", media_type="text/html",
+                            headers={"Cache-Control": "no-cache"})
+        given = request.query_params.get("api_key")
+        if settings.api_key and given:
+            resp.set_cookie("voxlight_api_key", given, httponly=True, samesite="strict")
+        return resp
+
+    @app.get("/static/{name}", include_in_schema=False)
+    async def static(name: str, request: Request):
+        _viewer_auth(request)
+        if name not in STATIC_FILES or not (STATIC / name).is_file():
+            raise HTTPException(404, f"no static file {name!r}")
+        return FileResponse(STATIC / name, media_type=STATIC_FILES[name],
+                            headers={"Cache-Control": "no-cache"})
+
+    return app
+
+
+_KEY_FORM = """<!doctype html><meta charset="utf-8"><title>voxlight: API key</title>
+<body style="font:16px system-ui;background:#111;color:#ddd;padding:3em">
+<h1>voxlight</h1><p>This service needs an API key.</p>
+<form method="get" action="./"><input name="api_key" type="password" placeholder="API key" autofocus>
+<button>Open the viewer</button></form></body>"""
+
+
+def run(settings: Settings | None = None, **overrides) -> None:
+    """Serve until interrupted (blocking). `overrides` replace settings fields."""
+    import uvicorn
+
+    settings = settings or get_settings()
+    if overrides:
+        settings = settings.model_copy(update={k: v for k, v in overrides.items() if v is not None})
+    logging.basicConfig(level=settings.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    app = create_app(settings)
+    # One process, one GL context: never several workers.
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
+                ws="websockets-sansio" if _has_ws_sansio() else "auto")
+
+
+def _has_ws_sansio() -> bool:
+    try:
+        from uvicorn.protocols.websockets import websockets_sansio_impl  # noqa: F401
+        return True
+    except Exception:  # noqa: BLE001
+        return False
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = parser or argparse.ArgumentParser(prog="voxlight serve",
+                                          description="Serve volume renderings over HTTP (settings also "
+                                                      "from VOXLIGHT_* environment variables)")
+    p.add_argument("--host", help="address to bind (VOXLIGHT_HOST, default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="port (VOXLIGHT_PORT, default 8000)")
+    p.add_argument("--data-dir", type=Path, help="uploaded volumes (VOXLIGHT_DATA_DIR)")
+    p.add_argument("--queue-size", type=int, help="render queue bound (VOXLIGHT_QUEUE_SIZE)")
+    p.add_argument("--gl-backend", help="OpenGL context backend, e.g. egl (VOXLIGHT_GL_BACKEND)")
+    p.add_argument("--no-demo", action="store_true", help="do not offer the built-in demo volume")
+    return p
+
+
+def serve_main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
+    """`voxlight serve [--host H] [--port P] [--data-dir D] ...`; returns an exit code."""
+    if args is None:
+        args = build_parser().parse_args(argv)
+    overrides = {"host": args.host, "port": args.port, "data_dir": args.data_dir,
+                 "queue_size": args.queue_size, "gl_backend": args.gl_backend}
+    if getattr(args, "no_demo", False):
+        overrides["demo"] = False
+    run(**overrides)
+    return 0
+
+
+if __name__ == "__main__":  # python -m voxlight.service.app
+    raise SystemExit(serve_main())

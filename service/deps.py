@@ -1,0 +1,70 @@
+"""Dependencies shared by the routes (`Annotated` aliases)."""
+
+from __future__ import annotations
+
+import hmac
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Path, Request
+from starlette.requests import HTTPConnection
+
+from .metrics import Metrics
+from .settings import Settings
+from .store import ID_PATTERN, DEMO_ID, VolumeRecord, VolumeStore
+from .worker import RenderWorker
+
+
+@dataclass
+class AppState:
+    settings: Settings
+    store: VolumeStore
+    worker: RenderWorker
+    metrics: Metrics
+    loaded: bool = False
+
+
+def get_state(conn: HTTPConnection) -> AppState:
+    return conn.app.state.voxlight
+
+
+StateDep = Annotated[AppState, Depends(get_state)]
+
+
+def get_app_settings(conn: HTTPConnection) -> Settings:
+    return conn.app.state.voxlight.settings
+
+
+SettingsDep = Annotated[Settings, Depends(get_app_settings)]
+
+
+def key_ok(conn: HTTPConnection, settings: Settings) -> bool:
+    """Bearer token in Authorization, or ?api_key= (for <img> and WebSocket URLs)."""
+    if not settings.api_key:
+        return True
+    given = None
+    auth = conn.headers.get("authorization", "")
+    if auth[:7].lower() == "bearer ":
+        given = auth[7:].strip()
+    if given is None:
+        given = conn.query_params.get("api_key")
+    return given is not None and hmac.compare_digest(given.encode(), settings.api_key.encode())
+
+
+def require_api_key(request: Request, settings: SettingsDep) -> None:
+    if not key_ok(request, settings):
+        raise HTTPException(401, "missing or wrong API key: send 'Authorization: Bearer <key>'",
+                            headers={"WWW-Authenticate": "Bearer"})
+
+
+VolumeId = Annotated[str, Path(pattern=ID_PATTERN, description=f"volume id ('{DEMO_ID}' is the demo)")]
+
+
+def get_record(volume_id: VolumeId, state: StateDep) -> VolumeRecord:
+    rec = state.store.get(volume_id)
+    if rec is None:
+        raise HTTPException(404, f"unknown volume {volume_id!r}; GET /volumes lists them")
+    return rec
+
+
+RecordDep = Annotated[VolumeRecord, Depends(get_record)]

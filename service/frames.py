@@ -1,0 +1,86 @@
+"""One frame end to end: schema -> RenderRequest -> render thread -> encoded image.
+
+Shared by the render route, the stream and the viewer's WebSocket, so the
+three agree on headers, timings and errors.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass
+
+import anyio
+
+from ..request import RefinementState
+from .schemas import RenderParams, to_request
+from .store import VolumeRecord
+from .worker import RenderJob
+
+MEDIA_TYPES = {"png": "image/png", "jpeg": "image/jpeg", "webp": "image/webp"}
+TIMING_ORDER = ("queue", "illumination", "raycast", "readback", "encode", "total")
+
+
+def _encoder():
+    from ..gpu.encode import encode_image  # numpy + OpenImageIO only: no GL
+
+    return encode_image
+
+
+@dataclass(frozen=True)
+class EncodedFrame:
+    body: bytes
+    format: str
+    width: int
+    height: int
+    refinement: RefinementState
+    timings_ms: dict[str, float]
+
+    @property
+    def media_type(self) -> str:
+        return MEDIA_TYPES[self.format]
+
+    @property
+    def converged(self) -> bool:
+        return self.refinement.converged
+
+    def server_timing(self) -> str:
+        return ", ".join(f"{k};dur={self.timings_ms[k]:.2f}" for k in TIMING_ORDER if k in self.timings_ms)
+
+    def headers(self) -> dict[str, str]:
+        return {
+            "X-Refinement-Step": str(self.refinement.step),
+            "X-Refinement-Total": str(self.refinement.total),
+            "X-Converged": "true" if self.converged else "false",
+            "Server-Timing": self.server_timing(),
+            "Cache-Control": "no-store",
+        }
+
+    def status(self) -> dict:
+        """The WebSocket's JSON message that precedes the binary frame."""
+        return {"type": "frame", "step": self.refinement.step, "total": self.refinement.total,
+                "converged": self.converged, "format": self.format, "width": self.width,
+                "height": self.height, "bytes": len(self.body),
+                "timings": {k: round(v, 2) for k, v in self.timings_ms.items()}}
+
+
+async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
+                       session: str | None = None, steps: int | None = None) -> EncodedFrame:
+    """Raises ParameterError, QueueFull, Superseded, WorkerStopped or the renderer's error."""
+    t0 = time.perf_counter()
+    request = to_request(params, record.volume, frame_budget_ms=state.settings.frame_budget_ms,
+                         steps=steps)
+    job = RenderJob(record.id, record.volume, request, session if session is not None else params.session)
+    result = await asyncio.wrap_future(state.worker.submit(job))
+    frame = result.frame
+    t1 = time.perf_counter()
+    encode = _encoder()
+    body = await anyio.to_thread.run_sync(encode, frame.rgba, params.format, params.quality)
+    t2 = time.perf_counter()
+    timings = {"queue": result.queue_ms}
+    timings.update({k: float(v) for k, v in (frame.timings_ms or {}).items()})
+    timings["encode"] = (t2 - t1) * 1e3
+    timings["total"] = (t2 - t0) * 1e3
+    state.metrics.observe(timings)
+    h, w = frame.rgba.shape[:2]
+    return EncodedFrame(body, params.format, w, h, frame.refinement, timings)

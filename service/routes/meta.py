@@ -1,0 +1,64 @@
+"""/presets, /healthz, /readyz, /metrics, /stats."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST
+
+from ..deps import StateDep
+
+router = APIRouter(tags=["service"])
+
+
+@router.get("/presets", summary="Transfer function presets (3D Slicer's)")
+async def presets() -> list[dict]:
+    from ... import transfer
+
+    out = []
+    for name in transfer.preset_names():
+        tf = transfer.preset(name)
+        out.append({"name": name, "range": list(tf.value_range), "points": len(tf.points)})
+    return out
+
+
+@router.get("/presets/{name}", summary="One preset's control points")
+async def preset(name: str) -> dict:
+    from ... import transfer
+
+    try:
+        return transfer.preset(name).to_json()
+    except transfer.TransferFunctionError as exc:
+        return JSONResponse({"detail": str(exc)}, status_code=404)
+
+
+@router.get("/readyz", summary="Ready: volumes loaded and the render thread up")
+async def readyz(state: StateDep) -> JSONResponse:
+    w = state.worker
+    body = {"ready": bool(state.loaded and w.ready), "volumes": len(state.store.list()),
+            "queue_depth": w.depth, "queue_size": w.queue_size}
+    if w.error:
+        body["detail"] = f"renderer unavailable: {w.error}"
+    elif not body["ready"]:
+        body["detail"] = "starting"
+    return JSONResponse(body, status_code=200 if body["ready"] else 503)
+
+
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+async def metrics(state: StateDep) -> Response:
+    return Response(state.metrics.render(), media_type=CONTENT_TYPE_LATEST)
+
+
+@router.get("/stats", summary="Renderer statistics (GPU memory, illumination cache) as JSON")
+async def stats(state: StateDep) -> dict:
+    return {"renderer": state.worker.stats(), "jobs": dict(state.worker.counts),
+            "queue_depth": state.worker.depth, "queue_size": state.worker.queue_size,
+            "renderer_info": state.worker.renderer_info}
+
+
+health_router = APIRouter(tags=["service"])
+
+
+@health_router.get("/healthz", summary="Liveness (never needs the API key)")
+async def healthz() -> dict:
+    return {"status": "ok"}

@@ -1,0 +1,194 @@
+"""Frames: single (GET/POST .../render), streamed (.../stream) and the viewer's WebSocket.
+
+Errors of the render path are raised as ParameterError / QueueFull /
+Superseded / WorkerStopped and turned into JSON answers by the handlers in
+`service.app` (422 / 503 + Retry-After / 409 / 503).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import secrets
+from typing import Annotated
+
+from fastapi import APIRouter, Body, Query, WebSocket, WebSocketDisconnect
+from fastapi.responses import Response, StreamingResponse
+from pydantic import ValidationError
+
+from ..deps import RecordDep, StateDep, get_state, key_ok
+from ..frames import EncodedFrame, render_frame
+from ..schemas import ParameterError, RenderBody, RenderParams, ViewerMessage
+from ..store import valid_id
+from ..worker import QueueFull, Superseded, WorkerStopped
+
+log = logging.getLogger("voxlight.service.render")
+
+router = APIRouter(prefix="/volumes/{volume_id}", tags=["render"])
+
+FRAME_HEADERS = {
+    "X-Refinement-Step": {"description": "illumination refinement steps done", "schema": {"type": "integer"}},
+    "X-Refinement-Total": {"description": "steps until converged", "schema": {"type": "integer"}},
+    "X-Converged": {"description": "true when further requests would not change the frame",
+                    "schema": {"type": "string", "enum": ["true", "false"]}},
+    "Server-Timing": {"description": "queue, illumination, raycast, readback, encode, total (ms)",
+                      "schema": {"type": "string"}},
+}
+_IMAGE_RESPONSES = {
+    200: {"content": {"image/png": {}, "image/jpeg": {}, "image/webp": {}}, "headers": FRAME_HEADERS,
+          "description": "the frame"},
+    409: {"description": "superseded by a newer request of the same session (latest wins)"},
+    503: {"description": "render queue full (Retry-After) or renderer unavailable"},
+}
+
+
+def _image(frame: EncodedFrame) -> Response:
+    return Response(frame.body, media_type=frame.media_type, headers=frame.headers())
+
+
+@router.get("/render", summary="Render one frame", responses=_IMAGE_RESPONSES, response_class=Response)
+async def render_get(record: RecordDep, state: StateDep,
+                     params: Annotated[RenderParams, Query()]) -> Response:
+    frame = await render_frame(state, record, params)
+    state.metrics.requests.labels("render", "200").inc()
+    return _image(frame)
+
+
+@router.post("/render", summary="Render one frame (JSON body: inline TF, illumination, clip box)",
+             responses=_IMAGE_RESPONSES, response_class=Response)
+async def render_post(record: RecordDep, state: StateDep,
+                      params: Annotated[RenderBody, Body()]) -> Response:
+    frame = await render_frame(state, record, params)
+    state.metrics.requests.labels("render", "200").inc()
+    return _image(frame)
+
+
+BOUNDARY = "voxlightframe"
+
+
+@router.get("/stream", summary="multipart/x-mixed-replace stream of refined frames until converged",
+            responses={200: {"content": {f"multipart/x-mixed-replace; boundary={BOUNDARY}": {}}}},
+            response_class=StreamingResponse)
+async def stream(record: RecordDep, state: StateDep,
+                 params: Annotated[RenderParams, Query()]) -> StreamingResponse:
+    session = params.session or f"stream-{secrets.token_hex(6)}"
+    first = await render_frame(state, record, params, session=session)  # errors answer normally
+    limit = state.settings.max_stream_frames
+
+    def part(frame: EncodedFrame, last: bool) -> bytes:
+        head = "".join(f"{k}: {v}\r\n" for k, v in frame.headers().items())
+        tail = f"\r\n--{BOUNDARY}--\r\n" if last else f"\r\n--{BOUNDARY}\r\n"
+        return (f"Content-Type: {frame.media_type}\r\nContent-Length: {len(frame.body)}\r\n{head}\r\n"
+                .encode() + frame.body + tail.encode())
+
+    async def frames():
+        frame, n = first, 1
+        yield f"--{BOUNDARY}\r\n".encode()
+        while True:
+            done = frame.converged or n >= limit
+            yield part(frame, done)
+            if done:
+                return
+            while True:
+                try:
+                    frame = await render_frame(state, record, params, session=session)
+                    break
+                except QueueFull:
+                    await asyncio.sleep(0.05)
+                except (Superseded, WorkerStopped):
+                    yield f"--{BOUNDARY}--\r\n".encode()
+                    return
+            n += 1
+
+    headers = {**first.headers(), "X-Accel-Buffering": "no"}
+    state.metrics.requests.labels("stream", "200").inc()
+    return StreamingResponse(frames(), media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}",
+                             headers=headers)
+
+
+@router.websocket("/ws")
+async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
+    """The viewer's channel.
+
+    Client -> server: JSON render parameters (the POST body fields) plus
+    ``"interactive": true`` for drag frames (answered once, no refinement).
+    Server -> client: a JSON status ``{"type": "frame", "step", "total",
+    "converged", "timings", ...}`` followed by the binary image; for a still
+    (non-interactive) request it keeps sending refined frames until converged
+    or a newer message arrives (latest wins).  Bad parameters answer
+    ``{"type": "error", "detail": ...}`` and the socket stays open.
+    Authentication: ``?api_key=`` when the service has a key.
+    """
+    state = get_state(websocket)
+    if not key_ok(websocket, state.settings):
+        await websocket.close(code=1008, reason="missing or wrong API key")
+        return
+    record = state.store.get(volume_id) if valid_id(volume_id) else None
+    if record is None:
+        await websocket.close(code=1008, reason=f"unknown volume {volume_id!r}")
+        return
+    await websocket.accept()
+    session = f"ws-{secrets.token_hex(6)}"
+    latest: dict = {"raw": None}
+    arrived = asyncio.Event()
+
+    async def reader():
+        while True:
+            latest["raw"] = await websocket.receive_text()
+            arrived.set()
+
+    reader_task = asyncio.create_task(reader())
+    try:
+        while True:
+            waiter = asyncio.create_task(arrived.wait())
+            done, _ = await asyncio.wait({waiter, reader_task}, return_when=asyncio.FIRST_COMPLETED)
+            if reader_task in done:
+                waiter.cancel()
+                reader_task.result()  # re-raises the disconnect
+                return
+            arrived.clear()
+            raw = latest["raw"]
+            try:
+                msg = ViewerMessage.model_validate(json.loads(raw))
+            except (ValueError, ValidationError) as exc:
+                await websocket.send_json({"type": "error", "detail": _validation_text(exc)})
+                continue
+            if state.store.get(volume_id) is None:
+                await websocket.send_json({"type": "error", "detail": f"volume {volume_id!r} was deleted"})
+                await websocket.close(code=1008)
+                return
+            while True:
+                try:
+                    frame = await render_frame(state, record, msg, session=session)
+                except QueueFull:
+                    await websocket.send_json({"type": "busy", "detail": "render queue full; retrying"})
+                    await asyncio.sleep(0.1)
+                    if arrived.is_set():
+                        break
+                    continue
+                except (ParameterError, ValueError) as exc:
+                    await websocket.send_json({"type": "error", "detail": str(exc)})
+                    break
+                except WorkerStopped as exc:
+                    await websocket.send_json({"type": "error", "detail": str(exc)})
+                    await websocket.close(code=1011)
+                    return
+                status = frame.status()
+                status["interactive"] = msg.interactive
+                await websocket.send_json(status)
+                await websocket.send_bytes(frame.body)
+                state.metrics.requests.labels("ws", "200").inc()
+                if msg.interactive or frame.converged or arrived.is_set():
+                    break
+    except WebSocketDisconnect:
+        return
+    finally:
+        reader_task.cancel()
+
+
+def _validation_text(exc: Exception) -> str:
+    if isinstance(exc, ValidationError):
+        return "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'message'}: {e['msg']}"
+                         for e in exc.errors())
+    return f"message is not valid JSON: {exc}"

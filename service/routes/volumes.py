@@ -1,0 +1,110 @@
+"""/volumes: upload, list, describe, delete."""
+
+from __future__ import annotations
+
+import anyio
+from fastapi import APIRouter, HTTPException, Request
+from starlette.formparsers import MultiPartException, MultiPartParser
+
+from ..deps import DEMO_ID, RecordDep, StateDep, VolumeId
+from ..store import UploadError
+
+router = APIRouter(prefix="/volumes", tags=["volumes"])
+
+_UPLOAD_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {"multipart/form-data": {"schema": {
+            "type": "object", "required": ["file"],
+            "properties": {
+                "file": {"type": "string", "format": "binary",
+                         "description": ".nii, .nii.gz, .nrrd, .mha, or a .zip holding a DICOM series, "
+                                        ".mhd+.raw, .nhdr+data or .raw+.json"},
+                "name": {"type": "string", "description": "display name (default: the file name)"},
+            }}}},
+    }
+}
+
+
+class _TooLarge(Exception):
+    pass
+
+
+@router.get("", summary="List volumes")
+async def list_volumes(state: StateDep) -> list[dict]:
+    return [r.describe() for r in state.store.list()]
+
+
+@router.get("/{volume_id}", summary="Describe a volume (the `voxlight info` fields)")
+async def get_volume(record: RecordDep) -> dict:
+    return record.describe()
+
+
+@router.delete("/{volume_id}", status_code=204, summary="Delete a volume from disk and GPU")
+async def delete_volume(volume_id: VolumeId, state: StateDep) -> None:
+    if volume_id == DEMO_ID:
+        raise HTTPException(409, "the demo volume is built in and cannot be deleted")
+    if not await anyio.to_thread.run_sync(state.store.delete, volume_id):
+        raise HTTPException(404, f"unknown volume {volume_id!r}")
+    try:
+        state.worker.forget_volume(volume_id)
+    except Exception:  # noqa: BLE001 - the renderer may be down; disk state is what counts
+        pass
+
+
+@router.post("", status_code=201, summary="Upload a volume", openapi_extra=_UPLOAD_DOC)
+async def upload_volume(request: Request, state: StateDep) -> dict:
+    limit = state.settings.max_upload_bytes
+    ctype = request.headers.get("content-type", "")
+    if not ctype.startswith("multipart/form-data"):
+        raise HTTPException(415, "upload as multipart/form-data with the volume in the field 'file'")
+    length = request.headers.get("content-length")
+    if length is not None and length.isdigit() and int(length) > limit + 65536:
+        raise HTTPException(413, f"upload of {length} bytes exceeds the limit of {limit} bytes")
+
+    async def limited():
+        seen = 0
+        async for chunk in request.stream():
+            seen += len(chunk)
+            if seen > limit + 65536:
+                raise _TooLarge()
+            yield chunk
+
+    parser = MultiPartParser(request.headers, limited(), max_files=1, max_fields=4)
+    try:
+        form = await parser.parse()
+    except _TooLarge:
+        raise HTTPException(413, f"upload exceeds the limit of {limit} bytes") from None
+    except MultiPartException as exc:
+        raise HTTPException(400, f"malformed multipart upload: {exc.message}") from None
+    try:
+        upload = form.get("file")
+        if upload is None or isinstance(upload, str):
+            raise HTTPException(422, "the multipart field 'file' with the volume is missing")
+        if upload.size is not None and upload.size > limit:
+            raise HTTPException(413, f"file of {upload.size} bytes exceeds the limit of {limit} bytes")
+        name = form.get("name")
+        name = name if isinstance(name, str) and name.strip() else None
+        filename = upload.filename or ""
+        ws = await anyio.to_thread.run_sync(state.store.workspace)
+        target = ws / "upload.bin"
+
+        def _copy() -> None:
+            upload.file.seek(0)
+            with open(target, "wb") as out:
+                while chunk := upload.file.read(1 << 20):
+                    out.write(chunk)
+
+        try:
+            await anyio.to_thread.run_sync(_copy)
+        except BaseException:
+            import shutil
+            shutil.rmtree(ws, ignore_errors=True)
+            raise
+        try:
+            record = await anyio.to_thread.run_sync(state.store.ingest, target, filename, name)
+        except UploadError as exc:
+            raise HTTPException(exc.status, exc.detail) from None
+    finally:
+        await form.close()
+    return record.describe()

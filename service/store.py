@@ -1,0 +1,316 @@
+"""The volume store: uploads validated, written atomically, reloaded at start-up.
+
+Layout of the data directory::
+
+    data_dir/<id>/volume.npy   the loaded volume's voxels (patient frame, physical units)
+    data_dir/<id>/meta.json    id, name, created, format, geometry, `voxlight info` fields
+    data_dir/.incoming/        work space of uploads in progress (cleared at start-up)
+
+A volume directory appears only by `rename` of a complete, fsynced directory,
+so after a crash a volume is either all there or not there at all; an
+acknowledged upload (201) has been fsynced, directory entry included.
+
+Nothing here logs names: file names and DICOM tags may identify a patient.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import secrets
+import shutil
+import threading
+import time
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+
+from ..volume import Volume, VolumeError
+
+log = logging.getLogger("voxlight.service.store")
+
+DEMO_ID = "demo"
+ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+_ID_RE = re.compile(ID_PATTERN)
+
+# Accepted upload file types (lower-case suffix -> format name).
+SINGLE_FILE_TYPES = {
+    ".nii": "nifti", ".nii.gz": "nifti", ".nrrd": "nrrd", ".mha": "metaimage", ".zip": "zip",
+}
+NEEDS_ZIP = {".nhdr": "a detached NRRD header (.nhdr) needs its data file",
+             ".mhd": "a MetaImage header (.mhd) needs its .raw data file",
+             ".raw": "raw voxels need their JSON sidecar",
+             ".json": "a raw+JSON sidecar needs its .raw data file",
+             ".dcm": "a DICOM series needs all its slices"}
+# Inside a zip: which entry to hand to load_volume, by suffix.
+_ENTRY_TYPES = {".nii": "nifti", ".nii.gz": "nifti", ".nrrd": "nrrd", ".nhdr": "nrrd",
+                ".mha": "metaimage", ".mhd": "metaimage", ".json": "raw+json"}
+MAX_ZIP_MEMBERS = 20000
+
+
+class UploadError(Exception):
+    """A rejected upload; `status` is the HTTP status to answer."""
+
+    def __init__(self, status: int, detail: str) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+
+
+@dataclass(frozen=True, eq=False)
+class VolumeRecord:
+    id: str
+    volume: Volume
+    meta: dict
+
+    def describe(self) -> dict:
+        return {"id": self.id, **{k: v for k, v in self.meta.items() if k != "geometry"}}
+
+
+def valid_id(volume_id: str) -> bool:
+    return bool(_ID_RE.match(volume_id))
+
+
+def suffix_of(filename: str) -> str:
+    name = filename.lower()
+    for s in (".nii.gz",):
+        if name.endswith(s):
+            return s
+    return PurePosixPath(name).suffix
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_synced(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+class VolumeStore:
+    def __init__(self, data_dir: Path, *, max_voxels: int, max_extracted_bytes: int) -> None:
+        self.data_dir = Path(data_dir)
+        self.max_voxels = max_voxels
+        self.max_extracted_bytes = max_extracted_bytes
+        self._records: dict[str, VolumeRecord] = {}
+        self._lock = threading.Lock()
+
+    # --- start-up ---------------------------------------------------------
+    def load_all(self) -> int:
+        """Reload every complete volume directory; returns how many loaded."""
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(self.data_dir / ".incoming", ignore_errors=True)
+        shutil.rmtree(self.data_dir / ".trash", ignore_errors=True)
+        n = 0
+        for d in sorted(self.data_dir.iterdir()):
+            if not d.is_dir() or d.name.startswith(".") or not valid_id(d.name):
+                continue
+            try:
+                rec = self._read_dir(d)
+            except Exception as exc:  # noqa: BLE001 - one bad directory must not stop the service
+                log.error("skipping stored volume %s: %s", d.name, type(exc).__name__)
+                continue
+            with self._lock:
+                self._records[rec.id] = rec
+            n += 1
+        log.info("reloaded %d stored volume(s)", n)
+        return n
+
+    def _read_dir(self, d: Path) -> VolumeRecord:
+        meta = json.loads((d / "meta.json").read_text(encoding="utf-8"))
+        data = np.load(d / "volume.npy", allow_pickle=False)
+        g = meta["geometry"]
+        vol = Volume(data=data, spacing=tuple(g["spacing"]), modality=g["modality"],
+                     direction=np.asarray(g["direction"], float), origin=tuple(g["origin"]),
+                     source_orientation=g["source_orientation"], name=meta.get("name", d.name))
+        return VolumeRecord(d.name, vol, meta)
+
+    def add_demo(self, volume: Volume) -> None:
+        meta = {"name": "demo", "format": "generated", "source": "demo", "created": None,
+                **volume.info()}
+        with self._lock:
+            self._records[DEMO_ID] = VolumeRecord(DEMO_ID, volume, meta)
+
+    # --- queries ----------------------------------------------------------
+    def get(self, volume_id: str) -> VolumeRecord | None:
+        with self._lock:
+            return self._records.get(volume_id)
+
+    def list(self) -> list[VolumeRecord]:
+        with self._lock:
+            recs = list(self._records.values())
+        return sorted(recs, key=lambda r: (r.id != DEMO_ID, r.meta.get("created") or 0))
+
+    # --- uploads (blocking: call from a worker thread) ------------------------
+    def workspace(self) -> Path:
+        ws = self.data_dir / ".incoming" / secrets.token_hex(8)
+        ws.mkdir(parents=True)
+        return ws
+
+    def ingest(self, upload: Path, filename: str, name: str | None = None) -> VolumeRecord:
+        """Validate the uploaded file at `upload` and store it; raises UploadError.
+
+        `upload` lies inside a `workspace()` directory, which this removes.
+        """
+        ws = upload.parent
+        try:
+            return self._ingest(ws, upload, filename, name)
+        finally:
+            shutil.rmtree(ws, ignore_errors=True)
+
+    def _ingest(self, ws: Path, upload: Path, filename: str, name: str | None) -> VolumeRecord:
+        from ..io import load_volume  # import here: the loaders pull in nibabel, pydicom, ...
+
+        suffix = suffix_of(filename)
+        if suffix in NEEDS_ZIP:
+            raise UploadError(415, f"{NEEDS_ZIP[suffix]}: upload them together in one .zip")
+        if suffix not in SINGLE_FILE_TYPES:
+            accepted = ", ".join(sorted(SINGLE_FILE_TYPES))
+            raise UploadError(415, f"unsupported file type {suffix or '(no extension)'!r}; accepted: "
+                                   f"{accepted} (a .zip may hold a DICOM series, .mhd+.raw, .nhdr+data "
+                                   "or .raw+.json)")
+        fmt = SINGLE_FILE_TYPES[suffix]
+        if fmt == "zip":
+            path, fmt = self._extract(upload, ws / "x")
+        else:
+            path = ws / f"upload{suffix}"
+            upload.rename(path)
+        try:
+            volume = load_volume(path)
+        except VolumeError as exc:
+            raise UploadError(400, f"cannot read the {fmt} volume: {exc}") from None
+        except MemoryError:
+            raise UploadError(413, "the volume does not fit in memory") from None
+        except Exception as exc:  # noqa: BLE001 - a broken file must give a 400, not a 500
+            raise UploadError(400, f"cannot read the {fmt} volume ({type(exc).__name__}: {exc})") from None
+        nvox = int(volume.data.size)
+        if nvox > self.max_voxels:
+            raise UploadError(413, f"volume has {nvox} voxels {list(volume.shape)}; "
+                                   f"the limit is {self.max_voxels}")
+        return self._persist(ws, volume, fmt, name or _display_name(filename))
+
+    def _extract(self, upload: Path, dest: Path) -> tuple[Path, str]:
+        if not zipfile.is_zipfile(upload):
+            raise UploadError(400, "the .zip upload is not a valid zip archive")
+        dest.mkdir()
+        try:
+            with zipfile.ZipFile(upload) as zf:
+                members = [m for m in zf.infolist() if not m.is_dir()]
+                if len(members) > MAX_ZIP_MEMBERS:
+                    raise UploadError(413, f"zip holds {len(members)} files; the limit is {MAX_ZIP_MEMBERS}")
+                total = sum(m.file_size for m in members)
+                if total > self.max_extracted_bytes:
+                    raise UploadError(413, f"zip expands to {total} bytes; the limit is "
+                                           f"{self.max_extracted_bytes}")
+                kept = []
+                for m in members:
+                    parts = PurePosixPath(m.filename.replace("\\", "/")).parts
+                    if (not parts or m.filename.startswith("/") or ".." in parts
+                            or parts[0] == "__MACOSX" or parts[-1].startswith(".")):
+                        continue
+                    target = dest.joinpath(*parts)
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    written = 0
+                    with zf.open(m) as src, open(target, "wb") as out:
+                        while chunk := src.read(1 << 20):
+                            written += len(chunk)
+                            if written > m.file_size:  # a lying header: stop a zip bomb
+                                raise UploadError(413, "zip member larger than its header says")
+                            out.write(chunk)
+                    kept.append(target)
+        except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, RuntimeError, OSError) as exc:
+            raise UploadError(400, f"cannot unpack the zip ({type(exc).__name__}: {exc})") from None
+        if not kept:
+            raise UploadError(400, "the zip holds no files")
+        entries = [p for p in kept if suffix_of(p.name) in _ENTRY_TYPES]
+        # raw+JSON: only a .json that sits beside a raw data file counts
+        entries = [p for p in entries if suffix_of(p.name) != ".json" or
+                   any(q.parent == p.parent and suffix_of(q.name) in (".raw", ".bin", ".dat")
+                       for q in kept)]
+        # a header and its own data file name one volume: prefer the header
+        if len(entries) > 1:
+            headers = [p for p in entries if suffix_of(p.name) in (".mhd", ".nhdr")]
+            if len(headers) == 1:
+                entries = headers
+        if len(entries) > 1:
+            raise UploadError(400, f"the zip holds {len(entries)} volumes; upload one at a time")
+        if entries:
+            return entries[0], _ENTRY_TYPES[suffix_of(entries[0].name)]
+        # No known single-file volume: a DICOM series (the deepest folder holding the files).
+        dirs = {p.parent for p in kept}
+        if len(dirs) == 1:
+            return dirs.pop(), "dicom"
+        # several folders: the one with the most files
+        best = max(dirs, key=lambda d: sum(1 for p in kept if p.parent == d))
+        return best, "dicom"
+
+    def _persist(self, ws: Path, volume: Volume, fmt: str, name: str) -> VolumeRecord:
+        volume_id = secrets.token_hex(8)
+        out = ws / "out"
+        out.mkdir()
+        with open(out / "volume.npy", "wb") as f:
+            np.save(f, np.ascontiguousarray(volume.data), allow_pickle=False)
+            f.flush()
+            os.fsync(f.fileno())
+        meta = {
+            "name": name,
+            "format": fmt,
+            "source": "upload",
+            "created": round(time.time(), 3),
+            **volume.info(),
+            "geometry": {
+                "spacing": [float(s) for s in volume.spacing],
+                "modality": volume.modality,
+                "direction": np.asarray(volume.direction, float).tolist(),
+                "origin": [float(o) for o in volume.origin],
+                "source_orientation": volume.source_orientation,
+            },
+        }
+        _write_synced(out / "meta.json", json.dumps(meta, indent=1).encode())
+        _fsync_dir(out)
+        final = self.data_dir / volume_id
+        os.rename(out, final)
+        _fsync_dir(self.data_dir)
+        rec = VolumeRecord(volume_id, volume, meta)
+        with self._lock:
+            self._records[volume_id] = rec
+        log.info("stored volume %s (%s, %d voxels)", volume_id, fmt, volume.data.size)
+        return rec
+
+    def delete(self, volume_id: str) -> bool:
+        """Remove from memory and disk; False if unknown. The demo cannot be deleted."""
+        with self._lock:
+            rec = self._records.pop(volume_id, None)
+        if rec is None:
+            return False
+        d = self.data_dir / volume_id
+        if d.is_dir():
+            trash = self.data_dir / ".trash"
+            trash.mkdir(exist_ok=True)
+            moved = trash / f"{volume_id}-{secrets.token_hex(4)}"
+            os.rename(d, moved)
+            _fsync_dir(self.data_dir)
+            shutil.rmtree(moved, ignore_errors=True)
+        log.info("deleted volume %s", volume_id)
+        return True
+
+
+def _display_name(filename: str) -> str:
+    base = PurePosixPath(filename.replace("\\", "/")).name
+    for s in (".nii.gz", ".nii", ".nrrd", ".mha", ".zip"):
+        if base.lower().endswith(s):
+            base = base[: -len(s)]
+            break
+    base = re.sub(r"[^\w.\- ]", "_", base)[:120]
+    return base or "volume"

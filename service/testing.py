@@ -1,0 +1,111 @@
+"""A numpy stand-in for `voxlight.gpu.renderer.Renderer` (VOXLIGHT_RENDERER=fake).
+
+For tests of the HTTP layer's own behaviour (queueing, latest wins, headers)
+where a GL context is not the point.  It follows the renderer's contract:
+illumination states keyed by (volume, TF, mode family, parameters[, light]),
+camera changes keep them, light changes start a new one (cached by light
+direction), one refinement step per `refine_steps`, `refine_idle` advances the
+most recently used state.  The picture is a maximum intensity projection.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ..request import Frame, RefinementState, RenderRequest
+
+
+class FakeRenderer:
+    def __init__(self, memory_budget_bytes: int = 2 << 30, backend: str | None = None,
+                 delay_s: float = 0.0) -> None:
+        self.delay_s = delay_s
+        self._volumes: dict = {}
+        self._states: dict[tuple, list[int]] = {}
+        self._last: tuple | None = None
+        self.cache = {"hits": 0, "misses": 0, "evictions": 0}
+
+    def add_volume(self, key, volume) -> None:
+        self._volumes[key] = volume
+
+    def remove_volume(self, key) -> None:
+        self._volumes.pop(key, None)
+        for k in [k for k in self._states if k[0] == key]:
+            del self._states[k]
+
+    @staticmethod
+    def _total(request: RenderRequest) -> int:
+        il = request.illumination
+        if request.mode in ("emission", "diffuse"):
+            return 0
+        if request.mode in ("lao", "lao_diffuse"):
+            return math.ceil(il.lao_directions / 4)
+        if request.mode == "global":
+            return 2
+        return 2 + math.ceil(il.scatter_directions / 2)
+
+    def _state_key(self, key, request: RenderRequest) -> tuple:
+        light = (round(request.light_azimuth, 3), round(request.light_elevation, 3)) \
+            if request.mode in ("global", "scattering") else None
+        family = "lao" if request.mode.startswith("lao") else request.mode
+        return (key, request.tf.key, family, request.illumination.key(), light)
+
+    def render(self, key, request: RenderRequest) -> Frame:
+        vol = self._volumes[key]
+        t0 = time.perf_counter()
+        total = self._total(request)
+        sk = self._state_key(key, request)
+        if sk in self._states:
+            self.cache["hits"] += 1
+        else:
+            self.cache["misses"] += 1
+            self._states[sk] = [0, total]
+        st = self._states[sk]
+        st[0] = total if request.converge else min(total, st[0] + request.refine_steps)
+        self._last = sk
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        t1 = time.perf_counter()
+        rgba = self._image(vol.data, request, st[0], max(total, 1))
+        t2 = time.perf_counter()
+        return Frame(rgba, RefinementState(st[0], total),
+                     {"illumination": (t1 - t0) * 1e3, "raycast": (t2 - t1) * 1e3, "readback": 0.0})
+
+    def _image(self, data, request: RenderRequest, step: int, total: int) -> np.ndarray:
+        cam = request.camera
+        axis = 1 if abs(math.cos(math.radians(cam.azimuth))) >= abs(math.sin(math.radians(cam.azimuth))) else 2
+        if abs(cam.elevation) > 45:
+            axis = 0
+        mip = data.max(axis=axis).astype(np.float32)
+        if axis != 0:
+            mip = mip[::-1]  # superior up
+        lo, hi = float(mip.min()), float(mip.max())
+        norm = (mip - lo) / (hi - lo) if hi > lo else np.zeros_like(mip)
+        ys = (np.arange(request.height) * norm.shape[0] // request.height)
+        xs = (np.arange(request.width) * norm.shape[1] // request.width)
+        img = norm[np.ix_(ys, xs)]
+        shade = 0.5 + 0.5 * step / total
+        tint = 0.5 + 0.5 * math.cos(math.radians(request.light_azimuth - cam.azimuth))
+        out = np.empty((request.height, request.width, 4), np.uint8)
+        out[..., 0] = np.clip(img * 255 * shade, 0, 255)
+        out[..., 1] = np.clip(img * 255 * shade * (0.6 + 0.4 * tint), 0, 255)
+        out[..., 2] = np.clip(img * 200 * (0.5 + 0.5 * (cam.azimuth % 360) / 360), 0, 255)
+        out[..., 3] = 255
+        return out
+
+    def refine_idle(self, budget_ms: float) -> bool:
+        st = self._states.get(self._last) if self._last else None
+        if st is None or st[0] >= st[1]:
+            return False
+        time.sleep(min(budget_ms, 20) / 1e3)
+        st[0] += 1
+        return st[0] < st[1]
+
+    def stats(self) -> dict:
+        return {"gpu_bytes": sum(v.data.nbytes for v in self._volumes.values()),
+                "volumes": len(self._volumes), "states": len(self._states), "cache": dict(self.cache)}
+
+    def close(self) -> None:
+        self._volumes.clear()

@@ -1,0 +1,259 @@
+"""The render thread: the only thread that touches the renderer (and so GL).
+
+HTTP handlers submit immutable `RenderJob`s and await the returned
+`concurrent.futures.Future` (`asyncio.wrap_future`).  The queue is bounded:
+a full queue raises `QueueFull` at once (the route answers 503 with
+Retry-After).  Jobs carrying the same `session` obey *latest wins*: a new job
+replaces the session's job that is still waiting (it takes over its place in
+the queue), and the replaced job's future fails with `Superseded` (the route
+answers 409).  Control calls (add/remove a volume, stats) bypass the bound
+and run before waiting frames.  When nothing waits, the thread spends short
+slices refining the most recently used illumination state
+(`renderer.refine_idle`), so a frame requested after a pause is further on.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from ..request import Frame, RenderRequest
+from ..volume import Volume
+
+log = logging.getLogger("voxlight.service.worker")
+
+
+class QueueFull(RuntimeError):
+    """The bounded render queue is full; retry later."""
+
+
+class Superseded(RuntimeError):
+    """A newer request of the same session replaced this one before it started."""
+
+
+class WorkerStopped(RuntimeError):
+    """The render thread is not running (start-up failed or shutting down)."""
+
+
+@dataclass(frozen=True, eq=False)
+class RenderJob:
+    """Everything one frame needs, captured up front (safe to cross threads)."""
+
+    volume_id: str
+    volume: Volume
+    request: RenderRequest
+    session: str | None = None
+
+
+@dataclass
+class RenderResult:
+    frame: Frame
+    queue_ms: float
+    render_ms: float
+
+
+@dataclass(eq=False)
+class _Entry:
+    job: RenderJob | None
+    fn: Callable[[Any], Any] | None
+    future: Future
+    submitted: float = field(default_factory=time.perf_counter)
+
+
+class RenderWorker:
+    def __init__(self, renderer_factory: Callable[[], Any], *, queue_size: int = 8,
+                 idle_refine: bool = True, idle_budget_ms: float = 50.0,
+                 on_result: Callable[[RenderResult], None] | None = None) -> None:
+        self._factory = renderer_factory
+        self.queue_size = queue_size
+        self.idle_refine = idle_refine
+        self.idle_budget_ms = idle_budget_ms
+        self._on_result = on_result
+        self._cond = threading.Condition()
+        self._jobs: deque[_Entry] = deque()
+        self._control: deque[_Entry] = deque()
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._registered: dict[str, Volume] = {}
+        self._idle_pending = False
+        self.error: str | None = None
+        self.renderer_info: dict = {}
+        self._stats: dict = {}
+        self.counts = {"rendered": 0, "superseded": 0, "rejected": 0, "failed": 0, "idle_steps": 0}
+
+    # --- lifecycle --------------------------------------------------------
+    def start(self, timeout: float = 120.0) -> None:
+        """Start the render thread and wait until the renderer exists (or failed)."""
+        self._thread = threading.Thread(target=self._run, name="voxlight-render", daemon=True)
+        self._thread.start()
+        self._ready.wait(timeout)
+
+    @property
+    def ready(self) -> bool:
+        return self._ready.is_set() and self.error is None and not self._stopping
+
+    def stop(self, timeout: float = 30.0) -> None:
+        with self._cond:
+            self._stopping = True
+            pending = list(self._control) + list(self._jobs)
+            self._control.clear()
+            self._jobs.clear()
+            self._cond.notify_all()
+        for e in pending:
+            if not e.future.done():
+                e.future.set_exception(WorkerStopped("the service is shutting down"))
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    # --- submission (any thread) ------------------------------------------
+    @property
+    def depth(self) -> int:
+        return len(self._jobs)
+
+    def submit(self, job: RenderJob) -> Future:
+        """Queue a frame; raises QueueFull or WorkerStopped at once, never blocks."""
+        fut: Future = Future()
+        replaced: _Entry | None = None
+        with self._cond:
+            self._check_running()
+            entry = _Entry(job, None, fut)
+            if job.session is not None:
+                for i, old in enumerate(self._jobs):
+                    if old.job is not None and old.job.session == job.session:
+                        replaced = old
+                        self._jobs[i] = entry
+                        break
+            if replaced is None:
+                if len(self._jobs) >= self.queue_size:
+                    self.counts["rejected"] += 1
+                    raise QueueFull(f"render queue full ({self.queue_size} frames waiting)")
+                self._jobs.append(entry)
+            self._cond.notify_all()
+        if replaced is not None:
+            self.counts["superseded"] += 1
+            replaced.future.set_exception(Superseded(
+                "superseded by a newer request of the same session before it started"))
+        return fut
+
+    def call(self, fn: Callable[[Any], Any]) -> Future:
+        """Run fn(renderer) on the render thread, ahead of waiting frames."""
+        fut: Future = Future()
+        with self._cond:
+            self._check_running()
+            self._control.append(_Entry(None, fn, fut))
+            self._cond.notify_all()
+        return fut
+
+    def forget_volume(self, volume_id: str) -> Future:
+        """Release a deleted volume's GPU resources (no-op if never rendered)."""
+
+        def _remove(renderer):
+            if self._registered.pop(volume_id, None) is not None:
+                renderer.remove_volume(volume_id)
+
+        return self.call(_remove)
+
+    def stats(self) -> dict:
+        """Last renderer.stats() snapshot (taken on the render thread after each job)."""
+        return dict(self._stats)
+
+    def _check_running(self) -> None:
+        if self._stopping:
+            raise WorkerStopped("the service is shutting down")
+        if self.error is not None:
+            raise WorkerStopped(f"the renderer is unavailable: {self.error}")
+        if self._thread is None:
+            raise WorkerStopped("the render thread has not been started")
+
+    # --- the render thread ------------------------------------------------
+    def _run(self) -> None:
+        try:
+            renderer = self._factory()
+        except Exception as exc:  # noqa: BLE001 - reported by /readyz and every request
+            self.error = f"{type(exc).__name__}: {exc}"
+            log.error("renderer start-up failed: %s", self.error)
+            self._ready.set()
+            return
+        try:
+            self._refresh_stats(renderer)
+            self._ready.set()
+            log.info("render thread ready")
+            self._loop(renderer)
+        finally:
+            try:
+                renderer.close()
+            except Exception:  # noqa: BLE001
+                log.exception("renderer.close() failed")
+
+    def _loop(self, renderer) -> None:
+        while True:
+            with self._cond:
+                while not (self._control or self._jobs or self._stopping or
+                           (self.idle_refine and self._idle_pending)):
+                    self._cond.wait()
+                if self._stopping:
+                    return
+                entry = (self._control.popleft() if self._control else
+                         self._jobs.popleft() if self._jobs else None)
+            if entry is None:
+                self._idle_step(renderer)
+                continue
+            if not entry.future.set_running_or_notify_cancel():
+                continue  # the client went away before its frame started
+            started = time.perf_counter()
+            try:
+                if entry.fn is not None:
+                    result = entry.fn(renderer)
+                else:
+                    result = self._render(renderer, entry, started)
+            except BaseException as exc:  # noqa: BLE001 - handed to the awaiting request
+                if entry.job is not None:
+                    self.counts["failed"] += 1
+                    log.warning("render failed: %s: %s", type(exc).__name__, exc)
+                entry.future.set_exception(exc)
+            else:
+                entry.future.set_result(result)
+            self._refresh_stats(renderer)
+
+    def _render(self, renderer, entry: _Entry, started: float) -> RenderResult:
+        job = entry.job
+        assert job is not None
+        if self._registered.get(job.volume_id) is not job.volume:
+            if job.volume_id in self._registered:
+                renderer.remove_volume(job.volume_id)
+            renderer.add_volume(job.volume_id, job.volume)
+            self._registered[job.volume_id] = job.volume
+        frame = renderer.render(job.volume_id, job.request)
+        done = time.perf_counter()
+        self.counts["rendered"] += 1
+        self._idle_pending = not frame.refinement.converged
+        result = RenderResult(frame, (started - entry.submitted) * 1e3, (done - started) * 1e3)
+        if self._on_result is not None:
+            try:
+                self._on_result(result)
+            except Exception:  # noqa: BLE001
+                log.exception("metrics hook failed")
+        return result
+
+    def _idle_step(self, renderer) -> None:
+        try:
+            more = bool(renderer.refine_idle(self.idle_budget_ms))
+        except Exception as exc:  # noqa: BLE001
+            log.warning("idle refinement failed: %s: %s", type(exc).__name__, exc)
+            more = False
+        if more:
+            self.counts["idle_steps"] += 1
+        self._idle_pending = more
+        self._refresh_stats(renderer)
+
+    def _refresh_stats(self, renderer) -> None:
+        try:
+            self._stats = dict(renderer.stats())
+        except Exception:  # noqa: BLE001
+            log.exception("renderer.stats() failed")
