@@ -1,0 +1,72 @@
+"""The command line as batch clients use it: JSON out, images on disk, clear
+errors with non-zero exit codes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from voxlight.gpu.encode import read_image
+
+
+def voxlight(*args, check=True):
+    proc = subprocess.run([sys.executable, "-m", "voxlight.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"voxlight {' '.join(map(str, args))} failed:\n{proc.stderr}")
+    return proc
+
+
+def test_info_reports_geometry_as_json(shared_data):
+    out = json.loads(voxlight("info", shared_data / "ct_head_cthead" / "cthead.nii.gz").stdout)
+    assert out["shape"] == [256, 256, 113]
+    assert out["spacing"] == [1.0, 1.0, 2.0]
+    assert out["extent_mm"] == [256.0, 256.0, 226.0]
+    assert out["modality"] == "CT"
+    assert out["range"] == [-1024.0, 2248.0]
+    assert out["orientation"]["frame"] == "LPS"
+
+
+def test_render_writes_png_and_turntable(tmp_path):
+    out = tmp_path / "demo.png"
+    proc = voxlight("render", "demo", "-o", out, "--preset", "CT-Bone", "--mode", "diffuse",
+                    "--size", "96x64", "--azimuth", "30")
+    status = json.loads(proc.stdout.splitlines()[-1])
+    assert status["converged"] is True
+    img = read_image(str(out))
+    assert img.shape == (64, 96, 4)
+    assert img[..., :3].mean() > 5
+    voxlight("render", "demo", "-o", tmp_path / "turn.jpg", "--size", "48x48", "--turntable", "3",
+             "--mode", "emission")
+    frames = [read_image(str(tmp_path / f"turn_{i:03d}.jpg")) for i in range(3)]
+    assert all(f.shape == (48, 48, 3) for f in frames)
+    assert np.abs(frames[0].astype(int) - frames[1]).mean() > 1, "turntable frames differ"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["render", "demo", "-o", "x.png", "--preset", "No-Such-Preset"], "preset"),
+    (["render", "/nonexistent/file.nii", "-o", "x.png"], "nonexistent"),
+    (["render", "demo", "-o", "x.bmp"], ".png"),
+    (["info", "/nonexistent/folder"], "nonexistent"),
+])
+def test_errors_go_to_stderr_with_nonzero_exit(args, message, tmp_path):
+    proc = voxlight(*args, check=False)
+    assert proc.returncode != 0
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_bad_size_is_a_usage_error():
+    proc = voxlight("render", "demo", "-o", "x.png", "--size", "big", check=False)
+    assert proc.returncode == 2 and "512x512" in proc.stderr
+
+
+def test_context_failure_names_the_problem():
+    from voxlight.gpu.context import GPUUnavailable, create_context
+
+    with pytest.raises(GPUUnavailable, match="no-such-backend"):
+        create_context(backend="no-such-backend")
