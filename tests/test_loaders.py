@@ -7,6 +7,7 @@ import gzip
 import json
 import os
 import random
+import tempfile
 import zipfile
 from pathlib import Path
 
@@ -292,6 +293,7 @@ def _ramp(p):
 
 
 def test_dicom_gantry_tilt_and_irregular_spacing_resampled(tmp_path):
+    """Axial slices, positions shifted in y by z*tan(15 deg), gaps 1 / 1.5 / 2.5 mm."""
     folder = tmp_path / "tilt"
     folder.mkdir()
     su, st = generate_uid(), generate_uid()
@@ -320,24 +322,58 @@ def test_dicom_gantry_tilt_and_irregular_spacing_resampled(tmp_path):
     assert ny == int(np.floor(((rows - 1) * ps[0] + shift) / ps[0] + 1e-6)) + 1
     assert nz == int(np.floor((z[-1] - z[0]) / dz + 1e-6)) + 1
     assert v.extent_mm[2] == pytest.approx(nz * dz)
+    assert np.allclose(v.direction, np.eye(3))
 
     # voxel centres in LPS mm
     zz, yy, xx = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
     P = np.stack([v.origin[0] + xx * v.spacing[0], v.origin[1] + yy * v.spacing[1],
                   v.origin[2] + zz * v.spacing[2]], axis=-1)
-    # covered: within the footprint of the slices around each z (conservative: of every slice)
+    # covered by every slice's footprint (conservative)
     y_lo = max(i[1] for i in ipps)
     y_hi = min(i[1] for i in ipps) + (rows - 1) * ps[0]
     covered = (P[..., 1] >= y_lo) & (P[..., 1] <= y_hi)
     assert covered.sum() > 0.3 * covered.size
     err = np.abs(v.data[covered] - _ramp(P[covered]))
     assert err.max() < 0.6  # only the integer rounding of the stored pixels
-    # outside every slice's footprint: the fill value (series minimum)
-    outside = P[..., 1] < min(i[1] for i in ipps) - 1e-6
-    if outside.any():
-        assert np.all(v.data[outside] == v.data.min())
-    # sanity: ignoring the tilt would be wrong by 3 * shift HU at the top
+    # a voxel that no slice covers holds the fill value (series minimum):
+    # the top-front corner lies in front of every slice below it
+    assert v.data[0, 0, 0] == v.data.min()
+    # ignoring the tilt would put the top slice off by 3 HU/mm * shift
     assert 3 * shift > 5
+
+
+def test_dicom_tilted_orientation_resampled(tmp_path):
+    """Gantry tilt expressed in the orientation: rows/cols tilted 12 deg about x,
+    slices stacked straight along z (so positions are off the slice normal)."""
+    folder = tmp_path / "tilt2"
+    folder.mkdir()
+    su, st = generate_uid(), generate_uid()
+    t = np.deg2rad(12.0)
+    r = np.array([1.0, 0, 0])
+    c = np.array([0.0, np.cos(t), np.sin(t)])
+    rows, cols, ps = 30, 16, (1.0, 1.0)
+    z = np.array([0.0, 2.0, 3.0, 5.0, 7.5, 9.0, 11.0])
+    for k, zk in enumerate(z):
+        p0 = np.array([-8.0, -15.0, zk])
+        P = p0 + np.arange(rows)[:, None, None] * c * ps[0] + np.arange(cols)[None, :, None] * r * ps[1]
+        pix = np.rint(_ramp(P)).astype(np.uint16)
+        _dicom_slice(folder / f"{k}", pix + 1024, p0, series_uid=su, study_uid=st, instance=k,
+                     iop=(*r, *c), ps=ps)
+    v = load_volume(folder)
+    n = np.cross(r, c)
+    assert np.allclose(v.direction, np.stack([r, c, n], axis=1))
+    gaps_n = np.diff(z) * n[2]
+    assert v.spacing == pytest.approx((1.0, 1.0, float(np.median(gaps_n))))
+    nx, ny, nz = v.shape
+    zz, yy, xx = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
+    D = v.direction * np.asarray(v.spacing)[None, :]
+    P = np.asarray(v.origin) + np.stack([xx, yy, zz], axis=-1) @ D.T  # file axes == LPS axes order here
+    # points inside every slice's footprint: v within [max start, min end] along c
+    starts = np.array([np.array([-8.0, -15.0, zk]) @ c for zk in z])
+    vv = (P - 0) @ c
+    covered = (vv >= starts.max()) & (vv <= starts.min() + (rows - 1) * ps[0])
+    assert covered.sum() > 0.3 * covered.size
+    assert np.abs(v.data[covered] - _ramp(P[covered])).max() < 0.6
 
 
 def test_dicom_irregular_spacing_without_tilt(tmp_path):
@@ -399,7 +435,7 @@ def test_dicom_mixed_sizes_and_orientation_rejected(tmp_path):
 
 
 # ------------------------------------------------------------------ zips
-def test_zip_of_mhd_raw_json_and_nifti(tmp_path):
+def test_zip_of_mhd_raw_json_and_nifti(tmp_path, monkeypatch):
     arr = np.arange(4 * 5 * 6, dtype=np.int16).reshape(6, 5, 4)  # [z, y, x]
     im = sitk.GetImageFromArray(arr)
     im.SetSpacing((1.5, 2.0, 2.5))
@@ -414,12 +450,14 @@ def test_zip_of_mhd_raw_json_and_nifti(tmp_path):
         with zipfile.ZipFile(zips[key], "w") as zf:
             for m in members:
                 zf.write(tmp_path / m, f"inner/{m}")
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
     for key, z in zips.items():
         v = load_volume(z)
         assert np.array_equal(v.data, arr), key
         assert v.spacing == (1.5, 2.0, 2.5), key
-    assert not any(p.name.startswith("voxlight-zip-") for p in Path(__import__("tempfile").gettempdir()).iterdir()
-                   if p.is_dir() and (p / "inner").exists())
+        assert list(scratch.iterdir()) == [], "extracted files must be cleaned up"
 
 
 # --------------------------------------------------------------- bad files
@@ -582,7 +620,10 @@ def test_bad_truncated_dicom(tmp_path):
     _plain_series(tmp_path / "s", n=3, rows=40, cols=36)
     f = sorted((tmp_path / "s").iterdir())[0]
     f.write_bytes(f.read_bytes()[:-500])
-    with pytest.raises(VolumeError):
+    with pytest.raises(VolumeError, match="truncated"):
+        load_volume(tmp_path / "s")
+    f.write_bytes(f.read_bytes()[:400])  # cut inside the header: an error, not a silently missing slice
+    with pytest.raises(VolumeError, match="truncated"):
         load_volume(tmp_path / "s")
 
 

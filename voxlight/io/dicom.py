@@ -34,12 +34,15 @@ _DICOMDIR_UID = "1.2.840.10008.1.3.10"
 
 
 def _read_header(path: Path):
-    """A dataset without pixel data, or None when the file is not DICOM."""
+    """A dataset without pixel data, or None when the file is not DICOM.
+    A file with the DICM preamble that does not parse is an error, not a skip."""
     try:
         return pydicom.dcmread(str(path), stop_before_pixels=True)
     except InvalidDicomError:
         pass  # no preamble: maybe a raw data set
-    except Exception:
+    except Exception as e:
+        if is_dicom_file(path):
+            raise VolumeError(f"{path.name}: corrupt or truncated DICOM file (bad header): {e}") from None
         return None
     try:
         ds = pydicom.dcmread(str(path), stop_before_pixels=True, force=True)
@@ -94,16 +97,23 @@ def load_dicom(paths: list[Path] | Path, name: str) -> Volume:
         raise VolumeError(f"{where}: empty folder, no DICOM files")
 
     headers = []
+    skipped: list[tuple[Path, str]] = []
     for f in files:
         ds = _read_header(f)
         if ds is None:
             continue
         msc = str(getattr(getattr(ds, "file_meta", None), "MediaStorageSOPClassUID", "") or "")
         if msc == _DICOMDIR_UID or "Rows" not in ds or "Columns" not in ds:
-            continue  # DICOMDIR, structured reports, presentation states, ...
+            skipped.append((f, msc))  # DICOMDIR, structured reports, presentation states, ... or cut files
+            continue
         headers.append((f, ds))
     if not headers:
         raise VolumeError(f"{where}: no DICOM image files found ({len(files)} files, none readable as DICOM images)")
+    image_classes = {str(getattr(getattr(ds, "file_meta", None), "MediaStorageSOPClassUID", "") or "")
+                     for _, ds in headers} - {""}
+    for f, msc in skipped:
+        if msc in image_classes:
+            raise VolumeError(f"{f.name}: corrupt or truncated DICOM file (image without Rows/Columns)")
 
     # Scouts/localizers sometimes share a series with the axial stack.
     def _is_localizer(ds) -> bool:

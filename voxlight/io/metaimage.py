@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import re
+
 import numpy as np
 import SimpleITK as sitk
 
@@ -15,6 +17,16 @@ _PIXEL_DTYPES = {
     sitk.sitkUInt32: "u4", sitk.sitkInt32: "i4", sitk.sitkUInt64: "u8", sitk.sitkInt64: "i8",
     sitk.sitkFloat32: "f4", sitk.sitkFloat64: "f8",
 }
+
+
+def _itk_message(e: Exception) -> str:
+    """The useful line of an ITK exception ('File cannot be read: ...')."""
+    text = str(e)
+    m = re.search(r"ITK ERROR: [^:]*\): (.*)", text) or re.search(r"ERROR: (.*)", text)
+    if m:
+        return m.group(1).strip()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.startswith("Reason: Success")]
+    return lines[-1] if lines else type(e).__name__
 
 
 def _header_keys(path: Path) -> dict[str, str]:
@@ -47,10 +59,7 @@ def load_metaimage(path: Path, name: str) -> Volume:
     try:
         reader.ReadImageInformation()
     except Exception as e:
-        msg = str(e).strip().splitlines()
-        raise VolumeError(
-            f"{path.name}: not a valid MetaImage file (bad header): {msg[-1] if msg else e}"
-        ) from None
+        raise VolumeError(f"{path.name}: not a valid MetaImage file (bad header): {_itk_message(e)}") from None
 
     if reader.GetNumberOfComponents() != 1:
         raise VolumeError(
@@ -84,10 +93,7 @@ def load_metaimage(path: Path, name: str) -> Volume:
     try:
         img = reader.Execute()
     except Exception as e:
-        msg = str(e).strip().splitlines()
-        raise VolumeError(
-            f"{path.name}: truncated or corrupt MetaImage data: {msg[-1] if msg else e}"
-        ) from None
+        raise VolumeError(f"{path.name}: truncated or corrupt MetaImage data: {_itk_message(e)}") from None
 
     arr = sitk.GetArrayFromImage(img)  # [k, j, i] (or [j, i])
     if arr.ndim == 2:
