@@ -76,7 +76,8 @@ def load_nrrd(path: Path, name: str) -> Volume:
     encoding = str(header.get("encoding", "raw")).lower()
     needed = nvoxels(sizes) * dtype.itemsize
     files = _data_files(path, header)
-    if encoding in ("raw", "gzip", "gz", "bzip2", "bz2"):
+    # bzip2 has no useful bound on its ratio: only raw and gzip are checked before reading
+    if encoding in ("raw", "gzip", "gz"):
         compressed = encoding != "raw"
         if files is None:
             check_payload(needed, path.stat().st_size, path.name, compressed=compressed)
