@@ -158,6 +158,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _value(request: Request, exc: ValueError):  # the renderer's own checks of a request
         return JSONResponse({"detail": str(exc)}, status_code=422)
 
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception):
+        log.error("internal error on %s %s: %s", request.method, request.url.path, type(exc).__name__,
+                  exc_info=exc)
+        return JSONResponse({"detail": f"internal error ({type(exc).__name__}); see the service log"},
+                            status_code=500)
+
     # --- the viewer (also behind the key; it may come as ?api_key= and is then kept in a cookie)
     def _viewer_auth(request: Request) -> None:
         if settings.api_key and not (key_ok(request, settings) or

@@ -6,7 +6,7 @@ import hmac
 from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Path, Request
+from fastapi import Depends, HTTPException, Path
 from starlette.requests import HTTPConnection
 
 from .metrics import Metrics
@@ -24,14 +24,14 @@ class AppState:
     loaded: bool = False
 
 
-def get_state(conn: HTTPConnection) -> AppState:
+async def get_state(conn: HTTPConnection) -> AppState:
     return conn.app.state.voxlight
 
 
 StateDep = Annotated[AppState, Depends(get_state)]
 
 
-def get_app_settings(conn: HTTPConnection) -> Settings:
+async def get_app_settings(conn: HTTPConnection) -> Settings:
     return conn.app.state.voxlight.settings
 
 
@@ -51,8 +51,10 @@ def key_ok(conn: HTTPConnection, settings: Settings) -> bool:
     return given is not None and hmac.compare_digest(given.encode(), settings.api_key.encode())
 
 
-def require_api_key(request: Request, settings: SettingsDep) -> None:
-    if not key_ok(request, settings):
+async def require_api_key(conn: HTTPConnection, settings: SettingsDep) -> None:
+    if conn.scope["type"] == "websocket":
+        return  # the socket handler checks ?api_key= and closes with 1008 itself
+    if not key_ok(conn, settings):
         raise HTTPException(401, "missing or wrong API key: send 'Authorization: Bearer <key>'",
                             headers={"WWW-Authenticate": "Bearer"})
 
@@ -60,7 +62,7 @@ def require_api_key(request: Request, settings: SettingsDep) -> None:
 VolumeId = Annotated[str, Path(pattern=ID_PATTERN, description=f"volume id ('{DEMO_ID}' is the demo)")]
 
 
-def get_record(volume_id: VolumeId, state: StateDep) -> VolumeRecord:
+async def get_record(volume_id: VolumeId, state: StateDep) -> VolumeRecord:
     rec = state.store.get(volume_id)
     if rec is None:
         raise HTTPException(404, f"unknown volume {volume_id!r}; GET /volumes lists them")

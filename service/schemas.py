@@ -126,6 +126,7 @@ class ViewerMessage(RenderBody):
     """A WebSocket message: render parameters plus what kind of frame."""
 
     interactive: bool = Field(False, description="a drag frame: answer once, no refinement loop")
+    seq: int | None = Field(None, ge=0, description="echoed in the frame status, to tell stale frames")
 
 
 class ParameterError(ValueError):

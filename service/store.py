@@ -49,7 +49,7 @@ NEEDS_ZIP = {".nhdr": "a detached NRRD header (.nhdr) needs its data file",
 # Inside a zip: which entry to hand to load_volume, by suffix.
 _ENTRY_TYPES = {".nii": "nifti", ".nii.gz": "nifti", ".nrrd": "nrrd", ".nhdr": "nrrd",
                 ".mha": "metaimage", ".mhd": "metaimage", ".json": "raw+json"}
-MAX_ZIP_MEMBERS = 20000
+MAX_ZIP_MEMBERS = 20000  # the loader itself refuses unsafe paths and links
 
 
 class UploadError(Exception):
@@ -181,13 +181,12 @@ class VolumeStore:
                                    f"{accepted} (a .zip may hold a DICOM series, .mhd+.raw, .nhdr+data "
                                    "or .raw+.json)")
         fmt = SINGLE_FILE_TYPES[suffix]
+        path = ws / f"upload{suffix}"
+        upload.rename(path)
         if fmt == "zip":
-            path, fmt = self._extract(upload, ws / "x")
-        else:
-            path = ws / f"upload{suffix}"
-            upload.rename(path)
+            fmt = self._check_zip(path)
         try:
-            volume = load_volume(path)
+            volume = load_volume(path, name="upload")
         except VolumeError as exc:
             raise UploadError(400, f"cannot read the {fmt} volume: {exc}") from None
         except MemoryError:
@@ -200,60 +199,28 @@ class VolumeStore:
                                    f"the limit is {self.max_voxels}")
         return self._persist(ws, volume, fmt, name or _display_name(filename))
 
-    def _extract(self, upload: Path, dest: Path) -> tuple[Path, str]:
+    def _check_zip(self, upload: Path) -> str:
+        """Size checks before anything is unpacked (the loader unpacks); returns the format."""
         if not zipfile.is_zipfile(upload):
             raise UploadError(400, "the .zip upload is not a valid zip archive")
-        dest.mkdir()
         try:
             with zipfile.ZipFile(upload) as zf:
                 members = [m for m in zf.infolist() if not m.is_dir()]
-                if len(members) > MAX_ZIP_MEMBERS:
-                    raise UploadError(413, f"zip holds {len(members)} files; the limit is {MAX_ZIP_MEMBERS}")
-                total = sum(m.file_size for m in members)
-                if total > self.max_extracted_bytes:
-                    raise UploadError(413, f"zip expands to {total} bytes; the limit is "
-                                           f"{self.max_extracted_bytes}")
-                kept = []
-                for m in members:
-                    parts = PurePosixPath(m.filename.replace("\\", "/")).parts
-                    if (not parts or m.filename.startswith("/") or ".." in parts
-                            or parts[0] == "__MACOSX" or parts[-1].startswith(".")):
-                        continue
-                    target = dest.joinpath(*parts)
-                    target.parent.mkdir(parents=True, exist_ok=True)
-                    written = 0
-                    with zf.open(m) as src, open(target, "wb") as out:
-                        while chunk := src.read(1 << 20):
-                            written += len(chunk)
-                            if written > m.file_size:  # a lying header: stop a zip bomb
-                                raise UploadError(413, "zip member larger than its header says")
-                            out.write(chunk)
-                    kept.append(target)
-        except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, RuntimeError, OSError) as exc:
-            raise UploadError(400, f"cannot unpack the zip ({type(exc).__name__}: {exc})") from None
-        if not kept:
+        except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError) as exc:
+            raise UploadError(400, f"cannot read the zip ({type(exc).__name__}: {exc})") from None
+        if not members:
             raise UploadError(400, "the zip holds no files")
-        entries = [p for p in kept if suffix_of(p.name) in _ENTRY_TYPES]
-        # raw+JSON: only a .json that sits beside a raw data file counts
-        entries = [p for p in entries if suffix_of(p.name) != ".json" or
-                   any(q.parent == p.parent and suffix_of(q.name) in (".raw", ".bin", ".dat")
-                       for q in kept)]
-        # a header and its own data file name one volume: prefer the header
-        if len(entries) > 1:
-            headers = [p for p in entries if suffix_of(p.name) in (".mhd", ".nhdr")]
-            if len(headers) == 1:
-                entries = headers
-        if len(entries) > 1:
-            raise UploadError(400, f"the zip holds {len(entries)} volumes; upload one at a time")
-        if entries:
-            return entries[0], _ENTRY_TYPES[suffix_of(entries[0].name)]
-        # No known single-file volume: a DICOM series (the deepest folder holding the files).
-        dirs = {p.parent for p in kept}
-        if len(dirs) == 1:
-            return dirs.pop(), "dicom"
-        # several folders: the one with the most files
-        best = max(dirs, key=lambda d: sum(1 for p in kept if p.parent == d))
-        return best, "dicom"
+        if len(members) > MAX_ZIP_MEMBERS:
+            raise UploadError(413, f"zip holds {len(members)} files; the limit is {MAX_ZIP_MEMBERS}")
+        total = sum(m.file_size for m in members)
+        if total > self.max_extracted_bytes:
+            raise UploadError(413, f"zip expands to {total} bytes; the limit is {self.max_extracted_bytes}")
+        kinds = {_ENTRY_TYPES.get(suffix_of(m.filename)) for m in members
+                 if not PurePosixPath(m.filename).name.startswith(".")}
+        kinds.discard(None)
+        if "raw+json" in kinds and len(kinds) > 1:
+            kinds.discard("raw+json")  # a metadata .json beside a real volume file
+        return kinds.pop() if len(kinds) == 1 else "dicom" if not kinds else "zip"
 
     def _persist(self, ws: Path, volume: Volume, fmt: str, name: str) -> VolumeRecord:
         volume_id = secrets.token_hex(8)

@@ -17,7 +17,7 @@ from fastapi import APIRouter, Body, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response, StreamingResponse
 from pydantic import ValidationError
 
-from ..deps import RecordDep, StateDep, get_state, key_ok
+from ..deps import RecordDep, StateDep, key_ok
 from ..frames import EncodedFrame, render_frame
 from ..schemas import ParameterError, RenderBody, RenderParams, ViewerMessage
 from ..store import valid_id
@@ -120,7 +120,7 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
     ``{"type": "error", "detail": ...}`` and the socket stays open.
     Authentication: ``?api_key=`` when the service has a key.
     """
-    state = get_state(websocket)
+    state = websocket.app.state.voxlight
     if not key_ok(websocket, state.settings):
         await websocket.close(code=1008, reason="missing or wrong API key")
         return
@@ -176,6 +176,7 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
                     return
                 status = frame.status()
                 status["interactive"] = msg.interactive
+                status["seq"] = msg.seq
                 await websocket.send_json(status)
                 await websocket.send_bytes(frame.body)
                 state.metrics.requests.labels("ws", "200").inc()
