@@ -1,0 +1,487 @@
+"""Illumination cache: view-independent illumination states per volume x TF
+x parameters x light, refined a step at a time, LRU-evicted under a GPU
+memory budget.
+
+Sub-states (each an LRU entry with exact GPU byte accounting):
+
+- layout  (volume, TF, LOD budget): block atlas index + target lists;
+- lao     (volume, TF, LAO parameters): LAO atlas + direction buffer;
+- shadow  (volume, TF, shadow size, segment length, light direction rounded
+  to 1e-4 rad ~ 0.006 deg): dense shadow volume;
+- scatter (volume, TF, scattering parameters, shadow key): scattering atlas.
+
+So a camera change reuses everything, a light change builds a new shadow
+and scattering state (LAO kept) and returning to an earlier light is a hit,
+and a TF change starts that TF's states afresh.  Entries a state depends on
+are always more recently used than the state, so eviction takes dependants
+first; evicting an entry takes its dependants with it.  Entries used by the
+current request are pinned and never evicted while it is built (the cache
+may then stay over budget until the next request).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import OrderedDict
+
+import moderngl
+import numpy as np
+
+from ...request import IlluminationParams, RefinementState
+from ..shaderlib import ProgramCache
+from . import passes
+from .layout import Layout, atlas_layout, dense_layout, shadow_grid_dims
+from .sphere import direction_set, henyey_greenstein
+
+NEEDS = frozenset({"lao", "shadow", "scatter"})
+LIGHT_DECIMALS = 4  # light direction rounded to 1e-4 (about 0.006 degrees)
+
+
+class StateEvicted(RuntimeError):
+    """The sub-state was evicted (or its volume dropped); ask the cache again."""
+
+
+def _tex_bytes(tex) -> int:
+    per = {"f1": 1, "u1": 1, "i1": 1, "f2": 2, "u2": 2, "i2": 2, "nu2": 2, "f4": 4, "u4": 4, "i4": 4}[tex.dtype]
+    return int(np.prod(tex.size)) * tex.components * per
+
+
+class _Entry:
+    kind = "entry"
+
+    def __init__(self, key, deps=()):
+        self.key = key
+        self.deps = tuple(deps)
+        self.released = False
+        self._objects: list = []
+
+    def own(self, obj):
+        self._objects.append(obj)
+        return obj
+
+    @property
+    def nbytes(self) -> int:
+        n = 0
+        for obj in self._objects:
+            if isinstance(obj, Layout):
+                n += obj.nbytes
+            elif isinstance(obj, moderngl.Buffer):
+                n += obj.size
+            else:
+                n += _tex_bytes(obj)
+        return n
+
+    def check(self):
+        if self.released:
+            raise StateEvicted(f"illumination {self.kind} state was evicted; call IlluminationCache.state() again")
+
+    def release(self):
+        for obj in self._objects:
+            obj.release()
+        self._objects.clear()
+        self.released = True
+
+
+class _LayoutEntry(_Entry):
+    kind = "layout"
+
+    def __init__(self, key, layout: Layout):
+        super().__init__(key)
+        self.layout = self.own(layout)
+
+
+class _Progressive(_Entry):
+    """A field refined by batches of directions."""
+
+    def __init__(self, key, deps, total_dirs: int, per_step: int):
+        super().__init__(key, deps)
+        self.total_dirs = int(total_dirs)
+        self.per_step = max(1, int(per_step))
+        self.done = 0
+        self.steps = 0
+        self.ms_per_dir: float | None = None
+        self.history: list[tuple[int, int, float]] = []  # (step, directions done, ms)
+
+    @property
+    def converged(self) -> bool:
+        return self.done >= self.total_dirs
+
+    def refinement(self) -> tuple[int, int]:
+        left = self.total_dirs - self.done
+        return self.steps, self.steps + (-(-left // self.per_step))
+
+
+class _LAOEntry(_Progressive):
+    kind = "lao"
+
+
+class _ScatterEntry(_Progressive):
+    kind = "scatter"
+
+
+class _ShadowEntry(_Entry):
+    kind = "shadow"
+
+    def __init__(self, key, deps=()):
+        super().__init__(key, deps)
+        self.built = False
+        self.build_ms: dict[str, float] = {}
+
+    def refinement(self) -> tuple[int, int]:
+        return int(self.built), 1
+
+
+class IlluminationCache:
+    """Per-context cache of illumination states (one render thread owns it)."""
+
+    def __init__(self, ctx: moderngl.Context, programs: ProgramCache, budget_bytes: int, *,
+                 lao_directions_per_step: int = 4, scatter_directions_per_step: int = 1,
+                 lao_contribution: str = "boundary", emission_threshold: float = passes.EMIT_THRESHOLD,
+                 step_mm: float | None = None, lod_budget_voxels: int | None = None):
+        if lao_contribution not in ("boundary", "uniform"):
+            raise ValueError("lao_contribution must be 'boundary' or 'uniform'")
+        self.ctx = ctx
+        self.programs = programs
+        self.budget_bytes = int(budget_bytes)
+        self.lao_directions_per_step = lao_directions_per_step
+        self.scatter_directions_per_step = scatter_directions_per_step
+        self.lao_contribution = lao_contribution
+        self.emission_threshold = float(emission_threshold)
+        self.step_mm = step_mm
+        self.lod_budget_voxels = lod_budget_voxels
+        self._entries: OrderedDict[tuple, _Entry] = OrderedDict()
+        self._hits = self._misses = self._evictions = 0
+
+    # ------------------------------------------------------------ lookup
+    def state(self, vgpu, tf, params: IlluminationParams, light_dir: np.ndarray,
+              needs: frozenset[str]) -> "IlluminationState":
+        needs = frozenset(needs)
+        if not needs <= NEEDS:
+            raise ValueError(f"unknown illumination needs {sorted(needs - NEEDS)}; expected a subset of {sorted(NEEDS)}")
+        vid = id(vgpu)
+        spacing = float(np.min(vgpu.spacing))
+        step = float(self.step_mm or spacing)
+        radius = float(params.lao_radius_mm or 8.0 * spacing)
+        contribution = getattr(params, "lao_contribution", self.lao_contribution)
+        threshold = float(getattr(params, "emission_threshold", self.emission_threshold))
+        light = np.asarray(light_dir, np.float64)
+        light = light / np.linalg.norm(light)
+        want_shadow = bool(needs & {"shadow", "scatter"})
+        pinned: set[tuple] = set()
+        layout_e = lao_e = shadow_e = scatter_e = None
+
+        if needs & {"lao", "scatter"}:
+            layout_e = self._get(("layout", vid, tf.key, self.lod_budget_voxels),
+                                 lambda k: _LayoutEntry(k, self._build_layout(vgpu, tf)), pinned, count=False)
+        if "lao" in needs:
+            key = ("lao", vid, tf.key, int(params.lao_directions), round(radius, 6), bool(params.emission),
+                   round(float(params.emission_strength), 6) if params.emission else 0.0, contribution,
+                   round(threshold, 6) if params.emission else 0.0, round(step, 6))
+            lao_e = self._get(key, lambda k: self._new_lao(k, layout_e, params, radius, step, contribution,
+                                                           threshold), pinned)
+        if want_shadow:
+            dims = shadow_grid_dims(vgpu.shape, vgpu.extent_mm, params.shadow_size)
+            seg = float(params.segment_length_mm or passes.default_segment_mm(vgpu.extent_mm, step))
+            lkey = tuple(float(v) for v in np.round(light, LIGHT_DECIMALS))
+            key = ("shadow", vid, tf.key, dims, round(seg, 6), lkey, round(step, 6))
+            shadow_e = self._get(key, lambda k: self._new_shadow(k, vgpu, dims, light, seg, step), pinned)
+        if "scatter" in needs:
+            key = ("scatter", vid, tf.key, int(params.scatter_directions), round(float(params.anisotropy), 6),
+                   round(radius, 6), round(step, 6), shadow_e.key)
+            scatter_e = self._get(key, lambda k: self._new_scatter(k, layout_e, shadow_e, params, radius, step),
+                                  pinned)
+        # dependencies more recent than dependants
+        for e in (lao_e, scatter_e, shadow_e, layout_e):
+            if e is not None:
+                self._entries.move_to_end(e.key)
+        self._evict(pinned)
+        return IlluminationState(self, vgpu, tf, needs, layout_e, lao_e, shadow_e, scatter_e)
+
+    def _get(self, key, factory, pinned, count=True):
+        entry = self._entries.get(key)
+        if entry is None:
+            if count:
+                self._misses += 1
+            entry = factory(key)
+            self._entries[key] = entry
+        elif count:
+            self._hits += 1
+        pinned.add(key)
+        pinned.update(entry.deps)
+        return entry
+
+    # ------------------------------------------------------------ builders
+    def _build_layout(self, vgpu, tf) -> Layout:
+        lod = vgpu.blocks.levels_of_detail(tf, self.lod_budget_voxels)
+        return atlas_layout(self.ctx, vgpu.blocks.block, lod, vgpu.shape)
+
+    def _new_lao(self, key, layout_e, params, radius, step, contribution, threshold):
+        e = _LAOEntry(key, (layout_e.key,), params.lao_directions, self.lao_directions_per_step)
+        e.layout = layout_e.layout
+        comps, dtype, fmt = passes.lao_format(params.emission)
+        e.fmt = fmt
+        e.tex = e.own(e.layout.texture(self.ctx, comps, dtype))
+        e.dirs = e.own(passes.directions_buffer(self.ctx, direction_set(params.lao_directions)))
+        e.params = dict(radius_mm=radius, step_mm=step, uniform_contribution=contribution == "uniform",
+                        emission=bool(params.emission), emission_strength=float(params.emission_strength),
+                        emission_threshold=threshold)
+        passes.fill(self.programs, e.layout, e.tex, 1.0, fmt)
+        return e
+
+    def _new_shadow(self, key, vgpu, dims, light, seg, step):
+        e = _ShadowEntry(key)
+        e.grid = e.own(dense_layout(self.ctx, dims))
+        e.tex = e.own(e.grid.texture(self.ctx, 1, "f2"))
+        e.light, e.segment_mm, e.step_mm, e.dims = light.copy(), seg, step, dims
+        return e
+
+    def _new_scatter(self, key, layout_e, shadow_e, params, radius, step):
+        e = _ScatterEntry(key, (layout_e.key, shadow_e.key), params.scatter_directions,
+                          self.scatter_directions_per_step)
+        e.layout = layout_e.layout
+        e.shadow = shadow_e
+        dirs = direction_set(params.scatter_directions, pole=shadow_e.light)
+        w = henyey_greenstein(dirs @ shadow_e.light, params.anisotropy)
+        w = w / w.mean()  # scale-free; only ratios matter
+        e.weights = w
+        e.cum = np.concatenate([[0.0], np.cumsum(w)])
+        e.tex = e.own(e.layout.texture(self.ctx, 1, "f2"))
+        e.dirs = e.own(passes.directions_buffer(self.ctx, dirs, w))
+        e.radius_mm, e.step_mm = radius, step
+        passes.fill(self.programs, e.layout, e.tex, 0.0)
+        return e
+
+    # ------------------------------------------------------------ eviction
+    def _evict(self, pinned: set) -> None:
+        while self.nbytes > self.budget_bytes:
+            victim = next((k for k in self._entries if k not in pinned), None)
+            if victim is None:
+                return
+            self._drop(victim)
+
+    def _drop(self, key, count=True) -> None:
+        entry = self._entries.pop(key, None)
+        if entry is None:
+            return
+        for k in [k for k, e in self._entries.items() if key in e.deps]:
+            self._drop(k, count)
+        entry.release()
+        if count and entry.kind != "layout":
+            self._evictions += 1
+
+    def drop_volume(self, vgpu) -> None:
+        vid = id(vgpu)
+        for key in [k for k in self._entries if k[1] == vid]:
+            self._drop(key, count=False)
+
+    def clear(self) -> None:
+        for key in list(self._entries):
+            self._drop(key, count=False)
+
+    release = clear
+
+    @property
+    def nbytes(self) -> int:
+        return sum(e.nbytes for e in self._entries.values())
+
+    def stats(self) -> dict:
+        kinds: dict[str, int] = {}
+        for e in self._entries.values():
+            kinds[e.kind] = kinds.get(e.kind, 0) + 1
+        return {"hits": self._hits, "misses": self._misses, "evictions": self._evictions,
+                "bytes": self.nbytes, "budget_bytes": self.budget_bytes, "entries": kinds}
+
+    def touch(self, state: "IlluminationState") -> None:
+        for e in (state._lao, state._scatter, state._shadow, state._layout):
+            if e is not None and e.key in self._entries:
+                self._entries.move_to_end(e.key)
+
+
+class IlluminationState:
+    """The illumination one request needs; refine() advances every component one step."""
+
+    def __init__(self, cache: IlluminationCache, vgpu, tf, needs, layout_e, lao_e, shadow_e, scatter_e):
+        self.cache = cache
+        self.vgpu = vgpu
+        self.tf = tf
+        self.needs = needs
+        self._layout, self._lao, self._shadow, self._scatter = layout_e, lao_e, shadow_e, scatter_e
+        self.last_timings_ms: dict[str, float] = {}
+
+    def _parts(self):
+        return [e for e in (self._shadow, self._scatter, self._lao) if e is not None]
+
+    # ------------------------------------------------------------ progress
+    @property
+    def refinement(self) -> RefinementState:
+        step = total = 0
+        for e in self._parts():
+            s, t = e.refinement()
+            step, total = step + s, total + t
+        return RefinementState(step, total)
+
+    @property
+    def converged(self) -> bool:
+        return self.refinement.converged
+
+    def refine(self, budget_ms: float | None = None) -> RefinementState:
+        """One refinement step of every unconverged component: the shadow volume (once), one batch
+        of scattering directions, and a batch of LAO directions sized to what is left of
+        `budget_ms` (timed with ctx.finish(); None: the cache's fixed directions per step)."""
+        for e in self._parts():
+            e.check()
+        ctx = self.cache.ctx
+        t_start = time.perf_counter()
+        timings: dict[str, float] = {}
+        sh = self._shadow
+        if sh is not None and not sh.built:
+            self._build_shadow(timings)
+        sc = self._scatter
+        if sc is not None and not sc.converged:
+            t0 = time.perf_counter()
+            n = min(sc.per_step, sc.total_dirs - sc.done)
+            passes.scatter(self.cache.programs, self.vgpu, self.tf, sc.layout, sc.tex, sc.shadow.tex, sc.dirs,
+                           sc.done, n, sc.cum[sc.done], sc.cum[sc.done + n], sc.radius_mm, sc.step_mm)
+            ctx.finish()
+            ms = (time.perf_counter() - t0) * 1e3
+            sc.done += n
+            sc.steps += 1
+            sc.ms_per_dir = ms / n
+            sc.history.append((sc.steps, sc.done, ms))
+            timings["scatter"] = ms
+        lao = self._lao
+        if lao is not None and not lao.converged:
+            left = None if budget_ms is None else budget_ms - (time.perf_counter() - t_start) * 1e3
+            timings["lao"] = self._lao_step(lao, left)
+        self.cache.touch(self)
+        self.last_timings_ms = timings
+        return self.refinement
+
+    def _build_shadow(self, timings) -> None:
+        sh = self._shadow
+        ctx, progs = self.cache.ctx, self.cache.programs
+        seg_tex = sh.grid.texture(ctx, 1, "f4")
+        try:
+            t0 = time.perf_counter()
+            passes.shadow_segments(progs, self.vgpu, self.tf, sh.grid, seg_tex, sh.light, sh.segment_mm, sh.step_mm)
+            ctx.finish()
+            t1 = time.perf_counter()
+            passes.shadow_composite(progs, self.vgpu, sh.grid, seg_tex, sh.tex, sh.light, sh.segment_mm)
+            ctx.finish()
+            t2 = time.perf_counter()
+        finally:
+            seg_tex.release()
+        sh.built = True
+        sh.build_ms = {"shadow_local": (t1 - t0) * 1e3, "shadow_global": (t2 - t1) * 1e3}
+        timings.update(sh.build_ms)
+
+    def _lao_step(self, e: _LAOEntry, budget_left: float | None) -> float:
+        ctx = self.cache.ctx
+        spent = 0.0
+        ran = 0
+        while not e.converged:
+            left = e.total_dirs - e.done
+            if budget_left is None:
+                n = min(e.per_step, left)
+            elif e.ms_per_dir is None:
+                n = 1
+            else:
+                n = min(left, int((budget_left - spent) // max(e.ms_per_dir, 1e-6)))
+                if ran == 0:
+                    n = max(n, 1)
+            if n <= 0:
+                break
+            t0 = time.perf_counter()
+            passes.lao(self.cache.programs, self.vgpu, self.tf, e.layout, e.tex, e.dirs, e.done, n, **e.params)
+            ctx.finish()
+            ms = (time.perf_counter() - t0) * 1e3
+            e.ms_per_dir = ms / n if e.ms_per_dir is None else 0.5 * (e.ms_per_dir + ms / n)
+            e.done += n
+            ran += n
+            spent += ms
+            if budget_left is None:
+                break
+        if budget_left is not None and ran:
+            e.per_step = max(1, ran)  # the estimate of the remaining steps follows the budget
+        e.steps += 1
+        e.history.append((e.steps, e.done, spent))
+        return spent
+
+    def converge(self) -> RefinementState:
+        while not self.converged:
+            self.refine()
+        return self.refinement
+
+    # ------------------------------------------------------------ ray caster interface
+    def defines(self) -> dict:
+        d = {}
+        if self._lao is not None:
+            d["HAS_LAO"] = 1
+            if self._lao.params["emission"]:
+                d["LAO_RGB"] = 1
+        if self._shadow is not None:
+            d["HAS_SHADOW"] = 1
+        if self._scatter is not None:
+            d["HAS_SCATTER"] = 1
+        return d
+
+    def bind(self, program, first_unit: int) -> int:
+        """Bind the textures to units first_unit.. and set illumination.glsl's uniforms; next free unit."""
+        set_u = passes.set_uniform
+        unit = first_unit
+        for e in self._parts():
+            e.check()
+        if self._layout is not None:
+            lay = self._layout.layout
+            lay.index.use(unit)
+            set_u(program, "u_illum_index", unit)
+            unit += 1
+            set_u(program, "u_illum_voxels", tuple(float(v) for v in lay.grid))
+            set_u(program, "u_illum_block", float(lay.block))
+            set_u(program, "u_illum_atlas_size", tuple(float(v) for v in lay.dims))
+        if self._lao is not None:
+            self._lao.tex.use(unit)
+            set_u(program, "u_lao_atlas", unit)
+            unit += 1
+        if self._shadow is not None:
+            self._shadow.tex.use(unit)
+            set_u(program, "u_shadow_volume", unit)
+            unit += 1
+        if self._scatter is not None:
+            self._scatter.tex.use(unit)
+            set_u(program, "u_scatter_atlas", unit)
+            unit += 1
+        return unit
+
+    # ------------------------------------------------------------ introspection (tests, benchmarks)
+    @property
+    def layout(self) -> Layout | None:
+        return self._layout.layout if self._layout else None
+
+    @property
+    def lao_texture(self):
+        return self._lao.tex if self._lao else None
+
+    @property
+    def shadow_texture(self):
+        return self._shadow.tex if self._shadow else None
+
+    @property
+    def scatter_texture(self):
+        return self._scatter.tex if self._scatter else None
+
+    def components(self) -> dict:
+        """Per-component progress and timings."""
+        out = {}
+        for name, e in (("lao", self._lao), ("shadow", self._shadow), ("scatter", self._scatter)):
+            if e is None:
+                continue
+            s, t = e.refinement()
+            info = {"step": s, "total": t, "bytes": e.nbytes}
+            if isinstance(e, _Progressive):
+                info.update(directions=e.done, of=e.total_dirs, ms_per_direction=e.ms_per_dir)
+            else:
+                info.update(e.build_ms)
+            out[name] = info
+        return out

@@ -1,0 +1,186 @@
+"""Where an illumination field lives on the GPU: a dense grid or a packed
+block atlas (flat blocking, DESIGN.md section 2).
+
+Every pass iterates over *targets*: a target is a box of cells with an
+origin and a stride in the voxel-centre coordinates of a grid (voxel i's
+centre at i + 0.5) and an offset in the output texture.  The pass evaluates
+its integral at `p_tex = (origin + l * stride) / grid` for each cell l and
+stores it at `offset + l` (shaders/include/illum_pass.glsl).
+
+- Dense: one target covering the grid, stride 1, origin 0.5.
+- Atlas: one target per non-empty block at its level of detail (stride
+  s = 1, 2, 4, 8).  A block of B^3 voxels stores (B/s + 2)^3 cells: B/s
+  samples at the centres of its s^3 voxel groups plus a one-cell apron on
+  each side evaluated at the positions just outside the block, so that
+  trilinear filtering of the atlas is exact up to the block faces.  Blocks of
+  one stride are packed as cubes in a z-slab of the atlas.  The index texture
+  (RGBA16UI, one texel per block) holds the atlas cell offset xyz and the
+  stride (0 = empty block); `shaders/include/illumination.glsl` maps p_tex to
+  an atlas coordinate with it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import moderngl
+import numpy as np
+
+from ..blocks import LODS
+
+CHUNK = 65535 * 64  # items per dispatch (64 invocations per work group)
+
+
+@dataclass
+class TargetGroup:
+    cells: tuple[int, int, int]
+    origin_stride: np.ndarray  # (n, 4) float32
+    offset: np.ndarray  # (n, 4) int32
+    buffer: moderngl.Buffer | None = None
+
+    @property
+    def count(self) -> int:
+        return len(self.origin_stride)
+
+    @property
+    def items(self) -> int:
+        cx, cy, cz = self.cells
+        return self.count * cx * cy * cz
+
+    def upload(self, ctx: moderngl.Context) -> None:
+        raw = np.empty((self.count, 8), np.float32)
+        raw[:, :4] = self.origin_stride
+        raw[:, 4:] = self.offset.astype(np.int32).view(np.float32)
+        self.buffer = ctx.buffer(raw.tobytes())
+
+
+@dataclass
+class Layout:
+    kind: str  # "dense" or "atlas"
+    grid: tuple[int, int, int]  # (nx, ny, nz): p_tex = pos / grid
+    dims: tuple[int, int, int]  # texture size (w, h, d) of a field in this layout
+    groups: list[TargetGroup]
+    block: int = 0
+    lod: np.ndarray | None = None  # (bz, by, bx) stride per block, 0 = empty
+    index: moderngl.Texture3D | None = None
+    stored_voxels: int = 0  # cells excluding aprons
+    released: bool = field(default=False, init=False)
+
+    @property
+    def cells(self) -> int:
+        return int(np.prod(self.dims))
+
+    @property
+    def nbytes(self) -> int:
+        """GPU bytes owned by the layout itself (index texture + target buffers)."""
+        n = sum(g.buffer.size for g in self.groups if g.buffer is not None)
+        if self.index is not None:
+            n += int(np.prod(self.index.size)) * 8
+        return n
+
+    def texture(self, ctx: moderngl.Context, components: int, dtype: str) -> moderngl.Texture3D:
+        tex = ctx.texture3d(self.dims, components, dtype=dtype)
+        tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        tex.repeat_x = tex.repeat_y = tex.repeat_z = False
+        return tex
+
+    def release(self) -> None:
+        if self.released:
+            return
+        for g in self.groups:
+            if g.buffer is not None:
+                g.buffer.release()
+                g.buffer = None
+        if self.index is not None:
+            self.index.release()
+            self.index = None
+        self.released = True
+
+
+def dense_layout(ctx: moderngl.Context, dims: tuple[int, int, int]) -> Layout:
+    dims = tuple(int(d) for d in dims)
+    g = TargetGroup(dims, np.array([[0.5, 0.5, 0.5, 1.0]], np.float32), np.zeros((1, 4), np.int32))
+    g.upload(ctx)
+    return Layout("dense", dims, dims, [g], stored_voxels=int(np.prod(dims)))
+
+
+def _pack(counts: dict[int, int], edges: dict[int, int], max_size: int) -> tuple[int, dict[int, int], int]:
+    """Square atlas width W and per-stride slab z start; returns (W, z0 per stride, depth)."""
+    cells = sum(counts[s] * edges[s] ** 3 for s in counts)
+    big = max(edges[s] for s in counts)
+    w = max(big, int(np.ceil(np.cbrt(cells))))
+    while True:
+        z0, depth = {}, 0
+        for s in sorted(counts):
+            per_row = w // edges[s]
+            layers = -(-counts[s] // (per_row * per_row))
+            z0[s] = depth
+            depth += layers * edges[s]
+        if depth <= max_size or w >= max_size:
+            if depth > max_size:
+                raise MemoryError(f"illumination atlas of {cells} cells does not fit {max_size}^3")
+            return w, z0, depth
+        w = min(max_size, int(w * 1.25) + 1)
+
+
+def atlas_layout(ctx: moderngl.Context, block: int, lod: np.ndarray, grid: tuple[int, int, int],
+                 max_size: int = 2048) -> Layout:
+    """Pack the non-empty blocks (lod > 0, strides from gpu.blocks.LODS) into an atlas.
+
+    `lod` is indexed (bz, by, bx) like BlockTable arrays; `grid` is the volume's (nx, ny, nz).
+    """
+    lod = np.asarray(lod, np.int32)
+    if any(block % s for s in LODS):
+        raise ValueError(f"block size {block} must be a multiple of {max(LODS)}")
+    edges = {s: block // s + 2 for s in LODS}
+    present = {s: int((lod == s).sum()) for s in LODS if (lod == s).any()}
+    bz, by, bx = lod.shape
+    index = np.zeros((bz, by, bx, 4), np.uint16)
+    groups = []
+    stored = 0
+    if not present:  # nothing visible: a 1-cell atlas keeps the samplers valid
+        w, depth, z0 = 1, 1, {}
+    else:
+        w, z0, depth = _pack(present, edges, max_size)
+    for s in sorted(present):
+        e = edges[s]
+        per_row = w // e
+        kz, ky, kx = np.nonzero(lod == s)
+        n = len(kz)
+        slot = np.arange(n)
+        ox = (slot % per_row) * e
+        oy = ((slot // per_row) % per_row) * e
+        oz = z0[s] + (slot // (per_row * per_row)) * e
+        org = np.empty((n, 4), np.float32)
+        org[:, 0] = kx * block - 0.5 * s
+        org[:, 1] = ky * block - 0.5 * s
+        org[:, 2] = kz * block - 0.5 * s
+        org[:, 3] = s
+        off = np.zeros((n, 4), np.int32)
+        off[:, 0], off[:, 1], off[:, 2] = ox, oy, oz
+        index[kz, ky, kx, 0], index[kz, ky, kx, 1], index[kz, ky, kx, 2] = ox, oy, oz
+        index[kz, ky, kx, 3] = s
+        g = TargetGroup((e, e, e), org, off)
+        g.upload(ctx)
+        groups.append(g)
+        stored += n * (block // s) ** 3
+    idx_tex = ctx.texture3d((bx, by, bz), 4, index.tobytes(), dtype="u2")
+    idx_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+    idx_tex.repeat_x = idx_tex.repeat_y = idx_tex.repeat_z = False
+    return Layout("atlas", tuple(int(g) for g in grid), (w, w if present else 1, depth), groups,
+                  block=block, lod=lod, index=idx_tex, stored_voxels=stored)
+
+
+def shadow_grid_dims(volume_dims, extent_mm, size) -> tuple[int, int, int]:
+    """Shadow volume dims: an int edge (voxels along the physically longest axis,
+    others in proportion to the extent in mm) or a fraction <= 1 of the volume's dims."""
+    dims = np.asarray(volume_dims, np.float64)
+    ext = np.asarray(extent_mm, np.float64)
+    size = float(size)
+    if size <= 0:
+        raise ValueError("shadow size must be positive")
+    if size <= 1.0:
+        out = np.maximum(1, np.rint(dims * size))
+    else:
+        out = np.maximum(1, np.rint(ext / ext.max() * size))
+    return tuple(int(v) for v in out)

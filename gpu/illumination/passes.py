@@ -1,0 +1,201 @@
+"""The illumination compute passes (shaders/lao.comp, shadow_local.comp,
+shadow_global.comp, shadow_brute.comp, scatter.comp) as small functions over
+a Layout.  All integrals are in mm with the TF's extinction sigma(x) per mm
+(sampled trilinearly from the value texture, then through the TF table), and
+sigma = 0 outside the volume box.  tests/illum_reference.py implements the
+same sums in numpy.
+
+LAO (per point x, directions w_j of sphere.direction_set(K), j < K)::
+
+    ray samples  q_k = x + (k + 1/2) dt w_j,  k < n,  n = ceil(R / step),  dt = R / n
+    tau_k  = sum_{m <= k} sigma(q_m) dt                (optical depth up to q_k)
+    A_j    = exp(-tau_{n-1})                           (contribution "boundary")
+           | (1/n) sum_k exp(-tau_k)                   (contribution "uniform": light
+                                                        distributed evenly along the ray)
+    E_j    = sum_k exp(-tau_{k-1}) (1 - exp(-sigma(q_k) dt)) w_e(t(q_k)) rgb(q_k)
+    LAO(x) = (1/K) sum_j (A_j + strength * E_j)        (rgb; grey without emission)
+
+  with w_e(t) = clamp((t - t_e) / 0.05, 0, 1): only material whose normalised
+  value t is above the emissive threshold t_e glows, in its TF colour
+  (t_e = 0.75 of the volume's value range by default: metal and dense bone in
+  CT).  E_j is front-to-back emission-absorption compositing, so it is <= 1.
+
+Shadow volume (directional light, l = unit vector towards the light; grid
+points x of the shadow grid; d(x) = distance to the box boundary along l)::
+
+    brute force  T(x) = exp(-sum_{k<n} sigma(x + (k+1/2) h l) h),  n = ceil(d/step), h = d/n
+    pass 1       tau_seg(x) = same sum over [0, min(L_seg, d(x))]
+    pass 2       T(x) = exp(-sum_{j < ceil(d(x)/L_seg)} tau_seg~(x + j L_seg l))
+
+  where tau_seg~ is the trilinear interpolation of the pass-1 grid.
+
+First-order scattering (phase-weighted average over M in-scattering
+directions w_j = direction_set(M, pole=l))::
+
+    S(x) = sum_j p_HG(l . w_j; g) T_loc(x, x + R w_j) T_shadow~(x + R w_j) / sum_j p_HG(l . w_j; g)
+    T_loc(x, y) = exp(-optical depth of [x, y])        (same marching as LAO)
+
+  i.e. global light at the points of a local sphere, scattered at those points
+  towards x by the Henyey-Greenstein phase function (the light travels along
+  -l, the scattered light along -w_j, so cos(theta) = l . w_j; g > 0 favours
+  light from the light's side), attenuated back to x.  The weights are
+  normalised so that a transparent neighbourhood under uniform light gives
+  S = T_shadow.
+"""
+
+from __future__ import annotations
+
+import math
+
+import moderngl
+import numpy as np
+
+from ..shaderlib import ProgramCache
+from .layout import CHUNK, Layout
+
+EMIT_THRESHOLD = 0.75
+
+
+def set_uniform(prog, name: str, value) -> None:
+    """Set a uniform if the program kept it (the compiler drops unused ones)."""
+    try:
+        member = prog[name]
+    except KeyError:
+        return
+    member.value = value
+
+
+def dispatch(prog, layout: Layout) -> None:
+    """Run `prog` once over every target cell of `layout` (chunked dispatches)."""
+    for g in layout.groups:
+        g.buffer.bind_to_storage_buffer(0)
+        set_uniform(prog, "u_cells", tuple(int(c) for c in g.cells))
+        set_uniform(prog, "u_grid", tuple(float(v) for v in layout.grid))
+        total = g.items
+        for first in range(0, total, CHUNK):
+            end = min(total, first + CHUNK)
+            set_uniform(prog, "u_first", first)
+            set_uniform(prog, "u_end", end)
+            prog.run(-(-(end - first) // 64), 1, 1)
+    layout_ctx = prog.ctx
+    layout_ctx.memory_barrier()
+
+
+def _bind_volume(prog, vgpu, tf, unit: int = 0) -> None:
+    lut = vgpu.tf_textures(tf)[0]
+    vgpu.texture.use(unit)
+    lut.use(unit + 1)
+    set_uniform(prog, "u_volume", unit)
+    set_uniform(prog, "u_tf", unit + 1)
+    set_uniform(prog, "u_extent_mm", tuple(float(v) for v in vgpu.extent_mm))
+
+
+def ray_samples(length_mm: float, step_mm: float) -> int:
+    return max(1, int(math.ceil(length_mm / step_mm - 1e-9)))
+
+
+def directions_buffer(ctx: moderngl.Context, dirs: np.ndarray, weights: np.ndarray | None = None) -> moderngl.Buffer:
+    raw = np.zeros((len(dirs), 4), np.float32)
+    raw[:, :3] = dirs
+    raw[:, 3] = 1.0 if weights is None else weights
+    return ctx.buffer(raw.tobytes())
+
+
+def lao_format(emission: bool) -> tuple[int, str, str]:
+    """(components, moderngl dtype, GLSL image format) of an LAO field."""
+    return (4, "f2", "rgba16f") if emission else (1, "f2", "r16f")
+
+
+def fill(programs: ProgramCache, layout: Layout, tex, value, fmt: str = "r16f") -> None:
+    prog = programs.compute("illum_fill.comp", {"FILL_FORMAT": fmt})
+    v = tuple(float(x) for x in (list(value) + [0, 0, 0, 0])[:4]) if np.ndim(value) else (float(value),) * 4
+    set_uniform(prog, "u_value", v)
+    tex.bind_to_image(0, read=False, write=True)
+    dispatch(prog, layout)
+
+
+def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs_buf: moderngl.Buffer,
+        first: int, count: int, radius_mm: float, step_mm: float, *, uniform_contribution: bool = False,
+        emission: bool = False, emission_strength: float = 1.0,
+        emission_threshold: float = EMIT_THRESHOLD) -> None:
+    fmt = lao_format(emission)[2]
+    defines = {"LAO_FORMAT": fmt}
+    if emission:
+        defines["LAO_EMISSION"] = 1
+    prog = programs.compute("lao.comp", defines)
+    _bind_volume(prog, vgpu, tf)
+    dirs_buf.bind_to_storage_buffer(1)
+    out_tex.bind_to_image(0, read=True, write=True)
+    set_uniform(prog, "u_radius_mm", float(radius_mm))
+    set_uniform(prog, "u_nsamples", ray_samples(radius_mm, step_mm))
+    set_uniform(prog, "u_dir_first", int(first))
+    set_uniform(prog, "u_dir_count", int(count))
+    set_uniform(prog, "u_uniform_contrib", int(bool(uniform_contribution)))
+    set_uniform(prog, "u_emit_strength", float(emission_strength) if emission else 0.0)
+    set_uniform(prog, "u_emit_threshold", float(emission_threshold))
+    dispatch(prog, layout)
+
+
+def shadow_segments(programs: ProgramCache, vgpu, tf, grid: Layout, seg_tex, light: np.ndarray,
+                    segment_mm: float, step_mm: float) -> None:
+    prog = programs.compute("shadow_local.comp")
+    _bind_volume(prog, vgpu, tf)
+    seg_tex.bind_to_image(0, read=False, write=True)
+    set_uniform(prog, "u_light", tuple(float(v) for v in light))
+    set_uniform(prog, "u_seg_mm", float(segment_mm))
+    set_uniform(prog, "u_step_mm", float(step_mm))
+    dispatch(prog, grid)
+
+
+def shadow_composite(programs: ProgramCache, vgpu, grid: Layout, seg_tex, shadow_tex, light: np.ndarray,
+                     segment_mm: float) -> None:
+    prog = programs.compute("shadow_global.comp")
+    seg_tex.use(0)
+    set_uniform(prog, "u_segments", 0)
+    set_uniform(prog, "u_extent_mm", tuple(float(v) for v in vgpu.extent_mm))
+    shadow_tex.bind_to_image(0, read=False, write=True)
+    set_uniform(prog, "u_light", tuple(float(v) for v in light))
+    set_uniform(prog, "u_seg_mm", float(segment_mm))
+    dispatch(prog, grid)
+
+
+def shadow_brute(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, light: np.ndarray,
+                 step_mm: float) -> None:
+    prog = programs.compute("shadow_brute.comp")
+    _bind_volume(prog, vgpu, tf)
+    shadow_tex.bind_to_image(0, read=False, write=True)
+    set_uniform(prog, "u_light", tuple(float(v) for v in light))
+    set_uniform(prog, "u_step_mm", float(step_mm))
+    dispatch(prog, grid)
+
+
+def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_tex, dirs_buf: moderngl.Buffer,
+            first: int, count: int, w_prev: float, w_total: float, radius_mm: float, step_mm: float) -> None:
+    prog = programs.compute("scatter.comp")
+    _bind_volume(prog, vgpu, tf)
+    shadow_tex.use(2)
+    set_uniform(prog, "u_shadow", 2)
+    dirs_buf.bind_to_storage_buffer(1)
+    out_tex.bind_to_image(0, read=True, write=True)
+    set_uniform(prog, "u_radius_mm", float(radius_mm))
+    set_uniform(prog, "u_nsamples", ray_samples(radius_mm, step_mm))
+    set_uniform(prog, "u_dir_first", int(first))
+    set_uniform(prog, "u_dir_count", int(count))
+    set_uniform(prog, "u_wprev", float(w_prev))
+    set_uniform(prog, "u_wtotal", float(w_total))
+    dispatch(prog, layout)
+
+
+def default_segment_mm(extent_mm, step_mm: float) -> float:
+    """l = sqrt(L * step) with L the box diagonal: balances l/step (pass 1) against L/l (pass 2)."""
+    diag = float(np.linalg.norm(np.asarray(extent_mm, np.float64)))
+    return max(step_mm, math.sqrt(diag * step_mm))
+
+
+def read_field(tex, components: int | None = None) -> np.ndarray:
+    """Texture -> numpy (d, h, w[, c]) float32 (f2 or f4 textures)."""
+    w, h, d = tex.size
+    c = components or tex.components
+    dt = np.float16 if tex.dtype == "f2" else np.float32
+    a = np.frombuffer(tex.read(), dtype=dt).astype(np.float32).reshape(d, h, w, c)
+    return a[..., 0] if c == 1 else a

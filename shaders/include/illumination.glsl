@@ -1,0 +1,61 @@
+// Cached illumination lookups for the ray caster (and any other consumer).
+// Produced by gpu/illumination (IlluminationState.bind sets everything here).
+// Variant defines (IlluminationState.defines()):
+//   HAS_LAO      vec3  ambient_at(vec3 p_tex)  LAO light (rgb; 1.0 in empty blocks)
+//   LAO_RGB      the LAO atlas is RGBA16F (LAO with emission), else R16F grey
+//   HAS_SHADOW   float shadow_at(vec3 p_tex)   transmittance to the light
+//   HAS_SCATTER  float scatter_at(vec3 p_tex)  in-scattered global light (needs HAS_SHADOW)
+// p_tex is the volume's texture coordinate ([0,1]^3, voxel centres at (i+0.5)/n).
+// LAO and scattering live in a block atlas (flat blocking): the index texture
+// gives, per block of u_illum_block voxels, the atlas cell offset and the
+// stride (1,2,4,8; 0 = empty block).  Each atlas block has a one-cell apron,
+// so trilinear filtering inside a block is exact.
+#if defined(HAS_SCATTER) && !defined(HAS_SHADOW)
+#error "HAS_SCATTER needs HAS_SHADOW"
+#endif
+
+#if defined(HAS_LAO) || defined(HAS_SCATTER)
+uniform usampler3D u_illum_index;   // (bx, by, bz) RGBA16UI: atlas offset xyz, stride
+uniform vec3 u_illum_voxels;        // volume dims (nx, ny, nz)
+uniform float u_illum_block;        // block edge B in voxels
+uniform vec3 u_illum_atlas_size;    // atlas texture dims
+
+// false in an empty block; else the atlas texture coordinate of p_tex.
+bool illum_atlas_coord(vec3 p_tex, out vec3 a_tex) {
+    vec3 v = clamp(p_tex, 0.0, 1.0) * u_illum_voxels;  // voxel-centre units
+    ivec3 grid = textureSize(u_illum_index, 0);
+    ivec3 b = clamp(ivec3(floor(v / u_illum_block)), ivec3(0), grid - 1);
+    uvec4 e = texelFetch(u_illum_index, b, 0);
+    if (e.w == 0u) { a_tex = vec3(0.0); return false; }
+    vec3 cell = vec3(e.xyz) + (v - vec3(b) * u_illum_block) / float(e.w) + 1.0;
+    a_tex = cell / u_illum_atlas_size;
+    return true;
+}
+#endif
+
+#ifdef HAS_LAO
+uniform sampler3D u_lao_atlas;
+vec3 ambient_at(vec3 p_tex) {
+    vec3 a;
+    if (!illum_atlas_coord(p_tex, a)) return vec3(1.0);
+#ifdef LAO_RGB
+    return textureLod(u_lao_atlas, a, 0.0).rgb;
+#else
+    return vec3(textureLod(u_lao_atlas, a, 0.0).r);
+#endif
+}
+#endif
+
+#ifdef HAS_SHADOW
+uniform sampler3D u_shadow_volume;  // dense, covers the volume box
+float shadow_at(vec3 p_tex) { return textureLod(u_shadow_volume, p_tex, 0.0).r; }
+#endif
+
+#ifdef HAS_SCATTER
+uniform sampler3D u_scatter_atlas;
+float scatter_at(vec3 p_tex) {
+    vec3 a;
+    if (!illum_atlas_coord(p_tex, a)) return shadow_at(p_tex);
+    return textureLod(u_scatter_atlas, a, 0.0).r;
+}
+#endif

@@ -1,0 +1,182 @@
+"""Numpy references for the illumination passes (the same sums as the
+shaders, see gpu/illumination/passes.py).
+
+The GPU pipeline is emulated exactly where it matters: the value texture is
+R16-quantised, sampled trilinearly with clamp-to-edge at voxel centres
+(i + 0.5) / n; the TF table is the one uploaded (`tf.lookup_table`, entry i
+at t = i/(n-1), as volume.glsl's tf_lookup reads it) interpolated linearly;
+sigma is 0 outside the volume box.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from voxlight.gpu.illumination.sphere import direction_set, henyey_greenstein
+from voxlight.gpu.volume_gpu import TF_TABLE_SIZE
+from voxlight.transfer import TransferFunction
+
+
+def tf_sigma(points) -> TransferFunction:
+    """A voxlight TransferFunction from points (value, r, g, b, sigma [1/mm])."""
+    pts = np.asarray(points, np.float64).copy()
+    pts[:, 4] = -np.expm1(-pts[:, 4])  # alpha per mm
+    return TransferFunction(pts)
+
+
+# ---------------------------------------------------------------- sampling
+class Field:
+    """What the GPU samples: quantised normalised values, the TF table, the box."""
+
+    def __init__(self, vgpu, tf):
+        data = vgpu.volume.data.astype(np.float32)
+        norm = (data - vgpu.vmin) * (65535.0 / (vgpu.vmax - vgpu.vmin))
+        self.t = (np.clip(np.rint(norm), 0, 65535) / 65535.0).astype(np.float64)
+        self.table = np.asarray(tf.lookup_table(vgpu.vmin, vgpu.vmax, TF_TABLE_SIZE), np.float64)
+        self.extent = np.asarray(vgpu.extent_mm, np.float64)
+        self.step = float(np.min(vgpu.spacing))
+
+    def value(self, p: np.ndarray) -> np.ndarray:
+        return trilinear(self.t, p)
+
+    def tf(self, t: np.ndarray) -> np.ndarray:
+        n = len(self.table)
+        u = np.asarray(t) * (n - 1)  # volume.glsl table_coord: entry i at t = i / (n - 1)
+        i0 = np.floor(u)
+        f = (u - i0)[..., None]
+        a = self.table[np.clip(i0.astype(int), 0, n - 1)]
+        b = self.table[np.clip(i0.astype(int) + 1, 0, n - 1)]
+        return a * (1 - f) + b * f
+
+    def sigma(self, p: np.ndarray) -> np.ndarray:
+        s = self.tf(self.value(p))[..., 3]
+        return np.where(inside(p), s, 0.0)
+
+
+def inside(p: np.ndarray) -> np.ndarray:
+    return np.all((p >= 0.0) & (p <= 1.0), axis=-1)
+
+
+def trilinear(vol: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Sample vol[z, y, x] at p_tex (..., 3) = (x, y, z), clamp to edge."""
+    nz, ny, nx = vol.shape
+    n = np.array([nx, ny, nz], np.float64)
+    u = np.asarray(p, np.float64) * n - 0.5
+    i0 = np.floor(u).astype(np.int64)
+    f = u - i0
+    out = 0.0
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                ix = np.clip(i0[..., 0] + dx, 0, nx - 1)
+                iy = np.clip(i0[..., 1] + dy, 0, ny - 1)
+                iz = np.clip(i0[..., 2] + dz, 0, nz - 1)
+                w = ((f[..., 0] if dx else 1 - f[..., 0]) * (f[..., 1] if dy else 1 - f[..., 1])
+                     * (f[..., 2] if dz else 1 - f[..., 2]))
+                out = out + w * vol[iz, iy, ix]
+    return out
+
+
+def grid_points(dims) -> np.ndarray:
+    """p_tex of a dense grid's cell centres, shape (d, h, w, 3)."""
+    nx, ny, nz = dims
+    z, y, x = np.meshgrid((np.arange(nz) + 0.5) / nz, (np.arange(ny) + 0.5) / ny,
+                          (np.arange(nx) + 0.5) / nx, indexing="ij")
+    return np.stack([x, y, z], axis=-1)
+
+
+def samples(length: float, step: float) -> int:
+    return max(1, int(math.ceil(length / step - 1e-9)))
+
+
+def exit_distance(field: Field, p: np.ndarray, dir_mm: np.ndarray) -> np.ndarray:
+    d = np.asarray(dir_mm, np.float64) / field.extent
+    s = np.full(p.shape[:-1], 1e30)
+    for i in range(3):
+        if d[i] > 1e-12:
+            s = np.minimum(s, (1.0 - p[..., i]) / d[i])
+        elif d[i] < -1e-12:
+            s = np.minimum(s, -p[..., i] / d[i])
+    return np.maximum(s, 0.0)
+
+
+def optical_depth(field: Field, p: np.ndarray, dir_mm, length, n) -> np.ndarray:
+    """Midpoint rule with n equal steps over length (arrays broadcast with p[..., 0])."""
+    length = np.broadcast_to(np.asarray(length, np.float64), p.shape[:-1])
+    n = np.broadcast_to(np.asarray(n, np.int64), p.shape[:-1])
+    dt = length / n
+    d = np.asarray(dir_mm, np.float64) / field.extent
+    tau = np.zeros(p.shape[:-1])
+    for k in range(int(n.max())):
+        q = p + ((k + 0.5) * dt)[..., None] * d
+        tau += np.where(k < n, field.sigma(q), 0.0) * dt
+    return tau
+
+
+# ---------------------------------------------------------------- passes
+def lao(field: Field, p: np.ndarray, directions: int, radius: float, step: float | None = None, *,
+        count: int | None = None, uniform_contribution: bool = False, emission: bool = False,
+        strength: float = 1.0, threshold: float = 0.75) -> np.ndarray:
+    """LAO rgb at points p (..., 3) averaged over the first `count` of `directions`."""
+    step = step or field.step
+    dirs = direction_set(directions)[: (count or directions)]
+    n = samples(radius, step)
+    dt = radius / n
+    total = np.zeros(p.shape[:-1] + (3,))
+    for w in dirs:
+        d = w * dt / field.extent
+        tau = np.zeros(p.shape[:-1])
+        light = np.zeros(p.shape[:-1])
+        emit = np.zeros(p.shape[:-1] + (3,))
+        for k in range(n):
+            q = p + (k + 0.5) * d
+            t = field.value(q)
+            c = field.tf(t)
+            s = np.where(inside(q), c[..., 3], 0.0)
+            if emission:
+                we = np.clip((t - threshold) * 20.0, 0, 1)
+                emit += (np.exp(-tau) * (1 - np.exp(-s * dt)) * we)[..., None] * c[..., :3]
+            tau = tau + s * dt
+            light += np.exp(-tau)
+        a = light / n if uniform_contribution else np.exp(-tau)
+        total += a[..., None] + (strength * emit if emission else 0.0)
+    return total / len(dirs)
+
+
+def segments(field: Field, p: np.ndarray, light: np.ndarray, seg_mm: float, step: float) -> np.ndarray:
+    length = np.minimum(seg_mm, exit_distance(field, p, light))
+    n = np.maximum(1, np.ceil(length / step - 1e-9).astype(np.int64))
+    return optical_depth(field, p, light, length, n)
+
+
+def shadow_brute(field: Field, p: np.ndarray, light: np.ndarray, step: float) -> np.ndarray:
+    length = exit_distance(field, p, light)
+    n = np.maximum(1, np.ceil(length / step - 1e-9).astype(np.int64))
+    return np.exp(-optical_depth(field, p, light, length, n))
+
+
+def shadow_composite(field: Field, p: np.ndarray, seg_grid: np.ndarray, light: np.ndarray,
+                     seg_mm: float) -> np.ndarray:
+    """Pass 2 given the segment grid seg_grid[z, y, x] covering the box."""
+    n = np.ceil(exit_distance(field, p, light) / seg_mm).astype(np.int64)
+    d = np.asarray(light) * seg_mm / field.extent
+    tau = np.zeros(p.shape[:-1])
+    for j in range(int(n.max(initial=0))):
+        tau += np.where(j < n, trilinear(seg_grid, p + j * d), 0.0)
+    return np.exp(-tau)
+
+
+def scatter(field: Field, p: np.ndarray, shadow_grid: np.ndarray, light: np.ndarray, directions: int,
+            g: float, radius: float, step: float | None = None, count: int | None = None) -> np.ndarray:
+    step = step or field.step
+    dirs = direction_set(directions, pole=light)[: (count or directions)]
+    weights = henyey_greenstein(dirs @ np.asarray(light), g)
+    n = samples(radius, step)
+    acc = np.zeros(p.shape[:-1])
+    for w, wt in zip(dirs, weights):
+        t_loc = np.exp(-optical_depth(field, p, w, radius, n))
+        t_sh = trilinear(shadow_grid, p + w * radius / field.extent)
+        acc += wt * t_loc * t_sh
+    return acc / weights.sum()

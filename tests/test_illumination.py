@@ -1,0 +1,577 @@
+"""Illumination passes (LAO, shadow volume by local piecewise integration,
+first-order scattering), the block atlas and the illumination cache, each
+against a numpy reference of the same integral (tests/illum_reference.py)."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import illum_reference as ref  # noqa: E402
+from illum_reference import Field, grid_points, tf_sigma  # noqa: E402
+
+from voxlight.gpu.context import create_context  # noqa: E402
+from voxlight.gpu.illumination import passes  # noqa: E402
+from voxlight.gpu.illumination.cache import IlluminationCache, StateEvicted  # noqa: E402
+from voxlight.gpu.illumination.layout import atlas_layout, dense_layout, shadow_grid_dims  # noqa: E402
+from voxlight.gpu.illumination.sphere import direction_set  # noqa: E402
+from voxlight.gpu.shaderlib import ProgramCache  # noqa: E402
+from voxlight.gpu.volume_gpu import VolumeGPU  # noqa: E402
+from voxlight.request import IlluminationParams  # noqa: E402
+from voxlight.volume import Volume  # noqa: E402
+
+# value -> (rgb, sigma/mm): air 0, tissue ramps to 0.3/mm at 100, "metal" above 150 red and dense
+TF = tf_sigma([(0, 1, 1, 1, 0.0), (30, 1, 1, 1, 0.0), (100, 0.9, 0.8, 0.7, 0.3), (150, 1, 0.2, 0.1, 0.6),
+                (200, 1, 0.2, 0.1, 0.6)])
+TF2 = tf_sigma([(0, 1, 1, 1, 0.0), (60, 1, 1, 1, 0.0), (100, 1, 1, 1, 0.5), (200, 1, 1, 1, 0.5)])
+
+
+@pytest.fixture(scope="module")
+def gl():
+    ctx = create_context()
+    programs = ProgramCache(ctx)
+    yield ctx, programs
+    programs.release()
+    ctx.release()
+
+
+@pytest.fixture
+def env(gl):
+    """(ctx, programs, make_volume); everything made is released and GL errors fail the test."""
+    ctx, programs = gl
+    made = []
+
+    def make(data, spacing=(1.0, 1.0, 1.0), block=8):
+        vg = VolumeGPU(ctx, Volume(np.ascontiguousarray(data, np.float32), tuple(spacing)), block=block)
+        made.append(vg)
+        return vg
+
+    ctx.error  # reset
+    yield ctx, programs, make
+    for obj in made:
+        obj.release()
+    ctx.gc()
+    assert ctx.error == "GL_NO_ERROR"
+
+
+def blob_volume(n=24, seed=1):
+    rng = np.random.default_rng(seed)
+    z, y, x = np.mgrid[:n, :n, :n]
+    data = np.zeros((n, n, n), np.float32)
+    data[((x - 0.4 * n) ** 2 + (y - 0.5 * n) ** 2 + (z - 0.55 * n) ** 2) < (0.25 * n) ** 2] = 100
+    data[((x - 0.6 * n) ** 2 + (y - 0.45 * n) ** 2 + (z - 0.4 * n) ** 2) < (0.08 * n) ** 2] = 180
+    data[2:-2, 2:-2, 2:-2] += rng.random((n - 4,) * 3).astype(np.float32) * 40
+    return data
+
+
+def dense_lao(ctx, programs, vg, tf, directions, radius, count=None, emission=False, **kw):
+    lay = dense_layout(ctx, vg.shape)
+    comps, dtype, _ = passes.lao_format(emission)
+    tex = lay.texture(ctx, comps, dtype)
+    buf = passes.directions_buffer(ctx, direction_set(directions))
+    passes.lao(programs, vg, tf, lay, tex, buf, 0, count or directions, radius, float(np.min(vg.spacing)),
+               emission=emission, **kw)
+    out = passes.read_field(tex)
+    for o in (tex, buf, lay):
+        o.release()
+    return out
+
+
+def dense_shadow(ctx, programs, vg, tf, light, dims, seg_mm=None, brute=False, step=None):
+    step = step or float(np.min(vg.spacing))
+    grid = dense_layout(ctx, dims)
+    shadow = grid.texture(ctx, 1, "f2")
+    seg = grid.texture(ctx, 1, "f4")
+    seg_mm = seg_mm or passes.default_segment_mm(vg.extent_mm, step)
+    if brute:
+        passes.shadow_brute(programs, vg, tf, grid, shadow, light, step)
+        segs = None
+    else:
+        passes.shadow_segments(programs, vg, tf, grid, seg, light, seg_mm, step)
+        passes.shadow_composite(programs, vg, grid, seg, shadow, light, seg_mm)
+        segs = passes.read_field(seg)
+    out = passes.read_field(shadow)
+    for o in (shadow, seg, grid):
+        o.release()
+    return out, segs
+
+
+def unit(v):
+    v = np.asarray(v, np.float64)
+    return v / np.linalg.norm(v)
+
+
+# ---------------------------------------------------------------- directions
+def test_direction_set_is_deterministic_and_progressive():
+    d = direction_set(32)
+    assert np.allclose(np.linalg.norm(d, axis=1), 1)
+    assert np.array_equal(d, direction_set(32))
+    # every power-of-two prefix is balanced: its mean is small
+    for n in (4, 8, 16, 32):
+        assert np.linalg.norm(d[:n].mean(axis=0)) < 0.3
+    assert len({tuple(np.round(v, 6)) for v in direction_set(128)}) == 128
+
+
+# ---------------------------------------------------------------- LAO
+@pytest.mark.parametrize("variant", ["boundary", "uniform", "emission"])
+def test_lao_matches_numpy(env, variant):
+    ctx, programs, make = env
+    vg = make(blob_volume(24), spacing=(1.0, 0.8, 1.5))
+    radius, k = 6.0, 16
+    kw = dict(uniform_contribution=variant == "uniform")
+    if variant == "emission":
+        kw.update(emission=True, emission_strength=2.0, emission_threshold=0.75)
+    gpu = dense_lao(ctx, programs, vg, TF, k, radius, **kw)
+    field = Field(vg, TF)
+    want = ref.lao(field, grid_points(vg.shape), k, radius, uniform_contribution=kw["uniform_contribution"],
+                   emission=variant == "emission", strength=2.0, threshold=0.75)
+    if variant == "emission":
+        assert gpu.shape[-1] == 4
+        got = gpu[..., :3]
+        assert not np.allclose(got[..., 0], got[..., 2], atol=1e-2)  # red metal glows red
+    else:
+        got = gpu[..., None]
+    assert np.abs(got - want).max() < 3e-3
+    assert want.min() < 0.5  # the blob occludes
+
+
+def test_lao_is_one_in_empty_space(env):
+    ctx, programs, make = env
+    vg = make(np.zeros((16, 16, 16), np.float32))
+    got = dense_lao(ctx, programs, vg, TF, 8, 4.0)
+    assert np.all(got == 1.0)
+
+
+@pytest.mark.parametrize("uniform_contribution", [False, True])
+def test_lao_uniform_medium_centre_is_analytic(env, uniform_contribution):
+    ctx, programs, make = env
+    sigma, radius = 0.3, 6.0
+    tf = tf_sigma([(0, 1, 1, 1, sigma), (1000, 1, 1, 1, sigma)])
+    vg = make(np.full((32, 32, 32), 100, np.float32), spacing=(0.5, 0.5, 0.5))
+    got = dense_lao(ctx, programs, vg, tf, 32, radius, uniform_contribution=uniform_contribution)
+    centre = got[15:17, 15:17, 15:17]
+    if uniform_contribution:  # (1/n) sum_k exp(-sigma (k+1) dt)
+        n = ref.samples(radius, 0.5)
+        dt = radius / n
+        want = np.mean(np.exp(-sigma * dt * np.arange(1, n + 1)))
+    else:
+        want = math.exp(-sigma * radius)
+    assert np.allclose(centre, want, rtol=2e-3)
+    # near the boundary more light gets in
+    assert got[0, 0, 0] > want + 0.05
+
+
+# ---------------------------------------------------------------- shadow volume
+LIGHTS = [unit([0.3, -0.5, 0.8]), unit([-1.0, 0.2, -0.1]), np.array([0.0, 0.0, 1.0])]
+
+
+@pytest.mark.parametrize("light", LIGHTS, ids=["oblique", "side", "axis"])
+def test_shadow_passes_match_numpy(env, light):
+    ctx, programs, make = env
+    vg = make(blob_volume(24), spacing=(1.0, 1.0, 1.5))
+    field = Field(vg, TF)
+    dims = (16, 16, 20)
+    seg_mm = 5.0
+    got, segs = dense_shadow(ctx, programs, vg, TF, light, dims, seg_mm)
+    p = grid_points(dims)
+    want_segs = ref.segments(field, p, light, seg_mm, field.step)
+    assert np.abs(segs - want_segs).max() < 1e-3 * max(1.0, want_segs.max())
+    # pass 2 given the GPU's segment grid: only trilinear interpolation differs
+    want = ref.shadow_composite(field, p, segs, light, seg_mm)
+    assert np.abs(got - want).max() < 3e-3
+    brute, _ = dense_shadow(ctx, programs, vg, TF, light, dims, brute=True)
+    want_brute = ref.shadow_brute(field, p, light, field.step)
+    assert np.abs(brute - want_brute).max() < 3e-3
+    assert want_brute.min() < 0.2  # there is a shadow
+    # piecewise approximates brute force: the segment grid is coarser than the volume, so
+    # penumbrae of the sharp-edged blob blur (large local error), the rest is close
+    assert np.abs(got - brute).mean() < 0.015
+
+
+def test_uniform_medium_transmittance_is_exp_sigma_d(env):
+    ctx, programs, make = env
+    sigma = 0.05
+    tf = tf_sigma([(0, 1, 1, 1, sigma), (1000, 1, 1, 1, sigma)])
+    vg = make(np.full((20, 24, 16), 100, np.float32), spacing=(1.0, 1.2, 2.0))
+    field = Field(vg, tf)
+    light = unit([0.4, -0.3, 0.85])
+    dims = (12, 12, 12)
+    d = ref.exit_distance(field, grid_points(dims), light)
+    want = np.exp(-sigma * d)
+    brute, _ = dense_shadow(ctx, programs, vg, tf, light, dims, brute=True)
+    assert np.abs(brute - want).max() < 2e-3  # equal steps over d: exact for a uniform medium
+    assert want.min() < 0.4
+    # piecewise: exact where the segments are whole; the clipped last segment is interpolated
+    # from grid points with other exit distances, so cells near the exit faces are approximate
+    for dims, seg in (((12, 12, 12), 20.0), ((20, 24, 16), 20.0), ((20, 24, 16), 7.0)):
+        d = ref.exit_distance(field, grid_points(dims), light)
+        piece, _ = dense_shadow(ctx, programs, vg, tf, light, dims, seg_mm=seg)
+        err = np.abs(piece - np.exp(-sigma * d))
+        assert err.max() < 0.05 and err.mean() < 0.006, (dims, seg)
+
+
+def plate_volume():
+    """An opaque square plate (sigma 5/mm) at z = 20..22, x, y = 8..23 in a 32^3 air volume."""
+    data = np.zeros((32, 32, 32), np.float32)
+    data[20:23, 8:24, 8:24] = 200
+    return data
+
+
+def in_plate_shadow(p_vox, light, lo=8.0, hi=24.0, m=1.5):
+    """Geometry: does the ray from voxel-centre coordinate p (x, y, z) towards the light cross the plate
+    (x, y in [lo, hi], z in [20, 23], 1 voxel = 1 mm)?  +1: surely shadowed (the ray's hit of the
+    plate's mid plane is m voxels inside the square), -1: surely lit (at every height within the plate,
+    the ray is m voxels outside the square), 0: near an edge."""
+    below = p_vox[..., 2] < 18.5
+
+    def hit(z):
+        s = (z - p_vox[..., 2]) / light[2]
+        return p_vox[..., :2] + s[..., None] * light[:2]
+
+    inside = np.all((hit(21.5) > lo + m) & (hit(21.5) < hi - m), axis=-1)
+    outside = np.ones(p_vox.shape[:-1], bool)
+    for z in np.linspace(19.75, 23.25, 15):
+        h = hit(z)
+        outside &= np.any((h < lo - m) | (h > hi + m), axis=-1)
+    return np.where(below & inside, 1, np.where(below & outside, -1, 0))
+
+
+@pytest.mark.parametrize("light", [np.array([0.0, 0.0, 1.0]), unit([0.5, 0.2, 1.0]), unit([-0.7, 0.4, 0.6])],
+                         ids=["above", "oblique", "oblique2"])
+def test_opaque_plate_casts_geometric_shadow(env, light):
+    ctx, programs, make = env
+    tf = tf_sigma([(0, 1, 1, 1, 0.0), (50, 1, 1, 1, 0.0), (200, 1, 1, 1, 5.0)])
+    vg = make(plate_volume())
+    dims = (32, 32, 32)
+    piece, _ = dense_shadow(ctx, programs, vg, tf, light, dims)
+    brute, _ = dense_shadow(ctx, programs, vg, tf, light, dims, brute=True)
+    cls = in_plate_shadow(grid_points(dims) * 32, light)
+    assert (cls == 1).sum() > 200 and (cls == -1).sum() > 200
+    for t in (piece, brute):
+        assert t[cls == 1].max() < 0.02
+        assert t[cls == -1].min() > 0.98
+
+
+def test_shadow_moves_with_the_light(env):
+    ctx, programs, make = env
+    tf = tf_sigma([(0, 1, 1, 1, 0.0), (50, 1, 1, 1, 0.0), (200, 1, 1, 1, 5.0)])
+    data = np.zeros((32, 32, 32), np.float32)
+    data[20:23, 8:24, 12:20] = 200  # plate x = 12..20
+    vg = make(data)
+    xs = np.arange(32) + 0.5
+    for tilt in (0.25, -0.25, 0.5):
+        t, _ = dense_shadow(ctx, programs, vg, tf, unit([tilt, 0.0, 1.0]), (32, 32, 32))
+        row = 1 - t[5, 16]  # z = 5.5: 16 mm below the plate's mid plane
+        centre = (xs * row).sum() / row.sum()
+        assert centre == pytest.approx(16 - 16 * tilt, abs=0.3)  # shifted by 16 mm * tan(tilt angle)
+
+
+def test_shadow_grid_dims():
+    assert shadow_grid_dims((256, 256, 113), (256, 256, 226), 64) == (64, 64, 56)
+    assert shadow_grid_dims((256, 256, 113), (256, 256, 226), 0.5) == (128, 128, 56)
+
+
+def test_piecewise_error_and_speedup_against_brute_force(env, capsys):
+    ctx, programs, make = env
+    vg = make(blob_volume(48), spacing=(1.0, 1.0, 1.0))
+    light = unit([0.3, -0.4, 0.85])
+    dims = (48, 48, 48)
+
+    def timed(**kw):
+        dense_shadow(ctx, programs, vg, TF, light, dims, **kw)  # warm-up (compile)
+        t0 = time.perf_counter()
+        out, _ = dense_shadow(ctx, programs, vg, TF, light, dims, **kw)
+        ctx.finish()
+        return out, time.perf_counter() - t0
+
+    brute, t_brute = timed(brute=True)
+    rows = []
+    for seg in (2.0, 4.0, 8.0, 16.0):
+        piece, t = timed(seg_mm=seg)
+        rows.append((seg, float(np.abs(piece - brute).max()), float(np.abs(piece - brute).mean()), t_brute / t))
+    with capsys.disabled():
+        print("\n  l mm   max|err|  mean|err|  speed-up (48^3, shadow 48^3)")
+        for r in rows:
+            print(f"  {r[0]:5.1f}  {r[1]:.4f}    {r[2]:.5f}    {r[3]:.2f}x")
+    assert all(r[2] < 0.01 for r in rows)
+
+
+# ---------------------------------------------------------------- scattering
+@pytest.mark.parametrize("g", [0.0, 0.6])
+def test_scatter_matches_numpy(env, g):
+    ctx, programs, make = env
+    vg = make(blob_volume(24), spacing=(1.0, 1.0, 1.5))
+    field = Field(vg, TF)
+    light = unit([0.3, -0.5, 0.8])
+    shadow_dims = (16, 16, 20)
+    grid = dense_layout(ctx, shadow_dims)
+    shadow = grid.texture(ctx, 1, "f2")
+    passes.shadow_brute(programs, vg, TF, grid, shadow, light, field.step)
+    sh = passes.read_field(shadow)
+    m, radius = 8, 5.0
+    dirs = direction_set(m, pole=light)
+    w = ref.henyey_greenstein(dirs @ light, g)
+    lay = dense_layout(ctx, vg.shape)
+    out = lay.texture(ctx, 1, "f2")
+    buf = passes.directions_buffer(ctx, dirs, w)
+    cum = np.concatenate([[0], np.cumsum(w)])
+    for j in range(m):  # one direction per step, running average
+        passes.scatter(programs, vg, TF, lay, out, shadow, buf, j, 1, cum[j], cum[j + 1], radius, field.step)
+    got = passes.read_field(out)
+    want = ref.scatter(field, grid_points(vg.shape), sh, light, m, g, radius)
+    for o in (grid, shadow, lay, out, buf):
+        o.release()
+    assert np.abs(got - want).max() < 3e-3
+    assert want.min() < 0.5 < want.max()
+
+
+def test_scatter_in_transparent_neighbourhood_equals_shadow(env):
+    ctx, programs, make = env
+    tf = tf_sigma([(0, 1, 1, 1, 0.0), (50, 1, 1, 1, 0.0), (200, 1, 1, 1, 5.0)])
+    vg = make(plate_volume())
+    cache = IlluminationCache(ctx, programs, 1 << 30)
+    light = np.array([0.0, 0.0, 1.0])
+    st = cache.state(vg, tf, IlluminationParams(shadow_size=32, scatter_directions=16, lao_radius_mm=3.0),
+                     light, frozenset({"scatter"}))
+    st.converge()
+    probe = Probe(ctx, programs, st)
+    pts = (np.array([[16, 16, 8], [16, 16, 12], [3, 3, 8], [28, 16, 26]], np.float64) + 0.5) / 32
+    vals = probe(pts)
+    probe.release()
+    cache.clear()
+    assert np.allclose(vals[:, 4], vals[:, 3], atol=0.02)  # scatter == shadow at x
+    assert vals[0, 4] < 0.02 and vals[3, 4] > 0.98
+
+
+# ---------------------------------------------------------------- atlas
+class Probe:
+    """Runs shaders/illum_probe.comp: illumination.glsl's lookups at points, via IlluminationState.bind."""
+
+    def __init__(self, ctx, programs, state):
+        self.ctx = ctx
+        self.state = state
+        self.prog = programs.compute("illum_probe.comp", state.defines())
+
+    def __call__(self, pts):
+        pts4 = np.zeros((len(pts), 4), np.float32)
+        pts4[:, :3] = pts
+        pbuf = self.ctx.buffer(pts4.tobytes())
+        vbuf = self.ctx.buffer(reserve=len(pts) * 32)
+        pbuf.bind_to_storage_buffer(2)
+        vbuf.bind_to_storage_buffer(3)
+        nxt = self.state.bind(self.prog, 0)
+        assert nxt > 0
+        self.prog["u_count"].value = len(pts)
+        self.prog.run(-(-len(pts) // 64))
+        self.ctx.memory_barrier()
+        out = np.frombuffer(vbuf.read(), np.float32).reshape(len(pts), 8).copy()
+        pbuf.release()
+        vbuf.release()
+        return out  # lao rgb, shadow, scatter, 0, 0, 0
+
+    def release(self):
+        pass
+
+
+def corner_volume(n=40):
+    """Tissue in one corner only, so most 8^3 blocks are empty."""
+    data = np.zeros((n, n, n), np.float32)
+    z, y, x = np.mgrid[:n, :n, :n]
+    data[((x - 10) ** 2 + (y - 11) ** 2 + (z - 9) ** 2) < 49] = 100
+    data[((x - 12) ** 2 + (y - 8) ** 2 + (z - 12) ** 2) < 4] = 180
+    return data
+
+
+def test_atlas_equals_dense(env):
+    ctx, programs, make = env
+    vg = make(corner_volume(), spacing=(1.0, 1.0, 1.0), block=8)
+    params = IlluminationParams(lao_directions=16, lao_radius_mm=5.0, shadow_size=20, scatter_directions=4)
+    light = unit([0.2, 0.3, 0.9])
+    cache = IlluminationCache(ctx, programs, 1 << 30, lao_directions_per_step=16, scatter_directions_per_step=4)
+    st = cache.state(vg, TF, params, light, frozenset({"lao", "scatter"}))
+    st.converge()
+    lay = st.layout
+    occ = vg.blocks.occupancy(TF)
+    assert 0 < occ.sum() < occ.size // 2
+    assert lay.cells < np.prod(vg.shape)  # smaller than dense
+    dense = dense_lao(ctx, programs, vg, TF, 16, 5.0)
+    # dense scattering with the cache's own shadow volume
+    dl = dense_layout(ctx, vg.shape)
+    sc = dl.texture(ctx, 1, "f2")
+    sdirs = direction_set(4, pole=light)
+    w = ref.henyey_greenstein(sdirs @ light, 0.0)
+    buf = passes.directions_buffer(ctx, sdirs, w / w.mean())
+    passes.scatter(programs, vg, TF, dl, sc, st.shadow_texture, buf, 0, 4, 0.0, 4.0, 5.0, 1.0)
+    dense_sc = passes.read_field(sc)
+    for o in (dl, sc, buf):
+        o.release()
+
+    rng = np.random.default_rng(3)
+    pts = rng.random((4000, 3))
+    vals = Probe(ctx, programs, st)(pts)
+    b = np.floor(pts * 40 / 8).astype(int)
+    full = occ[b[:, 2], b[:, 1], b[:, 0]]
+    assert full.sum() > 300
+    want_lao = ref.trilinear(dense, pts[full])
+    want_sc = ref.trilinear(dense_sc, pts[full])
+    assert np.abs(vals[full, 0] - want_lao).max() < 3e-3
+    assert np.allclose(vals[full, 0], vals[full, 2])  # grey
+    assert np.abs(vals[full, 4] - want_sc).max() < 3e-3
+    assert np.all(vals[~full, 0] == 1.0)  # empty blocks: no occlusion
+    assert np.allclose(vals[~full, 4], vals[~full, 3])  # empty blocks: scatter = shadow
+    cache.clear()
+
+
+def test_atlas_coarse_levels_of_detail(env):
+    """Blocks stored at strides 2/4/8: the atlas holds the integral at the block's sample positions."""
+    ctx, programs, make = env
+    vg = make(corner_volume(), block=8)
+    occ = vg.blocks.occupancy(TF)
+    lod = np.where(occ, 1, 0)
+    strides = np.array([1, 2, 4, 8])
+    lod[occ] = strides[np.arange(occ.sum()) % 4]
+    lay = atlas_layout(ctx, 8, lod, vg.shape)
+    tex = lay.texture(ctx, 1, "f2")
+    buf = passes.directions_buffer(ctx, direction_set(8))
+    passes.lao(programs, vg, TF, lay, tex, buf, 0, 8, 5.0, 1.0)
+    atlas = passes.read_field(tex)
+    field = Field(vg, TF)
+    for g in lay.groups:
+        s = int(g.origin_stride[0, 3])
+        e = g.cells[0]
+        for i in range(min(3, g.count)):
+            org, off = g.origin_stride[i, :3], g.offset[i, :3]
+            l = np.stack(np.meshgrid(*[np.arange(e)] * 3, indexing="ij"), -1)[..., ::-1]  # (z,y,x,[x,y,z])
+            p = np.clip(org + l * s, 0.5, np.array(vg.shape) - 0.5) / np.array(vg.shape)
+            want = ref.lao(field, p, 8, 5.0)[..., 0]
+            got = atlas[off[2]:off[2] + e, off[1]:off[1] + e, off[0]:off[0] + e]
+            assert np.abs(got - want).max() < 3e-3, f"stride {s}"
+    for o in (tex, buf, lay):
+        o.release()
+
+
+# ---------------------------------------------------------------- refinement
+def lao_of(state):
+    return passes.read_field(state.lao_texture)
+
+
+def test_refinement_converges_and_is_reproducible(env):
+    ctx, programs, make = env
+    vg = make(blob_volume(32), block=8)
+    params = IlluminationParams(lao_directions=32, lao_radius_mm=6.0, scatter_directions=8, shadow_size=16)
+    light = unit([0.3, 0.2, 0.9])
+    cache = IlluminationCache(ctx, programs, 1 << 30, lao_directions_per_step=4)
+    st = cache.state(vg, TF, params, light, frozenset({"lao", "scatter"}))
+    assert st.refinement.step == 0 and st.refinement.total == 8 + 1 + 8
+    lao_steps, sc_steps = [], []
+    while not st.converged:
+        r = st.refine()
+        lao_steps.append(lao_of(st))
+        sc_steps.append(passes.read_field(st.scatter_texture))
+    assert r.converged and r.step == r.total == 17 and len(lao_steps) == 8
+    for steps in (lao_steps, sc_steps):
+        err = [np.abs(s - steps[-1]).mean() for s in steps]
+        assert err[-1] == 0
+        assert all(b <= a * 1.05 + 1e-5 for a, b in zip(err, err[1:])), err
+        assert err[0] > 2.5 * err[len(err) // 2]
+    # converged LAO equals the numpy reference in the stored blocks (atlas sample positions)
+    # step N is reproducible in a fresh cache
+    cache2 = IlluminationCache(ctx, programs, 1 << 30, lao_directions_per_step=4)
+    st2 = cache2.state(vg, TF, params, light, frozenset({"lao", "scatter"}))
+    for _ in range(3):
+        st2.refine()
+    assert np.array_equal(lao_of(st2), lao_steps[2])
+    assert np.array_equal(passes.read_field(st2.scatter_texture), sc_steps[2])
+    cache.clear()
+    cache2.clear()
+
+
+def test_refinement_step_size_follows_the_time_budget(env):
+    ctx, programs, make = env
+    vg = make(blob_volume(32), block=8)
+    params = IlluminationParams(lao_directions=64, lao_radius_mm=6.0)
+    cache = IlluminationCache(ctx, programs, 1 << 30)
+    st = cache.state(vg, TF, params, np.array([0, 0, 1.0]), frozenset({"lao"}))
+    st.refine(budget_ms=1e-3)  # tiny budget: one direction
+    assert st.components()["lao"]["directions"] == 1
+    st.refine(budget_ms=1e-3)
+    assert st.components()["lao"]["directions"] == 2
+    ms = st.components()["lao"]["ms_per_direction"]
+    st.refine(budget_ms=ms * 10)
+    done = st.components()["lao"]["directions"]
+    assert 2 + 3 <= done <= 2 + 30
+    r = st.refinement
+    assert r.total == r.step + -(-(64 - done) // (done - 2))
+    st.converge()
+    assert st.components()["lao"]["directions"] == 64
+    cache.clear()
+
+
+# ---------------------------------------------------------------- cache
+def test_cache_reuse_light_change_tf_change_and_eviction(env):
+    ctx, programs, make = env
+    vg = make(blob_volume(24), block=8)
+    params = IlluminationParams(lao_directions=8, lao_radius_mm=4.0, scatter_directions=2, shadow_size=16)
+    needs = frozenset({"lao", "scatter"})
+    cache = IlluminationCache(ctx, programs, 1 << 30, lao_directions_per_step=8)
+    la, lb = unit([0, 0, 1]), unit([1, 0, 1])
+    s1 = cache.state(vg, TF, params, la, needs)
+    s1.converge()
+    lao_tex = s1.lao_texture
+    assert cache.stats()["misses"] == 3
+    # camera change = same request: everything reused
+    s1b = cache.state(vg, TF, params, la, needs)
+    assert s1b.converged and cache.stats()["hits"] == 3
+    # light change: LAO kept (converged), shadow and scatter new
+    s2 = cache.state(vg, TF, params, lb, needs)
+    assert s2.lao_texture is lao_tex and s2.shadow_texture is not s1.shadow_texture
+    comp = s2.components()
+    assert comp["lao"]["step"] == comp["lao"]["total"] and comp["shadow"]["step"] == 0
+    assert s2.refinement.step == comp["lao"]["total"]
+    s2.converge()
+    # returning to the first light (within 1e-5) is a hit, already converged
+    hits = cache.stats()["hits"]
+    s3 = cache.state(vg, TF, params, la + 1e-6, needs)
+    assert s3.converged and s3.shadow_texture is s1.shadow_texture
+    assert cache.stats()["hits"] == hits + 3
+    # TF change restarts
+    s4 = cache.state(vg, TF2, params, la, needs)
+    assert s4.refinement.step == 0 and s4.lao_texture is not lao_tex
+    # exact byte accounting: the sum of the textures and buffers
+    total = 0
+    for e in cache._entries.values():
+        for obj in e._objects:
+            if hasattr(obj, "groups"):
+                total += obj.nbytes
+            elif hasattr(obj, "components"):
+                per = {"f2": 2, "f4": 4, "u2": 2}[obj.dtype]
+                total += int(np.prod(obj.size)) * obj.components * per
+            else:
+                total += obj.size
+    assert cache.nbytes == total == cache.stats()["bytes"]
+    # LRU eviction under a budget: only about one state fits
+    one_state = sum(e.nbytes for e in cache._entries.values() if e.key[2] == TF2.key)
+    small = IlluminationCache(ctx, programs, int(one_state * 1.5), lao_directions_per_step=8)
+    a = small.state(vg, TF, params, la, needs)
+    a.converge()
+    b = small.state(vg, TF2, params, la, needs)  # does not fit next to a: a's entries go
+    assert small.stats()["evictions"] >= 1 and small.nbytes <= small.budget_bytes
+    b.converge()  # b's entries were never evicted
+    with pytest.raises(StateEvicted):
+        a.refine()
+    # a state larger than the budget is kept while in use
+    tiny = IlluminationCache(ctx, programs, 1, lao_directions_per_step=8)
+    c = tiny.state(vg, TF, params, la, needs)
+    c.converge()
+    assert tiny.nbytes > tiny.budget_bytes and tiny.stats()["evictions"] == 0
+    tiny.state(vg, TF, params, lb, needs)  # old light's shadow/scatter may go, LAO is pinned
+    assert tiny.stats()["evictions"] == 2
+    for c_ in (cache, small, tiny):
+        c_.drop_volume(vg)
+        assert c_.nbytes == 0
