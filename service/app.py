@@ -81,7 +81,8 @@ def _load_demo(store: VolumeStore) -> None:
 @asynccontextmanager
 async def lifespan(app: FastAPI):
     state: AppState = app.state.voxlight
-    logging.getLogger("uvicorn.access").addFilter(_RedactKey())
+    for name in ("uvicorn.access", "uvicorn.error"):  # the WebSocket lines go to uvicorn.error
+        logging.getLogger(name).addFilter(_RedactKey())
     s = state.settings
     await anyio.to_thread.run_sync(state.store.load_all)
     if s.demo:

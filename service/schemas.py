@@ -53,6 +53,7 @@ class RenderParams(BaseModel):
     seed: int = Field(0, ge=0, le=2**31 - 1)
     background: str = Field("#000000", description="#rrggbb or #rrggbbaa")
     samples_per_voxel: float = Field(1.0, ge=0.25, le=8)
+    skip_empty: bool = Field(True, description="empty-space skipping (off only for comparisons)")
     # illumination (view-independent; part of the cache key)
     lao_directions: int = Field(32, ge=1, le=256)
     lao_radius_mm: float | None = Field(None, gt=0, le=500)
@@ -64,10 +65,10 @@ class RenderParams(BaseModel):
     emission: bool = Field(False, description="LAO with emission")
     emission_strength: float = Field(1.0, ge=0, le=100)
     # shading intensities (per frame)
-    ambient: float = Field(0.35, ge=0, le=10)
-    diffuse: float = Field(0.75, ge=0, le=10)
-    specular: float = Field(0.25, ge=0, le=10)
-    shininess: float = Field(32.0, ge=1, le=1024)
+    ambient: float | None = Field(None, ge=0, le=10, description="default: the transfer function's")
+    diffuse: float | None = Field(None, ge=0, le=10, description="default: the transfer function's")
+    specular: float | None = Field(None, ge=0, le=10, description="default: the transfer function's")
+    shininess: float | None = Field(None, ge=1, le=1024, description="default: the TF's specular power")
     light_intensity: float = Field(1.0, ge=0, le=100)
     scattering_intensity: float = Field(1.0, ge=0, le=100)
     self_emission: float = Field(0.0, ge=0, le=100)
@@ -172,8 +173,12 @@ def to_request(params: RenderParams, volume: Volume, *, frame_budget_ms: float |
                 shadow_size=shadow, segment_length_mm=params.segment_length_mm,
                 scatter_directions=params.scatter_directions, anisotropy=params.anisotropy,
                 emission=params.emission, emission_strength=params.emission_strength),
-            shading=Shading(ambient=params.ambient, diffuse=params.diffuse, specular=params.specular,
-                            shininess=params.shininess, light_intensity=params.light_intensity,
+            skip_empty=params.skip_empty,
+            shading=Shading(ambient=_or(params.ambient, getattr(tf, "ambient", 0.35)),
+                            diffuse=_or(params.diffuse, getattr(tf, "diffuse", 0.75)),
+                            specular=_or(params.specular, getattr(tf, "specular", 0.25)),
+                            shininess=_or(params.shininess, getattr(tf, "specular_power", 32.0)),
+                            light_intensity=params.light_intensity,
                             scattering=params.scattering_intensity, emission=params.self_emission),
             refine_steps=params.steps if steps is None else steps,
             converge=params.converge,
@@ -181,6 +186,10 @@ def to_request(params: RenderParams, volume: Volume, *, frame_budget_ms: float |
         )
     except ValueError as exc:
         raise ParameterError(str(exc)) from None
+
+
+def _or(value, default):
+    return default if value is None else value
 
 
 class VolumeOut(BaseModel):

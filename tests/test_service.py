@@ -1,0 +1,506 @@
+"""HTTP tests against a real uvicorn server (a subprocess on 127.0.0.1) and the real renderer.
+
+You should see: uploads of every format answered 201 and rendered, frames
+refining until `X-Converged: true`, camera changes keeping the refinement,
+light changes restarting it (and a return being a cache hit), 503 + Retry-After
+under a flood, a JSON 4xx naming the problem for every bad input, the API key
+enforced when set, and uploads surviving a restart.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import gzip
+import importlib.util
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.http
+
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+SMALL = {"width": 32, "height": 32}
+ILLUMINATION = importlib.util.find_spec("voxlight.gpu.illumination.cache") is not None
+needs_illumination = pytest.mark.skipif(not ILLUMINATION, reason="the illumination passes are not in this tree yet")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """`python -m voxlight.service.app` with VOXLIGHT_* settings, on a free port."""
+
+    def __init__(self, data_dir: Path, log_path: Path, **settings) -> None:
+        self.data_dir = data_dir
+        self.log_path = log_path
+        self.settings = settings
+        self.proc: subprocess.Popen | None = None
+        self.port = 0
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self, timeout: float = 90.0) -> "Server":
+        self.port = _free_port()
+        env = {k: v for k, v in os.environ.items() if not k.startswith("VOXLIGHT_")}
+        env.update({"VOXLIGHT_HOST": "127.0.0.1", "VOXLIGHT_PORT": str(self.port),
+                    "VOXLIGHT_DATA_DIR": str(self.data_dir), "VOXLIGHT_LOG_LEVEL": "info"})
+        env.update({f"VOXLIGHT_{k.upper()}": str(v) for k, v in self.settings.items()})
+        self._log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen([sys.executable, "-m", "voxlight.service.app"], env=env,
+                                     stdout=self._log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited ({self.proc.returncode}):\n{self.log_path.read_text()[-3000:]}")
+            try:
+                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            time.sleep(0.1)
+        self.stop()
+        raise RuntimeError(f"server did not start:\n{self.log_path.read_text()[-3000:]}")
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self.proc = None
+        self._log.close()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    d = tmp_path_factory.mktemp("service")
+    s = Server(d / "data", d / "server.log", idle_refine="false", max_upload_bytes=8 << 20,
+               max_voxels=8_000_000).start()
+    yield s
+    s.stop()
+
+
+@pytest.fixture()
+def client(server):
+    with httpx.Client(base_url=server.url, timeout=120) as c:
+        yield c
+
+
+def refinement(resp: httpx.Response) -> tuple[int, int, bool]:
+    h = resp.headers
+    return int(h["x-refinement-step"]), int(h["x-refinement-total"]), h["x-converged"] == "true"
+
+
+def assert_problem(resp: httpx.Response, status: int, *words: str) -> None:
+    assert resp.status_code == status, (resp.status_code, resp.text)
+    assert resp.headers["content-type"].startswith("application/json")
+    detail = resp.json()["detail"]
+    assert isinstance(detail, str) and detail
+    for w in words:
+        assert w.lower() in detail.lower(), detail
+
+
+# --------------------------------------------------------------------------- volume files
+def _phantom(shape=(20, 24, 28)) -> np.ndarray:
+    """[x, y, z] int16 'HU': air with a dense ball and a brighter core."""
+    x, y, z = np.meshgrid(*(np.linspace(-1, 1, n) for n in shape), indexing="ij")
+    r = np.sqrt(x * x + y * y + z * z)
+    a = np.full(shape, -1000, np.int16)
+    a[r < 0.8] = 300
+    a[r < 0.3] = 1500
+    return a
+
+
+def make_files(tmp: Path) -> dict[str, Path]:
+    import nibabel as nib
+    import nrrd
+    import SimpleITK as sitk
+
+    a = _phantom()
+    out: dict[str, Path] = {}
+    img = nib.Nifti1Image(a, np.diag([1.5, 1.2, 1.0, 1.0]))
+    out["nii"] = tmp / "ball.nii"
+    nib.save(img, out["nii"])
+    out["nii.gz"] = tmp / "ball.nii.gz"
+    nib.save(img, out["nii.gz"])
+    out["nrrd"] = tmp / "ball.nrrd"
+    nrrd.write(str(out["nrrd"]), a, {"space": "left-posterior-superior",
+                                      "space directions": np.diag([1.0, 1.0, 2.0]), "space origin": [0, 0, 0]})
+    nhdr_dir = tmp / "nhdr"
+    nhdr_dir.mkdir()
+    nrrd.write(str(nhdr_dir / "ball.nhdr"), a, {"space": "left-posterior-superior",
+                                                 "space directions": np.diag([1.0, 1.0, 1.0])},
+               detached_header=True)
+    out["nhdr.zip"] = _zip(tmp / "nhdr.zip", nhdr_dir)
+    im = sitk.GetImageFromArray(np.ascontiguousarray(a.transpose(2, 1, 0)))  # sitk wants [z, y, x]
+    im.SetSpacing((1.0, 1.0, 1.5))
+    out["mha"] = tmp / "ball.mha"
+    sitk.WriteImage(im, str(out["mha"]))
+    mhd_dir = tmp / "mhd"
+    mhd_dir.mkdir()
+    sitk.WriteImage(im, str(mhd_dir / "ball.mhd"))
+    out["mhd.zip"] = _zip(tmp / "mhd.zip", mhd_dir)
+    raw_dir = tmp / "raw"
+    raw_dir.mkdir()
+    a.transpose(2, 1, 0).astype("<i2").tofile(raw_dir / "ball.raw")
+    (raw_dir / "ball.json").write_text(json.dumps({
+        "data_file": "ball.raw", "dims_xyz": list(a.shape), "dtype": "int16", "endianness": "little",
+        "spacing_mm": [1, 1, 1], "modality": "CT"}))
+    out["raw.zip"] = _zip(tmp / "raw.zip", raw_dir)
+    dcm_dir = tmp / "dicom"
+    _dicom_series(dcm_dir, a)
+    out["dicom.zip"] = _zip(tmp / "dicom.zip", dcm_dir)
+    return out
+
+
+def _zip(path: Path, folder: Path) -> Path:
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        for f in sorted(folder.rglob("*")):
+            zf.write(f, f.relative_to(folder).as_posix())
+    return path
+
+
+def _dicom_series(folder: Path, a: np.ndarray) -> None:
+    from pydicom.dataset import FileDataset, FileMetaDataset
+    from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
+
+    folder.mkdir()
+    series, study = generate_uid(), generate_uid()
+    for k in range(a.shape[2]):
+        meta = FileMetaDataset()
+        meta.MediaStorageSOPClassUID = CTImageStorage
+        meta.MediaStorageSOPInstanceUID = generate_uid()
+        meta.TransferSyntaxUID = ExplicitVRLittleEndian
+        ds = FileDataset(str(folder / f"s{k:03d}.dcm"), {}, file_meta=meta, preamble=b"\0" * 128)
+        ds.SOPClassUID, ds.SOPInstanceUID = CTImageStorage, meta.MediaStorageSOPInstanceUID
+        ds.Modality, ds.StudyInstanceUID, ds.SeriesInstanceUID = "CT", study, series
+        ds.PatientName = "Doe^Jane"  # must never reach a log line
+        ds.InstanceNumber = k + 1
+        ds.ImagePositionPatient = [0.0, 0.0, 2.0 * k]
+        ds.ImageOrientationPatient = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+        ds.PixelSpacing = [1.0, 1.0]
+        ds.SliceThickness = 2.0
+        ds.Rows, ds.Columns = a.shape[1], a.shape[0]
+        ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
+        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 0
+        ds.RescaleSlope, ds.RescaleIntercept = 1.0, -1024.0
+        ds.PixelData = (a[:, :, k].T.astype(np.int32) + 1024).astype(np.uint16).tobytes()
+        ds.save_as(str(folder / f"s{k:03d}.dcm"), enforce_file_format=True)
+
+
+def upload(client: httpx.Client, path: Path, name: str | None = None) -> httpx.Response:
+    with open(path, "rb") as f:
+        return client.post("/volumes", files={"file": (name or path.name, f)})
+
+
+# --------------------------------------------------------------------------- tests
+def test_demo_listed_and_renders(client):
+    vols = client.get("/volumes").json()
+    assert any(v["id"] == "demo" for v in vols)
+    demo = client.get("/volumes/demo").json()
+    assert demo["modality"] == "CT" and len(demo["shape"]) == 3
+    r = client.get("/volumes/demo/render", params={**SMALL, "mode": "diffuse"})
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    assert r.content[:8] == b"\x89PNG\r\n\x1a\n"
+    step, total, conv = refinement(r)
+    assert conv and step >= total
+    timing = r.headers["server-timing"]
+    for stage in ("queue", "illumination", "raycast", "encode"):
+        assert f"{stage};dur=" in timing
+
+
+@pytest.mark.parametrize("fmt,magic", [("jpeg", b"\xff\xd8"), ("webp", b"RIFF")])
+def test_lossy_formats(client, fmt, magic):
+    r = client.get("/volumes/demo/render", params={**SMALL, "format": fmt, "quality": 60})
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == f"image/{fmt}" and r.content.startswith(magic)
+
+
+def test_upload_every_format_and_render(client, server, tmp_path):
+    files = make_files(tmp_path)
+    ids = []
+    for kind, path in files.items():
+        r = upload(client, path)
+        assert r.status_code == 201, (kind, r.text)
+        rec = r.json()
+        assert rec["shape"] == [20, 24, 28] and rec["id"], (kind, rec)
+        assert client.get(f"/volumes/{rec['id']}").json()["shape"] == rec["shape"]
+        img = client.get(f"/volumes/{rec['id']}/render", params={**SMALL, "mode": "diffuse"})
+        assert img.status_code == 200, (kind, img.text)
+        ids.append(rec["id"])
+        assert (server.data_dir / rec["id"] / "meta.json").is_file()
+    assert rec["modality"] == "CT"  # the DICOM series
+    listed = {v["id"] for v in client.get("/volumes").json()}
+    assert set(ids) <= listed
+    # logs carry no patient data and no file names
+    log = server.log_path.read_text(errors="replace")
+    assert "Doe" not in log and "ball" not in log
+    # delete removes from the list, the disk and the renderer
+    victim = ids[0]
+    assert client.delete(f"/volumes/{victim}").status_code == 204
+    assert not (server.data_dir / victim).exists()
+    assert_problem(client.get(f"/volumes/{victim}/render"), 404, victim)
+    assert_problem(client.delete(f"/volumes/{victim}"), 404)
+
+
+@pytest.mark.skipif(not (SHARED_DATA / "ct_head_cthead" / "cthead.nii.gz").is_file(),
+                    reason="shared/data not present")
+def test_upload_real_ct_head(client):
+    r = upload(client, SHARED_DATA / "ct_head_cthead" / "cthead.nii.gz")
+    assert r.status_code == 201, r.text
+    assert r.json()["shape"] == [256, 256, 113]
+    img = client.get(f"/volumes/{r.json()['id']}/render", params={"width": 64, "height": 64, "preset": "CT-Bone"})
+    assert img.status_code == 200
+
+
+def test_bad_requests_answer_json_4xx(client, tmp_path):
+    p = {**SMALL}
+    assert_problem(client.get("/volumes/nope/render", params=p), 404, "nope")
+    assert_problem(client.get("/volumes/nope"), 404, "nope")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "width": 5000}), 422, "width")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "height": 8}), 422, "height")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "zoom": 0}), 422, "zoom")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "azimuth": "nan"}), 422, "azimuth")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "light_elevation": "inf"}), 422,
+                   "light_elevation")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "quality": 0}), 422, "quality")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "format": "gif"}), 422, "format")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "mode": "xray"}), 422, "mode")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "widht": 40}), 422, "widht")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "preset": "CT-Nope"}), 422, "preset")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "shadow_size": 1000}), 422, "shadow_size")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "background": "red"}), 422, "background")
+    assert_problem(client.post("/volumes/demo/render", json={**p, "tf": {"points": [[0, 1, 1]]}}), 422,
+                   "transfer function")
+    assert_problem(client.post("/volumes/demo/render", json={**p, "tf": {"pts": []}}), 422, "transfer function")
+    assert_problem(client.post("/volumes/demo/render", content=b"{not json",
+                               headers={"content-type": "application/json"}), 422)
+    assert_problem(client.post("/volumes/demo/render", json={**p, "clip_min": [0, 0, 2]}), 422, "clip")
+    # uploads
+    (tmp_path / "notes.txt").write_text("hello")
+    assert_problem(upload(client, tmp_path / "notes.txt"), 415, ".txt")
+    (tmp_path / "x.nhdr").write_text("NRRD0004\n")
+    assert_problem(upload(client, tmp_path / "x.nhdr"), 415, "zip")
+    (tmp_path / "junk.nii.gz").write_bytes(gzip.compress(b"this is not nifti" * 10))
+    assert_problem(upload(client, tmp_path / "junk.nii.gz"), 400, "nifti")
+    (tmp_path / "junk.zip").write_bytes(b"PK\x03\x04 not really")
+    assert_problem(upload(client, tmp_path / "junk.zip"), 400, "zip")
+    big = tmp_path / "big.nii"
+    big.write_bytes(b"\0" * (9 << 20))
+    assert_problem(upload(client, big), 413, "limit")
+    import nibabel as nib
+    many = tmp_path / "many.nii.gz"
+    nib.save(nib.Nifti1Image(np.zeros((220, 220, 200), np.int16), np.eye(4)), many)
+    assert_problem(upload(client, many), 413, "voxels")
+    assert_problem(client.post("/volumes", files={"other": ("a.nii", b"x")}), 422, "file")
+    assert_problem(client.post("/volumes", content=b"x", headers={"content-type": "application/octet-stream"}),
+                   415, "multipart")
+    assert_problem(client.delete("/volumes/demo"), 409, "demo")
+    # the service is still fine
+    assert client.get("/volumes/demo/render", params=p).status_code == 200
+
+
+def test_service_routes(client):
+    presets = client.get("/presets").json()
+    names = {p["name"] for p in presets}
+    assert "CT-Bone" in names and "MR-Default" in names
+    assert client.get("/presets/ct-bone").json()["points"]
+    assert client.get("/healthz").json() == {"status": "ok"}
+    ready = client.get("/readyz")
+    assert ready.status_code == 200 and ready.json()["ready"] is True
+    client.get("/volumes/demo/render", params=SMALL)
+    m = client.get("/metrics")
+    assert m.status_code == 200 and m.headers["content-type"].startswith("text/plain")
+    for name in ("voxlight_stage_seconds_bucket", 'stage="raycast"', 'stage="encode"', "voxlight_queue_depth",
+                 "voxlight_illumination_cache", "voxlight_gpu_bytes"):
+        assert name in m.text, name
+    assert client.get("/stats").json()["renderer"]["gpu_bytes"] > 0
+    assert "/volumes/{volume_id}/render" in client.get("/openapi.json").json()["paths"]
+    assert client.get("/docs").status_code == 200
+    page = client.get("/")
+    assert page.status_code == 200 and "viewer.js" in page.text
+    assert client.get("/static/viewer.js").status_code == 200
+    assert client.get("/static/../app.py").status_code == 404
+
+
+def test_stream_ends_with_a_converged_frame(client):
+    with client.stream("GET", "/volumes/demo/stream", params={**SMALL, "mode": "diffuse"}) as r:
+        assert r.status_code == 200
+        assert r.headers["content-type"].startswith("multipart/x-mixed-replace")
+        body = r.read()
+    parts = [p for p in body.split(b"--voxlightframe") if b"Content-Type: image/png" in p]
+    assert len(parts) >= 1 and b"X-Converged: true" in parts[-1]
+
+
+@needs_illumination
+def test_refines_until_converged_and_stream(client):
+    p = {**SMALL, "mode": "lao", "lao_directions": 8, "lao_radius_mm": 11.0, "session": "refine"}
+    steps, conv = [], False
+    for _ in range(100):
+        r = client.get("/volumes/demo/render", params=p)
+        assert r.status_code == 200, r.text
+        step, total, conv = refinement(r)
+        steps.append(step)
+        if conv:
+            break
+    assert conv, steps
+    assert steps == sorted(steps) and steps[-1] > steps[0] and steps[-1] >= total > 0
+    # a converged state stays converged
+    assert refinement(client.get("/volumes/demo/render", params=p))[2]
+    # the stream of a fresh state pushes several frames and ends converged
+    q = {**p, "lao_radius_mm": 12.0, "session": "stream"}
+    with client.stream("GET", "/volumes/demo/stream", params=q) as r:
+        body = r.read()
+    parts = [x for x in body.split(b"--voxlightframe") if b"Content-Type: image/png" in x]
+    assert len(parts) >= 2 and b"X-Converged: true" in parts[-1] and b"X-Converged: false" in parts[0]
+
+
+@needs_illumination
+def test_camera_change_keeps_illumination(client):
+    p = {**SMALL, "mode": "lao", "lao_directions": 16, "lao_radius_mm": 13.0}
+    s1 = refinement(client.get("/volumes/demo/render", params=p))
+    s2 = refinement(client.get("/volumes/demo/render", params=p))
+    s3 = refinement(client.get("/volumes/demo/render", params={**p, "azimuth": 70, "elevation": 20, "zoom": 1.5}))
+    assert s1[0] < s2[0] <= s3[0], (s1, s2, s3)  # the orbit did not reset the refinement
+
+
+@needs_illumination
+def test_light_change_restarts_scattering_and_return_is_a_cache_hit(client):
+    p = {**SMALL, "mode": "scattering", "scatter_directions": 8, "shadow_size": 32,
+         "light_azimuth": 30, "light_elevation": 20}
+    a = [refinement(client.get("/volumes/demo/render", params=p)) for _ in range(3)]
+    assert a[0][0] < a[-1][0]
+    b = refinement(client.get("/volumes/demo/render", params={**p, "light_azimuth": 120}))
+    assert b[0] < a[-1][0], (a, b)  # a new light starts again
+    hits = client.get("/stats").json()["renderer"]["cache"].get("hits", 0)
+    back = refinement(client.get("/volumes/demo/render", params=p))
+    assert back[0] >= a[-1][0], (a, back)  # the earlier light's state was kept
+    assert client.get("/stats").json()["renderer"]["cache"].get("hits", 0) > hits
+
+
+def test_websocket_frames(server):
+    import websockets.sync.client as wsc
+
+    with wsc.connect(server.url.replace("http", "ws") + "/volumes/demo/ws") as ws:
+        ws.send(json.dumps({**SMALL, "mode": "diffuse", "format": "jpeg", "interactive": True, "seq": 1}))
+        status = json.loads(ws.recv(timeout=60))
+        assert status["type"] == "frame" and status["seq"] == 1 and status["interactive"] is True
+        assert ws.recv(timeout=60)[:2] == b"\xff\xd8"
+        ws.send(json.dumps({"width": 5000}))
+        err = json.loads(ws.recv(timeout=60))
+        assert err["type"] == "error" and "width" in err["detail"]
+        ws.send(json.dumps({**SMALL, "mode": "diffuse", "seq": 2}))
+        status = json.loads(ws.recv(timeout=60))
+        assert status["converged"] and status["seq"] == 2
+        assert ws.recv(timeout=60)[:4] == b"\x89PNG"
+
+
+def test_flooded_queue_answers_503_at_once(tmp_path):
+    s = Server(tmp_path / "data", tmp_path / "server.log", queue_size=1, idle_refine="false").start()
+    try:
+        async def flood():
+            async with httpx.AsyncClient(base_url=s.url, timeout=120) as c:
+                reqs = [c.get("/volumes/demo/render",
+                              params={"width": 384, "height": 384, "mode": "diffuse", "azimuth": i})
+                        for i in range(12)]
+                t0 = time.perf_counter()
+                return await asyncio.gather(*reqs), time.perf_counter() - t0
+
+        answers, _ = asyncio.run(flood())
+        codes = [r.status_code for r in answers]
+        assert 503 in codes and 200 in codes, codes
+        rejected = next(r for r in answers if r.status_code == 503)
+        assert rejected.headers["retry-after"] and "queue" in rejected.json()["detail"]
+
+        async def sessions():
+            async with httpx.AsyncClient(base_url=s.url, timeout=120) as c:
+                blocker = asyncio.create_task(
+                    c.get("/volumes/demo/render", params={"width": 512, "height": 512, "mode": "diffuse"}))
+                await asyncio.sleep(0.05)
+                older = asyncio.create_task(c.get("/volumes/demo/render", params={**SMALL, "session": "v1"}))
+                await asyncio.sleep(0.05)
+                newer = asyncio.create_task(
+                    c.get("/volumes/demo/render", params={**SMALL, "session": "v1", "azimuth": 10}))
+                return await blocker, await older, await newer
+
+        blocker, older, newer = asyncio.run(sessions())
+        assert blocker.status_code == 200 and newer.status_code == 200
+        assert older.status_code == 409 and "superseded" in older.json()["detail"]
+    finally:
+        s.stop()
+
+
+def test_api_key_and_cors(tmp_path):
+    s = Server(tmp_path / "data", tmp_path / "server.log", api_key="s3cret", idle_refine="false",
+               cors_origins="http://viewer.example").start()
+    try:
+        with httpx.Client(base_url=s.url, timeout=60) as c:
+            assert c.get("/healthz").status_code == 200
+            assert_problem(c.get("/volumes"), 401, "api key")
+            assert_problem(c.get("/volumes", headers={"Authorization": "Bearer wrong"}), 401)
+            assert_problem(c.get("/metrics"), 401)
+            assert c.get("/").status_code == 401
+            ok = {"Authorization": "Bearer s3cret"}
+            assert c.get("/volumes", headers=ok).status_code == 200
+            r = c.get("/volumes/demo/render", params={**SMALL, "api_key": "s3cret"})
+            assert r.status_code == 200
+            page = c.get("/", params={"api_key": "s3cret"})
+            assert page.status_code == 200 and "voxlight_api_key" in page.headers.get("set-cookie", "")
+            pre = c.options("/volumes", headers={"Origin": "http://viewer.example",
+                                                 "Access-Control-Request-Method": "GET",
+                                                 "Access-Control-Request-Headers": "authorization"})
+            assert pre.headers.get("access-control-allow-origin") == "http://viewer.example"
+            r = c.get("/volumes", headers={**ok, "Origin": "http://evil.example"})
+            assert "access-control-allow-origin" not in r.headers
+        import websockets.sync.client as wsc
+        from websockets.exceptions import ConnectionClosed, InvalidStatus
+
+        with pytest.raises((ConnectionClosed, InvalidStatus)):
+            with wsc.connect(s.url.replace("http", "ws") + "/volumes/demo/ws") as ws:
+                ws.send(json.dumps(SMALL))
+                ws.recv(timeout=30)
+        with wsc.connect(s.url.replace("http", "ws") + "/volumes/demo/ws?api_key=s3cret") as ws:
+            ws.send(json.dumps({**SMALL, "mode": "diffuse"}))
+            assert json.loads(ws.recv(timeout=60))["type"] == "frame"
+        assert "s3cret" not in s.log_path.read_text(errors="replace")
+    finally:
+        s.stop()
+
+
+def test_restart_keeps_uploads(tmp_path):
+    files = make_files(tmp_path)
+    data = tmp_path / "data"
+    s = Server(data, tmp_path / "a.log", idle_refine="false").start()
+    try:
+        with httpx.Client(base_url=s.url, timeout=60) as c:
+            rec = upload(c, files["nrrd"]).json()
+            img1 = c.get(f"/volumes/{rec['id']}/render", params={**SMALL, "mode": "diffuse"}).content
+    finally:
+        s.stop()
+    s = Server(data, tmp_path / "b.log", idle_refine="false").start()
+    try:
+        with httpx.Client(base_url=s.url, timeout=60) as c:
+            listed = {v["id"]: v for v in c.get("/volumes").json()}
+            assert rec["id"] in listed and listed[rec["id"]]["shape"] == rec["shape"]
+            assert listed[rec["id"]]["name"] == "ball"
+            r = c.get(f"/volumes/{rec['id']}/render", params={**SMALL, "mode": "diffuse"})
+            assert r.status_code == 200 and r.content == img1
+    finally:
+        s.stop()

@@ -1,0 +1,168 @@
+"""Batch client of a running voxlight service (`voxlight render --server URL ...`).
+
+    render_via_server("http://127.0.0.1:8000", "scan.nii.gz", "out.png", {"mode": "lao", "converge": True})
+    render_via_server(url, args)          # an argparse.Namespace of `voxlight render`
+
+The input is a volume id known to the service (e.g. ``demo``) or a local
+file/folder, which is uploaded first (a folder, e.g. a DICOM series, is sent
+as a zip).  Frames are requested with ``POST /volumes/{id}/render``; a 503
+(queue full) is retried after its Retry-After.  Each written frame prints one
+JSON line, like the in-process `voxlight render`.  The API key comes from
+``api_key=`` or the environment variable ``VOXLIGHT_API_KEY``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import httpx
+
+
+class ServerError(RuntimeError):
+    """The service refused a request; the message carries its `detail`."""
+
+
+def _detail(resp: httpx.Response) -> str:
+    try:
+        return str(resp.json().get("detail", resp.text))
+    except ValueError:
+        return resp.text[:300]
+
+
+def _hex(rgba) -> str:
+    vals = list(rgba) + [1.0] * (4 - len(rgba))
+    return "#" + "".join(f"{round(max(0.0, min(1.0, float(v))) * 255):02x}" for v in vals[:4])
+
+
+def params_from_args(args: argparse.Namespace) -> dict:
+    """The `voxlight render` options as the service's render JSON."""
+    w, h = args.size
+    p = {
+        "mode": args.mode, "width": w, "height": h, "azimuth": args.azimuth,
+        "elevation": args.elevation, "zoom": args.zoom, "pan_x": args.pan[0], "pan_y": args.pan[1],
+        "projection": args.projection, "light_azimuth": args.light_azimuth,
+        "light_elevation": args.light_elevation, "background": _hex(args.background),
+        "samples_per_voxel": args.samples_per_voxel, "seed": args.seed, "skip_empty": not args.no_skip,
+        "lao_directions": args.lao_directions, "lao_radius_mm": args.lao_radius,
+        "shadow_size": args.shadow_size, "segment_length_mm": args.segment_length,
+        "scatter_directions": args.scatter_directions, "anisotropy": args.anisotropy,
+        "emission": args.emission is not None,
+        "emission_strength": args.emission if args.emission is not None else 1.0,
+        "quality": args.quality, "converge": bool(args.converge),
+        "steps": args.steps if args.steps is not None else 1,
+    }
+    if args.preset:
+        p["preset"] = args.preset
+    if args.tf:
+        from .transfer import load_tf
+
+        p["tf"] = load_tf(args.tf).to_json()
+    return {k: v for k, v in p.items() if v is not None}
+
+
+class Client:
+    def __init__(self, url: str, api_key: str | None = None, timeout: float = 600.0) -> None:
+        key = api_key if api_key is not None else os.environ.get("VOXLIGHT_API_KEY")
+        headers = {"Authorization": f"Bearer {key}"} if key else {}
+        self.http = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout)
+
+    def close(self) -> None:
+        self.http.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _request(self, method: str, path: str, retries: int = 60, **kw) -> httpx.Response:
+        for _ in range(retries):
+            try:
+                resp = self.http.request(method, path, **kw)
+            except httpx.TransportError as exc:
+                raise ServerError(f"cannot reach the service at {self.http.base_url}: {exc}") from None
+            if resp.status_code == 503 and "retry-after" in resp.headers:
+                time.sleep(min(10.0, float(resp.headers["retry-after"] or 1)))
+                continue
+            if resp.status_code >= 400:
+                raise ServerError(f"{method} {path}: {resp.status_code} {_detail(resp)}")
+            return resp
+        raise ServerError(f"{method} {path}: the service stayed busy (503)")
+
+    def volumes(self) -> list[dict]:
+        return self._request("GET", "/volumes").json()
+
+    def upload(self, path: str | os.PathLike) -> dict:
+        p = Path(path)
+        if p.is_dir():  # a DICOM series (or a header + data file): send the folder as one zip
+            buf = io.BytesIO()
+            with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+                for f in sorted(p.rglob("*")):
+                    if f.is_file():
+                        zf.write(f, f.relative_to(p).as_posix())
+            files = {"file": (p.name + ".zip", buf.getvalue(), "application/zip")}
+            return self._request("POST", "/volumes", retries=1, files=files).json()
+        with open(p, "rb") as f:
+            return self._request("POST", "/volumes", retries=1,
+                                 files={"file": (p.name, f, "application/octet-stream")}).json()
+
+    def render(self, volume_id: str, params: dict) -> tuple[bytes, dict]:
+        """One frame; returns (image bytes, refinement/timing headers)."""
+        resp = self._request("POST", f"/volumes/{volume_id}/render", json=params)
+        h = resp.headers
+        info = {"step": int(h.get("x-refinement-step", 0)), "total": int(h.get("x-refinement-total", 0)),
+                "converged": h.get("x-converged") == "true", "server_timing": h.get("server-timing", "")}
+        return resp.content, info
+
+
+def _outputs(path: str, n: int) -> list[Path]:
+    out = Path(path)
+    if n <= 1:
+        return [out]
+    return [out.with_name(f"{out.stem}_{i:03d}{out.suffix}") for i in range(n)]
+
+
+def render_via_server(url: str, source, out_path: str | None = None, params: dict | None = None, *,
+                      api_key: str | None = None, turntable: int = 0) -> int:
+    """Render `source` (a volume id or a local file/folder to upload) to `out_path`.
+
+    `source` may also be the argparse.Namespace of `voxlight render`.  Returns
+    an exit code (0 ok); errors raise ServerError (a RuntimeError) or
+    ValueError with the service's message.
+    """
+    if isinstance(source, argparse.Namespace):
+        args = source
+        source, out_path, params = args.input, args.output, params_from_args(args)
+        turntable = args.turntable
+    if out_path is None:
+        raise ValueError("an output path is needed")
+    params = dict(params or {})
+    fmt = Path(out_path).suffix.lstrip(".").lower() or "png"
+    fmt = {"jpg": "jpeg"}.get(fmt, fmt)
+    if fmt not in ("png", "jpeg", "webp"):
+        raise ValueError(f"output must end in .png, .jpg or .webp, got {out_path!r}")
+    params["format"] = fmt
+    with Client(url, api_key=api_key) as client:
+        src = Path(str(source))
+        if src.exists():
+            volume_id = client.upload(src)["id"]
+        else:
+            volume_id = str(source)
+        outputs = _outputs(out_path, turntable)
+        base_az = float(params.get("azimuth", 0.0))
+        for i, out in enumerate(outputs):
+            p = dict(params)
+            if len(outputs) > 1:
+                p["azimuth"] = base_az + 360.0 * i / len(outputs)
+            body, info = client.render(volume_id, p)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_bytes(body)
+            print(json.dumps({"output": str(out), "volume": volume_id, **info}), file=sys.stdout)
+    return 0
