@@ -126,12 +126,16 @@
 
   // One frame in flight: the newest state goes out when the previous frame lands.
   let lightDragging = false;
-  function interactive() { pendingInteractive = true; wantStill = false; pump(); }
-  function still() { pendingInteractive = false; wantStill = true; pump(); }
+  function interactive() { pendingInteractive = true; wantStill = false; unconverged(); pump(); }
+  function still() { pendingInteractive = false; wantStill = true; setProgress(0, 1, false, true); pump(); }
   function pump() {
     if (inFlight) return;
     if (pendingInteractive) { pendingInteractive = false; send(message(true, lightDragging)); }
-    else if (wantStill) { wantStill = false; send(message(false)); setProgress(0, 1, false, true); }
+    else if (wantStill) { wantStill = false; send(message(false)); }
+  }
+  function unconverged() {
+    img.dataset.converged = "false";
+    $("progress").dataset.converged = "false";
   }
 
   function showFrame(blob, m) {
