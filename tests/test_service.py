@@ -494,7 +494,7 @@ def test_restart_keeps_uploads(tmp_path):
             img1 = c.get(f"/volumes/{rec['id']}/render", params={**SMALL, "mode": "diffuse"}).content
     finally:
         s.stop()
-    s = Server(data, tmp_path / "b.log", idle_refine="false").start()
+    s = Server(data, tmp_path / "b.log", idle_refine="true").start()
     try:
         with httpx.Client(base_url=s.url, timeout=60) as c:
             listed = {v["id"]: v for v in c.get("/volumes").json()}
@@ -502,5 +502,38 @@ def test_restart_keeps_uploads(tmp_path):
             assert listed[rec["id"]]["name"] == "ball"
             r = c.get(f"/volumes/{rec['id']}/render", params={**SMALL, "mode": "diffuse"})
             assert r.status_code == 200 and r.content == img1
+            if ILLUMINATION:  # idle time refines the most recent state without requests
+                p = {**SMALL, "mode": "lao", "lao_directions": 32}
+                first = refinement(c.get(f"/volumes/{rec['id']}/render", params=p))
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline:
+                    time.sleep(0.3)
+                    later = refinement(c.get(f"/volumes/{rec['id']}/render", params={**p, "steps": 0}))
+                    if later[2]:
+                        break
+                assert later[2] and later[0] > first[0] + 1, (first, later)
     finally:
         s.stop()
+
+
+def test_batch_client(server, tmp_path, capsys):
+    from voxlight.cli import main as cli_main
+    from voxlight.client import ServerError, render_via_server
+
+    files = make_files(tmp_path)
+    out = tmp_path / "out.png"
+    assert render_via_server(server.url, str(files["nii.gz"]), str(out),
+                             {**SMALL, "mode": "lao", "lao_directions": 4, "converge": True}) == 0
+    assert out.read_bytes()[:4] == b"\x89PNG"
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert line["converged"] is True and line["volume"]
+    # a folder (a DICOM series) goes up as a zip; a turntable writes numbered frames
+    assert render_via_server(server.url, str(tmp_path / "dicom"), str(tmp_path / "t.webp"),
+                             {**SMALL, "mode": "diffuse"}, turntable=3) == 0
+    assert all((tmp_path / f"t_{i:03d}.webp").read_bytes()[:4] == b"RIFF" for i in range(3))
+    with pytest.raises(ServerError, match="404"):
+        render_via_server(server.url, "no-such-volume", str(tmp_path / "x.png"), SMALL)
+    # through the CLI: voxlight render demo -o ... --server URL
+    cli_out = tmp_path / "cli.jpg"
+    assert cli_main(["render", "demo", "-o", str(cli_out), "--server", server.url, "--size", "32x32"]) == 0
+    assert cli_out.read_bytes()[:2] == b"\xff\xd8"

@@ -1,0 +1,142 @@
+"""The render queue in-process, with the numpy stand-in renderer (no GL, no HTTP).
+
+You should see: a full queue refuses at once, a newer job of a session
+replaces its waiting one (latest wins), cancelled jobs are skipped, the
+renderer lives on one thread only, and idle time refines the latest state.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import CancelledError
+
+import numpy as np
+import pytest
+
+from voxlight.request import RenderRequest
+from voxlight.service.testing import FakeRenderer
+from voxlight.service.worker import QueueFull, RenderJob, RenderWorker, Superseded, WorkerStopped
+from voxlight.transfer import preset
+from voxlight.volume import Volume
+
+VOL = Volume(np.arange(8 * 9 * 10, dtype=np.float32).reshape(8, 9, 10), (1.0, 1.0, 1.0), "CT")
+TF = preset("CT-Bone")
+
+
+class ThreadCheckingRenderer(FakeRenderer):
+    def __init__(self, gate: threading.Event | None = None, **kw):
+        super().__init__(**kw)
+        self.thread = threading.get_ident()
+        self.gate = gate
+
+    def render(self, key, request):
+        assert threading.get_ident() == self.thread, "renderer used from two threads"
+        if self.gate is not None:
+            self.gate.wait(10)
+        return super().render(key, request)
+
+
+def job(session=None, mode="diffuse", **kw):
+    return RenderJob("v", VOL, RenderRequest(tf=TF, mode=mode, width=16, height=16, **kw), session)
+
+
+@pytest.fixture()
+def gated():
+    gate = threading.Event()
+    w = RenderWorker(lambda: ThreadCheckingRenderer(gate), queue_size=2, idle_refine=False)
+    w.start()
+    yield w, gate
+    gate.set()
+    w.stop()
+
+
+def test_full_queue_refuses_at_once(gated):
+    w, gate = gated
+    first = w.submit(job())
+    time.sleep(0.05)  # the render thread holds `first`
+    waiting = [w.submit(job()), w.submit(job())]
+    t0 = time.perf_counter()
+    with pytest.raises(QueueFull):
+        w.submit(job())
+    assert time.perf_counter() - t0 < 0.05
+    gate.set()
+    for f in [first, *waiting]:
+        assert f.result(10).frame.rgba.shape == (16, 16, 4)
+    assert w.counts["rejected"] == 1
+
+
+def test_latest_wins_per_session(gated):
+    w, gate = gated
+    busy = w.submit(job())
+    time.sleep(0.05)
+    old = w.submit(job("s", seed=1))
+    other = w.submit(job("t"))
+    new = w.submit(job("s", seed=2))  # replaces `old` in place; the queue does not grow
+    with pytest.raises(Superseded):
+        old.result(1)
+    assert w.depth == 2
+    gate.set()
+    assert new.result(10) and other.result(10) and busy.result(10)
+
+
+def test_cancelled_jobs_are_skipped(gated):
+    w, gate = gated
+    w.submit(job())
+    time.sleep(0.05)
+    gone = w.submit(job())
+    assert gone.cancel()
+    kept = w.submit(job())
+    gate.set()
+    kept.result(10)
+    with pytest.raises(CancelledError):
+        gone.result(0)
+    assert w.counts["rendered"] == 2
+
+
+def test_idle_time_refines_the_latest_state():
+    w = RenderWorker(lambda: FakeRenderer(), queue_size=4, idle_refine=True, idle_budget_ms=5)
+    w.start()
+    try:
+        first = w.submit(job(mode="lao", refine_steps=1)).result(10).frame.refinement
+        assert first.step == 1 and not first.converged
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            later = w.submit(job(mode="lao", refine_steps=0)).result(10).frame.refinement
+            if later.converged:
+                break
+            time.sleep(0.05)
+        assert later.converged and w.counts["idle_steps"] > 0
+    finally:
+        w.stop()
+
+
+def test_renderer_start_failure_is_reported():
+    def broken():
+        raise RuntimeError("no EGL")
+
+    w = RenderWorker(broken)
+    w.start()
+    assert not w.ready and "no EGL" in w.error
+    with pytest.raises(WorkerStopped, match="no EGL"):
+        w.submit(job())
+    w.stop()
+
+
+def test_render_errors_reach_the_caller_and_the_thread_survives():
+    class Failing(FakeRenderer):
+        def render(self, key, request):
+            if request.seed == 13:
+                raise ValueError("bad request for the renderer")
+            return super().render(key, request)
+
+    w = RenderWorker(lambda: Failing(), idle_refine=False)
+    w.start()
+    try:
+        with pytest.raises(ValueError, match="bad request"):
+            w.submit(job(seed=13)).result(10)
+        assert w.submit(job()).result(10).frame.refinement.converged
+        assert w.forget_volume("v").result(10) is None
+        assert w.stats()["volumes"] == 0
+    finally:
+        w.stop()
