@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hmac
+
+import anyio
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -63,7 +65,7 @@ VolumeId = Annotated[str, Path(pattern=ID_PATTERN, description=f"volume id ('{DE
 
 
 async def get_record(volume_id: VolumeId, state: StateDep) -> VolumeRecord:
-    rec = state.store.get(volume_id)
+    rec = await anyio.to_thread.run_sync(state.store.lookup, volume_id)
     if rec is None:
         raise HTTPException(404, f"unknown volume {volume_id!r}; GET /volumes lists them")
     return rec

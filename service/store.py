@@ -144,8 +144,45 @@ class VolumeStore:
 
     # --- queries ----------------------------------------------------------
     def get(self, volume_id: str) -> VolumeRecord | None:
+        """The record in memory (no disk access)."""
         with self._lock:
             return self._records.get(volume_id)
+
+    def lookup(self, volume_id: str) -> VolumeRecord | None:
+        """Like get(), but sees the data directory (blocking: call from a thread).
+
+        Replicas that share one data directory (see deploy/) learn of each
+        other's uploads and deletions here.
+        """
+        rec = self.get(volume_id)
+        if volume_id == DEMO_ID or not valid_id(volume_id):
+            return rec
+        d = self.data_dir / volume_id
+        if rec is not None:
+            if d.is_dir():
+                return rec
+            with self._lock:  # deleted by another replica
+                self._records.pop(volume_id, None)
+            return None
+        if not (d / "meta.json").is_file():
+            return None
+        try:
+            rec = self._read_dir(d)
+        except Exception:  # noqa: BLE001 - half-visible or damaged: treat as absent
+            return None
+        with self._lock:
+            return self._records.setdefault(volume_id, rec)
+
+    def refresh(self) -> None:
+        """Pick up volumes added or removed by other replicas (blocking)."""
+        try:
+            names = {d.name for d in self.data_dir.iterdir() if valid_id(d.name)}
+        except OSError:
+            return
+        with self._lock:
+            known = set(self._records)
+        for vid in (names - known) | (known - names - {DEMO_ID}):
+            self.lookup(vid)
 
     def list(self) -> list[VolumeRecord]:
         with self._lock:

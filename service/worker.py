@@ -216,10 +216,11 @@ class RenderWorker:
                 if entry.job is not None:
                     self.counts["failed"] += 1
                     log.warning("render failed: %s: %s", type(exc).__name__, exc)
+                self._refresh_stats(renderer)
                 entry.future.set_exception(exc)
             else:
+                self._refresh_stats(renderer)  # before the answer: a client may ask /stats next
                 entry.future.set_result(result)
-            self._refresh_stats(renderer)
 
     def _render(self, renderer, entry: _Entry, started: float) -> RenderResult:
         job = entry.job

@@ -13,6 +13,7 @@ import logging
 import secrets
 from typing import Annotated
 
+import anyio
 from fastapi import APIRouter, Body, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response, StreamingResponse
 from pydantic import ValidationError
@@ -124,7 +125,7 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
     if not key_ok(websocket, state.settings):
         await websocket.close(code=1008, reason="missing or wrong API key")
         return
-    record = state.store.get(volume_id) if valid_id(volume_id) else None
+    record = await anyio.to_thread.run_sync(state.store.lookup, volume_id) if valid_id(volume_id) else None
     if record is None:
         await websocket.close(code=1008, reason=f"unknown volume {volume_id!r}")
         return

@@ -32,6 +32,7 @@ class _TooLarge(Exception):
 
 @router.get("", summary="List volumes")
 async def list_volumes(state: StateDep) -> list[dict]:
+    await anyio.to_thread.run_sync(state.store.refresh)
     return [r.describe() for r in state.store.list()]
 
 
