@@ -1,3 +1,6 @@
+// Variants: LAO_FORMAT (r16f grey | rgba16f with emission), LAO_EMISSION,
+// LAO_UNIFORM (light contribution distributed evenly along the ray instead of
+// only at the sphere boundary).
 // Local ambient occlusion, one batch of directions [u_dir_first, +u_dir_count)
 // folded into the running average in u_out.  Integral: see
 // gpu/illumination/passes.py (LAO) and tests/illum_reference.py (lao).
@@ -13,7 +16,6 @@ uniform float u_radius_mm;
 uniform int u_nsamples;        // samples per ray (equal steps of u_radius_mm / n)
 uniform int u_dir_first;
 uniform int u_dir_count;
-uniform int u_uniform_contrib; // 0: light at the sphere boundary; 1: distributed evenly along the ray
 uniform float u_emit_strength;
 uniform float u_emit_threshold; // normalised value where emission starts (ramp width 0.05)
 
@@ -38,11 +40,17 @@ void main() {
             emit += exp(-tau) * (1.0 - exp(-s * dt)) * w * c.rgb;
 #endif
             tau += s * dt;
+#ifdef LAO_UNIFORM
             light += exp(-tau);
+#endif
             q += d;
             if (tau > TAU_MAX) break;
         }
-        float a = (u_uniform_contrib != 0) ? light / float(u_nsamples) : exp(-tau);
+#ifdef LAO_UNIFORM
+        float a = light / float(u_nsamples);
+#else
+        float a = exp(-tau);
+#endif
         sum += vec3(a) + u_emit_strength * emit;
     }
     vec3 prev = (u_dir_first > 0) ? imageLoad(u_out, store).rgb : vec3(0.0);

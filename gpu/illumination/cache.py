@@ -138,7 +138,8 @@ class IlluminationCache:
     def __init__(self, ctx: moderngl.Context, programs: ProgramCache, budget_bytes: int, *,
                  lao_directions_per_step: int = 4, scatter_directions_per_step: int = 1,
                  lao_contribution: str = "boundary", emission_threshold: float = passes.EMIT_THRESHOLD,
-                 step_mm: float | None = None, lod_budget_voxels: int | None = None):
+                 step_mm: float | None = None, lod_budget_voxels: int | None = None,
+                 shadow_bias_cells: float = 1.0):
         if lao_contribution not in ("boundary", "uniform"):
             raise ValueError("lao_contribution must be 'boundary' or 'uniform'")
         self.ctx = ctx
@@ -150,6 +151,7 @@ class IlluminationCache:
         self.emission_threshold = float(emission_threshold)
         self.step_mm = step_mm
         self.lod_budget_voxels = lod_budget_voxels
+        self.shadow_bias_cells = float(shadow_bias_cells)
         self._entries: OrderedDict[tuple, _Entry] = OrderedDict()
         self._hits = self._misses = self._evictions = 0
 
@@ -445,8 +447,12 @@ class IlluminationState:
             set_u(program, "u_lao_atlas", unit)
             unit += 1
         if self._shadow is not None:
-            self._shadow.tex.use(unit)
+            sh = self._shadow
+            sh.tex.use(unit)
             set_u(program, "u_shadow_volume", unit)
+            cell_mm = np.asarray(self.vgpu.extent_mm, np.float64) / np.asarray(sh.dims, np.float64)
+            offset_mm = sh.light * self.cache.shadow_bias_cells * float(np.linalg.norm(cell_mm)) / math.sqrt(3.0)
+            set_u(program, "u_shadow_offset_tex", tuple(float(v) for v in offset_mm / self.vgpu.extent_mm))
             unit += 1
         if self._scatter is not None:
             self._scatter.tex.use(unit)

@@ -122,6 +122,8 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs_buf: mod
     defines = {"LAO_FORMAT": fmt}
     if emission:
         defines["LAO_EMISSION"] = 1
+    if uniform_contribution:
+        defines["LAO_UNIFORM"] = 1
     prog = programs.compute("lao.comp", defines)
     _bind_volume(prog, vgpu, tf)
     dirs_buf.bind_to_storage_buffer(1)
@@ -130,7 +132,6 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs_buf: mod
     set_uniform(prog, "u_nsamples", ray_samples(radius_mm, step_mm))
     set_uniform(prog, "u_dir_first", int(first))
     set_uniform(prog, "u_dir_count", int(count))
-    set_uniform(prog, "u_uniform_contrib", int(bool(uniform_contribution)))
     set_uniform(prog, "u_emit_strength", float(emission_strength) if emission else 0.0)
     set_uniform(prog, "u_emit_threshold", float(emission_threshold))
     dispatch(prog, layout)

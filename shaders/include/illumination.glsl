@@ -48,7 +48,11 @@ vec3 ambient_at(vec3 p_tex) {
 
 #ifdef HAS_SHADOW
 uniform sampler3D u_shadow_volume;  // dense, covers the volume box
-float shadow_at(vec3 p_tex) { return textureLod(u_shadow_volume, p_tex, 0.0).r; }
+// Shadow bias: the lookup is moved this far towards the light (texture units;
+// IlluminationCache(shadow_bias_cells=..) shadow cells), so that a surface is
+// not darkened by the coarse shadow cell it shares with the material behind it.
+uniform vec3 u_shadow_offset_tex;
+float shadow_at(vec3 p_tex) { return textureLod(u_shadow_volume, p_tex + u_shadow_offset_tex, 0.0).r; }
 #endif
 
 #ifdef HAS_SCATTER
