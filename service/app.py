@@ -114,8 +114,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     metrics = Metrics()
     store = VolumeStore(settings.data_dir, max_voxels=settings.max_voxels,
                         max_extracted_bytes=settings.max_extracted_bytes)
+    from .frames import encoder
+
     worker = RenderWorker(renderer_factory(settings), queue_size=settings.queue_size,
-                          idle_refine=settings.idle_refine, idle_budget_ms=settings.idle_budget_ms)
+                          idle_refine=settings.idle_refine, idle_budget_ms=settings.idle_budget_ms,
+                          encoder=encoder())
     metrics.bind(worker)
 
     app = FastAPI(title="voxlight", version=__version__, description=DESCRIPTION, lifespan=lifespan)

@@ -21,7 +21,7 @@ MEDIA_TYPES = {"png": "image/png", "jpeg": "image/jpeg", "webp": "image/webp"}
 TIMING_ORDER = ("queue", "illumination", "raycast", "readback", "encode", "total")
 
 
-def _encoder():
+def encoder():
     from ..gpu.encode import encode_image  # numpy + OpenImageIO only: no GL
 
     return encode_image
@@ -70,17 +70,19 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
     t0 = time.perf_counter()
     request = to_request(params, record.volume, frame_budget_ms=state.settings.frame_budget_ms,
                          steps=steps)
-    job = RenderJob(record.id, record.volume, request, session if session is not None else params.session)
+    job = RenderJob(record.id, record.volume, request, session if session is not None else params.session,
+                    image_format=params.format, quality=params.quality)
     result = await asyncio.wrap_future(state.worker.submit(job))
     frame = result.frame
-    t1 = time.perf_counter()
-    encode = _encoder()
-    body = await anyio.to_thread.run_sync(encode, frame.rgba, params.format, params.quality)
-    t2 = time.perf_counter()
+    body, encode_ms = result.body, result.encode_ms
+    if body is None:  # a worker without an encoder
+        t1 = time.perf_counter()
+        body = await anyio.to_thread.run_sync(encoder(), frame.rgba, params.format, params.quality)
+        encode_ms = (time.perf_counter() - t1) * 1e3
     timings = {"queue": result.queue_ms}
     timings.update({k: float(v) for k, v in (frame.timings_ms or {}).items()})
-    timings["encode"] = (t2 - t1) * 1e3
-    timings["total"] = (t2 - t0) * 1e3
+    timings["encode"] = encode_ms
+    timings["total"] = (time.perf_counter() - t0) * 1e3
     state.metrics.observe(timings)
     h, w = frame.rgba.shape[:2]
     return EncodedFrame(body, params.format, w, h, frame.refinement, timings)

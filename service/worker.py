@@ -48,6 +48,9 @@ class RenderJob:
     volume: Volume
     request: RenderRequest
     session: str | None = None
+    image_format: str | None = None
+    """Encode on the render thread too (png|jpeg|webp); None: leave the frame raw."""
+    quality: int = 90
 
 
 @dataclass
@@ -55,6 +58,8 @@ class RenderResult:
     frame: Frame
     queue_ms: float
     render_ms: float
+    body: bytes | None = None
+    encode_ms: float = 0.0
 
 
 @dataclass(eq=False)
@@ -68,8 +73,10 @@ class _Entry:
 class RenderWorker:
     def __init__(self, renderer_factory: Callable[[], Any], *, queue_size: int = 8,
                  idle_refine: bool = True, idle_budget_ms: float = 50.0,
-                 on_result: Callable[[RenderResult], None] | None = None) -> None:
+                 on_result: Callable[[RenderResult], None] | None = None,
+                 encoder: Callable[[Any, str, int], bytes] | None = None) -> None:
         self._factory = renderer_factory
+        self._encoder = encoder
         self.queue_size = queue_size
         self.idle_refine = idle_refine
         self.idle_budget_ms = idle_budget_ms
@@ -235,6 +242,11 @@ class RenderWorker:
         self.counts["rendered"] += 1
         self._idle_pending = not frame.refinement.converged
         result = RenderResult(frame, (started - entry.submitted) * 1e3, (done - started) * 1e3)
+        if job.image_format is not None and self._encoder is not None:
+            # Encoding here, not in a thread pool, keeps idle refinement from starting
+            # (and, on llvmpipe, taking every core) before this frame is out.
+            result.body = self._encoder(frame.rgba, job.image_format, job.quality)
+            result.encode_ms = (time.perf_counter() - done) * 1e3
         if self._on_result is not None:
             try:
                 self._on_result(result)

@@ -80,6 +80,7 @@
       light_azimuth: view.light_azimuth, light_elevation: view.light_elevation,
       emission: view.emission,
       format: interactive ? "jpeg" : "png", quality: interactive ? 70 : 90,
+      samples_per_voxel: interactive ? 0.5 : 1.0,   // drag frames: half the samples (trame's "interactive quality")
       // orbiting reuses the cached illumination (no step); moving the light needs one
       steps: interactive && !lightDrag ? 0 : 1,
       interactive, seq: ++seq,
@@ -148,7 +149,7 @@
     if (m.interactive) {
       // keep drag frames under ~70 ms: adapt their resolution
       const t = (m.timings && m.timings.total) || 0;
-      if (t > 70) interactiveScale = Math.max(0.2, interactiveScale * 0.85);
+      if (t > 70) interactiveScale = Math.max(0.15, interactiveScale * 0.85);
       else if (t < 30) interactiveScale = Math.min(0.75, interactiveScale * 1.1);
       inFlight = false;
     } else {
