@@ -103,8 +103,8 @@ def test_viewer_drag_and_converge(viewer_server):
             artifacts = ROOT / "tests" / "artifacts"
             artifacts.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(artifacts / "viewer.png"))
-            (ROOT / "docs").mkdir(exist_ok=True)
-            shutil.copyfile(artifacts / "viewer.png", ROOT / "docs" / "viewer.png")
+            if os.environ.get("VOXLIGHT_UPDATE_DOCS") == "1":  # refresh the README's screenshot
+                shutil.copyfile(artifacts / "viewer.png", ROOT / "docs" / "viewer.png")
         finally:
             browser.close()
     assert not errors, errors

@@ -84,9 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quality", type=int, default=90, help="JPEG/WebP quality")
     r.add_argument("--server", help="render through a running voxlight service at this URL")
 
-    s = sub.add_parser("serve", help="start the HTTP service")
-    s.add_argument("--host", default=None)
-    s.add_argument("--port", type=int, default=None)
+    s = sub.add_parser("serve", help="start the HTTP service (settings also from VOXLIGHT_* variables)")
+    from .service.app import build_parser as add_serve_arguments
+
+    add_serve_arguments(s)
 
     sub.add_parser("presets", help="list transfer-function presets")
     return p
@@ -162,9 +163,8 @@ def main(argv: list[str] | None = None) -> int:
             print("\n".join(preset_names()))
             return 0
         if args.command == "serve":
-            from .service.app import run
-            run(host=args.host, port=args.port)
-            return 0
+            from .service.app import serve_main
+            return serve_main(args=args)
         return cmd_render(args)
     except (VolumeError, ValueError, OSError) as exc:
         print(f"voxlight: error: {exc}", file=sys.stderr)
