@@ -118,7 +118,13 @@ def demo_volume(size: int = 128) -> Volume:
     spine = ((x / 9.0) ** 2 + ((y - 32.0) / 9.0) ** 2 <= 1.0) & (z < z_base) & (np.cos(z / 3.5) > -0.6)
     hu[spine & (head | neck)] = 700.0
 
-    # --- metallic fragment: left frontal lobe, off-centre
+    # --- a scanner's point spread: a [1 2 1]/4 blur along each axis turns the
+    # voxelised tissue edges into smooth partial-volume ramps (no staircase in shading)
+    for axis in range(3):
+        hu = 0.5 * hu + 0.25 * (np.roll(hu, 1, axis) + np.roll(hu, -1, axis))
+
+    # --- metallic fragment (left frontal lobe, off-centre), kept sharp: metal
+    # saturates the scanner
     frag_r = max(2.5, 0.9 * h)
     frag = ((x - 24.0) ** 2 + (y + 38.0) ** 2 + (z - 42.0) ** 2) <= frag_r ** 2
     hu[frag] = 3000.0
