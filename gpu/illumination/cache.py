@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from collections import OrderedDict
 
 import moderngl
@@ -153,6 +154,7 @@ class IlluminationCache:
         self.lod_budget_voxels = lod_budget_voxels
         self.shadow_bias_cells = float(shadow_bias_cells)
         self._entries: OrderedDict[tuple, _Entry] = OrderedDict()
+        self._volumes: dict[int, weakref.ref] = {}  # id -> the VolumeGPU it stands for
         self._hits = self._misses = self._evictions = 0
 
     # ------------------------------------------------------------ lookup
@@ -162,6 +164,10 @@ class IlluminationCache:
         if not needs <= NEEDS:
             raise ValueError(f"unknown illumination needs {sorted(needs - NEEDS)}; expected a subset of {sorted(NEEDS)}")
         vid = id(vgpu)
+        known = self._volumes.get(vid)
+        if known is not None and known() is not vgpu:  # a new volume reusing a dead one's id
+            self.drop_volume(vid)
+        self._volumes[vid] = weakref.ref(vgpu)
         spacing = float(np.min(vgpu.spacing))
         step = float(self.step_mm or spacing)
         radius = float(params.lao_radius_mm or 8.0 * spacing)
@@ -273,7 +279,9 @@ class IlluminationCache:
             self._evictions += 1
 
     def drop_volume(self, vgpu) -> None:
-        vid = id(vgpu)
+        """Release every state of a volume (a VolumeGPU, or its id)."""
+        vid = vgpu if isinstance(vgpu, int) else id(vgpu)
+        self._volumes.pop(vid, None)
         for key in [k for k in self._entries if k[1] == vid]:
             self._drop(key, count=False)
 
