@@ -117,7 +117,7 @@ class RaycastPass:
                                                                              request.light_elevation)),
             "u_ambient": s.ambient, "u_diffuse": s.diffuse, "u_specular": s.specular,
             "u_shininess": s.shininess, "u_light_intensity": s.light_intensity,
-            "u_scattering": s.scattering, "u_emission": s.emission,
+            "u_scattering": s.scattering, "u_emission": s.emission, "u_lao_gain": s.lao_gain,
         }
         for name, value in values.items():
             set_uniform(prog, name, value)

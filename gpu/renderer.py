@@ -9,6 +9,7 @@ illumination cache.
 
 from __future__ import annotations
 
+import os
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -24,6 +25,22 @@ from .shaderlib import ProgramCache
 from .volume_gpu import VolumeGPU
 
 CONVERGED = RefinementState(0, 0)
+
+# Illumination voxels kept at full resolution before blocks are coarsened
+# (levels of detail).  A software rasteriser samples ~50-80 M texels/s, so on
+# llvmpipe the CT head's 3.4 M non-empty voxels are stored at half resolution
+# (one LAO direction ~0.2 s instead of ~1.5 s); a GPU keeps full resolution.
+CPU_ILLUMINATION_VOXELS = 1 << 19
+GPU_ILLUMINATION_VOXELS = 1 << 28
+
+
+def default_illumination_voxels(ctx: moderngl.Context) -> int:
+    env = os.environ.get("VOXLIGHT_ILLUMINATION_VOXELS")
+    if env:
+        return int(env)
+    renderer = (ctx.info.get("GL_RENDERER") or "").lower()
+    software = any(name in renderer for name in ("llvmpipe", "softpipe", "swrast", "lavapipe"))
+    return CPU_ILLUMINATION_VOXELS if software else GPU_ILLUMINATION_VOXELS
 
 
 @dataclass
@@ -54,8 +71,9 @@ class _Stats:
 
 class Renderer:
     def __init__(self, memory_budget_bytes: int = 2 << 30, backend: str | None = None,
-                 ctx: moderngl.Context | None = None):
+                 ctx: moderngl.Context | None = None, illumination_voxels: int | None = None):
         self.ctx = ctx or create_context(backend)
+        self.illumination_voxels = illumination_voxels or default_illumination_voxels(self.ctx)
         self._own_ctx = ctx is None
         self.programs = ProgramCache(self.ctx)
         self.raycaster = RaycastPass(self.programs)
@@ -120,7 +138,8 @@ class Renderer:
     def illumination(self):
         if self._illumination is None:
             from .illumination.cache import IlluminationCache
-            self._illumination = IlluminationCache(self.ctx, self.programs, self.memory_budget // 2)
+            self._illumination = IlluminationCache(self.ctx, self.programs, self.memory_budget // 2,
+                                                   lod_budget_voxels=self.illumination_voxels)
         return self._illumination
 
     def illumination_state(self, key: str, request: RenderRequest):
@@ -199,6 +218,7 @@ class Renderer:
             "frames": self._stats.frames,
             "uploads": self._stats.uploads,
             "volume_evictions": self._stats.volume_evictions,
+            "illumination_voxels": self.illumination_voxels,
             "cache": cache,
             "gl": describe(self.ctx),
         }

@@ -13,7 +13,8 @@
 layout(LAO_FORMAT, binding = 0) uniform image3D u_out;
 
 uniform float u_radius_mm;
-uniform int u_nsamples;        // samples per ray (equal steps of u_radius_mm / n)
+uniform float u_offset_mm;     // rays start this far out (no self-occlusion by the voxel itself)
+uniform int u_nsamples;        // samples per ray (equal steps of (radius - offset) / n)
 uniform int u_dir_first;
 uniform int u_dir_count;
 uniform float u_emit_strength;
@@ -24,11 +25,11 @@ const float TAU_MAX = 16.0;    // exp(-16) ~ 1e-7: nothing further matters
 void main() {
     ivec3 store; vec3 p;
     if (!target_item(store, p)) return;
-    float dt = u_radius_mm / float(u_nsamples);
+    float dt = (u_radius_mm - u_offset_mm) / float(u_nsamples);
     vec3 sum = vec3(0.0);
     for (int j = u_dir_first; j < u_dir_first + u_dir_count; ++j) {
         vec3 d = sphere_dir(j) * (dt / u_extent_mm);
-        vec3 q = p + 0.5 * d;
+        vec3 q = p + sphere_dir(j) * (u_offset_mm / u_extent_mm) + 0.5 * d;
         float tau = 0.0, light = 0.0;
         vec3 emit = vec3(0.0);
         for (int k = 0; k < u_nsamples; ++k) {

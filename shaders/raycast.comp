@@ -32,7 +32,7 @@ uniform int u_block;
 uniform vec4 u_background;
 uniform vec3 u_light_world;          // unit vector towards the light
 uniform float u_ambient, u_diffuse, u_specular, u_shininess;
-uniform float u_light_intensity, u_scattering, u_emission;
+uniform float u_light_intensity, u_scattering, u_emission, u_lao_gain;
 
 const float OPAQUE = 0.995;
 
@@ -90,20 +90,20 @@ vec3 shade(vec3 rgb, vec3 p_tex, vec3 view_dir) {
     #if SHADING_MODE == 1
     return rgb * lit + weight * spec * u_light_intensity + rgb * u_emission;
     #else
-    return ambient_at(p_tex) * (rgb * lit + weight * spec) + rgb * u_emission;
+    return u_lao_gain * ambient_at(p_tex) * (rgb * lit + weight * spec) + rgb * u_emission;
     #endif
   #elif SHADING_MODE == 2
-    return rgb * ambient_at(p_tex) * u_light_intensity + rgb * u_emission;
+    return rgb * u_lao_gain * ambient_at(p_tex) * u_light_intensity + rgb * u_emission;
   #elif SHADING_MODE == 4
     vec3 amb = vec3(u_ambient);
     #ifdef HAS_LAO
-    amb *= ambient_at(p_tex);
+    amb *= u_lao_gain * ambient_at(p_tex);
     #endif
     return rgb * (u_light_intensity * shadow_at(p_tex) + amb + u_emission);
   #else  // scattering
     vec3 amb = vec3(u_ambient);
     #ifdef HAS_LAO
-    amb *= ambient_at(p_tex);
+    amb *= u_lao_gain * ambient_at(p_tex);
     #endif
     return rgb * (u_light_intensity * shadow_at(p_tex) + u_scattering * scatter_at(p_tex) + amb + u_emission);
   #endif

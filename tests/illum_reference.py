@@ -118,12 +118,12 @@ def optical_depth(field: Field, p: np.ndarray, dir_mm, length, n) -> np.ndarray:
 # ---------------------------------------------------------------- passes
 def lao(field: Field, p: np.ndarray, directions: int, radius: float, step: float | None = None, *,
         count: int | None = None, uniform_contribution: bool = False, emission: bool = False,
-        strength: float = 1.0, threshold: float = 0.75) -> np.ndarray:
+        strength: float = 1.0, threshold: float = 0.75, offset: float = 0.0) -> np.ndarray:
     """LAO rgb at points p (..., 3) averaged over the first `count` of `directions`."""
     step = step or field.step
     dirs = direction_set(directions)[: (count or directions)]
-    n = samples(radius, step)
-    dt = radius / n
+    n = samples(radius - offset, step)
+    dt = (radius - offset) / n
     total = np.zeros(p.shape[:-1] + (3,))
     for w in dirs:
         d = w * dt / field.extent
@@ -131,7 +131,7 @@ def lao(field: Field, p: np.ndarray, directions: int, radius: float, step: float
         light = np.zeros(p.shape[:-1])
         emit = np.zeros(p.shape[:-1] + (3,))
         for k in range(n):
-            q = p + (k + 0.5) * d
+            q = p + w * offset / field.extent + (k + 0.5) * d
             t = field.value(q)
             c = field.tf(t)
             s = np.where(inside(q), c[..., 3], 0.0)

@@ -119,18 +119,19 @@ def test_direction_set_is_deterministic_and_progressive():
 
 
 # ---------------------------------------------------------------- LAO
-@pytest.mark.parametrize("variant", ["boundary", "uniform", "emission"])
+@pytest.mark.parametrize("variant", ["boundary", "uniform", "emission", "offset"])
 def test_lao_matches_numpy(env, variant):
     ctx, programs, make = env
     vg = make(blob_volume(24), spacing=(1.0, 0.8, 1.5))
     radius, k = 6.0, 16
-    kw = dict(uniform_contribution=variant == "uniform")
+    offset = 0.8 if variant == "offset" else 0.0
+    kw = dict(uniform_contribution=variant == "uniform", offset_mm=offset)
     if variant == "emission":
         kw.update(emission=True, emission_strength=2.0, emission_threshold=0.75)
     gpu = dense_lao(ctx, programs, vg, TF, k, radius, **kw)
     field = Field(vg, TF)
     want = ref.lao(field, grid_points(vg.shape), k, radius, uniform_contribution=kw["uniform_contribution"],
-                   emission=variant == "emission", strength=2.0, threshold=0.75)
+                   emission=variant == "emission", strength=2.0, threshold=0.75, offset=offset)
     if variant == "emission":
         assert gpu.shape[-1] == 4
         got = gpu[..., :3]
@@ -400,7 +401,7 @@ def test_atlas_equals_dense(env):
     occ = vg.blocks.occupancy(TF)
     assert 0 < occ.sum() < occ.size // 2
     assert lay.cells < np.prod(vg.shape)  # smaller than dense
-    dense = dense_lao(ctx, programs, vg, TF, 16, 5.0)
+    dense = dense_lao(ctx, programs, vg, TF, 16, 5.0, offset_mm=cache.lao_offset_voxels * float(np.min(vg.spacing)))
     # dense scattering with the cache's own shadow volume
     dl = dense_layout(ctx, vg.shape)
     sc = dl.texture(ctx, 1, "f2")

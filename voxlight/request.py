@@ -46,6 +46,9 @@ class Shading:
     light_intensity: float = 1.0
     scattering: float = 1.0
     emission: float = 0.0  # extra self-emission of the TF colour in the ray caster
+    lao_gain: float = 2.0
+    """LAO multiplier: a flat, otherwise unoccluded surface has half its sphere
+    inside the material (LAO ~0.5); a gain of 2 shows it at full brightness."""
 
 
 @dataclass(frozen=True)

@@ -140,7 +140,7 @@ class IlluminationCache:
                  lao_directions_per_step: int = 4, scatter_directions_per_step: int = 1,
                  lao_contribution: str = "boundary", emission_threshold: float = passes.EMIT_THRESHOLD,
                  step_mm: float | None = None, lod_budget_voxels: int | None = None,
-                 shadow_bias_cells: float = 1.0):
+                 shadow_bias_cells: float = 1.0, lao_offset_voxels: float = 1.0):
         if lao_contribution not in ("boundary", "uniform"):
             raise ValueError("lao_contribution must be 'boundary' or 'uniform'")
         self.ctx = ctx
@@ -153,6 +153,9 @@ class IlluminationCache:
         self.step_mm = step_mm
         self.lod_budget_voxels = lod_budget_voxels
         self.shadow_bias_cells = float(shadow_bias_cells)
+        # LAO rays start this many voxels out (Hernell et al.'s initial offset):
+        # otherwise a surface voxel occludes itself and dense tissue turns black.
+        self.lao_offset_voxels = float(lao_offset_voxels)
         self._entries: OrderedDict[tuple, _Entry] = OrderedDict()
         self._volumes: dict[int, weakref.ref] = {}  # id -> the VolumeGPU it stands for
         self._hits = self._misses = self._evictions = 0
@@ -171,6 +174,7 @@ class IlluminationCache:
         spacing = float(np.min(vgpu.spacing))
         step = float(self.step_mm or spacing)
         radius = float(params.lao_radius_mm or 8.0 * spacing)
+        offset = min(self.lao_offset_voxels * spacing, 0.5 * radius)
         contribution = getattr(params, "lao_contribution", self.lao_contribution)
         threshold = float(getattr(params, "emission_threshold", self.emission_threshold))
         light = np.asarray(light_dir, np.float64)
@@ -185,9 +189,9 @@ class IlluminationCache:
         if "lao" in needs:
             key = ("lao", vid, tf.key, int(params.lao_directions), round(radius, 6), bool(params.emission),
                    round(float(params.emission_strength), 6) if params.emission else 0.0, contribution,
-                   round(threshold, 6) if params.emission else 0.0, round(step, 6))
+                   round(threshold, 6) if params.emission else 0.0, round(step, 6), round(offset, 6))
             lao_e = self._get(key, lambda k: self._new_lao(k, layout_e, params, radius, step, contribution,
-                                                           threshold), pinned)
+                                                           threshold, offset), pinned)
         if want_shadow:
             dims = shadow_grid_dims(vgpu.shape, vgpu.extent_mm, params.shadow_size)
             seg = float(params.segment_length_mm or passes.default_segment_mm(vgpu.extent_mm, step))
@@ -224,14 +228,15 @@ class IlluminationCache:
         lod = vgpu.blocks.levels_of_detail(tf, self.lod_budget_voxels)
         return atlas_layout(self.ctx, vgpu.blocks.block, lod, vgpu.shape)
 
-    def _new_lao(self, key, layout_e, params, radius, step, contribution, threshold):
+    def _new_lao(self, key, layout_e, params, radius, step, contribution, threshold, offset):
         e = _LAOEntry(key, (layout_e.key,), params.lao_directions, self.lao_directions_per_step)
         e.layout = layout_e.layout
         comps, dtype, fmt = passes.lao_format(params.emission)
         e.fmt = fmt
         e.tex = e.own(e.layout.texture(self.ctx, comps, dtype))
         e.dirs = e.own(passes.directions_buffer(self.ctx, direction_set(params.lao_directions)))
-        e.params = dict(radius_mm=radius, step_mm=step, uniform_contribution=contribution == "uniform",
+        e.params = dict(radius_mm=radius, step_mm=step, offset_mm=offset,
+                        uniform_contribution=contribution == "uniform",
                         emission=bool(params.emission), emission_strength=float(params.emission_strength),
                         emission_threshold=threshold)
         passes.fill(self.programs, e.layout, e.tex, 1.0, fmt)

@@ -115,7 +115,8 @@ def fill(programs: ProgramCache, layout: Layout, tex, value, fmt: str = "r16f") 
 
 
 def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs_buf: moderngl.Buffer,
-        first: int, count: int, radius_mm: float, step_mm: float, *, uniform_contribution: bool = False,
+        first: int, count: int, radius_mm: float, step_mm: float, *, offset_mm: float = 0.0,
+        uniform_contribution: bool = False,
         emission: bool = False, emission_strength: float = 1.0,
         emission_threshold: float = EMIT_THRESHOLD) -> None:
     fmt = lao_format(emission)[2]
@@ -129,7 +130,8 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs_buf: mod
     dirs_buf.bind_to_storage_buffer(1)
     out_tex.bind_to_image(0, read=True, write=True)
     set_uniform(prog, "u_radius_mm", float(radius_mm))
-    set_uniform(prog, "u_nsamples", ray_samples(radius_mm, step_mm))
+    set_uniform(prog, "u_offset_mm", float(offset_mm))
+    set_uniform(prog, "u_nsamples", ray_samples(radius_mm - offset_mm, step_mm))
     set_uniform(prog, "u_dir_first", int(first))
     set_uniform(prog, "u_dir_count", int(count))
     set_uniform(prog, "u_emit_strength", float(emission_strength) if emission else 0.0)
