@@ -42,3 +42,34 @@ def test_real_volume_matches_reference(name, loaded, renderer):
     frame = renderer.render(loaded[rel], req)
     assert frame.rgba[..., :3].mean() > 10, "the volume must be visible"
     assert_image_close(name, frame.rgba)
+
+
+ILLUMINATED = ("emission", "lao", "lao_diffuse", "global", "scattering")
+
+
+@pytest.mark.parametrize("mode", ILLUMINATED)
+def test_ct_head_illumination_modes_match_references(mode, loaded, renderer):
+    """Each illumination mode on the CT head, refined to convergence with few
+    directions so the test stays quick; the images must differ between modes."""
+    from voxlight.request import IlluminationParams
+
+    rel = "ct_head_cthead/cthead.nii.gz"
+    tf = preset("CT-Bone")
+    req = RenderRequest(tf=tf, mode=mode, width=128, height=128, camera=Camera(azimuth=20, zoom=1.4), seed=1,
+                        light_azimuth=60, light_elevation=40, converge=True,
+                        illumination=IlluminationParams(lao_directions=8, scatter_directions=4, shadow_size=48))
+    frame = renderer.render(loaded[rel], req)
+    assert frame.refinement.converged
+    assert frame.rgba[..., :3].mean() > 8, "the head must be visible"
+    assert_image_close(f"ct_head_{mode}", frame.rgba)
+
+
+def test_illumination_modes_look_different(loaded, renderer):
+    from voxlight.gpu.encode import read_image
+    from imagecmp import REFERENCES
+
+    images = {m: read_image(str(REFERENCES / f"ct_head_{m}.png")).astype(int) for m in ILLUMINATED}
+    for a in ILLUMINATED:
+        for b in ILLUMINATED:
+            if a < b:
+                assert abs(images[a] - images[b]).mean() > 1.0, f"{a} and {b} look the same"
