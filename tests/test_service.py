@@ -504,14 +504,16 @@ def test_restart_keeps_uploads(tmp_path):
             assert r.status_code == 200 and r.content == img1
             if ILLUMINATION:  # idle time refines the most recent state without requests
                 p = {**SMALL, "mode": "lao", "lao_directions": 32}
-                first = refinement(c.get(f"/volumes/{rec['id']}/render", params=p))
+                # steps=0: this frame does no refinement itself, so any progress is the idle worker's
+                first = refinement(c.get(f"/volumes/{rec['id']}/render", params={**p, "steps": 0}))
+                assert not first[2], first
                 deadline = time.monotonic() + 30
                 while time.monotonic() < deadline:
                     time.sleep(0.3)
                     later = refinement(c.get(f"/volumes/{rec['id']}/render", params={**p, "steps": 0}))
                     if later[2]:
                         break
-                assert later[2] and later[0] > first[0] + 1, (first, later)
+                assert later[2] and later[0] > first[0], (first, later)
     finally:
         s.stop()
 
