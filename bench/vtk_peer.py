@@ -299,6 +299,7 @@ def interleaved(series: dict, frames: int, warmup: int, vox: VoxlightScene | Non
     out = {}
     for name in series:
         out[name] = _stats(times[name])
+        out[name]["times_ms"] = [round(t, 1) for t in times[name]]
         if stages[name]:
             out[name]["stages_median_ms"] = _stage_medians(stages[name])
     return out
@@ -374,6 +375,17 @@ def side_by_side(left: np.ndarray, right: np.ndarray, gap: int = 8) -> np.ndarra
     return out
 
 
+def _git() -> dict:
+    """The commit measured, and whether the renderer's sources differed from it."""
+    import subprocess
+
+    def git(*a):
+        return subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+
+    return {"commit": git("rev-parse", "--short", "HEAD"),
+            "renderer_sources_modified": bool(git("status", "--porcelain", "--", "gpu", "shaders", "voxlight"))}
+
+
 def _load() -> float:
     """1-minute load average: the CPU cores are shared, so a busy machine shows here."""
     return round(os.getloadavg()[0], 2)
@@ -381,6 +393,11 @@ def _load() -> float:
 
 def ratio(a: dict, b: dict) -> float:
     return round(a["median_ms"] / b["median_ms"], 2)
+
+
+def paired_ratio(a: dict, b: dict) -> float:
+    """Median over i of a_i / b_i: frames i of both ran back to back, under the same load."""
+    return round(statistics.median(x / y for x, y in zip(a["times_ms"], b["times_ms"])), 2)
 
 
 def main(argv=None):
@@ -422,10 +439,17 @@ def main(argv=None):
         "light_change_vs_vtk_shadow": ratio(vtk_res["shadow_light_change"], vox["global_light_change"]),
         "global_camera_vs_vtk_shadow": ratio(vtk_res["shadow_camera"], vox["global_camera"]),
     }
+    paired = {
+        "diffuse_camera": paired_ratio(vtk_res["shaded_camera"], vox["diffuse_camera"]),
+        "scattering_camera_vs_vtk_shadow": paired_ratio(vtk_res["shadow_camera"], vox["scattering_camera"]),
+        "light_change_vs_vtk_shadow": paired_ratio(vtk_res["shadow_light_change"], vox["global_light_change"]),
+        "global_camera_vs_vtk_shadow": paired_ratio(vtk_res["shadow_camera"], vox["global_camera"]),
+    }
     result = {
         "benchmark": "vtk_peer",
         "command": "bench/vtk_peer.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "machine": machine(),
+        "git": _git(),
         "volume": {"file": str(CT_HEAD.relative_to(CT_HEAD.parents[2])), "shape": list(volume.shape),
                    "spacing": list(map(float, volume.spacing)), "origin": list(map(float, volume.origin))},
         "settings": {
@@ -451,6 +475,7 @@ def main(argv=None):
         "voxlight": vox,
         "vtk": vtk_res,
         "ratios_vtk_over_voxlight": ratios,
+        "ratios_paired_median": paired,
         "targets": {k: {"target": v, "ratio": ratios[k], "met": ratios[k] >= v} for k, v in TARGETS.items()},
     }
     images_dir = args.images or (None if args.quick else str(ROOT / "docs"))
