@@ -31,7 +31,9 @@ time it waited as ``CONVERGE_PENDING``.
 
 Status accounting: a 503 (the service's designed back-pressure: a full render
 queue) is a failure renamed ``503:<name>`` so it neither hides in nor skews
-the latency of the frames; a 409 (superseded; should not happen with one
+the latency of the frames, and the user waits its ``Retry-After`` (at most
+``LOADTEST_RETRY_AFTER_CAP`` s, default 5; 0: retry at once) before the next
+request; a 409 (superseded; should not happen with one
 request in flight per session) is ``409:<name>``; any other non-200 is a
 failure under its own name.
 
@@ -67,6 +69,7 @@ WAIT = tuple(float(x) for x in os.environ.get("LOADTEST_WAIT", "0,0.1").split(",
 _default_presets = "CT-Bone,CT-Soft-Tissue,CT-Muscle,CT-AAA"
 PRESETS = [p for p in os.environ.get("LOADTEST_PRESETS", _default_presets).split(",") if p]
 SAMPLES_PATH = os.environ.get("LOADTEST_SAMPLES")
+RETRY_AFTER_CAP = float(os.environ.get("LOADTEST_RETRY_AFTER_CAP", "5"))  # 0: retry at once
 _rng = random.Random(int(os.environ.get("LOADTEST_SEED", "1")))
 _user_ids = itertools.count(1)
 
@@ -104,7 +107,12 @@ def _write_samples(environment, **kw):
 class Viewer(HttpUser):
     """One web viewer: orbit, sometimes move the light, rarely switch preset."""
 
-    wait_time = between(*WAIT)
+    _think = between(*WAIT)
+
+    def wait_time(self) -> float:
+        """Think time, or the Retry-After of a 503 (as a well-behaved client does)."""
+        backoff, self.backoff = getattr(self, "backoff", 0.0), 0.0
+        return max(backoff, self._think())
 
     def on_start(self) -> None:
         host = urlparse(self.host or "").hostname
@@ -146,6 +154,12 @@ class Viewer(HttpUser):
             elif r.status_code in (503, 409):
                 r.request_meta["name"] = f"{r.status_code}:{name}"
                 r.failure(f"{r.status_code} {'back-pressure' if r.status_code == 503 else 'superseded'}")
+                if r.status_code == 503 and RETRY_AFTER_CAP > 0:
+                    try:
+                        backoff = float(r.headers.get("retry-after", "1"))
+                    except ValueError:
+                        backoff = 1.0
+                    self.backoff = min(RETRY_AFTER_CAP, max(0.0, backoff))
             else:
                 r.failure(f"HTTP {r.status_code}: {r.text[:120]}")
 

@@ -173,7 +173,8 @@ def main(argv=None) -> int:
               "scenario": {"drag": "256x256 jpeg q70, 0.5 samples/voxel", "still": "512x512 png every 8th camera request",
                            "p_light_change": 0.1, "p_preset_change": round(1 / 30, 4),
                            "steps": {"drag": 0, "still_light_preset_first": 1},
-                           "think_time_s": [0, 0.1], "azimuth_step_deg": [2, 6]},
+                           "think_time_s": [0, 0.1], "azimuth_step_deg": [2, 6],
+                           "on_503": "waits Retry-After (cap 5 s)"},
               "machine": machine(), "runs": runs, "wall_s": round(time.perf_counter() - t0, 1)}
     emit(result, name)
     return 0
