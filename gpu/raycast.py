@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import moderngl
 
@@ -12,7 +14,8 @@ from .volume_gpu import VolumeGPU
 
 SHADING_MODES = {"emission": 0, "diffuse": 1, "lao": 2, "lao_diffuse": 3, "global": 4, "scattering": 5}
 COMPOSITES = {"dvr": 0, "mip": 1, "average": 2}
-GRADIENT_SCALE = 8.0  # |grad| of 1/8 normalised units per mm saturates the stored magnitude
+GRADIENT_SCALE = 8.0
+LOCAL_SIZE = tuple(int(v) for v in os.environ.get("VOXLIGHT_RAYCAST_LOCAL", "8x8").split("x"))  # |grad| of 1/8 normalised units per mm saturates the stored magnitude
 
 # Which illumination terms each mode samples.
 MODE_NEEDS = {
@@ -70,10 +73,13 @@ class RaycastPass:
         return tex
 
     def run(self, vgpu: VolumeGPU, request: RenderRequest, gradient=None, illumination=None,
-            composite: str = "dvr", preintegrate: bool = True) -> moderngl.Texture:
-        defines = {"SHADING_MODE": SHADING_MODES[request.mode], "COMPOSITE": COMPOSITES[composite]}
+            composite: str = "dvr", preintegrate: bool = True, baked=None) -> moderngl.Texture:
+        defines = {"SHADING_MODE": SHADING_MODES[request.mode], "COMPOSITE": COMPOSITES[composite],
+                   "LOCAL_X": LOCAL_SIZE[0], "LOCAL_Y": LOCAL_SIZE[1]}
         if illumination is not None:
             defines.update(illumination.defines())
+        if baked is not None:
+            defines["HAS_COMBINED"] = 1
         prog = self.programs.compute("raycast.comp", defines)
         lut, preint, occ_tex, _ = vgpu.tf_textures(request.tf)
         vgpu.texture.use(0)
@@ -89,6 +95,14 @@ class RaycastPass:
             set_uniform(prog, name, u)
         if illumination is not None:
             unit = illumination.bind(prog, unit)
+        if baked is not None:
+            from .illumination.combine import CombinedIllumination
+
+            baked.use(unit)
+            set_uniform(prog, "u_combined_atlas", unit)
+            set_uniform(prog, "u_unoccluded_light",
+                        (CombinedIllumination.unoccluded_light(request.mode, request.shading),) * 3)
+            unit += 1
 
         w, h = request.width, request.height
         rays = request.camera.rays(vgpu.extent_mm, w, h)
@@ -111,7 +125,7 @@ class RaycastPass:
             "u_skip_empty": bool(request.skip_empty),
             "u_preintegrate": bool(preintegrate),
             "u_volume_size": tuple(int(n) for n in vgpu.shape),
-            "u_block": int(vgpu.blocks.block),
+            "u_block": int(vgpu.skip_blocks.block),
             "u_background": tuple(float(c) for c in request.background),
             "u_light_world": tuple(float(v) for v in direction_from_angles(request.light_azimuth,
                                                                              request.light_elevation)),
@@ -123,7 +137,7 @@ class RaycastPass:
             set_uniform(prog, name, value)
         target = self.target(w, h)
         target.bind_to_image(0, read=False, write=True)
-        prog.run(-(-w // 8), -(-h // 8))
+        prog.run(-(-w // LOCAL_SIZE[0]), -(-h // LOCAL_SIZE[1]))
         return target
 
     def release(self) -> None:

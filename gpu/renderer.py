@@ -83,6 +83,8 @@ class Renderer:
         self._stats = _Stats()
         self._recent = None  # the illumination state of the latest frame (idle refinement)
         self._illumination = None
+        self._baked = None  # CombinedIllumination, created with the illumination cache
+        self.bake_illumination = os.environ.get("VOXLIGHT_BAKE_ILLUMINATION", "1") != "0"
 
     # --- volumes --------------------------------------------------------
     def add_volume(self, key: str, volume: Volume) -> None:
@@ -138,8 +140,10 @@ class Renderer:
     def illumination(self):
         if self._illumination is None:
             from .illumination.cache import IlluminationCache
+            from .illumination.combine import CombinedIllumination
             self._illumination = IlluminationCache(self.ctx, self.programs, self.memory_budget // 2,
                                                    lod_budget_voxels=self.illumination_voxels)
+            self._baked = CombinedIllumination(self.programs)
         return self._illumination
 
     def illumination_state(self, key: str, request: RenderRequest):
@@ -177,8 +181,11 @@ class Renderer:
                 self.ctx.memory_barrier()
                 self._enforce_budget(keep=key)
             gradient = res.gradient
+        baked = None
+        if state is not None and self.bake_illumination:
+            baked = self._baked.get(state, request.mode, request.shading)
         target = self.raycaster.run(res.gpu, request, gradient=gradient, illumination=state,
-                                    composite=composite, preintegrate=preintegrate)
+                                    composite=composite, preintegrate=preintegrate, baked=baked)
         self.ctx.memory_barrier()
         self.ctx.finish()
         timings["raycast"] = (time.perf_counter() - t) * 1e3
@@ -205,7 +212,7 @@ class Renderer:
     def gpu_bytes(self) -> int:
         n = sum(r.nbytes for r in self._volumes.values())
         if self._illumination is not None:
-            n += self._illumination.nbytes
+            n += self._illumination.nbytes + self._baked.nbytes
         return n
 
     def stats(self) -> dict:
@@ -224,6 +231,8 @@ class Renderer:
         }
 
     def close(self) -> None:
+        if self._baked is not None:
+            self._baked.release()
         for res in self._volumes.values():
             self._unload(res)
         self._volumes.clear()

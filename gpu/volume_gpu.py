@@ -19,12 +19,14 @@ import moderngl
 from ..volume import Volume
 from .blocks import BlockTable
 
-TF_TABLE_SIZE = 1024
-PREINT_SIZE = 256
+from .shaderlib import COMMON_DEFINES
+
+TF_TABLE_SIZE = COMMON_DEFINES["TF_TABLE_SIZE"]  # the shaders know them as compile-time constants
+PREINT_SIZE = COMMON_DEFINES["PREINT_SIZE"]
 
 
 class VolumeGPU:
-    def __init__(self, ctx: moderngl.Context, volume: Volume, block: int = 16):
+    def __init__(self, ctx: moderngl.Context, volume: Volume, block: int = 16, skip_block: int = 8):
         self.ctx = ctx
         self.volume = volume
         vmin, vmax = volume.value_range
@@ -36,6 +38,9 @@ class VolumeGPU:
         self.texture = ctx.texture3d(volume.shape, 1, tex_data.tobytes(), dtype="nu2")
         _linear_clamp(self.texture)
         self.blocks = BlockTable.build(volume.data, block)
+        # The ray caster skips empty space in finer blocks than illumination is
+        # stored in: 8^3 blocks leave fewer samples in air next to tissue.
+        self.skip_blocks = BlockTable.build(volume.data, skip_block) if skip_block != block else self.blocks
         self._tf_textures: dict[str, tuple] = {}
 
     # --- geometry -----------------------------------------------------
@@ -61,7 +66,7 @@ class VolumeGPU:
 
     # --- TF-dependent textures ----------------------------------------
     def tf_textures(self, tf) -> tuple[moderngl.Texture, moderngl.Texture, moderngl.Texture, np.ndarray]:
-        """(lookup, pre-integration, block occupancy texture, occupancy array) for a TF, cached."""
+        """(lookup, pre-integration, skip-block occupancy texture, occupancy array) for a TF, cached."""
         entry = self._tf_textures.get(tf.key)
         if entry is None:
             table = np.ascontiguousarray(tf.lookup_table(self.vmin, self.vmax, TF_TABLE_SIZE), np.float32)
@@ -70,8 +75,8 @@ class VolumeGPU:
             pre = np.ascontiguousarray(tf.preintegration_table(self.vmin, self.vmax, PREINT_SIZE), np.float32)
             preint = self.ctx.texture((PREINT_SIZE, PREINT_SIZE), 4, pre.tobytes(), dtype="f4")
             _linear_clamp(preint)
-            occ = self.blocks.occupancy(tf, self.table_margin)
-            occ_tex = self.ctx.texture3d(self.blocks.grid, 1, occ.astype(np.uint8).tobytes(), dtype="u1")
+            occ = self.skip_blocks.occupancy(tf, self.table_margin)
+            occ_tex = self.ctx.texture3d(self.skip_blocks.grid, 1, occ.astype(np.uint8).tobytes(), dtype="u1")
             occ_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
             entry = (lut, preint, occ_tex, occ)
             self._tf_textures[tf.key] = entry
@@ -88,7 +93,7 @@ class VolumeGPU:
         """GPU bytes held: the value texture plus TF textures."""
         n = int(np.prod(self.shape)) * 2
         for lut, preint, occ_tex, _ in self._tf_textures.values():
-            n += TF_TABLE_SIZE * 16 + PREINT_SIZE * PREINT_SIZE * 16 + int(np.prod(self.blocks.grid))
+            n += TF_TABLE_SIZE * 16 + PREINT_SIZE * PREINT_SIZE * 16 + int(np.prod(self.skip_blocks.grid))
         return n
 
     def release(self) -> None:

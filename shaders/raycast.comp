@@ -6,10 +6,15 @@
 // 2 lao, 3 lao_diffuse, 4 global, 5 scattering), COMPOSITE (0 dvr, 1 mip,
 // 2 average), HAS_LAO / HAS_SHADOW / HAS_SCATTER (from the illumination state).
 // Everything per request is a uniform.
-layout(local_size_x = 8, local_size_y = 8) in;
+#ifndef LOCAL_X
+#define LOCAL_X 8
+#define LOCAL_Y 8
+#endif
+layout(local_size_x = LOCAL_X, local_size_y = LOCAL_Y) in;
 
 #include "volume.glsl"
 #include "illumination.glsl"
+#include "illum_light.glsl"
 
 layout(rgba8, binding = 0) writeonly uniform image2D u_image;
 uniform sampler2D u_preint;          // (front t, back t) -> mean sigma*rgb, mean sigma
@@ -31,8 +36,8 @@ uniform ivec3 u_volume_size;
 uniform int u_block;
 uniform vec4 u_background;
 uniform vec3 u_light_world;          // unit vector towards the light
-uniform float u_ambient, u_diffuse, u_specular, u_shininess;
-uniform float u_light_intensity, u_scattering, u_emission, u_lao_gain;
+uniform float u_diffuse, u_specular, u_shininess, u_emission;
+uniform vec3 u_unoccluded_light;     // HAS_COMBINED: light where no illumination is stored
 
 const float OPAQUE = 0.995;
 
@@ -64,7 +69,7 @@ float block_exit(vec3 p_tex, vec3 dir_tex) {
 vec4 classify(float t_front, float t_back, float step_mm) {
     // Returns premultiplied colour and opacity of one segment.
     if (u_preintegrate) {
-        vec4 m = texture(u_preint, table_coord(vec2(t_front, t_back), vec2(textureSize(u_preint, 0))));
+        vec4 m = texture(u_preint, table_coord(vec2(t_front, t_back), vec2(float(PREINT_SIZE))));
         float alpha = 1.0 - exp(-m.a * step_mm);
         vec3 rgb = m.a > 1e-8 ? m.rgb / m.a : vec3(0.0);
         return vec4(rgb * alpha, alpha);
@@ -78,7 +83,6 @@ vec3 shade(vec3 rgb, vec3 p_tex, vec3 view_dir) {
 #if SHADING_MODE == 0
     return rgb * (1.0 + u_emission);
 #else
-    vec3 light = vec3(0.0);
   #if SHADING_MODE == 1 || SHADING_MODE == 3
     vec4 g = texture(u_gradient, p_tex);
     vec3 n = normalize(g.xyz * 2.0 - 1.0 + 1e-6);
@@ -92,20 +96,17 @@ vec3 shade(vec3 rgb, vec3 p_tex, vec3 view_dir) {
     #else
     return u_lao_gain * ambient_at(p_tex) * (rgb * lit + weight * spec) + rgb * u_emission;
     #endif
-  #elif SHADING_MODE == 2
-    return rgb * u_lao_gain * ambient_at(p_tex) * u_light_intensity + rgb * u_emission;
-  #elif SHADING_MODE == 4
-    vec3 amb = vec3(u_ambient);
-    #ifdef HAS_LAO
-    amb *= u_lao_gain * ambient_at(p_tex);
+  #else  // lao, global, scattering: colour times the light of the cached terms
+    #ifdef HAS_COMBINED
+    // Branch-free: a sample in a block without illumination storage gets the
+    // light of unoccluded space (such samples are rare: the skip blocks nest
+    // inside the illumination blocks).
+    vec3 baked;
+    bool stored = combined_at(p_tex, baked);
+    return rgb * ((stored ? baked : u_unoccluded_light) + u_emission);
+    #else
+    return rgb * (atlas_light(p_tex) + direct_light(p_tex) + u_emission);
     #endif
-    return rgb * (u_light_intensity * shadow_at(p_tex) + amb + u_emission);
-  #else  // scattering
-    vec3 amb = vec3(u_ambient);
-    #ifdef HAS_LAO
-    amb *= u_lao_gain * ambient_at(p_tex);
-    #endif
-    return rgb * (u_light_intensity * shadow_at(p_tex) + u_scattering * scatter_at(p_tex) + amb + u_emission);
   #endif
 #endif
 }
@@ -143,16 +144,20 @@ void main() {
         vec3 p_tex;
         float prev_value = sample_value(world_to_tex(origin + (t - step) * dir));
         bool was_skipping = false;
+        float t_block_end = -1.0;  // the occupancy is looked up once per block entered
         while (t < t1) {
             p_tex = world_to_tex(origin + t * dir);
 #if COMPOSITE == 0
-            if (u_skip_empty && block_empty(p_tex)) {
-                // Jump to the first sample beyond this block.
+            if (u_skip_empty && t >= t_block_end) {
                 float t_exit = t + block_exit(p_tex, dir_tex);
-                k = max(k + 1.0, ceil((t_exit - t0) / step - offset + 1e-4));
-                t = t0 + (k + offset) * step;
-                was_skipping = true;
-                continue;
+                if (block_empty(p_tex)) {
+                    // Jump to the first sample beyond this block.
+                    k = max(k + 1.0, ceil((t_exit - t0) / step - offset + 1e-4));
+                    t = t0 + (k + offset) * step;
+                    was_skipping = true;
+                    continue;
+                }
+                t_block_end = t_exit;
             }
             if (was_skipping) {
                 prev_value = sample_value(world_to_tex(origin + (t - step) * dir));

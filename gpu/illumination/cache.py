@@ -429,6 +429,10 @@ class IlluminationState:
         return self.refinement
 
     # ------------------------------------------------------------ ray caster interface
+    def cache_keys(self) -> tuple:
+        """The keys of the cached parts this state combines (identifies its textures)."""
+        return tuple(e.key for e in (self._layout, self._lao, self._shadow, self._scatter) if e is not None)
+
     def defines(self) -> dict:
         d = {}
         if self._lao is not None:

@@ -63,3 +63,20 @@ float scatter_at(vec3 p_tex) {
     return textureLod(u_scatter_atlas, a, 0.0).r;
 }
 #endif
+
+#ifdef HAS_COMBINED
+// The light of a mode's illumination terms, combined with the frame's
+// intensities by illum_combine.comp into one atlas (gpu/illumination/combine.py):
+// one lookup per sample instead of one per term.  False in an empty block.
+uniform sampler3D u_combined_atlas;
+bool combined_at(vec3 p_tex, out vec3 light) {
+    vec3 a;
+    if (!illum_atlas_coord(p_tex, a)) { light = vec3(0.0); return false; }
+#ifdef LAO_RGB
+    light = textureLod(u_combined_atlas, a, 0.0).rgb;
+#else
+    light = vec3(textureLod(u_combined_atlas, a, 0.0).r);
+#endif
+    return true;
+}
+#endif

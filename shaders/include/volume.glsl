@@ -13,8 +13,8 @@ vec2 table_coord(vec2 t, vec2 n) { return (t * (n - 1.0) + 0.5) / n; }
 
 // rgb colour and extinction coefficient sigma (1/mm) at normalised value t.
 vec4 tf_lookup(float t) {
-    float n = float(textureSize(u_tf, 0).x);
-    return texture(u_tf, vec2(table_coord(vec2(t), vec2(n)).x, 0.5));
+    const float n = float(TF_TABLE_SIZE);
+    return texture(u_tf, vec2((t * (n - 1.0) + 0.5) / n, 0.5));
 }
 
 float sigma_at(vec3 p_tex) { return tf_lookup(sample_value(p_tex)).a; }

@@ -1,0 +1,55 @@
+"""The baked light atlas (gpu/illumination/combine.py) gives the same frames
+as combining the cached terms per sample, and follows refinement and
+intensity changes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from voxlight.camera import Camera
+from voxlight.demo import demo_volume
+from voxlight.request import IlluminationParams, RenderRequest, Shading
+from voxlight.transfer import preset
+
+
+@pytest.fixture(scope="module")
+def demo_key(renderer):
+    renderer.add_volume("baked-demo", demo_volume(64))
+    return "baked-demo"
+
+
+def frame(renderer, key, mode, bake, **kw):
+    renderer.bake_illumination = bake
+    try:
+        req = RenderRequest(tf=preset("CT-Bone"), mode=mode, width=96, height=96, seed=2,
+                            camera=Camera(azimuth=30, elevation=15), light_azimuth=-40, light_elevation=30,
+                            illumination=IlluminationParams(lao_directions=8, scatter_directions=4, shadow_size=32),
+                            **kw)
+        return renderer.render(key, req)
+    finally:
+        renderer.bake_illumination = True
+
+
+@pytest.mark.parametrize("mode", ["lao", "scattering"])
+def test_baked_light_matches_per_sample_light(renderer, demo_key, mode):
+    baked = frame(renderer, demo_key, mode, True, converge=True).rgba.astype(int)
+    direct = frame(renderer, demo_key, mode, False, refine_steps=0).rgba.astype(int)
+    assert baked[..., :3].mean() > 10
+    diff = np.abs(baked - direct)
+    # The shadow is baked at the atlas cells, then interpolated: a few pixels on
+    # sharp shadow edges differ a little, the rest within rounding.
+    assert diff.mean() < 0.5 and np.percentile(diff, 99) <= 8 and diff.max() <= 32, (diff.mean(), diff.max())
+
+
+def test_baked_light_follows_refinement_and_intensity(renderer, demo_key):
+    key = "baked-demo-2"
+    renderer.add_volume(key, demo_volume(48))
+    first = frame(renderer, key, "lao", True, refine_steps=1)
+    assert not first.refinement.converged
+    later = frame(renderer, key, "lao", True, converge=True)
+    assert np.abs(first.rgba.astype(int) - later.rgba).mean() > 0.2, "refinement must show in baked frames"
+    brighter = frame(renderer, key, "lao", True, refine_steps=0, shading=Shading(light_intensity=1.5))
+    assert brighter.rgba[..., :3].mean() > later.rgba[..., :3].mean() + 2
+    direct = frame(renderer, key, "lao", False, refine_steps=0, shading=Shading(light_intensity=1.5))
+    assert np.abs(brighter.rgba.astype(int) - direct.rgba).mean() < 0.5
