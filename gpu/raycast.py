@@ -81,7 +81,7 @@ class RaycastPass:
         if baked is not None:
             defines["HAS_COMBINED"] = 1
         prog = self.programs.compute("raycast.comp", defines)
-        lut, preint, occ_tex, _ = vgpu.tf_textures(request.tf)
+        lut, preint, occ_tex, occ = vgpu.tf_textures(request.tf)
         vgpu.texture.use(0)
         lut.use(1)
         preint.use(2)
@@ -119,6 +119,7 @@ class RaycastPass:
             "u_orthographic": bool(rays["orthographic"]),
             "u_clip_min_tex": tuple(float(c) for c in request.clip_min),
             "u_clip_max_tex": tuple(float(c) for c in request.clip_max),
+            **dict(zip(("u_occupied_min_tex", "u_occupied_max_tex"), occupied_box(occ, vgpu))),
             "u_step_mm": float(spacing.min() / max(request.samples_per_voxel, 1e-3)),
             "u_seed": int(request.seed) & 0xFFFFFFFF,
             "u_jitter": bool(request.jitter),
@@ -144,6 +145,18 @@ class RaycastPass:
         for tex in self._targets.values():
             tex.release()
         self._targets.clear()
+
+
+def occupied_box(occ: np.ndarray, vgpu: VolumeGPU) -> tuple[tuple, tuple]:
+    """Texture-space box of the occupied skip blocks (an empty box when none is)."""
+    idx = np.argwhere(occ)  # (z, y, x)
+    if len(idx) == 0:
+        return (1.0, 1.0, 1.0), (0.0, 0.0, 0.0)
+    block = vgpu.skip_blocks.block
+    shape = np.asarray(vgpu.shape, float)
+    lo = idx.min(axis=0)[::-1] * block / shape
+    hi = np.minimum((idx.max(axis=0)[::-1] + 1) * block / shape, 1.0)
+    return tuple(float(v) for v in lo), tuple(float(v) for v in hi)
 
 
 def read_rgba(texture: moderngl.Texture) -> np.ndarray:

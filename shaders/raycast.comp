@@ -27,6 +27,7 @@ uniform vec3 u_right_world, u_up_world, u_forward_world;
 uniform vec2 u_half;                 // image-plane half size (tan or mm)
 uniform bool u_orthographic;
 uniform vec3 u_clip_min_tex, u_clip_max_tex;
+uniform vec3 u_occupied_min_tex, u_occupied_max_tex;  // box of the blocks the TF makes visible
 uniform float u_step_mm;
 uniform uint u_seed;
 uniform bool u_jitter;
@@ -111,6 +112,15 @@ vec3 shade(vec3 rgb, vec3 p_tex, vec3 view_dir) {
 #endif
 }
 
+// [t_near, t_far] of the ray inside a box given in texture coordinates.
+vec2 box_span(vec3 origin, vec3 inv_dir, vec3 lo_tex, vec3 hi_tex) {
+    vec3 ta = ((lo_tex - 0.5) * u_extent_mm - origin) * inv_dir;
+    vec3 tb = ((hi_tex - 0.5) * u_extent_mm - origin) * inv_dir;
+    float near = max(max(min(ta.x, tb.x), min(ta.y, tb.y)), max(min(ta.z, tb.z), 0.0));
+    float far = min(min(max(ta.x, tb.x), max(ta.y, tb.y)), max(ta.z, tb.z));
+    return vec2(near, far);
+}
+
 void main() {
     ivec2 px = ivec2(gl_GlobalInvocationID.xy);
     if (px.x >= u_size.x || px.y >= u_size.y) return;
@@ -123,12 +133,16 @@ void main() {
         origin = u_eye_world;
         dir = normalize(u_forward_world + ndc.x * u_half.x * u_right_world + ndc.y * u_half.y * u_up_world);
     }
-    // Intersect the clip box (world).
-    vec3 box_lo = (u_clip_min_tex - 0.5) * u_extent_mm, box_hi = (u_clip_max_tex - 0.5) * u_extent_mm;
+    // Intersect the clip box (world): it fixes the sample grid.
     vec3 inv = 1.0 / dir;
-    vec3 ta = (box_lo - origin) * inv, tb = (box_hi - origin) * inv;
-    float t0 = max(max(min(ta.x, tb.x), min(ta.y, tb.y)), max(min(ta.z, tb.z), 0.0));
-    float t1 = min(min(max(ta.x, tb.x), max(ta.y, tb.y)), max(ta.z, tb.z));
+    vec2 span = box_span(origin, inv, u_clip_min_tex, u_clip_max_tex);
+    float t0 = span.x, t1 = span.y;
+#if COMPOSITE == 0
+    // Samples outside the box of the occupied blocks see nothing: start and
+    // stop there, on the same sample grid.
+    vec2 occupied = u_skip_empty ? box_span(origin, inv, u_occupied_min_tex, u_occupied_max_tex) : span;
+    t1 = min(t1, occupied.y);
+#endif
 
     vec4 acc = vec4(0.0);
     float acc_value = 0.0;
@@ -136,17 +150,21 @@ void main() {
     if (t1 > t0) {
         float offset = u_jitter ? jitter_at(px) : 0.5;
         vec3 dir_tex = dir / u_extent_mm;
+        vec3 origin_tex = world_to_tex(origin);  // p_tex(t) = origin_tex + t * dir_tex
         float step = u_step_mm;
         // Sample k sits at t0 + (k + offset) * step, computed from k (not
         // accumulated) so skipping lands on exactly the same samples.
         float k = 0.0;
-        float t = t0 + offset * step;
+#if COMPOSITE == 0
+        k = max(0.0, floor((occupied.x - t0) / step - offset));
+#endif
+        float t = t0 + (k + offset) * step;
         vec3 p_tex;
-        float prev_value = sample_value(world_to_tex(origin + (t - step) * dir));
+        float prev_value = sample_value(origin_tex + (t - step) * dir_tex);
         bool was_skipping = false;
         float t_block_end = -1.0;  // the occupancy is looked up once per block entered
         while (t < t1) {
-            p_tex = world_to_tex(origin + t * dir);
+            p_tex = origin_tex + t * dir_tex;
 #if COMPOSITE == 0
             if (u_skip_empty && t >= t_block_end) {
                 float t_exit = t + block_exit(p_tex, dir_tex);
@@ -160,7 +178,7 @@ void main() {
                 t_block_end = t_exit;
             }
             if (was_skipping) {
-                prev_value = sample_value(world_to_tex(origin + (t - step) * dir));
+                prev_value = sample_value(origin_tex + (t - step) * dir_tex);
                 was_skipping = false;
             }
 #endif
