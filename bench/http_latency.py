@@ -201,6 +201,24 @@ class CpuMonitor:
                 "other_cpu_fraction": round(max(0.0, busy - own) / (wall * cpus), 3) if wall > 0 else None}
 
 
+def code_state() -> dict:
+    """The commit the benchmark ran on and the tracked files changed in the working tree
+    (several developers share it: a number measured on someone's half-done edit says so)."""
+    root = Path(__file__).resolve().parents[1]
+
+    def git(*a):
+        try:
+            return subprocess.run(["git", *a], cwd=root, capture_output=True, text=True, timeout=10).stdout.rstrip("\n")
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    import voxlight
+
+    changed = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines()]
+    return {"commit": git("rev-parse", "--short", "HEAD").strip() or None, "modified_tracked_files": changed,
+            "voxlight_imported_from": str(Path(voxlight.__file__).resolve().parent)}
+
+
 # --------------------------------------------------------------------------- helpers
 def med(xs) -> float | None:
     return round(statistics.median(xs), 2) if xs else None
@@ -403,6 +421,7 @@ def main(argv=None) -> int:
     settings = Settings()  # the service's defaults (frame budget, memory budget)
     log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
     t_start = time.perf_counter()
+    code_at_start = code_state()
 
     variants = {"default": {}, "no_idle_refine": {"idle_refine": "false"}}
     if args.variants:
@@ -446,6 +465,7 @@ def main(argv=None) -> int:
         "frames_per_median": frames,
         "converge_timeout_s": timeout,
         "machine": gl,
+        "code": {"at_start": code_at_start, "at_end": code_state()},
         "illumination_voxels": illum_voxels,
         "service_settings": {"frame_budget_ms": settings.frame_budget_ms, "idle_refine": settings.idle_refine,
                              "idle_budget_ms": settings.idle_budget_ms, "queue_size": settings.queue_size},

@@ -38,7 +38,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from common import CT_HEAD, emit, machine  # noqa: E402
-from http_latency import CpuMonitor, Server, upload  # noqa: E402
+from http_latency import CpuMonitor, Server, code_state, upload  # noqa: E402
 
 LOCUSTFILE = HERE / "locustfile.py"
 FRAME_NAMES = ("first_frame", "camera", "camera_still", "light_change", "preset_change")
@@ -164,6 +164,7 @@ def main(argv=None) -> int:
     name = args.out or ("loadtest_cpu_quick" if args.quick else "loadtest_cpu")
 
     t0 = time.perf_counter()
+    code_at_start = code_state()
     runs = []
     with tempfile.TemporaryDirectory(prefix="voxlight-loadtest-") as d:
         for n in users:
@@ -175,7 +176,7 @@ def main(argv=None) -> int:
                            "steps": {"drag": 0, "still_light_preset_first": 1},
                            "think_time_s": [0, 0.1], "azimuth_step_deg": [2, 6],
                            "on_503": "waits Retry-After (cap 5 s)"},
-              "machine": machine(), "runs": runs, "wall_s": round(time.perf_counter() - t0, 1)}
+              "machine": machine(), "code": {"at_start": code_at_start, "at_end": code_state()}, "runs": runs, "wall_s": round(time.perf_counter() - t0, 1)}
     emit(result, name)
     return 0
 
