@@ -71,27 +71,20 @@ def main(argv=None):
 
     # --- volume size -----------------------------------------------------
     sizes = [128, 192, 256] if args.quick else [128, 256, 384, 512]
-    rows = []
-    for n in sizes:
-        r.add_volume("v", synthetic_ct(n))
-        row = {"shape": [n, n, n], "voxels": n ** 3,
-               "diffuse_frame_ms": frame_time(r, "v", tf),
+    def size_row(volume, repeat=3):
+        r.add_volume("v", volume)
+        row = {"shape": list(volume.shape), "voxels": int(np.prod(volume.shape)),
+               "diffuse_frame_ms": frame_time(r, "v", tf, repeat=repeat),
                "shadow_64_ms": round(shadow_build_ms(r, "v", tf, 64, 10.0), 1),
-               "lao_step_ms": round(lao_step_ms(r, "v", tf), 1)}
-        row["gpu_bytes"] = r.stats()["gpu_bytes"]
-        rows.append(row)
+               "lao_step_ms": round(lao_step_ms(r, "v", tf), 1),
+               "gpu_bytes": r.stats()["gpu_bytes"]}
         print(row, file=sys.stderr, flush=True)
         r.remove_volume("v")
+        return row
+
+    rows = [size_row(synthetic_ct(n)) for n in sizes]
     if not args.quick:
-        r.add_volume("v", lion_sized())
-        row = {"shape": [512, 512, 1100], "voxels": 512 * 512 * 1100,
-               "diffuse_frame_ms": frame_time(r, "v", tf, repeat=2),
-               "shadow_64_ms": round(shadow_build_ms(r, "v", tf, 64, 10.0), 1),
-               "lao_step_ms": round(lao_step_ms(r, "v", tf), 1)}
-        row["gpu_bytes"] = r.stats()["gpu_bytes"]
-        rows.append(row)
-        print(row, file=sys.stderr, flush=True)
-        r.remove_volume("v")
+        rows.append(size_row(lion_sized(), repeat=2))
     out["volume_size"] = rows
 
     # --- shadow size, output size, non-empty fraction on 256^3 ------------
