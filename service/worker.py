@@ -25,6 +25,8 @@ from typing import Any, Callable
 from ..request import Frame, RenderRequest
 from ..volume import Volume
 
+# Idle refinement waits this long after a frame is answered (see _loop).
+IDLE_GRACE_S = 0.02
 log = logging.getLogger("voxlight.service.worker")
 
 
@@ -199,6 +201,7 @@ class RenderWorker:
                 log.exception("renderer.close() failed")
 
     def _loop(self, renderer) -> None:
+        answered = 0.0  # when the last frame was handed back
         while True:
             with self._cond:
                 while not (self._control or self._jobs or self._stopping or
@@ -208,6 +211,14 @@ class RenderWorker:
                     return
                 entry = (self._control.popleft() if self._control else
                          self._jobs.popleft() if self._jobs else None)
+                if entry is None:
+                    # moderngl keeps the GIL during GL calls: an idle step started
+                    # right after a frame would hold back the event loop that is
+                    # sending that frame.  Give it a moment (new jobs still wake us).
+                    grace = IDLE_GRACE_S - (time.perf_counter() - answered)
+                    if grace > 0:
+                        self._cond.wait(grace)
+                        continue
             if entry is None:
                 self._idle_step(renderer)
                 continue
@@ -228,6 +239,7 @@ class RenderWorker:
             else:
                 self._refresh_stats(renderer)  # before the answer: a client may ask /stats next
                 entry.future.set_result(result)
+            answered = time.perf_counter()
 
     def _render(self, renderer, entry: _Entry, started: float) -> RenderResult:
         job = entry.job
