@@ -203,6 +203,7 @@ def test_nifti_flipped_permuted_affine_loads_to_same_lps_array(tmp_path):
 # ----------------------------------------------------------- synthetic DICOM
 def _dicom_slice(path: Path, pixels: np.ndarray, ipp, *, series_uid: str, study_uid: str, instance: int,
                  iop=(1, 0, 0, 0, 1, 0), ps=(1.0, 1.0), slope=1.0, intercept=-1024.0, compress=False):
+    """compress: False, True (JPEG 2000 lossless) or a (transfer syntax, encoding plugin) pair."""
     meta = FileMetaDataset()
     meta.MediaStorageSOPClassUID = CTImageStorage
     meta.MediaStorageSOPInstanceUID = generate_uid()
@@ -229,7 +230,8 @@ def _dicom_slice(path: Path, pixels: np.ndarray, ipp, *, series_uid: str, study_
     ds.RescaleIntercept = intercept
     ds.PixelData = pixels.astype(np.uint16).tobytes()
     if compress:
-        ds.compress(JPEG2000Lossless, encoding_plugin="pylibjpeg")
+        syntax, plugin = compress if isinstance(compress, tuple) else (JPEG2000Lossless, "pylibjpeg")
+        ds.compress(syntax, encoding_plugin=plugin)
     ds.save_as(str(path), enforce_file_format=True)
 
 
@@ -407,6 +409,19 @@ def test_dicom_jpeg2000_synthetic(tmp_path):
     f = next((tmp_path / "j2k").iterdir())
     assert pydicom.dcmread(f).file_meta.TransferSyntaxUID == JPEG2000Lossless
     v = load_volume(tmp_path / "j2k")
+    assert np.array_equal(v.data, truth)
+
+
+def test_dicom_jpeg_ls_synthetic(tmp_path):
+    """JPEG-LS lossless, as clinical archives store it: encoded with CharLS
+    (pyjpegls), decoded by the loader through pydicom's pixel plugins."""
+    pytest.importorskip("jpeg_ls")
+    from pydicom.uid import JPEGLSLossless
+
+    truth = _plain_series(tmp_path / "jls", n=3, rows=40, cols=36, compress=(JPEGLSLossless, "pyjpegls"))
+    f = next((tmp_path / "jls").iterdir())
+    assert pydicom.dcmread(f).file_meta.TransferSyntaxUID == JPEGLSLossless
+    v = load_volume(tmp_path / "jls")
     assert np.array_equal(v.data, truth)
 
 
