@@ -42,6 +42,7 @@ class VolumeGPU:
         # stored in: 8^3 blocks leave fewer samples in air next to tissue.
         self.skip_blocks = BlockTable.build(volume.data, skip_block) if skip_block != block else self.blocks
         self._tf_textures: dict[str, tuple] = {}
+        self._derived: dict[str, dict[str, moderngl.Texture3D]] = {}  # tf key -> name -> texture
 
     # --- geometry -----------------------------------------------------
     @property
@@ -82,11 +83,20 @@ class VolumeGPU:
             self._tf_textures[tf.key] = entry
         return entry
 
+    def derived(self, tf_key: str, name: str, build) -> moderngl.Texture3D:
+        """A per-TF texture built by a pass (e.g. the pre-classified extinction), cached."""
+        textures = self._derived.setdefault(tf_key, {})
+        if name not in textures:
+            textures[name] = build()
+        return textures[name]
+
     def drop_tf(self, tf_key: str) -> None:
         entry = self._tf_textures.pop(tf_key, None)
         if entry:
             for tex in entry[:3]:
                 tex.release()
+        for tex in self._derived.pop(tf_key, {}).values():
+            tex.release()
 
     @property
     def nbytes(self) -> int:
@@ -94,10 +104,13 @@ class VolumeGPU:
         n = int(np.prod(self.shape)) * 2
         for lut, preint, occ_tex, _ in self._tf_textures.values():
             n += TF_TABLE_SIZE * 16 + PREINT_SIZE * PREINT_SIZE * 16 + int(np.prod(self.skip_blocks.grid))
+        for textures in self._derived.values():
+            for t in textures.values():
+                n += t.width * t.height * t.depth * t.components * {"f1": 1, "f2": 2, "f4": 4}.get(t.dtype, 4)
         return n
 
     def release(self) -> None:
-        for key in list(self._tf_textures):
+        for key in set(self._tf_textures) | set(self._derived):
             self.drop_tf(key)
         self.texture.release()
 

@@ -33,9 +33,14 @@ void main() {
         float tau = 0.0, light = 0.0;
         vec3 emit = vec3(0.0);
         for (int k = 0; k < u_nsamples; ++k) {
+#ifdef LAO_EMISSION
+            // Emission needs the colour and the value: post-classified here.
             float t = sample_value(q);
             vec4 c = tf_lookup(t);
             float s = inside_tex(q) ? c.a : 0.0;
+#else
+            float s = sigma_clip(q);
+#endif
 #ifdef LAO_EMISSION
             float w = clamp((t - u_emit_threshold) * 20.0, 0.0, 1.0);
             emit += exp(-tau) * (1.0 - exp(-s * dt)) * w * c.rgb;

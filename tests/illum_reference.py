@@ -37,6 +37,9 @@ class Field:
         self.table = np.asarray(tf.lookup_table(vgpu.vmin, vgpu.vmax, TF_TABLE_SIZE), np.float64)
         self.extent = np.asarray(vgpu.extent_mm, np.float64)
         self.step = float(np.min(vgpu.spacing))
+        # The passes sample the TF's extinction pre-classified per voxel, stored
+        # as half floats (gpu/illumination/passes.sigma_volume).
+        self.sigma_voxels = self.tf(self.t)[..., 3].astype(np.float16).astype(np.float64)
 
     def value(self, p: np.ndarray) -> np.ndarray:
         return trilinear(self.t, p)
@@ -51,8 +54,8 @@ class Field:
         return a * (1 - f) + b * f
 
     def sigma(self, p: np.ndarray) -> np.ndarray:
-        s = self.tf(self.value(p))[..., 3]
-        return np.where(inside(p), s, 0.0)
+        """Extinction as the passes sample it: trilinear in the pre-classified volume."""
+        return np.where(inside(p), trilinear(self.sigma_voxels, p), 0.0)
 
 
 def inside(p: np.ndarray) -> np.ndarray:
@@ -132,9 +135,12 @@ def lao(field: Field, p: np.ndarray, directions: int, radius: float, step: float
         emit = np.zeros(p.shape[:-1] + (3,))
         for k in range(n):
             q = p + w * offset / field.extent + (k + 0.5) * d
-            t = field.value(q)
-            c = field.tf(t)
-            s = np.where(inside(q), c[..., 3], 0.0)
+            if emission:  # emission needs colour and value: post-classified, as on the GPU
+                t = field.value(q)
+                c = field.tf(t)
+                s = np.where(inside(q), c[..., 3], 0.0)
+            else:
+                s = field.sigma(q)
             if emission:
                 we = np.clip((t - threshold) * 20.0, 0, 1)
                 emit += (np.exp(-tau) * (1 - np.exp(-s * dt)) * we)[..., None] * c[..., :3]

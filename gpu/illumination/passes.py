@@ -81,12 +81,42 @@ def dispatch(prog, layout: Layout) -> None:
     layout_ctx.memory_barrier()
 
 
-def _bind_volume(prog, vgpu, tf, unit: int = 0) -> None:
+def sigma_volume(programs: ProgramCache, vgpu, tf) -> moderngl.Texture3D:
+    """The TF's extinction at every voxel (R16F, linear filtering), built once per TF.
+
+    The illumination passes sample this pre-classified volume: one texture
+    fetch a sample instead of the value fetch plus the TF lookup.  (The ray
+    caster keeps post-classification and pre-integration for the picture.)"""
+    def build():
+        tex = programs.ctx.texture3d(vgpu.shape, 1, dtype="f2")
+        tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        tex.repeat_x = tex.repeat_y = tex.repeat_z = False
+        prog = programs.compute("classify.comp")
+        vgpu.texture.use(0)
+        vgpu.tf_textures(tf)[0].use(1)
+        set_uniform(prog, "u_volume", 0)
+        set_uniform(prog, "u_tf", 1)
+        set_uniform(prog, "u_size", tuple(int(n) for n in vgpu.shape))
+        tex.bind_to_image(0, read=False, write=True)
+        nx, ny, nz = vgpu.shape
+        prog.run(-(-nx // 4), -(-ny // 4), -(-nz // 4))
+        programs.ctx.memory_barrier()
+        return tex
+    return vgpu.derived(tf.key, "sigma", build)
+
+
+SIGMA_UNIT = 7  # clear of the units the passes bind their own inputs to
+
+
+def _bind_volume(prog, vgpu, tf, programs: ProgramCache, unit: int = 0) -> None:
+    sigma = sigma_volume(programs, vgpu, tf)  # (may build it, using units 0 and 1)
     lut = vgpu.tf_textures(tf)[0]
     vgpu.texture.use(unit)
     lut.use(unit + 1)
+    sigma.use(SIGMA_UNIT)
     set_uniform(prog, "u_volume", unit)
     set_uniform(prog, "u_tf", unit + 1)
+    set_uniform(prog, "u_sigma", SIGMA_UNIT)
     set_uniform(prog, "u_extent_mm", tuple(float(v) for v in vgpu.extent_mm))
 
 
@@ -126,7 +156,7 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs_buf: mod
     if uniform_contribution:
         defines["LAO_UNIFORM"] = 1
     prog = programs.compute("lao.comp", defines)
-    _bind_volume(prog, vgpu, tf)
+    _bind_volume(prog, vgpu, tf, programs)
     dirs_buf.bind_to_storage_buffer(1)
     out_tex.bind_to_image(0, read=True, write=True)
     set_uniform(prog, "u_radius_mm", float(radius_mm))
@@ -142,7 +172,7 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs_buf: mod
 def shadow_segments(programs: ProgramCache, vgpu, tf, grid: Layout, seg_tex, light: np.ndarray,
                     segment_mm: float, step_mm: float) -> None:
     prog = programs.compute("shadow_local.comp")
-    _bind_volume(prog, vgpu, tf)
+    _bind_volume(prog, vgpu, tf, programs)
     seg_tex.bind_to_image(0, read=False, write=True)
     set_uniform(prog, "u_light", tuple(float(v) for v in light))
     set_uniform(prog, "u_seg_mm", float(segment_mm))
@@ -165,7 +195,7 @@ def shadow_composite(programs: ProgramCache, vgpu, grid: Layout, seg_tex, shadow
 def shadow_brute(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, light: np.ndarray,
                  step_mm: float) -> None:
     prog = programs.compute("shadow_brute.comp")
-    _bind_volume(prog, vgpu, tf)
+    _bind_volume(prog, vgpu, tf, programs)
     shadow_tex.bind_to_image(0, read=False, write=True)
     set_uniform(prog, "u_light", tuple(float(v) for v in light))
     set_uniform(prog, "u_step_mm", float(step_mm))
@@ -175,7 +205,7 @@ def shadow_brute(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, lig
 def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_tex, dirs_buf: moderngl.Buffer,
             first: int, count: int, w_prev: float, w_total: float, radius_mm: float, step_mm: float) -> None:
     prog = programs.compute("scatter.comp")
-    _bind_volume(prog, vgpu, tf)
+    _bind_volume(prog, vgpu, tf, programs)
     shadow_tex.use(2)
     set_uniform(prog, "u_shadow", 2)
     dirs_buf.bind_to_storage_buffer(1)

@@ -31,8 +31,12 @@ bool target_item(out ivec3 store, out vec3 p_tex) {
     return true;
 }
 
+// The TF's extinction per voxel (gpu/illumination/passes.sigma_volume): the
+// passes sample it pre-classified, one fetch a sample.
+uniform sampler3D u_sigma;
+
 // Extinction with the volume box as the medium: zero outside (no clamp-to-edge smear).
-float sigma_clip(vec3 p_tex) { return inside_tex(p_tex) ? sigma_at(p_tex) : 0.0; }
+float sigma_clip(vec3 p_tex) { return inside_tex(p_tex) ? texture(u_sigma, p_tex).r : 0.0; }
 
 // Optical depth of the segment p_tex + [0, length_mm] * dir_mm, midpoint rule with n equal steps.
 float optical_depth(vec3 p_tex, vec3 dir_mm, float length_mm, int n) {
