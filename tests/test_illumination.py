@@ -16,12 +16,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 import illum_reference as ref  # noqa: E402
 from illum_reference import Field, grid_points, tf_sigma  # noqa: E402
 
-from voxlight.gpu.context import create_context  # noqa: E402
 from voxlight.gpu.illumination import passes  # noqa: E402
 from voxlight.gpu.illumination.cache import IlluminationCache, StateEvicted  # noqa: E402
 from voxlight.gpu.illumination.layout import atlas_layout, dense_layout, shadow_grid_dims  # noqa: E402
 from voxlight.gpu.illumination.sphere import direction_set  # noqa: E402
-from voxlight.gpu.shaderlib import ProgramCache  # noqa: E402
 from voxlight.gpu.volume_gpu import VolumeGPU  # noqa: E402
 from voxlight.request import IlluminationParams  # noqa: E402
 from voxlight.volume import Volume  # noqa: E402
@@ -33,12 +31,11 @@ TF2 = tf_sigma([(0, 1, 1, 1, 0.0), (60, 1, 1, 1, 0.0), (100, 1, 1, 1, 0.5), (200
 
 
 @pytest.fixture(scope="module")
-def gl():
-    ctx = create_context()
-    programs = ProgramCache(ctx)
-    yield ctx, programs
-    programs.release()
-    ctx.release()
+def gl(renderer):
+    """The session's one GL context (tests/conftest.py): a second context created
+    and released on this thread would leave the session's renderer without a
+    current context."""
+    yield renderer.ctx, renderer.programs
 
 
 @pytest.fixture

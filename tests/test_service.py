@@ -431,11 +431,18 @@ def test_flooded_queue_answers_503_at_once(tmp_path):
 
         async def sessions():
             async with httpx.AsyncClient(base_url=s.url, timeout=120) as c:
-                blocker = asyncio.create_task(
-                    c.get("/volumes/demo/render", params={"width": 512, "height": 512, "mode": "diffuse"}))
-                await asyncio.sleep(0.05)
+                # The blocker keeps the render thread busy while the two frames of
+                # session v1 queue up; the newer is sent only once the server has
+                # queued the older (the render thread holds the GIL during GL
+                # calls, so arrival order alone would be a race).
+                blocker = asyncio.create_task(c.get("/volumes/demo/render", params={
+                    "width": 1024, "height": 1024, "mode": "diffuse", "samples_per_voxel": 2}))
+                await asyncio.sleep(0.1)
                 older = asyncio.create_task(c.get("/volumes/demo/render", params={**SMALL, "session": "v1"}))
-                await asyncio.sleep(0.05)
+                for _ in range(200):
+                    if (await c.get("/stats")).json()["queue_depth"] >= 1:
+                        break
+                    await asyncio.sleep(0.01)
                 newer = asyncio.create_task(
                     c.get("/volumes/demo/render", params={**SMALL, "session": "v1", "azimuth": 10}))
                 return await blocker, await older, await newer
