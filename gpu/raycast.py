@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 import moderngl
@@ -14,8 +15,14 @@ from .volume_gpu import VolumeGPU
 
 SHADING_MODES = {"emission": 0, "diffuse": 1, "lao": 2, "lao_diffuse": 3, "global": 4, "scattering": 5}
 COMPOSITES = {"dvr": 0, "mip": 1, "average": 2}
-GRADIENT_SCALE = 8.0
-LOCAL_SIZE = tuple(int(v) for v in os.environ.get("VOXLIGHT_RAYCAST_LOCAL", "8x8").split("x"))  # |grad| of 1/8 normalised units per mm saturates the stored magnitude
+GRADIENT_SCALE = 8.0  # |grad| of 1/8 normalised units per mm saturates the stored magnitude
+# Work-group shape (8x8 measured best on llvmpipe; 4x4 is twice as slow).
+LOCAL_SIZE = tuple(int(v) for v in os.environ.get("VOXLIGHT_RAYCAST_LOCAL", "8x8").split("x"))
+# A frame is dispatched in bands of rows.  moderngl keeps the GIL while a
+# dispatch runs (on llvmpipe the whole compute job runs inside the call), so
+# between bands the render thread lets go of it: the service's event loop
+# can accept and answer requests while a large frame renders.
+BAND_ROWS = 64
 
 # Which illumination terms each mode samples.
 MODE_NEEDS = {
@@ -138,7 +145,10 @@ class RaycastPass:
             set_uniform(prog, name, value)
         target = self.target(w, h)
         target.bind_to_image(0, read=False, write=True)
-        prog.run(-(-w // LOCAL_SIZE[0]), -(-h // LOCAL_SIZE[1]))
+        for row in range(0, h, BAND_ROWS):
+            set_uniform(prog, "u_first_row", row)
+            prog.run(-(-w // LOCAL_SIZE[0]), -(-min(BAND_ROWS, h - row) // LOCAL_SIZE[1]))
+            time.sleep(0)
         return target
 
     def release(self) -> None:

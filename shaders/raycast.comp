@@ -22,6 +22,7 @@ uniform usampler3D u_occupancy;      // per block: 1 = TF gives opacity
 uniform sampler3D u_gradient;        // xyz = normal * 0.5 + 0.5, w = |grad| (scaled)
 
 uniform ivec2 u_size;
+uniform int u_first_row;             // the band of rows this dispatch covers starts here
 uniform vec3 u_eye_world;
 uniform vec3 u_right_world, u_up_world, u_forward_world;
 uniform vec2 u_half;                 // image-plane half size (tan or mm)
@@ -122,7 +123,7 @@ vec2 box_span(vec3 origin, vec3 inv_dir, vec3 lo_tex, vec3 hi_tex) {
 }
 
 void main() {
-    ivec2 px = ivec2(gl_GlobalInvocationID.xy);
+    ivec2 px = ivec2(gl_GlobalInvocationID.xy) + ivec2(0, u_first_row);
     if (px.x >= u_size.x || px.y >= u_size.y) return;
     vec2 ndc = (vec2(px) + 0.5) / vec2(u_size) * 2.0 - 1.0;
     vec3 origin, dir;
