@@ -284,7 +284,8 @@ def main(argv=None) -> None:
     result["wall_s"] = round(time.perf_counter() - t_all, 1)
     result["args"] = {k: v for k, v in vars(args).items()}
     if not args.no_plot:
-        plot(result["volumes"]["ct_head"]["convergence"], ROOT / "docs" / "convergence.png",
+        plot(result["volumes"]["ct_head"]["convergence"],
+             ROOT / "docs" / ("convergence_quick.png" if args.quick else "convergence.png"),
              f"CT head (256x256x113), CT-Bone: difference to converged ({result['machine'].get('gl_renderer')})")
     programs.release()
     emit(result, f"illumination_{args.tag}{'_quick' if args.quick else ''}")
