@@ -12,12 +12,7 @@ from __future__ import annotations
 import asyncio
 import gzip
 import importlib.util
-import io
 import json
-import os
-import socket
-import subprocess
-import sys
 import time
 import zipfile
 from pathlib import Path
@@ -25,6 +20,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+
+from voxlight.service.process import ServiceProcess
 
 pytestmark = pytest.mark.http
 
@@ -34,58 +31,11 @@ ILLUMINATION = importlib.util.find_spec("voxlight.gpu.illumination.cache") is no
 needs_illumination = pytest.mark.skipif(not ILLUMINATION, reason="the illumination passes are not in this tree yet")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+class Server(ServiceProcess):
+    """The real server, with access logs (the tests read them) and ready once it answers."""
 
-
-class Server:
-    """`python -m voxlight.service.app` with VOXLIGHT_* settings, on a free port."""
-
-    def __init__(self, data_dir: Path, log_path: Path, **settings) -> None:
-        self.data_dir = data_dir
-        self.log_path = log_path
-        self.settings = settings
-        self.proc: subprocess.Popen | None = None
-        self.port = 0
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def start(self, timeout: float = 90.0) -> "Server":
-        self.port = _free_port()
-        env = {k: v for k, v in os.environ.items() if not k.startswith("VOXLIGHT_")}
-        env.update({"VOXLIGHT_HOST": "127.0.0.1", "VOXLIGHT_PORT": str(self.port),
-                    "VOXLIGHT_DATA_DIR": str(self.data_dir), "VOXLIGHT_LOG_LEVEL": "info"})
-        env.update({f"VOXLIGHT_{k.upper()}": str(v) for k, v in self.settings.items()})
-        self._log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen([sys.executable, "-m", "voxlight.service.app"], env=env,
-                                     stdout=self._log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited ({self.proc.returncode}):\n{self.log_path.read_text()[-3000:]}")
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
-                    return self
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        self.stop()
-        raise RuntimeError(f"server did not start:\n{self.log_path.read_text()[-3000:]}")
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self.proc = None
-        self._log.close()
+    ready_path = "/healthz"
+    log_level = "info"
 
 
 @pytest.fixture(scope="module")
