@@ -10,6 +10,7 @@ import moderngl
 
 from ..camera import direction_from_angles
 from ..request import RenderRequest
+from .illumination.combine import CombinedIllumination
 from .shaderlib import ProgramCache
 from .volume_gpu import VolumeGPU
 
@@ -88,7 +89,8 @@ class RaycastPass:
         if baked is not None:
             defines["HAS_COMBINED"] = 1
         prog = self.programs.compute("raycast.comp", defines)
-        lut, preint, occ_tex, occ = vgpu.tf_textures(request.tf)
+        tables = vgpu.tf_textures(request.tf)
+        lut, preint, occ_tex = tables.lookup, tables.preintegration, tables.occupancy_texture
         vgpu.texture.use(0)
         lut.use(1)
         preint.use(2)
@@ -103,8 +105,6 @@ class RaycastPass:
         if illumination is not None:
             unit = illumination.bind(prog, unit)
         if baked is not None:
-            from .illumination.combine import CombinedIllumination
-
             baked.use(unit)
             set_uniform(prog, "u_combined_atlas", unit)
             set_uniform(prog, "u_unoccluded_light",
@@ -126,7 +126,8 @@ class RaycastPass:
             "u_orthographic": bool(rays["orthographic"]),
             "u_clip_min_tex": tuple(float(c) for c in request.clip_min),
             "u_clip_max_tex": tuple(float(c) for c in request.clip_max),
-            **dict(zip(("u_occupied_min_tex", "u_occupied_max_tex"), occupied_box(occ, vgpu))),
+            "u_occupied_min_tex": tables.occupied_box[0],
+            "u_occupied_max_tex": tables.occupied_box[1],
             "u_step_mm": float(spacing.min() / max(request.samples_per_voxel, 1e-3)),
             "u_seed": int(request.seed) & 0xFFFFFFFF,
             "u_jitter": bool(request.jitter),
@@ -155,18 +156,6 @@ class RaycastPass:
         for tex in self._targets.values():
             tex.release()
         self._targets.clear()
-
-
-def occupied_box(occ: np.ndarray, vgpu: VolumeGPU) -> tuple[tuple, tuple]:
-    """Texture-space box of the occupied skip blocks (an empty box when none is)."""
-    idx = np.argwhere(occ)  # (z, y, x)
-    if len(idx) == 0:
-        return (1.0, 1.0, 1.0), (0.0, 0.0, 0.0)
-    block = vgpu.skip_blocks.block
-    shape = np.asarray(vgpu.shape, float)
-    lo = idx.min(axis=0)[::-1] * block / shape
-    hi = np.minimum((idx.max(axis=0)[::-1] + 1) * block / shape, 1.0)
-    return tuple(float(v) for v in lo), tuple(float(v) for v in hi)
 
 
 def read_rgba(texture: moderngl.Texture) -> np.ndarray:

@@ -13,6 +13,8 @@ Texture conventions shared by every pass (see shaders/include/volume.glsl):
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import moderngl
 
@@ -23,6 +25,16 @@ from .shaderlib import COMMON_DEFINES
 
 TF_TABLE_SIZE = COMMON_DEFINES["TF_TABLE_SIZE"]  # the shaders know them as compile-time constants
 PREINT_SIZE = COMMON_DEFINES["PREINT_SIZE"]
+
+
+class TFTextures(NamedTuple):
+    """What the GPU needs of one TF for this volume (built once per TF)."""
+
+    lookup: moderngl.Texture
+    preintegration: moderngl.Texture
+    occupancy_texture: moderngl.Texture3D
+    occupancy: np.ndarray  # bool (bz, by, bx) per skip block
+    occupied_box: tuple[tuple, tuple]  # texture-space box of the occupied skip blocks
 
 
 class VolumeGPU:
@@ -66,8 +78,8 @@ class VolumeGPU:
         return (value - self.vmin) / (self.vmax - self.vmin)
 
     # --- TF-dependent textures ----------------------------------------
-    def tf_textures(self, tf) -> tuple[moderngl.Texture, moderngl.Texture, moderngl.Texture, np.ndarray]:
-        """(lookup, pre-integration, skip-block occupancy texture, occupancy array) for a TF, cached."""
+    def tf_textures(self, tf) -> TFTextures:
+        """The TF's lookup and pre-integration tables and skip-block occupancy, cached."""
         entry = self._tf_textures.get(tf.key)
         if entry is None:
             table = np.ascontiguousarray(tf.lookup_table(self.vmin, self.vmax, TF_TABLE_SIZE), np.float32)
@@ -79,7 +91,7 @@ class VolumeGPU:
             occ = self.skip_blocks.occupancy(tf, self.table_margin)
             occ_tex = self.ctx.texture3d(self.skip_blocks.grid, 1, occ.astype(np.uint8).tobytes(), dtype="u1")
             occ_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
-            entry = (lut, preint, occ_tex, occ)
+            entry = TFTextures(lut, preint, occ_tex, occ, self._occupied_box(occ))
             self._tf_textures[tf.key] = entry
         return entry
 
@@ -89,6 +101,17 @@ class VolumeGPU:
         if name not in textures:
             textures[name] = build()
         return textures[name]
+
+    def _occupied_box(self, occ: np.ndarray) -> tuple[tuple, tuple]:
+        """Texture-space box of the occupied skip blocks (an empty box when none is)."""
+        idx = np.argwhere(occ)  # (z, y, x)
+        if len(idx) == 0:
+            return (1.0, 1.0, 1.0), (0.0, 0.0, 0.0)
+        block = self.skip_blocks.block
+        shape = np.asarray(self.shape, float)
+        lo = idx.min(axis=0)[::-1] * block / shape
+        hi = np.minimum((idx.max(axis=0)[::-1] + 1) * block / shape, 1.0)
+        return tuple(float(v) for v in lo), tuple(float(v) for v in hi)
 
     def drop_tf(self, tf_key: str) -> None:
         entry = self._tf_textures.pop(tf_key, None)
@@ -102,7 +125,7 @@ class VolumeGPU:
     def nbytes(self) -> int:
         """GPU bytes held: the value texture plus TF textures."""
         n = int(np.prod(self.shape)) * 2
-        for lut, preint, occ_tex, _ in self._tf_textures.values():
+        for _ in self._tf_textures.values():
             n += TF_TABLE_SIZE * 16 + PREINT_SIZE * PREINT_SIZE * 16 + int(np.prod(self.skip_blocks.grid))
         for textures in self._derived.values():
             for t in textures.values():
