@@ -84,10 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quality", type=int, default=90, help="JPEG/WebP quality")
     r.add_argument("--server", help="render through a running voxlight service at this URL")
 
-    s = sub.add_parser("serve", help="start the HTTP service (settings also from VOXLIGHT_* variables)")
-    from .service.app import build_parser as add_serve_arguments
-
-    add_serve_arguments(s)
+    # The service's own parser reads these (voxlight.service.app.build_parser), so
+    # that `info` and `render` do not import the web stack.
+    sub.add_parser("serve", add_help=False,
+                   help="start the HTTP service (settings also from VOXLIGHT_* variables; serve --help)")
 
     sub.add_parser("presets", help="list transfer-function presets")
     return p
@@ -153,6 +153,11 @@ def cmd_render(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["serve"]:
+        from .service.app import serve_main
+
+        return serve_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         if args.command == "info":
@@ -162,9 +167,6 @@ def main(argv: list[str] | None = None) -> int:
             from .transfer import preset_names
             print("\n".join(preset_names()))
             return 0
-        if args.command == "serve":
-            from .service.app import serve_main
-            return serve_main(args=args)
         return cmd_render(args)
     except (VolumeError, ValueError, OSError) as exc:
         print(f"voxlight: error: {exc}", file=sys.stderr)
