@@ -113,11 +113,13 @@ def _request_from_args(args, tf, azimuth: float) -> RenderRequest:
         refine_steps=args.steps if args.steps is not None else 1, converge=args.converge)
 
 
-def _outputs(path: str, n: int) -> list[Path]:
+def turntable_frames(path: str, n: int, azimuth: float) -> list[tuple[Path, float]]:
+    """(output path, azimuth) of each frame: one frame, or n around the volume
+    named OUT_000.png ... (shared by local and `--server` rendering)."""
     out = Path(path)
     if n <= 1:
-        return [out]
-    return [out.with_name(f"{out.stem}_{i:03d}{out.suffix}") for i in range(n)]
+        return [(out, azimuth)]
+    return [(out.with_name(f"{out.stem}_{i:03d}{out.suffix}"), azimuth + 360.0 * i / n) for i in range(n)]
 
 
 def cmd_render(args) -> int:
@@ -137,9 +139,7 @@ def cmd_render(args) -> int:
     renderer = Renderer()
     try:
         renderer.add_volume("cli", volume)
-        outputs = _outputs(args.output, args.turntable)
-        for i, out in enumerate(outputs):
-            azimuth = args.azimuth + (360.0 * i / len(outputs) if args.turntable > 1 else 0.0)
+        for out, azimuth in turntable_frames(args.output, args.turntable, args.azimuth):
             frame = renderer.render("cli", _request_from_args(args, tf, azimuth))
             out.parent.mkdir(parents=True, exist_ok=True)
             write_image(str(out), frame.rgba, quality=args.quality)

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import httpx
 
+from .cli import turntable_frames
+
 
 class ServerError(RuntimeError):
     """The service refused a request; the message carries its `detail`."""
@@ -122,13 +124,6 @@ class Client:
         return resp.content, info
 
 
-def _outputs(path: str, n: int) -> list[Path]:
-    out = Path(path)
-    if n <= 1:
-        return [out]
-    return [out.with_name(f"{out.stem}_{i:03d}{out.suffix}") for i in range(n)]
-
-
 def render_via_server(url: str, source, out_path: str | None = None, params: dict | None = None, *,
                       api_key: str | None = None, turntable: int = 0) -> int:
     """Render `source` (a volume id or a local file/folder to upload) to `out_path`.
@@ -155,12 +150,8 @@ def render_via_server(url: str, source, out_path: str | None = None, params: dic
             volume_id = client.upload(src)["id"]
         else:
             volume_id = str(source)
-        outputs = _outputs(out_path, turntable)
-        base_az = float(params.get("azimuth", 0.0))
-        for i, out in enumerate(outputs):
-            p = dict(params)
-            if len(outputs) > 1:
-                p["azimuth"] = base_az + 360.0 * i / len(outputs)
+        for out, azimuth in turntable_frames(out_path, turntable, float(params.get("azimuth", 0.0))):
+            p = {**params, "azimuth": azimuth}
             body, info = client.render(volume_id, p)
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_bytes(body)
