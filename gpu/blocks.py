@@ -57,8 +57,7 @@ class BlockTable:
 
         `margin` widens each block's value range: the GPU's tables are sampled
         with linear filtering, which spreads opacity by up to a table bin."""
-        lo, hi = self.vmin.ravel() - margin, self.vmax.ravel() + margin
-        return tf.max_alpha_in(lo, hi).reshape(self.vmin.shape) > 0
+        return tf.max_alpha_in(self.vmin.ravel(), self.vmax.ravel(), pad=margin).reshape(self.vmin.shape) > 0
 
     def levels_of_detail(self, tf, budget_voxels: int | None = None, margin: float = 0.0) -> np.ndarray:
         """Per-block voxel stride (1, 2, 4, 8; 0 = empty) for illumination storage.

@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import moderngl
 
@@ -66,7 +66,6 @@ class _Stats:
     frames: int = 0
     uploads: int = 0
     volume_evictions: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 class Renderer:

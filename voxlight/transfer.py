@@ -304,7 +304,7 @@ class TransferFunction:
         shape = lo.shape
         pad = abs(float(pad))
         a, b = np.minimum(lo, hi).ravel() - pad, np.maximum(lo, hi).ravel() + pad
-        xs, al = self.points[:, 0], self.points[:, 4]
+        xs = self.points[:, 0]
         bad = np.isnan(a) | np.isnan(b)
         a = np.where(bad, -np.inf, a)
         b = np.where(bad, np.inf, b)

@@ -13,13 +13,11 @@ vec2 table_coord(vec2 t, vec2 n) { return (t * (n - 1.0) + 0.5) / n; }
 
 // rgb colour and extinction coefficient sigma (1/mm) at normalised value t.
 vec4 tf_lookup(float t) {
-    const float n = float(TF_TABLE_SIZE);
-    return texture(u_tf, vec2((t * (n - 1.0) + 0.5) / n, 0.5));
+    return texture(u_tf, vec2(table_coord(vec2(t), vec2(float(TF_TABLE_SIZE))).x, 0.5));
 }
 
 float sigma_at(vec3 p_tex) { return tf_lookup(sample_value(p_tex)).a; }
 
 vec3 world_to_tex(vec3 p_world) { return p_world / u_extent_mm + 0.5; }
-vec3 tex_to_world(vec3 p_tex) { return (p_tex - 0.5) * u_extent_mm; }
 
 bool inside_tex(vec3 p_tex) { return all(greaterThanEqual(p_tex, vec3(0.0))) && all(lessThanEqual(p_tex, vec3(1.0))); }
