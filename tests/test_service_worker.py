@@ -41,6 +41,14 @@ def job(session=None, mode="diffuse", **kw):
     return RenderJob("v", VOL, RenderRequest(tf=TF, mode=mode, width=16, height=16, **kw), session)
 
 
+def wait_until_taken(w: RenderWorker) -> None:
+    """Wait until the render thread has taken the queued job (it then blocks on the gate)."""
+    deadline = time.monotonic() + 10
+    while w.depth and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert w.depth == 0
+
+
 @pytest.fixture()
 def gated():
     gate = threading.Event()
@@ -54,12 +62,12 @@ def gated():
 def test_full_queue_refuses_at_once(gated):
     w, gate = gated
     first = w.submit(job())
-    time.sleep(0.05)  # the render thread holds `first`
+    wait_until_taken(w)
     waiting = [w.submit(job()), w.submit(job())]
     t0 = time.perf_counter()
     with pytest.raises(QueueFull):
         w.submit(job())
-    assert time.perf_counter() - t0 < 0.05
+    assert time.perf_counter() - t0 < 0.5  # the gate would hold a blocking submit for 10 s
     gate.set()
     for f in [first, *waiting]:
         assert f.result(10).frame.rgba.shape == (16, 16, 4)
@@ -69,7 +77,7 @@ def test_full_queue_refuses_at_once(gated):
 def test_latest_wins_per_session(gated):
     w, gate = gated
     busy = w.submit(job())
-    time.sleep(0.05)
+    wait_until_taken(w)
     old = w.submit(job("s", seed=1))
     other = w.submit(job("t"))
     new = w.submit(job("s", seed=2))  # replaces `old` in place; the queue does not grow
@@ -83,7 +91,7 @@ def test_latest_wins_per_session(gated):
 def test_cancelled_jobs_are_skipped(gated):
     w, gate = gated
     w.submit(job())
-    time.sleep(0.05)
+    wait_until_taken(w)
     gone = w.submit(job())
     assert gone.cancel()
     kept = w.submit(job())
