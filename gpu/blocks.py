@@ -34,6 +34,34 @@ def _block_reduce(data: np.ndarray, block: int, fn, pair) -> np.ndarray:
     return out
 
 
+MAX_EMPTY_RADIUS = 255  # stored as R8UI
+
+
+def empty_radius(occupied: np.ndarray) -> np.ndarray:
+    """uint8 per block: its Chebyshev distance to the nearest occupied block
+    (0 where occupied, capped at 255).  A block at distance r has only empty
+    blocks within distance r - 1, the cube of (2r - 1)^3 blocks centred on
+    it, so a ray may leap to that cube's exit in one step."""
+    reached = np.asarray(occupied, bool).copy()
+    radius = np.full(reached.shape, MAX_EMPTY_RADIUS, np.uint8)
+    radius[reached] = 0
+    if not reached.any():
+        return radius
+    for r in range(1, MAX_EMPTY_RADIUS):
+        if reached.all():
+            break
+        grown = reached  # one more block in every direction (3^3 neighbourhood, separable)
+        for axis in range(3):
+            a = np.moveaxis(grown, axis, 0)
+            b = a.copy()
+            b[1:] |= a[:-1]
+            b[:-1] |= a[1:]
+            grown = np.moveaxis(b, 0, axis)
+        radius[grown & ~reached] = r
+        reached = grown
+    return radius
+
+
 @dataclass(frozen=True)
 class BlockTable:
     block: int

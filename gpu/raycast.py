@@ -83,7 +83,9 @@ class RaycastPass:
     def run(self, vgpu: VolumeGPU, request: RenderRequest, gradient=None, illumination=None,
             composite: str = "dvr", preintegrate: bool = True, baked=None) -> moderngl.Texture:
         defines = {"SHADING_MODE": SHADING_MODES[request.mode], "COMPOSITE": COMPOSITES[composite],
-                   "LOCAL_X": LOCAL_SIZE[0], "LOCAL_Y": LOCAL_SIZE[1]}
+                   "LOCAL_X": LOCAL_SIZE[0], "LOCAL_Y": LOCAL_SIZE[1],
+                   "SKIP_EMPTY": int(bool(request.skip_empty)), "PREINTEGRATE": int(bool(preintegrate)),
+                   "JITTER": int(bool(request.jitter))}
         if illumination is not None:
             defines.update(illumination.defines())
         if baked is not None:
@@ -130,9 +132,6 @@ class RaycastPass:
             "u_occupied_max_tex": tables.occupied_box[1],
             "u_step_mm": float(spacing.min() / max(request.samples_per_voxel, 1e-3)),
             "u_seed": int(request.seed) & 0xFFFFFFFF,
-            "u_jitter": bool(request.jitter),
-            "u_skip_empty": bool(request.skip_empty),
-            "u_preintegrate": bool(preintegrate),
             "u_volume_size": tuple(int(n) for n in vgpu.shape),
             "u_block": int(vgpu.skip_blocks.block),
             "u_background": tuple(float(c) for c in request.background),

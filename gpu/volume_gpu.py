@@ -19,7 +19,7 @@ import numpy as np
 import moderngl
 
 from ..volume import Volume
-from .blocks import BlockTable
+from .blocks import BlockTable, empty_radius
 
 from .shaderlib import COMMON_DEFINES
 
@@ -32,7 +32,7 @@ class TFTextures(NamedTuple):
 
     lookup: moderngl.Texture
     preintegration: moderngl.Texture
-    occupancy_texture: moderngl.Texture3D
+    occupancy_texture: moderngl.Texture3D  # R8UI per skip block: distance to the nearest occupied one
     occupancy: np.ndarray  # bool (bz, by, bx) per skip block
     occupied_box: tuple[tuple, tuple]  # texture-space box of the occupied skip blocks
 
@@ -89,7 +89,10 @@ class VolumeGPU:
             preint = self.ctx.texture((PREINT_SIZE, PREINT_SIZE), 4, pre.tobytes(), dtype="f4")
             _linear_clamp(preint)
             occ = self.skip_blocks.occupancy(tf, self.table_margin)
-            occ_tex = self.ctx.texture3d(self.skip_blocks.grid, 1, occ.astype(np.uint8).tobytes(), dtype="u1")
+            # The ray caster's skip texture holds each block's distance to the
+            # nearest occupied block (0 = occupied) so rays leap empty space.
+            leap = empty_radius(occ)
+            occ_tex = self.ctx.texture3d(self.skip_blocks.grid, 1, leap.tobytes(), dtype="u1")
             occ_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
             entry = TFTextures(lut, preint, occ_tex, occ, self._occupied_box(occ))
             self._tf_textures[tf.key] = entry

@@ -4,8 +4,19 @@
 //
 // Variant defines (compile time, few): SHADING_MODE (0 emission, 1 diffuse,
 // 2 lao, 3 lao_diffuse, 4 global, 5 scattering), COMPOSITE (0 dvr, 1 mip,
-// 2 average), HAS_LAO / HAS_SHADOW / HAS_SCATTER (from the illumination state).
-// Everything per request is a uniform.
+// 2 average), HAS_LAO / HAS_SHADOW / HAS_SCATTER (from the illumination state),
+// SKIP_EMPTY, PREINTEGRATE, JITTER (0/1; constants, not uniforms: llvmpipe
+// does not hoist uniform branches out of the sample loop, 10 % of a frame).
+// Everything else per request is a uniform.
+#ifndef SKIP_EMPTY
+#define SKIP_EMPTY 1
+#endif
+#ifndef PREINTEGRATE
+#define PREINTEGRATE 1
+#endif
+#ifndef JITTER
+#define JITTER 1
+#endif
 #ifndef LOCAL_X
 #define LOCAL_X 8
 #define LOCAL_Y 8
@@ -18,7 +29,7 @@ layout(local_size_x = LOCAL_X, local_size_y = LOCAL_Y) in;
 
 layout(rgba8, binding = 0) writeonly uniform image2D u_image;
 uniform sampler2D u_preint;          // (front t, back t) -> mean sigma*rgb, mean sigma
-uniform usampler3D u_occupancy;      // per block: 1 = TF gives opacity
+uniform usampler3D u_occupancy;      // per skip block: distance in blocks to the nearest occupied one (0 = occupied)
 uniform sampler3D u_gradient;        // xyz = normal * 0.5 + 0.5, w = |grad| (scaled)
 
 uniform ivec2 u_size;
@@ -31,9 +42,6 @@ uniform vec3 u_clip_min_tex, u_clip_max_tex;
 uniform vec3 u_occupied_min_tex, u_occupied_max_tex;  // box of the blocks the TF makes visible
 uniform float u_step_mm;
 uniform uint u_seed;
-uniform bool u_jitter;
-uniform bool u_skip_empty;
-uniform bool u_preintegrate;
 uniform ivec3 u_volume_size;
 uniform int u_block;
 uniform vec4 u_background;
@@ -42,6 +50,7 @@ uniform float u_diffuse, u_specular, u_shininess, u_emission;
 uniform vec3 u_unoccluded_light;     // HAS_COMBINED: light where no illumination is stored
 
 const float OPAQUE = 0.995;
+
 
 // PCG hash: deterministic per pixel and seed (refinement step N reproducible).
 uint pcg(uint v) {
@@ -53,16 +62,17 @@ float jitter_at(ivec2 px) {
     return float(pcg(uint(px.x) + pcg(uint(px.y) + pcg(u_seed)))) / 4294967296.0;
 }
 
-bool block_empty(vec3 p_tex) {
-    ivec3 b = ivec3(clamp(p_tex, 0.0, 0.99999) * vec3(u_volume_size)) / u_block;
-    return texelFetch(u_occupancy, b, 0).r == 0u;
+// The skip block of p (the clamp keeps samples just outside the box in an edge block).
+ivec3 skip_block(vec3 p_tex) {
+    return ivec3(clamp(p_tex, 0.0, 0.99999) * vec3(u_volume_size)) / u_block;
 }
 
-// Distance along the ray from p to the exit of its block (world units).
-float block_exit(vec3 p_tex, vec3 dir_tex) {
+// Distance along the ray from p to the exit of the cube of blocks
+// [b - r, b + r] (world units); r = 0: the block itself.
+float cube_exit(vec3 p_tex, vec3 dir_tex, ivec3 b, int r) {
     vec3 bsize_tex = float(u_block) / vec3(u_volume_size);
-    vec3 lo = floor(p_tex / bsize_tex) * bsize_tex;
-    vec3 hi = lo + bsize_tex;
+    vec3 lo = vec3(b - r) * bsize_tex;
+    vec3 hi = vec3(b + r + 1) * bsize_tex;
     vec3 inv = 1.0 / dir_tex;
     vec3 t = max((lo - p_tex) * inv, (hi - p_tex) * inv);
     return min(min(t.x, t.y), t.z);
@@ -70,7 +80,7 @@ float block_exit(vec3 p_tex, vec3 dir_tex) {
 
 vec4 classify(float t_front, float t_back, float step_mm) {
     // Returns premultiplied colour and opacity of one segment.
-    if (u_preintegrate) {
+    if (PREINTEGRATE == 1) {
         vec4 m = texture(u_preint, table_coord(vec2(t_front, t_back), vec2(float(PREINT_SIZE))));
         float alpha = 1.0 - exp(-m.a * step_mm);
         vec3 rgb = m.a > 1e-8 ? m.rgb / m.a : vec3(0.0);
@@ -141,15 +151,16 @@ void main() {
 #if COMPOSITE == 0
     // Samples outside the box of the occupied blocks see nothing: start and
     // stop there, on the same sample grid.
-    vec2 occupied = u_skip_empty ? box_span(origin, inv, u_occupied_min_tex, u_occupied_max_tex) : span;
+    vec2 occupied = SKIP_EMPTY == 1 ? box_span(origin, inv, u_occupied_min_tex, u_occupied_max_tex) : span;
     t1 = min(t1, occupied.y);
+    if (SKIP_EMPTY == 1 && any(greaterThan(u_occupied_min_tex, u_occupied_max_tex))) t1 = t0;  // nothing visible
 #endif
 
     vec4 acc = vec4(0.0);
     float acc_value = 0.0;
     int n_samples = 0;
     if (t1 > t0) {
-        float offset = u_jitter ? jitter_at(px) : 0.5;
+        float offset = JITTER == 1 ? jitter_at(px) : 0.5;
         vec3 dir_tex = dir / u_extent_mm;
         vec3 origin_tex = world_to_tex(origin);  // p_tex(t) = origin_tex + t * dir_tex
         float step = u_step_mm;
@@ -167,10 +178,13 @@ void main() {
         while (t < t1) {
             p_tex = origin_tex + t * dir_tex;
 #if COMPOSITE == 0
-            if (u_skip_empty && t >= t_block_end) {
-                float t_exit = t + block_exit(p_tex, dir_tex);
-                if (block_empty(p_tex)) {
-                    // Jump to the first sample beyond this block.
+            if (SKIP_EMPTY == 1 && t >= t_block_end) {
+                ivec3 b = skip_block(p_tex);
+                int empty_radius = int(texelFetch(u_occupancy, b, 0).r);
+                // An empty block at distance r from any occupied one sits in a
+                // cube of empty blocks (radius r - 1): leap to the first sample beyond it.
+                float t_exit = t + cube_exit(p_tex, dir_tex, b, max(empty_radius - 1, 0));
+                if (empty_radius > 0) {
                     k = max(k + 1.0, ceil((t_exit - t0) / step - offset + 1e-4));
                     t = t0 + (k + offset) * step;
                     was_skipping = true;

@@ -106,6 +106,44 @@ def test_empty_space_skipping_gives_the_same_image(renderer):
     assert 0.05 < occ.mean() < 0.9, "the demo has both empty and occupied blocks under CT-Bone"
 
 
+def test_empty_radius_is_the_chebyshev_distance_to_occupied_blocks():
+    from voxlight.gpu.blocks import MAX_EMPTY_RADIUS, empty_radius
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        shape = tuple(int(v) for v in rng.integers(1, 9, 3))
+        occ = rng.random(shape) < rng.choice([0.02, 0.1, 0.5])
+        radius = empty_radius(occ)
+        idx = np.argwhere(occ)
+        cells = np.argwhere(np.ones(shape, bool))
+        if len(idx):
+            want = np.abs(cells[:, None, :] - idx[None, :, :]).max(axis=2).min(axis=1).reshape(shape)
+        else:
+            want = np.full(shape, MAX_EMPTY_RADIUS)
+        assert np.array_equal(radius, want)
+
+
+def test_leaping_through_wide_empty_space_gives_the_same_image(renderer):
+    # One small blob in a corner of a large empty box: empty blocks far from it
+    # leap over cubes of many blocks at once; the image must not change.
+    n = 96
+    z, y, x = np.mgrid[0:n, 0:n, 0:n].astype(np.float32)
+    data = -1000 + 2000 * np.exp(-((x - 70) ** 2 + (y - 24) ** 2 + (z - 60) ** 2) / (2 * 6.0**2))
+    vol = Volume(data.astype(np.float32), (1.0, 1.0, 1.0), "CT")
+    renderer.add_volume("corner_blob", vol)
+    radius = renderer.gpu("corner_blob").tf_textures(SOFT_TF).occupancy_texture.read()
+    assert max(radius) >= 5, "the test needs wide empty space"
+    for cam in (Camera(azimuth=35, elevation=20), Camera(azimuth=200, elevation=-40, zoom=1.6),
+                Camera(azimuth=90, elevation=0, projection="orthographic")):
+        kw = dict(width=80, height=80, camera=cam, seed=5)
+        skip = render(renderer, "corner_blob", vol, skip_empty=True, **kw)
+        full = render(renderer, "corner_blob", vol, skip_empty=False, **kw)
+        assert skip[..., :3].astype(int).sum() > 80 * 80, "the blob must be visible"
+        diff = np.abs(skip.astype(int) - full)
+        assert diff.max() <= 2, f"leaping changed the image by up to {diff.max()}"
+    renderer.remove_volume("corner_blob")
+
+
 def test_preintegration_makes_coarse_steps_match_fine_ones(renderer):
     # A thin, high-opacity TF band: point sampling at coarse steps misses it.
     vol = blobs(seed=3)
