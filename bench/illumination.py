@@ -8,7 +8,11 @@ docs/convergence.png (difference to converged vs step and vs time, CT head).
     python bench/illumination.py            # full run (~8 min on 2 llvmpipe cores)
     python bench/illumination.py --quick    # no 512^3, fewer directions
 
-All timings wrap the dispatches in ctx.finish().  The CT head is refined to
+All timings wrap the dispatches in ctx.finish().  Sample throughput ("samples
+per second", and its ratio to the bare trilinear rate) counts the cells the
+passes evaluate, i.e. the atlas blocks' interior cells (Layout.stored_voxels;
+the one-cell aprons are copied afterwards by shaders/illum_apron.comp, whose
+time is included), times the nominal samples per ray (no early termination).  The CT head is refined to
 convergence (one direction per step, difference-to-converged curves); on the
 256^3 phantom 2 LAO / 1 scattering directions and on the 512^3 phantom one of
 each are timed and convergence is extrapolated (marked "estimated").
@@ -158,8 +162,12 @@ def illumination_bench(ctx, programs, name, volume, tf, args, rate, measure, bru
     cache = IlluminationCache(ctx, programs, 8 << 30, lao_directions_per_step=1, scatter_directions_per_step=1)
     # compile everything once on a tiny run so the first timed step is not a compile
     st = cache.state(vgpu, tf, params, LIGHT, frozenset({"lao", "scatter"}))
-    nsamples = passes.ray_samples(8 * step, step)
-    cells = st.layout.cells
+    lp = st._lao.params
+    nsamples = passes.ray_samples(lp["radius_mm"] - lp["offset_mm"], lp["step_mm"])  # LAO rays start offset_mm out
+    sc_nsamples = passes.ray_samples(st._scatter.radius_mm, st._scatter.step_mm)
+    # The passes evaluate the atlas blocks' interior cells only (their aprons are copied by
+    # shaders/illum_apron.comp, whose time is in the step timings): the throughput counts those.
+    cells = st.layout.stored_voxels
     lao_curve, sc_curve = [], []
     lao_t = sc_t = 0.0
     frames_lao, frames_sc = [], []
@@ -185,7 +193,10 @@ def illumination_bench(ctx, programs, name, volume, tf, args, rate, measure, bru
     per_dir_ms = float(np.median(per_dir))
     lao_samples = cells * nsamples
     res["lao"] = {
-        "directions": args.lao_directions, "radius_mm": 8 * step, "samples_per_ray": nsamples, "atlas_cells": cells,
+        "directions": args.lao_directions, "radius_mm": lp["radius_mm"], "offset_mm": lp["offset_mm"],
+        "samples_per_ray": nsamples, "atlas_cells": st.layout.cells, "computed_cells": cells,
+        "samples_counted": "computed (interior) cells x samples per ray, no early termination; "
+                           "time includes the apron copy",
         "ms_per_direction": round(per_dir_ms, 2), "first_direction_ms": round(lao_ms, 2),
         "ms_per_step_4_directions": round(4 * per_dir_ms, 2),
         "ms_to_convergence": round(lao_t, 1) if full_convergence else round(per_dir_ms * args.lao_directions, 1),
@@ -196,9 +207,11 @@ def illumination_bench(ctx, programs, name, volume, tf, args, rate, measure, bru
     }
     sc_dir = [b[1] - a[1] for a, b in zip([[0, 0.0]] + sc_curve[:-1], sc_curve)]
     sc_ms = float(np.median(sc_dir))
-    sc_samples = cells * (nsamples + 1)
+    sc_samples = cells * (sc_nsamples + 1)
     res["scatter"] = {
         "directions": args.scatter_directions, "ms_per_step": round(sc_ms, 2),
+        "samples_counted": "computed (interior) cells x (samples per ray + 1 shadow fetch); "
+                           "time includes the apron copy",
         "ms_to_convergence": round(sc_t, 1) if full_convergence else round(sc_ms * args.scatter_directions, 1),
         "convergence_estimated": not full_convergence,
         "samples_per_s": sc_samples / (sc_ms / 1e3),

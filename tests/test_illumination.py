@@ -416,9 +416,35 @@ def test_atlas_equals_dense(env):
     b = np.floor(pts * 40 / 8).astype(int)
     full = occ[b[:, 2], b[:, 1], b[:, 0]]
     assert full.sum() > 300
-    want_lao = ref.trilinear(dense, pts[full])
-    want_sc = ref.trilinear(dense_sc, pts[full])
+    # The atlas holds the dense field at its interior cells (all blocks at stride 1 here: the
+    # same positions) and apron cells copied by the apron rule (layout.py): next to empty
+    # blocks the apron extrapolates the block's own face cell instead of holding the integral
+    # there, so the reference is the numpy atlas of the dense field, looked up as the GPU does.
+    assert set(np.unique(lay.lod)) == {0, 1}
+
+    def atlas_of(field):
+        interior = [ref.trilinear(field, q) for q in ref.atlas_interior_points(lay)]
+        return ref.fill_aprons(ref.atlas_from_interior(lay, interior), lay)
+
+    want_lao, stored = ref.atlas_lookup(atlas_of(dense), lay, pts[full])
+    want_sc, _ = ref.atlas_lookup(atlas_of(dense_sc), lay, pts[full])
+    assert stored.all()
     assert np.abs(vals[full, 0] - want_lao).max() < 3e-3
+    # away from the faces, edges and corners shared with empty blocks it is the dense field itself
+    near_empty = np.zeros(len(want_lao), bool)
+    v, kb = pts[full] * 40, b[full]
+    lo, hi = v - kb * 8 < 0.5, (kb + 1) * 8 - v < 0.5  # within half a cell of a face
+    for dn in np.ndindex(3, 3, 3):
+        dn = np.array(dn) - 1
+        if not dn.any():
+            continue
+        touched = np.all(np.where(dn < 0, lo, True) & np.where(dn > 0, hi, True), axis=1)
+        nb = kb + dn
+        inb = np.all((nb >= 0) & (nb < 5), axis=1)
+        nbc = np.clip(nb, 0, 4)
+        near_empty |= touched & (~inb | ~occ[nbc[:, 2], nbc[:, 1], nbc[:, 0]])
+    assert (~near_empty).sum() > 300
+    assert np.abs(vals[full, 0][~near_empty] - ref.trilinear(dense, pts[full][~near_empty])).max() < 3e-3
     assert np.allclose(vals[full, 0], vals[full, 2])  # grey
     assert np.abs(vals[full, 4] - want_sc).max() < 3e-3
     assert np.all(vals[~full, 0] == 1.0)  # empty blocks: no occlusion
@@ -427,7 +453,8 @@ def test_atlas_equals_dense(env):
 
 
 def test_atlas_coarse_levels_of_detail(env):
-    """Blocks stored at strides 2/4/8: the atlas holds the integral at the block's sample positions."""
+    """Blocks stored at strides 2/4/8: the pass evaluates the integral at each block's interior
+    sample positions only; the apron pass then copies the apron cells (layout.py's rule)."""
     ctx, programs, make = env
     vg = make(corner_volume(), block=8)
     occ = vg.blocks.occupancy(TF)
@@ -436,22 +463,87 @@ def test_atlas_coarse_levels_of_detail(env):
     lod[occ] = strides[np.arange(occ.sum()) % 4]
     lay = atlas_layout(ctx, 8, lod, vg.shape)
     tex = lay.texture(ctx, 1, "f2")
+    passes.fill(programs, lay, tex, -1.0)
     buf = passes.directions_buffer(ctx, direction_set(8))
-    passes.lao(programs, vg, TF, lay, tex, buf, 0, 8, 5.0, 1.0)
+    passes.lao(programs, vg, TF, lay, tex, buf, 0, 8, 5.0, 1.0, aprons=False)
+    interior_only = passes.read_field(tex)
+    passes.fill_aprons(programs, lay, tex)
     atlas = passes.read_field(tex)
     field = Field(vg, TF)
+    want_interior = ref.atlas_from_interior(lay, [ref.lao(field, q, 8, 5.0)[..., 0]
+                                                  for q in ref.atlas_interior_points(lay)])
+    inner, apron = ref.atlas_masks(lay)
+    assert inner.sum() == lay.stored_voxels
+    # the pass evaluates the interior only and leaves the apron at its fill value ...
+    assert np.abs(interior_only[inner] - want_interior[inner]).max() < 3e-3
+    assert np.all(interior_only[apron] == -1.0)
+    # ... the apron pass copies interior cells into the apron and changes nothing else
+    assert np.array_equal(atlas[inner], interior_only[inner])
+    assert np.array_equal(atlas[apron], ref.fill_aprons(interior_only, lay)[apron])
+    want = ref.fill_aprons(want_interior, lay)
     for g in lay.groups:
         s = int(g.origin_stride[0, 3])
         e = g.cells[0]
-        for i in range(min(3, g.count)):
-            org, off = g.origin_stride[i, :3], g.offset[i, :3]
-            l = np.stack(np.meshgrid(*[np.arange(e)] * 3, indexing="ij"), -1)[..., ::-1]  # (z,y,x,[x,y,z])
-            p = np.clip(org + l * s, 0.5, np.array(vg.shape) - 0.5) / np.array(vg.shape)
-            want = ref.lao(field, p, 8, 5.0)[..., 0]
-            got = atlas[off[2]:off[2] + e, off[1]:off[1] + e, off[0]:off[0] + e]
-            assert np.abs(got - want).max() < 3e-3, f"stride {s}"
+        for i in range(g.count):
+            off = g.offset[i, :3]
+            cube = (slice(off[2], off[2] + e), slice(off[1], off[1] + e), slice(off[0], off[0] + e))
+            assert np.abs(atlas[cube] - want[cube]).max() < 3e-3, f"stride {s}"
     for o in (tex, buf, lay):
         o.release()
+
+
+@pytest.mark.parametrize("components", [1, 4])
+def test_apron_pass_copies_the_rule(env, components):
+    """shaders/illum_apron.comp on arbitrary data, a small grid of blocks with mixed strides, empty
+    blocks and a partial block layer: a neighbour at the same stride gives an exact copy of its
+    interior cell at the apron position; empty, other-stride or outside neighbours give the block's
+    own clamped cell; the interior is untouched."""
+    ctx, programs, _ = env
+    block, grid = 8, (32, 24, 20)  # 4 x 3 x 3 blocks, the last z layer partial
+    rng = np.random.default_rng(7)
+    lod = rng.choice([0, 1, 1, 2, 2, 2, 4, 8], size=(3, 3, 4))
+    lod[0, 0, :2] = 2  # face neighbours at stride 2
+    lod[1, 1, 1] = lod[2, 2, 2] = 1  # corner neighbours at stride 1
+    lod[1, 2, 2] = lod[2, 1, 3] = 4  # edge neighbours at stride 4
+    lay = atlas_layout(ctx, block, lod, grid)
+    inner, apron = ref.atlas_masks(lay)
+    w, h, d = lay.dims
+    before = rng.random((d, h, w, components)).astype(np.float16)
+    tex = lay.texture(ctx, components, "f2")
+    tex.write(before.tobytes())
+    passes.fill_aprons(programs, lay, tex, "rgba16f" if components == 4 else "r16f")
+    got = passes.read_field(tex).reshape(d, h, w, components)
+    tex.release()
+    before = before.astype(np.float32)
+    assert np.array_equal(got[inner], before[inner])
+    assert np.array_equal(got[~inner & ~apron], before[~inner & ~apron])  # packing slack
+    want = ref.fill_aprons(before, lay)
+    assert np.array_equal(got[apron], want[apron])
+    # the cases are all there: count where an apron cell copies a neighbour's cell
+    stride, offset = ref.block_offsets(lay)
+    kinds = {"face": 0, "edge": 0, "corner": 0, "outside": 0, "empty": 0, "other stride": 0}
+    for g in lay.groups:
+        e, n = g.cells[0], g.cells[0] - 2
+        for i in range(g.count):
+            s = int(g.origin_stride[i, 3])
+            k = np.rint((g.origin_stride[i, :3] + 0.5 * s) / block).astype(int)
+            for dn in np.ndindex(3, 3, 3):
+                dn = np.array(dn) - 1
+                nb = k + dn
+                if not dn.any():
+                    continue
+                inb = np.all(nb >= 0) and np.all(nb < [4, 3, 3])
+                ns = stride[nb[2], nb[1], nb[0]] if inb else -1
+                same = ns == s
+                kinds[("face", "edge", "corner")[int(np.abs(dn).sum()) - 1] if same else
+                      "outside" if ns < 0 else "empty" if ns == 0 else "other stride"] += 1
+                if same:  # spot check without the reference: the apron cells on that side
+                    l = np.array([0 if c < 0 else (n + 1 if c > 0 else 1) for c in dn])
+                    a = g.offset[i, :3] + l
+                    src = offset[nb[2], nb[1], nb[0]] + l - dn * n
+                    assert np.array_equal(got[a[2], a[1], a[0]], before[src[2], src[1], src[0]])
+    assert min(kinds.values()) > 0, kinds
+    lay.release()
 
 
 # ---------------------------------------------------------------- refinement

@@ -48,7 +48,8 @@ class CombinedIllumination:
         for name, value in zip(("u_ambient", "u_light_intensity", "u_scattering", "u_lao_gain"), intensities):
             passes.set_uniform(prog, name, float(value))
         tex.bind_to_image(0, read=False, write=True)
-        passes.dispatch(prog, state.layout)
+        passes.dispatch(prog, state.layout)  # interior cells; the aprons are copied
+        passes.fill_aprons(self.programs, state.layout, tex, defines["COMBINE_FORMAT"])
         self._baked[key] = tex
         while len(self._baked) > KEEP:
             self._baked.popitem(last=False)[1].release()

@@ -9,14 +9,29 @@ stores it at `offset + l` (shaders/include/illum_pass.glsl).
 
 - Dense: one target covering the grid, stride 1, origin 0.5.
 - Atlas: one target per non-empty block at its level of detail (stride
-  s = 1, 2, 4, 8).  A block of B^3 voxels stores (B/s + 2)^3 cells: B/s
-  samples at the centres of its s^3 voxel groups plus a one-cell apron on
-  each side evaluated at the positions just outside the block, so that
-  trilinear filtering of the atlas is exact up to the block faces.  Blocks of
-  one stride are packed as cubes in a z-slab of the atlas.  The index texture
-  (RGBA16UI, one texel per block) holds the atlas cell offset xyz and the
-  stride (0 = empty block); `shaders/include/illumination.glsl` maps p_tex to
-  an atlas coordinate with it.
+  s = 1, 2, 4, 8).  A block of B^3 voxels stores (B/s + 2)^3 cells: n = B/s
+  samples per axis at the centres of its s^3 voxel groups (the *interior*,
+  cells 1..n) plus a one-cell *apron* on each side, at the positions just
+  outside the block (cells 0 and n + 1), so that trilinear filtering of the
+  atlas is continuous up to the block faces.  Blocks of one stride are packed
+  as cubes in a z-slab of the atlas.  The index texture (RGBA16UI, one texel
+  per block) holds the atlas cell offset xyz and the stride (0 = empty block);
+  `shaders/include/illumination.glsl` maps p_tex to an atlas coordinate with it.
+
+  The passes evaluate their integrals at the interior cells only
+  (`dispatch(..., part="interior")`); the apron is then filled by copying
+  (shaders/illum_apron.comp, `passes.fill_aprons`).  An apron cell's position
+  lies in a face, edge or corner neighbour block (the neighbour along every
+  axis where the cell is on the apron).  If that block is stored at the same
+  stride, the position is one of its interior cell centres and that cell is
+  copied: exact.  Otherwise (the neighbour is empty, outside the volume, or
+  stored at another stride) the block's own nearest interior cell is copied
+  (l clamped to 1..n): constant extrapolation over half a cell, next to
+  transparent tissue or a differently resolved neighbour.  (At the volume's
+  faces at stride 1 that is what the old clamp of the apron position onto the
+  voxel centres gave anyway.)  The apron pass reads interior cells only and
+  writes apron cells only, so it is race-free in one dispatch.  The dense
+  layout has no apron.
 """
 
 from __future__ import annotations
@@ -33,19 +48,35 @@ CHUNK = 65535 * 64  # items per dispatch (64 invocations per work group)
 
 @dataclass
 class TargetGroup:
-    cells: tuple[int, int, int]
+    cells: tuple[int, int, int]  # stored cells per target, apron included
     origin_stride: np.ndarray  # (n, 4) float32
     offset: np.ndarray  # (n, 4) int32
     buffer: moderngl.Buffer | None = None
+    apron: int = 0  # 1: each target is a cube with a one-cell apron (atlas blocks)
 
     @property
     def count(self) -> int:
         return len(self.origin_stride)
 
     @property
+    def interior(self) -> tuple[int, int, int]:
+        """Cells per target the passes evaluate (the apron excluded)."""
+        return tuple(int(c) - 2 * self.apron for c in self.cells)
+
+    @property
     def items(self) -> int:
+        """Stored cells, apron included."""
         cx, cy, cz = self.cells
         return self.count * cx * cy * cz
+
+    @property
+    def interior_items(self) -> int:
+        cx, cy, cz = self.interior
+        return self.count * cx * cy * cz
+
+    @property
+    def apron_items(self) -> int:
+        return self.items - self.interior_items
 
     def upload(self, ctx: moderngl.Context) -> None:
         raw = np.empty((self.count, 8), np.float32)
@@ -63,7 +94,7 @@ class Layout:
     block: int = 0
     lod: np.ndarray | None = None  # (bz, by, bx) stride per block, 0 = empty
     index: moderngl.Texture3D | None = None
-    stored_voxels: int = 0  # cells excluding aprons
+    stored_voxels: int = 0  # cells excluding aprons (= the cells the passes evaluate)
     released: bool = field(default=False, init=False)
 
     @property
@@ -160,7 +191,7 @@ def atlas_layout(ctx: moderngl.Context, block: int, lod: np.ndarray, grid: tuple
         off[:, 0], off[:, 1], off[:, 2] = ox, oy, oz
         index[kz, ky, kx, 0], index[kz, ky, kx, 1], index[kz, ky, kx, 2] = ox, oy, oz
         index[kz, ky, kx, 3] = s
-        g = TargetGroup((e, e, e), org, off)
+        g = TargetGroup((e, e, e), org, off, apron=1)
         g.upload(ctx)
         groups.append(g)
         stored += n * (block // s) ** 3

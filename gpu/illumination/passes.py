@@ -65,13 +65,27 @@ def set_uniform(prog, name: str, value) -> None:
     member.value = value
 
 
-def dispatch(prog, layout: Layout) -> None:
-    """Run `prog` once over every target cell of `layout` (chunked dispatches)."""
+def dispatch(prog, layout: Layout, part: str = "interior") -> None:
+    """Run `prog` over the cells of every target of `layout` (chunked dispatches).
+
+    part: "interior" (what the passes evaluate: an atlas block's cells without the
+    apron, all cells of a dense grid), "all" (apron included: fill) or "apron"
+    (the apron cells only, shaders/illum_apron.comp's apron_item)."""
     for g in layout.groups:
         g.buffer.bind_to_storage_buffer(0)
-        set_uniform(prog, "u_cells", tuple(int(c) for c in g.cells))
+        if part == "interior":
+            cells, cell0, total = g.interior, g.apron, g.interior_items
+        elif part == "all":
+            cells, cell0, total = g.cells, 0, g.items
+        elif part == "apron":
+            cells, cell0, total = g.cells, 0, g.apron_items
+        else:
+            raise ValueError(f"unknown part {part!r}")
+        if total == 0:
+            continue
+        set_uniform(prog, "u_cells", tuple(int(c) for c in cells))
+        set_uniform(prog, "u_cell0", int(cell0))
         set_uniform(prog, "u_grid", tuple(float(v) for v in layout.grid))
-        total = g.items
         for first in range(0, total, CHUNK):
             end = min(total, first + CHUNK)
             set_uniform(prog, "u_first", first)
@@ -79,6 +93,20 @@ def dispatch(prog, layout: Layout) -> None:
             prog.run(-(-(end - first) // 64), 1, 1)
     layout_ctx = prog.ctx
     layout_ctx.memory_barrier()
+
+
+def fill_aprons(programs: ProgramCache, layout: Layout, tex, fmt: str = "r16f") -> None:
+    """Copy every atlas block's apron from interior cells (shaders/illum_apron.comp; the
+    rule is in layout.py's docstring).  Run after each pass over a layout's interior;
+    nothing to do for a dense layout."""
+    if not any(g.apron for g in layout.groups):
+        return
+    prog = programs.compute("illum_apron.comp", {"APRON_FORMAT": fmt})
+    layout.index.use(0)
+    set_uniform(prog, "u_index", 0)
+    set_uniform(prog, "u_block", float(layout.block))
+    tex.bind_to_image(0, read=True, write=True)
+    dispatch(prog, layout, "apron")
 
 
 def sigma_volume(programs: ProgramCache, vgpu, tf) -> moderngl.Texture3D:
@@ -141,14 +169,16 @@ def fill(programs: ProgramCache, layout: Layout, tex, value, fmt: str = "r16f") 
     v = tuple(float(x) for x in (list(value) + [0, 0, 0, 0])[:4]) if np.ndim(value) else (float(value),) * 4
     set_uniform(prog, "u_value", v)
     tex.bind_to_image(0, read=False, write=True)
-    dispatch(prog, layout)
+    dispatch(prog, layout, "all")
 
 
 def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs_buf: moderngl.Buffer,
         first: int, count: int, radius_mm: float, step_mm: float, *, offset_mm: float = 0.0,
         uniform_contribution: bool = False,
         emission: bool = False, emission_strength: float = 1.0,
-        emission_threshold: float = EMIT_THRESHOLD) -> None:
+        emission_threshold: float = EMIT_THRESHOLD, aprons: bool = True) -> None:
+    """Fold directions [first, first + count) into the running LAO average at the layout's
+    interior cells, then (aprons) copy the atlas aprons from them."""
     fmt = lao_format(emission)[2]
     defines = {"LAO_FORMAT": fmt}
     if emission:
@@ -167,6 +197,8 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs_buf: mod
     set_uniform(prog, "u_emit_strength", float(emission_strength) if emission else 0.0)
     set_uniform(prog, "u_emit_threshold", float(emission_threshold))
     dispatch(prog, layout)
+    if aprons:
+        fill_aprons(programs, layout, out_tex, fmt)
 
 
 def shadow_segments(programs: ProgramCache, vgpu, tf, grid: Layout, seg_tex, light: np.ndarray,
@@ -203,7 +235,8 @@ def shadow_brute(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, lig
 
 
 def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_tex, dirs_buf: moderngl.Buffer,
-            first: int, count: int, w_prev: float, w_total: float, radius_mm: float, step_mm: float) -> None:
+            first: int, count: int, w_prev: float, w_total: float, radius_mm: float, step_mm: float,
+            aprons: bool = True) -> None:
     prog = programs.compute("scatter.comp")
     _bind_volume(prog, vgpu, tf, programs)
     shadow_tex.use(2)
@@ -217,6 +250,8 @@ def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_te
     set_uniform(prog, "u_wprev", float(w_prev))
     set_uniform(prog, "u_wtotal", float(w_total))
     dispatch(prog, layout)
+    if aprons:
+        fill_aprons(programs, layout, out_tex)
 
 
 def default_segment_mm(extent_mm, step_mm: float) -> float:

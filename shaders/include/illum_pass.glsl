@@ -9,7 +9,9 @@ layout(local_size_x = 64) in;
 struct Target { vec4 origin_stride; ivec4 offset; };
 layout(std430, binding = 0) readonly buffer TargetBuf { Target targets[]; };
 
-uniform ivec3 u_cells;   // cells per target (a block's cube, or the dense dims)
+uniform ivec3 u_cells;   // cells per target this dispatch iterates (target_item), or the stored
+                         // cube edge incl. the apron (apron_item)
+uniform int u_cell0;     // target_item: first cell index iterated (1: an atlas block's interior, 0: all)
 uniform vec3 u_grid;     // p_tex = (origin + l * stride) / u_grid
 uniform uint u_first;    // first linear item of this dispatch
 uniform uint u_end;      // one past the last item
@@ -21,13 +23,38 @@ bool target_item(out ivec3 store, out vec3 p_tex) {
     uint per = cx * cy * uint(u_cells.z);
     uint b = idx / per;
     uint r = idx - b * per;
-    ivec3 l = ivec3(int(r % cx), int((r / cx) % cy), int(r / (cx * cy)));
+    ivec3 l = ivec3(int(r % cx), int((r / cx) % cy), int(r / (cx * cy))) + u_cell0;
     Target t = targets[b];
     // Positions outside the grid's voxel centres (atlas aprons at the volume's faces) are clamped
     // onto them, which is what clamp-to-edge filtering of a dense field would give there.
     vec3 pos = clamp(t.origin_stride.xyz + vec3(l) * t.origin_stride.w, vec3(0.5), u_grid - 0.5);
     p_tex = pos / u_grid;
     store = t.offset.xyz + l;
+    return true;
+}
+
+// The apron pass (illum_apron.comp): item -> (target, cell l on the surface of the target's
+// stored cube of edge e = u_cells.x, i.e. l in [0, e)^3 with some component 0 or e - 1).
+// Items per target: e^3 - (e - 2)^3: the z = 0 and z = e - 1 faces, then a ring per layer.
+bool apron_item(out Target t, out ivec3 l) {
+    uint idx = u_first + gl_GlobalInvocationID.x;
+    if (idx >= u_end) return false;
+    int e = u_cells.x, m = e - 2;
+    uint per = uint(e * e * e - m * m * m);
+    uint b = idx / per;
+    int r = int(idx - b * per);
+    t = targets[b];
+    int face = e * e;
+    if (r < 2 * face) {
+        l = ivec3(r % e, (r / e) % e, r < face ? 0 : e - 1);
+    } else {
+        r -= 2 * face;
+        int ring = 4 * (e - 1);
+        int z = r / ring;
+        int q = r - z * ring;
+        if (q < 2 * e) l = ivec3(q % e, q < e ? 0 : e - 1, z + 1);
+        else { q -= 2 * e; l = ivec3((q & 1) * (e - 1), 1 + (q >> 1), z + 1); }
+    }
     return true;
 }
 
