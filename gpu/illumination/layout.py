@@ -44,14 +44,22 @@ import numpy as np
 from ..blocks import LODS
 
 CHUNK = 65535 * 64  # items per dispatch (64 invocations per work group)
+TARGET_ROW = 1024  # targets per row of a group's target table (illum_pass.glsl load_target)
+MAX_DISPATCH = 65535  # work groups along one dispatch dimension
 
 
 @dataclass
 class TargetGroup:
+    """Targets with the same cell box.  On the GPU a table (RGBA32UI texture, one texel a
+    target, TARGET_ROW a row: llvmpipe fetches a texel far faster than it loads a struct
+    from a storage buffer) holds x = (2 origin.x + 16) | (2 origin.y + 16) << 16,
+    y = (2 origin.z + 16) | stride << 16, z = offset.x | offset.y << 16, w = offset.z
+    (origins are multiples of 1/2 voxel)."""
+
     cells: tuple[int, int, int]  # stored cells per target, apron included
     origin_stride: np.ndarray  # (n, 4) float32
     offset: np.ndarray  # (n, 4) int32
-    buffer: moderngl.Buffer | None = None
+    table: moderngl.Texture | None = None
     apron: int = 0  # 1: each target is a cube with a one-cell apron (atlas blocks)
 
     @property
@@ -78,11 +86,33 @@ class TargetGroup:
     def apron_items(self) -> int:
         return self.items - self.interior_items
 
+    def packed(self) -> np.ndarray:
+        """The table's texels (count, 4) uint32."""
+        o2 = np.rint(2.0 * self.origin_stride[:, :3].astype(np.float64)) + 16
+        s = np.rint(self.origin_stride[:, 3]).astype(np.int64)
+        off = self.offset[:, :3].astype(np.int64)
+        if (o2.min(initial=0) < 0 or o2.max(initial=0) > 0xFFFF or off.min(initial=0) < 0
+                or off.max(initial=0) > 0xFFFF or s.min(initial=1) < 1 or s.max(initial=1) > 0xFFFF):
+            raise ValueError("illumination targets out of the packed table's range")
+        o2 = o2.astype(np.int64)
+        out = np.empty((self.count, 4), np.uint32)
+        out[:, 0] = o2[:, 0] | (o2[:, 1] << 16)
+        out[:, 1] = o2[:, 2] | (s << 16)
+        out[:, 2] = off[:, 0] | (off[:, 1] << 16)
+        out[:, 3] = off[:, 2]
+        return out
+
     def upload(self, ctx: moderngl.Context) -> None:
-        raw = np.empty((self.count, 8), np.float32)
-        raw[:, :4] = self.origin_stride
-        raw[:, 4:] = self.offset.astype(np.int32).view(np.float32)
-        self.buffer = ctx.buffer(raw.tobytes())
+        rows = -(-self.count // TARGET_ROW)
+        raw = np.zeros((rows * TARGET_ROW, 4), np.uint32)
+        raw[: self.count] = self.packed()
+        width = TARGET_ROW if rows > 1 else max(1, self.count)
+        self.table = ctx.texture((width, rows), 4, raw[: width * rows].tobytes(), dtype="u4")
+        self.table.filter = (moderngl.NEAREST, moderngl.NEAREST)
+
+    @property
+    def table_bytes(self) -> int:
+        return 0 if self.table is None else self.table.width * self.table.height * 16
 
 
 @dataclass
@@ -103,8 +133,8 @@ class Layout:
 
     @property
     def nbytes(self) -> int:
-        """GPU bytes owned by the layout itself (index texture + target buffers)."""
-        n = sum(g.buffer.size for g in self.groups if g.buffer is not None)
+        """GPU bytes owned by the layout itself (index texture + target tables)."""
+        n = sum(g.table_bytes for g in self.groups)
         if self.index is not None:
             n += int(np.prod(self.index.size)) * 8
         return n
@@ -119,9 +149,9 @@ class Layout:
         if self.released:
             return
         for g in self.groups:
-            if g.buffer is not None:
-                g.buffer.release()
-                g.buffer = None
+            if g.table is not None:
+                g.table.release()
+                g.table = None
         if self.index is not None:
             self.index.release()
             self.index = None

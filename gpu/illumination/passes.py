@@ -51,7 +51,7 @@ import moderngl
 import numpy as np
 
 from ..shaderlib import ProgramCache
-from .layout import CHUNK, Layout
+from .layout import CHUNK, MAX_DISPATCH, Layout
 
 EMIT_THRESHOLD = 0.75
 
@@ -65,27 +65,44 @@ def set_uniform(prog, name: str, value) -> None:
     member.value = value
 
 
+TARGET_UNIT = 15  # texture unit of the target table (clear of every pass's inputs)
+
+
+def _cube_shift(cells) -> int:
+    """log2 of the edge of a power-of-two cube of cells, else -1 (illum_pass.glsl u_cell_shift)."""
+    e = int(cells[0])
+    return e.bit_length() - 1 if all(int(c) == e for c in cells) and e & (e - 1) == 0 else -1
+
+
 def dispatch(prog, layout: Layout, part: str = "interior") -> None:
     """Run `prog` over the cells of every target of `layout` (chunked dispatches).
 
     part: "interior" (what the passes evaluate: an atlas block's cells without the
     apron, all cells of a dense grid), "all" (apron included: fill) or "apron"
-    (the apron cells only, shaders/illum_apron.comp's apron_item)."""
+    (the apron cells only, shaders/illum_apron.comp's apron_item: one work group
+    row per target)."""
+    set_uniform(prog, "u_targets", TARGET_UNIT)
+    set_uniform(prog, "u_grid", tuple(float(v) for v in layout.grid))
     for g in layout.groups:
-        g.buffer.bind_to_storage_buffer(0)
+        g.table.use(TARGET_UNIT)
+        if part == "apron":
+            per = g.items // g.count - g.interior_items // g.count
+            if per == 0:
+                continue
+            set_uniform(prog, "u_cells", tuple(int(c) for c in g.cells))
+            for first in range(0, g.count, MAX_DISPATCH):
+                set_uniform(prog, "u_first", first)
+                prog.run(-(-per // 64), min(MAX_DISPATCH, g.count - first), 1)
+            continue
         if part == "interior":
             cells, cell0, total = g.interior, g.apron, g.interior_items
         elif part == "all":
             cells, cell0, total = g.cells, 0, g.items
-        elif part == "apron":
-            cells, cell0, total = g.cells, 0, g.apron_items
         else:
             raise ValueError(f"unknown part {part!r}")
-        if total == 0:
-            continue
         set_uniform(prog, "u_cells", tuple(int(c) for c in cells))
         set_uniform(prog, "u_cell0", int(cell0))
-        set_uniform(prog, "u_grid", tuple(float(v) for v in layout.grid))
+        set_uniform(prog, "u_cell_shift", _cube_shift(cells))
         for first in range(0, total, CHUNK):
             end = min(total, first + CHUNK)
             set_uniform(prog, "u_first", first)

@@ -6,54 +6,85 @@
 
 layout(local_size_x = 64) in;
 
-struct Target { vec4 origin_stride; ivec4 offset; };
-layout(std430, binding = 0) readonly buffer TargetBuf { Target targets[]; };
+// A group's targets (gpu/illumination/layout.py TargetGroup): one RGBA32UI texel each,
+// TARGET_ROW a row.  (A texel fetch: llvmpipe loads a struct from a storage buffer
+// several times slower.)
+struct Target { vec4 origin_stride; ivec3 offset; };
+uniform usampler2D u_targets;
+const uint TARGET_ROW = 1024u;
 
-uniform ivec3 u_cells;   // cells per target this dispatch iterates (target_item), or the stored
-                         // cube edge incl. the apron (apron_item)
+Target load_target(uint b) {
+    uvec4 w = texelFetch(u_targets, ivec2(int(b % TARGET_ROW), int(b / TARGET_ROW)), 0);
+    Target t;
+    t.origin_stride = vec4((vec3(uvec3(w.x & 0xFFFFu, w.x >> 16, w.y & 0xFFFFu)) - 16.0) * 0.5, float(w.y >> 16));
+    t.offset = ivec3(uvec3(w.z & 0xFFFFu, w.z >> 16, w.w));
+    return t;
+}
+
+uniform ivec3 u_cells;   // target_item: cells per target it iterates; apron_item: the stored cube's edge
 uniform int u_cell0;     // target_item: first cell index iterated (1: an atlas block's interior, 0: all)
+uniform int u_cell_shift; // target_item: log2 of the iterated cube's edge if a power of two (atlas), else -1
 uniform vec3 u_grid;     // p_tex = (origin + l * stride) / u_grid
-uniform uint u_first;    // first linear item of this dispatch
+uniform uint u_first;    // first linear item of this dispatch (apron_item: first target)
 uniform uint u_end;      // one past the last item
 
 bool target_item(out ivec3 store, out vec3 p_tex) {
     uint idx = u_first + gl_GlobalInvocationID.x;
     if (idx >= u_end) return false;
-    uint cx = uint(u_cells.x), cy = uint(u_cells.y);
-    uint per = cx * cy * uint(u_cells.z);
-    uint b = idx / per;
-    uint r = idx - b * per;
-    ivec3 l = ivec3(int(r % cx), int((r / cx) % cy), int(r / (cx * cy))) + u_cell0;
-    Target t = targets[b];
+    uint b;
+    ivec3 l;
+    if (u_cell_shift >= 0) {  // shifts: llvmpipe has no vector integer division
+        uint m = uint(u_cell_shift), mask = (1u << m) - 1u;
+        b = idx >> (3u * m);
+        l = ivec3(uvec3(idx & mask, (idx >> m) & mask, (idx >> (2u * m)) & mask));
+    } else {
+        uint cx = uint(u_cells.x), cy = uint(u_cells.y);
+        uint per = cx * cy * uint(u_cells.z);
+        b = idx / per;
+        uint r = idx - b * per;
+        l = ivec3(int(r % cx), int((r / cx) % cy), int(r / (cx * cy)));
+    }
+    l += u_cell0;
+    Target t = load_target(b);
     // Positions outside the grid's voxel centres (atlas aprons at the volume's faces) are clamped
     // onto them, which is what clamp-to-edge filtering of a dense field would give there.
     vec3 pos = clamp(t.origin_stride.xyz + vec3(l) * t.origin_stride.w, vec3(0.5), u_grid - 0.5);
     p_tex = pos / u_grid;
-    store = t.offset.xyz + l;
+    store = t.offset + l;
     return true;
 }
 
-// The apron pass (illum_apron.comp): item -> (target, cell l on the surface of the target's
-// stored cube of edge e = u_cells.x, i.e. l in [0, e)^3 with some component 0 or e - 1).
-// Items per target: e^3 - (e - 2)^3: the z = 0 and z = e - 1 faces, then a ring per layer.
+// floor(r / d) for 0 <= r < 2^12, 2 <= d < 2^7, without integer division: (r + 1/2) / d is at
+// least 1/(2d) away from an integer, far more than the float rounding.
+int small_div(int r, int d) { return int((float(r) + 0.5) / float(d)); }
+
+// The apron pass (illum_apron.comp): work group row y = target u_first + y, x = cell of the
+// surface of the target's stored cube of edge e = u_cells.x (l in [0, e)^3 with some
+// component 0 or e - 1): e^3 - (e - 2)^3 cells, the z = 0 and z = e - 1 faces, then a ring
+// per layer.
 bool apron_item(out Target t, out ivec3 l) {
-    uint idx = u_first + gl_GlobalInvocationID.x;
-    if (idx >= u_end) return false;
     int e = u_cells.x, m = e - 2;
-    uint per = uint(e * e * e - m * m * m);
-    uint b = idx / per;
-    int r = int(idx - b * per);
-    t = targets[b];
+    int r = int(gl_GlobalInvocationID.x);
+    if (r >= e * e * e - m * m * m) return false;
+    t = load_target(u_first + gl_WorkGroupID.y);
     int face = e * e;
     if (r < 2 * face) {
-        l = ivec3(r % e, (r / e) % e, r < face ? 0 : e - 1);
+        int z = r < face ? 0 : 1;
+        r -= z * face;
+        int y = small_div(r, e);
+        l = ivec3(r - y * e, y, z * (e - 1));
     } else {
         r -= 2 * face;
         int ring = 4 * (e - 1);
-        int z = r / ring;
+        int z = small_div(r, ring);
         int q = r - z * ring;
-        if (q < 2 * e) l = ivec3(q % e, q < e ? 0 : e - 1, z + 1);
-        else { q -= 2 * e; l = ivec3((q & 1) * (e - 1), 1 + (q >> 1), z + 1); }
+        if (q < 2 * e) {
+            int side = q < e ? 0 : 1;
+            l = ivec3(q - side * e, side * (e - 1), z + 1);
+        } else {
+            q -= 2 * e;
+            l = ivec3((q & 1) * (e - 1), 1 + (q >> 1), z + 1);
+        }
     }
     return true;
 }
