@@ -163,7 +163,7 @@ class Renderer:
         if state is not None:
             if request.converge:
                 state.converge()
-            else:
+            elif not (request.defer_refinement and state.refinement.step > 0):
                 for _ in range(max(0, request.refine_steps)):
                     if state.refinement.converged:
                         break

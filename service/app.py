@@ -118,7 +118,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     worker = RenderWorker(renderer_factory(settings), queue_size=settings.queue_size,
                           idle_refine=settings.idle_refine, idle_budget_ms=settings.idle_budget_ms,
-                          encoder=encoder())
+                          refine_share_under_load=settings.refine_share_under_load, encoder=encoder())
     metrics.bind(worker)
 
     app = FastAPI(title="voxlight", version=__version__, description=DESCRIPTION, lifespan=lifespan)

@@ -37,6 +37,9 @@ class Settings(BaseSettings):
     """Comma-separated origins allowed to call the API from a browser."""
     frame_budget_ms: float = Field(250.0, gt=0)
     """Refinement time budget of one requested frame."""
+    refine_share_under_load: float = Field(0.25, ge=0, le=1)
+    """While frames wait, refinement steps may take at most this share of the render thread's
+    recent time (the rest of the frames render from cached illumination; 1: no limit)."""
     idle_refine: bool = True
     """Refine the most recently used illumination state while no request waits."""
     idle_budget_ms: float = Field(50.0, gt=0)

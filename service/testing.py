@@ -63,7 +63,10 @@ class FakeRenderer:
             self.cache["misses"] += 1
             self._states[sk] = [0, total]
         st = self._states[sk]
-        st[0] = total if request.converge else min(total, st[0] + request.refine_steps)
+        if request.converge:
+            st[0] = total
+        elif not (request.defer_refinement and st[0] > 0):
+            st[0] = min(total, st[0] + request.refine_steps)
         self._last = sk
         if self.delay_s:
             time.sleep(self.delay_s)

@@ -10,6 +10,14 @@ answers 409).  Control calls (add/remove a volume, stats) bypass the bound
 and run before waiting frames.  When nothing waits, the thread spends short
 slices refining the most recently used illumination state
 (`renderer.refine_idle`), so a frame requested after a pause is further on.
+
+Refinement under load: a frame's refinement step (a few hundred ms on a
+software rasteriser) delays every frame queued behind it.  While frames
+wait, refinement may take at most `refine_share_under_load` of the render
+thread's time over the last `REFINE_WINDOW_S` seconds; past that share a
+frame is rendered with `defer_refinement` (a state that has not started
+still gets its first step, so a new light or preset is never shown unlit),
+and refinement goes on with later frames and in idle time.
 """
 
 from __future__ import annotations
@@ -19,7 +27,7 @@ import threading
 import time
 from collections import deque
 from concurrent.futures import Future
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 from ..request import Frame, RenderRequest
@@ -27,6 +35,8 @@ from ..volume import Volume
 
 # Idle refinement waits this long after a frame is answered (see _loop).
 IDLE_GRACE_S = 0.02
+# Refinement's share of the render thread is measured over this window.
+REFINE_WINDOW_S = 5.0
 log = logging.getLogger("voxlight.service.worker")
 
 
@@ -75,6 +85,7 @@ class _Entry:
 class RenderWorker:
     def __init__(self, renderer_factory: Callable[[], Any], *, queue_size: int = 8,
                  idle_refine: bool = True, idle_budget_ms: float = 50.0,
+                 refine_share_under_load: float = 0.25,
                  on_result: Callable[[RenderResult], None] | None = None,
                  encoder: Callable[[Any, str, int], bytes] | None = None) -> None:
         self._factory = renderer_factory
@@ -82,6 +93,8 @@ class RenderWorker:
         self.queue_size = queue_size
         self.idle_refine = idle_refine
         self.idle_budget_ms = idle_budget_ms
+        self.refine_share_under_load = refine_share_under_load
+        self._recent_frames: deque[tuple[float, float, float]] = deque()  # (end, busy ms, refine ms)
         self._on_result = on_result
         self._cond = threading.Condition()
         self._jobs: deque[_Entry] = deque()
@@ -94,7 +107,8 @@ class RenderWorker:
         self.error: str | None = None
         self.renderer_info: dict = {}
         self._stats: dict = {}
-        self.counts = {"rendered": 0, "superseded": 0, "rejected": 0, "failed": 0, "idle_steps": 0}
+        self.counts = {"rendered": 0, "superseded": 0, "rejected": 0, "failed": 0, "idle_steps": 0,
+                       "deferred_refinement": 0}
 
     # --- lifecycle --------------------------------------------------------
     def start(self, timeout: float = 120.0) -> None:
@@ -249,8 +263,13 @@ class RenderWorker:
                 renderer.remove_volume(job.volume_id)
             renderer.add_volume(job.volume_id, job.volume)
             self._registered[job.volume_id] = job.volume
-        frame = renderer.render(job.volume_id, job.request)
+        request = job.request
+        if self._jobs and self._should_defer(request, started):
+            request = replace(request, defer_refinement=True)
+            self.counts["deferred_refinement"] += 1
+        frame = renderer.render(job.volume_id, request)
         done = time.perf_counter()
+        self._recent_frames.append((done, (done - started) * 1e3, frame.timings_ms.get("illumination", 0.0)))
         self.counts["rendered"] += 1
         self._idle_pending = not frame.refinement.converged
         result = RenderResult(frame, (started - entry.submitted) * 1e3, (done - started) * 1e3)
@@ -265,6 +284,19 @@ class RenderWorker:
             except Exception:  # noqa: BLE001
                 log.exception("metrics hook failed")
         return result
+
+    def refine_share(self, now: float | None = None) -> float:
+        """Refinement's share of the render thread's frame time over the last REFINE_WINDOW_S."""
+        now = time.perf_counter() if now is None else now
+        while self._recent_frames and self._recent_frames[0][0] < now - REFINE_WINDOW_S:
+            self._recent_frames.popleft()
+        busy = sum(f[1] for f in self._recent_frames)
+        return sum(f[2] for f in self._recent_frames) / busy if busy > 0 else 0.0
+
+    def _should_defer(self, request: RenderRequest, now: float) -> bool:
+        if request.converge or request.refine_steps <= 0 or request.defer_refinement:
+            return False
+        return self.refine_share(now) >= self.refine_share_under_load
 
     def _idle_step(self, renderer) -> None:
         try:

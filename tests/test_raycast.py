@@ -218,3 +218,17 @@ def test_clip_box_cuts_the_volume(renderer):
     # The left half of the image (patient's right, x < 0.5) is cut away.
     assert clipped[:, :28, :3].max() == 0
     assert np.abs(clipped[:, 36:].astype(int) - full[:, 36:]).mean() < 1.0
+
+
+def test_deferred_refinement_only_starts_a_state(renderer):
+    from voxlight.demo import demo_volume
+
+    renderer.add_volume("defer64", demo_volume(64))
+    kw = dict(tf=preset("CT-Bone"), mode="lao", width=32, height=32)
+    first = renderer.render("defer64", RenderRequest(**kw, defer_refinement=True)).refinement
+    assert first.step >= 1, "a state that has not started gets its first step"
+    again = renderer.render("defer64", RenderRequest(**kw, defer_refinement=True)).refinement
+    assert again.step == first.step, "a started state waits"
+    later = renderer.render("defer64", RenderRequest(**kw)).refinement
+    assert later.step > first.step
+    renderer.remove_volume("defer64")

@@ -37,8 +37,8 @@ class ThreadCheckingRenderer(FakeRenderer):
         return super().render(key, request)
 
 
-def job(session=None, mode="diffuse", **kw):
-    return RenderJob("v", VOL, RenderRequest(tf=TF, mode=mode, width=16, height=16, **kw), session)
+def job(session=None, mode="diffuse", tf=TF, **kw):
+    return RenderJob("v", VOL, RenderRequest(tf=tf, mode=mode, width=16, height=16, **kw), session)
 
 
 def wait_until_taken(w: RenderWorker) -> None:
@@ -146,5 +146,61 @@ def test_render_errors_reach_the_caller_and_the_thread_survives():
         assert w.submit(job()).result(10).frame.refinement.converged
         assert w.forget_volume("v").result(10) is None
         assert w.stats()["volumes"] == 0
+    finally:
+        w.stop()
+
+
+class RefineTimingRenderer(FakeRenderer):
+    """Refinement steps take 40 ms, frames 5 ms; `hold` blocks the job with seed 99."""
+
+    def __init__(self, hold: threading.Event):
+        super().__init__()
+        self.hold = hold
+
+    def render(self, key, request):
+        if request.seed == 99:
+            self.hold.wait(10)
+        before = dict((k, v[0]) for k, v in self._states.items())
+        frame = super().render(key, request)
+        refined = frame.refinement.step > before.get(self._last, 0)
+        time.sleep(0.045 if refined else 0.005)
+        frame.timings_ms["illumination"] = 40.0 if refined else 0.0
+        return frame
+
+
+def test_refinement_under_load_is_capped_but_a_new_state_gets_its_first_step():
+    hold = threading.Event()
+    w = RenderWorker(lambda: RefineTimingRenderer(hold), queue_size=8, idle_refine=False,
+                     refine_share_under_load=0.25)
+    w.start()
+    try:
+        # Alone in the queue: the frame refines (its step dominates the recent time).
+        assert w.submit(job(mode="lao")).result(10).frame.refinement.step == 1
+        blocker = w.submit(job(mode="emission", seed=99))
+        wait_until_taken(w)
+        under_load = w.submit(job(mode="lao"))            # others wait behind it: deferred
+        new_state = w.submit(job(mode="lao", tf=preset("CT-Soft-Tissue")))  # never refined: gets its first step
+        last = w.submit(job(mode="lao"))                   # nothing waits behind it: refines
+        hold.set()
+        blocker.result(10)
+        assert under_load.result(10).frame.refinement.step == 1
+        assert new_state.result(10).frame.refinement.step == 1
+        assert last.result(10).frame.refinement.step == 2
+        assert w.counts["deferred_refinement"] == 2
+    finally:
+        hold.set()
+        w.stop()
+
+
+def test_refinement_share_is_not_capped_at_one():
+    hold = threading.Event()
+    hold.set()
+    w = RenderWorker(lambda: RefineTimingRenderer(hold), queue_size=8, idle_refine=False,
+                     refine_share_under_load=1.0)
+    w.start()
+    try:
+        futures = [w.submit(job(mode="lao")) for _ in range(4)]
+        assert [f.result(10).frame.refinement.step for f in futures] == [1, 2, 3, 4]
+        assert w.counts["deferred_refinement"] == 0
     finally:
         w.stop()

@@ -77,6 +77,10 @@ class RenderRequest:
     """Run refinement until converged before this frame."""
     time_budget_ms: float | None = None
     """Per-frame refinement budget; None lets each step do its default amount."""
+    defer_refinement: bool = False
+    """Refine only a state that has not started yet (its first step: the shadow volume,
+    the first LAO directions); one already under way waits.  The service sets this
+    for frames that would otherwise hold up a busy queue (service/worker.py)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
