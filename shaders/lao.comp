@@ -20,7 +20,9 @@ uniform int u_dir_count;
 uniform float u_emit_strength;
 uniform float u_emit_threshold; // normalised value where emission starts (ramp width 0.05)
 
-const float TAU_MAX = 16.0;    // exp(-16) ~ 1e-7: nothing further matters
+// No early ray termination (tau > 16): on llvmpipe a SIMD loop ends only when all its lanes
+// are done, and the per-sample test cost more than it saved (CT head, 4 directions a
+// dispatch: ~4 % slower with it at a radius of 8 voxels, ~6 % at 24).
 
 void main() {
     ivec3 store; vec3 p;
@@ -32,14 +34,16 @@ void main() {
         vec3 q = p + sphere_dir(j) * (u_offset_mm / u_extent_mm) + 0.5 * d;
         float tau = 0.0, light = 0.0;
         vec3 emit = vec3(0.0);
-        for (int k = 0; k < u_nsamples; ++k) {
+        // sigma = 0 beyond the box exit: march the samples inside only (illum_pass.glsl)
+        int kin = samples_inside(p, sphere_dir(j), u_offset_mm, dt, u_nsamples);
+        for (int k = 0; k < kin; ++k) {
 #ifdef LAO_EMISSION
             // Emission needs the colour and the value: post-classified here.
             float t = sample_value(q);
             vec4 c = tf_lookup(t);
-            float s = inside_tex(q) ? c.a : 0.0;
+            float s = c.a;
 #else
-            float s = sigma_clip(q);
+            float s = texture(u_sigma, q).r;
 #endif
 #ifdef LAO_EMISSION
             float w = clamp((t - u_emit_threshold) * 20.0, 0.0, 1.0);
@@ -50,9 +54,9 @@ void main() {
             light += exp(-tau);
 #endif
             q += d;
-            if (tau > TAU_MAX) break;
         }
 #ifdef LAO_UNIFORM
+        light += float(u_nsamples - kin) * exp(-tau);  // the samples outside: tau stays
         float a = light / float(u_nsamples);
 #else
         float a = exp(-tau);

@@ -5,7 +5,10 @@ The GPU pipeline is emulated exactly where it matters: the value texture is
 R16-quantised, sampled trilinearly with clamp-to-edge at voxel centres
 (i + 0.5) / n; the TF table is the one uploaded (`tf.lookup_table`, entry i
 at t = i/(n-1), as volume.glsl's tf_lookup reads it) interpolated linearly;
-sigma is 0 outside the volume box.
+sigma is 0 outside the volume box: the LAO pass marches only the samples of a
+ray (from a point inside) up to its exit distance (illum_pass.glsl
+samples_inside, `samples_inside` here), optical_depth (scattering, shadows)
+tests each sample (sigma_clip, `Field.sigma`).
 """
 
 from __future__ import annotations
@@ -105,8 +108,16 @@ def exit_distance(field: Field, p: np.ndarray, dir_mm: np.ndarray) -> np.ndarray
     return np.maximum(s, 0.0)
 
 
+def samples_inside(field: Field, p: np.ndarray, dir_mm, t0, dt, n) -> np.ndarray:
+    """How many of the samples at t0 + (k + 1/2) dt, k < n, from p along dir_mm lie inside the box
+    (the exit distance test of illum_pass.glsl samples_inside; p inside the box)."""
+    x = (exit_distance(field, p, dir_mm) - t0) / dt
+    return np.clip(np.floor(x - 0.5).astype(np.int64) + 1, 0, n)
+
+
 def optical_depth(field: Field, p: np.ndarray, dir_mm, length, n) -> np.ndarray:
-    """Midpoint rule with n equal steps over length (arrays broadcast with p[..., 0])."""
+    """Midpoint rule with n equal steps over length (arrays broadcast with p[..., 0]); a per-sample
+    inside test (illum_pass.glsl sigma_clip)."""
     length = np.broadcast_to(np.asarray(length, np.float64), p.shape[:-1])
     n = np.broadcast_to(np.asarray(n, np.int64), p.shape[:-1])
     dt = length / n
@@ -133,14 +144,15 @@ def lao(field: Field, p: np.ndarray, directions: int, radius: float, step: float
         tau = np.zeros(p.shape[:-1])
         light = np.zeros(p.shape[:-1])
         emit = np.zeros(p.shape[:-1] + (3,))
+        m = samples_inside(field, p, w, offset, dt, n)  # sigma = 0 beyond the box exit
         for k in range(n):
             q = p + w * offset / field.extent + (k + 0.5) * d
             if emission:  # emission needs colour and value: post-classified, as on the GPU
                 t = field.value(q)
                 c = field.tf(t)
-                s = np.where(inside(q), c[..., 3], 0.0)
+                s = np.where(k < m, c[..., 3], 0.0)
             else:
-                s = field.sigma(q)
+                s = np.where(k < m, trilinear(field.sigma_voxels, q), 0.0)
             if emission:
                 we = np.clip((t - threshold) * 20.0, 0, 1)
                 emit += (np.exp(-tau) * (1 - np.exp(-s * dt)) * we)[..., None] * c[..., :3]

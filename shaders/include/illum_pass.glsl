@@ -93,19 +93,6 @@ bool apron_item(out Target t, out ivec3 l) {
 // passes sample it pre-classified, one fetch a sample.
 uniform sampler3D u_sigma;
 
-// Extinction with the volume box as the medium: zero outside (no clamp-to-edge smear).
-float sigma_clip(vec3 p_tex) { return inside_tex(p_tex) ? texture(u_sigma, p_tex).r : 0.0; }
-
-// Optical depth of the segment p_tex + [0, length_mm] * dir_mm, midpoint rule with n equal steps.
-float optical_depth(vec3 p_tex, vec3 dir_mm, float length_mm, int n) {
-    float dt = length_mm / float(n);
-    vec3 d = dir_mm * (dt / u_extent_mm);
-    vec3 p = p_tex + 0.5 * d;
-    float tau = 0.0;
-    for (int k = 0; k < n; ++k) { tau += sigma_clip(p); p += d; }
-    return tau * dt;
-}
-
 // Distance in mm from p_tex along the unit mm direction to the volume box's boundary.
 float exit_distance(vec3 p_tex, vec3 dir_mm) {
     vec3 d = dir_mm / u_extent_mm;
@@ -115,4 +102,26 @@ float exit_distance(vec3 p_tex, vec3 dir_mm) {
         else if (d[i] < -1e-12) s = min(s, -p_tex[i] / d[i]);
     }
     return max(s, 0.0);
+}
+
+// The volume box is the medium: sigma = 0 outside it.  Rays start inside the box (at a cell of
+// the grid) and the box is convex, so the samples inside are a prefix of the ray's: the samples
+// at distances t0 + (k + 1/2) dt, k < n, that are <= the exit distance.  Marching only those
+// replaces a per-sample inside test (and skips the samples outside): lao.comp.
+int samples_inside(vec3 p_tex, vec3 dir_mm, float t0, float dt, int n) {
+    return clamp(int(floor((exit_distance(p_tex, dir_mm) - t0) / dt - 0.5)) + 1, 0, n);
+}
+
+// Extinction with the volume box as the medium: zero outside (no clamp-to-edge smear).
+float sigma_clip(vec3 p_tex) { return inside_tex(p_tex) ? texture(u_sigma, p_tex).r : 0.0; }
+
+// Optical depth of the segment p_tex + [0, length_mm] * dir_mm, midpoint rule with n equal steps.
+// (A per-sample inside test: marching samples_inside() instead measured no faster here.)
+float optical_depth(vec3 p_tex, vec3 dir_mm, float length_mm, int n) {
+    float dt = length_mm / float(n);
+    vec3 d = dir_mm * (dt / u_extent_mm);
+    vec3 p = p_tex + 0.5 * d;
+    float tau = 0.0;
+    for (int k = 0; k < n; ++k) { tau += sigma_clip(p); p += d; }
+    return tau * dt;
 }
