@@ -92,7 +92,9 @@ class RaycastPass:
             defines["HAS_COMBINED"] = 1
         prog = self.programs.compute("raycast.comp", defines)
         tables = vgpu.tf_textures(request.tf)
-        lut, preint, occ_tex = tables.lookup, tables.preintegration, tables.occupancy_texture
+        step_mm = float(vgpu.spacing.min() / max(request.samples_per_voxel, 1e-3))
+        lut, occ_tex = tables.lookup, tables.occupancy_texture
+        preint = vgpu.alpha_table(request.tf, step_mm)
         vgpu.texture.use(0)
         lut.use(1)
         preint.use(2)
@@ -115,7 +117,6 @@ class RaycastPass:
 
         w, h = request.width, request.height
         rays = request.camera.rays(vgpu.extent_mm, w, h)
-        spacing = vgpu.spacing
         s = request.shading
         values = {
             "u_size": (w, h),
@@ -130,7 +131,7 @@ class RaycastPass:
             "u_clip_max_tex": tuple(float(c) for c in request.clip_max),
             "u_occupied_min_tex": tables.occupied_box[0],
             "u_occupied_max_tex": tables.occupied_box[1],
-            "u_step_mm": float(spacing.min() / max(request.samples_per_voxel, 1e-3)),
+            "u_step_mm": step_mm,
             "u_seed": int(request.seed) & 0xFFFFFFFF,
             "u_volume_size": tuple(int(n) for n in vgpu.shape),
             "u_block": int(vgpu.skip_blocks.block),

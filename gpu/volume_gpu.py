@@ -7,8 +7,11 @@ Texture conventions shared by every pass (see shaders/include/volume.glsl):
   voxel centres at (i + 0.5) / n.
 - `u_tf`: sampler2D of size (N, 1), RGBA32F: rgb colour and a = extinction
   sigma in 1/mm (opacity over d mm is 1 - exp(-sigma d)), indexed by t.
-- `u_preint`: sampler2D (n, n) RGBA32F pre-integration table indexed by
-  (front t, back t): mean sigma*rgb and mean sigma along the segment.
+- `u_preint`: sampler2D (n, n) RGBA32F pre-integration table for one sample
+  step d, indexed by (front t, back t): premultiplied colour and opacity of
+  the segment, (rgb * alpha, alpha) with alpha = 1 - exp(-mean sigma * d)
+  (built per TF and step from the TF's mean-sigma table, so the ray caster
+  spends no exp or division per sample: 5 % of a frame on llvmpipe).
 """
 
 from __future__ import annotations
@@ -25,13 +28,14 @@ from .shaderlib import COMMON_DEFINES
 
 TF_TABLE_SIZE = COMMON_DEFINES["TF_TABLE_SIZE"]  # the shaders know them as compile-time constants
 PREINT_SIZE = COMMON_DEFINES["PREINT_SIZE"]
+ALPHA_TABLES_PER_TF = 4  # sample steps in use at once: viewer drags, stills, a bench or two
 
 
 class TFTextures(NamedTuple):
     """What the GPU needs of one TF for this volume (built once per TF)."""
 
     lookup: moderngl.Texture
-    preintegration: moderngl.Texture
+    preintegration: np.ndarray  # (n, n, 4) float32 mean sigma*rgb, mean sigma (CPU; see alpha_table)
     occupancy_texture: moderngl.Texture3D  # R8UI per skip block: distance to the nearest occupied one
     occupancy: np.ndarray  # bool (bz, by, bx) per skip block
     occupied_box: tuple[tuple, tuple]  # texture-space box of the occupied skip blocks
@@ -55,6 +59,7 @@ class VolumeGPU:
         self.skip_blocks = BlockTable.build(volume.data, skip_block) if skip_block != block else self.blocks
         self._tf_textures: dict[str, tuple] = {}
         self._derived: dict[str, dict[str, moderngl.Texture3D]] = {}  # tf key -> name -> texture
+        self._alpha_tables: dict[str, dict[float, moderngl.Texture]] = {}  # tf key -> step -> table
 
     # --- geometry -----------------------------------------------------
     @property
@@ -85,9 +90,7 @@ class VolumeGPU:
             table = np.ascontiguousarray(tf.lookup_table(self.vmin, self.vmax, TF_TABLE_SIZE), np.float32)
             lut = self.ctx.texture((TF_TABLE_SIZE, 1), 4, table.tobytes(), dtype="f4")
             _linear_clamp(lut)
-            pre = np.ascontiguousarray(tf.preintegration_table(self.vmin, self.vmax, PREINT_SIZE), np.float32)
-            preint = self.ctx.texture((PREINT_SIZE, PREINT_SIZE), 4, pre.tobytes(), dtype="f4")
-            _linear_clamp(preint)
+            preint = np.ascontiguousarray(tf.preintegration_table(self.vmin, self.vmax, PREINT_SIZE), np.float32)
             occ = self.skip_blocks.occupancy(tf, self.table_margin)
             # The ray caster's skip texture holds each block's distance to the
             # nearest occupied block (0 = occupied) so rays leap empty space.
@@ -97,6 +100,24 @@ class VolumeGPU:
             entry = TFTextures(lut, preint, occ_tex, occ, self._occupied_box(occ))
             self._tf_textures[tf.key] = entry
         return entry
+
+    def alpha_table(self, tf, step_mm: float) -> moderngl.Texture:
+        """The pre-integration table for one sample step (see the module docstring), cached:
+        the last ALPHA_TABLES_PER_TF steps of each TF."""
+        tables = self._alpha_tables.setdefault(tf.key, {})
+        key = round(float(step_mm), 6)
+        tex = tables.pop(key, None)
+        if tex is None:
+            mean = self.tf_textures(tf).preintegration.astype(np.float64)
+            alpha = 1.0 - np.exp(-mean[..., 3] * key)
+            rgb = np.where(mean[..., 3:] > 1e-8, mean[..., :3] / np.maximum(mean[..., 3:], 1e-30), 0.0)
+            table = np.concatenate([rgb * alpha[..., None], alpha[..., None]], axis=-1).astype(np.float32)
+            tex = self.ctx.texture((PREINT_SIZE, PREINT_SIZE), 4, np.ascontiguousarray(table).tobytes(), dtype="f4")
+            _linear_clamp(tex)
+            while len(tables) >= ALPHA_TABLES_PER_TF:
+                tables.pop(next(iter(tables))).release()
+        tables[key] = tex  # most recently used last
+        return tex
 
     def derived(self, tf_key: str, name: str, build) -> moderngl.Texture3D:
         """A per-TF texture built by a pass (e.g. the pre-classified extinction), cached."""
@@ -119,8 +140,10 @@ class VolumeGPU:
     def drop_tf(self, tf_key: str) -> None:
         entry = self._tf_textures.pop(tf_key, None)
         if entry:
-            for tex in entry[:3]:
-                tex.release()
+            entry.lookup.release()
+            entry.occupancy_texture.release()
+        for tex in self._alpha_tables.pop(tf_key, {}).values():
+            tex.release()
         for tex in self._derived.pop(tf_key, {}).values():
             tex.release()
 
@@ -129,14 +152,15 @@ class VolumeGPU:
         """GPU bytes held: the value texture plus TF textures."""
         n = int(np.prod(self.shape)) * 2
         for _ in self._tf_textures.values():
-            n += TF_TABLE_SIZE * 16 + PREINT_SIZE * PREINT_SIZE * 16 + int(np.prod(self.skip_blocks.grid))
+            n += TF_TABLE_SIZE * 16 + int(np.prod(self.skip_blocks.grid))
+        n += sum(len(t) for t in self._alpha_tables.values()) * PREINT_SIZE * PREINT_SIZE * 16
         for textures in self._derived.values():
             for t in textures.values():
                 n += t.width * t.height * t.depth * t.components * {"f1": 1, "f2": 2, "f4": 4}.get(t.dtype, 4)
         return n
 
     def release(self) -> None:
-        for key in set(self._tf_textures) | set(self._derived):
+        for key in set(self._tf_textures) | set(self._derived) | set(self._alpha_tables):
             self.drop_tf(key)
         self.texture.release()
 

@@ -28,7 +28,7 @@ layout(local_size_x = LOCAL_X, local_size_y = LOCAL_Y) in;
 #include "illum_light.glsl"
 
 layout(rgba8, binding = 0) writeonly uniform image2D u_image;
-uniform sampler2D u_preint;          // (front t, back t) -> mean sigma*rgb, mean sigma
+uniform sampler2D u_preint;          // (front t, back t) -> rgb * alpha, alpha of a segment of u_step_mm
 uniform usampler3D u_occupancy;      // per skip block: distance in blocks to the nearest occupied one (0 = occupied)
 uniform sampler3D u_gradient;        // xyz = normal * 0.5 + 0.5, w = |grad| (scaled)
 
@@ -81,10 +81,8 @@ float cube_exit(vec3 p_tex, vec3 dir_tex, ivec3 b, int r) {
 vec4 classify(float t_front, float t_back, float step_mm) {
     // Returns premultiplied colour and opacity of one segment.
     if (PREINTEGRATE == 1) {
-        vec4 m = texture(u_preint, table_coord(vec2(t_front, t_back), vec2(float(PREINT_SIZE))));
-        float alpha = 1.0 - exp(-m.a * step_mm);
-        vec3 rgb = m.a > 1e-8 ? m.rgb / m.a : vec3(0.0);
-        return vec4(rgb * alpha, alpha);
+        // The table is built for this frame's step (VolumeGPU.alpha_table).
+        return texture(u_preint, table_coord(vec2(t_front, t_back), vec2(float(PREINT_SIZE))));
     }
     vec4 s = tf_lookup(t_back);
     float alpha = 1.0 - exp(-s.a * step_mm);

@@ -232,3 +232,24 @@ def test_deferred_refinement_only_starts_a_state(renderer):
     later = renderer.render("defer64", RenderRequest(**kw)).refinement
     assert later.step > first.step
     renderer.remove_volume("defer64")
+
+
+def test_per_step_preintegration_tables_are_bounded_and_accounted(renderer):
+    from voxlight.gpu.volume_gpu import ALPHA_TABLES_PER_TF, PREINT_SIZE
+
+    renderer.add_volume("alpha", blobs())
+    vg = renderer.gpu("alpha")
+    vg.tf_textures(SOFT_TF)
+    base = vg.nbytes
+    tables = [vg.alpha_table(SOFT_TF, s) for s in (0.25, 0.5, 1.0, 1.5, 2.0, 3.0)]
+    assert tables[-1] is vg.alpha_table(SOFT_TF, 3.0), "a step's table is cached"
+    table_bytes = PREINT_SIZE * PREINT_SIZE * 16
+    assert vg.nbytes - base == ALPHA_TABLES_PER_TF * table_bytes, "only the most recent steps are kept"
+    # alpha of a segment = 1 - exp(-mean sigma * step): twice the step, (1 - a)^2 transmittance
+    a1 = np.frombuffer(vg.alpha_table(SOFT_TF, 1.0).read(), np.float32).reshape(PREINT_SIZE, PREINT_SIZE, 4)
+    a2 = np.frombuffer(vg.alpha_table(SOFT_TF, 2.0).read(), np.float32).reshape(PREINT_SIZE, PREINT_SIZE, 4)
+    assert np.allclose(1 - a2[..., 3], (1 - a1[..., 3]) ** 2, atol=1e-5)
+    assert a1[..., 3].max() > 0.05
+    vg.drop_tf(SOFT_TF.key)
+    assert vg.nbytes < base
+    renderer.remove_volume("alpha")
