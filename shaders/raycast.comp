@@ -89,7 +89,10 @@ vec4 classify(float t_front, float t_back, float step_mm) {
     return vec4(s.rgb * alpha, alpha);
 }
 
-vec3 shade(vec3 rgb, vec3 p_tex, vec3 view_dir) {
+// Shaded, premultiplied colour of a segment from its premultiplied colour
+// rgb = colour * alpha and its opacity alpha (the light is linear in the
+// colour, so no division by alpha is needed).
+vec3 shade(vec3 rgb, float alpha, vec3 p_tex, vec3 view_dir) {
 #if SHADING_MODE == 0
     return rgb * (1.0 + u_emission);
 #else
@@ -102,9 +105,9 @@ vec3 shade(vec3 rgb, vec3 p_tex, vec3 view_dir) {
     float spec = u_specular * pow(abs(dot(n, h)), u_shininess);
     float lit = mix(u_ambient + u_diffuse, u_ambient + u_diffuse * ndl * u_light_intensity, weight);
     #if SHADING_MODE == 1
-    return rgb * lit + weight * spec * u_light_intensity + rgb * u_emission;
+    return rgb * lit + alpha * weight * spec * u_light_intensity + rgb * u_emission;
     #else
-    return u_lao_gain * ambient_at(p_tex) * (rgb * lit + weight * spec) + rgb * u_emission;
+    return u_lao_gain * ambient_at(p_tex) * (rgb * lit + alpha * weight * spec) + rgb * u_emission;
     #endif
   #else  // lao, global, scattering: colour times the light of the cached terms
     #ifdef HAS_COMBINED
@@ -199,9 +202,7 @@ void main() {
 #if COMPOSITE == 0
             vec4 seg = classify(prev_value, value, step);
             if (seg.a > 0.0) {
-                vec3 rgb = seg.rgb / seg.a;
-                rgb = shade(rgb, p_tex, -dir);
-                acc += (1.0 - acc.a) * vec4(rgb * seg.a, seg.a);
+                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_tex, -dir), seg.a);
                 if (acc.a >= OPAQUE) break;
             }
 #elif COMPOSITE == 1
