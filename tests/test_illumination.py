@@ -565,6 +565,11 @@ def test_refinement_converges_and_is_reproducible(env):
         lao_steps.append(lao_of(st))
         sc_steps.append(passes.read_field(st.scatter_texture))
     assert r.converged and r.step == r.total == 17 and len(lao_steps) == 8
+    # every intermediate state has its aprons filled from its own interior (the ray caster reads them)
+    inner, apron = ref.atlas_masks(st.layout)
+    assert apron.any()
+    for state in lao_steps + sc_steps:
+        assert np.array_equal(state[apron], ref.fill_aprons(state, st.layout)[apron])
     for steps in (lao_steps, sc_steps):
         err = [np.abs(s - steps[-1]).mean() for s in steps]
         assert err[-1] == 0
