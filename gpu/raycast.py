@@ -81,14 +81,16 @@ class RaycastPass:
         return tex
 
     def run(self, vgpu: VolumeGPU, request: RenderRequest, gradient=None, illumination=None,
-            composite: str = "dvr", preintegrate: bool = True, baked=None) -> moderngl.Texture:
+            composite: str = "dvr", preintegrate: bool = True, baked=None, prelit=None) -> moderngl.Texture:
         defines = {"SHADING_MODE": SHADING_MODES[request.mode], "COMPOSITE": COMPOSITES[composite],
                    "LOCAL_X": LOCAL_SIZE[0], "LOCAL_Y": LOCAL_SIZE[1],
                    "SKIP_EMPTY": int(bool(request.skip_empty)), "PREINTEGRATE": int(bool(preintegrate)),
                    "JITTER": int(bool(request.jitter))}
         if illumination is not None:
             defines.update(illumination.defines())
-        if baked is not None:
+        if prelit is not None:
+            defines["PRELIT"] = 1
+        elif baked is not None:
             defines["HAS_COMBINED"] = 1
         prog = self.programs.compute("raycast.comp", defines)
         tables = vgpu.tf_textures(request.tf)
@@ -108,7 +110,13 @@ class RaycastPass:
             set_uniform(prog, name, u)
         if illumination is not None:
             unit = illumination.bind(prog, unit)
-        if baked is not None:
+        if prelit is not None:
+            prelit_tex, light_scale = prelit
+            prelit_tex.use(unit)
+            set_uniform(prog, "u_prelit", unit)
+            set_uniform(prog, "u_light_scale", float(light_scale))
+            unit += 1
+        elif baked is not None:
             baked.use(unit)
             set_uniform(prog, "u_combined_atlas", unit)
             set_uniform(prog, "u_unoccluded_light",

@@ -102,6 +102,7 @@ class Renderer:
         if res.gpu is not None:
             if self._illumination is not None:
                 self._illumination.drop_volume(res.gpu)
+                self._baked.drop_volume(res.gpu)
             if self._recent is not None and getattr(self._recent, "vgpu", None) is res.gpu:
                 self._recent = None
             res.gpu.release()
@@ -180,11 +181,13 @@ class Renderer:
                 self.ctx.memory_barrier()
                 self._enforce_budget(keep=key)
             gradient = res.gradient
-        baked = None
-        if state is not None and self.bake_illumination:
-            baked = self._baked.get(state, request.mode, request.shading)
+        baked = prelit = None
+        if state is not None and self.bake_illumination and composite == "dvr":
+            prelit = self._baked.prelit(state, request.mode, request.shading)
+            if prelit is None:
+                baked = self._baked.get(state, request.mode, request.shading)
         target = self.raycaster.run(res.gpu, request, gradient=gradient, illumination=state,
-                                    composite=composite, preintegrate=preintegrate, baked=baked)
+                                    composite=composite, preintegrate=preintegrate, baked=baked, prelit=prelit)
         self.ctx.memory_barrier()
         self.ctx.finish()
         timings["raycast"] = (time.perf_counter() - t) * 1e3

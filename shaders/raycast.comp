@@ -5,6 +5,7 @@
 // Variant defines (compile time, few): SHADING_MODE (0 emission, 1 diffuse,
 // 2 lao, 3 lao_diffuse, 4 global, 5 scattering), COMPOSITE (0 dvr, 1 mip,
 // 2 average), HAS_LAO / HAS_SHADOW / HAS_SCATTER (from the illumination state),
+// PRELIT (value and baked light from one RG16 texture, gpu/illumination/combine.py),
 // SKIP_EMPTY, PREINTEGRATE, JITTER (0/1; constants, not uniforms: llvmpipe
 // does not hoist uniform branches out of the sample loop, 10 % of a frame).
 // Everything else per request is a uniform.
@@ -51,6 +52,17 @@ uniform vec3 u_unoccluded_light;     // HAS_COMBINED: light where no illuminatio
 
 const float OPAQUE = 0.995;
 
+#ifdef PRELIT
+// r = the volume's value, g = the light / u_light_scale (a converged state's
+// light baked per voxel): one fetch gives a sample's value and its light.
+uniform sampler3D u_prelit;
+uniform float u_light_scale;
+vec2 value_and_light(vec3 p_tex) { return texture(u_prelit, p_tex).rg; }
+// (The value alone, after a leap, is read from the R16 volume: measured faster.)
+#else
+vec2 value_and_light(vec3 p_tex) { return vec2(sample_value(p_tex), 0.0); }
+#endif
+
 
 // PCG hash: deterministic per pixel and seed (refinement step N reproducible).
 uint pcg(uint v) {
@@ -92,8 +104,10 @@ vec4 classify(float t_front, float t_back, float step_mm) {
 // Shaded, premultiplied colour of a segment from its premultiplied colour
 // rgb = colour * alpha and its opacity alpha (the light is linear in the
 // colour, so no division by alpha is needed).
-vec3 shade(vec3 rgb, float alpha, vec3 p_tex, vec3 view_dir) {
-#if SHADING_MODE == 0
+vec3 shade(vec3 rgb, float alpha, vec3 p_tex, vec3 view_dir, float prelit_light) {
+#if defined(PRELIT)
+    return rgb * (prelit_light * u_light_scale + u_emission);
+#elif SHADING_MODE == 0
     return rgb * (1.0 + u_emission);
 #else
   #if SHADING_MODE == 1 || SHADING_MODE == 3
@@ -198,11 +212,12 @@ void main() {
                 was_skipping = false;
             }
 #endif
-            float value = sample_value(p_tex);
+            vec2 here = value_and_light(p_tex);
+            float value = here.x;
 #if COMPOSITE == 0
             vec4 seg = classify(prev_value, value, step);
             if (seg.a > 0.0) {
-                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_tex, -dir), seg.a);
+                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_tex, -dir, here.y), seg.a);
                 if (acc.a >= OPAQUE) break;
             }
 #elif COMPOSITE == 1

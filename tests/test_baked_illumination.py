@@ -53,3 +53,26 @@ def test_baked_light_follows_refinement_and_intensity(renderer, demo_key):
     assert brighter.rgba[..., :3].mean() > later.rgba[..., :3].mean() + 2
     direct = frame(renderer, key, "lao", False, refine_steps=0, shading=Shading(light_intensity=1.5))
     assert np.abs(brighter.rgba.astype(int) - direct.rgba).mean() < 0.5
+
+
+def test_prelit_volume_only_for_converged_grey_light(renderer, demo_key):
+    key = "prelit-demo"
+    renderer.add_volume(key, demo_volume(40))
+    frame(renderer, key, "scattering", True, refine_steps=1)
+    baked = renderer._baked
+    vid = id(renderer.gpu(key))
+    assert not [k for k in baked._prelit if k[0] == vid], "a state still refining is baked on its atlas, not pre-lit"
+    converged = frame(renderer, key, "scattering", True, converge=True)
+    mine = [k for k in baked._prelit if k[0] == vid]
+    assert converged.refinement.converged and len(mine) == 1
+    tex, scale = baked._prelit[mine[0]]
+    assert tex.size == renderer.gpu(key).shape and tex.components == 2 and scale > 0
+    assert baked.nbytes >= 40**3 * 4 and renderer.gpu_bytes() >= baked.nbytes, "the pre-lit volume is accounted"
+    # LAO with emission has coloured light: it keeps the (RGBA) atlas bake.
+    keys = set(baked._prelit)
+    req = RenderRequest(tf=preset("CT-Bone"), mode="lao", width=32, height=32, converge=True,
+                        illumination=IlluminationParams(lao_directions=4, emission=True))
+    assert renderer.render(key, req).refinement.converged
+    assert set(baked._prelit) == keys
+    renderer.remove_volume(key)
+    assert not [k for k in list(baked._prelit) + list(baked._baked) if k[0] == vid], "unloading releases the bakes"
