@@ -105,7 +105,7 @@ vec4 classify(float t_front, float t_back, float step_mm) {
 // rgb = colour * alpha and its opacity alpha (the light is linear in the
 // colour, so no division by alpha is needed).
 vec3 shade(vec3 rgb, float alpha, vec3 p_tex, vec3 view_dir, float prelit_light) {
-#if defined(PRELIT)
+#if defined(PRELIT) && SHADING_MODE != 3  // the pre-lit light is the whole light
     return rgb * (prelit_light * u_light_scale + u_emission);
 #elif SHADING_MODE == 0
     return rgb * (1.0 + u_emission);
@@ -121,7 +121,12 @@ vec3 shade(vec3 rgb, float alpha, vec3 p_tex, vec3 view_dir, float prelit_light)
     #if SHADING_MODE == 1
     return rgb * lit + alpha * weight * spec * u_light_intensity + rgb * u_emission;
     #else
-    return u_lao_gain * ambient_at(p_tex) * (rgb * lit + alpha * weight * spec) + rgb * u_emission;
+      #ifdef PRELIT  // the pre-lit light is LAO
+    vec3 ambient = vec3(prelit_light * u_light_scale);
+      #else
+    vec3 ambient = ambient_at(p_tex);
+      #endif
+    return u_lao_gain * ambient * (rgb * lit + alpha * weight * spec) + rgb * u_emission;
     #endif
   #else  // lao, global, scattering: colour times the light of the cached terms
     #ifdef HAS_COMBINED

@@ -32,6 +32,7 @@ from . import passes
 from .layout import dense_layout
 
 BAKED_MODES = {"lao": 2, "scattering": 5}
+PRELIT_MODES = {**BAKED_MODES, "lao_diffuse": 3}  # lao_diffuse: LAO pre-lit, diffuse shaded per sample
 KEEP = 2
 # The pre-lit volume stores light / scale in 16-bit unorm.  No term exceeds
 # its unoccluded value; the headroom covers rounding.
@@ -88,9 +89,9 @@ class CombinedIllumination:
 
     def prelit(self, state, mode: str, shading):
         """(RG16 texture, light scale) of the pre-lit volume of a converged state, else None."""
-        if mode not in BAKED_MODES or state.layout is None or not state.refinement.converged:
+        if mode not in PRELIT_MODES or state.layout is None or not state.refinement.converged:
             return None
-        defines = {**state.defines(), "SHADING_MODE": BAKED_MODES[mode]}
+        defines = {**state.defines(), "SHADING_MODE": PRELIT_MODES[mode]}
         vgpu = state.vgpu
         if "LAO_RGB" in defines or int(np.prod(vgpu.shape)) * 4 > self.prelit_max_bytes:
             return None
@@ -98,7 +99,8 @@ class CombinedIllumination:
         entry = self._prelit.get(key)
         if entry is None:
             ctx = self.programs.ctx
-            scale = max(self.unoccluded_light(mode, shading), 1e-6) * PRELIT_HEADROOM
+            unoccluded = 1.0 if mode == "lao_diffuse" else self.unoccluded_light(mode, shading)
+            scale = max(unoccluded, 1e-6) * PRELIT_HEADROOM
             layout = dense_layout(ctx, vgpu.shape)
             tex = layout.texture(ctx, 2, "nu2")
             prog = self.programs.compute("illum_prelit.comp", defines)
