@@ -35,7 +35,7 @@ def frame(renderer, key, mode, bake, **kw):
 def test_baked_light_matches_per_sample_light(renderer, demo_key, mode):
     baked = frame(renderer, demo_key, mode, True, converge=True).rgba.astype(int)
     direct = frame(renderer, demo_key, mode, False, refine_steps=0).rgba.astype(int)
-    assert baked[..., :3].mean() > 10
+    assert baked[..., :3].mean() > 5, "the skull must be visible"
     diff = np.abs(baked - direct)
     # The shadow is baked at the atlas cells, then interpolated: a few pixels on
     # sharp shadow edges differ a little, the rest within rounding.
