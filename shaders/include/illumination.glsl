@@ -8,8 +8,10 @@
 // p_tex is the volume's texture coordinate ([0,1]^3, voxel centres at (i+0.5)/n).
 // LAO and scattering live in a block atlas (flat blocking): the index texture
 // gives, per block of u_illum_block voxels, the atlas cell offset and the
-// stride (1,2,4,8; 0 = empty block).  Each atlas block has a one-cell apron,
-// so trilinear filtering inside a block is exact.
+// stride (1,2,4,8; 0 = empty block).  Each atlas block has a one-cell apron
+// copied from its neighbours (gpu/illumination/layout.py), so trilinear
+// filtering inside a block is exact where the neighbour has the same stride
+// and holds the block's own border value next to empty or coarser blocks.
 #if defined(HAS_SCATTER) && !defined(HAS_SHADOW)
 #error "HAS_SCATTER needs HAS_SHADOW"
 #endif
