@@ -46,11 +46,14 @@ def frame_time(r, key, tf, mode="diffuse", size=512, repeat=3, **kw):
 
 
 def shadow_build_ms(r, key, tf, shadow_size, light_az):
-    """Time of the first frame after a light change in `global` mode minus its ray cast."""
-    req = RenderRequest(tf=tf, mode="global", width=64, height=64, light_azimuth=light_az,
-                        illumination=IlluminationParams(shadow_size=shadow_size), refine_steps=1)
-    frame = r.render(key, req)
-    return frame.timings_ms["illumination"]
+    """Refinement time of the first frame after a light change in `global` mode (the shadow
+    volume's build).  A frame at another light first builds what a light change keeps (the
+    TF's pre-classified extinction volume, the layouts), so only the light change is timed."""
+    def req(az):
+        return RenderRequest(tf=tf, mode="global", width=64, height=64, light_azimuth=az,
+                             illumination=IlluminationParams(shadow_size=shadow_size), refine_steps=1)
+    r.render(key, req(light_az + 90.0))
+    return r.render(key, req(light_az)).timings_ms["illumination"]
 
 
 def lao_step_ms(r, key, tf):

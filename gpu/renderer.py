@@ -81,6 +81,7 @@ class Renderer:
         self._volumes: OrderedDict[str, _Resident] = OrderedDict()
         self._stats = _Stats()
         self._recent = None  # the illumination state of the latest frame (idle refinement)
+        self._recent_look = None  # (mode, shading) of that frame: what a converged state is baked for
         self._illumination = None
         self._baked = None  # CombinedIllumination, created with the illumination cache
         self.bake_illumination = os.environ.get("VOXLIGHT_BAKE_ILLUMINATION", "1") != "0"
@@ -170,6 +171,7 @@ class Renderer:
                         break
                     state.refine(request.time_budget_ms)
             self._recent = state
+            self._recent_look = (request.mode, request.shading)
             self.ctx.finish()
         timings["illumination"] = (time.perf_counter() - t) * 1e3
 
@@ -200,15 +202,29 @@ class Renderer:
         return Frame(rgba=rgba, refinement=refinement, timings_ms=timings)
 
     def refine_idle(self, budget_ms: float) -> bool:
-        """Refine the most recently used illumination state; False when nothing is left."""
+        """Idle work on the most recently used illumination state: refine it, and once it has
+        converged bake its pre-lit volume for the camera frames to come.  False when nothing is left."""
         state = self._recent
-        if state is None or state.refinement.converged:
+        if state is None:
             return False
+        if state.refinement.converged:
+            # Bake the pre-lit volume for the camera frames to come, a slice at a time.
+            return self._prelit_pending() and self._baked.bake_prelit_slice(state, *self._recent_look, budget_ms)
         deadline = time.perf_counter() + budget_ms / 1e3
         while not state.refinement.converged and time.perf_counter() < deadline:
             state.refine(budget_ms)
         self.ctx.finish()
         return True
+
+    def idle_pending(self) -> bool:
+        """Whether refine_idle has work: the latest state is refining or waits for its bake."""
+        state = self._recent
+        return state is not None and (not state.refinement.converged or self._prelit_pending())
+
+    def _prelit_pending(self) -> bool:
+        state = self._recent
+        return (self.bake_illumination and state is not None and self._recent_look is not None
+                and self._baked.prelit_pending(state, *self._recent_look))
 
     # --- bookkeeping ----------------------------------------------------
     def gpu_bytes(self) -> int:

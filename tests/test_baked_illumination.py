@@ -74,5 +74,44 @@ def test_prelit_volume_only_for_converged_grey_light(renderer, demo_key):
                         illumination=IlluminationParams(lao_directions=4, emission=True))
     assert renderer.render(key, req).refinement.converged
     assert set(baked._prelit) == keys
+    # Pre-lit volumes are kept while they fit the budget together, the least recently used go.
+    saved = baked.prelit_max_bytes
+    try:
+        baked.prelit_max_bytes = int(40**3 * 4 * 1.5)
+        frame(renderer, key, "lao", True, converge=True)
+        assert len(baked._prelit) == 1 and [k for k in baked._prelit if k[0] == vid and k[3] == "lao"]
+        baked.prelit_max_bytes = 40**3 * 4 * 3
+        frame(renderer, key, "scattering", True, converge=True)
+        assert len(baked._prelit) == 2
+    finally:
+        baked.prelit_max_bytes = saved
     renderer.remove_volume(key)
     assert not [k for k in list(baked._prelit) + list(baked._baked) if k[0] == vid], "unloading releases the bakes"
+
+
+def test_idle_time_bakes_the_prelit_volume_in_slices(renderer, monkeypatch):
+    from voxlight.gpu.illumination import combine
+
+    key = "prelit-idle"
+    renderer.add_volume(key, demo_volume(64))
+    monkeypatch.setattr(combine, "PRELIT_SLICE_ITEMS", 64**3 // 5)
+    renderer.bake_illumination = False  # converge without baking in the frame
+    f = frame(renderer, key, "lao", False, converge=True)
+    renderer.bake_illumination = True
+    assert f.refinement.converged and renderer.idle_pending(), "a converged state still waits for its bake"
+    slices = 0
+    while renderer.refine_idle(budget_ms=0.01):
+        slices += 1
+        assert slices < 20
+    assert slices >= 4, "the bake is spread over several idle slices"
+    assert not renderer.idle_pending()
+    baked = renderer._baked
+    vid = id(renderer.gpu(key))
+    (k, (tex, _)), = [(k, v) for k, v in baked._prelit.items() if k[0] == vid]
+    sliced = np.frombuffer(tex.read(), np.uint16).copy()
+    baked._prelit.pop(k)[0].release()
+    one_go = frame(renderer, key, "lao", True, refine_steps=0)  # bakes in the frame, all at once
+    (tex2, _), = [v for k2, v in baked._prelit.items() if k2[0] == vid]
+    assert np.array_equal(np.frombuffer(tex2.read(), np.uint16), sliced)
+    assert one_go.rgba[..., :3].mean() > 5
+    renderer.remove_volume(key)

@@ -24,6 +24,7 @@ light (not LAO with emission) and while it fits `prelit_max_bytes`.
 
 from __future__ import annotations
 
+import time
 from collections import OrderedDict
 
 import numpy as np
@@ -37,6 +38,7 @@ KEEP = 2
 # The pre-lit volume stores light / scale in 16-bit unorm.  No term exceeds
 # its unoccluded value; the headroom covers rounding.
 PRELIT_HEADROOM = 2.0
+PRELIT_SLICE_ITEMS = 1 << 18  # voxels per dispatch of an idle-time bake (~10 ms on llvmpipe)
 
 
 class CombinedIllumination:
@@ -45,6 +47,7 @@ class CombinedIllumination:
         self.prelit_max_bytes = int(prelit_max_bytes)
         self._baked: OrderedDict[tuple, object] = OrderedDict()
         self._prelit: OrderedDict[tuple, tuple] = OrderedDict()  # key -> (RG16 texture, light scale)
+        self._pending: list | None = None  # the bake under way: [key, texture, scale, layout, items done]
 
     @staticmethod
     def _key(state, mode: str, shading) -> tuple:
@@ -57,15 +60,17 @@ class CombinedIllumination:
             self._baked.pop(key).release()
         for key in [k for k in self._prelit if k[0] == id(vgpu)]:
             self._prelit.pop(key)[0].release()
+        if self._pending is not None and self._pending[0][0] == id(vgpu):
+            self._drop_pending()
 
     @staticmethod
-    def _bake(prog, state, shading, tex, layout, first_unit: int) -> None:
+    def _bake(prog, state, shading, tex, layout, first_unit: int, span=None) -> None:
         """Run a bake program (illum_combine / illum_prelit) over `layout`'s cells into `tex`."""
         state.bind(prog, first_unit)
         for name in ("ambient", "light_intensity", "scattering", "lao_gain"):
             passes.set_uniform(prog, f"u_{name}", float(getattr(shading, name)))
         tex.bind_to_image(0, read=False, write=True)
-        passes.dispatch(prog, layout)
+        passes.dispatch(prog, layout, span=span)
 
     def get(self, state, mode: str, shading):
         """The baked light texture for this state, mode and intensities (None if not applicable)."""
@@ -87,33 +92,76 @@ class CombinedIllumination:
             self._baked.popitem(last=False)[1].release()
         return tex
 
+    def _prelit_applies(self, state, mode: str) -> bool:
+        return (mode in PRELIT_MODES and state.layout is not None and state.refinement.converged
+                and "LAO_RGB" not in state.defines() and int(np.prod(state.vgpu.shape)) * 4 <= self.prelit_max_bytes)
+
+    def prelit_pending(self, state, mode: str, shading) -> bool:
+        """Whether `prelit` would bake (the state qualifies and has none yet)."""
+        return self._prelit_applies(state, mode) and self._key(state, mode, shading) not in self._prelit
+
     def prelit(self, state, mode: str, shading):
-        """(RG16 texture, light scale) of the pre-lit volume of a converged state, else None."""
-        if mode not in PRELIT_MODES or state.layout is None or not state.refinement.converged:
-            return None
-        defines = {**state.defines(), "SHADING_MODE": PRELIT_MODES[mode]}
-        vgpu = state.vgpu
-        if "LAO_RGB" in defines or int(np.prod(vgpu.shape)) * 4 > self.prelit_max_bytes:
+        """(RG16 texture, light scale) of the pre-lit volume of a converged state, else None
+        (baked here if `bake_prelit_slice` has not finished it in idle time)."""
+        if not self._prelit_applies(state, mode):
             return None
         key = self._key(state, mode, shading)
-        entry = self._prelit.get(key)
-        if entry is None:
-            ctx = self.programs.ctx
+        if key not in self._prelit:
+            while self.bake_prelit_slice(state, mode, shading, None):
+                pass
+        self._prelit.move_to_end(key)
+        return self._prelit[key]
+
+    def bake_prelit_slice(self, state, mode: str, shading, budget_ms: float | None) -> bool:
+        """Bake part of a state's pre-lit volume, about `budget_ms` of it (None: all of it), so
+        idle time can prepare it without holding up a frame; True while some of it is left."""
+        if not self._prelit_applies(state, mode):
+            return False
+        key = self._key(state, mode, shading)
+        if key in self._prelit:
+            return False
+        if self._pending is None or self._pending[0] != key:
+            self._drop_pending()
+            ctx, vgpu = self.programs.ctx, state.vgpu
             unoccluded = 1.0 if mode == "lao_diffuse" else self.unoccluded_light(mode, shading)
             scale = max(unoccluded, 1e-6) * PRELIT_HEADROOM
             layout = dense_layout(ctx, vgpu.shape)
-            tex = layout.texture(ctx, 2, "nu2")
-            prog = self.programs.compute("illum_prelit.comp", defines)
-            vgpu.texture.use(0)
+            self._pending = [key, layout.texture(ctx, 2, "nu2"), scale, layout, 0]
+        _, tex, scale, layout, done = self._pending
+        total = layout.groups[0].interior_items
+        prog = self.programs.compute("illum_prelit.comp", {**state.defines(), "SHADING_MODE": PRELIT_MODES[mode]})
+        t0 = time.perf_counter()
+        while done < total:
+            state.vgpu.texture.use(0)
             passes.set_uniform(prog, "u_volume", 0)
             passes.set_uniform(prog, "u_inv_light_scale", 1.0 / scale)
-            self._bake(prog, state, shading, tex, layout, 1)
-            layout.release()
-            entry = self._prelit[key] = (tex, scale)
-            while len(self._prelit) > KEEP:
-                self._prelit.popitem(last=False)[1][0].release()
-        self._prelit.move_to_end(key)
-        return entry
+            span = (done, total) if budget_ms is None else (done, done + PRELIT_SLICE_ITEMS)
+            self._bake(prog, state, shading, tex, layout, 1, span)
+            done = min(total, span[1])
+            if budget_ms is not None:
+                self.programs.ctx.finish()
+                if (time.perf_counter() - t0) * 1e3 >= budget_ms:
+                    break
+        self._pending[4] = done
+        if done < total:
+            return True
+        layout.release()
+        self._pending = None
+        self._prelit[key] = (tex, scale)
+        # Kept while they fit prelit_max_bytes together (viewers on several presets
+        # each have one; re-baking on every switch would cost a pass each time).
+        while len(self._prelit) > 1 and self._prelit_bytes() > self.prelit_max_bytes:
+            self._prelit.popitem(last=False)[1][0].release()
+        return False
+
+    def _drop_pending(self) -> None:
+        if self._pending is not None:
+            self._pending[1].release()
+            self._pending[3].release()
+            self._pending = None
+
+    def _prelit_bytes(self) -> int:
+        return sum(t.width * t.height * t.depth * 4 for t, _ in self._prelit.values())
 
     @staticmethod
     def unoccluded_light(mode: str, shading) -> float:
@@ -125,6 +173,8 @@ class CombinedIllumination:
     @property
     def nbytes(self) -> int:
         textures = list(self._baked.values()) + [tex for tex, _ in self._prelit.values()]
+        if self._pending is not None:
+            textures.append(self._pending[1])
         return sum(t.width * t.height * t.depth * t.components * 2 for t in textures)
 
     def release(self) -> None:
@@ -134,3 +184,4 @@ class CombinedIllumination:
             tex.release()
         self._baked.clear()
         self._prelit.clear()
+        self._drop_pending()

@@ -74,13 +74,16 @@ def _cube_shift(cells) -> int:
     return e.bit_length() - 1 if all(int(c) == e for c in cells) and e & (e - 1) == 0 else -1
 
 
-def dispatch(prog, layout: Layout, part: str = "interior") -> None:
+def dispatch(prog, layout: Layout, part: str = "interior", span: tuple[int, int] | None = None) -> None:
     """Run `prog` over the cells of every target of `layout` (chunked dispatches).
 
     part: "interior" (what the passes evaluate: an atlas block's cells without the
     apron, all cells of a dense grid), "all" (apron included: fill) or "apron"
     (the apron cells only, shaders/illum_apron.comp's apron_item: one work group
-    row per target)."""
+    row per target).  span: only items [first, end) of a dense layout's cells
+    (a pass spread over several idle slices)."""
+    if span is not None and (layout.kind != "dense" or part != "interior"):
+        raise ValueError("span is for the cells of a dense layout")
     set_uniform(prog, "u_targets", TARGET_UNIT)
     set_uniform(prog, "u_grid", tuple(float(v) for v in layout.grid))
     for g in layout.groups:
@@ -103,8 +106,9 @@ def dispatch(prog, layout: Layout, part: str = "interior") -> None:
         set_uniform(prog, "u_cells", tuple(int(c) for c in cells))
         set_uniform(prog, "u_cell0", int(cell0))
         set_uniform(prog, "u_cell_shift", _cube_shift(cells))
-        for first in range(0, total, CHUNK):
-            end = min(total, first + CHUNK)
+        lo, hi = (0, total) if span is None else (max(0, span[0]), min(total, span[1]))
+        for first in range(lo, hi, CHUNK):
+            end = min(hi, first + CHUNK)
             set_uniform(prog, "u_first", first)
             set_uniform(prog, "u_end", end)
             prog.run(-(-(end - first) // 64), 1, 1)
