@@ -104,7 +104,7 @@ vec4 classify(float t_front, float t_back, float step_mm) {
 // Shaded, premultiplied colour of a segment from its premultiplied colour
 // rgb = colour * alpha and its opacity alpha (the light is linear in the
 // colour, so no division by alpha is needed).
-vec3 shade(vec3 rgb, float alpha, vec3 p_tex, vec3 view_dir, float prelit_light) {
+vec3 shade(vec3 rgb, float alpha, vec3 p_tex, vec3 half_dir, float prelit_light) {
 #if defined(PRELIT) && SHADING_MODE != 3  // the pre-lit light is the whole light
     return rgb * (prelit_light * u_light_scale + u_emission);
 #elif SHADING_MODE == 0
@@ -115,8 +115,7 @@ vec3 shade(vec3 rgb, float alpha, vec3 p_tex, vec3 view_dir, float prelit_light)
     vec3 n = normalize(g.xyz * 2.0 - 1.0 + 1e-6);
     float weight = smoothstep(0.0, 0.15, g.w);  // no shading in homogeneous tissue
     float ndl = abs(dot(n, u_light_world));
-    vec3 h = normalize(u_light_world + view_dir);
-    float spec = u_specular * pow(abs(dot(n, h)), u_shininess);
+    float spec = u_specular * pow(abs(dot(n, half_dir)), u_shininess);
     float lit = mix(u_ambient + u_diffuse, u_ambient + u_diffuse * ndl * u_light_intensity, weight);
     #if SHADING_MODE == 1
     return rgb * lit + alpha * weight * spec * u_light_intensity + rgb * u_emission;
@@ -187,6 +186,8 @@ void main() {
     if (SKIP_EMPTY == 1 && any(greaterThan(u_occupied_min_tex, u_occupied_max_tex))) t1 = t0;  // nothing visible
 #endif
 
+    // Blinn-Phong half vector: the view direction is the ray's, so once per ray.
+    vec3 half_dir = normalize(u_light_world - dir);
     vec4 acc = vec4(0.0);
     float acc_value = 0.0;
     int n_samples = 0;
@@ -233,7 +234,7 @@ void main() {
 #if COMPOSITE == 0
             vec4 seg = classify(prev_value, value, step);
             if (seg.a > 0.0) {
-                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_tex, -dir, here.y), seg.a);
+                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_tex, half_dir, here.y), seg.a);
                 if (acc.a >= OPAQUE) break;
             }
 #elif COMPOSITE == 1
