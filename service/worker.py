@@ -9,7 +9,8 @@ the queue), and the replaced job's future fails with `Superseded` (the route
 answers 409).  Control calls (add/remove a volume, stats) bypass the bound
 and run before waiting frames.  When nothing waits, the thread spends short
 slices refining the most recently used illumination state
-(`renderer.refine_idle`), so a frame requested after a pause is further on.
+(`renderer.refine_idle`; once it has converged, baking its pre-lit volume),
+so a frame requested after a pause is further on.
 
 Refinement under load: a frame's refinement step (a few hundred ms on a
 software rasteriser) delays every frame queued behind it.  While frames
