@@ -15,8 +15,6 @@ layout(LAO_FORMAT, binding = 0) uniform image3D u_out;
 uniform float u_radius_mm;
 uniform float u_offset_mm;     // rays start this far out (no self-occlusion by the voxel itself)
 uniform int u_nsamples;        // samples per ray (equal steps of (radius - offset) / n)
-uniform int u_dir_first;
-uniform int u_dir_count;
 uniform float u_emit_strength;
 uniform float u_emit_threshold; // normalised value where emission starts (ramp width 0.05)
 

@@ -10,8 +10,6 @@ layout(r16f, binding = 0) uniform image3D u_out;
 uniform sampler3D u_shadow;
 uniform float u_radius_mm;
 uniform int u_nsamples;
-uniform int u_dir_first;
-uniform int u_dir_count;
 uniform float u_wprev;   // sum of the weights already in u_out
 uniform float u_wtotal;  // u_wprev + the weights of this batch
 

@@ -71,11 +71,11 @@ def dense_lao(ctx, programs, vg, tf, directions, radius, count=None, emission=Fa
     lay = dense_layout(ctx, vg.shape)
     comps, dtype, _ = passes.lao_format(emission)
     tex = lay.texture(ctx, comps, dtype)
-    buf = passes.directions_buffer(ctx, direction_set(directions))
+    buf = passes.direction_table(direction_set(directions))
     passes.lao(programs, vg, tf, lay, tex, buf, 0, count or directions, radius, float(np.min(vg.spacing)),
                emission=emission, **kw)
     out = passes.read_field(tex)
-    for o in (tex, buf, lay):
+    for o in (tex, lay):
         o.release()
     return out
 
@@ -137,6 +137,36 @@ def test_lao_matches_numpy(env, variant):
         got = gpu[..., None]
     assert np.abs(got - want).max() < 3e-3
     assert want.min() < 0.5  # the blob occludes
+
+
+def test_direction_batches_beyond_one_dispatch(env):
+    # More directions than the shader's uniform array (passes.DIR_BATCH) in one call: the
+    # pass splits them into several dispatches of the same running average.
+    ctx, programs, make = env
+    vg = make(blob_volume(16))
+    k = 2 * passes.DIR_BATCH + 9
+    got = dense_lao(ctx, programs, vg, TF, k, 4.0)
+    want = ref.lao(Field(vg, TF), grid_points(vg.shape), k, 4.0)
+    assert np.abs(got[..., None] - want).max() < 3e-3
+    # scattering: one call of k weighted directions = k calls of one
+    field = Field(vg, TF)
+    light = unit([0.2, 0.4, 0.9])
+    grid = dense_layout(ctx, (8, 8, 8))
+    shadow = grid.texture(ctx, 1, "f2")
+    passes.shadow_brute(programs, vg, TF, grid, shadow, light, field.step)
+    dirs = direction_set(k, pole=light)
+    table = passes.direction_table(dirs, ref.henyey_greenstein(dirs @ light, 0.5))
+    cum = np.concatenate([[0], np.cumsum(table[:, 3].astype(np.float64))])
+    lay = dense_layout(ctx, vg.shape)
+    one, steps = lay.texture(ctx, 1, "f2"), lay.texture(ctx, 1, "f2")
+    passes.scatter(programs, vg, TF, lay, one, shadow, table, 0, k, 0.0, cum[k], 4.0, field.step)
+    for j in range(0, k, 40):
+        n = min(40, k - j)
+        passes.scatter(programs, vg, TF, lay, steps, shadow, table, j, n, cum[j], cum[j + n], 4.0, field.step)
+    a, b = passes.read_field(one), passes.read_field(steps)
+    for o in (grid, shadow, lay, one, steps):
+        o.release()
+    assert np.abs(a - b).max() < 2e-3 and a.min() < 0.9
 
 
 def test_lao_is_one_in_empty_space(env):
@@ -317,13 +347,13 @@ def test_scatter_matches_numpy(env, g):
     w = ref.henyey_greenstein(dirs @ light, g)
     lay = dense_layout(ctx, vg.shape)
     out = lay.texture(ctx, 1, "f2")
-    buf = passes.directions_buffer(ctx, dirs, w)
+    buf = passes.direction_table(dirs, w)
     cum = np.concatenate([[0], np.cumsum(w)])
     for j in range(m):  # one direction per step, running average
         passes.scatter(programs, vg, TF, lay, out, shadow, buf, j, 1, cum[j], cum[j + 1], radius, field.step)
     got = passes.read_field(out)
     want = ref.scatter(field, grid_points(vg.shape), sh, light, m, g, radius)
-    for o in (grid, shadow, lay, out, buf):
+    for o in (grid, shadow, lay, out):
         o.release()
     assert np.abs(got - want).max() < 3e-3
     assert want.min() < 0.5 < want.max()
@@ -404,10 +434,10 @@ def test_atlas_equals_dense(env):
     sc = dl.texture(ctx, 1, "f2")
     sdirs = direction_set(4, pole=light)
     w = ref.henyey_greenstein(sdirs @ light, 0.0)
-    buf = passes.directions_buffer(ctx, sdirs, w / w.mean())
+    buf = passes.direction_table(sdirs, w / w.mean())
     passes.scatter(programs, vg, TF, dl, sc, st.shadow_texture, buf, 0, 4, 0.0, 4.0, 5.0, 1.0)
     dense_sc = passes.read_field(sc)
-    for o in (dl, sc, buf):
+    for o in (dl, sc):
         o.release()
 
     rng = np.random.default_rng(3)
@@ -464,7 +494,7 @@ def test_atlas_coarse_levels_of_detail(env):
     lay = atlas_layout(ctx, 8, lod, vg.shape)
     tex = lay.texture(ctx, 1, "f2")
     passes.fill(programs, lay, tex, -1.0)
-    buf = passes.directions_buffer(ctx, direction_set(8))
+    buf = passes.direction_table(direction_set(8))
     passes.lao(programs, vg, TF, lay, tex, buf, 0, 8, 5.0, 1.0, aprons=False)
     interior_only = passes.read_field(tex)
     passes.fill_aprons(programs, lay, tex)
@@ -488,7 +518,7 @@ def test_atlas_coarse_levels_of_detail(env):
             off = g.offset[i, :3]
             cube = (slice(off[2], off[2] + e), slice(off[1], off[1] + e), slice(off[0], off[0] + e))
             assert np.abs(atlas[cube] - want[cube]).max() < 3e-3, f"stride {s}"
-    for o in (tex, buf, lay):
+    for o in (tex, lay):
         o.release()
 
 

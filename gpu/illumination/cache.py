@@ -234,7 +234,7 @@ class IlluminationCache:
         comps, dtype, fmt = passes.lao_format(params.emission)
         e.fmt = fmt
         e.tex = e.own(e.layout.texture(self.ctx, comps, dtype))
-        e.dirs = e.own(passes.directions_buffer(self.ctx, direction_set(params.lao_directions)))
+        e.dirs = passes.direction_table(direction_set(params.lao_directions))
         e.params = dict(radius_mm=radius, step_mm=step, offset_mm=offset,
                         uniform_contribution=contribution == "uniform",
                         emission=bool(params.emission), emission_strength=float(params.emission_strength),
@@ -260,7 +260,7 @@ class IlluminationCache:
         e.weights = w
         e.cum = np.concatenate([[0.0], np.cumsum(w)])
         e.tex = e.own(e.layout.texture(self.ctx, 1, "f2"))
-        e.dirs = e.own(passes.directions_buffer(self.ctx, dirs, w))
+        e.dirs = passes.direction_table(dirs, w)
         e.radius_mm, e.step_mm = radius, step
         passes.fill(self.programs, e.layout, e.tex, 0.0)
         return e

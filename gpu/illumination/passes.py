@@ -173,11 +173,28 @@ def ray_samples(length_mm: float, step_mm: float) -> int:
     return max(1, int(math.ceil(length_mm / step_mm - 1e-9)))
 
 
-def directions_buffer(ctx: moderngl.Context, dirs: np.ndarray, weights: np.ndarray | None = None) -> moderngl.Buffer:
+DIR_BATCH = 64  # directions per dispatch: the u_dirs uniform array of shaders/include/sphere.glsl
+
+
+def direction_table(dirs: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """(n, 4) float32: xyz = direction, w = weight; the passes hand a batch of it to the shader."""
     raw = np.zeros((len(dirs), 4), np.float32)
     raw[:, :3] = dirs
     raw[:, 3] = 1.0 if weights is None else weights
-    return ctx.buffer(raw.tobytes())
+    return raw
+
+
+def _direction_batches(prog, table: np.ndarray, first: int, count: int):
+    """Split [first, first + count) into dispatches of at most DIR_BATCH directions, setting
+    each one's u_dirs / u_dir_first / u_dir_count; yields (first, count) of each."""
+    for start in range(first, first + count, DIR_BATCH):
+        n = min(DIR_BATCH, first + count - start)
+        batch = np.zeros((DIR_BATCH, 4), np.float32)
+        batch[:n] = table[start:start + n]
+        prog["u_dirs"].write(batch.tobytes())
+        set_uniform(prog, "u_dir_first", int(start))
+        set_uniform(prog, "u_dir_count", int(n))
+        yield start, n
 
 
 def lao_format(emission: bool) -> tuple[int, str, str]:
@@ -193,7 +210,7 @@ def fill(programs: ProgramCache, layout: Layout, tex, value, fmt: str = "r16f") 
     dispatch(prog, layout, "all")
 
 
-def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs_buf: moderngl.Buffer,
+def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs: np.ndarray,
         first: int, count: int, radius_mm: float, step_mm: float, *, offset_mm: float = 0.0,
         uniform_contribution: bool = False,
         emission: bool = False, emission_strength: float = 1.0,
@@ -208,16 +225,14 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs_buf: mod
         defines["LAO_UNIFORM"] = 1
     prog = programs.compute("lao.comp", defines)
     _bind_volume(prog, vgpu, tf, programs)
-    dirs_buf.bind_to_storage_buffer(1)
     out_tex.bind_to_image(0, read=True, write=True)
     set_uniform(prog, "u_radius_mm", float(radius_mm))
     set_uniform(prog, "u_offset_mm", float(offset_mm))
     set_uniform(prog, "u_nsamples", ray_samples(radius_mm - offset_mm, step_mm))
-    set_uniform(prog, "u_dir_first", int(first))
-    set_uniform(prog, "u_dir_count", int(count))
     set_uniform(prog, "u_emit_strength", float(emission_strength) if emission else 0.0)
     set_uniform(prog, "u_emit_threshold", float(emission_threshold))
-    dispatch(prog, layout)
+    for _ in _direction_batches(prog, dirs, first, count):
+        dispatch(prog, layout)
     if aprons:
         fill_aprons(programs, layout, out_tex, fmt)
 
@@ -255,22 +270,27 @@ def shadow_brute(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, lig
     dispatch(prog, grid)
 
 
-def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_tex, dirs_buf: moderngl.Buffer,
+def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_tex, dirs: np.ndarray,
             first: int, count: int, w_prev: float, w_total: float, radius_mm: float, step_mm: float,
             aprons: bool = True) -> None:
+    """Fold directions [first, first + count) into the weighted running average; w_prev is the
+    weight already in out_tex, w_total = w_prev + the weights of these directions."""
     prog = programs.compute("scatter.comp")
     _bind_volume(prog, vgpu, tf, programs)
     shadow_tex.use(2)
     set_uniform(prog, "u_shadow", 2)
-    dirs_buf.bind_to_storage_buffer(1)
     out_tex.bind_to_image(0, read=True, write=True)
     set_uniform(prog, "u_radius_mm", float(radius_mm))
     set_uniform(prog, "u_nsamples", ray_samples(radius_mm, step_mm))
-    set_uniform(prog, "u_dir_first", int(first))
-    set_uniform(prog, "u_dir_count", int(count))
-    set_uniform(prog, "u_wprev", float(w_prev))
-    set_uniform(prog, "u_wtotal", float(w_total))
-    dispatch(prog, layout)
+    weights = dirs[:, 3].astype(np.float64)
+    done = float(w_prev)
+    for start, n in _direction_batches(prog, dirs, first, count):
+        # the last batch ends at the caller's w_total exactly
+        end = float(w_total) if start + n == first + count else done + float(weights[start:start + n].sum())
+        set_uniform(prog, "u_wprev", done)
+        set_uniform(prog, "u_wtotal", end)
+        dispatch(prog, layout)
+        done = end
     if aprons:
         fill_aprons(programs, layout, out_tex)
 
