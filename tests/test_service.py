@@ -314,8 +314,9 @@ def test_refines_until_converged_and_stream(client):
     assert steps == sorted(steps) and steps[-1] > steps[0] and steps[-1] >= total > 0
     # a converged state stays converged
     assert refinement(client.get("/volumes/demo/render", params=p))[2]
-    # the stream of a fresh state pushes several frames and ends converged
-    q = {**p, "lao_radius_mm": 12.0, "session": "stream"}
+    # the stream of a fresh state pushes several frames and ends converged (enough
+    # directions that one frame's refinement budget cannot converge them all)
+    q = {**p, "lao_radius_mm": 12.0, "lao_directions": 256, "session": "stream"}
     with client.stream("GET", "/volumes/demo/stream", params=q) as r:
         body = r.read()
     parts = [x for x in body.split(b"--voxlightframe") if b"Content-Type: image/png" in x]
