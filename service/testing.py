@@ -98,6 +98,10 @@ class FakeRenderer:
         out[..., 3] = 255
         return out
 
+    def idle_pending(self) -> bool:
+        st = self._states.get(self._last) if self._last else None
+        return st is not None and st[0] < st[1]
+
     def refine_idle(self, budget_ms: float) -> bool:
         st = self._states.get(self._last) if self._last else None
         if st is None or st[0] >= st[1]:

@@ -272,8 +272,7 @@ class RenderWorker:
         done = time.perf_counter()
         self._recent_frames.append((done, (done - started) * 1e3, frame.timings_ms.get("illumination", 0.0)))
         self.counts["rendered"] += 1
-        idle_pending = getattr(renderer, "idle_pending", None)
-        self._idle_pending = idle_pending() if idle_pending else not frame.refinement.converged
+        self._idle_pending = renderer.idle_pending()
         result = RenderResult(frame, (started - entry.submitted) * 1e3, (done - started) * 1e3)
         if job.image_format is not None and self._encoder is not None:
             # Encoding here, not in a thread pool, keeps idle refinement from starting

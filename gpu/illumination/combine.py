@@ -107,8 +107,7 @@ class CombinedIllumination:
             return None
         key = self._key(state, mode, shading)
         if key not in self._prelit:
-            while self.bake_prelit_slice(state, mode, shading, None):
-                pass
+            self.bake_prelit_slice(state, mode, shading, None)  # no budget: finishes it
         self._prelit.move_to_end(key)
         return self._prelit[key]
 
@@ -130,11 +129,11 @@ class CombinedIllumination:
         _, tex, scale, layout, done = self._pending
         total = layout.groups[0].interior_items
         prog = self.programs.compute("illum_prelit.comp", {**state.defines(), "SHADING_MODE": PRELIT_MODES[mode]})
+        state.vgpu.texture.use(0)
+        passes.set_uniform(prog, "u_volume", 0)
+        passes.set_uniform(prog, "u_inv_light_scale", 1.0 / scale)
         t0 = time.perf_counter()
         while done < total:
-            state.vgpu.texture.use(0)
-            passes.set_uniform(prog, "u_volume", 0)
-            passes.set_uniform(prog, "u_inv_light_scale", 1.0 / scale)
             span = (done, total) if budget_ms is None else (done, done + PRELIT_SLICE_ITEMS)
             self._bake(prog, state, shading, tex, layout, 1, span)
             done = min(total, span[1])
@@ -161,7 +160,7 @@ class CombinedIllumination:
             self._pending = None
 
     def _prelit_bytes(self) -> int:
-        return sum(t.width * t.height * t.depth * 4 for t, _ in self._prelit.values())
+        return sum(_texture_bytes(t) for t, _ in self._prelit.values())
 
     @staticmethod
     def unoccluded_light(mode: str, shading) -> float:
@@ -175,7 +174,7 @@ class CombinedIllumination:
         textures = list(self._baked.values()) + [tex for tex, _ in self._prelit.values()]
         if self._pending is not None:
             textures.append(self._pending[1])
-        return sum(t.width * t.height * t.depth * t.components * 2 for t in textures)
+        return sum(_texture_bytes(t) for t in textures)
 
     def release(self) -> None:
         for tex in self._baked.values():
@@ -185,3 +184,8 @@ class CombinedIllumination:
         self._baked.clear()
         self._prelit.clear()
         self._drop_pending()
+
+
+def _texture_bytes(tex) -> int:
+    """Bytes of a baked texture: every one has 16-bit components (f2 or nu2)."""
+    return tex.width * tex.height * tex.depth * tex.components * 2
