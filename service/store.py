@@ -4,17 +4,26 @@ Layout of the data directory::
 
     data_dir/<id>/volume.npy   the loaded volume's voxels (patient frame, physical units)
     data_dir/<id>/meta.json    id, name, created, format, geometry, `voxlight info` fields
-    data_dir/.incoming/        work space of uploads in progress (cleared at start-up)
+    data_dir/.incoming/        work space of uploads in progress
+    data_dir/.trash/           deleted volumes on their way out
 
 A volume directory appears only by `rename` of a complete, fsynced directory,
 so after a crash a volume is either all there or not there at all; an
 acknowledged upload (201) has been fsynced, directory entry included.
+
+Several replicas may share one data directory (deploy/README.md states the
+rules): `lookup()` sees the others' uploads, deletions and replacements (by
+the identity of meta.json), voxels are read on a volume's first use rather
+than at start-up, a start-up sweeps only work spaces that have been idle for
+STALE_WORKSPACE_S (another replica's upload may be in progress), and when two
+replicas store the same id at once the first complete directory wins.
 
 Nothing here logs names: file names and DICOM tags may identify a patient.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -26,6 +35,7 @@ import time
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+from typing import Callable
 
 import numpy as np
 
@@ -50,6 +60,9 @@ NEEDS_ZIP = {".nhdr": "a detached NRRD header (.nhdr) needs its data file",
 _ENTRY_TYPES = {".nii": "nifti", ".nii.gz": "nifti", ".nrrd": "nrrd", ".nhdr": "nrrd",
                 ".mha": "metaimage", ".mhd": "metaimage", ".json": "raw+json"}
 MAX_ZIP_MEMBERS = 20000  # the loader itself refuses unsafe paths and links
+# An upload work space untouched this long belongs to an upload that died (a live
+# upload writes its file or output continuously); only such ones are swept at start-up.
+STALE_WORKSPACE_S = 3600.0
 
 
 class UploadError(Exception):
@@ -64,8 +77,11 @@ class UploadError(Exception):
 @dataclass(frozen=True, eq=False)
 class VolumeRecord:
     id: str
-    volume: Volume
+    volume: Volume | None
+    """None until first used (`lookup` reads the voxels); the demo's is always there."""
     meta: dict
+    stamp: tuple | None = None
+    """Identity of the stored meta.json (a replacement by another replica changes it)."""
 
     def describe(self) -> dict:
         return {"id": self.id, **{k: v for k, v in self.meta.items() if k != "geometry"}}
@@ -91,6 +107,26 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _stamp(d: Path) -> tuple | None:
+    """Identity of a stored volume directory's meta.json, None when there is none."""
+    try:
+        st = os.stat(d / "meta.json")
+    except OSError:
+        return None
+    return (st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size)
+
+
+def _newest_mtime(path: Path) -> float:
+    newest = path.lstat().st_mtime
+    for root, dirs, files in os.walk(path):
+        for n in dirs + files:
+            try:
+                newest = max(newest, os.lstat(os.path.join(root, n)).st_mtime)
+            except OSError:
+                pass
+    return newest
+
+
 def _write_synced(path: Path, data: bytes) -> None:
     with open(path, "wb") as f:
         f.write(data)
@@ -99,42 +135,62 @@ def _write_synced(path: Path, data: bytes) -> None:
 
 
 class VolumeStore:
-    def __init__(self, data_dir: Path, *, max_voxels: int, max_extracted_bytes: int) -> None:
+    def __init__(self, data_dir: Path, *, max_voxels: int, max_extracted_bytes: int,
+                 on_removed: Callable[[str], None] | None = None) -> None:
         self.data_dir = Path(data_dir)
         self.max_voxels = max_voxels
         self.max_extracted_bytes = max_extracted_bytes
+        self.on_removed = on_removed
+        """Called with the id of a volume deleted or replaced (here or by another replica)."""
         self._records: dict[str, VolumeRecord] = {}
         self._lock = threading.Lock()
 
     # --- start-up ---------------------------------------------------------
     def load_all(self) -> int:
-        """Reload every complete volume directory; returns how many loaded."""
+        """Know every complete volume directory (voxels are read on first use); returns how many."""
         self.data_dir.mkdir(parents=True, exist_ok=True)
-        shutil.rmtree(self.data_dir / ".incoming", ignore_errors=True)
-        shutil.rmtree(self.data_dir / ".trash", ignore_errors=True)
+        self._sweep()
         n = 0
         for d in sorted(self.data_dir.iterdir()):
             if not d.is_dir() or d.name.startswith(".") or not valid_id(d.name):
                 continue
             try:
-                rec = self._read_dir(d)
+                rec = self._read_meta(d)
             except Exception as exc:  # noqa: BLE001 - one bad directory must not stop the service
                 log.error("skipping stored volume %s: %s", d.name, type(exc).__name__)
                 continue
             with self._lock:
                 self._records[rec.id] = rec
             n += 1
-        log.info("reloaded %d stored volume(s)", n)
+        log.info("found %d stored volume(s)", n)
         return n
 
-    def _read_dir(self, d: Path) -> VolumeRecord:
+    def _sweep(self) -> None:
+        """Remove what dead uploads and deletions left (not another replica's live upload)."""
+        shutil.rmtree(self.data_dir / ".trash", ignore_errors=True)  # only ever removed
+        incoming = self.data_dir / ".incoming"
+        if not incoming.is_dir():
+            return
+        cutoff = time.time() - STALE_WORKSPACE_S
+        for ws in incoming.iterdir():
+            try:
+                if _newest_mtime(ws) < cutoff:
+                    shutil.rmtree(ws, ignore_errors=True)
+            except OSError:
+                pass
+
+    def _read_meta(self, d: Path) -> VolumeRecord:
+        stamp = _stamp(d)
         meta = json.loads((d / "meta.json").read_text(encoding="utf-8"))
+        return VolumeRecord(d.name, None, meta, stamp)
+
+    def _read_volume(self, d: Path, rec: VolumeRecord) -> VolumeRecord:
         data = np.load(d / "volume.npy", allow_pickle=False)
-        g = meta["geometry"]
+        g = rec.meta["geometry"]
         vol = Volume(data=data, spacing=tuple(g["spacing"]), modality=g["modality"],
                      direction=np.asarray(g["direction"], float), origin=tuple(g["origin"]),
-                     source_orientation=g["source_orientation"], name=meta.get("name", d.name))
-        return VolumeRecord(d.name, vol, meta)
+                     source_orientation=g["source_orientation"], name=rec.meta.get("name", d.name))
+        return VolumeRecord(rec.id, vol, rec.meta, rec.stamp)
 
     def add_demo(self, volume: Volume) -> None:
         meta = {"name": "demo", "format": "generated", "source": "demo", "created": None,
@@ -149,40 +205,67 @@ class VolumeStore:
             return self._records.get(volume_id)
 
     def lookup(self, volume_id: str) -> VolumeRecord | None:
-        """Like get(), but sees the data directory (blocking: call from a thread).
+        """Like get(), but sees the data directory and reads the voxels (blocking: call from a thread).
 
         Replicas that share one data directory (see deploy/) learn of each
-        other's uploads and deletions here.
+        other's uploads, deletions and replacements here; a volume deleted or
+        replaced elsewhere is handed to `on_removed` (its GPU copies go).
         """
         rec = self.get(volume_id)
         if volume_id == DEMO_ID or not valid_id(volume_id):
             return rec
         d = self.data_dir / volume_id
-        if rec is not None:
-            if d.is_dir():
-                return rec
-            with self._lock:  # deleted by another replica
-                self._records.pop(volume_id, None)
+        stamp = _stamp(d)
+        if rec is not None and rec.stamp != stamp:
+            self._forget(rec)  # deleted or replaced by another replica
+            rec = None
+        if stamp is None:
             return None
-        if not (d / "meta.json").is_file():
-            return None
+        if rec is not None and rec.volume is not None:
+            return rec
         try:
-            rec = self._read_dir(d)
-        except Exception:  # noqa: BLE001 - half-visible or damaged: treat as absent
+            rec = self._read_volume(d, rec if rec is not None else self._read_meta(d))
+        except Exception as exc:  # noqa: BLE001 - vanished meanwhile, or damaged: treat as absent
+            if _stamp(d) is not None:
+                log.error("stored volume %s cannot be read: %s", volume_id, type(exc).__name__)
             return None
+        if rec.stamp != stamp:
+            return None  # replaced while being read: the next lookup reads the new one
         with self._lock:
-            return self._records.setdefault(volume_id, rec)
+            cur = self._records.get(volume_id)
+            if cur is not None and cur.stamp == rec.stamp and cur.volume is not None:
+                return cur  # another thread read it first
+            self._records[volume_id] = rec
+        return rec
+
+    def _forget(self, rec: VolumeRecord) -> None:
+        with self._lock:
+            if self._records.get(rec.id) is not rec:
+                return
+            del self._records[rec.id]
+        if self.on_removed is not None:
+            self.on_removed(rec.id)
 
     def refresh(self) -> None:
-        """Pick up volumes added or removed by other replicas (blocking)."""
+        """Pick up volumes added, removed or replaced by other replicas (blocking; reads no voxels)."""
         try:
-            names = {d.name for d in self.data_dir.iterdir() if valid_id(d.name)}
+            names = {d.name for d in self.data_dir.iterdir() if valid_id(d.name) and d.name != DEMO_ID}
         except OSError:
             return
         with self._lock:
-            known = set(self._records)
-        for vid in (names - known) | (known - names - {DEMO_ID}):
-            self.lookup(vid)
+            known = dict(self._records)
+        for vid, rec in list(known.items()):
+            if vid != DEMO_ID and rec.stamp != _stamp(self.data_dir / vid):
+                self._forget(rec)
+                del known[vid]
+        for vid in names - known.keys():
+            try:
+                rec = self._read_meta(self.data_dir / vid)
+            except Exception:  # noqa: BLE001 - half-visible or damaged: treat as absent
+                continue
+            if rec.stamp is not None:
+                with self._lock:
+                    self._records.setdefault(vid, rec)
 
     def list(self) -> list[VolumeRecord]:
         with self._lock:
@@ -236,6 +319,20 @@ class VolumeStore:
                                    f"the limit is {self.max_voxels}")
         return self._persist(ws, volume, fmt, name or _display_name(filename))
 
+    def save(self, volume: Volume, *, fmt: str, name: str, source: str,
+             volume_id: str | None = None) -> VolumeRecord:
+        """Store a volume that did not come as an upload file (blocking).
+
+        With `volume_id` given (an id derived from where the volume came from),
+        several replicas may store it at once: the first complete one wins and
+        the others answer with it.
+        """
+        ws = self.workspace()
+        try:
+            return self._persist(ws, volume, fmt, name, source=source, volume_id=volume_id)
+        finally:
+            shutil.rmtree(ws, ignore_errors=True)
+
     def _check_zip(self, upload: Path) -> str:
         """Size checks before anything is unpacked (the loader unpacks); returns the format."""
         if not zipfile.is_zipfile(upload):
@@ -259,8 +356,12 @@ class VolumeStore:
             kinds.discard("raw+json")  # a metadata .json beside a real volume file
         return kinds.pop() if len(kinds) == 1 else "dicom" if not kinds else "zip"
 
-    def _persist(self, ws: Path, volume: Volume, fmt: str, name: str) -> VolumeRecord:
-        volume_id = secrets.token_hex(8)
+    def _persist(self, ws: Path, volume: Volume, fmt: str, name: str, *, source: str = "upload",
+                 volume_id: str | None = None) -> VolumeRecord:
+        if volume_id is None:
+            volume_id = secrets.token_hex(8)
+        elif not valid_id(volume_id) or volume_id == DEMO_ID:
+            raise ValueError(f"invalid volume id {volume_id!r}")
         out = ws / "out"
         out.mkdir()
         with open(out / "volume.npy", "wb") as f:
@@ -270,7 +371,7 @@ class VolumeStore:
         meta = {
             "name": name,
             "format": fmt,
-            "source": "upload",
+            "source": source,
             "created": round(time.time(), 3),
             **volume.info(),
             "geometry": {
@@ -284,30 +385,53 @@ class VolumeStore:
         _write_synced(out / "meta.json", json.dumps(meta, indent=1).encode())
         _fsync_dir(out)
         final = self.data_dir / volume_id
-        os.rename(out, final)
+        try:
+            os.rename(out, final)
+        except OSError as exc:
+            if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+                raise
+            # Another replica stored this id first; its directory appeared complete
+            # (by rename), so it is the volume: use it and drop this copy.
+            log.info("volume %s was stored by another replica meanwhile", volume_id)
+            rec = self.lookup(volume_id)
+            if rec is None:
+                raise UploadError(503, f"volume {volume_id!r} is being replaced; retry") from None
+            return rec
         _fsync_dir(self.data_dir)
-        rec = VolumeRecord(volume_id, volume, meta)
+        rec = VolumeRecord(volume_id, volume, meta, _stamp(final))
         with self._lock:
             self._records[volume_id] = rec
         log.info("stored volume %s (%s, %d voxels)", volume_id, fmt, volume.data.size)
         return rec
 
     def delete(self, volume_id: str) -> bool:
-        """Remove from memory and disk; False if unknown. The demo cannot be deleted."""
-        with self._lock:
-            rec = self._records.pop(volume_id, None)
-        if rec is None:
+        """Remove from memory and disk; False if unknown. The demo cannot be deleted.
+
+        The volume may have been stored by another replica and never used here.
+        """
+        if volume_id == DEMO_ID or not valid_id(volume_id):
             return False
         d = self.data_dir / volume_id
+        found = False
         if d.is_dir():
             trash = self.data_dir / ".trash"
             trash.mkdir(exist_ok=True)
             moved = trash / f"{volume_id}-{secrets.token_hex(4)}"
-            os.rename(d, moved)
-            _fsync_dir(self.data_dir)
-            shutil.rmtree(moved, ignore_errors=True)
-        log.info("deleted volume %s", volume_id)
-        return True
+            try:
+                os.rename(d, moved)
+                found = True
+            except FileNotFoundError:
+                pass  # another replica deleted it at the same moment
+            else:
+                _fsync_dir(self.data_dir)
+                shutil.rmtree(moved, ignore_errors=True)
+        rec = self.get(volume_id)
+        if rec is not None:
+            self._forget(rec)
+            found = True
+        if found:
+            log.info("deleted volume %s", volume_id)
+        return found
 
 
 def _display_name(filename: str) -> str:
