@@ -23,6 +23,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from .. import __version__
 from .deps import AppState, key_ok, require_api_key
 from .metrics import Metrics
+from .middleware import REPLICA_HEADER, DrainRequestBody, ReplicaHeader
 from .routes import meta, render, volumes
 from .schemas import ParameterError
 from .settings import Settings, get_settings
@@ -112,14 +113,21 @@ def _validation_detail(errors) -> str:
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     metrics = Metrics()
-    store = VolumeStore(settings.data_dir, max_voxels=settings.max_voxels,
-                        max_extracted_bytes=settings.max_extracted_bytes)
     from .frames import encoder
 
     worker = RenderWorker(renderer_factory(settings), queue_size=settings.queue_size,
                           idle_refine=settings.idle_refine, idle_budget_ms=settings.idle_budget_ms,
                           refine_share_under_load=settings.refine_share_under_load, encoder=encoder())
     metrics.bind(worker)
+
+    def release(volume_id: str) -> None:  # deleted here or by another replica
+        try:
+            worker.forget_volume(volume_id)
+        except WorkerStopped:
+            pass  # nothing is on the GPU then
+
+    store = VolumeStore(settings.data_dir, max_voxels=settings.max_voxels,
+                        max_extracted_bytes=settings.max_extracted_bytes, on_removed=release)
 
     app = FastAPI(title="voxlight", version=__version__, description=DESCRIPTION, lifespan=lifespan)
     app.state.voxlight = AppState(settings, store, worker, metrics)
@@ -129,13 +137,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                            allow_methods=["GET", "POST", "DELETE", "OPTIONS"],
                            allow_headers=["Authorization", "Content-Type"],
                            expose_headers=["X-Refinement-Step", "X-Refinement-Total", "X-Converged",
-                                           "Server-Timing", "Retry-After"])
+                                           "Server-Timing", "Retry-After", REPLICA_HEADER])
+    app.add_middleware(DrainRequestBody, limit=settings.max_request_bytes)
+    if settings.replica_header:
+        app.add_middleware(ReplicaHeader, replica=settings.replica_name)
 
     auth = [Depends(require_api_key)]
     app.include_router(meta.health_router)
     app.include_router(meta.router, dependencies=auth)
     app.include_router(volumes.router, dependencies=auth)
     app.include_router(render.router, dependencies=auth)  # the WebSocket checks ?api_key= itself
+
+    replica_headers = {REPLICA_HEADER: settings.replica_name} if settings.replica_header else {}
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError):
@@ -166,8 +179,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _internal(request: Request, exc: Exception):
         log.error("internal error on %s %s: %s", request.method, request.url.path, type(exc).__name__,
                   exc_info=exc)
+        # answered outside the middleware stack, so the replica header is added here
         return JSONResponse({"detail": f"internal error ({type(exc).__name__}); see the service log"},
-                            status_code=500)
+                            status_code=500, headers=replica_headers)
 
     # --- the viewer (also behind the key; it may come as ?api_key= and is then kept in a cookie)
     def _viewer_auth(request: Request) -> None:

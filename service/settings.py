@@ -6,12 +6,16 @@
 
 from __future__ import annotations
 
+import socket
 from functools import lru_cache
 from pathlib import Path
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from typing import Annotated
+
+
+MULTIPART_FRAMING_BYTES = 65536
 
 
 class Settings(BaseSettings):
@@ -32,7 +36,7 @@ class Settings(BaseSettings):
     queue_size: int = Field(8, ge=1)
     """Render jobs waiting for the render thread; beyond that: 503 + Retry-After."""
     api_key: str | None = None
-    """When set, every route but /healthz needs `Authorization: Bearer <key>` (or ?api_key=)."""
+    """When set, every route but /healthz and /readyz needs `Authorization: Bearer <key>` (or ?api_key=)."""
     cors_origins: Annotated[list[str], NoDecode] = []
     """Comma-separated origins allowed to call the API from a browser."""
     frame_budget_ms: float = Field(250.0, gt=0)
@@ -47,6 +51,11 @@ class Settings(BaseSettings):
     demo: bool = True
     """Offer the embedded demo volume under the id `demo`."""
     max_stream_frames: int = Field(512, ge=1)
+    replica: str | None = None
+    """How this replica names itself in X-Voxlight-Replica and /healthz: its address, host:port
+    (default: host and port, or this machine's name and the port when bound to every address)."""
+    replica_header: bool = True
+    """Send X-Voxlight-Replica on every response (off: hide which replica answered)."""
     renderer: str = "gpu"
     """"gpu" (voxlight.gpu.renderer.Renderer) or "fake" (a numpy stand-in for service tests only)."""
     log_level: str = "info"
@@ -58,7 +67,20 @@ class Settings(BaseSettings):
             return [o.strip() for o in v.split(",") if o.strip()]
         return v
 
-    @field_validator("api_key", "gl_backend", mode="before")
+    @property
+    def max_request_bytes(self) -> int:
+        """The largest request body: an upload of max_upload_bytes and its multipart framing
+        (the router in deploy/ refuses larger ones itself)."""
+        return self.max_upload_bytes + MULTIPART_FRAMING_BYTES
+
+    @property
+    def replica_name(self) -> str:
+        if self.replica:
+            return self.replica
+        host = socket.gethostname() if self.host in ("0.0.0.0", "::", "") else self.host
+        return f"{host}:{self.port}"
+
+    @field_validator("api_key", "gl_backend", "replica", mode="before")
     @classmethod
     def _empty_is_none(cls, v):
         return None if v == "" else v

@@ -267,12 +267,15 @@ def test_bad_requests_answer_json_4xx(client, tmp_path):
     assert client.get("/volumes/demo/render", params=p).status_code == 200
 
 
-def test_service_routes(client):
+def test_service_routes(client, server):
     presets = client.get("/presets").json()
     names = {p["name"] for p in presets}
     assert "CT-Bone" in names and "MR-Default" in names
     assert client.get("/presets/ct-bone").json()["points"]
-    assert client.get("/healthz").json() == {"status": "ok"}
+    health = client.get("/healthz")
+    replica = f"127.0.0.1:{client.base_url.port}"
+    assert health.json() == {"status": "ok", "replica": replica, "pid": server.proc.pid, "version": "0.1.0"}
+    assert health.headers["x-voxlight-replica"] == replica
     ready = client.get("/readyz")
     assert ready.status_code == 200 and ready.json()["ready"] is True
     client.get("/volumes/demo/render", params=SMALL)
@@ -350,6 +353,7 @@ def test_websocket_frames(server):
     import websockets.sync.client as wsc
 
     with wsc.connect(server.url.replace("http", "ws") + "/volumes/demo/ws") as ws:
+        assert ws.response.headers["X-Voxlight-Replica"] == f"127.0.0.1:{server.port}"  # the handshake too
         ws.send(json.dumps({**SMALL, "mode": "diffuse", "format": "jpeg", "interactive": True, "seq": 1}))
         status = json.loads(ws.recv(timeout=60))
         assert status["type"] == "frame" and status["seq"] == 1 and status["interactive"] is True
@@ -407,10 +411,12 @@ def test_flooded_queue_answers_503_at_once(tmp_path):
 
 def test_api_key_and_cors(tmp_path):
     s = Server(tmp_path / "data", tmp_path / "server.log", api_key="s3cret", idle_refine="false",
-               cors_origins="http://viewer.example").start()
+               cors_origins="http://viewer.example", replica_header="false").start()
     try:
         with httpx.Client(base_url=s.url, timeout=60) as c:
             assert c.get("/healthz").status_code == 200
+            assert c.get("/readyz").status_code == 200  # probes carry no key
+            assert "x-voxlight-replica" not in c.get("/healthz").headers  # turned off
             assert_problem(c.get("/volumes"), 401, "api key")
             assert_problem(c.get("/volumes", headers={"Authorization": "Bearer wrong"}), 401)
             assert_problem(c.get("/metrics"), 401)

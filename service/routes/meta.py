@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
-from ..deps import StateDep
+from ... import __version__
+from ..deps import SettingsDep, StateDep
 
 router = APIRouter(tags=["service"])
 
@@ -32,18 +35,6 @@ async def preset(name: str) -> dict:
         return JSONResponse({"detail": str(exc)}, status_code=404)
 
 
-@router.get("/readyz", summary="Ready: volumes loaded and the render thread up")
-async def readyz(state: StateDep) -> JSONResponse:
-    w = state.worker
-    body = {"ready": bool(state.loaded and w.ready), "volumes": len(state.store.list()),
-            "queue_depth": w.depth, "queue_size": w.queue_size}
-    if w.error:
-        body["detail"] = f"renderer unavailable: {w.error}"
-    elif not body["ready"]:
-        body["detail"] = "starting"
-    return JSONResponse(body, status_code=200 if body["ready"] else 503)
-
-
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response)
 async def metrics(state: StateDep) -> Response:
     return Response(state.metrics.render(), media_type=CONTENT_TYPE_LATEST)
@@ -59,6 +50,19 @@ async def stats(state: StateDep) -> dict:
 health_router = APIRouter(tags=["service"])
 
 
-@health_router.get("/healthz", summary="Liveness (never needs the API key)")
-async def healthz() -> dict:
-    return {"status": "ok"}
+@health_router.get("/healthz", summary="Liveness; names the replica and its process (never needs the API key)")
+async def healthz(settings: SettingsDep) -> dict:
+    return {"status": "ok", "replica": settings.replica_name, "pid": os.getpid(), "version": __version__}
+
+
+# Kubernetes probes and load balancers send no key, so neither health route needs one.
+@health_router.get("/readyz", summary="Ready: volumes loaded and the render thread up (never needs the API key)")
+async def readyz(state: StateDep) -> JSONResponse:
+    w = state.worker
+    body = {"ready": bool(state.loaded and w.ready), "volumes": len(state.store.list()),
+            "queue_depth": w.depth, "queue_size": w.queue_size}
+    if w.error:
+        body["detail"] = f"renderer unavailable: {w.error}"
+    elif not body["ready"]:
+        body["detail"] = "starting"
+    return JSONResponse(body, status_code=200 if body["ready"] else 503)

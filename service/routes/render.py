@@ -155,7 +155,8 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
             except (ValueError, ValidationError) as exc:
                 await websocket.send_json({"type": "error", "detail": _validation_text(exc)})
                 continue
-            if state.store.get(volume_id) is None:
+            record = await anyio.to_thread.run_sync(state.store.lookup, volume_id)  # another replica may
+            if record is None:                                                        # have deleted it
                 await websocket.send_json({"type": "error", "detail": f"volume {volume_id!r} was deleted"})
                 await websocket.close(code=1008)
                 return

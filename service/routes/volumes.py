@@ -45,29 +45,25 @@ async def get_volume(record: RecordDep) -> dict:
 async def delete_volume(volume_id: VolumeId, state: StateDep) -> None:
     if volume_id == DEMO_ID:
         raise HTTPException(409, "the demo volume is built in and cannot be deleted")
-    if not await anyio.to_thread.run_sync(state.store.delete, volume_id):
+    if not await anyio.to_thread.run_sync(state.store.delete, volume_id):  # releases its GPU state too
         raise HTTPException(404, f"unknown volume {volume_id!r}")
-    try:
-        state.worker.forget_volume(volume_id)
-    except Exception:  # noqa: BLE001 - the renderer may be down; disk state is what counts
-        pass
 
 
 @router.post("", status_code=201, summary="Upload a volume", openapi_extra=_UPLOAD_DOC)
 async def upload_volume(request: Request, state: StateDep) -> dict:
-    limit = state.settings.max_upload_bytes
+    limit, body_limit = state.settings.max_upload_bytes, state.settings.max_request_bytes
     ctype = request.headers.get("content-type", "")
     if not ctype.startswith("multipart/form-data"):
         raise HTTPException(415, "upload as multipart/form-data with the volume in the field 'file'")
     length = request.headers.get("content-length")
-    if length is not None and length.isdigit() and int(length) > limit + 65536:
+    if length is not None and length.isdigit() and int(length) > body_limit:
         raise HTTPException(413, f"upload of {length} bytes exceeds the limit of {limit} bytes")
 
     async def limited():
         seen = 0
         async for chunk in request.stream():
             seen += len(chunk)
-            if seen > limit + 65536:
+            if seen > body_limit:
                 raise _TooLarge()
             yield chunk
 
