@@ -1,18 +1,23 @@
 # Two entry points do all the set-up on a fresh Debian 12/13 machine:
 #   make run    install what is missing, start the service (demo volume at /)
 #   make test   install what is missing, run the whole test suite
+# and one for several replicas behind the router (deploy/README.md):
+#   make cluster   3 replicas + nginx on $(CLUSTER_LISTEN), foreground, Ctrl-C stops
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+CLUSTER_LISTEN   ?= 127.0.0.1:8080
+CLUSTER_REPLICAS ?= 3
+CLUSTER_DATA     ?= cluster-data
 
-.PHONY: run test setup system-deps browser-deps bench clean
+.PHONY: run test cluster setup system-deps test-deps bench clean
 
 system-deps:
 	@deploy/install-system-deps.sh
 
-browser-deps:
-	@deploy/install-system-deps.sh --browser
+test-deps:
+	@deploy/install-system-deps.sh --browser --cluster
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -25,8 +30,12 @@ setup: system-deps $(STAMP)
 run: setup
 	$(VENV)/bin/voxlight serve
 
-test: setup browser-deps
+test: setup test-deps
 	$(PY) -m pytest -q -ra
+
+cluster: setup
+	@deploy/install-system-deps.sh --cluster
+	$(PY) deploy/cluster.py --listen $(CLUSTER_LISTEN) --replicas $(CLUSTER_REPLICAS) --data-dir $(CLUSTER_DATA)
 
 bench: setup
 	$(PY) -m pip install -q -e '.[bench]'

@@ -1,13 +1,21 @@
 #!/usr/bin/env bash
-# Install the Debian packages voxlight needs, only when missing.
-#   deploy/install-system-deps.sh            Mesa EGL/llvmpipe + python venv
-#   deploy/install-system-deps.sh --browser  also Chromium for the browser tests
+# Install the Debian packages voxlight needs, only when missing.  The container
+# images run this same script (deploy/Dockerfile), so `make run` and the images
+# install the same things.
+#   deploy/install-system-deps.sh              Mesa EGL/llvmpipe + python venv
+#   deploy/install-system-deps.sh --browser    also Chromium for the browser tests
+#   deploy/install-system-deps.sh --cluster    also nginx, the router of `make cluster`
+# (flags combine)
 set -euo pipefail
 pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1)
 python3 -c 'import ensurepip, venv' 2>/dev/null || pkgs+=(python3-venv)
-if [[ "${1:-}" == "--browser" ]]; then
-  pkgs+=(chromium fonts-dejavu-core)
-fi
+for flag in "$@"; do
+  case "$flag" in
+    --browser) pkgs+=(chromium fonts-dejavu-core) ;;
+    --cluster) pkgs+=(nginx) ;;
+    *) echo "install-system-deps.sh: unknown option $flag (--browser, --cluster)" >&2; exit 2 ;;
+  esac
+done
 missing=()
 for p in "${pkgs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
@@ -17,5 +25,15 @@ echo "installing Debian packages: ${missing[*]}"
 SUDO=""
 [[ $(id -u) -ne 0 ]] && SUDO="sudo"
 export DEBIAN_FRONTEND=noninteractive
+if [[ " ${missing[*]} " == *" nginx "* && ! -e /usr/sbin/policy-rc.d ]]; then
+  # `make cluster` runs its own nginx with its own configuration; Debian's nginx
+  # service must not start (on port 80) when the package is installed.
+  printf '#!/bin/sh\nexit 101\n' | $SUDO tee /usr/sbin/policy-rc.d >/dev/null
+  $SUDO chmod 755 /usr/sbin/policy-rc.d
+  trap '$SUDO rm -f /usr/sbin/policy-rc.d' EXIT
+fi
 $SUDO apt-get update -qq
 $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"
+if [[ " ${missing[*]} " == *" nginx "* && -d /run/systemd/system ]]; then
+  $SUDO systemctl disable --quiet nginx.service || true  # nor at the next boot
+fi

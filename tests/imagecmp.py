@@ -32,13 +32,21 @@ def assert_image_close(name: str, image: np.ndarray, mean_tol: float = 1.5, p99_
         if not update:
             raise AssertionError(f"reference {ref_path} was missing; written now, check it and rerun")
         return
-    ref = read_image(str(ref_path))
+    assert_images_close(name, read_image(str(ref_path)), image, mean_tol, p99_tol)
+
+
+def assert_images_close(name: str, ref: np.ndarray, image: np.ndarray, mean_tol: float = 1.5,
+                        p99_tol: float = 24.0) -> None:
+    """Compare two (h, w, c) uint8 images with the same tolerance (e.g. one frame from two replicas)."""
+    from voxlight.gpu.encode import write_image
+
     assert ref.shape == image.shape, f"{name}: shape {image.shape} != reference {ref.shape}"
     diff = np.abs(ref.astype(np.int16) - image.astype(np.int16)).max(axis=2)
     mean, p99 = float(diff.mean()), float(np.percentile(diff, 99))
     if mean > mean_tol or p99 > p99_tol:
         ARTIFACTS.mkdir(exist_ok=True)
         amplified = np.clip(diff * 8, 0, 255).astype(np.uint8)
+        write_image(str(ARTIFACTS / f"{name}-reference.png"), ref)
         write_image(str(ARTIFACTS / f"{name}-actual.png"), image)
         write_image(str(ARTIFACTS / f"{name}-diff.png"), np.dstack([amplified] * 3))
         raise AssertionError(f"{name}: mean diff {mean:.2f} (tol {mean_tol}), p99 {p99:.1f} (tol {p99_tol}); "
