@@ -5,15 +5,17 @@
 #   deploy/install-system-deps.sh              Mesa EGL/llvmpipe + python venv
 #   deploy/install-system-deps.sh --browser    also Chromium for the browser tests
 #   deploy/install-system-deps.sh --cluster    also nginx, the router of `make cluster`
+#   deploy/install-system-deps.sh --containers also podman and mmdebstrap (make image)
 # (flags combine)
 set -euo pipefail
-pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1)
+pkgs=(libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libgbm1)
 python3 -c 'import ensurepip, venv' 2>/dev/null || pkgs+=(python3-venv)
 for flag in "$@"; do
   case "$flag" in
     --browser) pkgs+=(chromium fonts-dejavu-core) ;;
     --cluster) pkgs+=(nginx) ;;
-    *) echo "install-system-deps.sh: unknown option $flag (--browser, --cluster)" >&2; exit 2 ;;
+    --containers) pkgs+=(podman mmdebstrap) ;;
+    *) echo "install-system-deps.sh: unknown option $flag (--browser, --cluster, --containers)" >&2; exit 2 ;;
   esac
 done
 missing=()

@@ -20,7 +20,7 @@ class GPUUnavailable(RuntimeError):
 
 
 def _missing_libraries() -> list[str]:
-    wanted = {"EGL": "libegl1 (and libegl-mesa0)", "GL": "libgl1-mesa-dri", "gbm": "libgbm1"}
+    wanted = {"EGL": "libegl1 (and libegl-mesa0)", "GL": "libgl1 (and libgl1-mesa-dri)", "gbm": "libgbm1"}
     return [pkg for lib, pkg in wanted.items() if ctypes.util.find_library(lib) is None]
 
 
