@@ -10,8 +10,13 @@ STAMP  := $(VENV)/.installed
 CLUSTER_LISTEN   ?= 127.0.0.1:8080
 CLUSTER_REPLICAS ?= 3
 CLUSTER_DATA     ?= cluster-data
+# Container images (deploy/README.md, "Container images"): the engine with its
+# global options, options for both its build and run, a CA bundle for PyPI.
+CONTAINER_ENGINE ?= podman
+CONTAINER_ARGS   ?=
+PIP_CERT_FILE    ?=
 
-.PHONY: run test cluster setup system-deps test-deps bench clean
+.PHONY: run test cluster image test-containers setup system-deps test-deps bench clean
 
 system-deps:
 	@deploy/install-system-deps.sh
@@ -36,6 +41,16 @@ test: setup test-deps
 cluster: setup
 	@deploy/install-system-deps.sh --cluster
 	$(PY) deploy/cluster.py --listen $(CLUSTER_LISTEN) --replicas $(CLUSTER_REPLICAS) --data-dir $(CLUSTER_DATA)
+
+image:
+	@deploy/install-system-deps.sh --containers
+	ENGINE="$(CONTAINER_ENGINE)" ENGINE_ARGS="$(CONTAINER_ARGS)" PIP_CERT_FILE="$(PIP_CERT_FILE)" \
+	  deploy/build-image.sh cpu nvidia
+
+# The cluster test with the replicas in containers of voxlight:cpu (not part of `make test`).
+test-containers: setup test-deps image
+	CLUSTER_TEST_ARGS="--image voxlight:cpu --engine '$(CONTAINER_ENGINE)' \
+	  $(foreach a,$(CONTAINER_ARGS),--run-arg=$(a))" $(PY) -m pytest -q -ra tests/test_cluster.py
 
 bench: setup
 	$(PY) -m pip install -q -e '.[bench]'

@@ -100,7 +100,7 @@ class Child:
     addr: str | None = None
     proc: subprocess.Popen | None = None
     started: float = 0.0
-    backoff: float = 1.0
+    backoff: float = 0.5  # doubled before each quick restart: 1 s, 2 s, ... 30 s
     restart_at: float | None = None
     output: list[str] = field(default_factory=list)  # the last lines, for error messages
 

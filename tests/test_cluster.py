@@ -1,6 +1,8 @@
 """`make cluster` end to end: deploy/cluster.py (the code path of `make cluster`)
 with 3 real replicas on free loopback ports, one shared data directory, and
 Debian's nginx running the router configuration that Kubernetes uses too.
+`make test-containers` runs the same tests with the replicas in containers of
+the CPU image (CLUSTER_TEST_ARGS passes --image and the engine to cluster.py).
 
 You should see: two volumes uploaded through the router, each rendered on the
 replica that nginx's consistent hash assigns its id (the same one for render,
@@ -18,6 +20,7 @@ from __future__ import annotations
 import bisect
 import json
 import os
+import shlex
 import shutil
 import signal
 import subprocess
@@ -79,7 +82,8 @@ class Cluster:
         env.update(VOXLIGHT_IDLE_REFINE="false", VOXLIGHT_MAX_UPLOAD_BYTES=str(8 << 20))
         cmd = [sys.executable, str(ROOT / "deploy" / "cluster.py"), "--replicas", str(REPLICAS),
                "--listen", "127.0.0.1:0", "--replica-ports", "0",
-               "--data-dir", str(self.tmp / "data"), "--state-dir", str(self.tmp / "state")]
+               "--data-dir", str(self.tmp / "data"), "--state-dir", str(self.tmp / "state"),
+               *shlex.split(os.environ.get("CLUSTER_TEST_ARGS", ""))]  # make test-containers: --image ...
         log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
         log.close()

@@ -233,3 +233,16 @@ def test_autoscaler_on_an_exported_metric(objects):
     values = yaml.safe_load((K8S / "prometheus-adapter-values.yaml").read_text())
     (rule,) = values["rules"]["custom"]
     assert rule["seriesQuery"].startswith(name + "{") and rule["name"]["as"] == name
+
+
+def test_operations_section_names_every_setting_and_metric():
+    """deploy/README.md documents every setting and every metric the service has."""
+    from voxlight.service.metrics import Metrics
+    from voxlight.service.settings import Settings
+
+    text = (ROOT / "deploy" / "README.md").read_text()
+    for name in Settings.model_fields:
+        assert f"`VOXLIGHT_{name.upper()}`" in text, name
+    for line in Metrics().render().decode().splitlines():
+        if line.startswith("# TYPE "):
+            assert f"`{line.split()[2]}`" in text, line
