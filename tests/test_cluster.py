@@ -44,7 +44,7 @@ import router  # noqa: E402  (deploy/router.py)
 
 REPLICAS = 3
 FRAME = {"mode": "lao", "converge": "true", "width": 128, "height": 128, "azimuth": 30, "elevation": 15}
-# About a second of LAO on the 40³ phantom here: still running when its replica is killed.
+# About a second of LAO on the 40³ phantom here: one renders while the other waits.
 SLOW_FRAME = {"mode": "lao", "converge": True, "lao_directions": 256, "width": 128, "height": 128}
 HEADER = "x-voxlight-replica"
 
@@ -224,7 +224,10 @@ def test_volume_affinity_failover_and_return(cluster, tmp_path):
         threads = [threading.Thread(target=slow, args=(m,)) for m in ("GET", "POST")]
         for t in threads:
             t.start()
-        time.sleep(0.5)  # both have reached the owner, which works on the first of them
+        deadline = time.monotonic() + 30  # both reach the owner: one renders, the other waits
+        while httpx.get(f"http://{owner_a}/readyz", timeout=5).json()["queue_depth"] < 1:
+            assert time.monotonic() < deadline, "the slow frames never queued up on the owner"
+            time.sleep(0.02)
         os.kill(victim["pid"], signal.SIGKILL)
         for t in threads:
             t.join(120)
