@@ -21,6 +21,7 @@ import httpx
 import numpy as np
 import pytest
 
+from voxlight import __version__
 from voxlight.service.process import ServiceProcess
 
 pytestmark = pytest.mark.http
@@ -274,7 +275,7 @@ def test_service_routes(client, server):
     assert client.get("/presets/ct-bone").json()["points"]
     health = client.get("/healthz")
     replica = f"127.0.0.1:{client.base_url.port}"
-    assert health.json() == {"status": "ok", "replica": replica, "pid": server.proc.pid, "version": "0.1.0"}
+    assert health.json() == {"status": "ok", "replica": replica, "pid": server.proc.pid, "version": __version__}
     assert health.headers["x-voxlight-replica"] == replica
     ready = client.get("/readyz")
     assert ready.status_code == 200 and ready.json()["ready"] is True
