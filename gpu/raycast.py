@@ -9,12 +9,11 @@ import numpy as np
 import moderngl
 
 from ..camera import direction_from_angles
+from ..modes import MODES
 from ..request import RenderRequest
-from .illumination.combine import CombinedIllumination
 from .shaderlib import ProgramCache
 from .volume_gpu import VolumeGPU
 
-SHADING_MODES = {"emission": 0, "diffuse": 1, "lao": 2, "lao_diffuse": 3, "global": 4, "scattering": 5}
 COMPOSITES = {"dvr": 0, "mip": 1, "average": 2}
 GRADIENT_SCALE = 8.0  # |grad| of 1/8 normalised units per mm saturates the stored magnitude
 # Work-group shape (8x8 measured best on llvmpipe; 4x4 is twice as slow).
@@ -24,17 +23,6 @@ LOCAL_SIZE = tuple(int(v) for v in os.environ.get("VOXLIGHT_RAYCAST_LOCAL", "8x8
 # between bands the render thread lets go of it: the service's event loop
 # can accept and answer requests while a large frame renders.
 BAND_ROWS = 64
-
-# Which illumination terms each mode samples.
-MODE_NEEDS = {
-    "emission": frozenset(),
-    "diffuse": frozenset(),
-    "lao": frozenset({"lao"}),
-    "lao_diffuse": frozenset({"lao"}),
-    "global": frozenset({"shadow"}),
-    "scattering": frozenset({"lao", "shadow", "scatter"}),
-}
-
 
 def set_uniform(program, name: str, value) -> None:
     """Set a uniform if the compiler kept it (unused ones are optimised away)."""
@@ -82,7 +70,7 @@ class RaycastPass:
 
     def run(self, vgpu: VolumeGPU, request: RenderRequest, gradient=None, illumination=None,
             composite: str = "dvr", preintegrate: bool = True, baked=None, prelit=None) -> moderngl.Texture:
-        defines = {"SHADING_MODE": SHADING_MODES[request.mode], "COMPOSITE": COMPOSITES[composite],
+        defines = {"SHADING_MODE": MODES[request.mode].number, "COMPOSITE": COMPOSITES[composite],
                    "LOCAL_X": LOCAL_SIZE[0], "LOCAL_Y": LOCAL_SIZE[1],
                    "SKIP_EMPTY": int(bool(request.skip_empty)), "PREINTEGRATE": int(bool(preintegrate)),
                    "JITTER": int(bool(request.jitter))}
@@ -120,7 +108,7 @@ class RaycastPass:
             baked.use(unit)
             set_uniform(prog, "u_combined_atlas", unit)
             set_uniform(prog, "u_unoccluded_light",
-                        (CombinedIllumination.unoccluded_light(request.mode, request.shading),) * 3)
+                        (MODES[request.mode].unoccluded_light(request.shading),) * 3)
             unit += 1
 
         w, h = request.width, request.height

@@ -17,10 +17,11 @@ from dataclasses import dataclass
 import moderngl
 
 from ..camera import direction_from_angles
+from ..modes import MODES
 from ..request import Frame, RefinementState, RenderRequest
 from ..volume import Volume
 from .context import create_context, describe
-from .raycast import MODE_NEEDS, GradientPass, RaycastPass, read_rgba
+from .raycast import GradientPass, RaycastPass, read_rgba
 from .shaderlib import ProgramCache
 from .volume_gpu import VolumeGPU
 
@@ -148,7 +149,7 @@ class Renderer:
         return self._illumination
 
     def illumination_state(self, key: str, request: RenderRequest):
-        needs = MODE_NEEDS[request.mode]
+        needs = MODES[request.mode].illumination
         if not needs:
             return None
         vgpu = self.gpu(key)
@@ -177,7 +178,7 @@ class Renderer:
 
         t = time.perf_counter()
         gradient = None
-        if request.mode in ("diffuse", "lao_diffuse"):
+        if MODES[request.mode].gradient:
             if res.gradient is None:
                 res.gradient = self.gradients.run(res.gpu)
                 self.ctx.memory_barrier()

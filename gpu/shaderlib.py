@@ -13,9 +13,13 @@ from pathlib import Path
 
 import moderngl
 
+from ..modes import shader_constants
+
 GLSL_VERSION = "#version 430 core"
 # Sizes every shader may rely on at compile time (voxlight.gpu.volume_gpu's tables).
 COMMON_DEFINES = {"TF_TABLE_SIZE": 1024, "PREINT_SIZE": 256}
+# The shading modes' MODE_<NAME> constants, from the table in voxlight/modes.py.
+MODE_DEFINES = shader_constants()
 _INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$')
 
 
@@ -58,7 +62,7 @@ def preprocess(name: str, defines: dict | None = None) -> tuple[str, list[str]]:
         return out
 
     header = [GLSL_VERSION]
-    for key, value in sorted({**COMMON_DEFINES, **(defines or {})}.items()):
+    for key, value in sorted({**COMMON_DEFINES, **MODE_DEFINES, **(defines or {})}.items()):
         header.append(f"#define {key} {int(value) if isinstance(value, bool) else value}")
     body = expand(name)
     return "\n".join(header + body) + "\n", files

@@ -15,11 +15,11 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ..camera import Camera
-from ..request import MODES, IlluminationParams, RenderRequest, Shading
+from ..modes import MODE_NAMES
+from ..request import IlluminationParams, RenderRequest, Shading
 from ..volume import Volume
 
-Mode = Literal["emission", "diffuse", "lao", "lao_diffuse", "global", "scattering"]
-assert set(Mode.__args__) == set(MODES)  # keep in step with voxlight.request
+Mode = Literal[MODE_NAMES]
 ImageFormat = Literal["png", "jpeg", "webp"]
 _HEX = re.compile(r"^#?([0-9a-fA-F]{6}|[0-9a-fA-F]{8})$")
 

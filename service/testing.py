@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from ..modes import MODES
 from ..request import Frame, RefinementState, RenderRequest
 
 
@@ -37,20 +38,20 @@ class FakeRenderer:
 
     @staticmethod
     def _total(request: RenderRequest) -> int:
-        il = request.illumination
-        if request.mode in ("emission", "diffuse"):
+        il, terms = request.illumination, MODES[request.mode].illumination
+        if not terms:
             return 0
-        if request.mode in ("lao", "lao_diffuse"):
-            return math.ceil(il.lao_directions / 4)
-        if request.mode == "global":
+        if "scatter" in terms:
+            return 2 + math.ceil(il.scatter_directions / 2)
+        if "shadow" in terms:
             return 2
-        return 2 + math.ceil(il.scatter_directions / 2)
+        return math.ceil(il.lao_directions / 4)
 
     def _state_key(self, key, request: RenderRequest) -> tuple:
+        terms = MODES[request.mode].illumination
         light = (round(request.light_azimuth, 3), round(request.light_elevation, 3)) \
-            if request.mode in ("global", "scattering") else None
-        family = "lao" if request.mode.startswith("lao") else request.mode
-        return (key, request.tf.key, family, request.illumination.key(), light)
+            if terms & {"shadow", "scatter"} else None
+        return (key, request.tf.key, terms, request.illumination.key(), light)
 
     def render(self, key, request: RenderRequest) -> Frame:
         vol = self._volumes[key]

@@ -1,8 +1,9 @@
-// Bake SHADING_MODE's light (LAO, in-scattering and the direct light through
-// the shadow volume) into one atlas with the layout of the LAO/scattering atlas (see gpu/illumination/combine.py).
+// Bake SHADING_MODE's light (include/shading.glsl mode_light: LAO, in-scattering
+// and the direct light through the shadow volume) into one atlas with the layout
+// of the LAO/scattering atlas (see gpu/illumination/combine.py).
 #include "illum_pass.glsl"
 #include "illumination.glsl"
-#include "illum_light.glsl"
+#include "shading.glsl"
 
 #ifndef COMBINE_FORMAT
 #define COMBINE_FORMAT r16f
@@ -12,5 +13,5 @@ layout(COMBINE_FORMAT, binding = 0) uniform writeonly image3D u_out;
 void main() {
     ivec3 store; vec3 p;
     if (!target_item(store, p)) return;
-    imageStore(u_out, store, vec4(atlas_light(p) + direct_light(p), 1.0));
+    imageStore(u_out, store, vec4(mode_light_at(p), 1.0));
 }

@@ -2,9 +2,10 @@
 // space (mm, LPS, volume centred), block-level empty-space skipping,
 // pre-integrated classification, early ray termination.
 //
-// Variant defines (compile time, few): SHADING_MODE (0 emission, 1 diffuse,
-// 2 lao, 3 lao_diffuse, 4 global, 5 scattering), COMPOSITE (0 dvr, 1 mip,
-// 2 average), HAS_LAO / HAS_SHADOW / HAS_SCATTER (from the illumination state),
+// Variant defines (compile time, few): SHADING_MODE (one of the MODE_*
+// constants of voxlight/modes.py; what each does is include/shading.glsl),
+// COMPOSITE (0 dvr, 1 mip, 2 average), HAS_LAO / HAS_SHADOW / HAS_SCATTER
+// (from the illumination state), HAS_COMBINED (the mode's light baked on the atlas),
 // PRELIT (value and baked light from one RG16 texture, gpu/illumination/combine.py),
 // SKIP_EMPTY, PREINTEGRATE, JITTER (0/1; constants, not uniforms: llvmpipe
 // does not hoist uniform branches out of the sample loop, 10 % of a frame).
@@ -26,12 +27,11 @@ layout(local_size_x = LOCAL_X, local_size_y = LOCAL_Y) in;
 
 #include "volume.glsl"
 #include "illumination.glsl"
-#include "illum_light.glsl"
+#include "shading.glsl"
 
 layout(rgba8, binding = 0) writeonly uniform image2D u_image;
 uniform sampler2D u_preint;          // (front t, back t) -> rgb * alpha, alpha of a segment of u_step_mm
 uniform usampler3D u_occupancy;      // per skip block: distance in blocks to the nearest occupied one (0 = occupied)
-uniform sampler3D u_gradient;        // xyz = normal * 0.5 + 0.5, w = |grad| (scaled)
 
 uniform ivec2 u_size;
 uniform int u_first_row;             // the band of rows this dispatch covers starts here
@@ -46,8 +46,6 @@ uniform uint u_seed;
 uniform ivec3 u_volume_size;
 uniform int u_block;
 uniform vec4 u_background;
-uniform vec3 u_light_world;          // unit vector towards the light
-uniform float u_diffuse, u_specular, u_shininess, u_emission;
 uniform vec3 u_unoccluded_light;     // HAS_COMBINED: light where no illumination is stored
 
 const float OPAQUE = 0.995;
@@ -101,44 +99,19 @@ vec4 classify(float t_front, float t_back, float step_mm) {
     return vec4(s.rgb * alpha, alpha);
 }
 
-// Shaded, premultiplied colour of a segment from its premultiplied colour
-// rgb = colour * alpha and its opacity alpha (the light is linear in the
-// colour, so no division by alpha is needed).
-vec3 shade(vec3 rgb, float alpha, vec3 p_tex, vec3 half_dir, float prelit_light) {
-#if defined(PRELIT) && SHADING_MODE != 3  // the pre-lit light is the whole light
-    return rgb * (prelit_light * u_light_scale + u_emission);
-#elif SHADING_MODE == 0
-    return rgb * (1.0 + u_emission);
-#else
-  #if SHADING_MODE == 1 || SHADING_MODE == 3
-    vec4 g = texture(u_gradient, p_tex);
-    vec3 n = normalize(g.xyz * 2.0 - 1.0 + 1e-6);
-    float weight = smoothstep(0.0, 0.15, g.w);  // no shading in homogeneous tissue
-    float ndl = abs(dot(n, u_light_world));
-    float spec = u_specular * pow(abs(dot(n, half_dir)), u_shininess);
-    float lit = mix(u_ambient + u_diffuse, u_ambient + u_diffuse * ndl * u_light_intensity, weight);
-    #if SHADING_MODE == 1
-    return rgb * lit + alpha * weight * spec * u_light_intensity + rgb * u_emission;
-    #else
-      #ifdef PRELIT  // the pre-lit light is LAO
-    vec3 ambient = vec3(prelit_light * u_light_scale);
-      #else
-    vec3 ambient = ambient_at(p_tex);
-      #endif
-    return u_lao_gain * ambient * (rgb * lit + alpha * weight * spec) + rgb * u_emission;
-    #endif
-  #else  // lao, global, scattering: colour times the light of the cached terms
-    #ifdef HAS_COMBINED
+// mode_light() at a sample: from the pre-lit volume, the baked atlas, or its terms.
+vec3 sample_light(vec3 p_tex, float prelit_light) {
+#if defined(PRELIT)
+    return vec3(prelit_light * u_light_scale);
+#elif defined(HAS_COMBINED)
     // Branch-free: a sample in a block without illumination storage gets the
     // light of unoccluded space (such samples are rare: the skip blocks nest
     // inside the illumination blocks).
     vec3 baked;
     bool stored = combined_at(p_tex, baked);
-    return rgb * ((stored ? baked : u_unoccluded_light) + u_emission);
-    #else
-    return rgb * (atlas_light(p_tex) + direct_light(p_tex) + u_emission);
-    #endif
-  #endif
+    return stored ? baked : u_unoccluded_light;
+#else
+    return mode_light_at(p_tex);
 #endif
 }
 
@@ -234,7 +207,7 @@ void main() {
 #if COMPOSITE == 0
             vec4 seg = classify(prev_value, value, step);
             if (seg.a > 0.0) {
-                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_tex, half_dir, here.y), seg.a);
+                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_tex, half_dir, sample_light(p_tex, here.y)), seg.a);
                 if (acc.a >= OPAQUE) break;
             }
 #elif COMPOSITE == 1

@@ -277,6 +277,8 @@ def test_service_routes(client, server):
     replica = f"127.0.0.1:{client.base_url.port}"
     assert health.json() == {"status": "ok", "replica": replica, "pid": server.proc.pid, "version": __version__}
     assert health.headers["x-voxlight-replica"] == replica
+    from voxlight.modes import MODE_NAMES
+    assert [m["name"] for m in client.get("/modes").json()] == list(MODE_NAMES)
     ready = client.get("/readyz")
     assert ready.status_code == 200 and ready.json()["ready"] is True
     client.get("/volumes/demo/render", params=SMALL)

@@ -12,7 +12,8 @@ import sys
 from pathlib import Path
 
 from .camera import Camera
-from .request import MODES, IlluminationParams, RenderRequest, Shading
+from .modes import MODE_NAMES
+from .request import IlluminationParams, RenderRequest, Shading
 from .volume import VolumeError
 
 
@@ -56,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     tf = r.add_mutually_exclusive_group()
     tf.add_argument("--preset", help="transfer-function preset name (see `voxlight presets`)")
     tf.add_argument("--tf", help="transfer function JSON file {\"points\": [[value,r,g,b,alpha],...]}")
-    r.add_argument("--mode", choices=MODES, default="diffuse")
+    r.add_argument("--mode", choices=MODE_NAMES, default="diffuse")
     r.add_argument("--size", type=_size, default=(512, 512), metavar="WxH")
     r.add_argument("--azimuth", type=float, default=0.0)
     r.add_argument("--elevation", type=float, default=0.0)

@@ -11,9 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import Camera
-
-MODES = ("emission", "diffuse", "lao", "lao_diffuse", "global", "scattering")
-ILLUMINATED_MODES = ("lao", "lao_diffuse", "global", "scattering")
+from .modes import mode as _mode
 
 
 @dataclass(frozen=True)
@@ -83,8 +81,7 @@ class RenderRequest:
     for frames that would otherwise hold up a busy queue (service/worker.py)."""
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"unknown mode {self.mode!r}; expected one of {', '.join(MODES)}")
+        _mode(self.mode)  # raises ValueError naming the modes
         if not (1 <= self.width <= 4096 and 1 <= self.height <= 4096):
             raise ValueError(f"image size {self.width}x{self.height} outside 1..4096")
 

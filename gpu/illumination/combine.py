@@ -5,7 +5,7 @@ in-scattering per sample, each through the block index, and combine them
 with the frame's intensities.  Both live on the same atlas grid and are
 view-independent, so after each refinement step (or a change of
 intensities) one pass over the atlas bakes their combination
-(atlas_light() of shaders/include/illum_light.glsl, the same code the ray
+(mode_light() of shaders/include/shading.glsl, the same code the ray
 caster runs otherwise) into a single atlas: camera-only frames then pay one
 index and one atlas lookup a sample.  The direct light through the shadow
 volume is baked too, i.e. the (coarser) shadow grid is resampled onto the
@@ -29,11 +29,10 @@ from collections import OrderedDict
 
 import numpy as np
 
+from ...modes import MODES
 from . import passes
 from .layout import dense_layout
 
-BAKED_MODES = {"lao": 2, "scattering": 5}
-PRELIT_MODES = {**BAKED_MODES, "lao_diffuse": 3}  # lao_diffuse: LAO pre-lit, diffuse shaded per sample
 KEEP = 2
 # The pre-lit volume stores light / scale in 16-bit unorm.  No term exceeds
 # its unoccluded value; the headroom covers rounding.
@@ -74,14 +73,14 @@ class CombinedIllumination:
 
     def get(self, state, mode: str, shading):
         """The baked light texture for this state, mode and intensities (None if not applicable)."""
-        if mode not in BAKED_MODES or state.layout is None:
+        if not MODES[mode].combined or state.layout is None:
             return None
         key = self._key(state, mode, shading)
         tex = self._baked.get(key)
         if tex is not None:
             self._baked.move_to_end(key)
             return tex
-        defines = {**state.defines(), "SHADING_MODE": BAKED_MODES[mode]}
+        defines = {**state.defines(), "SHADING_MODE": MODES[mode].number}
         rgb = "LAO_RGB" in defines
         defines["COMBINE_FORMAT"] = "rgba16f" if rgb else "r16f"
         tex = state.layout.texture(self.programs.ctx, 4 if rgb else 1, "f2")
@@ -93,7 +92,7 @@ class CombinedIllumination:
         return tex
 
     def _prelit_applies(self, state, mode: str) -> bool:
-        return (mode in PRELIT_MODES and state.layout is not None and state.refinement.converged
+        return (MODES[mode].prelit and state.layout is not None and state.refinement.converged
                 and "LAO_RGB" not in state.defines() and int(np.prod(state.vgpu.shape)) * 4 <= self.prelit_max_bytes)
 
     def prelit_pending(self, state, mode: str, shading) -> bool:
@@ -122,13 +121,12 @@ class CombinedIllumination:
         if self._pending is None or self._pending[0] != key:
             self._drop_pending()
             ctx, vgpu = self.programs.ctx, state.vgpu
-            unoccluded = 1.0 if mode == "lao_diffuse" else self.unoccluded_light(mode, shading)
-            scale = max(unoccluded, 1e-6) * PRELIT_HEADROOM
+            scale = max(MODES[mode].unoccluded_light(shading), 1e-6) * PRELIT_HEADROOM
             layout = dense_layout(ctx, vgpu.shape)
             self._pending = [key, layout.texture(ctx, 2, "nu2"), scale, layout, 0]
         _, tex, scale, layout, done = self._pending
         total = layout.groups[0].interior_items
-        prog = self.programs.compute("illum_prelit.comp", {**state.defines(), "SHADING_MODE": PRELIT_MODES[mode]})
+        prog = self.programs.compute("illum_prelit.comp", {**state.defines(), "SHADING_MODE": MODES[mode].number})
         state.vgpu.texture.use(0)
         passes.set_uniform(prog, "u_volume", 0)
         passes.set_uniform(prog, "u_inv_light_scale", 1.0 / scale)
@@ -161,13 +159,6 @@ class CombinedIllumination:
 
     def _prelit_bytes(self) -> int:
         return sum(_texture_bytes(t) for t, _ in self._prelit.values())
-
-    @staticmethod
-    def unoccluded_light(mode: str, shading) -> float:
-        """The light of unoccluded empty space (LAO, shadow and in-scattering 1), see illum_light.glsl."""
-        if mode == "lao":
-            return shading.light_intensity * shading.lao_gain
-        return shading.light_intensity + shading.scattering + shading.ambient * shading.lao_gain
 
     @property
     def nbytes(self) -> int:

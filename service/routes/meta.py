@@ -1,4 +1,4 @@
-"""/presets, /healthz, /readyz, /metrics, /stats."""
+"""/presets, /modes, /healthz, /readyz, /metrics, /stats."""
 
 from __future__ import annotations
 
@@ -23,6 +23,13 @@ async def presets() -> list[dict]:
         tf = transfer.preset(name)
         out.append({"name": name, "range": list(tf.value_range), "points": len(tf.points)})
     return out
+
+
+@router.get("/modes", summary="Shading modes (the `mode` parameter), in the viewer's order")
+async def modes() -> list[dict]:
+    from ...modes import MODES
+
+    return [m.describe() for m in MODES.values()]
 
 
 @router.get("/presets/{name}", summary="One preset's control points")

@@ -50,7 +50,7 @@
   };
   const view = {
     volume: params.get("volume") || "demo",
-    mode: params.get("mode") || $("mode").value,
+    mode: params.get("mode") || "lao_diffuse",   // the viewer's first mode; GET /modes lists them
     preset: params.get("preset") || "",
     ...initial,
     light_azimuth: +$("light-az").value, light_elevation: +$("light-el").value,
@@ -64,7 +64,6 @@
   const stage = $("stage"), img = $("frame");
   stage.style.width = stage.style.height = SIZE + "px";
   $("progress-row").style.width = SIZE + "px";
-  $("mode").value = view.mode;
   $("emission").checked = view.emission;
 
   function setStatus(text, error = false) {
@@ -284,8 +283,21 @@
     $("preset").value = view.preset;
   }
 
+  async function loadModes() {
+    const modes = await (await api("modes")).json();
+    for (const m of modes) {
+      const o = document.createElement("option");
+      o.value = m.name;
+      o.textContent = m.label;
+      o.title = m.description;
+      $("mode").appendChild(o);
+    }
+    if (!modes.some((m) => m.name === view.mode) && modes.length) view.mode = modes[0].name;
+    $("mode").value = view.mode;
+  }
+
   syncLightInputs();
-  Promise.all([loadVolumes(), loadPresets()])
+  Promise.all([loadVolumes(), loadPresets(), loadModes()])
     .then(connect)
     .catch((err) => setStatus(err.message, true));
 })();

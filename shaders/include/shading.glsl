@@ -1,0 +1,86 @@
+// What each shading mode does with its terms: the one shader file a new mode
+// touches (with its row in voxlight/modes.py, whose MODE_* constants
+// gpu/shaderlib.py writes into every program's header; SHADING_MODE is one
+// of them).  Shared by raycast.comp and the bakes (illum_combine.comp,
+// illum_prelit.comp), so they agree.  Needs illumination.glsl.
+//
+// mode_light(): the view-independent light of the cached terms with the
+// frame's intensities.  The bakes store it; the ray caster computes it per
+// sample when nothing is baked.  With every term 1 it is the mode's
+// unoccluded_light in voxlight/modes.py.
+// shade(): a sample's shaded colour from that light.
+
+// The intensities mode_light() reads: a baked texture is keyed by them
+// (gpu/illumination/combine.py BAKED_INTENSITIES).
+uniform float u_ambient, u_light_intensity, u_scattering, u_lao_gain;
+// The per-frame rest.
+uniform float u_diffuse, u_specular, u_shininess, u_emission;
+uniform vec3 u_light_world;          // unit vector towards the light
+uniform sampler3D u_gradient;        // xyz = normal * 0.5 + 0.5, w = |grad| (scaled)
+
+vec3 mode_light(vec3 lao, float shadow, float scatter) {
+#if SHADING_MODE == MODE_LAO
+    return vec3(u_light_intensity * u_lao_gain) * lao;
+#elif SHADING_MODE == MODE_LAO_DIFFUSE  // shade() applies the gain
+    return lao;
+#elif SHADING_MODE == MODE_GLOBAL
+    return vec3(u_ambient) + vec3(u_light_intensity * shadow);
+#elif SHADING_MODE == MODE_SCATTERING
+    vec3 light = vec3(u_ambient);
+    light *= u_lao_gain * lao;
+    light += vec3(u_scattering * scatter);
+    return light + vec3(u_light_intensity * shadow);
+#else
+    return vec3(1.0);
+#endif
+}
+
+// mode_light() of the terms stored at p_tex.
+vec3 mode_light_at(vec3 p_tex) {
+#ifdef HAS_LAO
+    vec3 lao = ambient_at(p_tex);
+#else
+    vec3 lao = vec3(1.0);
+#endif
+#ifdef HAS_SHADOW
+    float shadow = shadow_at(p_tex);
+#else
+    float shadow = 1.0;
+#endif
+#ifdef HAS_SCATTER
+    float scatter = scatter_at(p_tex);
+#else
+    float scatter = 1.0;
+#endif
+    return mode_light(lao, shadow, scatter);
+}
+
+// Blinn-Phong from the gradient (the modes with the gradient term).
+struct Surface { float lit; float weight; float spec; };
+Surface surface_at(vec3 p_tex, vec3 half_dir) {
+    vec4 g = texture(u_gradient, p_tex);
+    vec3 n = normalize(g.xyz * 2.0 - 1.0 + 1e-6);
+    Surface s;
+    s.weight = smoothstep(0.0, 0.15, g.w);  // no shading in homogeneous tissue
+    float ndl = abs(dot(n, u_light_world));
+    s.spec = u_specular * pow(abs(dot(n, half_dir)), u_shininess);
+    s.lit = mix(u_ambient + u_diffuse, u_ambient + u_diffuse * ndl * u_light_intensity, s.weight);
+    return s;
+}
+
+// Shaded, premultiplied colour of a segment from its premultiplied colour
+// rgb = colour * alpha, its opacity alpha and mode_light() at the sample (the
+// light is linear in the colour, so no division by alpha is needed).
+vec3 shade(vec3 rgb, float alpha, vec3 p_tex, vec3 half_dir, vec3 light) {
+#if SHADING_MODE == MODE_EMISSION
+    return rgb * (1.0 + u_emission);
+#elif SHADING_MODE == MODE_DIFFUSE
+    Surface s = surface_at(p_tex, half_dir);
+    return rgb * s.lit + alpha * s.weight * s.spec * u_light_intensity + rgb * u_emission;
+#elif SHADING_MODE == MODE_LAO_DIFFUSE
+    Surface s = surface_at(p_tex, half_dir);
+    return u_lao_gain * light * (rgb * s.lit + alpha * s.weight * s.spec) + rgb * u_emission;
+#else  // lao, global, scattering: colour times the light of the cached terms
+    return rgb * (light + u_emission);
+#endif
+}

@@ -1,0 +1,70 @@
+"""The mode table (voxlight/modes.py) is the one place a mode is described:
+the shaders compare SHADING_MODE only with its MODE_* constants, and its
+unoccluded light is what shading.glsl's mode_light() gives with every term 1."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from voxlight.modes import MODE_NAMES, MODES, TERMS, Mode, shader_constants
+from voxlight.request import Shading
+
+ROOT = Path(__file__).resolve().parents[1]
+SOURCES = [p for d in ("voxlight", "gpu", "service", "shaders") for p in (ROOT / d).rglob("*")
+           if p.suffix in (".py", ".comp", ".glsl", ".js", ".html")]
+
+
+def test_no_source_compares_against_a_bare_mode_number():
+    bare = re.compile(r"SHADING_MODE\s*[=!<>]=?\s*\d|\bmode\s*[=!]=\s*\d")
+    offenders = [f"{p.relative_to(ROOT)}:{i}" for p in SOURCES
+                 for i, line in enumerate(p.read_text().splitlines(), 1) if bare.search(line)]
+    assert not offenders, offenders
+
+
+def test_the_viewer_and_the_api_list_the_table():
+    page = (ROOT / "service" / "static" / "index.html").read_text()
+    assert not any(f'value="{m}"' in page for m in MODE_NAMES), "the viewer gets its modes from GET /modes"
+    assert shader_constants()["MODE_LAO_DIFFUSE"] == MODES["lao_diffuse"].number
+    assert len(set(shader_constants().values())) == len(MODES)
+
+
+def test_a_baked_mode_must_say_its_unoccluded_light():
+    with pytest.raises(ValueError, match="unoccluded"):
+        Mode("x", 9, frozenset({"lao"}), "x", "x", combined=True)
+    with pytest.raises(ValueError, match="unknown terms"):
+        Mode("x", 9, frozenset({"fog"}), "x", "x")
+    assert set(TERMS) == {"gradient", "lao", "shadow", "scatter"}
+
+
+def mode_light(renderer, mode: Mode, shading: Shading, terms) -> np.ndarray:
+    """shading.glsl's mode_light(lao, shadow, scatter) for each row of `terms`."""
+    prog = renderer.programs.compute("mode_probe.comp", {"SHADING_MODE": mode.number})
+    for name in ("ambient", "light_intensity", "scattering", "lao_gain"):
+        if f"u_{name}" in prog:
+            prog[f"u_{name}"].value = float(getattr(shading, name))
+    ctx = renderer.ctx
+    src = ctx.buffer(np.asarray([[*t, 0.0] for t in terms], np.float32).tobytes())
+    dst = ctx.buffer(reserve=16 * len(terms))
+    src.bind_to_storage_buffer(0)
+    dst.bind_to_storage_buffer(1)
+    prog.run(len(terms))
+    ctx.finish()
+    out = np.frombuffer(dst.read(), np.float32).reshape(-1, 4)[:, :3].copy()
+    src.release()
+    dst.release()
+    return out
+
+
+@pytest.mark.parametrize("name", [m.name for m in MODES.values() if m.unoccluded_light is not None])
+def test_unoccluded_light_is_mode_light_of_unoccluded_terms(renderer, name):
+    mode = MODES[name]
+    shading = Shading(ambient=0.3, light_intensity=1.7, scattering=0.6, lao_gain=2.5)
+    light = mode_light(renderer, mode, shading, [(1.0, 1.0, 1.0), (0.5, 0.25, 0.125)])
+    assert light[0] == pytest.approx([mode.unoccluded_light(shading)] * 3, rel=1e-6)
+    # and the light follows the terms the mode says it needs (the others are ignored)
+    used = mode.illumination
+    assert (light[1] != light[0]).any() == bool(used), (name, light)

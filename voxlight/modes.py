@@ -1,0 +1,96 @@
+"""The shading modes: one table that every Python use reads.
+
+The shaders get each mode's number as a named constant (`MODE_LAO_DIFFUSE`
+...) that gpu/shaderlib.py writes from this table into every program's
+header; what a mode does with its terms is `mode_light()` and `shade()` in
+shaders/include/shading.glsl.  Adding a mode that combines existing terms is
+a row here, its branch there, and its test (CONTRIBUTING.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+TERMS = ("gradient", "lao", "shadow", "scatter")
+"""What a mode can sample: the per-volume gradient texture and the cached
+illumination terms (LAO, the shadow volume, in-scattering)."""
+ILLUMINATION_TERMS = frozenset(TERMS) - {"gradient"}
+
+
+@dataclass(frozen=True)
+class Mode:
+    name: str
+    number: int
+    """SHADING_MODE in the shaders (the constant MODE_<NAME>)."""
+    terms: frozenset[str]
+    label: str
+    description: str
+    combined: bool = False
+    """While it refines, bake its light into one atlas after each step (one lookup a
+    sample instead of one per term; gpu/illumination/combine.py)."""
+    prelit: bool = False
+    """Once converged, bake its (grey) light per voxel beside the value: the pre-lit volume."""
+    unoccluded_light: Callable[[object], float] | None = None
+    """shading.glsl's mode_light() with every term 1, from the frame's `Shading`: the
+    light where a baked atlas stores nothing, and the pre-lit volume's scale.  Needed
+    by the modes that are combined or pre-lit."""
+
+    def __post_init__(self) -> None:
+        if not self.terms <= set(TERMS):
+            raise ValueError(f"mode {self.name}: unknown terms {sorted(self.terms - set(TERMS))}")
+        if (self.combined or self.prelit) and self.unoccluded_light is None:
+            raise ValueError(f"mode {self.name}: a baked mode needs its unoccluded_light")
+        if (self.combined or self.prelit) and not self.terms & {"lao", "scatter"}:
+            raise ValueError(f"mode {self.name}: only light on the LAO/scattering atlas can be baked")
+
+    @property
+    def illumination(self) -> frozenset[str]:
+        """The cached illumination terms it needs (empty: nothing to refine)."""
+        return self.terms & ILLUMINATION_TERMS
+
+    @property
+    def gradient(self) -> bool:
+        return "gradient" in self.terms
+
+    def describe(self) -> dict:
+        """What GET /modes lists."""
+        return {"name": self.name, "label": self.label, "description": self.description,
+                "terms": sorted(self.terms), "refines": bool(self.illumination)}
+
+
+_TABLE = (
+    Mode("emission", 0, frozenset(), "emission",
+         "emission-absorption: the transfer function's colours, no lighting"),
+    Mode("diffuse", 1, frozenset({"gradient"}), "diffuse",
+         "gradient Blinn-Phong shading from the light direction"),
+    Mode("lao", 2, frozenset({"lao"}), "LAO",
+         "local ambient occlusion: light from the neighbourhood's openness",
+         combined=True, prelit=True,
+         unoccluded_light=lambda s: s.light_intensity * s.lao_gain),
+    Mode("lao_diffuse", 3, frozenset({"gradient", "lao"}), "LAO + diffuse",
+         "diffuse shading times local ambient occlusion",
+         prelit=True, unoccluded_light=lambda s: 1.0),
+    Mode("global", 4, frozenset({"shadow"}), "global shadows",
+         "ambient light plus the directional light through the shadow volume"),
+    Mode("scattering", 5, frozenset({"lao", "shadow", "scatter"}), "scattering",
+         "shadows, first-order scattering (Henyey-Greenstein) and LAO-weighted ambient light",
+         combined=True, prelit=True,
+         unoccluded_light=lambda s: s.light_intensity + s.scattering + s.ambient * s.lao_gain),
+)
+
+MODES: dict[str, Mode] = {m.name: m for m in _TABLE}
+MODE_NAMES = tuple(MODES)
+assert len({m.number for m in _TABLE}) == len(_TABLE), "mode numbers must be unique"
+
+
+def mode(name: str) -> Mode:
+    try:
+        return MODES[name]
+    except KeyError:
+        raise ValueError(f"unknown mode {name!r}; expected one of {', '.join(MODE_NAMES)}") from None
+
+
+def shader_constants() -> dict[str, int]:
+    """MODE_<NAME> -> number, the header of every shader program."""
+    return {f"MODE_{m.name.upper()}": m.number for m in _TABLE}
