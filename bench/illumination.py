@@ -39,7 +39,8 @@ from sampling_rate import sampling_rate  # noqa: E402
 from voxlight.gpu.context import create_context  # noqa: E402
 from voxlight.gpu.illumination import passes  # noqa: E402
 from voxlight.gpu.illumination.cache import IlluminationCache  # noqa: E402
-from voxlight.gpu.illumination.layout import atlas_layout, dense_layout, shadow_grid_dims  # noqa: E402
+from voxlight.cache_keys import default_segment_mm, shadow_grid_dims  # noqa: E402
+from voxlight.gpu.illumination.layout import atlas_layout, dense_layout  # noqa: E402
 from voxlight.gpu.shaderlib import ProgramCache  # noqa: E402
 from voxlight.gpu.volume_gpu import VolumeGPU  # noqa: E402
 from voxlight.request import IlluminationParams  # noqa: E402
@@ -92,7 +93,7 @@ def mean_exit_steps(vgpu, dims, light, step) -> float:
 
 def shadow_bench(ctx, programs, vgpu, tf, sizes, brute_max, seg_lengths, step, rate) -> dict:
     out = {}
-    default_l = passes.default_segment_mm(vgpu.extent_mm, step)
+    default_l = default_segment_mm(vgpu.extent_mm, step)
     for size in sizes:
         dims = shadow_grid_dims(vgpu.shape, vgpu.extent_mm, size)
         grid = dense_layout(ctx, dims)

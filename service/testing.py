@@ -2,9 +2,10 @@
 
 For tests of the HTTP layer's own behaviour (queueing, latest wins, headers)
 where a GL context is not the point.  It follows the renderer's contract:
-illumination states keyed by (volume, TF, mode family, parameters[, light]),
-camera changes keep them, light changes start a new one (cached by light
-direction), one refinement step per `refine_steps`, `refine_idle` advances the
+illumination states keyed by the same typed keys as the real cache
+(voxlight/cache_keys.py: volume, TF, the parameters of each part, the light
+for shadows), so camera changes keep them and light changes start a new one
+(cached by light direction), one refinement step per `refine_steps`, `refine_idle` advances the
 most recently used state.  The picture is a maximum intensity projection.
 """
 
@@ -15,6 +16,8 @@ import time
 
 import numpy as np
 
+from ..cache_keys import IlluminationConfig, plan_state
+from ..camera import direction_from_angles
 from ..modes import MODES
 from ..request import Frame, RefinementState, RenderRequest
 
@@ -27,6 +30,7 @@ class FakeRenderer:
         self._states: dict[tuple, list[int]] = {}
         self._last: tuple | None = None
         self.cache = {"hits": 0, "misses": 0, "evictions": 0}
+        self.illumination_config = IlluminationConfig()
 
     def add_volume(self, key, volume) -> None:
         self._volumes[key] = volume
@@ -48,10 +52,10 @@ class FakeRenderer:
         return math.ceil(il.lao_directions / 4)
 
     def _state_key(self, key, request: RenderRequest) -> tuple:
-        terms = MODES[request.mode].illumination
-        light = (round(request.light_azimuth, 3), round(request.light_elevation, 3)) \
-            if terms & {"shadow", "scatter"} else None
-        return (key, request.tf.key, terms, request.illumination.key(), light)
+        light = direction_from_angles(request.light_azimuth, request.light_elevation)
+        plan = plan_state(key, self._volumes[key], request.tf.key, request.illumination, light,
+                          MODES[request.mode].illumination, self.illumination_config)
+        return (key, plan.parts)
 
     def render(self, key, request: RenderRequest) -> Frame:
         vol = self._volumes[key]

@@ -61,9 +61,9 @@ def test_prelit_volume_only_for_converged_grey_light(renderer, demo_key):
     frame(renderer, key, "scattering", True, refine_steps=1)
     baked = renderer._baked
     vid = id(renderer.gpu(key))
-    assert not [k for k in baked._prelit if k[0] == vid], "a state still refining is baked on its atlas, not pre-lit"
+    assert not [k for k in baked._prelit if k.volume == vid], "a state still refining is baked on its atlas, not pre-lit"
     converged = frame(renderer, key, "scattering", True, converge=True)
-    mine = [k for k in baked._prelit if k[0] == vid]
+    mine = [k for k in baked._prelit if k.volume == vid]
     assert converged.refinement.converged and len(mine) == 1
     tex, scale = baked._prelit[mine[0]]
     assert tex.size == renderer.gpu(key).shape and tex.components == 2 and scale > 0
@@ -79,14 +79,14 @@ def test_prelit_volume_only_for_converged_grey_light(renderer, demo_key):
     try:
         baked.prelit_max_bytes = int(40**3 * 4 * 1.5)
         frame(renderer, key, "lao", True, converge=True)
-        assert len(baked._prelit) == 1 and [k for k in baked._prelit if k[0] == vid and k[3] == "lao"]
+        assert len(baked._prelit) == 1 and [k for k in baked._prelit if k.volume == vid and k.mode == "lao"]
         baked.prelit_max_bytes = 40**3 * 4 * 3
         frame(renderer, key, "scattering", True, converge=True)
         assert len(baked._prelit) == 2
     finally:
         baked.prelit_max_bytes = saved
     renderer.remove_volume(key)
-    assert not [k for k in list(baked._prelit) + list(baked._baked) if k[0] == vid], "unloading releases the bakes"
+    assert not [k for k in list(baked._prelit) + list(baked._baked) if k.volume == vid], "unloading releases the bakes"
 
 
 def test_idle_time_bakes_the_prelit_volume_in_slices(renderer, monkeypatch):
@@ -107,11 +107,11 @@ def test_idle_time_bakes_the_prelit_volume_in_slices(renderer, monkeypatch):
     assert not renderer.idle_pending()
     baked = renderer._baked
     vid = id(renderer.gpu(key))
-    (k, (tex, _)), = [(k, v) for k, v in baked._prelit.items() if k[0] == vid]
+    (k, (tex, _)), = [(k, v) for k, v in baked._prelit.items() if k.volume == vid]
     sliced = np.frombuffer(tex.read(), np.uint16).copy()
     baked._prelit.pop(k)[0].release()
     one_go = frame(renderer, key, "lao", True, refine_steps=0)  # bakes in the frame, all at once
-    (tex2, _), = [v for k2, v in baked._prelit.items() if k2[0] == vid]
+    (tex2, _), = [v for k2, v in baked._prelit.items() if k2.volume == vid]
     assert np.array_equal(np.frombuffer(tex2.read(), np.uint16), sliced)
     assert one_go.rgba[..., :3].mean() > 5
     renderer.remove_volume(key)

@@ -18,7 +18,8 @@ from illum_reference import Field, grid_points, tf_sigma  # noqa: E402
 
 from voxlight.gpu.illumination import passes  # noqa: E402
 from voxlight.gpu.illumination.cache import IlluminationCache, StateEvicted  # noqa: E402
-from voxlight.gpu.illumination.layout import atlas_layout, dense_layout, shadow_grid_dims  # noqa: E402
+from voxlight.cache_keys import default_segment_mm, shadow_grid_dims  # noqa: E402
+from voxlight.gpu.illumination.layout import atlas_layout, dense_layout  # noqa: E402
 from voxlight.gpu.illumination.sphere import direction_set  # noqa: E402
 from voxlight.gpu.volume_gpu import VolumeGPU  # noqa: E402
 from voxlight.request import IlluminationParams  # noqa: E402
@@ -85,7 +86,7 @@ def dense_shadow(ctx, programs, vg, tf, light, dims, seg_mm=None, brute=False, s
     grid = dense_layout(ctx, dims)
     shadow = grid.texture(ctx, 1, "f2")
     seg = grid.texture(ctx, 1, "f4")
-    seg_mm = seg_mm or passes.default_segment_mm(vg.extent_mm, step)
+    seg_mm = seg_mm or default_segment_mm(vg.extent_mm, step)
     if brute:
         passes.shadow_brute(programs, vg, tf, grid, shadow, light, step)
         segs = None
@@ -688,7 +689,7 @@ def test_cache_reuse_light_change_tf_change_and_eviction(env):
                 total += obj.size
     assert cache.nbytes == total == cache.stats()["bytes"]
     # LRU eviction under a budget: only about one state fits
-    one_state = sum(e.nbytes for e in cache._entries.values() if e.key[2] == TF2.key)
+    one_state = sum(e.nbytes for e in cache._entries.values() if e.key.tf == TF2.key)
     small = IlluminationCache(ctx, programs, int(one_state * 1.5), lao_directions_per_step=8)
     a = small.state(vg, TF, params, la, needs)
     a.converge()

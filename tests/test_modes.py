@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from voxlight.gpu.illumination.combine import BAKED_INTENSITIES
 from voxlight.modes import MODE_NAMES, MODES, TERMS, Mode, shader_constants
 from voxlight.request import Shading
 
@@ -43,7 +44,7 @@ def test_a_baked_mode_must_say_its_unoccluded_light():
 def mode_light(renderer, mode: Mode, shading: Shading, terms) -> np.ndarray:
     """shading.glsl's mode_light(lao, shadow, scatter) for each row of `terms`."""
     prog = renderer.programs.compute("mode_probe.comp", {"SHADING_MODE": mode.number})
-    for name in ("ambient", "light_intensity", "scattering", "lao_gain"):
+    for name in BAKED_INTENSITIES:
         if f"u_{name}" in prog:
             prog[f"u_{name}"].value = float(getattr(shading, name))
     ctx = renderer.ctx
@@ -68,3 +69,13 @@ def test_unoccluded_light_is_mode_light_of_unoccluded_terms(renderer, name):
     # and the light follows the terms the mode says it needs (the others are ignored)
     used = mode.illumination
     assert (light[1] != light[0]).any() == bool(used), (name, light)
+
+
+def test_the_bake_keys_list_every_intensity_mode_light_reads():
+    """A baked texture is keyed by BAKED_INTENSITIES: an intensity that mode_light() reads
+    but the list misses would leave stale baked light when it changes."""
+    src = (ROOT / "shaders" / "include" / "shading.glsl").read_text()
+    body = src[src.index("vec3 mode_light(vec3 lao"):src.index("// mode_light() of the terms stored")]
+    read = set(re.findall(r"\bu_(\w+)", body))
+    assert read and read <= set(BAKED_INTENSITIES), read - set(BAKED_INTENSITIES)
+    assert set(BAKED_INTENSITIES) <= set(Shading.__dataclass_fields__)

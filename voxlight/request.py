@@ -27,11 +27,6 @@ class IlluminationParams:
     emission: bool = False  # LAO with emission (emissive material lights its neighbourhood)
     emission_strength: float = 1.0
 
-    def key(self) -> tuple:
-        return (self.lao_directions, self.lao_radius_mm, self.shadow_size, self.segment_length_mm,
-                self.scatter_directions, round(self.anisotropy, 6), self.emission,
-                round(self.emission_strength, 6))
-
 
 @dataclass(frozen=True)
 class Shading:

@@ -2,13 +2,14 @@
 x parameters x light, refined a step at a time, LRU-evicted under a GPU
 memory budget.
 
-Sub-states (each an LRU entry with exact GPU byte accounting):
+Sub-states (each an LRU entry with exact GPU byte accounting), keyed by the
+typed keys of voxlight/cache_keys.py (`plan_state`, one rounding rule):
 
-- layout  (volume, TF, LOD budget): block atlas index + target lists;
-- lao     (volume, TF, LAO parameters): LAO atlas + direction buffer;
-- shadow  (volume, TF, shadow size, segment length, light direction rounded
-  to 1e-4 rad ~ 0.006 deg): dense shadow volume;
-- scatter (volume, TF, scattering parameters, shadow key): scattering atlas.
+- layout  (LayoutKey: volume, TF, LOD budget): block atlas index + target lists;
+- lao     (LAOKey: volume, TF, LAO parameters): LAO atlas + direction buffer;
+- shadow  (ShadowKey: volume, TF, shadow grid, segment length, light direction
+  rounded to 1e-4 ~ 0.006 deg): dense shadow volume;
+- scatter (ScatterKey: volume, TF, scattering parameters, shadow key): scattering atlas.
 
 So a camera change reuses everything, a light change builds a new shadow
 and scattering state (LAO kept) and returning to an earlier light is a hit,
@@ -29,14 +30,12 @@ from collections import OrderedDict
 import moderngl
 import numpy as np
 
+from ...cache_keys import CacheKey, IlluminationConfig, LAOKey, ScatterKey, ShadowKey, StatePlan, plan_state
 from ...request import IlluminationParams, RefinementState
 from ..shaderlib import ProgramCache
 from . import passes
-from .layout import Layout, atlas_layout, dense_layout, shadow_grid_dims
+from .layout import Layout, atlas_layout, dense_layout
 from .sphere import direction_set, henyey_greenstein
-
-NEEDS = frozenset({"lao", "shadow", "scatter"})
-LIGHT_DECIMALS = 4  # light direction rounded to 1e-4 (about 0.006 degrees)
 
 
 class StateEvicted(RuntimeError):
@@ -141,8 +140,6 @@ class IlluminationCache:
                  lao_contribution: str = "boundary", emission_threshold: float = passes.EMIT_THRESHOLD,
                  step_mm: float | None = None, lod_budget_voxels: int | None = None,
                  shadow_bias_cells: float = 1.0, lao_offset_voxels: float = 1.0):
-        if lao_contribution not in ("boundary", "uniform"):
-            raise ValueError("lao_contribution must be 'boundary' or 'uniform'")
         self.ctx = ctx
         self.programs = programs
         self.budget_bytes = int(budget_bytes)
@@ -156,59 +153,43 @@ class IlluminationCache:
         # LAO rays start this many voxels out (Hernell et al.'s initial offset):
         # otherwise a surface voxel occludes itself and dense tissue turns black.
         self.lao_offset_voxels = float(lao_offset_voxels)
-        self._entries: OrderedDict[tuple, _Entry] = OrderedDict()
+        self.key_config  # validates the settings that enter the keys
+        self._entries: OrderedDict[CacheKey, _Entry] = OrderedDict()
         self._volumes: dict[int, weakref.ref] = {}  # id -> the VolumeGPU it stands for
         self._hits = self._misses = self._evictions = 0
 
     # ------------------------------------------------------------ lookup
+    @property
+    def key_config(self) -> IlluminationConfig:
+        return IlluminationConfig(self.lod_budget_voxels, self.step_mm, self.lao_contribution,
+                                  self.emission_threshold, self.lao_offset_voxels)
+
     def state(self, vgpu, tf, params: IlluminationParams, light_dir: np.ndarray,
               needs: frozenset[str]) -> "IlluminationState":
-        needs = frozenset(needs)
-        if not needs <= NEEDS:
-            raise ValueError(f"unknown illumination needs {sorted(needs - NEEDS)}; expected a subset of {sorted(NEEDS)}")
         vid = id(vgpu)
+        plan = plan_state(vid, vgpu, tf.key, params, light_dir, needs, self.key_config)
         known = self._volumes.get(vid)
         if known is not None and known() is not vgpu:  # a new volume reusing a dead one's id
             self.drop_volume(vid)
         self._volumes[vid] = weakref.ref(vgpu)
-        spacing = float(np.min(vgpu.spacing))
-        step = float(self.step_mm or spacing)
-        radius = float(params.lao_radius_mm or 8.0 * spacing)
-        offset = min(self.lao_offset_voxels * spacing, 0.5 * radius)
-        contribution = getattr(params, "lao_contribution", self.lao_contribution)
-        threshold = float(getattr(params, "emission_threshold", self.emission_threshold))
-        light = np.asarray(light_dir, np.float64)
-        light = light / np.linalg.norm(light)
-        want_shadow = bool(needs & {"shadow", "scatter"})
-        pinned: set[tuple] = set()
+        pinned: set = set()
         layout_e = lao_e = shadow_e = scatter_e = None
-
-        if needs & {"lao", "scatter"}:
-            layout_e = self._get(("layout", vid, tf.key, self.lod_budget_voxels),
-                                 lambda k: _LayoutEntry(k, self._build_layout(vgpu, tf)), pinned, count=False)
-        if "lao" in needs:
-            key = ("lao", vid, tf.key, int(params.lao_directions), round(radius, 6), bool(params.emission),
-                   round(float(params.emission_strength), 6) if params.emission else 0.0, contribution,
-                   round(threshold, 6) if params.emission else 0.0, round(step, 6), round(offset, 6))
-            lao_e = self._get(key, lambda k: self._new_lao(k, layout_e, params, radius, step, contribution,
-                                                           threshold, offset), pinned)
-        if want_shadow:
-            dims = shadow_grid_dims(vgpu.shape, vgpu.extent_mm, params.shadow_size)
-            seg = float(params.segment_length_mm or passes.default_segment_mm(vgpu.extent_mm, step))
-            lkey = tuple(float(v) for v in np.round(light, LIGHT_DECIMALS))
-            key = ("shadow", vid, tf.key, dims, round(seg, 6), lkey, round(step, 6))
-            shadow_e = self._get(key, lambda k: self._new_shadow(k, vgpu, dims, light, seg, step), pinned)
-        if "scatter" in needs:
-            key = ("scatter", vid, tf.key, int(params.scatter_directions), round(float(params.anisotropy), 6),
-                   round(radius, 6), round(step, 6), shadow_e.key)
-            scatter_e = self._get(key, lambda k: self._new_scatter(k, layout_e, shadow_e, params, radius, step),
+        if plan.layout is not None:
+            layout_e = self._get(plan.layout, lambda k: _LayoutEntry(k, self._build_layout(vgpu, tf)), pinned,
+                                 count=False)
+        if plan.lao is not None:
+            lao_e = self._get(plan.lao, lambda k: self._new_lao(k, layout_e, params, plan), pinned)
+        if plan.shadow is not None:
+            shadow_e = self._get(plan.shadow, lambda k: self._new_shadow(k, plan), pinned)
+        if plan.scatter is not None:
+            scatter_e = self._get(plan.scatter, lambda k: self._new_scatter(k, layout_e, shadow_e, params, plan),
                                   pinned)
         # dependencies more recent than dependants
         for e in (lao_e, scatter_e, shadow_e, layout_e):
             if e is not None:
                 self._entries.move_to_end(e.key)
         self._evict(pinned)
-        return IlluminationState(self, vgpu, tf, needs, layout_e, lao_e, shadow_e, scatter_e)
+        return IlluminationState(self, vgpu, tf, frozenset(needs), layout_e, lao_e, shadow_e, scatter_e)
 
     def _get(self, key, factory, pinned, count=True):
         entry = self._entries.get(key)
@@ -228,28 +209,28 @@ class IlluminationCache:
         lod = vgpu.blocks.levels_of_detail(tf, self.lod_budget_voxels)
         return atlas_layout(self.ctx, vgpu.blocks.block, lod, vgpu.shape)
 
-    def _new_lao(self, key, layout_e, params, radius, step, contribution, threshold, offset):
+    def _new_lao(self, key: LAOKey, layout_e, params, plan: StatePlan):
         e = _LAOEntry(key, (layout_e.key,), params.lao_directions, self.lao_directions_per_step)
         e.layout = layout_e.layout
         comps, dtype, fmt = passes.lao_format(params.emission)
         e.fmt = fmt
         e.tex = e.own(e.layout.texture(self.ctx, comps, dtype))
         e.dirs = passes.direction_table(direction_set(params.lao_directions))
-        e.params = dict(radius_mm=radius, step_mm=step, offset_mm=offset,
-                        uniform_contribution=contribution == "uniform",
+        e.params = dict(radius_mm=plan.radius_mm, step_mm=plan.step_mm, offset_mm=plan.offset_mm,
+                        uniform_contribution=key.contribution == "uniform",
                         emission=bool(params.emission), emission_strength=float(params.emission_strength),
-                        emission_threshold=threshold)
+                        emission_threshold=float(self.emission_threshold))
         passes.fill(self.programs, e.layout, e.tex, 1.0, fmt)
         return e
 
-    def _new_shadow(self, key, vgpu, dims, light, seg, step):
+    def _new_shadow(self, key: ShadowKey, plan: StatePlan):
         e = _ShadowEntry(key)
-        e.grid = e.own(dense_layout(self.ctx, dims))
+        e.grid = e.own(dense_layout(self.ctx, key.dims))
         e.tex = e.own(e.grid.texture(self.ctx, 1, "f2"))
-        e.light, e.segment_mm, e.step_mm, e.dims = light.copy(), seg, step, dims
+        e.light, e.segment_mm, e.step_mm, e.dims = plan.light.copy(), plan.segment_mm, plan.step_mm, key.dims
         return e
 
-    def _new_scatter(self, key, layout_e, shadow_e, params, radius, step):
+    def _new_scatter(self, key: ScatterKey, layout_e, shadow_e, params, plan: StatePlan):
         e = _ScatterEntry(key, (layout_e.key, shadow_e.key), params.scatter_directions,
                           self.scatter_directions_per_step)
         e.layout = layout_e.layout
@@ -261,7 +242,7 @@ class IlluminationCache:
         e.cum = np.concatenate([[0.0], np.cumsum(w)])
         e.tex = e.own(e.layout.texture(self.ctx, 1, "f2"))
         e.dirs = passes.direction_table(dirs, w)
-        e.radius_mm, e.step_mm = radius, step
+        e.radius_mm, e.step_mm = plan.radius_mm, plan.step_mm
         passes.fill(self.programs, e.layout, e.tex, 0.0)
         return e
 
@@ -287,7 +268,7 @@ class IlluminationCache:
         """Release every state of a volume (a VolumeGPU, or its id)."""
         vid = vgpu if isinstance(vgpu, int) else id(vgpu)
         self._volumes.pop(vid, None)
-        for key in [k for k in self._entries if k[1] == vid]:
+        for key in [k for k in self._entries if k.volume == vid]:
             self._drop(key, count=False)
 
     def clear(self) -> None:

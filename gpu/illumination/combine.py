@@ -29,10 +29,14 @@ from collections import OrderedDict
 
 import numpy as np
 
+from ...cache_keys import BakedKey
 from ...modes import MODES
 from . import passes
 from .layout import dense_layout
 
+# The frame intensities (Shading fields) that shading.glsl's mode_light() reads: a baked
+# texture holds them, so they are part of its key (tests/test_modes.py checks the shader).
+BAKED_INTENSITIES = ("ambient", "light_intensity", "scattering", "lao_gain")
 KEEP = 2
 # The pre-lit volume stores light / scale in 16-bit unorm.  No term exceeds
 # its unoccluded value; the headroom covers rounding.
@@ -44,29 +48,29 @@ class CombinedIllumination:
     def __init__(self, programs, prelit_max_bytes: int = 256 << 20):
         self.programs = programs
         self.prelit_max_bytes = int(prelit_max_bytes)
-        self._baked: OrderedDict[tuple, object] = OrderedDict()
-        self._prelit: OrderedDict[tuple, tuple] = OrderedDict()  # key -> (RG16 texture, light scale)
+        self._baked: OrderedDict[BakedKey, object] = OrderedDict()
+        self._prelit: OrderedDict[BakedKey, tuple] = OrderedDict()  # key -> (RG16 texture, light scale)
         self._pending: list | None = None  # the bake under way: [key, texture, scale, layout, items done]
 
     @staticmethod
-    def _key(state, mode: str, shading) -> tuple:
-        intensities = (shading.ambient, shading.light_intensity, shading.scattering, shading.lao_gain)
-        return (id(state.vgpu), state.cache_keys(), state.refinement.step, mode, intensities)
+    def _key(state, mode: str, shading) -> BakedKey:
+        return BakedKey(id(state.vgpu), state.cache_keys(), state.refinement.step, mode,
+                        tuple(getattr(shading, name) for name in BAKED_INTENSITIES))
 
     def drop_volume(self, vgpu) -> None:
         """Release what was baked for a volume (it is being unloaded)."""
-        for key in [k for k in self._baked if k[0] == id(vgpu)]:
+        for key in [k for k in self._baked if k.volume == id(vgpu)]:
             self._baked.pop(key).release()
-        for key in [k for k in self._prelit if k[0] == id(vgpu)]:
+        for key in [k for k in self._prelit if k.volume == id(vgpu)]:
             self._prelit.pop(key)[0].release()
-        if self._pending is not None and self._pending[0][0] == id(vgpu):
+        if self._pending is not None and self._pending[0].volume == id(vgpu):
             self._drop_pending()
 
     @staticmethod
     def _bake(prog, state, shading, tex, layout, first_unit: int, span=None) -> None:
         """Run a bake program (illum_combine / illum_prelit) over `layout`'s cells into `tex`."""
         state.bind(prog, first_unit)
-        for name in ("ambient", "light_intensity", "scattering", "lao_gain"):
+        for name in BAKED_INTENSITIES:
             passes.set_uniform(prog, f"u_{name}", float(getattr(shading, name)))
         tex.bind_to_image(0, read=False, write=True)
         passes.dispatch(prog, layout, span=span)

@@ -230,18 +230,3 @@ def atlas_layout(ctx: moderngl.Context, block: int, lod: np.ndarray, grid: tuple
     idx_tex.repeat_x = idx_tex.repeat_y = idx_tex.repeat_z = False
     return Layout("atlas", tuple(int(g) for g in grid), (w, w if present else 1, depth), groups,
                   block=block, lod=lod, index=idx_tex, stored_voxels=stored)
-
-
-def shadow_grid_dims(volume_dims, extent_mm, size) -> tuple[int, int, int]:
-    """Shadow volume dims: an int edge (voxels along the physically longest axis,
-    others in proportion to the extent in mm) or a fraction <= 1 of the volume's dims."""
-    dims = np.asarray(volume_dims, np.float64)
-    ext = np.asarray(extent_mm, np.float64)
-    size = float(size)
-    if size <= 0:
-        raise ValueError("shadow size must be positive")
-    if size <= 1.0:
-        out = np.maximum(1, np.rint(dims * size))
-    else:
-        out = np.maximum(1, np.rint(ext / ext.max() * size))
-    return tuple(int(v) for v in out)

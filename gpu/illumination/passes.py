@@ -295,12 +295,6 @@ def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_te
         fill_aprons(programs, layout, out_tex)
 
 
-def default_segment_mm(extent_mm, step_mm: float) -> float:
-    """l = sqrt(L * step) with L the box diagonal: balances l/step (pass 1) against L/l (pass 2)."""
-    diag = float(np.linalg.norm(np.asarray(extent_mm, np.float64)))
-    return max(step_mm, math.sqrt(diag * step_mm))
-
-
 def read_field(tex, components: int | None = None) -> np.ndarray:
     """Texture -> numpy (d, h, w[, c]) float32 (f2 or f4 textures)."""
     w, h, d = tex.size
