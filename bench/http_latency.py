@@ -5,7 +5,7 @@ time of the same frames: the service's own overhead.
 
 CT head (CT-Bone), 512x512 PNG (``--quick``: 256x256, fewer frames).  Three
 measurements, each once in process (voxlight.gpu.renderer.Renderer.render +
-voxlight.gpu.encode.encode_image, the request built by the service's own
+voxlight.encode.encode_image, the request built by the service's own
 ``to_request`` so both sides do the same work) and once over HTTP (a real
 ``voxlight serve`` subprocess on 127.0.0.1, a keep-alive httpx client, one
 session):
@@ -165,7 +165,7 @@ def light_for(phase: int, i: int) -> tuple[float, float]:
 # --------------------------------------------------------------------------- in process
 class InProcess:
     def __init__(self, settings) -> None:
-        from voxlight.gpu.encode import encode_image
+        from voxlight.encode import encode_image
         from voxlight.gpu.renderer import Renderer
         from voxlight.io import load_volume
         from voxlight.service.schemas import RenderParams, to_request

@@ -15,7 +15,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import ROOT, ct_head  # noqa: E402
 
 from voxlight.camera import Camera  # noqa: E402
-from voxlight.gpu.encode import write_image  # noqa: E402
+from voxlight.encode import write_image  # noqa: E402
 from voxlight.gpu.renderer import Renderer  # noqa: E402
 from voxlight.modes import MODE_NAMES as MODES  # noqa: E402
 from voxlight.request import IlluminationParams, RenderRequest, Shading  # noqa: E402

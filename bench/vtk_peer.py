@@ -480,7 +480,7 @@ def main(argv=None):
     }
     images_dir = args.images or (None if args.quick else str(ROOT / "docs"))
     if images_dir:
-        from voxlight.gpu.encode import write_image
+        from voxlight.encode import write_image
 
         docs = Path(images_dir)
         docs.mkdir(parents=True, exist_ok=True)

@@ -22,7 +22,7 @@ TIMING_ORDER = ("queue", "illumination", "raycast", "readback", "encode", "total
 
 
 def encoder():
-    from ..gpu.encode import encode_image  # numpy + OpenImageIO only: no GL
+    from ..encode import encode_image  # numpy + OpenImageIO only: no GL
 
     return encode_image
 
@@ -69,7 +69,7 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
     """Raises ParameterError, QueueFull, Superseded, WorkerStopped or the renderer's error."""
     t0 = time.perf_counter()
     request = to_request(params, record.volume, frame_budget_ms=state.settings.frame_budget_ms,
-                         steps=steps)
+                         max_image_size=state.settings.max_image_size, steps=steps)
     job = RenderJob(record.id, record.volume, request, session if session is not None else params.session,
                     image_format=params.format, quality=params.quality)
     result = await asyncio.wrap_future(state.worker.submit(job))

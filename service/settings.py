@@ -56,6 +56,8 @@ class Settings(BaseSettings):
     (default: host and port, or this machine's name and the port when bound to every address)."""
     replica_header: bool = True
     """Send X-Voxlight-Replica on every response (off: hide which replica answered)."""
+    max_image_size: int = Field(2048, ge=16, le=4096)
+    """Largest frame edge in pixels a request may ask for (the ray caster's own limit is 4096)."""
     renderer: str = "gpu"
     """"gpu" (voxlight.gpu.renderer.Renderer) or "fake" (a numpy stand-in for service tests only)."""
     log_level: str = "info"

@@ -19,7 +19,7 @@ def assert_image_close(name: str, image: np.ndarray, mean_tol: float = 1.5, p99_
     mean_tol: mean absolute difference (0..255); p99_tol: 99th percentile of the
     per-pixel max channel difference.  VOXLIGHT_UPDATE_REFERENCES=1 rewrites.
     """
-    from voxlight.gpu.encode import read_image, write_image
+    from voxlight.encode import read_image, write_image
 
     ref_path = REFERENCES / f"{name}.png"
     if update is None:

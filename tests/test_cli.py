@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from voxlight.gpu.encode import read_image
+from voxlight.encode import read_image
 
 
 def voxlight(*args, check=True):

@@ -65,7 +65,7 @@ def test_ct_head_illumination_modes_match_references(mode, loaded, renderer):
 
 
 def test_illumination_modes_look_different(loaded, renderer):
-    from voxlight.gpu.encode import read_image
+    from voxlight.encode import read_image
     from imagecmp import REFERENCES
 
     images = {m: read_image(str(REFERENCES / f"ct_head_{m}.png")).astype(int) for m in ILLUMINATED}

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .params import param
+
 FOV_Y_DEG = 30.0
 
 
@@ -26,12 +28,12 @@ def direction_from_angles(azimuth_deg: float, elevation_deg: float) -> np.ndarra
 
 @dataclass(frozen=True)
 class Camera:
-    azimuth: float = 0.0
-    elevation: float = 0.0
-    zoom: float = 1.0
-    pan: tuple[float, float] = (0.0, 0.0)
-    """Shift of the view centre in fractions of the view height (x right, y up)."""
-    projection: str = "perspective"
+    azimuth: float = param(0.0, "camera degrees about the superior axis; 0 = anterior view", ge=-1e6, le=1e6)
+    elevation: float = param(0.0, "camera degrees towards superior", ge=-90, le=90)
+    zoom: float = param(1.0, "zoom (1: the whole volume fits)", ge=0.1, le=20)
+    pan: tuple[float, float] = param((0.0, 0.0), "view centre shift in fractions of the view height "
+                                                 "(x right, y up)", ge=-10, le=10, split=("pan_x", "pan_y"))
+    projection: str = param("perspective", "camera projection", choices=("perspective", "orthographic"))
 
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(right, up, forward) unit vectors of the view in world space."""

@@ -1,7 +1,10 @@
-"""Command line: `voxlight info`, `voxlight render`, `voxlight serve`.
+"""Command line: `voxlight info`, `voxlight render`, `voxlight presets`, `voxlight serve`.
 
-Errors go to stderr with a non-zero exit code (2 for bad input, 3 when no
-GPU context can be created).
+`render`'s frame flags are generated from the request model's field list
+(voxlight/params.py), like the service's query parameters, so both take the
+same parameters with the same defaults and bounds.
+
+Errors go to stderr with an exit code that says what went wrong:
 """
 
 from __future__ import annotations
@@ -11,11 +14,18 @@ import json
 import sys
 from pathlib import Path
 
-from .camera import Camera
-from .modes import MODE_NAMES
-from .request import IlluminationParams, RenderRequest, Shading
+from . import params as frame_params
+from .transfer import TransferFunctionError
 from .volume import VolumeError
 
+EXIT_OK = 0
+EXIT_INTERNAL = 1  # a bug: the message names the exception
+EXIT_USAGE = 2  # bad arguments, or an input that cannot be read (argparse uses 2 too)
+EXIT_NO_GPU = 3  # no usable OpenGL context
+EXIT_SERVICE = 4  # --server: the service could not be reached or refused the request
+__doc__ += "".join(f"\n    {code}  {what}" for code, what in (
+    (EXIT_OK, "done"), (EXIT_INTERNAL, "internal error"), (EXIT_USAGE, "bad arguments or input"),
+    (EXIT_NO_GPU, "no GPU context"), (EXIT_SERVICE, "the service (--server) failed or refused")))
 
 def _load(input_path: str):
     from .demo import DEMO_ID, demo_volume
@@ -32,16 +42,7 @@ def _size(text: str) -> tuple[int, int]:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"size must look like 512x512, got {text!r}") from None
-    if not (1 <= w <= 4096 and 1 <= h <= 4096):
-        raise argparse.ArgumentTypeError(f"size {w}x{h} outside 1..4096")
     return w, h
-
-
-def _colour(text: str) -> tuple[float, float, float, float]:
-    parts = [float(v) for v in text.split(",")]
-    if len(parts) not in (3, 4) or not all(0 <= v <= 1 for v in parts):
-        raise argparse.ArgumentTypeError("background is r,g,b[,a] with values in 0..1")
-    return tuple(parts + [1.0] * (4 - len(parts)))  # type: ignore[return-value]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,33 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
     tf = r.add_mutually_exclusive_group()
     tf.add_argument("--preset", help="transfer-function preset name (see `voxlight presets`)")
     tf.add_argument("--tf", help="transfer function JSON file {\"points\": [[value,r,g,b,alpha],...]}")
-    r.add_argument("--mode", choices=MODE_NAMES, default="diffuse")
-    r.add_argument("--size", type=_size, default=(512, 512), metavar="WxH")
-    r.add_argument("--azimuth", type=float, default=0.0)
-    r.add_argument("--elevation", type=float, default=0.0)
-    r.add_argument("--zoom", type=float, default=1.0)
-    r.add_argument("--pan", type=float, nargs=2, default=(0.0, 0.0), metavar=("X", "Y"))
-    r.add_argument("--projection", choices=("perspective", "orthographic"), default="perspective")
-    r.add_argument("--light-azimuth", type=float, default=30.0)
-    r.add_argument("--light-elevation", type=float, default=30.0)
-    r.add_argument("--background", type=_colour, default=(0.0, 0.0, 0.0, 1.0), metavar="R,G,B[,A]")
-    r.add_argument("--samples-per-voxel", type=float, default=1.0)
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--no-skip", action="store_true", help="disable empty-space skipping")
-    steps = r.add_mutually_exclusive_group()
-    steps.add_argument("--steps", type=int, default=None, help="illumination refinement steps before writing")
-    steps.add_argument("--converge", action="store_true", help="refine illumination until converged")
     r.add_argument("--turntable", type=int, default=0, metavar="N", help="write N frames around the volume")
-    r.add_argument("--lao-directions", type=int, default=32)
-    r.add_argument("--lao-radius", type=float, default=None, help="LAO sphere radius in mm")
-    r.add_argument("--shadow-size", type=float, default=64, help="shadow volume edge (32..256) or fraction (<=1)")
-    r.add_argument("--segment-length", type=float, default=None, help="local piecewise segment length in mm")
-    r.add_argument("--scatter-directions", type=int, default=16)
-    r.add_argument("--anisotropy", type=float, default=0.0, help="Henyey-Greenstein g in (-1, 1)")
-    r.add_argument("--emission", type=float, default=None, metavar="STRENGTH",
-                   help="LAO with emission: emissive material lights its surroundings")
-    r.add_argument("--quality", type=int, default=90, help="JPEG/WebP quality")
     r.add_argument("--server", help="render through a running voxlight service at this URL")
+    shorthand = r.add_argument_group("shorthands")
+    shorthand.add_argument("--size", type=_size, default=argparse.SUPPRESS, metavar="WxH", help="--width W --height H")
+    shorthand.add_argument("--pan", type=float, nargs=2, default=argparse.SUPPRESS, metavar=("X", "Y"),
+                           help="--pan-x X --pan-y Y")
+    frame_params.add_cli_arguments(r.add_argument_group("frame parameters (as the service's render query)"))
 
     # The service's own parser reads these (voxlight.service.app.build_parser), so
     # that `info` and `render` do not import the web stack.
@@ -94,63 +75,60 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _request_from_args(args, tf, azimuth: float) -> RenderRequest:
-    shadow = args.shadow_size if args.shadow_size <= 1 else int(args.shadow_size)
-    illum = IlluminationParams(
-        lao_directions=args.lao_directions, lao_radius_mm=args.lao_radius, shadow_size=shadow,
-        segment_length_mm=args.segment_length, scatter_directions=args.scatter_directions,
-        anisotropy=args.anisotropy, emission=args.emission is not None,
-        emission_strength=args.emission if args.emission is not None else 1.0)
-    shading = Shading(ambient=tf.ambient, diffuse=tf.diffuse, specular=tf.specular,
-                      shininess=tf.specular_power)
-    w, h = args.size
-    return RenderRequest(
-        tf=tf, mode=args.mode, width=w, height=h,
-        camera=Camera(azimuth=azimuth, elevation=args.elevation, zoom=args.zoom,
-                      pan=tuple(args.pan), projection=args.projection),
-        light_azimuth=args.light_azimuth, light_elevation=args.light_elevation,
-        background=args.background, samples_per_voxel=args.samples_per_voxel, seed=args.seed,
-        skip_empty=not args.no_skip, illumination=illum, shading=shading,
-        refine_steps=args.steps if args.steps is not None else 1, converge=args.converge)
+FrameParams = frame_params.frame_model("FrameParams", doc="The frame parameters of `voxlight render`.")
 
 
-def turntable_frames(path: str, n: int, azimuth: float) -> list[tuple[Path, float]]:
-    """(output path, azimuth) of each frame: one frame, or n around the volume
-    named OUT_000.png ... (shared by local and `--server` rendering)."""
-    out = Path(path)
-    if n <= 1:
-        return [(out, azimuth)]
-    return [(out.with_name(f"{out.stem}_{i:03d}{out.suffix}"), azimuth + 360.0 * i / n) for i in range(n)]
+def frame_values(args: argparse.Namespace) -> dict:
+    """The frame parameters given on the command line (shorthands expanded), validated
+    by the same model as the service's; raises pydantic.ValidationError."""
+    values = frame_params.cli_values(args)
+    if hasattr(args, "size"):
+        values.setdefault("width", args.size[0])
+        values.setdefault("height", args.size[1])
+    if hasattr(args, "pan"):
+        values.setdefault("pan_x", args.pan[0])
+        values.setdefault("pan_y", args.pan[1])
+    from .encode import format_of
+
+    values["format"] = format_of(args.output)
+    FrameParams.model_validate(values)
+    return values
 
 
 def cmd_render(args) -> int:
-    from .transfer import default_for, load_tf
+    from .client import turntable_frames
+    from .transfer import choose, load_tf
 
-    fmt = Path(args.output).suffix.lstrip(".").lower() or "png"
-    if fmt not in ("png", "jpg", "jpeg", "webp"):
-        raise VolumeError(f"output must end in .png, .jpg or .webp, got {args.output!r}")
+    values = frame_values(args)
     if args.server:
         from .client import render_via_server
-        return render_via_server(args.server, args)
+
+        if args.tf:
+            values["tf"] = load_tf(args.tf).to_json()
+        elif args.preset:
+            values["preset"] = args.preset
+        return render_via_server(args.server, args.input, args.output, values, turntable=args.turntable)
     volume = _load(args.input)
-    tf = load_tf(args.tf or args.preset) if (args.tf or args.preset) else default_for(volume.modality)
-    from .gpu.encode import write_image
+    tf = choose(load_tf(args.tf) if args.tf else None, args.preset, volume.modality)
+    from .encode import write_image
     from .gpu.renderer import Renderer
 
+    encoding = frame_params.encoding_of(values)
     renderer = Renderer()
     try:
         renderer.add_volume("cli", volume)
-        for out, azimuth in turntable_frames(args.output, args.turntable, args.azimuth):
-            frame = renderer.render("cli", _request_from_args(args, tf, azimuth))
+        azimuth = float(values.get("azimuth", 0.0))
+        for out, az in turntable_frames(args.output, args.turntable, azimuth):
+            frame = renderer.render("cli", frame_params.to_request({**values, "azimuth": az}, tf))
             out.parent.mkdir(parents=True, exist_ok=True)
-            write_image(str(out), frame.rgba, quality=args.quality)
+            write_image(str(out), frame.rgba, encoding.format, quality=encoding.quality)
             ref = frame.refinement
             print(json.dumps({"output": str(out), "step": ref.step, "total": ref.total,
                               "converged": ref.converged,
                               "timings_ms": {k: round(v, 2) for k, v in frame.timings_ms.items()}}))
     finally:
         renderer.close()
-    return 0
+    return EXIT_OK
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -163,18 +141,36 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "info":
             print(json.dumps(_load(args.input).info(), indent=2))
-            return 0
+            return EXIT_OK
         if args.command == "presets":
             from .transfer import preset_names
             print("\n".join(preset_names()))
-            return 0
+            return EXIT_OK
         return cmd_render(args)
-    except (VolumeError, ValueError, OSError) as exc:
-        print(f"voxlight: error: {exc}", file=sys.stderr)
-        return 2
-    except RuntimeError as exc:  # GPUUnavailable, ShaderError, EncodeError
-        print(f"voxlight: error: {exc}", file=sys.stderr)
-        return 3
+    except Exception as exc:  # noqa: BLE001 - every failure becomes one line and its exit code
+        code, text = _classify(exc)
+        print(f"voxlight: error: {text}", file=sys.stderr)
+        return code
+
+
+def _classify(exc: Exception) -> tuple[int, str]:
+    from pydantic import ValidationError
+
+    if isinstance(exc, ValidationError):
+        return EXIT_USAGE, "; ".join(f"--{'.'.join(map(str, e['loc'])).replace('_', '-')}: {e['msg']}"
+                                     for e in exc.errors())
+    from .client import ServerError
+    from .encode import EncodeError
+
+    if isinstance(exc, (VolumeError, TransferFunctionError, OSError, EncodeError)):
+        return EXIT_USAGE, str(exc)
+    if isinstance(exc, ServerError):
+        return EXIT_SERVICE, str(exc)
+    from .gpu.context import GPUUnavailable
+
+    if isinstance(exc, GPUUnavailable):
+        return EXIT_NO_GPU, str(exc)
+    return EXIT_INTERNAL, f"internal error ({type(exc).__name__}: {exc})"
 
 
 if __name__ == "__main__":

@@ -1,7 +1,10 @@
 """Batch client of a running voxlight service (`voxlight render --server URL ...`).
 
     render_via_server("http://127.0.0.1:8000", "scan.nii.gz", "out.png", {"mode": "lao", "converge": True})
-    render_via_server(url, args)          # an argparse.Namespace of `voxlight render`
+
+The parameters are the service's render JSON: the flat names of the request
+model's field list (voxlight/params.py), which are also `voxlight render`'s
+flags (cli.frame_values gives them from a command line).
 
 The input is a volume id known to the service (e.g. ``demo``) or a local
 file/folder, which is uploaded first (a folder, e.g. a DICOM series, is sent
@@ -13,7 +16,6 @@ JSON line, like the in-process `voxlight render`.  The API key comes from
 
 from __future__ import annotations
 
-import argparse
 import io
 import json
 import os
@@ -24,7 +26,6 @@ from pathlib import Path
 
 import httpx
 
-from .cli import turntable_frames
 
 
 class ServerError(RuntimeError):
@@ -38,35 +39,13 @@ def _detail(resp: httpx.Response) -> str:
         return resp.text[:300]
 
 
-def _hex(rgba) -> str:
-    vals = list(rgba) + [1.0] * (4 - len(rgba))
-    return "#" + "".join(f"{round(max(0.0, min(1.0, float(v))) * 255):02x}" for v in vals[:4])
-
-
-def params_from_args(args: argparse.Namespace) -> dict:
-    """The `voxlight render` options as the service's render JSON."""
-    w, h = args.size
-    p = {
-        "mode": args.mode, "width": w, "height": h, "azimuth": args.azimuth,
-        "elevation": args.elevation, "zoom": args.zoom, "pan_x": args.pan[0], "pan_y": args.pan[1],
-        "projection": args.projection, "light_azimuth": args.light_azimuth,
-        "light_elevation": args.light_elevation, "background": _hex(args.background),
-        "samples_per_voxel": args.samples_per_voxel, "seed": args.seed, "skip_empty": not args.no_skip,
-        "lao_directions": args.lao_directions, "lao_radius_mm": args.lao_radius,
-        "shadow_size": args.shadow_size, "segment_length_mm": args.segment_length,
-        "scatter_directions": args.scatter_directions, "anisotropy": args.anisotropy,
-        "emission": args.emission is not None,
-        "emission_strength": args.emission if args.emission is not None else 1.0,
-        "quality": args.quality, "converge": bool(args.converge),
-        "steps": args.steps if args.steps is not None else 1,
-    }
-    if args.preset:
-        p["preset"] = args.preset
-    if args.tf:
-        from .transfer import load_tf
-
-        p["tf"] = load_tf(args.tf).to_json()
-    return {k: v for k, v in p.items() if v is not None}
+def turntable_frames(path: str, n: int, azimuth: float) -> list[tuple[Path, float]]:
+    """(output path, azimuth) of each frame: one frame, or n around the volume
+    named OUT_000.png ... (shared by local and `--server` rendering)."""
+    out = Path(path)
+    if n <= 1:
+        return [(out, azimuth)]
+    return [(out.with_name(f"{out.stem}_{i:03d}{out.suffix}"), azimuth + 360.0 * i / n) for i in range(n)]
 
 
 class Client:
@@ -124,26 +103,16 @@ class Client:
         return resp.content, info
 
 
-def render_via_server(url: str, source, out_path: str | None = None, params: dict | None = None, *,
+def render_via_server(url: str, source, out_path: str, params: dict | None = None, *,
                       api_key: str | None = None, turntable: int = 0) -> int:
     """Render `source` (a volume id or a local file/folder to upload) to `out_path`.
 
-    `source` may also be the argparse.Namespace of `voxlight render`.  Returns
-    an exit code (0 ok); errors raise ServerError (a RuntimeError) or
-    ValueError with the service's message.
+    Returns an exit code (0 ok); errors raise ServerError (a RuntimeError) or
+    EncodeError for an output name that is not .png/.jpg/.webp.
     """
-    if isinstance(source, argparse.Namespace):
-        args = source
-        source, out_path, params = args.input, args.output, params_from_args(args)
-        turntable = args.turntable
-    if out_path is None:
-        raise ValueError("an output path is needed")
-    params = dict(params or {})
-    fmt = Path(out_path).suffix.lstrip(".").lower() or "png"
-    fmt = {"jpg": "jpeg"}.get(fmt, fmt)
-    if fmt not in ("png", "jpeg", "webp"):
-        raise ValueError(f"output must end in .png, .jpg or .webp, got {out_path!r}")
-    params["format"] = fmt
+    from .encode import format_of
+
+    params = {**(params or {}), "format": format_of(out_path)}
     with Client(url, api_key=api_key) as client:
         src = Path(str(source))
         if src.exists():

@@ -6,68 +6,123 @@ or the CLI to the render thread safely.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .camera import Camera
+from .modes import MODE_NAMES
 from .modes import mode as _mode
+from .params import param
+
+MAX_IMAGE_SIZE = 4096  # the ray caster's largest frame edge (the service may allow less)
+_HEX = re.compile(r"^#?([0-9a-fA-F]{6}|[0-9a-fA-F]{8})$")
+
+
+def parse_colour(text: str) -> tuple[float, float, float, float]:
+    """'#rrggbb', '#rrggbbaa' or 'r,g,b[,a]' (0..1) -> (r, g, b, a)."""
+    text = str(text).strip()
+    if _HEX.match(text):
+        h = text.lstrip("#")
+        h = h if len(h) == 8 else h + "ff"
+        return tuple(int(h[i:i + 2], 16) / 255 for i in range(0, 8, 2))  # type: ignore[return-value]
+    try:
+        parts = [float(v) for v in text.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (3, 4) or not all(0 <= v <= 1 for v in parts):
+        raise ValueError("must be a colour #rrggbb, #rrggbbaa or r,g,b[,a] with values in 0..1")
+    return tuple(parts + [1.0] * (4 - len(parts)))  # type: ignore[return-value]
+
+
+def parse_shadow_size(v: float) -> int | float:
+    """A whole edge length 32..256 (voxels along the longest axis) or a fraction (0, 1] of the volume."""
+    v = float(v)
+    if v > 1 and not (32 <= v <= 256 and v.is_integer()):
+        raise ValueError("must be a whole edge length 32..256 or a fraction of the volume in (0, 1]")
+    return int(v) if v > 1 else v
+
+
+def parse_unit_box(v) -> tuple[float, float, float]:
+    v = tuple(float(c) for c in v)
+    if len(v) != 3 or not all(0 <= c <= 1 for c in v):
+        raise ValueError("clip coordinates must be three numbers within 0..1")
+    return v  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
 class IlluminationParams:
-    """View-independent illumination settings; part of the cache key."""
+    """View-independent illumination settings; they enter the cache keys (voxlight/cache_keys.py)."""
 
-    lao_directions: int = 32
-    lao_radius_mm: float | None = None  # None: 8 voxels of the finest spacing
-    shadow_size: int | float = 64  # edge in voxels (32..256) or a fraction of the volume (<= 1)
-    segment_length_mm: float | None = None  # None: automatic (about sqrt of the path length)
-    scatter_directions: int = 16
-    anisotropy: float = 0.0  # Henyey-Greenstein g in (-1, 1)
-    emission: bool = False  # LAO with emission (emissive material lights its neighbourhood)
-    emission_strength: float = 1.0
+    lao_directions: int = param(32, "LAO directions (converged after all of them)", ge=1, le=256)
+    lao_radius_mm: float | None = param(None, "LAO sphere radius in mm (default: 8 voxels of the finest "
+                                              "spacing)", gt=0, le=500, cli=("--lao-radius",))
+    shadow_size: int | float = param(64, "shadow volume edge in voxels (32..256) or a fraction of the "
+                                         "volume (<= 1)", gt=0, le=512, front=64.0, parse=parse_shadow_size)
+    segment_length_mm: float | None = param(None, "local piecewise integration segment in mm (default: about "
+                                                  "the square root of the path length)", gt=0, le=1000,
+                                            cli=("--segment-length",))
+    scatter_directions: int = param(16, "in-scattering directions", ge=1, le=256)
+    anisotropy: float = param(0.0, "Henyey-Greenstein g (> 0: forward scattering)", ge=-0.95, le=0.95)
+    emission: bool = param(False, "LAO with emission: emissive material lights its neighbourhood")
+    emission_strength: float = param(1.0, "strength of the LAO emission", ge=0, le=100)
 
 
 @dataclass(frozen=True)
 class Shading:
-    """Per-frame intensities: uniforms, not part of any cache key."""
+    """Per-frame intensities: uniforms, not part of any cache key (the baked textures
+    are keyed by the ones they hold, gpu/illumination/combine.py BAKED_INTENSITIES)."""
 
-    ambient: float = 0.35
-    diffuse: float = 0.75
-    specular: float = 0.25
-    shininess: float = 32.0
-    light_intensity: float = 1.0
-    scattering: float = 1.0
-    emission: float = 0.0  # extra self-emission of the TF colour in the ray caster
-    lao_gain: float = 2.0
-    """LAO multiplier: a flat, otherwise unoccluded surface has half its sphere
-    inside the material (LAO ~0.5); a gain of 2 shows it at full brightness."""
+    ambient: float = param(0.35, "ambient light", ge=0, le=10, tf_default="ambient")
+    diffuse: float = param(0.75, "diffuse reflection", ge=0, le=10, tf_default="diffuse")
+    specular: float = param(0.25, "specular reflection", ge=0, le=10, tf_default="specular")
+    shininess: float = param(32.0, "specular exponent", ge=1, le=1024, tf_default="specular_power")
+    light_intensity: float = param(1.0, "intensity of the directional light", ge=0, le=100)
+    scattering: float = param(1.0, "intensity of the in-scattered light", ge=0, le=100,
+                              name="scattering_intensity")
+    emission: float = param(0.0, "extra self-emission of the TF colour in the ray caster", ge=0, le=100,
+                            name="self_emission")
+    lao_gain: float = param(2.0, "LAO multiplier", ge=0, le=10)
+    """A flat, otherwise unoccluded surface has half its sphere inside the material
+    (LAO ~0.5); a gain of 2 shows it at full brightness."""
+
+
+@dataclass(frozen=True)
+class Encoding:
+    """How a frame is written (front ends only; the renderer returns RGBA)."""
+
+    format: str = param("png", "image format (the CLI takes it from the output name)",
+                        choices=("png", "jpeg", "webp"), cli=False)
+    quality: int = param(90, "JPEG/WebP quality", ge=1, le=100)
 
 
 @dataclass(frozen=True)
 class RenderRequest:
     tf: object  # voxlight.transfer.TransferFunction (kept loose to avoid an import cycle)
-    mode: str = "diffuse"
-    width: int = 512
-    height: int = 512
+    mode: str = param("diffuse", "shading mode (GET /modes)", choices=MODE_NAMES)
+    width: int = param(512, "image width in pixels", ge=16, le=MAX_IMAGE_SIZE)
+    height: int = param(512, "image height in pixels", ge=16, le=MAX_IMAGE_SIZE)
     camera: Camera = field(default_factory=Camera)
-    light_azimuth: float = 0.0
-    light_elevation: float = 0.0
-    background: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
-    clip_min: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Clip box corner in normalised volume coordinates (0..1 per axis)."""
-    clip_max: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    samples_per_voxel: float = 1.0
-    """Sampling step = finest voxel spacing / samples_per_voxel."""
-    seed: int = 0
+    light_azimuth: float = param(30.0, "direction towards the light: degrees about the superior axis "
+                                       "(0: from the anterior)", ge=-1e6, le=1e6)
+    light_elevation: float = param(30.0, "direction towards the light: degrees towards superior", ge=-90, le=90)
+    background: tuple[float, float, float, float] = param(
+        (0.0, 0.0, 0.0, 1.0), "background colour #rrggbb[aa] or r,g,b[,a]", front="#000000", parse=parse_colour)
+    clip_min: tuple[float, float, float] = param((0.0, 0.0, 0.0), "clip box corner in normalised volume "
+                                                 "coordinates (0..1 per axis)", parse=parse_unit_box, query=False)
+    clip_max: tuple[float, float, float] = param((1.0, 1.0, 1.0), "clip box far corner (0..1 per axis)",
+                                                 parse=parse_unit_box, query=False)
+    samples_per_voxel: float = param(1.0, "sampling step = finest voxel spacing / samples_per_voxel",
+                                     ge=0.25, le=8)
+    seed: int = param(0, "jitter seed (refinement step N is reproducible)", ge=0, le=2**31 - 1)
     jitter: bool = True
-    skip_empty: bool = True
+    skip_empty: bool = param(True, "empty-space skipping (off only for comparisons)", cli=("--skip",))
     illumination: IlluminationParams = field(default_factory=IlluminationParams)
     shading: Shading = field(default_factory=Shading)
-    refine_steps: int = 1
-    """Illumination refinement steps to run before this frame (0: only cached)."""
-    converge: bool = False
-    """Run refinement until converged before this frame."""
+    refine_steps: int = param(1, "illumination refinement steps before this frame (0: only cached)",
+                              name="steps", ge=0, le=64)
+    converge: bool = param(False, "refine the illumination to convergence before this frame")
     time_budget_ms: float | None = None
     """Per-frame refinement budget; None lets each step do its default amount."""
     defer_refinement: bool = False
@@ -77,8 +132,8 @@ class RenderRequest:
 
     def __post_init__(self) -> None:
         _mode(self.mode)  # raises ValueError naming the modes
-        if not (1 <= self.width <= 4096 and 1 <= self.height <= 4096):
-            raise ValueError(f"image size {self.width}x{self.height} outside 1..4096")
+        if not (1 <= self.width <= MAX_IMAGE_SIZE and 1 <= self.height <= MAX_IMAGE_SIZE):
+            raise ValueError(f"image size {self.width}x{self.height} outside 1..{MAX_IMAGE_SIZE}")
 
 
 @dataclass(frozen=True)

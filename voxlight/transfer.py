@@ -503,3 +503,16 @@ def load_tf(arg: str | Path) -> TransferFunction:
         return TransferFunction.from_json(obj)
     except TransferFunctionError as e:
         raise TransferFunctionError(f"{path}: {e}") from None
+
+
+def choose(tf: "TransferFunction | dict | None" = None, preset_name: str | None = None,
+           modality: str | None = None) -> TransferFunction:
+    """A frame's TF, the same for every front end: an inline one (or its JSON), else a
+    preset by name, else the modality's default."""
+    if isinstance(tf, TransferFunction):
+        return tf
+    if tf is not None:
+        return TransferFunction.from_json(tf)
+    if preset_name:
+        return preset(preset_name)
+    return default_for(modality)

@@ -36,6 +36,14 @@ def _temp_path(ext: str) -> str:
     return os.path.join(_TMP_DIR or tempfile.gettempdir(), f"voxlight-{os.getpid()}-{n}{ext}")
 
 
+def format_of(path: str) -> str:
+    """png | jpeg | webp from an output file name (.png, .jpg, .jpeg, .webp; none: png)."""
+    suffix = os.path.splitext(str(path))[1].lstrip(".").lower() or "png"
+    if suffix not in FORMATS:
+        raise EncodeError(f"output must end in .png, .jpg or .webp, got {str(path)!r}")
+    return "jpeg" if suffix == "jpg" else suffix
+
+
 def write_image(path: str, rgba: np.ndarray, fmt: str | None = None, quality: int = 90) -> None:
     """Write an (h, w, 3|4) uint8 image; JPEG drops alpha."""
     fmt = (fmt or os.path.splitext(path)[1].lstrip(".") or "png").lower()

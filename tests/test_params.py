@@ -1,0 +1,116 @@
+"""One field list of a frame's parameters (voxlight/params.py) behind every front end:
+the HTTP query and body, the `voxlight render` flags and the `--server` client's JSON
+take each parameter, with the same default, and give the same RenderRequest.
+You should see this test fail when a front end misses a parameter."""
+
+from __future__ import annotations
+
+import json
+import typing
+
+import numpy as np
+import pytest
+
+from voxlight import params as frame_params
+from voxlight.cli import build_parser, frame_values
+from voxlight.service.schemas import RenderBody, RenderParams, ViewerMessage, to_request
+from voxlight.transfer import preset
+from voxlight.volume import Volume
+
+VOLUME = Volume(np.zeros((4, 4, 4), np.int16), (1.0, 1.0, 1.0), "CT")
+TF = preset("CT-Bone")
+PARAMS = frame_params.flat_params()
+
+
+def example(p: frame_params.FlatParam):
+    """A valid value of p that differs from its default."""
+    t, d, s = p.type, p.default, p.spec
+    if t is bool:
+        return not d
+    if typing.get_origin(t) is typing.Literal:
+        return next(c for c in typing.get_args(t) if c != d)
+    if typing.get_origin(t) is tuple:
+        return [round((x + 0.5) / 2, 3) for x in d]
+    if t is str:
+        return "#102030"
+    if d is None:
+        return float((s.ge or s.gt or 0) + 1.5)
+    for step in ((1, -1) if t is int else (0.5, -0.5, 1.0, -1.0)):
+        v = d + step
+        if (s.le is None or v <= s.le) and (s.ge is None or v >= s.ge) and (s.gt is None or v > s.gt):
+            try:
+                (s.parse or float)(v)
+            except ValueError:
+                continue
+            return v
+    raise AssertionError(f"no example value for {p.name}")
+
+
+def query_text(v) -> str:
+    return str(v).lower() if isinstance(v, bool) else str(v)
+
+
+def cli_argv(p, v) -> list[str]:
+    if p.name == "format":
+        return ["-o", f"x.{v}"]
+    args = ["-o", "x.png"]
+    if p.type is bool:
+        return args + [p.flag if v else "--no-" + p.flag[2:]]
+    return args + [p.flag, *map(str, v if isinstance(v, list) else [v])]
+
+
+def requests_from_every_front_end(values: dict, argv: list[str]) -> dict:
+    """name -> (RenderRequest, Encoding) from the HTTP query, the HTTP body, the viewer's
+    WebSocket, the CLI and the --server client (the JSON the CLI sends)."""
+    out = {}
+    query = {k: query_text(v) for k, v in values.items() if not isinstance(v, list)}
+    if len(query) == len(values):
+        out["http query"] = RenderParams.model_validate(query)
+    out["http body"] = RenderBody.model_validate(values)
+    out["websocket"] = ViewerMessage.model_validate(values)
+    cli = frame_values(build_parser().parse_args(["render", "demo", *argv]))
+    out["cli"] = cli
+    out["client"] = RenderBody.model_validate(json.loads(json.dumps(cli)))
+    return {k: (to_request(v, VOLUME, frame_budget_ms=None, max_image_size=4096)
+                if not isinstance(v, dict) else frame_params.to_request(v, TF),
+                frame_params.encoding_of(v)) for k, v in out.items()}
+
+
+def test_defaults_are_one_set():
+    answers = requests_from_every_front_end({}, ["-o", "x.png"])
+    assert len(set(answers.values())) == 1, answers
+    request, encoding = answers["cli"]
+    from voxlight.request import Encoding, RenderRequest, Shading
+    shading = Shading(ambient=TF.ambient, diffuse=TF.diffuse, specular=TF.specular, shininess=TF.specular_power)
+    assert request == RenderRequest(tf=TF, shading=shading), "the front ends' defaults are the request model's"
+    assert encoding == Encoding()
+    assert (request.light_azimuth, request.light_elevation) == (30.0, 30.0)
+
+
+@pytest.mark.parametrize("p", PARAMS, ids=[p.name for p in PARAMS])
+def test_every_front_end_takes_every_parameter(p):
+    value = example(p)
+    answers = requests_from_every_front_end({p.name: value}, cli_argv(p, value))
+    expected = {"http body", "websocket", "cli", "client"} | ({"http query"} if p.spec.query else set())
+    assert set(answers) == expected
+    default = requests_from_every_front_end({}, ["-o", "x.png"])["cli"]
+    assert len(set(answers.values())) == 1, {k: v for k, v in answers.items()}
+    assert next(iter(answers.values())) != default, f"{p.name} changed nothing"
+
+
+def test_the_http_models_and_the_cli_offer_exactly_the_field_list():
+    names = {p.name for p in PARAMS}
+    http_only = {"preset", "session", "api_key", "tf"}
+    assert set(RenderBody.model_fields) - http_only == names
+    assert set(RenderParams.model_fields) - http_only == {p.name for p in PARAMS if p.spec.query}
+    dests = {a.dest for a in build_parser()._subparsers._group_actions[0].choices["render"]._actions}
+    assert {p.name for p in PARAMS if p.spec.cli is not False} <= dests
+
+
+def test_cli_shorthands_and_bounds():
+    short = frame_values(build_parser().parse_args(["render", "demo", "-o", "x.png", "--size", "96x64",
+                                                     "--pan", "0.1", "0.2", "--no-skip"]))
+    assert short == {"width": 96, "height": 64, "pan_x": 0.1, "pan_y": 0.2, "skip_empty": False, "format": "png"}
+    from pydantic import ValidationError
+    with pytest.raises(ValidationError, match="lao_directions"):
+        frame_values(build_parser().parse_args(["render", "demo", "-o", "x.png", "--lao-directions", "1000"]))

@@ -1,0 +1,237 @@
+"""The one list of a frame's parameters, and the front ends generated from it.
+
+A parameter is declared once, on its field of the request dataclasses
+(`RenderRequest`, `Camera`, `IlluminationParams`, `Shading`, `Encoding`),
+with `param(default, help=..., ge=..., le=...)`.  From that field list come:
+
+- `frame_model()`: the pydantic model of the HTTP query / JSON body (and the
+  validation of the CLI's values), with the bounds and help of each field;
+- `add_cli_arguments()`: the `voxlight render` flags (`--lao-directions` ...);
+- `to_request()`: the one mapping from those flat values to a `RenderRequest`.
+
+So a new per-frame parameter is one field here and the shader that reads
+it; tests/test_params.py fails when a front end misses one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Callable, Literal
+
+MISSING = dataclasses.MISSING
+UNSET = type('Unset', (), {'__repr__': lambda self: 'UNSET'})()
+
+
+@dataclass(frozen=True)
+class Param:
+    """How a request field appears in the front ends (dataclass field metadata)."""
+
+    help: str
+    ge: float | None = None
+    gt: float | None = None
+    le: float | None = None
+    choices: tuple | None = None
+    name: str | None = None
+    """Its flat name (HTTP query / JSON, CLI --flag), when not the field's own."""
+    split: tuple[str, ...] | None = None
+    """A tuple field offered as one flat scalar parameter per component (pan_x, pan_y)."""
+    tf_default: str | None = None
+    """Left out by a front end: the transfer function's attribute of this name, not the field default."""
+    front: Any = UNSET
+    """The value a front end offers (str) for a field held as another type; `parse` converts it."""
+    parse: Callable[[Any], Any] | None = None
+    """Front-end value -> field value; raises ValueError with the reason."""
+    query: bool = True
+    """Offered in the GET query (False: a tuple, JSON body and CLI only)."""
+    cli: bool | tuple[str, ...] = True
+    """False: not a CLI flag (`format` comes from the output name); a tuple: extra flag spellings."""
+
+
+def param(default, help: str, **spec) -> Any:
+    """A dataclass field that is also a front-end parameter."""
+    kw = {"default_factory": default} if callable(default) else {"default": default}
+    return field(**kw, metadata={"param": Param(help=help, **spec)})
+
+
+@dataclass(frozen=True)
+class FlatParam:
+    """One flat front-end parameter: where it lands in the request and how it is offered."""
+
+    name: str
+    path: tuple[str, ...]  # e.g. ("shading", "ambient"); ("encoding", "quality") for the image options
+    index: int | None  # component of a split tuple field
+    type: Any  # the front-end type (float, int, bool, str, Literal[...], tuple[...], X | None)
+    default: Any  # the front-end default (None for tf_default fields)
+    spec: Param
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.name.replace("_", "-")
+
+
+def _walk(cls, path: tuple[str, ...], out: list[FlatParam]) -> None:
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        spec: Param | None = f.metadata.get("param")
+        if spec is None:
+            if dataclasses.is_dataclass(hints[f.name]):
+                _walk(hints[f.name], path + (f.name,), out)
+            continue
+        default = f.default if f.default is not MISSING else f.default_factory()
+        typ = hints[f.name]
+        if spec.tf_default is not None:
+            typ, default = typ | None, None
+        elif spec.front is not UNSET:
+            typ, default = type(spec.front), spec.front
+        if spec.choices is not None:
+            typ = Literal[spec.choices]
+        if spec.split:
+            (elem,) = set(typing.get_args(typ))
+            for i, name in enumerate(spec.split):
+                out.append(FlatParam(name, path + (f.name,), i, elem, default[i], spec))
+        else:
+            out.append(FlatParam(spec.name or f.name, path + (f.name,), None, typ, default, spec))
+
+
+def flat_params() -> tuple[FlatParam, ...]:
+    """Every front-end parameter, in the request's field order."""
+    from .request import Encoding, RenderRequest
+
+    out: list[FlatParam] = []
+    _walk(RenderRequest, (), out)
+    _walk(Encoding, ("encoding",), out)
+    names = [p.name for p in out]
+    assert len(set(names)) == len(names), "flat parameter names must be unique"
+    return tuple(out)
+
+
+# --------------------------------------------------------------------------- pydantic (HTTP, and the CLI's checks)
+def frame_model(model_name: str, base=None, *, body: bool = True, doc: str | None = None):
+    """A pydantic model with one field per flat parameter (query-only ones if not `body`)."""
+    from pydantic import Field, create_model, field_validator
+
+    fields: dict[str, tuple] = {}
+    validators = {}
+    for p in flat_params():
+        if not (body or p.spec.query):
+            continue
+        s = p.spec
+        kw = {k: getattr(s, k) for k in ("ge", "gt", "le") if getattr(s, k) is not None}
+        if _is_float(p.type):
+            kw["allow_inf_nan"] = False
+        fields[p.name] = (p.type, Field(p.default, description=_describe(p), **kw))
+        if s.parse is not None:
+            validators[f"_parse_{p.name}"] = field_validator(p.name)(_checker(s.parse))
+        if typing.get_origin(p.type) is tuple:
+            validators[f"_finite_{p.name}"] = field_validator(p.name)(_finite_tuple)
+    model = create_model(model_name, __base__=base, __validators__=validators, **fields)
+    if doc:
+        model.__doc__ = doc
+    return model
+
+
+def _is_float(t) -> bool:
+    return t is float or (typing.get_origin(t) in (typing.Union, getattr(__import__("types"), "UnionType"))
+                          and float in typing.get_args(t))
+
+
+def _describe(p: FlatParam) -> str:
+    extra = f"; default: the transfer function's {p.spec.tf_default}" if p.spec.tf_default else ""
+    return p.spec.help + extra
+
+
+def _checker(parse):
+    def check(cls, v):
+        if v is not None:
+            parse(v)  # raises ValueError with the reason
+        return v
+    return check
+
+
+def _finite_tuple(cls, v):
+    if not all(math.isfinite(c) for c in v):
+        raise ValueError("must be finite numbers")
+    return v
+
+
+# --------------------------------------------------------------------------- the flat values -> RenderRequest
+def to_request(values, tf, **fixed):
+    """The RenderRequest of a frame's flat parameter values (a frame_model instance or a
+    mapping; names left out take their defaults).  `fixed`: RenderRequest fields that are
+    not front-end parameters (time_budget_ms, ...).  Raises ValueError."""
+    from .request import RenderRequest
+
+    get = values.get if isinstance(values, dict) else (lambda n, d=None: getattr(values, n, d))
+    nested: dict[tuple[str, ...], dict[str, Any]] = {}
+    splits: dict[tuple[str, ...], list] = {}
+    for p in flat_params():
+        if p.path[0] == "encoding":
+            continue
+        v = get(p.name, p.default)
+        if v is None and p.spec.tf_default is not None:
+            v = getattr(tf, p.spec.tf_default)
+        elif v is not None and p.spec.parse is not None:
+            v = p.spec.parse(v)
+        elif isinstance(v, list):
+            v = tuple(v)
+        if p.index is not None:
+            splits.setdefault(p.path, [None] * len(p.spec.split))[p.index] = v
+            continue
+        nested.setdefault(p.path[:-1], {})[p.path[-1]] = v
+    for path, parts in splits.items():
+        nested.setdefault(path[:-1], {})[path[-1]] = tuple(parts)
+    return _build(RenderRequest, (), nested, {"tf": tf, **fixed})
+
+
+def _build(cls, path, nested, extra):
+    hints = typing.get_type_hints(cls)
+    kw = dict(nested.get(path, {}))
+    for f in dataclasses.fields(cls):
+        sub = path + (f.name,)
+        if f.name not in kw and dataclasses.is_dataclass(hints[f.name]) and any(k[:len(sub)] == sub for k in nested):
+            kw[f.name] = _build(hints[f.name], sub, nested, {})
+    return cls(**kw, **extra)
+
+
+def encoding_of(values):
+    from .request import Encoding
+
+    get = values.get if isinstance(values, dict) else (lambda n, d=None: getattr(values, n, d))
+    return Encoding(**{p.path[-1]: get(p.name, p.default) for p in flat_params() if p.path[0] == "encoding"})
+
+
+# --------------------------------------------------------------------------- the CLI
+def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
+    """One flag per flat parameter; a flag not given stays out of the namespace
+    (argparse.SUPPRESS), so the defaults are the field list's."""
+    for p in flat_params():
+        if p.spec.cli is False:
+            continue
+        flags = [p.flag, *(p.spec.cli if isinstance(p.spec.cli, tuple) else ())]
+        kw: dict[str, Any] = {"dest": p.name, "default": argparse.SUPPRESS,
+                              "help": f"{_describe(p)} (default: {_shown(p)})"}
+        t = p.type
+        if t is bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(t) is Literal:
+            kw["choices"] = typing.get_args(t)
+        elif typing.get_origin(t) is tuple:
+            kw.update(nargs=len(typing.get_args(t)), type=typing.get_args(t)[0], metavar="V")
+        else:
+            kw["type"] = next(a for a in typing.get_args(t) if a is not type(None)) if typing.get_args(t) else t
+        parser.add_argument(*flags, **kw)
+
+
+def _shown(p: FlatParam) -> str:
+    if p.spec.tf_default:
+        return f"the TF's {p.spec.tf_default}"
+    return "automatic" if p.default is None else str(p.default).replace("%", "%%")
+
+
+def cli_values(args: argparse.Namespace) -> dict:
+    """The flat parameters given on the command line."""
+    return {p.name: getattr(args, p.name) for p in flat_params() if hasattr(args, p.name)}
