@@ -169,19 +169,21 @@ class InProcess:
         from voxlight.gpu.renderer import Renderer
         from voxlight.io import load_volume
         from voxlight.service.schemas import RenderParams, to_request
+        from voxlight.service.settings import renderer_config
 
         self._encode = encode_image
         self._params = RenderParams
         self._to_request = to_request
         self.settings = settings
         self.volume = load_volume(CT_HEAD)
-        self.renderer = Renderer(memory_budget_bytes=settings.gpu_memory_budget, backend=settings.gl_backend)
+        self.renderer = Renderer(renderer_config(settings))
         self.renderer.add_volume("head", self.volume)
 
     def frame(self, p: dict) -> tuple[float, object, dict]:
         """One frame as the render thread does it: (ms, refinement, timings)."""
         rp = self._params(**p)
-        req = self._to_request(rp, self.volume, frame_budget_ms=self.settings.frame_budget_ms)
+        req = self._to_request(rp, self.volume, frame_budget_ms=self.settings.frame_budget_ms,
+                               max_image_size=self.settings.max_image_size)
         t = time.perf_counter()
         frame = self.renderer.render("head", req)
         t1 = time.perf_counter()

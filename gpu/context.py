@@ -8,7 +8,6 @@ where one exists.  The context must stay on the thread that created it
 from __future__ import annotations
 
 import ctypes.util
-import os
 
 import moderngl
 
@@ -24,15 +23,11 @@ def _missing_libraries() -> list[str]:
     return [pkg for lib, pkg in wanted.items() if ctypes.util.find_library(lib) is None]
 
 
-def create_context(backend: str | None = None, device_index: int | None = None) -> moderngl.Context:
-    """Create a standalone context (EGL unless VOXLIGHT_GL_BACKEND says otherwise).
-
-    Raises GPUUnavailable with the missing library or capability named.
+def create_context(backend: str = "egl", device_index: int | None = None) -> moderngl.Context:
+    """Create a standalone context (RendererConfig.gl_backend / egl_device; "default":
+    glcontext's own choice).  Raises GPUUnavailable with the missing library or capability named.
     """
-    backend = backend or os.environ.get("VOXLIGHT_GL_BACKEND", "egl")
     kwargs = {"backend": backend} if backend != "default" else {}
-    if device_index is None and os.environ.get("VOXLIGHT_EGL_DEVICE"):
-        device_index = int(os.environ["VOXLIGHT_EGL_DEVICE"])
     if device_index is not None and backend == "egl":
         kwargs["device_index"] = device_index
     try:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import time
 
 import numpy as np
@@ -16,13 +15,11 @@ from .volume_gpu import VolumeGPU
 
 COMPOSITES = {"dvr": 0, "mip": 1, "average": 2}
 GRADIENT_SCALE = 8.0  # |grad| of 1/8 normalised units per mm saturates the stored magnitude
-# Work-group shape (8x8 measured best on llvmpipe; 4x4 is twice as slow).
-LOCAL_SIZE = tuple(int(v) for v in os.environ.get("VOXLIGHT_RAYCAST_LOCAL", "8x8").split("x"))
-# A frame is dispatched in bands of rows.  moderngl keeps the GIL while a
-# dispatch runs (on llvmpipe the whole compute job runs inside the call), so
-# between bands the render thread lets go of it: the service's event loop
-# can accept and answer requests while a large frame renders.
-BAND_ROWS = 64
+# A frame is dispatched in bands of rows (RendererConfig.dispatch_band_rows).
+# moderngl keeps the GIL while a dispatch runs (on llvmpipe the whole compute
+# job runs inside the call), so between bands the render thread lets go of
+# it: the service's event loop can accept and answer requests while a large
+# frame renders.  The work-group shape is RendererConfig.raycast_local_size.
 
 def set_uniform(program, name: str, value) -> None:
     """Set a uniform if the compiler kept it (unused ones are optimised away)."""
@@ -54,8 +51,10 @@ class GradientPass:
 
 
 class RaycastPass:
-    def __init__(self, programs: ProgramCache):
+    def __init__(self, programs: ProgramCache, local_size: tuple[int, int] = (8, 8), band_rows: int = 64):
         self.programs = programs
+        self.local_size = tuple(int(v) for v in local_size)
+        self.band_rows = int(band_rows)
         self._targets: dict[tuple[int, int], moderngl.Texture] = {}
 
     def target(self, width: int, height: int) -> moderngl.Texture:
@@ -71,7 +70,7 @@ class RaycastPass:
     def run(self, vgpu: VolumeGPU, request: RenderRequest, gradient=None, illumination=None,
             composite: str = "dvr", preintegrate: bool = True, baked=None, prelit=None) -> moderngl.Texture:
         defines = {"SHADING_MODE": MODES[request.mode].number, "COMPOSITE": COMPOSITES[composite],
-                   "LOCAL_X": LOCAL_SIZE[0], "LOCAL_Y": LOCAL_SIZE[1],
+                   "LOCAL_X": self.local_size[0], "LOCAL_Y": self.local_size[1],
                    "SKIP_EMPTY": int(bool(request.skip_empty)), "PREINTEGRATE": int(bool(preintegrate)),
                    "JITTER": int(bool(request.jitter))}
         if illumination is not None:
@@ -142,9 +141,10 @@ class RaycastPass:
             set_uniform(prog, name, value)
         target = self.target(w, h)
         target.bind_to_image(0, read=False, write=True)
-        for row in range(0, h, BAND_ROWS):
+        lx, ly = self.local_size
+        for row in range(0, h, self.band_rows):
             set_uniform(prog, "u_first_row", row)
-            prog.run(-(-w // LOCAL_SIZE[0]), -(-min(BAND_ROWS, h - row) // LOCAL_SIZE[1]))
+            prog.run(-(-w // lx), -(-min(self.band_rows, h - row) // ly))
             time.sleep(0)
         return target
 

@@ -9,14 +9,14 @@ illumination cache.
 
 from __future__ import annotations
 
-import os
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import moderngl
 
 from ..camera import direction_from_angles
+from ..config import RendererConfig
 from ..modes import MODES
 from ..request import Frame, RefinementState, RenderRequest
 from ..volume import Volume
@@ -36,9 +36,6 @@ GPU_ILLUMINATION_VOXELS = 1 << 28
 
 
 def default_illumination_voxels(ctx: moderngl.Context) -> int:
-    env = os.environ.get("VOXLIGHT_ILLUMINATION_VOXELS")
-    if env:
-        return int(env)
     renderer = (ctx.info.get("GL_RENDERER") or "").lower()
     software = any(name in renderer for name in ("llvmpipe", "softpipe", "swrast", "lavapipe"))
     return CPU_ILLUMINATION_VOXELS if software else GPU_ILLUMINATION_VOXELS
@@ -70,22 +67,27 @@ class _Stats:
 
 
 class Renderer:
-    def __init__(self, memory_budget_bytes: int = 2 << 30, backend: str | None = None,
-                 ctx: moderngl.Context | None = None, illumination_voxels: int | None = None):
-        self.ctx = ctx or create_context(backend)
-        self.illumination_voxels = illumination_voxels or default_illumination_voxels(self.ctx)
+    """`config` (voxlight.config.RendererConfig) sets it up; keyword `overrides` replace
+    fields of it (e.g. Renderer(memory_budget_bytes=1 << 30) in tests and benchmarks)."""
+
+    def __init__(self, config: RendererConfig | None = None, *, ctx: moderngl.Context | None = None,
+                 **overrides):
+        config = config or RendererConfig()
+        self.config = config = replace(config, **overrides) if overrides else config
+        self.ctx = ctx or create_context(config.gl_backend, config.egl_device)
+        self.illumination_voxels = config.illumination_voxels or default_illumination_voxels(self.ctx)
         self._own_ctx = ctx is None
         self.programs = ProgramCache(self.ctx)
-        self.raycaster = RaycastPass(self.programs)
+        self.raycaster = RaycastPass(self.programs, config.raycast_local_size, config.dispatch_band_rows)
         self.gradients = GradientPass(self.programs)
-        self.memory_budget = int(memory_budget_bytes)
+        self.memory_budget = int(config.memory_budget_bytes)
         self._volumes: OrderedDict[str, _Resident] = OrderedDict()
         self._stats = _Stats()
         self._recent = None  # the illumination state of the latest frame (idle refinement)
         self._recent_look = None  # (mode, shading) of that frame: what a converged state is baked for
         self._illumination = None
         self._baked = None  # CombinedIllumination, created with the illumination cache
-        self.bake_illumination = os.environ.get("VOXLIGHT_BAKE_ILLUMINATION", "1") != "0"
+        self.bake_illumination = config.bake_illumination
 
     # --- volumes --------------------------------------------------------
     def add_volume(self, key: str, volume: Volume) -> None:
@@ -143,9 +145,13 @@ class Renderer:
         if self._illumination is None:
             from .illumination.cache import IlluminationCache
             from .illumination.combine import CombinedIllumination
-            self._illumination = IlluminationCache(self.ctx, self.programs, self.memory_budget // 2,
-                                                   lod_budget_voxels=self.illumination_voxels)
-            self._baked = CombinedIllumination(self.programs)
+            c = self.config
+            keys = replace(c.illumination, lod_budget_voxels=self.illumination_voxels)
+            self._illumination = IlluminationCache(
+                self.ctx, self.programs, self.memory_budget // 2, keys,
+                lao_directions_per_step=c.lao_directions_per_step,
+                scatter_directions_per_step=c.scatter_directions_per_step)
+            self._baked = CombinedIllumination(self.programs, prelit_max_bytes=c.prelit_max_bytes)
         return self._illumination
 
     def illumination_state(self, key: str, request: RenderRequest):

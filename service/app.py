@@ -26,7 +26,7 @@ from .metrics import Metrics
 from .middleware import REPLICA_HEADER, DrainRequestBody, ReplicaHeader
 from .routes import meta, render, volumes
 from .schemas import ParameterError
-from .settings import Settings, get_settings
+from .settings import Settings, get_settings, renderer_config
 from .store import VolumeStore
 from .worker import QueueFull, RenderWorker, Superseded, WorkerStopped
 
@@ -43,17 +43,14 @@ configured, send `Authorization: Bearer <key>` (or `?api_key=`)."""
 
 
 def renderer_factory(settings: Settings):
-    if settings.renderer == "fake":
-        from .testing import FakeRenderer
-
-        return lambda: FakeRenderer()
-    if settings.renderer != "gpu":
-        raise ValueError(f"VOXLIGHT_RENDERER must be 'gpu' or 'fake', got {settings.renderer!r}")
+    """The one place the service reaches the GPU code: a callable that makes the renderer
+    (on the render thread, which then owns its GL context)."""
+    config = renderer_config(settings)
 
     def make():
         from ..gpu.renderer import Renderer
 
-        return Renderer(memory_budget_bytes=settings.gpu_memory_budget, backend=settings.gl_backend)
+        return Renderer(config)
 
     return make
 
@@ -110,12 +107,14 @@ def _validation_detail(errors) -> str:
     return "; ".join(parts)
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
+    """The application; `make_renderer` (a callable returning a `voxlight.renderer.Renderer`)
+    replaces the GPU renderer, e.g. with the tests' numpy stand-in."""
     settings = settings or get_settings()
     metrics = Metrics()
     from .frames import encoder
 
-    worker = RenderWorker(renderer_factory(settings), queue_size=settings.queue_size,
+    worker = RenderWorker(make_renderer or renderer_factory(settings), queue_size=settings.queue_size,
                           idle_refine=settings.idle_refine, idle_budget_ms=settings.idle_budget_ms,
                           refine_share_under_load=settings.refine_share_under_load, encoder=encoder())
     metrics.bind(worker)

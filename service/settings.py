@@ -1,7 +1,11 @@
-"""Service settings from the environment (prefix ``VOXLIGHT_``).
+"""Service settings from the environment (prefix ``VOXLIGHT_``): every knob of the
+service and its renderer, validated, and listed in docs/settings.md (generated
+from this class: ``python -m voxlight.service.settings > docs/settings.md``;
+tests/test_settings.py fails when it is stale).
 
 `get_settings()` is cached; tests build a `Settings(...)` and hand it to
-`create_app(settings)` (or override the `get_settings` dependency).
+`create_app(settings)`.  `renderer_config()` turns them into the renderer's
+configuration (the GPU code reads no environment variables).
 """
 
 from __future__ import annotations
@@ -9,65 +13,85 @@ from __future__ import annotations
 import socket
 from functools import lru_cache
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
-from typing import Annotated
 
+from ..config import RendererConfig
+from ..request import MAX_IMAGE_SIZE
 
+_DEFAULT_RENDERER = RendererConfig()
 MULTIPART_FRAMING_BYTES = 65536
 
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="VOXLIGHT_", extra="ignore")
 
-    host: str = "127.0.0.1"
-    port: int = Field(8000, ge=0, le=65535)
-    data_dir: Path = Path("voxlight-data")
-    """Uploaded volumes live in data_dir/<id>/ (volume.npy + meta.json)."""
-    gpu_memory_budget: int = Field(2 << 30, gt=0)
-    """Bytes of GPU memory for volumes and illumination states (LRU eviction beyond)."""
-    gl_backend: str | None = None
-    """moderngl/glcontext backend ("egl" by default); None: VOXLIGHT_GL_BACKEND or egl."""
-    max_upload_bytes: int = Field(1 << 30, gt=0)
-    max_extracted_bytes: int = Field(4 << 30, gt=0)
-    """Limit on the uncompressed size of an uploaded zip."""
-    max_voxels: int = Field(512 * 512 * 1024, gt=0)
-    queue_size: int = Field(8, ge=1)
-    """Render jobs waiting for the render thread; beyond that: 503 + Retry-After."""
-    api_key: str | None = None
-    """When set, every route but /healthz and /readyz needs `Authorization: Bearer <key>` (or ?api_key=)."""
-    cors_origins: Annotated[list[str], NoDecode] = []
-    """Comma-separated origins allowed to call the API from a browser."""
-    frame_budget_ms: float = Field(250.0, gt=0)
-    """Refinement time budget of one requested frame."""
-    refine_share_under_load: float = Field(0.25, ge=0, le=1)
-    """While frames wait, refinement steps may take at most this share of the render thread's
-    recent time (the rest of the frames render from cached illumination; 1: no limit)."""
-    idle_refine: bool = True
-    """Refine the most recently used illumination state while no request waits."""
-    idle_budget_ms: float = Field(50.0, gt=0)
-    """Length of one idle refinement slice (a new request waits at most about this long)."""
-    demo: bool = True
-    """Offer the embedded demo volume under the id `demo`."""
-    max_stream_frames: int = Field(512, ge=1)
-    replica: str | None = None
-    """How this replica names itself in X-Voxlight-Replica and /healthz: its address, host:port
-    (default: host and port, or this machine's name and the port when bound to every address)."""
-    replica_header: bool = True
-    """Send X-Voxlight-Replica on every response (off: hide which replica answered)."""
-    max_image_size: int = Field(2048, ge=16, le=4096)
-    """Largest frame edge in pixels a request may ask for (the ray caster's own limit is 4096)."""
-    renderer: str = "gpu"
-    """"gpu" (voxlight.gpu.renderer.Renderer) or "fake" (a numpy stand-in for service tests only)."""
-    log_level: str = "info"
-
-    @field_validator("cors_origins", mode="before")
-    @classmethod
-    def _split_origins(cls, v):
-        if isinstance(v, str):
-            return [o.strip() for o in v.split(",") if o.strip()]
-        return v
+    # --- service
+    host: str = Field("127.0.0.1", description="address to bind")
+    port: int = Field(8000, ge=0, le=65535, description="port to listen on")
+    data_dir: Path = Field(Path("voxlight-data"),
+                           description="uploaded volumes live in data_dir/<id>/ (volume.npy + meta.json)")
+    api_key: str | None = Field(None, description="when set, every route but /healthz and /readyz needs "
+                                                  "`Authorization: Bearer <key>` (or ?api_key=)")
+    cors_origins: Annotated[list[str], NoDecode] = Field(
+        [], description="comma-separated origins allowed to call the API from a browser")
+    demo: bool = Field(True, description="offer the embedded demo volume under the id `demo`")
+    replica: str | None = Field(None, description="how this replica names itself in X-Voxlight-Replica and "
+                                                  "/healthz: its address, host:port (default: host and port, "
+                                                  "or this machine's name and the port when bound to every "
+                                                  "address)")
+    replica_header: bool = Field(True, description="send X-Voxlight-Replica on every response (off: hide "
+                                                   "which replica answered)")
+    log_level: str = Field("info", pattern=r"^(?i:critical|error|warning|info|debug|trace)$",
+                           description="log level of the service and uvicorn")
+    # --- uploads
+    max_upload_bytes: int = Field(1 << 30, gt=0, description="largest upload accepted (413 beyond)")
+    max_extracted_bytes: int = Field(4 << 30, gt=0, description="limit on the uncompressed size of an uploaded zip")
+    max_voxels: int = Field(512 * 512 * 1024, gt=0, description="largest volume accepted, in voxels")
+    # --- frames and the render thread
+    queue_size: int = Field(8, ge=1, description="render jobs waiting for the render thread; beyond that: "
+                                                 "503 + Retry-After")
+    max_image_size: int = Field(2048, ge=16, le=MAX_IMAGE_SIZE,
+                                description=f"largest frame edge in pixels a request may ask for (the ray "
+                                            f"caster's own limit is {MAX_IMAGE_SIZE})")
+    max_stream_frames: int = Field(512, ge=1, description="frames of one /stream response at most")
+    frame_budget_ms: float = Field(250.0, gt=0, description="refinement time budget of one requested frame")
+    refine_share_under_load: float = Field(
+        0.25, ge=0, le=1, description="while frames wait, refinement steps may take at most this share of the "
+                                      "render thread's recent time (the other frames render from cached "
+                                      "illumination; 1: no limit)")
+    idle_refine: bool = Field(True, description="refine the most recently used illumination state while no "
+                                                "request waits")
+    idle_budget_ms: float = Field(50.0, gt=0, description="length of one idle refinement slice (a new request "
+                                                          "waits at most about this long)")
+    # --- the renderer (voxlight.config.RendererConfig)
+    gpu_memory_budget: int = Field(_DEFAULT_RENDERER.memory_budget_bytes, gt=0,
+                                   description="bytes of GPU memory for volumes, illumination states and baked "
+                                               "light (LRU eviction beyond)")
+    gl_backend: str = Field(_DEFAULT_RENDERER.gl_backend, min_length=1,
+                            description="moderngl/glcontext backend: egl (Mesa llvmpipe without a GPU, the "
+                                        "NVIDIA driver with one) or default")
+    egl_device: int | None = Field(None, ge=0, description="EGL device index (unset: the default device)")
+    illumination_voxels: int | None = Field(
+        None, gt=0, description="illumination voxels stored at full resolution before blocks are coarsened "
+                                "(unset: 2^19 on a software rasteriser, 2^28 on a GPU)")
+    bake_illumination: bool = Field(_DEFAULT_RENDERER.bake_illumination,
+                                    description="bake a mode's light into one atlas / a pre-lit volume (off: "
+                                                "per-sample lookups, for comparisons)")
+    prelit_max_bytes: int = Field(_DEFAULT_RENDERER.prelit_max_bytes, ge=0,
+                                  description="GPU bytes of all pre-lit volumes together")
+    raycast_local_size: str = Field("x".join(map(str, _DEFAULT_RENDERER.raycast_local_size)),
+                                    pattern=r"^\d{1,2}x\d{1,2}$",
+                                    description="ray caster work-group shape WxH (8x8 measured best on llvmpipe)")
+    dispatch_band_rows: int = Field(_DEFAULT_RENDERER.dispatch_band_rows, ge=1, le=4096,
+                                    description="a frame is dispatched in bands of this many rows, so the "
+                                                "event loop can answer requests while it renders")
+    lao_directions_per_step: int = Field(_DEFAULT_RENDERER.lao_directions_per_step, ge=1, le=256,
+                                         description="LAO directions of a refinement step without a time budget")
+    scatter_directions_per_step: int = Field(_DEFAULT_RENDERER.scatter_directions_per_step, ge=1, le=256,
+                                             description="in-scattering directions of a refinement step")
 
     @property
     def max_request_bytes(self) -> int:
@@ -82,12 +106,50 @@ class Settings(BaseSettings):
         host = socket.gethostname() if self.host in ("0.0.0.0", "::", "") else self.host
         return f"{host}:{self.port}"
 
-    @field_validator("api_key", "gl_backend", "replica", mode="before")
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, v):
+        if isinstance(v, str):
+            return [o.strip() for o in v.split(",") if o.strip()]
+        return v
+
+    @field_validator("api_key", "egl_device", "illumination_voxels", "replica", mode="before")
     @classmethod
     def _empty_is_none(cls, v):
         return None if v == "" else v
 
 
+def renderer_config(settings: Settings) -> RendererConfig:
+    """The renderer's configuration from the settings."""
+    w, h = (int(v) for v in settings.raycast_local_size.split("x"))
+    return RendererConfig(
+        memory_budget_bytes=settings.gpu_memory_budget, gl_backend=settings.gl_backend,
+        egl_device=settings.egl_device, illumination_voxels=settings.illumination_voxels,
+        bake_illumination=settings.bake_illumination, prelit_max_bytes=settings.prelit_max_bytes,
+        raycast_local_size=(w, h), dispatch_band_rows=settings.dispatch_band_rows,
+        lao_directions_per_step=settings.lao_directions_per_step,
+        scatter_directions_per_step=settings.scatter_directions_per_step)
+
+
 @lru_cache
 def get_settings() -> Settings:
     return Settings()
+
+
+def reference() -> str:
+    """docs/settings.md: every setting, its variable, default and meaning."""
+    lines = ["# Settings", "",
+             "Every setting of `voxlight serve` (and of the renderer that `voxlight render` starts) comes from",
+             "an environment variable `VOXLIGHT_<NAME>`; an invalid value stops start-up with a message naming",
+             "it. Generated from `service/settings.py` by `python -m voxlight.service.settings`.", "",
+             "| variable | default | meaning |", "|---|---|---|"]
+    for name, f in Settings.model_fields.items():
+        default = f.default
+        shown = "unset" if default is None else ", ".join(default) or "empty" if isinstance(default, list) \
+            else str(default)
+        lines.append(f"| `VOXLIGHT_{name.upper()}` | `{shown}` | {f.description} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":  # python -m voxlight.service.settings > docs/settings.md
+    print(reference(), end="")

@@ -112,9 +112,10 @@ def cmd_render(args) -> int:
     tf = choose(load_tf(args.tf) if args.tf else None, args.preset, volume.modality)
     from .encode import write_image
     from .gpu.renderer import Renderer
+    from .service.settings import get_settings, renderer_config
 
     encoding = frame_params.encoding_of(values)
-    renderer = Renderer()
+    renderer = Renderer(renderer_config(get_settings()))  # VOXLIGHT_GL_BACKEND etc., as the service
     try:
         renderer.add_volume("cli", volume)
         azimuth = float(values.get("azimuth", 0.0))

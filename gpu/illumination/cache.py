@@ -26,6 +26,7 @@ import math
 import time
 import weakref
 from collections import OrderedDict
+from dataclasses import replace
 
 import moderngl
 import numpy as np
@@ -135,39 +136,35 @@ class _ShadowEntry(_Entry):
 class IlluminationCache:
     """Per-context cache of illumination states (one render thread owns it)."""
 
-    def __init__(self, ctx: moderngl.Context, programs: ProgramCache, budget_bytes: int, *,
-                 lao_directions_per_step: int = 4, scatter_directions_per_step: int = 1,
-                 lao_contribution: str = "boundary", emission_threshold: float = passes.EMIT_THRESHOLD,
-                 step_mm: float | None = None, lod_budget_voxels: int | None = None,
-                 shadow_bias_cells: float = 1.0, lao_offset_voxels: float = 1.0):
+    def __init__(self, ctx: moderngl.Context, programs: ProgramCache, budget_bytes: int,
+                 config: IlluminationConfig | None = None, *, lao_directions_per_step: int = 4,
+                 scatter_directions_per_step: int = 1, shadow_bias_cells: float = 1.0, **config_overrides):
+        """`config`: the settings that enter the keys; `config_overrides` replace fields of it
+        (lod_budget_voxels=..., lao_contribution=...)."""
         self.ctx = ctx
         self.programs = programs
         self.budget_bytes = int(budget_bytes)
+        self.config = replace(config or IlluminationConfig(), **config_overrides)
         self.lao_directions_per_step = lao_directions_per_step
         self.scatter_directions_per_step = scatter_directions_per_step
-        self.lao_contribution = lao_contribution
-        self.emission_threshold = float(emission_threshold)
-        self.step_mm = step_mm
-        self.lod_budget_voxels = lod_budget_voxels
         self.shadow_bias_cells = float(shadow_bias_cells)
-        # LAO rays start this many voxels out (Hernell et al.'s initial offset):
-        # otherwise a surface voxel occludes itself and dense tissue turns black.
-        self.lao_offset_voxels = float(lao_offset_voxels)
-        self.key_config  # validates the settings that enter the keys
         self._entries: OrderedDict[CacheKey, _Entry] = OrderedDict()
         self._volumes: dict[int, weakref.ref] = {}  # id -> the VolumeGPU it stands for
         self._hits = self._misses = self._evictions = 0
 
-    # ------------------------------------------------------------ lookup
     @property
-    def key_config(self) -> IlluminationConfig:
-        return IlluminationConfig(self.lod_budget_voxels, self.step_mm, self.lao_contribution,
-                                  self.emission_threshold, self.lao_offset_voxels)
+    def lod_budget_voxels(self) -> int | None:
+        return self.config.lod_budget_voxels
 
+    @property
+    def lao_offset_voxels(self) -> float:
+        return self.config.lao_offset_voxels
+
+    # ------------------------------------------------------------ lookup
     def state(self, vgpu, tf, params: IlluminationParams, light_dir: np.ndarray,
               needs: frozenset[str]) -> "IlluminationState":
         vid = id(vgpu)
-        plan = plan_state(vid, vgpu, tf.key, params, light_dir, needs, self.key_config)
+        plan = plan_state(vid, vgpu, tf.key, params, light_dir, needs, self.config)
         known = self._volumes.get(vid)
         if known is not None and known() is not vgpu:  # a new volume reusing a dead one's id
             self.drop_volume(vid)
@@ -219,7 +216,7 @@ class IlluminationCache:
         e.params = dict(radius_mm=plan.radius_mm, step_mm=plan.step_mm, offset_mm=plan.offset_mm,
                         uniform_contribution=key.contribution == "uniform",
                         emission=bool(params.emission), emission_strength=float(params.emission_strength),
-                        emission_threshold=float(self.emission_threshold))
+                        emission_threshold=float(self.config.emission_threshold))
         passes.fill(self.programs, e.layout, e.tex, 1.0, fmt)
         return e
 

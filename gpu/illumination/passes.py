@@ -50,10 +50,11 @@ import math
 import moderngl
 import numpy as np
 
+from ...cache_keys import IlluminationConfig
 from ..shaderlib import ProgramCache
 from .layout import CHUNK, MAX_DISPATCH, Layout
 
-EMIT_THRESHOLD = 0.75
+EMIT_THRESHOLD = IlluminationConfig().emission_threshold
 
 
 def set_uniform(prog, name: str, value) -> None:
