@@ -11,6 +11,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# The harness that starts `voxlight serve` on a free port (tests/service_process.py) is
+# shared with the tests and is not part of the installed package.
+sys.path.insert(0, str(ROOT / "tests"))
+from service_process import ServiceProcess  # noqa: E402,F401
 SHARED_DATA = Path(os.environ.get("VOXLIGHT_SHARED_DATA", ROOT.parent / "shared" / "data"))
 CT_HEAD = SHARED_DATA / "ct_head_cthead" / "cthead.nii.gz"
 

@@ -43,8 +43,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import CT_HEAD, emit, machine  # noqa: E402
-from voxlight.service.process import ServiceProcess  # noqa: E402
+from common import CT_HEAD, ServiceProcess, emit, machine  # noqa: E402
 
 PRESET = "CT-Bone"
 CAMERA_MODES = ("diffuse", "lao", "scattering")

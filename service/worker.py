@@ -31,6 +31,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
+from ..renderer import Renderer
 from ..request import Frame, RenderRequest
 from ..volume import Volume
 
@@ -78,16 +79,15 @@ class RenderResult:
 @dataclass(eq=False)
 class _Entry:
     job: RenderJob | None
-    fn: Callable[[Any], Any] | None
+    fn: Callable[[Renderer], Any] | None
     future: Future
     submitted: float = field(default_factory=time.perf_counter)
 
 
 class RenderWorker:
-    def __init__(self, renderer_factory: Callable[[], Any], *, queue_size: int = 8,
+    def __init__(self, renderer_factory: Callable[[], Renderer], *, queue_size: int = 8,
                  idle_refine: bool = True, idle_budget_ms: float = 50.0,
                  refine_share_under_load: float = 0.25,
-                 on_result: Callable[[RenderResult], None] | None = None,
                  encoder: Callable[[Any, str, int], bytes] | None = None) -> None:
         self._factory = renderer_factory
         self._encoder = encoder
@@ -96,7 +96,6 @@ class RenderWorker:
         self.idle_budget_ms = idle_budget_ms
         self.refine_share_under_load = refine_share_under_load
         self._recent_frames: deque[tuple[float, float, float]] = deque()  # (end, busy ms, refine ms)
-        self._on_result = on_result
         self._cond = threading.Condition()
         self._jobs: deque[_Entry] = deque()
         self._control: deque[_Entry] = deque()
@@ -106,7 +105,6 @@ class RenderWorker:
         self._registered: dict[str, Volume] = {}
         self._idle_pending = False
         self.error: str | None = None
-        self.renderer_info: dict = {}
         self._stats: dict = {}
         self.counts = {"rendered": 0, "superseded": 0, "rejected": 0, "failed": 0, "idle_steps": 0,
                        "deferred_refinement": 0}
@@ -165,7 +163,7 @@ class RenderWorker:
                 "superseded by a newer request of the same session before it started"))
         return fut
 
-    def call(self, fn: Callable[[Any], Any]) -> Future:
+    def call(self, fn: Callable[[Renderer], Any]) -> Future:
         """Run fn(renderer) on the render thread, ahead of waiting frames."""
         fut: Future = Future()
         with self._cond:
@@ -177,7 +175,7 @@ class RenderWorker:
     def forget_volume(self, volume_id: str) -> Future:
         """Release a deleted volume's GPU resources (no-op if never rendered)."""
 
-        def _remove(renderer):
+        def _remove(renderer: Renderer) -> None:
             if self._registered.pop(volume_id, None) is not None:
                 renderer.remove_volume(volume_id)
 
@@ -215,7 +213,7 @@ class RenderWorker:
             except Exception:  # noqa: BLE001
                 log.exception("renderer.close() failed")
 
-    def _loop(self, renderer) -> None:
+    def _loop(self, renderer: Renderer) -> None:
         answered = 0.0  # when the last frame was handed back
         while True:
             with self._cond:
@@ -256,7 +254,7 @@ class RenderWorker:
                 entry.future.set_result(result)
             answered = time.perf_counter()
 
-    def _render(self, renderer, entry: _Entry, started: float) -> RenderResult:
+    def _render(self, renderer: Renderer, entry: _Entry, started: float) -> RenderResult:
         job = entry.job
         assert job is not None
         if self._registered.get(job.volume_id) is not job.volume:
@@ -279,11 +277,6 @@ class RenderWorker:
             # (and, on llvmpipe, taking every core) before this frame is out.
             result.body = self._encoder(frame.rgba, job.image_format, job.quality)
             result.encode_ms = (time.perf_counter() - done) * 1e3
-        if self._on_result is not None:
-            try:
-                self._on_result(result)
-            except Exception:  # noqa: BLE001
-                log.exception("metrics hook failed")
         return result
 
     def refine_share(self, now: float | None = None) -> float:
@@ -299,7 +292,7 @@ class RenderWorker:
             return False
         return self.refine_share(now) >= self.refine_share_under_load
 
-    def _idle_step(self, renderer) -> None:
+    def _idle_step(self, renderer: Renderer) -> None:
         try:
             more = bool(renderer.refine_idle(self.idle_budget_ms))
         except Exception as exc:  # noqa: BLE001
@@ -310,7 +303,7 @@ class RenderWorker:
         self._idle_pending = more
         self._refresh_stats(renderer)
 
-    def _refresh_stats(self, renderer) -> None:
+    def _refresh_stats(self, renderer: Renderer) -> None:
         try:
             self._stats = dict(renderer.stats())
         except Exception:  # noqa: BLE001

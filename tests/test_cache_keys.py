@@ -53,7 +53,7 @@ def test_geometry_defaults_follow_the_volume():
 
 
 def test_the_fake_renderer_keys_its_states_like_the_cache():
-    from voxlight.service.testing import FakeRenderer
+    from fake_renderer import FakeRenderer
     from voxlight.request import RenderRequest
     from voxlight.transfer import preset
 

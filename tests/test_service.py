@@ -21,8 +21,8 @@ import httpx
 import numpy as np
 import pytest
 
+from service_process import ServiceProcess
 from voxlight import __version__
-from voxlight.service.process import ServiceProcess
 
 pytestmark = pytest.mark.http
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from voxlight.request import RenderRequest
-from voxlight.service.testing import FakeRenderer
+from fake_renderer import FakeRenderer
 from voxlight.service.worker import QueueFull, RenderJob, RenderWorker, Superseded, WorkerStopped
 from voxlight.transfer import preset
 from voxlight.volume import Volume

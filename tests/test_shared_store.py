@@ -22,7 +22,7 @@ import httpx
 import numpy as np
 import pytest
 
-from voxlight.service.process import ServiceProcess
+from service_process import ServiceProcess
 from voxlight.service.store import STALE_WORKSPACE_S, VolumeStore
 from voxlight.volume import Volume
 

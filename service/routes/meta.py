@@ -50,8 +50,7 @@ async def metrics(state: StateDep) -> Response:
 @router.get("/stats", summary="Renderer statistics (GPU memory, illumination cache) as JSON")
 async def stats(state: StateDep) -> dict:
     return {"renderer": state.worker.stats(), "jobs": dict(state.worker.counts),
-            "queue_depth": state.worker.depth, "queue_size": state.worker.queue_size,
-            "renderer_info": state.worker.renderer_info}
+            "queue_depth": state.worker.depth, "queue_size": state.worker.queue_size}
 
 
 health_router = APIRouter(tags=["service"])

@@ -1,6 +1,7 @@
-"""A numpy stand-in for `voxlight.gpu.renderer.Renderer` (VOXLIGHT_RENDERER=fake).
+"""A numpy stand-in for `voxlight.gpu.renderer.Renderer`: the test double of the
+`voxlight.renderer.Renderer` protocol (tests/test_renderer_protocol.py checks it).
 
-For tests of the HTTP layer's own behaviour (queueing, latest wins, headers)
+For tests of the service's own behaviour (queueing, latest wins, headers)
 where a GL context is not the point.  It follows the renderer's contract:
 illumination states keyed by the same typed keys as the real cache
 (voxlight/cache_keys.py: volume, TF, the parameters of each part, the light
@@ -16,15 +17,15 @@ import time
 
 import numpy as np
 
-from ..cache_keys import IlluminationConfig, plan_state
-from ..camera import direction_from_angles
-from ..modes import MODES
-from ..request import Frame, RefinementState, RenderRequest
+from voxlight.cache_keys import IlluminationConfig, plan_state
+from voxlight.camera import direction_from_angles
+from voxlight.modes import MODES
+from voxlight.request import Frame, RefinementState, RenderRequest
+from voxlight.volume import Volume
 
 
 class FakeRenderer:
-    def __init__(self, memory_budget_bytes: int = 2 << 30, backend: str | None = None,
-                 delay_s: float = 0.0) -> None:
+    def __init__(self, delay_s: float = 0.0) -> None:
         self.delay_s = delay_s
         self._volumes: dict = {}
         self._states: dict[tuple, list[int]] = {}
@@ -32,10 +33,10 @@ class FakeRenderer:
         self.cache = {"hits": 0, "misses": 0, "evictions": 0}
         self.illumination_config = IlluminationConfig()
 
-    def add_volume(self, key, volume) -> None:
+    def add_volume(self, key: str, volume: Volume) -> None:
         self._volumes[key] = volume
 
-    def remove_volume(self, key) -> None:
+    def remove_volume(self, key: str) -> None:
         self._volumes.pop(key, None)
         for k in [k for k in self._states if k[0] == key]:
             del self._states[k]
@@ -57,7 +58,7 @@ class FakeRenderer:
                           MODES[request.mode].illumination, self.illumination_config)
         return (key, plan.parts)
 
-    def render(self, key, request: RenderRequest) -> Frame:
+    def render(self, key: str, request: RenderRequest) -> Frame:
         vol = self._volumes[key]
         t0 = time.perf_counter()
         total = self._total(request)

@@ -1,5 +1,6 @@
 """Run `voxlight serve` as a subprocess on 127.0.0.1 and a free port, with
-VOXLIGHT_* settings: the real server for the HTTP tests and the benchmarks."""
+VOXLIGHT_* settings: the real server for the HTTP tests and the benchmarks
+(bench/common.py imports it from here; it is not part of the installed package)."""
 
 from __future__ import annotations
 

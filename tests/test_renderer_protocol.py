@@ -1,0 +1,45 @@
+"""The real renderer and the tests' numpy stand-in implement the one renderer
+protocol the render thread is typed against (voxlight/renderer.py), with the
+same parameters and types, so the double cannot drift from the real thing."""
+
+from __future__ import annotations
+
+import inspect
+import typing
+
+import pytest
+
+from fake_renderer import FakeRenderer
+from voxlight.gpu.renderer import Renderer as GPURenderer
+from voxlight.renderer import Renderer
+
+METHODS = [n for n, v in vars(Renderer).items() if callable(v) and not n.startswith("_")]
+
+
+def test_the_protocol_names_the_worker_s_calls():
+    assert set(METHODS) == {"add_volume", "remove_volume", "render", "refine_idle", "idle_pending", "stats",
+                            "close"}
+    from voxlight.service import worker
+    hints = typing.get_type_hints(worker.RenderWorker.__init__)
+    assert hints["renderer_factory"] == typing.Callable[[], Renderer]
+
+
+@pytest.mark.parametrize("impl", [GPURenderer, FakeRenderer], ids=["gpu", "fake"])
+@pytest.mark.parametrize("name", METHODS)
+def test_implementation_matches_the_protocol(impl, name):
+    want = inspect.signature(getattr(Renderer, name))
+    have = inspect.signature(getattr(impl, name))
+    want_hints = typing.get_type_hints(getattr(Renderer, name))
+    have_hints = typing.get_type_hints(getattr(impl, name))
+    wanted = list(want.parameters.values())
+    given = list(have.parameters.values())
+    assert [p.name for p in given[:len(wanted)]] == [p.name for p in wanted], (impl, name, have)
+    for extra in given[len(wanted):]:
+        assert extra.default is not inspect.Parameter.empty, f"{impl.__name__}.{name}: {extra.name} needs a default"
+    for p in wanted[1:]:  # self has no annotation
+        assert have_hints.get(p.name) == want_hints[p.name], (impl.__name__, name, p.name)
+    assert have_hints.get("return") == want_hints["return"], (impl.__name__, name, "return")
+
+
+def test_the_double_is_a_renderer():
+    assert isinstance(FakeRenderer(), Renderer)

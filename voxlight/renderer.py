@@ -1,0 +1,40 @@
+"""The renderer interface the service's render thread drives (DESIGN.md: the
+service talks to the GPU code through a small renderer interface).
+
+`voxlight.gpu.renderer.Renderer` implements it; so does the tests' numpy
+stand-in (tests/fake_renderer.py), and tests/test_renderer_protocol.py checks
+both against it, so they cannot drift apart.  Plain Python: no GL.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+from .request import Frame, RenderRequest
+from .volume import Volume
+
+
+@runtime_checkable
+class Renderer(Protocol):
+    """One renderer per render thread; every call comes from the thread that made it."""
+
+    def add_volume(self, key: str, volume: Volume) -> None:
+        """Make `volume` renderable under `key` (replacing what was there)."""
+
+    def remove_volume(self, key: str) -> None:
+        """Forget a volume and release what was built for it (no-op if unknown)."""
+
+    def render(self, key: str, request: RenderRequest) -> Frame:
+        """One frame, after the refinement the request asks for."""
+
+    def refine_idle(self, budget_ms: float) -> bool:
+        """About `budget_ms` of idle work on the latest illumination state; False when none is left."""
+
+    def idle_pending(self) -> bool:
+        """Whether refine_idle has work."""
+
+    def stats(self) -> dict:
+        """JSON-able figures for /stats and /metrics (gpu_bytes, cache hits ...)."""
+
+    def close(self) -> None:
+        """Release everything (on the render thread)."""
