@@ -39,6 +39,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..io import formats
 from ..volume import Volume, VolumeError
 
 log = logging.getLogger("voxlight.service.store")
@@ -47,18 +48,6 @@ DEMO_ID = "demo"
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 _ID_RE = re.compile(ID_PATTERN)
 
-# Accepted upload file types (lower-case suffix -> format name).
-SINGLE_FILE_TYPES = {
-    ".nii": "nifti", ".nii.gz": "nifti", ".nrrd": "nrrd", ".mha": "metaimage", ".zip": "zip",
-}
-NEEDS_ZIP = {".nhdr": "a detached NRRD header (.nhdr) needs its data file",
-             ".mhd": "a MetaImage header (.mhd) needs its .raw data file",
-             ".raw": "raw voxels need their JSON sidecar",
-             ".json": "a raw+JSON sidecar needs its .raw data file",
-             ".dcm": "a DICOM series needs all its slices"}
-# Inside a zip: which entry to hand to load_volume, by suffix.
-_ENTRY_TYPES = {".nii": "nifti", ".nii.gz": "nifti", ".nrrd": "nrrd", ".nhdr": "nrrd",
-                ".mha": "metaimage", ".mhd": "metaimage", ".json": "raw+json"}
 MAX_ZIP_MEMBERS = 20000  # the loader itself refuses unsafe paths and links
 # An upload work space untouched this long belongs to an upload that died (a live
 # upload writes its file or output continuously); only such ones are swept at start-up.
@@ -89,14 +78,6 @@ class VolumeRecord:
 
 def valid_id(volume_id: str) -> bool:
     return bool(_ID_RE.match(volume_id))
-
-
-def suffix_of(filename: str) -> str:
-    name = filename.lower()
-    for s in (".nii.gz",):
-        if name.endswith(s):
-            return s
-    return PurePosixPath(name).suffix
 
 
 def _fsync_dir(path: Path) -> None:
@@ -292,32 +273,31 @@ class VolumeStore:
     def _ingest(self, ws: Path, upload: Path, filename: str, name: str | None) -> VolumeRecord:
         from ..io import load_volume  # import here: the loaders pull in nibabel, pydicom, ...
 
-        suffix = suffix_of(filename)
-        if suffix in NEEDS_ZIP:
-            raise UploadError(415, f"{NEEDS_ZIP[suffix]}: upload them together in one .zip")
-        if suffix not in SINGLE_FILE_TYPES:
-            accepted = ", ".join(sorted(SINGLE_FILE_TYPES))
+        suffix = formats.suffix_of(filename)
+        fmt = formats.format_of(filename)
+        if fmt is not None and fmt.companions:
+            raise UploadError(415, f"{fmt.companions}: upload them together in one .zip")
+        if suffix not in formats.single_file_suffixes():
             raise UploadError(415, f"unsupported file type {suffix or '(no extension)'!r}; accepted: "
-                                   f"{accepted} (a .zip may hold a DICOM series, .mhd+.raw, .nhdr+data "
-                                   "or .raw+.json)")
-        fmt = SINGLE_FILE_TYPES[suffix]
+                                   f"{formats.summary()}")
+        fmt_name = fmt.name if fmt is not None else "zip"
         path = ws / f"upload{suffix}"
         upload.rename(path)
-        if fmt == "zip":
-            fmt = self._check_zip(path)
+        if fmt is None:
+            fmt_name = self._check_zip(path)
         try:
             volume = load_volume(path, name="upload")
         except VolumeError as exc:
-            raise UploadError(400, f"cannot read the {fmt} volume: {exc}") from None
+            raise UploadError(400, f"cannot read the {fmt_name} volume: {exc}") from None
         except MemoryError:
             raise UploadError(413, "the volume does not fit in memory") from None
         except Exception as exc:  # noqa: BLE001 - a broken file must give a 400, not a 500
-            raise UploadError(400, f"cannot read the {fmt} volume ({type(exc).__name__}: {exc})") from None
+            raise UploadError(400, f"cannot read the {fmt_name} volume ({type(exc).__name__}: {exc})") from None
         nvox = int(volume.data.size)
         if nvox > self.max_voxels:
             raise UploadError(413, f"volume has {nvox} voxels {list(volume.shape)}; "
                                    f"the limit is {self.max_voxels}")
-        return self._persist(ws, volume, fmt, name or _display_name(filename))
+        return self._persist(ws, volume, fmt_name, name or _display_name(filename))
 
     def save(self, volume: Volume, *, fmt: str, name: str, source: str,
              volume_id: str | None = None) -> VolumeRecord:
@@ -349,9 +329,9 @@ class VolumeStore:
         total = sum(m.file_size for m in members)
         if total > self.max_extracted_bytes:
             raise UploadError(413, f"zip expands to {total} bytes; the limit is {self.max_extracted_bytes}")
-        kinds = {_ENTRY_TYPES.get(suffix_of(m.filename)) for m in members
-                 if not PurePosixPath(m.filename).name.startswith(".")}
-        kinds.discard(None)
+        found = [formats.format_of(m.filename) for m in members
+                 if not PurePosixPath(m.filename).name.startswith(".")]
+        kinds = {f.name for f in found if f is not None and f.primary}
         if "raw+json" in kinds and len(kinds) > 1:
             kinds.discard("raw+json")  # a metadata .json beside a real volume file
         return kinds.pop() if len(kinds) == 1 else "dicom" if not kinds else "zip"
@@ -435,10 +415,6 @@ class VolumeStore:
 
 
 def _display_name(filename: str) -> str:
-    base = PurePosixPath(filename.replace("\\", "/")).name
-    for s in (".nii.gz", ".nii", ".nrrd", ".mha", ".zip"):
-        if base.lower().endswith(s):
-            base = base[: -len(s)]
-            break
+    base = formats.stem(filename)
     base = re.sub(r"[^\w.\- ]", "_", base)[:120]
     return base or "volume"

@@ -279,6 +279,10 @@ def test_service_routes(client, server):
     assert health.headers["x-voxlight-replica"] == replica
     from voxlight.modes import MODE_NAMES
     assert [m["name"] for m in client.get("/modes").json()] == list(MODE_NAMES)
+    from voxlight.io import formats
+    assert client.get("/formats").json() == formats.describe()
+    upload_doc = client.get("/openapi.json").json()["paths"]["/volumes"]["post"]["requestBody"]
+    assert formats.summary() in json.dumps(upload_doc)
     ready = client.get("/readyz")
     assert ready.status_code == 200 and ready.json()["ready"] is True
     client.get("/volumes/demo/render", params=SMALL)

@@ -1,4 +1,4 @@
-"""/presets, /modes, /healthz, /readyz, /metrics, /stats."""
+"""/presets, /modes, /formats, /healthz, /readyz, /metrics, /stats."""
 
 from __future__ import annotations
 
@@ -30,6 +30,13 @@ async def modes() -> list[dict]:
     from ...modes import MODES
 
     return [m.describe() for m in MODES.values()]
+
+
+@router.get("/formats", summary="Volume file formats an upload (POST /volumes) may be")
+async def upload_formats() -> list[dict]:
+    from ...io import formats
+
+    return formats.describe()
 
 
 @router.get("/presets/{name}", summary="One preset's control points")

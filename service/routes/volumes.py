@@ -6,6 +6,7 @@ import anyio
 from fastapi import APIRouter, HTTPException, Request
 from starlette.formparsers import MultiPartException, MultiPartParser
 
+from ...io import formats
 from ..deps import DEMO_ID, RecordDep, StateDep, VolumeId
 from ..store import UploadError
 
@@ -18,8 +19,7 @@ _UPLOAD_DOC = {
             "type": "object", "required": ["file"],
             "properties": {
                 "file": {"type": "string", "format": "binary",
-                         "description": ".nii, .nii.gz, .nrrd, .mha, or a .zip holding a DICOM series, "
-                                        ".mhd+.raw, .nhdr+data or .raw+.json"},
+                         "description": formats.summary() + " (GET /formats lists them)"},
                 "name": {"type": "string", "description": "display name (default: the file name)"},
             }}}},
     }

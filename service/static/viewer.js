@@ -296,8 +296,16 @@
     $("mode").value = view.mode;
   }
 
+  async function loadFormats() {   // what an upload may be: GET /formats
+    const formats = (await (await api("formats")).json()).filter((f) => !f.needs_zip);
+    // a browser matches the last extension only: ".nii.gz" is offered as ".gz"
+    $("file").accept = [...new Set(formats.map((f) => "." + f.suffix.split(".").pop()))].join(",");
+    $("file").parentElement.title = "a single " + formats.map((f) => f.suffix).join(", ") +
+      " file (a .zip for a DICOM series or a header with its data file)";
+  }
+
   syncLightInputs();
-  Promise.all([loadVolumes(), loadPresets(), loadModes()])
+  Promise.all([loadVolumes(), loadPresets(), loadModes(), loadFormats()])
     .then(connect)
     .catch((err) => setStatus(err.message, true));
 })();

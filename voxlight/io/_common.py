@@ -209,19 +209,11 @@ def affine_from(direction_cols: np.ndarray, spacing, origin) -> np.ndarray:
     return aff
 
 
-def stem(path: Path) -> str:
-    n = path.name
-    for suf in (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd", ".json", ".raw", ".zip", ".dcm"):
-        if n.lower().endswith(suf) and len(n) > len(suf):
-            return n[: -len(suf)]
-    return n
-
-
 def ras_to_lps(affine_ras: np.ndarray) -> np.ndarray:
     return RAS_TO_LPS @ np.asarray(affine_ras, float)
 
 
 __all__ = [
     "check_dims", "check_numeric_dtype", "check_payload", "to_volume_dtype", "guess_modality",
-    "normalize_modality", "finish", "affine_from", "stem", "ras_to_lps", "orientation_code", "nib",
+    "normalize_modality", "finish", "affine_from", "ras_to_lps", "orientation_code", "nib",
 ]

@@ -86,6 +86,11 @@ def is_dicom_file(path: Path) -> bool:
         return False
 
 
+def load_dicom_file(path: Path, name: str) -> Volume:
+    """One DICOM file (a single-slice series or a multi-frame image)."""
+    return load_dicom([path], name)
+
+
 def load_dicom(paths: list[Path] | Path, name: str) -> Volume:
     if isinstance(paths, Path):
         where = paths.name or str(paths)

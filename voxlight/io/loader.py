@@ -1,4 +1,4 @@
-"""Dispatch by path: folder / .zip / file extension -> the format reader."""
+"""Dispatch by path: folder / .zip / file suffix -> the format's reader (voxlight/io/formats.py)."""
 from __future__ import annotations
 
 import json
@@ -10,36 +10,15 @@ import zipfile
 from pathlib import Path, PurePosixPath
 
 from ..volume import Volume, VolumeError
-from ._common import stem
+from . import formats
 
-SUPPORTED = (
-    "DICOM series (folder or .zip)", ".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd",
-    ".json (+ .raw)", ".raw (+ same-named .json)", ".zip of any of these",
-)
+SUPPORTED = ("DICOM series (folder or .zip)",) + tuple(
+    s + (" (+ companions)" if f.companions and f.primary else "") for f in formats.FORMATS if f.name != "dicom"
+    for s in f.suffixes) + (".zip of any of these",)
 
 # Extracted size limit of a .zip (zip-bomb guard).
 ZIP_MAX_BYTES = 8 << 30
 ZIP_MAX_MEMBERS = 100_000
-
-_PRIMARY = (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd")
-
-
-def _kind(p: Path) -> str | None:
-    n = p.name.lower()
-    if n.endswith((".nii.gz", ".nii")):
-        return "nifti"
-    if n.endswith((".nrrd", ".nhdr")):
-        return "nrrd"
-    if n.endswith((".mha", ".mhd")):
-        return "metaimage"
-    if n.endswith(".json"):
-        return "rawjson"
-    if n.endswith(".raw"):
-        return "raw"
-    if n.endswith(".zip"):
-        return "zip"
-    return None
-
 
 def _is_sidecar(p: Path) -> bool:
     """A .json that describes raw voxels (not any metadata file)."""
@@ -63,8 +42,9 @@ def _find_primary(folder: Path, where: str) -> Path | None:
             if n.startswith("."):
                 continue
             p = Path(root) / n
-            low = n.lower()
-            if low.endswith(_PRIMARY) or (low.endswith(".json") and _is_sidecar(p)):
+            fmt = formats.format_of(n)
+            # a .json is a volume only when it describes raw voxels (not any metadata file)
+            if fmt is not None and fmt.primary and (fmt.name != "raw+json" or _is_sidecar(p)):
                 cands.append(p)
     if len(cands) > 1:
         shown = ", ".join(sorted(str(c.relative_to(folder)) for c in cands)[:5])
@@ -130,26 +110,16 @@ def _load_folder(folder: Path, name: str, where: str) -> Volume:
 
 
 def _load_file(p: Path, name: str) -> Volume:
-    kind = _kind(p)
-    if kind == "nifti":
-        from .nifti import load_nifti
-        return load_nifti(p, name)
-    if kind == "nrrd":
-        from .nrrd_io import load_nrrd
-        return load_nrrd(p, name)
-    if kind == "metaimage":
-        from .metaimage import load_metaimage
-        return load_metaimage(p, name)
-    if kind in ("rawjson", "raw"):
-        from .rawjson import load_rawjson
-        return load_rawjson(p, name)
-    if kind == "zip":
+    if p.name.lower().endswith(formats.ZIP_SUFFIX):
         with tempfile.TemporaryDirectory(prefix="voxlight-zip-") as tmp:
             _extract_zip(p, Path(tmp))
             return _load_folder(Path(tmp), name, p.name)
-    # .dcm or no/unknown extension: a single DICOM file?
+    fmt = formats.format_of(p.name)
+    if fmt is not None:
+        return fmt.load(p, name)
+    # no or an unknown suffix: a single DICOM file?
     from .dicom import _read_header, load_dicom
-    if p.suffix.lower() == ".dcm" or _read_header(p) is not None:
+    if _read_header(p) is not None:
         return load_dicom([p], name)
     raise VolumeError(
         f"{p.name}: unknown file type / extension {p.suffix or '(none)'!r}; supported: " + ", ".join(SUPPORTED)
@@ -168,7 +138,7 @@ def load_volume(path: str | os.PathLike, name: str | None = None) -> Volume:
         raise VolumeError(f"not a path: {path!r}") from None
     if not p.exists():
         raise VolumeError(f"{p}: no such file or folder")
-    vname = name or (stem(p) if p.is_file() else p.name) or "volume"
+    vname = name or (formats.stem(p.name) if p.is_file() else p.name) or "volume"
     try:
         if p.is_dir():
             return _load_folder(p, vname, p.name or str(p))
