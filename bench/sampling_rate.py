@@ -37,7 +37,7 @@ def _run(ctx, prog, dims, samples, repeat) -> float:
 
 def sampling_rate(ctx, programs, vgpu, tf=None, grid: int = 96, samples: int = 64, repeat: int = 3) -> dict:
     """{"trilinear_samples_per_s": .., "tf_samples_per_s": .. (with tf)} for vgpu's value texture."""
-    from voxlight.gpu.illumination.passes import set_uniform
+    from voxlight.gpu.shaderlib import set_uniform
 
     dims = tuple(int(max(1, round(grid * s / max(vgpu.shape)))) for s in vgpu.shape)
     out = ctx.texture3d(dims, 1, dtype="f4")

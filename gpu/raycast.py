@@ -10,7 +10,7 @@ import moderngl
 from ..camera import direction_from_angles
 from ..modes import MODES
 from ..request import RenderRequest
-from .shaderlib import ProgramCache
+from .shaderlib import ProgramCache, set_uniform
 from .volume_gpu import VolumeGPU
 
 COMPOSITES = {"dvr": 0, "mip": 1, "average": 2}
@@ -20,12 +20,6 @@ GRADIENT_SCALE = 8.0  # |grad| of 1/8 normalised units per mm saturates the stor
 # job runs inside the call), so between bands the render thread lets go of
 # it: the service's event loop can accept and answer requests while a large
 # frame renders.  The work-group shape is RendererConfig.raycast_local_size.
-
-def set_uniform(program, name: str, value) -> None:
-    """Set a uniform if the compiler kept it (unused ones are optimised away)."""
-    if name in program:
-        program[name].value = value
-
 
 class GradientPass:
     """Per-volume gradient texture (RGBA8: normal + magnitude), built once."""

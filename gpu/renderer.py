@@ -55,10 +55,6 @@ class _Resident:
         return n
 
 
-class UnknownVolume(KeyError):
-    pass
-
-
 @dataclass
 class _Stats:
     frames: int = 0
@@ -118,7 +114,7 @@ class Renderer:
     def _resident(self, key: str) -> _Resident:
         res = self._volumes.get(key)
         if res is None:
-            raise UnknownVolume(key)
+            raise KeyError(f"no volume {key!r} was added to this renderer")
         self._volumes.move_to_end(key)
         if res.gpu is None:
             res.gpu = VolumeGPU(self.ctx, res.volume)

@@ -21,6 +21,8 @@ COMMON_DEFINES = {"TF_TABLE_SIZE": 1024, "PREINT_SIZE": 256}
 # The shading modes' MODE_<NAME> constants, from the table in voxlight/modes.py.
 MODE_DEFINES = shader_constants()
 _INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$')
+# `uniform <type> name[N], other;` (layout and memory qualifiers before `uniform` are fine)
+_UNIFORM = re.compile(r"\buniform\s+\w+\s+([^;{]+);")
 
 
 class ShaderError(RuntimeError):
@@ -78,6 +80,30 @@ def _explain(exc: Exception, files: list[str]) -> ShaderError:
     return ShaderError(re.sub(r"\b(\d+)[:(](\d+)\)?", sub, text))
 
 
+def declared_uniforms(source: str) -> frozenset[str]:
+    """The uniform names a program's source declares (in any #if branch)."""
+    names = set()
+    for decl in _UNIFORM.findall(re.sub(r"//[^\n]*", "", source)):
+        for part in decl.split(","):
+            names.add(part.split("[")[0].split("=")[0].strip())
+    return frozenset(n for n in names if n)
+
+
+def set_uniform(program, name: str, value) -> None:
+    """Set a uniform of a ProgramCache program.  One its source declares but the compiler
+    optimised away (unused in this variant) is skipped; a name the source does not declare
+    at all is a bug and raises ShaderError (GPU errors are loud)."""
+    try:
+        member = program[name]
+    except KeyError:
+        declared = (program.extra or {}).get("uniforms", frozenset())
+        if name not in declared:
+            raise ShaderError(f"the program ({(program.extra or {}).get('name', '?')}) declares no uniform "
+                              f"{name!r}") from None
+        return
+    member.value = value
+
+
 class ProgramCache:
     """Compiled programs per context, keyed by (sources, defines)."""
 
@@ -94,19 +120,7 @@ class ProgramCache:
                 prog = self.ctx.compute_shader(src)
             except Exception as exc:
                 raise _explain(exc, files) from exc
-            self._programs[key] = prog
-        return prog
-
-    def program(self, vertex: str, fragment: str, defines: dict | None = None) -> moderngl.Program:
-        key = ("program", vertex, fragment, tuple(sorted((defines or {}).items())))
-        prog = self._programs.get(key)
-        if prog is None:
-            vsrc, vfiles = preprocess(vertex, defines)
-            fsrc, ffiles = preprocess(fragment, defines)
-            try:
-                prog = self.ctx.program(vertex_shader=vsrc, fragment_shader=fsrc)
-            except Exception as exc:
-                raise _explain(exc, vfiles + ffiles) from exc
+            prog.extra = {"name": name, "uniforms": declared_uniforms(src)}
             self._programs[key] = prog
         return prog
 

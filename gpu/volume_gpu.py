@@ -79,9 +79,6 @@ class VolumeGPU:
         """Value range (physical units) over which filtered table lookups spread opacity."""
         return 2.0 * (self.vmax - self.vmin) / (min(PREINT_SIZE, TF_TABLE_SIZE) - 1)
 
-    def normalise(self, value: float) -> float:
-        return (value - self.vmin) / (self.vmax - self.vmin)
-
     # --- TF-dependent textures ----------------------------------------
     def tf_textures(self, tf) -> TFTextures:
         """The TF's lookup and pre-integration tables and skip-block occupancy, cached."""

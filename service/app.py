@@ -15,25 +15,20 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 import anyio
-from fastapi import Depends, FastAPI, HTTPException, Request
-from fastapi.exceptions import RequestValidationError
+from fastapi import Depends, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 
 from .. import __version__
-from .deps import AppState, key_ok, require_api_key
+from . import errors
+from .deps import AppState, require_api_key
 from .metrics import Metrics
 from .middleware import REPLICA_HEADER, DrainRequestBody, ReplicaHeader
-from .routes import meta, render, volumes
-from .schemas import ParameterError
+from .routes import meta, render, viewer, volumes
 from .settings import Settings, get_settings, renderer_config
 from .store import VolumeStore
-from .worker import QueueFull, RenderWorker, Superseded, WorkerStopped
+from .worker import RenderWorker, WorkerStopped
 
 log = logging.getLogger("voxlight.service")
-STATIC = Path(__file__).resolve().parent / "static"
-STATIC_FILES = {"index.html": "text/html", "viewer.js": "text/javascript", "viewer.css": "text/css",
-                "favicon.svg": "image/svg+xml"}
 
 DESCRIPTION = """Direct volume rendering of CT and MR with local ambient occlusion, global
 shadows and first-order scattering, refined progressively.  Every frame answers
@@ -96,17 +91,6 @@ async def lifespan(app: FastAPI):
         await anyio.to_thread.run_sync(state.worker.stop)
 
 
-def _validation_detail(errors) -> str:
-    parts = []
-    for e in errors:
-        loc = [str(p) for p in e.get("loc", ()) if p not in ("query", "body", "path")]
-        where = ".".join(loc) or "request"
-        got = e.get("input")
-        suffix = "" if isinstance(got, (dict, list)) or got is None else f" (got {str(got)[:60]!r})"
-        parts.append(f"{where}: {e.get('msg', 'invalid')}{suffix}")
-    return "; ".join(parts)
-
-
 def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     """The application; `make_renderer` (a callable returning a `voxlight.renderer.Renderer`)
     replaces the GPU renderer, e.g. with the tests' numpy stand-in."""
@@ -147,76 +131,10 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     app.include_router(volumes.router, dependencies=auth)
     app.include_router(render.router, dependencies=auth)  # the WebSocket checks ?api_key= itself
 
-    replica_headers = {REPLICA_HEADER: settings.replica_name} if settings.replica_header else {}
-
-    @app.exception_handler(RequestValidationError)
-    async def _invalid(request: Request, exc: RequestValidationError):
-        return JSONResponse({"detail": _validation_detail(exc.errors())}, status_code=422)
-
-    @app.exception_handler(ParameterError)
-    async def _bad_param(request: Request, exc: ParameterError):
-        return JSONResponse({"detail": str(exc)}, status_code=422)
-
-    @app.exception_handler(QueueFull)
-    async def _full(request: Request, exc: QueueFull):
-        return JSONResponse({"detail": f"{exc}; retry shortly"}, status_code=503,
-                            headers={"Retry-After": "1"})
-
-    @app.exception_handler(Superseded)
-    async def _superseded(request: Request, exc: Superseded):
-        return JSONResponse({"detail": str(exc)}, status_code=409)
-
-    @app.exception_handler(WorkerStopped)
-    async def _stopped(request: Request, exc: WorkerStopped):
-        return JSONResponse({"detail": str(exc)}, status_code=503, headers={"Retry-After": "5"})
-
-    @app.exception_handler(ValueError)
-    async def _value(request: Request, exc: ValueError):  # the renderer's own checks of a request
-        return JSONResponse({"detail": str(exc)}, status_code=422)
-
-    @app.exception_handler(Exception)
-    async def _internal(request: Request, exc: Exception):
-        log.error("internal error on %s %s: %s", request.method, request.url.path, type(exc).__name__,
-                  exc_info=exc)
-        # answered outside the middleware stack, so the replica header is added here
-        return JSONResponse({"detail": f"internal error ({type(exc).__name__}); see the service log"},
-                            status_code=500, headers=replica_headers)
-
-    # --- the viewer (also behind the key; it may come as ?api_key= and is then kept in a cookie)
-    def _viewer_auth(request: Request) -> None:
-        if settings.api_key and not (key_ok(request, settings) or
-                                     request.cookies.get("voxlight_api_key") == settings.api_key):
-            raise HTTPException(401, "missing or wrong API key")
-
-    @app.get("/", include_in_schema=False)
-    async def index(request: Request):
-        try:
-            _viewer_auth(request)
-        except HTTPException:
-            return HTMLResponse(_KEY_FORM, status_code=401)
-        resp = FileResponse(STATIC / "index.html", media_type="text/html",
-                            headers={"Cache-Control": "no-cache"})
-        given = request.query_params.get("api_key")
-        if settings.api_key and given:
-            resp.set_cookie("voxlight_api_key", given, httponly=True, samesite="strict")
-        return resp
-
-    @app.get("/static/{name}", include_in_schema=False)
-    async def static(name: str, request: Request):
-        _viewer_auth(request)
-        if name not in STATIC_FILES or not (STATIC / name).is_file():
-            raise HTTPException(404, f"no static file {name!r}")
-        return FileResponse(STATIC / name, media_type=STATIC_FILES[name],
-                            headers={"Cache-Control": "no-cache"})
-
+    # the 500 answer is made outside the middleware stack, so it carries the replica header itself
+    errors.install(app, {REPLICA_HEADER: settings.replica_name} if settings.replica_header else {})
+    app.include_router(viewer.router)
     return app
-
-
-_KEY_FORM = """<!doctype html><meta charset="utf-8"><title>voxlight: API key</title>
-<body style="font:16px system-ui;background:#111;color:#ddd;padding:3em">
-<h1>voxlight</h1><p>This service needs an API key.</p>
-<form method="get" action="./"><input name="api_key" type="password" placeholder="API key" autofocus>
-<button>Open the viewer</button></form></body>"""
 
 
 def run(settings: Settings | None = None, **overrides) -> None:

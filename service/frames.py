@@ -12,12 +12,12 @@ from dataclasses import dataclass
 
 import anyio
 
+from ..encode import MEDIA_TYPES
 from ..request import RefinementState
 from .schemas import RenderParams, to_request
 from .store import VolumeRecord
 from .worker import RenderJob
 
-MEDIA_TYPES = {"png": "image/png", "jpeg": "image/jpeg", "webp": "image/webp"}
 TIMING_ORDER = ("queue", "illumination", "raycast", "readback", "encode", "total")
 
 

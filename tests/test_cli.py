@@ -70,3 +70,19 @@ def test_context_failure_names_the_problem():
 
     with pytest.raises(GPUUnavailable, match="no-such-backend"):
         create_context(backend="no-such-backend")
+
+
+def test_exit_codes_say_what_failed(tmp_path):
+    from voxlight.cli import EXIT_NO_GPU, EXIT_SERVICE, EXIT_USAGE
+    from service_process import free_port
+
+    assert voxlight("render", "demo", "-o", "x.png", "--mode", "xray", check=False).returncode == EXIT_USAGE
+    assert voxlight("render", "demo", "-o", "x.png", "--lao-directions", "0", check=False).returncode == EXIT_USAGE
+    down = voxlight("render", "demo", "-o", tmp_path / "x.png", "--server", f"http://127.0.0.1:{free_port()}",
+                    check=False)
+    assert down.returncode == EXIT_SERVICE and "cannot reach" in down.stderr
+    import os
+    env = {**os.environ, "VOXLIGHT_GL_BACKEND": "no-such-backend"}
+    proc = subprocess.run([sys.executable, "-m", "voxlight.cli", "render", "demo", "-o", str(tmp_path / "y.png"),
+                           "--size", "32x32"], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == EXIT_NO_GPU and "no-such-backend" in proc.stderr and "Traceback" not in proc.stderr

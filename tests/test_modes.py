@@ -79,3 +79,17 @@ def test_the_bake_keys_list_every_intensity_mode_light_reads():
     read = set(re.findall(r"\bu_(\w+)", body))
     assert read and read <= set(BAKED_INTENSITIES), read - set(BAKED_INTENSITIES)
     assert set(BAKED_INTENSITIES) <= set(Shading.__dataclass_fields__)
+
+
+def test_set_uniform_skips_optimised_out_uniforms_and_refuses_unknown_ones(renderer):
+    from voxlight.gpu.shaderlib import ShaderError, declared_uniforms, set_uniform
+
+    prog = renderer.programs.compute("mode_probe.comp", {"SHADING_MODE": MODES["lao"].number})
+    assert "u_scattering" not in prog and "u_scattering" in prog.extra["uniforms"]
+    set_uniform(prog, "u_scattering", 1.0)  # declared, unused by `lao`: optimised away, skipped
+    set_uniform(prog, "u_lao_gain", 2.0)
+    assert prog["u_lao_gain"].value == 2.0
+    with pytest.raises(ShaderError, match="u_lao_gian"):
+        set_uniform(prog, "u_lao_gian", 2.0)  # a typo is a bug, not a skipped uniform
+    assert declared_uniforms("uniform vec4 u_a[64], u_b; // uniform float u_c;\nlayout(r8) uniform image3D u_d;") \
+        == {"u_a", "u_b", "u_d"}

@@ -91,7 +91,6 @@ def test_converted_preset_matches_xml(name):
     assert tf.diffuse == float(vp.get("diffuse"))
     assert tf.specular == float(vp.get("specular"))
     assert tf.specular_power == float(vp.get("specularPower"))
-    assert tf.shade == (vp.get("shade") != "0")
 
 
 def test_ct_bone_known_points():

@@ -66,7 +66,10 @@ ALPHA_CLAMP = 0.999
 _SIGMA_MAX = -math.log1p(-ALPHA_CLAMP)
 
 _SHADING_DEFAULTS = {"ambient": 0.2, "diffuse": 0.8, "specular": 0.2, "specular_power": 10.0}
-_JSON_KEYS = {"name", "points", "shade", *_SHADING_DEFAULTS}
+# "shade" is 3D Slicer's on/off flag for shading; here the mode decides, so it is accepted
+# (Slicer's exports carry it) and ignored.
+_IGNORED_JSON_KEYS = {"shade"}
+_JSON_KEYS = {"name", "points", *_IGNORED_JSON_KEYS, *_SHADING_DEFAULTS}
 
 
 class TransferFunctionError(ValueError):
@@ -106,12 +109,10 @@ def _fmt(row) -> str:
 class TransferFunction:
     """Immutable piecewise-linear RGBA transfer function (alpha per mm)."""
 
-    __slots__ = ("points", "name", "ambient", "diffuse", "specular", "specular_power", "shade",
-                 "_key", "_sparse")
+    __slots__ = ("points", "name", "ambient", "diffuse", "specular", "specular_power", "_key", "_sparse")
 
     def __init__(self, points, *, name: str | None = None, ambient: float = 0.2,
-                 diffuse: float = 0.8, specular: float = 0.2, specular_power: float = 10.0,
-                 shade: bool = True) -> None:
+                 diffuse: float = 0.8, specular: float = 0.2, specular_power: float = 10.0) -> None:
         pts = _validate_points(points)
         set_ = object.__setattr__
         set_(self, "points", pts)
@@ -124,9 +125,6 @@ class TransferFunction:
                     or not math.isfinite(float(value)) or float(value) < 0:
                 raise TransferFunctionError(f"{field} must be a finite number >= 0, got {value!r}")
             set_(self, field, float(value))
-        if not isinstance(shade, (bool, np.bool_, int)):
-            raise TransferFunctionError(f"shade must be true or false, got {shade!r}")
-        set_(self, "shade", bool(shade))
         rounded = np.round(pts, 6) + 0.0  # + 0.0 turns -0.0 into 0.0
         digest = hashlib.sha1(np.ascontiguousarray(rounded, dtype="<f8").tobytes()).hexdigest()
         set_(self, "_key", digest[:16])
@@ -144,8 +142,7 @@ class TransferFunction:
         return self._key
 
     def _identity(self) -> tuple:
-        return (self._key, self.name, self.ambient, self.diffuse, self.specular,
-                self.specular_power, self.shade)
+        return (self._key, self.name, self.ambient, self.diffuse, self.specular, self.specular_power)
 
     def __eq__(self, other) -> bool:
         if not isinstance(other, TransferFunction):
@@ -164,7 +161,7 @@ class TransferFunction:
     @classmethod
     def from_json(cls, obj: dict) -> "TransferFunction":
         """From ``{"points": [[value, r, g, b, alpha], ...]}`` plus optional
-        "name", "ambient", "diffuse", "specular", "specular_power", "shade"."""
+        "name", "ambient", "diffuse", "specular", "specular_power" (and Slicer's "shade", ignored)."""
         if not isinstance(obj, dict):
             raise TransferFunctionError(
                 f'a transfer function must be a JSON object with "points", got {type(obj).__name__}')
@@ -175,7 +172,7 @@ class TransferFunction:
                 f"allowed: {', '.join(sorted(_JSON_KEYS))}")
         if "points" not in obj:
             raise TransferFunctionError('a transfer function needs "points": [[value, r, g, b, alpha], ...]')
-        kwargs = {k: obj[k] for k in (*_SHADING_DEFAULTS, "name", "shade") if k in obj}
+        kwargs = {k: obj[k] for k in (*_SHADING_DEFAULTS, "name") if k in obj}
         return cls(obj["points"], **kwargs)
 
     def to_json(self) -> dict:
@@ -184,7 +181,7 @@ class TransferFunction:
             out["name"] = self.name
         out["points"] = [[float(v) for v in row] for row in self.points]
         out.update(ambient=self.ambient, diffuse=self.diffuse, specular=self.specular,
-                   specular_power=self.specular_power, shade=self.shade)
+                   specular_power=self.specular_power)
         return out
 
     # --- evaluation -------------------------------------------------------

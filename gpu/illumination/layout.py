@@ -82,10 +82,6 @@ class TargetGroup:
         cx, cy, cz = self.interior
         return self.count * cx * cy * cz
 
-    @property
-    def apron_items(self) -> int:
-        return self.items - self.interior_items
-
     def packed(self) -> np.ndarray:
         """The table's texels (count, 4) uint32."""
         o2 = np.rint(2.0 * self.origin_stride[:, :3].astype(np.float64)) + 16

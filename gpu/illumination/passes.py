@@ -51,19 +51,10 @@ import moderngl
 import numpy as np
 
 from ...cache_keys import IlluminationConfig
-from ..shaderlib import ProgramCache
+from ..shaderlib import ProgramCache, set_uniform
 from .layout import CHUNK, MAX_DISPATCH, Layout
 
 EMIT_THRESHOLD = IlluminationConfig().emission_threshold
-
-
-def set_uniform(prog, name: str, value) -> None:
-    """Set a uniform if the program kept it (the compiler drops unused ones)."""
-    try:
-        member = prog[name]
-    except KeyError:
-        return
-    member.value = value
 
 
 TARGET_UNIT = 15  # texture unit of the target table (clear of every pass's inputs)

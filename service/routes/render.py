@@ -169,11 +169,17 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
                     if arrived.is_set():
                         break
                     continue
-                except (ParameterError, ValueError) as exc:
+                except ParameterError as exc:
                     await websocket.send_json({"type": "error", "detail": str(exc)})
                     break
                 except WorkerStopped as exc:
                     await websocket.send_json({"type": "error", "detail": str(exc)})
+                    await websocket.close(code=1011)
+                    return
+                except Exception as exc:  # noqa: BLE001 - a bug: say so, log it, close
+                    log.error("internal error on the viewer socket: %s", type(exc).__name__, exc_info=exc)
+                    await websocket.send_json({"type": "error", "detail": f"internal error "
+                                                                          f"({type(exc).__name__}); see the service log"})
                     await websocket.close(code=1011)
                     return
                 status = frame.status()

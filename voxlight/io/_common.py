@@ -10,7 +10,6 @@ has x towards Left, y towards Posterior and z towards Superior.
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import numpy as np
 import nibabel as nib

@@ -83,7 +83,6 @@ def convert_property(vp: ET.Element) -> dict:
         rows.append([round(float(x), 6), round(r, 6), round(g, 6), round(b, 6), round(a, 6)])
     return {
         "points": rows,
-        "shade": vp.get("shade", "1") != "0",
         "ambient": float(vp.get("ambient", 0.2)),
         "diffuse": float(vp.get("diffuse", 0.8)),
         "specular": float(vp.get("specular", 0.2)),
@@ -116,7 +115,7 @@ def main(argv: list[str]) -> int:
     items = list(doc["presets"].items())
     for k, (name, p) in enumerate(items):
         lines.append(f"    {json.dumps(name)}: {{")
-        for key in ("shade", "ambient", "diffuse", "specular", "specular_power"):
+        for key in ("ambient", "diffuse", "specular", "specular_power"):
             lines.append(f"      {json.dumps(key)}: {json.dumps(p[key])},")
         lines.append('      "points": [')
         pts = [f"        {json.dumps(row)}" for row in p["points"]]

@@ -1,0 +1,58 @@
+"""How errors become answers: every client error a JSON {"detail": ...} with its
+4xx, the render path's QueueFull / Superseded / WorkerStopped as 503 / 409 / 503,
+and anything else a 500 that names only the exception type (the log has the
+rest).  There is deliberately no catch-all for ValueError: a bug must not look
+like a client error; the request's own checks raise ParameterError."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from .schemas import ParameterError
+from .worker import QueueFull, Superseded, WorkerStopped
+
+log = logging.getLogger("voxlight.service")
+
+
+def validation_detail(errors) -> str:
+    parts = []
+    for e in errors:
+        loc = [str(p) for p in e.get("loc", ()) if p not in ("query", "body", "path")]
+        where = ".".join(loc) or "request"
+        got = e.get("input")
+        suffix = "" if isinstance(got, (dict, list)) or got is None else f" (got {str(got)[:60]!r})"
+        parts.append(f"{where}: {e.get('msg', 'invalid')}{suffix}")
+    return "; ".join(parts)
+
+
+def install(app: FastAPI, internal_error_headers: dict[str, str] | None = None) -> None:
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError):
+        return JSONResponse({"detail": validation_detail(exc.errors())}, status_code=422)
+
+    @app.exception_handler(ParameterError)
+    async def _bad_param(request: Request, exc: ParameterError):
+        return JSONResponse({"detail": str(exc)}, status_code=422)
+
+    @app.exception_handler(QueueFull)
+    async def _full(request: Request, exc: QueueFull):
+        return JSONResponse({"detail": f"{exc}; retry shortly"}, status_code=503, headers={"Retry-After": "1"})
+
+    @app.exception_handler(Superseded)
+    async def _superseded(request: Request, exc: Superseded):
+        return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(WorkerStopped)
+    async def _stopped(request: Request, exc: WorkerStopped):
+        return JSONResponse({"detail": str(exc)}, status_code=503, headers={"Retry-After": "5"})
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception):
+        log.error("internal error on %s %s: %s", request.method, request.url.path, type(exc).__name__,
+                  exc_info=exc)
+        return JSONResponse({"detail": f"internal error ({type(exc).__name__}); see the service log"},
+                            status_code=500, headers=internal_error_headers or {})

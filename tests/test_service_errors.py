@@ -1,0 +1,52 @@
+"""In-process app with the numpy stand-in renderer: client errors are 4xx naming the
+problem, a bug inside the renderer is a 500 (never a 422 that blames the client),
+and the service keeps serving."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from fake_renderer import FakeRenderer
+from voxlight.service.app import create_app
+from voxlight.service.settings import Settings
+from voxlight.volume import Volume
+
+
+class Buggy(FakeRenderer):
+    def render(self, key, request):
+        if request.seed == 13:
+            raise ValueError("an internal check failed")
+        return super().render(key, request)
+
+
+@pytest.fixture()
+def client(tmp_path):
+    app = create_app(Settings(data_dir=tmp_path / "data", demo=False, idle_refine=False), make_renderer=Buggy)
+    with TestClient(app, raise_server_exceptions=False) as c:
+        app.state.voxlight.store.add_demo(Volume(np.zeros((8, 8, 8), np.int16) - 1000, (1.0, 1.0, 1.0), "CT"))
+        yield c
+
+
+def test_a_renderer_bug_is_a_500_not_a_client_error(client):
+    ok = client.get("/volumes/demo/render", params={"width": 32, "height": 32})
+    assert ok.status_code == 200 and ok.headers["content-type"] == "image/png"
+    bug = client.get("/volumes/demo/render", params={"width": 32, "height": 32, "seed": 13})
+    assert bug.status_code == 500 and bug.json()["detail"] == "internal error (ValueError); see the service log"
+    assert client.get("/volumes/demo/render", params={"width": 32, "height": 32}).status_code == 200
+
+
+def test_parameter_errors_stay_422(client):
+    r = client.get("/volumes/demo/render", params={"width": 3000, "height": 32})
+    assert r.status_code == 422 and "at most 2048" in r.json()["detail"]
+    r = client.post("/volumes/demo/render", json={"width": 32, "height": 32, "tf": {"points": [[0, 1]]}})
+    assert r.status_code == 422 and "transfer function" in r.json()["detail"]
+
+
+def test_the_viewer_lists_modes_and_formats_from_the_api(client):
+    page = client.get("/")
+    assert page.status_code == 200 and "viewer.js" in page.text
+    js = client.get("/static/viewer.js").text
+    assert 'api("modes")' in js and 'api("formats")' in js
+    assert client.get("/static/nope.js").status_code == 404
