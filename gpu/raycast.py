@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import time
+from dataclasses import fields
 
 import numpy as np
 import moderngl
 
 from ..camera import direction_from_angles
 from ..modes import MODES
-from ..request import RenderRequest
+from ..request import RenderRequest, Shading
 from .shaderlib import ProgramCache, set_uniform
 from .volume_gpu import VolumeGPU
 
@@ -106,7 +107,6 @@ class RaycastPass:
 
         w, h = request.width, request.height
         rays = request.camera.rays(vgpu.extent_mm, w, h)
-        s = request.shading
         values = {
             "u_size": (w, h),
             "u_extent_mm": tuple(float(e) for e in vgpu.extent_mm),
@@ -127,9 +127,8 @@ class RaycastPass:
             "u_background": tuple(float(c) for c in request.background),
             "u_light_world": tuple(float(v) for v in direction_from_angles(request.light_azimuth,
                                                                              request.light_elevation)),
-            "u_ambient": s.ambient, "u_diffuse": s.diffuse, "u_specular": s.specular,
-            "u_shininess": s.shininess, "u_light_intensity": s.light_intensity,
-            "u_scattering": s.scattering, "u_emission": s.emission, "u_lao_gain": s.lao_gain,
+            # every per-frame intensity is the uniform u_<field> (shaders/include/shading.glsl)
+            **{f"u_{f.name}": float(getattr(request.shading, f.name)) for f in fields(Shading)},
         }
         for name, value in values.items():
             set_uniform(prog, name, value)
