@@ -38,7 +38,7 @@ def assert_image_close(name: str, image: np.ndarray, mean_tol: float = 1.5, p99_
 def assert_images_close(name: str, ref: np.ndarray, image: np.ndarray, mean_tol: float = 1.5,
                         p99_tol: float = 24.0) -> None:
     """Compare two (h, w, c) uint8 images with the same tolerance (e.g. one frame from two replicas)."""
-    from voxlight.gpu.encode import write_image
+    from voxlight.encode import write_image
 
     assert ref.shape == image.shape, f"{name}: shape {image.shape} != reference {ref.shape}"
     diff = np.abs(ref.astype(np.int16) - image.astype(np.int16)).max(axis=2)

@@ -147,7 +147,7 @@ def phantom_nifti(path: Path, seed: int) -> Path:
 
 
 def decode(body: bytes, tmp: Path) -> np.ndarray:
-    from voxlight.gpu.encode import read_image
+    from voxlight.encode import read_image
 
     f = tmp / f"frame-{time.monotonic_ns()}.png"
     f.write_bytes(body)

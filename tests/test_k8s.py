@@ -236,13 +236,16 @@ def test_autoscaler_on_an_exported_metric(objects):
 
 
 def test_operations_section_names_every_setting_and_metric():
-    """deploy/README.md documents every setting and every metric the service has."""
+    """deploy/README.md documents every metric the service has, and every setting through the
+    settings reference (docs/settings.md, generated from Settings: tests/test_settings.py)."""
     from voxlight.service.metrics import Metrics
     from voxlight.service.settings import Settings
 
     text = (ROOT / "deploy" / "README.md").read_text()
+    assert "docs/settings.md" in text
+    reference = (ROOT / "docs" / "settings.md").read_text()
     for name in Settings.model_fields:
-        assert f"`VOXLIGHT_{name.upper()}`" in text, name
+        assert f"`VOXLIGHT_{name.upper()}`" in reference, name
     for line in Metrics().render().decode().splitlines():
         if line.startswith("# TYPE "):
             assert f"`{line.split()[2]}`" in text, line

@@ -33,7 +33,7 @@ import numpy as np
 
 from ...cache_keys import CacheKey, IlluminationConfig, LAOKey, ScatterKey, ShadowKey, StatePlan, plan_state
 from ...request import IlluminationParams, RefinementState
-from ..shaderlib import ProgramCache
+from ..shaderlib import ProgramCache, set_uniform
 from . import passes
 from .layout import Layout, atlas_layout, dense_layout
 from .sphere import direction_set, henyey_greenstein
@@ -425,7 +425,7 @@ class IlluminationState:
 
     def bind(self, program, first_unit: int) -> int:
         """Bind the textures to units first_unit.. and set illumination.glsl's uniforms; next free unit."""
-        set_u = passes.set_uniform
+        set_u = set_uniform
         unit = first_unit
         for e in self._parts():
             e.check()

@@ -31,6 +31,7 @@ import numpy as np
 
 from ...cache_keys import BakedKey
 from ...modes import MODES
+from ..shaderlib import set_uniform
 from . import passes
 from .layout import dense_layout
 
@@ -71,7 +72,7 @@ class CombinedIllumination:
         """Run a bake program (illum_combine / illum_prelit) over `layout`'s cells into `tex`."""
         state.bind(prog, first_unit)
         for name in BAKED_INTENSITIES:
-            passes.set_uniform(prog, f"u_{name}", float(getattr(shading, name)))
+            set_uniform(prog, f"u_{name}", float(getattr(shading, name)))
         tex.bind_to_image(0, read=False, write=True)
         passes.dispatch(prog, layout, span=span)
 
@@ -132,8 +133,8 @@ class CombinedIllumination:
         total = layout.groups[0].interior_items
         prog = self.programs.compute("illum_prelit.comp", {**state.defines(), "SHADING_MODE": MODES[mode].number})
         state.vgpu.texture.use(0)
-        passes.set_uniform(prog, "u_volume", 0)
-        passes.set_uniform(prog, "u_inv_light_scale", 1.0 / scale)
+        set_uniform(prog, "u_volume", 0)
+        set_uniform(prog, "u_inv_light_scale", 1.0 / scale)
         t0 = time.perf_counter()
         while done < total:
             span = (done, total) if budget_ms is None else (done, done + PRELIT_SLICE_ITEMS)
