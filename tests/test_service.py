@@ -311,7 +311,9 @@ def test_stream_ends_with_a_converged_frame(client):
 
 @needs_illumination
 def test_refines_until_converged_and_stream(client):
-    p = {**SMALL, "mode": "lao", "lao_directions": 8, "lao_radius_mm": 11.0, "session": "refine"}
+    # enough directions that one frame's refinement budget (250 ms) cannot do them all on a quiet
+    # machine either (8 could: the test then saw a single converged frame)
+    p = {**SMALL, "mode": "lao", "lao_directions": 128, "lao_radius_mm": 11.0, "session": "refine"}
     steps, conv = [], False
     for _ in range(100):
         r = client.get("/volumes/demo/render", params=p)
