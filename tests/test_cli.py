@@ -82,6 +82,10 @@ def test_exit_codes_say_what_failed(tmp_path):
                     check=False)
     assert down.returncode == EXIT_SERVICE and "cannot reach" in down.stderr
     import os
+    bad = subprocess.run([sys.executable, "-m", "voxlight.cli", "render", "demo", "-o", str(tmp_path / "z.png")],
+                         capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "VOXLIGHT_RAYCAST_LOCAL_SIZE": "huge"})
+    assert bad.returncode == EXIT_USAGE and "VOXLIGHT_RAYCAST_LOCAL_SIZE" in bad.stderr, bad.stderr
     env = {**os.environ, "VOXLIGHT_GL_BACKEND": "no-such-backend"}
     proc = subprocess.run([sys.executable, "-m", "voxlight.cli", "render", "demo", "-o", str(tmp_path / "y.png"),
                            "--size", "32x32"], capture_output=True, text=True, timeout=300, env=env)

@@ -157,9 +157,10 @@ def main(argv: list[str] | None = None) -> int:
 def _classify(exc: Exception) -> tuple[int, str]:
     from pydantic import ValidationError
 
-    if isinstance(exc, ValidationError):
-        return EXIT_USAGE, "; ".join(f"--{'.'.join(map(str, e['loc'])).replace('_', '-')}: {e['msg']}"
-                                     for e in exc.errors())
+    if isinstance(exc, ValidationError):  # a frame flag, or a VOXLIGHT_* setting of the renderer
+        name = (lambda loc: f"VOXLIGHT_{loc.upper()}") if exc.title == "Settings" else \
+            (lambda loc: "--" + loc.replace("_", "-"))
+        return EXIT_USAGE, "; ".join(f"{name('.'.join(map(str, e['loc'])))}: {e['msg']}" for e in exc.errors())
     from .client import ServerError
     from .encode import EncodeError
 
