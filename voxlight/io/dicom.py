@@ -14,10 +14,15 @@ plugins (JPEG 2000, JPEG-LS, JPEG).
   a regular grid with axes row, col, normal, in-plane spacing and the median
   gap, covering the union of the slices.  Voxels that no slice covers get the
   series' minimum value.
+
+`load_dicom` is three steps that the DICOMweb fetch (voxlight.service.dicomweb)
+shares: `plan_series` checks and sorts the headers, `slice_pixels` decodes and
+rescales each slice, `build_volume` makes the LPS volume (resampling if needed).
 """
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -120,12 +125,71 @@ def load_dicom(paths: list[Path] | Path, name: str) -> Volume:
         if msc in image_classes:
             raise VolumeError(f"{f.name}: corrupt or truncated DICOM file (image without Rows/Columns)")
 
-    # Scouts/localizers sometimes share a series with the axial stack.
-    def _is_localizer(ds) -> bool:
-        it = ds.get("ImageType", [])
-        it = [str(x).upper() for x in (it if isinstance(it, (list, tuple, pydicom.multival.MultiValue)) else [it])]
-        return "LOCALIZER" in it
-    non_loc = [(f, ds) for f, ds in headers if not _is_localizer(ds)]
+    plan = plan_series([(f.name, ds) for f, ds in headers], where)
+    paths_by_label = {f.name: f for f, _ in headers}
+    stack = np.empty((plan.n, plan.rows, plan.cols), dtype=np.float32)
+    for k, (label, hdr) in enumerate(plan.items):
+        try:
+            ds = pydicom.dcmread(str(paths_by_label[label]), force=True)
+        except MemoryError:
+            raise VolumeError(f"{where}: volume too large for memory") from None
+        except Exception as e:
+            raise VolumeError(f"{label}: cannot read the DICOM file: {e} (truncated file)") from None
+        stack[k] = slice_pixels(ds, label, plan.rows, plan.cols, transfer_syntax=_transfer_syntax(hdr))
+    return build_volume(plan, stack, name)
+
+
+def _transfer_syntax(ds):
+    return getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None)
+
+
+def is_localizer(ds) -> bool:
+    """ImageType says LOCALIZER: a scout that sometimes shares a series with the axial stack."""
+    it = ds.get("ImageType", [])
+    it = [str(x).upper() for x in (it if isinstance(it, (list, tuple, pydicom.multival.MultiValue)) else [it])]
+    return "LOCALIZER" in it
+
+
+@dataclass
+class SeriesPlan:
+    """The slices of one series, checked and sorted along the slice normal, before any pixel is decoded.
+
+    `items` are (label, header) in stack order; `localizers` counts the scouts left out.
+    """
+
+    where: str
+    items: list
+    rows: int
+    cols: int
+    r: np.ndarray
+    c: np.ndarray
+    normal: np.ndarray
+    di: float
+    dj: float
+    pos: np.ndarray
+    s: np.ndarray
+    modality: str | None
+    localizers: int = 0
+
+    @property
+    def n(self) -> int:
+        return len(self.items)
+
+    @property
+    def voxels(self) -> int:
+        return self.n * self.rows * self.cols
+
+
+def plan_series(headers: list, where: str) -> SeriesPlan:
+    """Check that (label, dataset) headers form one stack of slices and sort them; raises VolumeError.
+
+    The datasets need only their header attributes (no pixel data): uploads read
+    them from the files, DICOMweb from the series' WADO-RS metadata.
+    """
+    if not headers:
+        raise VolumeError(f"{where}: no DICOM image found")
+    non_loc = [(f, ds) for f, ds in headers if not is_localizer(ds)]
+    localizers = len(headers) - len(non_loc) if non_loc else 0
     if non_loc:
         headers = non_loc
 
@@ -158,7 +222,7 @@ def load_dicom(paths: list[Path] | Path, name: str) -> Volume:
         raise VolumeError(f"{where}: invalid PixelSpacing {ps.tolist()}")
     for f, ds in headers[1:]:
         other = ds.get("PixelSpacing") or ds.get("ImagerPixelSpacing") or [1.0, 1.0]
-        if not np.allclose(_floats(other, 2, "PixelSpacing", f.name), ps, rtol=1e-4, atol=1e-5):
+        if not np.allclose(_floats(other, 2, "PixelSpacing", f), ps, rtol=1e-4, atol=1e-5):
             raise VolumeError(f"{where}: mixed series: slices have different PixelSpacing")
     dj, di = float(ps[0]), float(ps[1])  # row spacing (between rows), column spacing
 
@@ -171,12 +235,12 @@ def load_dicom(paths: list[Path] | Path, name: str) -> Volume:
         c = c - r * float(r @ c)
         c = c / np.linalg.norm(c)
         for f, ds in headers[1:]:
-            o = _floats(ds.ImageOrientationPatient, 6, "ImageOrientationPatient", f.name)
+            o = _floats(ds.ImageOrientationPatient, 6, "ImageOrientationPatient", f)
             o = np.concatenate([o[:3] / np.linalg.norm(o[:3]), o[3:] / np.linalg.norm(o[3:])])
             if np.max(np.abs(o - np.concatenate([r, c]))) > 1e-3:
                 raise VolumeError(f"{where}: mixed series: slices have different orientations (ImageOrientationPatient)")
         normal = np.cross(r, c)
-        pos = np.stack([_floats(ds.ImagePositionPatient, 3, "ImagePositionPatient", f.name) for f, ds in headers])
+        pos = np.stack([_floats(ds.ImagePositionPatient, 3, "ImagePositionPatient", f) for f, ds in headers])
         s = pos @ normal
         order = np.argsort(s, kind="stable")
     else:
@@ -198,31 +262,38 @@ def load_dicom(paths: list[Path] | Path, name: str) -> Volume:
             raise VolumeError(
                 f"{where}: mixed series: two slices at the same position (duplicate or multiple acquisitions)"
             )
-
-    # --- pixels -------------------------------------------------------------
-    stack = np.empty((n, rows, cols), dtype=np.float32)
-    for k, (f, hdr) in enumerate(headers):
-        ts = getattr(getattr(hdr, "file_meta", None), "TransferSyntaxUID", None)
-        try:
-            ds = pydicom.dcmread(str(f), force=True)
-            px = ds.pixel_array
-        except MemoryError:
-            raise VolumeError(f"{where}: volume too large for memory") from None
-        except Exception as e:
-            tsname = f"{ts.name} " if ts is not None and hasattr(ts, "name") else ""
-            raise VolumeError(
-                f"{f.name}: cannot decode DICOM pixel data ({tsname}{ts}): {e} "
-                f"(truncated file or missing decoder)"
-            ) from None
-        if px.shape != (rows, cols):
-            raise VolumeError(f"{f.name}: pixel data shape {px.shape} does not match Rows/Columns {(rows, cols)}")
-        slope = float(ds.get("RescaleSlope", 1) or 1)
-        inter = float(ds.get("RescaleIntercept", 0) or 0)
-        stack[k] = px.astype(np.float32) * np.float32(slope) + np.float32(inter)
-
     modality = str(first.get("Modality", "") or "").strip().upper() or None
+    return SeriesPlan(where, headers, rows, cols, r, c, normal, di, dj, pos, s, modality, localizers)
 
+
+def slice_pixels(ds, label: str, rows: int, cols: int, transfer_syntax=None) -> np.ndarray:
+    """One slice's pixels decoded (any transfer syntax pydicom's plugins read) and rescaled
+    (RescaleSlope/Intercept: CT -> HU), float32 (rows, cols); raises VolumeError."""
+    ts = transfer_syntax or _transfer_syntax(ds)
+    try:
+        px = ds.pixel_array
+    except MemoryError:
+        raise VolumeError(f"{label}: volume too large for memory") from None
+    except Exception as e:
+        tsname = f"{ts.name} " if ts is not None and hasattr(ts, "name") else ""
+        raise VolumeError(
+            f"{label}: cannot decode DICOM pixel data ({tsname}{ts}): {e} "
+            f"(truncated file or missing decoder)"
+        ) from None
+    if px.shape != (rows, cols):
+        raise VolumeError(f"{label}: pixel data shape {px.shape} does not match Rows/Columns {(rows, cols)}")
+    slope = float(ds.get("RescaleSlope", 1) or 1)
+    inter = float(ds.get("RescaleIntercept", 0) or 0)
+    return px.astype(np.float32) * np.float32(slope) + np.float32(inter)
+
+
+def build_volume(plan: SeriesPlan, stack: np.ndarray, name: str) -> Volume:
+    """The planned slices' pixels (n, rows, cols) in plan order -> the Volume in LPS: a regular
+    stack keeps its grid; gantry tilt or irregular gaps are resampled."""
+    n, r, c, normal, di, dj, pos, s = plan.n, plan.r, plan.c, plan.normal, plan.di, plan.dj, plan.pos, plan.s
+    modality = plan.modality
     if n == 1:
+        first = plan.items[0][1]
         gap = float(first.get("SpacingBetweenSlices") or first.get("SliceThickness") or 1.0)
         gap = gap if gap > 0 else 1.0
         return _finish_grid(stack, r, c, normal, di, dj, gap, pos[0], name, modality)
