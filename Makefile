@@ -22,7 +22,7 @@ system-deps:
 	@deploy/install-system-deps.sh
 
 test-deps:
-	@deploy/install-system-deps.sh --browser --cluster
+	@deploy/install-system-deps.sh --browser --cluster --pacs
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)

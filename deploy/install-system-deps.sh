@@ -5,6 +5,7 @@
 #   deploy/install-system-deps.sh              Mesa EGL/llvmpipe + python venv
 #   deploy/install-system-deps.sh --browser    also Chromium for the browser tests
 #   deploy/install-system-deps.sh --cluster    also nginx, the router of `make cluster`
+#   deploy/install-system-deps.sh --pacs       also Orthanc + its DICOMweb plugin (the DICOMweb tests)
 #   deploy/install-system-deps.sh --containers also podman and mmdebstrap (make image)
 # (flags combine)
 set -euo pipefail
@@ -14,8 +15,9 @@ for flag in "$@"; do
   case "$flag" in
     --browser) pkgs+=(chromium fonts-dejavu-core) ;;
     --cluster) pkgs+=(nginx) ;;
+    --pacs) pkgs+=(orthanc orthanc-dicomweb) ;;
     --containers) pkgs+=(podman mmdebstrap) ;;
-    *) echo "install-system-deps.sh: unknown option $flag (--browser, --cluster, --containers)" >&2; exit 2 ;;
+    *) echo "install-system-deps.sh: unknown option $flag (--browser, --cluster, --pacs, --containers)" >&2; exit 2 ;;
   esac
 done
 missing=()
@@ -27,15 +29,23 @@ echo "installing Debian packages: ${missing[*]}"
 SUDO=""
 [[ $(id -u) -ne 0 ]] && SUDO="sudo"
 export DEBIAN_FRONTEND=noninteractive
-if [[ " ${missing[*]} " == *" nginx "* && ! -e /usr/sbin/policy-rc.d ]]; then
-  # `make cluster` runs its own nginx with its own configuration; Debian's nginx
-  # service must not start (on port 80) when the package is installed.
+# Packages whose system service must not start: `make cluster` runs its own nginx with its
+# own configuration (Debian's would take port 80), and the tests run their own Orthanc on a
+# free loopback port with its own storage.
+own_services=()
+for svc in nginx orthanc; do
+  [[ " ${missing[*]} " == *" $svc "* ]] && own_services+=("$svc")
+done
+if [[ ${#own_services[@]} -gt 0 && ! -e /usr/sbin/policy-rc.d ]]; then
+  # invoke-rc.d asks this script whether a package may start its service
   printf '#!/bin/sh\nexit 101\n' | $SUDO tee /usr/sbin/policy-rc.d >/dev/null
   $SUDO chmod 755 /usr/sbin/policy-rc.d
   trap '$SUDO rm -f /usr/sbin/policy-rc.d' EXIT
 fi
 $SUDO apt-get update -qq
 $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"
-if [[ " ${missing[*]} " == *" nginx "* && -d /run/systemd/system ]]; then
-  $SUDO systemctl disable --quiet nginx.service || true  # nor at the next boot
+if [[ ${#own_services[@]} -gt 0 && -d /run/systemd/system ]]; then
+  for svc in "${own_services[@]}"; do
+    $SUDO systemctl disable --quiet "$svc.service" || true  # nor at the next boot
+  done
 fi

@@ -21,9 +21,10 @@ from fastapi.middleware.cors import CORSMiddleware
 from .. import __version__
 from . import errors
 from .deps import AppState, require_api_key
+from .dicomweb import PACS_AUTH_HEADER, PACS_AUTH_QUERY, Dicomweb
 from .metrics import Metrics
 from .middleware import REPLICA_HEADER, DrainRequestBody, ReplicaHeader
-from .routes import meta, render, viewer, volumes
+from .routes import dicomweb, meta, render, viewer, volumes
 from .settings import Settings, get_settings, renderer_config
 from .store import VolumeStore
 from .worker import RenderWorker, WorkerStopped
@@ -51,15 +52,24 @@ def renderer_factory(settings: Settings):
 
 
 class _RedactKey(logging.Filter):
-    """Access logs must not carry the API key given as ?api_key=."""
+    """Access logs must not carry the API key given as ?api_key=, a PACS credential given as
+    ?pacs_auth=, nor what a DICOMweb path holds: the query of a search (patient names and IDs)
+    and the study/series UIDs."""
 
-    _pat = re.compile(r"(api_key=)[^&\s]*")
+    _pat = re.compile(rf"((?:api_key|{PACS_AUTH_QUERY})=)[^&\s]*")
+    _dicomweb_query = re.compile(r"^(/dicomweb/[^?\s]*)\?\S*")
+    _uid = re.compile(r"(/(?:studies|series)/)[^/?\s]+")
 
     def filter(self, record: logging.LogRecord) -> bool:
         if isinstance(record.args, tuple):
-            record.args = tuple(self._pat.sub(r"\1***", a) if isinstance(a, str) else a
-                                for a in record.args)
+            record.args = tuple(self._redact(a) if isinstance(a, str) else a for a in record.args)
         return True
+
+    def _redact(self, text: str) -> str:
+        text = self._pat.sub(r"\1***", text)
+        if text.startswith("/dicomweb/"):
+            text = self._uid.sub(r"\1***", self._dicomweb_query.sub(r"\1?***", text))
+        return text
 
 
 def _load_demo(store: VolumeStore) -> None:
@@ -88,6 +98,7 @@ async def lifespan(app: FastAPI):
     try:
         yield
     finally:
+        await anyio.to_thread.run_sync(state.dicomweb.shutdown)
         await anyio.to_thread.run_sync(state.worker.stop)
 
 
@@ -111,14 +122,15 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
 
     store = VolumeStore(settings.data_dir, max_voxels=settings.max_voxels,
                         max_extracted_bytes=settings.max_extracted_bytes, on_removed=release)
+    pacs = Dicomweb(settings, store, metrics)  # a wrong source configuration stops start-up here
 
     app = FastAPI(title="voxlight", version=__version__, description=DESCRIPTION, lifespan=lifespan)
-    app.state.voxlight = AppState(settings, store, worker, metrics)
+    app.state.voxlight = AppState(settings, store, worker, metrics, pacs)
 
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
                            allow_methods=["GET", "POST", "DELETE", "OPTIONS"],
-                           allow_headers=["Authorization", "Content-Type"],
+                           allow_headers=["Authorization", "Content-Type", PACS_AUTH_HEADER],
                            expose_headers=["X-Refinement-Step", "X-Refinement-Total", "X-Converged",
                                            "Server-Timing", "Retry-After", REPLICA_HEADER])
     app.add_middleware(DrainRequestBody, limit=settings.max_request_bytes)
@@ -130,6 +142,7 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     app.include_router(meta.router, dependencies=auth)
     app.include_router(volumes.router, dependencies=auth)
     app.include_router(render.router, dependencies=auth)  # the WebSocket checks ?api_key= itself
+    app.include_router(dicomweb.router, dependencies=auth)
 
     # the 500 answer is made outside the middleware stack, so it carries the replica header itself
     errors.install(app, {REPLICA_HEADER: settings.replica_name} if settings.replica_header else {})

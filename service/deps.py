@@ -11,6 +11,7 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Path
 from starlette.requests import HTTPConnection
 
+from .dicomweb import Dicomweb, DicomwebError, caller_credential
 from .metrics import Metrics
 from .settings import Settings
 from .store import ID_PATTERN, DEMO_ID, VolumeRecord, VolumeStore
@@ -23,6 +24,7 @@ class AppState:
     store: VolumeStore
     worker: RenderWorker
     metrics: Metrics
+    dicomweb: Dicomweb
     loaded: bool = False
 
 
@@ -64,11 +66,32 @@ async def require_api_key(conn: HTTPConnection, settings: SettingsDep) -> None:
 VolumeId = Annotated[str, Path(pattern=ID_PATTERN, description=f"volume id ('{DEMO_ID}' is the demo)")]
 
 
-async def get_record(volume_id: VolumeId, state: StateDep) -> VolumeRecord:
+async def find_volume(conn: HTTPConnection, state: AppState, volume_id: str):
+    """The stored record, or the DICOMweb fetch job of a volume not stored yet, or None.
+
+    A volume from a passthrough DICOMweb source is found only for callers whose
+    credentials its PACS accepts for that series (DicomwebError 401/403).
+    """
     rec = await anyio.to_thread.run_sync(state.store.lookup, volume_id)
-    if rec is None:
+    cred = caller_credential(conn, state.settings.api_key)
+    if rec is not None:
+        if state.dicomweb.restricted(rec.meta):
+            await anyio.to_thread.run_sync(state.dicomweb.authorize_volume, rec.meta, cred)
+        return rec
+    job = state.dicomweb.job(volume_id)
+    if job is not None:
+        await anyio.to_thread.run_sync(state.dicomweb.authorize, job.source, job.study, job.series, cred)
+    return job
+
+
+async def get_record(volume_id: VolumeId, state: StateDep, conn: HTTPConnection) -> VolumeRecord:
+    """A stored volume; one still being fetched answers 503 + Retry-After, a failed fetch its error."""
+    found = await find_volume(conn, state, volume_id)
+    if found is None:
         raise HTTPException(404, f"unknown volume {volume_id!r}; GET /volumes lists them")
-    return rec
+    if not isinstance(found, VolumeRecord):
+        raise found.error()
+    return found
 
 
 RecordDep = Annotated[VolumeRecord, Depends(get_record)]

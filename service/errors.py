@@ -1,8 +1,9 @@
 """How errors become answers: every client error a JSON {"detail": ...} with its
 4xx, the render path's QueueFull / Superseded / WorkerStopped as 503 / 409 / 503,
-and anything else a 500 that names only the exception type (the log has the
-rest).  There is deliberately no catch-all for ValueError: a bug must not look
-like a client error; the request's own checks raise ParameterError."""
+a DICOMweb source's fault (DicomwebError) with the status it carries, and
+anything else a 500 that names only the exception type (the log has the rest).
+There is deliberately no catch-all for ValueError: a bug must not look like a
+client error; the request's own checks raise ParameterError."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
+from .dicomweb import DicomwebError
 from .schemas import ParameterError
 from .worker import QueueFull, Superseded, WorkerStopped
 
@@ -41,6 +43,13 @@ def install(app: FastAPI, internal_error_headers: dict[str, str] | None = None) 
     @app.exception_handler(QueueFull)
     async def _full(request: Request, exc: QueueFull):
         return JSONResponse({"detail": f"{exc}; retry shortly"}, status_code=503, headers={"Retry-After": "1"})
+
+    @app.exception_handler(DicomwebError)
+    async def _dicomweb(request: Request, exc: DicomwebError):
+        headers = {"Retry-After": str(exc.retry_after)} if exc.retry_after else None
+        if exc.status == 401:
+            headers = {**(headers or {}), "WWW-Authenticate": 'Bearer realm="pacs"'}  # not voxlight's own key
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status, headers=headers)
 
     @app.exception_handler(Superseded)
     async def _superseded(request: Request, exc: Superseded):

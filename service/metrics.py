@@ -44,6 +44,16 @@ class Metrics:
                                ["stage"], buckets=_BUCKETS, registry=self.registry)
         self.requests = Counter("voxlight_http_frames", "Frames answered over HTTP/WebSocket by route",
                                 ["route", "status"], registry=self.registry)
+        # DICOMweb: labelled by source name only (no study or patient data in metrics)
+        self.dicomweb_fetches = Counter("voxlight_dicomweb_fetches", "Series fetches from DICOMweb sources by outcome",
+                                        ["source", "outcome"], registry=self.registry)
+        self.dicomweb_bytes = Counter("voxlight_dicomweb_bytes", "Bytes of DICOM instances fetched",
+                                      ["source"], registry=self.registry)
+        self.dicomweb_seconds = Histogram("voxlight_dicomweb_fetch_seconds", "Duration of a successful series fetch",
+                                          ["source"], buckets=_BUCKETS + (60.0, 120.0, 300.0),
+                                          registry=self.registry)
+        self.dicomweb_checks = Counter("voxlight_dicomweb_access_checks", "Passthrough access checks by result",
+                                       ["source", "result"], registry=self.registry)
         self._worker = None
         self.registry.register(_WorkerCollector(lambda: self._worker))
 

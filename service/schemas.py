@@ -31,6 +31,9 @@ class _HTTPFields(BaseModel):
                                 description="viewer session: a newer frame replaces a waiting one (latest wins)")
     api_key: str | None = Field(None, description="alternative to the Authorization header (for <img>/WebSocket)",
                                 exclude=True)
+    pacs_auth: str | None = Field(None, description="PACS credentials for a volume of a passthrough DICOMweb "
+                                                  "source: alternative to X-PACS-Authorization (for <img>/WebSocket)",
+                                  exclude=True)
 
 
 class _HTTPBodyFields(_HTTPFields):

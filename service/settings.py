@@ -92,6 +92,25 @@ class Settings(BaseSettings):
                                          description="LAO directions of a refinement step without a time budget")
     scatter_directions_per_step: int = Field(_DEFAULT_RENDERER.scatter_directions_per_step, ge=1, le=256,
                                              description="in-scattering directions of a refinement step")
+    # --- DICOMweb sources (service/dicomweb.py; the README's "From a PACS")
+    dicomweb_sources: str | None = Field(
+        None, description='JSON object: source name -> {"url": base URL of the DICOMweb root, "auth": "none" | '
+                          '"basic" (with "user_env"/"password_env": environment variables holding them) | '
+                          '"bearer" (with "token_env") | "passthrough" (the caller\'s own credentials are '
+                          'forwarded)}')
+    dicomweb_sources_file: Path | None = Field(
+        None, description="a JSON file holding the same object (merged with VOXLIGHT_DICOMWEB_SOURCES; a name "
+                          "may be defined once)")
+    dicomweb_parallel: int = Field(8, ge=1, le=64, description="instances retrieved at once from one source "
+                                                               "during a fetch")
+    dicomweb_timeout_s: float = Field(30.0, gt=0, description="connect/read timeout of one request to a PACS (a "
+                                                              "slower answer is a 504)")
+    dicomweb_fetch_timeout_s: float = Field(900.0, gt=0, description="bound on a whole series fetch")
+    dicomweb_open_wait_s: float = Field(2.0, ge=0, le=120, description="how long POST /dicomweb/... waits for "
+                                                                       "the fetch before answering 202 (?wait= "
+                                                                       "overrides)")
+    dicomweb_auth_cache_s: float = Field(60.0, ge=0, description="how long a PACS's answer to a passthrough "
+                                                                 "access check is reused")
 
     @property
     def max_request_bytes(self) -> int:
@@ -113,7 +132,8 @@ class Settings(BaseSettings):
             return [o.strip() for o in v.split(",") if o.strip()]
         return v
 
-    @field_validator("api_key", "egl_device", "illumination_voxels", "replica", mode="before")
+    @field_validator("api_key", "egl_device", "illumination_voxels", "replica", "dicomweb_sources",
+                     "dicomweb_sources_file", mode="before")
     @classmethod
     def _empty_is_none(cls, v):
         return None if v == "" else v

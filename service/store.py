@@ -73,7 +73,7 @@ class VolumeRecord:
     """Identity of the stored meta.json (a replacement by another replica changes it)."""
 
     def describe(self) -> dict:
-        return {"id": self.id, **{k: v for k, v in self.meta.items() if k != "geometry"}}
+        return {"id": self.id, "state": "ready", **{k: v for k, v in self.meta.items() if k != "geometry"}}
 
 
 def valid_id(volume_id: str) -> bool:
@@ -300,8 +300,8 @@ class VolumeStore:
         return self._persist(ws, volume, fmt_name, name or _display_name(filename))
 
     def save(self, volume: Volume, *, fmt: str, name: str, source: str,
-             volume_id: str | None = None) -> VolumeRecord:
-        """Store a volume that did not come as an upload file (blocking).
+             volume_id: str | None = None, extra: dict | None = None) -> VolumeRecord:
+        """Store a volume that did not come as an upload file (blocking); `extra` joins its record.
 
         With `volume_id` given (an id derived from where the volume came from),
         several replicas may store it at once: the first complete one wins and
@@ -309,9 +309,14 @@ class VolumeStore:
         """
         ws = self.workspace()
         try:
-            return self._persist(ws, volume, fmt, name, source=source, volume_id=volume_id)
+            return self._persist(ws, volume, fmt, name, source=source, volume_id=volume_id, extra=extra)
         finally:
             shutil.rmtree(ws, ignore_errors=True)
+
+    def add_fetched(self, volume_id: str, volume: Volume, *, name: str, dicomweb: dict) -> VolumeRecord:
+        """Store a series fetched over DICOMweb under its derived id (blocking)."""
+        return self.save(volume, fmt="dicomweb", name=name, source="dicomweb", volume_id=volume_id,
+                         extra={"dicomweb": dicomweb})
 
     def _check_zip(self, upload: Path) -> str:
         """Size checks before anything is unpacked (the loader unpacks); returns the format."""
@@ -337,7 +342,7 @@ class VolumeStore:
         return kinds.pop() if len(kinds) == 1 else "dicom" if not kinds else "zip"
 
     def _persist(self, ws: Path, volume: Volume, fmt: str, name: str, *, source: str = "upload",
-                 volume_id: str | None = None) -> VolumeRecord:
+                 volume_id: str | None = None, extra: dict | None = None) -> VolumeRecord:
         if volume_id is None:
             volume_id = secrets.token_hex(8)
         elif not valid_id(volume_id) or volume_id == DEMO_ID:
@@ -353,6 +358,7 @@ class VolumeStore:
             "format": fmt,
             "source": source,
             "created": round(time.time(), 3),
+            **(extra or {}),
             **volume.info(),
             "geometry": {
                 "spacing": [float(s) for s in volume.spacing],

@@ -18,10 +18,11 @@ from fastapi import APIRouter, Body, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response, StreamingResponse
 from pydantic import ValidationError
 
-from ..deps import RecordDep, StateDep, key_ok
+from ..deps import RecordDep, StateDep, find_volume, key_ok
+from ..dicomweb import DicomwebError
 from ..frames import EncodedFrame, render_frame
 from ..schemas import ParameterError, RenderBody, RenderParams, ViewerMessage
-from ..store import valid_id
+from ..store import VolumeRecord, valid_id
 from ..worker import QueueFull, Superseded, WorkerStopped
 
 log = logging.getLogger("voxlight.service.render")
@@ -125,9 +126,14 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
     if not key_ok(websocket, state.settings):
         await websocket.close(code=1008, reason="missing or wrong API key")
         return
-    record = await anyio.to_thread.run_sync(state.store.lookup, volume_id) if valid_id(volume_id) else None
-    if record is None:
-        await websocket.close(code=1008, reason=f"unknown volume {volume_id!r}")
+    try:
+        record = await find_volume(websocket, state, volume_id) if valid_id(volume_id) else None
+    except DicomwebError as exc:  # a passthrough source's PACS refused the caller (?pacs_auth=)
+        await websocket.close(code=1008, reason=exc.detail[:120])
+        return
+    if not isinstance(record, VolumeRecord):
+        await websocket.close(code=1008, reason=f"unknown volume {volume_id!r}" if record is None else
+                              f"volume {volume_id!r} is not ready ({record.state})")
         return
     await websocket.accept()
     session = f"ws-{secrets.token_hex(6)}"

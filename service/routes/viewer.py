@@ -12,7 +12,7 @@ from ..deps import key_ok
 
 STATIC = Path(__file__).resolve().parents[1] / "static"
 STATIC_FILES = {"index.html": "text/html", "viewer.js": "text/javascript", "viewer.css": "text/css",
-                "favicon.svg": "image/svg+xml"}
+                "favicon.svg": "image/svg+xml", "pacs.js": "text/javascript"}
 COOKIE = "voxlight_api_key"
 
 router = APIRouter(include_in_schema=False)

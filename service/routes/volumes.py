@@ -7,8 +7,8 @@ from fastapi import APIRouter, HTTPException, Request
 from starlette.formparsers import MultiPartException, MultiPartParser
 
 from ...io import formats
-from ..deps import DEMO_ID, RecordDep, StateDep, VolumeId
-from ..store import UploadError
+from ..deps import DEMO_ID, StateDep, VolumeId, find_volume
+from ..store import UploadError, VolumeRecord
 
 router = APIRouter(prefix="/volumes", tags=["volumes"])
 
@@ -30,21 +30,31 @@ class _TooLarge(Exception):
     pass
 
 
-@router.get("", summary="List volumes")
+@router.get("", summary="List volumes (not those of passthrough DICOMweb sources: GET each by id)")
 async def list_volumes(state: StateDep) -> list[dict]:
     await anyio.to_thread.run_sync(state.store.refresh)
-    return [r.describe() for r in state.store.list()]
+    return [r.describe() for r in state.store.list() if not state.dicomweb.restricted(r.meta)]
 
 
-@router.get("/{volume_id}", summary="Describe a volume (the `voxlight info` fields)")
-async def get_volume(record: RecordDep) -> dict:
-    return record.describe()
+@router.get("/{volume_id}", summary="Describe a volume (the `voxlight info` fields and its `state`)",
+            description="`state` is `ready`, or for a series opened from a DICOMweb source `fetching` "
+                        "(with `progress`: instances done/total, bytes) or `failed` (with `reason`, `status`).")
+async def get_volume(volume_id: VolumeId, state: StateDep, request: Request) -> dict:
+    found = await find_volume(request, state, volume_id)
+    if found is None:
+        raise HTTPException(404, f"unknown volume {volume_id!r}; GET /volumes lists them")
+    return found.describe()
 
 
 @router.delete("/{volume_id}", status_code=204, summary="Delete a volume from disk and GPU")
-async def delete_volume(volume_id: VolumeId, state: StateDep) -> None:
+async def delete_volume(volume_id: VolumeId, state: StateDep, request: Request) -> None:
     if volume_id == DEMO_ID:
         raise HTTPException(409, "the demo volume is built in and cannot be deleted")
+    found = await find_volume(request, state, volume_id)
+    if found is not None and not isinstance(found, VolumeRecord):
+        raise HTTPException(409, f"volume {volume_id!r} is being fetched from a DICOMweb source; delete it "
+                                 f"once it is ready" if found.state == "fetching" else
+                                 f"the fetch of volume {volume_id!r} failed; there is nothing to delete")
     if not await anyio.to_thread.run_sync(state.store.delete, volume_id):  # releases its GPU state too
         raise HTTPException(404, f"unknown volume {volume_id!r}")
 

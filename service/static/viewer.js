@@ -20,12 +20,25 @@
     params.delete("api_key");
     history.replaceState(null, "", url.pathname + (params.toString() ? "?" + params : ""));
   }
-  const authHeaders = () => (apiKey ? { Authorization: "Bearer " + apiKey } : {});
+  // A PACS credential for passthrough DICOMweb sources: typed into the PACS panel, or handed over by a
+  // launching viewer in the fragment (#pacs_auth=..., never sent to a server); kept for this tab only.
+  let pacsAuth = sessionStorage.getItem("voxlight_pacs_auth") || "";
+  const fragment = new URLSearchParams(location.hash.slice(1));
+  if (fragment.get("pacs_auth")) {
+    pacsAuth = fragment.get("pacs_auth");
+    sessionStorage.setItem("voxlight_pacs_auth", pacsAuth);
+    history.replaceState(null, "", location.pathname + location.search);
+  }
+  const authHeaders = () => ({
+    ...(apiKey ? { Authorization: "Bearer " + apiKey } : {}),
+    ...(pacsAuth ? { "X-PACS-Authorization": pacsAuth } : {}),
+  });
 
   async function api(path, opts = {}) {
     for (let attempt = 0; attempt < 2; attempt++) {
       const resp = await fetch(path, { ...opts, headers: { ...authHeaders(), ...(opts.headers || {}) } });
-      if (resp.status === 401 && attempt === 0) {
+      const pacs401 = (resp.headers.get("WWW-Authenticate") || "").includes('realm="pacs"');
+      if (resp.status === 401 && attempt === 0 && !pacs401) {   // (a PACS refusing passthrough credentials is not voxlight's key)
         const k = prompt("This voxlight service needs an API key:");
         if (!k) break;
         apiKey = k;
@@ -93,8 +106,11 @@
     if (ws) { ws.onclose = null; ws.close(); }
     inFlight = false; meta = null;
     const proto = location.protocol === "https:" ? "wss:" : "ws:";
-    const q = apiKey ? "?api_key=" + encodeURIComponent(apiKey) : "";
-    ws = new WebSocket(`${proto}//${location.host}/volumes/${encodeURIComponent(view.volume)}/ws${q}`);
+    const q = new URLSearchParams();
+    if (apiKey) q.set("api_key", apiKey);
+    if (pacsAuth) q.set("pacs_auth", pacsAuth);
+    const qs = q.toString() ? "?" + q : "";
+    ws = new WebSocket(`${proto}//${location.host}/volumes/${encodeURIComponent(view.volume)}/ws${qs}`);
     ws.binaryType = "blob";
     wsVolume = view.volume;
     ws.onopen = () => { setStatus("connected"); still(); };
@@ -273,6 +289,27 @@
     sel.value = select || view.volume;
   }
 
+  // Show a volume that is not in the list (those of passthrough PACS sources are not listed).
+  async function openVolume(id, rec) {
+    await loadVolumes(id);
+    const sel = $("volume");
+    if (![...sel.options].some((o) => o.value === id)) {
+      const o = document.createElement("option");
+      o.value = id;
+      o.textContent = rec ? `${rec.name} (${rec.modality}, ${rec.shape.join("×")})` : id;
+      sel.appendChild(o);
+    }
+    sel.value = id;
+    view.volume = id;
+    connect();
+  }
+  // For pacs.js (the PACS panel and launches from a radiology viewer).
+  window.voxlightViewer = {
+    api, openVolume, setStatus,
+    setPacsAuth(v) { pacsAuth = v || ""; if (pacsAuth) sessionStorage.setItem("voxlight_pacs_auth", pacsAuth); else sessionStorage.removeItem("voxlight_pacs_auth"); },
+    pacsAuth: () => pacsAuth,
+  };
+
   async function loadPresets() {
     const presets = await (await api("presets")).json();
     for (const p of presets) {
@@ -305,7 +342,9 @@
   }
 
   syncLightInputs();
+  // /?source=&study=&series= (a launch from a radiology viewer): pacs.js opens that series instead.
+  const launching = params.get("source") && params.get("study") && params.get("series");
   Promise.all([loadVolumes(), loadPresets(), loadModes(), loadFormats()])
-    .then(connect)
+    .then(() => { if (!launching) connect(); })
     .catch((err) => setStatus(err.message, true));
 })();

@@ -1,0 +1,755 @@
+"""Series from a PACS over DICOMweb: configured sources, the client, fetches and access checks.
+
+* **Sources** are named by the operator (VOXLIGHT_DICOMWEB_SOURCES, and/or the
+  JSON file VOXLIGHT_DICOMWEB_SOURCES_FILE): name -> base URL + how to
+  authenticate.  A request names a source, never a URL; voxlight never
+  follows a redirect and never reads proxy or .netrc settings from the
+  environment, so no request can make it contact a host the operator did not
+  configure.
+* **Client**: QIDO-RS searches and the WADO-RS series metadata go through
+  `dicomweb-client`.  Instances are retrieved with `httpx` directly: with
+  httpx a transfer is streamed against the byte limit, a multipart body that
+  lacks its closing boundary is refused (dicomweb-client hands the rest of a
+  cut body on as a last part), and the transfer was about twice as fast on
+  the same instances (see BENCHMARKS.md).
+* **Fetch**: the metadata is checked by the same `plan_series` as uploads
+  (slice-normal order, one orientation, localizers left out) before any pixel
+  is transferred; then the planned instances are retrieved with a bounded
+  number of parallel requests, each decoded (`slice_pixels`: every transfer
+  syntax pydicom reads, HU rescale) as it arrives, and `build_volume` makes the
+  LPS volume (tilt and irregular gaps resampled).  One fetch per series at a
+  time; the volume id comes from source + UIDs, so every viewer of a series
+  shares one volume, one illumination cache and one replica.
+* **Access**: for a `passthrough` source the caller's own credentials are
+  forwarded, and a volume from it is served only to callers whose credentials
+  the PACS accepts for that series (a cheap QIDO request, its answer cached
+  for VOXLIGHT_DICOMWEB_AUTH_CACHE_S).
+
+Patient data: header values (names, IDs, dates, UIDs) never go into a log
+line, a metric or an error message; logs name the volume id and the source.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import email.message
+import hashlib
+import io
+import json
+import logging
+import os
+import re
+import threading
+import time
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import quote, urlsplit
+
+import httpx
+import numpy as np
+
+from ..volume import VolumeError
+
+log = logging.getLogger("voxlight.service.dicomweb")
+# dicomweb-client logs request URLs (query values: patient IDs) and headers at debug level.
+# httpx logs every request URL (UIDs) at info level.
+for _name in ("dicomweb_client", "httpx", "httpcore"):
+    logging.getLogger(_name).setLevel(logging.WARNING)
+
+SOURCE_PATTERN = r"^[A-Za-z0-9_-]{1,32}$"
+UID_PATTERN = r"^[0-9]+(\.[0-9]+)*$"
+UID_MAX = 64
+AUTH_MODES = ("none", "basic", "bearer", "passthrough")
+PACS_AUTH_HEADER = "X-PACS-Authorization"
+PACS_AUTH_QUERY = "pacs_auth"
+ACCEPT_INSTANCE = 'multipart/related; type="application/dicom"; transfer-syntax=*'
+VOLUME_MODALITIES = ("CT", "MR", "PT", "NM")
+"""Cross-sectional modalities whose series are slice stacks (projection X-ray, ultrasound,
+documents, ... are not volumes)."""
+
+# Header attributes the planning needs (WADO-RS metadata carries them all; the rest,
+# names and dates among it, is dropped at once).
+_PLAN_TAGS = ("00080008", "00080016", "00080018", "00080060", "0020000E", "00200013", "00200032",
+              "00200037", "00280030", "00181164", "00180088", "00180050", "00280010", "00280011",
+              "00280002", "00280008")
+
+
+class SourceConfigError(ValueError):
+    """The operator's source configuration is wrong (raised at start-up)."""
+
+
+class DicomwebError(Exception):
+    """A request about a DICOMweb series that cannot be served: `status` and `detail` are the answer."""
+
+    def __init__(self, status: int, detail: str, retry_after: int | None = None) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+        self.retry_after = retry_after
+
+
+# --------------------------------------------------------------------------- sources
+@dataclass(frozen=True)
+class Source:
+    name: str
+    url: str
+    auth: str = "none"
+    basic: tuple[str, str] | None = field(default=None, repr=False)
+    token: str | None = field(default=None, repr=False)
+
+    @property
+    def passthrough(self) -> bool:
+        return self.auth == "passthrough"
+
+    def headers(self, credential: str | None) -> dict[str, str]:
+        """The Authorization header of a request to this PACS."""
+        if self.auth == "basic":
+            user, pw = self.basic
+            return {"Authorization": "Basic " + base64.b64encode(f"{user}:{pw}".encode()).decode()}
+        if self.auth == "bearer":
+            return {"Authorization": f"Bearer {self.token}"}
+        if self.auth == "passthrough" and credential:
+            return {"Authorization": credential}
+        return {}
+
+    def describe(self) -> dict:
+        return {"name": self.name, "auth": self.auth}
+
+
+def _env(cfg: dict, key: str, name: str) -> str:
+    var = cfg.get(key)
+    if not isinstance(var, str) or not var:
+        raise SourceConfigError(f"DICOMweb source {name!r}: auth {cfg.get('auth')!r} needs {key!r}, "
+                                f"the name of an environment variable")
+    value = os.environ.get(var)
+    if not value:
+        raise SourceConfigError(f"DICOMweb source {name!r}: environment variable {var} ({key}) is not set")
+    return value
+
+
+def parse_source(name: str, cfg) -> Source:
+    if not re.match(SOURCE_PATTERN, name):
+        raise SourceConfigError(f"DICOMweb source name {name!r}: use 1-32 letters, digits, '-' or '_'")
+    if isinstance(cfg, str):
+        cfg = {"url": cfg}
+    if not isinstance(cfg, dict):
+        raise SourceConfigError(f"DICOMweb source {name!r}: expected an object with 'url' and 'auth'")
+    unknown = set(cfg) - {"url", "auth", "user_env", "password_env", "token_env"}
+    if unknown:
+        raise SourceConfigError(f"DICOMweb source {name!r}: unknown keys {sorted(unknown)}")
+    url = cfg.get("url")
+    parts = urlsplit(url) if isinstance(url, str) else None
+    if parts is None or parts.scheme not in ("http", "https") or not parts.hostname:
+        raise SourceConfigError(f"DICOMweb source {name!r}: 'url' must be an http(s) URL, got {url!r}")
+    if parts.username or parts.password or parts.query or parts.fragment:
+        raise SourceConfigError(f"DICOMweb source {name!r}: the URL must not hold credentials, a query "
+                                f"or a fragment (credentials come from the environment: see 'auth')")
+    auth = cfg.get("auth", "none")
+    if auth not in AUTH_MODES:
+        raise SourceConfigError(f"DICOMweb source {name!r}: auth must be one of {list(AUTH_MODES)}, got {auth!r}")
+    basic = (_env(cfg, "user_env", name), _env(cfg, "password_env", name)) if auth == "basic" else None
+    token = _env(cfg, "token_env", name) if auth == "bearer" else None
+    return Source(name, url.rstrip("/"), auth, basic, token)
+
+
+def load_sources(inline: str | None, path: Path | None) -> dict[str, Source]:
+    """Sources from the JSON text of VOXLIGHT_DICOMWEB_SOURCES and the file VOXLIGHT_DICOMWEB_SOURCES_FILE."""
+    merged: dict[str, Source] = {}
+    for what, text in (("VOXLIGHT_DICOMWEB_SOURCES", inline),
+                       ("VOXLIGHT_DICOMWEB_SOURCES_FILE", _read(path) if path else None)):
+        if not text:
+            continue
+        try:
+            obj = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise SourceConfigError(f"{what}: not valid JSON ({exc})") from None
+        if not isinstance(obj, dict):
+            raise SourceConfigError(f"{what}: expected a JSON object of name -> source")
+        for name, cfg in obj.items():
+            if name in merged:
+                raise SourceConfigError(f"DICOMweb source {name!r} is defined twice")
+            merged[name] = parse_source(name, cfg)
+    return merged
+
+
+def _read(path: Path) -> str:
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise SourceConfigError(f"VOXLIGHT_DICOMWEB_SOURCES_FILE: cannot read it ({exc.strerror})") from None
+
+
+def volume_id(source: str, study: str, series: str) -> str:
+    """The same series from the same source is the same volume, for every viewer and replica."""
+    return "dw-" + hashlib.sha256(f"{source}\n{study}\n{series}".encode()).hexdigest()[:40]
+
+
+def valid_uid(uid: str) -> bool:
+    return len(uid) <= UID_MAX and re.match(UID_PATTERN, uid) is not None
+
+
+# --------------------------------------------------------------------------- client
+class PacsClient:
+    """Requests to one source on behalf of one caller (whose credentials `passthrough` forwards)."""
+
+    def __init__(self, source: Source, credential: str | None, *, timeout: float, parallel: int = 4) -> None:
+        self.source = source
+        self.timeout = timeout
+        self._headers = source.headers(credential)
+        self._parallel = parallel
+        self._dw = None
+        self._http: httpx.Client | None = None
+
+    # dicomweb-client for QIDO-RS and metadata
+    def _dicomweb(self):
+        if self._dw is None:
+            import requests
+            from dicomweb_client.api import DICOMwebClient
+
+            session = requests.Session()
+            session.trust_env = False  # no proxies or .netrc credentials from the environment
+            session.max_redirects = 0  # a redirect is an error, never a new host
+            self._dw = DICOMwebClient(self.source.url, session=session, headers=dict(self._headers),
+                                      timeout=self.timeout)
+            self._dw.set_http_retry_params(retry=False)  # a failure answers now, not after back-off
+        return self._dw
+
+    def _call(self, what: str, fn, *args, **kwargs):
+        import requests
+
+        try:
+            return fn(*args, **kwargs)
+        except requests.HTTPError as exc:
+            raise self.http_error(exc.response.status_code if exc.response is not None else 502, what) from None
+        except requests.Timeout:
+            raise self.timeout_error() from None
+        except requests.TooManyRedirects:
+            raise DicomwebError(502, f"the PACS of source {self.source.name!r} answered with a redirect; "
+                                     f"voxlight does not follow redirects (configure the final URL)") from None
+        except requests.ConnectionError as exc:
+            broke = isinstance(exc, requests.exceptions.ChunkedEncodingError)
+            raise (self.broken_error() if broke else self.unreachable_error()) from None
+        except (ValueError, KeyError, TypeError) as exc:  # not JSON, not DICOM JSON
+            raise DicomwebError(502, f"the PACS of source {self.source.name!r} sent an answer voxlight cannot "
+                                     f"read for {what} ({type(exc).__name__})") from None
+
+    def search_studies(self, filters: dict, fields: list[str], limit: int, offset: int) -> list[dict]:
+        return self._call("the study search", self._dicomweb().search_for_studies, search_filters=filters,
+                          fields=fields, limit=limit, offset=offset) or []
+
+    def search_series(self, study: str, filters: dict | None = None, fields: list[str] | None = None) -> list[dict]:
+        return self._call("the study", self._dicomweb().search_for_series, study_instance_uid=study,
+                          search_filters=filters or {}, fields=fields) or []
+
+    def series_metadata(self, study: str, series: str) -> list[dict]:
+        return self._call("the series", self._dicomweb().retrieve_series_metadata, study, series) or []
+
+    # httpx for the instances
+    def instance(self, study: str, series: str, sop: str, budget: "ByteBudget") -> bytes:
+        if self._http is None:
+            self._http = httpx.Client(
+                headers=self._headers, timeout=httpx.Timeout(self.timeout), follow_redirects=False,
+                trust_env=False, limits=httpx.Limits(max_connections=self._parallel,
+                                                     max_keepalive_connections=self._parallel))
+        url = f"{self.source.url}/studies/{quote(study)}/series/{quote(series)}/instances/{quote(sop)}"
+        chunks = []
+        try:
+            with self._http.stream("GET", url, headers={"Accept": ACCEPT_INSTANCE}) as r:
+                if r.status_code != 200:
+                    raise self.http_error(r.status_code, "an instance of the series")
+                ctype = r.headers.get("content-type", "")
+                length = r.headers.get("content-length", "")
+                if length.isdigit():  # known size: charge it first, read in one go (httpx checks the length)
+                    budget.take(int(length))
+                    chunks.append(r.read())
+                else:
+                    for chunk in r.iter_bytes():
+                        budget.take(len(chunk))
+                        chunks.append(chunk)
+        except httpx.TimeoutException:
+            raise self.timeout_error() from None
+        except (httpx.RemoteProtocolError, httpx.ReadError):
+            raise self.broken_error() from None
+        except httpx.TransportError:
+            raise self.unreachable_error() from None
+        return single_part(b"".join(chunks), ctype, self.source.name)
+
+    # error answers
+    def http_error(self, status: int, what: str) -> DicomwebError:
+        name = self.source.name
+        if status == 404:
+            return DicomwebError(404, f"{what} was not found on source {name!r}")
+        if status in (401, 403):
+            if self.source.passthrough:
+                return (DicomwebError(401, f"the PACS of source {name!r} did not accept your credentials")
+                        if status == 401 else
+                        DicomwebError(403, f"the PACS of source {name!r} denies you access to {what}"))
+            return DicomwebError(502, f"the PACS of source {name!r} refused voxlight's credentials ({status}); "
+                                      f"check the source's auth settings")
+        if 300 <= status < 400:
+            return DicomwebError(502, f"the PACS of source {name!r} answered with a redirect; voxlight does "
+                                      f"not follow redirects (configure the final URL)")
+        return DicomwebError(502, f"the PACS of source {name!r} answered {status} for {what}")
+
+    def timeout_error(self) -> DicomwebError:
+        return DicomwebError(504, f"the PACS of source {self.source.name!r} did not answer within "
+                                  f"{self.timeout:g} s")
+
+    def unreachable_error(self) -> DicomwebError:
+        return DicomwebError(502, f"cannot reach the PACS of source {self.source.name!r} (connection failed)")
+
+    def broken_error(self) -> DicomwebError:
+        return DicomwebError(502, f"the connection to the PACS of source {self.source.name!r} broke during a "
+                                  f"transfer (truncated answer)")
+
+    def close(self) -> None:
+        if self._http is not None:
+            self._http.close()
+        if self._dw is not None:
+            self._dw._session.close()
+
+
+def single_part(body: bytes, content_type: str, source: str) -> bytes:
+    """The one DICOM part of a WADO-RS instance answer (multipart/related, PS3.18 8.6.1.2).
+
+    A body without its closing boundary was cut short: refused, never decoded.
+    """
+    msg = email.message.Message()
+    msg["content-type"] = content_type or "application/octet-stream"
+    if msg.get_content_type() == "application/dicom":
+        return body  # some servers answer a single instance unwrapped
+    boundary = msg.get_param("boundary")
+    if msg.get_content_type() != "multipart/related" or not boundary:
+        raise DicomwebError(502, f"the PACS of source {source!r} answered {msg.get_content_type()!r} for an "
+                                 f"instance, not multipart/related")
+    delim = b"--" + str(boundary).encode()
+    start = body.find(delim)
+    head_end = body.find(b"\r\n\r\n", start) if start >= 0 else -1
+    end = body.find(b"\r\n" + delim, head_end + 4) if head_end >= 0 else -1
+    closed = body.rstrip(b"\r\n\t ").endswith(delim + b"--")
+    if end < 0 or not closed:
+        raise DicomwebError(502, f"the PACS of source {source!r} sent a truncated multipart body (no closing "
+                                 f"boundary)")
+    return body[head_end + 4:end]
+
+
+class ByteBudget:
+    """The series' transferred bytes, shared by the parallel requests, against the upload byte limit."""
+
+    def __init__(self, limit: int, cancel: threading.Event) -> None:
+        self.limit = limit
+        self.used = 0
+        self.cancel = cancel
+        self._lock = threading.Lock()
+
+    def take(self, n: int) -> None:
+        with self._lock:
+            self.used += n
+            over = self.used > self.limit
+        if over:
+            raise DicomwebError(413, f"the series is larger than the limit of {self.limit} bytes")
+        if self.cancel.is_set():
+            raise _Cancelled()
+
+
+class _Cancelled(Exception):
+    pass
+
+
+# --------------------------------------------------------------------------- what is a volume
+def series_verdict(modality: str | None, instances: int | None) -> str | None:
+    """Why a series (by its QIDO attributes) is not a volume voxlight renders, or None."""
+    mod = (modality or "").upper()
+    if mod and mod not in VOLUME_MODALITIES:
+        return f"modality {mod} is not a cross-sectional stack (voxlight renders {', '.join(VOLUME_MODALITIES)})"
+    if instances is not None and instances < 2:
+        return "the series holds a single image, not a stack of slices"
+    return None
+
+
+def _header(meta: dict):
+    import pydicom
+
+    return pydicom.Dataset.from_json({k: v for k, v in meta.items() if k in _PLAN_TAGS})
+
+
+def plan_from_metadata(metadata: list[dict]):
+    """WADO-RS metadata -> the upload loader's SeriesPlan; DicomwebError 422 if it is not a volume."""
+    from ..io.dicom import is_localizer, plan_series
+
+    try:
+        headers = [(f"instance {i + 1}", _header(m)) for i, m in enumerate(metadata)]
+    except Exception as exc:  # noqa: BLE001 - malformed DICOM JSON
+        raise DicomwebError(502, f"the series metadata cannot be read ({type(exc).__name__})") from None
+    if headers and all(is_localizer(ds) for _, ds in headers):
+        raise DicomwebError(422, "the series is not a volume: it holds only localizer (scout) images")
+    try:
+        plan = plan_series(headers, "series")
+    except VolumeError as exc:
+        raise DicomwebError(422, f"the series is not a volume: {_unprefixed(exc)}") from None
+    why = series_verdict(plan.modality, plan.n)
+    if why:
+        raise DicomwebError(422, f"the series is not a volume: {why}")
+    return plan
+
+
+def _unprefixed(exc: Exception) -> str:
+    text = str(exc)
+    return text[len("series: "):] if text.startswith("series: ") else text
+
+
+# --------------------------------------------------------------------------- fetches
+class FetchJob:
+    """One series fetch; its state is what GET /volumes/{id} reports while there is no volume yet."""
+
+    def __init__(self, vid: str, source: Source, study: str, series: str) -> None:
+        self.id = vid
+        self.source = source
+        self.study = study
+        self.series = series
+        self.state = "fetching"
+        self.phase = "metadata"
+        self.total = 0
+        self.done = 0
+        self.bytes = 0
+        self.status: int | None = None
+        self.reason: str | None = None
+        self.started = time.time()
+        self.finished: float | None = None
+        self.cancel = threading.Event()
+        self.timings_ms: dict[str, float] = {}
+        self._t_phase = time.perf_counter()
+        self._lock = threading.Lock()
+        self._waiters: list = []
+
+    def enter(self, phase: str) -> None:
+        """Start the next phase; the one that ends gets its duration in `timings_ms`."""
+        now = time.perf_counter()
+        self.timings_ms[self.phase] = round((now - self._t_phase) * 1e3, 1)
+        self.phase, self._t_phase = phase, now
+
+    def describe(self) -> dict:
+        out = {"id": self.id, "state": self.state, "source": "dicomweb",
+               "dicomweb": {"source": self.source.name, "study": self.study, "series": self.series},
+               "progress": {"phase": self.phase, "instances_done": self.done, "instances_total": self.total,
+                            "bytes": self.bytes, "seconds": round((self.finished or time.time()) - self.started, 3),
+                            "timings_ms": dict(self.timings_ms)}}
+        if self.state == "failed":
+            out["reason"] = self.reason
+            out["status"] = self.status
+        return out
+
+    def error(self) -> DicomwebError:
+        """The answer to a request for this volume's frames."""
+        if self.state == "fetching":
+            return DicomwebError(503, f"volume {self.id!r} is still being fetched ({self.done}/{self.total} "
+                                      f"instances); retry after the Retry-After seconds or poll GET /volumes/"
+                                      f"{self.id} until its state is 'ready'", retry_after=1)
+        return DicomwebError(self.status or 502, f"fetching the series failed: {self.reason}; open it again "
+                                                 f"(POST /dicomweb/...) to retry")
+
+    def count(self, nbytes: int) -> None:
+        with self._lock:
+            self.done += 1
+            self.bytes += nbytes
+
+    def finish(self, status: int | None = None, reason: str | None = None) -> None:
+        with self._lock:
+            self.state = "ready" if status is None else "failed"
+            self.status, self.reason = status, reason
+            self.finished = time.time()
+            waiters, self._waiters = self._waiters, []
+        for loop, fut in waiters:
+            loop.call_soon_threadsafe(_resolve, fut)
+
+    async def wait(self, timeout: float) -> None:
+        """Until the fetch ends or `timeout` seconds pass (without holding a thread)."""
+        if timeout <= 0:
+            return
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        with self._lock:
+            if self.state != "fetching":
+                return
+            self._waiters.append((loop, fut))
+        try:
+            await asyncio.wait_for(fut, timeout)
+        except asyncio.TimeoutError:
+            pass
+
+
+def _resolve(fut) -> None:
+    if not fut.done():
+        fut.set_result(None)
+
+
+class Dicomweb:
+    """The sources, the fetches in progress and the passthrough check cache of one app."""
+
+    FAILED_KEPT_S = 900.0
+
+    def __init__(self, settings, store, metrics=None) -> None:
+        self.settings = settings
+        self.store = store
+        self.metrics = metrics
+        self.sources = load_sources(settings.dicomweb_sources, settings.dicomweb_sources_file)
+        self._jobs: dict[str, FetchJob] = {}
+        self._lock = threading.Lock()
+        self._checks: dict[tuple, tuple[float, DicomwebError | None]] = {}
+        self._threads: list[threading.Thread] = []
+
+    # --- sources and clients
+    def source(self, name: str) -> Source:
+        src = self.sources.get(name)
+        if src is None:
+            known = ", ".join(sorted(self.sources)) or "none are configured (VOXLIGHT_DICOMWEB_SOURCES)"
+            raise DicomwebError(404, f"unknown DICOMweb source {name!r}; configured sources: {known}")
+        return src
+
+    def client(self, source: Source, credential: str | None) -> PacsClient:
+        if source.passthrough and not credential:
+            raise DicomwebError(401, f"source {source.name!r} forwards your own credentials to the PACS: send "
+                                     f"them in the {PACS_AUTH_HEADER} header (or Authorization when voxlight "
+                                     f"has no API key of its own)")
+        return PacsClient(source, credential, timeout=self.settings.dicomweb_timeout_s,
+                          parallel=self.settings.dicomweb_parallel)
+
+    # --- access
+    def authorize(self, source: Source, study: str, series: str, credential: str | None) -> None:
+        """For a passthrough source: does the PACS show this series to this caller? (cached)"""
+        if not source.passthrough:
+            return
+        if not credential:
+            self.client(source, None)  # raises the 401 that says what to send
+        key = (source.name, study, series, hashlib.sha256(credential.encode()).hexdigest())
+        now = time.monotonic()
+        hit = self._checks.get(key)
+        if hit is not None and hit[0] > now:
+            self._count_check(source, "cached")
+            if hit[1] is not None:
+                raise hit[1]
+            return
+        c = self.client(source, credential)
+        try:
+            found = c.search_series(study, {"SeriesInstanceUID": series}, ["0020000E"])
+            err = None if any(_value(m, "0020000E") == series for m in found) else \
+                DicomwebError(403, f"the PACS of source {source.name!r} does not show you this series")
+        except DicomwebError as exc:
+            if exc.status == 404:
+                err = DicomwebError(403, f"the PACS of source {source.name!r} does not show you this series")
+            elif exc.status in (401, 403):
+                err = exc
+            else:
+                raise  # the PACS is down or broken: not an answer about the caller, not cached
+        finally:
+            c.close()
+        if len(self._checks) > 4096:
+            self._checks = {k: v for k, v in self._checks.items() if v[0] > now}
+        self._checks[key] = (now + self.settings.dicomweb_auth_cache_s, err)
+        self._count_check(source, "denied" if err else "allowed")
+        if err is not None:
+            raise err
+
+    def authorize_volume(self, meta: dict, credential: str | None) -> None:
+        """The passthrough check for a stored volume that came from a DICOMweb source."""
+        info = meta.get("dicomweb") if isinstance(meta, dict) else None
+        if not info:
+            return
+        src = self.sources.get(info.get("source"))
+        if src is None:
+            if info.get("passthrough"):
+                raise DicomwebError(403, "this volume came from a DICOMweb source that is no longer configured; "
+                                         "its access cannot be checked")
+            return
+        self.authorize(src, info["study"], info["series"], credential)
+
+    def restricted(self, meta: dict) -> bool:
+        """True for volumes that only callers the PACS accepts may see (left out of GET /volumes)."""
+        info = meta.get("dicomweb") if isinstance(meta, dict) else None
+        if not info:
+            return False
+        src = self.sources.get(info.get("source"))
+        return bool(info.get("passthrough")) if src is None else src.passthrough
+
+    def _count_check(self, source: Source, result: str) -> None:
+        if self.metrics is not None:
+            self.metrics.dicomweb_checks.labels(source.name, result).inc()
+
+    # --- fetches
+    def job(self, vid: str) -> FetchJob | None:
+        with self._lock:
+            return self._jobs.get(vid)
+
+    def open(self, source: Source, study: str, series: str, credential: str | None):
+        """The stored record, or the fetch job (a new one unless one runs): (record | None, job | None, created).
+
+        Blocking (reads the data directory): call from a worker thread.
+        """
+        vid = volume_id(source.name, study, series)
+        rec = self.store.lookup(vid)
+        if rec is not None:
+            return rec, None, False
+        with self._lock:
+            now = time.time()
+            for k in [k for k, j in self._jobs.items()
+                      if j.state != "fetching" and now - (j.finished or now) > self.FAILED_KEPT_S]:
+                del self._jobs[k]
+            job = self._jobs.get(vid)
+            if job is not None and job.state == "fetching":
+                return None, job, False
+            rec = self.store.get(vid)  # finished between the lookup and the lock
+            if rec is not None:
+                return rec, None, False
+            job = FetchJob(vid, source, study, series)
+            self._jobs[vid] = job
+        t = threading.Thread(target=self._run, args=(job, credential), name=f"dicomweb-{vid[:12]}", daemon=True)
+        self._threads = [x for x in self._threads if x.is_alive()] + [t]
+        t.start()
+        return None, job, True
+
+    def _run(self, job: FetchJob, credential: str | None) -> None:
+        t0 = time.perf_counter()
+        client = None
+        outcome = "ready"
+        try:
+            client = self.client(job.source, credential)
+            self._fetch(job, client)
+            job.finish()
+        except DicomwebError as exc:
+            outcome = "failed"
+            job.finish(exc.status, exc.detail)
+        except _Cancelled:
+            outcome = "cancelled"
+            job.finish(503, "the service is shutting down")
+        except MemoryError:
+            outcome = "failed"
+            job.finish(413, "the series does not fit in memory")
+        except Exception as exc:  # noqa: BLE001 - the job must end, the service must go on
+            outcome = "failed"
+            log.error("dicomweb fetch of volume %s failed: %s", job.id, type(exc).__name__)
+            job.finish(500, f"internal error ({type(exc).__name__}); see the service log")
+        finally:
+            if client is not None:
+                client.close()
+            if job.state == "ready":
+                with self._lock:
+                    if self._jobs.get(job.id) is job:
+                        del self._jobs[job.id]
+        dt = time.perf_counter() - t0
+        if self.metrics is not None:
+            self.metrics.dicomweb_fetches.labels(job.source.name, outcome).inc()
+            self.metrics.dicomweb_bytes.labels(job.source.name).inc(job.bytes)
+            if outcome == "ready":
+                self.metrics.dicomweb_seconds.labels(job.source.name).observe(dt)
+        log.info("dicomweb fetch of volume %s from source %s: %s (%s), %d/%d instances, %d bytes, %.2f s",
+                 job.id, job.source.name, outcome, job.status or 200, job.done, job.total, job.bytes, dt)
+
+    def _fetch(self, job: FetchJob, client: PacsClient) -> None:
+        import pydicom
+
+        from ..io.dicom import build_volume, slice_pixels
+
+        s = self.settings
+        deadline = time.monotonic() + s.dicomweb_fetch_timeout_s
+        metadata = client.series_metadata(job.study, job.series)
+        if not metadata:
+            raise DicomwebError(404, f"the series was not found on source {job.source.name!r} (no instances)")
+        plan = plan_from_metadata(metadata)
+        del metadata
+        if plan.voxels > self.store.max_voxels:
+            raise DicomwebError(413, f"the series has {plan.voxels} voxels {[plan.cols, plan.rows, plan.n]}; "
+                                     f"the limit is {self.store.max_voxels}")
+        job.total = plan.n
+        job.enter("instances")
+        stack = np.empty((plan.n, plan.rows, plan.cols), dtype=np.float32)
+        budget = ByteBudget(s.max_upload_bytes, job.cancel)
+
+        def one(k: int) -> None:
+            label, hdr = plan.items[k]
+            sop = str(hdr.SOPInstanceUID)
+            if time.monotonic() > deadline:
+                raise DicomwebError(504, f"the series was not fetched within {s.dicomweb_fetch_timeout_s:g} s")
+            part = client.instance(job.study, job.series, sop, budget)
+            try:
+                ds = pydicom.dcmread(io.BytesIO(part), force=True)
+            except Exception:  # noqa: BLE001
+                raise DicomwebError(502, f"{label} of the series is not a readable DICOM file") from None
+            if str(ds.get("SOPInstanceUID", "")) != sop:
+                raise DicomwebError(502, f"the PACS sent another instance than the one asked for ({label})")
+            try:
+                stack[k] = slice_pixels(ds, label, plan.rows, plan.cols)
+            except VolumeError as exc:
+                raise DicomwebError(502, f"{exc}") from None
+            job.count(len(part))
+
+        pool = ThreadPoolExecutor(s.dicomweb_parallel, thread_name_prefix=f"dw-{job.id[3:11]}")
+        try:
+            futures = [pool.submit(one, k) for k in range(plan.n)]
+            done, pending = wait(futures, timeout=max(1.0, deadline - time.monotonic()),
+                                 return_when=FIRST_EXCEPTION)
+            failed = [f for f in done if f.exception() is not None]
+            if failed or pending:
+                job.cancel.set()
+                for f in pending:
+                    f.cancel()
+                if failed:
+                    raise failed[0].exception()
+                raise DicomwebError(504, f"the series was not fetched within {s.dicomweb_fetch_timeout_s:g} s")
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+        job.enter("building")
+        try:
+            volume = build_volume(plan, stack, "dicomweb")
+        except VolumeError as exc:
+            raise DicomwebError(422, f"the series is not a volume: {_unprefixed(exc)}") from None
+        del stack
+        if volume.data.size > self.store.max_voxels:
+            raise DicomwebError(413, f"the resampled series has {volume.data.size} voxels; the limit is "
+                                     f"{self.store.max_voxels}")
+        job.enter("storing")
+        name = f"{job.source.name} {plan.modality or 'OT'} series ({plan.n} slices)"
+        info = {"source": job.source.name, "study": job.study, "series": job.series, "instances": plan.n,
+                "bytes": job.bytes, "localizers_skipped": plan.localizers, "passthrough": job.source.passthrough}
+        info["timings_ms"] = dict(job.timings_ms)
+        self.store.add_fetched(job.id, volume, name=name, dicomweb=info)
+        job.enter("done")
+
+    def shutdown(self, timeout: float = 10.0) -> None:
+        with self._lock:
+            jobs = list(self._jobs.values())
+        for j in jobs:
+            j.cancel.set()
+        end = time.monotonic() + timeout
+        for t in self._threads:
+            t.join(max(0.0, end - time.monotonic()))
+
+
+def _value(meta: dict, tag: str):
+    v = (meta.get(tag) or {}).get("Value") or [None]
+    return v[0]
+
+
+def qido_value(meta: dict, tag: str):
+    """One attribute of a QIDO result (DICOM JSON): the first value, person names as text."""
+    v = _value(meta, tag)
+    if isinstance(v, dict):  # PN
+        return v.get("Alphabetic") or v.get("Ideographic") or ""
+    return v
+
+
+def qido_values(meta: dict, tag: str) -> list:
+    return list((meta.get(tag) or {}).get("Value") or [])
+
+
+def caller_credential(conn, api_key: str | None) -> str | None:
+    """The caller's PACS credential for a passthrough source: X-PACS-Authorization, else Authorization
+    (when the service has no API key of its own, which would occupy it), else ?pacs_auth= (WebSocket and
+    <img> URLs, which cannot carry headers)."""
+    v = conn.headers.get(PACS_AUTH_HEADER.lower())
+    if not v and not api_key:
+        v = conn.headers.get("authorization")
+    if not v:
+        v = conn.query_params.get(PACS_AUTH_QUERY)
+    return v.strip() if v and v.strip() else None

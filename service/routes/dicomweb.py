@@ -1,0 +1,145 @@
+"""/dicomweb: browse a configured PACS (QIDO-RS) and open a series as a volume (WADO-RS).
+
+Errors are DicomwebError, answered as JSON by the handler in `service.app`:
+404 unknown source/UIDs, 401/403 (passthrough: the PACS refused the caller),
+413 too large, 422 not a volume, 502 the PACS failed or sent something broken,
+504 the PACS was too slow.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import anyio
+from fastapi import APIRouter, Path, Query, Request
+from fastapi.responses import JSONResponse
+
+from ..deps import StateDep
+from ..dicomweb import (PACS_AUTH_HEADER, SOURCE_PATTERN, UID_MAX, UID_PATTERN, DicomwebError,
+                        caller_credential, qido_value, qido_values, series_verdict, volume_id)
+
+router = APIRouter(prefix="/dicomweb", tags=["dicomweb"])
+
+SourceName = Annotated[str, Path(pattern=SOURCE_PATTERN, description="a configured source's name (GET /dicomweb)")]
+Uid = Annotated[str, Path(pattern=UID_PATTERN, max_length=UID_MAX, description="a DICOM UID (digits and dots)")]
+Text = Annotated[str | None, Query(max_length=64, pattern=r"^[^\x00-\x1f]*$")]
+DateQ = Annotated[str | None, Query(max_length=17, pattern=r"^(\d{8})?(-(\d{8})?)?$",
+                                    description="YYYYMMDD or a range YYYYMMDD-YYYYMMDD")]
+
+_STUDY_FIELDS = ["0020000D", "00080020", "00080030", "00081030", "00080050", "00100010", "00100020",
+                 "00080061", "00201206", "00201208"]
+_SERIES_FIELDS = ["0020000E", "00080060", "0008103E", "00200011", "00201209"]
+_ERRORS = {404: {"description": "unknown source, study or series"},
+           401: {"description": "passthrough source: the PACS did not accept the caller's credentials"},
+           403: {"description": "passthrough source: the PACS denies the caller this series"},
+           502: {"description": "the PACS failed, refused voxlight, or sent a broken answer"},
+           504: {"description": "the PACS did not answer in time"}}
+
+
+def _credential(request: Request, state) -> str | None:
+    return caller_credential(request, state.settings.api_key)
+
+
+@router.get("", summary="The configured DICOMweb sources (names and how they authenticate; no URLs)")
+async def sources(state: StateDep) -> list[dict]:
+    return [s.describe() for s in state.dicomweb.sources.values()]
+
+
+@router.get("/{source}/studies", summary="Search a source's studies (QIDO-RS)", responses=_ERRORS,
+            description="Filters are DICOM attribute keywords; `PatientName` and `StudyDescription` "
+                        "take `*` wildcards. Each study lists its modalities and numbers of series "
+                        "and instances.")
+async def studies(source: SourceName, state: StateDep, request: Request,
+                  PatientID: Text = None, PatientName: Text = None, StudyDate: DateQ = None,
+                  AccessionNumber: Text = None, ModalitiesInStudy: Text = None, StudyDescription: Text = None,
+                  StudyInstanceUID: Annotated[str | None, Query(pattern=UID_PATTERN, max_length=UID_MAX)] = None,
+                  limit: Annotated[int, Query(ge=1, le=500)] = 50,
+                  offset: Annotated[int, Query(ge=0)] = 0) -> list[dict]:
+    src = state.dicomweb.source(source)
+    filters = {k: v for k, v in {"PatientID": PatientID, "PatientName": PatientName, "StudyDate": StudyDate,
+                                 "AccessionNumber": AccessionNumber, "ModalitiesInStudy": ModalitiesInStudy,
+                                 "StudyDescription": StudyDescription,
+                                 "StudyInstanceUID": StudyInstanceUID}.items() if v}
+    client = state.dicomweb.client(src, _credential(request, state))
+    try:
+        found = await anyio.to_thread.run_sync(client.search_studies, filters, _STUDY_FIELDS, limit, offset)
+    finally:
+        client.close()
+    return [{"study": qido_value(m, "0020000D"), "date": qido_value(m, "00080020"),
+             "time": qido_value(m, "00080030"), "description": qido_value(m, "00081030"),
+             "accession": qido_value(m, "00080050"), "patient_name": qido_value(m, "00100010"),
+             "patient_id": qido_value(m, "00100020"), "modalities": qido_values(m, "00080061"),
+             "series": qido_value(m, "00201206"), "instances": qido_value(m, "00201208")}
+            for m in found if qido_value(m, "0020000D")]
+
+
+@router.get("/{source}/studies/{study}/series", summary="A study's series, and which are volumes (QIDO-RS)",
+            responses=_ERRORS,
+            description="`volume` says whether voxlight renders the series (`reason` when not: a projection "
+                        "modality, a single image); `volume_id` is the id it has or will have, `state` is "
+                        "null until it is opened.")
+async def series(source: SourceName, study: Uid, state: StateDep, request: Request) -> list[dict]:
+    src = state.dicomweb.source(source)
+    client = state.dicomweb.client(src, _credential(request, state))
+    try:
+        found = await anyio.to_thread.run_sync(client.search_series, study, {}, _SERIES_FIELDS)
+    finally:
+        client.close()
+    if not found:
+        raise DicomwebError(404, f"the study was not found on source {src.name!r} (no series)")
+    out = []
+    for m in found:
+        uid = qido_value(m, "0020000E")
+        if not uid:
+            continue
+        modality, n = qido_value(m, "00080060"), qido_value(m, "00201209")
+        n = int(n) if isinstance(n, (int, float)) or (isinstance(n, str) and n.isdigit()) else None
+        why = series_verdict(modality, n)
+        vid = volume_id(src.name, study, uid)
+        out.append({"series": uid, "modality": modality, "description": qido_value(m, "0008103E"),
+                    "number": qido_value(m, "00200011"), "instances": n, "volume": why is None, "reason": why,
+                    "volume_id": vid, "state": _state(state, vid)})
+    return sorted(out, key=lambda s: (s["number"] is None, s["number"] or 0))
+
+
+def _state(state, vid: str) -> str | None:
+    if state.store.get(vid) is not None:
+        return "ready"
+    job = state.dicomweb.job(vid)
+    return job.state if job is not None else None
+
+
+@router.post("/{source}/studies/{study}/series/{series}", summary="Open a series as a volume",
+             status_code=201, responses={
+                 200: {"description": "already stored (or fetched by an earlier request): the volume record"},
+                 201: {"description": "fetched within this request: the volume record"},
+                 202: {"description": "fetching: the record with `state: fetching` and `progress`; poll "
+                                      "GET /volumes/{id} (renders answer 503 + Retry-After until ready)"},
+                 413: {"description": "the series exceeds the voxel or byte limit"},
+                 422: {"description": "the series is not a volume (the detail says why)"}, **_ERRORS},
+             description="The volume id is derived from the source and the two UIDs, so every viewer of a "
+                         "series gets the same id, cache and replica. Concurrent requests for one series "
+                         f"share one fetch. For a `passthrough` source send the PACS credentials in "
+                         f"`{PACS_AUTH_HEADER}` (or `Authorization` when voxlight has no API key).")
+async def open_series(source: SourceName, study: Uid, series: Uid, state: StateDep, request: Request,
+                      wait: Annotated[float | None, Query(ge=0, le=120, description="seconds to wait for the "
+                                                          "fetch before answering 202 (default "
+                                                          "VOXLIGHT_DICOMWEB_OPEN_WAIT_S)")] = None):
+    dw = state.dicomweb
+    src = dw.source(source)
+    cred = _credential(request, state)
+    await anyio.to_thread.run_sync(dw.authorize, src, study, series, cred)
+    record, job, created = await anyio.to_thread.run_sync(dw.open, src, study, series, cred)
+    if job is not None:
+        await job.wait(state.settings.dicomweb_open_wait_s if wait is None else wait)
+        if job.state == "failed":
+            raise DicomwebError(job.status or 502, job.reason or "the fetch failed")
+        if job.state == "fetching":
+            return JSONResponse(job.describe(), status_code=202, headers={"Location": f"/volumes/{job.id}",
+                                                                           "Retry-After": "1"})
+        record = state.store.get(job.id)
+        if record is None:  # deleted in between
+            raise DicomwebError(404, f"volume {job.id!r} was deleted; open the series again")
+    return JSONResponse(record.describe(), status_code=201 if created else 200,
+                        headers={"Location": f"/volumes/{record.id}"})
+

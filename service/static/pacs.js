@@ -1,0 +1,128 @@
+// voxlight PACS panel: browse a configured DICOMweb source and render a series, and the launch URL
+// /?source=NAME&study=UID&series=UID[&preset=&mode=] that a radiology viewer (OHIF) opens.
+//
+// Opening a series POSTs /dicomweb/{source}/studies/{study}/series/{series}; while the answer's
+// state is "fetching" the panel polls GET /volumes/{id} and shows the instances done, then hands the
+// volume to the viewer (viewer.js), which renders it like any other.
+"use strict";
+
+(() => {
+  const $ = (id) => document.getElementById(id);
+  const V = window.voxlightViewer;
+  const params = new URL(location.href).searchParams;
+  const enc = encodeURIComponent;
+  let sources = [];
+
+  function status(text, error = false) {
+    $("pacs-status").textContent = text;
+    $("pacs-status").classList.toggle("error", error);
+  }
+  const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+  const source = () => sources.find((s) => s.name === $("pacs-source").value);
+
+  function syncAuthRow() {
+    const s = source();
+    $("pacs-auth-row").hidden = !(s && s.auth === "passthrough");
+    $("pacs-auth").value = V.pacsAuth();
+  }
+
+  function item(text, title, buttonText, onClick, cls = "") {
+    const li = document.createElement("li");
+    if (cls) li.className = cls;
+    const span = document.createElement("span");
+    span.textContent = text;
+    span.title = title || text;
+    li.appendChild(span);
+    if (buttonText) {
+      const b = document.createElement("button");
+      b.type = "button";
+      b.textContent = buttonText;
+      b.disabled = !onClick;
+      if (onClick) b.addEventListener("click", () => { for (const x of li.parentNode.children) x.classList.remove("selected"); li.classList.add("selected"); onClick(); });
+      li.appendChild(b);
+    }
+    return li;
+  }
+
+  async function search() {
+    const s = source();
+    if (!s) return;
+    const q = new URLSearchParams();
+    if ($("pacs-patient-id").value.trim()) q.set("PatientID", $("pacs-patient-id").value.trim());
+    if ($("pacs-patient-name").value.trim()) q.set("PatientName", $("pacs-patient-name").value.trim());
+    if ($("pacs-date").value.trim()) q.set("StudyDate", $("pacs-date").value.trim());
+    status("searching…");
+    $("pacs-studies").innerHTML = ""; $("pacs-series").innerHTML = "";
+    const studies = await (await V.api(`dicomweb/${enc(s.name)}/studies?${q}`)).json();
+    for (const st of studies) {
+      const text = `${st.date || "?"} ${st.patient_name || ""} ${st.description || ""} (${(st.modalities || []).join("/")})`;
+      $("pacs-studies").appendChild(item(text, text, "Series", () => showSeries(s.name, st.study).catch(fail)));
+    }
+    status(`${studies.length} stud${studies.length === 1 ? "y" : "ies"}`);
+  }
+
+  async function showSeries(src, study) {
+    status("listing series…");
+    const list = await (await V.api(`dicomweb/${enc(src)}/studies/${enc(study)}/series`)).json();
+    $("pacs-series").innerHTML = "";
+    for (const se of list) {
+      const text = `#${se.number ?? "?"} ${se.modality || ""} ${se.description || ""} · ${se.instances ?? "?"} images`;
+      const open = se.volume ? () => openSeries(src, study, se.series).catch(fail) : null;
+      $("pacs-series").appendChild(item(text, se.reason || text, "Render", open, se.volume ? "" : "not-volume"));
+    }
+    status(`${list.length} series; ${list.filter((x) => x.volume).length} can be rendered`);
+  }
+
+  async function openSeries(src, study, series) {
+    document.body.dataset.pacsState = "fetching";
+    status(`opening the series from ${src}…`);
+    V.setStatus(`fetching from ${src}…`);
+    const path = `dicomweb/${enc(src)}/studies/${enc(study)}/series/${enc(series)}?wait=0`;
+    let rec = await (await V.api(path, { method: "POST" })).json();
+    while (rec.state === "fetching") {
+      const p = rec.progress || {};
+      const text = `fetching from ${src}: ${p.instances_done || 0}/${p.instances_total || "?"} images, ` +
+        `${((p.bytes || 0) / 1048576).toFixed(1)} MiB`;
+      status(text); V.setStatus(text);
+      await sleep(250);
+      rec = await (await V.api(`volumes/${enc(rec.id)}`)).json();
+    }
+    if (rec.state === "failed") throw new Error(`${rec.status}: ${rec.reason}`);
+    document.body.dataset.pacsState = "ready";
+    status(`${rec.name}: ${rec.shape.join("×")}`);
+    await V.openVolume(rec.id, rec);
+  }
+
+  function fail(err) {
+    document.body.dataset.pacsState = "failed";
+    status(err.message, true);
+    V.setStatus(err.message, true);
+  }
+
+  async function init() {
+    try {
+      sources = await (await V.api("dicomweb")).json();
+    } catch (err) {
+      sources = [];
+    }
+    if (sources.length) {
+      $("pacs").hidden = false;
+      for (const s of sources) {
+        const o = document.createElement("option");
+        o.value = o.textContent = s.name;
+        $("pacs-source").appendChild(o);
+      }
+    }
+    const launch = { source: params.get("source"), study: params.get("study"), series: params.get("series") };
+    if (launch.source && sources.some((s) => s.name === launch.source)) $("pacs-source").value = launch.source;
+    syncAuthRow();
+    $("pacs-source").addEventListener("change", syncAuthRow);
+    $("pacs-auth").addEventListener("change", () => V.setPacsAuth($("pacs-auth").value.trim()));
+    $("pacs-search").addEventListener("submit", (e) => { e.preventDefault(); search().catch(fail); });
+    if (launch.source && launch.study && launch.series) {
+      await openSeries(launch.source, launch.study, launch.series).catch(fail);
+    }
+  }
+
+  init();
+})();
