@@ -585,3 +585,67 @@ def test_access_log_redaction():
     assert r._redact("/dicomweb/pacs/studies?PatientID=PHI-1&PatientName=Doe") == "/dicomweb/pacs/studies?***"
     assert r._redact("/dicomweb/pacs/studies/1.2.3/series/4.5.6?wait=0") == "/dicomweb/pacs/studies/***/series/***?***"
     assert r._redact("/volumes/x/ws?api_key=k&pacs_auth=Basic%20abc") == "/volumes/x/ws?api_key=***&pacs_auth=***"
+
+
+# --------------------------------------------------------------------------- the viewer
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def readme_launch_url() -> str:
+    """The launch URL example of the README's "From a PACS" section (the one OHIF's button opens)."""
+    import re
+
+    text = README.read_text()
+    section = text[text.index("## From a PACS"):]
+    return re.search(r"https?://\S+?/\?source=[^\s`)]+", section).group(0)
+
+
+@pytest.mark.browser
+def test_launch_url_and_pacs_panel_in_chromium(server, series, client):
+    from urllib.parse import parse_qs, urlsplit
+
+    from test_browser import ARGS, CHROMIUM, _playwright
+
+    sync_playwright = _playwright()
+    exe = CHROMIUM if Path(CHROMIUM).is_file() else __import__("shutil").which("chromium")
+    example = urlsplit(readme_launch_url())
+    q = {k: v[0] for k, v in parse_qs(example.query).items()}
+    assert set(q) >= {"source", "study", "series"}, example
+    s = series["head"]
+    q.update(source="pacs", study=s["study"], series=s["series"])
+    url = f"{server.url}/?" + "&".join(f"{k}={v}" for k, v in q.items())
+    vid = client.get(f"/dicomweb/pacs/studies/{s['study']}/series").json()[0]["volume_id"]
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=exe, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1000, "height": 700})
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url)
+            page.wait_for_selector("body[data-pacs-state=ready]", timeout=60_000)
+            page.wait_for_selector("#frame[data-converged=true]", timeout=120_000)
+            assert page.locator("#volume").input_value() == vid
+            if "mode" in q:
+                assert page.locator("#mode").input_value() == q["mode"]
+            if "preset" in q:
+                assert page.locator("#preset").input_value() == q["preset"]
+            artifacts = Path(__file__).resolve().parent / "artifacts"
+            artifacts.mkdir(exist_ok=True)
+            page.screenshot(path=str(artifacts / "viewer_pacs.png"))
+
+            # the PACS panel: search by patient ID, list the study's series, render one
+            assert page.locator("#pacs").is_visible()
+            page.fill("#pacs-patient-id", "")
+            page.fill("#pacs-date", "20221208")
+            page.click("#pacs-go")
+            page.wait_for_selector("#pacs-studies li", timeout=30_000)
+            assert page.locator("#pacs-studies li").count() == 1
+            page.click("#pacs-studies li button")
+            page.wait_for_selector("#pacs-series li button:not([disabled])", timeout=30_000)
+            page.click("#pacs-series li button")
+            j2k = client.get(f"/dicomweb/pacs/studies/{series['j2k']['study']}/series").json()[0]["volume_id"]
+            page.wait_for_function(f"document.getElementById('volume').value === '{j2k}'", timeout=60_000)
+            page.wait_for_selector("#frame[data-converged=true]", timeout=120_000)
+        finally:
+            browser.close()
+    assert not errors, errors
