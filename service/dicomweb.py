@@ -15,8 +15,8 @@
 * **Fetch**: the metadata is checked by the same `plan_series` as uploads
   (slice-normal order, one orientation, localizers left out) before any pixel
   is transferred; then the planned instances are retrieved with a bounded
-  number of parallel requests, each decoded (`slice_pixels`: every transfer
-  syntax pydicom reads, HU rescale) as it arrives, and `build_volume` makes the
+  number of parallel requests, each decoded (`decode_slice`: every transfer
+  syntax pydicom reads) into the HU `SliceStack` as it arrives, and `build_volume` makes the
   LPS volume (tilt and irregular gaps resampled).  One fetch per series at a
   time; the volume id comes from source + UIDs, so every viewer of a series
   shares one volume, one illumination cache and one replica.
@@ -48,7 +48,6 @@ from pathlib import Path
 from urllib.parse import quote, urlsplit
 
 import httpx
-import numpy as np
 
 from ..volume import VolumeError
 
@@ -201,6 +200,7 @@ class PacsClient:
         self._parallel = parallel
         self._dw = None
         self._http: httpx.Client | None = None
+        self._http_lock = threading.Lock()
 
     # dicomweb-client for QIDO-RS and metadata
     def _dicomweb(self):
@@ -248,11 +248,12 @@ class PacsClient:
 
     # httpx for the instances
     def instance(self, study: str, series: str, sop: str, budget: "ByteBudget") -> bytes:
-        if self._http is None:
-            self._http = httpx.Client(
-                headers=self._headers, timeout=httpx.Timeout(self.timeout), follow_redirects=False,
-                trust_env=False, limits=httpx.Limits(max_connections=self._parallel,
-                                                     max_keepalive_connections=self._parallel))
+        with self._http_lock:  # one client (one connection pool) for the parallel requests
+            if self._http is None:
+                self._http = httpx.Client(
+                    headers=self._headers, timeout=httpx.Timeout(self.timeout), follow_redirects=False,
+                    trust_env=False, limits=httpx.Limits(max_connections=self._parallel,
+                                                         max_keepalive_connections=self._parallel))
         url = f"{self.source.url}/studies/{quote(study)}/series/{quote(series)}/instances/{quote(sop)}"
         chunks = []
         try:
@@ -499,6 +500,10 @@ class Dicomweb:
         self._lock = threading.Lock()
         self._checks: dict[tuple, tuple[float, DicomwebError | None]] = {}
         self._threads: list[threading.Thread] = []
+        if self.sources:  # import the clients now, not in the first fetch a viewer waits for
+            import dicomweb_client.api  # noqa: F401
+            import pydicom.pixels  # noqa: F401
+            import requests  # noqa: F401
 
     # --- sources and clients
     def source(self, name: str) -> Source:
@@ -615,8 +620,10 @@ class Dicomweb:
         outcome = "ready"
         try:
             client = self.client(job.source, credential)
-            self._fetch(job, client)
-            job.finish()
+            rec = self._fetch(job, client)
+            job.enter("done")
+            job.finish()  # served from memory from now on; written to disk next (not on the viewer's path)
+            self.store.persist_fetched(rec)
         except DicomwebError as exc:
             outcome = "failed"
             job.finish(exc.status, exc.detail)
@@ -649,7 +656,7 @@ class Dicomweb:
     def _fetch(self, job: FetchJob, client: PacsClient) -> None:
         import pydicom
 
-        from ..io.dicom import build_volume, slice_pixels
+        from ..io.dicom import SliceStack, build_volume, decode_slice
 
         s = self.settings
         deadline = time.monotonic() + s.dicomweb_fetch_timeout_s
@@ -663,7 +670,7 @@ class Dicomweb:
                                      f"the limit is {self.store.max_voxels}")
         job.total = plan.n
         job.enter("instances")
-        stack = np.empty((plan.n, plan.rows, plan.cols), dtype=np.float32)
+        stack = SliceStack(plan.n, plan.rows, plan.cols)
         budget = ByteBudget(s.max_upload_bytes, job.cancel)
 
         def one(k: int) -> None:
@@ -679,7 +686,7 @@ class Dicomweb:
             if str(ds.get("SOPInstanceUID", "")) != sop:
                 raise DicomwebError(502, f"the PACS sent another instance than the one asked for ({label})")
             try:
-                stack[k] = slice_pixels(ds, label, plan.rows, plan.cols)
+                stack.put(k, *decode_slice(ds, label, plan.rows, plan.cols))
             except VolumeError as exc:
                 raise DicomwebError(502, f"{exc}") from None
             job.count(len(part))
@@ -701,20 +708,18 @@ class Dicomweb:
             pool.shutdown(wait=True, cancel_futures=True)
         job.enter("building")
         try:
-            volume = build_volume(plan, stack, "dicomweb")
+            volume = build_volume(plan, stack.data, "dicomweb")
         except VolumeError as exc:
             raise DicomwebError(422, f"the series is not a volume: {_unprefixed(exc)}") from None
         del stack
         if volume.data.size > self.store.max_voxels:
             raise DicomwebError(413, f"the resampled series has {volume.data.size} voxels; the limit is "
                                      f"{self.store.max_voxels}")
-        job.enter("storing")
         name = f"{job.source.name} {plan.modality or 'OT'} series ({plan.n} slices)"
         info = {"source": job.source.name, "study": job.study, "series": job.series, "instances": plan.n,
                 "bytes": job.bytes, "localizers_skipped": plan.localizers, "passthrough": job.source.passthrough}
         info["timings_ms"] = dict(job.timings_ms)
-        self.store.add_fetched(job.id, volume, name=name, dicomweb=info)
-        job.enter("done")
+        return self.store.add_fetched(job.id, volume, name=name, dicomweb=info)
 
     def shutdown(self, timeout: float = 10.0) -> None:
         with self._lock:

@@ -18,6 +18,11 @@ than at start-up, a start-up sweeps only work spaces that have been idle for
 STALE_WORKSPACE_S (another replica's upload may be in progress), and when two
 replicas store the same id at once the first complete directory wins.
 
+A series fetched over DICOMweb (service/dicomweb.py) is served from memory as
+soon as it is complete and written to disk just after (`add_fetched`, then
+`persist_fetched`): it is a copy of what the PACS holds, so the viewer does not
+wait for the fsync.
+
 Nothing here logs names: file names and DICOM tags may identify a patient.
 """
 
@@ -124,6 +129,7 @@ class VolumeStore:
         self.on_removed = on_removed
         """Called with the id of a volume deleted or replaced (here or by another replica)."""
         self._records: dict[str, VolumeRecord] = {}
+        self._unpersisted: set[str] = set()  # DICOMweb series served before they are on disk
         self._lock = threading.Lock()
 
     # --- start-up ---------------------------------------------------------
@@ -195,6 +201,8 @@ class VolumeStore:
         rec = self.get(volume_id)
         if volume_id == DEMO_ID or not valid_id(volume_id):
             return rec
+        if rec is not None and volume_id in self._unpersisted:
+            return rec  # a fetched series not written yet: this replica serves it from memory
         d = self.data_dir / volume_id
         stamp = _stamp(d)
         if rec is not None and rec.stamp != stamp:
@@ -299,9 +307,40 @@ class VolumeStore:
                                    f"the limit is {self.max_voxels}")
         return self._persist(ws, volume, fmt_name, name or _display_name(filename))
 
+    def add_fetched(self, volume_id: str, volume: Volume, *, name: str, dicomweb: dict) -> VolumeRecord:
+        """Serve a series fetched over DICOMweb under its derived id at once; `persist_fetched` then
+        writes it to disk (blocking).  Until then it lives in this replica's memory only: it is a
+        copy of what the PACS holds, so a crash loses nothing that cannot be fetched again."""
+        meta = self._meta(volume, "dicomweb", name, source="dicomweb", extra={"dicomweb": dicomweb})
+        rec = VolumeRecord(volume_id, volume, meta)
+        with self._lock:
+            self._records[volume_id] = rec
+            self._unpersisted.add(volume_id)
+        return rec
+
+    def persist_fetched(self, rec: VolumeRecord) -> None:
+        """Write a record of `add_fetched` to the data directory (where other replicas see it)."""
+        ws = self.workspace()
+        try:
+            self._write_dir(ws, rec.id, rec.volume, rec.meta)  # or another replica's copy won: the same series
+        except OSError as exc:  # kept in memory (still unpersisted) until a restart
+            log.error("cannot store volume %s (%s); it is served from memory", rec.id, exc.strerror)
+            return
+        finally:
+            shutil.rmtree(ws, ignore_errors=True)
+        stamp = _stamp(self.data_dir / rec.id)
+        with self._lock:
+            self._unpersisted.discard(rec.id)
+            current = self._records.get(rec.id) is rec
+            if current:
+                self._records[rec.id] = VolumeRecord(rec.id, rec.volume, rec.meta, stamp)
+        if not current:  # deleted while it was being written
+            self._remove_dir(rec.id)
+        log.info("stored volume %s (dicomweb, %d voxels)", rec.id, rec.volume.data.size)
+
     def save(self, volume: Volume, *, fmt: str, name: str, source: str,
-             volume_id: str | None = None, extra: dict | None = None) -> VolumeRecord:
-        """Store a volume that did not come as an upload file (blocking); `extra` joins its record.
+             volume_id: str | None = None) -> VolumeRecord:
+        """Store a volume that did not come as an upload file (blocking).
 
         With `volume_id` given (an id derived from where the volume came from),
         several replicas may store it at once: the first complete one wins and
@@ -309,14 +348,9 @@ class VolumeStore:
         """
         ws = self.workspace()
         try:
-            return self._persist(ws, volume, fmt, name, source=source, volume_id=volume_id, extra=extra)
+            return self._persist(ws, volume, fmt, name, source=source, volume_id=volume_id)
         finally:
             shutil.rmtree(ws, ignore_errors=True)
-
-    def add_fetched(self, volume_id: str, volume: Volume, *, name: str, dicomweb: dict) -> VolumeRecord:
-        """Store a series fetched over DICOMweb under its derived id (blocking)."""
-        return self.save(volume, fmt="dicomweb", name=name, source="dicomweb", volume_id=volume_id,
-                         extra={"dicomweb": dicomweb})
 
     def _check_zip(self, upload: Path) -> str:
         """Size checks before anything is unpacked (the loader unpacks); returns the format."""
@@ -341,19 +375,8 @@ class VolumeStore:
             kinds.discard("raw+json")  # a metadata .json beside a real volume file
         return kinds.pop() if len(kinds) == 1 else "dicom" if not kinds else "zip"
 
-    def _persist(self, ws: Path, volume: Volume, fmt: str, name: str, *, source: str = "upload",
-                 volume_id: str | None = None, extra: dict | None = None) -> VolumeRecord:
-        if volume_id is None:
-            volume_id = secrets.token_hex(8)
-        elif not valid_id(volume_id) or volume_id == DEMO_ID:
-            raise ValueError(f"invalid volume id {volume_id!r}")
-        out = ws / "out"
-        out.mkdir()
-        with open(out / "volume.npy", "wb") as f:
-            np.save(f, np.ascontiguousarray(volume.data), allow_pickle=False)
-            f.flush()
-            os.fsync(f.fileno())
-        meta = {
+    def _meta(self, volume: Volume, fmt: str, name: str, *, source: str, extra: dict | None = None) -> dict:
+        return {
             "name": name,
             "format": fmt,
             "source": source,
@@ -368,27 +391,45 @@ class VolumeStore:
                 "source_orientation": volume.source_orientation,
             },
         }
-        _write_synced(out / "meta.json", json.dumps(meta, indent=1).encode())
-        _fsync_dir(out)
-        final = self.data_dir / volume_id
-        try:
-            os.rename(out, final)
-        except OSError as exc:
-            if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY):
-                raise
-            # Another replica stored this id first; its directory appeared complete
-            # (by rename), so it is the volume: use it and drop this copy.
-            log.info("volume %s was stored by another replica meanwhile", volume_id)
+
+    def _persist(self, ws: Path, volume: Volume, fmt: str, name: str, *, source: str = "upload",
+                 volume_id: str | None = None) -> VolumeRecord:
+        if volume_id is None:
+            volume_id = secrets.token_hex(8)
+        elif not valid_id(volume_id) or volume_id == DEMO_ID:
+            raise ValueError(f"invalid volume id {volume_id!r}")
+        meta = self._meta(volume, fmt, name, source=source)
+        if not self._write_dir(ws, volume_id, volume, meta):
             rec = self.lookup(volume_id)
             if rec is None:
                 raise UploadError(503, f"volume {volume_id!r} is being replaced; retry") from None
             return rec
-        _fsync_dir(self.data_dir)
-        rec = VolumeRecord(volume_id, volume, meta, _stamp(final))
+        rec = VolumeRecord(volume_id, volume, meta, _stamp(self.data_dir / volume_id))
         with self._lock:
             self._records[volume_id] = rec
         log.info("stored volume %s (%s, %d voxels)", volume_id, fmt, volume.data.size)
         return rec
+
+    def _write_dir(self, ws: Path, volume_id: str, volume: Volume, meta: dict) -> bool:
+        """data_dir/<id>/ by rename of a complete, fsynced directory; False when another replica
+        stored this id first (its directory appeared complete, by rename, so it is the volume)."""
+        out = ws / "out"
+        out.mkdir()
+        with open(out / "volume.npy", "wb") as f:
+            np.save(f, np.ascontiguousarray(volume.data), allow_pickle=False)
+            f.flush()
+            os.fsync(f.fileno())
+        _write_synced(out / "meta.json", json.dumps(meta, indent=1).encode())
+        _fsync_dir(out)
+        try:
+            os.rename(out, self.data_dir / volume_id)
+        except OSError as exc:
+            if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+                raise
+            log.info("volume %s was stored by another replica meanwhile", volume_id)
+            return False
+        _fsync_dir(self.data_dir)
+        return True
 
     def delete(self, volume_id: str) -> bool:
         """Remove from memory and disk; False if unknown. The demo cannot be deleted.
@@ -397,20 +438,9 @@ class VolumeStore:
         """
         if volume_id == DEMO_ID or not valid_id(volume_id):
             return False
-        d = self.data_dir / volume_id
-        found = False
-        if d.is_dir():
-            trash = self.data_dir / ".trash"
-            trash.mkdir(exist_ok=True)
-            moved = trash / f"{volume_id}-{secrets.token_hex(4)}"
-            try:
-                os.rename(d, moved)
-                found = True
-            except FileNotFoundError:
-                pass  # another replica deleted it at the same moment
-            else:
-                _fsync_dir(self.data_dir)
-                shutil.rmtree(moved, ignore_errors=True)
+        found = self._remove_dir(volume_id)
+        with self._lock:
+            self._unpersisted.discard(volume_id)
         rec = self.get(volume_id)
         if rec is not None:
             self._forget(rec)
@@ -418,6 +448,21 @@ class VolumeStore:
         if found:
             log.info("deleted volume %s", volume_id)
         return found
+
+    def _remove_dir(self, volume_id: str) -> bool:
+        d = self.data_dir / volume_id
+        if not d.is_dir():
+            return False
+        trash = self.data_dir / ".trash"
+        trash.mkdir(exist_ok=True)
+        moved = trash / f"{volume_id}-{secrets.token_hex(4)}"
+        try:
+            os.rename(d, moved)
+        except FileNotFoundError:
+            return False  # another replica deleted it at the same moment
+        _fsync_dir(self.data_dir)
+        shutil.rmtree(moved, ignore_errors=True)
+        return True
 
 
 def _display_name(filename: str) -> str:

@@ -170,9 +170,13 @@ def wait_state(client, vid: str, timeout: float = 60, **kw) -> dict:
     raise AssertionError(f"volume {vid} still fetching after {timeout} s")
 
 
-def stored(server, vid: str):
-    """The volume as the service stored it (voxels, geometry)."""
+def stored(server, vid: str, timeout: float = 30):
+    """The volume as the service stored it (voxels, geometry); it is written just after it is served."""
     d = server.data_dir / vid
+    deadline = time.monotonic() + timeout
+    while not (d / "meta.json").is_file():
+        assert time.monotonic() < deadline, f"volume {vid} never reached the data directory"
+        time.sleep(0.05)
     meta = json.loads((d / "meta.json").read_text())
     return np.load(d / "volume.npy"), meta
 
@@ -405,7 +409,10 @@ def test_unreachable_pacs_and_undecodable_instance(client, server, series):
     assert_problem(r, 502, "instance", "decode")
     vid = client.get(f"/dicomweb/pacs/studies/{series['broken']['study']}/series").json()[0]["volume_id"]
     assert not (server.data_dir / vid).exists()
-    assert list((server.data_dir / ".incoming").iterdir()) == []  # nothing left half-written
+    deadline = time.monotonic() + 20  # nothing left half-written (other series may still be being stored)
+    while list((server.data_dir / ".incoming").iterdir()):
+        assert time.monotonic() < deadline, "a workspace was left in .incoming"
+        time.sleep(0.1)
 
 
 def test_orthanc_stopped_mid_fetch_then_retry(series, tmp_path, pacs_env):
@@ -649,3 +656,24 @@ def test_launch_url_and_pacs_panel_in_chromium(server, series, client):
         finally:
             browser.close()
     assert not errors, errors
+
+
+def test_fetched_volume_is_served_before_it_is_written(tmp_path):
+    from voxlight.demo import demo_volume
+    from voxlight.service.store import VolumeStore
+
+    store = VolumeStore(tmp_path, max_voxels=1 << 24, max_extracted_bytes=1 << 24)
+    store.load_all()
+    vol = demo_volume(24)
+    rec = store.add_fetched("dw-a", vol, name="n", dicomweb={"source": "s", "study": "1", "series": "2"})
+    assert store.lookup("dw-a") is rec and not (tmp_path / "dw-a").exists()  # served from memory
+    store.persist_fetched(rec)
+    assert (tmp_path / "dw-a" / "volume.npy").is_file()
+    again = VolumeStore(tmp_path, max_voxels=1 << 24, max_extracted_bytes=1 << 24)
+    assert again.load_all() == 1 and again.get("dw-a").meta["dicomweb"]["series"] == "2"
+    np.testing.assert_array_equal(again.get("dw-a").volume.data, vol.data)
+
+    rec = store.add_fetched("dw-b", vol, name="n", dicomweb={"source": "s", "study": "1", "series": "3"})
+    assert store.delete("dw-b")  # deleted while it is being written: it must not come back
+    store.persist_fetched(rec)
+    assert store.lookup("dw-b") is None and not (tmp_path / "dw-b").exists()

@@ -16,12 +16,13 @@ plugins (JPEG 2000, JPEG-LS, JPEG).
   series' minimum value.
 
 `load_dicom` is three steps that the DICOMweb fetch (voxlight.service.dicomweb)
-shares: `plan_series` checks and sorts the headers, `slice_pixels` decodes and
-rescales each slice, `build_volume` makes the LPS volume (resampling if needed).
+shares: `plan_series` checks and sorts the headers, `decode_slice` decodes each
+slice into a `SliceStack` (rescaled, int16 where that is exact), `build_volume` makes the LPS volume (resampling if needed).
 """
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -127,7 +128,7 @@ def load_dicom(paths: list[Path] | Path, name: str) -> Volume:
 
     plan = plan_series([(f.name, ds) for f, ds in headers], where)
     paths_by_label = {f.name: f for f, _ in headers}
-    stack = np.empty((plan.n, plan.rows, plan.cols), dtype=np.float32)
+    stack = SliceStack(plan.n, plan.rows, plan.cols)
     for k, (label, hdr) in enumerate(plan.items):
         try:
             ds = pydicom.dcmread(str(paths_by_label[label]), force=True)
@@ -135,8 +136,8 @@ def load_dicom(paths: list[Path] | Path, name: str) -> Volume:
             raise VolumeError(f"{where}: volume too large for memory") from None
         except Exception as e:
             raise VolumeError(f"{label}: cannot read the DICOM file: {e} (truncated file)") from None
-        stack[k] = slice_pixels(ds, label, plan.rows, plan.cols, transfer_syntax=_transfer_syntax(hdr))
-    return build_volume(plan, stack, name)
+        stack.put(k, *decode_slice(ds, label, plan.rows, plan.cols, transfer_syntax=_transfer_syntax(hdr)))
+    return build_volume(plan, stack.data, name)
 
 
 def _transfer_syntax(ds):
@@ -266,9 +267,9 @@ def plan_series(headers: list, where: str) -> SeriesPlan:
     return SeriesPlan(where, headers, rows, cols, r, c, normal, di, dj, pos, s, modality, localizers)
 
 
-def slice_pixels(ds, label: str, rows: int, cols: int, transfer_syntax=None) -> np.ndarray:
-    """One slice's pixels decoded (any transfer syntax pydicom's plugins read) and rescaled
-    (RescaleSlope/Intercept: CT -> HU), float32 (rows, cols); raises VolumeError."""
+def decode_slice(ds, label: str, rows: int, cols: int, transfer_syntax=None):
+    """One slice's stored pixels, decoded (any transfer syntax pydicom's plugins read), with its
+    RescaleSlope and RescaleIntercept; raises VolumeError."""
     ts = transfer_syntax or _transfer_syntax(ds)
     try:
         px = ds.pixel_array
@@ -282,9 +283,34 @@ def slice_pixels(ds, label: str, rows: int, cols: int, transfer_syntax=None) -> 
         ) from None
     if px.shape != (rows, cols):
         raise VolumeError(f"{label}: pixel data shape {px.shape} does not match Rows/Columns {(rows, cols)}")
-    slope = float(ds.get("RescaleSlope", 1) or 1)
-    inter = float(ds.get("RescaleIntercept", 0) or 0)
-    return px.astype(np.float32) * np.float32(slope) + np.float32(inter)
+    return px, float(ds.get("RescaleSlope", 1) or 1), float(ds.get("RescaleIntercept", 0) or 0)
+
+
+class SliceStack:
+    """The rescaled slices (CT -> HU) of a series, (n, rows, cols).
+
+    int16 while every slice is integer pixels with an integer rescale that fits
+    int16 (most CT), so no float32 copy is made and nothing is converted later;
+    the first slice that does not fit turns the stack into float32.  `put` may
+    be called from several threads.
+    """
+
+    def __init__(self, n: int, rows: int, cols: int) -> None:
+        self.data = np.empty((n, rows, cols), dtype=np.int16)
+        self._lock = threading.Lock()
+
+    def put(self, k: int, px: np.ndarray, slope: float, inter: float) -> None:
+        with self._lock:
+            if self.data.dtype == np.int16 and px.dtype.kind in "iu" and slope.is_integer() and inter.is_integer():
+                ends = (float(px.min()) * slope + inter, float(px.max()) * slope + inter)
+                if -32768 <= min(ends) and max(ends) <= 32767:
+                    v = px.astype(np.int32) if slope != 1 else px
+                    np.add(v if slope == 1 else v * int(slope), np.int32(inter), out=self.data[k],
+                           dtype=np.int32, casting="unsafe")
+                    return
+            if self.data.dtype == np.int16:
+                self.data = self.data.astype(np.float32)
+            self.data[k] = px.astype(np.float32) * np.float32(slope) + np.float32(inter)
 
 
 def build_volume(plan: SeriesPlan, stack: np.ndarray, name: str) -> Volume:
