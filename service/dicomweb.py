@@ -486,6 +486,120 @@ def _resolve(fut) -> None:
         fut.set_result(None)
 
 
+class FetchMarkers:
+    """data_dir/.fetching/<id>.json: the state of each fetch, for the replicas that share the data
+    directory (behind the router a series' open and its frames may reach different replicas).
+
+    A marker is written when a fetch starts, refreshed with its progress twice a second
+    while instances arrive, says `failed` (with the reason) or `storing` when it ends and is
+    removed once the volume is on disk.  A `fetching` marker not refreshed for `stale_s` seconds
+    (longer than one request may take) belongs to a replica that died.
+    """
+
+    def __init__(self, data_dir: Path, stale_s: float) -> None:
+        self.dir = Path(data_dir) / ".fetching"
+        self.stale_s = stale_s
+        cutoff = time.time() - 3600  # markers of long-gone fetches
+        for f in self.dir.glob("*.json") if self.dir.is_dir() else ():
+            try:
+                if f.stat().st_mtime < cutoff:
+                    f.unlink()
+            except OSError:
+                pass
+
+    def _path(self, vid: str) -> Path:
+        return self.dir / f"{vid}.json"
+
+    def read(self, vid: str) -> dict | None:
+        try:
+            m = json.loads(self._path(vid).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        age = time.time() - float(m.get("updated", 0))
+        if m.get("state") == "failed":
+            return m if age < Dicomweb.FAILED_KEPT_S else None
+        return m if age < self.stale_s else None
+
+    def claim(self, job: "FetchJob") -> bool:
+        """Mark the fetch as ours, unless another replica runs it (a fresh `fetching` marker)."""
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self._path(job.id), os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            os.close(fd)
+        except FileExistsError:
+            other = self.read(job.id)
+            if other is not None and other.get("state") in ("fetching", "storing"):
+                return False
+        except OSError:
+            return True  # no shared state to keep: fetch anyway
+        self.write(job)
+        return True
+
+    def write(self, job: "FetchJob", state: str | None = None) -> None:
+        body = {**job.describe(), "updated": time.time()}
+        if state:
+            body["state"] = state
+        tmp = self.dir / f".{job.id}.{os.getpid()}.{threading.get_ident()}.tmp"
+        try:
+            tmp.write_text(json.dumps(body), encoding="utf-8")
+            os.replace(tmp, self._path(job.id))
+        except OSError:
+            pass
+
+    def remove(self, vid: str) -> None:
+        try:
+            self._path(vid).unlink()
+        except OSError:
+            pass
+
+
+class RemoteFetch:
+    """A fetch that another replica runs, as its marker tells (what FetchJob offers the routes)."""
+
+    def __init__(self, marker: dict, source: Source, markers: FetchMarkers) -> None:
+        self._m = marker
+        self.id = marker["id"]
+        self.source = source
+        self.study = marker["dicomweb"]["study"]
+        self.series = marker["dicomweb"]["series"]
+        self._markers = markers
+
+    @property
+    def state(self) -> str:
+        return "failed" if self._m.get("state") == "failed" else "fetching"
+
+    def describe(self) -> dict:
+        return {**{k: v for k, v in self._m.items() if k != "updated"}, "state": self.state}
+
+    def error(self) -> DicomwebError:
+        return FetchJob.error(self)  # type: ignore[arg-type]
+
+    @property
+    def done(self) -> int:
+        return self._m.get("progress", {}).get("instances_done", 0)
+
+    @property
+    def total(self) -> int:
+        return self._m.get("progress", {}).get("instances_total", 0)
+
+    @property
+    def status(self):
+        return self._m.get("status")
+
+    @property
+    def reason(self):
+        return self._m.get("reason")
+
+    async def wait(self, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        while self.state == "fetching" and time.monotonic() < end:
+            await asyncio.sleep(0.2)
+            m = await asyncio.to_thread(self._markers.read, self.id)
+            if m is None or m.get("state") == "storing":
+                return  # done (or its replica died): the caller looks in the store again
+            self._m = m
+
+
 class Dicomweb:
     """The sources, the fetches in progress and the passthrough check cache of one app."""
 
@@ -497,6 +611,7 @@ class Dicomweb:
         self.metrics = metrics
         self.sources = load_sources(settings.dicomweb_sources, settings.dicomweb_sources_file)
         self._jobs: dict[str, FetchJob] = {}
+        self.markers = FetchMarkers(store.data_dir, stale_s=2 * settings.dicomweb_timeout_s + 5)
         self._lock = threading.Lock()
         self._checks: dict[tuple, tuple[float, DicomwebError | None]] = {}
         self._threads: list[threading.Thread] = []
@@ -583,9 +698,17 @@ class Dicomweb:
             self.metrics.dicomweb_checks.labels(source.name, result).inc()
 
     # --- fetches
-    def job(self, vid: str) -> FetchJob | None:
+    def job(self, vid: str):
+        """The fetch of a volume not stored yet: this replica's FetchJob, another replica's
+        RemoteFetch (from its marker), or None."""
         with self._lock:
-            return self._jobs.get(vid)
+            job = self._jobs.get(vid)
+        return job if job is not None else self._remote(vid)
+
+    def _remote(self, vid: str) -> RemoteFetch | None:
+        m = self.markers.read(vid)
+        src = self.sources.get((m or {}).get("dicomweb", {}).get("source"))
+        return RemoteFetch(m, src, self.markers) if m is not None and src is not None else None
 
     def open(self, source: Source, study: str, series: str, credential: str | None):
         """The stored record, or the fetch job (a new one unless one runs): (record | None, job | None, created).
@@ -608,6 +731,10 @@ class Dicomweb:
             if rec is not None:
                 return rec, None, False
             job = FetchJob(vid, source, study, series)
+            if not self.markers.claim(job):  # another replica fetches it: join that fetch
+                remote = self._remote(vid)
+                if remote is not None:
+                    return None, remote, False
             self._jobs[vid] = job
         t = threading.Thread(target=self._run, args=(job, credential), name=f"dicomweb-{vid[:12]}", daemon=True)
         self._threads = [x for x in self._threads if x.is_alive()] + [t]
@@ -623,7 +750,9 @@ class Dicomweb:
             rec = self._fetch(job, client)
             job.enter("done")
             job.finish()  # served from memory from now on; written to disk next (not on the viewer's path)
+            self.markers.write(job, "storing")
             self.store.persist_fetched(rec)
+            self.markers.remove(job.id)
         except DicomwebError as exc:
             outcome = "failed"
             job.finish(exc.status, exc.detail)
@@ -640,6 +769,8 @@ class Dicomweb:
         finally:
             if client is not None:
                 client.close()
+            if job.state == "failed":
+                self.markers.write(job)
             if job.state == "ready":
                 with self._lock:
                     if self._jobs.get(job.id) is job:
@@ -670,6 +801,7 @@ class Dicomweb:
                                      f"the limit is {self.store.max_voxels}")
         job.total = plan.n
         job.enter("instances")
+        self.markers.write(job)
         stack = SliceStack(plan.n, plan.rows, plan.cols)
         budget = ByteBudget(s.max_upload_bytes, job.cancel)
 
@@ -693,17 +825,19 @@ class Dicomweb:
 
         pool = ThreadPoolExecutor(s.dicomweb_parallel, thread_name_prefix=f"dw-{job.id[3:11]}")
         try:
-            futures = [pool.submit(one, k) for k in range(plan.n)]
-            done, pending = wait(futures, timeout=max(1.0, deadline - time.monotonic()),
-                                 return_when=FIRST_EXCEPTION)
-            failed = [f for f in done if f.exception() is not None]
-            if failed or pending:
-                job.cancel.set()
-                for f in pending:
-                    f.cancel()
-                if failed:
-                    raise failed[0].exception()
-                raise DicomwebError(504, f"the series was not fetched within {s.dicomweb_fetch_timeout_s:g} s")
+            pending = {pool.submit(one, k) for k in range(plan.n)}
+            while pending:
+                done, pending = wait(pending, timeout=0.5, return_when=FIRST_EXCEPTION)
+                self.markers.write(job)  # progress, and a heartbeat for the other replicas
+                failed = [f for f in done if f.exception() is not None]
+                late = pending and time.monotonic() > deadline
+                if failed or late:
+                    job.cancel.set()
+                    for f in pending:
+                        f.cancel()
+                    if failed:
+                        raise failed[0].exception()
+                    raise DicomwebError(504, f"the series was not fetched within {s.dicomweb_fetch_timeout_s:g} s")
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
         job.enter("building")

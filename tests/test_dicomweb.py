@@ -454,6 +454,39 @@ def test_orthanc_stopped_mid_fetch_then_retry(series, tmp_path, pacs_env):
         o.stop()
 
 
+def test_replicas_sharing_a_data_directory_share_the_fetch(series, orthanc, proxy, tmp_path):
+    """Behind the router a series' open and its frames may reach different replicas: both see one fetch."""
+    sources = json.dumps({"flaky": {"url": proxy.url + "/dicom-web"}})
+    data = tmp_path / "shared-data"
+    a = Server(data, tmp_path / "a.log", renderer="fake", idle_refine="false", dicomweb_sources=sources)
+    b = Server(data, tmp_path / "b.log", renderer="fake", idle_refine="false", dicomweb_sources=sources)
+    try:
+        a.start()
+        b.start()
+        with httpx.Client(base_url=a.url, timeout=60) as ca, httpx.Client(base_url=b.url, timeout=60) as cb:
+            fresh = small_stack(tmp_path / "fresh", seed="replicas")
+            orthanc.upload(fresh["files"])
+            proxy.faults = {"delay": 0.3}
+            try:
+                r = open_series(ca, "flaky", fresh, wait=0)
+                assert r.status_code == 202, r.text
+                vid = r.json()["id"]
+                time.sleep(0.5)
+                on_b = cb.get(f"/volumes/{vid}").json()  # B knows that A is fetching it
+                assert on_b["state"] == "fetching" and on_b["progress"]["instances_total"] == 12
+                assert_problem(cb.get(f"/volumes/{vid}/render", params=SMALL), 503, "still being fetched")
+                joined = open_series(cb, "flaky", fresh, wait=30)  # B joins A's fetch
+            finally:
+                proxy.faults = {}
+            assert joined.status_code == 200, joined.text
+            assert joined.json()["id"] == vid and joined.json()["state"] == "ready"
+            assert cb.get(f"/volumes/{vid}/render", params=SMALL).status_code == 200
+            assert metadata_gets(orthanc, fresh) == 1 and len(instance_gets(orthanc, fresh)) == 12
+    finally:
+        b.stop()
+        a.stop()
+
+
 # --------------------------------------------------------------------------- access
 def test_basic_auth_sources(client, series):
     s = series["stack"]

@@ -130,16 +130,16 @@ async def open_series(source: SourceName, study: Uid, series: Uid, state: StateD
     cred = _credential(request, state)
     await anyio.to_thread.run_sync(dw.authorize, src, study, series, cred)
     record, job, created = await anyio.to_thread.run_sync(dw.open, src, study, series, cred)
-    if job is not None:
+    if job is not None:  # ours, joined, or run by another replica sharing the data directory
         await job.wait(state.settings.dicomweb_open_wait_s if wait is None else wait)
-        if job.state == "failed":
+        record = await anyio.to_thread.run_sync(state.store.lookup, job.id)
+        if record is None and job.state == "failed":
             raise DicomwebError(job.status or 502, job.reason or "the fetch failed")
-        if job.state == "fetching":
+        if record is None and job.state == "ready":
+            raise DicomwebError(404, f"volume {job.id!r} was deleted as it arrived; open the series again")
+        if record is None:
             return JSONResponse(job.describe(), status_code=202, headers={"Location": f"/volumes/{job.id}",
                                                                            "Retry-After": "1"})
-        record = state.store.get(job.id)
-        if record is None:  # deleted in between
-            raise DicomwebError(404, f"volume {job.id!r} was deleted; open the series again")
     return JSONResponse(record.describe(), status_code=201 if created else 200,
                         headers={"Location": f"/volumes/{record.id}"})
 
