@@ -25,6 +25,7 @@ QUICK_SET = [
     ("vtk_peer", [PY, str(HERE / "vtk_peer.py"), "--quick"]),
     ("http_latency", [PY, str(HERE / "http_latency.py"), "--quick"]),
     ("loadtest", [PY, str(HERE / "loadtest" / "run.py"), "--quick"]),
+    ("dicomweb_fetch", [PY, str(HERE / "dicomweb_fetch.py"), "--quick", "--repeat", "2"]),
 ]
 
 

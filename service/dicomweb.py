@@ -10,8 +10,8 @@
   `dicomweb-client`.  Instances are retrieved with `httpx` directly: with
   httpx a transfer is streamed against the byte limit, a multipart body that
   lacks its closing boundary is refused (dicomweb-client hands the rest of a
-  cut body on as a last part), and the transfer was about twice as fast on
-  the same instances (see BENCHMARKS.md).
+  cut body on as a last part), and the same instances came 1.4-2x faster
+  (BENCHMARKS.md, "Series from a PACS").
 * **Fetch**: the metadata is checked by the same `plan_series` as uploads
   (slice-normal order, one orientation, localizers left out) before any pixel
   is transferred; then the planned instances are retrieved with a bounded
@@ -748,7 +748,6 @@ class Dicomweb:
         try:
             client = self.client(job.source, credential)
             rec = self._fetch(job, client)
-            job.enter("done")
             job.finish()  # served from memory from now on; written to disk next (not on the viewer's path)
             self.markers.write(job, "storing")
             self.store.persist_fetched(rec)
@@ -849,6 +848,7 @@ class Dicomweb:
         if volume.data.size > self.store.max_voxels:
             raise DicomwebError(413, f"the resampled series has {volume.data.size} voxels; the limit is "
                                      f"{self.store.max_voxels}")
+        job.enter("done")
         name = f"{job.source.name} {plan.modality or 'OT'} series ({plan.n} slices)"
         info = {"source": job.source.name, "study": job.study, "series": job.series, "instances": plan.n,
                 "bytes": job.bytes, "localizers_skipped": plan.localizers, "passthrough": job.source.passthrough}

@@ -343,6 +343,24 @@ def test_limits(client, series, orthanc):
     assert not instance_gets(orthanc, series["big"])
 
 
+def test_byte_limit_stops_the_transfer(series, orthanc, tmp_path):
+    s = series["head"]  # 15 MB of instances against a 2 MB limit
+    srv = Server(tmp_path / "data", tmp_path / "server.log", renderer="fake", idle_refine="false",
+                 max_upload_bytes=2 << 20, dicomweb_parallel=2,
+                 dicomweb_sources=json.dumps({"pacs": {"url": orthanc.dicomweb}})).start()
+    try:
+        with httpx.Client(base_url=srv.url, timeout=60) as c:
+            before = len(instance_gets(orthanc, s))
+            assert_problem(open_series(c, "pacs", s), 413, "larger than the limit of 2097152 bytes")
+            time.sleep(0.3)
+            assert len(instance_gets(orthanc, s)) - before < 113 // 2, "the transfer must stop at the limit"
+            vid = c.get(f"/dicomweb/pacs/studies/{s['study']}/series").json()[0]["volume_id"]
+            assert c.get(f"/volumes/{vid}").json()["state"] == "failed"
+            assert not (srv.data_dir / vid).exists()
+    finally:
+        srv.stop()
+
+
 def test_unknown_names_and_no_foreign_hosts(client, series):
     s = series["stack"]
     assert_problem(open_series(client, "nosuch", s), 404, "unknown DICOMweb source", "pacs")
