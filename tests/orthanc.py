@@ -24,13 +24,9 @@ from pathlib import Path
 
 import httpx
 
+from voxlight.service.process import LoggedProcess, free_port
+
 _REQUEST_LINE = re.compile(r"\(http\) (GET|POST|PUT|DELETE) (\S+)")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def orthanc_binary() -> str | None:
@@ -54,15 +50,13 @@ def dicomweb_plugin() -> str | None:
     return (plugins_dir or cands or [None])[0]
 
 
-class Orthanc:
+class Orthanc(LoggedProcess):
     def __init__(self, workdir: Path, *, users: dict[str, str] | None = None, verbose: bool = True) -> None:
         self.workdir = Path(workdir)
         self.users = users
         self.verbose = verbose
         self.port = 0
-        self.proc: subprocess.Popen | None = None
         self.log_path = self.workdir / "orthanc.log"
-        self._log = None
 
     @property
     def url(self) -> str:
@@ -101,35 +95,9 @@ class Orthanc:
         self.workdir.mkdir(parents=True, exist_ok=True)
         cfg = self.workdir / "orthanc.json"
         cfg.write_text(json.dumps(self.config(), indent=1))
-        self._log = open(self.log_path, "ab")
-        cmd = [binary, *(["--verbose"] if self.verbose else []), str(cfg)]
-        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, cwd=self.workdir)
-        deadline = time.monotonic() + timeout
-        with self.client(timeout=2) as c:
-            while time.monotonic() < deadline:
-                if self.proc.poll() is not None:
-                    raise RuntimeError(f"Orthanc exited ({self.proc.returncode}):\n{self.log_tail()}")
-                try:
-                    if c.get("/dicom-web/studies").status_code == 200:
-                        return self
-                except httpx.TransportError:
-                    pass
-                time.sleep(0.1)
-        self.stop()
-        raise RuntimeError(f"Orthanc did not start:\n{self.log_tail()}")
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self.proc = None
-        if self._log is not None:
-            self._log.close()
-            self._log = None
+        self._spawn([binary, *(["--verbose"] if self.verbose else []), str(cfg)], cwd=self.workdir)
+        self._wait_ready(self.url + "/dicom-web/studies", "Orthanc", timeout, headers=self._auth(), poll=0.1)
+        return self
 
     def kill(self) -> None:
         """Stop at once (SIGKILL): a PACS that goes away in the middle of a transfer."""
@@ -137,12 +105,6 @@ class Orthanc:
             self.proc.kill()
             self.proc.wait(5)
         self.stop()
-
-    def log_tail(self, n: int = 3000) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")[-n:]
-        except OSError:
-            return ""
 
     def requests(self) -> list[tuple[str, str]]:
         """(method, path) of every HTTP request Orthanc has logged so far (verbose mode)."""

@@ -33,7 +33,7 @@ import pytest
 
 from dicom_series import PHI, series_from_nifti, single_xray, small_stack, synthetic_series, totalseg_series
 from orthanc import FaultProxy, Orthanc, dicomweb_plugin, free_port, orthanc_binary
-from test_service import Server, assert_problem
+from test_service import Server, assert_problem, client  # noqa: F401 (client: a fixture on this module's server)
 
 pytestmark = pytest.mark.http
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
@@ -144,12 +144,6 @@ def server(orthanc, auth_orthanc, proxy, pacs_env, tmp_path_factory):
                dicomweb_timeout_s=3, dicomweb_parallel=4, dicomweb_auth_cache_s=30).start()
     yield s
     s.stop()
-
-
-@pytest.fixture()
-def client(server):
-    with httpx.Client(base_url=server.url, timeout=120) as c:
-        yield c
 
 
 def series_path(source: str, s: dict) -> str:
@@ -662,10 +656,8 @@ def readme_launch_url() -> str:
 def test_launch_url_and_pacs_panel_in_chromium(server, series, client):
     from urllib.parse import parse_qs, urlsplit
 
-    from test_browser import ARGS, CHROMIUM, _playwright
+    from test_browser import chromium_page
 
-    sync_playwright = _playwright()
-    exe = CHROMIUM if Path(CHROMIUM).is_file() else __import__("shutil").which("chromium")
     example = urlsplit(readme_launch_url())
     q = {k: v[0] for k, v in parse_qs(example.query).items()}
     assert set(q) >= {"source", "study", "series"}, example
@@ -673,39 +665,35 @@ def test_launch_url_and_pacs_panel_in_chromium(server, series, client):
     q.update(source="pacs", study=s["study"], series=s["series"])
     url = f"{server.url}/?" + "&".join(f"{k}={v}" for k, v in q.items())
     vid = client.get(f"/dicomweb/pacs/studies/{s['study']}/series").json()[0]["volume_id"]
-    errors: list[str] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=exe, args=ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1000, "height": 700})
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(url)
-            page.wait_for_selector("body[data-pacs-state=ready]", timeout=60_000)
-            page.wait_for_selector("#frame[data-converged=true]", timeout=120_000)
-            assert page.locator("#volume").input_value() == vid
-            if "mode" in q:
-                assert page.locator("#mode").input_value() == q["mode"]
-            if "preset" in q:
-                assert page.locator("#preset").input_value() == q["preset"]
-            artifacts = Path(__file__).resolve().parent / "artifacts"
-            artifacts.mkdir(exist_ok=True)
-            page.screenshot(path=str(artifacts / "viewer_pacs.png"))
+    with chromium_page(viewport={"width": 1000, "height": 700}) as (page, errors):
+        page.goto(url)
+        page.wait_for_selector("body[data-pacs-state=ready]", timeout=60_000)
+        page.wait_for_selector("#frame[data-converged=true]", timeout=120_000)
+        assert page.locator("#volume").input_value() == vid
+        if "mode" in q:
+            assert page.locator("#mode").input_value() == q["mode"]
+        if "preset" in q:
+            assert page.locator("#preset").input_value() == q["preset"]
+        artifacts = Path(__file__).resolve().parent / "artifacts"
+        artifacts.mkdir(exist_ok=True)
+        page.screenshot(path=str(artifacts / "viewer_pacs.png"))
 
-            # the PACS panel: search by patient ID, list the study's series, render one
-            assert page.locator("#pacs").is_visible()
-            page.fill("#pacs-patient-id", "")
-            page.fill("#pacs-date", "20221208")
-            page.click("#pacs-go")
-            page.wait_for_selector("#pacs-studies li", timeout=30_000)
-            assert page.locator("#pacs-studies li").count() == 1
-            page.click("#pacs-studies li button")
-            page.wait_for_selector("#pacs-series li button:not([disabled])", timeout=30_000)
-            page.click("#pacs-series li button")
-            j2k = client.get(f"/dicomweb/pacs/studies/{series['j2k']['study']}/series").json()[0]["volume_id"]
-            page.wait_for_function(f"document.getElementById('volume').value === '{j2k}'", timeout=60_000)
-            page.wait_for_selector("#frame[data-converged=true]", timeout=120_000)
-        finally:
-            browser.close()
+        # the PACS panel: search by study date, list the study's series, render one
+        assert page.locator("#pacs").is_visible()
+        page.fill("#pacs-patient-id", "")
+        page.fill("#pacs-date", "20221208")
+        page.click("#pacs-go")
+        page.wait_for_selector("#pacs-studies li", timeout=30_000)
+        assert page.locator("#pacs-studies li").count() == 1
+        page.click("#pacs-studies li button")
+        page.wait_for_selector("#pacs-series li button:not([disabled])", timeout=30_000)
+        frames = int(page.locator("#frame").get_attribute("data-frames"))
+        page.click("#pacs-series li button")
+        j2k = client.get(f"/dicomweb/pacs/studies/{series['j2k']['study']}/series").json()[0]["volume_id"]
+        page.wait_for_function(f"document.getElementById('volume').value === '{j2k}' && "
+                               f"+document.getElementById('frame').dataset.frames > {frames}", timeout=60_000)
+        page.wait_for_selector("#frame[data-converged=true]", timeout=120_000)
+        page.screenshot(path=str(artifacts / "viewer_pacs_panel.png"))
     assert not errors, errors
 
 

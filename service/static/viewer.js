@@ -301,6 +301,7 @@
     }
     sel.value = id;
     view.volume = id;
+    unconverged();
     connect();
   }
   // For pacs.js (the PACS panel and launches from a radiology viewer).
