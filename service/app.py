@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 import re
+import sys
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -21,7 +22,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from .. import __version__
 from . import errors
 from .deps import AppState, require_api_key
-from .dicomweb import PACS_AUTH_HEADER, PACS_AUTH_QUERY, Dicomweb
+from .dicomweb import PACS_AUTH_HEADER, PACS_AUTH_QUERY, Dicomweb, SourceConfigError
 from .metrics import Metrics
 from .middleware import REPLICA_HEADER, DrainRequestBody, ReplicaHeader
 from .routes import dicomweb, meta, render, viewer, volumes
@@ -194,7 +195,11 @@ def serve_main(argv: list[str] | None = None, args: argparse.Namespace | None = 
                  "queue_size": args.queue_size, "gl_backend": args.gl_backend}
     if getattr(args, "no_demo", False):
         overrides["demo"] = False
-    run(**overrides)
+    try:
+        run(**overrides)
+    except SourceConfigError as exc:  # the operator's DICOMweb sources: say what is wrong, no traceback
+        print(f"voxlight serve: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

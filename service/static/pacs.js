@@ -66,7 +66,7 @@
     const list = await (await V.api(`dicomweb/${enc(src)}/studies/${enc(study)}/series`)).json();
     $("pacs-series").innerHTML = "";
     for (const se of list) {
-      const text = `#${se.number ?? "?"} ${se.modality || ""} ${se.description || ""} · ${se.instances ?? "?"} images`;
+      const text = `${se.number != null ? "#" + se.number + " " : ""}${se.modality || ""} ${se.description || ""} · ${se.instances ?? "?"} images`;
       const open = se.volume ? () => openSeries(src, study, se.series).catch(fail) : null;
       $("pacs-series").appendChild(item(text, se.reason || text, "Render", open, se.volume ? "" : "not-volume"));
     }
