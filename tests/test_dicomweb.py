@@ -710,7 +710,7 @@ def test_fetched_volume_is_served_before_it_is_written(tmp_path):
     assert (tmp_path / "dw-a" / "volume.npy").is_file()
     again = VolumeStore(tmp_path, max_voxels=1 << 24, max_extracted_bytes=1 << 24)
     assert again.load_all() == 1 and again.get("dw-a").meta["dicomweb"]["series"] == "2"
-    np.testing.assert_array_equal(again.get("dw-a").volume.data, vol.data)
+    np.testing.assert_array_equal(again.lookup("dw-a").volume.data, vol.data)
 
     rec = store.add_fetched("dw-b", vol, name="n", dicomweb={"source": "s", "study": "1", "series": "3"})
     assert store.delete("dw-b")  # deleted while it is being written: it must not come back
