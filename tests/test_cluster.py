@@ -287,6 +287,18 @@ def test_router_errors_are_json(cluster):
     assert "temporarily disabled" not in cluster.log_path.read_text(errors="replace")[log_start:]
 
 
+def test_router_log_has_no_dicomweb_uids(cluster):
+    uid = "1.2.826.0.1.3680043.8.498.4242"
+    with httpx.Client(base_url=cluster.url, timeout=60) as c:  # no sources configured here: 404 JSON
+        r = c.get(f"/dicomweb/pacs/studies/{uid}/series")
+        assert r.status_code == 404 and "unknown DICOMweb source" in r.json()["detail"]
+    deadline = time.monotonic() + 10
+    while "/dicomweb/pacs/studies/***" not in cluster.log_path.read_text(errors="replace"):
+        assert time.monotonic() < deadline, cluster.log_tail()
+        time.sleep(0.1)
+    assert uid not in cluster.log_path.read_text(errors="replace")
+
+
 def test_sigterm_stops_everything(cluster):
     pids = [h["pid"] for h in map(healthz, cluster.servers) if h] + [cluster.info["router_pid"]]
     assert len(pids) == REPLICAS + 1
