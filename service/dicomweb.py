@@ -10,7 +10,7 @@
   `dicomweb-client`.  Instances are retrieved with `httpx` directly: with
   httpx a transfer is streamed against the byte limit, a multipart body that
   lacks its closing boundary is refused (dicomweb-client hands the rest of a
-  cut body on as a last part), and the same instances came 1.4-2x faster
+  cut body on as a last part), and the same instances came 1.4-2.1x faster
   (BENCHMARKS.md, "Series from a PACS").
 * **Fetch**: the metadata is checked by the same `plan_series` as uploads
   (slice-normal order, one orientation, localizers left out) before any pixel
