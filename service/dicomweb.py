@@ -185,10 +185,6 @@ def volume_id(source: str, study: str, series: str) -> str:
     return "dw-" + hashlib.sha256(f"{source}\n{study}\n{series}".encode()).hexdigest()[:40]
 
 
-def valid_uid(uid: str) -> bool:
-    return len(uid) <= UID_MAX and re.match(UID_PATTERN, uid) is not None
-
-
 # --------------------------------------------------------------------------- client
 class PacsClient:
     """Requests to one source on behalf of one caller (whose credentials `passthrough` forwards)."""
@@ -443,13 +439,7 @@ class FetchJob:
         return out
 
     def error(self) -> DicomwebError:
-        """The answer to a request for this volume's frames."""
-        if self.state == "fetching":
-            return DicomwebError(503, f"volume {self.id!r} is still being fetched ({self.done}/{self.total} "
-                                      f"instances); retry after the Retry-After seconds or poll GET /volumes/"
-                                      f"{self.id} until its state is 'ready'", retry_after=1)
-        return DicomwebError(self.status or 502, f"fetching the series failed: {self.reason}; open it again "
-                                                 f"(POST /dicomweb/...) to retry")
+        return fetch_error(self)
 
     def count(self, nbytes: int) -> None:
         with self._lock:
@@ -479,6 +469,17 @@ class FetchJob:
             await asyncio.wait_for(fut, timeout)
         except asyncio.TimeoutError:
             pass
+
+
+def fetch_error(job) -> DicomwebError:
+    """The answer to a request for the frames of a volume that a fetch (FetchJob or RemoteFetch)
+    has not delivered: 503 + Retry-After while it runs, the fetch's own error once it failed."""
+    if job.state == "fetching":
+        return DicomwebError(503, f"volume {job.id!r} is still being fetched ({job.done}/{job.total} "
+                                  f"instances); retry after the Retry-After seconds or poll GET /volumes/"
+                                  f"{job.id} until its state is 'ready'", retry_after=1)
+    return DicomwebError(job.status or 502, f"fetching the series failed: {job.reason}; open it again "
+                                            f"(POST /dicomweb/...) to retry")
 
 
 def _resolve(fut) -> None:
@@ -572,7 +573,7 @@ class RemoteFetch:
         return {**{k: v for k, v in self._m.items() if k != "updated"}, "state": self.state}
 
     def error(self) -> DicomwebError:
-        return FetchJob.error(self)  # type: ignore[arg-type]
+        return fetch_error(self)
 
     @property
     def done(self) -> int:
