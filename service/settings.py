@@ -94,10 +94,10 @@ class Settings(BaseSettings):
                                              description="in-scattering directions of a refinement step")
     # --- DICOMweb sources (service/dicomweb.py; the README's "From a PACS")
     dicomweb_sources: str | None = Field(
-        None, description='JSON object: source name -> {"url": base URL of the DICOMweb root, "auth": "none" | '
-                          '"basic" (with "user_env"/"password_env": environment variables holding them) | '
-                          '"bearer" (with "token_env") | "passthrough" (the caller\'s own credentials are '
-                          'forwarded)}')
+        None, description='JSON object: source name -> {"url": base URL of the DICOMweb root, "auth": one of '
+                          '"none", "basic" (with "user_env"/"password_env": environment variables holding '
+                          'them), "bearer" (with "token_env"), "passthrough" (the caller\'s own credentials '
+                          'are forwarded)}')
     dicomweb_sources_file: Path | None = Field(
         None, description="a JSON file holding the same object (merged with VOXLIGHT_DICOMWEB_SOURCES; a name "
                           "may be defined once)")

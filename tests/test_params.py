@@ -100,7 +100,7 @@ def test_every_front_end_takes_every_parameter(p):
 
 def test_the_http_models_and_the_cli_offer_exactly_the_field_list():
     names = {p.name for p in PARAMS}
-    http_only = {"preset", "session", "api_key", "tf"}
+    http_only = {"preset", "session", "api_key", "pacs_auth", "tf"}
     assert set(RenderBody.model_fields) - http_only == names
     assert set(RenderParams.model_fields) - http_only == {p.name for p in PARAMS if p.spec.query}
     dests = {a.dest for a in build_parser()._subparsers._group_actions[0].choices["render"]._actions}
