@@ -48,12 +48,10 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-sys.path.insert(0, str(HERE.parent / "tests"))
 
-from common import CT_HEAD, emit, machine  # noqa: E402
+from common import CT_HEAD, ServiceProcess, emit, machine  # noqa: E402 (puts tests/ on the path too)
 from dicom_series import series_from_nifti, synthetic_series  # noqa: E402
 from orthanc import Orthanc  # noqa: E402
-from voxlight.service.process import ServiceProcess  # noqa: E402
 
 ACCEPT = 'multipart/related; type="application/dicom"; transfer-syntax=*'
 FRAME = {"mode": "diffuse", "width": 512, "height": 512, "format": "png"}

@@ -151,8 +151,9 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     return app
 
 
-def run(settings: Settings | None = None, **overrides) -> None:
-    """Serve until interrupted (blocking). `overrides` replace settings fields."""
+def run(settings: Settings | None = None, make_renderer=None, **overrides) -> None:
+    """Serve until interrupted (blocking). `overrides` replace settings fields; `make_renderer`
+    as for create_app."""
     import uvicorn
 
     settings = settings or get_settings()
@@ -160,7 +161,7 @@ def run(settings: Settings | None = None, **overrides) -> None:
         settings = settings.model_copy(update={k: v for k, v in overrides.items() if v is not None})
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    app = create_app(settings)
+    app = create_app(settings, make_renderer)
     # One process, one GL context: never several workers.
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
                 ws="websockets-sansio" if _has_ws_sansio() else "auto")
@@ -187,8 +188,10 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     return p
 
 
-def serve_main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
-    """`voxlight serve [--host H] [--port P] [--data-dir D] ...`; returns an exit code."""
+def serve_main(argv: list[str] | None = None, args: argparse.Namespace | None = None,
+               make_renderer=None) -> int:
+    """`voxlight serve [--host H] [--port P] [--data-dir D] ...`; returns an exit code.
+    `make_renderer` as for create_app (tests/fake_serve.py passes the tests' stand-in)."""
     if args is None:
         args = build_parser().parse_args(argv)
     overrides = {"host": args.host, "port": args.port, "data_dir": args.data_dir,
@@ -196,7 +199,7 @@ def serve_main(argv: list[str] | None = None, args: argparse.Namespace | None = 
     if getattr(args, "no_demo", False):
         overrides["demo"] = False
     try:
-        run(**overrides)
+        run(make_renderer=make_renderer, **overrides)
     except SourceConfigError as exc:  # the operator's DICOMweb sources: say what is wrong, no traceback
         print(f"voxlight serve: {exc}", file=sys.stderr)
         return 2

@@ -11,7 +11,7 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Path
 from starlette.requests import HTTPConnection
 
-from .dicomweb import Dicomweb, DicomwebError, caller_credential
+from .dicomweb import Dicomweb, caller_credential
 from .metrics import Metrics
 from .settings import Settings
 from .store import ID_PATTERN, DEMO_ID, VolumeRecord, VolumeStore

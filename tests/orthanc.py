@@ -24,7 +24,7 @@ from pathlib import Path
 
 import httpx
 
-from voxlight.service.process import LoggedProcess, free_port
+from service_process import LoggedProcess, free_port
 
 _REQUEST_LINE = re.compile(r"\(http\) (GET|POST|PUT|DELETE) (\S+)")
 

@@ -1,6 +1,7 @@
 """Run `voxlight serve` as a subprocess on 127.0.0.1 and a free port, with
 VOXLIGHT_* settings: the real server for the HTTP tests and the benchmarks
-(bench/common.py imports it from here; it is not part of the installed package)."""
+(bench/common.py imports it from here; it is not part of the installed package).
+`LoggedProcess` is what it shares with the tests' Orthanc (tests/orthanc.py)."""
 
 from __future__ import annotations
 
@@ -76,14 +77,18 @@ class LoggedProcess:
 class ServiceProcess(LoggedProcess):
     """`voxlight serve` on 127.0.0.1, a free port and a data dir (a temporary one by default).
 
-    `ready_path` is polled until it answers 200; `log_level` is the server's.
+    `ready_path` is polled until it answers 200; `log_level` is the server's.  With
+    `fake_renderer` it runs tests/fake_serve.py instead: the same server with the tests' numpy
+    renderer, for the service's own behaviour where a GL context is not the point.
     """
 
     ready_path = "/readyz"
     log_level = "warning"
 
-    def __init__(self, data_dir: Path | None = None, log_path: Path | None = None, **settings) -> None:
+    def __init__(self, data_dir: Path | None = None, log_path: Path | None = None, *,
+                 fake_renderer: bool = False, **settings) -> None:
         self._tmp = None
+        self.fake_renderer = fake_renderer
         if data_dir is None:
             self._tmp = tempfile.mkdtemp(prefix="voxlight-bench-")
             data_dir = Path(self._tmp) / "data"
@@ -102,8 +107,11 @@ class ServiceProcess(LoggedProcess):
         env["VOXLIGHT_LOG_LEVEL"] = self.log_level
         env.update({f"VOXLIGHT_{k.upper()}": str(v) for k, v in self.settings.items()})
         voxlight = Path(sys.executable).with_name("voxlight")
-        cmd = ([str(voxlight)] if voxlight.exists() else [sys.executable, "-m", "voxlight.cli"])
-        cmd += ["serve", "--host", "127.0.0.1", "--port", str(self.port), "--data-dir", str(self.data_dir)]
+        if self.fake_renderer:
+            cmd = [sys.executable, str(Path(__file__).with_name("fake_serve.py"))]
+        else:
+            cmd = ([str(voxlight)] if voxlight.exists() else [sys.executable, "-m", "voxlight.cli"]) + ["serve"]
+        cmd += ["--host", "127.0.0.1", "--port", str(self.port), "--data-dir", str(self.data_dir)]
         self._spawn(cmd, env=env)
         self._wait_ready(self.url + self.ready_path, "server", timeout)
         return self

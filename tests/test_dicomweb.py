@@ -338,7 +338,7 @@ def test_limits(client, series, orthanc):
 
 def test_byte_limit_stops_the_transfer(series, orthanc, tmp_path):
     s = series["head"]  # 15 MB of instances against a 2 MB limit
-    srv = Server(tmp_path / "data", tmp_path / "server.log", renderer="fake", idle_refine="false",
+    srv = Server(tmp_path / "data", tmp_path / "server.log", fake_renderer=True, idle_refine="false",
                  max_upload_bytes=2 << 20, dicomweb_parallel=2,
                  dicomweb_sources=json.dumps({"pacs": {"url": orthanc.dicomweb}})).start()
     try:
@@ -431,7 +431,7 @@ def test_orthanc_stopped_mid_fetch_then_retry(series, tmp_path, pacs_env):
     s = series["stack"]
     o = Orthanc(tmp_path / "orthanc").start()
     p = FaultProxy(o.url).start()
-    srv = Server(tmp_path / "data", tmp_path / "server.log", renderer="fake", idle_refine="false",
+    srv = Server(tmp_path / "data", tmp_path / "server.log", fake_renderer=True, idle_refine="false",
                  dicomweb_sources=json.dumps({"gone": {"url": p.url + "/dicom-web"}}), dicomweb_parallel=2,
                  dicomweb_timeout_s=3)
     try:
@@ -469,8 +469,8 @@ def test_replicas_sharing_a_data_directory_share_the_fetch(series, orthanc, prox
     """Behind the router a series' open and its frames may reach different replicas: both see one fetch."""
     sources = json.dumps({"flaky": {"url": proxy.url + "/dicom-web"}})
     data = tmp_path / "shared-data"
-    a = Server(data, tmp_path / "a.log", renderer="fake", idle_refine="false", dicomweb_sources=sources)
-    b = Server(data, tmp_path / "b.log", renderer="fake", idle_refine="false", dicomweb_sources=sources)
+    a = Server(data, tmp_path / "a.log", fake_renderer=True, idle_refine="false", dicomweb_sources=sources)
+    b = Server(data, tmp_path / "b.log", fake_renderer=True, idle_refine="false", dicomweb_sources=sources)
     try:
         a.start()
         b.start()
@@ -553,7 +553,7 @@ def _qido_checks(orthanc, s) -> int:
 
 def test_passthrough_with_voxlights_own_api_key(series, auth_orthanc, tmp_path):
     s = series["stack"]
-    srv = Server(tmp_path / "data", tmp_path / "server.log", renderer="fake", idle_refine="false", api_key="vox-key",
+    srv = Server(tmp_path / "data", tmp_path / "server.log", fake_renderer=True, idle_refine="false", api_key="vox-key",
                  dicomweb_sources=json.dumps({"pt": {"url": auth_orthanc.dicomweb, "auth": "passthrough"}})).start()
     try:
         with httpx.Client(base_url=srv.url, timeout=60) as c:

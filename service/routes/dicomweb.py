@@ -1,6 +1,6 @@
 """/dicomweb: browse a configured PACS (QIDO-RS) and open a series as a volume (WADO-RS).
 
-Errors are DicomwebError, answered as JSON by the handler in `service.app`:
+Errors are DicomwebError, answered as JSON by the handler in `service.errors`:
 404 unknown source/UIDs, 401/403 (passthrough: the PACS refused the caller),
 413 too large, 422 not a volume, 502 the PACS failed or sent something broken,
 504 the PACS was too slow.
