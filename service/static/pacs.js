@@ -90,6 +90,7 @@
     if (rec.state === "failed") throw new Error(`${rec.status}: ${rec.reason}`);
     document.body.dataset.pacsState = "ready";
     status(`${rec.name}: ${rec.shape.join("×")}`);
+    await V.ready;   // the mode and preset lists (GET /modes, /presets) that a launch URL's mode= and preset= pick from
     await V.openVolume(rec.id, rec);
   }
 

@@ -345,7 +345,9 @@
   syncLightInputs();
   // /?source=&study=&series= (a launch from a radiology viewer): pacs.js opens that series instead.
   const launching = params.get("source") && params.get("study") && params.get("series");
-  Promise.all([loadVolumes(), loadPresets(), loadModes(), loadFormats()])
+  // pacs.js opens a series once the lists (GET /volumes, /presets, /modes, /formats) are in place
+  window.voxlightViewer.ready = Promise.all([loadVolumes(), loadPresets(), loadModes(), loadFormats()]);
+  window.voxlightViewer.ready
     .then(() => { if (!launching) connect(); })
     .catch((err) => setStatus(err.message, true));
 })();
