@@ -47,6 +47,9 @@ def example(p: frame_params.FlatParam):
 
 
 def query_text(v) -> str:
+    """A value as a query string carries it (a tuple comma-separated: clip_min=0,0,0.5)."""
+    if isinstance(v, list):
+        return ",".join(map(str, v))
     return str(v).lower() if isinstance(v, bool) else str(v)
 
 
@@ -63,8 +66,8 @@ def requests_from_every_front_end(values: dict, argv: list[str]) -> dict:
     """name -> (RenderRequest, Encoding) from the HTTP query, the HTTP body, the viewer's
     WebSocket, the CLI and the --server client (the JSON the CLI sends)."""
     out = {}
-    query = {k: query_text(v) for k, v in values.items() if not isinstance(v, list)}
-    if len(query) == len(values):
+    query = {k: query_text(v) for k, v in values.items()}
+    if all(p.spec.query for p in PARAMS if p.name in values):
         out["http query"] = RenderParams.model_validate(query)
     out["http body"] = RenderBody.model_validate(values)
     out["websocket"] = ViewerMessage.model_validate(values)
@@ -114,3 +117,34 @@ def test_cli_shorthands_and_bounds():
     from pydantic import ValidationError
     with pytest.raises(ValidationError, match="lao_directions"):
         frame_values(build_parser().parse_args(["render", "demo", "-o", "x.png", "--lao-directions", "1000"]))
+
+
+def test_request_values_invert_to_request():
+    """What a frame was rendered with (the viewer's status, a PNG's metadata) gives the same
+    request back: every parameter at a value other than its default survives the round trip."""
+    values = {p.name: example(p) for p in PARAMS if p.path[0] != "window"}
+    request = frame_params.to_request(values, TF)
+    again = frame_params.to_request(json.loads(json.dumps(frame_params.request_values(request))), TF)
+    assert again == request
+
+
+def test_window_level_moves_the_transfer_function():
+    level, width = TF.window()
+    request = frame_params.to_request({"tf_shift": 100, "tf_scale": 2}, TF)
+    assert request.tf.window() == pytest.approx((level + 100, width * 2))
+    assert request.tf.key != TF.key and request.tf.name == TF.name  # a new cache state, the same label
+    query = RenderParams.model_validate({"tf_shift": "100", "tf_scale": "2"})
+    assert to_request(query, VOLUME, frame_budget_ms=None, max_image_size=4096).tf == request.tf
+    from pydantic import ValidationError
+    with pytest.raises(ValidationError, match="tf_scale"):
+        RenderParams.model_validate({"tf_scale": "0"})
+
+
+def test_crop_box_in_the_query_and_its_checks():
+    q = RenderParams.model_validate({"clip_min": "0,0.25,0.5", "clip_max": "1,1,0.75"})
+    request = to_request(q, VOLUME, frame_budget_ms=None, max_image_size=4096)
+    assert request.clip_min == (0, 0.25, 0.5) and request.clip_max == (1, 1, 0.75)
+    from voxlight.service.schemas import ParameterError
+    inverted = RenderParams.model_validate({"clip_min": "0,0,0.8", "clip_max": "1,1,0.2"})
+    with pytest.raises(ParameterError, match="clip_min .* below clip_max"):
+        to_request(inverted, VOLUME, frame_budget_ms=None, max_image_size=4096)

@@ -385,3 +385,25 @@ def test_lookup_table_support_within_documented_pad():
     v = vmin + t * (vmax - vmin)
     empty = tf.max_alpha_in(v, v, pad=1.5 * h) == 0
     assert empty.any() and np.all(filtered[empty] == 0)
+
+
+def test_window_is_the_span_of_the_inner_points():
+    # Slicer's end points only mark the value range: CT-Bone's window is its ramp
+    assert preset("CT-Bone").window() == pytest.approx(((-16.4458 + 641.385) / 2, 641.385 + 16.4458))
+    assert preset("CT-Lung").window() == pytest.approx(((-600 - 399) / 2, 201))
+    three = TransferFunction([[-1000, 0, 0, 0, 0], [200, 1, 0.8, 0.6, 0.05], [3000, 1, 1, 1, 0.5]])
+    assert three.window() == (1000.0, 4000.0)  # too few points: all of them
+
+
+def test_windowed_moves_and_stretches_about_the_level():
+    tf = preset("CT-Bone")
+    level, width = tf.window()
+    w = tf.windowed(shift=50, scale=0.5)
+    assert w.window() == pytest.approx((level + 50, width * 0.5))
+    # what was at value v is now at level + 50 + (v - level) / 2: same colours and opacities
+    v = np.linspace(-500, 1500, 41)
+    np.testing.assert_allclose(w.evaluate(level + 50 + (v - level) * 0.5), tf.evaluate(v), atol=1e-12)
+    assert (w.name, w.ambient, w.specular_power) == (tf.name, tf.ambient, tf.specular_power)
+    assert tf.windowed() is tf
+    with pytest.raises(TransferFunctionError, match="scale must be > 0"):
+        tf.windowed(scale=0)

@@ -7,7 +7,13 @@ with `param(default, help=..., ge=..., le=...)`.  From that field list come:
 - `frame_model()`: the pydantic model of the HTTP query / JSON body (and the
   validation of the CLI's values), with the bounds and help of each field;
 - `add_cli_arguments()`: the `voxlight render` flags (`--lao-directions` ...);
-- `to_request()`: the one mapping from those flat values to a `RenderRequest`.
+- `to_request()`: the one mapping from those flat values to a `RenderRequest`,
+  and `request_values()` its inverse (what a frame was rendered with: the
+  viewer's frame status, the metadata of a written PNG).
+
+Besides the request's own fields, two small dataclasses hold front-end
+parameters that are not part of what the renderer gets: `Encoding` (format,
+quality) and `Window` (window/level, applied to the transfer function).
 
 So a new per-frame parameter is one field here and the shader that reads
 it; tests/test_params.py fails when a front end misses one.
@@ -45,6 +51,8 @@ class Param:
     """The value a front end offers (str) for a field held as another type; `parse` converts it."""
     parse: Callable[[Any], Any] | None = None
     """Front-end value -> field value; raises ValueError with the reason."""
+    show: Callable[[Any], Any] | None = None
+    """Field value -> front-end value (the inverse of `parse`, for `request_values`)."""
     query: bool = True
     """Offered in the GET query (False: a tuple, JSON body and CLI only)."""
     cli: bool | tuple[str, ...] = True
@@ -97,12 +105,17 @@ def _walk(cls, path: tuple[str, ...], out: list[FlatParam]) -> None:
             out.append(FlatParam(spec.name or f.name, path + (f.name,), None, typ, default, spec))
 
 
+# Front-end parameters outside RenderRequest: path head -> dataclass (voxlight/request.py).
+_FRONT_ONLY = ("window", "encoding")
+
+
 def flat_params() -> tuple[FlatParam, ...]:
     """Every front-end parameter, in the request's field order."""
-    from .request import Encoding, RenderRequest
+    from .request import Encoding, RenderRequest, Window
 
     out: list[FlatParam] = []
     _walk(RenderRequest, (), out)
+    _walk(Window, ("window",), out)
     _walk(Encoding, ("encoding",), out)
     names = [p.name for p in out]
     assert len(set(names)) == len(names), "flat parameter names must be unique"
@@ -127,6 +140,7 @@ def frame_model(model_name: str, base=None, *, body: bool = True, doc: str | Non
         if s.parse is not None:
             validators[f"_parse_{p.name}"] = field_validator(p.name)(_checker(s.parse))
         if typing.get_origin(p.type) is tuple:
+            validators[f"_split_{p.name}"] = field_validator(p.name, mode="before")(_split_tuple)
             validators[f"_finite_{p.name}"] = field_validator(p.name)(_finite_tuple)
     model = create_model(model_name, __base__=base, __validators__=validators, **fields)
     if doc:
@@ -152,6 +166,13 @@ def _checker(parse):
     return check
 
 
+def _split_tuple(cls, v):
+    """A tuple may come as one comma-separated text (a query string: clip_min=0,0,0.5)."""
+    if isinstance(v, (list, tuple)) and len(v) == 1 and isinstance(v[0], str):
+        v = v[0]
+    return v.split(",") if isinstance(v, str) else v
+
+
 def _finite_tuple(cls, v):
     if not all(math.isfinite(c) for c in v):
         raise ValueError("must be finite numbers")
@@ -165,11 +186,12 @@ def to_request(values, tf, **fixed):
     not front-end parameters (time_budget_ms, ...).  Raises ValueError."""
     from .request import RenderRequest
 
-    get = values.get if isinstance(values, dict) else (lambda n, d=None: getattr(values, n, d))
+    get = _getter(values)
+    tf = window_of(values).apply(tf)
     nested: dict[tuple[str, ...], dict[str, Any]] = {}
     splits: dict[tuple[str, ...], list] = {}
     for p in flat_params():
-        if p.path[0] == "encoding":
+        if p.path[0] in _FRONT_ONLY:
             continue
         v = get(p.name, p.default)
         if v is None and p.spec.tf_default is not None:
@@ -197,11 +219,45 @@ def _build(cls, path, nested, extra):
     return cls(**kw, **extra)
 
 
+def _getter(values):
+    return values.get if isinstance(values, dict) else (lambda n, d=None: getattr(values, n, d))
+
+
+def _front_only(cls, head: str, values):
+    get = _getter(values)
+    return cls(**{p.path[-1]: get(p.name, p.default) for p in flat_params() if p.path[0] == head})
+
+
 def encoding_of(values):
     from .request import Encoding
 
-    get = values.get if isinstance(values, dict) else (lambda n, d=None: getattr(values, n, d))
-    return Encoding(**{p.path[-1]: get(p.name, p.default) for p in flat_params() if p.path[0] == "encoding"})
+    return _front_only(Encoding, "encoding", values)
+
+
+def window_of(values):
+    from .request import Window
+
+    return _front_only(Window, "window", values)
+
+
+def request_values(request, window=None, encoding=None) -> dict[str, Any]:
+    """The flat parameter values of a RenderRequest (and of the Window / Encoding it was made
+    with): the inverse of `to_request`, JSON-ready (tuples as lists, the background as
+    #rrggbbaa).  The TF is not among them (it is `request.tf`, already windowed)."""
+    from .request import Encoding, Window
+
+    roots = {"window": window or Window(), "encoding": encoding or Encoding()}
+    out: dict[str, Any] = {}
+    for p in flat_params():
+        obj = roots.get(p.path[0], request)
+        for name in (p.path[1:] if p.path[0] in roots else p.path):
+            obj = getattr(obj, name)
+        if p.index is not None:
+            obj = obj[p.index]
+        if p.spec.show is not None:
+            obj = p.spec.show(obj)
+        out[p.name] = list(obj) if isinstance(obj, tuple) else obj
+    return out
 
 
 # --------------------------------------------------------------------------- the CLI

@@ -36,6 +36,11 @@ def parse_colour(text: str) -> tuple[float, float, float, float]:
     return tuple(parts + [1.0] * (4 - len(parts)))  # type: ignore[return-value]
 
 
+def format_colour(rgba) -> str:
+    """(r, g, b, a) in 0..1 -> '#rrggbbaa' (the inverse of parse_colour)."""
+    return "#" + "".join(f"{round(float(c) * 255):02x}" for c in rgba)
+
+
 def parse_shadow_size(v: float) -> int | float:
     """A whole edge length 32..256 (voxels along the longest axis) or a fraction (0, 1] of the volume."""
     v = float(v)
@@ -89,6 +94,20 @@ class Shading:
 
 
 @dataclass(frozen=True)
+class Window:
+    """Window/level over the transfer function (`TransferFunction.windowed`): applied to the
+    TF by `to_request()`, so the request carries the windowed TF and its cache keys follow."""
+
+    tf_shift: float = param(0.0, "window/level: move the transfer function's window centre by this much "
+                                 "(the volume's units, HU for CT)", ge=-1e5, le=1e5)
+    tf_scale: float = param(1.0, "window/level: multiply the transfer function's window width by this "
+                                 "(> 1 widens, < 1 narrows)", ge=0.01, le=100)
+
+    def apply(self, tf):
+        return tf.windowed(self.tf_shift, self.tf_scale)
+
+
+@dataclass(frozen=True)
 class Encoding:
     """How a frame is written (front ends only; the renderer returns RGBA)."""
 
@@ -108,11 +127,13 @@ class RenderRequest:
                                        "(0: from the anterior)", ge=-1e6, le=1e6)
     light_elevation: float = param(30.0, "direction towards the light: degrees towards superior", ge=-90, le=90)
     background: tuple[float, float, float, float] = param(
-        (0.0, 0.0, 0.0, 1.0), "background colour #rrggbb[aa] or r,g,b[,a]", front="#000000", parse=parse_colour)
-    clip_min: tuple[float, float, float] = param((0.0, 0.0, 0.0), "clip box corner in normalised volume "
-                                                 "coordinates (0..1 per axis)", parse=parse_unit_box, query=False)
-    clip_max: tuple[float, float, float] = param((1.0, 1.0, 1.0), "clip box far corner (0..1 per axis)",
-                                                 parse=parse_unit_box, query=False)
+        (0.0, 0.0, 0.0, 1.0), "background colour #rrggbb[aa] or r,g,b[,a]", front="#000000", parse=parse_colour,
+        show=format_colour)
+    clip_min: tuple[float, float, float] = param((0.0, 0.0, 0.0), "crop box near corner x,y,z in normalised "
+                                                 "volume coordinates (0..1 per axis; x towards the patient's "
+                                                 "left, y posterior, z superior)", parse=parse_unit_box)
+    clip_max: tuple[float, float, float] = param((1.0, 1.0, 1.0), "crop box far corner x,y,z (0..1 per axis)",
+                                                 parse=parse_unit_box)
     samples_per_voxel: float = param(1.0, "sampling step = finest voxel spacing / samples_per_voxel",
                                      ge=0.25, le=8)
     seed: int = param(0, "jitter seed (refinement step N is reproducible)", ge=0, le=2**31 - 1)
@@ -132,6 +153,9 @@ class RenderRequest:
 
     def __post_init__(self) -> None:
         _mode(self.mode)  # raises ValueError naming the modes
+        if not all(lo < hi for lo, hi in zip(self.clip_min, self.clip_max)):
+            raise ValueError(f"crop box: clip_min {list(self.clip_min)} must be below clip_max "
+                             f"{list(self.clip_max)} on every axis")
         if not (1 <= self.width <= MAX_IMAGE_SIZE and 1 <= self.height <= MAX_IMAGE_SIZE):
             raise ValueError(f"image size {self.width}x{self.height} outside 1..{MAX_IMAGE_SIZE}")
 

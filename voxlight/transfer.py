@@ -216,6 +216,34 @@ class TransferFunction:
     def is_transparent(self) -> bool:
         return bool(np.all(self.points[:, 4] == 0))
 
+    # --- window / level ---------------------------------------------------
+    def window(self) -> tuple[float, float]:
+        """(level, width): the span of the inner control points, where a preset shapes its
+        opacity.  The first and last points of a Slicer preset only mark the value range
+        (-3024 / 3071 HU), so they are left out; a TF of fewer than four points, or
+        whose inner points coincide, spans all its points."""
+        xs = self.points[:, 0]
+        lo, hi = (xs[1], xs[-2]) if len(xs) >= 4 else (xs[0], xs[-1])
+        if hi <= lo:
+            lo, hi = xs[0], xs[-1]
+        return float(0.5 * (lo + hi)), float(hi - lo)
+
+    def windowed(self, shift: float = 0.0, scale: float = 1.0) -> "TransferFunction":
+        """Window/level: every value v becomes ``level + shift + (v - level) * scale`` (level
+        from `window()`), so the window's centre moves by `shift` and its width is multiplied
+        by `scale`; colours, opacities, name and shading are kept."""
+        shift, scale = float(shift), float(scale)
+        if not (math.isfinite(shift) and math.isfinite(scale) and scale > 0):
+            raise TransferFunctionError(f"window shift {shift:g} / scale {scale:g}: the scale must be > 0 "
+                                        "and both finite")
+        if shift == 0.0 and scale == 1.0:
+            return self
+        level = self.window()[0]
+        pts = self.points.copy()
+        pts[:, 0] = level + shift + (pts[:, 0] - level) * scale
+        return TransferFunction(pts, name=self.name, ambient=self.ambient, diffuse=self.diffuse,
+                                specular=self.specular, specular_power=self.specular_power)
+
     # --- exact integrals --------------------------------------------------
     def _cumulative(self, queries: np.ndarray) -> np.ndarray:
         """(len(queries), 4): integral from queries[0] to each query of
