@@ -176,7 +176,8 @@ class VolumeStore:
         g = rec.meta["geometry"]
         vol = Volume(data=data, spacing=tuple(g["spacing"]), modality=g["modality"],
                      direction=np.asarray(g["direction"], float), origin=tuple(g["origin"]),
-                     source_orientation=g["source_orientation"], name=rec.meta.get("name", d.name))
+                     source_orientation=g["source_orientation"], name=rec.meta.get("name", d.name),
+                     header=rec.meta.get("header", {}))
         return VolumeRecord(rec.id, vol, rec.meta, rec.stamp)
 
     def add_demo(self, volume: Volume) -> None:
@@ -289,23 +290,28 @@ class VolumeStore:
             raise UploadError(415, f"unsupported file type {suffix or '(no extension)'!r}; accepted: "
                                    f"{formats.summary()}")
         fmt_name = fmt.name if fmt is not None else "zip"
-        path = ws / f"upload{suffix}"
+        # Under the uploader's own file name: the loader guesses the modality from it too
+        # ("MR.nii.gz"), and its messages then name the file the uploader sent.
+        path = ws / _upload_name(filename, suffix)
         upload.rename(path)
         if fmt is None:
             fmt_name = self._check_zip(path)
         try:
-            volume = load_volume(path, name="upload")
+            volume = load_volume(path)
         except VolumeError as exc:
-            raise UploadError(400, f"cannot read the {fmt_name} volume: {exc}") from None
+            raise UploadError(400, _scrub(f"cannot read the {fmt_name} volume: {exc}", ws)) from None
         except MemoryError:
             raise UploadError(413, "the volume does not fit in memory") from None
         except Exception as exc:  # noqa: BLE001 - a broken file must give a 400, not a 500
-            raise UploadError(400, f"cannot read the {fmt_name} volume ({type(exc).__name__}: {exc})") from None
+            raise UploadError(400, _scrub(f"cannot read the {fmt_name} volume ({type(exc).__name__}: {exc})",
+                                          ws)) from None
         nvox = int(volume.data.size)
         if nvox > self.max_voxels:
             raise UploadError(413, f"volume has {nvox} voxels {list(volume.shape)}; "
                                    f"the limit is {self.max_voxels}")
-        return self._persist(ws, volume, fmt_name, name or _display_name(filename))
+        # The listed name: the client's, else the header's label -- never the file name,
+        # which may identify a patient ("Doe^Jane_12345.zip").
+        return self._persist(ws, volume, fmt_name, name or volume.label())
 
     def add_fetched(self, volume_id: str, volume: Volume, *, name: str, dicomweb: dict) -> VolumeRecord:
         """Serve a series fetched over DICOMweb under its derived id at once; `persist_fetched` then
@@ -465,7 +471,15 @@ class VolumeStore:
         return True
 
 
-def _display_name(filename: str) -> str:
-    base = formats.stem(filename)
-    base = re.sub(r"[^\w.\- ]", "_", base)[:120]
-    return base or "volume"
+def _upload_name(filename: str, suffix: str) -> str:
+    """The uploaded file's own name (no folders, at most 200 characters), or upload<suffix>."""
+    base = PurePosixPath(str(filename).replace("\\", "/")).name.replace("\x00", "")
+    if base.startswith(".") or not base.lower().endswith(suffix) or len(base) > 200:
+        return f"upload{suffix}"
+    return base
+
+
+def _scrub(text: str, workspace: Path) -> str:
+    """A message about an uploaded file, without the server's paths (a library may name the
+    file by its full path)."""
+    return text.replace(str(workspace.resolve()) + os.sep, "").replace(str(workspace) + os.sep, "")

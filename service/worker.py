@@ -65,6 +65,8 @@ class RenderJob:
     image_format: str | None = None
     """Encode on the render thread too (png|jpeg|webp); None: leave the frame raw."""
     quality: int = 90
+    text: Callable[[Frame], dict[str, str]] | None = None
+    """The PNG text chunks of the rendered frame (voxlight/metadata.py), if any."""
 
 
 @dataclass
@@ -275,7 +277,8 @@ class RenderWorker:
         if job.image_format is not None and self._encoder is not None:
             # Encoding here, not in a thread pool, keeps idle refinement from starting
             # (and, on llvmpipe, taking every core) before this frame is out.
-            result.body = self._encoder(frame.rgba, job.image_format, job.quality)
+            text = job.text(frame) if job.text is not None else None
+            result.body = self._encoder(frame.rgba, job.image_format, job.quality, text)
             result.encode_ms = (time.perf_counter() - done) * 1e3
         return result
 

@@ -51,7 +51,7 @@ def test_a_registered_format_is_loaded_and_uploaded(new_format, tmp_path):
     ws = store.workspace()
     (ws / "upload.bin").write_bytes(f.read_bytes())
     rec = store.ingest(ws / "upload.bin", "ball.vxt")
-    assert rec.meta["format"] == "test-format" and rec.meta["name"] == "ball"
+    assert rec.meta["format"] == "test-format" and rec.meta["name"] == "OT 6x7x8"  # the header's, not the file's
     assert any(d["suffix"] == ".vxt" for d in formats.describe())
 
 

@@ -472,7 +472,7 @@ def test_restart_keeps_uploads(tmp_path):
         with httpx.Client(base_url=s.url, timeout=60) as c:
             listed = {v["id"]: v for v in c.get("/volumes").json()}
             assert rec["id"] in listed and listed[rec["id"]]["shape"] == rec["shape"]
-            assert listed[rec["id"]]["name"] == "ball"
+            assert listed[rec["id"]]["name"] == rec["name"] == "CT 20x24x28"  # modality and size, not the file name
             r = c.get(f"/volumes/{rec['id']}/render", params={**SMALL, "mode": "diffuse"})
             assert r.status_code == 200 and r.content == img1
             if ILLUMINATION:  # idle time refines the most recent state without requests

@@ -1,5 +1,6 @@
 """Image encoding with OpenImageIO: PNG (lossless, fast compression level),
-JPEG and WebP for interaction frames.
+JPEG and WebP for interaction frames.  A PNG may carry text chunks (tEXt:
+what the frame was rendered with, voxlight/metadata.py).
 
 OpenImageIO's Python bindings (3.2) expose no IOProxy, so frames cannot be
 encoded straight into memory; we write to a file in a memory-backed
@@ -44,8 +45,10 @@ def format_of(path: str) -> str:
     return "jpeg" if suffix == "jpg" else suffix
 
 
-def write_image(path: str, rgba: np.ndarray, fmt: str | None = None, quality: int = 90) -> None:
-    """Write an (h, w, 3|4) uint8 image; JPEG drops alpha."""
+def write_image(path: str, rgba: np.ndarray, fmt: str | None = None, quality: int = 90,
+                text: dict[str, str] | None = None) -> None:
+    """Write an (h, w, 3|4) uint8 image; JPEG drops alpha; a PNG gets `text` as tEXt chunks
+    (keys and values in ASCII)."""
     fmt = (fmt or os.path.splitext(path)[1].lstrip(".") or "png").lower()
     if fmt not in FORMATS:
         raise EncodeError(f"unsupported image format {fmt!r}; use png, jpeg or webp")
@@ -56,6 +59,8 @@ def write_image(path: str, rgba: np.ndarray, fmt: str | None = None, quality: in
     spec = oiio.ImageSpec(w, h, c, oiio.UINT8)
     if fmt == "png":
         spec.attribute("png:compressionLevel", PNG_COMPRESSION)
+        for key, value in (text or {}).items():
+            spec.attribute(key, value)
     else:
         spec.attribute("Compression", f"{'jpeg' if fmt != 'webp' else 'webp'}:{int(quality)}")
     out = oiio.ImageOutput.create(path)
@@ -67,13 +72,14 @@ def write_image(path: str, rgba: np.ndarray, fmt: str | None = None, quality: in
         raise EncodeError(f"cannot encode {fmt}: {out.geterror()}")
 
 
-def encode_image(rgba: np.ndarray, fmt: str = "png", quality: int = 90) -> bytes:
+def encode_image(rgba: np.ndarray, fmt: str = "png", quality: int = 90,
+                 text: dict[str, str] | None = None) -> bytes:
     fmt = fmt.lower()
     if fmt not in FORMATS:
         raise EncodeError(f"unsupported image format {fmt!r}; use png, jpeg or webp")
     path = _temp_path(FORMATS[fmt])
     try:
-        write_image(path, rgba, fmt, quality)
+        write_image(path, rgba, fmt, quality, text)
         with open(path, "rb") as f:
             return f.read()
     finally:
@@ -81,6 +87,18 @@ def encode_image(rgba: np.ndarray, fmt: str = "png", quality: int = 90) -> bytes
             os.unlink(path)
         except FileNotFoundError:
             pass
+
+
+def read_text(path: str) -> dict[str, str]:
+    """A PNG's text chunks (the attributes OpenImageIO reads that are strings, its own left out)."""
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise EncodeError(f"cannot read {path}: {oiio.geterror()}")
+    try:
+        return {a.name: a.value for a in inp.spec().extra_attribs
+                if isinstance(a.value, str) and not a.name.startswith("oiio:")}
+    finally:
+        inp.close()
 
 
 def read_image(path: str) -> np.ndarray:

@@ -10,6 +10,7 @@ of an OpenGL 3D texture of size (nx, ny, nz).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Mapping
 
 import numpy as np
 
@@ -21,6 +22,7 @@ class VolumeError(ValueError):
 # Sanity limits: anything beyond is a corrupt header, not a scan.
 MAX_DIM = 4096
 MAX_VOXELS = 2048**3
+LABEL_MAX = 64  # a longer description is not a name
 
 
 @dataclass(frozen=True, eq=False)
@@ -38,6 +40,12 @@ class Volume:
     source_orientation: str = "LPS"
     """Three-letter code of the file's own axes before reorientation (e.g. "RAS")."""
     name: str = "volume"
+    """What the loader was given to call it (its messages use it); not a display label: a file
+    name may identify a patient (see `label()`)."""
+    header: Mapping[str, str] = field(default_factory=dict)
+    """Non-identifying fields of the file's own header: "description" (DICOM
+    SeriesDescription, NIfTI descrip, NRRD content), "intent" (NIfTI intent_name),
+    "study_instance_uid" and "series_instance_uid" (DICOM)."""
 
     def __post_init__(self) -> None:
         if self.data.ndim != 3:
@@ -70,9 +78,19 @@ class Volume:
             object.__setattr__(self, "_range", cached)
         return cached
 
+    def label(self) -> str:
+        """A display name from the header alone: its description (unless longer than a name,
+        like an NRRD processing history), else modality and size ("MR 160x232x160"); never
+        the file name, which may identify a patient."""
+        text = " ".join(str(self.header.get("description", "")).split())
+        if 0 < len(text) <= LABEL_MAX:
+            return text
+        return f"{self.modality} {'x'.join(map(str, self.shape))}"
+
     def info(self) -> dict:
         """The fields of `voxlight info` and of the service's volume records."""
         return {
+            "header": dict(self.header),
             "shape": list(self.shape),
             "spacing": [round(float(s), 6) for s in self.spacing],
             "extent_mm": [round(float(e), 4) for e in self.extent_mm],

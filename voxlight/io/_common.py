@@ -158,10 +158,13 @@ def finish(
     modality: str | None,
     descriptions: tuple[str, ...] = (),
     direction: np.ndarray | None = None,
+    header: dict[str, str] | None = None,
 ) -> Volume:
     """File-axes array + (i,j,k)->LPS affine -> Volume in the LPS frame.
 
-    `modality` None means "guess from the values and `descriptions`".
+    `modality` None means "guess from the values, `name` (the file's own name) and
+    `descriptions`".  `header`: the non-identifying header fields (`Volume.header`);
+    empty ones are left out.
     `direction` overrides the stored direction cosines (default: the affine's
     normalized columns).
     """
@@ -198,6 +201,7 @@ def finish(
         origin=origin,  # type: ignore[arg-type]
         source_orientation=source,
         name=name,
+        header={k: str(v).strip() for k, v in (header or {}).items() if v is not None and str(v).strip()},
     )
 
 

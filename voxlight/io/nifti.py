@@ -50,10 +50,15 @@ def load_nifti(path: Path, name: str) -> Volume:
     affine = img.affine
     if affine is None or not np.all(np.isfinite(affine)):
         raise VolumeError(f"{path.name}: invalid NIfTI affine")
+    descrip, intent, aux = (_text(hdr, k) for k in ("descrip", "intent_name", "aux_file"))
+    return finish(data, ras_to_lps(affine), name=name, modality=None, descriptions=(path.name, descrip, intent, aux),
+                  header={"description": descrip, "intent": intent})
+
+
+def _text(hdr, key: str) -> str:
+    """A NIfTI header text field (fixed-size bytes) as text; '' when absent."""
     try:
-        descrip = bytes(hdr["descrip"].item() if hasattr(hdr["descrip"], "item") else hdr["descrip"]).decode(
-            "latin-1", "replace"
-        ).strip("\x00 ")
-    except Exception:
-        descrip = ""
-    return finish(data, ras_to_lps(affine), name=name, modality=None, descriptions=(path.name, descrip))
+        raw = hdr[key]
+        return bytes(raw.item() if hasattr(raw, "item") else raw).decode("latin-1", "replace").strip("\x00 ")
+    except Exception:  # noqa: BLE001 - NIfTI-2 or a damaged field: no text
+        return ""

@@ -137,4 +137,5 @@ def load_nrrd(path: Path, name: str) -> Volume:
 
     texts = [path.name] + [str(header[k]) for k in ("content", "modality", "description") if k in header]
     modality = normalize_modality(header.get("modality"))
-    return finish(data, aff, name=name, modality=modality, descriptions=tuple(texts))
+    return finish(data, aff, name=name, modality=modality, descriptions=tuple(texts),
+                  header={"description": header.get("content") or header.get("description")})

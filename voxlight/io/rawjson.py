@@ -147,4 +147,4 @@ def load_rawjson(path: Path, name: str) -> Volume:
     modality = normalize_modality(meta.get("modality"))
     desc = [path.name, str(meta.get("description", "")), str(meta.get("modality", ""))]
     return finish(arr, affine_from(direction, spacing, origin), name=name, modality=modality,
-                  descriptions=tuple(desc), direction=direction)
+                  descriptions=tuple(desc), direction=direction, header={"description": meta.get("description")})
