@@ -90,3 +90,24 @@ def test_exit_codes_say_what_failed(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "voxlight.cli", "render", "demo", "-o", str(tmp_path / "y.png"),
                            "--size", "32x32"], capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == EXIT_NO_GPU and "no-such-backend" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_render_writes_what_it_shows_into_the_png(tmp_path):
+    """The same text chunks as the service's PNG frames (voxlight/metadata.py)."""
+    from voxlight import metadata
+    from voxlight.encode import read_text
+
+    out = tmp_path / "scratch" / "head.png"
+    voxlight("render", "demo", "-o", out, "--preset", "CT-Bone", "--mode", "diffuse", "--size", "48x48",
+             "--azimuth", "30", "--tf-shift", "100", "--tf-scale", "1.5", "--clip-min", "0", "0", "0.5")
+    meta = metadata.parse(read_text(str(out)))
+    from voxlight.demo import demo_volume
+    assert meta["volume"] == {"id": None, "name": demo_volume().label()}  # the header's label
+    assert (meta["mode"], meta["preset"]) == ("diffuse", "CT-Bone")
+    assert meta["camera"]["azimuth"] == 30 and meta["light"] == {"light_azimuth": 30, "light_elevation": 30}
+    assert meta["window"] == {"tf_shift": 100, "tf_scale": 1.5}
+    assert meta["crop"] == {"clip_min": [0, 0, 0.5], "clip_max": [1, 1, 1]}
+    from voxlight.transfer import TransferFunction, preset
+    assert TransferFunction.from_json(meta["tf"]) == preset("CT-Bone").windowed(100, 1.5)
+    assert meta["refinement"]["converged"] is True
+    assert meta["request"]["tf"] == meta["tf"] and "tf_shift" not in meta["request"]

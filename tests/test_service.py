@@ -177,6 +177,55 @@ def test_demo_listed_and_renders(client):
         assert f"{stage};dur=" in timing
 
 
+def _pixels(png: bytes, tmp_path: Path) -> np.ndarray:
+    from voxlight.encode import read_image
+
+    f = tmp_path / "frame.png"
+    f.write_bytes(png)
+    return read_image(str(f)).astype(int)
+
+
+def test_png_frames_say_what_they_show_and_render_again(client, tmp_path):
+    """Every PNG frame carries its parameters as text chunks (voxlight/metadata.py); their
+    voxlight:request is a POST body that renders the same picture."""
+    from voxlight import metadata
+    from voxlight.encode import read_text
+
+    p = {"width": 48, "height": 40, "mode": "diffuse", "preset": "CT-Bone", "azimuth": 40, "elevation": 10,
+         "zoom": 1.3, "light_azimuth": -20, "tf_shift": 150, "tf_scale": 0.8, "clip_min": "0,0,0.2"}
+    r = client.get("/volumes/demo/render", params=p)
+    assert r.status_code == 200, r.text
+    (tmp_path / "frame.png").write_bytes(r.content)
+    meta = metadata.parse(read_text(str(tmp_path / "frame.png")))
+    assert meta["volume"] == {"id": "demo", "name": "demo"}
+    assert (meta["mode"], meta["preset"]) == ("diffuse", "CT-Bone")
+    assert meta["camera"] == {"azimuth": 40, "elevation": 10, "zoom": 1.3, "pan_x": 0, "pan_y": 0,
+                              "projection": "perspective"}
+    assert meta["light"] == {"light_azimuth": -20, "light_elevation": 30}
+    assert meta["window"] == {"tf_shift": 150, "tf_scale": 0.8}
+    assert meta["crop"] == {"clip_min": [0, 0, 0.2], "clip_max": [1, 1, 1]}
+    assert meta["refinement"] == {"step": 0, "total": 0, "converged": True}
+    again = client.post("/volumes/demo/render", json=meta["request"])
+    assert again.status_code == 200, again.text
+    assert np.array_equal(_pixels(again.content, tmp_path), _pixels(r.content, tmp_path))
+    # a drag frame (JPEG) carries none
+    assert b"voxlight:" not in client.get("/volumes/demo/render", params={**p, "format": "jpeg"}).content
+
+
+def test_the_crop_box_hides_what_it_cuts_away(client, tmp_path):
+    """Anterior view, superior up: keeping z in 0..0.5 (the inferior half) leaves the top of
+    the picture empty; the GET query takes the box as x,y,z."""
+    p = {"width": 64, "height": 64, "mode": "diffuse", "zoom": 1.0}
+    whole = _pixels(client.get("/volumes/demo/render", params=p).content, tmp_path)[..., :3]
+    cut = _pixels(client.get("/volumes/demo/render", params={**p, "clip_max": "1,1,0.5"}).content, tmp_path)[..., :3]
+    top, bottom = slice(0, 24), slice(40, 64)
+    assert whole[top].mean() > 5 and cut[top].max() == 0, "the superior half is cut away"
+    assert np.abs(whole[bottom] - cut[bottom]).mean() < 0.25 * whole[bottom].mean()
+    assert_problem(client.get("/volumes/demo/render", params={**p, "clip_min": "0,0,0.9", "clip_max": "1,1,0.1"}),
+                   422, "clip_min", "below clip_max")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "clip_max": "1,1"}), 422, "clip_max")
+
+
 @pytest.mark.parametrize("fmt,magic", [("jpeg", b"\xff\xd8"), ("webp", b"RIFF")])
 def test_lossy_formats(client, fmt, magic):
     r = client.get("/volumes/demo/render", params={**SMALL, "format": fmt, "quality": 60})

@@ -5,7 +5,7 @@ PNG it writes, so a saved picture says what it shows (a curl user gets them
 too) and can be rendered again.  Every value is JSON in ASCII:
 
     Software             "voxlight <version>"  (plain text)
-    voxlight:volume      {"id": ..., "name": ...}
+    voxlight:volume      {"id": ..., "name": ...}  (`voxlight render`: id null, the header's label)
     voxlight:mode        "lao_diffuse"
     voxlight:preset      the transfer function's name (a preset's), null for an unnamed inline TF
     voxlight:camera      {"azimuth", "elevation", "zoom", "pan_x", "pan_y", "projection"}
@@ -41,7 +41,7 @@ def _json(value) -> str:
     return json.dumps(value, ensure_ascii=True, separators=(",", ":"))
 
 
-def frame_text(request, refinement, *, volume_id: str, volume_name: str | None = None,
+def frame_text(request, refinement, *, volume_id: str | None, volume_name: str | None = None,
                window=None, encoding=None) -> dict[str, str]:
     """The text chunks of a frame rendered from `request` (a RenderRequest, its TF windowed)
     made with `window` and `encoding` (voxlight.request.Window / Encoding)."""
