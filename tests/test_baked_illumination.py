@@ -115,3 +115,20 @@ def test_idle_time_bakes_the_prelit_volume_in_slices(renderer, monkeypatch):
     assert np.array_equal(np.frombuffer(tex2.read(), np.uint16), sliced)
     assert one_go.rgba[..., :3].mean() > 5
     renderer.remove_volume(key)
+
+
+def test_a_crop_change_reuses_the_cached_illumination(renderer, demo_key):
+    """The illumination is view-independent and the crop box only hides what it cuts away, so
+    a crop change is a cache hit: no miss, nothing refined, no new texture, still converged."""
+    full = frame(renderer, demo_key, "lao_diffuse", True, converge=True)
+    renderer.refine_idle(1e4)  # let its pre-lit volume bake, as idle time would
+    before = renderer.stats()
+    cut = frame(renderer, demo_key, "lao_diffuse", True, clip_min=(0.0, 0.0, 0.5))
+    after = renderer.stats()
+    assert cut.refinement.converged
+    assert after["cache"]["misses"] == before["cache"]["misses"], (before["cache"], after["cache"])
+    assert after["cache"]["hits"] > before["cache"]["hits"]
+    assert after["gpu_bytes"] == before["gpu_bytes"], "nothing new was computed or stored for the crop"
+    # the lower (inferior) half is cut away; the top keeps its picture
+    assert cut.rgba[72:, :, :3].mean() < 0.2 * full.rgba[72:, :, :3].mean()
+    assert np.abs(cut.rgba[:24].astype(int) - full.rgba[:24]).mean() < 2

@@ -22,7 +22,7 @@ from voxlight.cache_keys import default_segment_mm, shadow_grid_dims  # noqa: E4
 from voxlight.gpu.illumination.layout import atlas_layout, dense_layout  # noqa: E402
 from voxlight.gpu.illumination.sphere import direction_set  # noqa: E402
 from voxlight.gpu.volume_gpu import VolumeGPU  # noqa: E402
-from voxlight.request import IlluminationParams  # noqa: E402
+from voxlight.request import IlluminationParams, RefinementState  # noqa: E402
 from voxlight.volume import Volume  # noqa: E402
 
 # value -> (rgb, sigma/mm): air 0, tissue ramps to 0.3/mm at 100, "metal" above 150 red and dense
@@ -589,13 +589,14 @@ def test_refinement_converges_and_is_reproducible(env):
     light = unit([0.3, 0.2, 0.9])
     cache = IlluminationCache(ctx, programs, 1 << 30, lao_directions_per_step=4)
     st = cache.state(vg, TF, params, light, frozenset({"lao", "scatter"}))
-    assert st.refinement.step == 0 and st.refinement.total == 8 + 1 + 8
+    # work units: one a direction, one for the shadow volume
+    assert st.refinement.step == 0 and st.refinement.total == 32 + 1 + 8
     lao_steps, sc_steps = [], []
     while not st.converged:
         r = st.refine()
         lao_steps.append(lao_of(st))
         sc_steps.append(passes.read_field(st.scatter_texture))
-    assert r.converged and r.step == r.total == 17 and len(lao_steps) == 8
+    assert r.converged and r.step == r.total == 41 and len(lao_steps) == 8
     # every intermediate state has its aprons filled from its own interior (the ray caster reads them)
     inner, apron = ref.atlas_masks(st.layout)
     assert apron.any()
@@ -639,8 +640,8 @@ def test_refinement_step_size_follows_the_time_budget(env):
     assert 2 + 3 <= done < 128
     _, _, spent = st._lao.history[-1]
     assert spent <= 3 * budget + 50
-    r = st.refinement
-    assert r.total == r.step + -(-(128 - done) // (done - 2))
+    # the total is the work of the converged state, whatever size the steps took
+    assert st.refinement == RefinementState(done, 128)
     st.converge()
     assert st.components()["lao"]["directions"] == 128
     cache.clear()

@@ -109,8 +109,9 @@ class _Progressive(_Entry):
         return self.done >= self.total_dirs
 
     def refinement(self) -> tuple[int, int]:
-        left = self.total_dirs - self.done
-        return self.steps, self.steps + (-(-left // self.per_step))
+        """(work done, work in all): one unit a direction, so the total is fixed by the
+        parameters whatever size the steps take (they follow the time budget)."""
+        return self.done, self.total_dirs
 
 
 class _LAOEntry(_Progressive):
@@ -130,7 +131,7 @@ class _ShadowEntry(_Entry):
         self.build_ms: dict[str, float] = {}
 
     def refinement(self) -> tuple[int, int]:
-        return int(self.built), 1
+        return int(self.built), 1  # one unit: the whole shadow volume is built in one step
 
 
 class IlluminationCache:

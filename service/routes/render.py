@@ -30,8 +30,10 @@ log = logging.getLogger("voxlight.service.render")
 router = APIRouter(prefix="/volumes/{volume_id}", tags=["render"])
 
 FRAME_HEADERS = {
-    "X-Refinement-Step": {"description": "illumination refinement steps done", "schema": {"type": "integer"}},
-    "X-Refinement-Total": {"description": "steps until converged", "schema": {"type": "integer"}},
+    "X-Refinement-Step": {"description": "illumination work done: one unit per LAO or in-scattering direction, one "
+                                         "for the shadow volume", "schema": {"type": "integer"}},
+    "X-Refinement-Total": {"description": "the work of the converged state (fixed by its parameters: it never "
+                                          "changes while one state refines)", "schema": {"type": "integer"}},
     "X-Converged": {"description": "true when further requests would not change the frame",
                     "schema": {"type": "string", "enum": ["true", "false"]}},
     "Server-Timing": {"description": "queue, illumination, raycast, readback, encode, total (ms)",
