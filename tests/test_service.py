@@ -212,6 +212,16 @@ def test_png_frames_say_what_they_show_and_render_again(client, tmp_path):
     assert b"voxlight:" not in client.get("/volumes/demo/render", params={**p, "format": "jpeg"}).content
 
 
+def test_histogram_of_a_volume(client):
+    demo = client.get("/volumes/demo").json()
+    h = client.get("/volumes/demo/histogram", params={"bins": 64}).json()
+    assert h["range"] == demo["range"] and h["bins"] == len(h["counts"]) == 64
+    assert sum(h["counts"]) == np.prod(demo["shape"])
+    assert client.get("/volumes/demo/histogram").json()["bins"] == 256
+    assert_problem(client.get("/volumes/demo/histogram", params={"bins": 4}), 422, "bins")
+    assert_problem(client.get("/volumes/nope/histogram"), 404, "nope")
+
+
 def test_the_crop_box_hides_what_it_cuts_away(client, tmp_path):
     """Anterior view, superior up: keeping z in 0..0.5 (the inferior half) leaves the top of
     the picture empty; the GET query takes the box as x,y,z."""

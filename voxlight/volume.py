@@ -78,6 +78,16 @@ class Volume:
             object.__setattr__(self, "_range", cached)
         return cached
 
+    def histogram(self, bins: int = 256) -> dict:
+        """Voxel counts in `bins` equal bins over `value_range` (for a transfer-function
+        editor); computed once per volume and bin count (volumes are immutable)."""
+        cache = self.__dict__.setdefault("_histograms", {})
+        if bins not in cache:
+            lo, hi = self.value_range
+            counts, _ = np.histogram(self.data, bins=bins, range=(lo, hi if hi > lo else lo + 1))
+            cache[bins] = {"range": [lo, hi], "bins": bins, "counts": counts.tolist()}
+        return cache[bins]
+
     def label(self) -> str:
         """A display name from the header alone: its description (unless longer than a name,
         like an NRRD processing history), else modality and size ("MR 160x232x160"); never

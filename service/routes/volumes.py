@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import anyio
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, HTTPException, Query, Request
 from starlette.formparsers import MultiPartException, MultiPartParser
 
 from ...io import formats
@@ -44,6 +46,13 @@ async def get_volume(volume_id: VolumeId, state: StateDep, request: Request) -> 
     if found is None:
         raise HTTPException(404, f"unknown volume {volume_id!r}; GET /volumes lists them")
     return found.describe()
+
+
+@router.get("/{volume_id}/histogram", summary="Voxel counts over the volume's value range (for a TF editor)")
+async def histogram(record: RecordDep, bins: Annotated[int, Query(ge=16, le=1024)] = 256) -> dict:
+    """`counts[i]` voxels have values in bin i of `bins` equal bins over `range` (computed once
+    per volume and bin count)."""
+    return await anyio.to_thread.run_sync(record.volume.histogram, bins)
 
 
 @router.delete("/{volume_id}", status_code=204, summary="Delete a volume from disk and GPU")
