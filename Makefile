@@ -24,16 +24,19 @@ system-deps:
 test-deps:
 	@deploy/install-system-deps.sh --browser --cluster --pacs
 
+# -qq: pip's and setuptools' notices stay out of the way, errors are still shown
 $(STAMP): pyproject.toml
+	@echo "installing voxlight and its test tools into $(VENV) (errors only) ..."
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	@$(PY) -m pip install -qq --upgrade pip
+	@$(PY) -m pip install -qq -e '.[test]'
 	@touch $(STAMP)
 
 setup: system-deps $(STAMP)
 
+# the service's address is the last line it prints
 run: setup
-	$(VENV)/bin/voxlight serve
+	@$(VENV)/bin/voxlight serve
 
 test: setup test-deps
 	$(PY) -m pytest -q -ra
@@ -53,7 +56,7 @@ test-containers: setup test-deps image
 	  $(foreach a,$(CONTAINER_ARGS),--run-arg=$(a))" $(PY) -m pytest -q -ra tests/test_cluster.py
 
 bench: setup
-	$(PY) -m pip install -q -e '.[bench]'
+	@$(PY) -m pip install -qq -e '.[bench]'
 	$(PY) bench/run_quick.py
 
 clean:

@@ -95,7 +95,7 @@ async def lifespan(app: FastAPI):
     if state.worker.error:
         raise RuntimeError(f"voxlight cannot render: {state.worker.error}")
     state.loaded = True
-    log.info("voxlight ready: %d volume(s), queue %d", len(state.store.list()), s.queue_size)
+    log.info("voxlight ready: %d volume(s), data in %s, queue %d", len(state.store.list()), s.data_dir, s.queue_size)
     try:
         yield
     finally:
@@ -181,7 +181,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
                                                       "from VOXLIGHT_* environment variables)")
     p.add_argument("--host", help="address to bind (VOXLIGHT_HOST, default 127.0.0.1)")
     p.add_argument("--port", type=int, help="port (VOXLIGHT_PORT, default 8000)")
-    p.add_argument("--data-dir", type=Path, help="uploaded volumes (VOXLIGHT_DATA_DIR)")
+    p.add_argument("--data-dir", type=Path, help="uploaded volumes (VOXLIGHT_DATA_DIR, default "
+                   "$XDG_DATA_HOME/voxlight or ~/.local/share/voxlight)")
     p.add_argument("--queue-size", type=int, help="render queue bound (VOXLIGHT_QUEUE_SIZE)")
     p.add_argument("--gl-backend", help="OpenGL context backend, e.g. egl (VOXLIGHT_GL_BACKEND)")
     p.add_argument("--no-demo", action="store_true", help="do not offer the built-in demo volume")

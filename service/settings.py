@@ -10,6 +10,7 @@ configuration (the GPU code reads no environment variables).
 
 from __future__ import annotations
 
+import os
 import socket
 from functools import lru_cache
 from pathlib import Path
@@ -22,6 +23,15 @@ from ..config import RendererConfig
 from ..request import MAX_IMAGE_SIZE
 
 _DEFAULT_RENDERER = RendererConfig()
+DATA_DIR_SHOWN = "$XDG_DATA_HOME/voxlight (else ~/.local/share/voxlight)"
+
+
+def default_data_dir() -> Path:
+    """The per-user data directory of the XDG base directory specification."""
+    base = os.environ.get("XDG_DATA_HOME") or ""
+    return (Path(base) if os.path.isabs(base) else Path.home() / ".local" / "share") / "voxlight"
+
+
 MULTIPART_FRAMING_BYTES = 65536
 
 
@@ -31,8 +41,10 @@ class Settings(BaseSettings):
     # --- service
     host: str = Field("127.0.0.1", description="address to bind")
     port: int = Field(8000, ge=0, le=65535, description="port to listen on")
-    data_dir: Path = Field(Path("voxlight-data"),
-                           description="uploaded volumes live in data_dir/<id>/ (volume.npy + meta.json)")
+    data_dir: Path = Field(default_factory=default_data_dir, json_schema_extra={"shown": DATA_DIR_SHOWN},
+                           description="uploaded volumes live in data_dir/<id>/ (volume.npy + meta.json); the "
+                                       "default is per user and outside any checkout, the same for every way of "
+                                       "starting the service, so scans are never committed by accident")
     api_key: str | None = Field(None, description="when set, every route but /healthz and /readyz needs "
                                                   "`Authorization: Bearer <key>` (or ?api_key=)")
     cors_origins: Annotated[list[str], NoDecode] = Field(
@@ -165,8 +177,8 @@ def reference() -> str:
              "| variable | default | meaning |", "|---|---|---|"]
     for name, f in Settings.model_fields.items():
         default = f.default
-        shown = "unset" if default is None else ", ".join(default) or "empty" if isinstance(default, list) \
-            else str(default)
+        shown = (f.json_schema_extra or {}).get("shown") or ("unset" if default is None else ", ".join(
+            default) or "empty" if isinstance(default, list) else str(default))
         lines.append(f"| `VOXLIGHT_{name.upper()}` | `{shown}` | {f.description} |")
     return "\n".join(lines) + "\n"
 

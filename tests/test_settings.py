@@ -50,3 +50,14 @@ def test_gpu_code_reads_no_environment():
                for i, line in enumerate(p.read_text().splitlines(), 1)
                if re.search(r"\bos\.environ|\bgetenv\(", line)]
     assert not readers, readers
+
+
+def test_the_data_directory_is_per_user_and_outside_the_checkout(monkeypatch, tmp_path):
+    monkeypatch.delenv("VOXLIGHT_DATA_DIR", raising=False)
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg"))
+    assert Settings().data_dir == tmp_path / "xdg" / "voxlight"
+    monkeypatch.delenv("XDG_DATA_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert Settings().data_dir == tmp_path / "home" / ".local" / "share" / "voxlight"
+    monkeypatch.setenv("VOXLIGHT_DATA_DIR", str(tmp_path / "mine"))
+    assert Settings().data_dir == tmp_path / "mine"
