@@ -36,7 +36,8 @@ DESCRIPTION = """Direct volume rendering of CT and MR with local ambient occlusi
 shadows and first-order scattering, refined progressively.  Every frame answers
 with `X-Refinement-Step`, `X-Refinement-Total`, `X-Converged` and `Server-Timing`;
 repeat a request (or use `/stream`) until `X-Converged: true`.  With an API key
-configured, send `Authorization: Bearer <key>` (or `?api_key=`)."""
+configured, send `Authorization: Bearer <key>` (or `?api_key=`); a browser signs in
+once at `POST /session` for an HttpOnly session cookie."""
 
 
 def renderer_factory(settings: Settings):
@@ -142,12 +143,13 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     app.include_router(meta.health_router)
     app.include_router(meta.router, dependencies=auth)
     app.include_router(volumes.router, dependencies=auth)
-    app.include_router(render.router, dependencies=auth)  # the WebSocket checks ?api_key= itself
+    app.include_router(render.router, dependencies=auth)  # the WebSocket checks key_ok itself
     app.include_router(dicomweb.router, dependencies=auth)
 
     # the 500 answer is made outside the middleware stack, so it carries the replica header itself
     errors.install(app, {REPLICA_HEADER: settings.replica_name} if settings.replica_header else {})
-    app.include_router(viewer.router)
+    app.include_router(viewer.router)  # public: the page and its files hold no data
+    app.include_router(viewer.session_router)  # public: where a browser signs in
     return app
 
 

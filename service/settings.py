@@ -45,8 +45,12 @@ class Settings(BaseSettings):
                            description="uploaded volumes live in data_dir/<id>/ (volume.npy + meta.json); the "
                                        "default is per user and outside any checkout, the same for every way of "
                                        "starting the service, so scans are never committed by accident")
-    api_key: str | None = Field(None, description="when set, every route but /healthz and /readyz needs "
-                                                  "`Authorization: Bearer <key>` (or ?api_key=)")
+    api_key: str | None = Field(None, description="when set, every route but /healthz, /readyz, the viewer page "
+                                                  "and /session needs `Authorization: Bearer <key>`, the viewer's "
+                                                  "session cookie, or ?api_key=")
+    session_lifetime_s: float = Field(8 * 3600.0, gt=0, le=30 * 86400,
+                                      description="how long a browser stays signed in after giving the API key "
+                                                  "once (the viewer's session cookie)")
     cors_origins: Annotated[list[str], NoDecode] = Field(
         [], description="comma-separated origins allowed to call the API from a browser")
     demo: bool = Field(True, description="offer the embedded demo volume under the id `demo`")

@@ -488,13 +488,16 @@ def test_api_key_and_cors(tmp_path):
             assert_problem(c.get("/volumes"), 401, "api key")
             assert_problem(c.get("/volumes", headers={"Authorization": "Bearer wrong"}), 401)
             assert_problem(c.get("/metrics"), 401)
-            assert c.get("/").status_code == 401
+            assert c.get("/").status_code == 200  # the page holds no data; it signs in itself
+            assert c.get("/session").json() == {"key_required": True, "signed_in": False, "expires": None}
             ok = {"Authorization": "Bearer s3cret"}
             assert c.get("/volumes", headers=ok).status_code == 200
             r = c.get("/volumes/demo/render", params={**SMALL, "api_key": "s3cret"})
             assert r.status_code == 200
-            page = c.get("/", params={"api_key": "s3cret"})
-            assert page.status_code == 200 and "voxlight_api_key" in page.headers.get("set-cookie", "")
+            # an old link with the key: exchanged for the session cookie, the key out of the address
+            page = c.get("/", params={"api_key": "s3cret", "mode": "lao"})
+            assert page.status_code == 303 and page.headers["location"] == "./?mode=lao"
+            assert "voxlight_session=" in page.headers["set-cookie"] and "s3cret" not in page.headers["set-cookie"]
             pre = c.options("/volumes", headers={"Origin": "http://viewer.example",
                                                  "Access-Control-Request-Method": "GET",
                                                  "Access-Control-Request-Headers": "authorization"})
@@ -512,6 +515,59 @@ def test_api_key_and_cors(tmp_path):
             ws.send(json.dumps({**SMALL, "mode": "diffuse"}))
             assert json.loads(ws.recv(timeout=60))["type"] == "frame"
         assert "s3cret" not in s.log_path.read_text(errors="replace")
+    finally:
+        s.stop()
+
+
+def test_browser_sessions_without_the_key_in_urls(tmp_path):
+    """POST /session exchanges the key once for an HttpOnly, SameSite=Strict cookie with a
+    lifetime; the cookie opens the API and the WebSocket from the service's own origin only."""
+    s = Server(tmp_path / "data", tmp_path / "server.log", api_key="s3cret", idle_refine="false",
+               session_lifetime_s=600).start()
+    try:
+        with httpx.Client(base_url=s.url, timeout=60) as c:
+            t0 = time.monotonic()
+            assert_problem(c.post("/session", json={"api_key": "wrong"}), 401, "wrong api key")
+            assert time.monotonic() - t0 >= 0.4, "a wrong key is answered slowly (guessing)"
+            assert "voxlight_session" not in c.cookies
+            r = c.post("/session", json={"api_key": "s3cret"})
+            assert r.status_code == 200 and abs(r.json()["expires"] - (time.time() + 600)) < 30
+            cookie = r.headers["set-cookie"].lower()
+            for flag in ("httponly", "samesite=strict", "max-age=600", "path=/"):
+                assert flag in cookie, cookie
+            assert "s3cret" not in cookie
+            assert c.get("/session").json()["signed_in"] is True
+            assert c.get("/volumes").status_code == 200  # the cookie alone
+            own = {"Origin": s.url}
+            assert c.post("/volumes/demo/render", json={**SMALL, "mode": "diffuse"}, headers=own).status_code == 200
+            # another site cannot use the signed-in browser for what changes something
+            evil = {"Origin": "http://evil.example"}
+            assert_problem(c.post("/volumes/demo/render", json=SMALL, headers=evil), 403, "another site")
+            assert_problem(c.delete("/volumes/nope", headers=evil), 403)
+            assert c.get("/volumes", headers=evil).status_code == 200  # reading is not (CORS decides)
+            token = c.cookies["voxlight_session"]
+            expiry, mac = token.split(".")
+            forged = f"{int(expiry) + 3600}.{mac}"
+            assert_problem(httpx.get(s.url + "/volumes", cookies={"voxlight_session": forged}), 401)
+            assert_problem(httpx.get(s.url + "/volumes", cookies={"voxlight_session": "1.ab"}), 401)
+            # the form post of a browser without JavaScript works too
+            form = httpx.post(s.url + "/session", data={"api_key": "s3cret"})
+            assert form.status_code == 200 and "voxlight_session=" in form.headers["set-cookie"]
+            assert c.delete("/session").status_code == 204
+            assert "voxlight_session" not in c.cookies
+            assert_problem(c.get("/volumes"), 401)
+        import websockets.sync.client as wsc
+        from websockets.exceptions import ConnectionClosed, InvalidStatus
+
+        url = s.url.replace("http", "ws") + "/volumes/demo/ws"
+        cookie = {"Cookie": f"voxlight_session={token}"}
+        with wsc.connect(url, additional_headers={**cookie, "Origin": s.url}) as ws:
+            ws.send(json.dumps({**SMALL, "mode": "diffuse"}))
+            assert json.loads(ws.recv(timeout=60))["type"] == "frame"
+        with pytest.raises((ConnectionClosed, InvalidStatus)):
+            with wsc.connect(url, additional_headers={**cookie, "Origin": "http://evil.example"}) as ws:
+                ws.send(json.dumps(SMALL))
+                ws.recv(timeout=30)
     finally:
         s.stop()
 

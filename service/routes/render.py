@@ -122,7 +122,9 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
     (non-interactive) request it keeps sending refined frames until converged
     or a newer message arrives (latest wins).  Bad parameters answer
     ``{"type": "error", "detail": ...}`` and the socket stays open.
-    Authentication: ``?api_key=`` when the service has a key.
+    Authentication (when the service has a key): the session cookie of a signed-in
+    browser (from the service's own origin), ``Authorization: Bearer`` or ``?api_key=``
+    (service/deps.py).
     """
     state = websocket.app.state.voxlight
     if not key_ok(websocket, state.settings):

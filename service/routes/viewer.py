@@ -1,49 +1,90 @@
-"""The viewer page at / and its static files (also behind the API key: it may come as
-?api_key= and is then kept in a cookie)."""
+"""The viewer page at /, its static files, and /session: where a browser gives the API key
+once for a session cookie (service/deps.py says who may use what).
+
+The page and its files hold no data, so they need no key; the page asks `GET /session`
+whether it must sign in and shows its own small form if so.
+"""
 
 from __future__ import annotations
 
+import asyncio
+import json
 from pathlib import Path
+from urllib.parse import urlencode
 
-from fastapi import APIRouter, HTTPException, Request
-from fastapi.responses import FileResponse, HTMLResponse
+from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 
-from ..deps import key_ok
+from ..deps import SESSION_COOKIE, SettingsDep, authenticate, key_matches, session_expiry, session_token
 
 STATIC = Path(__file__).resolve().parents[1] / "static"
 STATIC_FILES = {"index.html": "text/html", "viewer.js": "text/javascript", "viewer.css": "text/css",
-                "favicon.svg": "image/svg+xml", "pacs.js": "text/javascript"}
-COOKIE = "voxlight_api_key"
+                "tf-editor.js": "text/javascript", "pacs.js": "text/javascript", "favicon.svg": "image/svg+xml"}
+WRONG_KEY_DELAY_S = 0.5  # slows down guessing
 
 router = APIRouter(include_in_schema=False)
-
-_KEY_FORM = """<!doctype html><meta charset="utf-8"><title>voxlight: API key</title>
-<body style="font:16px system-ui;background:#111;color:#ddd;padding:3em">
-<h1>voxlight</h1><p>This service needs an API key.</p>
-<form method="get" action="./"><input name="api_key" type="password" placeholder="API key" autofocus>
-<button>Open the viewer</button></form></body>"""
+session_router = APIRouter(prefix="/session", tags=["service"])
 
 
-def _allowed(request: Request) -> bool:
-    settings = request.app.state.voxlight.settings
-    return not settings.api_key or key_ok(request, settings) or request.cookies.get(COOKIE) == settings.api_key
+def _set_session(response: Response, request: Request, settings, token: str) -> None:
+    response.set_cookie(SESSION_COOKIE, token, max_age=int(settings.session_lifetime_s), path="/",
+                        httponly=True, samesite="strict", secure=request.url.scheme == "https")
 
 
 @router.get("/")
-async def index(request: Request):
-    if not _allowed(request):
-        return HTMLResponse(_KEY_FORM, status_code=401)
-    resp = FileResponse(STATIC / "index.html", media_type="text/html", headers={"Cache-Control": "no-cache"})
+async def index(request: Request, settings: SettingsDep):
     given = request.query_params.get("api_key")
-    if request.app.state.voxlight.settings.api_key and given:
-        resp.set_cookie(COOKIE, given, httponly=True, samesite="strict")
-    return resp
+    if settings.api_key and given is not None:
+        # An old link with the key in it: exchange it for the cookie and take it out of the address bar.
+        rest = [(k, v) for k, v in request.query_params.multi_items() if k != "api_key"]
+        resp = RedirectResponse("./" + ("?" + urlencode(rest) if rest else ""), status_code=303)
+        if key_matches(given, settings):
+            _set_session(resp, request, settings, session_token(settings)[0])
+        return resp
+    return FileResponse(STATIC / "index.html", media_type="text/html", headers={"Cache-Control": "no-cache"})
 
 
 @router.get("/static/{name}")
-async def static(name: str, request: Request):
-    if not _allowed(request):
-        raise HTTPException(401, "missing or wrong API key")
+async def static(name: str):
     if name not in STATIC_FILES or not (STATIC / name).is_file():
         raise HTTPException(404, f"no static file {name!r}")
     return FileResponse(STATIC / name, media_type=STATIC_FILES[name], headers={"Cache-Control": "no-cache"})
+
+
+@session_router.get("", summary="Whether this service needs a key and whether this browser is signed in")
+async def session_state(request: Request, settings: SettingsDep) -> dict:
+    how = authenticate(request, settings)
+    return {"key_required": bool(settings.api_key), "signed_in": how is not None,
+            "expires": session_expiry(request.cookies.get(SESSION_COOKIE), settings)}
+
+
+@session_router.post("", summary="Sign in: give the API key once for an HttpOnly session cookie",
+                     responses={401: {"description": "wrong API key"}})
+async def sign_in(request: Request, settings: SettingsDep) -> JSONResponse:
+    """Body: `{"api_key": "..."}` (JSON) or the form field `api_key`.  Answers the session's
+    expiry and sets the cookie `voxlight_session` (HttpOnly, SameSite=Strict, Max-Age)."""
+    ctype = request.headers.get("content-type", "")
+    try:
+        if ctype.startswith("application/json"):
+            given = (json.loads(await request.body()) or {}).get("api_key")
+        else:
+            given = (await request.form()).get("api_key")
+    except (ValueError, AttributeError):
+        raise HTTPException(400, 'send {"api_key": "..."} as JSON or the form field api_key') from None
+    if not settings.api_key:
+        return JSONResponse({"key_required": False, "signed_in": True, "expires": None})
+    if not isinstance(given, str) or not key_matches(given, settings):
+        await asyncio.sleep(WRONG_KEY_DELAY_S)
+        raise HTTPException(401, "wrong API key")
+    token, expires = session_token(settings)
+    resp = JSONResponse({"key_required": True, "signed_in": True, "expires": expires})
+    _set_session(resp, request, settings, token)
+    return resp
+
+
+@session_router.delete("", status_code=204, summary="Sign out (the session cookie is removed)")
+async def sign_out(request: Request) -> Response:
+    resp = Response(status_code=204)
+    resp.delete_cookie(SESSION_COOKIE, path="/", httponly=True, samesite="strict",
+                       secure=request.url.scheme == "https")
+    return resp
