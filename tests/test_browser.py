@@ -1,20 +1,29 @@
-"""The viewer in headless Chromium (Debian's /usr/bin/chromium driven by Playwright).
+"""The viewer in headless Chromium (Debian's /usr/bin/chromium driven by Playwright), against
+the real service and renderer, with small frames (?size=) so it stays quick.
 
-You should see: the page loads the demo volume, a drag sends low-resolution
-JPEG frames and changes the picture, and after the release the refined PNG
-frames bring the progress bar to 100% (converged).  Screenshots go to
-tests/artifacts/viewer.png and docs/viewer.png.
+You should see (screenshots of each state in tests/artifacts/browser-*.png):
+- progress that says what the frame on screen is: "drag preview" while dragging, "refining
+  k/n" with a total that never changes for one state, "converged" at the end, each labelled
+  with the mode and preset it was rendered with (after a mode change the old frame keeps its
+  old label until the new mode's frames arrive);
+- window/level (ctrl-drag, the numeric fields) and the TF editor change the picture;
+- the crop box hides the cut-away half; keyboard orbit/zoom/reset and a two-finger pinch;
+- Save PNG writes the converged frame with its parameters in PNG text chunks, and the
+  copied link reopens the same view;
+- an uploaded MR NIfTI listed and rendered as MR; the layout fits a 390 px wide phone;
+- with an API key: a sign-in form, then the page works, and no request URL carries the key.
+VOXLIGHT_UPDATE_DOCS=1 copies the README's screenshots to docs/.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
-import httpx
 import pytest
 
 from test_service import Server
@@ -25,7 +34,12 @@ CHROMIUM = os.environ.get("VOXLIGHT_CHROMIUM", "/usr/bin/chromium")
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 ROOT = Path(__file__).resolve().parents[1]
+ARTIFACTS = ROOT / "tests" / "artifacts"
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
+UPDATE_DOCS = os.environ.get("VOXLIGHT_UPDATE_DOCS") == "1"
+SIZE = 448 if UPDATE_DOCS else 192  # frame edge (?size=): small frames keep the suite quick
+WAIT_MS = 120_000
+CONVERGED = "#frame[data-converged=true]"
 
 
 def _playwright():
@@ -43,19 +57,31 @@ def _playwright():
 
 
 @contextmanager
-def chromium_page(**page_options):
-    """A page of headless Chromium and the list its JavaScript errors go to."""
+def chromium():
     sync_playwright = _playwright()
     exe = CHROMIUM if Path(CHROMIUM).is_file() else shutil.which("chromium")
-    errors: list[str] = []
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=exe, args=ARGS)
+        b = p.chromium.launch(executable_path=exe, args=ARGS)
         try:
-            page = browser.new_page(**page_options)
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            yield page, errors
+            yield b
         finally:
-            browser.close()
+            b.close()
+
+
+@contextmanager
+def chromium_page(**page_options):
+    """A page of headless Chromium and the list its JavaScript errors go to (tests/test_dicomweb.py)."""
+    with chromium() as b:
+        errors: list[str] = []
+        page = b.new_page(**page_options)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        yield page, errors
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with chromium() as b:
+        yield b
 
 
 @pytest.fixture(scope="module")
@@ -66,66 +92,396 @@ def viewer_server(tmp_path_factory):
     s.stop()
 
 
-def _frame_pixels(page) -> list[int]:
-    """A coarse fingerprint of the displayed frame (drawn into a small canvas)."""
-    return page.evaluate("""() => {
-        const img = document.getElementById('frame');
-        const c = document.createElement('canvas'); c.width = 32; c.height = 32;
-        const g = c.getContext('2d'); g.drawImage(img, 0, 0, 32, 32);
-        return Array.from(g.getImageData(0, 0, 32, 32).data);
-    }""")
+class Page:
+    """A page of its own browser context, with its JavaScript errors and frame log."""
+
+    def __init__(self, browser, **options):
+        self.context = browser.new_context(**options)
+        self.page = self.context.new_page()
+        self.errors: list[str] = []
+        self.page.on("pageerror", lambda e: self.errors.append(str(e)))
+
+    def open(self, url: str, converged: bool = True):
+        self.page.goto(url)
+        self.page.wait_for_selector("#frame[data-frames]", timeout=WAIT_MS)
+        self.page.evaluate("""() => {   // every frame shown, as the page labelled it
+            window.__frames = [];
+            const img = document.getElementById('frame');
+            new MutationObserver(() => {
+                const d = img.dataset;
+                window.__frames.push({kind: d.kind, step: +d.step, total: +d.total, mode: d.mode, seq: +d.seq,
+                    text: document.getElementById('progress-text').textContent,
+                    label: document.getElementById('frame-label').textContent});
+            }).observe(img, {attributes: true, attributeFilter: ['data-frames']});
+        }""")
+        if converged:
+            self.wait_converged()
+        return self
+
+    def wait_converged(self):
+        self.page.wait_for_selector(CONVERGED, timeout=WAIT_MS)
+
+    def frames(self) -> list[dict]:
+        return self.page.evaluate("window.__frames")
+
+    def frame_count(self) -> int:
+        return int(self.page.locator("#frame").get_attribute("data-frames"))
+
+    def wait_new_frame(self, after: int, kind: str | None = None):
+        cond = f"+document.getElementById('frame').dataset.frames > {after}"
+        if kind:
+            cond += f" && document.getElementById('frame').dataset.kind === '{kind}'"
+        self.page.wait_for_function(cond, timeout=WAIT_MS)
+
+    def pixels(self, n: int = 32) -> list[int]:
+        """The displayed frame drawn into an n x n canvas (RGBA, row 0 at the top)."""
+        return self.page.evaluate("""(n) => {
+            const img = document.getElementById('frame');
+            const c = document.createElement('canvas'); c.width = n; c.height = n;
+            const g = c.getContext('2d'); g.drawImage(img, 0, 0, n, n);
+            return Array.from(g.getImageData(0, 0, n, n).data);
+        }""", n)
+
+    def stage_centre(self) -> tuple[float, float]:
+        box = self.page.locator("#stage").bounding_box()
+        return box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+
+    def drag(self, dx: float, dy: float, steps: int = 12, modifiers: tuple[str, ...] = ()):
+        x, y = self.stage_centre()
+        kb = self.page.keyboard
+        for m in modifiers:
+            kb.down(m)
+        self.page.mouse.move(x, y)
+        self.page.mouse.down()
+        for i in range(1, steps + 1):
+            self.page.mouse.move(x + dx * i / steps, y + dy * i / steps)
+            time.sleep(0.04)
+        self.page.mouse.up()
+        for m in modifiers:
+            kb.up(m)
+
+    def shot(self, name: str):
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        self.page.screenshot(path=str(ARTIFACTS / f"browser-{name}.png"))
+        if UPDATE_DOCS and name in DOCS_SHOTS:
+            shutil.copyfile(ARTIFACTS / f"browser-{name}.png", ROOT / "docs" / DOCS_SHOTS[name])
+
+    def close(self):
+        self.context.close()
+        assert not self.errors, self.errors
 
 
-def test_viewer_drag_and_converge(viewer_server):
-    with chromium_page(viewport={"width": 960, "height": 660}) as (page, errors):
-        page.goto(viewer_server.url + "/?mode=lao_diffuse")
-        page.wait_for_selector("#frame[data-converged=true]", timeout=120_000)
-        assert page.locator("#volume option").count() >= 1
-        assert page.locator("#preset option").count() > 5
-        before = _frame_pixels(page)
-        frames_before = int(page.locator("#frame").get_attribute("data-frames"))
+DOCS_SHOTS = {"converged": "viewer.png", "window-level": "viewer-window.png", "phone": "viewer-phone.png"}
 
-        stage = page.locator("#stage").bounding_box()
-        x, y = stage["x"] + stage["width"] / 2, stage["y"] + stage["height"] / 2
+
+def mean_diff(a: list[int], b: list[int]) -> float:
+    return sum(abs(x - y) for x, y in zip(a, b)) / len(a)
+
+
+def changed_share(a: list[int], b: list[int], threshold: int = 8) -> float:
+    """The share of the pixels showing the volume (in either picture) whose colour changed."""
+    shown = changed = 0
+    for i in range(0, len(a), 4):
+        pa, pb = a[i:i + 3], b[i:i + 3]
+        if max(pa) or max(pb):
+            shown += 1
+            changed += max(abs(x - y) for x, y in zip(pa, pb)) > threshold
+    return changed / max(shown, 1)
+
+
+def url(server, **q) -> str:
+    from urllib.parse import urlencode
+
+    return f"{server.url}/?{urlencode({'size': SIZE, **q})}"
+
+
+# --------------------------------------------------------------------------- 1. honest progress
+def test_progress_says_what_the_frame_on_screen_is(browser, viewer_server):
+    v = Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="lao_diffuse"))
+    try:
+        page = v.page
+        assert page.locator("#progress-text").inner_text() == "converged"
+        assert page.locator("#frame-label").inner_text().startswith("LAO + diffuse · CT-Bone")
+        assert "raycast" in page.locator("#timings").inner_text()
+        first = v.frames()
+        v.shot("converged")
+        before = v.pixels()
+
+        # while dragging: drag previews, never "converged"
+        n = v.frame_count()
+        x, y = v.stage_centre()
         page.mouse.move(x, y)
         page.mouse.down()
         for i in range(1, 16):
-            page.mouse.move(x + 10 * i, y + 2 * i)
-            time.sleep(0.03)
+            page.mouse.move(x + 8 * i, y + 2 * i)
+            time.sleep(0.04)
+        v.wait_new_frame(n, kind="preview")
+        assert page.locator("#progress-text").inner_text() == "drag preview (low resolution)"
+        assert page.locator("#frame").get_attribute("data-converged") == "false"
+        v.shot("drag")
         page.mouse.up()
-        page.wait_for_function(
-            f"+document.getElementById('frame').dataset.frames > {frames_before}", timeout=60_000)
-        # released: refined frames arrive until converged
-        page.wait_for_selector("#frame[data-converged=true]", timeout=120_000)
-        after = _frame_pixels(page)
-        assert page.locator("#progress").get_attribute("value") == "100"
-        assert "100%" in page.locator("#progress-text").inner_text()
-        assert "raycast" in page.locator("#timings").inner_text()
-        diff = sum(abs(a - b) for a, b in zip(before, after)) / len(before)
-        assert diff > 1.0, f"the picture did not change after the drag (mean difference {diff:.2f})"
+        v.wait_converged()
+        assert mean_diff(before, v.pixels()) > 1.0, "the picture did not change after the drag"
         assert "az 0°" not in page.locator("#camera-text").inner_text()
 
-        # the light control restarts refinement and converges again
-        page.locator("#light-az").fill("-60")
-        page.locator("#light-az").dispatch_event("change")
-        page.wait_for_selector("#frame[data-converged=true]", timeout=120_000)
+        # a mode change: the old frame keeps its label until the new mode's frames arrive,
+        # which count up to a total that never changes, then converge
+        seen = len(v.frames())
+        page.select_option("#mode", "scattering")
+        assert "LAO + diffuse" in page.locator("#frame-label").inner_text()
+        page.wait_for_function("document.getElementById('frame').dataset.mode === 'scattering'", timeout=WAIT_MS)
+        if page.locator("#frame").get_attribute("data-kind") == "refining":
+            assert page.locator("#progress-text").inner_text().startswith("refining ")
+            v.shot("refining")
+        v.wait_converged()
+        after = [f for f in v.frames()[seen:] if f["mode"] == "scattering"]
+        assert after and all(f["label"].startswith("scattering · CT-Bone") for f in after), after
+        refining = [f for f in after if f["kind"] == "refining"]
+        assert len({f["total"] for f in after}) == 1, f"the total moved: {after}"
+        assert [f["step"] for f in refining] == sorted(f["step"] for f in refining), after
+        assert all(f["text"] == f"refining {f['step']}/{f['total']}" for f in refining), refining
+        assert after[-1]["kind"] == "converged" and after[-1]["text"] == "converged"
+        assert page.locator("#progress").get_attribute("value") == "100"
+        assert first, "frames were logged"
+    finally:
+        v.close()
 
-        artifacts = ROOT / "tests" / "artifacts"
-        artifacts.mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(artifacts / "viewer.png"))
-        if os.environ.get("VOXLIGHT_UPDATE_DOCS") == "1":  # refresh the README's screenshot
-            shutil.copyfile(artifacts / "viewer.png", ROOT / "docs" / "viewer.png")
-    assert not errors, errors
-    # the page works behind an API key too (kept from ?api_key=)
-    assert httpx.get(viewer_server.url + "/healthz").status_code == 200
 
-
-def test_viewer_with_api_key(tmp_path):
-    s = Server(tmp_path / "data", tmp_path / "server.log", api_key="k3y", idle_refine="false").start()
+# --------------------------------------------------------------------------- 2. window/level, TF editor
+def test_window_level_and_the_tf_editor_change_the_picture(browser, viewer_server):
+    v = Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse"))
     try:
-        with chromium_page() as (page, errors):
-            page.goto(s.url + "/?api_key=k3y&mode=diffuse")
-            page.wait_for_selector("#frame[data-converged=true]", timeout=60_000)
-            assert "api_key" not in page.url  # removed from the address bar, kept in localStorage
+        page = v.page
+        level0, width0 = float(page.input_value("#wl-level")), float(page.input_value("#wl-width"))
+        assert (round(level0, 1), round(width0, 1)) == (312.5, 657.8)  # CT-Bone's window (its inner points)
+        before = v.pixels()
+        # ctrl-drag: horizontal widens, vertical raises the level
+        v.drag(100, 120, modifiers=("Control",))
+        v.wait_converged()
+        level1, width1 = float(page.input_value("#wl-level")), float(page.input_value("#wl-width"))
+        assert level1 > level0 + 20 and width1 > width0 * 1.2, (level1, width1)
+        assert "tf_shift=" in page.url and "tf_scale=" in page.url
+        assert "(windowed)" in page.locator("#frame-label").inner_text()
+        windowed = v.pixels()
+        assert changed_share(before, windowed) > 0.1
+        v.shot("window-level")
+        # the numeric fields: a narrow bone window
+        n = v.frame_count()
+        page.fill("#wl-level", "900")
+        page.fill("#wl-width", "300")
+        page.locator("#wl-width").press("Enter")
+        page.locator("#stage").focus()
+        v.wait_new_frame(n)
+        # the fields show the window of the frame on screen: wait for the one of the last change
+        page.wait_for_function("""() => { const d = document.getElementById('frame').dataset;
+            return d.converged === 'true' && Math.abs(+document.getElementById('wl-width').value - 300) < 0.5
+                && Math.abs(+document.getElementById('wl-level').value - 900) < 0.5; }""", timeout=WAIT_MS)
+        assert changed_share(windowed, v.pixels()) > 0.1
+        page.click("#wl-reset")
+        v.wait_converged()
+        page.wait_for_function("!location.search.includes('tf_shift')", timeout=WAIT_MS)
+
+        # the TF editor: a click adds a point (the curve is the new, inline TF), a double-click removes it
+        box = page.locator("#tf-editor").bounding_box()
+        page.mouse.click(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.25)
+        page.wait_for_selector('#frame[data-converged=true][data-preset=""]', timeout=WAIT_MS)
+        assert page.locator("#frame-label").inner_text().startswith("diffuse · edited transfer function")
+        assert "tf=" in page.url
+        edited = v.pixels()
+        assert changed_share(before, edited) > 0.1, "a point with opacity at lower values shows more tissue"
+        v.shot("tf-editor")
+        n = v.frame_count()
+        page.mouse.dblclick(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.25)
+        v.wait_new_frame(n)
+        v.wait_converged()
+        assert mean_diff(before, v.pixels()) < 1.0, "removing the point gives the preset's picture back"
+    finally:
+        v.close()
+
+
+# --------------------------------------------------------------------------- 3. crop
+def test_the_crop_box_hides_the_cut_away_part(browser, viewer_server):
+    v = Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse"))
+    try:
+        page = v.page
+        whole = v.pixels()
+        superior = page.locator('.crop[data-axis="2"] input').nth(1)
+        n = v.frame_count()
+        superior.fill("50")            # keep the inferior half (anterior view: superior is up)
+        superior.dispatch_event("change")
+        v.wait_new_frame(n)
+        v.wait_converged()
+        cut = v.pixels()
+        row = 32 * 4
+        top = lambda px: px[: 12 * row]  # noqa: E731 - the upper 12 of 32 rows
+        assert sum(top(whole)[i] for i in range(0, len(top(whole)), 4)) > 0
+        assert max(c for i, c in enumerate(top(cut)) if i % 4 != 3) == 0, "the superior half is cut away"
+        assert "clip_max=1%2C1%2C0.5" in page.url or "clip_max=1,1,0.5" in page.url
+        v.shot("crop")
+    finally:
+        v.close()
+
+
+# --------------------------------------------------------------------------- 4. keyboard, touch, phone
+def test_keyboard_orbit_zoom_and_reset(browser, viewer_server):
+    v = Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse"))
+    try:
+        page = v.page
+        page.locator("#stage").focus()
+        for _ in range(3):
+            page.keyboard.press("ArrowLeft")
+        page.keyboard.press("ArrowDown")
+        page.keyboard.press("+")
+        page.keyboard.press("+")
+        page.wait_for_function("/[?&]azimuth=15&/.test(location.search)", timeout=WAIT_MS)
+        v.wait_converged()
+        text = page.locator("#camera-text").inner_text()
+        assert "az 15°" in text and "el 5°" in text and "zoom 1.32" in text, text
+        page.keyboard.press("r")
+        page.wait_for_function("!/[?&]azimuth=/.test(location.search)", timeout=WAIT_MS)
+        page.wait_for_function("document.getElementById('camera-text').textContent === 'az 0° · el 0° · zoom 1.00'",
+                               timeout=WAIT_MS)
+        v.wait_converged()
+    finally:
+        v.close()
+
+
+def test_touch_pinch_zooms_and_the_page_fits_a_phone(browser, viewer_server):
+    v = Page(browser, viewport={"width": 390, "height": 844}, has_touch=True, is_mobile=True,
+             device_scale_factor=2).open(f"{viewer_server.url}/?mode=diffuse")
+    try:
+        page = v.page
+        assert page.evaluate("document.documentElement.scrollWidth") <= 390, "nothing overflows sideways"
+        stage = page.locator("#stage").bounding_box()
+        assert stage["x"] >= 0 and stage["x"] + stage["width"] <= 390 and stage["width"] > 300
+        for sel in ("#volume", "#mode", "#preset", "#save", "#copy-link", "#conn"):
+            box = page.locator(sel).bounding_box()
+            assert box["x"] >= 0 and box["x"] + box["width"] <= 390, (sel, box)
+        v.shot("phone")
+        before = v.pixels()
+        x, y = v.stage_centre()
+        cdp = page.context.new_cdp_session(page)
+        touch = lambda kind, pts: cdp.send("Input.dispatchTouchEvent", {  # noqa: E731
+            "type": kind, "touchPoints": [{"x": px, "y": py, "id": i} for i, (px, py) in enumerate(pts)]})
+        touch("touchStart", [(x - 30, y), (x + 30, y)])
+        for i in range(1, 11):
+            touch("touchMove", [(x - 30 - 6 * i, y), (x + 30 + 6 * i, y)])
+            time.sleep(0.04)
+        touch("touchEnd", [])
+        page.wait_for_function("location.search.includes('zoom=')", timeout=WAIT_MS)
+        v.wait_converged()
+        zoom = float(page.locator("#camera-text").inner_text().split("zoom ")[1].split()[0])
+        assert 2.5 < zoom < 3.5, f"fingers 60 -> 180 px apart: zoom {zoom}, about 3"
+        assert mean_diff(before, v.pixels()) > 1.0
+        v.shot("phone-pinched")
+    finally:
+        v.close()
+
+
+# --------------------------------------------------------------------------- 5. export and link
+def test_save_png_with_its_parameters_and_a_link_that_reopens_the_view(browser, viewer_server, tmp_path):
+    from voxlight import metadata
+    from voxlight.encode import read_text
+
+    v = Page(browser, viewport={"width": 1000, "height": 760}, accept_downloads=True).open(
+        url(viewer_server, mode="lao", azimuth=35, elevation=12, light_azimuth=-50, tf_shift=40,
+            clip_min="0.1,0,0"))
+    try:
+        page = v.page
+        assert page.locator("#save").is_enabled()
+        with page.expect_download() as dl:
+            page.click("#save")
+        saved = ARTIFACTS / "browser-export.png"
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        dl.value.save_as(str(saved))
+        assert dl.value.suggested_filename == "voxlight-demo-lao.png"
+        meta = metadata.parse(read_text(str(saved)))
+        assert meta["volume"] == {"id": "demo", "name": "demo"} and meta["mode"] == "lao"
+        assert meta["preset"] == "CT-Bone" and meta["refinement"]["converged"] is True
+        assert (meta["camera"]["azimuth"], meta["camera"]["elevation"]) == (35, 12)
+        assert meta["light"] == {"light_azimuth": -50, "light_elevation": 30}
+        assert meta["window"] == {"tf_shift": 40, "tf_scale": 1} and meta["crop"]["clip_min"] == [0.1, 0, 0]
+        assert meta["tf"]["points"] and meta["request"]["width"] == SIZE
+
+        page.click("#copy-link")
+        link = page.input_value("#link")
+        assert link.startswith(viewer_server.url) and "azimuth=35" in link and "api_key" not in link
+        shown = v.pixels()
+        other = Page(browser, viewport={"width": 1000, "height": 760}).open(link)
+        try:
+            assert other.page.locator("#camera-text").inner_text() == page.locator("#camera-text").inner_text()
+            assert other.page.locator("#frame-label").inner_text() == page.locator("#frame-label").inner_text()
+            assert mean_diff(shown, other.pixels()) < 0.5, "the link reopens the same view"
+        finally:
+            other.close()
+    finally:
+        v.close()
+
+
+# --------------------------------------------------------------------------- 6. upload labels
+def test_an_uploaded_mr_nifti_is_labelled_mr(browser, viewer_server, shared_data):
+    v = Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse"))
+    try:
+        page = v.page
+        n, logged = v.frame_count(), len(v.frames())
+        page.set_input_files("#file", str(shared_data / "mr_head_seg3d" / "MR.nii.gz"))
+        page.wait_for_function("document.getElementById('message').dataset.kind === 'done'", timeout=WAIT_MS)
+        msg = page.locator("#message").inner_text()
+        assert msg.startswith("uploaded MR.nii.gz: ") and "(MR, 160×232×160)" in msg, msg
+        v.wait_new_frame(n)
+        page.wait_for_function("document.getElementById('frame').dataset.preset === 'MR-Default'", timeout=WAIT_MS)
+        v.wait_converged()
+        selected = page.locator("#volume option:checked").inner_text()
+        assert "(MR, 160×232×160)" in selected and "MR.nii" not in selected, selected
+        assert page.locator("#frame-label").inner_text().startswith("diffuse · MR-Default")
+        # every frame since the upload, the first included, has the new volume's own preset
+        new = v.frames()[logged:]
+        assert new and all(" · MR-Default · " in f["label"] for f in new), new
+        assert page.locator("#message").inner_text() == msg, "the upload's message stays"
+        v.shot("upload-mr")
+    finally:
+        v.close()
+
+
+# --------------------------------------------------------------------------- 8. sign-in
+def test_with_an_api_key_the_page_signs_in_and_no_url_carries_the_key(browser, tmp_path):
+    key = "k3y-for-the-browser"
+    s = Server(tmp_path / "data", tmp_path / "server.log", api_key=key, idle_refine="false").start()
+    try:
+        v = Page(browser, viewport={"width": 1000, "height": 760})
+        urls: list[str] = []
+        v.page.on("request", lambda r: urls.append(r.url))
+        v.page.on("websocket", lambda ws: urls.append(ws.url))
+        try:
+            page = v.page
+            page.goto(url(s, mode="diffuse"))
+            page.wait_for_selector("#login[open]", timeout=WAIT_MS)
+            v.shot("sign-in")
+            page.fill("#login-key", "wrong")
+            page.click("#login button[type=submit]")
+            page.wait_for_function("document.getElementById('login-error').textContent !== ''", timeout=WAIT_MS)
+            page.fill("#login-key", key)
+            page.click("#login button[type=submit]")
+            page.wait_for_selector(CONVERGED, timeout=WAIT_MS)
+            assert not page.locator("#login[open]").count()
+            assert page.evaluate("document.cookie") == "", "the session cookie is HttpOnly"
+            assert page.evaluate("JSON.stringify(localStorage) + JSON.stringify(sessionStorage)") == "{}{}"
+            page.reload()  # the session lasts: no second sign-in
+            page.wait_for_selector(CONVERGED, timeout=WAIT_MS)
+            assert not page.locator("#login[open]").count()
+            page.click("#copy-link")
+            assert key not in page.input_value("#link")
+            # an old link with the key in it is exchanged for the session and leaves the address bar
+            other = Page(browser, viewport={"width": 800, "height": 700})
+            try:
+                other.page.goto(f"{s.url}/?api_key={key}&mode=diffuse&size={SIZE}")
+                other.page.wait_for_selector(CONVERGED, timeout=WAIT_MS)
+                assert "api_key" not in other.page.url and key not in other.page.url
+            finally:
+                other.close()
+        finally:
+            v.close()
+        assert any("/ws" in u for u in urls) and any("/volumes" in u for u in urls)
+        assert not [u for u in urls if key in u or "api_key" in u], urls
     finally:
         s.stop()

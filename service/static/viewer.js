@@ -1,25 +1,65 @@
 // voxlight viewer: plain JS, no build step.
 //
-// One WebSocket per volume (/volumes/{id}/ws).  While the user drags, the page
-// sends "interactive" requests for small JPEG frames, one in flight at a time
-// (the newest state is sent as soon as the previous frame arrives, so frames
-// never pile up); on release it sends a "still" request for a full-size PNG,
-// and the server keeps pushing refined frames until converged.  The progress
-// bar shows refinement step / total and reaches 100% when converged.
+// One WebSocket per volume (/volumes/{id}/ws).  While the user drags, the page sends
+// "interactive" requests for small JPEG frames, one in flight at a time (the newest state goes
+// out as soon as the previous frame arrives, so frames never pile up); on release it sends a
+// "still" request for a full-size PNG, and the server keeps pushing refined frames until
+// converged.  Every frame comes with a status saying what it is (its parameters, transfer
+// function and refinement), and the page labels the frame on screen by that, never by what was
+// asked for last.  The address bar always holds the current view (so a link reopens it).
+//
+// Signing in: with an API key, the key is given once to POST /session, which sets an HttpOnly
+// cookie; the page never keeps the key and never puts it in a URL (the WebSocket and every
+// request carry the cookie).
 "use strict";
 
 (() => {
   const $ = (id) => document.getElementById(id);
-  const url = new URL(location.href);
-  const params = url.searchParams;
+  const enc = encodeURIComponent;
+  const params = new URL(location.href).searchParams;
 
-  // --- API key: ?api_key= once, then remembered in localStorage --------------
-  let apiKey = params.get("api_key") || localStorage.getItem("voxlight_api_key") || "";
-  if (params.get("api_key")) {
-    localStorage.setItem("voxlight_api_key", apiKey);
-    params.delete("api_key");
-    history.replaceState(null, "", url.pathname + (params.toString() ? "?" + params : ""));
+  // --- messages: the connection has its own badge; the message line keeps what matters -------
+  // kinds: "task" (something under way), "done" (its result), "error"; an "info" (a passing
+  // remark) never replaces a result or an error, everything else replaces what is there.
+  let lasting = false;
+  function note(text, kind = "info") {
+    if (kind === "info" && lasting) return;
+    $("message").textContent = text;
+    $("message").dataset.kind = kind;
+    lasting = kind === "done" || kind === "error";
   }
+  function setConn(state, text) {
+    $("conn").dataset.state = state;
+    $("conn").textContent = text;
+  }
+
+  // --- signing in and the API ------------------------------------------------------------------
+  let signingIn = null;
+  function signIn() {
+    if (signingIn) return signingIn;
+    signingIn = new Promise((resolve) => {
+      const dlg = $("login");
+      $("login-error").textContent = "";
+      $("login-form").onsubmit = async (e) => {
+        e.preventDefault();
+        const resp = await fetch("session", { method: "POST", headers: { "Content-Type": "application/json" },
+                                              body: JSON.stringify({ api_key: $("login-key").value }) });
+        if (!resp.ok) { $("login-error").textContent = "That is not this service's key."; return; }
+        $("login-key").value = "";
+        dlg.close();
+        $("sign-out").hidden = false;
+        resolve();
+      };
+      dlg.showModal();
+      $("login-key").focus();
+    }).finally(() => { signingIn = null; });
+    return signingIn;
+  }
+  $("sign-out").addEventListener("click", async () => {
+    await fetch("session", { method: "DELETE" });
+    location.reload();
+  });
+
   // A PACS credential for passthrough DICOMweb sources: typed into the PACS panel, or handed over by a
   // launching viewer in the fragment (#pacs_auth=..., never sent to a server); kept for this tab only.
   let pacsAuth = sessionStorage.getItem("voxlight_pacs_auth") || "";
@@ -29,22 +69,14 @@
     sessionStorage.setItem("voxlight_pacs_auth", pacsAuth);
     history.replaceState(null, "", location.pathname + location.search);
   }
-  const authHeaders = () => ({
-    ...(apiKey ? { Authorization: "Bearer " + apiKey } : {}),
-    ...(pacsAuth ? { "X-PACS-Authorization": pacsAuth } : {}),
-  });
 
   async function api(path, opts = {}) {
-    for (let attempt = 0; attempt < 2; attempt++) {
-      const resp = await fetch(path, { ...opts, headers: { ...authHeaders(), ...(opts.headers || {}) } });
+    for (let attempt = 0; ; attempt++) {
+      const headers = { ...(pacsAuth ? { "X-PACS-Authorization": pacsAuth } : {}), ...(opts.headers || {}) };
+      const resp = await fetch(path, { ...opts, headers });
+      // a PACS refusing passthrough credentials (realm "pacs") is not voxlight's key
       const pacs401 = (resp.headers.get("WWW-Authenticate") || "").includes('realm="pacs"');
-      if (resp.status === 401 && attempt === 0 && !pacs401) {   // (a PACS refusing passthrough credentials is not voxlight's key)
-        const k = prompt("This voxlight service needs an API key:");
-        if (!k) break;
-        apiKey = k;
-        localStorage.setItem("voxlight_api_key", k);
-        continue;
-      }
+      if (resp.status === 401 && !pacs401 && attempt < 3) { await signIn(); continue; }
       if (!resp.ok) {
         let detail = resp.statusText;
         try { detail = (await resp.json()).detail || detail; } catch (_) { /* not JSON */ }
@@ -52,78 +84,113 @@
       }
       return resp;
     }
-    throw new Error("401: an API key is needed");
   }
 
-  // --- state ------------------------------------------------------------------
-  const SIZE = Math.min(512, Math.max(128, Math.floor(Math.min(innerWidth - 40, innerHeight - 140))));
-  const initial = {
-    azimuth: +(params.get("azimuth") || 0), elevation: +(params.get("elevation") || 0),
-    zoom: +(params.get("zoom") || 1),
+  // --- the view: everything a frame depends on, read from and written to the address bar ----------
+  const num = (name, dflt) => (params.has(name) && Number.isFinite(+params.get(name)) ? +params.get(name) : dflt);
+  const triple = (name, dflt) => {
+    const v = (params.get(name) || "").split(",").map(Number);
+    return v.length === 3 && v.every(Number.isFinite) ? v : dflt;
   };
+  const json = (name) => { try { return JSON.parse(params.get(name)); } catch (_) { return null; } };
+  const HOME = { azimuth: 0, elevation: 0, zoom: 1, pan_x: 0, pan_y: 0 };
+  const CAMERA = Object.keys(HOME);
   const view = {
     volume: params.get("volume") || "demo",
     mode: params.get("mode") || "lao_diffuse",   // the viewer's first mode; GET /modes lists them
-    preset: params.get("preset") || "",
-    ...initial,
-    light_azimuth: +$("light-az").value, light_elevation: +$("light-el").value,
+    preset: params.get("preset") || "",          // "": the volume's default for its modality
+    tf: json("tf"),                              // an edited transfer function (its window applied), or null
     emission: params.get("emission") === "1",
+    ...Object.fromEntries(CAMERA.map((k) => [k, num(k, HOME[k])])),
+    light_azimuth: num("light_azimuth", 30), light_elevation: num("light_elevation", 30),
+    tf_shift: num("tf_shift", 0), tf_scale: num("tf_scale", 1),
+    clip_min: triple("clip_min", [0, 0, 0]), clip_max: triple("clip_max", [1, 1, 1]),
+    shading: {},                                 // shading / quality values the user set (name -> value)
   };
-  let interactiveScale = 0.4;     // fraction of SIZE used while dragging (adapted to the frame time)
-  let ws = null, wsVolume = null, inFlight = false, pendingInteractive = false, wantStill = false;
-  let meta = null;               // the JSON status preceding the next binary frame
-  let frameCount = 0, lastUrl = null, seq = 0;
+  const SIZE = Math.round(num("size", Math.min(512, Math.max(160, Math.min(innerWidth - 24, innerHeight - 200)))));
+
+  function viewQuery() {
+    const q = new URLSearchParams();
+    q.set("volume", view.volume);
+    q.set("mode", view.mode);
+    if (view.tf) q.set("tf", JSON.stringify(view.tf));
+    else if (view.preset) q.set("preset", view.preset);
+    if (view.emission) q.set("emission", "1");
+    for (const k of CAMERA) if (view[k] !== HOME[k]) q.set(k, +view[k].toFixed(4));
+    q.set("light_azimuth", +view.light_azimuth.toFixed(2));
+    q.set("light_elevation", +view.light_elevation.toFixed(2));
+    if (view.tf_shift !== 0) q.set("tf_shift", +view.tf_shift.toFixed(3));
+    if (view.tf_scale !== 1) q.set("tf_scale", +view.tf_scale.toFixed(5));
+    if (view.clip_min.some((c) => c !== 0)) q.set("clip_min", view.clip_min.join(","));
+    if (view.clip_max.some((c) => c !== 1)) q.set("clip_max", view.clip_max.join(","));
+    for (const [k, v] of Object.entries(view.shading)) q.set(k, v);
+    if (params.has("size")) q.set("size", SIZE);
+    return q;
+  }
+  const viewLink = () => `${location.origin}${location.pathname}?${viewQuery()}`;
+
+  // --- frames over the socket --------------------------------------------------------------------
+  let dragScale = 0.4;          // fraction of SIZE used while dragging (adapted to the frame time)
+  let ws = null, inFlight = false, pendingInteractive = false, wantStill = false, refineDrag = false;
+  let meta = null;              // the JSON status preceding the next binary frame
+  let frameCount = 0, lastUrl = null, seq = 0, stillSeq = 0, shown = null;
+  let modeLabels = {}, base = null;   // base: the window of the TF before tf_shift/tf_scale (from a frame)
 
   const stage = $("stage"), img = $("frame");
-  stage.style.width = stage.style.height = SIZE + "px";
-  $("progress-row").style.width = SIZE + "px";
-  $("emission").checked = view.emission;
+  stage.style.width = SIZE + "px";   // the height follows (aspect-ratio 1)
+  for (const id of ["progress-row", "frame-label", "message"]) $(id).style.maxWidth = SIZE + "px";
 
-  function setStatus(text, error = false) {
-    $("status").textContent = text;
-    $("status").classList.toggle("error", error);
-  }
-
-  function message(interactive, lightDrag = false) {
-    const w = interactive ? Math.max(64, Math.round(SIZE * interactiveScale)) : SIZE;
+  function message(interactive) {
+    const w = interactive ? Math.max(64, Math.round(SIZE * dragScale)) : SIZE;
+    const spv = view.shading.samples_per_voxel ?? 1;
     const m = {
-      mode: view.mode, width: w, height: w,
-      azimuth: view.azimuth, elevation: view.elevation, zoom: view.zoom,
+      mode: view.mode, width: w, height: w, emission: view.emission,
+      ...Object.fromEntries(CAMERA.map((k) => [k, view[k]])),
       light_azimuth: view.light_azimuth, light_elevation: view.light_elevation,
-      emission: view.emission,
+      tf_shift: view.tf_shift, tf_scale: view.tf_scale, clip_min: view.clip_min, clip_max: view.clip_max,
+      ...view.shading,
       format: interactive ? "jpeg" : "png", quality: interactive ? 70 : 90,
-      samples_per_voxel: interactive ? 0.5 : 1.0,   // drag frames: half the samples (trame's "interactive quality")
-      // orbiting reuses the cached illumination (no step); moving the light needs one
-      steps: interactive && !lightDrag ? 0 : 1,
+      samples_per_voxel: interactive ? Math.max(0.25, spv / 2) : spv,   // drag frames: half the samples
+      // orbiting and cropping reuse the cached illumination (no step); a new light or TF needs one
+      steps: interactive && !refineDrag ? 0 : 1,
       interactive, seq: ++seq,
     };
-    if (view.preset) m.preset = view.preset;
+    if (view.tf) m.tf = view.tf;
+    else if (view.preset) m.preset = view.preset;
     return m;
   }
 
-  // --- the socket ---------------------------------------------------------------
   function connect() {
-    if (ws) { ws.onclose = null; ws.close(); }
+    if (ws) { ws.onclose = ws.onmessage = null; ws.close(); }
     inFlight = false; meta = null;
     const proto = location.protocol === "https:" ? "wss:" : "ws:";
-    const q = new URLSearchParams();
-    if (apiKey) q.set("api_key", apiKey);
-    if (pacsAuth) q.set("pacs_auth", pacsAuth);
-    const qs = q.toString() ? "?" + q : "";
-    ws = new WebSocket(`${proto}//${location.host}/volumes/${encodeURIComponent(view.volume)}/ws${qs}`);
-    ws.binaryType = "blob";
-    wsVolume = view.volume;
-    ws.onopen = () => { setStatus("connected"); still(); };
-    ws.onclose = (ev) => {
-      setStatus(`connection closed${ev.reason ? ": " + ev.reason : ""}; reconnecting…`, true);
-      if (ev.code !== 1008) setTimeout(() => { if (wsVolume === view.volume) connect(); }, 1000);
+    // voxlight's own key: the session cookie; a passthrough PACS credential cannot be a header here
+    const q = pacsAuth ? "?" + new URLSearchParams({ pacs_auth: pacsAuth }) : "";
+    const sock = new WebSocket(`${proto}//${location.host}/volumes/${enc(view.volume)}/ws${q}`);
+    sock.binaryType = "blob";
+    ws = sock;
+    setConn("connecting", "connecting…");
+    sock.onopen = () => { setConn("connected", "connected"); still(); };
+    sock.onclose = (ev) => {
+      if (sock !== ws) return;
+      if (ev.code === 1008 && /key/i.test(ev.reason)) {
+        setConn("closed", "signed out");
+        signIn().then(connect);
+      } else if (ev.code === 1008) {
+        setConn("closed", "closed");
+        note(ev.reason || "the service closed the connection", "error");
+      } else {
+        setConn("closed", "reconnecting…");
+        setTimeout(() => { if (sock === ws) connect(); }, 1000);
+      }
     };
-    ws.onmessage = (ev) => {
+    sock.onmessage = (ev) => {
+      if (sock !== ws) return;   // a late frame of the previous volume
       if (typeof ev.data === "string") {
         const msg = JSON.parse(ev.data);
         if (msg.type === "frame") meta = msg;
         else if (msg.type === "busy") $("busy").hidden = false;
-        else if (msg.type === "error") { setStatus(msg.detail, true); inFlight = false; pump(); }
+        else if (msg.type === "error") { note(msg.detail, "error"); inFlight = false; pump(); }
         return;
       }
       const m = meta || {};
@@ -139,19 +206,22 @@
     inFlight = true;
     return true;
   }
-
-  // One frame in flight: the newest state goes out when the previous frame lands.
-  let lightDragging = false;
-  function interactive() { pendingInteractive = true; wantStill = false; unconverged(); pump(); }
-  function still() { pendingInteractive = false; wantStill = true; setProgress(0, 1, false, true); pump(); }
+  function interactive(refine = false) { refineDrag = refine; pendingInteractive = true; wantStill = false; pump(); }
+  function still() { pendingInteractive = false; refineDrag = false; wantStill = true; pump(); }
   function pump() {
     if (inFlight) return;
-    if (pendingInteractive) { pendingInteractive = false; send(message(true, lightDragging)); }
-    else if (wantStill) { wantStill = false; send(message(false)); }
+    if (pendingInteractive) { pendingInteractive = false; send(message(true)); }
+    else if (wantStill) {
+      wantStill = false;
+      history.replaceState(null, "", "?" + viewQuery());   // the address bar holds the view
+      if (send(message(false))) { stillSeq = seq; $("pending").hidden = shown === null; }
+    }
   }
-  function unconverged() {
-    img.dataset.converged = "false";
-    $("progress").dataset.converged = "false";
+  let settleTimer = null;
+  function settle(refine = false) {   // wheel and keys: drag frames now, a still once they stop
+    interactive(refine);
+    clearTimeout(settleTimer);
+    settleTimer = setTimeout(still, 250);
   }
 
   function showFrame(blob, m) {
@@ -159,85 +229,247 @@
     img.onload = () => { if (lastUrl) URL.revokeObjectURL(lastUrl); lastUrl = u; };
     img.src = u;
     frameCount++;
+    shown = { blob, m };
     $("busy").hidden = true;
-    img.dataset.frames = String(frameCount);
     if (m.interactive) {
       // keep drag frames under ~70 ms: adapt their resolution
       const t = (m.timings && m.timings.total) || 0;
-      if (t > 70) interactiveScale = Math.max(0.15, interactiveScale * 0.85);
-      else if (t < 30) interactiveScale = Math.min(0.75, interactiveScale * 1.1);
+      if (t > 70) dragScale = Math.max(0.15, dragScale * 0.85);
+      else if (t < 30) dragScale = Math.min(0.75, dragScale * 1.1);
       inFlight = false;
     } else {
-      setProgress(m.step, m.total, m.converged);
       inFlight = !m.converged;   // the server keeps refining this still frame
       if (pendingInteractive || wantStill) inFlight = false;
+      if (m.seq >= stillSeq) $("pending").hidden = true;
     }
+    label(m);
+    reflect(m);
     showTimings(m);
     pump();
   }
 
-  function setProgress(step, total, converged, restart = false) {
-    const pct = converged ? 100 : total > 0 ? Math.min(99, Math.floor(100 * step / total)) : 0;
-    $("progress").value = restart ? 0 : pct;
-    $("progress-text").textContent = restart ? "refining…" :
-      converged ? "100% converged" : `${pct}% (${step}/${total})`;
-    img.dataset.converged = String(!!converged && !restart);
+  // What the frame on screen is: a drag preview, refining step k of n, or converged -- for the
+  // mode, transfer function and light it was rendered with.
+  function label(m) {
+    const r = m.rendered || {};
+    const kind = m.interactive ? "preview" : m.converged ? "converged" : "refining";
+    const pct = m.converged ? 100 : m.total > 0 ? Math.min(99, Math.floor(100 * m.step / m.total)) : 0;
+    $("progress").value = pct;
+    $("progress").dataset.kind = kind;
+    $("progress-text").textContent = kind === "preview" ? "drag preview (low resolution)" :
+      kind === "converged" ? "converged" : `refining ${m.step}/${m.total}`;
+    const tf = (m.tf && m.tf.name) || "edited transfer function";
+    const windowed = r.tf_shift || (r.tf_scale !== undefined && r.tf_scale !== 1) ? " (windowed)" : "";
+    $("frame-label").textContent = `${modeLabels[r.mode] || r.mode} · ${tf}${windowed} · light ` +
+      `${Math.round(r.light_azimuth)}°/${Math.round(r.light_elevation)}°`;
+    Object.assign(img.dataset, { frames: String(frameCount), kind, converged: String(kind === "converged"),
+                                 step: String(m.step), total: String(m.total), mode: r.mode || "",
+                                 preset: (m.tf && m.tf.name) || "", seq: String(m.seq) });
     $("progress").dataset.converged = img.dataset.converged;
+    $("save").disabled = !(kind === "converged" && m.format === "png");
+  }
+
+  // The controls follow the frame's own parameters where the user is not changing them.
+  function reflect(m) {
+    const r = m.rendered || {};
+    if (m.tf && m.tf.window) {
+      const [level, width] = m.tf.window;
+      base = { level: level - (r.tf_shift || 0), width: width / (r.tf_scale || 1) };
+      if (!windowDrag && document.activeElement !== $("wl-level") && document.activeElement !== $("wl-width")) {
+        $("wl-level").value = +level.toFixed(1);
+        $("wl-width").value = +width.toFixed(1);
+      }
+      editor.setPoints(m.tf.points);
+    }
+    if (!m.interactive && m.tf && !view.tf && !view.preset) {
+      $("preset").options[0].textContent = `default for modality (${m.tf.name})`;
+    }
+    for (const input of $("shading").querySelectorAll("input")) {
+      const name = input.dataset.name;
+      if (r[name] !== undefined && r[name] !== null && document.activeElement !== input) {
+        input.value = r[name];
+        input.nextElementSibling.textContent = (+r[name]).toFixed(input.step < 1 ? 2 : 0);
+      }
+    }
   }
 
   function showTimings(m) {
     const rows = Object.entries(m.timings || {}).map(
       ([k, v]) => `<tr><td>${k}</td><td>${v.toFixed(1)}</td></tr>`).join("");
     $("timings").tBodies[0].innerHTML = rows;
-    $("frame-info").textContent = `${m.width}×${m.height} ${m.format || ""} · ${((m.bytes || 0) / 1024).toFixed(0)} KiB` +
-      (m.interactive ? " · drag frame" : ` · step ${m.step}/${m.total}`);
+    $("frame-info").textContent = `${m.width}×${m.height} ${m.format || ""} · ${((m.bytes || 0) / 1024).toFixed(0)} KiB`;
+    const r = m.rendered || view;   // the camera of the frame on screen
     $("camera-text").textContent =
-      `az ${view.azimuth.toFixed(0)}° · el ${view.elevation.toFixed(0)}° · zoom ${view.zoom.toFixed(2)}`;
+      `az ${r.azimuth.toFixed(0)}° · el ${r.elevation.toFixed(0)}° · zoom ${r.zoom.toFixed(2)}` +
+      (r.pan_x || r.pan_y ? ` · pan ${r.pan_x.toFixed(2)}, ${r.pan_y.toFixed(2)}` : "");
   }
 
-  // --- interaction ---------------------------------------------------------------
-  let drag = null;
+  // --- pointer, touch and keyboard on the picture --------------------------------------------------
+  // one pointer: orbit (shift: light, right button or ctrl: window/level, middle button or alt: pan);
+  // two (touch): pinch to zoom, move both to pan
+  const pointers = new Map();
+  let gesture = null, windowDrag = false;
+  const wrap = (a) => ((a + 180) % 360 + 360) % 360 - 180;
+  const clamp = (v, lo, hi) => Math.min(hi, Math.max(lo, v));
+  const pinch = () => {
+    const [a, b] = [...pointers.values()];
+    return { d: Math.hypot(a.x - b.x, a.y - b.y), x: (a.x + b.x) / 2, y: (a.y + b.y) / 2 };
+  };
+  stage.addEventListener("contextmenu", (e) => e.preventDefault());
   stage.addEventListener("pointerdown", (e) => {
     stage.setPointerCapture(e.pointerId);
-    lightDragging = e.shiftKey;
-    drag = { x: e.clientX, y: e.clientY, light: e.shiftKey };
-    stage.classList.add(e.shiftKey ? "light" : "dragging");
+    stage.focus();
+    pointers.set(e.pointerId, { x: e.clientX, y: e.clientY });
+    if (pointers.size === 2) gesture = { kind: "pinch", ...pinch() };
+    else if (pointers.size === 1) {
+      const kind = e.button === 2 || e.ctrlKey ? "window" : e.button === 1 || e.altKey ? "pan" :
+        e.shiftKey ? "light" : "orbit";
+      gesture = { kind };
+      windowDrag = kind === "window";
+    }
+    stage.dataset.gesture = gesture ? gesture.kind : "";
+    e.preventDefault();
   });
   stage.addEventListener("pointermove", (e) => {
-    if (!drag) return;
-    const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
-    drag.x = e.clientX; drag.y = e.clientY;
-    if (drag.light) {
-      view.light_azimuth = wrap(view.light_azimuth + dx * 0.5);
-      view.light_elevation = clamp(view.light_elevation - dy * 0.5, -89, 89);
-      syncLightInputs();
-    } else {
-      view.azimuth = wrap(view.azimuth - dx * 0.4);
-      view.elevation = clamp(view.elevation + dy * 0.4, -89, 89);
+    const p = pointers.get(e.pointerId);
+    if (!p || !gesture) return;
+    const dx = e.clientX - p.x, dy = e.clientY - p.y;
+    p.x = e.clientX; p.y = e.clientY;
+    switch (gesture.kind) {
+      case "pinch": {
+        if (pointers.size < 2) return;
+        const now = pinch();
+        if (gesture.d > 0 && now.d > 0) view.zoom = clamp(view.zoom * now.d / gesture.d, 0.1, 20);
+        view.pan_x = clamp(view.pan_x - (now.x - gesture.x) / SIZE, -10, 10);
+        view.pan_y = clamp(view.pan_y + (now.y - gesture.y) / SIZE, -10, 10);
+        Object.assign(gesture, now);
+        return interactive();
+      }
+      case "light":
+        view.light_azimuth = wrap(view.light_azimuth + dx * 0.5);
+        view.light_elevation = clamp(view.light_elevation - dy * 0.5, -89, 89);
+        syncLightInputs();
+        return interactive(true);
+      case "window":
+        windowBy(dy * 0.002, Math.exp(dx * 0.005));
+        return interactive(true);
+      case "pan":
+        view.pan_x = clamp(view.pan_x - dx / SIZE, -10, 10);
+        view.pan_y = clamp(view.pan_y + dy / SIZE, -10, 10);
+        return interactive();
+      default:
+        view.azimuth = wrap(view.azimuth - dx * 0.4);
+        view.elevation = clamp(view.elevation + dy * 0.4, -89, 89);
+        return interactive();
     }
-    interactive();
   });
-  const endDrag = () => {
-    if (!drag) return;
-    drag = null; lightDragging = false;
-    stage.classList.remove("dragging", "light");
-    still();
+  const endPointer = (e) => {
+    if (!pointers.delete(e.pointerId)) return;
+    if (pointers.size === 1 && gesture && gesture.kind === "pinch") { gesture = { kind: "orbit" }; return; }
+    if (pointers.size === 0 && gesture) {
+      gesture = null; windowDrag = false;
+      stage.dataset.gesture = "";
+      still();
+    }
   };
-  stage.addEventListener("pointerup", endDrag);
-  stage.addEventListener("pointercancel", endDrag);
-  let wheelTimer = null;
+  stage.addEventListener("pointerup", endPointer);
+  stage.addEventListener("pointercancel", endPointer);
   stage.addEventListener("wheel", (e) => {
     e.preventDefault();
-    view.zoom = clamp(view.zoom * Math.exp(-e.deltaY * 0.001), 0.2, 20);
-    interactive();
-    clearTimeout(wheelTimer);
-    wheelTimer = setTimeout(still, 200);
+    view.zoom = clamp(view.zoom * Math.exp(-e.deltaY * 0.001), 0.1, 20);
+    settle();
   }, { passive: false });
-  stage.addEventListener("dblclick", () => { Object.assign(view, initial); still(); });
-  $("reset").addEventListener("click", () => { Object.assign(view, initial); still(); });
+  stage.addEventListener("dblclick", resetView);
+  $("reset").addEventListener("click", resetView);
+  function resetView() { Object.assign(view, HOME); still(); }
 
-  function wrap(a) { return ((a + 180) % 360 + 360) % 360 - 180; }
-  function clamp(v, lo, hi) { return Math.min(hi, Math.max(lo, v)); }
+  // arrows orbit (shift: larger steps), + and - zoom, R resets; not while typing in a field
+  document.addEventListener("keydown", (e) => {
+    if (e.target.closest && e.target.closest("input, select, textarea, dialog, canvas") || e.metaKey || e.ctrlKey || e.altKey) return;
+    const step = e.shiftKey ? 15 : 5;
+    switch (e.key) {
+      case "ArrowLeft": view.azimuth = wrap(view.azimuth + step); break;
+      case "ArrowRight": view.azimuth = wrap(view.azimuth - step); break;
+      case "ArrowUp": view.elevation = clamp(view.elevation - step, -89, 89); break;
+      case "ArrowDown": view.elevation = clamp(view.elevation + step, -89, 89); break;
+      case "+": case "=": view.zoom = clamp(view.zoom * 1.15, 0.1, 20); break;
+      case "-": case "_": view.zoom = clamp(view.zoom / 1.15, 0.1, 20); break;
+      case "r": case "R": resetView(); e.preventDefault(); return;
+      default: return;
+    }
+    e.preventDefault();
+    settle();
+  });
+
+  // --- window / level and the transfer-function editor ---------------------------------------------
+  // tf_shift / tf_scale move and stretch the TF about its window's level (the service's
+  // TransferFunction.windowed); `base` is the window before them, from the last frame.
+  function windowBy(dLevelFraction, widthFactor) {
+    const width = base ? base.width : 1000;
+    view.tf_shift += dLevelFraction * width * view.tf_scale;
+    view.tf_scale = clamp(view.tf_scale * widthFactor, 0.01, 100);
+    showWindow();
+  }
+  function showWindow() {
+    if (!base) return;
+    $("wl-level").value = +(base.level + view.tf_shift).toFixed(1);
+    $("wl-width").value = +(base.width * view.tf_scale).toFixed(1);
+  }
+  for (const id of ["wl-level", "wl-width"]) {
+    $(id).addEventListener("change", () => {
+      if (!base) return;
+      const level = +$("wl-level").value, width = +$("wl-width").value;
+      if (!Number.isFinite(level) || !(width > 0)) { showWindow(); return; }
+      view.tf_shift = level - base.level;
+      view.tf_scale = clamp(width / base.width, 0.01, 100);
+      showWindow();
+      still();
+    });
+  }
+  $("wl-reset").addEventListener("click", () => { view.tf_shift = 0; view.tf_scale = 1; showWindow(); still(); });
+
+  // An edit takes the curve as drawn (the window applied) as the new, inline TF.
+  const editor = new window.TFEditor($("tf-editor"), (points, final) => {
+    view.tf = { points: points.map((p) => p.slice()) };
+    view.tf_shift = 0; view.tf_scale = 1;
+    $("preset").value = "";
+    $("preset").options[0].textContent = "edited (see the curve)";
+    if (final) still(); else interactive(true);
+  });
+  async function loadHistogram() {
+    try {
+      editor.setHistogram(await (await api(`volumes/${enc(view.volume)}/histogram?bins=128`)).json());
+    } catch (err) {
+      note(`histogram: ${err.message}`, "error");
+    }
+  }
+
+  // --- crop box: x towards the patient's left, y posterior, z superior (0..1 each) ------------------
+  const cropRows = [...document.querySelectorAll("#crop-panel .crop")];
+  function syncCrop() {
+    for (const row of cropRows) {
+      const a = +row.dataset.axis, [lo, hi] = row.querySelectorAll("input");
+      lo.value = Math.round(view.clip_min[a] * 100);
+      hi.value = Math.round(view.clip_max[a] * 100);
+    }
+  }
+  for (const row of cropRows) {
+    const a = +row.dataset.axis, [lo, hi] = row.querySelectorAll("input");
+    const read = (moved) => {
+      let l = +lo.value, h = +hi.value;
+      if (h - l < 2) { if (moved === lo) l = h - 2; else h = l + 2; }   // keep a slab, never an empty box
+      view.clip_min[a] = clamp(l, 0, 98) / 100;
+      view.clip_max[a] = clamp(h, 2, 100) / 100;
+      syncCrop();
+    };
+    for (const input of [lo, hi]) {
+      input.addEventListener("input", () => { read(input); interactive(); });
+      input.addEventListener("change", () => { read(input); still(); });
+    }
+  }
+  $("crop-reset").addEventListener("click", () => { view.clip_min = [0, 0, 0]; view.clip_max = [1, 1, 1]; syncCrop(); still(); });
+
+  // --- light --------------------------------------------------------------------------------------
   function syncLightInputs() {
     $("light-az").value = view.light_azimuth; $("light-el").value = view.light_elevation;
     $("light-az-out").textContent = view.light_azimuth.toFixed(0) + "°";
@@ -247,14 +479,84 @@
     const input = $(id);
     input.addEventListener("input", () => {
       view.light_azimuth = +$("light-az").value; view.light_elevation = +$("light-el").value;
-      syncLightInputs(); lightDragging = true; interactive();
+      syncLightInputs(); interactive(true);
     });
-    input.addEventListener("change", () => { lightDragging = false; still(); });
+    input.addEventListener("change", () => still());
   }
+
+  // --- shading and quality: sliders for a few frame parameters, bounds and help from the API's own
+  // schema (GET /openapi.json: the POST body, generated from the request model); they show the
+  // values the frame on screen was rendered with
+  const SHADING = { ambient: 1, diffuse: 2, specular: 2, shininess: 128, light_intensity: 4, lao_gain: 6,
+                    exposure: 4, samples_per_voxel: 4, lao_directions: 128 };   // name -> slider end
+  async function loadShading() {
+    let schema;
+    try {
+      schema = (await (await api("openapi.json")).json()).components.schemas.RenderBody.properties;
+    } catch (err) {
+      $("shading-panel").hidden = true;   // a service without its schema: the defaults it is
+      return;
+    }
+    for (const [name, end] of Object.entries(SHADING)) {
+      const s = schema[name];
+      if (!s) continue;   // not a parameter of this service
+      const number = s.anyOf ? s.anyOf.find((t) => t.type !== "null") || {} : s;
+      const lo = number.minimum ?? number.exclusiveMinimum ?? 0, hi = Math.min(number.maximum ?? end, end);
+      const label = document.createElement("label");
+      label.title = s.description || name;
+      label.textContent = name.replace(/_/g, " ") + " ";
+      const input = Object.assign(document.createElement("input"), {
+        type: "range", min: lo, max: hi, step: number.type === "integer" ? 1 : (hi - lo) / 100 });
+      input.dataset.name = name;
+      if (params.has(name) && Number.isFinite(+params.get(name))) view.shading[name] = +params.get(name);
+      if (view.shading[name] !== undefined) input.value = view.shading[name];
+      const out = document.createElement("output");
+      label.append(input, out);
+      $("shading").appendChild(label);
+      input.addEventListener("input", () => {
+        view.shading[name] = +input.value;
+        out.textContent = (+input.value).toFixed(input.step < 1 ? 2 : 0);
+      });
+      input.addEventListener("change", () => still());
+    }
+  }
+  $("shading-reset").addEventListener("click", () => { view.shading = {}; still(); });
+
+  // --- mode, preset, volume, upload ---------------------------------------------------------------
   $("mode").addEventListener("change", () => { view.mode = $("mode").value; still(); });
-  $("preset").addEventListener("change", () => { view.preset = $("preset").value; still(); });
+  $("preset").addEventListener("change", () => {
+    view.preset = $("preset").value; view.tf = null; view.tf_shift = 0; view.tf_scale = 1;
+    $("preset").options[0].textContent = "default for modality";
+    still();
+  });
   $("emission").addEventListener("change", () => { view.emission = $("emission").checked; still(); });
-  $("volume").addEventListener("change", () => { view.volume = $("volume").value; connect(); });
+  $("volume").addEventListener("change", () => openVolume($("volume").value));
+
+  // A new volume starts from its own default preset, window and crop -- except the first one,
+  // which keeps the link's (a launch /?source=&study=&series= is opened by pacs.js).
+  const launching = params.get("source") && params.get("study") && params.get("series");
+  let keepLinkView = true;
+  async function openVolume(id, rec) {
+    if (rec && ![...$("volume").options].some((o) => o.value === id)) {   // not listed (a passthrough series)
+      const o = document.createElement("option");
+      o.value = id;
+      o.textContent = `${rec.name} (${rec.modality}, ${rec.shape.join("×")})`;
+      $("volume").appendChild(o);
+    }
+    view.volume = id;
+    if (!keepLinkView) {
+      view.preset = ""; view.tf = null; view.tf_shift = 0; view.tf_scale = 1;
+      view.clip_min = [0, 0, 0]; view.clip_max = [1, 1, 1];
+      $("preset").value = "";
+      $("preset").options[0].textContent = "default for modality";
+    }
+    keepLinkView = false;
+    $("volume").value = id;
+    base = null; shown = null;
+    syncCrop();
+    connect();
+    await loadHistogram();
+  }
 
   $("file").addEventListener("change", async () => {
     const f = $("file").files[0];
@@ -262,20 +564,20 @@
     const form = new FormData();
     form.append("file", f);
     $("upload-label").textContent = "Uploading…";
-    setStatus(`uploading ${(f.size / 1048576).toFixed(1)} MiB…`);
+    note(`uploading ${f.name} (${(f.size / 1048576).toFixed(1)} MiB)…`, "task");
     try {
       const rec = await (await api("volumes", { method: "POST", body: form })).json();
-      await loadVolumes(rec.id);
-      view.volume = rec.id; $("volume").value = rec.id; connect();
-      setStatus(`uploaded: ${rec.shape.join("×")} ${rec.modality}`);
+      await loadVolumes();
+      await openVolume(rec.id);
+      note(`uploaded ${f.name}: ${rec.name} (${rec.modality}, ${rec.shape.join("×")})`, "done");
     } catch (err) {
-      setStatus("upload failed: " + err.message, true);
+      note(`upload of ${f.name} failed: ${err.message}`, "error");
     } finally {
       $("upload-label").textContent = "Upload…"; $("file").value = "";
     }
   });
 
-  async function loadVolumes(select) {
+  async function loadVolumes() {
     const vols = await (await api("volumes")).json();
     const sel = $("volume");
     sel.innerHTML = "";
@@ -286,30 +588,8 @@
       sel.appendChild(o);
     }
     if (!vols.some((v) => v.id === view.volume) && vols.length) view.volume = vols[0].id;
-    sel.value = select || view.volume;
+    sel.value = view.volume;
   }
-
-  // Show a volume that is not in the list (those of passthrough PACS sources are not listed).
-  async function openVolume(id, rec) {
-    await loadVolumes(id);
-    const sel = $("volume");
-    if (![...sel.options].some((o) => o.value === id)) {
-      const o = document.createElement("option");
-      o.value = id;
-      o.textContent = rec ? `${rec.name} (${rec.modality}, ${rec.shape.join("×")})` : id;
-      sel.appendChild(o);
-    }
-    sel.value = id;
-    view.volume = id;
-    unconverged();
-    connect();
-  }
-  // For pacs.js (the PACS panel and launches from a radiology viewer).
-  window.voxlightViewer = {
-    api, openVolume, setStatus,
-    setPacsAuth(v) { pacsAuth = v || ""; if (pacsAuth) sessionStorage.setItem("voxlight_pacs_auth", pacsAuth); else sessionStorage.removeItem("voxlight_pacs_auth"); },
-    pacsAuth: () => pacsAuth,
-  };
 
   async function loadPresets() {
     const presets = await (await api("presets")).json();
@@ -318,7 +598,7 @@
       o.value = o.textContent = p.name;
       $("preset").appendChild(o);
     }
-    $("preset").value = view.preset;
+    $("preset").value = view.tf ? "" : view.preset;
   }
 
   async function loadModes() {
@@ -326,7 +606,7 @@
     for (const m of modes) {
       const o = document.createElement("option");
       o.value = m.name;
-      o.textContent = m.label;
+      o.textContent = modeLabels[m.name] = m.label;
       o.title = m.description;
       $("mode").appendChild(o);
     }
@@ -338,16 +618,57 @@
     const formats = (await (await api("formats")).json()).filter((f) => !f.needs_zip);
     // a browser matches the last extension only: ".nii.gz" is offered as ".gz"
     $("file").accept = [...new Set(formats.map((f) => "." + f.suffix.split(".").pop()))].join(",");
-    $("file").parentElement.title = "a single " + formats.map((f) => f.suffix).join(", ") +
+    $("file").parentElement.title = "upload a single " + formats.map((f) => f.suffix).join(", ") +
       " file (a .zip for a DICOM series or a header with its data file)";
   }
 
-  syncLightInputs();
-  // /?source=&study=&series= (a launch from a radiology viewer): pacs.js opens that series instead.
-  const launching = params.get("source") && params.get("study") && params.get("series");
-  // pacs.js opens a series once the lists (GET /volumes, /presets, /modes, /formats) are in place
-  window.voxlightViewer.ready = Promise.all([loadVolumes(), loadPresets(), loadModes(), loadFormats()]);
-  window.voxlightViewer.ready
-    .then(() => { if (!launching) connect(); })
-    .catch((err) => setStatus(err.message, true));
+  // --- export: the converged PNG (the service wrote its parameters into it) and a link ----------------
+  $("save").addEventListener("click", () => {
+    if (!shown || $("save").disabled) return;
+    const a = document.createElement("a");
+    a.href = URL.createObjectURL(shown.blob);
+    a.download = `voxlight-${view.volume}-${(shown.m.rendered || {}).mode || view.mode}.png`;
+    document.body.appendChild(a);
+    a.click();
+    a.remove();
+    setTimeout(() => URL.revokeObjectURL(a.href), 5000);
+    note(`saved ${a.download} (its parameters are in its PNG text chunks)`, "done");
+  });
+  $("copy-link").addEventListener("click", async () => {
+    const link = viewLink();
+    const field = $("link");
+    field.value = link; field.hidden = false; field.select();
+    try {
+      await navigator.clipboard.writeText(link);
+      note("link to this view copied", "done");
+    } catch (_) {
+      note("copy the link from the field below", "done");
+    }
+  });
+
+  // --- start ----------------------------------------------------------------------------------------
+  async function start() {
+    const session = await (await fetch("session")).json();
+    if (session.key_required && !session.signed_in) await signIn();
+    $("sign-out").hidden = !session.key_required;
+    $("emission").checked = view.emission;
+    syncLightInputs();
+    syncCrop();
+    await Promise.all([loadVolumes(), loadPresets(), loadModes(), loadFormats(), loadShading()]);
+  }
+  const ready = start();   // the lists (GET /volumes, /presets, /modes, /formats) are in place
+  ready.then(() => { if (!launching) return openVolume(view.volume); })   // a launch: pacs.js opens the series
+    .catch((err) => note(err.message, "error"));
+
+  // For pacs.js (the PACS panel and launches from a radiology viewer).
+  window.voxlightViewer = {
+    api, openVolume, ready,
+    setStatus: (text, error = false) => note(text, error ? "error" : "task"),
+    setPacsAuth(v) {
+      pacsAuth = v || "";
+      if (pacsAuth) sessionStorage.setItem("voxlight_pacs_auth", pacsAuth);
+      else sessionStorage.removeItem("voxlight_pacs_auth");
+    },
+    pacsAuth: () => pacsAuth,
+  };
 })();

@@ -1,0 +1,173 @@
+// voxlight transfer-function editor: the opacity curve of a transfer function over the volume's
+// histogram, on a canvas.  Points are [value, r, g, b, alpha per mm] as the service takes them
+// (POST .../render "tf"); the x axis is the volume's value range, the y axis opacity 0..1, the
+// histogram is drawn on a log scale (air would flatten everything else).
+//
+//   drag a point: move it (between its neighbours)   click on the curve's area: add a point
+//   double-click or right-click a point: remove it (two stay at least)
+//
+// `onChange(points, final)` is called while dragging (final false) and once at the end.
+"use strict";
+
+(() => {
+  const HIT_PX = 9;
+  const PAD = { left: 6, right: 6, top: 8, bottom: 14 };
+
+  class TFEditor {
+    constructor(canvas, onChange) {
+      this.canvas = canvas;
+      this.onChange = onChange;
+      this.points = [];
+      this.hist = null;           // {range: [lo, hi], counts: [...]}
+      this.drag = null;           // index of the point being dragged
+      this.moved = false;
+      canvas.addEventListener("pointerdown", (e) => this.down(e));
+      canvas.addEventListener("pointermove", (e) => this.move(e));
+      canvas.addEventListener("pointerup", (e) => this.up(e));
+      canvas.addEventListener("pointercancel", (e) => this.up(e));
+      canvas.addEventListener("dblclick", (e) => { e.preventDefault(); this.remove(this.hit(e)); });
+      canvas.addEventListener("contextmenu", (e) => { e.preventDefault(); this.remove(this.hit(e)); });
+      new ResizeObserver(() => this.draw()).observe(canvas);
+    }
+
+    setHistogram(h) { this.hist = h; this.draw(); }
+
+    setPoints(points) {
+      if (this.drag !== null) return;   // the user's drag wins over a frame that arrives meanwhile
+      this.points = points.map((p) => p.slice());
+      this.draw();
+    }
+
+    // --- geometry --------------------------------------------------------------
+    range() {
+      if (this.hist && this.hist.range[1] > this.hist.range[0]) return this.hist.range;
+      const xs = this.points.map((p) => p[0]);
+      return xs.length > 1 ? [Math.min(...xs), Math.max(...xs)] : [0, 1];
+    }
+    size() { return { w: this.canvas.width, h: this.canvas.height }; }
+    toX(v) { const [lo, hi] = this.range(), { w } = this.size(); return PAD.left + (v - lo) / (hi - lo) * (w - PAD.left - PAD.right); }
+    toY(a) { const { h } = this.size(); return h - PAD.bottom - a * (h - PAD.top - PAD.bottom); }
+    fromX(x) { const [lo, hi] = this.range(), { w } = this.size(); return lo + (x - PAD.left) / (w - PAD.left - PAD.right) * (hi - lo); }
+    fromY(y) { const { h } = this.size(); return (h - PAD.bottom - y) / (h - PAD.top - PAD.bottom); }
+    local(e) {
+      const r = this.canvas.getBoundingClientRect();
+      return { x: (e.clientX - r.left) * this.canvas.width / r.width, y: (e.clientY - r.top) * this.canvas.height / r.height };
+    }
+    hit(e) {
+      const { x, y } = this.local(e);
+      let best = null, bestD = HIT_PX * (this.canvas.width / this.canvas.getBoundingClientRect().width || 1);
+      this.points.forEach((p, i) => {
+        const d = Math.hypot(this.toX(p[0]) - x, this.toY(p[4]) - y);
+        if (d <= bestD) { best = i; bestD = d; }
+      });
+      return best;
+    }
+    at(v, c) {   // channel c (1..3 colour, 4 opacity) at value v: linear between points, clamped
+      const pts = this.points;
+      if (v <= pts[0][0]) return pts[0][c];
+      for (let i = 1; i < pts.length; i++) {
+        if (v <= pts[i][0]) return pts[i - 1][c] + (v - pts[i - 1][0]) / (pts[i][0] - pts[i - 1][0]) * (pts[i][c] - pts[i - 1][c]);
+      }
+      return pts[pts.length - 1][c];
+    }
+    colourAt(v) { return this.points.length ? [1, 2, 3].map((c) => this.at(v, c)) : [1, 1, 1]; }
+
+    // --- interaction -----------------------------------------------------------
+    down(e) {
+      if (e.button !== 0) return;
+      let i = this.hit(e);
+      if (i === null) {   // a new point where the user clicked, coloured as the TF is there
+        const { x, y } = this.local(e);
+        const v = this.fromX(x), a = Math.min(1, Math.max(0, this.fromY(y)));
+        if (this.points.some((p) => p[0] === v)) return;
+        this.points.push([v, ...this.colourAt(v), a]);
+        this.points.sort((p, q) => p[0] - q[0]);
+        i = this.points.findIndex((p) => p[0] === v);
+        this.moved = true;
+      } else {
+        this.moved = false;
+      }
+      this.drag = i;
+      this.canvas.setPointerCapture(e.pointerId);
+      this.draw();
+      if (this.moved) this.onChange(this.points, false);
+    }
+    move(e) {
+      if (this.drag === null) return;
+      const { x, y } = this.local(e), pts = this.points, i = this.drag;
+      const [lo, hi] = this.range(), eps = (hi - lo) * 1e-4;
+      const left = i > 0 ? pts[i - 1][0] + eps : -Infinity, right = i < pts.length - 1 ? pts[i + 1][0] - eps : Infinity;
+      pts[i][0] = Math.min(right, Math.max(left, this.fromX(x)));
+      pts[i][4] = Math.min(1, Math.max(0, this.fromY(y)));
+      this.moved = true;
+      this.draw();
+      this.onChange(pts, false);
+    }
+    up(e) {
+      if (this.drag === null) return;
+      this.drag = null;
+      if (this.moved) this.onChange(this.points, true);
+    }
+    remove(i) {
+      if (i === null || this.points.length <= 2) return;
+      this.points.splice(i, 1);
+      this.draw();
+      this.onChange(this.points, true);
+    }
+
+    // --- drawing -----------------------------------------------------------------
+    draw() {
+      const c = this.canvas, dpr = window.devicePixelRatio || 1;
+      const cw = Math.round(c.clientWidth * dpr), ch = Math.round(c.clientHeight * dpr);
+      if (cw > 0 && ch > 0 && (c.width !== cw || c.height !== ch)) { c.width = cw; c.height = ch; }
+      const g = c.getContext("2d"), { w, h } = this.size();
+      g.clearRect(0, 0, w, h);
+      g.fillStyle = "#0c0f13";
+      g.fillRect(0, 0, w, h);
+      const base = h - PAD.bottom;
+      if (this.hist) {   // log-scaled histogram
+        const n = this.hist.counts.length, top = Math.log1p(Math.max(...this.hist.counts)) || 1;
+        g.fillStyle = "#3a4452";
+        const bw = (w - PAD.left - PAD.right) / n;
+        this.hist.counts.forEach((k, i) => {
+          const bh = Math.log1p(k) / top * (h - PAD.top - PAD.bottom);
+          g.fillRect(PAD.left + i * bw, base - bh, Math.max(1, bw - 0.5), bh);
+        });
+      }
+      const pts = this.points;
+      if (pts.length) {
+        const [lo, hi] = this.range();
+        const grad = g.createLinearGradient(PAD.left, 0, w - PAD.right, 0);
+        for (let k = 0; k <= 16; k++) {
+          const [r, gg, b] = this.colourAt(lo + (hi - lo) * k / 16);
+          grad.addColorStop(k / 16, `rgba(${r * 255},${gg * 255},${b * 255},0.45)`);
+        }
+        const path = () => {
+          g.beginPath();
+          g.moveTo(this.toX(lo), this.toY(this.alphaAt(lo)));
+          for (const p of pts) if (p[0] > lo && p[0] < hi) g.lineTo(this.toX(p[0]), this.toY(p[4]));
+          g.lineTo(this.toX(hi), this.toY(this.alphaAt(hi)));
+        };
+        path(); g.lineTo(this.toX(hi), base); g.lineTo(this.toX(lo), base); g.closePath();
+        g.fillStyle = grad; g.fill();
+        path(); g.strokeStyle = "#d9dee5"; g.lineWidth = 1.5 * dpr; g.stroke();
+        for (const p of pts) {
+          if (p[0] < lo || p[0] > hi) continue;
+          g.beginPath();
+          g.arc(this.toX(p[0]), this.toY(p[4]), 4.5 * dpr, 0, 2 * Math.PI);
+          g.fillStyle = `rgb(${p[1] * 255},${p[2] * 255},${p[3] * 255})`;
+          g.fill();
+          g.strokeStyle = "#fff"; g.lineWidth = 1 * dpr; g.stroke();
+        }
+        g.fillStyle = "#8a94a3";
+        g.font = `${10 * dpr}px system-ui, sans-serif`;
+        g.fillText(String(Math.round(lo)), PAD.left, h - 2 * dpr);
+        const label = String(Math.round(hi));
+        g.fillText(label, w - PAD.right - g.measureText(label).width, h - 2 * dpr);
+      }
+    }
+    alphaAt(v) { return this.at(v, 4); }
+  }
+
+  window.TFEditor = TFEditor;
+})();
