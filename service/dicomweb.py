@@ -850,7 +850,7 @@ class Dicomweb:
             raise DicomwebError(413, f"the resampled series has {volume.data.size} voxels; the limit is "
                                      f"{self.store.max_voxels}")
         job.enter("done")
-        name = f"{job.source.name} {plan.modality or 'OT'} series ({plan.n} slices)"
+        name = volume.label()  # the series description, else modality and size: nothing that names a patient
         info = {"source": job.source.name, "study": job.study, "series": job.series, "instances": plan.n,
                 "bytes": job.bytes, "localizers_skipped": plan.localizers, "passthrough": job.source.passthrough}
         info["timings_ms"] = dict(job.timings_ms)

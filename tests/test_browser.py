@@ -118,11 +118,20 @@ class Page:
             self.wait_converged()
         return self
 
-    def wait_converged(self):
-        self.page.wait_for_selector(CONVERGED, timeout=WAIT_MS)
+    def wait_converged(self, after_seq: int | None = None):
+        """Until a converged frame is on screen (one answering a request after `after_seq`)."""
+        if after_seq is None:
+            self.page.wait_for_selector(CONVERGED, timeout=WAIT_MS)
+        else:
+            self.page.wait_for_function(f"""() => {{ const d = document.getElementById('frame').dataset;
+                return d.converged === 'true' && +d.seq > {after_seq}; }}""", timeout=WAIT_MS)
 
     def frames(self) -> list[dict]:
         return self.page.evaluate("window.__frames")
+
+    def seq(self) -> int:
+        """The request number the frame on screen answers."""
+        return int(self.page.locator("#frame").get_attribute("data-seq"))
 
     def frame_count(self) -> int:
         return int(self.page.locator("#frame").get_attribute("data-frames"))
@@ -219,8 +228,9 @@ def test_progress_says_what_the_frame_on_screen_is(browser, viewer_server):
         assert page.locator("#progress-text").inner_text() == "drag preview (low resolution)"
         assert page.locator("#frame").get_attribute("data-converged") == "false"
         v.shot("drag")
+        seq = v.seq()
         page.mouse.up()
-        v.wait_converged()
+        v.wait_converged(after_seq=seq)
         assert mean_diff(before, v.pixels()) > 1.0, "the picture did not change after the drag"
         assert "az 0°" not in page.locator("#camera-text").inner_text()
 
@@ -256,8 +266,9 @@ def test_window_level_and_the_tf_editor_change_the_picture(browser, viewer_serve
         assert (round(level0, 1), round(width0, 1)) == (312.5, 657.8)  # CT-Bone's window (its inner points)
         before = v.pixels()
         # ctrl-drag: horizontal widens, vertical raises the level
+        seq = v.seq()
         v.drag(100, 120, modifiers=("Control",))
-        v.wait_converged()
+        v.wait_converged(after_seq=seq)
         level1, width1 = float(page.input_value("#wl-level")), float(page.input_value("#wl-width"))
         assert level1 > level0 + 20 and width1 > width0 * 1.2, (level1, width1)
         assert "tf_shift=" in page.url and "tf_scale=" in page.url
@@ -277,8 +288,9 @@ def test_window_level_and_the_tf_editor_change_the_picture(browser, viewer_serve
             return d.converged === 'true' && Math.abs(+document.getElementById('wl-width').value - 300) < 0.5
                 && Math.abs(+document.getElementById('wl-level').value - 900) < 0.5; }""", timeout=WAIT_MS)
         assert changed_share(windowed, v.pixels()) > 0.1
+        seq = v.seq()
         page.click("#wl-reset")
-        v.wait_converged()
+        v.wait_converged(after_seq=seq)
         page.wait_for_function("!location.search.includes('tf_shift')", timeout=WAIT_MS)
 
         # the TF editor: a click adds a point (the curve is the new, inline TF), a double-click removes it
@@ -290,10 +302,9 @@ def test_window_level_and_the_tf_editor_change_the_picture(browser, viewer_serve
         edited = v.pixels()
         assert changed_share(before, edited) > 0.1, "a point with opacity at lower values shows more tissue"
         v.shot("tf-editor")
-        n = v.frame_count()
+        seq = v.seq()
         page.mouse.dblclick(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.25)
-        v.wait_new_frame(n)
-        v.wait_converged()
+        v.wait_converged(after_seq=seq)
         assert mean_diff(before, v.pixels()) < 1.0, "removing the point gives the preset's picture back"
     finally:
         v.close()
@@ -306,11 +317,10 @@ def test_the_crop_box_hides_the_cut_away_part(browser, viewer_server):
         page = v.page
         whole = v.pixels()
         superior = page.locator('.crop[data-axis="2"] input').nth(1)
-        n = v.frame_count()
+        seq = v.seq()
         superior.fill("50")            # keep the inferior half (anterior view: superior is up)
         superior.dispatch_event("change")
-        v.wait_new_frame(n)
-        v.wait_converged()
+        v.wait_converged(after_seq=seq)
         cut = v.pixels()
         row = 32 * 4
         top = lambda px: px[: 12 * row]  # noqa: E731 - the upper 12 of 32 rows
@@ -328,13 +338,14 @@ def test_keyboard_orbit_zoom_and_reset(browser, viewer_server):
     try:
         page = v.page
         page.locator("#stage").focus()
+        seq = v.seq()
         for _ in range(3):
             page.keyboard.press("ArrowLeft")
         page.keyboard.press("ArrowDown")
         page.keyboard.press("+")
         page.keyboard.press("+")
         page.wait_for_function("/[?&]azimuth=15&/.test(location.search)", timeout=WAIT_MS)
-        v.wait_converged()
+        v.wait_converged(after_seq=seq)
         text = page.locator("#camera-text").inner_text()
         assert "az 15°" in text and "el 5°" in text and "zoom 1.32" in text, text
         page.keyboard.press("r")
@@ -360,6 +371,7 @@ def test_touch_pinch_zooms_and_the_page_fits_a_phone(browser, viewer_server):
         v.shot("phone")
         before = v.pixels()
         x, y = v.stage_centre()
+        seq = v.seq()
         cdp = page.context.new_cdp_session(page)
         touch = lambda kind, pts: cdp.send("Input.dispatchTouchEvent", {  # noqa: E731
             "type": kind, "touchPoints": [{"x": px, "y": py, "id": i} for i, (px, py) in enumerate(pts)]})
@@ -369,7 +381,7 @@ def test_touch_pinch_zooms_and_the_page_fits_a_phone(browser, viewer_server):
             time.sleep(0.04)
         touch("touchEnd", [])
         page.wait_for_function("location.search.includes('zoom=')", timeout=WAIT_MS)
-        v.wait_converged()
+        v.wait_converged(after_seq=seq)
         zoom = float(page.locator("#camera-text").inner_text().split("zoom ")[1].split()[0])
         assert 2.5 < zoom < 3.5, f"fingers 60 -> 180 px apart: zoom {zoom}, about 3"
         assert mean_diff(before, v.pixels()) > 1.0

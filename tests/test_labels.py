@@ -99,3 +99,33 @@ def test_info_prints_the_header_labels(tmp_path, capsys):
     assert main(["info", str(_nifti(tmp_path / "x.nii.gz", "T2 FLAIR axial"))]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["modality"] == "MR" and info["header"] == {"description": "T2 FLAIR axial"}
+
+
+def test_a_dicom_series_is_named_by_its_description_and_keeps_its_uids(store, tmp_path):
+    import zipfile
+
+    from pydicom.uid import MRImageStorage
+
+    from dicom_series import PHI, _save, _slice, _uid
+
+    folder = tmp_path / "series"
+    folder.mkdir()
+    study, series = _uid("labels-study"), _uid("labels-series")
+    for k in range(6):
+        px = np.zeros((16, 16), np.int16)
+        px[4:12, 4:12] = 300
+        _save(_slice(_uid(f"labels-{k}"), study=study, series=series, k=k, rows=16, cols=16, pixels=px,
+                     position=(0, 0, 3.0 * k), orientation=(1, 0, 0, 0, 1, 0), spacing=(1.0, 1.0), thickness=3.0,
+                     modality="MR", sop_class=MRImageStorage, patient=PHI, description="AX T1 POST"),
+              folder / f"IM{k}.dcm")
+    archive = tmp_path / "a.zip"
+    with zipfile.ZipFile(archive, "w") as zf:
+        for f in sorted(folder.iterdir()):
+            zf.write(f, f.name)
+    rec = ingest(store, archive, "Doe^Jane_PHI-12345.zip")
+    assert (rec.meta["modality"], rec.meta["name"]) == ("MR", "AX T1 POST")
+    assert rec.meta["header"] == {"description": "AX T1 POST", "study_instance_uid": study,
+                                  "series_instance_uid": series}
+    stored = (store.data_dir / rec.id / "meta.json").read_text()
+    for phi in (*PHI.values(), "Doe", "12345"):
+        assert phi not in stored, phi

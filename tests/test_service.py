@@ -405,7 +405,9 @@ def test_camera_change_keeps_illumination(client):
 
 @needs_illumination
 def test_light_change_restarts_scattering_and_return_is_a_cache_hit(client):
-    p = {**SMALL, "mode": "scattering", "scatter_directions": 8, "shadow_size": 32,
+    # one LAO direction: the light-independent LAO is done with the first step, so the progress
+    # after a light change is the light's own (shadow volume, scattering directions) starting again
+    p = {**SMALL, "mode": "scattering", "scatter_directions": 8, "shadow_size": 32, "lao_directions": 1,
          "light_azimuth": 30, "light_elevation": 20}
     a = [refinement(client.get("/volumes/demo/render", params=p)) for _ in range(3)]
     assert a[0][0] < a[-1][0]

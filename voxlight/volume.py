@@ -48,6 +48,8 @@ class Volume:
     "study_instance_uid" and "series_instance_uid" (DICOM)."""
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "header", {k: str(v).strip() for k, v in dict(self.header).items()
+                                            if v is not None and str(v).strip()})
         if self.data.ndim != 3:
             raise VolumeError(f"a volume must be 3-D, got {self.data.ndim}-D data")
         if any(s < 1 for s in self.data.shape):

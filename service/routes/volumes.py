@@ -9,7 +9,7 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from starlette.formparsers import MultiPartException, MultiPartParser
 
 from ...io import formats
-from ..deps import DEMO_ID, StateDep, VolumeId, find_volume
+from ..deps import DEMO_ID, RecordDep, StateDep, VolumeId, find_volume
 from ..store import UploadError, VolumeRecord
 
 router = APIRouter(prefix="/volumes", tags=["volumes"])
@@ -22,7 +22,8 @@ _UPLOAD_DOC = {
             "properties": {
                 "file": {"type": "string", "format": "binary",
                          "description": formats.summary() + " (GET /formats lists them)"},
-                "name": {"type": "string", "description": "display name (default: the file name)"},
+                "name": {"type": "string", "description": "display name (default: the header's description, "
+                                                          "else modality and size; never the file name)"},
             }}}},
     }
 }

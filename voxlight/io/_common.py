@@ -163,8 +163,7 @@ def finish(
     """File-axes array + (i,j,k)->LPS affine -> Volume in the LPS frame.
 
     `modality` None means "guess from the values, `name` (the file's own name) and
-    `descriptions`".  `header`: the non-identifying header fields (`Volume.header`);
-    empty ones are left out.
+    `descriptions`".  `header`: the non-identifying header fields (`Volume.header`).
     `direction` overrides the stored direction cosines (default: the affine's
     normalized columns).
     """
@@ -201,7 +200,7 @@ def finish(
         origin=origin,  # type: ignore[arg-type]
         source_orientation=source,
         name=name,
-        header={k: str(v).strip() for k, v in (header or {}).items() if v is not None and str(v).strip()},
+        header=header or {},
     )
 
 

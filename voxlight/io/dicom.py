@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import os
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -313,9 +313,19 @@ class SliceStack:
             self.data[k] = px.astype(np.float32) * np.float32(slope) + np.float32(inter)
 
 
+def series_header(ds) -> dict[str, str]:
+    """The labels of a series that identify no patient (`Volume.header`): its description and UIDs."""
+    return {"description": ds.get("SeriesDescription", ""), "study_instance_uid": ds.get("StudyInstanceUID", ""),
+            "series_instance_uid": ds.get("SeriesInstanceUID", "")}
+
+
 def build_volume(plan: SeriesPlan, stack: np.ndarray, name: str) -> Volume:
-    """The planned slices' pixels (n, rows, cols) in plan order -> the Volume in LPS: a regular
-    stack keeps its grid; gantry tilt or irregular gaps are resampled."""
+    """The planned slices' pixels (n, rows, cols) in plan order -> the Volume in LPS (labelled by
+    `series_header`): a regular stack keeps its grid; gantry tilt or irregular gaps are resampled."""
+    return replace(_build_grid(plan, stack, name), header=series_header(plan.items[0][1]))
+
+
+def _build_grid(plan: SeriesPlan, stack: np.ndarray, name: str) -> Volume:
     n, r, c, normal, di, dj, pos, s = plan.n, plan.r, plan.c, plan.normal, plan.di, plan.dj, plan.pos, plan.s
     modality = plan.modality
     if n == 1:
