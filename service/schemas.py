@@ -44,11 +44,11 @@ class _HTTPBodyFields(_HTTPFields):
 
 # The frame's parameters come from the one field list of the request model (voxlight/params.py).
 RenderParams = frame_params.frame_model(
-    "RenderParams", _HTTPFields, body=False,
+    "RenderParams", _HTTPFields,
     doc="A frame: volume-independent parameters (query string or JSON).")
 RenderBody = frame_params.frame_model(
-    "RenderBody", _HTTPBodyFields, body=True,
-    doc="POST body: the query parameters plus an inline TF and a clip box.")
+    "RenderBody", _HTTPBodyFields,
+    doc="POST body: the query parameters plus an inline TF.")
 
 
 class ViewerMessage(RenderBody):

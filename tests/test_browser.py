@@ -175,9 +175,13 @@ class Page:
         if UPDATE_DOCS and name in DOCS_SHOTS:
             shutil.copyfile(ARTIFACTS / f"browser-{name}.png", ROOT / "docs" / DOCS_SHOTS[name])
 
-    def close(self):
+    def __enter__(self) -> "Page":
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
         self.context.close()
-        assert not self.errors, self.errors
+        if exc_type is None:
+            assert not self.errors, self.errors
 
 
 DOCS_SHOTS = {"converged": "viewer.png", "window-level": "viewer-window.png", "phone": "viewer-phone.png"}
@@ -206,8 +210,7 @@ def url(server, **q) -> str:
 
 # --------------------------------------------------------------------------- 1. honest progress
 def test_progress_says_what_the_frame_on_screen_is(browser, viewer_server):
-    v = Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="lao_diffuse"))
-    try:
+    with Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="lao_diffuse")) as v:
         page = v.page
         assert page.locator("#progress-text").inner_text() == "converged"
         assert page.locator("#frame-label").inner_text().startswith("LAO + diffuse · CT-Bone")
@@ -253,14 +256,11 @@ def test_progress_says_what_the_frame_on_screen_is(browser, viewer_server):
         assert after[-1]["kind"] == "converged" and after[-1]["text"] == "converged"
         assert page.locator("#progress").get_attribute("value") == "100"
         assert first, "frames were logged"
-    finally:
-        v.close()
 
 
 # --------------------------------------------------------------------------- 2. window/level, TF editor
 def test_window_level_and_the_tf_editor_change_the_picture(browser, viewer_server):
-    v = Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse"))
-    try:
+    with Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse")) as v:
         page = v.page
         level0, width0 = float(page.input_value("#wl-level")), float(page.input_value("#wl-width"))
         assert (round(level0, 1), round(width0, 1)) == (312.5, 657.8)  # CT-Bone's window (its inner points)
@@ -306,14 +306,11 @@ def test_window_level_and_the_tf_editor_change_the_picture(browser, viewer_serve
         page.mouse.dblclick(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.25)
         v.wait_converged(after_seq=seq)
         assert mean_diff(before, v.pixels()) < 1.0, "removing the point gives the preset's picture back"
-    finally:
-        v.close()
 
 
 # --------------------------------------------------------------------------- 3. crop
 def test_the_crop_box_hides_the_cut_away_part(browser, viewer_server):
-    v = Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse"))
-    try:
+    with Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse")) as v:
         page = v.page
         whole = v.pixels()
         superior = page.locator('.crop[data-axis="2"] input').nth(1)
@@ -328,14 +325,11 @@ def test_the_crop_box_hides_the_cut_away_part(browser, viewer_server):
         assert max(c for i, c in enumerate(top(cut)) if i % 4 != 3) == 0, "the superior half is cut away"
         assert "clip_max=1%2C1%2C0.5" in page.url or "clip_max=1,1,0.5" in page.url
         v.shot("crop")
-    finally:
-        v.close()
 
 
 # --------------------------------------------------------------------------- 4. keyboard, touch, phone
 def test_keyboard_orbit_zoom_and_reset(browser, viewer_server):
-    v = Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse"))
-    try:
+    with Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse")) as v:
         page = v.page
         page.locator("#stage").focus()
         seq = v.seq()
@@ -353,14 +347,11 @@ def test_keyboard_orbit_zoom_and_reset(browser, viewer_server):
         page.wait_for_function("document.getElementById('camera-text').textContent === 'az 0° · el 0° · zoom 1.00'",
                                timeout=WAIT_MS)
         v.wait_converged()
-    finally:
-        v.close()
 
 
 def test_touch_pinch_zooms_and_the_page_fits_a_phone(browser, viewer_server):
-    v = Page(browser, viewport={"width": 390, "height": 844}, has_touch=True, is_mobile=True,
-             device_scale_factor=2).open(f"{viewer_server.url}/?mode=diffuse")
-    try:
+    with Page(browser, viewport={"width": 390, "height": 844}, has_touch=True, is_mobile=True,
+             device_scale_factor=2).open(f"{viewer_server.url}/?mode=diffuse") as v:
         page = v.page
         assert page.evaluate("document.documentElement.scrollWidth") <= 390, "nothing overflows sideways"
         stage = page.locator("#stage").bounding_box()
@@ -386,8 +377,6 @@ def test_touch_pinch_zooms_and_the_page_fits_a_phone(browser, viewer_server):
         assert 2.5 < zoom < 3.5, f"fingers 60 -> 180 px apart: zoom {zoom}, about 3"
         assert mean_diff(before, v.pixels()) > 1.0
         v.shot("phone-pinched")
-    finally:
-        v.close()
 
 
 # --------------------------------------------------------------------------- 5. export and link
@@ -395,10 +384,9 @@ def test_save_png_with_its_parameters_and_a_link_that_reopens_the_view(browser, 
     from voxlight import metadata
     from voxlight.encode import read_text
 
-    v = Page(browser, viewport={"width": 1000, "height": 760}, accept_downloads=True).open(
+    with Page(browser, viewport={"width": 1000, "height": 760}, accept_downloads=True).open(
         url(viewer_server, mode="lao", azimuth=35, elevation=12, light_azimuth=-50, tf_shift=40,
-            clip_min="0.1,0,0"))
-    try:
+            clip_min="0.1,0,0")) as v:
         page = v.page
         assert page.locator("#save").is_enabled()
         with page.expect_download() as dl:
@@ -419,21 +407,15 @@ def test_save_png_with_its_parameters_and_a_link_that_reopens_the_view(browser, 
         link = page.input_value("#link")
         assert link.startswith(viewer_server.url) and "azimuth=35" in link and "api_key" not in link
         shown = v.pixels()
-        other = Page(browser, viewport={"width": 1000, "height": 760}).open(link)
-        try:
+        with Page(browser, viewport={"width": 1000, "height": 760}).open(link) as other:
             assert other.page.locator("#camera-text").inner_text() == page.locator("#camera-text").inner_text()
             assert other.page.locator("#frame-label").inner_text() == page.locator("#frame-label").inner_text()
             assert mean_diff(shown, other.pixels()) < 0.5, "the link reopens the same view"
-        finally:
-            other.close()
-    finally:
-        v.close()
 
 
 # --------------------------------------------------------------------------- 6. upload labels
 def test_an_uploaded_mr_nifti_is_labelled_mr(browser, viewer_server, shared_data):
-    v = Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse"))
-    try:
+    with Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse")) as v:
         page = v.page
         n, logged = v.frame_count(), len(v.frames())
         page.set_input_files("#file", str(shared_data / "mr_head_seg3d" / "MR.nii.gz"))
@@ -451,8 +433,6 @@ def test_an_uploaded_mr_nifti_is_labelled_mr(browser, viewer_server, shared_data
         assert new and all(" · MR-Default · " in f["label"] for f in new), new
         assert page.locator("#message").inner_text() == msg, "the upload's message stays"
         v.shot("upload-mr")
-    finally:
-        v.close()
 
 
 # --------------------------------------------------------------------------- 8. sign-in
@@ -460,11 +440,10 @@ def test_with_an_api_key_the_page_signs_in_and_no_url_carries_the_key(browser, t
     key = "k3y-for-the-browser"
     s = Server(tmp_path / "data", tmp_path / "server.log", api_key=key, idle_refine="false").start()
     try:
-        v = Page(browser, viewport={"width": 1000, "height": 760})
         urls: list[str] = []
-        v.page.on("request", lambda r: urls.append(r.url))
-        v.page.on("websocket", lambda ws: urls.append(ws.url))
-        try:
+        with Page(browser, viewport={"width": 1000, "height": 760}) as v:
+            v.page.on("request", lambda r: urls.append(r.url))
+            v.page.on("websocket", lambda ws: urls.append(ws.url))
             page = v.page
             page.goto(url(s, mode="diffuse"))
             page.wait_for_selector("#login[open]", timeout=WAIT_MS)
@@ -484,15 +463,10 @@ def test_with_an_api_key_the_page_signs_in_and_no_url_carries_the_key(browser, t
             page.click("#copy-link")
             assert key not in page.input_value("#link")
             # an old link with the key in it is exchanged for the session and leaves the address bar
-            other = Page(browser, viewport={"width": 800, "height": 700})
-            try:
+            with Page(browser, viewport={"width": 800, "height": 700}) as other:
                 other.page.goto(f"{s.url}/?api_key={key}&mode=diffuse&size={SIZE}")
                 other.page.wait_for_selector(CONVERGED, timeout=WAIT_MS)
                 assert "api_key" not in other.page.url and key not in other.page.url
-            finally:
-                other.close()
-        finally:
-            v.close()
         assert any("/ws" in u for u in urls) and any("/volumes" in u for u in urls)
         assert not [u for u in urls if key in u or "api_key" in u], urls
     finally:

@@ -66,9 +66,7 @@ def requests_from_every_front_end(values: dict, argv: list[str]) -> dict:
     """name -> (RenderRequest, Encoding) from the HTTP query, the HTTP body, the viewer's
     WebSocket, the CLI and the --server client (the JSON the CLI sends)."""
     out = {}
-    query = {k: query_text(v) for k, v in values.items()}
-    if all(p.spec.query for p in PARAMS if p.name in values):
-        out["http query"] = RenderParams.model_validate(query)
+    out["http query"] = RenderParams.model_validate({k: query_text(v) for k, v in values.items()})
     out["http body"] = RenderBody.model_validate(values)
     out["websocket"] = ViewerMessage.model_validate(values)
     cli = frame_values(build_parser().parse_args(["render", "demo", *argv]))
@@ -94,7 +92,7 @@ def test_defaults_are_one_set():
 def test_every_front_end_takes_every_parameter(p):
     value = example(p)
     answers = requests_from_every_front_end({p.name: value}, cli_argv(p, value))
-    expected = {"http body", "websocket", "cli", "client"} | ({"http query"} if p.spec.query else set())
+    expected = {"http query", "http body", "websocket", "cli", "client"}
     assert set(answers) == expected
     default = requests_from_every_front_end({}, ["-o", "x.png"])["cli"]
     assert len(set(answers.values())) == 1, {k: v for k, v in answers.items()}
@@ -105,7 +103,7 @@ def test_the_http_models_and_the_cli_offer_exactly_the_field_list():
     names = {p.name for p in PARAMS}
     http_only = {"preset", "session", "api_key", "pacs_auth", "tf"}
     assert set(RenderBody.model_fields) - http_only == names
-    assert set(RenderParams.model_fields) - http_only == {p.name for p in PARAMS if p.spec.query}
+    assert set(RenderParams.model_fields) - http_only == names
     dests = {a.dest for a in build_parser()._subparsers._group_actions[0].choices["render"]._actions}
     assert {p.name for p in PARAMS if p.spec.cli is not False} <= dests
 

@@ -53,8 +53,6 @@ class Param:
     """Front-end value -> field value; raises ValueError with the reason."""
     show: Callable[[Any], Any] | None = None
     """Field value -> front-end value (the inverse of `parse`, for `request_values`)."""
-    query: bool = True
-    """Offered in the GET query (False: a tuple, JSON body and CLI only)."""
     cli: bool | tuple[str, ...] = True
     """False: not a CLI flag (`format` comes from the output name); a tuple: extra flag spellings."""
 
@@ -123,15 +121,14 @@ def flat_params() -> tuple[FlatParam, ...]:
 
 
 # --------------------------------------------------------------------------- pydantic (HTTP, and the CLI's checks)
-def frame_model(model_name: str, base=None, *, body: bool = True, doc: str | None = None):
-    """A pydantic model with one field per flat parameter (query-only ones if not `body`)."""
+def frame_model(model_name: str, base=None, *, doc: str | None = None):
+    """A pydantic model with one field per flat parameter (a tuple may come comma-separated,
+    as a query string carries it)."""
     from pydantic import Field, create_model, field_validator
 
     fields: dict[str, tuple] = {}
     validators = {}
     for p in flat_params():
-        if not (body or p.spec.query):
-            continue
         s = p.spec
         kw = {k: getattr(s, k) for k in ("ge", "gt", "le") if getattr(s, k) is not None}
         if _is_float(p.type):

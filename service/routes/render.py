@@ -59,7 +59,7 @@ async def render_get(record: RecordDep, state: StateDep,
     return _image(frame)
 
 
-@router.post("/render", summary="Render one frame (JSON body: inline TF, illumination, clip box)",
+@router.post("/render", summary="Render one frame (JSON body: the query parameters and an inline TF)",
              responses=_IMAGE_RESPONSES, response_class=Response)
 async def render_post(record: RecordDep, state: StateDep,
                       params: Annotated[RenderBody, Body()]) -> Response:
