@@ -232,6 +232,9 @@ def test_ct_head_over_dicomweb_equals_the_files(client, server, series, orthanc,
     assert rec["spacing"] == [1.0, 1.0, 2.0] and rec["extent_mm"] == [256.0, 256.0, 226.0]
     assert rec["dicomweb"] == {**rec["dicomweb"], "source": "pacs", "study": s["study"], "series": s["series"],
                                "instances": 113}
+    # named and labelled by its header as an upload is (voxlight.io.dicom.series_header)
+    assert rec["name"] == "Head 2.0" and rec["header"] == {
+        "description": "Head 2.0", "study_instance_uid": s["study"], "series_instance_uid": s["series"]}
     assert r.headers["location"] == f"/volumes/{rec['id']}"
     assert client.get(f"/volumes/{rec['id']}").json()["state"] == "ready"
     files = load_volume(Path(s["files"][0]).parent)

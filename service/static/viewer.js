@@ -111,6 +111,9 @@
 
   function viewQuery() {
     const q = new URLSearchParams();
+    if (view.volume === launched) {   // a launched series is found again by its source and UIDs
+      for (const k of ["source", "study", "series"]) q.set(k, params.get(k));
+    }
     q.set("volume", view.volume);
     q.set("mode", view.mode);
     if (view.tf) q.set("tf", JSON.stringify(view.tf));
@@ -535,7 +538,7 @@
   // A new volume starts from its own default preset, window and crop -- except the first one,
   // which keeps the link's (a launch /?source=&study=&series= is opened by pacs.js).
   const launching = params.get("source") && params.get("study") && params.get("series");
-  let keepLinkView = true;
+  let keepLinkView = true, launched = null;
   async function openVolume(id, rec) {
     if (rec && ![...$("volume").options].some((o) => o.value === id)) {   // not listed (a passthrough series)
       const o = document.createElement("option");
@@ -544,6 +547,7 @@
       $("volume").appendChild(o);
     }
     view.volume = id;
+    if (keepLinkView && launching) launched = id;
     if (!keepLinkView) {
       view.preset = ""; view.tf = null; view.tf_shift = 0; view.tf_scale = 1;
       view.clip_min = [0, 0, 0]; view.clip_max = [1, 1, 1];
@@ -551,6 +555,7 @@
       $("preset").options[0].textContent = "default for modality";
     }
     keepLinkView = false;
+    if (rec) note(`opened ${rec.name} (${rec.modality}, ${rec.shape.join("×")})`, "done");
     $("volume").value = id;
     base = null; shown = null;
     syncCrop();
