@@ -9,7 +9,8 @@
 // PRELIT (value and baked light from one RG16 texture, gpu/illumination/combine.py),
 // SKIP_EMPTY, PREINTEGRATE, JITTER (0/1; constants, not uniforms: llvmpipe
 // does not hoist uniform branches out of the sample loop, 10 % of a frame).
-// Everything else per request is a uniform.
+// COUNT_SAMPLES (debug, never set in production): per-pixel work counters for
+// bench/frame_cost.py.  Everything else per request is a uniform.
 #ifndef SKIP_EMPTY
 #define SKIP_EMPTY 1
 #endif
@@ -49,6 +50,18 @@ uniform vec4 u_background;
 uniform vec3 u_unoccluded_light;     // HAS_COMBINED: light where no illumination is stored
 
 const float OPAQUE = 0.995;
+
+#ifdef COUNT_SAMPLES
+// Per pixel: (samples fetched, samples leapt over, occupancy lookups, loop
+// iterations) and (shaded samples, samples in the clip box, samples from the
+// occupied box's entry to the ray's end, 1 if the ray ended opaque).
+layout(rgba32ui, binding = 1) writeonly uniform uimage2D u_counts;
+layout(rgba32ui, binding = 2) writeonly uniform uimage2D u_counts_span;
+uvec4 counts = uvec4(0u), counts_span = uvec4(0u);
+#define COUNT(v, i, n) v[i] += uint(n)
+#else
+#define COUNT(v, i, n)
+#endif
 
 #ifdef PRELIT
 // r = the volume's value, g = the light / u_light_scale (a converged state's
@@ -164,6 +177,7 @@ void main() {
     vec4 acc = vec4(0.0);
     float acc_value = 0.0;
     int n_samples = 0;
+    COUNT(counts_span, 1, max(0.0, (span.y - span.x) / u_step_mm));
     if (t1 > t0) {
         float offset = JITTER == 1 ? jitter_at(px) : 0.5;
         vec3 dir_tex = dir / u_extent_mm;
@@ -180,16 +194,20 @@ void main() {
         float prev_value = sample_value(origin_tex + (t - step) * dir_tex);
         bool was_skipping = false;
         float t_block_end = -1.0;  // the occupancy is looked up once per block entered
+        COUNT(counts_span, 2, max(0.0, (t1 - t) / step + 1.0));
         while (t < t1) {
+            COUNT(counts, 3, 1);
             p_tex = origin_tex + t * dir_tex;
 #if COMPOSITE == 0
             if (SKIP_EMPTY == 1 && t >= t_block_end) {
                 ivec3 b = skip_block(p_tex);
                 int empty_radius = int(texelFetch(u_occupancy, b, 0).r);
+                COUNT(counts, 2, 1);
                 // An empty block at distance r from any occupied one sits in a
                 // cube of empty blocks (radius r - 1): leap to the first sample beyond it.
                 float t_exit = t + cube_exit(p_tex, dir_tex, b, max(empty_radius - 1, 0));
                 if (empty_radius > 0) {
+                    COUNT(counts, 1, max(k + 1.0, ceil((t_exit - t0) / step - offset + 1e-4)) - k);
                     k = max(k + 1.0, ceil((t_exit - t0) / step - offset + 1e-4));
                     t = t0 + (k + offset) * step;
                     was_skipping = true;
@@ -202,13 +220,15 @@ void main() {
                 was_skipping = false;
             }
 #endif
+            COUNT(counts, 0, 1);
             vec2 here = value_and_light(p_tex);
             float value = here.x;
 #if COMPOSITE == 0
             vec4 seg = classify(prev_value, value, step);
             if (seg.a > 0.0) {
+                COUNT(counts_span, 0, 1);
                 acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_tex, half_dir, sample_light(p_tex, here.y)), seg.a);
-                if (acc.a >= OPAQUE) break;
+                if (acc.a >= OPAQUE) { COUNT(counts_span, 3, 1); break; }
             }
 #elif COMPOSITE == 1
             acc_value = max(acc_value, value);
@@ -230,4 +250,8 @@ void main() {
                      acc.a + (1.0 - acc.a) * u_background.a);
     // Row 0 of the image is the top of the view.
     imageStore(u_image, ivec2(px.x, u_size.y - 1 - px.y), clamp(outc, 0.0, 1.0));
+#ifdef COUNT_SAMPLES
+    imageStore(u_counts, ivec2(px.x, u_size.y - 1 - px.y), counts);
+    imageStore(u_counts_span, ivec2(px.x, u_size.y - 1 - px.y), counts_span);
+#endif
 }
