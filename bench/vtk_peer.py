@@ -1,32 +1,43 @@
-"""Peer side by side: voxlight against VTK's vtkGPUVolumeRayCastMapper, in one run,
-on the same OpenGL driver (offscreen EGL; Mesa llvmpipe on a CPU-only machine).
+"""Peer side by side: voxlight against VTK's two volume mappers, in one run, on the same
+OpenGL driver (offscreen EGL; Mesa llvmpipe on a CPU-only machine):
+vtkGPUVolumeRayCastMapper, and vtkFixedPointVolumeRayCastMapper, VTK's software ray caster
+(what a VTK, ParaView or 3D Slicer user without a GPU renders with: multi-threaded on every
+core, space leaping, encoded normals).
 
-    .venv/bin/python bench/vtk_peer.py [--quick] [--size 512] [--frames 5] [--out NAME]
+    .venv/bin/python bench/vtk_peer.py [--quick] [--size 512] [--frames 7] [--no-quality] [--out NAME]
 
-Both render the CT head (voxlight.io.load_volume: the same LPS array, spacing
-and origin) with CT-Bone at the same image size, step (finest spacing /
-samples per voxel), jitter, camera (FOV 30 deg, voxlight's distance) and light
-direction:
+All render the CT head (voxlight.io.load_volume: the same LPS array, spacing and origin) with
+CT-Bone (VTK's scalar opacity unit distance 1 mm, so all read the preset's opacity per mm) at
+the same image size, step (finest spacing / samples per voxel: VTK's SampleDistance, with
+auto-adjust and the lock to the input spacing off, one ray per pixel), camera (FOV 30 deg,
+voxlight's distance) and light direction (one directional scene light); voxlight and the GPU
+mapper jitter, the fixed-point caster has no jitter:
 
-* shaded:  VTK gradient shading (ShadeOn, ambient/diffuse/specular of the
-  preset)                                  vs voxlight `diffuse`;
-* shadows: VTK volumetric shadows (SetVolumetricScatteringBlending,
-  SetGlobalIlluminationReach, SetScatteringAnisotropy, one directional scene
-  light)                                   vs voxlight `global` / `scattering`.
+* shaded:  VTK gradient shading (ShadeOn, ambient/diffuse/specular of the preset), both
+  mappers                                  vs voxlight `diffuse`, and the fixed-point one also
+  vs voxlight `lao`, `lao_diffuse` and `scattering` (what a voxlight user looks at);
+* shadows: VTK GPU volumetric shadows (SetVolumetricScatteringBlending,
+  SetGlobalIlluminationReach, SetScatteringAnisotropy)
+                                           vs voxlight `global` / `scattering`.
 
-Frames are timed as a viewer sees them: render + RGBA readback, median of
---frames after --warmup.  (a) camera changes: azimuth +1 degree per frame,
-light fixed; voxlight's illumination is cached (`scattering` converged once,
-then refine_steps=0).  (b) light changes: light azimuth +1 degree per frame,
-camera fixed; voxlight rebuilds the shadow volume in each frame (`global`,
-refined until converged, i.e. the shadow is complete in that frame).  VTK
+Frames are timed as a viewer sees them: render + RGBA readback, median of --frames after
+--warmup.  (a) camera changes: azimuth +1 degree per frame, light fixed; voxlight's
+illumination is cached (converged once, then refine_steps=0).  (b) light changes: light
+azimuth +1 degree per frame, camera fixed; voxlight rebuilds the shadow volume in each frame
+(`global`, refined until converged, i.e. the shadow is complete in that frame).  VTK
 recomputes its shading per frame either way.
 
-Both renderers live in one process, each with its own EGL context (voxlight's
-is made current before each of its frames, VTK's Render makes its own current); the timed frames are interleaved,
-frame i of each series in turn, so that both see the same load on shared CPU
-cores.  The 1-minute load average is recorded.  Prints JSON (bench/results/NAME.json) and writes
-docs/peer_diffuse.png and docs/peer_shadows.png (voxlight left, VTK right).
+Equal quality: each renderer's frame of the first camera is compared (FLIP, SSIM;
+bench/frame_quality.py) with that renderer's own high-quality render of the same view,
+so a speed-up can never come from a worse picture.
+
+All renderers live in one process, each with its own EGL context (voxlight's is made current
+before each of its frames, VTK's Render makes its own current); the timed frames are
+interleaved, frame i of each series in turn, so that all see the same load on shared CPU
+cores, and ratios are paired medians.  The 1-minute load average is recorded.  Prints JSON
+(bench/results/NAME.json) and writes docs/peer_diffuse.png (voxlight | VTK GPU | VTK
+fixed-point), docs/peer_shadows.png (voxlight | VTK GPU) and docs/peer_fixed_point_modes.png
+(voxlight lao | lao_diffuse | scattering | VTK fixed-point).
 """
 
 from __future__ import annotations
@@ -54,8 +65,10 @@ from voxlight.request import IlluminationParams, RenderRequest, Shading  # noqa:
 from voxlight.transfer import ALPHA_CLAMP, preset  # noqa: E402
 
 PRESET = "CT-Bone"
-# Targets of issue 5 (VTK time / voxlight time).
-TARGETS = {"diffuse_camera": 5.0, "scattering_camera_vs_vtk_shadow": 20.0, "light_change_vs_vtk_shadow": 10.0}
+# Targets (VTK time / voxlight time, paired): issue 5 against the GPU mapper, issue 10 against
+# the fixed-point (software) ray caster's shaded frame.
+TARGETS = {"diffuse_camera": 5.0, "scattering_camera_vs_vtk_shadow": 20.0, "light_change_vs_vtk_shadow": 10.0,
+           "fixed_point_vs_diffuse": 2.0, "fixed_point_vs_lao_diffuse": 3.0, "fixed_point_vs_scattering": 3.0}
 
 
 # ---------------------------------------------------------------- voxlight
@@ -146,9 +159,10 @@ def _stage_medians(parts: list[dict]) -> dict:
 
 # ---------------------------------------------------------------- VTK
 class VTKScene:
-    """One offscreen EGL render window with the CT head in a vtkGPUVolumeRayCastMapper."""
+    """One offscreen EGL render window with the CT head in a vtkGPUVolumeRayCastMapper
+    (kind "gpu") or a vtkFixedPointVolumeRayCastMapper (kind "fixed_point")."""
 
-    def __init__(self, volume, tf, args):
+    def __init__(self, volume, tf, args, kind: str = "gpu"):
         import vtk
         from vtk.util import numpy_support
 
@@ -184,14 +198,29 @@ class VTKScene:
         prop.SetScatteringAnisotropy(args.anisotropy)
         self.prop = prop
 
-        mapper = vtk.vtkGPUVolumeRayCastMapper()
+        self.kind = kind
+        if kind == "gpu":
+            mapper = vtk.vtkGPUVolumeRayCastMapper()
+            mapper.UseJitteringOn()
+        elif kind == "fixed_point":
+            # VTK's software ray caster, what VTK / ParaView / 3D Slicer render with on a CPU:
+            # multi-threaded, space leaping on its min-max volume, encoded normals (ShadeOn).
+            mapper = vtk.vtkFixedPointVolumeRayCastMapper()
+            mapper.SetNumberOfThreads(args.vtk_threads or os.cpu_count() or 1)
+            # Without auto-adjust it keeps SampleDistance and ImageSampleDistance whatever the
+            # desired update rate (InteractiveSampleDistance and the image sample distance
+            # bounds are only read by the auto-adjust: pinned to the same values anyway).
+            mapper.SetMinimumImageSampleDistance(1.0)
+            mapper.SetMaximumImageSampleDistance(1.0)
+            mapper.SetIntermixIntersectingGeometry(0)  # no geometry in the scene
+        else:
+            raise ValueError(kind)
         mapper.SetInputData(img)
         mapper.SetAutoAdjustSampleDistances(0)
         mapper.SetLockSampleDistanceToInputSpacing(0)
-        mapper.SetSampleDistance(float(np.min(volume.spacing)) / args.samples_per_voxel)
         mapper.SetImageSampleDistance(1.0)
-        mapper.UseJitteringOn()
         self.mapper = mapper
+        self.set_sample_distance(float(np.min(volume.spacing)) / args.samples_per_voxel)
 
         actor = vtk.vtkVolume()
         actor.SetMapper(mapper)
@@ -216,9 +245,17 @@ class VTKScene:
         self.set_camera(0.0)
         self.set_light(0.0)
 
+    def set_sample_distance(self, mm: float) -> None:
+        self.mapper.SetSampleDistance(mm)
+        if self.kind == "fixed_point":
+            self.mapper.SetInteractiveSampleDistance(mm)
+
     def set_mode(self, mode: str) -> None:
         self.prop.ShadeOn()
-        if mode == "shaded":
+        if self.kind == "fixed_point":
+            if mode != "shaded":
+                raise ValueError(f"VTK's fixed-point ray caster has no {mode!r} mode")
+        elif mode == "shaded":
             self.mapper.SetVolumetricScatteringBlending(0.0)
         elif mode == "shadows":
             self.mapper.SetVolumetricScatteringBlending(self.args.vtk_blending)
@@ -305,73 +342,138 @@ def interleaved(series: dict, frames: int, warmup: int, vox: VoxlightScene | Non
     return out
 
 
-def run(volume, tf, args) -> tuple[dict, dict, dict]:
+CAMERA_MODES = ("diffuse", "lao", "lao_diffuse", "scattering")  # voxlight's camera frames against VTK's shaded ones
+
+
+def run(volume, tf, args) -> dict:
+    """All series in one process.  Returns {"voxlight", "vtk", "vtk_fixed_point", "images", "quality"}."""
     vox_out: dict = {}
     vtk_out: dict = {}
+    fp_out: dict = {}
     images: dict = {}
-    # VTK first: its EGL window initialises the (shared) EGL display; created later, it would
-    # re-initialise the display and invalidate voxlight's context.  It is closed last for the
+    # VTK first: its EGL windows initialise the (shared) EGL display; created later, they would
+    # re-initialise the display and invalidate voxlight's context.  They are closed last for the
     # same reason (Finalize terminates the display).
     scene = VTKScene(volume, tf, args)
-    t = time.perf_counter()
-    scene.set_mode("shaded")
-    scene.frame()  # context, shader compile, texture upload
-    vtk_out["first_frame_ms"] = round((time.perf_counter() - t) * 1e3, 1)
-    vtk_out.update(scene.capabilities())
+    fixed = VTKScene(volume, tf, args, "fixed_point")
+    for s, out in ((scene, vtk_out), (fixed, fp_out)):
+        t = time.perf_counter()
+        s.set_mode("shaded")
+        s.frame()  # context, shader compile, texture upload; the fixed-point caster's normals
+        out["first_frame_ms"] = round((time.perf_counter() - t) * 1e3, 1)
+        out.update(s.capabilities())
+    fp_out["threads"] = fixed.mapper.GetNumberOfThreads()
+    fp_out["sample_distance_mm"] = fixed.mapper.GetSampleDistance()
     if "llvmpipe" not in (vtk_out.get("gl_renderer") or "") and not args.allow_other_renderer:
         print(f"warning: VTK renders on {vtk_out.get('gl_renderer')!r}, not llvmpipe", file=sys.stderr)
     images["vtk_shaded"] = scene.frame()
+    images["vtk_fixed_point"] = fixed.frame()
 
     vox = VoxlightScene(volume, tf, args)
     info = machine(vox.ctx)
     vox_out.update(gl_renderer=info.get("gl_renderer"), gl_version=info.get("gl_version"))
     # Illumination that camera frames reuse: scattering converged once (LAO + shadow + scattering
-    # directions), global's shadow (part of it) too.
+    # directions), global's shadow (part of it) and lao / lao_diffuse (the LAO) too.
     t = time.perf_counter()
     f = vox.render("scattering", converge=True)
     vox_out["scattering_converge_ms"] = round((time.perf_counter() - t) * 1e3, 1)
     vox_out["scattering_refinement_steps"] = f.refinement.total
-    vox.render("global", converge=True)
-    vox.render("diffuse")  # gradient texture, built once per volume
-    images["voxlight_diffuse"] = vox.render("diffuse").rgba
-    images["voxlight_scattering"] = vox.render("scattering", refine_steps=0).rgba
+    for mode in ("global", "lao", "lao_diffuse"):
+        vox.render(mode, converge=True)
+    for mode in (*CAMERA_MODES, "global"):
+        vox.render(mode, refine_steps=0)  # the gradient texture; the pre-lit volume of a converged state
+        images[f"voxlight_{mode}"] = vox.render(mode, refine_steps=0).rgba
 
-    def vtk_camera(i):
-        scene.set_camera(i % 360)
-        scene.frame()
+    def vtk_camera(s):
+        def one(i):
+            s.set_camera(i % 360)
+            s.frame()
+        return one
 
     def vtk_light(i):
         scene.set_light(i)
         scene.frame()
 
     n, w = args.frames, args.warmup
-    # (a) camera changes, light fixed
-    r = interleaved({"voxlight_diffuse": vox.cached_frame("diffuse"), "vtk_shaded": vtk_camera}, n, w, vox)
-    vox_out["diffuse_camera"], vtk_out["shaded_camera"] = r["voxlight_diffuse"], r["vtk_shaded"]
+    # (a) camera changes, light fixed: voxlight's camera frames, VTK's GPU and fixed-point shaded frames
+    r = interleaved({**{f"voxlight_{m}": vox.cached_frame(m) for m in CAMERA_MODES},
+                     "vtk_shaded": vtk_camera(scene), "vtk_fixed_point_shaded": vtk_camera(fixed)}, n, w, vox)
+    for m in CAMERA_MODES:
+        vox_out[f"{m}_camera"] = r[f"voxlight_{m}"]
+    vtk_out["shaded_camera"], fp_out["shaded_camera"] = r["vtk_shaded"], r["vtk_fixed_point_shaded"]
     scene.set_mode("shadows")
     scene.set_camera(0.0)
     scene.frame()  # shader recompile for volumetric shadows
     images["vtk_shadows"] = scene.frame()
     r = interleaved({"voxlight_scattering": vox.cached_frame("scattering"),
-                     "voxlight_global": vox.cached_frame("global"), "vtk_shadows": vtk_camera}, n, w, vox)
-    vox_out["scattering_camera"], vox_out["global_camera"] = r["voxlight_scattering"], r["voxlight_global"]
+                     "voxlight_global": vox.cached_frame("global"), "vtk_shadows": vtk_camera(scene)}, n, w, vox)
+    vox_out["scattering_camera_shadow_series"], vox_out["global_camera"] = r["voxlight_scattering"], r["voxlight_global"]
     vtk_out["shadow_camera"] = r["vtk_shadows"]
     scene.set_camera(0.0)
     # (b) light changes, camera fixed
     r = interleaved({"voxlight_global": vox.light_change_frame, "vtk_shadows": vtk_light}, n, w, vox)
     vox_out["global_light_change"], vtk_out["shadow_light_change"] = r["voxlight_global"], r["vtk_shadows"]
+    scene.set_light(0.0)
+
+    quality = own_reference_quality(vox, scene, fixed, volume, images) if args.quality else None
     vox.close()
+    fixed.close()
     scene.close()
-    return vox_out, vtk_out, images
+    return {"voxlight": vox_out, "vtk": vtk_out, "vtk_fixed_point": fp_out, "images": images, "quality": quality}
+
+
+def own_reference_quality(vox: VoxlightScene, scene: VTKScene, fixed: VTKScene, volume, images: dict) -> dict:
+    """FLIP / SSIM of each renderer's first-camera frame against that renderer's own
+    high-quality render of the same view (bench/frame_quality.py), and the pictures' mean
+    brightness against voxlight `diffuse`'s."""
+    from frame_quality import (REFERENCE_VTK_SAMPLE_DISTANCE_MM, VoxlightReference, against_own_reference,
+                               covered_on_black, mean_luminance)
+
+    t = time.perf_counter()
+    out: dict = {}
+    vox.make_current()
+    reference = VoxlightReference(vox.ctx, volume)
+    for mode in (*CAMERA_MODES, "global"):
+        vox.make_current()
+        ref = reference.render(vox.request(mode))
+        out[f"voxlight_{mode}"] = against_own_reference(ref, images[f"voxlight_{mode}"])
+    vox.make_current()
+    reference.close()
+    refs = {}
+    for s, key, mode in ((scene, "vtk_shadows", "shadows"), (scene, "vtk_shaded", "shaded"),
+                         (fixed, "vtk_fixed_point", "shaded")):
+        s.set_mode(mode)
+        s.set_camera(0.0)
+        s.set_sample_distance(REFERENCE_VTK_SAMPLE_DISTANCE_MM)
+        s.frame()  # a new sample distance may rebuild shaders / tables
+        refs[key] = s.frame()
+        s.set_sample_distance(float(np.min(volume.spacing)) / vox.args.samples_per_voxel)
+        out[key] = against_own_reference(refs[key], images[key])
+    # Brightness of each picture over the pixels any of the shaded frames covers.
+    mask = covered_on_black(images["voxlight_diffuse"], images["vtk_shaded"], images["vtk_fixed_point"])
+    base = mean_luminance(images["voxlight_diffuse"], mask)
+    out["mean_luminance_vs_voxlight_diffuse"] = {
+        k: round(mean_luminance(images[k], mask) / base, 3)
+        for k in ("voxlight_lao", "voxlight_lao_diffuse", "voxlight_scattering", "vtk_shaded", "vtk_fixed_point")}
+    out["reference"] = {"voxlight": "samples_per_voxel 4, illumination at full resolution (converged), "
+                                    "4 jittered frames averaged",
+                        "vtk": f"SampleDistance {REFERENCE_VTK_SAMPLE_DISTANCE_MM} mm, ImageSampleDistance 1",
+                        "mask": "pixels where either frame is above 2/255 in some channel (black background)"}
+    out["wall_s"] = round(time.perf_counter() - t, 1)
+    return out
 
 
 # ---------------------------------------------------------------- main
-def side_by_side(left: np.ndarray, right: np.ndarray, gap: int = 8) -> np.ndarray:
-    h = max(left.shape[0], right.shape[0])
-    out = np.zeros((h, left.shape[1] + gap + right.shape[1], 4), np.uint8)
+def side_by_side(*images: np.ndarray, gap: int = 8) -> np.ndarray:
+    """The images left to right on black, `gap` pixels apart."""
+    h = max(im.shape[0] for im in images)
+    width = sum(im.shape[1] for im in images) + gap * (len(images) - 1)
+    out = np.zeros((h, width, 4), np.uint8)
     out[..., 3] = 255
-    out[: left.shape[0], : left.shape[1]] = left
-    out[: right.shape[0], left.shape[1] + gap:] = right
+    x = 0
+    for im in images:
+        out[: im.shape[0], x: x + im.shape[1]] = im
+        x += im.shape[1] + gap
     return out
 
 
@@ -404,7 +506,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="256x256, 3 frames, 1 warm-up, no images")
     p.add_argument("--size", type=int, default=None, help="image edge in pixels (default 512; 256 with --quick)")
-    p.add_argument("--frames", type=int, default=None, help="timed frames per series (default 5; 3 with --quick)")
+    p.add_argument("--frames", type=int, default=None, help="timed frames per series (default 7; 3 with --quick)")
     p.add_argument("--warmup", type=int, default=1)
     p.add_argument("--samples-per-voxel", type=float, default=1.0)
     p.add_argument("--azimuth", type=float, default=20.0, help="camera azimuth of the first frame")
@@ -417,11 +519,16 @@ def main(argv=None):
     p.add_argument("--vtk-reach", type=float, default=1.0, help="VTK SetGlobalIlluminationReach (1: global shadows)")
     p.add_argument("--images", default=None, metavar="DIR",
                    help="where peer_*.png go (default docs/; with --quick none unless given)")
+    p.add_argument("--vtk-threads", type=int, default=None,
+                   help="threads of VTK's fixed-point ray caster (default: every CPU core)")
+    p.add_argument("--quality", action=argparse.BooleanOptionalAction, default=None,
+                   help="FLIP / SSIM against each renderer's own reference (default on; off with --quick)")
     p.add_argument("--allow-other-renderer", action="store_true")
     p.add_argument("--out", default=None, help="result name (default vtk_peer_cpu, vtk_peer_cpu_quick with --quick)")
     args = p.parse_args(argv)
     args.size = args.size or (256 if args.quick else 512)
-    args.frames = args.frames or (3 if args.quick else 5)
+    args.frames = args.frames or (3 if args.quick else 7)
+    args.quality = (not args.quick) if args.quality is None else args.quality
     out_name = args.out or ("vtk_peer_cpu_quick" if args.quick else "vtk_peer_cpu")
 
     t_start = time.perf_counter()
@@ -430,21 +537,21 @@ def main(argv=None):
     step_mm = float(np.min(volume.spacing)) / args.samples_per_voxel
 
     load = {"start": _load()}
-    vox, vtk_res, images = run(volume, tf, args)
+    res = run(volume, tf, args)
     load["end"] = _load()
+    vox, vtk_res, fp_res, images = res["voxlight"], res["vtk"], res["vtk_fixed_point"], res["images"]
 
-    ratios = {
-        "diffuse_camera": ratio(vtk_res["shaded_camera"], vox["diffuse_camera"]),
-        "scattering_camera_vs_vtk_shadow": ratio(vtk_res["shadow_camera"], vox["scattering_camera"]),
-        "light_change_vs_vtk_shadow": ratio(vtk_res["shadow_light_change"], vox["global_light_change"]),
-        "global_camera_vs_vtk_shadow": ratio(vtk_res["shadow_camera"], vox["global_camera"]),
+    # name -> (peer series, voxlight series), both from one interleaved run
+    pairs = {
+        "diffuse_camera": (vtk_res["shaded_camera"], vox["diffuse_camera"]),
+        "scattering_camera_vs_vtk_shadow": (vtk_res["shadow_camera"], vox["scattering_camera_shadow_series"]),
+        "light_change_vs_vtk_shadow": (vtk_res["shadow_light_change"], vox["global_light_change"]),
+        "global_camera_vs_vtk_shadow": (vtk_res["shadow_camera"], vox["global_camera"]),
+        **{f"fixed_point_vs_{m}": (fp_res["shaded_camera"], vox[f"{m}_camera"]) for m in CAMERA_MODES},
+        "fixed_point_vs_vtk_gpu_shaded": (fp_res["shaded_camera"], vtk_res["shaded_camera"]),
     }
-    paired = {
-        "diffuse_camera": paired_ratio(vtk_res["shaded_camera"], vox["diffuse_camera"]),
-        "scattering_camera_vs_vtk_shadow": paired_ratio(vtk_res["shadow_camera"], vox["scattering_camera"]),
-        "light_change_vs_vtk_shadow": paired_ratio(vtk_res["shadow_light_change"], vox["global_light_change"]),
-        "global_camera_vs_vtk_shadow": paired_ratio(vtk_res["shadow_camera"], vox["global_camera"]),
-    }
+    ratios = {k: ratio(a, b) for k, (a, b) in pairs.items()}
+    paired = {k: paired_ratio(a, b) for k, (a, b) in pairs.items()}
     result = {
         "benchmark": "vtk_peer",
         "command": "bench/vtk_peer.py " + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -464,6 +571,11 @@ def main(argv=None):
             "anisotropy": args.anisotropy,
             "voxlight": {"illumination": asdict(IlluminationParams(anisotropy=args.anisotropy)),
                          "preintegrated": True, "empty_space_skipping": True},
+            "vtk_fixed_point": {"mapper": "vtkFixedPointVolumeRayCastMapper", "threads": fp_res["threads"],
+                                "sample_distance_mm": fp_res["sample_distance_mm"], "image_sample_distance": 1.0,
+                                "auto_adjust_sample_distances": 0, "lock_sample_distance_to_input_spacing": 0,
+                                "shade": 1, "space_leaping": "built in (min-max volume)",
+                                "normals": "encoded (vtkFiniteDifferenceGradientEstimator)", "jittering": "none"},
             "vtk": {"mapper": "vtkGPUVolumeRayCastMapper", "scalar_opacity_unit_distance_mm": 1.0,
                     "sample_distance_mm": step_mm, "auto_adjust_sample_distances": 0, "jittering": 1,
                     "volumetric_scattering_blending": args.vtk_blending,
@@ -474,9 +586,11 @@ def main(argv=None):
         "load_average_1min": load,
         "voxlight": vox,
         "vtk": vtk_res,
+        "vtk_fixed_point": fp_res,
         "ratios_vtk_over_voxlight": ratios,
         "ratios_paired_median": paired,
-        "targets": {k: {"target": v, "ratio": ratios[k], "met": ratios[k] >= v} for k, v in TARGETS.items()},
+        "quality_against_own_reference": res["quality"],
+        "targets": {k: {"target": v, "paired_ratio": paired[k], "met": paired[k] >= v} for k, v in TARGETS.items()},
     }
     images_dir = args.images or (None if args.quick else str(ROOT / "docs"))
     if images_dir:
@@ -484,10 +598,20 @@ def main(argv=None):
 
         docs = Path(images_dir)
         docs.mkdir(parents=True, exist_ok=True)
-        write_image(str(docs / "peer_diffuse.png"), side_by_side(images["voxlight_diffuse"], images["vtk_shaded"]))
-        write_image(str(docs / "peer_shadows.png"), side_by_side(images["voxlight_scattering"], images["vtk_shadows"]))
-        result["images"] = {str(docs / "peer_diffuse.png"): "voxlight diffuse | VTK gradient shading",
-                            str(docs / "peer_shadows.png"): "voxlight scattering (converged) | VTK volumetric shadows"}
+        pictures = {
+            "peer_diffuse.png": (("voxlight_diffuse", "vtk_shaded", "vtk_fixed_point"),
+                                 "voxlight diffuse | VTK GPU gradient shading | VTK fixed-point (software) shading"),
+            "peer_shadows.png": (("voxlight_scattering", "vtk_shadows"),
+                                 "voxlight scattering (converged) | VTK GPU volumetric shadows"),
+            "peer_fixed_point_modes.png": (("voxlight_lao", "voxlight_lao_diffuse", "voxlight_scattering",
+                                            "vtk_fixed_point"),
+                                           "voxlight lao | lao_diffuse | scattering (converged) | "
+                                           "VTK fixed-point shading"),
+        }
+        result["images"] = {}
+        for name, (keys, caption) in pictures.items():
+            write_image(str(docs / name), side_by_side(*(images[k] for k in keys)))
+            result["images"][str(docs / name)] = caption
     result["wall_s"] = round(time.perf_counter() - t_start, 1)
     emit(result, out_name)
 
