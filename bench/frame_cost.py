@@ -20,8 +20,9 @@ Per mode:
   efficiency of the sample loop: llvmpipe runs 8 invocations (a 4x2 pixel block here) in one
   vector, so a vector runs as many loop iterations as its longest ray;
 * variants of the production frame that split the ray caster's time: no empty-space
-  skipping, `emission` (no shading: value, pre-integration table), and a transparent
-  transfer function (ray set-up and the image store only: the fixed cost per ray);
+  skipping, `emission` (no shading: value, pre-integration table), `emission` with the 1D
+  TF lookup instead of the pre-integration table, and a transparent transfer function (ray
+  set-up and the image store only: the fixed cost per ray);
 * cost per sample: (ray caster GL time - the fixed per-ray cost) / samples fetched, against
   bench/sampling_rate.py's bare trilinear rate of the same context and volume.
 
@@ -117,9 +118,11 @@ class Instrumented:
         a, b = self._count_images(w, h)
         return np.concatenate([np.frombuffer(t.read(), np.uint32).reshape(h, w, 4) for t in (a, b)], axis=2)
 
-    def render(self, key, req):
+    def render(self, key, req, **kw):
+        if isinstance(req, tuple):  # (request, Renderer.render keywords)
+            req, kw = req[0], {**kw, **req[1]}
         t = time.perf_counter()
-        f = self.r.render(key, req)
+        f = self.r.render(key, req, **kw)
         return f, (time.perf_counter() - t) * 1e3
 
 
@@ -220,6 +223,7 @@ def frame_costs(inst: Instrumented, key, tf, size, repeat, bare_ns) -> dict:
     """Every mode's production and no-skipping frames, an `emission` frame of the same TF and a
     transparent-TF frame, interleaved; then the counters and the derived costs per mode."""
     series = {"emission_same_tf": lambda i: request(tf, "emission", size, i),
+              "emission_post_classified": lambda i: (request(tf, "emission", size, i), {"preintegrate": False}),
               "transparent_tf": lambda i: request(TRANSPARENT, "emission", size, i)}
     for mode in MODES:
         series[mode] = lambda i, m=mode: request(tf, m, size, i)
@@ -228,6 +232,9 @@ def frame_costs(inst: Instrumented, key, tf, size, repeat, bare_ns) -> dict:
     fixed = timed["transparent_tf"]
     emission = timed["emission_same_tf"]
     out = {"emission_same_tf": emission, "transparent_tf": fixed,
+           "emission_post_classified": timed["emission_post_classified"],
+           "preintegration_table_share_of_emission": round(
+               1 - 1 / paired(emission, timed["emission_post_classified"]), 3),
            "emission_counters": counted_frame(inst, key, request(tf, "emission", size, 0))}
     for mode in MODES:
         prod = timed[mode]

@@ -1,6 +1,7 @@
 """`make bench`: the quick benchmark set, one after the other (they share the
 machine's cores), each printing JSON into bench/results/*_quick.json or its
 own result file.  Meant to finish in under 10 minutes on 2 llvmpipe cores.
+(On an NVIDIA machine: bench/gpu_quick.sh.)
 
     .venv/bin/python bench/run_quick.py [--skip NAME ...]
 """
@@ -20,6 +21,7 @@ PY = sys.executable
 QUICK_SET = [
     ("sampling_rate", [PY, str(HERE / "sampling_rate.py")]),
     ("frame", [PY, str(HERE / "frame.py"), "--quick", "--repeat", "3", "--out", "frame_cpu_quick"]),
+    ("frame_cost", [PY, str(HERE / "frame_cost.py"), "--quick"]),
     ("illumination", [PY, str(HERE / "illumination.py"), "--quick"]),
     ("scaling", [PY, str(HERE / "scaling.py"), "--quick"]),
     ("vtk_peer", [PY, str(HERE / "vtk_peer.py"), "--quick"]),

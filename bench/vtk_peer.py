@@ -455,6 +455,18 @@ def own_reference_quality(vox: VoxlightScene, scene: VTKScene, fixed: VTKScene, 
     out["mean_luminance_vs_voxlight_diffuse"] = {
         k: round(mean_luminance(images[k], mask) / base, 3)
         for k in ("voxlight_lao", "voxlight_lao_diffuse", "voxlight_scattering", "vtk_shaded", "vtk_fixed_point")}
+    # The same two VTK pictures unshaded (ShadeOff): equal brightness shows that the set-ups
+    # agree (opacity per mm, colour, camera) and that the shaded difference is the shading model.
+    unshaded = {}
+    for s in (scene, fixed):
+        s.set_mode("shaded")
+        s.prop.ShadeOff()
+        s.frame()
+        unshaded[s.kind] = s.frame()
+        s.prop.ShadeOn()
+    both = covered_on_black(*unshaded.values())
+    out["unshaded_mean_luminance_fixed_point_over_gpu"] = round(
+        mean_luminance(unshaded["fixed_point"], both) / mean_luminance(unshaded["gpu"], both), 3)
     out["reference"] = {"voxlight": "samples_per_voxel 4, illumination at full resolution (converged), "
                                     "4 jittered frames averaged",
                         "vtk": f"SampleDistance {REFERENCE_VTK_SAMPLE_DISTANCE_MM} mm, ImageSampleDistance 1",
