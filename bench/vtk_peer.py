@@ -14,7 +14,8 @@ voxlight's distance) and light direction (one directional scene light); voxlight
 mapper jitter, the fixed-point caster has no jitter:
 
 * shaded:  VTK gradient shading (ShadeOn, ambient/diffuse/specular of the preset), both
-  mappers                                  vs voxlight `diffuse`, and the fixed-point one also
+  mappers                                  vs voxlight `diffuse` (also at --fine-samples-per-voxel,
+  nearer its own reference), and the fixed-point one also
   vs voxlight `lao`, `lao_diffuse` and `scattering` (what a voxlight user looks at);
 * shadows: VTK GPU volumetric shadows (SetVolumetricScatteringBlending,
   SetGlobalIlluminationReach, SetScatteringAnisotropy)
@@ -114,10 +115,11 @@ class VoxlightScene:
 
     def request(self, mode, azimuth=0.0, light_azimuth=0.0, **kw) -> RenderRequest:
         a = self.args
+        kw.setdefault("samples_per_voxel", a.samples_per_voxel)
         return RenderRequest(tf=self.tf, mode=mode, width=a.size, height=a.size,
                              camera=Camera(azimuth=a.azimuth + azimuth, elevation=a.elevation),
                              light_azimuth=a.light_azimuth + light_azimuth, light_elevation=a.light_elevation,
-                             samples_per_voxel=a.samples_per_voxel, jitter=True, seed=0,
+                             jitter=True, seed=0,
                              illumination=self.illumination, shading=self.shading, **kw)
 
     def make_current(self) -> None:
@@ -133,10 +135,10 @@ class VoxlightScene:
         self.stages.append(f.timings_ms)
         return f
 
-    def cached_frame(self, mode):
+    def cached_frame(self, mode, **kw):
         """A camera frame from cached, converged illumination (nothing refined in the frame)."""
         def one(i):
-            f = self.render(mode, azimuth=i % 360, refine_steps=0)
+            f = self.render(mode, azimuth=i % 360, refine_steps=0, **kw)
             if not f.refinement.converged:
                 raise RuntimeError(f"{mode}: cached illumination not converged ({f.refinement})")
         return one
@@ -383,6 +385,9 @@ def run(volume, tf, args) -> dict:
     for mode in (*CAMERA_MODES, "global"):
         vox.render(mode, refine_steps=0)  # the gradient texture; the pre-lit volume of a converged state
         images[f"voxlight_{mode}"] = vox.render(mode, refine_steps=0).rgba
+    fine = {"samples_per_voxel": args.fine_samples_per_voxel}
+    vox.render("diffuse", refine_steps=0, **fine)  # its pre-integration table
+    images["voxlight_diffuse_fine"] = vox.render("diffuse", refine_steps=0, **fine).rgba
 
     def vtk_camera(s):
         def one(i):
@@ -397,9 +402,11 @@ def run(volume, tf, args) -> dict:
     n, w = args.frames, args.warmup
     # (a) camera changes, light fixed: voxlight's camera frames, VTK's GPU and fixed-point shaded frames
     r = interleaved({**{f"voxlight_{m}": vox.cached_frame(m) for m in CAMERA_MODES},
+                     "voxlight_diffuse_fine": vox.cached_frame("diffuse", **fine),
                      "vtk_shaded": vtk_camera(scene), "vtk_fixed_point_shaded": vtk_camera(fixed)}, n, w, vox)
     for m in CAMERA_MODES:
         vox_out[f"{m}_camera"] = r[f"voxlight_{m}"]
+    vox_out["diffuse_fine_camera"] = r["voxlight_diffuse_fine"]
     vtk_out["shaded_camera"], fp_out["shaded_camera"] = r["vtk_shaded"], r["vtk_fixed_point_shaded"]
     scene.set_mode("shadows")
     scene.set_camera(0.0)
@@ -437,6 +444,8 @@ def own_reference_quality(vox: VoxlightScene, scene: VTKScene, fixed: VTKScene, 
         vox.make_current()
         ref = reference.render(vox.request(mode))
         out[f"voxlight_{mode}"] = against_own_reference(ref, images[f"voxlight_{mode}"])
+        if mode == "diffuse":
+            out["voxlight_diffuse_fine"] = against_own_reference(ref, images["voxlight_diffuse_fine"])
     vox.make_current()
     reference.close()
     refs = {}
@@ -521,6 +530,8 @@ def main(argv=None):
     p.add_argument("--frames", type=int, default=None, help="timed frames per series (default 7; 3 with --quick)")
     p.add_argument("--warmup", type=int, default=1)
     p.add_argument("--samples-per-voxel", type=float, default=1.0)
+    p.add_argument("--fine-samples-per-voxel", type=float, default=2.0,
+                   help="voxlight diffuse at this finer step too, in series (a): nearer its reference")
     p.add_argument("--azimuth", type=float, default=20.0, help="camera azimuth of the first frame")
     p.add_argument("--elevation", type=float, default=10.0)
     p.add_argument("--light-azimuth", type=float, default=-50.0)
@@ -560,6 +571,7 @@ def main(argv=None):
         "light_change_vs_vtk_shadow": (vtk_res["shadow_light_change"], vox["global_light_change"]),
         "global_camera_vs_vtk_shadow": (vtk_res["shadow_camera"], vox["global_camera"]),
         **{f"fixed_point_vs_{m}": (fp_res["shaded_camera"], vox[f"{m}_camera"]) for m in CAMERA_MODES},
+        "fixed_point_vs_diffuse_fine": (fp_res["shaded_camera"], vox["diffuse_fine_camera"]),
         "fixed_point_vs_vtk_gpu_shaded": (fp_res["shaded_camera"], vtk_res["shaded_camera"]),
     }
     ratios = {k: ratio(a, b) for k, (a, b) in pairs.items()}
