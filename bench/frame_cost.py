@@ -23,8 +23,10 @@ Per mode:
   skipping, `emission` (no shading: value, pre-integration table), `emission` with the 1D
   TF lookup instead of the pre-integration table, and a transparent transfer function (ray
   set-up and the image store only: the fixed cost per ray);
-* cost per sample: (ray caster GL time - the fixed per-ray cost) / samples fetched, against
-  bench/sampling_rate.py's bare trilinear rate of the same context and volume.
+* cost per sample: (ray caster time - the fixed per-ray cost) / samples fetched, against
+  bench/sampling_rate.py's bare trilinear rate of the same context and volume;
+* the share of the occupied skip blocks' volume that blocks of half and a quarter the edge
+  would find empty (numpy): the most finer empty-space skipping could leave out.
 
 --baseline-shaders DIR: also time the production frames with the shaders of DIR (e.g. a
 `git archive main shaders` export), interleaved with the current ones, to show that the
@@ -259,6 +261,23 @@ def frame_costs(inst: Instrumented, key, tf, size, repeat, bare_ns) -> dict:
     return out
 
 
+def finer_occupancy(volume, tf, skip_block: int) -> dict:
+    """How much of the occupied skip blocks' volume finer blocks would find empty (numpy, the
+    renderer's block rule): what finer empty-space skipping could leave out at best."""
+    from voxlight.gpu.blocks import BlockTable
+
+    occupied = BlockTable.build(volume.data, skip_block).occupancy(tf)
+    out = {"skip_block": skip_block, "occupied_fraction": round(float(occupied.mean()), 3)}
+    for b in (skip_block // 2, skip_block // 4):
+        f = skip_block // b
+        fine = BlockTable.build(volume.data, b).occupancy(tf)
+        padded = np.zeros(tuple(n * f for n in occupied.shape), bool)
+        padded[: fine.shape[0], : fine.shape[1], : fine.shape[2]] = fine
+        sub = padded.reshape(occupied.shape[0], f, occupied.shape[1], f, occupied.shape[2], f).mean(axis=(1, 3, 5))
+        out[f"empty_{b}_cubed_share_of_occupied_volume"] = round(float(1 - sub[occupied].mean()), 3)
+    return out
+
+
 def baseline_check(current: Instrumented, baseline: Instrumented, key, tf, size, repeat) -> dict:
     """Production frames of both shader sources, interleaved: paired ratio baseline / current."""
     out = {}
@@ -311,6 +330,7 @@ def main(argv=None):
               "bare_ns_per_sample": round(bare_ns, 3), "illumination_converge_s": round(converge_s, 1),
               }
     result["modes"] = frame_costs(inst, "head", tf, size, repeat, bare_ns)
+    result["finer_occupancy"] = finer_occupancy(volume, tf, int(vgpu.skip_blocks.block))
     for mode in MODES:
         print(mode, result["modes"][mode]["production"]["raycast_ms"], result["modes"][mode]["derived"],
               file=sys.stderr, flush=True)
