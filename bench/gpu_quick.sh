@@ -69,6 +69,9 @@ if [ "$MODE" = gpu ]; then
   for vendor in /usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json /usr/share/glvnd/egl_vendor.d/10_nvidia.json; do
     if [ -f "$vendor" ]; then export __EGL_VENDOR_LIBRARY_FILENAMES=$vendor; break; fi
   done
+  # the vendor library (libEGL_nvidia.so.0) where the driver's folder is mounted; another EGL
+  # device than the first: GLCONTEXT_DEVICE_INDEX=N (glcontext reads it)
+  [ -d /usr/local/nvidia/lib64 ] && export LD_LIBRARY_PATH=/usr/local/nvidia/lib64${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$WORK/card.txt" 2>&1 || true
   echo "card: $(cat "$WORK/card.txt")"
 fi
