@@ -46,10 +46,12 @@ class GradientPass:
 
 
 class RaycastPass:
-    def __init__(self, programs: ProgramCache, local_size: tuple[int, int] = (8, 8), band_rows: int = 64):
+    def __init__(self, programs: ProgramCache, local_size: tuple[int, int] = (8, 8), band_rows: int = 64,
+                 exact_shadows: bool = False):
         self.programs = programs
         self.local_size = tuple(int(v) for v in local_size)
         self.band_rows = int(band_rows)
+        self.exact_shadows = exact_shadows  # reference renders: see Renderer(exact_shadows=)
         self._targets: dict[tuple[int, int], moderngl.Texture] = {}
 
     def target(self, width: int, height: int) -> moderngl.Texture:
@@ -70,6 +72,8 @@ class RaycastPass:
                    "JITTER": int(bool(request.jitter))}
         if illumination is not None:
             defines.update(illumination.defines())
+            if self.exact_shadows and "HAS_SHADOW" in defines:
+                defines["SHADOW_EXACT"] = 1
         if prelit is not None:
             defines["PRELIT"] = 1
         elif baked is not None:
@@ -130,6 +134,11 @@ class RaycastPass:
             # every per-frame intensity is the uniform u_<field> (shaders/include/shading.glsl)
             **{f"u_{f.name}": float(getattr(request.shading, f.name)) for f in fields(Shading)},
         }
+        if self.exact_shadows:
+            values["u_shadow_light_mm"] = values["u_light_world"]
+            # half the finest voxel spacing: enough for the reference (a much finer step, 0.125 mm,
+            # made llvmpipe drop whole tiles of samples on the CT head, cause not found)
+            values["u_shadow_step_mm"] = 0.5 * float(vgpu.spacing.min())
         for name, value in values.items():
             set_uniform(prog, name, value)
         target = self.target(w, h)

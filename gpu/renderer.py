@@ -64,17 +64,21 @@ class _Stats:
 
 class Renderer:
     """`config` (voxlight.config.RendererConfig) sets it up; keyword `overrides` replace
-    fields of it (e.g. Renderer(memory_budget_bytes=1 << 30) in tests and benchmarks)."""
+    fields of it (e.g. Renderer(memory_budget_bytes=1 << 30) in tests and benchmarks).
+    `exact_shadows`: march the direct light to the light source per sample instead of reading
+    the shadow volume (the reference renders of bench/quality.py; far too slow for interactive
+    frames, and baked illumination is not used with it)."""
 
     def __init__(self, config: RendererConfig | None = None, *, ctx: moderngl.Context | None = None,
-                 **overrides):
+                 exact_shadows: bool = False, **overrides):
         config = config or RendererConfig()
         self.config = config = replace(config, **overrides) if overrides else config
         self.ctx = ctx or create_context(config.gl_backend, config.egl_device)
         self.illumination_voxels = config.illumination_voxels or default_illumination_voxels(self.ctx)
         self._own_ctx = ctx is None
         self.programs = ProgramCache(self.ctx)
-        self.raycaster = RaycastPass(self.programs, config.raycast_local_size, config.dispatch_band_rows)
+        self.raycaster = RaycastPass(self.programs, config.raycast_local_size, config.dispatch_band_rows,
+                                     exact_shadows)
         self.gradients = GradientPass(self.programs)
         self.memory_budget = int(config.memory_budget_bytes)
         self._volumes: OrderedDict[str, _Resident] = OrderedDict()
@@ -83,7 +87,7 @@ class Renderer:
         self._recent_look = None  # (mode, shading) of that frame: what a converged state is baked for
         self._illumination = None
         self._baked = None  # CombinedIllumination, created with the illumination cache
-        self.bake_illumination = config.bake_illumination
+        self.bake_illumination = config.bake_illumination and not exact_shadows
 
     # --- volumes --------------------------------------------------------
     def add_volume(self, key: str, volume: Volume) -> None:

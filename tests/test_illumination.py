@@ -408,6 +408,49 @@ class Probe:
         pass
 
 
+def test_exact_shadow_of_the_reference_renderer_matches_numpy(env):
+    """Renderer(exact_shadows=True) (bench/quality.py's reference) marches the direct light from
+    each point to the box with the TF post-classified per sample: numpy does the same."""
+    ctx, programs, make = env
+    vg = make(blob_volume(24), spacing=(1.0, 1.0, 1.5))
+    field = Field(vg, TF)
+    light = unit([0.3, -0.5, 0.8])
+    cache = IlluminationCache(ctx, programs, 1 << 30)
+    st = cache.state(vg, TF, IlluminationParams(shadow_size=16), light, frozenset({"shadow"}))
+    st.converge()
+    prog = programs.compute("illum_probe.comp", {**st.defines(), "SHADOW_EXACT": 1})
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0.05, 0.95, (300, 3))
+    pts4 = np.zeros((len(pts), 4), np.float32)
+    pts4[:, :3] = pts
+    pbuf, vbuf = ctx.buffer(pts4.tobytes()), ctx.buffer(reserve=len(pts) * 32)
+    pbuf.bind_to_storage_buffer(2)
+    vbuf.bind_to_storage_buffer(3)
+    unit_ = st.bind(prog, 2)
+    vg.texture.use(0)
+    vg.tf_textures(TF).lookup.use(1)
+    for name, value in (("u_volume", 0), ("u_tf", 1), ("u_count", len(pts)), ("u_shadow_step_mm", 0.5),
+                        ("u_shadow_light_mm", tuple(light)), ("u_extent_mm", tuple(vg.extent_mm))):
+        passes.set_uniform(prog, name, value)
+    assert unit_ > 2
+    prog.run(-(-len(pts) // 64))
+    ctx.memory_barrier()
+    got = np.frombuffer(vbuf.read(), np.float32).reshape(len(pts), 8)[:, 3]
+    pbuf.release()
+    vbuf.release()
+    cache.clear()
+    length = ref.exit_distance(field, pts, light)
+    n = np.ceil(length / 0.5 - 1e-9).astype(np.int64)
+    dt = length / np.maximum(n, 1)
+    tau = np.zeros(len(pts))
+    for k in range(int(n.max())):
+        q = pts + ((k + 0.5) * dt)[:, None] * light / field.extent
+        tau += np.where(k < n, field.tf(field.value(q))[..., 3], 0.0) * dt
+    want = np.exp(-tau)
+    assert want.min() < 0.3 and want.max() > 0.9
+    assert np.abs(got - want).max() < 2e-3
+
+
 def corner_volume(n=40):
     """Tissue in one corner only, so most 8^3 blocks are empty."""
     data = np.zeros((n, n, n), np.float32)
