@@ -191,7 +191,7 @@ void main() {
 #endif
         float t = t0 + (k + offset) * step;
         vec3 p_tex;
-        float prev_value = sample_value(origin_tex + (t - step) * dir_tex);
+        vec2 prev = value_and_light(origin_tex + (t - step) * dir_tex);
         bool was_skipping = false;
         float t_block_end = -1.0;  // the occupancy is looked up once per block entered
         COUNT(counts_span, 2, max(0.0, (t1 - t) / step + 1.0));
@@ -216,7 +216,7 @@ void main() {
                 t_block_end = t_exit;
             }
             if (was_skipping) {
-                prev_value = sample_value(origin_tex + (t - step) * dir_tex);
+                prev = value_and_light(origin_tex + (t - step) * dir_tex);
                 was_skipping = false;
             }
 #endif
@@ -224,10 +224,15 @@ void main() {
             vec2 here = value_and_light(p_tex);
             float value = here.x;
 #if COMPOSITE == 0
-            vec4 seg = classify(prev_value, value, step);
+            vec4 seg = classify(prev.x, value, step);
             if (seg.a > 0.0) {
                 COUNT(counts_span, 0, 1);
-                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_tex, half_dir, sample_light(p_tex, here.y)), seg.a);
+                // Shaded at the segment's midpoint (the pre-lit light: the mean of its ends), not
+                // at its back end: the light falls steeply into dense tissue, and the back end
+                // made every picture darker the coarser the step (midpoint rule, O(step^2)).
+                vec3 p_mid = p_tex - (0.5 * step) * dir_tex;
+                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_mid, half_dir,
+                                                  sample_light(p_mid, 0.5 * (prev.y + here.y))), seg.a);
                 if (acc.a >= OPAQUE) { COUNT(counts_span, 3, 1); break; }
             }
 #elif COMPOSITE == 1
@@ -236,7 +241,7 @@ void main() {
             acc_value += value;
 #endif
             n_samples += 1;
-            prev_value = value;
+            prev = here;
             k += 1.0;
             t = t0 + (k + offset) * step;
         }
