@@ -141,6 +141,19 @@ def shadow_bench(ctx, programs, vgpu, tf, sizes, brute_max, seg_lengths, step, r
                 entry.update(max_abs_error=round(float(err.max()), 4), mean_abs_error=round(float(err.mean()), 5),
                              speedup_vs_brute=round(row["brute_ms"] / (t_local + t_global), 2))
             row["piecewise"].append(entry)
+        # the slice sweep (the cache's default): one fetch of the slice before and the extinction
+        # along one slice's path per cell
+        passes.shadow_sweep(programs, vgpu, tf, grid, sh, LIGHT, step)
+        ctx.finish()
+        t0 = time.perf_counter()
+        passes.shadow_sweep(programs, vgpu, tf, grid, sh, LIGHT, step)
+        ctx.finish()
+        entry = {"total_ms": ms(t0)}
+        if brute is not None:
+            err = np.abs(passes.read_field(sh) - brute)
+            entry.update(max_abs_error=round(float(err.max()), 4), mean_abs_error=round(float(err.mean()), 5),
+                         speedup_vs_brute=round(row["brute_ms"] / entry["total_ms"], 2))
+        row["sweep"] = entry
         for o in (seg_tex, sh, grid):
             o.release()
         out[str(size)] = row
@@ -186,9 +199,8 @@ def illumination_bench(ctx, programs, name, volume, tf, args, rate, measure, bru
             sc_curve.append([i + 1, round(sc_t, 1)])
             if full_convergence:
                 frames_sc.append(passes.read_field(st.scatter_texture))
-        if "shadow_local" in comp:
-            res["shadow64_in_cache_ms"] = {"local": round(comp["shadow_local"], 2),
-                                           "global": round(comp["shadow_global"], 2)}
+        if "shadow_sweep" in comp:
+            res["shadow64_in_cache_ms"] = {"sweep": round(comp["shadow_sweep"], 2)}
     lao_ms = lao_curve[0][1]
     per_dir = [b[1] - a[1] for a, b in zip([[0, 0.0]] + lao_curve[:-1], lao_curve)]
     per_dir_ms = float(np.median(per_dir))

@@ -186,6 +186,57 @@ def shadow_composite(field: Field, p: np.ndarray, seg_grid: np.ndarray, light: n
     return np.exp(-tau)
 
 
+def bilinear(img: np.ndarray, uv: np.ndarray, border: float | None = None) -> np.ndarray:
+    """Sample img[b, a] at uv (..., 2) = (a, b), texel centres at (i + 0.5) / n: clamp to edge, or
+    with `border` the value of every texel outside the image."""
+    if border is not None:
+        img = np.pad(img, 1, constant_values=border)
+        uv = (np.asarray(uv, np.float64) * (np.array(img.shape[::-1]) - 2) + 1) / np.array(img.shape[::-1])
+    nb, na = img.shape
+    u = np.asarray(uv, np.float64) * np.array([na, nb], np.float64) - 0.5
+    i0 = np.floor(u).astype(np.int64)
+    f = u - i0
+    out = 0.0
+    for db in (0, 1):
+        for da in (0, 1):
+            ia = np.clip(i0[..., 0] + da, 0, na - 1)
+            ib = np.clip(i0[..., 1] + db, 0, nb - 1)
+            w = (f[..., 0] if da else 1 - f[..., 0]) * (f[..., 1] if db else 1 - f[..., 1])
+            out = out + w * img[ib, ia]
+    return out
+
+
+def shadow_sweep(field: Field, dims, light: np.ndarray, step: float) -> np.ndarray:
+    """The slice sweep of shaders/shadow_sweep.comp: slices across `axis` from the light's side,
+    T(x) = T~(x + L l) exp(-optical depth of [x, x + L l]), T~ bilinear in the slice before with
+    1 outside it and at its faces (1 before the first slice), L the path from one slice to the next."""
+    from voxlight.gpu.illumination.passes import sweep_axis
+
+    light = np.asarray(light, np.float64)
+    axis, length = sweep_axis(dims, field.extent, light)
+    n = samples(length, step)
+    pts = grid_points(dims)  # (z, y, x, 3)
+    np_axis = 2 - axis  # array axis of the sweep
+    out = np.zeros(pts.shape[:-1])
+    order = range(dims[axis] - 1, -1, -1) if light[axis] > 0 else range(dims[axis])
+    a, b = [k for k in range(3) if k != axis]
+    prev = None
+    for s in order:
+        x = np.take(pts, s, axis=np_axis)  # (.., .., 3) with the remaining array axes (b, a)
+        q = x + light * length / field.extent
+        n_ab = np.array([dims[a], dims[b]], np.float64)
+        c = q[..., [a, b]] * n_ab  # stretched between a face and the first cell centres: 1 at the face
+        c = np.where(c < 0.5, 2 * c - 0.5, c)
+        c = np.where(c > n_ab - 0.5, 2 * c - n_ab + 0.5, c)
+        t_prev = np.ones(x.shape[:-1]) if prev is None else bilinear(prev, c / n_ab, border=1.0)
+        t = t_prev * np.exp(-optical_depth(field, x, light, length, n))
+        idx = [slice(None)] * 3
+        idx[np_axis] = s
+        out[tuple(idx)] = t
+        prev = t
+    return out
+
+
 def scatter(field: Field, p: np.ndarray, shadow_grid: np.ndarray, light: np.ndarray, directions: int,
             g: float, radius: float, step: float | None = None, count: int | None = None) -> np.ndarray:
     step = step or field.step

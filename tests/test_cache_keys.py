@@ -26,7 +26,7 @@ def test_keys_are_frozen_and_round_every_float_alike():
     assert k == LAOKey("v", "tf", 32, 4.0, False, 0.0, "boundary", 0.0, 0.5, 0.5) and k.radius_mm == 4.0
     with pytest.raises(dataclasses.FrozenInstanceError):
         k.radius_mm = 5.0
-    s = ShadowKey("v", "tf", (8, 8, 8), 10.0, (0.123456789, 0.5, 0.6), 0.5)
+    s = ShadowKey("v", "tf", (8, 8, 8), "sweep", 10.0, (0.123456789, 0.5, 0.6), 0.5)
     assert s.light == (0.1235, 0.5, 0.6), "the light direction is rounded to 1e-4"
     assert BakedKey("v", (k,), 3, "lao", (0.1 + 0.2, 1.0)).intensities == (0.3, 1.0)
 
@@ -47,7 +47,12 @@ def test_a_part_is_keyed_by_what_it_depends_on_only():
 def test_geometry_defaults_follow_the_volume():
     a = plan()
     assert a.radius_mm == 8 * 0.5 and a.step_mm == 0.5 and a.offset_mm == 0.5
-    assert a.lao.radius_mm == 4.0 and a.shadow.dims == (51, 38, 64), "64 along the longest axis (z: 25 mm)"
+    assert a.lao.radius_mm == 4.0 and a.shadow.dims == (40, 30, 20), "the volume's own grid by default"
+    assert plan(shadow_size=64).shadow.dims == (51, 38, 64), "64 along the longest axis (z: 25 mm)"
+    capped = plan_state("v", VOL, "tf", IlluminationParams(), LIGHT, frozenset({"shadow"}),
+                        dataclasses.replace(CONFIG, shadow_max_cells=3000))
+    assert np.prod(capped.shadow.dims) <= 3000 and capped.shadow.dims[0] > capped.shadow.dims[2], "in proportion"
+    assert plan(shadow_size=64).shadow.method == "sweep"
     with pytest.raises(ValueError, match="needs"):
         plan(needs=("fog",))
 

@@ -1,5 +1,5 @@
-"""Illumination passes (LAO, shadow volume by local piecewise integration,
-first-order scattering), the block atlas and the illumination cache, each
+"""Illumination passes (LAO, shadow volume by a slice sweep and by local piecewise
+integration, first-order scattering), the block atlas and the illumination cache, each
 against a numpy reference of the same integral (tests/illum_reference.py)."""
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def dense_lao(ctx, programs, vg, tf, directions, radius, count=None, emission=Fa
     return out
 
 
-def dense_shadow(ctx, programs, vg, tf, light, dims, seg_mm=None, brute=False, step=None):
+def dense_shadow(ctx, programs, vg, tf, light, dims, seg_mm=None, brute=False, step=None, sweep=False):
     step = step or float(np.min(vg.spacing))
     grid = dense_layout(ctx, dims)
     shadow = grid.texture(ctx, 1, "f2")
@@ -89,6 +89,9 @@ def dense_shadow(ctx, programs, vg, tf, light, dims, seg_mm=None, brute=False, s
     seg_mm = seg_mm or default_segment_mm(vg.extent_mm, step)
     if brute:
         passes.shadow_brute(programs, vg, tf, grid, shadow, light, step)
+        segs = None
+    elif sweep:
+        passes.shadow_sweep(programs, vg, tf, grid, shadow, light, step)
         segs = None
     else:
         passes.shadow_segments(programs, vg, tf, grid, seg, light, seg_mm, step)
@@ -223,6 +226,39 @@ def test_shadow_passes_match_numpy(env, light):
     assert np.abs(got - brute).mean() < 0.015
 
 
+@pytest.mark.parametrize("light", LIGHTS + [unit([0.1, 0.9, 0.3])], ids=["oblique", "side", "axis", "y"])
+def test_shadow_sweep_matches_numpy(env, light):
+    ctx, programs, make = env
+    vg = make(blob_volume(24), spacing=(1.0, 1.0, 1.5))
+    field = Field(vg, TF)
+    for dims in ((16, 16, 20), tuple(vg.shape)):
+        got, _ = dense_shadow(ctx, programs, vg, TF, light, dims, sweep=True)
+        want = ref.shadow_sweep(field, dims, light, field.step)
+        assert np.abs(got - want).max() < 3e-3, dims
+    # at the volume's resolution the sweep is close to brute force: the bilinear resampling
+    # from slice to slice blurs the blob's penumbrae, more the farther they are from the blob
+    brute, _ = dense_shadow(ctx, programs, vg, TF, light, dims, brute=True)
+    assert brute.min() < 0.2
+    assert np.abs(got - brute).mean() < 0.02
+
+
+def test_shadow_sweep_of_a_uniform_medium(env):
+    ctx, programs, make = env
+    sigma = 0.05
+    tf = tf_sigma([(0, 1, 1, 1, sigma), (1000, 1, 1, 1, sigma)])
+    vg = make(np.full((20, 24, 16), 100, np.float32), spacing=(1.0, 1.2, 2.0))
+    field = Field(vg, tf)
+    for light in (unit([0.4, -0.3, 0.85]), unit([-0.9, 0.2, 0.1])):
+        for dims in ((12, 12, 12), (16, 24, 20)):
+            got, _ = dense_shadow(ctx, programs, vg, tf, light, dims, sweep=True)
+            want = np.exp(-sigma * ref.exit_distance(field, grid_points(dims), light))
+            err = np.abs(got - want)
+            # The half cell between a side face the light leaves through and the first cell
+            # centres is interpolated from the face (1) to the edge cells: right for a steep exit,
+            # too bright for a grazing one (the second light leaves the top face at 6 degrees).
+            assert want.min() < 0.5 and err.max() < 0.25 and err.mean() < 0.015, (light, dims)
+
+
 def test_uniform_medium_transmittance_is_exp_sigma_d(env):
     ctx, programs, make = env
     sigma = 0.05
@@ -280,11 +316,19 @@ def test_opaque_plate_casts_geometric_shadow(env, light):
     dims = (32, 32, 32)
     piece, _ = dense_shadow(ctx, programs, vg, tf, light, dims)
     brute, _ = dense_shadow(ctx, programs, vg, tf, light, dims, brute=True)
+    swept, _ = dense_shadow(ctx, programs, vg, tf, light, dims, sweep=True)
     cls = in_plate_shadow(grid_points(dims) * 32, light)
     assert (cls == 1).sum() > 200 and (cls == -1).sum() > 200
     for t in (piece, brute):
         assert t[cls == 1].max() < 0.02
         assert t[cls == -1].min() > 0.98
+    # The sweep's slice-to-slice resampling widens the penumbra with the distance below the
+    # plate (about 2 voxels at 18 slices for an oblique light): the same holds 3.5 voxels from
+    # the geometric edge.
+    cls = in_plate_shadow(grid_points(dims) * 32, light, m=3.5)
+    assert (cls == 1).sum() > 200 and (cls == -1).sum() > 200
+    assert swept[cls == 1].max() < 0.03
+    assert swept[cls == -1].min() > 0.95
 
 
 def test_shadow_moves_with_the_light(env):
@@ -358,6 +402,41 @@ def test_scatter_matches_numpy(env, g):
         o.release()
     assert np.abs(got - want).max() < 3e-3
     assert want.min() < 0.5 < want.max()
+
+
+def test_shadow_refines_from_a_quick_grid_to_the_full_one(env):
+    """With a time budget the first step sweeps a coarse grid (frames right after a light change
+    stay quick) and later steps sweep the full grid a few slices at a time; the result is the
+    one-go sweep.  Without a budget the full grid is swept in one step."""
+    from voxlight.cache_keys import capped_shadow_dims
+    from voxlight.gpu.illumination.cache import QUICK_SHADOW_EDGE
+
+    ctx, programs, make = env
+    vg = make(blob_volume(32).repeat(4, axis=1).repeat(4, axis=2).repeat(2, axis=0))
+    assert tuple(vg.shape) == (128, 128, 64)
+    cache = IlluminationCache(ctx, programs, 1 << 30)
+    light = unit([0.3, -0.5, 0.8])
+    full = capped_shadow_dims(vg.shape, vg.extent_mm, 1.0, cache.config.shadow_max_cells)
+    assert full == (128, 128, 64)
+    quick = cache.quick_shadow_dims(vg, full)
+    assert quick is not None and max(quick) == QUICK_SHADOW_EDGE
+    st = cache.state(vg, TF, IlluminationParams(shadow_size=1.0), light, frozenset({"shadow"}))
+    st.refine(budget_ms=1.0)
+    assert not st.converged
+    assert st.shadow_texture.size == quick
+    steps = 1
+    while not st.converged:
+        st.refine(budget_ms=1.0)
+        steps += 1
+        assert steps < 200
+    assert steps > 2 and st.shadow_texture.size == full
+    got = passes.read_field(st.shadow_texture)
+    want, _ = dense_shadow(ctx, programs, vg, TF, light, full, sweep=True)
+    assert np.array_equal(got, want)
+    other = cache.state(vg, TF, IlluminationParams(shadow_size=1.0), unit([-0.3, 0.5, 0.8]), frozenset({"shadow"}))
+    other.refine()
+    assert other.converged and other.shadow_texture.size == full
+    cache.clear()
 
 
 def test_scatter_in_transparent_neighbourhood_equals_shadow(env):

@@ -57,7 +57,7 @@ def test_ct_head_illumination_modes_match_references(mode, loaded, renderer):
     tf = preset("CT-Bone")
     req = RenderRequest(tf=tf, mode=mode, width=128, height=128, camera=Camera(azimuth=20, zoom=1.4), seed=1,
                         light_azimuth=60, light_elevation=40, converge=True,
-                        illumination=IlluminationParams(lao_directions=8, scatter_directions=4, shadow_size=48))
+                        illumination=IlluminationParams(lao_directions=8, scatter_directions=4))
     frame = renderer.render(loaded[rel], req)
     assert frame.refinement.converged
     assert frame.rgba[..., :3].mean() > 8, "the head must be visible"

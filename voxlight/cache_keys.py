@@ -70,6 +70,7 @@ class LAOKey(CacheKey):
 @dataclass(frozen=True)
 class ShadowKey(CacheKey):
     dims: tuple[int, int, int]
+    method: str
     segment_mm: float
     light: tuple[float, float, float] = field(metadata={"decimals": LIGHT_DECIMALS})
     step_mm: float
@@ -114,10 +115,21 @@ class IlluminationConfig:
     lao_offset_voxels: float = 1.0
     """LAO rays start this many voxels out (Hernell et al.'s initial offset): otherwise a
     surface voxel occludes itself and dense tissue turns black."""
+    shadow_method: str = "sweep"
+    """How the shadow volume is built: "sweep" (one fetch of the slice before and the
+    extinction along one slice's path per cell, so the grid can have the volume's resolution)
+    or "piecewise" (Hernell et al.'s local piecewise integration; gpu/illumination/passes.py)."""
+    shadow_max_cells: int = 1 << 23
+    """Shadow grids are capped at this many cells (the CT head's 7.4 M voxels fit at full
+    resolution; a 512^3 volume gets a 203^3 grid: 16 MB, about 0.3 s to sweep on llvmpipe)."""
 
     def __post_init__(self) -> None:
         if self.lao_contribution not in ("boundary", "uniform"):
             raise ValueError("lao_contribution must be 'boundary' or 'uniform'")
+        if self.shadow_method not in ("sweep", "piecewise"):
+            raise ValueError("shadow_method must be 'sweep' or 'piecewise'")
+        if self.shadow_max_cells < 1:
+            raise ValueError("shadow_max_cells must be positive")
 
 
 def shadow_grid_dims(volume_dims, extent_mm, size) -> tuple[int, int, int]:
@@ -133,6 +145,16 @@ def shadow_grid_dims(volume_dims, extent_mm, size) -> tuple[int, int, int]:
     else:
         out = np.maximum(1, np.rint(ext / ext.max() * size))
     return tuple(int(v) for v in out)
+
+
+def capped_shadow_dims(volume_dims, extent_mm, size, max_cells: int) -> tuple[int, int, int]:
+    """shadow_grid_dims scaled down, in proportion, to at most max_cells cells."""
+    dims = shadow_grid_dims(volume_dims, extent_mm, size)
+    cells = float(np.prod(dims))
+    if cells > max_cells:
+        scale = (max_cells / cells) ** (1.0 / 3.0)
+        dims = tuple(max(1, int(d * scale)) for d in dims)
+    return dims
 
 
 def default_segment_mm(extent_mm, step_mm: float) -> float:
@@ -192,8 +214,8 @@ def plan_state(volume_key: Hashable, volume, tf_key: str, params, light_dir, nee
                      float(params.emission_strength) if emission else 0.0, config.lao_contribution,
                      float(config.emission_threshold) if emission else 0.0, step, offset)
     if needs & {"shadow", "scatter"}:
-        dims = shadow_grid_dims(volume.shape, extent, params.shadow_size)
-        shadow = ShadowKey(v, tf, dims, segment, tuple(float(c) for c in light), step)
+        dims = capped_shadow_dims(volume.shape, extent, params.shadow_size, config.shadow_max_cells)
+        shadow = ShadowKey(v, tf, dims, config.shadow_method, segment, tuple(float(c) for c in light), step)
     if "scatter" in needs:
         scatter = ScatterKey(v, tf, int(params.scatter_directions), float(params.anisotropy), radius, step, shadow)
     return StatePlan(layout, lao, shadow, scatter, step, radius, offset, segment, light)

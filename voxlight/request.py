@@ -63,8 +63,10 @@ class IlluminationParams:
     lao_directions: int = param(32, "LAO directions (converged after all of them)", ge=1, le=256)
     lao_radius_mm: float | None = param(None, "LAO sphere radius in mm (default: 8 voxels of the finest "
                                               "spacing)", gt=0, le=500, cli=("--lao-radius",))
-    shadow_size: int | float = param(64, "shadow volume edge in voxels (32..256) or a fraction of the "
-                                         "volume (<= 1)", gt=0, le=512, front=64.0, parse=parse_shadow_size)
+    shadow_size: int | float = param(1.0, "shadow volume edge in voxels (32..256) or a fraction of the "
+                                          "volume's grid (<= 1; default: the volume's own resolution, capped "
+                                          "for very large volumes: a coarser grid shades dense bone with "
+                                          "rings)", gt=0, le=512, front=1.0, parse=parse_shadow_size)
     segment_length_mm: float | None = param(None, "local piecewise integration segment in mm (default: about "
                                                   "the square root of the path length)", gt=0, le=1000,
                                             cli=("--segment-length",))

@@ -31,12 +31,15 @@ from dataclasses import replace
 import moderngl
 import numpy as np
 
-from ...cache_keys import CacheKey, IlluminationConfig, LAOKey, ScatterKey, ShadowKey, StatePlan, plan_state
+from ...cache_keys import (CacheKey, IlluminationConfig, LAOKey, ScatterKey, ShadowKey, StatePlan, plan_state,
+                           shadow_grid_dims)
 from ...request import IlluminationParams, RefinementState
 from ..shaderlib import ProgramCache, set_uniform
 from . import passes
 from .layout import Layout, atlas_layout, dense_layout
 from .sphere import direction_set, henyey_greenstein
+
+QUICK_SHADOW_EDGE = 64  # the coarse grid that stands in while a finer one is swept
 
 
 class StateEvicted(RuntimeError):
@@ -123,15 +126,55 @@ class _ScatterEntry(_Progressive):
 
 
 class _ShadowEntry(_Entry):
+    """The shadow volume of one light direction (`grid`, `tex`).  Swept in one step without a
+    time budget; with one, the first step sweeps a coarse `quick` grid (a few ms) that stands
+    in while later steps sweep the full grid a budget's worth of slices at a time."""
+
     kind = "shadow"
 
     def __init__(self, key, deps=()):
         super().__init__(key, deps)
-        self.built = False
+        self.built = False  # `tex` is complete
+        self.steps = 0
+        self.quick: tuple[Layout, moderngl.Texture3D] | None = None
+        self.sweep: passes.ShadowSweep | None = None
+        self.ms_per_slice: float | None = None
         self.build_ms: dict[str, float] = {}
 
     def refinement(self) -> tuple[int, int]:
-        return int(self.built), 1  # one unit: the whole shadow volume is built in one step
+        # one unit: the whole shadow volume (a sweep with a time budget may take several steps)
+        return int(self.built), 1
+
+    def lookup(self) -> tuple[moderngl.Texture3D, tuple[int, int, int]] | None:
+        """The shadow texture the frame reads now and its grid: the full one once complete,
+        else the quick one (None before the first step)."""
+        if self.built:
+            return self.tex, self.dims
+        if self.quick is not None:
+            return self.quick[1], self.quick[0].dims
+        return None
+
+    @property
+    def nbytes(self) -> int:
+        return super().nbytes + (self.sweep.nbytes if self.sweep is not None else 0)
+
+    def drop_progress(self) -> None:
+        """Free what only the sweep in progress needs (the quick grid, the slice textures)."""
+        if self.sweep is not None:
+            self.sweep.release()
+            self.sweep = None
+        if self.quick is not None:
+            for obj in self.quick:
+                self._objects.remove(obj)
+                obj.release()
+            self.quick = None
+
+    def release(self):
+        if self.sweep is not None:
+            self.sweep.release()
+            self.sweep = None
+        self.quick = None
+        super().release()
 
 
 class IlluminationCache:
@@ -160,6 +203,25 @@ class IlluminationCache:
     @property
     def lao_offset_voxels(self) -> float:
         return self.config.lao_offset_voxels
+
+    @property
+    def shadow_method(self) -> str:
+        return self.config.shadow_method
+
+    def quick_shadow_dims(self, vgpu, dims) -> tuple[int, int, int] | None:
+        """The coarse grid swept first while `dims` is swept over several steps (None when
+        `dims` is hardly larger)."""
+        quick = shadow_grid_dims(vgpu.shape, vgpu.extent_mm, QUICK_SHADOW_EDGE)
+        return quick if np.prod(dims) > 4 * np.prod(quick) else None
+
+    def shadow_bias_mm(self, vgpu, dims) -> float:
+        """How far the shadow lookup moves towards the light on a grid of `dims`: shadow_bias_cells
+        of its cells less the volume's own voxel.  A grid coarser than the volume darkens a
+        surface with the cell it shares with the material behind it (shadow acne); one at the
+        volume's resolution needs no bias."""
+        cell = float(np.linalg.norm(np.asarray(vgpu.extent_mm, np.float64) / np.asarray(dims, np.float64)))
+        voxel = float(np.linalg.norm(vgpu.spacing))
+        return self.shadow_bias_cells * max(0.0, cell - voxel) / math.sqrt(3.0)
 
     # ------------------------------------------------------------ lookup
     def state(self, vgpu, tf, params: IlluminationParams, light_dir: np.ndarray,
@@ -330,12 +392,12 @@ class IlluminationState:
         timings: dict[str, float] = {}
         sh = self._shadow
         if sh is not None and not sh.built:
-            self._build_shadow(timings)
+            self._shadow_step(timings, budget_ms)
         sc = self._scatter
         if sc is not None and not sc.converged:
             t0 = time.perf_counter()
             n = min(sc.per_step, sc.total_dirs - sc.done)
-            passes.scatter(self.cache.programs, self.vgpu, self.tf, sc.layout, sc.tex, sc.shadow.tex, sc.dirs,
+            passes.scatter(self.cache.programs, self.vgpu, self.tf, sc.layout, sc.tex, sc.shadow.lookup()[0], sc.dirs,
                            sc.done, n, sc.cum[sc.done], sc.cum[sc.done + n], sc.radius_mm, sc.step_mm)
             ctx.finish()
             ms = (time.perf_counter() - t0) * 1e3
@@ -352,13 +414,55 @@ class IlluminationState:
         self.last_timings_ms = timings
         return self.refinement
 
-    def _build_shadow(self, timings) -> None:
+    def _shadow_step(self, timings, budget_ms: float | None) -> None:
+        sh = self._shadow
+        ctx, progs, cache = self.cache.ctx, self.cache.programs, self.cache
+        t0 = time.perf_counter()
+        sh.steps += 1
+        if cache.shadow_method == "piecewise":
+            self._build_piecewise(timings)
+            return
+        if sh.sweep is None:
+            quick_dims = cache.quick_shadow_dims(self.vgpu, sh.dims)
+            if budget_ms is None or quick_dims is None:  # the whole grid now
+                passes.shadow_sweep(progs, self.vgpu, self.tf, sh.grid, sh.tex, sh.light, sh.step_mm)
+                ctx.finish()
+                sh.built = True
+                sh.build_ms = {"shadow_sweep": (time.perf_counter() - t0) * 1e3}
+                timings.update(sh.build_ms)
+                return
+            # A coarse grid first (a few ms): frames right after a light change stay quick.
+            grid = sh.own(dense_layout(ctx, quick_dims))
+            tex = sh.own(grid.texture(ctx, 1, "f2"))
+            passes.shadow_sweep(progs, self.vgpu, self.tf, grid, tex, sh.light, sh.step_mm)
+            ctx.finish()
+            sh.quick = (grid, tex)
+            sh.sweep = passes.ShadowSweep(progs, self.vgpu, self.tf, sh.grid, sh.tex, sh.light, sh.step_mm)
+            ms = (time.perf_counter() - t0) * 1e3
+            # the full grid's slices cost about what its cells cost at the quick grid's rate
+            sh.ms_per_slice = ms * sh.sweep.items / float(np.prod(quick_dims))
+            sh.build_ms = {"shadow_quick": ms}
+            timings["shadow_quick"] = ms
+            return
+        n = max(1, int(budget_ms // sh.ms_per_slice)) if budget_ms is not None else None
+        sh.sweep.run(n)
+        ctx.finish()
+        ms = (time.perf_counter() - t0) * 1e3
+        sh.ms_per_slice = ms / max(1, n if n is not None else sh.sweep.total)
+        sh.build_ms["shadow_sweep"] = sh.build_ms.get("shadow_sweep", 0.0) + ms
+        timings["shadow_sweep"] = ms
+        if sh.sweep.done:
+            sh.built = True
+            sh.drop_progress()
+
+    def _build_piecewise(self, timings) -> None:
         sh = self._shadow
         ctx, progs = self.cache.ctx, self.cache.programs
         seg_tex = sh.grid.texture(ctx, 1, "f4")
         try:
             t0 = time.perf_counter()
-            passes.shadow_segments(progs, self.vgpu, self.tf, sh.grid, seg_tex, sh.light, sh.segment_mm, sh.step_mm)
+            passes.shadow_segments(progs, self.vgpu, self.tf, sh.grid, seg_tex, sh.light, sh.segment_mm,
+                                   sh.step_mm)
             ctx.finish()
             t1 = time.perf_counter()
             passes.shadow_composite(progs, self.vgpu, sh.grid, seg_tex, sh.tex, sh.light, sh.segment_mm)
@@ -444,10 +548,10 @@ class IlluminationState:
             unit += 1
         if self._shadow is not None:
             sh = self._shadow
-            sh.tex.use(unit)
+            tex, dims = sh.lookup()
+            tex.use(unit)
             set_u(program, "u_shadow_volume", unit)
-            cell_mm = np.asarray(self.vgpu.extent_mm, np.float64) / np.asarray(sh.dims, np.float64)
-            offset_mm = sh.light * self.cache.shadow_bias_cells * float(np.linalg.norm(cell_mm)) / math.sqrt(3.0)
+            offset_mm = sh.light * self.cache.shadow_bias_mm(self.vgpu, dims)
             set_u(program, "u_shadow_offset_tex", tuple(float(v) for v in offset_mm / self.vgpu.extent_mm))
             unit += 1
         if self._scatter is not None:
@@ -467,7 +571,8 @@ class IlluminationState:
 
     @property
     def shadow_texture(self):
-        return self._shadow.tex if self._shadow else None
+        """The shadow texture frames read now (the quick grid's while the full one is swept)."""
+        return self._shadow.lookup()[0] if self._shadow and self._shadow.lookup() else None
 
     @property
     def scatter_texture(self):

@@ -252,6 +252,116 @@ def shadow_composite(programs: ProgramCache, vgpu, grid: Layout, seg_tex, shadow
     dispatch(prog, grid)
 
 
+SWEEP_MIN_SHARE = 0.5  # sweep across z (or y) while the light crosses at least half as many cells per mm along it
+
+
+def sweep_axis(dims, extent_mm, light: np.ndarray) -> tuple[int, float]:
+    """The sweep's axis (the light crosses the most grid cells per mm along it, so that the
+    lateral shift from one slice to the next is at most one cell) and the path length in mm
+    from one slice to the next."""
+    cells_per_mm = np.abs(np.asarray(light, np.float64)) * np.asarray(dims, np.float64) / np.asarray(extent_mm,
+                                                                                                   np.float64)
+    axis = int(np.argmax(cells_per_mm))
+    # Slices across the slowest memory axis (z, then y) keep each dispatch's texels together:
+    # several times faster on llvmpipe than slices across x.  The lateral shift may then
+    # reach two cells a slice, which the bilinear fetch follows.
+    for k in (2, 1):
+        if cells_per_mm[k] >= SWEEP_MIN_SHARE * cells_per_mm[axis]:
+            axis = k
+            break
+    return axis, 1.0 / float(cells_per_mm[axis])
+
+
+class ShadowSweep:
+    """A shadow volume being swept (shaders/shadow_sweep.comp), a few slices at a time: one
+    dispatch a slice of the grid, the slice nearest the light first; the extinction along each
+    cell's path to the next slice sampled at `step_mm` at most.  `run(n)` sweeps the next n
+    slices (all of them by default); `release()` frees the two slice textures it works with."""
+
+    def __init__(self, programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, light: np.ndarray,
+                 step_mm: float):
+        self.programs, self.vgpu, self.tf, self.tex = programs, vgpu, tf, shadow_tex
+        self.light = np.asarray(light, np.float64)
+        self.dims = tuple(int(d) for d in grid.dims)
+        self.axis, self.slice_mm = sweep_axis(self.dims, vgpu.extent_mm, self.light)
+        n = self.dims[self.axis]
+        self.order = list(range(n - 1, -1, -1) if self.light[self.axis] > 0 else range(n))
+        self.swept = 0
+        self.step_mm = float(step_mm)
+        a, b = [k for k in range(3) if k != self.axis]
+        self._slices = []
+        for _ in range(2):  # ping-pong: the slice swept last, the one being swept
+            t = programs.ctx.texture((self.dims[a], self.dims[b]), 1, dtype="f4")
+            self._slices.append(t)
+        # bilinear, border 1: the light is unobstructed beyond the box
+        self._sampler = programs.ctx.sampler(repeat_x=False, repeat_y=False, border_color=(1.0, 1.0, 1.0, 1.0),
+                                             filter=(moderngl.LINEAR, moderngl.LINEAR))
+        self.items = self.dims[a] * self.dims[b]
+
+    @property
+    def total(self) -> int:
+        return len(self.order)
+
+    @property
+    def remaining(self) -> int:
+        return self.total - self.swept
+
+    @property
+    def done(self) -> bool:
+        return self.swept >= self.total
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.width * t.height * 4 for t in self._slices)
+
+    def run(self, slices: int | None = None) -> int:
+        """Sweep the next `slices` slices (None: the rest); returns how many were swept."""
+        n = self.remaining if slices is None else max(0, min(int(slices), self.remaining))
+        if n == 0:
+            return 0
+        ctx = self.programs.ctx
+        prog = self.programs.compute("shadow_sweep.comp")
+        _bind_volume(prog, self.vgpu, self.tf, self.programs)
+        self.tex.bind_to_image(0, read=False, write=True)
+        set_uniform(prog, "u_prev", 2)
+        set_uniform(prog, "u_dims", self.dims)
+        set_uniform(prog, "u_axis", self.axis)
+        set_uniform(prog, "u_light", tuple(float(v) for v in self.light))
+        set_uniform(prog, "u_step_mm", self.slice_mm)
+        set_uniform(prog, "u_nsub", ray_samples(self.slice_mm, self.step_mm))
+        try:
+            for i in range(self.swept, self.swept + n):
+                self._sampler.texture = self._slices[i % 2]
+                self._sampler.use(2)
+                self._slices[(i + 1) % 2].bind_to_image(1, read=False, write=True)
+                set_uniform(prog, "u_slice", self.order[i])
+                set_uniform(prog, "u_first_slice", i == 0)
+                prog.run(-(-self.items // 64), 1, 1)
+                ctx.memory_barrier()
+        finally:
+            self._sampler.clear(2)  # later passes sample unit 2 with their textures' own settings
+        self.swept += n
+        return n
+
+    def release(self) -> None:
+        for t in self._slices:
+            t.release()
+        self._slices = []
+        if self._sampler is not None:
+            self._sampler.release()
+            self._sampler = None
+
+
+def shadow_sweep(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, light: np.ndarray,
+                 step_mm: float) -> None:
+    """The whole shadow volume by a slice sweep (ShadowSweep) in one go."""
+    sweep = ShadowSweep(programs, vgpu, tf, grid, shadow_tex, light, step_mm)
+    try:
+        sweep.run()
+    finally:
+        sweep.release()
+
+
 def shadow_brute(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, light: np.ndarray,
                  step_mm: float) -> None:
     prog = programs.compute("shadow_brute.comp")
