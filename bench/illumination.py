@@ -59,9 +59,9 @@ def memory(ctx, vgpu, tf) -> dict:
     occ = vgpu.blocks.occupancy(tf)
     out = {"blocks": int(occ.size), "non_empty_blocks": int(occ.sum()), "dense_cells": dense_cells}
     for name, budget in (("full", None), ("lod_1/8", dense_cells // 8)):
-        lod = vgpu.blocks.levels_of_detail(tf, budget)
-        lay = atlas_layout(ctx, vgpu.blocks.block, lod, vgpu.shape)
-        strides = {str(s): int((lod == s).sum()) for s in (1, 2, 4, 8) if (lod == s).any()}
+        lod = vgpu.blocks.levels_of_detail(tf, budget, spacing=vgpu.spacing)
+        lay = atlas_layout(ctx, vgpu.blocks.block, lod, vgpu.shape, spacing=vgpu.spacing)
+        strides = {"x".join(str(v) for v in g.stride): g.count for g in lay.groups}
         index = lay.nbytes
         out[name] = {
             "atlas_dims": list(lay.dims), "atlas_cells": lay.cells, "stored_voxels": lay.stored_voxels,

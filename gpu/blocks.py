@@ -11,7 +11,25 @@ from dataclasses import dataclass
 import numpy as np
 
 BLOCK = 16
-LODS = (1, 2, 4, 8)  # voxel stride of a block's illumination storage: full, 1/2, 1/4, 1/8
+LODS = (1, 2, 4, 8)  # levels of detail of a block's illumination storage: full, 1/2, 1/4, 1/8
+
+
+def axis_strides(level: int, spacing=None) -> tuple[int, int, int]:
+    """The voxel stride along x, y, z of a block stored at `level` (1, 2, 4, 8): its cells are
+    about `level` times the finest voxel spacing on every axis, so no axis is stored coarser
+    than the others need.  CT head (1 x 1 x 2 mm): level 2 is (2, 2, 1) = 2 mm cells, where an
+    isotropic stride 2 would make them 2 x 2 x 4 mm.  Strides are powers of two from 1 to 8."""
+    if spacing is None:
+        return (level,) * 3
+    sp = np.asarray(spacing, np.float64)
+    ratio = level * float(sp.min()) / sp
+    return tuple(int(min(8, max(1, 2 ** round(float(np.log2(r)))))) for r in ratio)
+
+
+def stride_code(stride) -> int:
+    """A per-axis stride packed as x | y << 4 | z << 8 (shaders/include/lod.glsl decodes it)."""
+    sx, sy, sz = (int(v) for v in stride)
+    return sx | (sy << 4) | (sz << 8)
 
 
 def _block_reduce(data: np.ndarray, block: int, fn, pair) -> np.ndarray:
@@ -87,26 +105,29 @@ class BlockTable:
         with linear filtering, which spreads opacity by up to a table bin."""
         return tf.max_alpha_in(self.vmin.ravel(), self.vmax.ravel(), pad=margin).reshape(self.vmin.shape) > 0
 
-    def levels_of_detail(self, tf, budget_voxels: int | None = None, margin: float = 0.0) -> np.ndarray:
-        """Per-block voxel stride (1, 2, 4, 8; 0 = empty) for illumination storage.
+    def levels_of_detail(self, tf, budget_voxels: int | None = None, margin: float = 0.0,
+                         spacing=None) -> np.ndarray:
+        """Per-block level of detail (1, 2, 4, 8; 0 = empty) for illumination storage; a level's
+        per-axis voxel strides are `axis_strides(level, spacing)`.
 
         Blocks start at full resolution; when the non-empty blocks do not fit
-        the budget, the least significant blocks (lowest peak opacity) are
-        coarsened first, one level at a time.
+        the budget (stored cells), the least significant blocks (lowest peak
+        opacity) are coarsened first, one level at a time.
         """
         occ = self.occupancy(tf, margin)
         lod = np.where(occ, 1, 0).astype(np.int32)
         if budget_voxels is None:
             return lod
+        cells = {lv: int(np.prod([self.block // s for s in axis_strides(lv, spacing)])) for lv in LODS}
         significance = tf.max_alpha_in(self.vmin.ravel(), self.vmax.ravel()).reshape(occ.shape)
         order = np.argsort(significance[occ], kind="stable")  # least significant first
         idx = np.flatnonzero(occ.ravel())[order]
         flat = lod.ravel()
-        total = len(idx) * self.block**3
-        for stride in LODS[1:]:
+        total = len(idx) * cells[1]
+        for level in LODS[1:]:
             for i in idx:
                 if total <= budget_voxels:
                     return flat.reshape(lod.shape)
-                total += (self.block // stride) ** 3 - (self.block // flat[i]) ** 3
-                flat[i] = stride
+                total += cells[level] - cells[int(flat[i])]
+                flat[i] = level
         return flat.reshape(lod.shape)

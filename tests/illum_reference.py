@@ -252,78 +252,78 @@ def scatter(field: Field, p: np.ndarray, shadow_grid: np.ndarray, light: np.ndar
 
 
 # ---------------------------------------------------------------- block atlas
-def _cube_cells(e: int) -> np.ndarray:
-    """Cell indices l (x, y, z) of an e^3 cube, shape (e, e, e, 3) indexed [z, y, x]."""
-    z, y, x = np.meshgrid(np.arange(e), np.arange(e), np.arange(e), indexing="ij")
+def _box_cells(e) -> np.ndarray:
+    """Cell indices l (x, y, z) of a box of edges e = (ex, ey, ez), shape (ez, ey, ex, 3) indexed [z, y, x]."""
+    ex, ey, ez = (int(v) for v in e)
+    z, y, x = np.meshgrid(np.arange(ez), np.arange(ey), np.arange(ex), indexing="ij")
     return np.stack([x, y, z], axis=-1)
 
 
 def block_offsets(layout) -> tuple[np.ndarray, np.ndarray]:
-    """(stride (bz, by, bx), atlas offset (bz, by, bx, 3) xyz) per block, from the layout's targets
-    (a block's origin is its apron cell's centre k B - s / 2)."""
+    """(stride (bz, by, bx, 3) xyz, 0 in empty blocks; atlas offset (bz, by, bx, 3) xyz) per block,
+    from the layout's targets (a block's origin is its apron cell's centre k B - s / 2)."""
     bz, by, bx = layout.lod.shape
-    stride = np.zeros((bz, by, bx), np.int64)
+    stride = np.zeros((bz, by, bx, 3), np.int64)
     offset = np.zeros((bz, by, bx, 3), np.int64)
     for g in layout.groups:
-        s = g.origin_stride[:, 3]
-        k = np.rint((g.origin_stride[:, :3] + 0.5 * s[:, None]) / layout.block).astype(np.int64)
-        stride[k[:, 2], k[:, 1], k[:, 0]] = s
+        s = np.asarray(g.stride, np.float64)
+        k = np.rint((g.origin + 0.5 * s) / layout.block).astype(np.int64)
+        stride[k[:, 2], k[:, 1], k[:, 0]] = g.stride
         offset[k[:, 2], k[:, 1], k[:, 0]] = g.offset[:, :3]
     return stride, offset
 
 
 def atlas_interior_points(layout):
-    """Per target group: p_tex (count, n, n, n, 3) [z, y, x] of its interior cells 1..n, as the
-    passes evaluate them (positions clamped onto the grid's voxel centres)."""
+    """Per target group: p_tex (count, nz, ny, nx, 3) of its interior cells 1..n, as the passes
+    evaluate them (positions clamped onto the grid's voxel centres)."""
     grid = np.asarray(layout.grid, np.float64)
     out = []
     for g in layout.groups:
-        n = g.interior[0]
-        l = _cube_cells(n) + g.apron
-        org = g.origin_stride[:, None, None, None, :3].astype(np.float64)
-        s = g.origin_stride[:, None, None, None, 3:4].astype(np.float64)
+        l = _box_cells(g.interior) + g.apron
+        org = g.origin[:, None, None, None, :].astype(np.float64)
+        s = np.asarray(g.stride, np.float64)
         out.append(np.clip(org + l * s, 0.5, grid - 0.5) / grid)
     return out
 
 
 def atlas_from_interior(layout, values, components: int = 1) -> np.ndarray:
-    """An atlas array (d, h, w[, c]) with `values` (per group, (count, n, n, n[, c])) at the
+    """An atlas array (d, h, w[, c]) with `values` (per group, (count, nz, ny, nx[, c])) at the
     blocks' interior cells and zero in the aprons (fill_aprons fills those)."""
     w, h, d = layout.dims
     atlas = np.zeros((d, h, w) + ((components,) if components > 1 else ()))
     for g, v in zip(layout.groups, values):
-        n = g.interior[0]
+        nx, ny, nz = g.interior
         for i in range(g.count):
             o = g.offset[i, :3] + g.apron
-            atlas[o[2]:o[2] + n, o[1]:o[1] + n, o[0]:o[0] + n] = v[i]
+            atlas[o[2]:o[2] + nz, o[1]:o[1] + ny, o[0]:o[0] + nx] = v[i]
     return atlas
 
 
 def fill_aprons(atlas: np.ndarray, layout) -> np.ndarray:
-    """shaders/illum_apron.comp: every apron cell l of a block k (cube edge e = n + 2) copies an
+    """shaders/illum_apron.comp: every apron cell l of a block k (box edges e = n + 2) copies an
     interior cell.  dn = +1 / -1 / 0 per axis where l is n + 1 / 0 / inside; if the block
-    k + dn is in the grid and stored at the same stride, its interior cell l - dn n (the apron
+    k + dn is in the grid and stored at the same strides, its interior cell l - dn n (the apron
     cell's position), else the own cell clamp(l, 1, n)."""
     out = atlas.copy()
     stride, offset = block_offsets(layout)
-    nblocks = np.array(stride.shape[::-1])  # (bx, by, bz)
+    nblocks = np.array(stride.shape[:3][::-1])  # (bx, by, bz)
     for g in layout.groups:
         if not g.apron:
             continue
-        e = g.cells[0]
+        e = np.asarray(g.cells, np.int64)
         n = e - 2
-        l = _cube_cells(e).reshape(-1, 3)
+        l = _box_cells(e).reshape(-1, 3)
         l = l[np.any((l == 0) | (l == e - 1), axis=1)]
         dn = (l == e - 1).astype(np.int64) - (l == 0)
+        s = np.asarray(g.stride, np.int64)
         for i in range(g.count):
-            s = int(g.origin_stride[i, 3])
-            k = np.rint((g.origin_stride[i, :3] + 0.5 * s) / layout.block).astype(np.int64)
+            k = np.rint((g.origin[i] + 0.5 * s) / layout.block).astype(np.int64)
             own = g.offset[i, :3].astype(np.int64)
             src = own + np.clip(l, 1, n)
             kb = k + dn
             inb = np.all((kb >= 0) & (kb < nblocks), axis=1)
             kc = np.clip(kb, 0, nblocks - 1)
-            same = inb & (stride[kc[:, 2], kc[:, 1], kc[:, 0]] == s)
+            same = inb & np.all(stride[kc[:, 2], kc[:, 1], kc[:, 0]] == s, axis=1)
             src[same] = offset[kc[same, 2], kc[same, 1], kc[same, 0]] + l[same] - dn[same] * n
             dst = own + l
             out[dst[:, 2], dst[:, 1], dst[:, 0]] = atlas[src[:, 2], src[:, 1], src[:, 0]]
@@ -336,11 +336,11 @@ def atlas_lookup(atlas: np.ndarray, layout, p: np.ndarray) -> tuple[np.ndarray, 
     stride, offset = block_offsets(layout)
     grid = np.asarray(layout.grid, np.float64)
     v = np.clip(p, 0.0, 1.0) * grid
-    nb = np.array(stride.shape[::-1])
+    nb = np.array(stride.shape[:3][::-1])
     b = np.clip(np.floor(v / layout.block).astype(np.int64), 0, nb - 1)
     s = stride[b[:, 2], b[:, 1], b[:, 0]]
-    stored = s > 0
-    cell = offset[b[:, 2], b[:, 1], b[:, 0]] + (v - b * layout.block) / np.maximum(s, 1)[:, None] + 1.0
+    stored = s[:, 0] > 0
+    cell = offset[b[:, 2], b[:, 1], b[:, 0]] + (v - b * layout.block) / np.maximum(s, 1) + 1.0
     a_tex = cell / np.asarray(layout.dims, np.float64)
     vals = trilinear(atlas, a_tex) if atlas.ndim == 3 else np.stack(
         [trilinear(atlas[..., c], a_tex) for c in range(atlas.shape[-1])], axis=-1)
@@ -351,10 +351,10 @@ def atlas_masks(layout) -> tuple[np.ndarray, np.ndarray]:
     """bool (d, h, w) masks of the atlas: (interior cells, apron cells) of every block."""
     w, h, d = layout.dims
     inner = np.zeros((d, h, w), bool)
-    cube = np.zeros((d, h, w), bool)
+    box = np.zeros((d, h, w), bool)
     for g in layout.groups:
-        e, a = g.cells[0], g.apron
+        (ex, ey, ez), a = g.cells, g.apron
         for o in g.offset[:, :3]:
-            cube[o[2]:o[2] + e, o[1]:o[1] + e, o[0]:o[0] + e] = True
-            inner[o[2] + a:o[2] + e - a, o[1] + a:o[1] + e - a, o[0] + a:o[0] + e - a] = True
-    return inner, cube & ~inner
+            box[o[2]:o[2] + ez, o[1]:o[1] + ey, o[0]:o[0] + ex] = True
+            inner[o[2] + a:o[2] + ez - a, o[1] + a:o[1] + ey - a, o[0] + a:o[0] + ex - a] = True
+    return inner, box & ~inner

@@ -605,25 +605,63 @@ def test_atlas_equals_dense(env):
     cache.clear()
 
 
-def test_atlas_coarse_levels_of_detail(env):
-    """Blocks stored at strides 2/4/8: the pass evaluates the integral at each block's interior
-    sample positions only; the apron pass then copies the apron cells (layout.py's rule)."""
+def test_axis_strides_keep_cells_about_isotropic():
+    from voxlight.gpu.blocks import axis_strides
+
+    assert [axis_strides(lv) for lv in (1, 2, 4, 8)] == [(1, 1, 1), (2, 2, 2), (4, 4, 4), (8, 8, 8)]
+    ct_head = (1.0, 1.0, 2.0)  # the CT head: level 2 is 2 mm cells on every axis, not 2 x 2 x 4 mm
+    assert [axis_strides(lv, ct_head) for lv in (1, 2, 4, 8)] == [(1, 1, 1), (2, 2, 1), (4, 4, 2), (8, 8, 4)]
+    assert axis_strides(2, (1.0, 0.898, 0.898)) == (2, 2, 2)  # MR head: nearly isotropic
+    assert axis_strides(8, (0.5, 0.5, 5.0)) == (8, 8, 1)
+
+
+def test_levels_of_detail_fit_the_budget_with_per_axis_strides():
+    """The budget counts stored cells at each level's per-axis strides; the least significant
+    blocks are coarsened first."""
+    from voxlight.gpu.blocks import BlockTable, axis_strides
+
+    data = np.zeros((64, 64, 64), np.float32)
+    data[:, :, :32] = 100.0  # tissue (sigma 0.3/mm)
+    data[:, :, 32:] = 60.0   # faint tissue
+    table = BlockTable.build(data, 16)
+    spacing = (1.0, 1.0, 2.0)
+    full = table.levels_of_detail(TF, None, spacing=spacing)
+    assert np.all(full == 1)
+    cells = {lv: int(np.prod([16 // s for s in axis_strides(lv, spacing)])) for lv in (1, 2, 4, 8)}
+    budget = 64 * cells[1] // 3
+    lod = table.levels_of_detail(TF, budget, spacing=spacing)
+    stored = sum(cells[int(lv)] for lv in lod.ravel())
+    assert stored <= budget and stored > budget // 4
+    # the faint half is coarser than the dense half
+    assert lod[:, :, 2:].mean() > lod[:, :, :2].mean()
+
+
+@pytest.mark.parametrize("spacing", [(1.0, 1.0, 1.0), (1.0, 1.0, 2.0)], ids=["isotropic", "z_2mm"])
+def test_atlas_coarse_levels_of_detail(env, spacing):
+    """Blocks stored at levels 2/4/8 (on 1 x 1 x 2 mm voxels at the per-axis strides (2, 2, 1),
+    (4, 4, 2), (8, 8, 4)): the pass evaluates the integral at each block's interior sample
+    positions only; the apron pass then copies the apron cells (layout.py's rule)."""
+    from voxlight.gpu.blocks import axis_strides
+
     ctx, programs, make = env
-    vg = make(corner_volume(), block=8)
+    vg = make(corner_volume(), spacing=spacing, block=8)
     occ = vg.blocks.occupancy(TF)
     lod = np.where(occ, 1, 0)
-    strides = np.array([1, 2, 4, 8])
-    lod[occ] = strides[np.arange(occ.sum()) % 4]
-    lay = atlas_layout(ctx, 8, lod, vg.shape)
+    levels = np.array([1, 2, 4, 8])
+    lod[occ] = levels[np.arange(occ.sum()) % 4]
+    lay = atlas_layout(ctx, 8, lod, vg.shape, spacing=vg.spacing)
+    assert {g.stride for g in lay.groups} == {axis_strides(lv, spacing) for lv in levels}
+    if spacing[2] == 2.0:
+        assert (2, 2, 1) in {g.stride for g in lay.groups}
     tex = lay.texture(ctx, 1, "f2")
     passes.fill(programs, lay, tex, -1.0)
     buf = passes.direction_table(direction_set(8))
-    passes.lao(programs, vg, TF, lay, tex, buf, 0, 8, 5.0, 1.0, aprons=False)
+    passes.lao(programs, vg, TF, lay, tex, buf, 0, 8, 5.0, float(min(spacing)), aprons=False)
     interior_only = passes.read_field(tex)
     passes.fill_aprons(programs, lay, tex)
     atlas = passes.read_field(tex)
     field = Field(vg, TF)
-    want_interior = ref.atlas_from_interior(lay, [ref.lao(field, q, 8, 5.0)[..., 0]
+    want_interior = ref.atlas_from_interior(lay, [ref.lao(field, q, 8, 5.0, float(min(spacing)))[..., 0]
                                                   for q in ref.atlas_interior_points(lay)])
     inner, apron = ref.atlas_masks(lay)
     assert inner.sum() == lay.stored_voxels
@@ -635,18 +673,18 @@ def test_atlas_coarse_levels_of_detail(env):
     assert np.array_equal(atlas[apron], ref.fill_aprons(interior_only, lay)[apron])
     want = ref.fill_aprons(want_interior, lay)
     for g in lay.groups:
-        s = int(g.origin_stride[0, 3])
-        e = g.cells[0]
+        ex, ey, ez = g.cells
         for i in range(g.count):
             off = g.offset[i, :3]
-            cube = (slice(off[2], off[2] + e), slice(off[1], off[1] + e), slice(off[0], off[0] + e))
-            assert np.abs(atlas[cube] - want[cube]).max() < 3e-3, f"stride {s}"
+            box = (slice(off[2], off[2] + ez), slice(off[1], off[1] + ey), slice(off[0], off[0] + ex))
+            assert np.abs(atlas[box] - want[box]).max() < 3e-3, f"strides {g.stride}"
     for o in (tex, lay):
         o.release()
 
 
+@pytest.mark.parametrize("spacing", [None, (1.0, 1.0, 2.0)], ids=["isotropic", "z_2mm"])
 @pytest.mark.parametrize("components", [1, 4])
-def test_apron_pass_copies_the_rule(env, components):
+def test_apron_pass_copies_the_rule(env, components, spacing):
     """shaders/illum_apron.comp on arbitrary data, a small grid of blocks with mixed strides, empty
     blocks and a partial block layer: a neighbour at the same stride gives an exact copy of its
     interior cell at the apron position; empty, other-stride or outside neighbours give the block's
@@ -658,7 +696,7 @@ def test_apron_pass_copies_the_rule(env, components):
     lod[0, 0, :2] = 2  # face neighbours at stride 2
     lod[1, 1, 1] = lod[2, 2, 2] = 1  # corner neighbours at stride 1
     lod[1, 2, 2] = lod[2, 1, 3] = 4  # edge neighbours at stride 4
-    lay = atlas_layout(ctx, block, lod, grid)
+    lay = atlas_layout(ctx, block, lod, grid, spacing=spacing)
     inner, apron = ref.atlas_masks(lay)
     w, h, d = lay.dims
     before = rng.random((d, h, w, components)).astype(np.float16)
@@ -676,22 +714,22 @@ def test_apron_pass_copies_the_rule(env, components):
     stride, offset = ref.block_offsets(lay)
     kinds = {"face": 0, "edge": 0, "corner": 0, "outside": 0, "empty": 0, "other stride": 0}
     for g in lay.groups:
-        e, n = g.cells[0], g.cells[0] - 2
+        n = np.asarray(g.cells) - 2
+        s = np.asarray(g.stride)
         for i in range(g.count):
-            s = int(g.origin_stride[i, 3])
-            k = np.rint((g.origin_stride[i, :3] + 0.5 * s) / block).astype(int)
+            k = np.rint((g.origin[i] + 0.5 * s) / block).astype(int)
             for dn in np.ndindex(3, 3, 3):
                 dn = np.array(dn) - 1
                 nb = k + dn
                 if not dn.any():
                     continue
                 inb = np.all(nb >= 0) and np.all(nb < [4, 3, 3])
-                ns = stride[nb[2], nb[1], nb[0]] if inb else -1
-                same = ns == s
+                ns = stride[nb[2], nb[1], nb[0]] if inb else None
+                same = ns is not None and np.array_equal(ns, s)
                 kinds[("face", "edge", "corner")[int(np.abs(dn).sum()) - 1] if same else
-                      "outside" if ns < 0 else "empty" if ns == 0 else "other stride"] += 1
+                      "outside" if ns is None else "empty" if not ns.any() else "other stride"] += 1
                 if same:  # spot check without the reference: the apron cells on that side
-                    l = np.array([0 if c < 0 else (n + 1 if c > 0 else 1) for c in dn])
+                    l = np.array([0 if c < 0 else (n[j] + 1 if c > 0 else 1) for j, c in enumerate(dn)])
                     a = g.offset[i, :3] + l
                     src = offset[nb[2], nb[1], nb[0]] + l - dn * n
                     assert np.array_equal(got[a[2], a[1], a[0]], before[src[2], src[1], src[0]])

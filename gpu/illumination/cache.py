@@ -266,8 +266,8 @@ class IlluminationCache:
 
     # ------------------------------------------------------------ builders
     def _build_layout(self, vgpu, tf) -> Layout:
-        lod = vgpu.blocks.levels_of_detail(tf, self.lod_budget_voxels)
-        return atlas_layout(self.ctx, vgpu.blocks.block, lod, vgpu.shape)
+        lod = vgpu.blocks.levels_of_detail(tf, self.lod_budget_voxels, spacing=vgpu.spacing)
+        return atlas_layout(self.ctx, vgpu.blocks.block, lod, vgpu.shape, spacing=vgpu.spacing)
 
     def _new_lao(self, key: LAOKey, layout_e, params, plan: StatePlan):
         e = _LAOEntry(key, (layout_e.key,), params.lao_directions, self.lao_directions_per_step)

@@ -60,10 +60,12 @@ EMIT_THRESHOLD = IlluminationConfig().emission_threshold
 TARGET_UNIT = 15  # texture unit of the target table (clear of every pass's inputs)
 
 
-def _cube_shift(cells) -> int:
-    """log2 of the edge of a power-of-two cube of cells, else -1 (illum_pass.glsl u_cell_shift)."""
-    e = int(cells[0])
-    return e.bit_length() - 1 if all(int(c) == e for c in cells) and e & (e - 1) == 0 else -1
+def _cell_shifts(cells) -> tuple[int, int, int]:
+    """log2 of a box's edges when all are powers of two, else (-1, -1, -1) (illum_pass.glsl
+    u_cell_shift: an atlas block's interior is indexed with shifts, not divisions)."""
+    if all(int(c) > 0 and int(c) & (int(c) - 1) == 0 for c in cells):
+        return tuple(int(c).bit_length() - 1 for c in cells)
+    return (-1, -1, -1)
 
 
 def dispatch(prog, layout: Layout, part: str = "interior", span: tuple[int, int] | None = None) -> None:
@@ -97,7 +99,7 @@ def dispatch(prog, layout: Layout, part: str = "interior", span: tuple[int, int]
             raise ValueError(f"unknown part {part!r}")
         set_uniform(prog, "u_cells", tuple(int(c) for c in cells))
         set_uniform(prog, "u_cell0", int(cell0))
-        set_uniform(prog, "u_cell_shift", _cube_shift(cells))
+        set_uniform(prog, "u_cell_shift", _cell_shifts(cells))
         lo, hi = (0, total) if span is None else (max(0, span[0]), min(total, span[1]))
         for first in range(lo, hi, CHUNK):
             end = min(hi, first + CHUNK)

@@ -3,27 +3,30 @@
 // and clipped optical-depth marching.  Distances are mm; sigma is the TF's
 // extinction per mm, so results do not depend on step or voxel size.
 #include "volume.glsl"
+#include "lod.glsl"
 
 layout(local_size_x = 64) in;
 
 // A group's targets (gpu/illumination/layout.py TargetGroup): one RGBA32UI texel each,
 // TARGET_ROW a row.  (A texel fetch: llvmpipe loads a struct from a storage buffer
 // several times slower.)
-struct Target { vec4 origin_stride; ivec3 offset; };
+struct Target { vec3 origin; vec3 stride; uint stride_code; ivec3 offset; };
 uniform usampler2D u_targets;
 const uint TARGET_ROW = 1024u;
 
 Target load_target(uint b) {
     uvec4 w = texelFetch(u_targets, ivec2(int(b % TARGET_ROW), int(b / TARGET_ROW)), 0);
     Target t;
-    t.origin_stride = vec4((vec3(uvec3(w.x & 0xFFFFu, w.x >> 16, w.y & 0xFFFFu)) - 16.0) * 0.5, float(w.y >> 16));
+    t.origin = (vec3(uvec3(w.x & 0xFFFFu, w.x >> 16, w.y & 0xFFFFu)) - 16.0) * 0.5;
+    t.stride_code = w.y >> 16;
+    t.stride = lod_stride(t.stride_code);
     t.offset = ivec3(uvec3(w.z & 0xFFFFu, w.z >> 16, w.w));
     return t;
 }
 
-uniform ivec3 u_cells;   // target_item: cells per target it iterates; apron_item: the stored cube's edge
+uniform ivec3 u_cells;   // target_item: cells per target it iterates; apron_item: the stored box
 uniform int u_cell0;     // target_item: first cell index iterated (1: an atlas block's interior, 0: all)
-uniform int u_cell_shift; // target_item: log2 of the iterated cube's edge if a power of two (atlas), else -1
+uniform ivec3 u_cell_shift; // target_item: log2 of the iterated box's edges if powers of two (atlas), else -1
 uniform vec3 u_grid;     // p_tex = (origin + l * stride) / u_grid
 uniform uint u_first;    // first linear item of this dispatch (apron_item: first target)
 uniform uint u_end;      // one past the last item
@@ -33,10 +36,10 @@ bool target_item(out ivec3 store, out vec3 p_tex) {
     if (idx >= u_end) return false;
     uint b;
     ivec3 l;
-    if (u_cell_shift >= 0) {  // shifts: llvmpipe has no vector integer division
-        uint m = uint(u_cell_shift), mask = (1u << m) - 1u;
-        b = idx >> (3u * m);
-        l = ivec3(uvec3(idx & mask, (idx >> m) & mask, (idx >> (2u * m)) & mask));
+    if (u_cell_shift.x >= 0) {  // shifts: llvmpipe has no vector integer division
+        uvec3 m = uvec3(u_cell_shift), mask = (uvec3(1u) << m) - 1u;
+        b = idx >> (m.x + m.y + m.z);
+        l = ivec3(uvec3(idx, idx >> m.x, idx >> (m.x + m.y)) & mask);
     } else {
         uint cx = uint(u_cells.x), cy = uint(u_cells.y);
         uint per = cx * cy * uint(u_cells.z);
@@ -48,7 +51,7 @@ bool target_item(out ivec3 store, out vec3 p_tex) {
     Target t = load_target(b);
     // Positions outside the grid's voxel centres (atlas aprons at the volume's faces) are clamped
     // onto them, which is what clamp-to-edge filtering of a dense field would give there.
-    vec3 pos = clamp(t.origin_stride.xyz + vec3(l) * t.origin_stride.w, vec3(0.5), u_grid - 0.5);
+    vec3 pos = clamp(t.origin + vec3(l) * t.stride, vec3(0.5), u_grid - 0.5);
     p_tex = pos / u_grid;
     store = t.offset + l;
     return true;
@@ -59,31 +62,31 @@ bool target_item(out ivec3 store, out vec3 p_tex) {
 int small_div(int r, int d) { return int((float(r) + 0.5) / float(d)); }
 
 // The apron pass (illum_apron.comp): work group row y = target u_first + y, x = cell of the
-// surface of the target's stored cube of edge e = u_cells.x (l in [0, e)^3 with some
-// component 0 or e - 1): e^3 - (e - 2)^3 cells, the z = 0 and z = e - 1 faces, then a ring
-// per layer.
+// surface of the target's stored box of edges e = u_cells (l in [0, e) with some component
+// 0 or e - 1): e.x e.y e.z - (e.x - 2)(e.y - 2)(e.z - 2) cells, the z = 0 and z = e.z - 1
+// faces, then a ring per layer.
 bool apron_item(out Target t, out ivec3 l) {
-    int e = u_cells.x, m = e - 2;
+    ivec3 e = u_cells, m = e - 2;
     int r = int(gl_GlobalInvocationID.x);
-    if (r >= e * e * e - m * m * m) return false;
+    if (r >= e.x * e.y * e.z - m.x * m.y * m.z) return false;
     t = load_target(u_first + gl_WorkGroupID.y);
-    int face = e * e;
+    int face = e.x * e.y;
     if (r < 2 * face) {
         int z = r < face ? 0 : 1;
         r -= z * face;
-        int y = small_div(r, e);
-        l = ivec3(r - y * e, y, z * (e - 1));
+        int y = small_div(r, e.x);
+        l = ivec3(r - y * e.x, y, z * (e.z - 1));
     } else {
         r -= 2 * face;
-        int ring = 4 * (e - 1);
+        int ring = 2 * e.x + 2 * (e.y - 2);
         int z = small_div(r, ring);
         int q = r - z * ring;
-        if (q < 2 * e) {
-            int side = q < e ? 0 : 1;
-            l = ivec3(q - side * e, side * (e - 1), z + 1);
+        if (q < 2 * e.x) {
+            int side = q < e.x ? 0 : 1;
+            l = ivec3(q - side * e.x, side * (e.y - 1), z + 1);
         } else {
-            q -= 2 * e;
-            l = ivec3((q & 1) * (e - 1), 1 + (q >> 1), z + 1);
+            q -= 2 * e.x;
+            l = ivec3((q & 1) * (e.x - 1), 1 + (q >> 1), z + 1);
         }
     }
     return true;

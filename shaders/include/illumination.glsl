@@ -8,7 +8,7 @@
 // p_tex is the volume's texture coordinate ([0,1]^3, voxel centres at (i+0.5)/n).
 // LAO and scattering live in a block atlas (flat blocking): the index texture
 // gives, per block of u_illum_block voxels, the atlas cell offset and the
-// stride (1,2,4,8; 0 = empty block).  Each atlas block has a one-cell apron
+// per-axis strides (lod.glsl; 0 = empty block).  Each atlas block has a one-cell apron
 // copied from its neighbours (gpu/illumination/layout.py), so trilinear
 // filtering inside a block is exact where the neighbour has the same stride
 // and holds the block's own border value next to empty or coarser blocks.
@@ -16,9 +16,10 @@
 #error "HAS_SCATTER needs HAS_SHADOW"
 #endif
 #include "volume.glsl"
+#include "lod.glsl"
 
 #if defined(HAS_LAO) || defined(HAS_SCATTER)
-uniform usampler3D u_illum_index;   // (bx, by, bz) RGBA16UI: atlas offset xyz, stride
+uniform usampler3D u_illum_index;   // (bx, by, bz) RGBA16UI: atlas offset xyz, stride code (lod.glsl)
 uniform vec3 u_illum_voxels;        // volume dims (nx, ny, nz)
 uniform float u_illum_block;        // block edge B in voxels
 uniform vec3 u_illum_atlas_size;    // atlas texture dims
@@ -30,7 +31,7 @@ bool illum_atlas_coord(vec3 p_tex, out vec3 a_tex) {
     ivec3 b = clamp(ivec3(floor(v / u_illum_block)), ivec3(0), grid - 1);
     uvec4 e = texelFetch(u_illum_index, b, 0);
     if (e.w == 0u) { a_tex = vec3(0.0); return false; }
-    vec3 cell = vec3(e.xyz) + (v - vec3(b) * u_illum_block) / float(e.w) + 1.0;
+    vec3 cell = vec3(e.xyz) + (v - vec3(b) * u_illum_block) / lod_stride(e.w) + 1.0;
     a_tex = cell / u_illum_atlas_size;
     return true;
 }
