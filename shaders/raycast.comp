@@ -231,8 +231,16 @@ void main() {
                 // at its back end: the light falls steeply into dense tissue, and the back end
                 // made every picture darker the coarser the step (midpoint rule, O(step^2)).
                 vec3 p_mid = p_tex - (0.5 * step) * dir_tex;
-                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_mid, half_dir,
-                                                  sample_light(p_mid, 0.5 * (prev.y + here.y))), seg.a);
+#if defined(PRELIT) && SHADING_MODE == MODE_LAO_DIFFUSE
+                // lao_diffuse fetches the gradient per sample anyway: its pre-lit LAO at the
+                // midpoint too costs nothing measurable and is closer to the reference than
+                // the mean of the ends (bench/quality.py)
+                float prelit_light = value_and_light(p_mid).y;
+#else
+                float prelit_light = 0.5 * (prev.y + here.y);
+#endif
+                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_mid, half_dir, sample_light(p_mid, prelit_light)),
+                                            seg.a);
                 if (acc.a >= OPAQUE) { COUNT(counts_span, 3, 1); break; }
             }
 #elif COMPOSITE == 1
