@@ -14,11 +14,12 @@ from collections import OrderedDict
 from dataclasses import dataclass, replace
 
 import moderngl
+import numpy as np
 
-from ..camera import direction_from_angles
+from ..camera import Camera, direction_from_angles
 from ..config import RendererConfig
 from ..modes import MODES
-from ..request import Frame, RefinementState, RenderRequest
+from ..request import Frame, RefinementState, RenderRequest, Shading
 from ..volume import Volume
 from .context import create_context, describe
 from .raycast import GradientPass, RaycastPass, read_rgba
@@ -33,6 +34,12 @@ CONVERGED = RefinementState(0, 0)
 # (one LAO direction ~0.2 s instead of ~1.5 s); a GPU keeps full resolution.
 CPU_ILLUMINATION_VOXELS = 1 << 19
 GPU_ILLUMINATION_VOXELS = 1 << 28
+
+# The LAO gain is measured on small frames from these views (azimuth, elevation) around the volume.
+AMBIENT_PROBE_VIEWS = ((0.0, 20.0), (120.0, 20.0), (240.0, 20.0))
+AMBIENT_PROBE_SIZE = 48
+MAX_AMBIENT_GAIN = 8.0
+LUMA = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709
 
 
 def default_illumination_voxels(ctx: moderngl.Context) -> int:
@@ -177,28 +184,20 @@ class Renderer:
                     if state.refinement.converged:
                         break
                     state.refine(request.time_budget_ms)
-            self._recent = state
-            self._recent_look = (request.mode, request.shading)
             self.ctx.finish()
         timings["illumination"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
-        gradient = None
-        if MODES[request.mode].gradient:
-            if res.gradient is None:
-                res.gradient = self.gradients.run(res.gpu)
-                self.ctx.memory_barrier()
-                self._enforce_budget(keep=key)
-            gradient = res.gradient
-        baked = prelit = None
-        if state is not None and self.bake_illumination and composite == "dvr":
-            prelit = self._baked.prelit(state, request.mode, request.shading)
-            if prelit is None:
-                baked = self._baked.get(state, request.mode, request.shading)
-        target = self.raycaster.run(res.gpu, request, gradient=gradient, illumination=state,
-                                    composite=composite, preintegrate=preintegrate, baked=baked, prelit=prelit)
-        self.ctx.memory_barrier()
-        self.ctx.finish()
+        shading = self._normalised_shading(key, request, state)
+        if shading is not request.shading:
+            timings["exposure"] = (time.perf_counter() - t) * 1e3
+            request = replace(request, shading=shading)
+        if state is not None:
+            self._recent = state
+            self._recent_look = (request.mode, request.shading)
+
+        t = time.perf_counter()
+        target = self._cast(res, key, request, state, composite, preintegrate, self.bake_illumination)
         timings["raycast"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
@@ -207,6 +206,68 @@ class Renderer:
         self._stats.frames += 1
         refinement = state.refinement if state is not None else CONVERGED
         return Frame(rgba=rgba, refinement=refinement, timings_ms=timings)
+
+    def _cast(self, res: _Resident, key: str, request: RenderRequest, state, composite: str,
+              preintegrate: bool, bake: bool) -> moderngl.Texture:
+        gradient = None
+        if MODES[request.mode].gradient:
+            if res.gradient is None:
+                res.gradient = self.gradients.run(res.gpu)
+                self.ctx.memory_barrier()
+                self._enforce_budget(keep=key)
+            gradient = res.gradient
+        baked = prelit = None
+        if state is not None and bake and composite == "dvr":
+            prelit = self._baked.prelit(state, request.mode, request.shading)
+            if prelit is None:
+                baked = self._baked.get(state, request.mode, request.shading)
+        target = self.raycaster.run(res.gpu, request, gradient=gradient, illumination=state,
+                                    composite=composite, preintegrate=preintegrate, baked=baked, prelit=prelit)
+        self.ctx.memory_barrier()
+        self.ctx.finish()
+        return target
+
+    # --- exposure of the ambient (LAO) light ------------------------------
+    def _normalised_shading(self, key: str, request: RenderRequest, state) -> Shading:
+        """The request's shading with the LAO gain that keeps the picture as bright as `diffuse`.
+
+        LAO is ambient light attenuated by the material around a point: in semi-transparent
+        tissue (an MR head's skin, soft tissue in CT) every point the ray sees is occluded in
+        most directions, so LAO times the diffuse light is much darker than the diffuse picture
+        (MR head: about half), however well a flat surface would be lit.  The gain is measured
+        once per LAO state, as the ratio of the mean luminance of small probe frames of `diffuse`
+        and of the mode with the raw LAO (AMBIENT_PROBE_VIEWS around the volume), so the depth
+        cues stay and the overall brightness is the diffuse picture's; Shading.lao_gain
+        multiplies it.  Before the LAO has a first direction the gain is 1."""
+        if state is None or not state.has_lao:
+            return request.shading
+        if state.ambient_scales is None:
+            if not state.lao_started:
+                return request.shading
+            state.ambient_scales = self._measure_ambient_scales(key, request, state)
+        scale = state.ambient_scales[1 if request.mode == "lao" else 0]
+        return replace(request.shading, lao_gain=request.shading.lao_gain * scale)
+
+    def _measure_ambient_scales(self, key: str, request: RenderRequest, state) -> tuple[float, float]:
+        """(gain for lao_diffuse and the ambient term of global / scattering, gain for lao)."""
+        res = self._resident(key)
+        raw = replace(request.shading, lao_gain=1.0)
+        lao_state = self.illumination.state(res.gpu, request.tf, request.illumination,
+                                            direction_from_angles(request.light_azimuth, request.light_elevation),
+                                            frozenset({"lao"}))
+        lum = {"diffuse": 0.0, "lao_diffuse": 0.0, "lao": 0.0}
+        for azimuth, elevation in AMBIENT_PROBE_VIEWS:
+            for mode in lum:
+                probe = replace(request, mode=mode, width=AMBIENT_PROBE_SIZE, height=AMBIENT_PROBE_SIZE,
+                                camera=Camera(azimuth=azimuth, elevation=elevation), shading=raw, seed=1,
+                                background=(0.0, 0.0, 0.0, 1.0), refine_steps=0, converge=False)
+                target = self._cast(res, key, probe, None if mode == "diffuse" else lao_state, "dvr", True, False)
+                rgb = read_rgba(target)[..., :3].astype(np.float64)
+                lum[mode] += float((rgb @ LUMA).sum())
+        if lum["diffuse"] <= 0.0:
+            return (1.0, 1.0)  # nothing visible: nothing to match
+        return tuple(float(np.clip(lum["diffuse"] / max(lum[m], 1e-9), 1.0 / MAX_AMBIENT_GAIN, MAX_AMBIENT_GAIN))
+                     for m in ("lao_diffuse", "lao"))
 
     def refine_idle(self, budget_ms: float) -> bool:
         """Idle work on the most recently used illumination state: refine it, and once it has

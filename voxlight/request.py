@@ -90,9 +90,10 @@ class Shading:
                               name="scattering_intensity")
     emission: float = param(0.0, "extra self-emission of the TF colour in the ray caster", ge=0, le=100,
                             name="self_emission")
-    lao_gain: float = param(2.0, "LAO multiplier", ge=0, le=10)
-    """A flat, otherwise unoccluded surface has half its sphere inside the material
-    (LAO ~0.5); a gain of 2 shows it at full brightness."""
+    lao_gain: float = param(1.0, "LAO multiplier on top of the measured gain that keeps the picture as bright "
+                                 "as diffuse", ge=0, le=10)
+    """Multiplies the gain the renderer measures per LAO state so that the picture keeps the
+    brightness of `diffuse` (gpu.renderer.Renderer._normalised_shading)."""
 
 
 @dataclass(frozen=True)

@@ -119,6 +119,9 @@ class _Progressive(_Entry):
 
 class _LAOEntry(_Progressive):
     kind = "lao"
+    # (lao_diffuse / ambient gain, lao gain) that keep the picture as bright as diffuse,
+    # measured once by the Renderer (Renderer._normalised_shading)
+    ambient_scales: tuple[float, float] | None = None
 
 
 class _ScatterEntry(_Progressive):
@@ -559,6 +562,23 @@ class IlluminationState:
             set_u(program, "u_scatter_atlas", unit)
             unit += 1
         return unit
+
+    @property
+    def has_lao(self) -> bool:
+        return self._lao is not None
+
+    @property
+    def lao_started(self) -> bool:
+        """Whether the LAO holds at least one direction (before that it is 1 everywhere)."""
+        return self._lao is not None and self._lao.done > 0
+
+    @property
+    def ambient_scales(self) -> tuple[float, float] | None:
+        return self._lao.ambient_scales if self._lao is not None else None
+
+    @ambient_scales.setter
+    def ambient_scales(self, value: tuple[float, float]) -> None:
+        self._lao.ambient_scales = value
 
     # ------------------------------------------------------------ introspection (tests, benchmarks)
     @property
