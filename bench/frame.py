@@ -34,7 +34,8 @@ def bench_volume(renderer, key, volume, size, repeat, modes=("emission", "diffus
             def one():
                 frame_no[0] += 1
                 req = RenderRequest(tf=tf, mode=mode, width=size, height=size, seed=frame_no[0],
-                                    camera=Camera(azimuth=20 + frame_no[0], elevation=10), skip_empty=skip)
+                                    camera=Camera(azimuth=20 + frame_no[0], elevation=10, fit="volume"),
+                                    skip_empty=skip)
                 renderer.render(key, req)
 
             out["frames"][f"{mode}{'' if skip else '_noskip'}"] = timed(one, repeat=repeat)

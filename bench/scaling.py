@@ -41,7 +41,7 @@ def frame_time(r, key, tf, mode="diffuse", size=512, repeat=3, **kw):
     def one():
         n[0] += 1
         r.render(key, RenderRequest(tf=tf, mode=mode, width=size, height=size, seed=n[0], refine_steps=0,
-                                    camera=Camera(azimuth=20 + 3 * n[0], elevation=10), **kw))
+                                    camera=Camera(azimuth=20 + 3 * n[0], elevation=10, fit="volume"), **kw))
     return timed(one, repeat=repeat)["median_ms"]
 
 

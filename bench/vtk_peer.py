@@ -117,7 +117,7 @@ class VoxlightScene:
         a = self.args
         kw.setdefault("samples_per_voxel", a.samples_per_voxel)
         return RenderRequest(tf=self.tf, mode=mode, width=a.size, height=a.size,
-                             camera=Camera(azimuth=a.azimuth + azimuth, elevation=a.elevation),
+                             camera=Camera(azimuth=a.azimuth + azimuth, elevation=a.elevation, fit="volume"),
                              light_azimuth=a.light_azimuth + light_azimuth, light_elevation=a.light_elevation,
                              jitter=True, seed=0,
                              illumination=self.illumination, shading=self.shading, **kw)
@@ -268,7 +268,7 @@ class VTKScene:
     def set_camera(self, azimuth: float) -> None:
         """voxlight's Camera -> VTK camera: same eye, view direction, up and vertical FOV."""
         volume = self.volume
-        cam = Camera(azimuth=self.args.azimuth + azimuth, elevation=self.args.elevation)
+        cam = Camera(azimuth=self.args.azimuth + azimuth, elevation=self.args.elevation, fit="volume")
         rays = cam.rays(volume.extent_mm, self.args.size, self.args.size)
         radius = 0.5 * float(np.linalg.norm(volume.extent_mm))
         dist = radius / cam.zoom / math.tan(math.radians(FOV_Y_DEG) / 2)

@@ -110,7 +110,7 @@ class RaycastPass:
             unit += 1
 
         w, h = request.width, request.height
-        rays = request.camera.rays(vgpu.extent_mm, w, h)
+        rays = request.camera.rays(vgpu.extent_mm, w, h, framing=tables.framing)
         values = {
             "u_size": (w, h),
             "u_extent_mm": tuple(float(e) for e in vgpu.extent_mm),

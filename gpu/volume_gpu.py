@@ -21,8 +21,9 @@ from typing import NamedTuple
 import numpy as np
 import moderngl
 
+from ..camera import Framing
 from ..volume import Volume
-from .blocks import BlockTable, empty_radius
+from .blocks import BlockTable, empty_radius, main_components
 
 from .shaderlib import COMMON_DEFINES
 
@@ -39,6 +40,7 @@ class TFTextures(NamedTuple):
     occupancy_texture: moderngl.Texture3D  # R8UI per skip block: distance to the nearest occupied one
     occupancy: np.ndarray  # bool (bz, by, bx) per skip block
     occupied_box: tuple[tuple, tuple]  # texture-space box of the occupied skip blocks
+    framing: Framing | None  # a cylinder around their main connected components (Camera fit "visible")
 
 
 class VolumeGPU:
@@ -94,7 +96,8 @@ class VolumeGPU:
             leap = empty_radius(occ)
             occ_tex = self.ctx.texture3d(self.skip_blocks.grid, 1, leap.tobytes(), dtype="u1")
             occ_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
-            entry = TFTextures(lut, preint, occ_tex, occ, self._occupied_box(occ))
+            entry = TFTextures(lut, preint, occ_tex, occ, self._occupied_box(occ),
+                               self._framing(main_components(occ)))
             self._tf_textures[tf.key] = entry
         return entry
 
@@ -133,6 +136,22 @@ class VolumeGPU:
         lo = idx.min(axis=0)[::-1] * block / shape
         hi = np.minimum((idx.max(axis=0)[::-1] + 1) * block / shape, 1.0)
         return tuple(float(v) for v in lo), tuple(float(v) for v in hi)
+
+    def _framing(self, blocks: np.ndarray) -> Framing | None:
+        """The cylinder about the superior axis around the given skip blocks (world mm)."""
+        idx = np.argwhere(blocks)  # (z, y, x)
+        if len(idx) == 0:
+            return None
+        size_mm = self.skip_blocks.block * self.spacing  # (x, y, z)
+        lo = np.maximum(idx.min(axis=0)[::-1] * size_mm, 0.0) - 0.5 * self.extent_mm
+        hi = np.minimum((idx.max(axis=0)[::-1] + 1) * size_mm, self.extent_mm) - 0.5 * self.extent_mm
+        centre = 0.5 * (lo + hi)
+        # the farthest block corner from the axis through the centre
+        corners = np.array([[dx, dy] for dx in (0, 1) for dy in (0, 1)], np.float64)
+        xy = (idx[:, None, [2, 1]] + corners[None]).reshape(-1, 2) * size_mm[:2] - 0.5 * self.extent_mm[:2]
+        xy = np.clip(xy, -0.5 * self.extent_mm[:2], 0.5 * self.extent_mm[:2])
+        radius = float(np.sqrt(((xy - centre[:2]) ** 2).sum(axis=1)).max())
+        return Framing(tuple(float(c) for c in centre), radius, float(0.5 * (hi[2] - lo[2])))
 
     def drop_tf(self, tf_key: str) -> None:
         entry = self._tf_textures.pop(tf_key, None)

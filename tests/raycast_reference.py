@@ -18,7 +18,7 @@ from voxlight.camera import Camera
 def fitting_camera(volume) -> Camera:
     extent = np.asarray(volume.extent_mm)
     radius = 0.5 * np.linalg.norm(extent)
-    return Camera(projection="orthographic", zoom=radius / (extent[2] / 2))
+    return Camera(projection="orthographic", zoom=radius / (extent[2] / 2), fit="volume")
 
 
 def normalised(volume) -> np.ndarray:

@@ -23,7 +23,7 @@ def frame(renderer, key, mode, bake, **kw):
     renderer.bake_illumination = bake
     try:
         req = RenderRequest(tf=preset("CT-Bone"), mode=mode, width=96, height=96, seed=2,
-                            camera=Camera(azimuth=30, elevation=15), light_azimuth=-40, light_elevation=30,
+                            camera=Camera(azimuth=30, elevation=15, fit="volume"), light_azimuth=-40, light_elevation=30,
                             illumination=IlluminationParams(lao_directions=8, scatter_directions=4, shadow_size=32),
                             **kw)
         return renderer.render(key, req)

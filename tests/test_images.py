@@ -13,9 +13,9 @@ from voxlight.transfer import preset
 from imagecmp import assert_image_close
 
 CASES = {
-    "ct_head_bone_diffuse": ("ct_head_cthead/cthead.nii.gz", "CT-Bone", Camera(azimuth=0, elevation=0)),
-    "ct_head_bone_diffuse_oblique": ("ct_head_cthead/cthead.nii.gz", "CT-Bone", Camera(azimuth=60, elevation=20)),
-    "mr_head_default_diffuse": ("mr_head_seg3d/MR.nii.gz", "MR-Default", Camera(azimuth=0, elevation=0)),
+    "ct_head_bone_diffuse": ("ct_head_cthead/cthead.nii.gz", "CT-Bone", Camera(azimuth=0, elevation=0, fit="volume")),
+    "ct_head_bone_diffuse_oblique": ("ct_head_cthead/cthead.nii.gz", "CT-Bone", Camera(azimuth=60, elevation=20, fit="volume")),
+    "mr_head_default_diffuse": ("mr_head_seg3d/MR.nii.gz", "MR-Default", Camera(azimuth=0, elevation=0, fit="volume")),
 }
 
 
@@ -55,7 +55,7 @@ def test_ct_head_illumination_modes_match_references(mode, loaded, renderer):
 
     rel = "ct_head_cthead/cthead.nii.gz"
     tf = preset("CT-Bone")
-    req = RenderRequest(tf=tf, mode=mode, width=128, height=128, camera=Camera(azimuth=20, zoom=1.4), seed=1,
+    req = RenderRequest(tf=tf, mode=mode, width=128, height=128, camera=Camera(azimuth=20, zoom=1.4, fit="volume"), seed=1,
                         light_azimuth=60, light_elevation=40, converge=True,
                         illumination=IlluminationParams(lao_directions=8, scatter_directions=4))
     frame = renderer.render(loaded[rel], req)

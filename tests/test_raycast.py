@@ -197,16 +197,18 @@ def test_anterior_view_orientation(renderer):
     vol = Volume(data, (1.0, 1.0, 1.0), "CT")
     tf = TransferFunction([[-1000, 0, 0, 0, 0], [100, 0, 1, 0, 0], [200, 0, 1, 0, 1], [300, 0, 1, 0, 0],
                            [900, 1, 0, 0, 0], [1000, 1, 0, 0, 1]])
-    kw = dict(tf=tf, width=64, height=64, jitter=False, camera=Camera(projection="orthographic"))
+    kw = dict(tf=tf, width=64, height=64, jitter=False, camera=Camera(projection="orthographic", fit="volume"))
     front = render(renderer, "orient", vol, **kw)
     red = (front[..., 0] > 100) & (front[..., 1] < 60)
     assert red.any(), "the anterior marker must be visible from the front"
     rows, cols = np.nonzero(red)
     assert rows.mean() < 32, "superior is up"
     assert cols.mean() > 32, "patient's left is on the viewer's right"
-    back = render(renderer, "orient", vol, **{**kw, "camera": Camera(azimuth=180, projection="orthographic")})
+    back = render(renderer, "orient", vol, **{**kw, "camera": Camera(azimuth=180, projection="orthographic",
+                                                                       fit="volume")})
     assert not ((back[..., 0] > 100) & (back[..., 1] < 60)).any(), "from behind the plate hides the marker"
-    top = render(renderer, "orient", vol, **{**kw, "camera": Camera(elevation=90, projection="orthographic")})
+    top = render(renderer, "orient", vol, **{**kw, "camera": Camera(elevation=90, projection="orthographic",
+                                                                      fit="volume")})
     assert ((top[..., 0] > 100) & (top[..., 1] < 60)).any(), "from above the superior marker is seen"
 
 

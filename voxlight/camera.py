@@ -18,6 +18,8 @@ import numpy as np
 from .params import param
 
 FOV_Y_DEG = 30.0
+FITS = ("visible", "volume")
+FRAME_MARGIN = 1.06  # fit "visible": the outline fits with 6 % to spare
 
 
 def direction_from_angles(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
@@ -30,10 +32,18 @@ def direction_from_angles(azimuth_deg: float, elevation_deg: float) -> np.ndarra
 class Camera:
     azimuth: float = param(0.0, "camera degrees about the superior axis; 0 = anterior view", ge=-1e6, le=1e6)
     elevation: float = param(0.0, "camera degrees towards superior", ge=-90, le=90)
-    zoom: float = param(1.0, "zoom (1: the whole volume fits)", ge=0.1, le=20)
+    zoom: float = param(1.0, "zoom (1: what `fit` names fits with a small margin)", ge=0.1, le=20)
     pan: tuple[float, float] = param((0.0, 0.0), "view centre shift in fractions of the view height "
                                                  "(x right, y up)", ge=-10, le=10, split=("pan_x", "pan_y"))
     projection: str = param("perspective", "camera projection", choices=("perspective", "orthographic"))
+    fit: str = param("visible", "what zoom 1 frames: the anatomy the transfer function shows (its main "
+                                "connected parts, so a CT table beside the head does not count) or the "
+                                "whole volume box", choices=FITS)
+    """"volume" is the framing before (views that must match another renderer's)."""
+
+    def __post_init__(self) -> None:
+        if self.fit not in FITS:
+            raise ValueError(f"unknown fit {self.fit!r}; expected one of {', '.join(FITS)}")
 
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(right, up, forward) unit vectors of the view in world space."""
@@ -48,23 +58,42 @@ class Camera:
         up = np.cross(right, forward)
         return right, up, forward
 
-    def rays(self, extent_mm, width: int, height: int):
+    def rays(self, extent_mm, width: int, height: int, framing: "Framing | None" = None):
         """Per-frame ray parameters for the ray caster.
 
-        Returns a dict of world-space vectors: eye (perspective origin),
-        right/up/forward, the half sizes of the image plane at unit distance
-        (perspective) or in mm (orthographic), and the view centre.
+        fit "volume" (or no `framing`): the view is centred on the volume box and zoom 1 fits
+        the sphere around it.  fit "visible": centred on `framing`, a cylinder about the
+        superior axis around what the transfer function shows, and zoom 1 brings the camera
+        just close enough that the cylinder fits the view with FRAME_MARGIN to spare (a
+        cylinder, not the anatomy's outline of this view, so that turning the azimuth does
+        not change the scale).  Returns a dict of world-space vectors: eye (perspective
+        origin), right/up/forward, the half sizes of the image plane at unit distance
+        (perspective) or in mm (orthographic).
         """
-        radius = 0.5 * float(np.linalg.norm(extent_mm))
         right, up, forward = self.basis()
         aspect = width / height
-        half_h_view = radius / max(self.zoom, 1e-6)  # world half height at the centre
-        centre = (right * self.pan[0] + up * self.pan[1]) * 2 * half_h_view
-        if self.projection == "orthographic":
-            eye = centre - forward * (radius * 4)
+        tan_half = math.tan(math.radians(FOV_Y_DEG) / 2)
+        perspective = self.projection != "orthographic"
+        if self.fit == "visible" and framing is not None:
+            centre0 = np.asarray(framing.centre, np.float64)
+            pts = framing.outline() - centre0
+            u, r, f = np.abs(pts @ up), np.abs(pts @ right), pts @ forward
+            if perspective:  # eye at distance d: a point fits if |u| <= tan (d + f), |r| <= aspect tan (d + f)
+                d = float(np.max(np.maximum(u / tan_half, r / (aspect * tan_half)) - f)) * FRAME_MARGIN
+                half_h_fit = d * tan_half
+            else:
+                half_h_fit = float(np.max(np.maximum(u, r / aspect))) * FRAME_MARGIN
+            radius = half_h_fit  # (the orthographic eye distance below)
+        else:
+            centre0 = np.zeros(3)
+            radius = 0.5 * float(np.linalg.norm(extent_mm))
+            half_h_fit = radius
+        half_h_view = half_h_fit / max(self.zoom, 1e-6)  # world half height at the centre
+        centre = centre0 + (right * self.pan[0] + up * self.pan[1]) * 2 * half_h_view
+        if not perspective:
+            eye = centre - forward * (max(radius, 0.5 * float(np.linalg.norm(extent_mm))) * 4)
             half_h = half_h_view
         else:
-            tan_half = math.tan(math.radians(FOV_Y_DEG) / 2)
             dist = half_h_view / tan_half
             eye = centre - forward * dist
             half_h = tan_half
@@ -75,5 +104,22 @@ class Camera:
             "forward": forward,
             "half_w": half_h * aspect,
             "half_h": half_h,
-            "orthographic": self.projection == "orthographic",
+            "orthographic": not perspective,
         }
+
+
+@dataclass(frozen=True)
+class Framing:
+    """What fit "visible" frames: a cylinder about the patient's superior (z) axis, world mm
+    (the volume box centred at the origin)."""
+
+    centre: tuple[float, float, float]
+    radius: float  # in the x-y plane
+    half_height: float  # along z
+
+    def outline(self, n: int = 24) -> np.ndarray:
+        """(2n, 3) points on the rims of its two end discs."""
+        a = np.arange(n) * (2 * math.pi / n)
+        ring = np.stack([np.cos(a), np.sin(a), np.zeros(n)], axis=1) * self.radius
+        c = np.asarray(self.centre, np.float64)
+        return np.concatenate([c + ring + [0, 0, -self.half_height], c + ring + [0, 0, self.half_height]])
