@@ -80,45 +80,23 @@ def empty_radius(occupied: np.ndarray) -> np.ndarray:
     return radius
 
 
-def _grow(mask: np.ndarray) -> np.ndarray:
-    """mask dilated by one block in every direction (3^3 neighbourhood, separable)."""
-    out = mask
-    for axis in range(3):
-        a = np.moveaxis(out, axis, 0)
-        b = a.copy()
-        b[1:] |= a[:-1]
-        b[:-1] |= a[1:]
-        out = np.moveaxis(b, 0, axis)
-    return out
-
-
 def main_components(mask: np.ndarray, share: float = 0.05) -> np.ndarray:
     """The 26-connected components of a boolean block grid with at least `share` of the
-    largest one's blocks (all False if none).
+    largest one's blocks (all False if none); labelled by SimpleITK (a speckled 64^3 grid in
+    20 ms, where a numpy flood fill took seconds).
 
     Framing uses it (VolumeGPU.tf_textures): a CT table or a stray bright voxel the TF makes
     visible is a small component of its own and does not widen the box of the anatomy, while
     bones apart from each other (a femur and a tibia) all count."""
+    import SimpleITK as sitk
+
     mask = np.asarray(mask, bool)
-    left = mask.copy()
-    comps = []
-    while left.any():
-        comp = np.zeros_like(mask)
-        comp.flat[np.flatnonzero(left)[0]] = True
-        while True:
-            grown = _grow(comp) & mask
-            if grown.sum() == comp.sum():
-                break
-            comp = grown
-        comps.append(comp)
-        left &= ~comp
-    out = np.zeros_like(mask)
-    if comps:
-        biggest = max(int(c.sum()) for c in comps)
-        for c in comps:
-            if c.sum() >= share * biggest:
-                out |= c
-    return out
+    if not mask.any():
+        return np.zeros_like(mask)
+    labels = sitk.GetArrayFromImage(sitk.ConnectedComponent(sitk.GetImageFromArray(mask.astype(np.uint8)), True))
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0
+    return (sizes >= share * sizes.max())[labels] & mask
 
 
 @dataclass(frozen=True)
