@@ -26,10 +26,11 @@ def ct_head():
 
 
 def synthetic_ct(size: int):
-    """A CT-like head phantom of size^3 voxels (the embedded demo generator)."""
-    from voxlight.demo import demo_volume
+    """A CT-like head phantom of size^3 voxels (bench/phantom.py: the demo head the earlier
+    figures were measured on)."""
+    from phantom import ct_phantom
 
-    return demo_volume(size)
+    return ct_phantom(size)
 
 
 def timed(fn, repeat: int = 5, warmup: int = 1) -> dict:

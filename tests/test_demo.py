@@ -88,3 +88,19 @@ def test_deterministic_and_fast():
     small = demo_volume(64)
     assert small.data.shape == (64, 64, 64) and small.data.max() >= 2500
     assert small.spacing[0] == pytest.approx(2 * a.spacing[0])
+
+
+def test_edges_are_smooth_partial_volume_ramps(vol):
+    """Every surface is a smooth ramp over a couple of voxels (a scanner's blur), not a binary
+    voxel edge: the old phantom's staircase edges showed as rings on the cranium."""
+    d = vol.data.astype(np.float64)
+    n = d.shape[0]
+    column = d[n // 2:, n // 2, n // 2]  # from the centre up through the vertex
+    steps = np.abs(np.diff(column))
+    jump = column.max() - column.min()
+    assert jump > 1500  # brain -> bone -> air
+    assert steps.max() < 0.35 * jump, "an edge within about one voxel"  # the old phantom: 0.41
+    # the skin's rise from air takes several voxels: no step is half of it
+    k_air = n // 2 + int(np.flatnonzero(column > -900)[-1])
+    profile = d[k_air - 4:k_air + 3, n // 2, n // 2]  # scalp -> air
+    assert profile.min() < -990 and np.abs(np.diff(profile)).max() < 0.5 * 1025, profile  # the old one: 0.75

@@ -93,16 +93,19 @@
     return v.length === 3 && v.every(Number.isFinite) ? v : dflt;
   };
   const json = (name) => { try { return JSON.parse(params.get(name)); } catch (_) { return null; } };
-  const HOME = { azimuth: 0, elevation: 0, zoom: 1, pan_x: 0, pan_y: 0 };
+  // The viewer opens on the view that shows the illumination best: scattering (global light with
+  // first-order in-scattering), the head from the front-left above, lit from the patient's right
+  // (the demo head in CT-Bone: docs/viewer.png); Reset view returns here.
+  const HOME = { azimuth: 30, elevation: 10, zoom: 1, pan_x: 0, pan_y: 0 };
   const CAMERA = Object.keys(HOME);
   const view = {
     volume: params.get("volume") || "demo",
-    mode: params.get("mode") || "lao_diffuse",   // the viewer's first mode; GET /modes lists them
+    mode: params.get("mode") || "scattering",    // the viewer's first mode; GET /modes lists them
     preset: params.get("preset") || "",          // "": the volume's default for its modality
     tf: json("tf"),                              // an edited transfer function (its window applied), or null
     emission: params.get("emission") === "1",
     ...Object.fromEntries(CAMERA.map((k) => [k, num(k, HOME[k])])),
-    light_azimuth: num("light_azimuth", 30), light_elevation: num("light_elevation", 30),
+    light_azimuth: num("light_azimuth", -50), light_elevation: num("light_elevation", 35),
     tf_shift: num("tf_shift", 0), tf_scale: num("tf_scale", 1),
     clip_min: triple("clip_min", [0, 0, 0]), clip_max: triple("clip_max", [1, 1, 1]),
     shading: {},                                 // shading / quality values the user set (name -> value)
