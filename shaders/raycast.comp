@@ -47,6 +47,7 @@ uniform uint u_seed;
 uniform ivec3 u_volume_size;
 uniform int u_block;
 uniform vec4 u_background;
+uniform float u_exposure;            // multiplies the composited colour (Shading.exposure)
 uniform vec3 u_unoccluded_light;     // HAS_COMBINED: light where no illumination is stored
 
 const float OPAQUE = 0.995;
@@ -259,7 +260,8 @@ void main() {
 #elif COMPOSITE == 2
     acc = vec4(vec3(n_samples > 0 ? acc_value / float(n_samples) : 0.0), 1.0);
 #endif
-    vec4 outc = vec4(acc.rgb + (1.0 - acc.a) * u_background.rgb * u_background.a,
+    // Exposure scales the rendered light (not the background, not the coverage).
+    vec4 outc = vec4(acc.rgb * u_exposure + (1.0 - acc.a) * u_background.rgb * u_background.a,
                      acc.a + (1.0 - acc.a) * u_background.a);
     // Row 0 of the image is the top of the view.
     imageStore(u_image, ivec2(px.x, u_size.y - 1 - px.y), clamp(outc, 0.0, 1.0));

@@ -46,3 +46,25 @@ def test_lao_keeps_the_brightness_of_diffuse_on_an_mr_head(renderer, mr_head, ca
         ratio = float((img @ LUMA).mean()) / lum
         assert abs(ratio - 1.0) <= tolerance, (mode, ratio)
         assert np.abs(img - diffuse).mean() > 2.0, f"{mode} must add its own shading"
+
+
+def test_exposure_scales_the_rendered_light_not_the_background(renderer):
+    from voxlight.demo import demo_volume
+
+    renderer.add_volume("quality:exposure", demo_volume(48))
+    try:
+        def render(exposure):
+            req = RenderRequest(tf=preset("CT-Bone"), mode="lao_diffuse", width=48, height=48, converge=True,
+                                background=(0.2, 0.2, 0.2, 1.0), shading=Shading(exposure=exposure))
+            return renderer.render("quality:exposure", req).rgba.astype(np.float64)
+        base, half, double = render(1.0), render(0.5), render(2.0)
+        background = base[0, 0, :3]
+        assert np.allclose(half[0, 0, :3], background) and np.allclose(double[0, 0, :3], background)
+        covered = base[..., :3].max(axis=2) > 80  # the head, well above the background
+        assert covered.sum() > 100
+        # colour = light * exposure + (1 - alpha) * background, the head nearly opaque
+        assert half[..., :3][covered].mean() < 0.7 * base[..., :3][covered].mean()
+        unsaturated = covered & (base[..., :3].max(axis=2) < 110)
+        assert (double[..., :3][unsaturated].mean() > 1.5 * base[..., :3][unsaturated].mean())
+    finally:
+        renderer.remove_volume("quality:exposure")

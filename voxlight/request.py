@@ -94,6 +94,9 @@ class Shading:
                                  "as diffuse", ge=0, le=10)
     """Multiplies the gain the renderer measures per LAO state so that the picture keeps the
     brightness of `diffuse` (gpu.renderer.Renderer._normalised_shading)."""
+    exposure: float = param(1.0, "multiplies the rendered light (1: the illuminated modes about as bright "
+                                 "as diffuse)", ge=0.05, le=20)
+    """Multiplies the rendered colour of every mode, not the background (the ray caster's end)."""
 
 
 @dataclass(frozen=True)
