@@ -235,15 +235,18 @@ class Renderer:
         tissue (an MR head's skin, soft tissue in CT) every point the ray sees is occluded in
         most directions, so LAO times the diffuse light is much darker than the diffuse picture
         (MR head: about half), however well a flat surface would be lit.  The gain is measured
-        once per LAO state, as the ratio of the mean luminance of small probe frames of `diffuse`
+        per LAO state, as the ratio of the mean luminance of small probe frames of `diffuse`
         and of the mode with the raw LAO (AMBIENT_PROBE_VIEWS around the volume), so the depth
         cues stay and the overall brightness is the diffuse picture's; Shading.lao_gain
-        multiplies it.  Before the LAO has a first direction the gain is 1."""
+        multiplies it.  Before the LAO has a first direction the gain is 1; it is measured again
+        once the LAO has converged."""
         if state is None or not state.has_lao:
             return request.shading
-        if state.ambient_scales is None:
-            if not state.lao_started:
-                return request.shading
+        if not state.lao_started:
+            return request.shading
+        if state.ambient_scales is None or (state.lao_converged and not state.ambient_scales_converged):
+            # a first estimate from the first directions (biased: they are few), then the final
+            # one once the LAO has converged
             state.ambient_scales = self._measure_ambient_scales(key, request, state)
         scale = state.ambient_scales[1 if request.mode == "lao" else 0]
         return replace(request.shading, lao_gain=request.shading.lao_gain * scale)

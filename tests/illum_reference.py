@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from voxlight.gpu.illumination.sphere import direction_set, henyey_greenstein
+from voxlight.gpu.illumination.sphere import direction_set, fibonacci_set, henyey_greenstein
 from voxlight.gpu.volume_gpu import TF_TABLE_SIZE
 from voxlight.transfer import TransferFunction
 
@@ -240,7 +240,7 @@ def shadow_sweep(field: Field, dims, light: np.ndarray, step: float) -> np.ndarr
 def scatter(field: Field, p: np.ndarray, shadow_grid: np.ndarray, light: np.ndarray, directions: int,
             g: float, radius: float, step: float | None = None, count: int | None = None) -> np.ndarray:
     step = step or field.step
-    dirs = direction_set(directions, pole=light)[: (count or directions)]
+    dirs = fibonacci_set(directions, pole=light)[: (count or directions)]
     weights = henyey_greenstein(dirs @ np.asarray(light), g)
     n = samples(radius, step)
     acc = np.zeros(p.shape[:-1])

@@ -20,7 +20,7 @@ from voxlight.gpu.illumination import passes  # noqa: E402
 from voxlight.gpu.illumination.cache import IlluminationCache, StateEvicted  # noqa: E402
 from voxlight.cache_keys import default_segment_mm, shadow_grid_dims  # noqa: E402
 from voxlight.gpu.illumination.layout import atlas_layout, dense_layout  # noqa: E402
-from voxlight.gpu.illumination.sphere import direction_set  # noqa: E402
+from voxlight.gpu.illumination.sphere import direction_set, fibonacci_set  # noqa: E402
 from voxlight.gpu.volume_gpu import VolumeGPU  # noqa: E402
 from voxlight.request import IlluminationParams, RefinementState  # noqa: E402
 from voxlight.volume import Volume  # noqa: E402
@@ -109,14 +109,39 @@ def unit(v):
 
 
 # ---------------------------------------------------------------- directions
-def test_direction_set_is_deterministic_and_progressive():
-    d = direction_set(32)
+def test_fibonacci_set_is_deterministic_and_progressive():
+    d = fibonacci_set(32)
     assert np.allclose(np.linalg.norm(d, axis=1), 1)
-    assert np.array_equal(d, direction_set(32))
+    assert np.array_equal(d, fibonacci_set(32))
     # every power-of-two prefix is balanced: its mean is small
     for n in (4, 8, 16, 32):
         assert np.linalg.norm(d[:n].mean(axis=0)) < 0.3
+    assert len({tuple(np.round(v, 6)) for v in fibonacci_set(128)}) == 128
+
+
+def test_directions_are_balanced_tetrahedra_that_spread():
+    d = direction_set(32)
+    assert np.array_equal(d, direction_set(32)) and np.allclose(np.linalg.norm(d, axis=1), 1)
+    assert np.array_equal(direction_set(128)[:32], d)  # nested: more directions extend the set
+    for k in range(4, 33, 4):  # every step of 4: zero mean, isotropic second moment
+        g = d[k - 4:k]
+        assert np.linalg.norm(g.mean(axis=0)) < 1e-9
+        assert np.allclose(g.T @ g / 4, np.eye(3) / 3)
+    # spread: no two of the 32 closer than 20 degrees (the spherical Fibonacci set: 12)
+    c = d @ d.T
+    np.fill_diagonal(c, -1)
+    assert np.degrees(np.arccos(c.max())) > 20
+    # a half-space's LAO-like integral (a cosine lobe, exactly 1/4) falls with every step
+    rng = np.random.default_rng(1)
+    normals = rng.standard_normal((500, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    errs = [np.abs(np.maximum(normals @ d[:k].T, 0).mean(axis=1) - 0.25).mean() for k in range(4, 33, 4)]
+    assert all(b < a + 1e-3 for a, b in zip(errs, errs[1:])) and errs[-1] < 0.01
+    assert len(direction_set(6)) == 6
     assert len({tuple(np.round(v, 6)) for v in direction_set(128)}) == 128
+    light = unit([0.3, -0.4, 0.8])
+    turned = direction_set(16, pole=light)  # scattering: the first direction on the light
+    assert np.allclose(turned[0], light) and np.allclose(turned @ turned.T, direction_set(16) @ direction_set(16).T)
 
 
 # ---------------------------------------------------------------- LAO
@@ -158,7 +183,7 @@ def test_direction_batches_beyond_one_dispatch(env):
     grid = dense_layout(ctx, (8, 8, 8))
     shadow = grid.texture(ctx, 1, "f2")
     passes.shadow_brute(programs, vg, TF, grid, shadow, light, field.step)
-    dirs = direction_set(k, pole=light)
+    dirs = fibonacci_set(k, pole=light)
     table = passes.direction_table(dirs, ref.henyey_greenstein(dirs @ light, 0.5))
     cum = np.concatenate([[0], np.cumsum(table[:, 3].astype(np.float64))])
     lay = dense_layout(ctx, vg.shape)
@@ -388,7 +413,7 @@ def test_scatter_matches_numpy(env, g):
     passes.shadow_brute(programs, vg, TF, grid, shadow, light, field.step)
     sh = passes.read_field(shadow)
     m, radius = 8, 5.0
-    dirs = direction_set(m, pole=light)
+    dirs = fibonacci_set(m, pole=light)
     w = ref.henyey_greenstein(dirs @ light, g)
     lay = dense_layout(ctx, vg.shape)
     out = lay.texture(ctx, 1, "f2")
@@ -555,7 +580,7 @@ def test_atlas_equals_dense(env):
     # dense scattering with the cache's own shadow volume
     dl = dense_layout(ctx, vg.shape)
     sc = dl.texture(ctx, 1, "f2")
-    sdirs = direction_set(4, pole=light)
+    sdirs = fibonacci_set(4, pole=light)
     w = ref.henyey_greenstein(sdirs @ light, 0.0)
     buf = passes.direction_table(sdirs, w / w.mean())
     passes.scatter(programs, vg, TF, dl, sc, st.shadow_texture, buf, 0, 4, 0.0, 4.0, 5.0, 1.0)

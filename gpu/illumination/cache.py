@@ -37,7 +37,7 @@ from ...request import IlluminationParams, RefinementState
 from ..shaderlib import ProgramCache, set_uniform
 from . import passes
 from .layout import Layout, atlas_layout, dense_layout
-from .sphere import direction_set, henyey_greenstein
+from .sphere import direction_set, fibonacci_set, henyey_greenstein
 
 QUICK_SHADOW_EDGE = 64  # the coarse grid that stands in while a finer one is swept
 
@@ -122,6 +122,7 @@ class _LAOEntry(_Progressive):
     # (lao_diffuse / ambient gain, lao gain) that keep the picture as bright as diffuse,
     # measured once by the Renderer (Renderer._normalised_shading)
     ambient_scales: tuple[float, float] | None = None
+    ambient_scales_converged = False  # measured on the converged LAO
 
 
 class _ScatterEntry(_Progressive):
@@ -298,7 +299,7 @@ class IlluminationCache:
                           self.scatter_directions_per_step)
         e.layout = layout_e.layout
         e.shadow = shadow_e
-        dirs = direction_set(params.scatter_directions, pole=shadow_e.light)
+        dirs = fibonacci_set(params.scatter_directions, pole=shadow_e.light)
         w = henyey_greenstein(dirs @ shadow_e.light, params.anisotropy)
         w = w / w.mean()  # scale-free; only ratios matter
         e.weights = w
@@ -573,12 +574,22 @@ class IlluminationState:
         return self._lao is not None and self._lao.done > 0
 
     @property
+    def lao_converged(self) -> bool:
+        return self._lao is not None and self._lao.converged
+
+    @property
     def ambient_scales(self) -> tuple[float, float] | None:
         return self._lao.ambient_scales if self._lao is not None else None
 
     @ambient_scales.setter
     def ambient_scales(self, value: tuple[float, float]) -> None:
         self._lao.ambient_scales = value
+        self._lao.ambient_scales_converged = self._lao.converged
+
+    @property
+    def ambient_scales_converged(self) -> bool:
+        """Whether the LAO gain was measured on the converged LAO."""
+        return self._lao is not None and self._lao.ambient_scales_converged
 
     # ------------------------------------------------------------ introspection (tests, benchmarks)
     @property

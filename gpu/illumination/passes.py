@@ -30,7 +30,7 @@ points x of the shadow grid; d(x) = distance to the box boundary along l)::
   where tau_seg~ is the trilinear interpolation of the pass-1 grid.
 
 First-order scattering (phase-weighted average over M in-scattering
-directions w_j = direction_set(M, pole=l))::
+directions w_j = fibonacci_set(M, pole=l))::
 
     S(x) = sum_j p_HG(l . w_j; g) T_loc(x, x + R w_j) T_shadow~(x + R w_j) / sum_j p_HG(l . w_j; g)
     T_loc(x, y) = exp(-optical depth of [x, y])        (same marching as LAO)
