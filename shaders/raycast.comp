@@ -232,10 +232,12 @@ void main() {
                 // at its back end: the light falls steeply into dense tissue, and the back end
                 // made every picture darker the coarser the step (midpoint rule, O(step^2)).
                 vec3 p_mid = p_tex - (0.5 * step) * dir_tex;
-#if defined(PRELIT) && SHADING_MODE == MODE_LAO_DIFFUSE
+#if defined(PRELIT) && (SHADING_MODE == MODE_LAO_DIFFUSE || SHADING_MODE == MODE_GLOBAL)
                 // lao_diffuse fetches the gradient per sample anyway: its pre-lit LAO at the
-                // midpoint too costs nothing measurable and is closer to the reference than
-                // the mean of the ends (bench/quality.py)
+                // midpoint too costs nothing measurable; global's pre-lit light (the shadow at
+                // the volume's resolution) at the midpoint keeps the accuracy of the per-sample
+                // lookup at 7 % of a frame.  Both are closer to the reference than the mean of
+                // the ends (bench/quality.py).
                 float prelit_light = value_and_light(p_mid).y;
 #else
                 float prelit_light = 0.5 * (prev.y + here.y);

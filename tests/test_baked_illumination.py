@@ -31,7 +31,7 @@ def frame(renderer, key, mode, bake, **kw):
         renderer.bake_illumination = True
 
 
-@pytest.mark.parametrize("mode", ["lao", "lao_diffuse", "scattering"])
+@pytest.mark.parametrize("mode", ["lao", "lao_diffuse", "global", "scattering"])
 def test_baked_light_matches_per_sample_light(renderer, demo_key, mode):
     baked = frame(renderer, demo_key, mode, True, converge=True).rgba.astype(int)
     direct = frame(renderer, demo_key, mode, False, refine_steps=0).rgba.astype(int)

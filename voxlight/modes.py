@@ -30,7 +30,8 @@ class Mode:
     """While it refines, bake its light into one atlas after each step (one lookup a
     sample instead of one per term; gpu/illumination/combine.py)."""
     prelit: bool = False
-    """Once converged, bake its (grey) light per voxel beside the value: the pre-lit volume."""
+    """Once converged, bake its (grey) light per voxel beside the value: the pre-lit volume
+    (dense, so also for a mode without the atlas: global's shadow at the volume's resolution)."""
     unoccluded_light: Callable[[object], float] | None = None
     """shading.glsl's mode_light() with every term 1, from the frame's `Shading`: the
     light where a baked atlas stores nothing, and the pre-lit volume's scale.  Needed
@@ -41,8 +42,8 @@ class Mode:
             raise ValueError(f"mode {self.name}: unknown terms {sorted(self.terms - set(TERMS))}")
         if (self.combined or self.prelit) and self.unoccluded_light is None:
             raise ValueError(f"mode {self.name}: a baked mode needs its unoccluded_light")
-        if (self.combined or self.prelit) and not self.terms & {"lao", "scatter"}:
-            raise ValueError(f"mode {self.name}: only light on the LAO/scattering atlas can be baked")
+        if self.combined and not self.terms & {"lao", "scatter"}:
+            raise ValueError(f"mode {self.name}: only light on the LAO/scattering atlas can be combined")
 
     @property
     def illumination(self) -> frozenset[str]:
@@ -72,7 +73,8 @@ _TABLE = (
          "diffuse shading times local ambient occlusion",
          prelit=True, unoccluded_light=lambda s: 1.0),
     Mode("global", 4, frozenset({"shadow"}), "global shadows",
-         "ambient light plus the directional light through the shadow volume"),
+         "ambient light plus the directional light through the shadow volume",
+         prelit=True, unoccluded_light=lambda s: s.ambient + s.light_intensity),
     Mode("scattering", 5, frozenset({"lao", "shadow", "scatter"}), "scattering",
          "shadows, first-order scattering (Henyey-Greenstein) and LAO-weighted ambient light",
          combined=True, prelit=True,

@@ -97,7 +97,8 @@ class CombinedIllumination:
         return tex
 
     def _prelit_applies(self, state, mode: str) -> bool:
-        return (MODES[mode].prelit and state.layout is not None and state.refinement.converged
+        # (a pre-lit volume is dense, so a mode without the atlas -- global -- has one too)
+        return (MODES[mode].prelit and state.refinement.converged
                 and "LAO_RGB" not in state.defines() and int(np.prod(state.vgpu.shape)) * 4 <= self.prelit_max_bytes)
 
     def prelit_pending(self, state, mode: str, shading) -> bool:

@@ -1,4 +1,4 @@
-"""The illumination compute passes (shaders/lao.comp, shadow_local.comp,
+"""The illumination compute passes (shaders/lao.comp, shadow_sweep.comp, shadow_local.comp,
 shadow_global.comp, shadow_brute.comp, scatter.comp) as small functions over
 a Layout.  All integrals are in mm with the TF's extinction sigma(x) per mm
 (sampled trilinearly from the value texture, then through the TF table), and
@@ -24,10 +24,18 @@ Shadow volume (directional light, l = unit vector towards the light; grid
 points x of the shadow grid; d(x) = distance to the box boundary along l)::
 
     brute force  T(x) = exp(-sum_{k<n} sigma(x + (k+1/2) h l) h),  n = ceil(d/step), h = d/n
-    pass 1       tau_seg(x) = same sum over [0, min(L_seg, d(x))]
+    sweep        T(x) = T~(x + L l) exp(-sum_{k<m} sigma(x + (k+1/2) L/m l) L/m)   (the default)
+    pass 1       tau_seg(x) = same sum as brute force over [0, min(L_seg, d(x))]
     pass 2       T(x) = exp(-sum_{j < ceil(d(x)/L_seg)} tau_seg~(x + j L_seg l))
 
-  where tau_seg~ is the trilinear interpolation of the pass-1 grid.
+  The sweep goes slice by slice across the grid from the light's side: L is the path
+  from a slice to the next one towards the light, m = ceil(L / step), and T~ the bilinear
+  interpolation of the slice swept before (1 beyond the box and at the faces the light
+  leaves through); one fetch of T~ and m of sigma per cell, whatever the path length, so
+  the grid can have the volume's resolution.  Its resampling from slice to slice blurs
+  penumbrae the farther they are from what casts them.  Local piecewise integration (Hernell
+  et al.; pass 1, pass 2, tau_seg~ the trilinear interpolation of the pass-1 grid) costs
+  about L_seg / step + d / L_seg fetches a cell.
 
 First-order scattering (phase-weighted average over M in-scattering
 directions w_j = fibonacci_set(M, pole=l))::
