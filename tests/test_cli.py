@@ -47,6 +47,19 @@ def test_render_writes_png_and_turntable(tmp_path):
     assert np.abs(frames[0].astype(int) - frames[1]).mean() > 1, "turntable frames differ"
 
 
+def test_render_exposure_and_fit(tmp_path):
+    def render(*extra):
+        out = tmp_path / f"e{len(list(tmp_path.iterdir()))}.png"
+        voxlight("render", "demo", "-o", out, "--mode", "lao_diffuse", "--size", "48x48", "--converge", *extra)
+        return read_image(str(out)).astype(float)
+    base, bright, whole = render(), render("--exposure", "2"), render("--fit", "volume")
+    covered = base[..., :3].max(axis=2) > 30
+    assert bright[..., :3][covered].mean() > 1.3 * base[..., :3][covered].mean()
+    assert (whole[..., :3].max(axis=2) > 30).sum() < 0.85 * covered.sum()
+    proc = voxlight("render", "demo", "-o", tmp_path / "x.png", "--exposure", "0", check=False)
+    assert proc.returncode == 2 and "exposure" in proc.stderr
+
+
 @pytest.mark.parametrize("args, message", [
     (["render", "demo", "-o", "x.png", "--preset", "No-Such-Preset"], "preset"),
     (["render", "/nonexistent/file.nii", "-o", "x.png"], "nonexistent"),

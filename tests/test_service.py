@@ -236,6 +236,33 @@ def test_the_crop_box_hides_what_it_cuts_away(client, tmp_path):
     assert_problem(client.get("/volumes/demo/render", params={**p, "clip_max": "1,1"}), 422, "clip_max")
 
 
+def decoded(resp: httpx.Response, tmp_path: Path) -> np.ndarray:
+    from voxlight.encode import read_image
+
+    path = tmp_path / f"frame-{time.monotonic_ns()}.png"
+    path.write_bytes(resp.content)
+    return read_image(str(path)).astype(np.float64)
+
+
+def test_exposure_and_fit_parameters(client, tmp_path):
+    """exposure multiplies the rendered light; fit=volume frames the whole volume box (the
+    head smaller), the default frames what the transfer function shows."""
+    p = {"width": 64, "height": 64, "mode": "lao_diffuse", "converge": True}
+    base = decoded(client.get("/volumes/demo/render", params=p), tmp_path)
+    dim = decoded(client.get("/volumes/demo/render", params={**p, "exposure": 0.5}), tmp_path)
+    post = client.post("/volumes/demo/render", json={**p, "exposure": 0.5})
+    assert post.status_code == 200
+    assert np.array_equal(decoded(post, tmp_path), dim)
+    covered = base[..., :3].max(axis=2) > 40
+    assert covered.sum() > 200
+    assert dim[..., :3][covered].mean() < 0.65 * base[..., :3][covered].mean()
+    whole = decoded(client.get("/volumes/demo/render", params={**p, "fit": "volume"}), tmp_path)
+    assert (whole[..., :3].max(axis=2) > 40).sum() < 0.85 * covered.sum(), "fit=volume shows the head smaller"
+    assert_problem(client.get("/volumes/demo/render", params={**p, "exposure": 0}), 422, "exposure")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "exposure": "inf"}), 422, "exposure")
+    assert_problem(client.get("/volumes/demo/render", params={**p, "fit": "tight"}), 422, "fit")
+
+
 @pytest.mark.parametrize("fmt,magic", [("jpeg", b"\xff\xd8"), ("webp", b"RIFF")])
 def test_lossy_formats(client, fmt, magic):
     r = client.get("/volumes/demo/render", params={**SMALL, "format": fmt, "quality": 60})
