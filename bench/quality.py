@@ -51,7 +51,10 @@ sys.path.insert(0, str(HERE))
 from common import ROOT, SHARED_DATA, emit, machine  # noqa: E402
 
 from voxlight.camera import Camera  # noqa: E402
-from voxlight.request import ILLUMINATED_MODES as ILLUMINATED, MODES, RenderRequest  # noqa: E402
+from voxlight.modes import MODE_NAMES as MODES, MODES as MODE_TABLE  # noqa: E402
+from voxlight.request import RenderRequest  # noqa: E402
+
+ILLUMINATED = tuple(m.name for m in MODE_TABLE.values() if m.illumination)  # the modes with cached light
 
 CACHE = HERE / ".cache" / "quality"
 DOCS = ROOT / "docs"
@@ -160,7 +163,7 @@ def default_request(volume, view: VolumeView, mode: str, light: tuple[float, flo
                  elevation=view.elevation, light_azimuth=light[0], light_elevation=light[1],
                  background="#00000000")
     query.update(params)
-    return to_request(RenderParams(**query), volume, frame_budget_ms=None)
+    return to_request(RenderParams(**query), volume, frame_budget_ms=None, max_image_size=4096)
 
 
 def reference_request(request: RenderRequest, ref: ReferenceSettings, seed: int) -> RenderRequest:
@@ -191,7 +194,8 @@ class ReferenceRenderer:
                 r.remove_volume(old)
             r.add_volume(key, volume)
             self._volume_key = key
-        r.illumination.step_mm = self.settings.step_fraction * float(min(volume.spacing))
+        cache = r.illumination  # the passes' step enters the cache keys
+        cache.config = dataclasses.replace(cache.config, step_mm=self.settings.step_fraction * float(min(volume.spacing)))
         frames = [r.render(key, reference_request(request, self.settings, seed)).rgba.astype(np.float32)
                   for seed in range(1, self.settings.seeds + 1)]
         return np.mean(frames, axis=0) / 255.0
@@ -281,7 +285,7 @@ def interactive_frame(renderer, key: str, request: RenderRequest) -> np.ndarray:
     JPEG of quality 70, scaled up to the still's size (bilinear, as the browser draws it)."""
     from skimage.transform import resize
 
-    from voxlight.gpu.encode import read_image, write_image
+    from voxlight.encode import read_image, write_image
 
     small = max(64, round(request.width * 0.4))
     req = dataclasses.replace(request, width=small, height=small, samples_per_voxel=0.5, converge=False,
@@ -439,8 +443,44 @@ def summarise(rows) -> dict:
     return out
 
 
+TARGET_FLIP, TARGET_SSIM, TARGET_INTERACTIVE_FLIP = 0.05, 0.97, 0.10  # the issue's targets
+
+
+def table(results: dict) -> str:
+    """The results as markdown: per volume and mode, the mean and worst view against the
+    reference with the targets, then the refinement and interactive figures."""
+    rows = results["views"]
+    out = ["| volume | mode | views | mean FLIP | worst FLIP (light) | mean SSIM | worst SSIM | target met |",
+           "|---|---|---|---|---|---|---|---|"]
+    for volume in dict.fromkeys(r["volume"] for r in rows):
+        for mode in MODES:
+            sel = [r for r in rows if r["volume"] == volume and r["mode"] == mode]
+            if not sel:
+                continue
+            worst = max(sel, key=lambda r: r["flip"])
+            worst_ssim = min(r["ssim"] for r in sel)
+            met = "-" if mode not in ILLUMINATED else (
+                "yes" if worst["flip"] <= TARGET_FLIP and worst_ssim >= TARGET_SSIM else "no")
+            out.append(f"| {volume} | {mode} | {len(sel)} | {np.mean([r['flip'] for r in sel]):.3f} | "
+                       f"{worst['flip']:.3f} ({worst['light']}) | {np.mean([r['ssim'] for r in sel]):.3f} | "
+                       f"{worst_ssim:.3f} | {met} |")
+    if results.get("progression"):
+        out += ["", "| volume | mode | FLIP by refinement step (first .. converged) | falls | converged lowest |",
+                "|---|---|---|---|---|"]
+        for p in results["progression"]:
+            flips = " ".join(f"{s['flip']:.3f}" for s in p["steps"])
+            out.append(f"| {p['volume']} | {p['mode']} | {flips} | {'yes' if p['falls'] else 'no'} | "
+                       f"{'yes' if p['converged_is_minimum'] else 'no'} |")
+    if results.get("interactive"):
+        out += ["", "| volume | mode | drag frame vs converged: FLIP | SSIM | target met |", "|---|---|---|---|---|"]
+        for i in results["interactive"]:
+            out.append(f"| {i['volume']} | {i['mode']} | {i['flip']:.3f} | {i['ssim']:.3f} | "
+                       f"{'yes' if i['flip'] <= TARGET_INTERACTIVE_FLIP else 'no'} |")
+    return "\n".join(out)
+
+
 def write_worst(path: Path, ref, test) -> None:
-    from voxlight.gpu.encode import write_image
+    from voxlight.encode import write_image
 
     ref8, test8 = ((_float_rgb(im) * 255 + 0.5).astype(np.uint8) for im in (ref, test))
     write_image(str(path), np.concatenate([ref8, test8, flip_picture(ref, test)], axis=1))
@@ -474,6 +514,7 @@ def main(argv=None):
     result = {"benchmark": "quality", "image": f"{args.size}x{args.size}", "machine": machine(),
               "frames_from": str(args.frames_from) if args.frames_from else "this checkout", **results}
     emit(result, args.out or ("quality_cpu_quick" if args.quick else "quality_cpu"))
+    print("\n" + table(results), file=sys.stderr)
 
 
 if __name__ == "__main__":

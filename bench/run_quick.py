@@ -28,7 +28,11 @@ QUICK_SET = [
     ("http_latency", [PY, str(HERE / "http_latency.py"), "--quick"]),
     ("loadtest", [PY, str(HERE / "loadtest" / "run.py"), "--quick"]),
     ("dicomweb_fetch", [PY, str(HERE / "dicomweb_fetch.py"), "--quick", "--repeat", "2"]),
+    # FLIP / SSIM against reference renders: the references are cached in bench/.cache, so only
+    # a first run (or one after a change to the rendering code) renders them (~2-3 min here)
+    ("quality", [PY, str(HERE / "quality.py"), "--quick"]),
 ]
+TIMEOUT_S = {"quality": 480}  # the others: 300
 
 
 def main(argv=None):
@@ -41,7 +45,7 @@ def main(argv=None):
             summary[name] = {"status": "skipped"}
             continue
         t = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=TIMEOUT_S.get(name, 300))
         summary[name] = {"status": "ok" if proc.returncode == 0 else f"failed ({proc.returncode})",
                          "seconds": round(time.perf_counter() - t, 1)}
         if proc.returncode != 0:
