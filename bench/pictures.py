@@ -55,17 +55,17 @@ def main():
     write_image(str(DOCS / "lao_vs_diffuse.png"), np.concatenate([images["diffuse"], images["lao"]], axis=1))
     write_image(str(DOCS / "ct_head_scattering.png"),
                 r.render("head", request("CT-Bone", "scattering", 512, Camera(azimuth=30, elevation=10),
-                                         (-50, 35))).rgba)
+                                         (75, 35))).rgba)
     r.remove_volume("head")
     r.add_volume("mr", load_volume(SHARED_DATA / "mr_head_seg3d" / "MR.nii.gz"))
     write_image(str(DOCS / "mr_head_lao_diffuse.png"),
                 r.render("mr", request("MR-Default", "lao_diffuse", 512, Camera(azimuth=30, elevation=10),
-                                       (-50, 35))).rgba)
+                                       (75, 35))).rgba)
     r.remove_volume("mr")
     r.add_volume("demo", demo_volume())  # what the viewer opens on (service/static/viewer.js)
     write_image(str(DOCS / "demo_scattering.png"),
                 r.render("demo", request("CT-Bone", "scattering", 512, Camera(azimuth=30, elevation=10),
-                                         (-50, 35))).rgba)
+                                         (75, 35))).rgba)
     r.close()
 
 

@@ -13,7 +13,7 @@ terraces, no rings on the cranium) and CT-Bone shows a skull, not a lattice.
 Geometry, in mm about the volume centre, LPS (x Left, y Posterior,
 z Superior; data[z, y, x]); the field of view is 205 mm on every axis:
 
-* air -1000 HU; the head's soft tissue (+25) over a cranium, a face and a neck;
+* air -1000 HU; the head's soft tissue (+5: skin, fat and muscle) over a cranium, a face and a neck;
 * a skull of cortical tables (+1250) around a diploe (+850), 6 .. 8 mm thick,
   thicker at the back, with a skull base; brain +35 with two CSF ventricles (+8);
 * the face is anterior (low y): a nose, a facial skeleton (+1150) with two orbits
@@ -119,7 +119,7 @@ def demo_volume(size: int = 128) -> Volume:
     nose = _smin(g.capsule((0.0, -70.0, 10.0), (0.0, -88.0, -24.0), 6.0),
                  g.ellipsoid((0.0, -80.0, -26.0), (13.0, 11.0, 9.0)), 6.0)
     head = _smin(head, nose, 8.0)
-    g.paint(head, 25.0)
+    g.paint(head, 5.0)
     for side in (-1.0, 1.0):  # nostrils
         g.paint(g.ellipsoid((side * 6.0, -86.0, -31.0), (3.2, 4.5, 3.0)), -1000.0)
 

@@ -94,7 +94,7 @@
   };
   const json = (name) => { try { return JSON.parse(params.get(name)); } catch (_) { return null; } };
   // The viewer opens on the view that shows the illumination best: scattering (global light with
-  // first-order in-scattering), the head from the front-left above, lit from the patient's right
+  // first-order in-scattering), the head from the front-left above, lit from the patient's left above
   // (the demo head in CT-Bone: docs/viewer.png); Reset view returns here.
   const HOME = { azimuth: 30, elevation: 10, zoom: 1, pan_x: 0, pan_y: 0 };
   const CAMERA = Object.keys(HOME);
@@ -105,7 +105,7 @@
     tf: json("tf"),                              // an edited transfer function (its window applied), or null
     emission: params.get("emission") === "1",
     ...Object.fromEntries(CAMERA.map((k) => [k, num(k, HOME[k])])),
-    light_azimuth: num("light_azimuth", -50), light_elevation: num("light_elevation", 35),
+    light_azimuth: num("light_azimuth", 75), light_elevation: num("light_elevation", 35),
     tf_shift: num("tf_shift", 0), tf_scale: num("tf_scale", 1),
     clip_min: triple("clip_min", [0, 0, 0]), clip_max: triple("clip_max", [1, 1, 1]),
     shading: {},                                 // shading / quality values the user set (name -> value)
