@@ -187,10 +187,10 @@ class Renderer:
             self.ctx.finish()
         timings["illumination"] = (time.perf_counter() - t) * 1e3
 
-        t = time.perf_counter()
-        shading = self._normalised_shading(key, request, state)
+        shading, measure_ms = self._normalised_shading(key, request, state)
+        if measure_ms is not None:
+            timings["exposure"] = measure_ms  # the LAO gain was measured for this frame
         if shading is not request.shading:
-            timings["exposure"] = (time.perf_counter() - t) * 1e3
             request = replace(request, shading=shading)
         if state is not None:
             self._recent = state
@@ -228,7 +228,7 @@ class Renderer:
         return target
 
     # --- exposure of the ambient (LAO) light ------------------------------
-    def _normalised_shading(self, key: str, request: RenderRequest, state) -> Shading:
+    def _normalised_shading(self, key: str, request: RenderRequest, state) -> tuple[Shading, float | None]:
         """The request's shading with the LAO gain that keeps the picture as bright as `diffuse`.
 
         LAO is ambient light attenuated by the material around a point: in semi-transparent
@@ -239,17 +239,17 @@ class Renderer:
         and of the mode with the raw LAO (AMBIENT_PROBE_VIEWS around the volume), so the depth
         cues stay and the overall brightness is the diffuse picture's; Shading.lao_gain
         multiplies it.  Before the LAO has a first direction the gain is 1; it is measured again
-        once the LAO has converged."""
-        if state is None or not state.has_lao:
-            return request.shading
-        if not state.lao_started:
-            return request.shading
+        once the LAO has converged.  Returns (shading, ms spent measuring or None)."""
+        if state is None or not state.has_lao or not state.lao_started:
+            return request.shading, None
+        measure_ms = None
         if state.ambient_scales is None or (state.lao_converged and not state.ambient_scales_converged):
-            # a first estimate from the first directions (biased: they are few), then the final
-            # one once the LAO has converged
+            # from the first directions, then again from the converged LAO
+            t = time.perf_counter()
             state.ambient_scales = self._measure_ambient_scales(key, request, state)
+            measure_ms = (time.perf_counter() - t) * 1e3
         scale = state.ambient_scales[1 if request.mode == "lao" else 0]
-        return replace(request.shading, lao_gain=request.shading.lao_gain * scale)
+        return replace(request.shading, lao_gain=request.shading.lao_gain * scale), measure_ms
 
     def _measure_ambient_scales(self, key: str, request: RenderRequest, state) -> tuple[float, float]:
         """(gain for lao_diffuse and the ambient term of global / scattering, gain for lao)."""
