@@ -286,6 +286,8 @@
         $("wl-width").value = +width.toFixed(1);
       }
       editor.setPoints(m.tf.points);
+      tfShading = Object.fromEntries(["ambient", "diffuse", "specular", "specular_power"]
+        .filter((k) => typeof m.tf[k] === "number").map((k) => [k, m.tf[k]]));
     }
     if (!m.interactive && m.tf && !view.tf && !view.preset) {
       $("preset").options[0].textContent = `default for modality (${m.tf.name})`;
@@ -434,9 +436,11 @@
   }
   $("wl-reset").addEventListener("click", () => { view.tf_shift = 0; view.tf_scale = 1; showWindow(); still(); });
 
-  // An edit takes the curve as drawn (the window applied) as the new, inline TF.
+  // An edit takes the curve as drawn (the window applied) as the new, inline TF, with the shading
+  // defaults of the TF on screen (a preset's ambient, diffuse, specular), so the light stays.
+  let tfShading = {};
   const editor = new window.TFEditor($("tf-editor"), (points, final) => {
-    view.tf = { points: points.map((p) => p.slice()) };
+    view.tf = { ...tfShading, points: points.map((p) => p.slice()) };
     view.tf_shift = 0; view.tf_scale = 1;
     $("preset").value = "";
     $("preset").options[0].textContent = "edited (see the curve)";
