@@ -216,7 +216,7 @@ def test_progress_says_what_the_frame_on_screen_is(browser, viewer_server):
         assert page.locator("#frame-label").inner_text().startswith("LAO + diffuse · CT-Bone")
         assert "raycast" in page.locator("#timings").inner_text()
         first = v.frames()
-        v.shot("converged")
+        v.shot("opened")
         before = v.pixels()
 
         # while dragging: drag previews, never "converged"
@@ -235,7 +235,7 @@ def test_progress_says_what_the_frame_on_screen_is(browser, viewer_server):
         page.mouse.up()
         v.wait_converged(after_seq=seq)
         assert mean_diff(before, v.pixels()) > 1.0, "the picture did not change after the drag"
-        assert "az 0°" not in page.locator("#camera-text").inner_text()
+        assert "az 30°" not in page.locator("#camera-text").inner_text()  # it opens at azimuth 30
 
         # a mode change: the old frame keeps its label until the new mode's frames arrive,
         # which count up to a total that never changes, then converge
@@ -327,6 +327,26 @@ def test_the_crop_box_hides_the_cut_away_part(browser, viewer_server):
         v.shot("crop")
 
 
+def test_the_viewer_opens_on_scattering_and_exposure_brightens_it(browser, viewer_server):
+    """The viewer opens on scattering (CT-Bone for the CT demo; the README's screenshot);
+    exposure (a slider from the API's schema) multiplies the rendered light; the address bar
+    keeps it."""
+    with Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server)) as v:
+        page = v.page
+        v.wait_converged()
+        assert page.locator("#frame-label").inner_text().startswith("scattering · CT-Bone")
+        v.shot("converged")
+        lit = v.pixels()
+        seq = v.seq()
+        slider = page.locator("#shading input[data-name=exposure]")
+        slider.fill("2")
+        slider.dispatch_event("change")
+        v.wait_converged(after_seq=seq)
+        assert "exposure=" in page.url
+        rgb = lambda px: sum(x for i, x in enumerate(px) if i % 4 != 3)  # noqa: E731
+        assert rgb(v.pixels()) > 1.4 * rgb(lit), "exposure 2 must brighten the picture"
+
+
 # --------------------------------------------------------------------------- 4. keyboard, touch, phone
 def test_keyboard_orbit_zoom_and_reset(browser, viewer_server):
     with Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse")) as v:
@@ -338,13 +358,13 @@ def test_keyboard_orbit_zoom_and_reset(browser, viewer_server):
         page.keyboard.press("ArrowDown")
         page.keyboard.press("+")
         page.keyboard.press("+")
-        page.wait_for_function("/[?&]azimuth=15&/.test(location.search)", timeout=WAIT_MS)
+        page.wait_for_function("/[?&]azimuth=45&/.test(location.search)", timeout=WAIT_MS)
         v.wait_converged(after_seq=seq)
         text = page.locator("#camera-text").inner_text()
-        assert "az 15°" in text and "el 5°" in text and "zoom 1.32" in text, text
+        assert "az 45°" in text and "el 15°" in text and "zoom 1.32" in text, text
         page.keyboard.press("r")
         page.wait_for_function("!/[?&]azimuth=/.test(location.search)", timeout=WAIT_MS)
-        page.wait_for_function("document.getElementById('camera-text').textContent === 'az 0° · el 0° · zoom 1.00'",
+        page.wait_for_function("document.getElementById('camera-text').textContent === 'az 30° · el 10° · zoom 1.00'",
                                timeout=WAIT_MS)
         v.wait_converged()
 
@@ -399,7 +419,7 @@ def test_save_png_with_its_parameters_and_a_link_that_reopens_the_view(browser, 
         assert meta["volume"] == {"id": "demo", "name": "demo"} and meta["mode"] == "lao"
         assert meta["preset"] == "CT-Bone" and meta["refinement"]["converged"] is True
         assert (meta["camera"]["azimuth"], meta["camera"]["elevation"]) == (35, 12)
-        assert meta["light"] == {"light_azimuth": -50, "light_elevation": 30}
+        assert meta["light"] == {"light_azimuth": -50, "light_elevation": 35}
         assert meta["window"] == {"tf_shift": 40, "tf_scale": 1} and meta["crop"]["clip_min"] == [0.1, 0, 0]
         assert meta["tf"]["points"] and meta["request"]["width"] == SIZE
 
