@@ -1,12 +1,10 @@
 """Image quality of a benchmark's frame against its renderer's own high-quality render:
 mean FLIP (flip-evaluator, LDR) and SSIM (scikit-image) over the pixels the anatomy covers.
 
-A stand-in with the same boundary as `metrics()` in bench/quality.py of issue 9 (not on
-main when this was written): `metrics(reference, test, mask)` takes two (h, w, 3|4) images,
-uint8 or float in [0, 1], and returns {"flip", "ssim", "flip_map"}.  When bench/quality.py
-lands, import `metrics` from there and keep only what this file adds: the coverage mask for
-frames composited over black (VTK's come back opaque, so alpha cannot tell the anatomy from
-the background) and voxlight's reference renderer at the settings the peer table quotes.
+The metrics are bench/quality.py's `metrics()`; this file adds what the peer benchmark needs
+beyond it: the coverage mask for frames composited over black (VTK's come back opaque, so
+alpha cannot tell the anatomy from the background) and voxlight's reference renderer at the
+settings the peer table quotes.
 
 Used by bench/vtk_peer.py: each renderer's frame against that renderer's own reference
 (the shading models differ, so a frame is never judged against another renderer's picture):
@@ -20,6 +18,8 @@ import dataclasses
 
 import numpy as np
 
+from quality import _float_rgb, metrics  # noqa: F401  (metrics: re-exported for the peer benchmark)
+
 # A pixel belongs to the anatomy when either frame differs from the black background by more
 # than this (of 1) in some channel.
 COVERED_ABOVE = 2.0 / 255.0
@@ -29,34 +29,9 @@ REFERENCE_VTK_SAMPLE_DISTANCE_MM = 0.25
 FULL_RESOLUTION_ILLUMINATION = 1 << 31  # illumination voxels: no block coarsened
 
 
-def _float_rgb(image: np.ndarray) -> np.ndarray:
-    a = np.asarray(image)
-    a = a.astype(np.float32) / 255.0 if a.dtype == np.uint8 else a.astype(np.float32)
-    return np.ascontiguousarray(np.clip(a[..., :3], 0.0, 1.0))
-
-
 def covered_on_black(*images: np.ndarray) -> np.ndarray:
     """Pixels where any of the frames (composited over black) shows something."""
     return np.logical_or.reduce([_float_rgb(im).max(axis=2) > COVERED_ABOVE for im in images])
-
-
-def metrics(reference: np.ndarray, test: np.ndarray, mask: np.ndarray | None = None) -> dict:
-    """Mean FLIP (0 = identical) and SSIM (1 = identical) of `test` against `reference` over
-    `mask` (default: every pixel), plus FLIP's error map."""
-    import flip_evaluator
-    from skimage.metrics import structural_similarity
-
-    ref, tst = _float_rgb(reference), _float_rgb(test)
-    flip_map, _, _ = flip_evaluator.evaluate(ref, tst, "LDR", inputsRGB=True, applyMagma=False,
-                                             computeMeanError=False)
-    flip_map = np.asarray(flip_map, np.float32).reshape(ref.shape[:2])
-    _, ssim_map = structural_similarity(ref, tst, data_range=1.0, channel_axis=2, gaussian_weights=True,
-                                        sigma=1.5, use_sample_covariance=False, full=True)
-    ssim_map = ssim_map.mean(axis=2)
-    m = np.ones(ref.shape[:2], bool) if mask is None else np.asarray(mask, bool)
-    if not m.any():
-        raise ValueError("the comparison mask is empty: nothing visible")
-    return {"flip": float(flip_map[m].mean()), "ssim": float(ssim_map[m].mean()), "flip_map": flip_map}
 
 
 def against_own_reference(reference: np.ndarray, test: np.ndarray) -> dict:

@@ -75,7 +75,7 @@ def main(argv=None):
     r.add_volume("lion", volume)
 
     def req(mode, light_az=30.0, az=20.0, w=size, **kw):
-        return RenderRequest(tf=tf, mode=mode, width=w, height=w, camera=Camera(azimuth=az, elevation=10.0),
+        return RenderRequest(tf=tf, mode=mode, width=w, height=w, camera=Camera(azimuth=az, elevation=10.0, fit="volume"),
                              light_azimuth=light_az, light_elevation=35.0, **kw)
 
     def wall(fn):
