@@ -52,6 +52,17 @@ def _block_reduce(data: np.ndarray, block: int, fn, pair) -> np.ndarray:
     return out
 
 
+def _group_reduce(table: np.ndarray, k: int, pair) -> np.ndarray:
+    """Reduce groups of k entries along every axis (the last group may be shorter)."""
+    out = table
+    for axis in range(3):
+        a = np.moveaxis(out, axis, 0)
+        n = a.shape[0]
+        starts = np.arange(0, n, k)
+        out = np.moveaxis(pair.reduceat(a, starts, axis=0), 0, axis)
+    return out
+
+
 MAX_EMPTY_RADIUS = 255  # stored as R8UI
 
 
@@ -110,6 +121,17 @@ class BlockTable:
         lo = _block_reduce(data, block, np.min, np.minimum)
         hi = _block_reduce(data, block, np.max, np.maximum)
         return cls(block, lo.astype(np.float32), hi.astype(np.float32))
+
+    def coarsened(self, block: int) -> "BlockTable":
+        """The table for blocks `block` = k * self.block, from this one: a coarse block with its
+        apron is exactly the union of its k^3 fine blocks with theirs (voxels kB*b - 1 ..
+        kB*(b+1) along each axis), so this equals build(data, block) at a fraction of the cost."""
+        k, rem = divmod(block, self.block)
+        if rem or k < 1:
+            raise ValueError(f"block {block} is not a multiple of {self.block}")
+        if k == 1:
+            return self
+        return BlockTable(block, _group_reduce(self.vmin, k, np.minimum), _group_reduce(self.vmax, k, np.maximum))
 
     @property
     def grid(self) -> tuple[int, int, int]:

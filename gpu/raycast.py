@@ -23,26 +23,67 @@ GRADIENT_SCALE = 8.0  # |grad| of 1/8 normalised units per mm saturates the stor
 # frame renders.  The work-group shape is RendererConfig.raycast_local_size.
 
 class GradientPass:
-    """Per-volume gradient texture (RGBA8: normal + magnitude), built once."""
+    """Per-volume gradient texture (RGBA8: normal + magnitude), computed block by block as
+    transfer functions need it.
+
+    The shading reads the gradient only where a segment has opacity, which is inside the
+    TF's occupied skip blocks or within a sample step of one; so `cover` computes the occupied
+    blocks and their neighbours (one block of margin: steps up to a block long) that are not
+    yet done, and remembers them in the texture's `extra` (a bool per skip block).  A CT-Bone
+    frame of a 512x512x400 CT waited 10 s on llvmpipe for the whole volume's gradient."""
 
     def __init__(self, programs: ProgramCache):
         self.programs = programs
 
-    def run(self, vgpu: VolumeGPU) -> moderngl.Texture3D:
-        ctx = self.programs.ctx
-        tex = ctx.texture3d(vgpu.shape, 4, dtype="f1")
+    def create(self, vgpu: VolumeGPU) -> moderngl.Texture3D:
+        tex = self.programs.ctx.texture3d(vgpu.shape, 4, dtype="f1")
         tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
         tex.repeat_x = tex.repeat_y = tex.repeat_z = False
-        prog = self.programs.compute("gradient.comp")
+        tex.extra = np.zeros(vgpu.skip_blocks.vmin.shape, bool)  # computed, per skip block (z, y, x)
+        return tex
+
+    def cover(self, tex: moderngl.Texture3D, vgpu: VolumeGPU, occupied: np.ndarray) -> None:
+        """Compute the gradient in the `occupied` skip blocks (bool (z, y, x)) and around them."""
+        missing = _dilated(occupied) & ~tex.extra
+        if not missing.any():
+            return
+        block = vgpu.skip_blocks.block
+        origins = np.zeros((int(missing.sum()), 4), np.int32)
+        origins[:, :3] = np.argwhere(missing)[:, ::-1] * block  # (x, y, z) voxel origins
+        buf = self.programs.ctx.buffer(origins.tobytes())
+        lx = ly = min(8, block)
+        prog = self.programs.compute("gradient.comp", {"BLOCK": block, "LX": lx, "LY": ly, "LZ": 1})
         vgpu.texture.use(0)
         set_uniform(prog, "u_volume", 0)
         set_uniform(prog, "u_volume_size", tuple(vgpu.shape))
         set_uniform(prog, "u_spacing_mm", tuple(float(s) for s in vgpu.spacing))
         set_uniform(prog, "u_magnitude_scale", GRADIENT_SCALE)
         tex.bind_to_image(0, read=False, write=True)
-        nx, ny, nz = vgpu.shape
-        prog.run(-(-nx // 4), -(-ny // 4), -(-nz // 4))
-        return tex
+        buf.bind_to_storage_buffer(0)
+        per_dispatch = MAX_WORK_GROUPS // block  # blocks: each is `block` groups along z
+        for first in range(0, len(origins), per_dispatch):
+            set_uniform(prog, "u_first_block", first)
+            prog.run(block // lx, block // ly, block * min(per_dispatch, len(origins) - first))
+        self.programs.ctx.memory_barrier()
+        buf.release()
+        tex.extra |= missing
+
+
+MAX_WORK_GROUPS = 65535  # per dispatch axis: OpenGL 4.3's guaranteed minimum
+
+
+def _dilated(mask: np.ndarray) -> np.ndarray:
+    """`mask` grown by one entry in each of the 26 directions."""
+    out = mask.copy()
+    for axis in range(3):
+        grown = out.copy()
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[axis], hi[axis] = slice(1, None), slice(None, -1)
+        grown[tuple(lo)] |= out[tuple(hi)]
+        grown[tuple(hi)] |= out[tuple(lo)]
+        out = grown
+    return out
 
 
 class RaycastPass:

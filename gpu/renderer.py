@@ -212,9 +212,9 @@ class Renderer:
         gradient = None
         if MODES[request.mode].gradient:
             if res.gradient is None:
-                res.gradient = self.gradients.run(res.gpu)
-                self.ctx.memory_barrier()
+                res.gradient = self.gradients.create(res.gpu)
                 self._enforce_budget(keep=key)
+            self.gradients.cover(res.gradient, res.gpu, res.gpu.tf_textures(request.tf).occupancy)
             gradient = res.gradient
         baked = prelit = None
         if state is not None and bake and composite == "dvr":

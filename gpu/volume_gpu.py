@@ -43,6 +43,33 @@ class TFTextures(NamedTuple):
     framing: Framing | None  # a cylinder around their main connected components (Camera fit "visible")
 
 
+def normalised_u16(data: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
+    """The value texture's contents: round((v - vmin) * 65535 / (vmax - vmin)), clamped to 0..65535.
+
+    A volume's first frame waits for this (a 512x512x400 CT is 100 M voxels), so 8- and 16-bit
+    integer data go through a lookup table of every possible value (the same numbers as the
+    formula, in one gather), and other data slab by slab in place (no volume-sized float
+    temporaries)."""
+    scale = 65535.0 / (vmax - vmin)
+    if data.dtype in (np.int8, np.uint8, np.int16, np.uint16):
+        values = np.arange(np.iinfo(data.dtype).min, np.iinfo(data.dtype).max + 1, dtype=np.float32)
+        lut = np.clip(np.rint((values - np.float32(vmin)) * np.float32(scale)), 0, 65535).astype(np.uint16)
+        index = data.view(np.uint8 if data.itemsize == 1 else np.uint16)
+        if np.iinfo(data.dtype).min < 0:  # signed: the bit pattern of v indexes v - min
+            lut = np.roll(lut, np.iinfo(data.dtype).min)
+        return np.ascontiguousarray(lut[index])
+    out = np.empty(data.shape, np.uint16)
+    slab = max(1, (1 << 22) // max(1, data[0].size))  # about 4 M voxels at a time
+    for z in range(0, data.shape[0], slab):
+        part = data[z:z + slab].astype(np.float32)
+        part -= np.float32(vmin)
+        part *= np.float32(scale)
+        np.rint(part, out=part)
+        np.clip(part, 0, 65535, out=part)
+        out[z:z + slab] = part
+    return out
+
+
 class VolumeGPU:
     def __init__(self, ctx: moderngl.Context, volume: Volume, block: int = 16, skip_block: int = 8):
         self.ctx = ctx
@@ -51,14 +78,14 @@ class VolumeGPU:
         if vmax <= vmin:
             vmax = vmin + 1.0
         self.vmin, self.vmax = float(vmin), float(vmax)
-        norm = (volume.data.astype(np.float32) - self.vmin) * (65535.0 / (self.vmax - self.vmin))
-        tex_data = np.clip(np.rint(norm), 0, 65535).astype(np.uint16)
-        self.texture = ctx.texture3d(volume.shape, 1, tex_data.tobytes(), dtype="nu2")
+        tex_data = normalised_u16(volume.data, self.vmin, self.vmax)
+        self.texture = ctx.texture3d(volume.shape, 1, tex_data, dtype="nu2")  # the array itself: no copy
+        del tex_data
         _linear_clamp(self.texture)
-        self.blocks = BlockTable.build(volume.data, block)
         # The ray caster skips empty space in finer blocks than illumination is
         # stored in: 8^3 blocks leave fewer samples in air next to tissue.
-        self.skip_blocks = BlockTable.build(volume.data, skip_block) if skip_block != block else self.blocks
+        self.skip_blocks = BlockTable.build(volume.data, skip_block)
+        self.blocks = self.skip_blocks.coarsened(block)
         self._tf_textures: dict[str, tuple] = {}
         self._derived: dict[str, dict[str, moderngl.Texture3D]] = {}  # tf key -> name -> texture
         self._alpha_tables: dict[str, dict[float, moderngl.Texture]] = {}  # tf key -> step -> table

@@ -255,3 +255,92 @@ def test_per_step_preintegration_tables_are_bounded_and_accounted(renderer):
     vg.drop_tf(SOFT_TF.key)
     assert vg.nbytes < base
     renderer.remove_volume("alpha")
+
+
+def _numpy_gradient_texels(vol: Volume) -> np.ndarray:
+    """gradient.comp in numpy: central differences (clamped at the faces) of the normalised
+    value in mm, stored as -g/|g| * 0.5 + 0.5 and |g| * GRADIENT_SCALE, (z, y, x, 4) in 0..1."""
+    from voxlight.gpu.raycast import GRADIENT_SCALE
+    vmin, vmax = vol.value_range
+    t = (vol.data.astype(np.float64) - vmin) / (vmax - vmin)
+    t = np.rint(t * 65535) / 65535  # the R16 texture's values
+    g = []
+    for axis, sp in zip((2, 1, 0), vol.spacing):  # x, y, z
+        pad = [(0, 0)] * 3
+        pad[axis] = (1, 1)
+        p = np.pad(t, pad, mode="edge")
+        hi = np.take(p, range(2, p.shape[axis]), axis=axis)
+        lo = np.take(p, range(0, p.shape[axis] - 2), axis=axis)
+        g.append((hi - lo) / (2 * sp))
+    g = np.stack(g, axis=-1)
+    m = np.linalg.norm(g, axis=-1)
+    n = np.where(m[..., None] > 1e-9, -g / np.maximum(m, 1e-30)[..., None], 0.0)
+    return np.concatenate([n * 0.5 + 0.5, np.clip(m * GRADIENT_SCALE, 0, 1)[..., None]], axis=-1)
+
+
+def test_gradient_is_computed_in_the_blocks_a_tf_shows_and_matches_numpy(renderer):
+    """The gradient texture is filled block by block as TFs need it: the occupied skip blocks
+    and one block around them, never the rest; where it is filled it is gradient.comp's
+    central differences (numpy reference)."""
+    from voxlight.gpu.raycast import _dilated
+    vol = blobs(n=(48, 40, 36), seed=5)
+    renderer.add_volume("grad", vol)
+    vgpu = renderer.gpu("grad")
+    passes = renderer.gradients
+    tex = passes.create(vgpu)
+    try:
+        dense = TransferFunction([[-1000, 0, 0, 0, 0], [900, 0, 0, 0, 0], [1000, 1, 1, 1, 0.5], [3000, 1, 1, 1, 0.5]])
+        occ = vgpu.tf_textures(dense).occupancy
+        assert 0 < occ.sum() < occ.size / 3, "the test TF should show a few blocks only"
+        passes.cover(tex, vgpu, occ)
+        np.testing.assert_array_equal(tex.extra, _dilated(occ))
+        got = np.frombuffer(tex.read(), np.uint8).reshape(vol.data.shape + (4,)) / 255.0
+        expected = _numpy_gradient_texels(vol)
+        b = vgpu.skip_blocks.block
+        covered = np.repeat(np.repeat(np.repeat(tex.extra, b, 0), b, 1), b, 2)[:vol.data.shape[0], :vol.data.shape[1], :vol.data.shape[2]]
+        assert covered.any() and not covered.all()
+        np.testing.assert_allclose(got[covered], expected[covered], atol=1.5 / 255)
+        # a TF that shows everything covers the rest; what was done stays done
+        passes.cover(tex, vgpu, np.ones_like(occ))
+        assert tex.extra.all()
+        got = np.frombuffer(tex.read(), np.uint8).reshape(vol.data.shape + (4,)) / 255.0
+        np.testing.assert_allclose(got, expected, atol=1.5 / 255)
+    finally:
+        tex.release()
+        renderer.remove_volume("grad")
+
+
+def test_shaded_frames_are_the_same_with_the_gradient_computed_only_where_the_tf_shows(renderer):
+    """A diffuse frame from the block-wise gradient equals one from a gradient computed over
+    the whole volume, also with coarse steps and without empty-space skipping."""
+    vol = blobs(n=(48, 40, 36), seed=6)
+    tf = TransferFunction([[-1000, 0, 0, 0, 0], [700, 0, 0, 0, 0], [900, 1, 0.9, 0.8, 0.2], [3000, 1, 1, 1, 0.4]])
+    for kw in ({}, {"samples_per_voxel": 0.25, "skip_empty": False}):
+        renderer.add_volume("grad_frames", vol)
+        common = dict(tf=tf, mode="diffuse", width=64, height=64, camera=Camera(azimuth=30, elevation=20), jitter=False, **kw)
+        lazy = render(renderer, "grad_frames", vol, **common)
+        res = renderer._volumes["grad_frames"]
+        assert not res.gradient.extra.all(), "only part of the volume should have been computed"
+        renderer.gradients.cover(res.gradient, res.gpu, np.ones_like(res.gradient.extra))
+        full = render(renderer, "grad_frames", vol, **common)
+        renderer.remove_volume("grad_frames")
+        np.testing.assert_array_equal(lazy, full)
+
+
+def test_value_texture_normalisation_and_coarse_block_tables():
+    """normalised_u16's lookup table (integer data) and slabs (float data) give the formula's
+    numbers, and the 16^3 block table derived from the 8^3 one equals one built directly."""
+    from voxlight.gpu.blocks import BlockTable
+    from voxlight.gpu.volume_gpu import normalised_u16
+    rng = np.random.default_rng(3)
+    for dtype, lo, hi in ((np.int16, -1024, 3071), (np.uint16, 0, 4000), (np.uint8, 0, 255), (np.int8, -100, 100),
+                          (np.float32, -5.5, 7.25)):
+        data = rng.uniform(lo - 50, hi + 50, (21, 19, 23)).astype(dtype)
+        for vmin, vmax in ((float(data.min()), float(data.max())), (lo, hi)):
+            expected = np.clip(np.rint((data.astype(np.float32) - vmin) * (65535.0 / (vmax - vmin))), 0, 65535)
+            np.testing.assert_array_equal(normalised_u16(data, vmin, vmax), expected.astype(np.uint16))
+    for shape in ((37, 41, 43), (64, 64, 64), (17, 9, 8)):
+        data = rng.integers(-1000, 1000, shape).astype(np.int16)
+        direct, derived = BlockTable.build(data, 16), BlockTable.build(data, 8).coarsened(16)
+        np.testing.assert_array_equal(direct.vmin, derived.vmin)
+        np.testing.assert_array_equal(direct.vmax, derived.vmax)
