@@ -28,6 +28,7 @@ from .middleware import REPLICA_HEADER, DrainRequestBody, ReplicaHeader
 from .routes import dicomweb, meta, render, viewer, volumes
 from .settings import Settings, get_settings, renderer_config
 from .store import VolumeStore
+from .frames import DEGRADED_HEADER
 from .worker import RenderWorker, WorkerStopped
 
 log = logging.getLogger("voxlight.service")
@@ -113,7 +114,8 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
 
     worker = RenderWorker(make_renderer or renderer_factory(settings), queue_size=settings.queue_size,
                           idle_refine=settings.idle_refine, idle_budget_ms=settings.idle_budget_ms,
-                          refine_share_under_load=settings.refine_share_under_load, encoder=encoder())
+                          refine_share_under_load=settings.refine_share_under_load,
+                          interactive_frame_ms=settings.interactive_frame_ms, encoder=encoder())
     metrics.bind(worker)
 
     def release(volume_id: str) -> None:  # deleted here or by another replica
@@ -134,7 +136,7 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
                            allow_methods=["GET", "POST", "DELETE", "OPTIONS"],
                            allow_headers=["Authorization", "Content-Type", PACS_AUTH_HEADER],
                            expose_headers=["X-Refinement-Step", "X-Refinement-Total", "X-Converged",
-                                           "Server-Timing", "Retry-After", REPLICA_HEADER])
+                                           "Server-Timing", "Retry-After", DEGRADED_HEADER, REPLICA_HEADER])
     app.add_middleware(DrainRequestBody, limit=settings.max_request_bytes)
     if settings.replica_header:
         app.add_middleware(ReplicaHeader, replica=settings.replica_name)

@@ -20,6 +20,8 @@ from .schemas import RenderParams, to_request
 from .store import VolumeRecord
 from .worker import RenderJob
 
+DEGRADED_HEADER = "X-Voxlight-Degraded"
+
 TIMING_ORDER = ("queue", "illumination", "raycast", "readback", "encode", "total")
 
 
@@ -41,6 +43,8 @@ class EncodedFrame:
     """What the frame was rendered with: every flat parameter (params.request_values)."""
     tf: dict = field(default_factory=dict)
     """The transfer function it was rendered with (window applied) and its "window": [level, width]."""
+    degraded: tuple[str, ...] = ()
+    """What was lowered to render it (X-Voxlight-Degraded): a drag frame under load."""
 
     @property
     def media_type(self) -> str:
@@ -60,6 +64,7 @@ class EncodedFrame:
             "X-Converged": "true" if self.converged else "false",
             "Server-Timing": self.server_timing(),
             "Cache-Control": "no-store",
+            **({DEGRADED_HEADER: "; ".join(self.degraded)} if self.degraded else {}),
         }
 
     def status(self) -> dict:
@@ -71,7 +76,8 @@ class EncodedFrame:
                 "converged": self.converged, "format": self.format, "width": self.width,
                 "height": self.height, "bytes": len(self.body),
                 "timings": {k: round(v, 2) for k, v in self.timings_ms.items()},
-                "rendered": self.rendered, "tf": self.tf}
+                "rendered": self.rendered, "tf": self.tf,
+                **({"degraded": list(self.degraded)} if self.degraded else {})}
 
 
 async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
@@ -105,4 +111,5 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
     level, width = request.tf.window()
     return EncodedFrame(body, params.format, w, h, frame.refinement, timings,
                         rendered=frame_params.request_values(request, window, encoding),
-                        tf={**request.tf.to_json(), "window": [level, width]})
+                        tf={**request.tf.to_json(), "window": [level, width]},
+                        degraded=(result.degraded,) if result.degraded else ())

@@ -52,9 +52,9 @@ RenderBody = frame_params.frame_model(
 
 
 class ViewerMessage(RenderBody):
-    """A WebSocket message: render parameters plus what kind of frame."""
+    """A WebSocket message: render parameters plus its sequence number.  An `interactive`
+    (drag) frame is answered once, with no refinement loop."""
 
-    interactive: bool = Field(False, description="a drag frame: answer once, no refinement loop")
     seq: int | None = Field(None, ge=0, description="echoed in the frame status, to tell stale frames")
 
 

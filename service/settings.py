@@ -78,6 +78,11 @@ class Settings(BaseSettings):
         0.25, ge=0, le=1, description="while frames wait, refinement steps may take at most this share of the "
                                       "render thread's recent time (the other frames render from cached "
                                       "illumination; 1: no limit)")
+    interactive_frame_ms: float = Field(
+        40.0, ge=0, description="frame-time target of drag frames (interactive=true) while other frames wait: "
+                                "such a frame is rendered with fewer rays (down to half its width and height) "
+                                "and upsampled to its size to keep its ray casting within this; stills are "
+                                "always full (0: never lower)")
     idle_refine: bool = Field(True, description="refine the most recently used illumination state while no "
                                                 "request waits")
     idle_budget_ms: float = Field(50.0, gt=0, description="length of one idle refinement slice (a new request "

@@ -19,6 +19,10 @@ thread's time over the last `REFINE_WINDOW_S` seconds; past that share a
 frame is rendered with `defer_refinement` (a state that has not started
 still gets its first step, so a new light or preset is never shown unlit),
 and refinement goes on with later frames and in idle time.
+
+Drag frames under load: an `interactive` frame that starts while other frames
+wait is rendered with fewer rays to keep its frame-time target and upsampled
+to the size asked for (service/interactive.py); stills are never lowered.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from typing import Any, Callable
 from ..renderer import Renderer
 from ..request import Frame, RenderRequest
 from ..volume import Volume
+from .interactive import InteractiveTarget, upsample
 
 # Idle refinement waits this long after a frame is answered (see _loop).
 IDLE_GRACE_S = 0.02
@@ -76,6 +81,8 @@ class RenderResult:
     render_ms: float
     body: bytes | None = None
     encode_ms: float = 0.0
+    degraded: str | None = None
+    """What was lowered to render this frame (a drag frame under load), else None."""
 
 
 @dataclass(eq=False)
@@ -89,7 +96,7 @@ class _Entry:
 class RenderWorker:
     def __init__(self, renderer_factory: Callable[[], Renderer], *, queue_size: int = 8,
                  idle_refine: bool = True, idle_budget_ms: float = 50.0,
-                 refine_share_under_load: float = 0.25,
+                 refine_share_under_load: float = 0.25, interactive_frame_ms: float = 0.0,
                  encoder: Callable[[Any, str, int], bytes] | None = None) -> None:
         self._factory = renderer_factory
         self._encoder = encoder
@@ -97,6 +104,7 @@ class RenderWorker:
         self.idle_refine = idle_refine
         self.idle_budget_ms = idle_budget_ms
         self.refine_share_under_load = refine_share_under_load
+        self.interactive = InteractiveTarget(interactive_frame_ms)
         self._recent_frames: deque[tuple[float, float, float]] = deque()  # (end, busy ms, refine ms)
         self._cond = threading.Condition()
         self._jobs: deque[_Entry] = deque()
@@ -109,7 +117,7 @@ class RenderWorker:
         self.error: str | None = None
         self._stats: dict = {}
         self.counts = {"rendered": 0, "superseded": 0, "rejected": 0, "failed": 0, "idle_steps": 0,
-                       "deferred_refinement": 0}
+                       "deferred_refinement": 0, "interactive_lowered": 0}
 
     # --- lifecycle --------------------------------------------------------
     def start(self, timeout: float = 120.0) -> None:
@@ -268,12 +276,17 @@ class RenderWorker:
         if self._jobs and self._should_defer(request, started):
             request = replace(request, defer_refinement=True)
             self.counts["deferred_refinement"] += 1
+        request, lowered = self.interactive.plan(job.volume_id, request, len(self._jobs))
         frame = renderer.render(job.volume_id, request)
+        self.interactive.observe(job.volume_id, request, frame)
+        if lowered is not None:
+            self.counts["interactive_lowered"] += 1
+            frame = replace(frame, rgba=upsample(frame.rgba, job.request.height, job.request.width))
         done = time.perf_counter()
         self._recent_frames.append((done, (done - started) * 1e3, frame.timings_ms.get("illumination", 0.0)))
         self.counts["rendered"] += 1
         self._idle_pending = renderer.idle_pending()
-        result = RenderResult(frame, (started - entry.submitted) * 1e3, (done - started) * 1e3)
+        result = RenderResult(frame, (started - entry.submitted) * 1e3, (done - started) * 1e3, degraded=lowered)
         if job.image_format is not None and self._encoder is not None:
             # Encoding here, not in a thread pool, keeps idle refinement from starting
             # (and, on llvmpipe, taking every core) before this frame is out.

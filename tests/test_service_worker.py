@@ -204,3 +204,94 @@ def test_refinement_share_is_not_capped_at_one():
         assert w.counts["deferred_refinement"] == 0
     finally:
         w.stop()
+
+
+class RayCostRenderer(ThreadCheckingRenderer):
+    """Ray casting costs 1 us a ray (a 256^2 frame: 65 ms); records the sizes it rendered."""
+
+    def __init__(self, gate):
+        super().__init__(gate)
+        self.sizes = []
+
+    def render(self, key, request):
+        frame = super().render(key, request)
+        self.sizes.append((request.width, request.height, request.interactive))
+        frame.timings_ms.update(raycast=1e-3 * request.width * request.height, readback=0.0)
+        return frame
+
+
+def test_drag_frames_under_load_keep_their_frame_time_target_stills_stay_full():
+    gate = threading.Event()
+    made = []
+    w = RenderWorker(lambda: made.append(RayCostRenderer(gate)) or made[0], queue_size=8, idle_refine=False,
+                     interactive_frame_ms=20.0)
+    w.start()
+    try:
+        def drag():
+            return RenderJob("v", VOL, RenderRequest(tf=TF, mode="diffuse", width=256, height=200,
+                                                     interactive=True))
+
+        blocker = w.submit(job())
+        wait_until_taken(w)
+        measured = w.submit(drag())   # others wait behind it, but its cost is not known yet: full
+        lowered = w.submit(drag())    # others wait: fewer rays, sent at the size asked for
+        still = w.submit(RenderJob("v", VOL, RenderRequest(tf=TF, mode="diffuse", width=256, height=200)))
+        gate.set()
+        blocker.result(10)
+        results = [f.result(10) for f in (measured, lowered, still)]
+        alone = w.submit(drag()).result(10)  # nothing waits behind it: full
+        for r in (*results, alone):
+            assert r.frame.rgba.shape == (200, 256, 4)
+        assert results[0].degraded is None and results[2].degraded is None and alone.degraded is None
+        # 51 ms predicted against a 20 ms target: sqrt(20 / 51.2) = 0.625 of each edge
+        assert results[1].degraded is not None and "rendered at 160x125" in results[1].degraded
+        assert w.counts["interactive_lowered"] == 1
+        assert made[0].sizes[1:] == [(256, 200, True), (160, 125, True), (256, 200, False), (256, 200, True)]
+    finally:
+        gate.set()
+        w.stop()
+
+
+def test_drag_frames_are_never_lowered_without_a_target_or_below_half_size():
+    from voxlight.request import Frame, RefinementState
+    from voxlight.service.interactive import InteractiveTarget
+
+    drag = RenderRequest(tf=TF, mode="diffuse", width=256, height=256, interactive=True)
+    off = InteractiveTarget(0.0)
+    on = InteractiveTarget(1.0, min_scale=0.5)
+
+    slow = Frame(np.zeros((256, 256, 4), np.uint8), RefinementState(0, 0), {"raycast": 500.0})
+    for t in (off, on):
+        t.observe("v", drag, slow)
+    assert off.plan("v", drag, waiting=3) == (drag, None)
+    lowered, note = on.plan("v", drag, waiting=3)
+    assert (lowered.width, lowered.height) == (128, 128) and note
+    assert on.plan("v", drag, waiting=0) == (drag, None)           # an idle service renders it in full
+    still = RenderRequest(tf=TF, mode="diffuse", width=256, height=256)
+    assert on.plan("v", still, waiting=3) == (still, None)         # a still is never lowered
+
+
+def test_upsample_is_bilinear_with_aligned_pixel_centres():
+    from voxlight.service.interactive import upsample
+
+    ramp = np.zeros((4, 4, 4), np.uint8)
+    ramp[..., 0] = (np.arange(4) * 60)[None, :]
+    ramp[..., 3] = 255
+    out = upsample(ramp, 8, 8)
+    assert out.shape == (8, 8, 4) and (out[..., 3] == 255).all()
+    # output pixel centre x' = (i + 0.5) / 2 - 0.5 in input pixels; clamped at the edges
+    x = np.clip((np.arange(8) + 0.5) / 2 - 0.5, 0, 3)
+    assert np.abs(out[0, :, 0].astype(float) - 60 * x).max() <= 0.5
+    assert (out[:, 3, 0] == out[0, 3, 0]).all()  # constant along the other axis
+    assert upsample(ramp, 4, 4) is ramp
+
+
+def test_a_lowered_frame_says_so_in_its_headers_and_socket_status():
+    from voxlight.request import RefinementState
+    from voxlight.service.frames import DEGRADED_HEADER, EncodedFrame
+
+    note = "drag frame under load: rendered at 128x128 and upsampled to 256x256"
+    frame = EncodedFrame(b"x", "jpeg", 256, 256, RefinementState(1, 1), {}, degraded=(note,))
+    assert frame.headers()[DEGRADED_HEADER] == note and frame.status()["degraded"] == [note]
+    full = EncodedFrame(b"x", "jpeg", 256, 256, RefinementState(1, 1), {})
+    assert DEGRADED_HEADER not in full.headers() and "degraded" not in full.status()

@@ -150,6 +150,10 @@ class RenderRequest:
     refine_steps: int = param(1, "illumination refinement steps before this frame (0: only cached)",
                               name="steps", ge=0, le=64)
     converge: bool = param(False, "refine the illumination to convergence before this frame")
+    interactive: bool = param(False, "a drag frame (the camera moves): while other frames wait, the service "
+                                     "may render it at a lower resolution and upsample it to the size asked "
+                                     "for, to keep its frame-time target (VOXLIGHT_INTERACTIVE_FRAME_MS); "
+                                     "stills (false) are always rendered in full")
     time_budget_ms: float | None = None
     """Per-frame refinement budget; None lets each step do its default amount."""
     defer_refinement: bool = False

@@ -16,8 +16,10 @@ azimuth grows by a few degrees per request.  Per request, by chance:
   still                                                  -> name ``camera_still``
 
 Drag frames use the viewer page's interaction settings (JPEG quality 70, half
-the samples per voxel, ``steps=LOADTEST_DRAG_STEPS``, default 0: no
-refinement while the camera is dragged), as the viewer page does; stills,
+the samples per voxel, ``interactive=true``, ``steps=LOADTEST_DRAG_STEPS``,
+default 0: no refinement while the camera is dragged), as the viewer page does
+(a busy service may render them with fewer rays, ``X-Voxlight-Degraded``,
+recorded per sample as ``lowered``: the edge they were rendered at); stills,
 light and preset changes (and the first frame) carry ``steps=LOADTEST_STEPS``
 (default 1), so refinement advances with them and with the service's idle
 refinement.  After each change
@@ -50,6 +52,7 @@ import itertools
 import json
 import os
 import random
+import re
 import time
 from urllib.parse import urlparse
 
@@ -78,9 +81,14 @@ _t0 = time.time()
 
 
 @events.request.add_listener
-def _record(request_type, name, response_time, response_length, exception=None, **kw):
+def _record(request_type, name, response_time, response_length, exception=None, response=None, **kw):
+    degraded = response.headers.get("x-voxlight-degraded") if response is not None else None
+    lowered = re.search(r"rendered at (\d+)x", degraded or "")
+    timing = response.headers.get("server-timing", "") if response is not None else ""
     _samples.append({"t": round(time.time() - _t0, 3), "type": request_type, "name": name,
                      "ms": round(float(response_time), 2), "bytes": response_length,
+                     "lowered": int(lowered.group(1)) if lowered else None,
+                     "server_ms": {k: float(v) for k, v in re.findall(r"(\w+);dur=([\d.]+)", timing)},
                      "error": None if exception is None else f"{type(exception).__name__}: {exception}"[:200]})
 
 
@@ -139,6 +147,8 @@ class Viewer(HttpUser):
                   "steps": DRAG_STEPS if kind == "camera" else STEPS}
         if fmt == "jpeg":
             params.update(quality=70, samples_per_voxel=0.5)
+        if kind == "camera":
+            params["interactive"] = "true"
         if self.preset:
             params["preset"] = self.preset
         if kind in ("start", "light", "preset"):

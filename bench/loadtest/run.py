@@ -3,6 +3,7 @@ against one voxlight service on 127.0.0.1.
 
     .venv/bin/python bench/loadtest/run.py [--quick] [--users 1,4,8,16] [--duration 30]
                                            [--mode lao_diffuse] [--demo] [--out NAME]
+                                           [--interactive-frame-ms 0,60]
 
 For each N a fresh ``voxlight serve`` (127.0.0.1, free port, temporary data
 dir, default settings: idle refinement on, queue of 8) is started, the CT head
@@ -19,7 +20,10 @@ log): p50/p95/p99/mean latency per category (``camera`` drag frames,
 unconverged when the run ended (with how long they had waited), throughput (200 frames per second over the run), error counts
 (non-200 other than 503/409, transport errors), 503 (back-pressure) and 409
 (superseded) counts, and the service's /stats worker counters.
-``--quick``: N = 1, 4 for 15 s each.
+``--quick``: N = 1, 4 for 15 s each.  ``--interactive-frame-ms 0,60`` runs every N once per
+value of the service's drag-frame target (VOXLIGHT_INTERACTIVE_FRAME_MS; 0: drag frames never
+lowered), one after the other, so the comparison is made in one run; ``lowered`` counts the drag
+frames the service rendered with fewer rays and the edges they were rendered at.
 """
 
 from __future__ import annotations
@@ -64,6 +68,8 @@ def dist(xs: list[float]) -> dict:
 
 
 def summarise(samples: list[dict], duration_s: float) -> dict:
+    edges = sorted(s["lowered"] for s in samples if s.get("lowered"))
+    drags = sum(1 for s in samples if s["name"] == "camera" and s["error"] is None)
     ok = {n: [] for n in FRAME_NAMES}
     converge: dict[str, list[float]] = {}
     pending: dict[str, list[float]] = {}
@@ -97,14 +103,27 @@ def summarise(samples: list[dict], duration_s: float) -> dict:
     out["error_kinds"] = errors
     out["status_503"] = n503
     out["status_409"] = n409
+    # the render thread's time by kind of frame (Server-Timing: illumination + raycast + readback + encode)
+    busy: dict[str, list[float]] = {}
+    for s in samples:
+        t = s.get("server_ms") or {}
+        if s["error"] is None and t:
+            busy.setdefault(s["name"], []).append(sum(t.get(k, 0.0) for k in ("illumination", "exposure", "raycast",
+                                                                               "readback", "encode")))
+    out["render_thread_ms"] = {n: {"count": len(v), "mean": round(statistics.fmean(v), 1),
+                                   "sum_s": round(sum(v) / 1e3, 2)} for n, v in sorted(busy.items())}
+    out["lowered"] = {"count": len(edges), "of_drag_frames": drags,
+                      "edge_p5_p50_p95": [round(pct(edges, q)) for q in (5, 50, 95)] if edges else None}
     return out
 
 
-def run_one(users: int, args, tmp: Path) -> dict:
+def run_one(users: int, args, tmp: Path, interactive_frame_ms: float | None = None) -> dict:
     import httpx
 
     log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
-    with Server(data_dir=tmp / f"data_{users}", log_path=tmp / f"server_{users}.log") as server:
+    settings = {} if interactive_frame_ms is None else {"interactive_frame_ms": interactive_frame_ms}
+    tag = f"{users}" if interactive_frame_ms is None else f"{users}_{interactive_frame_ms:g}"
+    with Server(data_dir=tmp / f"data_{tag}", log_path=tmp / f"server_{tag}.log", **settings) as server:
         volume = "demo" if args.demo else upload(server.url, CT_HEAD)
         warm = {"mode": args.mode, "steps": 0, "session": "warmup"}
         with httpx.Client(base_url=server.url, timeout=300) as c:
@@ -112,7 +131,7 @@ def run_one(users: int, args, tmp: Path) -> dict:
                 r = c.get(f"/volumes/{volume}/render", params={**warm, "width": size, "height": size,
                                                                "format": fmt})
                 r.raise_for_status()
-        samples_path = tmp / f"samples_{users}.jsonl"
+        samples_path = tmp / f"samples_{tag}.jsonl"
         env = {**os.environ, "LOADTEST_VOLUME": volume, "LOADTEST_MODE": args.mode,
                "LOADTEST_SAMPLES": str(samples_path), "LOADTEST_SEED": str(args.seed)}
         if args.demo:
@@ -121,7 +140,7 @@ def run_one(users: int, args, tmp: Path) -> dict:
         cmd = [str(locust) if locust.exists() else sys.executable, *([] if locust.exists() else ["-m", "locust"]),
                "-f", str(LOCUSTFILE), "--headless", "-u", str(users), "-r", str(users),
                "-t", f"{args.duration}s", "--stop-timeout", str(args.stop_timeout),
-               "--host", server.url, "--csv", str(tmp / f"locust_{users}"), "--only-summary",
+               "--host", server.url, "--csv", str(tmp / f"locust_{tag}"), "--only-summary",
                "--loglevel", "WARNING", "--exit-code-on-error", "0"]
         log(f"N={users}: {' '.join(cmd[1:])}")
         t = time.perf_counter()
@@ -134,16 +153,17 @@ def run_one(users: int, args, tmp: Path) -> dict:
             raise RuntimeError(f"locust exited {proc.returncode}:\n{proc.stderr[-3000:]}")
         stats = httpx.get(server.url + "/stats", timeout=30).json()
         samples = [json.loads(line) for line in samples_path.read_text().splitlines() if line.strip()]
-    result = {"users": users, "duration_s": args.duration, "locust_wall_s": round(wall, 1),
+    result = {"users": users, "interactive_frame_ms": interactive_frame_ms, "duration_s": args.duration,
+              "locust_wall_s": round(wall, 1),
               **summarise(samples, args.duration)}
     result["cpu_contention"] = contention
     cache = (stats.get("renderer") or {}).get("cache") or {}
     result["service_stats"] = {"jobs": stats.get("jobs"), "queue_size": stats.get("queue_size"),
                                "illumination_cache": {k: v for k, v in cache.items() if not isinstance(v, (list, dict))}}
     lat = result["latency"]
-    log(f"N={users}: {result['throughput_rps']} frames/s, camera p50/p95 "
-        f"{lat['camera'].get('p50_ms')}/{lat['camera'].get('p95_ms')} ms, errors {result['errors']}, "
-        f"503 {result['status_503']}")
+    log(f"N={users} target={interactive_frame_ms}: {result['throughput_rps']} frames/s, camera-only p50/p95 "
+        f"{lat['camera_only'].get('p50_ms')}/{lat['camera_only'].get('p95_ms')} ms, errors {result['errors']}, "
+        f"503 {result['status_503']}, lowered {result['lowered']}")
     return result
 
 
@@ -158,6 +178,9 @@ def main(argv=None) -> int:
     p.add_argument("--demo", action="store_true", help="the built-in demo volume instead of the CT head")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", default=None, help="results name (default loadtest_cpu[_quick])")
+    p.add_argument("--interactive-frame-ms", default=None,
+                   help="comma-separated drag-frame targets (VOXLIGHT_INTERACTIVE_FRAME_MS) to run each N "
+                        "with, in turn (default: the service's default)")
     args = p.parse_args(argv)
     users = [int(u) for u in (args.users or ("1,4" if args.quick else "1,4,8,16")).split(",")]
     args.duration = args.duration or (15 if args.quick else 30)
@@ -167,11 +190,14 @@ def main(argv=None) -> int:
     code_at_start = code_state()
     runs = []
     with tempfile.TemporaryDirectory(prefix="voxlight-loadtest-") as d:
+        targets = ([float(x) for x in args.interactive_frame_ms.split(",")] if args.interactive_frame_ms
+                   else [None])
         for n in users:
-            runs.append(run_one(n, args, Path(d)))
+            for target in targets:
+                runs.append(run_one(n, args, Path(d), target))
     result = {"benchmark": "loadtest", "tool": "locust (headless)",
               "volume": "demo" if args.demo else "ct_head", "mode": args.mode,
-              "scenario": {"drag": "256x256 jpeg q70, 0.5 samples/voxel", "still": "512x512 png every 8th camera request",
+              "scenario": {"drag": "256x256 jpeg q70, 0.5 samples/voxel, interactive", "still": "512x512 png every 8th camera request",
                            "p_light_change": 0.1, "p_preset_change": round(1 / 30, 4),
                            "steps": {"drag": 0, "still_light_preset_first": 1},
                            "think_time_s": [0, 0.1], "azimuth_step_deg": [2, 6],
