@@ -11,6 +11,7 @@ import moderngl
 from ..camera import direction_from_angles
 from ..modes import MODES
 from ..request import RenderRequest, Shading
+from . import adaptive as adaptive_sampling
 from .shaderlib import ProgramCache, set_uniform
 from .volume_gpu import VolumeGPU
 
@@ -107,7 +108,53 @@ class RaycastPass:
 
     def run(self, vgpu: VolumeGPU, request: RenderRequest, gradient=None, illumination=None,
             composite: str = "dvr", preintegrate: bool = True, baked=None, prelit=None) -> moderngl.Texture:
-        defines = {"SHADING_MODE": MODES[request.mode].number, "COMPOSITE": COMPOSITES[composite],
+        adaptive = request.adaptive_tolerance > 0
+        prog = self._program(vgpu, request, gradient, illumination, composite, preintegrate, baked, prelit,
+                             {"PIXEL_LIST": 1} if adaptive else {})
+        w, h = request.width, request.height
+        target = self.target(w, h)
+        if adaptive:
+            coarse = self._cast_list(prog, adaptive_sampling.coarse_pixels(w, h))
+            image, todo = adaptive_sampling.upsample(
+                w, h, adaptive_sampling.coarse_image(w, h, coarse), int(request.adaptive_tolerance))
+            adaptive_sampling.fill(image, todo, self._cast_list(prog, todo))
+            target.write(np.ascontiguousarray(image[::-1]))  # row 0 of the texture: the top of the view
+            return target
+        target.bind_to_image(0, read=False, write=True)
+        lx, ly = self.local_size
+        for row in range(0, h, self.band_rows):
+            set_uniform(prog, "u_first_row", row)
+            prog.run(-(-w // lx), -(-min(self.band_rows, h - row) // ly))
+            time.sleep(0)
+        return target
+
+    def _cast_list(self, prog, pixels: np.ndarray) -> np.ndarray:
+        """Cast the packed pixels (gpu/adaptive.py) in dispatches of about a band's rays;
+        their colours (packUnorm4x8 words), in the same order."""
+        n = len(pixels)
+        if n == 0:
+            return np.zeros(0, np.uint32)
+        ctx = self.programs.ctx
+        pixel_buf = ctx.buffer(np.ascontiguousarray(pixels, np.uint32).tobytes())
+        colour_buf = ctx.buffer(reserve=4 * n)
+        pixel_buf.bind_to_storage_buffer(3)
+        colour_buf.bind_to_storage_buffer(4)
+        set_uniform(prog, "u_pixel_count", n)
+        per_dispatch = 64 * max(1, self.band_rows * 8)  # about a band of a 512-wide frame
+        for first in range(0, n, per_dispatch):
+            set_uniform(prog, "u_first_pixel", first)
+            prog.run(-(-min(per_dispatch, n - first) // 64))
+            time.sleep(0)
+        ctx.memory_barrier()
+        out = np.frombuffer(colour_buf.read(), np.uint32).copy()
+        pixel_buf.release()
+        colour_buf.release()
+        return out
+
+    def _program(self, vgpu: VolumeGPU, request: RenderRequest, gradient, illumination, composite: str,
+                 preintegrate: bool, baked, prelit, variant: dict):
+        """The ray caster's program for the request, its textures bound and uniforms set."""
+        defines = {**variant, "SHADING_MODE": MODES[request.mode].number, "COMPOSITE": COMPOSITES[composite],
                    "LOCAL_X": self.local_size[0], "LOCAL_Y": self.local_size[1],
                    "SKIP_EMPTY": int(bool(request.skip_empty)), "PREINTEGRATE": int(bool(preintegrate)),
                    "JITTER": int(bool(request.jitter))}
@@ -182,14 +229,7 @@ class RaycastPass:
             values["u_shadow_step_mm"] = 0.5 * float(vgpu.spacing.min())
         for name, value in values.items():
             set_uniform(prog, name, value)
-        target = self.target(w, h)
-        target.bind_to_image(0, read=False, write=True)
-        lx, ly = self.local_size
-        for row in range(0, h, self.band_rows):
-            set_uniform(prog, "u_first_row", row)
-            prog.run(-(-w // lx), -(-min(self.band_rows, h - row) // ly))
-            time.sleep(0)
-        return target
+        return prog
 
     def release(self) -> None:
         for tex in self._targets.values():

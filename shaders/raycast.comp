@@ -10,7 +10,8 @@
 // SKIP_EMPTY, PREINTEGRATE, JITTER (0/1; constants, not uniforms: llvmpipe
 // does not hoist uniform branches out of the sample loop, 10 % of a frame).
 // COUNT_SAMPLES (debug, never set in production): per-pixel work counters for
-// bench/frame_cost.py.  Everything else per request is a uniform.
+// bench/frame_cost.py.  PIXEL_LIST: cast only the pixels of a list, one a lane
+// (image-space adaptive sampling, gpu/adaptive.py).  Everything else per request is a uniform.
 #ifndef SKIP_EMPTY
 #define SKIP_EMPTY 1
 #endif
@@ -23,6 +24,12 @@
 #ifndef LOCAL_X
 #define LOCAL_X 8
 #define LOCAL_Y 8
+#endif
+#ifdef PIXEL_LIST
+#undef LOCAL_X
+#undef LOCAL_Y
+#define LOCAL_X 64
+#define LOCAL_Y 1
 #endif
 layout(local_size_x = LOCAL_X, local_size_y = LOCAL_Y) in;
 
@@ -49,6 +56,14 @@ uniform int u_block;
 uniform vec4 u_background;
 uniform float u_exposure;            // multiplies the composited colour (Shading.exposure)
 uniform vec3 u_unoccluded_light;     // HAS_COMBINED: light where no illumination is stored
+
+#ifdef PIXEL_LIST
+// The pixels to cast (x | y << 16, y up as px below), in the order gpu/adaptive.py gives them
+// (each 8 consecutive ones close together: one llvmpipe SIMD vector), and their colours (RGBA8).
+layout(std430, binding = 3) readonly buffer PixelList { uint u_pixels[]; };
+layout(std430, binding = 4) writeonly buffer PixelColours { uint u_colours[]; };
+uniform int u_first_pixel, u_pixel_count;  // this dispatch's part of the list
+#endif
 
 const float OPAQUE = 0.995;
 
@@ -139,7 +154,11 @@ vec2 box_span(vec3 origin, vec3 inv_dir, vec3 lo_tex, vec3 hi_tex) {
 }
 
 void main() {
-#if LOCAL_X == 8 && LOCAL_Y == 8
+#if defined(PIXEL_LIST)
+    int item = u_first_pixel + int(gl_GlobalInvocationID.x);
+    if (item >= u_pixel_count) return;
+    ivec2 px = ivec2(int(u_pixels[item] & 0xFFFFu), int(u_pixels[item] >> 16u));
+#elif LOCAL_X == 8 && LOCAL_Y == 8
     // A work group covers an 8x8 tile of pixels.  llvmpipe runs 8 consecutive
     // invocations in one SIMD vector, so each 8 of them take a 4x2 block (not
     // a row of 8): their rays stay closer together and diverge less (5 % of a
@@ -265,8 +284,12 @@ void main() {
     // Exposure scales the rendered light (not the background, not the coverage).
     vec4 outc = vec4(acc.rgb * u_exposure + (1.0 - acc.a) * u_background.rgb * u_background.a,
                      acc.a + (1.0 - acc.a) * u_background.a);
+#ifdef PIXEL_LIST
+    u_colours[item] = packUnorm4x8(clamp(outc, 0.0, 1.0));
+#else
     // Row 0 of the image is the top of the view.
     imageStore(u_image, ivec2(px.x, u_size.y - 1 - px.y), clamp(outc, 0.0, 1.0));
+#endif
 #ifdef COUNT_SAMPLES
     imageStore(u_counts, ivec2(px.x, u_size.y - 1 - px.y), counts);
     imageStore(u_counts_span, ivec2(px.x, u_size.y - 1 - px.y), counts_span);

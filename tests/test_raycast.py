@@ -36,7 +36,9 @@ def render(renderer, key, volume, **kw):
     preint = kw.pop("preintegrate", True)
     if not renderer.has_volume(key):
         renderer.add_volume(key, volume)
-    req = RenderRequest(**{"tf": SOFT_TF, "mode": "emission", "width": 64, "height": 64, **kw})
+    # every ray cast: these tests hold the ray caster to its oracles (tests/test_adaptive.py: the rest)
+    req = RenderRequest(**{"tf": SOFT_TF, "mode": "emission", "width": 64, "height": 64, "adaptive_tolerance": 0,
+                           **kw})
     return renderer.render(key, req, composite=composite, preintegrate=preint).rgba
 
 

@@ -154,6 +154,10 @@ class RenderRequest:
                                      "may render it at a lower resolution and upsample it to the size asked "
                                      "for, to keep its frame-time target (VOXLIGHT_INTERACTIVE_FRAME_MS); "
                                      "stills (false) are always rendered in full")
+    adaptive_tolerance: int = param(4, "image-space adaptive sampling: cast every other ray in x and y first, "
+                                       "then only where the four around a pixel differ by more than this "
+                                       "many 8-bit levels in a channel, interpolating elsewhere "
+                                       "(gpu/adaptive.py); 0: every ray cast", ge=0, le=255)
     time_budget_ms: float | None = None
     """Per-frame refinement budget; None lets each step do its default amount."""
     defer_refinement: bool = False
