@@ -64,7 +64,9 @@ TRANSPARENT = TransferFunction([[-1024, 0, 0, 0, 0], [3071, 0, 0, 0, 0]])
 
 
 def request(tf, mode, size, i=0, **kw) -> RenderRequest:
-    """bench/vtk_peer.py's view, the camera turned i degrees."""
+    """bench/vtk_peer.py's view, the camera turned i degrees; every ray cast (the breakdown is
+    of the full frame's rays; image-space adaptive sampling casts a subset of them)."""
+    kw.setdefault("adaptive_tolerance", 0)
     return RenderRequest(tf=tf, mode=mode, width=size, height=size, camera=Camera(azimuth=20.0 + i, elevation=10.0, fit="volume"),
                          light_azimuth=-50.0, light_elevation=35.0, samples_per_voxel=1.0, jitter=True, seed=0,
                          shading=Shading(ambient=tf.ambient, diffuse=tf.diffuse, specular=tf.specular,

@@ -48,8 +48,8 @@ def mean_luminance(image: np.ndarray, mask: np.ndarray) -> float:
 
 class VoxlightReference:
     """voxlight's own high-quality render of a request: every illumination block at full
-    resolution, converged, REFERENCE_SAMPLES_PER_VOXEL samples per voxel, jittered frames of
-    REFERENCE_SEEDS seeds averaged.  Shares the GL context of the renderer under test."""
+    resolution, converged, REFERENCE_SAMPLES_PER_VOXEL samples per voxel, every ray cast, jittered
+    frames of REFERENCE_SEEDS seeds averaged.  Shares the GL context of the renderer under test."""
 
     def __init__(self, ctx, volume, key: str = "reference"):
         from voxlight.gpu.renderer import Renderer
@@ -64,7 +64,7 @@ class VoxlightReference:
         frames = []
         for seed in range(1, REFERENCE_SEEDS + 1):
             req = dataclasses.replace(request, samples_per_voxel=REFERENCE_SAMPLES_PER_VOXEL, seed=seed,
-                                      converge=True, refine_steps=0)
+                                      converge=True, refine_steps=0, adaptive_tolerance=0)
             frames.append(self.renderer.render(self.key, req).rgba.astype(np.float32))
         return (np.mean(frames, axis=0) + 0.5).astype(np.uint8)
 

@@ -170,7 +170,7 @@ def reference_request(request: RenderRequest, ref: ReferenceSettings, seed: int)
     ill = dataclasses.replace(request.illumination, lao_directions=ref.lao_directions,
                               scatter_directions=ref.scatter_directions, shadow_size=ref.shadow_size)
     return dataclasses.replace(request, illumination=ill, samples_per_voxel=ref.samples_per_voxel, seed=seed,
-                               converge=True, refine_steps=0)
+                               converge=True, refine_steps=0, adaptive_tolerance=0)  # every ray cast
 
 
 class ReferenceRenderer:
