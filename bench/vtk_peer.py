@@ -62,7 +62,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import CT_HEAD, ROOT, ct_head, emit, machine  # noqa: E402
 
 from voxlight.camera import FOV_Y_DEG, Camera, direction_from_angles  # noqa: E402
-from voxlight.request import IlluminationParams, RenderRequest, Shading  # noqa: E402
+from voxlight.request import INTERACTIVE_ADAPTIVE_TOLERANCE, IlluminationParams, RenderRequest, Shading  # noqa: E402
 from voxlight.transfer import ALPHA_CLAMP, preset  # noqa: E402
 
 PRESET = "CT-Bone"
@@ -345,10 +345,10 @@ def interleaved(series: dict, frames: int, warmup: int, vox: VoxlightScene | Non
 
 
 CAMERA_MODES = ("diffuse", "lao", "lao_diffuse", "scattering")  # voxlight's camera frames against VTK's shaded ones
-# The same frames with every ray cast (RenderRequest.adaptive_tolerance 0), in the same run: the A/B
-# of image-space adaptive sampling, the default (gpu/adaptive.py).
-EVERY_RAY_MODES = ("diffuse", "lao_diffuse", "scattering")
-EVERY_RAY = {"adaptive_tolerance": 0}
+# The same frames with image-space adaptive sampling (gpu/adaptive.py; opt-in for stills, what drag
+# frames use), in the same run: its A/B against the default, every ray cast.
+ADAPTIVE_MODES = ("diffuse", "lao_diffuse", "scattering")
+ADAPTIVE = {"adaptive_tolerance": INTERACTIVE_ADAPTIVE_TOLERANCE}
 
 
 def run(volume, tf, args) -> dict:
@@ -392,8 +392,8 @@ def run(volume, tf, args) -> dict:
     fine = {"samples_per_voxel": args.fine_samples_per_voxel}
     vox.render("diffuse", refine_steps=0, **fine)  # its pre-integration table
     images["voxlight_diffuse_fine"] = vox.render("diffuse", refine_steps=0, **fine).rgba
-    for mode in EVERY_RAY_MODES:
-        images[f"voxlight_{mode}_every_ray"] = vox.render(mode, refine_steps=0, **EVERY_RAY).rgba
+    for mode in ADAPTIVE_MODES:
+        images[f"voxlight_{mode}_adaptive"] = vox.render(mode, refine_steps=0, **ADAPTIVE).rgba
 
     def vtk_camera(s):
         def one(i):
@@ -409,13 +409,13 @@ def run(volume, tf, args) -> dict:
     # (a) camera changes, light fixed: voxlight's camera frames, VTK's GPU and fixed-point shaded frames
     r = interleaved({**{f"voxlight_{m}": vox.cached_frame(m) for m in CAMERA_MODES},
                      "voxlight_diffuse_fine": vox.cached_frame("diffuse", **fine),
-                     **{f"voxlight_{m}_every_ray": vox.cached_frame(m, **EVERY_RAY) for m in EVERY_RAY_MODES},
+                     **{f"voxlight_{m}_adaptive": vox.cached_frame(m, **ADAPTIVE) for m in ADAPTIVE_MODES},
                      "vtk_shaded": vtk_camera(scene), "vtk_fixed_point_shaded": vtk_camera(fixed)}, n, w, vox)
     for m in CAMERA_MODES:
         vox_out[f"{m}_camera"] = r[f"voxlight_{m}"]
     vox_out["diffuse_fine_camera"] = r["voxlight_diffuse_fine"]
-    for m in EVERY_RAY_MODES:
-        vox_out[f"{m}_every_ray_camera"] = r[f"voxlight_{m}_every_ray"]
+    for m in ADAPTIVE_MODES:
+        vox_out[f"{m}_adaptive_camera"] = r[f"voxlight_{m}_adaptive"]
     vtk_out["shaded_camera"], fp_out["shaded_camera"] = r["vtk_shaded"], r["vtk_fixed_point_shaded"]
     scene.set_mode("shadows")
     scene.set_camera(0.0)
@@ -455,8 +455,8 @@ def own_reference_quality(vox: VoxlightScene, scene: VTKScene, fixed: VTKScene, 
         out[f"voxlight_{mode}"] = against_own_reference(ref, images[f"voxlight_{mode}"])
         if mode == "diffuse":
             out["voxlight_diffuse_fine"] = against_own_reference(ref, images["voxlight_diffuse_fine"])
-        if mode in EVERY_RAY_MODES:
-            out[f"voxlight_{mode}_every_ray"] = against_own_reference(ref, images[f"voxlight_{mode}_every_ray"])
+        if mode in ADAPTIVE_MODES:
+            out[f"voxlight_{mode}_adaptive"] = against_own_reference(ref, images[f"voxlight_{mode}_adaptive"])
     vox.make_current()
     reference.close()
     refs = {}
@@ -583,9 +583,9 @@ def main(argv=None):
         "global_camera_vs_vtk_shadow": (vtk_res["shadow_camera"], vox["global_camera"]),
         **{f"fixed_point_vs_{m}": (fp_res["shaded_camera"], vox[f"{m}_camera"]) for m in CAMERA_MODES},
         "fixed_point_vs_diffuse_fine": (fp_res["shaded_camera"], vox["diffuse_fine_camera"]),
-        **{f"fixed_point_vs_{m}_every_ray": (fp_res["shaded_camera"], vox[f"{m}_every_ray_camera"])
-           for m in EVERY_RAY_MODES},
-        **{f"every_ray_vs_adaptive_{m}": (vox[f"{m}_every_ray_camera"], vox[f"{m}_camera"]) for m in EVERY_RAY_MODES},
+        **{f"fixed_point_vs_{m}_adaptive": (fp_res["shaded_camera"], vox[f"{m}_adaptive_camera"])
+           for m in ADAPTIVE_MODES},
+        **{f"every_ray_vs_adaptive_{m}": (vox[f"{m}_camera"], vox[f"{m}_adaptive_camera"]) for m in ADAPTIVE_MODES},
         "fixed_point_vs_vtk_gpu_shaded": (fp_res["shaded_camera"], vtk_res["shaded_camera"]),
     }
     ratios = {k: ratio(a, b) for k, (a, b) in pairs.items()}

@@ -122,6 +122,10 @@ class Encoding:
     quality: int = param(90, "JPEG/WebP quality", ge=1, le=100)
 
 
+# The adaptive-sampling tolerance (8-bit levels) of drag frames (RenderRequest.cast_tolerance).
+INTERACTIVE_ADAPTIVE_TOLERANCE = 4
+
+
 @dataclass(frozen=True)
 class RenderRequest:
     tf: object  # voxlight.transfer.TransferFunction (kept loose to avoid an import cycle)
@@ -154,16 +158,28 @@ class RenderRequest:
                                      "may render it at a lower resolution and upsample it to the size asked "
                                      "for, to keep its frame-time target (VOXLIGHT_INTERACTIVE_FRAME_MS); "
                                      "stills (false) are always rendered in full")
-    adaptive_tolerance: int = param(4, "image-space adaptive sampling: cast every other ray in x and y first, "
+    adaptive_tolerance: int = param(0, "image-space adaptive sampling: cast every other ray in x and y first, "
                                        "then only where the four around a pixel differ by more than this "
                                        "many 8-bit levels in a channel, interpolating elsewhere "
-                                       "(gpu/adaptive.py); 0: every ray cast", ge=0, le=255)
+                                       "(gpu/adaptive.py); 0 (the default for stills): every ray cast; "
+                                       "drag frames (interactive) use at least "
+                                       f"{INTERACTIVE_ADAPTIVE_TOLERANCE}", ge=0, le=255)
     time_budget_ms: float | None = None
     """Per-frame refinement budget; None lets each step do its default amount."""
     defer_refinement: bool = False
     """Refine only a state that has not started yet (its first step: the shadow volume,
     the first LAO directions); one already under way waits.  The service sets this
     for frames that would otherwise hold up a busy queue (service/worker.py)."""
+
+    @property
+    def cast_tolerance(self) -> int:
+        """The adaptive-sampling tolerance this frame is cast with.  A still casts every ray unless
+        asked otherwise: interpolation between coarse rays that agree would hide a feature
+        thinner than two pixels (a fracture line, a small vessel) for a 1.1-1.2x speed-up
+        (BENCHMARKS.md); a drag frame is a preview and takes the speed."""
+        if self.interactive:
+            return max(self.adaptive_tolerance, INTERACTIVE_ADAPTIVE_TOLERANCE)
+        return self.adaptive_tolerance
 
     def __post_init__(self) -> None:
         _mode(self.mode)  # raises ValueError naming the modes
