@@ -28,6 +28,9 @@ rendering code), so a rerun only renders the default frames.
 
     .venv/bin/python bench/quality.py            # all views (first run: the references take a while)
     .venv/bin/python bench/quality.py --quick    # CT head and MR head, grazing light, fewer reference directions
+    .venv/bin/python bench/quality.py --ablate [NAME ...] [--volumes ...] [--modes ...] [--lights ...]
+        # the converged frame with one setting at a time taken from the reference (ABLATIONS):
+        # which setting makes the default's error
 
 Prints JSON and writes bench/results/quality_cpu[_quick].json.
 """
@@ -300,6 +303,79 @@ def interactive_frame(renderer, key: str, request: RenderRequest) -> np.ndarray:
     return np.dstack([up, alpha]).astype(np.float32)
 
 
+# ---------------------------------------------------------------- ablations
+# Each moves one setting of the default frame to the reference's value (ReferenceSettings), so
+# the drop in error says how much of the default's error that setting makes.
+ABLATIONS = {
+    "default": {},
+    "seeds": {"seeds": True},  # ray jitter averaged over the reference's seeds: the caster's noise
+    "samples": {"samples_per_voxel": True},  # the reference's ray-caster step
+    "full_lod": {"illumination_voxels": True},  # every illumination block at full resolution
+    "directions": {"lao_directions": True, "scatter_directions": True},
+    "pass_step": {"step_fraction": True},  # the illumination passes' step
+    "no_bake": {"bake": False},  # the light looked up per sample (no baked / pre-lit textures)
+    "exact_shadows": {"exact_shadows": True},  # the direct light marched per sample
+}
+
+
+def ablation_frame(name: str, key: str, volume, request: RenderRequest, ref: ReferenceSettings, ctx) -> np.ndarray:
+    """The converged default frame with the settings of ABLATIONS[name] taken from `ref`."""
+    from voxlight.gpu.renderer import Renderer
+
+    a = ABLATIONS[name]
+    kw = {"illumination_voxels": ref.illumination_voxels} if a.get("illumination_voxels") else {}
+    renderer = Renderer(memory_budget_bytes=16 << 30, ctx=ctx, exact_shadows=bool(a.get("exact_shadows")), **kw)
+    try:
+        if a.get("bake") is False:
+            renderer.bake_illumination = False
+        renderer.add_volume(key, volume)
+        if a.get("step_fraction"):
+            cache = renderer.illumination
+            cache.config = dataclasses.replace(cache.config, step_mm=ref.step_fraction * float(min(volume.spacing)))
+        ill = request.illumination
+        if a.get("lao_directions"):
+            ill = dataclasses.replace(ill, lao_directions=ref.lao_directions, scatter_directions=ref.scatter_directions)
+        req = dataclasses.replace(request, illumination=ill, converge=True)
+        if a.get("samples_per_voxel"):
+            req = dataclasses.replace(req, samples_per_voxel=ref.samples_per_voxel)
+        seeds = range(1, ref.seeds + 1) if a.get("seeds") else [request.seed]
+        frames = [renderer.render(key, dataclasses.replace(req, seed=s)).rgba.astype(np.float32) for s in seeds]
+        return np.mean(frames, axis=0) / 255.0
+    finally:
+        renderer.close()
+
+
+def run_ablations(names, light_names, modes, ablations, ref_settings: ReferenceSettings, *, size: int,
+                  reference_code: str | None) -> dict:
+    from voxlight.gpu.renderer import Renderer
+    from voxlight.io import load_volume
+
+    host = Renderer(memory_budget_bytes=1 << 30)  # owns the context the others share
+    refs = References(ref_settings, reference_code or code_hash(), host.ctx)
+    rows = []
+    for name in names:
+        view = VOLUMES[name]
+        path = SHARED_DATA / view.path
+        volume, vhash = load_volume(path), file_hash(path)
+        for mode in modes:
+            for light_name in light_names if mode in LIGHT_MODES else light_names[:1]:
+                request = default_request(volume, view, mode, lights(view.azimuth)[light_name], size)
+                ref = refs.get(name, volume, vhash, request)
+                for ab in ablations:
+                    t = time.perf_counter()
+                    test = ablation_frame(ab, name, volume, request, ref_settings, host.ctx)
+                    m = metrics(ref, test, coverage_mask(ref, test))
+                    row = {"volume": name, "mode": mode, "light": light_name if mode in LIGHT_MODES else "-",
+                           "ablation": ab, "flip": round(m["flip"], 4), "ssim": round(m["ssim"], 4),
+                           "seconds": round(time.perf_counter() - t, 1)}
+                    rows.append(row)
+                    print(f"{name:10s} {mode:12s} {row['light']:8s} {ab:14s} FLIP {row['flip']:.4f} "
+                          f"SSIM {row['ssim']:.4f} ({row['seconds']} s)", file=sys.stderr, flush=True)
+    refs.close()
+    host.close()
+    return {"ablations": rows, "references": {"rendered": refs.rendered, "cached": refs.cached, "code": refs.code}}
+
+
 # ---------------------------------------------------------------- the run
 class DefaultFrames:
     """The default frames of the views: rendered by this checkout's Renderer, and optionally
@@ -353,14 +429,15 @@ class DefaultFrames:
 
 
 def run(names, light_names, ref_settings: ReferenceSettings | None, *, size: int, progression: bool,
-        interactive_size: int, use_cache: bool, save: Path | None = None, load: Path | None = None) -> dict:
+        interactive_size: int, use_cache: bool, save: Path | None = None, load: Path | None = None,
+        reference_code: str | None = None) -> dict:
     from voxlight.io import load_volume
 
     frames = DefaultFrames(save=save, load=load)
     refs = None
     if ref_settings is not None:
         ctx = frames.renderer.ctx if frames.renderer is not None else None
-        refs = References(ref_settings, code_hash(), ctx, use_cache)
+        refs = References(ref_settings, reference_code or code_hash(), ctx, use_cache)
     results: dict = {"views": [], "progression": [], "interactive": []}
     worst = None
     t_start = time.perf_counter()
@@ -497,14 +574,28 @@ def main(argv=None):
     p.add_argument("--save-frames", type=Path, help="only render the default frames and save them to this folder")
     p.add_argument("--frames-from", type=Path,
                    help="judge the default frames saved in this folder (e.g. by another checkout) instead")
+    p.add_argument("--ablate", nargs="*", choices=sorted(ABLATIONS),
+                   help="instead of the table: the converged frame with one setting at a time taken from the "
+                        "reference (all of ABLATIONS if none named), against the reference")
+    p.add_argument("--modes", nargs="*", choices=MODES, help="--ablate: these modes (default: the illuminated)")
+    p.add_argument("--reference-code", help="use the cached references rendered by this code hash (the "
+                                            "'code' of an earlier run) where the reference path is unchanged")
     args = p.parse_args(argv)
     names = args.volumes or (["ct_head", "mr_head"] if args.quick else list(VOLUMES))
     light_names = args.lights or (["grazing"] if args.quick else ["front", "grazing", "side"])
     if "grazing" in light_names:  # the first light is the one the light-independent modes use
         light_names = ["grazing"] + [n for n in light_names if n != "grazing"]
+    if args.ablate is not None:
+        out = run_ablations(args.volumes or ["ct_head", "mr_head"], light_names, args.modes or list(ILLUMINATED),
+                            args.ablate or list(ABLATIONS), QUICK_REFERENCE if args.quick else REFERENCE,
+                            size=args.size, reference_code=args.reference_code)
+        emit({"benchmark": "quality_ablation", "image": f"{args.size}x{args.size}", "machine": machine(), **out},
+             args.out or "quality_ablation_cpu")
+        return
     results = run(names, light_names, None if args.save_frames else QUICK_REFERENCE if args.quick else REFERENCE,
                   size=args.size, progression=True, interactive_size=0 if args.quick else 512,
-                  use_cache=not args.no_cache, save=args.save_frames, load=args.frames_from)
+                  use_cache=not args.no_cache, save=args.save_frames, load=args.frames_from,
+                  reference_code=args.reference_code)
     worst = results.pop("_worst_images", None)
     if args.save_frames:
         print(f"default frames saved to {args.save_frames}", file=sys.stderr)
