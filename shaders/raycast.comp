@@ -212,6 +212,8 @@ void main() {
         float t = t0 + (k + offset) * step;
         vec3 p_tex;
         vec2 prev = value_and_light(origin_tex + (t - step) * dir_tex);
+        // the extinction at the segment's front: its predecessor's back (0 after an unshaded one)
+        float sigma_prev = 0.0;
         bool was_skipping = false;
         float t_block_end = -1.0;  // the occupancy is looked up once per block entered
         COUNT(counts_span, 2, max(0.0, (t1 - t) / step + 1.0));
@@ -237,6 +239,7 @@ void main() {
             }
             if (was_skipping) {
                 prev = value_and_light(origin_tex + (t - step) * dir_tex);
+                sigma_prev = 0.0;  // empty space before
                 was_skipping = false;
             }
 #endif
@@ -247,23 +250,37 @@ void main() {
             vec4 seg = classify(prev.x, value, step);
             if (seg.a > 0.0) {
                 COUNT(counts_span, 0, 1);
-                // Shaded at the segment's midpoint (the pre-lit light: the mean of its ends), not
-                // at its back end: the light falls steeply into dense tissue, and the back end
+                // Shaded (gradient) at the segment's midpoint, not at its back end: the back end
                 // made every picture darker the coarser the step (midpoint rule, O(step^2)).
                 vec3 p_mid = p_tex - (0.5 * step) * dir_tex;
+                // The light is read where the segment's colour comes from: the extinction-weighted
+                // mean position of a segment whose extinction runs linearly from front to back
+                // (the pre-integration table's model: mean extinction, no attenuation inside),
+                // (sf + 2 sb) / 3 (sf + sb) of the way in.  A segment entering bone takes its
+                // colour from its back (2/3), where the light has already fallen; the midpoint
+                // read the brighter light outside (CT head, grazing light, FLIP against the
+                // reference: lao 0.097 -> 0.092, lao_diffuse 0.085 -> 0.078, scattering 0.164 ->
+                // 0.141; bench/quality.py).  One TF fetch a shaded sample.
+                float sigma_here = tf_lookup(value).a, sigma_sum = sigma_prev + sigma_here;
+                float s_light = sigma_sum > 0.0 ? (sigma_prev + 2.0 * sigma_here) / (3.0 * sigma_sum) : 0.5;
+                sigma_prev = sigma_here;
+                vec3 p_light = p_tex - ((1.0 - s_light) * step) * dir_tex;
 #if defined(PRELIT) && (SHADING_MODE == MODE_LAO_DIFFUSE || SHADING_MODE == MODE_GLOBAL)
-                // lao_diffuse fetches the gradient per sample anyway: its pre-lit LAO at the
-                // midpoint too costs nothing measurable; global's pre-lit light (the shadow at
-                // the volume's resolution) at the midpoint keeps the accuracy of the per-sample
-                // lookup at 7 % of a frame.  Both are closer to the reference than the mean of
-                // the ends (bench/quality.py).
-                float prelit_light = value_and_light(p_mid).y;
+                // lao_diffuse fetches the gradient per sample anyway: its pre-lit LAO read inside
+                // the segment too costs nothing measurable; global's pre-lit light (the shadow at
+                // the volume's resolution) there keeps the accuracy of the per-sample lookup at 7 %
+                // of a frame.  Both are closer to the reference than the ends' mix (bench/quality.py).
+                // (lao and scattering keep the mix: the fetch costs them 10-15 % of a frame, for
+                // FLIP 0.092 -> 0.076 and 0.141 -> 0.123 on the CT head.)
+                float prelit_light = value_and_light(p_light).y;
 #else
-                float prelit_light = 0.5 * (prev.y + here.y);
+                float prelit_light = mix(prev.y, here.y, s_light);
 #endif
-                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_mid, half_dir, sample_light(p_mid, prelit_light)),
+                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_mid, half_dir, sample_light(p_light, prelit_light)),
                                             seg.a);
                 if (acc.a >= OPAQUE) { COUNT(counts_span, 3, 1); break; }
+            } else {
+                sigma_prev = 0.0;
             }
 #elif COMPOSITE == 1
             acc_value = max(acc_value, value);

@@ -38,7 +38,7 @@ def test_baked_light_matches_per_sample_light(renderer, demo_key, mode):
     assert baked[..., :3].mean() > 5, "the skull must be visible"
     diff = np.abs(baked - direct)
     # The shadow is baked at the voxels, then interpolated, and a pre-lit frame takes a segment's
-    # light as the mean of its ends where the per-sample one looks it up at the midpoint: a few
+    # light as the mix of its ends where the per-sample one looks it up inside the segment: a few
     # pixels on sharp shadow edges differ a little, the rest within rounding.
     assert diff.mean() < 0.5 and np.percentile(diff, 99) <= 10 and diff.max() <= 40, (diff.mean(), diff.max())
 
