@@ -1,5 +1,5 @@
 """How errors become answers: every client error a JSON {"detail": ...} with its
-4xx, the render path's QueueFull / Superseded / WorkerStopped as 503 / 409 / 503,
+4xx, the render path's QueueFull / Superseded / VolumeGone / WorkerStopped as 503 / 409 / 410 / 503,
 a DICOMweb source's fault (DicomwebError) with the status it carries, and
 anything else a 500 that names only the exception type (the log has the rest).
 There is deliberately no catch-all for ValueError: a bug must not look like a
@@ -15,7 +15,7 @@ from fastapi.responses import JSONResponse
 
 from .dicomweb import DicomwebError
 from .schemas import ParameterError
-from .worker import QueueFull, Superseded, WorkerStopped
+from .worker import QueueFull, Superseded, VolumeGone, WorkerStopped
 
 log = logging.getLogger("voxlight.service")
 
@@ -54,6 +54,10 @@ def install(app: FastAPI, internal_error_headers: dict[str, str] | None = None) 
     @app.exception_handler(Superseded)
     async def _superseded(request: Request, exc: Superseded):
         return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(VolumeGone)
+    async def _gone(request: Request, exc: VolumeGone):
+        return JSONResponse({"detail": str(exc)}, status_code=410)
 
     @app.exception_handler(WorkerStopped)
     async def _stopped(request: Request, exc: WorkerStopped):

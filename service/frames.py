@@ -82,7 +82,7 @@ class EncodedFrame:
 
 async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
                        session: str | None = None, steps: int | None = None) -> EncodedFrame:
-    """Raises ParameterError, QueueFull, Superseded, WorkerStopped or the renderer's error."""
+    """Raises ParameterError, QueueFull, Superseded, VolumeGone, WorkerStopped or the renderer's error."""
     t0 = time.perf_counter()
     request = to_request(params, record.volume, frame_budget_ms=state.settings.frame_budget_ms,
                          max_image_size=state.settings.max_image_size, steps=steps)
@@ -94,7 +94,7 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
                           window=window, encoding=encoding)
 
     job = RenderJob(record.id, record.volume, request, session if session is not None else params.session,
-                    image_format=params.format, quality=params.quality, text=text)
+                    image_format=params.format, quality=params.quality, text=text, gone=record.removed)
     result = await asyncio.wrap_future(state.worker.submit(job))
     frame = result.frame
     body, encode_ms = result.body, result.encode_ms

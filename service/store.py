@@ -38,7 +38,7 @@ import shutil
 import threading
 import time
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Callable
 
@@ -76,6 +76,8 @@ class VolumeRecord:
     meta: dict
     stamp: tuple | None = None
     """Identity of the stored meta.json (a replacement by another replica changes it)."""
+    removed: threading.Event = field(default_factory=threading.Event, compare=False, repr=False)
+    """Set once the volume is deleted or replaced: its frames, streams and sockets end."""
 
     def describe(self) -> dict:
         return {"id": self.id, "state": "ready", **{k: v for k, v in self.meta.items() if k != "geometry"}}
@@ -178,7 +180,7 @@ class VolumeStore:
                      direction=np.asarray(g["direction"], float), origin=tuple(g["origin"]),
                      source_orientation=g["source_orientation"], name=rec.meta.get("name", d.name),
                      header=rec.meta.get("header", {}))
-        return VolumeRecord(rec.id, vol, rec.meta, rec.stamp)
+        return VolumeRecord(rec.id, vol, rec.meta, rec.stamp, rec.removed)
 
     def add_demo(self, volume: Volume) -> None:
         meta = {"name": "demo", "format": "generated", "source": "demo", "created": None,
@@ -229,6 +231,7 @@ class VolumeStore:
         return rec
 
     def _forget(self, rec: VolumeRecord) -> None:
+        rec.removed.set()
         with self._lock:
             if self._records.get(rec.id) is not rec:
                 return

@@ -59,6 +59,10 @@ class WorkerStopped(RuntimeError):
     """The render thread is not running (start-up failed or shutting down)."""
 
 
+class VolumeGone(RuntimeError):
+    """The job's volume was deleted after the job captured it (the route answers 410)."""
+
+
 @dataclass(frozen=True, eq=False)
 class RenderJob:
     """Everything one frame needs, captured up front (safe to cross threads)."""
@@ -72,6 +76,13 @@ class RenderJob:
     quality: int = 90
     text: Callable[[Frame], dict[str, str]] | None = None
     """The PNG text chunks of the rendered frame (voxlight/metadata.py), if any."""
+    gone: threading.Event | None = None
+    """Set when the volume is deleted (the store's record flag): the job is then refused,
+    so a job captured before a delete can never bring the volume back."""
+
+    @property
+    def deleted(self) -> bool:
+        return self.gone is not None and self.gone.is_set()
 
 
 @dataclass
@@ -117,7 +128,7 @@ class RenderWorker:
         self.error: str | None = None
         self._stats: dict = {}
         self.counts = {"rendered": 0, "superseded": 0, "rejected": 0, "failed": 0, "idle_steps": 0,
-                       "deferred_refinement": 0, "interactive_lowered": 0}
+                       "deferred_refinement": 0, "interactive_lowered": 0, "gone": 0}
 
     # --- lifecycle --------------------------------------------------------
     def start(self, timeout: float = 120.0) -> None:
@@ -152,6 +163,9 @@ class RenderWorker:
         """Queue a frame; raises QueueFull or WorkerStopped at once, never blocks."""
         fut: Future = Future()
         replaced: _Entry | None = None
+        if job.deleted:
+            self.counts["gone"] += 1
+            raise VolumeGone(f"volume {job.volume_id!r} was deleted")
         with self._cond:
             self._check_running()
             entry = _Entry(job, None, fut)
@@ -183,11 +197,23 @@ class RenderWorker:
         return fut
 
     def forget_volume(self, volume_id: str) -> Future:
-        """Release a deleted volume's GPU resources (no-op if never rendered)."""
+        """A volume was deleted: its waiting frames fail with VolumeGone now, and its GPU
+        resources (textures, illumination states, baked light) are released ahead of every
+        waiting frame.  Jobs whose `gone` flag is set are refused from now on, so neither a
+        waiting job nor one captured before the delete registers it again."""
+        with self._cond:
+            dropped = [e for e in self._jobs if e.job is not None and e.job.volume_id == volume_id
+                       and e.job.deleted]
+            for e in dropped:
+                self._jobs.remove(e)
+        for e in dropped:
+            self.counts["gone"] += 1
+            e.future.set_exception(VolumeGone(f"volume {volume_id!r} was deleted"))
 
         def _remove(renderer: Renderer) -> None:
             if self._registered.pop(volume_id, None) is not None:
                 renderer.remove_volume(volume_id)
+            self._idle_pending = renderer.idle_pending()
 
         return self.call(_remove)
 
@@ -254,7 +280,7 @@ class RenderWorker:
                 else:
                     result = self._render(renderer, entry, started)
             except BaseException as exc:  # noqa: BLE001 - handed to the awaiting request
-                if entry.job is not None:
+                if entry.job is not None and not isinstance(exc, VolumeGone):
                     self.counts["failed"] += 1
                     log.warning("render failed: %s: %s", type(exc).__name__, exc)
                 self._refresh_stats(renderer)
@@ -267,6 +293,9 @@ class RenderWorker:
     def _render(self, renderer: Renderer, entry: _Entry, started: float) -> RenderResult:
         job = entry.job
         assert job is not None
+        if job.deleted:  # deleted while it waited (or captured before the delete)
+            self.counts["gone"] += 1
+            raise VolumeGone(f"volume {job.volume_id!r} was deleted")
         if self._registered.get(job.volume_id) is not job.volume:
             if job.volume_id in self._registered:
                 renderer.remove_volume(job.volume_id)

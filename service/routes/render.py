@@ -23,7 +23,7 @@ from ..dicomweb import DicomwebError
 from ..frames import EncodedFrame, render_frame
 from ..schemas import ParameterError, RenderBody, RenderParams, ViewerMessage
 from ..store import VolumeRecord, valid_id
-from ..worker import QueueFull, Superseded, WorkerStopped
+from ..worker import QueueFull, Superseded, VolumeGone, WorkerStopped
 
 log = logging.getLogger("voxlight.service.render")
 
@@ -69,6 +69,8 @@ async def render_post(record: RecordDep, state: StateDep,
 
 
 BOUNDARY = "voxlightframe"
+DELETED_CLOSE_CODE = 4410  # the viewer socket's volume was deleted (like HTTP 410)
+DELETE_POLL_S = 0.25  # how soon an idle socket notices its volume's deletion
 
 
 @router.get("/stream", summary="multipart/x-mixed-replace stream of refined frames until converged",
@@ -100,7 +102,7 @@ async def stream(record: RecordDep, state: StateDep,
                     break
                 except QueueFull:
                     await asyncio.sleep(0.05)
-                except (Superseded, WorkerStopped):
+                except (Superseded, VolumeGone, WorkerStopped):  # VolumeGone: deleted meanwhile
                     yield f"--{BOUNDARY}--\r\n".encode()
                     return
             n += 1
@@ -125,6 +127,7 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
     Authentication (when the service has a key): the session cookie of a signed-in
     browser (from the service's own origin), ``Authorization: Bearer`` or ``?api_key=``
     (service/deps.py).
+    Deleting the volume closes its sockets with code 4410 (after an error message).
     """
     state = websocket.app.state.voxlight
     if not key_ok(websocket, state.settings):
@@ -149,11 +152,22 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
             latest["raw"] = await websocket.receive_text()
             arrived.set()
 
+    async def deleted() -> None:
+        await websocket.send_json({"type": "error", "detail": f"volume {volume_id!r} was deleted"})
+        await websocket.close(code=DELETED_CLOSE_CODE)
+
     reader_task = asyncio.create_task(reader())
     try:
         while True:
             waiter = asyncio.create_task(arrived.wait())
-            done, _ = await asyncio.wait({waiter, reader_task}, return_when=asyncio.FIRST_COMPLETED)
+            done: set = set()
+            while not done:  # between messages: watch for the volume's deletion as well
+                done, _ = await asyncio.wait({waiter, reader_task}, timeout=DELETE_POLL_S,
+                                             return_when=asyncio.FIRST_COMPLETED)
+                if not done and record.removed.is_set():
+                    waiter.cancel()
+                    await deleted()
+                    return
             if reader_task in done:
                 waiter.cancel()
                 reader_task.result()  # re-raises the disconnect
@@ -167,8 +181,7 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
                 continue
             record = await anyio.to_thread.run_sync(state.store.lookup, volume_id)  # another replica may
             if record is None:                                                        # have deleted it
-                await websocket.send_json({"type": "error", "detail": f"volume {volume_id!r} was deleted"})
-                await websocket.close(code=1008)
+                await deleted()
                 return
             while True:
                 try:
@@ -182,6 +195,9 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
                 except ParameterError as exc:
                     await websocket.send_json({"type": "error", "detail": str(exc)})
                     break
+                except VolumeGone:
+                    await deleted()
+                    return
                 except WorkerStopped as exc:
                     await websocket.send_json({"type": "error", "detail": str(exc)})
                     await websocket.close(code=1011)
