@@ -41,6 +41,25 @@ configured, send `Authorization: Bearer <key>` (or `?api_key=`); a browser signs
 once at `POST /session` for an HttpOnly session cookie."""
 
 
+def route_table(app: FastAPI) -> list[tuple[str, frozenset[str] | None]]:
+    """Every route the app answers: (path template, HTTP methods; None for a WebSocket).
+
+    FastAPI from 0.16x keeps included routers unflattened in `app.routes`;
+    `iter_route_contexts` walks them (older versions list the routes themselves)."""
+    from fastapi import routing
+    from starlette.routing import WebSocketRoute
+
+    walk = getattr(routing, "iter_route_contexts", None)
+    out = []
+    for r in (walk(app.routes) if walk else app.routes):
+        route = getattr(r, "original_route", r)
+        path = r.path
+        if path is None:
+            continue
+        out.append((path, None if isinstance(route, WebSocketRoute) else frozenset(r.methods or ())))
+    return out
+
+
 def renderer_factory(settings: Settings):
     """The one place the service reaches the GPU code: a callable that makes the renderer
     (on the render thread, which then owns its GL context)."""
@@ -128,7 +147,10 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
                         max_extracted_bytes=settings.max_extracted_bytes, on_removed=release)
     pacs = Dicomweb(settings, store, metrics)  # a wrong source configuration stops start-up here
 
-    app = FastAPI(title="voxlight", version=__version__, description=DESCRIPTION, lifespan=lifespan)
+    # The API description and its pages need the key like every route but the probes
+    # (README): they are served by meta.docs_router, behind the key, not by FastAPI itself.
+    app = FastAPI(title="voxlight", version=__version__, description=DESCRIPTION, lifespan=lifespan,
+                  docs_url=None, redoc_url=None, openapi_url=None)
     app.state.voxlight = AppState(settings, store, worker, metrics, pacs)
 
     if settings.cors_origins:
@@ -144,6 +166,7 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     auth = [Depends(require_api_key)]
     app.include_router(meta.health_router)
     app.include_router(meta.router, dependencies=auth)
+    app.include_router(meta.docs_router, dependencies=auth)
     app.include_router(volumes.router, dependencies=auth)
     app.include_router(render.router, dependencies=auth)  # the WebSocket checks key_ok itself
     app.include_router(dicomweb.router, dependencies=auth)

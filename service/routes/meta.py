@@ -1,11 +1,13 @@
-"""/presets, /modes, /formats, /healthz, /readyz, /metrics, /stats."""
+"""/presets, /modes, /formats, /healthz, /readyz, /metrics, /stats, and the API description
+(/openapi.json, /docs, /redoc: behind the API key like the rest, README)."""
 
 from __future__ import annotations
 
 import os
 
-from fastapi import APIRouter
-from fastapi.responses import JSONResponse, Response
+from fastapi import APIRouter, Request
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
 from ... import __version__
@@ -79,3 +81,31 @@ async def readyz(state: StateDep) -> JSONResponse:
     elif not body["ready"]:
         body["detail"] = "starting"
     return JSONResponse(body, status_code=200 if body["ready"] else 503)
+
+
+docs_router = APIRouter(include_in_schema=False)
+
+
+def _with_key(request: Request, url: str) -> str:
+    """The description's URL for the doc pages' own fetch, with the ?api_key= they came with."""
+    key = request.query_params.get("api_key")
+    if not key:
+        return url
+    from urllib.parse import urlencode
+
+    return f"{url}?{urlencode({'api_key': key})}"
+
+
+@docs_router.get("/openapi.json")
+async def openapi(request: Request) -> JSONResponse:
+    return JSONResponse(request.app.openapi())
+
+
+@docs_router.get("/docs")
+async def swagger(request: Request) -> HTMLResponse:
+    return get_swagger_ui_html(openapi_url=_with_key(request, "openapi.json"), title="voxlight API")
+
+
+@docs_router.get("/redoc")
+async def redoc(request: Request) -> HTMLResponse:
+    return get_redoc_html(openapi_url=_with_key(request, "openapi.json"), title="voxlight API")

@@ -130,19 +130,22 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
     Deleting the volume closes its sockets with code 4410 (after an error message).
     """
     state = websocket.app.state.voxlight
+    # Refusals accept first and then close, so the client sees the close code and reason
+    # (a close before accepting is an HTTP 403 to the client, with neither).
     if not key_ok(websocket, state.settings):
+        await websocket.accept()
         await websocket.close(code=1008, reason="missing or wrong API key")
         return
+    await websocket.accept()
     try:
         record = await find_volume(websocket, state, volume_id) if valid_id(volume_id) else None
     except DicomwebError as exc:  # a passthrough source's PACS refused the caller (?pacs_auth=)
         await websocket.close(code=1008, reason=exc.detail[:120])
         return
     if not isinstance(record, VolumeRecord):
-        await websocket.close(code=1008, reason=f"unknown volume {volume_id!r}" if record is None else
+        await websocket.close(code=1008, reason="unknown volume; GET /volumes lists them" if record is None else
                               f"volume {volume_id!r} is not ready ({record.state})")
         return
-    await websocket.accept()
     session = f"ws-{secrets.token_hex(6)}"
     latest: dict = {"raw": None}
     arrived = asyncio.Event()
