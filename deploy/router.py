@@ -42,6 +42,7 @@ def render(*, listen: str, servers: list[str], settings, resolver: str | None = 
         "LISTEN": listen,
         "MAX_BODY_BYTES": str(settings.max_request_bytes),
         "MAX_UPLOAD_BYTES": str(settings.max_upload_bytes),
+        "MAX_JSON_BYTES": str(settings.max_body_bytes),
         "SERVERS": "\n".join(f"    server {s};" for s in servers),
         "RESOLVER": f"resolver {resolver};" if resolver else "# (no resolver: the replicas are addresses)",
         "VOLUME_ID": volume_id_regex(),

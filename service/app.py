@@ -24,7 +24,7 @@ from . import errors
 from .deps import AppState, require_api_key
 from .dicomweb import PACS_AUTH_HEADER, PACS_AUTH_QUERY, Dicomweb, SourceConfigError
 from .metrics import Metrics
-from .middleware import REPLICA_HEADER, DrainRequestBody, ReplicaHeader
+from .middleware import REPLICA_HEADER, BodyLimit, ReplicaHeader
 from .routes import dicomweb, meta, render, viewer, volumes
 from .settings import Settings, get_settings, renderer_config
 from .store import VolumeStore
@@ -144,7 +144,8 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
             pass  # nothing is on the GPU then
 
     store = VolumeStore(settings.data_dir, max_voxels=settings.max_voxels,
-                        max_extracted_bytes=settings.max_extracted_bytes, on_removed=release)
+                        max_extracted_bytes=settings.max_extracted_bytes, on_removed=release,
+                        ingest_timeout_s=settings.ingest_timeout_s)
     pacs = Dicomweb(settings, store, metrics)  # a wrong source configuration stops start-up here
 
     # The API description and its pages need the key like every route but the probes
@@ -159,7 +160,7 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
                            allow_headers=["Authorization", "Content-Type", PACS_AUTH_HEADER],
                            expose_headers=["X-Refinement-Step", "X-Refinement-Total", "X-Converged",
                                            "Server-Timing", "Retry-After", DEGRADED_HEADER, REPLICA_HEADER])
-    app.add_middleware(DrainRequestBody, limit=settings.max_request_bytes)
+    app.add_middleware(BodyLimit, limit_for=settings.body_limit)
     if settings.replica_header:
         app.add_middleware(ReplicaHeader, replica=settings.replica_name)
 

@@ -5,16 +5,23 @@ than Starlette's BaseHTTPMiddleware, so streamed frames pass untouched).
 included: operators see where a volume's caches live, and the cluster test
 checks affinity and failover with it.
 
-`DrainRequestBody`: an answer given before the request body was read (401
+`BodyLimit`: a request body larger than its limit (`limit_for(scope)`: an
+upload's for multipart bodies, VOXLIGHT_MAX_BODY_BYTES for the rest) is
+answered 413 before any of it is read when its Content-Length says so, and as
+soon as a chunked body passes the limit otherwise; nothing past the limit is
+ever read or buffered.
+
+It also drains: an answer given before the request body was read (401
 without the key, 415, 413) made the server close the connection with unread
 bytes; the kernel then resets it, and nginx, still sending the body (uploads
 stream through it), got the reset instead of the answer: the client saw a 502
-and nginx took the replica out of the ring.  So the rest of the body is read
-first, up to the largest body the service accepts (the router refuses larger
-ones itself).
+and nginx took the replica out of the ring.  So the rest of a body within its
+limit is read first (the router refuses larger ones itself).
 """
 
 from __future__ import annotations
+
+from starlette.exceptions import HTTPException
 
 REPLICA_HEADER = "X-Voxlight-Replica"
 
@@ -36,33 +43,68 @@ class ReplicaHeader:
         await self.app(scope, receive, send_with_header)
 
 
-class DrainRequestBody:
-    def __init__(self, app, limit: int) -> None:
+class BodyTooLarge(HTTPException):
+    """Raised by BodyLimit's receive when a chunked body passes its limit (the app's
+    HTTPException handler answers it, wherever the body was being read)."""
+
+    def __init__(self, what: str) -> None:
+        super().__init__(413, what)
+
+
+class BodyLimit:
+    """`limit_for(scope)` -> (bytes, the limit as the 413 states it)."""
+
+    def __init__(self, app, limit_for) -> None:
         self.app = app
-        self.limit = limit
+        self.limit_for = limit_for
 
     async def __call__(self, scope, receive, send):
-        size = _body_size(scope)
-        if scope["type"] != "http" or size == 0 or size > self.limit:
-            return await self.app(scope, receive, send)  # nothing to drain, or refused unread
-        state = {"done": False, "seen": 0}
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        size, (limit, shown) = _body_size(scope), self.limit_for(scope)
+        if size > limit:
+            return await _too_large(send, f"request body of {size} bytes exceeds {shown}")  # refused unread
+        if size == 0:
+            return await self.app(scope, receive, send)
+        state = {"done": False, "seen": 0, "started": False}
 
-        async def tracking_receive():
+        async def limited_receive():
             message = await receive()
             if message["type"] == "http.request":
                 state["seen"] += len(message.get("body", b""))
                 state["done"] = not message.get("more_body", False)
+                if state["seen"] > limit:
+                    raise BodyTooLarge(f"request body exceeds {shown}")
             else:  # http.disconnect
                 state["done"] = True
             return message
 
         async def draining_send(message):
             if message["type"] == "http.response.start":
-                while not state["done"] and state["seen"] <= self.limit:
-                    await tracking_receive()
+                state["started"] = True
+                while not state["done"] and state["seen"] <= limit:
+                    try:
+                        await limited_receive()
+                    except BodyTooLarge:
+                        break
             await send(message)
 
-        await self.app(scope, tracking_receive, draining_send)
+        try:
+            await self.app(scope, limited_receive, draining_send)
+        except BodyTooLarge as exc:  # raised where no handler answers it
+            if state["started"]:
+                raise
+            await _too_large(send, exc.detail)
+
+
+async def _too_large(send, detail: str) -> None:
+    import json
+
+    body = json.dumps({"detail": detail}).encode()
+    await send({"type": "http.response.start", "status": 413,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close")]})
+    await send({"type": "http.response.body", "body": body})
 
 
 def _body_size(scope) -> int:

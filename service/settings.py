@@ -33,6 +33,7 @@ def default_data_dir() -> Path:
 
 
 MULTIPART_FRAMING_BYTES = 65536
+UPLOAD_PATH = "/volumes"  # the one route that takes an upload's body
 
 
 class Settings(BaseSettings):
@@ -64,6 +65,11 @@ class Settings(BaseSettings):
                            description="log level of the service and uvicorn")
     # --- uploads
     max_upload_bytes: int = Field(1 << 30, gt=0, description="largest upload accepted (413 beyond)")
+    max_body_bytes: int = Field(1 << 20, gt=0, description="largest request body other than an upload (a POST "
+                                                          "render's JSON, inline TF included): 413 beyond, before "
+                                                          "reading past it")
+    ingest_timeout_s: float = Field(300.0, gt=0, description="an upload that takes longer than this to unpack and "
+                                                             "read is refused (413)")
     max_extracted_bytes: int = Field(4 << 30, gt=0, description="limit on the uncompressed size of an uploaded zip")
     max_voxels: int = Field(512 * 512 * 1024, gt=0, description="largest volume accepted, in voxels")
     # --- frames and the render thread
@@ -138,6 +144,14 @@ class Settings(BaseSettings):
         """The largest request body: an upload of max_upload_bytes and its multipart framing
         (the router in deploy/ refuses larger ones itself)."""
         return self.max_upload_bytes + MULTIPART_FRAMING_BYTES
+
+    def body_limit(self, scope) -> tuple[int, str]:
+        """The body limit of a request (middleware.BodyLimit) and how a 413 states it: an
+        upload's (POST /volumes) max_request_bytes, every other request's max_body_bytes
+        (the router in deploy/ applies the same two)."""
+        if scope.get("path") == UPLOAD_PATH:
+            return self.max_request_bytes, f"the upload limit of {self.max_upload_bytes} bytes"
+        return self.max_body_bytes, f"the limit of {self.max_body_bytes} bytes"
 
     @property
     def replica_name(self) -> str:

@@ -124,8 +124,9 @@ def _write_synced(path: Path, data: bytes) -> None:
 
 class VolumeStore:
     def __init__(self, data_dir: Path, *, max_voxels: int, max_extracted_bytes: int,
-                 on_removed: Callable[[str], None] | None = None) -> None:
+                 on_removed: Callable[[str], None] | None = None, ingest_timeout_s: float | None = None) -> None:
         self.data_dir = Path(data_dir)
+        self.ingest_timeout_s = ingest_timeout_s
         self.max_voxels = max_voxels
         self.max_extracted_bytes = max_extracted_bytes
         self.on_removed = on_removed
@@ -299,8 +300,13 @@ class VolumeStore:
         upload.rename(path)
         if fmt is None:
             fmt_name = self._check_zip(path)
+        from ..io._common import ReadTimeout, time_limit
+
         try:
-            volume = load_volume(path)
+            with time_limit(self.ingest_timeout_s):
+                volume = load_volume(path)
+        except ReadTimeout as exc:
+            raise UploadError(413, f"cannot read the {fmt_name} volume: {exc}") from None
         except VolumeError as exc:
             raise UploadError(400, _scrub(f"cannot read the {fmt_name} volume: {exc}", ws)) from None
         except MemoryError:

@@ -401,6 +401,11 @@ def _segment_integrals(length: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np
     return np.maximum(out, 0.0) * length[:, None]
 
 
+MAX_POINTS = 1024
+"""Control points a transfer function may have (Slicer's presets have at most a few dozen);
+with the service's body limit this bounds the work of parsing one."""
+
+
 def _validate_points(points) -> np.ndarray:
     if isinstance(points, (str, bytes, dict)) or points is None:
         raise TransferFunctionError(
@@ -417,6 +422,9 @@ def _validate_points(points) -> np.ndarray:
             f"points must be a list of [value, r, g, b, alpha], got {type(points).__name__}")
     if not rows:
         raise TransferFunctionError("a transfer function needs at least one control point")
+    if len(rows) > MAX_POINTS:
+        raise TransferFunctionError(f"a transfer function has at most {MAX_POINTS} control points, "
+                                    f"got {len(rows)}")
     out = np.empty((len(rows), 5))
     names = ("value", "r", "g", "b", "alpha")
     for i, row in enumerate(rows):

@@ -29,10 +29,6 @@ _UPLOAD_DOC = {
 }
 
 
-class _TooLarge(Exception):
-    pass
-
-
 @router.get("", summary="List volumes (not those of passthrough DICOMweb sources: GET each by id)")
 async def list_volumes(state: StateDep) -> list[dict]:
     await anyio.to_thread.run_sync(state.store.refresh)
@@ -79,19 +75,10 @@ async def upload_volume(request: Request, state: StateDep) -> dict:
     if length is not None and length.isdigit() and int(length) > body_limit:
         raise HTTPException(413, f"upload of {length} bytes exceeds the limit of {limit} bytes")
 
-    async def limited():
-        seen = 0
-        async for chunk in request.stream():
-            seen += len(chunk)
-            if seen > body_limit:
-                raise _TooLarge()
-            yield chunk
-
-    parser = MultiPartParser(request.headers, limited(), max_files=1, max_fields=4)
+    # a chunked body past the limit is stopped by middleware.BodyLimit (413)
+    parser = MultiPartParser(request.headers, request.stream(), max_files=1, max_fields=4)
     try:
         form = await parser.parse()
-    except _TooLarge:
-        raise HTTPException(413, f"upload exceeds the limit of {limit} bytes") from None
     except MultiPartException as exc:
         raise HTTPException(400, f"malformed multipart upload: {exc.message}") from None
     try:

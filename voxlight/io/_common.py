@@ -10,6 +10,9 @@ has x towards Left, y towards Posterior and z towards Superior.
 from __future__ import annotations
 
 import re
+import time
+from contextlib import contextmanager
+from contextvars import ContextVar
 
 import numpy as np
 import nibabel as nib
@@ -25,6 +28,30 @@ RAS_TO_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
 # deflate cannot compress better than about 1032:1; bzip2 is worse-bounded but
 # a header claiming more than this from a tiny file is corrupt anyway.
 MAX_COMPRESSION_RATIO = 1100
+
+
+class ReadTimeout(VolumeError):
+    """Reading took longer than the `time_limit()` it runs under."""
+
+
+_deadline: ContextVar[tuple[float, float] | None] = ContextVar("voxlight_io_deadline", default=None)
+
+
+@contextmanager
+def time_limit(seconds: float | None):
+    """Loaders called inside stop with ReadTimeout once `seconds` have passed (they check
+    between zip members' chunks and between DICOM files: each step is bounded in size)."""
+    token = _deadline.set(None if seconds is None else (time.monotonic() + seconds, seconds))
+    try:
+        yield
+    finally:
+        _deadline.reset(token)
+
+
+def check_time() -> None:
+    d = _deadline.get()
+    if d is not None and time.monotonic() > d[0]:
+        raise ReadTimeout(f"reading the volume takes longer than the limit of {d[1]:g} s")
 
 
 def check_dims(shape, what: str = "volume") -> tuple[int, ...]:

@@ -31,7 +31,7 @@ import pydicom
 from pydicom.errors import InvalidDicomError
 
 from ..volume import MAX_DIM, MAX_VOXELS, Volume, VolumeError
-from ._common import check_dims, finish
+from ._common import check_dims, check_time, finish
 
 # Geometry tolerances, as fractions of a voxel.
 POS_TOL = 0.02
@@ -39,9 +39,29 @@ DIR_TOL = 1e-4
 _DICOMDIR_UID = "1.2.840.10008.1.3.10"
 
 
+def looks_like_dicom(head: bytes) -> bool:
+    """Whether a file's first 132 bytes can start DICOM: the preamble and 'DICM', or (old
+    files without it) a data set opening with a group 0002 or 0008 element, little endian."""
+    if len(head) >= 132 and head[128:132] == b"DICM":
+        return True
+    if len(head) < 8 or head[0:2] not in (b"\x02\x00", b"\x08\x00"):
+        return False
+    vr = head[4:6]
+    explicit = vr.isalpha() and vr.isupper()
+    return explicit or int.from_bytes(head[4:8], "little") < (1 << 16)  # implicit VR: a short length
+
+
 def _read_header(path: Path):
-    """A dataset without pixel data, or None when the file is not DICOM.
+    """A dataset without pixel data, or None when the file is not DICOM (told from its first
+    bytes: pydicom would walk a large non-DICOM file for minutes).
     A file with the DICM preamble that does not parse is an error, not a skip."""
+    check_time()
+    try:
+        with open(path, "rb") as fh:
+            if not looks_like_dicom(fh.read(132)):
+                return None
+    except OSError:
+        return None
     try:
         return pydicom.dcmread(str(path), stop_before_pixels=True)
     except InvalidDicomError:
@@ -130,6 +150,7 @@ def load_dicom(paths: list[Path] | Path, name: str) -> Volume:
     paths_by_label = {f.name: f for f, _ in headers}
     stack = SliceStack(plan.n, plan.rows, plan.cols)
     for k, (label, hdr) in enumerate(plan.items):
+        check_time()
         try:
             ds = pydicom.dcmread(str(paths_by_label[label]), force=True)
         except MemoryError:

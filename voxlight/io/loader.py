@@ -11,6 +11,7 @@ from pathlib import Path, PurePosixPath
 
 from ..volume import Volume, VolumeError
 from . import formats
+from ._common import check_time
 
 SUPPORTED = ("DICOM series (folder or .zip)",) + tuple(
     s + (" (+ companions)" if f.companions and f.primary else "") for f in formats.FORMATS if f.name != "dicom"
@@ -82,6 +83,7 @@ def _extract_zip(zpath: Path, dest: Path) -> None:
             try:
                 with zf.open(info) as src, open(target, "wb") as dst:
                     while True:
+                        check_time()
                         chunk = src.read(1 << 20)
                         if not chunk:
                             break
