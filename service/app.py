@@ -157,7 +157,7 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
                            allow_methods=["GET", "POST", "DELETE", "OPTIONS"],
-                           allow_headers=["Authorization", "Content-Type", PACS_AUTH_HEADER],
+                           allow_headers=["Authorization", "Content-Type", PACS_AUTH_HEADER, "Idempotency-Key"],
                            expose_headers=["X-Refinement-Step", "X-Refinement-Total", "X-Converged",
                                            "Server-Timing", "Retry-After", DEGRADED_HEADER, REPLICA_HEADER])
     app.add_middleware(BodyLimit, limit_for=settings.body_limit)

@@ -4,7 +4,9 @@ Layout of the data directory::
 
     data_dir/<id>/volume.npy   the loaded volume's voxels (patient frame, physical units)
     data_dir/<id>/meta.json    id, name, created, format, geometry, `voxlight info` fields
-    data_dir/.incoming/        work space of uploads in progress
+    data_dir/.incoming/<ws>/   work space of an upload in progress (its zip is unpacked there
+                               too); <ws>/.owner names the owning process and is locked by it
+    data_dir/.idempotency/     which volume an upload's Idempotency-Key stored
     data_dir/.trash/           deleted volumes on their way out
 
 A volume directory appears only by `rename` of a complete, fsynced directory,
@@ -14,9 +16,18 @@ acknowledged upload (201) has been fsynced, directory entry included.
 Several replicas may share one data directory (deploy/README.md states the
 rules): `lookup()` sees the others' uploads, deletions and replacements (by
 the identity of meta.json), voxels are read on a volume's first use rather
-than at start-up, a start-up sweeps only work spaces that have been idle for
-STALE_WORKSPACE_S (another replica's upload may be in progress), and when two
-replicas store the same id at once the first complete directory wins.
+than at start-up, and when two replicas store the same id at once the first
+complete directory wins.  A work space holds an flock on its `.owner` file
+while its process lives, so a crashed upload's files (a patient's unpacked
+DICOM series) are removed at the next start-up or upload on that machine,
+while another replica's upload in progress is left alone; a work space of
+another machine (or without an owner file) goes once idle for
+STALE_WORKSPACE_S.
+
+An upload with an `Idempotency-Key` records which volume the key stored
+before that volume's directory appears, so a retry (after a crash between
+the rename and the 201, or a lost answer) gets the first upload's record
+instead of a second copy.
 
 A series fetched over DICOMweb (service/dicomweb.py) is served from memory as
 soon as it is complete and written to disk just after (`add_fetched`, then
@@ -29,12 +40,15 @@ Nothing here logs names: file names and DICOM tags may identify a patient.
 from __future__ import annotations
 
 import errno
+import fcntl
+import hashlib
 import json
 import logging
 import os
 import re
 import secrets
 import shutil
+import socket
 import threading
 import time
 import zipfile
@@ -57,6 +71,8 @@ MAX_ZIP_MEMBERS = 20000  # the loader itself refuses unsafe paths and links
 # An upload work space untouched this long belongs to an upload that died (a live
 # upload writes its file or output continuously); only such ones are swept at start-up.
 STALE_WORKSPACE_S = 3600.0
+OWNER_FILE = ".owner"
+IDEMPOTENCY_TTL_S = 24 * 3600.0  # how long a retry with the same Idempotency-Key gets the first upload
 
 
 class UploadError(Exception):
@@ -134,6 +150,8 @@ class VolumeStore:
         self._records: dict[str, VolumeRecord] = {}
         self._unpersisted: set[str] = set()  # DICOMweb series served before they are on disk
         self._lock = threading.Lock()
+        self._owned: dict[Path, int] = {}  # this process's work spaces -> their locked .owner file
+        self._key_locks: dict[str, threading.Lock] = {}
 
     # --- start-up ---------------------------------------------------------
     def load_all(self) -> int:
@@ -158,16 +176,52 @@ class VolumeStore:
     def _sweep(self) -> None:
         """Remove what dead uploads and deletions left (not another replica's live upload)."""
         shutil.rmtree(self.data_dir / ".trash", ignore_errors=True)  # only ever removed
+        self._sweep_incoming()
+        keys = self.data_dir / ".idempotency"
+        if keys.is_dir():
+            cutoff = time.time() - IDEMPOTENCY_TTL_S
+            for marker in keys.iterdir():
+                try:
+                    if marker.lstat().st_mtime < cutoff:
+                        marker.unlink()
+                except OSError:
+                    pass
+
+    def _sweep_incoming(self) -> None:
         incoming = self.data_dir / ".incoming"
         if not incoming.is_dir():
             return
-        cutoff = time.time() - STALE_WORKSPACE_S
         for ws in incoming.iterdir():
             try:
-                if _newest_mtime(ws) < cutoff:
+                if self._abandoned(ws):
                     shutil.rmtree(ws, ignore_errors=True)
             except OSError:
                 pass
+
+    def _abandoned(self, ws: Path) -> bool:
+        """Whether a work space's process has died: on this machine its owner lock is free;
+        of another machine, or without an owner file, untouched for STALE_WORKSPACE_S."""
+        with self._lock:
+            if ws in self._owned:
+                return False
+        marker = ws / OWNER_FILE
+        try:
+            _pid, host = marker.read_text(encoding="ascii").split()
+        except (OSError, ValueError):
+            host = None
+        if host == socket.gethostname():
+            try:
+                fd = os.open(marker, os.O_RDONLY)
+            except OSError:
+                return False
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return True  # nobody holds it: its process is gone
+            except OSError:
+                return False  # a live process holds it
+            finally:
+                os.close(fd)
+        return _newest_mtime(ws) < time.time() - STALE_WORKSPACE_S
 
     def _read_meta(self, d: Path) -> VolumeRecord:
         stamp = _stamp(d)
@@ -268,22 +322,74 @@ class VolumeStore:
 
     # --- uploads (blocking: call from a worker thread) ------------------------
     def workspace(self) -> Path:
+        """A new work space owned by this process (release it with `release_workspace`);
+        what crashed uploads on this machine left is removed first."""
+        self._sweep_incoming()
         ws = self.data_dir / ".incoming" / secrets.token_hex(8)
         ws.mkdir(parents=True)
+        fd = os.open(ws / OWNER_FILE, os.O_CREAT | os.O_WRONLY, 0o600)
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        os.write(fd, f"{os.getpid()} {socket.gethostname()}\n".encode("ascii"))
+        with self._lock:
+            self._owned[ws] = fd
         return ws
 
-    def ingest(self, upload: Path, filename: str, name: str | None = None) -> VolumeRecord:
+    def release_workspace(self, ws: Path) -> None:
+        shutil.rmtree(ws, ignore_errors=True)
+        with self._lock:
+            fd = self._owned.pop(ws, None)
+        if fd is not None:
+            os.close(fd)
+
+    def ingest(self, upload: Path, filename: str, name: str | None = None, *,
+               idempotency_key: str | None = None, content_sha256: str | None = None) -> VolumeRecord:
         """Validate the uploaded file at `upload` and store it; raises UploadError.
 
-        `upload` lies inside a `workspace()` directory, which this removes.
+        `upload` lies inside a `workspace()` directory, which this removes.  With an
+        `idempotency_key` that an earlier upload of the same file (`content_sha256`, computed
+        when not given) already stored, that upload's record is returned instead.
         """
         ws = upload.parent
         try:
-            return self._ingest(ws, upload, filename, name)
+            if idempotency_key is None:
+                return self._ingest(ws, upload, filename, name)
+            if content_sha256 is None:
+                content_sha256 = _sha256_file(upload)
+            with self._key_lock(idempotency_key):  # a concurrent retry waits for the first
+                first = self._idempotent(idempotency_key, content_sha256)
+                if first is not None:
+                    return first
+                return self._ingest(ws, upload, filename, name, (idempotency_key, content_sha256))
         finally:
-            shutil.rmtree(ws, ignore_errors=True)
+            self.release_workspace(ws)
 
-    def _ingest(self, ws: Path, upload: Path, filename: str, name: str | None) -> VolumeRecord:
+    def _key_lock(self, key: str) -> threading.Lock:
+        with self._lock:
+            return self._key_locks.setdefault(key, threading.Lock())
+
+    def _idempotency_marker(self, key: str) -> Path:
+        return self.data_dir / ".idempotency" / (hashlib.sha256(key.encode()).hexdigest() + ".json")
+
+    def _idempotent(self, key: str, content_sha256: str) -> VolumeRecord | None:
+        """The volume an earlier upload with this key stored (None: none, or it is gone)."""
+        marker = self._idempotency_marker(key)
+        try:
+            if marker.stat().st_mtime < time.time() - IDEMPOTENCY_TTL_S:
+                return None
+            first = json.loads(marker.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        rec = self.lookup(first.get("id", "")) if valid_id(str(first.get("id", ""))) else None
+        if rec is None:
+            return None  # deleted since, or the first upload died before its rename
+        if first.get("sha256") != content_sha256:
+            raise UploadError(422, "this Idempotency-Key was used for a different file; send a new key "
+                                   "for a new upload")
+        log.info("upload retried with its Idempotency-Key: answered with volume %s", rec.id)
+        return rec
+
+    def _ingest(self, ws: Path, upload: Path, filename: str, name: str | None,
+                idempotency: tuple[str, str] | None = None) -> VolumeRecord:
         from ..io import load_volume  # import here: the loaders pull in nibabel, pydicom, ...
 
         suffix = formats.suffix_of(filename)
@@ -304,7 +410,7 @@ class VolumeStore:
 
         try:
             with time_limit(self.ingest_timeout_s):
-                volume = load_volume(path)
+                volume = load_volume(path, workdir=ws)
         except ReadTimeout as exc:
             raise UploadError(413, f"cannot read the {fmt_name} volume: {exc}") from None
         except VolumeError as exc:
@@ -320,7 +426,7 @@ class VolumeStore:
                                    f"the limit is {self.max_voxels}")
         # The listed name: the client's, else the header's label -- never the file name,
         # which may identify a patient ("Doe^Jane_12345.zip").
-        return self._persist(ws, volume, fmt_name, name or volume.label())
+        return self._persist(ws, volume, fmt_name, name or volume.label(), idempotency=idempotency)
 
     def add_fetched(self, volume_id: str, volume: Volume, *, name: str, dicomweb: dict) -> VolumeRecord:
         """Serve a series fetched over DICOMweb under its derived id at once; `persist_fetched` then
@@ -342,7 +448,7 @@ class VolumeStore:
             log.error("cannot store volume %s (%s); it is served from memory", rec.id, exc.strerror)
             return
         finally:
-            shutil.rmtree(ws, ignore_errors=True)
+            self.release_workspace(ws)
         stamp = _stamp(self.data_dir / rec.id)
         with self._lock:
             self._unpersisted.discard(rec.id)
@@ -365,7 +471,7 @@ class VolumeStore:
         try:
             return self._persist(ws, volume, fmt, name, source=source, volume_id=volume_id)
         finally:
-            shutil.rmtree(ws, ignore_errors=True)
+            self.release_workspace(ws)
 
     def _check_zip(self, upload: Path) -> str:
         """Size checks before anything is unpacked (the loader unpacks); returns the format."""
@@ -408,12 +514,20 @@ class VolumeStore:
         }
 
     def _persist(self, ws: Path, volume: Volume, fmt: str, name: str, *, source: str = "upload",
-                 volume_id: str | None = None) -> VolumeRecord:
+                 volume_id: str | None = None, idempotency: tuple[str, str] | None = None) -> VolumeRecord:
         if volume_id is None:
             volume_id = secrets.token_hex(8)
         elif not valid_id(volume_id) or volume_id == DEMO_ID:
             raise ValueError(f"invalid volume id {volume_id!r}")
         meta = self._meta(volume, fmt, name, source=source)
+        if idempotency is not None:  # before the volume appears: a crash after its rename keeps the key
+            keys = self.data_dir / ".idempotency"
+            keys.mkdir(exist_ok=True)
+            marker = self._idempotency_marker(idempotency[0])
+            tmp = marker.with_suffix(f".{secrets.token_hex(4)}.tmp")
+            _write_synced(tmp, json.dumps({"id": volume_id, "sha256": idempotency[1]}).encode())
+            os.rename(tmp, marker)
+            _fsync_dir(keys)
         if not self._write_dir(ws, volume_id, volume, meta):
             rec = self.lookup(volume_id)
             if rec is None:
@@ -492,3 +606,11 @@ def _scrub(text: str, workspace: Path) -> str:
     """A message about an uploaded file, without the server's paths (a library may name the
     file by its full path)."""
     return text.replace(str(workspace.resolve()) + os.sep, "").replace(str(workspace) + os.sep, "")
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from service_process import ServiceProcess
-from voxlight.service.store import STALE_WORKSPACE_S, VolumeStore
+from voxlight.service.store import OWNER_FILE, STALE_WORKSPACE_S, VolumeStore
 from voxlight.volume import Volume
 
 
@@ -143,14 +143,21 @@ def test_start_up_leaves_another_replicas_upload_alone(tmp_path):
     a = replica(tmp_path)
     live = a.workspace()
     (live / "upload.bin").write_bytes(b"uploading")
-    stale = a.workspace()
-    (stale / "upload.bin").write_bytes(b"left by a replica that died")
+    dead = a.workspace()
+    (dead / "upload.bin").write_bytes(b"left by a replica on this machine that died")
+    os.close(a._owned.pop(dead))  # its process ended: the owner lock is free (tests/test_crash_safety.py kills one)
+    foreign_old, foreign_new = a.workspace(), a.workspace()
     old = time.time() - STALE_WORKSPACE_S - 60
-    for p in (stale / "upload.bin", stale):
+    for ws in (foreign_old, foreign_new):  # of a replica on another machine: judged by age
+        os.close(a._owned.pop(ws))
+        (ws / OWNER_FILE).write_text("4242 another-host\n")
+        (ws / "upload.bin").write_bytes(b"another machine's upload")
+    for p in (foreign_old / "upload.bin", foreign_old / OWNER_FILE, foreign_old):
         os.utime(p, (old, old))
     replica(tmp_path)  # another replica (re)starts on the same directory
     assert (live / "upload.bin").read_bytes() == b"uploading"
-    assert not stale.exists()
+    assert not dead.exists() and not foreign_old.exists()
+    assert (foreign_new / "upload.bin").is_file()
 
 
 @pytest.mark.http

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import re
 from typing import Annotated
 
 import anyio
@@ -14,7 +17,15 @@ from ..store import UploadError, VolumeRecord
 
 router = APIRouter(prefix="/volumes", tags=["volumes"])
 
+IDEMPOTENCY_HEADER = "Idempotency-Key"
+_KEY_RE = re.compile(r"^[\x21-\x7e]{1,255}$")
+
 _UPLOAD_DOC = {
+    "parameters": [{"name": IDEMPOTENCY_HEADER, "in": "header", "required": False,
+                    "schema": {"type": "string", "pattern": r"^[!-~]{1,255}$"},
+                    "description": "any unique string per upload (a UUID): a retry with the same key and "
+                                   "file answers with the first upload's record instead of storing it again "
+                                   "(for 24 h; the same key with another file: 422)"}],
     "requestBody": {
         "required": True,
         "content": {"multipart/form-data": {"schema": {
@@ -74,6 +85,9 @@ async def upload_volume(request: Request, state: StateDep) -> dict:
     length = request.headers.get("content-length")
     if length is not None and length.isdigit() and int(length) > body_limit:
         raise HTTPException(413, f"upload of {length} bytes exceeds the limit of {limit} bytes")
+    key = request.headers.get(IDEMPOTENCY_HEADER)
+    if key is not None and not _KEY_RE.match(key):
+        raise HTTPException(400, f"{IDEMPOTENCY_HEADER} must be 1 to 255 visible ASCII characters")
 
     # a chunked body past the limit is stopped by middleware.BodyLimit (413)
     parser = MultiPartParser(request.headers, request.stream(), max_files=1, max_fields=4)
@@ -93,20 +107,23 @@ async def upload_volume(request: Request, state: StateDep) -> dict:
         ws = await anyio.to_thread.run_sync(state.store.workspace)
         target = ws / "upload.bin"
 
-        def _copy() -> None:
+        def _copy() -> str:
+            digest = hashlib.sha256()
             upload.file.seek(0)
             with open(target, "wb") as out:
                 while chunk := upload.file.read(1 << 20):
                     out.write(chunk)
+                    digest.update(chunk)
+            return digest.hexdigest()
 
         try:
-            await anyio.to_thread.run_sync(_copy)
+            sha = await anyio.to_thread.run_sync(_copy)
         except BaseException:
-            import shutil
-            shutil.rmtree(ws, ignore_errors=True)
+            state.store.release_workspace(ws)
             raise
         try:
-            record = await anyio.to_thread.run_sync(state.store.ingest, target, filename, name)
+            record = await anyio.to_thread.run_sync(functools.partial(
+                state.store.ingest, target, filename, name, idempotency_key=key, content_sha256=sha))
         except UploadError as exc:
             raise HTTPException(exc.status, exc.detail) from None
     finally:

@@ -111,9 +111,12 @@ def _load_folder(folder: Path, name: str, where: str) -> Volume:
         raise
 
 
-def _load_file(p: Path, name: str) -> Volume:
+def _load_file(p: Path, name: str, workdir: Path | None = None) -> Volume:
     if p.name.lower().endswith(formats.ZIP_SUFFIX):
-        with tempfile.TemporaryDirectory(prefix="voxlight-zip-") as tmp:
+        # The archive is unpacked into `workdir` when given (the service's upload work space,
+        # which its start-up clears after a crash: a DICOM series must not outlive one in the
+        # system's temporary directory), else into a temporary directory.
+        with tempfile.TemporaryDirectory(prefix="voxlight-zip-", dir=workdir) as tmp:
             _extract_zip(p, Path(tmp))
             return _load_folder(Path(tmp), name, p.name)
     fmt = formats.format_of(p.name)
@@ -128,8 +131,10 @@ def _load_file(p: Path, name: str) -> Volume:
     )
 
 
-def load_volume(path: str | os.PathLike, name: str | None = None) -> Volume:
+def load_volume(path: str | os.PathLike, name: str | None = None, *, workdir: str | os.PathLike | None = None) -> Volume:
     """Load a volume file, folder or zip and bring it to the LPS patient frame.
+
+    `workdir`: where a zip is unpacked (default: the system's temporary directory).
 
     Raises VolumeError (a ValueError) with a clear message for anything that
     is not a loadable volume.
@@ -144,7 +149,7 @@ def load_volume(path: str | os.PathLike, name: str | None = None) -> Volume:
     try:
         if p.is_dir():
             return _load_folder(p, vname, p.name or str(p))
-        return _load_file(p, vname)
+        return _load_file(p, vname, Path(workdir) if workdir is not None else None)
     except VolumeError:
         raise
     except MemoryError:
