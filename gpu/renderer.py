@@ -177,11 +177,17 @@ class Renderer:
         t = time.perf_counter()
         state = self.illumination_state(key, request)
         if state is not None:
+            limit = request.refine_limit_ms
+
+            def in_time() -> bool:  # a step may start until the request's refinement limit
+                return limit is None or (time.perf_counter() - t) * 1e3 < limit
+
             if request.converge:
-                state.converge()
+                while not state.refinement.converged and in_time():
+                    state.refine()
             elif not (request.defer_refinement and state.refinement.step > 0):
                 for _ in range(max(0, request.refine_steps)):
-                    if state.refinement.converged:
+                    if state.refinement.converged or not in_time():
                         break
                     state.refine(request.time_budget_ms)
             self.ctx.finish()

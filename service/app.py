@@ -22,6 +22,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from .. import __version__
 from . import errors
 from .deps import AppState, require_api_key
+from .frames import DEGRADED_HEADER, StreamSlots
 from .dicomweb import PACS_AUTH_HEADER, PACS_AUTH_QUERY, Dicomweb, SourceConfigError
 from .metrics import Metrics
 from .middleware import REPLICA_HEADER, BodyLimit, ReplicaHeader
@@ -132,6 +133,7 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     from .frames import encoder
 
     worker = RenderWorker(make_renderer or renderer_factory(settings), queue_size=settings.queue_size,
+                          background_size=settings.max_streams,
                           idle_refine=settings.idle_refine, idle_budget_ms=settings.idle_budget_ms,
                           refine_share_under_load=settings.refine_share_under_load,
                           interactive_frame_ms=settings.interactive_frame_ms, encoder=encoder())
@@ -152,7 +154,8 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     # (README): they are served by meta.docs_router, behind the key, not by FastAPI itself.
     app = FastAPI(title="voxlight", version=__version__, description=DESCRIPTION, lifespan=lifespan,
                   docs_url=None, redoc_url=None, openapi_url=None)
-    app.state.voxlight = AppState(settings, store, worker, metrics, pacs)
+    app.state.voxlight = AppState(settings, store, worker, metrics, pacs,
+                                  StreamSlots(settings.max_streams, settings.max_streams_per_client))
 
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,

@@ -35,6 +35,7 @@ from fastapi import Depends, HTTPException, Path
 from starlette.requests import HTTPConnection
 
 from .dicomweb import Dicomweb, caller_credential
+from .frames import StreamSlots
 from .metrics import Metrics
 from .settings import Settings
 from .store import ID_PATTERN, DEMO_ID, VolumeRecord, VolumeStore
@@ -48,6 +49,7 @@ class AppState:
     worker: RenderWorker
     metrics: Metrics
     dicomweb: Dicomweb
+    streams: StreamSlots
     loaded: bool = False
 
 

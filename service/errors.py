@@ -14,6 +14,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from .dicomweb import DicomwebError
+from .frames import ClientGone
 from .schemas import ParameterError
 from .worker import QueueFull, Superseded, VolumeGone, WorkerStopped
 
@@ -54,6 +55,11 @@ def install(app: FastAPI, internal_error_headers: dict[str, str] | None = None) 
     @app.exception_handler(Superseded)
     async def _superseded(request: Request, exc: Superseded):
         return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(ClientGone)
+    async def _client_gone(request: Request, exc: ClientGone):  # nobody reads it: for the access log
+        return JSONResponse({"detail": "the client closed the request before its frame started"},
+                            status_code=499)
 
     @app.exception_handler(VolumeGone)
     async def _gone(request: Request, exc: VolumeGone):

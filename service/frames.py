@@ -8,19 +8,25 @@ from __future__ import annotations
 
 import asyncio
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import anyio
 
+from .. import budget
 from .. import params as frame_params
 from ..encode import MEDIA_TYPES
 from ..metadata import frame_text
 from ..request import RefinementState
-from .schemas import RenderParams, to_request
+from .schemas import ParameterError, RenderParams, to_request
 from .store import VolumeRecord
 from .worker import RenderJob
 
 DEGRADED_HEADER = "X-Voxlight-Degraded"
+
+
+class ClientGone(Exception):
+    """The client disconnected while its frame waited (the job was taken out of the queue)."""
+
 
 TIMING_ORDER = ("queue", "illumination", "raycast", "readback", "encode", "total")
 
@@ -44,7 +50,8 @@ class EncodedFrame:
     tf: dict = field(default_factory=dict)
     """The transfer function it was rendered with (window applied) and its "window": [level, width]."""
     degraded: tuple[str, ...] = ()
-    """What was lowered to render it (X-Voxlight-Degraded): a drag frame under load."""
+    """What was lowered or cut short to render it (X-Voxlight-Degraded): the work budget's samples or
+    refinement, a drag frame under load."""
 
     @property
     def media_type(self) -> str:
@@ -81,11 +88,20 @@ class EncodedFrame:
 
 
 async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
-                       session: str | None = None, steps: int | None = None) -> EncodedFrame:
-    """Raises ParameterError, QueueFull, Superseded, VolumeGone, WorkerStopped or the renderer's error."""
+                       session: str | None = None, steps: int | None = None, background: bool = False,
+                       connection=None) -> EncodedFrame:
+    """Raises ParameterError, QueueFull, Superseded, VolumeGone, WorkerStopped, ClientGone or the
+    renderer's error.  `connection`: the HTTP request, watched for a disconnect while the frame
+    waits; `background`: a stream's follow-up frame (service/worker.py)."""
     t0 = time.perf_counter()
-    request = to_request(params, record.volume, frame_budget_ms=state.settings.frame_budget_ms,
-                         max_image_size=state.settings.max_image_size, steps=steps)
+    s = state.settings
+    request = to_request(params, record.volume, frame_budget_ms=s.frame_budget_ms,
+                         max_image_size=s.max_image_size, steps=steps)
+    try:
+        request, lowered = budget.fit(record.volume, request, s.max_ray_samples)
+    except budget.OverBudget as exc:
+        raise ParameterError(str(exc)) from None
+    request = replace(request, refine_limit_ms=s.max_refine_ms)
     window, encoding = frame_params.window_of(params), frame_params.encoding_of(params)
     name = record.meta.get("name")
 
@@ -94,8 +110,11 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
                           window=window, encoding=encoding)
 
     job = RenderJob(record.id, record.volume, request, session if session is not None else params.session,
-                    image_format=params.format, quality=params.quality, text=text, gone=record.removed)
-    result = await asyncio.wrap_future(state.worker.submit(job))
+                    image_format=params.format, quality=params.quality, text=text, gone=record.removed,
+                    background=background)
+    future = state.worker.submit(job)
+    result = await (asyncio.wrap_future(future) if connection is None else
+                    _unless_disconnected(state.worker, future, connection))
     frame = result.frame
     body, encode_ms = result.body, result.encode_ms
     if body is None:  # a worker without an encoder
@@ -109,7 +128,71 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
     state.metrics.observe(timings)
     h, w = frame.rgba.shape[:2]
     level, width = request.tf.window()
+    degraded = [lowered] if lowered else []
+    ref = frame.refinement
+    if (request.converge or request.refine_steps > 1) and not ref.converged \
+            and frame.timings_ms.get("illumination", 0.0) >= s.max_refine_ms:  # a step was refused
+        degraded.append(f"refinement stopped at step {ref.step} of {ref.total} after the limit of "
+                        f"{s.max_refine_ms:g} ms a frame; repeat the request to go on")
+    if result.degraded:  # a drag frame lowered under load (service/worker.py)
+        degraded.append(result.degraded)
     return EncodedFrame(body, params.format, w, h, frame.refinement, timings,
                         rendered=frame_params.request_values(request, window, encoding),
-                        tf={**request.tf.to_json(), "window": [level, width]},
-                        degraded=(result.degraded,) if result.degraded else ())
+                        tf={**request.tf.to_json(), "window": [level, width]}, degraded=tuple(degraded))
+
+
+async def _unless_disconnected(worker, future, connection):
+    """The job's result; if the client disconnects first, the job leaves the queue."""
+    waiter = asyncio.wrap_future(future)
+    watcher = asyncio.ensure_future(_disconnected(connection))
+    try:
+        done, _ = await asyncio.wait({waiter, watcher}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        watcher.cancel()
+    if waiter in done:
+        return waiter.result()
+    if worker.cancel(future):
+        raise ClientGone()
+    return await waiter  # it had started: its result goes nowhere, but it is not left behind
+
+
+async def _disconnected(connection) -> None:
+    while True:
+        message = await connection.receive()
+        if message["type"] == "http.disconnect":
+            return
+
+
+class StreamSlots:
+    """Open streams and viewer sockets: at most `total`, and `per_client` of one client address."""
+
+    def __init__(self, total: int, per_client: int) -> None:
+        self.total, self.per_client = total, per_client
+        self._open: dict[str, int] = {}
+
+    @staticmethod
+    def client_of(conn) -> str:
+        """The client's address: X-Forwarded-For's first one behind the router, else the peer's."""
+        forwarded = conn.headers.get("x-forwarded-for", "")
+        first = forwarded.split(",")[0].strip()
+        return first or (conn.client.host if conn.client else "?")
+
+    def acquire(self, client: str) -> str | None:
+        """None when a slot was taken (release it later), else why not."""
+        if sum(self._open.values()) >= self.total:
+            return f"this service has {self.total} streams open, its limit; retry later"
+        if self._open.get(client, 0) >= self.per_client:
+            return f"this client has {self.per_client} streams open, the limit per client; close one first"
+        self._open[client] = self._open.get(client, 0) + 1
+        return None
+
+    def release(self, client: str) -> None:
+        n = self._open.get(client, 0) - 1
+        if n > 0:
+            self._open[client] = n
+        else:
+            self._open.pop(client, None)
+
+    @property
+    def open(self) -> int:
+        return sum(self._open.values())

@@ -79,6 +79,19 @@ class Settings(BaseSettings):
                                 description=f"largest frame edge in pixels a request may ask for (the ray "
                                             f"caster's own limit is {MAX_IMAGE_SIZE})")
     max_stream_frames: int = Field(512, ge=1, description="frames of one /stream response at most")
+    max_streams: int = Field(8, ge=1, description="open /stream responses and viewer WebSockets together at most "
+                                                  "(429, or the socket closed with 1013, beyond)")
+    max_streams_per_client: int = Field(2, ge=1, description="open streams and sockets of one client address "
+                                                             "(X-Forwarded-For's first address behind a router)")
+    max_ray_samples: float = Field(float(1 << 32), gt=0,
+                                   description="ray samples one frame may take (width x height x steps along the "
+                                               "volume's diagonal): a frame over it is rendered with fewer "
+                                               "samples_per_voxel and says so in X-Voxlight-Degraded (422 when "
+                                               "even the coarsest sampling is over)")
+    max_refine_ms: float = Field(15000.0, gt=0,
+                                 description="refinement time one frame may take (converge=true, steps): no "
+                                             "step starts after it; the frame says so in X-Voxlight-Degraded "
+                                             "and the next request goes on")
     frame_budget_ms: float = Field(250.0, gt=0, description="refinement time budget of one requested frame")
     refine_share_under_load: float = Field(
         0.25, ge=0, le=1, description="while frames wait, refinement steps may take at most this share of the "

@@ -12,6 +12,12 @@ slices refining the most recently used illumination state
 (`renderer.refine_idle`; once it has converged, baking its pre-lit volume),
 so a frame requested after a pause is further on.
 
+Streams: the frames a `/stream` or a viewer socket pushes after its first
+(`RenderJob.background`) wait in a queue of their own, bounded by the number
+of streams, and run only when no other frame waits, so open streams, read or
+not, never make a client's own request wait or answer 503.  A job whose
+client has gone is taken out of the queue (`cancel`).
+
 Refinement under load: a frame's refinement step (a few hundred ms on a
 software rasteriser) delays every frame queued behind it.  While frames
 wait, refinement may take at most `refine_share_under_load` of the render
@@ -76,6 +82,8 @@ class RenderJob:
     quality: int = 90
     text: Callable[[Frame], dict[str, str]] | None = None
     """The PNG text chunks of the rendered frame (voxlight/metadata.py), if any."""
+    background: bool = False
+    """A stream's follow-up frame: queued apart, run when no other frame waits."""
     gone: threading.Event | None = None
     """Set when the volume is deleted (the store's record flag): the job is then refused,
     so a job captured before a delete can never bring the volume back."""
@@ -106,12 +114,13 @@ class _Entry:
 
 class RenderWorker:
     def __init__(self, renderer_factory: Callable[[], Renderer], *, queue_size: int = 8,
-                 idle_refine: bool = True, idle_budget_ms: float = 50.0,
+                 background_size: int = 8, idle_refine: bool = True, idle_budget_ms: float = 50.0,
                  refine_share_under_load: float = 0.25, interactive_frame_ms: float = 0.0,
                  encoder: Callable[[Any, str, int], bytes] | None = None) -> None:
         self._factory = renderer_factory
         self._encoder = encoder
         self.queue_size = queue_size
+        self.background_size = background_size
         self.idle_refine = idle_refine
         self.idle_budget_ms = idle_budget_ms
         self.refine_share_under_load = refine_share_under_load
@@ -119,6 +128,7 @@ class RenderWorker:
         self._recent_frames: deque[tuple[float, float, float]] = deque()  # (end, busy ms, refine ms)
         self._cond = threading.Condition()
         self._jobs: deque[_Entry] = deque()
+        self._background: deque[_Entry] = deque()
         self._control: deque[_Entry] = deque()
         self._stopping = False
         self._thread: threading.Thread | None = None
@@ -128,7 +138,7 @@ class RenderWorker:
         self.error: str | None = None
         self._stats: dict = {}
         self.counts = {"rendered": 0, "superseded": 0, "rejected": 0, "failed": 0, "idle_steps": 0,
-                       "deferred_refinement": 0, "interactive_lowered": 0, "gone": 0}
+                       "deferred_refinement": 0, "interactive_lowered": 0, "gone": 0, "cancelled": 0}
 
     # --- lifecycle --------------------------------------------------------
     def start(self, timeout: float = 120.0) -> None:
@@ -144,9 +154,10 @@ class RenderWorker:
     def stop(self, timeout: float = 30.0) -> None:
         with self._cond:
             self._stopping = True
-            pending = list(self._control) + list(self._jobs)
+            pending = list(self._control) + list(self._jobs) + list(self._background)
             self._control.clear()
             self._jobs.clear()
+            self._background.clear()
             self._cond.notify_all()
         for e in pending:
             if not e.future.done():
@@ -159,6 +170,10 @@ class RenderWorker:
     def depth(self) -> int:
         return len(self._jobs)
 
+    @property
+    def background_depth(self) -> int:
+        return len(self._background)
+
     def submit(self, job: RenderJob) -> Future:
         """Queue a frame; raises QueueFull or WorkerStopped at once, never blocks."""
         fut: Future = Future()
@@ -169,23 +184,54 @@ class RenderWorker:
         with self._cond:
             self._check_running()
             entry = _Entry(job, None, fut)
+            queue, bound = (self._background, self.background_size) if job.background else \
+                (self._jobs, self.queue_size)
             if job.session is not None:
-                for i, old in enumerate(self._jobs):
-                    if old.job is not None and old.job.session == job.session:
-                        replaced = old
-                        self._jobs[i] = entry
+                for q in (self._jobs, self._background):
+                    for i, old in enumerate(q):
+                        if old.job is not None and old.job.session == job.session:
+                            replaced = old
+                            del q[i]
+                            break
+                    if replaced is not None:
                         break
+                if replaced is not None:
+                    # takes over the replaced job's place when in the same queue
+                    if q is queue:
+                        queue.insert(i, entry)
+                    else:
+                        queue.append(entry)
             if replaced is None:
-                if len(self._jobs) >= self.queue_size:
+                if len(queue) >= bound:
                     self.counts["rejected"] += 1
-                    raise QueueFull(f"render queue full ({self.queue_size} frames waiting)")
-                self._jobs.append(entry)
+                    raise QueueFull(f"render queue full ({bound} {'stream ' if job.background else ''}"
+                                    f"frames waiting)")
+                queue.append(entry)
             self._cond.notify_all()
         if replaced is not None:
             self.counts["superseded"] += 1
             replaced.future.set_exception(Superseded(
                 "superseded by a newer request of the same session before it started"))
         return fut
+
+    def cancel(self, fut: Future) -> bool:
+        """The client of a waiting job has gone: take it out of the queue (False when it
+        has started or finished; it then runs to its end, which the work budget bounds)."""
+        with self._cond:
+            for q in (self._jobs, self._background):
+                for e in q:
+                    if e.future is fut:
+                        q.remove(e)
+                        break
+                else:
+                    continue
+                break
+            else:
+                return False
+        if fut.cancel():
+            self.counts["cancelled"] += 1
+            return True
+        return False
 
     def call(self, fn: Callable[[Renderer], Any]) -> Future:
         """Run fn(renderer) on the render thread, ahead of waiting frames."""
@@ -202,10 +248,12 @@ class RenderWorker:
         waiting frame.  Jobs whose `gone` flag is set are refused from now on, so neither a
         waiting job nor one captured before the delete registers it again."""
         with self._cond:
-            dropped = [e for e in self._jobs if e.job is not None and e.job.volume_id == volume_id
-                       and e.job.deleted]
-            for e in dropped:
-                self._jobs.remove(e)
+            dropped = []
+            for q in (self._jobs, self._background):
+                gone = [e for e in q if e.job is not None and e.job.volume_id == volume_id and e.job.deleted]
+                for e in gone:
+                    q.remove(e)
+                dropped += gone
         for e in dropped:
             self.counts["gone"] += 1
             e.future.set_exception(VolumeGone(f"volume {volume_id!r} was deleted"))
@@ -253,13 +301,14 @@ class RenderWorker:
         answered = 0.0  # when the last frame was handed back
         while True:
             with self._cond:
-                while not (self._control or self._jobs or self._stopping or
+                while not (self._control or self._jobs or self._background or self._stopping or
                            (self.idle_refine and self._idle_pending)):
                     self._cond.wait()
                 if self._stopping:
                     return
                 entry = (self._control.popleft() if self._control else
-                         self._jobs.popleft() if self._jobs else None)
+                         self._jobs.popleft() if self._jobs else
+                         self._background.popleft() if self._background else None)
                 if entry is None:
                     # moderngl keeps the GIL during GL calls: an idle step started
                     # right after a frame would hold back the event loop that is
@@ -302,7 +351,7 @@ class RenderWorker:
             renderer.add_volume(job.volume_id, job.volume)
             self._registered[job.volume_id] = job.volume
         request = job.request
-        if self._jobs and self._should_defer(request, started):
+        if (self._jobs or self._background) and self._should_defer(request, started):
             request = replace(request, defer_refinement=True)
             self.counts["deferred_refinement"] += 1
         request, lowered = self.interactive.plan(job.volume_id, request, len(self._jobs))

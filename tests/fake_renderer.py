@@ -25,8 +25,9 @@ from voxlight.volume import Volume
 
 
 class FakeRenderer:
-    def __init__(self, delay_s: float = 0.0) -> None:
+    def __init__(self, delay_s: float = 0.0, step_s: float = 0.0) -> None:
         self.delay_s = delay_s
+        self.step_s = step_s  # the time one refinement step takes (sleeps), 0: none
         self._volumes: dict = {}
         self._states: dict[tuple, list[int]] = {}
         self._last: tuple | None = None
@@ -69,10 +70,14 @@ class FakeRenderer:
             self.cache["misses"] += 1
             self._states[sk] = [0, total]
         st = self._states[sk]
-        if request.converge:
-            st[0] = total
-        elif not (request.defer_refinement and st[0] > 0):
-            st[0] = min(total, st[0] + request.refine_steps)
+        steps = total if request.converge else 0 if (request.defer_refinement and st[0] > 0) else \
+            request.refine_steps
+        limit = request.refine_limit_ms
+        for _ in range(steps):  # like the renderer: no step starts after the refinement limit
+            if st[0] >= total or (limit is not None and (time.perf_counter() - t0) * 1e3 >= limit):
+                break
+            time.sleep(self.step_s)
+            st[0] += 1
         self._last = sk
         if self.delay_s:
             time.sleep(self.delay_s)

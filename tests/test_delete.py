@@ -162,7 +162,8 @@ def test_delete_ends_the_volumes_stream(server):
             tail = b"".join(chunks)  # the stream ends
             assert time.monotonic() - t0 < 5
         assert tail.rstrip().endswith(b"--voxlightframe--")
-        assert tail.count(b"Content-Type: image/png") <= 2, "frames kept coming after the delete"
+        # frames made before the delete reached the server may still be in the socket; not the ~256 left
+        assert tail.count(b"Content-Type: image/png") < 30, "frames kept coming after the delete"
 
 
 def test_delete_closes_the_volumes_websockets(server):

@@ -25,7 +25,8 @@ class Renderer(Protocol):
         """Forget a volume and release what was built for it (no-op if unknown)."""
 
     def render(self, key: str, request: RenderRequest) -> Frame:
-        """One frame, after the refinement the request asks for."""
+        """One frame, after the refinement the request asks for (no refinement step starting
+        after `request.refine_limit_ms`)."""
 
     def refine_idle(self, budget_ms: float) -> bool:
         """About `budget_ms` of idle work on the latest illumination state; False when none is left."""

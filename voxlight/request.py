@@ -166,6 +166,9 @@ class RenderRequest:
                                        f"{INTERACTIVE_ADAPTIVE_TOLERANCE}", ge=0, le=255)
     time_budget_ms: float | None = None
     """Per-frame refinement budget; None lets each step do its default amount."""
+    refine_limit_ms: float | None = None
+    """The most time the refinement of this request (`converge`, `steps`) may take: no
+    step starts after it (the service's work bound per request); None: no limit."""
     defer_refinement: bool = False
     """Refine only a state that has not started yet (its first step: the shadow volume,
     the first LAO directions); one already under way waits.  The service sets this

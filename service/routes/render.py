@@ -14,7 +14,7 @@ import secrets
 from typing import Annotated
 
 import anyio
-from fastapi import APIRouter, Body, Query, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Body, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response, StreamingResponse
 from pydantic import ValidationError
 
@@ -38,6 +38,9 @@ FRAME_HEADERS = {
                     "schema": {"type": "string", "enum": ["true", "false"]}},
     "Server-Timing": {"description": "queue, illumination, raycast, readback, encode, total (ms)",
                       "schema": {"type": "string"}},
+    "X-Voxlight-Degraded": {"description": "present when the work budget lowered samples_per_voxel "
+                                           "(VOXLIGHT_MAX_RAY_SAMPLES) or stopped the refinement "
+                                           "(VOXLIGHT_MAX_REFINE_MS): what, and why", "schema": {"type": "string"}},
 }
 _IMAGE_RESPONSES = {
     200: {"content": {"image/png": {}, "image/jpeg": {}, "image/webp": {}}, "headers": FRAME_HEADERS,
@@ -52,18 +55,18 @@ def _image(frame: EncodedFrame) -> Response:
 
 
 @router.get("/render", summary="Render one frame", responses=_IMAGE_RESPONSES, response_class=Response)
-async def render_get(record: RecordDep, state: StateDep,
+async def render_get(record: RecordDep, state: StateDep, request: Request,
                      params: Annotated[RenderParams, Query()]) -> Response:
-    frame = await render_frame(state, record, params)
+    frame = await render_frame(state, record, params, connection=request)
     state.metrics.requests.labels("render", "200").inc()
     return _image(frame)
 
 
 @router.post("/render", summary="Render one frame (JSON body: the query parameters and an inline TF)",
              responses=_IMAGE_RESPONSES, response_class=Response)
-async def render_post(record: RecordDep, state: StateDep,
+async def render_post(record: RecordDep, state: StateDep, request: Request,
                       params: Annotated[RenderBody, Body()]) -> Response:
-    frame = await render_frame(state, record, params)
+    frame = await render_frame(state, record, params, connection=request)
     state.metrics.requests.labels("render", "200").inc()
     return _image(frame)
 
@@ -76,10 +79,19 @@ DELETE_POLL_S = 0.25  # how soon an idle socket notices its volume's deletion
 @router.get("/stream", summary="multipart/x-mixed-replace stream of refined frames until converged",
             responses={200: {"content": {f"multipart/x-mixed-replace; boundary={BOUNDARY}": {}}}},
             response_class=StreamingResponse)
-async def stream(record: RecordDep, state: StateDep,
+async def stream(record: RecordDep, state: StateDep, request: Request,
                  params: Annotated[RenderParams, Query()]) -> StreamingResponse:
     session = params.session or f"stream-{secrets.token_hex(6)}"
-    first = await render_frame(state, record, params, session=session)  # errors answer normally
+    client = state.streams.client_of(request)
+    refused = state.streams.acquire(client)
+    if refused:
+        raise HTTPException(429, refused, headers={"Retry-After": "5"})
+    try:
+        first = await render_frame(state, record, params, session=session,  # errors answer normally
+                                   connection=request)
+    except BaseException:
+        state.streams.release(client)
+        raise
     limit = state.settings.max_stream_frames
 
     def part(frame: EncodedFrame, last: bool) -> bytes:
@@ -89,23 +101,26 @@ async def stream(record: RecordDep, state: StateDep,
                 .encode() + frame.body + tail.encode())
 
     async def frames():
-        frame, n = first, 1
-        yield f"--{BOUNDARY}\r\n".encode()
-        while True:
-            done = frame.converged or n >= limit
-            yield part(frame, done)
-            if done:
-                return
+        try:
+            frame, n = first, 1
+            yield f"--{BOUNDARY}\r\n".encode()
             while True:
-                try:
-                    frame = await render_frame(state, record, params, session=session)
-                    break
-                except QueueFull:
-                    await asyncio.sleep(0.05)
-                except (Superseded, VolumeGone, WorkerStopped):  # VolumeGone: deleted meanwhile
-                    yield f"--{BOUNDARY}--\r\n".encode()
+                done = frame.converged or n >= limit
+                yield part(frame, done)
+                if done:
                     return
-            n += 1
+                while True:
+                    try:  # the next frames wait behind every client's own requests
+                        frame = await render_frame(state, record, params, session=session, background=True)
+                        break
+                    except QueueFull:
+                        await asyncio.sleep(0.05)
+                    except (Superseded, VolumeGone, WorkerStopped):  # VolumeGone: deleted meanwhile
+                        yield f"--{BOUNDARY}--\r\n".encode()
+                        return
+                n += 1
+        finally:
+            state.streams.release(client)
 
     headers = {**first.headers(), "X-Accel-Buffering": "no"}
     state.metrics.requests.labels("stream", "200").inc()
@@ -146,6 +161,18 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
         await websocket.close(code=1008, reason="unknown volume; GET /volumes lists them" if record is None else
                               f"volume {volume_id!r} is not ready ({record.state})")
         return
+    client = state.streams.client_of(websocket)
+    refused = state.streams.acquire(client)
+    if refused:
+        await websocket.close(code=1013, reason=refused[:120])  # try again later
+        return
+    try:
+        await _viewer_loop(websocket, state, volume_id, record)
+    finally:
+        state.streams.release(client)
+
+
+async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: VolumeRecord) -> None:
     session = f"ws-{secrets.token_hex(6)}"
     latest: dict = {"raw": None}
     arrived = asyncio.Event()
@@ -186,9 +213,11 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
             if record is None:                                                        # have deleted it
                 await deleted()
                 return
+            first = True
             while True:
-                try:
-                    frame = await render_frame(state, record, msg, session=session)
+                try:  # a still's refined frames after its first wait behind others' requests
+                    frame = await render_frame(state, record, msg, session=session, background=not first)
+                    first = False
                 except QueueFull:
                     await websocket.send_json({"type": "busy", "detail": "render queue full; retrying"})
                     await asyncio.sleep(0.1)
