@@ -20,7 +20,8 @@ from fastapi import Depends, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from .. import __version__
-from . import errors
+from . import errors, openapi
+from .openapi import route_table  # noqa: F401 - the tests walk it
 from .deps import AppState, require_api_key
 from .frames import DEGRADED_HEADER, StreamSlots
 from .dicomweb import PACS_AUTH_HEADER, PACS_AUTH_QUERY, Dicomweb, SourceConfigError
@@ -40,25 +41,6 @@ with `X-Refinement-Step`, `X-Refinement-Total`, `X-Converged` and `Server-Timing
 repeat a request (or use `/stream`) until `X-Converged: true`.  With an API key
 configured, send `Authorization: Bearer <key>` (or `?api_key=`); a browser signs in
 once at `POST /session` for an HttpOnly session cookie."""
-
-
-def route_table(app: FastAPI) -> list[tuple[str, frozenset[str] | None]]:
-    """Every route the app answers: (path template, HTTP methods; None for a WebSocket).
-
-    FastAPI from 0.16x keeps included routers unflattened in `app.routes`;
-    `iter_route_contexts` walks them (older versions list the routes themselves)."""
-    from fastapi import routing
-    from starlette.routing import WebSocketRoute
-
-    walk = getattr(routing, "iter_route_contexts", None)
-    out = []
-    for r in (walk(app.routes) if walk else app.routes):
-        route = getattr(r, "original_route", r)
-        path = r.path
-        if path is None:
-            continue
-        out.append((path, None if isinstance(route, WebSocketRoute) else frozenset(r.methods or ())))
-    return out
 
 
 def renderer_factory(settings: Settings):
@@ -157,6 +139,7 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     app.state.voxlight = AppState(settings, store, worker, metrics, pacs,
                                   StreamSlots(settings.max_streams, settings.max_streams_per_client))
 
+    app.add_middleware(openapi.MethodNotAllowed, routes=lambda: route_table(app))
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
                            allow_methods=["GET", "POST", "DELETE", "OPTIONS"],
@@ -179,6 +162,7 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     errors.install(app, {REPLICA_HEADER: settings.replica_name} if settings.replica_header else {})
     app.include_router(viewer.router)  # public: the page and its files hold no data
     app.include_router(viewer.session_router)  # public: where a browser signs in
+    openapi.install(app, settings)
     return app
 
 

@@ -47,7 +47,7 @@ RenderParams = frame_params.frame_model(
     "RenderParams", _HTTPFields,
     doc="A frame: volume-independent parameters (query string or JSON).")
 RenderBody = frame_params.frame_model(
-    "RenderBody", _HTTPBodyFields,
+    "RenderBody", _HTTPBodyFields, json=True,
     doc="POST body: the query parameters plus an inline TF.")
 
 

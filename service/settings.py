@@ -75,9 +75,10 @@ class Settings(BaseSettings):
     # --- frames and the render thread
     queue_size: int = Field(8, ge=1, description="render jobs waiting for the render thread; beyond that: "
                                                  "503 + Retry-After")
-    max_image_size: int = Field(2048, ge=16, le=MAX_IMAGE_SIZE,
-                                description=f"largest frame edge in pixels a request may ask for (the ray "
-                                            f"caster's own limit is {MAX_IMAGE_SIZE})")
+    max_image_size: int = Field(2048, ge=512, le=MAX_IMAGE_SIZE,
+                                description=f"largest frame edge in pixels a request may ask for (at least "
+                                            f"the default frame's 512; the ray caster's own limit is "
+                                            f"{MAX_IMAGE_SIZE})")
     max_stream_frames: int = Field(512, ge=1, description="frames of one /stream response at most")
     max_streams: int = Field(8, ge=1, description="open /stream responses and viewer WebSockets together at most "
                                                   "(429, or the socket closed with 1013, beyond)")

@@ -167,7 +167,7 @@ def test_json_round_trip():
     ({"points": 5}, "list"),
     ({"points": [[0, 0, 0, 0]]}, "point 0"),
     ({"points": [[0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0]]}, "point 1"),
-    ({"points": [[0, 0, 0, 0, 0], [10, 0, 0, 0, 0], [10, 1, 1, 1, 1]]}, "same value 10"),
+    ({"points": [[0, 0, 0, 0, 0], [2e9, 0, 0, 0, 0]]}, "beyond"),
     ({"points": [[0, 0, 0, 0, 0], [float("nan"), 0, 0, 0, 0]]}, "point 1"),
     ({"points": [[0, 0, 0, 0, 0], [1, 1.5, 0, 0, 0]]}, "r 1.5 is outside 0..1"),
     ({"points": [[0, 0, 0, 0, 0], [1, 0, -0.1, 0, 0]]}, "g -0.1 is outside"),
@@ -407,3 +407,9 @@ def test_windowed_moves_and_stretches_about_the_level():
     assert tf.windowed() is tf
     with pytest.raises(TransferFunctionError, match="scale must be > 0"):
         tf.windowed(scale=0)
+
+
+def test_points_at_the_same_value_make_a_step():
+    tf = TransferFunction.from_json({"points": [[0, 0, 0, 0, 0], [10, 0, 0, 0, 0], [10, 1, 1, 1, 1], [20, 1, 1, 1, 1]]})
+    assert tf.points[2, 0] > 10 and tf.points[2, 0] - 10 < 1e-12
+    np.testing.assert_allclose(tf.alpha([5, 9.999, 10.001, 15]), [0, 0, 1, 1], atol=1e-6)

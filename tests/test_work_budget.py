@@ -88,10 +88,11 @@ def test_frames_of_clients_that_hung_up_are_not_rendered(server, client):
 
     async def scenario():
         async with httpx.AsyncClient(base_url=server.url, timeout=120) as c:
-            blocker = asyncio.create_task(c.get("/volumes/demo/render", params={  # >= max_refine_ms
-                **SMALL, "mode": "lao", "lao_directions": 256, "lao_radius_mm": 25.0, "converge": "true"}))
+            blocker = asyncio.create_task(c.get("/volumes/demo/render", params={  # >= max_refine_ms (400)
+                **SMALL, "mode": "scattering", "scatter_directions": 256, "anisotropy": 0.3,
+                "converge": "true"}))
             await asyncio.sleep(0.1)
-            async with httpx.AsyncClient(base_url=server.url, timeout=0.2) as impatient:
+            async with httpx.AsyncClient(base_url=server.url, timeout=0.15) as impatient:
                 gone = [impatient.get("/volumes/demo/render", params={**SMALL, "azimuth": i}) for i in range(2)]
                 results = await asyncio.gather(*gone, return_exceptions=True)
             assert all(isinstance(r, httpx.TimeoutException) for r in results), results

@@ -55,6 +55,11 @@ class Param:
     """Field value -> front-end value (the inverse of `parse`, for `request_values`)."""
     cli: bool | tuple[str, ...] = True
     """False: not a CLI flag (`format` comes from the output name); a tuple: extra flag spellings."""
+    pattern: str | None = None
+    """A front-end string's regular expression (the HTTP schema's `pattern`; `parse` agrees)."""
+    json_schema: dict | None = None
+    """Keys that replace or add to the field's generated JSON Schema, where the bounds above
+    cannot say it (one of two ranges, per-item bounds)."""
 
 
 def param(default, help: str, **spec) -> Any:
@@ -121,28 +126,43 @@ def flat_params() -> tuple[FlatParam, ...]:
 
 
 # --------------------------------------------------------------------------- pydantic (HTTP, and the CLI's checks)
-def frame_model(model_name: str, base=None, *, doc: str | None = None):
+def frame_model(model_name: str, base=None, *, doc: str | None = None, json: bool = False):
     """A pydantic model with one field per flat parameter (a tuple may come comma-separated,
-    as a query string carries it)."""
+    as a query string carries it).  `json`: for a JSON body, which says true, 32 and [0, 0, 1]:
+    not "true", "32" or "0,0,1" (a query string's coercions are not for JSON)."""
     from pydantic import Field, create_model, field_validator
 
     fields: dict[str, tuple] = {}
     validators = {}
     for p in flat_params():
         s = p.spec
-        kw = {k: getattr(s, k) for k in ("ge", "gt", "le") if getattr(s, k) is not None}
+        kw = {k: getattr(s, k) for k in ("ge", "gt", "le", "pattern") if getattr(s, k) is not None}
+        if s.json_schema:
+            kw["json_schema_extra"] = s.json_schema
         if _is_float(p.type):
             kw["allow_inf_nan"] = False
+        if json and _scalar(p.type) is bool:
+            kw["strict"] = True  # JSON says true: "true" or 1 for a flag is wrong there
+        elif json and _scalar(p.type) in (int, float):
+            validators[f"_number_{p.name}"] = field_validator(p.name, mode="before")(_json_number)
         fields[p.name] = (p.type, Field(p.default, description=_describe(p), **kw))
         if s.parse is not None:
             validators[f"_parse_{p.name}"] = field_validator(p.name)(_checker(s.parse))
         if typing.get_origin(p.type) is tuple:
-            validators[f"_split_{p.name}"] = field_validator(p.name, mode="before")(_split_tuple)
+            validators[f"_split_{p.name}"] = field_validator(p.name, mode="before")(
+                _json_numbers if json else _split_tuple)
             validators[f"_finite_{p.name}"] = field_validator(p.name)(_finite_tuple)
     model = create_model(model_name, __base__=base, __validators__=validators, **fields)
     if doc:
         model.__doc__ = doc
     return model
+
+
+def _scalar(t):
+    """The type of a field, or of its non-None alternative (int | None -> int)."""
+    args = [a for a in typing.get_args(t) if a is not type(None)]
+    return args[0] if typing.get_origin(t) in (typing.Union, getattr(__import__("types"), "UnionType")) \
+        and len(args) == 1 else t
 
 
 def _is_float(t) -> bool:
@@ -168,6 +188,20 @@ def _split_tuple(cls, v):
     if isinstance(v, (list, tuple)) and len(v) == 1 and isinstance(v[0], str):
         v = v[0]
     return v.split(",") if isinstance(v, str) else v
+
+
+def _json_number(cls, v):
+    """A JSON number, not "32" (the query string's coercion is not for JSON)."""
+    if isinstance(v, (str, bool)):
+        raise ValueError("must be a JSON number")
+    return v
+
+
+def _json_numbers(cls, v):
+    """A JSON array of numbers: not "1" or true for an item (the strict scalars' rule)."""
+    if isinstance(v, (list, tuple)) and not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v):
+        raise ValueError("must be an array of numbers")
+    return v
 
 
 def _finite_tuple(cls, v):

@@ -18,6 +18,10 @@ from .params import param
 
 MAX_IMAGE_SIZE = 4096  # the ray caster's largest frame edge (the service may allow less)
 _HEX = re.compile(r"^#?([0-9a-fA-F]{6}|[0-9a-fA-F]{8})$")
+_UNIT = r"(0(\.[0-9]*)?|1(\.0*)?|\.[0-9]+)"  # a decimal number within 0..1
+COLOUR_PATTERN = rf"^(#?([0-9a-fA-F]{{6}}|[0-9a-fA-F]{{8}})|{_UNIT}(,{_UNIT}){{2,3}})$"
+"""What `parse_colour` takes (the HTTP schema's pattern of `background`)."""
+_COLOUR = re.compile(COLOUR_PATTERN)
 
 
 def parse_colour(text: str) -> tuple[float, float, float, float]:
@@ -27,12 +31,9 @@ def parse_colour(text: str) -> tuple[float, float, float, float]:
         h = text.lstrip("#")
         h = h if len(h) == 8 else h + "ff"
         return tuple(int(h[i:i + 2], 16) / 255 for i in range(0, 8, 2))  # type: ignore[return-value]
-    try:
-        parts = [float(v) for v in text.split(",")]
-    except ValueError:
-        parts = []
-    if len(parts) not in (3, 4) or not all(0 <= v <= 1 for v in parts):
+    if not _COLOUR.match(text):
         raise ValueError("must be a colour #rrggbb, #rrggbbaa or r,g,b[,a] with values in 0..1")
+    parts = [float(v) for v in text.split(",")]
     return tuple(parts + [1.0] * (4 - len(parts)))  # type: ignore[return-value]
 
 
@@ -47,6 +48,9 @@ def parse_shadow_size(v: float) -> int | float:
     if v > 1 and not (32 <= v <= 256 and v.is_integer()):
         raise ValueError("must be a whole edge length 32..256 or a fraction of the volume in (0, 1]")
     return int(v) if v > 1 else v
+
+
+_UNIT_ITEM = {"type": "number", "minimum": 0, "maximum": 1}
 
 
 def parse_unit_box(v) -> tuple[float, float, float]:
@@ -66,7 +70,9 @@ class IlluminationParams:
     shadow_size: int | float = param(1.0, "shadow volume edge in voxels (32..256) or a fraction of the "
                                           "volume's grid (<= 1; default: the volume's own resolution, capped "
                                           "for very large volumes: a coarser grid shades dense bone with "
-                                          "rings)", gt=0, le=512, front=1.0, parse=parse_shadow_size)
+                                          "rings)", gt=0, le=256, front=1.0, parse=parse_shadow_size,
+                                     json_schema={"anyOf": [{"type": "number", "exclusiveMinimum": 0, "maximum": 1},
+                                                            {"type": "integer", "minimum": 32, "maximum": 256}]})
     segment_length_mm: float | None = param(None, "local piecewise integration segment in mm (default: about "
                                                   "the square root of the path length)", gt=0, le=1000,
                                             cli=("--segment-length",))
@@ -138,12 +144,13 @@ class RenderRequest:
     light_elevation: float = param(30.0, "direction towards the light: degrees towards superior", ge=-90, le=90)
     background: tuple[float, float, float, float] = param(
         (0.0, 0.0, 0.0, 1.0), "background colour #rrggbb[aa] or r,g,b[,a]", front="#000000", parse=parse_colour,
-        show=format_colour)
+        show=format_colour, pattern=COLOUR_PATTERN)
     clip_min: tuple[float, float, float] = param((0.0, 0.0, 0.0), "crop box near corner x,y,z in normalised "
                                                  "volume coordinates (0..1 per axis; x towards the patient's "
-                                                 "left, y posterior, z superior)", parse=parse_unit_box)
+                                                 "left, y posterior, z superior)", parse=parse_unit_box,
+                                                 json_schema={"prefixItems": [_UNIT_ITEM] * 3})
     clip_max: tuple[float, float, float] = param((1.0, 1.0, 1.0), "crop box far corner x,y,z (0..1 per axis)",
-                                                 parse=parse_unit_box)
+                                                 parse=parse_unit_box, json_schema={"prefixItems": [_UNIT_ITEM] * 3})
     samples_per_voxel: float = param(1.0, "sampling step = finest voxel spacing / samples_per_voxel",
                                      ge=0.25, le=8)
     seed: int = param(0, "jitter seed (refinement step N is reproducible)", ge=0, le=2**31 - 1)

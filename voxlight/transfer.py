@@ -404,6 +404,23 @@ def _segment_integrals(length: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np
 MAX_POINTS = 1024
 """Control points a transfer function may have (Slicer's presets have at most a few dozen);
 with the service's body limit this bounds the work of parsing one."""
+MAX_ABS_VALUE = 1e9
+"""Largest magnitude of a control point's value (far beyond any CT or MR unit)."""
+
+
+def json_schema() -> dict:
+    """The JSON Schema of an inline transfer function (the OpenAPI description's `tf`)."""
+    unit = {"type": "number", "minimum": 0, "maximum": 1}
+    row = {"type": "array", "minItems": 5, "maxItems": 5,
+           "prefixItems": [{"type": "number", "minimum": -MAX_ABS_VALUE, "maximum": MAX_ABS_VALUE}, unit, unit,
+                           unit, unit],
+           "items": False, "description": "[value, r, g, b, alpha per mm]"}
+    props = {"points": {"type": "array", "minItems": 1, "maxItems": MAX_POINTS, "items": row,
+                        "description": "control points in any order; two at the same value make a step (the "
+                                       "one given later applies from that value up)"},
+             "name": {"type": ["string", "null"]}, **{k: {"type": "number", "minimum": 0} for k in _SHADING_DEFAULTS},
+             **{k: {"description": "accepted and ignored (3D Slicer's)"} for k in _IGNORED_JSON_KEYS}}
+    return {"type": "object", "required": ["points"], "properties": props, "additionalProperties": False}
 
 
 def _validate_points(points) -> np.ndarray:
@@ -443,16 +460,17 @@ def _validate_points(points) -> np.ndarray:
             x = float(item)
             if not math.isfinite(x):
                 raise TransferFunctionError(f"point {i} {_fmt(items)}: {names[j]} is {x} (must be finite)")
+            if j == 0 and abs(x) > MAX_ABS_VALUE:
+                raise TransferFunctionError(f"point {i} {_fmt(items)}: value {x:g} is beyond +-{MAX_ABS_VALUE:g}")
             if j > 0 and not 0.0 <= x <= 1.0:
                 raise TransferFunctionError(f"point {i} {_fmt(items)}: {names[j]} {x:g} is outside 0..1")
             out[i, j] = x
     order = np.argsort(out[:, 0], kind="stable")
     sorted_pts = out[order]
-    dup = np.flatnonzero(np.diff(sorted_pts[:, 0]) == 0)
-    if len(dup):
-        i, j = sorted(order[dup[0]:dup[0] + 2])
-        raise TransferFunctionError(
-            f"points {i} and {j} have the same value {sorted_pts[dup[0], 0]:g}; values must be distinct")
+    # Points at the same value make a step: the later one starts just above the earlier.
+    for k in range(1, len(sorted_pts)):
+        if sorted_pts[k, 0] <= sorted_pts[k - 1, 0]:
+            sorted_pts[k, 0] = np.nextafter(sorted_pts[k - 1, 0], np.inf)
     sorted_pts.setflags(write=False)
     return sorted_pts
 
@@ -542,10 +560,9 @@ def choose(tf: "TransferFunction | dict | None" = None, preset_name: str | None 
            modality: str | None = None) -> TransferFunction:
     """A frame's TF, the same for every front end: an inline one (or its JSON), else a
     preset by name, else the modality's default."""
+    named = preset(preset_name) if preset_name else None  # a wrong name is an error, also beside a TF
     if isinstance(tf, TransferFunction):
         return tf
     if tf is not None:
         return TransferFunction.from_json(tf)
-    if preset_name:
-        return preset(preset_name)
-    return default_for(modality)
+    return named or default_for(modality)
