@@ -24,7 +24,7 @@ from . import errors, openapi
 from .openapi import route_table  # noqa: F401 - the tests walk it
 from .deps import AppState, require_api_key
 from .frames import DEGRADED_HEADER, StreamSlots
-from .dicomweb import PACS_AUTH_HEADER, PACS_AUTH_QUERY, Dicomweb, SourceConfigError
+from .dicomweb import PACS_AUTH_HEADER, Dicomweb, SourceConfigError
 from .metrics import Metrics
 from .middleware import REPLICA_HEADER, BodyLimit, ReplicaHeader
 from .routes import dicomweb, meta, render, viewer, volumes
@@ -57,13 +57,23 @@ def renderer_factory(settings: Settings):
 
 
 class _RedactKey(logging.Filter):
-    """Access logs must not carry the API key given as ?api_key=, a PACS credential given as
-    ?pacs_auth=, nor what a DICOMweb path holds: the query of a search (patient names and IDs)
-    and the study/series UIDs."""
+    """Access logs keep a query's values only for frame parameters that are numbers, flags
+    or one of a fixed set (width=512, mode=lao): every other value (?api_key=, ?pacs_auth=,
+    a session name, a preset, anything a client may fill with an identifier) shows as ***;
+    of a DICOMweb path nothing of its query (patient names and IDs) nor its study/series UIDs."""
 
-    _pat = re.compile(rf"((?:api_key|{PACS_AUTH_QUERY})=)[^&\s]*")
+    _query = re.compile(r"\?(\S*)")
     _dicomweb_query = re.compile(r"^(/dicomweb/[^?\s]*)\?\S*")
     _uid = re.compile(r"(/(?:studies|series)/)[^/?\s]+")
+
+    def __init__(self) -> None:
+        super().__init__()
+        import typing
+
+        from ..params import flat_params
+
+        self._safe = {p.name for p in flat_params()
+                      if p.type in (int, float, bool) or typing.get_origin(p.type) is typing.Literal}
 
     def filter(self, record: logging.LogRecord) -> bool:
         if isinstance(record.args, tuple):
@@ -71,10 +81,13 @@ class _RedactKey(logging.Filter):
         return True
 
     def _redact(self, text: str) -> str:
-        text = self._pat.sub(r"\1***", text)
-        if text.startswith("/dicomweb/"):
+        if "/dicomweb/" in text:
             text = self._uid.sub(r"\1***", self._dicomweb_query.sub(r"\1?***", text))
-        return text
+        return self._query.sub(lambda m: "?" + "&".join(self._mask(p) for p in m.group(1).split("&")), text)
+
+    def _mask(self, pair: str) -> str:
+        name, eq, _ = pair.partition("=")
+        return pair if not eq or name in self._safe else f"{name}=***"
 
 
 def _load_demo(store: VolumeStore) -> None:

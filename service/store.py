@@ -406,10 +406,10 @@ class VolumeStore:
         upload.rename(path)
         if fmt is None:
             fmt_name = self._check_zip(path)
-        from ..io._common import ReadTimeout, time_limit
+        from ..io._common import ReadTimeout, private, time_limit
 
         try:
-            with time_limit(self.ingest_timeout_s):
+            with time_limit(self.ingest_timeout_s), private():  # messages without names or values
                 volume = load_volume(path, workdir=ws)
         except ReadTimeout as exc:
             raise UploadError(413, f"cannot read the {fmt_name} volume: {exc}") from None
@@ -418,8 +418,7 @@ class VolumeStore:
         except MemoryError:
             raise UploadError(413, "the volume does not fit in memory") from None
         except Exception as exc:  # noqa: BLE001 - a broken file must give a 400, not a 500
-            raise UploadError(400, _scrub(f"cannot read the {fmt_name} volume ({type(exc).__name__}: {exc})",
-                                          ws)) from None
+            raise UploadError(400, f"cannot read the {fmt_name} volume ({type(exc).__name__})") from None
         nvox = int(volume.data.size)
         if nvox > self.max_voxels:
             raise UploadError(413, f"volume has {nvox} voxels {list(volume.shape)}; "
@@ -481,7 +480,7 @@ class VolumeStore:
             with zipfile.ZipFile(upload) as zf:
                 members = [m for m in zf.infolist() if not m.is_dir()]
         except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError) as exc:
-            raise UploadError(400, f"cannot read the zip ({type(exc).__name__}: {exc})") from None
+            raise UploadError(400, f"cannot read the zip ({type(exc).__name__})") from None
         if not members:
             raise UploadError(400, "the zip holds no files")
         if len(members) > MAX_ZIP_MEMBERS:

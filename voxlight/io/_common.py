@@ -54,23 +54,70 @@ def check_time() -> None:
         raise ReadTimeout(f"reading the volume takes longer than the limit of {d[1]:g} s")
 
 
+# --- what a message may show ------------------------------------------------
+# The service reads uploads under `private()`: then an error names the problem but not
+# the content: no file name from inside an upload (it may be a patient's name), no raw
+# header value, no library's message (which may quote either).  The CLI shows all three.
+_private: ContextVar[bool] = ContextVar("voxlight_io_private", default=False)
+
+
+@contextmanager
+def private():
+    token = _private.set(True)
+    try:
+        yield
+    finally:
+        _private.reset(token)
+
+
+def name_of(path) -> str:
+    """A file's name for a message ("a .dcm file" under private())."""
+    name = getattr(path, "name", None) or str(path)
+    if not _private.get():
+        return name
+    from . import formats
+
+    suffix = formats.suffix_of(name)
+    return f"a {suffix} file" if suffix else "a file"
+
+
+def value_of(value) -> str:
+    """A header value for a message (its repr; not shown under private())."""
+    return "(value not shown)" if _private.get() else repr(value)
+
+
+def reason(exc: BaseException) -> str:
+    """A library's error for a message (its type only under private())."""
+    return type(exc).__name__ if _private.get() else str(exc)
+
+
+def described(exc: BaseException) -> str:
+    """"Type: message" (the type only under private())."""
+    return type(exc).__name__ if _private.get() else f"{type(exc).__name__}: {exc}"
+
+
+def listing(names: list[str], most: int = 5) -> str:
+    """Some file names for a message (how many under private())."""
+    return f"{len(names)} of them" if _private.get() else ", ".join(names[:most])
+
+
 def check_dims(shape, what: str = "volume") -> tuple[int, ...]:
     """Validate header dimensions *before* anything is allocated."""
     try:
         dims = tuple(int(s) for s in shape)
     except (TypeError, ValueError, OverflowError):
-        raise VolumeError(f"{what}: invalid dimensions {shape!r} in the header") from None
+        raise VolumeError(f"{name_of(what)}: invalid dimensions {value_of(shape)} in the header") from None
     if len(dims) == 0:
-        raise VolumeError(f"{what}: no dimensions in the header")
+        raise VolumeError(f"{name_of(what)}: no dimensions in the header")
     if any(d < 1 for d in dims):
-        raise VolumeError(f"{what}: invalid dimensions {list(dims)} (zero or negative)")
+        raise VolumeError(f"{name_of(what)}: invalid dimensions {list(dims)} (zero or negative)")
     if any(d > MAX_DIM for d in dims):
-        raise VolumeError(f"{what}: absurd dimensions {list(dims)} (limit {MAX_DIM} per axis)")
+        raise VolumeError(f"{name_of(what)}: absurd dimensions {list(dims)} (limit {MAX_DIM} per axis)")
     n = 1
     for d in dims:
         n *= d
     if n > MAX_VOXELS:
-        raise VolumeError(f"{what}: absurd dimensions {list(dims)} ({n} voxels, limit {MAX_VOXELS})")
+        raise VolumeError(f"{name_of(what)}: absurd dimensions {list(dims)} ({n} voxels, limit {MAX_VOXELS})")
     return dims
 
 
@@ -86,13 +133,13 @@ def check_numeric_dtype(dtype, what: str = "volume") -> np.dtype:
     try:
         dt = np.dtype(dtype)
     except TypeError:
-        raise VolumeError(f"{what}: unsupported data type {dtype!r}") from None
+        raise VolumeError(f"{name_of(what)}: unsupported data type {value_of(dtype)}") from None
     if dt.fields is not None or dt.subdtype is not None:
-        raise VolumeError(f"{what}: unsupported data type {dt} (RGB/vector/structured data is not a scalar volume)")
+        raise VolumeError(f"{name_of(what)}: unsupported data type {dt} (RGB/vector/structured data is not a scalar volume)")
     if dt.kind == "c":
-        raise VolumeError(f"{what}: unsupported data type {dt} (complex data)")
+        raise VolumeError(f"{name_of(what)}: unsupported data type {dt} (complex data)")
     if dt.kind not in "uif" or dt.itemsize > 8:
-        raise VolumeError(f"{what}: unsupported data type {dt}")
+        raise VolumeError(f"{name_of(what)}: unsupported data type {dt}")
     return dt
 
 
@@ -101,12 +148,12 @@ def check_payload(needed: int, available: int, what: str, compressed: bool = Fal
     if compressed:
         if needed > available * MAX_COMPRESSION_RATIO + 65536:
             raise VolumeError(
-                f"{what}: header promises {needed} bytes but the compressed file has only "
+                f"{name_of(what)}: header promises {needed} bytes but the compressed file has only "
                 f"{available} bytes; the file is truncated or the header is corrupt"
             )
     elif available < needed:
         raise VolumeError(
-            f"{what}: file is truncated: header needs {needed} bytes of voxel data, "
+            f"{name_of(what)}: file is truncated: header needs {needed} bytes of voxel data, "
             f"the file holds {available}"
         )
 

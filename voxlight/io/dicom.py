@@ -31,7 +31,7 @@ import pydicom
 from pydicom.errors import InvalidDicomError
 
 from ..volume import MAX_DIM, MAX_VOXELS, Volume, VolumeError
-from ._common import check_dims, check_time, finish
+from ._common import check_dims, check_time, finish, name_of, reason, value_of
 
 # Geometry tolerances, as fractions of a voxel.
 POS_TOL = 0.02
@@ -68,7 +68,7 @@ def _read_header(path: Path):
         pass  # no preamble: maybe a raw data set
     except Exception as e:
         if is_dicom_file(path):
-            raise VolumeError(f"{path.name}: corrupt or truncated DICOM file (bad header): {e}") from None
+            raise VolumeError(f"{name_of(path)}: corrupt or truncated DICOM file (bad header): {reason(e)}") from None
         return None
     try:
         ds = pydicom.dcmread(str(path), stop_before_pixels=True, force=True)
@@ -97,9 +97,9 @@ def _floats(value, n: int, what: str, where: str) -> np.ndarray:
     try:
         arr = np.asarray([float(v) for v in value], float)
     except (TypeError, ValueError):
-        raise VolumeError(f"{where}: invalid {what} {value!r}") from None
+        raise VolumeError(f"{name_of(where)}: invalid {what} {value_of(value)}") from None
     if arr.size != n or not np.all(np.isfinite(arr)):
-        raise VolumeError(f"{where}: invalid {what} {value!r}")
+        raise VolumeError(f"{name_of(where)}: invalid {what} {value_of(value)}")
     return arr
 
 
@@ -125,7 +125,7 @@ def load_dicom(paths: list[Path] | Path, name: str) -> Volume:
         files = list(paths)
         where = name
     if not files:
-        raise VolumeError(f"{where}: empty folder, no DICOM files")
+        raise VolumeError(f"{name_of(where)}: empty folder, no DICOM files")
 
     headers = []
     skipped: list[tuple[Path, str]] = []
@@ -139,12 +139,12 @@ def load_dicom(paths: list[Path] | Path, name: str) -> Volume:
             continue
         headers.append((f, ds))
     if not headers:
-        raise VolumeError(f"{where}: no DICOM image files found ({len(files)} files, none readable as DICOM images)")
+        raise VolumeError(f"{name_of(where)}: no DICOM image files found ({len(files)} files, none readable as DICOM images)")
     image_classes = {str(getattr(getattr(ds, "file_meta", None), "MediaStorageSOPClassUID", "") or "")
                      for _, ds in headers} - {""}
     for f, msc in skipped:
         if msc in image_classes:
-            raise VolumeError(f"{f.name}: corrupt or truncated DICOM file (image without Rows/Columns)")
+            raise VolumeError(f"{name_of(f)}: corrupt or truncated DICOM file (image without Rows/Columns)")
 
     plan = plan_series([(f.name, ds) for f, ds in headers], where)
     paths_by_label = {f.name: f for f, _ in headers}
@@ -154,9 +154,9 @@ def load_dicom(paths: list[Path] | Path, name: str) -> Volume:
         try:
             ds = pydicom.dcmread(str(paths_by_label[label]), force=True)
         except MemoryError:
-            raise VolumeError(f"{where}: volume too large for memory") from None
+            raise VolumeError(f"{name_of(where)}: volume too large for memory") from None
         except Exception as e:
-            raise VolumeError(f"{label}: cannot read the DICOM file: {e} (truncated file)") from None
+            raise VolumeError(f"{name_of(label)}: cannot read the DICOM file: {reason(e)} (truncated file)") from None
         stack.put(k, *decode_slice(ds, label, plan.rows, plan.cols, transfer_syntax=_transfer_syntax(hdr)))
     return build_volume(plan, stack.data, name)
 
@@ -209,7 +209,7 @@ def plan_series(headers: list, where: str) -> SeriesPlan:
     them from the files, DICOMweb from the series' WADO-RS metadata.
     """
     if not headers:
-        raise VolumeError(f"{where}: no DICOM image found")
+        raise VolumeError(f"{name_of(where)}: no DICOM image found")
     non_loc = [(f, ds) for f, ds in headers if not is_localizer(ds)]
     localizers = len(headers) - len(non_loc) if non_loc else 0
     if non_loc:
@@ -218,19 +218,19 @@ def plan_series(headers: list, where: str) -> SeriesPlan:
     series = {str(ds.get("SeriesInstanceUID", "")) for _, ds in headers}
     if len(series) > 1:
         raise VolumeError(
-            f"{where}: mixed series: {len(series)} different SeriesInstanceUIDs in one input; "
+            f"{name_of(where)}: mixed series: {len(series)} different SeriesInstanceUIDs in one input; "
             f"give one series per folder/zip"
         )
     sizes = {(int(ds.Rows), int(ds.Columns)) for _, ds in headers}
     if len(sizes) > 1:
-        raise VolumeError(f"{where}: mixed series: slices have different rows/columns {sorted(sizes)}")
+        raise VolumeError(f"{name_of(where)}: mixed series: slices have different rows/columns {sorted(sizes)}")
     rows, cols = sizes.pop()
     spp = {int(ds.get("SamplesPerPixel", 1)) for _, ds in headers}
     if spp != {1}:
-        raise VolumeError(f"{where}: unsupported data type: colour/RGB DICOM (SamplesPerPixel {sorted(spp)})")
+        raise VolumeError(f"{name_of(where)}: unsupported data type: colour/RGB DICOM (SamplesPerPixel {sorted(spp)})")
     frames = {int(ds.get("NumberOfFrames", 1) or 1) for _, ds in headers}
     if frames != {1}:
-        raise VolumeError(f"{where}: multi-frame DICOM (NumberOfFrames {sorted(frames)}) is not supported; "
+        raise VolumeError(f"{name_of(where)}: multi-frame DICOM (NumberOfFrames {sorted(frames)}) is not supported; "
                           f"use single-frame slices")
     n = len(headers)
     check_dims((cols, rows, n), where)
@@ -241,18 +241,18 @@ def plan_series(headers: list, where: str) -> SeriesPlan:
     ps = first.get("PixelSpacing") or first.get("ImagerPixelSpacing") or [1.0, 1.0]
     ps = _floats(ps, 2, "PixelSpacing", where)
     if np.any(ps <= 0):
-        raise VolumeError(f"{where}: invalid PixelSpacing {ps.tolist()}")
+        raise VolumeError(f"{name_of(where)}: invalid PixelSpacing {ps.tolist()}")
     for f, ds in headers[1:]:
         other = ds.get("PixelSpacing") or ds.get("ImagerPixelSpacing") or [1.0, 1.0]
         if not np.allclose(_floats(other, 2, "PixelSpacing", f), ps, rtol=1e-4, atol=1e-5):
-            raise VolumeError(f"{where}: mixed series: slices have different PixelSpacing")
+            raise VolumeError(f"{name_of(where)}: mixed series: slices have different PixelSpacing")
     dj, di = float(ps[0]), float(ps[1])  # row spacing (between rows), column spacing
 
     if have_geom:
         iop = _floats(first.ImageOrientationPatient, 6, "ImageOrientationPatient", where)
         r, c = iop[:3], iop[3:]
         if np.linalg.norm(r) < 1e-6 or np.linalg.norm(c) < 1e-6:
-            raise VolumeError(f"{where}: invalid ImageOrientationPatient {iop.tolist()}")
+            raise VolumeError(f"{name_of(where)}: invalid ImageOrientationPatient {iop.tolist()}")
         r = r / np.linalg.norm(r)
         c = c - r * float(r @ c)
         c = c / np.linalg.norm(c)
@@ -260,7 +260,7 @@ def plan_series(headers: list, where: str) -> SeriesPlan:
             o = _floats(ds.ImageOrientationPatient, 6, "ImageOrientationPatient", f)
             o = np.concatenate([o[:3] / np.linalg.norm(o[:3]), o[3:] / np.linalg.norm(o[3:])])
             if np.max(np.abs(o - np.concatenate([r, c]))) > 1e-3:
-                raise VolumeError(f"{where}: mixed series: slices have different orientations (ImageOrientationPatient)")
+                raise VolumeError(f"{name_of(where)}: mixed series: slices have different orientations (ImageOrientationPatient)")
         normal = np.cross(r, c)
         pos = np.stack([_floats(ds.ImagePositionPatient, 3, "ImagePositionPatient", f) for f, ds in headers])
         s = pos @ normal
@@ -282,7 +282,7 @@ def plan_series(headers: list, where: str) -> SeriesPlan:
         dz_min = max(di, dj) * 1e-3
         if np.any(gaps < dz_min):
             raise VolumeError(
-                f"{where}: mixed series: two slices at the same position (duplicate or multiple acquisitions)"
+                f"{name_of(where)}: mixed series: two slices at the same position (duplicate or multiple acquisitions)"
             )
     modality = str(first.get("Modality", "") or "").strip().upper() or None
     return SeriesPlan(where, headers, rows, cols, r, c, normal, di, dj, pos, s, modality, localizers)
@@ -295,15 +295,15 @@ def decode_slice(ds, label: str, rows: int, cols: int, transfer_syntax=None):
     try:
         px = ds.pixel_array
     except MemoryError:
-        raise VolumeError(f"{label}: volume too large for memory") from None
+        raise VolumeError(f"{name_of(label)}: volume too large for memory") from None
     except Exception as e:
         tsname = f"{ts.name} " if ts is not None and hasattr(ts, "name") else ""
         raise VolumeError(
-            f"{label}: cannot decode DICOM pixel data ({tsname}{ts}): {e} "
+            f"{name_of(label)}: cannot decode DICOM pixel data ({tsname}{ts}): {reason(e)} "
             f"(truncated file or missing decoder)"
         ) from None
     if px.shape != (rows, cols):
-        raise VolumeError(f"{label}: pixel data shape {px.shape} does not match Rows/Columns {(rows, cols)}")
+        raise VolumeError(f"{name_of(label)}: pixel data shape {px.shape} does not match Rows/Columns {(rows, cols)}")
     return px, float(ds.get("RescaleSlope", 1) or 1), float(ds.get("RescaleIntercept", 0) or 0)
 
 

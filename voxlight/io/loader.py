@@ -11,7 +11,7 @@ from pathlib import Path, PurePosixPath
 
 from ..volume import Volume, VolumeError
 from . import formats
-from ._common import check_time
+from ._common import check_time, described, listing, name_of, reason, value_of
 
 SUPPORTED = ("DICOM series (folder or .zip)",) + tuple(
     s + (" (+ companions)" if f.companions and f.primary else "") for f in formats.FORMATS if f.name != "dicom"
@@ -48,8 +48,8 @@ def _find_primary(folder: Path, where: str) -> Path | None:
             if fmt is not None and fmt.primary and (fmt.name != "raw+json" or _is_sidecar(p)):
                 cands.append(p)
     if len(cands) > 1:
-        shown = ", ".join(sorted(str(c.relative_to(folder)) for c in cands)[:5])
-        raise VolumeError(f"{where}: holds several volumes ({shown}); give one volume per upload")
+        shown = listing(sorted(str(c.relative_to(folder)) for c in cands))
+        raise VolumeError(f"{name_of(where)}: holds several volumes ({shown}); give one volume per upload")
     return cands[0] if cands else None
 
 
@@ -57,28 +57,28 @@ def _extract_zip(zpath: Path, dest: Path) -> None:
     try:
         zf = zipfile.ZipFile(zpath)
     except zipfile.BadZipFile as e:
-        raise VolumeError(f"{zpath.name}: not a valid zip archive (bad header): {e}") from None
+        raise VolumeError(f"{name_of(zpath)}: not a valid zip archive (bad header): {reason(e)}") from None
     with zf:
         infos = [i for i in zf.infolist() if not i.is_dir()]
         if not infos:
-            raise VolumeError(f"{zpath.name}: empty zip archive")
+            raise VolumeError(f"{name_of(zpath)}: empty zip archive")
         if len(infos) > ZIP_MAX_MEMBERS:
-            raise VolumeError(f"{zpath.name}: too many files in the zip ({len(infos)})")
+            raise VolumeError(f"{name_of(zpath)}: too many files in the zip ({len(infos)})")
         if sum(i.file_size for i in infos) > ZIP_MAX_BYTES:
-            raise VolumeError(f"{zpath.name}: zip would extract to more than {ZIP_MAX_BYTES >> 30} GiB")
+            raise VolumeError(f"{name_of(zpath)}: zip would extract to more than {ZIP_MAX_BYTES >> 30} GiB")
         root = dest.resolve()
         budget = ZIP_MAX_BYTES
         for info in infos:
             name = info.filename
             pp = PurePosixPath(name.replace("\\", "/"))
             if pp.is_absolute() or ".." in pp.parts or (pp.parts and ":" in pp.parts[0]):
-                raise VolumeError(f"{zpath.name}: unsafe path in zip (path traversal): {name!r}")
+                raise VolumeError(f"{name_of(zpath)}: unsafe path in zip (path traversal): {value_of(name)}")
             mode = (info.external_attr >> 16) & 0o170000
             if mode == stat.S_IFLNK:
-                raise VolumeError(f"{zpath.name}: zip holds a symbolic link {name!r}; refused")
+                raise VolumeError(f"{name_of(zpath)}: zip holds a symbolic link {value_of(name)}; refused")
             target = (root / pp).resolve()
             if root not in target.parents:
-                raise VolumeError(f"{zpath.name}: unsafe path in zip (path traversal): {name!r}")
+                raise VolumeError(f"{name_of(zpath)}: unsafe path in zip (path traversal): {value_of(name)}")
             target.parent.mkdir(parents=True, exist_ok=True)
             try:
                 with zf.open(info) as src, open(target, "wb") as dst:
@@ -89,12 +89,12 @@ def _extract_zip(zpath: Path, dest: Path) -> None:
                             break
                         budget -= len(chunk)
                         if budget < 0:
-                            raise VolumeError(f"{zpath.name}: zip extracts to too much data")
+                            raise VolumeError(f"{name_of(zpath)}: zip extracts to too much data")
                         dst.write(chunk)
             except VolumeError:
                 raise
             except (zipfile.BadZipFile, RuntimeError, EOFError, OSError, ValueError, NotImplementedError) as e:
-                raise VolumeError(f"{zpath.name}: corrupt or truncated zip member {name!r}: {e}") from None
+                raise VolumeError(f"{name_of(zpath)}: corrupt or truncated zip member {value_of(name)}: {reason(e)}") from None
 
 
 def _load_folder(folder: Path, name: str, where: str) -> Volume:
@@ -106,8 +106,9 @@ def _load_folder(folder: Path, name: str, where: str) -> Volume:
     try:
         return load_dicom(folder, name)
     except VolumeError as e:
-        if str(e).startswith(f"{folder.name}: "):
-            raise VolumeError(f"{where}: " + str(e)[len(folder.name) + 2:]) from None
+        own = f"{name_of(folder)}: "
+        if str(e).startswith(own):
+            raise VolumeError(f"{name_of(where)}: " + str(e)[len(own):]) from None
         raise
 
 
@@ -127,7 +128,7 @@ def _load_file(p: Path, name: str, workdir: Path | None = None) -> Volume:
     if _read_header(p) is not None:
         return load_dicom([p], name)
     raise VolumeError(
-        f"{p.name}: unknown file type / extension {p.suffix or '(none)'!r}; supported: " + ", ".join(SUPPORTED)
+        f"{name_of(p)}: unknown file type / extension {p.suffix or '(none)'!r}; supported: " + ", ".join(SUPPORTED)
     )
 
 
@@ -142,7 +143,7 @@ def load_volume(path: str | os.PathLike, name: str | None = None, *, workdir: st
     try:
         p = Path(path)
     except TypeError:
-        raise VolumeError(f"not a path: {path!r}") from None
+        raise VolumeError(f"not a path: {value_of(path)}") from None
     if not p.exists():
         raise VolumeError(f"{p}: no such file or folder")
     vname = name or (formats.stem(p.name) if p.is_file() else p.name) or "volume"
@@ -153,8 +154,8 @@ def load_volume(path: str | os.PathLike, name: str | None = None, *, workdir: st
     except VolumeError:
         raise
     except MemoryError:
-        raise VolumeError(f"{p.name}: volume too large for memory") from None
+        raise VolumeError(f"{name_of(p)}: volume too large for memory") from None
     except RecursionError:
-        raise VolumeError(f"{p.name}: corrupt file (recursion)") from None
+        raise VolumeError(f"{name_of(p)}: corrupt file (recursion)") from None
     except Exception as e:  # any library failure becomes a clear VolumeError
-        raise VolumeError(f"{p.name}: cannot load ({type(e).__name__}: {e})") from None
+        raise VolumeError(f"{name_of(p)}: cannot load ({described(e)})") from None

@@ -10,7 +10,7 @@ import numpy as np
 import SimpleITK as sitk
 
 from ..volume import Volume, VolumeError
-from ._common import affine_from, check_dims, check_numeric_dtype, check_payload, finish, nvoxels
+from ._common import affine_from, check_dims, check_numeric_dtype, check_payload, finish, nvoxels, name_of, reason, value_of
 
 _PIXEL_DTYPES = {
     sitk.sitkUInt8: "u1", sitk.sitkInt8: "i1", sitk.sitkUInt16: "u2", sitk.sitkInt16: "i2",
@@ -59,21 +59,21 @@ def load_metaimage(path: Path, name: str) -> Volume:
     try:
         reader.ReadImageInformation()
     except Exception as e:
-        raise VolumeError(f"{path.name}: not a valid MetaImage file (bad header): {_itk_message(e)}") from None
+        raise VolumeError(f"{name_of(path)}: not a valid MetaImage file (bad header): {_itk_message(e)}") from None
 
     if reader.GetNumberOfComponents() != 1:
         raise VolumeError(
-            f"{path.name}: unsupported data type: {reader.GetNumberOfComponents()}-component "
+            f"{name_of(path)}: unsupported data type: {reader.GetNumberOfComponents()}-component "
             f"(RGB/vector) pixels are not a scalar volume"
         )
     pid = reader.GetPixelID()
     if pid not in _PIXEL_DTYPES:
-        raise VolumeError(f"{path.name}: unsupported data type {sitk.GetPixelIDValueAsString(pid)}")
+        raise VolumeError(f"{name_of(path)}: unsupported data type {sitk.GetPixelIDValueAsString(pid)}")
     dtype = check_numeric_dtype(_PIXEL_DTYPES[pid], path.name)
     size = list(reader.GetSize())
     ndim = reader.GetDimension()
     if ndim not in (2, 3):
-        raise VolumeError(f"{path.name}: {ndim}-D MetaImage is not a 3-D volume")
+        raise VolumeError(f"{name_of(path)}: {ndim}-D MetaImage is not a 3-D volume")
     check_dims(size, path.name)
 
     keys = _header_keys(path)
@@ -87,13 +87,13 @@ def load_metaimage(path: Path, name: str) -> Volume:
         df = Path(edf)
         df = df if df.is_absolute() else path.parent / df
         if not df.is_file():
-            raise VolumeError(f"{path.name}: data file {df.name!r} is missing")
-        check_payload(needed, df.stat().st_size, f"{path.name} ({df.name})", compressed=compressed)
+            raise VolumeError(f"{name_of(path)}: data file {value_of(df.name)} is missing")
+        check_payload(needed, df.stat().st_size, f"{name_of(path)} ({df.name})", compressed=compressed)
 
     try:
         img = reader.Execute()
     except Exception as e:
-        raise VolumeError(f"{path.name}: truncated or corrupt MetaImage data: {_itk_message(e)}") from None
+        raise VolumeError(f"{name_of(path)}: truncated or corrupt MetaImage data: {_itk_message(e)}") from None
 
     arr = sitk.GetArrayFromImage(img)  # [k, j, i] (or [j, i])
     if arr.ndim == 2:

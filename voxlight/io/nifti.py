@@ -9,25 +9,25 @@ import nibabel as nib
 import numpy as np
 
 from ..volume import Volume, VolumeError
-from ._common import check_dims, check_numeric_dtype, check_payload, finish, nvoxels, ras_to_lps
+from ._common import check_dims, check_numeric_dtype, check_payload, finish, nvoxels, ras_to_lps, name_of, reason, value_of
 
 
 def load_nifti(path: Path, name: str) -> Volume:
     try:
         img = nib.load(str(path), mmap=False)
     except nib.filebasedimages.ImageFileError as e:
-        raise VolumeError(f"{path.name}: not a valid NIfTI file (bad header): {e}") from None
+        raise VolumeError(f"{name_of(path)}: not a valid NIfTI file (bad header): {reason(e)}") from None
     except Exception as e:  # gzip/zlib/struct errors on garbage or cut headers
-        raise VolumeError(f"{path.name}: cannot read the NIfTI header (corrupt or truncated file): {e}") from None
+        raise VolumeError(f"{name_of(path)}: cannot read the NIfTI header (corrupt or truncated file): {reason(e)}") from None
     if not isinstance(img, (nib.Nifti1Image, nib.Nifti2Image)):
-        raise VolumeError(f"{path.name}: not a NIfTI image ({type(img).__name__})")
+        raise VolumeError(f"{name_of(path)}: not a NIfTI image ({type(img).__name__})")
     hdr = img.header
     check_numeric_dtype(hdr.get_data_dtype(), path.name)
     shape = tuple(int(s) for s in img.shape)
     if len(shape) > 3:
         if nvoxels(shape[3:]) > 1:
             raise VolumeError(
-                f"{path.name}: {len(shape)}-D data {list(shape)} (time series or vector image) is not a scalar volume"
+                f"{name_of(path)}: {len(shape)}-D data {list(shape)} (time series or vector image) is not a scalar volume"
             )
         shape = shape[:3]
     while len(shape) < 3:
@@ -42,14 +42,14 @@ def load_nifti(path: Path, name: str) -> Volume:
     try:
         data = np.asanyarray(img.dataobj)
     except MemoryError:
-        raise VolumeError(f"{path.name}: volume too large for memory") from None
+        raise VolumeError(f"{name_of(path)}: volume too large for memory") from None
     except Exception as e:  # EOFError, zlib.error, OSError, ValueError on truncated data
-        raise VolumeError(f"{path.name}: truncated or corrupt NIfTI voxel data: {e}") from None
+        raise VolumeError(f"{name_of(path)}: truncated or corrupt NIfTI voxel data: {reason(e)}") from None
     data = np.asarray(data).reshape(shape)
 
     affine = img.affine
     if affine is None or not np.all(np.isfinite(affine)):
-        raise VolumeError(f"{path.name}: invalid NIfTI affine")
+        raise VolumeError(f"{name_of(path)}: invalid NIfTI affine")
     descrip, intent, aux = (_text(hdr, k) for k in ("descrip", "intent_name", "aux_file"))
     return finish(data, ras_to_lps(affine), name=name, modality=None, descriptions=(path.name, descrip, intent, aux),
                   header={"description": descrip, "intent": intent})

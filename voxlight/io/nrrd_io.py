@@ -9,7 +9,7 @@ import nrrd
 import numpy as np
 
 from ..volume import Volume, VolumeError
-from ._common import affine_from, check_dims, check_numeric_dtype, check_payload, finish, normalize_modality, nvoxels
+from ._common import affine_from, check_dims, check_numeric_dtype, check_payload, finish, normalize_modality, nvoxels, name_of, reason, value_of
 
 _TYPES = {
     "signed char": "i1", "int8": "i1", "int8_t": "i1",
@@ -48,27 +48,27 @@ def load_nrrd(path: Path, name: str) -> Volume:
     try:
         header = nrrd.read_header(str(path))
     except Exception as e:
-        raise VolumeError(f"{path.name}: not a valid NRRD file (bad header): {e}") from None
+        raise VolumeError(f"{name_of(path)}: not a valid NRRD file (bad header): {reason(e)}") from None
 
     ttype = str(header.get("type", "")).strip().lower()
     if ttype == "block":
-        raise VolumeError(f"{path.name}: unsupported NRRD data type 'block'")
+        raise VolumeError(f"{name_of(path)}: unsupported NRRD data type 'block'")
     if ttype not in _TYPES:
-        raise VolumeError(f"{path.name}: unsupported NRRD data type {ttype!r}")
+        raise VolumeError(f"{name_of(path)}: unsupported NRRD data type {value_of(ttype)}")
     dtype = check_numeric_dtype(_TYPES[ttype], path.name)
 
     try:
         sizes = [int(s) for s in np.atleast_1d(header["sizes"])]
     except Exception:
-        raise VolumeError(f"{path.name}: NRRD header has no valid 'sizes'") from None
+        raise VolumeError(f"{name_of(path)}: NRRD header has no valid 'sizes'") from None
     dim = len(sizes)
     if dim < 2 or dim > 4:
-        raise VolumeError(f"{path.name}: {dim}-D NRRD data is not a 3-D scalar volume")
+        raise VolumeError(f"{name_of(path)}: {dim}-D NRRD data is not a 3-D scalar volume")
     if dim == 4:
         kinds = [str(k).lower() for k in header.get("kinds", [])]
         nonspatial = [i for i, k in enumerate(kinds) if k not in ("domain", "space")] if kinds else []
         raise VolumeError(
-            f"{path.name}: 4-D NRRD (vector/RGB or time series, kinds {kinds or '?'}; "
+            f"{name_of(path)}: 4-D NRRD (vector/RGB or time series, kinds {kinds or '?'}; "
             f"non-spatial axes {nonspatial}) is not a scalar volume"
         )
     check_dims(sizes, path.name)
@@ -84,40 +84,40 @@ def load_nrrd(path: Path, name: str) -> Volume:
         elif files:
             f = files[0]
             if not f.is_file():
-                raise VolumeError(f"{path.name}: detached data file {f.name!r} is missing")
-            check_payload(needed, f.stat().st_size, f"{path.name} ({f.name})", compressed=compressed)
+                raise VolumeError(f"{name_of(path)}: detached data file {value_of(f.name)} is missing")
+            check_payload(needed, f.stat().st_size, f"{name_of(path)} ({name_of(f)})", compressed=compressed)
 
     try:
         data, header = nrrd.read(str(path), index_order="F")
     except MemoryError:
-        raise VolumeError(f"{path.name}: volume too large for memory") from None
+        raise VolumeError(f"{name_of(path)}: volume too large for memory") from None
     except Exception as e:
-        raise VolumeError(f"{path.name}: truncated or corrupt NRRD data: {e}") from None
+        raise VolumeError(f"{name_of(path)}: truncated or corrupt NRRD data: {reason(e)}") from None
     data = np.asarray(data)
     orig_nd = data.ndim
     if data.ndim == 2:
         data = data[:, :, None]
     if data.ndim != 3 or data.dtype.kind not in "uif":
-        raise VolumeError(f"{path.name}: unsupported NRRD data {data.dtype} {data.shape}")
+        raise VolumeError(f"{name_of(path)}: unsupported NRRD data {data.dtype} {data.shape}")
 
     space = str(header.get("space", "")).strip().lower()
     if space and space not in _SPACE_TO_LPS:
-        raise VolumeError(f"{path.name}: unsupported NRRD space {space!r}")
+        raise VolumeError(f"{name_of(path)}: unsupported NRRD space {value_of(space)}")
     flip = np.asarray(_SPACE_TO_LPS.get(space, (1, 1, 1)), float)
 
     sd = header.get("space directions")
     if sd is not None:
         sd = np.asarray(sd, dtype=float)
         if sd.ndim != 2 or sd.shape[0] != orig_nd:
-            raise VolumeError(f"{path.name}: 'space directions' do not match the dimension")
+            raise VolumeError(f"{name_of(path)}: 'space directions' do not match the dimension")
         if not np.all(np.isfinite(sd)):
-            raise VolumeError(f"{path.name}: a non-spatial ('none') axis: vector/RGB NRRD is not a scalar volume")
+            raise VolumeError(f"{name_of(path)}: a non-spatial ('none') axis: vector/RGB NRRD is not a scalar volume")
         if sd.shape[1] == 2:  # 2-D space: embed in 3-D
             sd = np.hstack([sd, np.zeros((sd.shape[0], 1))])
         if sd.shape[0] == 2:
             sd = np.vstack([sd, [0.0, 0.0, 1.0]])
         if sd.shape != (3, 3):
-            raise VolumeError(f"{path.name}: unsupported 'space directions' shape {sd.shape}")
+            raise VolumeError(f"{name_of(path)}: unsupported 'space directions' shape {sd.shape}")
         lin = sd.T * flip[:, None]  # columns = axes, rows = LPS
         origin = np.asarray(header.get("space origin", np.zeros(3)), float).reshape(-1)
         if origin.size == 2:
