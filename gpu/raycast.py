@@ -231,6 +231,11 @@ class RaycastPass:
             set_uniform(prog, name, value)
         return prog
 
+    @property
+    def nbytes(self) -> int:
+        """The frame targets kept (RGBA8)."""
+        return sum(t.width * t.height * 4 for t in self._targets.values())
+
     def release(self) -> None:
         for tex in self._targets.values():
             tex.release()

@@ -1,17 +1,24 @@
 """The renderer interface that the service, the CLI, tests and benchmarks use.
 
 One Renderer owns one GL context and must be used from the thread that
-created it (construction included).  It keeps volumes resident on the GPU
-under a memory budget (least recently used volumes are dropped first and
-re-uploaded on demand) and delegates view-independent illumination to the
-illumination cache.
+created it (construction included).  It delegates view-independent
+illumination to the illumination cache.
+
+Memory: every GPU allocation is counted in `gpu_bytes()` (volume textures,
+each TF's lookup, skip and alpha tables and derived volumes such as the
+pre-classified extinction, gradients, illumination states, baked and pre-lit
+light, frame targets) and, after each frame and idle step, the least recently
+used of them are released until the total is within `memory_budget`; what
+the frame just used (its volume, TF, gradient, illumination state and baked
+light) is kept, so the total exceeds the budget only while one frame alone
+needs more.  Whatever is released is rebuilt when next needed.
 """
 
 from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import moderngl
 import numpy as np
@@ -22,6 +29,7 @@ from ..modes import MODES
 from ..request import Frame, RefinementState, RenderRequest, Shading
 from ..volume import Volume
 from .context import create_context, describe
+from .illumination.cache import StateEvicted
 from .raycast import GradientPass, RaycastPass, read_rgba
 from .shaderlib import ProgramCache
 from .volume_gpu import VolumeGPU
@@ -58,8 +66,13 @@ class _Resident:
     def nbytes(self) -> int:
         n = self.gpu.nbytes if self.gpu else 0
         if self.gradient is not None:
-            n += int(self.gradient.width * self.gradient.height * self.gradient.depth * 4)
+            n += _texture3d_bytes(self.gradient)
         return n
+
+
+def _texture3d_bytes(tex) -> int:
+    """Bytes of an RGBA8 / R32F-sized 3D texture: 4 a voxel (the gradient's format)."""
+    return int(tex.width * tex.height * tex.depth * 4)
 
 
 @dataclass
@@ -67,6 +80,7 @@ class _Stats:
     frames: int = 0
     uploads: int = 0
     volume_evictions: int = 0
+    evictions: dict = field(default_factory=dict)  # kind -> how many parts the budget released
 
 
 class Renderer:
@@ -95,6 +109,9 @@ class Renderer:
         self._illumination = None
         self._baked = None  # CombinedIllumination, created with the illumination cache
         self.bake_illumination = config.bake_illumination and not exact_shadows
+        self._uses: dict[tuple, int] = {}  # what a frame used -> when (a counter): the eviction order
+        self._clock = 0
+        self._recent_items: set[tuple] = set()  # what the latest frame used (kept by the budget)
 
     # --- volumes --------------------------------------------------------
     def add_volume(self, key: str, volume: Volume) -> None:
@@ -130,17 +147,65 @@ class Renderer:
         if res.gpu is None:
             res.gpu = VolumeGPU(self.ctx, res.volume)
             self._stats.uploads += 1
-            self._enforce_budget(keep=key)
         return res
 
-    def _enforce_budget(self, keep: str) -> None:
-        """Drop least recently used volumes (never the one in use) past the budget."""
-        for other in list(self._volumes):
+    # --- memory budget --------------------------------------------------
+    def _use(self, items: set[tuple]) -> None:
+        self._clock += 1
+        for item in items:
+            self._uses[item] = self._clock
+
+    def _parts(self):
+        """(item, bytes, release) of everything evictable; item names it as _use does."""
+        for key, res in self._volumes.items():
+            vgpu = res.gpu
+            if vgpu is None:
+                continue
+            yield ("volume", key), res.nbytes, lambda r=res: self._evict_volume(r)
+            if res.gradient is not None:
+                yield ("gradient", key), _texture3d_bytes(res.gradient), lambda r=res: self._drop_gradient(r)
+            for tf_key in vgpu.tf_keys():
+                yield ("tf", key, tf_key), vgpu.tf_nbytes(tf_key), lambda r=res, k=tf_key: r.gpu and r.gpu.drop_tf(k)
+        if self._illumination is not None:
+            for ckey, n in self._illumination.entries():
+                yield ("illum", ckey), n, lambda k=ckey: self._illumination.evict(k)
+            for item, n in self._baked.entries():
+                yield ("bake", item), n, lambda i=item: self._baked.evict(i)
+
+    def _enforce_budget(self, keep: set[tuple]) -> None:
+        """Release the least recently used parts, never those in `keep`, until within the budget."""
+        if self.gpu_bytes() <= self.memory_budget:
+            return
+        for item, _, release in sorted(self._parts(), key=lambda p: self._uses.get(p[0], 0)):
             if self.gpu_bytes() <= self.memory_budget:
                 break
-            if other != keep and self._volumes[other].gpu is not None:
-                self._unload(self._volumes[other])
-                self._stats.volume_evictions += 1
+            if item in keep:
+                continue
+            release()
+            self._uses.pop(item, None)
+            self._stats.evictions[item[0]] = self._stats.evictions.get(item[0], 0) + 1
+
+    def _evict_volume(self, res: _Resident) -> None:
+        if res.gpu is not None:
+            self._unload(res)
+            self._stats.volume_evictions += 1
+
+    @staticmethod
+    def _drop_gradient(res: _Resident) -> None:
+        if res.gradient is not None:
+            res.gradient.release()
+            res.gradient = None
+
+    def _frame_items(self, key: str, request: RenderRequest, state, gradient: bool) -> set[tuple]:
+        items = {("volume", key), ("tf", key, request.tf.key)}
+        if gradient:
+            items.add(("gradient", key))
+        if state is not None:
+            items.update(("illum", k) for k in state.cache_keys())
+            if self._baked is not None:
+                bkey = self._baked.key_of(state, request.mode, request.shading)
+                items.update({("bake", ("baked", bkey)), ("bake", ("prelit", bkey)), ("bake", ("pending", bkey))})
+        return items
 
     def gpu(self, key: str) -> VolumeGPU:
         """The resident GPU volume (uploading it if needed)."""
@@ -210,6 +275,9 @@ class Renderer:
         rgba = read_rgba(target).copy()
         timings["readback"] = (time.perf_counter() - t) * 1e3
         self._stats.frames += 1
+        self._recent_items = self._frame_items(key, request, state, MODES[request.mode].gradient)
+        self._use(self._recent_items)
+        self._enforce_budget(self._recent_items)
         refinement = state.refinement if state is not None else CONVERGED
         return Frame(rgba=rgba, refinement=refinement, timings_ms=timings)
 
@@ -219,7 +287,6 @@ class Renderer:
         if MODES[request.mode].gradient:
             if res.gradient is None:
                 res.gradient = self.gradients.create(res.gpu)
-                self._enforce_budget(keep=key)
             self.gradients.cover(res.gradient, res.gpu, res.gpu.tf_textures(request.tf).occupancy)
             gradient = res.gradient
         baked = prelit = None
@@ -284,13 +351,23 @@ class Renderer:
         state = self._recent
         if state is None:
             return False
+        try:
+            return self._refine_idle(state, budget_ms)
+        except StateEvicted:  # the memory budget released it for later frames' states
+            self._recent = None
+            return False
+
+    def _refine_idle(self, state, budget_ms: float) -> bool:
         if state.refinement.converged:
             # Bake the pre-lit volume for the camera frames to come, a slice at a time.
-            return self._prelit_pending() and self._baked.bake_prelit_slice(state, *self._recent_look, budget_ms)
+            more = self._prelit_pending() and self._baked.bake_prelit_slice(state, *self._recent_look, budget_ms)
+            self._enforce_budget(self._recent_items)
+            return more
         deadline = time.perf_counter() + budget_ms / 1e3
         while not state.refinement.converged and time.perf_counter() < deadline:
             state.refine(budget_ms)
         self.ctx.finish()
+        self._enforce_budget(self._recent_items)
         return True
 
     def idle_pending(self) -> bool:
@@ -305,7 +382,7 @@ class Renderer:
 
     # --- bookkeeping ----------------------------------------------------
     def gpu_bytes(self) -> int:
-        n = sum(r.nbytes for r in self._volumes.values())
+        n = sum(r.nbytes for r in self._volumes.values()) + self.raycaster.nbytes
         if self._illumination is not None:
             n += self._illumination.nbytes + self._baked.nbytes
         return n
@@ -320,6 +397,7 @@ class Renderer:
             "frames": self._stats.frames,
             "uploads": self._stats.uploads,
             "volume_evictions": self._stats.volume_evictions,
+            "evictions": dict(self._stats.evictions),
             "illumination_voxels": self.illumination_voxels,
             "cache": cache,
             "gl": describe(self.ctx),

@@ -190,17 +190,22 @@ class VolumeGPU:
         for tex in self._derived.pop(tf_key, {}).values():
             tex.release()
 
+    def tf_keys(self) -> set[str]:
+        """The TFs that have textures here."""
+        return set(self._tf_textures) | set(self._derived) | set(self._alpha_tables)
+
+    def tf_nbytes(self, tf_key: str) -> int:
+        """GPU bytes of one TF's textures: lookup and skip tables, alpha tables, derived volumes."""
+        n = TF_TABLE_SIZE * 16 + int(np.prod(self.skip_blocks.grid)) if tf_key in self._tf_textures else 0
+        n += len(self._alpha_tables.get(tf_key, ())) * PREINT_SIZE * PREINT_SIZE * 16
+        for t in self._derived.get(tf_key, {}).values():
+            n += t.width * t.height * t.depth * t.components * {"f1": 1, "f2": 2, "f4": 4}.get(t.dtype, 4)
+        return n
+
     @property
     def nbytes(self) -> int:
         """GPU bytes held: the value texture plus TF textures."""
-        n = int(np.prod(self.shape)) * 2
-        for _ in self._tf_textures.values():
-            n += TF_TABLE_SIZE * 16 + int(np.prod(self.skip_blocks.grid))
-        n += sum(len(t) for t in self._alpha_tables.values()) * PREINT_SIZE * PREINT_SIZE * 16
-        for textures in self._derived.values():
-            for t in textures.values():
-                n += t.width * t.height * t.depth * t.components * {"f1": 1, "f2": 2, "f4": 4}.get(t.dtype, 4)
-        return n
+        return int(np.prod(self.shape)) * 2 + sum(self.tf_nbytes(k) for k in self.tf_keys())
 
     def release(self) -> None:
         for key in set(self._tf_textures) | set(self._derived) | set(self._alpha_tables):

@@ -109,8 +109,10 @@ class Settings(BaseSettings):
                                                           "waits at most about this long)")
     # --- the renderer (voxlight.config.RendererConfig)
     gpu_memory_budget: int = Field(_DEFAULT_RENDERER.memory_budget_bytes, gt=0,
-                                   description="bytes of GPU memory for volumes, illumination states and baked "
-                                               "light (LRU eviction beyond)")
+                                   description="bytes of GPU memory for everything the renderer allocates "
+                                               "(volumes, per-TF tables and volumes, gradients, illumination "
+                                               "states, baked light): after each frame the least recently used "
+                                               "parts go, never that frame's")
     gl_backend: str = Field(_DEFAULT_RENDERER.gl_backend, min_length=1,
                             description="moderngl/glcontext backend: egl (Mesa llvmpipe without a GPU, the "
                                         "NVIDIA driver with one) or default")

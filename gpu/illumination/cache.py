@@ -335,6 +335,14 @@ class IlluminationCache:
         for key in [k for k in self._entries if k.volume == vid]:
             self._drop(key, count=False)
 
+    def entries(self) -> list[tuple[CacheKey, int]]:
+        """(key, GPU bytes) of every cached part, least recently used first."""
+        return [(k, e.nbytes) for k, e in self._entries.items()]
+
+    def evict(self, key: CacheKey) -> None:
+        """Drop one part (and what depends on it) for the renderer's memory budget."""
+        self._drop(key)
+
     def clear(self) -> None:
         for key in list(self._entries):
             self._drop(key, count=False)

@@ -157,6 +157,28 @@ class CombinedIllumination:
             self._prelit.popitem(last=False)[1][0].release()
         return False
 
+    def entries(self) -> list[tuple[tuple, int]]:
+        """((kind, key), GPU bytes) of every baked texture, the bake under way included."""
+        out = [(("baked", k), _texture_bytes(t)) for k, t in self._baked.items()]
+        out += [(("prelit", k), _texture_bytes(t)) for k, (t, _) in self._prelit.items()]
+        if self._pending is not None:
+            out.append((("pending", self._pending[0]), _texture_bytes(self._pending[1])))
+        return out
+
+    def evict(self, item: tuple) -> None:
+        kind, key = item
+        if kind == "baked" and key in self._baked:
+            self._baked.pop(key).release()
+        elif kind == "prelit" and key in self._prelit:
+            self._prelit.pop(key)[0].release()
+        elif kind == "pending" and self._pending is not None and self._pending[0] == key:
+            self._drop_pending()
+
+    @staticmethod
+    def key_of(state, mode: str, shading):
+        """The key of what `get` / `prelit` bake for this state, mode and intensities."""
+        return CombinedIllumination._key(state, mode, shading)
+
     def _drop_pending(self) -> None:
         if self._pending is not None:
             self._pending[1].release()
