@@ -22,7 +22,8 @@ import re
 from fastapi import FastAPI
 from starlette.responses import JSONResponse
 
-PUBLIC_PATHS = frozenset({"/healthz", "/readyz"})  # the probes: no key (README)
+# No key (README): the probes, the viewer page and its files, and where a browser signs in.
+PUBLIC_PATHS = frozenset({"/healthz", "/readyz", "/", "/static/{name}", "/session"})
 PROBLEM = {"type": "object", "required": ["detail"], "additionalProperties": False,
            "properties": {"detail": {"type": "string", "description": "what was wrong (never patient data)"}}}
 _RETRY = {"Retry-After": {"description": "seconds to wait before retrying", "schema": {"type": "string"}}}

@@ -409,7 +409,7 @@ class VolumeStore:
         from ..io._common import ReadTimeout, private, time_limit
 
         try:
-            with time_limit(self.ingest_timeout_s), private():  # messages without names or values
+            with time_limit(self.ingest_timeout_s), private({path.name}):  # no member names, no values
                 volume = load_volume(path, workdir=ws)
         except ReadTimeout as exc:
             raise UploadError(413, f"cannot read the {fmt_name} volume: {exc}") from None

@@ -117,6 +117,8 @@ def _upload(c: httpx.Client) -> str:
 
 def test_delete_answers_queued_frames_410_and_frees_the_renderer(server):
     with httpx.Client(base_url=server.url, timeout=120) as c:
+        for size in (1024, 32):  # the frame targets of the sizes below exist before, as after
+            assert c.get("/volumes/demo/render", params={"width": size, "height": size}).status_code == 200
         before = c.get("/stats").json()["renderer"]
         vid = _upload(c)
 

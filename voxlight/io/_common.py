@@ -56,14 +56,16 @@ def check_time() -> None:
 
 # --- what a message may show ------------------------------------------------
 # The service reads uploads under `private()`: then an error names the problem but not
-# the content: no file name from inside an upload (it may be a patient's name), no raw
-# header value, no library's message (which may quote either).  The CLI shows all three.
-_private: ContextVar[bool] = ContextVar("voxlight_io_private", default=False)
+# the content: no file name from inside an upload (it may be a patient's name) but the
+# uploaded file's own (the client sent it), no raw header value, no library's message
+# (which may quote either).  The CLI shows all three.
+_private: ContextVar[frozenset[str] | None] = ContextVar("voxlight_io_private", default=None)
 
 
 @contextmanager
-def private():
-    token = _private.set(True)
+def private(own_names=()):
+    """Messages without content; `own_names`: file names that may still be shown."""
+    token = _private.set(frozenset(own_names))
     try:
         yield
     finally:
@@ -71,9 +73,10 @@ def private():
 
 
 def name_of(path) -> str:
-    """A file's name for a message ("a .dcm file" under private())."""
+    """A file's name for a message ("a .dcm file" under private(), but for its own names)."""
     name = getattr(path, "name", None) or str(path)
-    if not _private.get():
+    own = _private.get()
+    if own is None or name in own:
         return name
     from . import formats
 
@@ -83,22 +86,22 @@ def name_of(path) -> str:
 
 def value_of(value) -> str:
     """A header value for a message (its repr; not shown under private())."""
-    return "(value not shown)" if _private.get() else repr(value)
+    return "(value not shown)" if _private.get() is not None else repr(value)
 
 
 def reason(exc: BaseException) -> str:
     """A library's error for a message (its type only under private())."""
-    return type(exc).__name__ if _private.get() else str(exc)
+    return type(exc).__name__ if _private.get() is not None else str(exc)
 
 
 def described(exc: BaseException) -> str:
     """"Type: message" (the type only under private())."""
-    return type(exc).__name__ if _private.get() else f"{type(exc).__name__}: {exc}"
+    return type(exc).__name__ if _private.get() is not None else f"{type(exc).__name__}: {exc}"
 
 
 def listing(names: list[str], most: int = 5) -> str:
     """Some file names for a message (how many under private())."""
-    return f"{len(names)} of them" if _private.get() else ", ".join(names[:most])
+    return f"{len(names)} of them" if _private.get() is not None else ", ".join(names[:most])
 
 
 def check_dims(shape, what: str = "volume") -> tuple[int, ...]:
