@@ -26,6 +26,7 @@ import numpy as np
 from ..camera import Camera, direction_from_angles
 from ..config import RendererConfig
 from ..modes import MODES
+from ..renderer import GpuOutOfMemory, RendererLost
 from ..request import Frame, RefinementState, RenderRequest, Shading
 from ..volume import Volume
 from .context import create_context, describe
@@ -237,6 +238,48 @@ class Renderer:
     # --- frames ---------------------------------------------------------
     def render(self, key: str, request: RenderRequest, composite: str = "dvr",
                preintegrate: bool = True) -> Frame:
+        """One frame; a failure of the GPU is raised as a voxlight.renderer.GpuFault (an
+        out-of-memory after releasing every cache, a lost context for the caller to replace
+        this renderer)."""
+        try:
+            return self._render(key, request, composite, preintegrate)
+        except moderngl.Error as exc:
+            fault = self._fault(exc)
+            if fault is None:
+                raise
+            raise fault from exc
+
+    def _fault(self, exc: Exception):
+        text = str(exc)
+        if "OUT_OF_MEMORY" in text.upper() or "out of memory" in text.lower():
+            self.release_caches()
+            return GpuOutOfMemory(f"the GPU ran out of memory ({text.splitlines()[0][:120]}); its caches "
+                                  f"were released: retry")
+        if "CONTEXT_LOST" in text.upper() or not self._context_alive():
+            return RendererLost(f"the GL context was lost ({text.splitlines()[0][:120]})")
+        return None
+
+    def _context_alive(self) -> bool:
+        try:
+            self.ctx.finish()
+            return self.ctx.error != "GL_CONTEXT_LOST"
+        except Exception:  # noqa: BLE001
+            return False
+
+    def release_caches(self) -> None:
+        """Release everything but the volume textures (after an out-of-memory)."""
+        if self._illumination is not None:
+            self._illumination.clear()
+            self._baked.release()
+        self._recent = None
+        for res in self._volumes.values():
+            self._drop_gradient(res)
+            if res.gpu is not None:
+                for tf_key in res.gpu.tf_keys():
+                    res.gpu.drop_tf(tf_key)
+        self.raycaster.release()
+
+    def _render(self, key: str, request: RenderRequest, composite: str, preintegrate: bool) -> Frame:
         timings: dict[str, float] = {}
         res = self._resident(key)
         t = time.perf_counter()

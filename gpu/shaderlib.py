@@ -13,6 +13,8 @@ from pathlib import Path
 
 import moderngl
 
+from .. import renderer as renderer_faults
+
 from ..modes import shader_constants
 
 GLSL_VERSION = "#version 430 core"
@@ -25,8 +27,8 @@ _INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$')
 _UNIFORM = re.compile(r"\buniform\s+\w+\s+([^;{]+);")
 
 
-class ShaderError(RuntimeError):
-    pass
+class ShaderError(renderer_faults.ShaderError):
+    """A program that does not compile or link, or a uniform its source does not declare."""
 
 
 def shader_dir() -> Path:

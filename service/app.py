@@ -53,6 +53,10 @@ def renderer_factory(settings: Settings):
 
         return Renderer(config)
 
+    if settings.render_process:
+        from ..render_process import RendererProcess
+
+        return lambda: RendererProcess("voxlight.gpu.renderer:Renderer", config)
     return make
 
 

@@ -14,6 +14,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from .dicomweb import DicomwebError
+from ..renderer import GpuFault, ShaderError
 from .frames import ClientGone
 from .schemas import ParameterError
 from .worker import QueueFull, Superseded, VolumeGone, WorkerStopped
@@ -64,6 +65,15 @@ def install(app: FastAPI, internal_error_headers: dict[str, str] | None = None) 
     @app.exception_handler(VolumeGone)
     async def _gone(request: Request, exc: VolumeGone):
         return JSONResponse({"detail": str(exc)}, status_code=410)
+
+    @app.exception_handler(GpuFault)
+    async def _gpu(request: Request, exc: GpuFault):
+        # This frame failed on the GPU; the service goes on (after RendererLost with a new renderer).
+        log.error("GPU fault on %s: %s: %s", request.url.path, type(exc).__name__, exc)
+        if isinstance(exc, ShaderError):
+            return JSONResponse({"detail": f"the GPU could not build a shader program ({type(exc).__name__}); "
+                                           f"see the service log"}, status_code=500)
+        return JSONResponse({"detail": f"GPU fault: {exc}"}, status_code=503, headers={"Retry-After": "2"})
 
     @app.exception_handler(WorkerStopped)
     async def _stopped(request: Request, exc: WorkerStopped):

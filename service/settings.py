@@ -107,6 +107,10 @@ class Settings(BaseSettings):
                                                 "request waits")
     idle_budget_ms: float = Field(50.0, gt=0, description="length of one idle refinement slice (a new request "
                                                           "waits at most about this long)")
+    render_process: bool = Field(True, description="keep the GL context in a process of its own, so the HTTP "
+                                                   "side answers while frames render (moderngl holds the GIL "
+                                                   "during GL calls) and a GPU crash takes only that process "
+                                                   "(a new one starts); off: a thread of the service's process")
     # --- the renderer (voxlight.config.RendererConfig)
     gpu_memory_budget: int = Field(_DEFAULT_RENDERER.memory_budget_bytes, gt=0,
                                    description="bytes of GPU memory for everything the renderer allocates "

@@ -41,7 +41,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
-from ..renderer import Renderer
+from ..renderer import Renderer, RendererLost
 from ..request import Frame, RenderRequest
 from ..volume import Volume
 from .interactive import InteractiveTarget, upsample
@@ -134,11 +134,13 @@ class RenderWorker:
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
         self._registered: dict[str, Volume] = {}
+        self._renderer: Renderer | None = None
         self._idle_pending = False
         self.error: str | None = None
         self._stats: dict = {}
         self.counts = {"rendered": 0, "superseded": 0, "rejected": 0, "failed": 0, "idle_steps": 0,
-                       "deferred_refinement": 0, "interactive_lowered": 0, "gone": 0, "cancelled": 0}
+                       "deferred_refinement": 0, "interactive_lowered": 0, "gone": 0, "cancelled": 0,
+                       "renderer_restarts": 0}
 
     # --- lifecycle --------------------------------------------------------
     def start(self, timeout: float = 120.0) -> None:
@@ -286,14 +288,24 @@ class RenderWorker:
             log.error("renderer start-up failed: %s", self.error)
             self._ready.set()
             return
+        self._renderer = renderer
         try:
             self._refresh_stats(renderer)
             self._ready.set()
             log.info("render thread ready")
             self._loop(renderer)
         finally:
+            with self._cond:  # left by a renderer that could not be made again
+                pending = list(self._control) + list(self._jobs) + list(self._background)
+                self._control.clear()
+                self._jobs.clear()
+                self._background.clear()
+            for e in pending:
+                if not e.future.done():
+                    e.future.set_exception(WorkerStopped(f"the renderer is unavailable: {self.error}"))
             try:
-                renderer.close()
+                if self._renderer is not None:
+                    self._renderer.close()
             except Exception:  # noqa: BLE001
                 log.exception("renderer.close() failed")
 
@@ -318,7 +330,9 @@ class RenderWorker:
                         self._cond.wait(grace)
                         continue
             if entry is None:
-                self._idle_step(renderer)
+                renderer = self._idle_step(renderer)
+                if renderer is None:
+                    return
                 continue
             if not entry.future.set_running_or_notify_cancel():
                 continue  # the client went away before its frame started
@@ -332,6 +346,11 @@ class RenderWorker:
                 if entry.job is not None and not isinstance(exc, VolumeGone):
                     self.counts["failed"] += 1
                     log.warning("render failed: %s: %s", type(exc).__name__, exc)
+                if isinstance(exc, RendererLost):
+                    renderer = self._restart(renderer)
+                    if renderer is None:
+                        entry.future.set_exception(exc)
+                        return
                 self._refresh_stats(renderer)
                 entry.future.set_exception(exc)
             else:
@@ -386,9 +405,34 @@ class RenderWorker:
             return False
         return self.refine_share(now) >= self.refine_share_under_load
 
-    def _idle_step(self, renderer: Renderer) -> None:
+    def _restart(self, old: Renderer) -> Renderer | None:
+        """A new renderer after the old one's context (or process) was lost; its volumes are
+        added again as frames need them.  None when none can be made (then every request
+        answers 503 with the reason)."""
+        log.error("the renderer was lost; making a new one")
+        try:
+            old.close()
+        except Exception:  # noqa: BLE001 - it is gone anyway
+            pass
+        self._registered.clear()
+        self._idle_pending = False
+        try:
+            renderer = self._factory()
+        except Exception as exc:  # noqa: BLE001
+            self.error = f"{type(exc).__name__}: {exc}"
+            log.error("the renderer cannot be made again: %s", self.error)
+            self._renderer = None
+            return None
+        self.counts["renderer_restarts"] += 1
+        self._renderer = renderer
+        return renderer
+
+    def _idle_step(self, renderer: Renderer) -> Renderer | None:
         try:
             more = bool(renderer.refine_idle(self.idle_budget_ms))
+        except RendererLost as exc:
+            log.warning("idle refinement failed: %s", exc)
+            return self._restart(renderer)
         except Exception as exc:  # noqa: BLE001
             log.warning("idle refinement failed: %s: %s", type(exc).__name__, exc)
             more = False
@@ -396,6 +440,7 @@ class RenderWorker:
             self.counts["idle_steps"] += 1
         self._idle_pending = more
         self._refresh_stats(renderer)
+        return renderer
 
     def _refresh_stats(self, renderer: Renderer) -> None:
         try:

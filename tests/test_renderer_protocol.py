@@ -1,5 +1,5 @@
-"""The real renderer and the tests' numpy stand-in implement the one renderer
-protocol the render thread is typed against (voxlight/renderer.py), with the
+"""The real renderer, the proxy of a renderer in its own process and the tests' numpy
+stand-in implement the one renderer protocol the render thread is typed against (voxlight/renderer.py), with the
 same parameters and types, so the double cannot drift from the real thing."""
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import pytest
 
 from fake_renderer import FakeRenderer
 from voxlight.gpu.renderer import Renderer as GPURenderer
+from voxlight.render_process import RendererProcess
 from voxlight.renderer import Renderer
 
 METHODS = [n for n, v in vars(Renderer).items() if callable(v) and not n.startswith("_")]
@@ -24,7 +25,7 @@ def test_the_protocol_names_the_worker_s_calls():
     assert hints["renderer_factory"] == typing.Callable[[], Renderer]
 
 
-@pytest.mark.parametrize("impl", [GPURenderer, FakeRenderer], ids=["gpu", "fake"])
+@pytest.mark.parametrize("impl", [GPURenderer, FakeRenderer, RendererProcess], ids=["gpu", "fake", "process"])
 @pytest.mark.parametrize("name", METHODS)
 def test_implementation_matches_the_protocol(impl, name):
     want = inspect.signature(getattr(Renderer, name))

@@ -4,6 +4,10 @@ service talks to the GPU code through a small renderer interface).
 `voxlight.gpu.renderer.Renderer` implements it; so does the tests' numpy
 stand-in (tests/fake_renderer.py), and tests/test_renderer_protocol.py checks
 both against it, so they cannot drift apart.  Plain Python: no GL.
+
+The GPU faults a renderer raises (`GpuFault`: a shader that does not compile,
+an allocation that fails, a lost context) are the GPU's problem, not the
+request's; after `RendererLost` the render thread makes a new renderer.
 """
 
 from __future__ import annotations
@@ -12,6 +16,23 @@ from typing import Protocol, runtime_checkable
 
 from .request import Frame, RenderRequest
 from .volume import Volume
+
+
+class GpuFault(RuntimeError):
+    """The GPU failed this frame (not the request): the service answers 5xx for it alone."""
+
+
+class ShaderError(GpuFault):
+    """A shader did not compile or link (a driver or build problem: retrying does not help)."""
+
+
+class GpuOutOfMemory(GpuFault):
+    """An allocation failed; the renderer released what it could (a retry may succeed)."""
+
+
+class RendererLost(GpuFault):
+    """The GL context (or the process holding it) is gone: the renderer must be made anew,
+    and its volumes added again."""
 
 
 @runtime_checkable

@@ -130,6 +130,9 @@ class TransferFunction:
         set_(self, "_key", digest[:16])
         set_(self, "_sparse", None)
 
+    def __reduce__(self):  # immutable: rebuilt from its points and shading (e.g. for a render process)
+        return (_rebuild, (self.points, self.name, self.ambient, self.diffuse, self.specular, self.specular_power))
+
     def __setattr__(self, name, value):
         raise AttributeError("TransferFunction is immutable")
 
@@ -421,6 +424,11 @@ def json_schema() -> dict:
              "name": {"type": ["string", "null"]}, **{k: {"type": "number", "minimum": 0} for k in _SHADING_DEFAULTS},
              **{k: {"description": "accepted and ignored (3D Slicer's)"} for k in _IGNORED_JSON_KEYS}}
     return {"type": "object", "required": ["points"], "properties": props, "additionalProperties": False}
+
+
+def _rebuild(points, name, ambient, diffuse, specular, specular_power) -> "TransferFunction":
+    return TransferFunction(points, name=name, ambient=ambient, diffuse=diffuse, specular=specular,
+                            specular_power=specular_power)
 
 
 def _validate_points(points) -> np.ndarray:

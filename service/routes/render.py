@@ -14,7 +14,7 @@ import secrets
 from typing import Annotated
 
 import anyio
-from fastapi import APIRouter, Body, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Body, Depends, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response, StreamingResponse
 from pydantic import ValidationError
 
@@ -54,7 +54,18 @@ def _image(frame: EncodedFrame) -> Response:
     return Response(frame.body, media_type=frame.media_type, headers=frame.headers())
 
 
-@router.get("/render", summary="Render one frame", responses=_IMAGE_RESPONSES, response_class=Response)
+async def _queue_open(request: Request) -> None:
+    """A full queue answers 503 before the frame's volume and parameters are looked at, so
+    the refusals of a burst do not wait for the parsing of every request ahead of them (a
+    frame with a session may replace its session's waiting one: it goes on)."""
+    worker = request.app.state.voxlight.worker
+    if worker.depth >= worker.queue_size and "session" not in request.query_params:
+        worker.counts["rejected"] += 1
+        raise QueueFull(f"render queue full ({worker.queue_size} frames waiting)")
+
+
+@router.get("/render", summary="Render one frame", responses=_IMAGE_RESPONSES, response_class=Response,
+            dependencies=[Depends(_queue_open)])
 async def render_get(record: RecordDep, state: StateDep, request: Request,
                      params: Annotated[RenderParams, Query()]) -> Response:
     frame = await render_frame(state, record, params, connection=request)
