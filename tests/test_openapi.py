@@ -27,6 +27,7 @@ from voxlight.service.settings import Settings
 from voxlight.volume import Volume
 
 CONFIG = Path(__file__).with_name("schemathesis.toml")
+HOOKS = Path(__file__).with_name("schemathesis_hooks.py")
 EXAMPLES = int(os.environ.get("VOXLIGHT_SCHEMATHESIS_EXAMPLES", "10"))
 
 
@@ -37,7 +38,8 @@ def schemathesis(url: str, *args: str, examples: int = EXAMPLES, phases: str = "
     cmd = [str(st), "--config-file", str(CONFIG), "run", f"{url}/openapi.json", "--checks", "all",
            "-n", str(examples), "--phases", phases, "--workers", "1", "--request-timeout", "120", "--no-color",
            *(["--seed", seed] if seed else []), *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, "SCHEMATHESIS_HOOKS": str(HOOKS)})
 
 
 @pytest.fixture(scope="module")

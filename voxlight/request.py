@@ -147,7 +147,8 @@ class RenderRequest:
         show=format_colour, pattern=COLOUR_PATTERN)
     clip_min: tuple[float, float, float] = param((0.0, 0.0, 0.0), "crop box near corner x,y,z in normalised "
                                                  "volume coordinates (0..1 per axis; x towards the patient's "
-                                                 "left, y posterior, z superior)", parse=parse_unit_box,
+                                                 "left, y posterior, z superior), below clip_max on every axis",
+                                                 parse=parse_unit_box,
                                                  json_schema={"prefixItems": [_UNIT_ITEM] * 3})
     clip_max: tuple[float, float, float] = param((1.0, 1.0, 1.0), "crop box far corner x,y,z (0..1 per axis)",
                                                  parse=parse_unit_box, json_schema={"prefixItems": [_UNIT_ITEM] * 3})
