@@ -16,7 +16,7 @@ CONTAINER_ENGINE ?= podman
 CONTAINER_ARGS   ?=
 PIP_CERT_FILE    ?=
 
-.PHONY: run test cluster image test-containers setup system-deps test-deps bench clean
+.PHONY: run test soak cluster image test-containers setup system-deps test-deps bench clean
 
 system-deps:
 	@deploy/install-system-deps.sh
@@ -54,6 +54,14 @@ image:
 test-containers: setup test-deps image
 	CLUSTER_TEST_ARGS="--image voxlight:cpu --engine '$(CONTAINER_ENGINE)' \
 	  $(foreach a,$(CONTAINER_ARGS),--run-arg=$(a))" $(PY) -m pytest -q -ra tests/test_cluster.py
+
+# Not part of `make test`: 10 minutes of the load scenario with uploads, TF changes and
+# deletes, then schemathesis with a large example budget (bench/soak.py; RELIABILITY.md)
+SOAK_MINUTES  ?= 10
+SOAK_EXAMPLES ?= 200
+soak: setup
+	@$(PY) -m pip install -qq -e '.[bench]'
+	$(PY) bench/soak.py --minutes $(SOAK_MINUTES) --examples $(SOAK_EXAMPLES)
 
 bench: setup
 	@$(PY) -m pip install -qq -e '.[bench]'
