@@ -119,3 +119,26 @@ def test_a_wrong_method_names_every_allowed_one(app_client):
     r = app_client.request("PUT", "/volumes")
     assert r.status_code == 405 and set(r.headers["allow"].split(", ")) == {"GET", "HEAD", "POST"}
     assert r.json()["detail"] == "method PUT is not allowed here"
+
+
+def test_a_transfer_function_at_the_value_bound_survives_its_window_and_the_render_process():
+    """The bound is on the values a client sends: a window (tf_scale <= 100) of a TF at it
+    reaches beyond it, and a step at it sits just above (the `make soak` run found the first
+    as a 422 for a schema-valid request); both are rebuilt in the render process (pickled)."""
+    import pickle
+
+    from voxlight.transfer import MAX_ABS_VALUE, TransferFunction
+
+    tf = TransferFunction([[-MAX_ABS_VALUE, 0, 0, 0, 0], [0, 1, 1, 1, 0.5], [MAX_ABS_VALUE, 1, 1, 1, 1],
+                           [MAX_ABS_VALUE, 1, 0, 0, 1]])
+    wide = tf.windowed(1e5, 100)
+    assert wide.points[0, 0] < -MAX_ABS_VALUE
+    for t in (tf, wide):
+        again = pickle.loads(pickle.dumps(t))
+        assert again.key == t.key and np.array_equal(again.points, t.points)
+
+
+def test_a_windowed_transfer_function_at_the_bound_renders(app_client):
+    tf = {"points": [[-1e9, 0, 0, 0, 0], [0, 1, 1, 1, 0.5], [1e9, 1, 1, 1, 1]]}
+    r = app_client.post("/volumes/demo/render", json={"width": 16, "height": 16, "tf": tf, "tf_scale": 40})
+    assert r.status_code == 200, r.text

@@ -112,8 +112,9 @@ class TransferFunction:
     __slots__ = ("points", "name", "ambient", "diffuse", "specular", "specular_power", "_key", "_sparse")
 
     def __init__(self, points, *, name: str | None = None, ambient: float = 0.2,
-                 diffuse: float = 0.8, specular: float = 0.2, specular_power: float = 10.0) -> None:
-        pts = _validate_points(points)
+                 diffuse: float = 0.8, specular: float = 0.2, specular_power: float = 10.0,
+                 _max_abs: float | None = None) -> None:
+        pts = _validate_points(points, MAX_ABS_VALUE if _max_abs is None else _max_abs)
         set_ = object.__setattr__
         set_(self, "points", pts)
         if name is not None and not isinstance(name, str):
@@ -244,8 +245,10 @@ class TransferFunction:
         level = self.window()[0]
         pts = self.points.copy()
         pts[:, 0] = level + shift + (pts[:, 0] - level) * scale
+        # a window of a TF at the bound reaches beyond it (tf_scale up to 100): MAX_ABS_VALUE
+        # bounds what a client sends, not what it derives
         return TransferFunction(pts, name=self.name, ambient=self.ambient, diffuse=self.diffuse,
-                                specular=self.specular, specular_power=self.specular_power)
+                                specular=self.specular, specular_power=self.specular_power, _max_abs=math.inf)
 
     # --- exact integrals --------------------------------------------------
     def _cumulative(self, queries: np.ndarray) -> np.ndarray:
@@ -427,11 +430,12 @@ def json_schema() -> dict:
 
 
 def _rebuild(points, name, ambient, diffuse, specular, specular_power) -> "TransferFunction":
+    # validated when first made (a step at the bound sits just above it, a window beyond it)
     return TransferFunction(points, name=name, ambient=ambient, diffuse=diffuse, specular=specular,
-                            specular_power=specular_power)
+                            specular_power=specular_power, _max_abs=math.inf)
 
 
-def _validate_points(points) -> np.ndarray:
+def _validate_points(points, max_abs: float = MAX_ABS_VALUE) -> np.ndarray:
     if isinstance(points, (str, bytes, dict)) or points is None:
         raise TransferFunctionError(
             f"points must be a list of [value, r, g, b, alpha], got {type(points).__name__}")
@@ -468,7 +472,7 @@ def _validate_points(points) -> np.ndarray:
             x = float(item)
             if not math.isfinite(x):
                 raise TransferFunctionError(f"point {i} {_fmt(items)}: {names[j]} is {x} (must be finite)")
-            if j == 0 and abs(x) > MAX_ABS_VALUE:
+            if j == 0 and abs(x) > max_abs:
                 raise TransferFunctionError(f"point {i} {_fmt(items)}: value {x:g} is beyond +-{MAX_ABS_VALUE:g}")
             if j > 0 and not 0.0 <= x <= 1.0:
                 raise TransferFunctionError(f"point {i} {_fmt(items)}: {names[j]} {x:g} is outside 0..1")
