@@ -9,7 +9,7 @@ are released after each frame, never what that frame used.
 You should see: 70 distinct inline TFs rendered by the real renderer with
 `gpu_bytes` within the budget after every frame, the first TF's frame the same
 when it comes back after its textures were evicted, and against the real
-server the process's RSS flat across 40 TF changes.
+server the RSS of the service and its render process flat across 40 TF changes.
 """
 
 from __future__ import annotations
@@ -85,8 +85,10 @@ def test_the_service_process_stays_flat_across_transfer_function_changes(tmp_pat
                 r = c.post("/volumes/demo/render", json={"width": 64, "height": 64, "mode": "global",
                                                          "shadow_size": 64, "tf": tf})
                 assert r.status_code == 200, r.text
-                gpu.append(c.get("/stats").json()["renderer"]["gpu_bytes"])
-                rss.append(_rss_mb(s.proc.pid))
+                renderer = c.get("/stats").json()["renderer"]
+                gpu.append(renderer["gpu_bytes"])
+                # the textures live in the render process (VOXLIGHT_RENDER_PROCESS, the default)
+                rss.append(_rss_mb(s.proc.pid) + _rss_mb(renderer["render_pid"]))
         assert max(gpu) <= budget, gpu
         settled = rss[9]  # after the first frames: programs compiled, first textures made
         assert max(rss[10:]) - settled < 64, (settled, rss)  # flat within 64 MB (before the fix: ~+10 MB a TF)

@@ -22,6 +22,7 @@ code itself.
 
 from __future__ import annotations
 
+import ctypes
 import importlib
 import multiprocessing as mp
 import os
@@ -121,8 +122,27 @@ RENDER_NICENESS = 10
 take every core, and the HTTP side must still answer at once (a 503, /healthz)."""
 
 
+# Large allocations (llvmpipe's textures are malloc'd: the budget's evictions free tens of MB
+# at a time) are given back to the system when freed.  glibc raises its mmap threshold after
+# each such free, so later textures of a few MB came from the heap, and its fragments stayed:
+# 10 min of TF changes at a full budget, +50 MB of RSS and rising with gpu_bytes flat; with a
+# fixed threshold flat (RELIABILITY.md).  MALLOC_MMAP_THRESHOLD_ set by an operator wins.
+MMAP_THRESHOLD_BYTES = 128 << 10
+_M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
+
+
+def _release_large_frees() -> None:
+    if "MALLOC_MMAP_THRESHOLD_" in os.environ:
+        return
+    try:
+        ctypes.CDLL(None).mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)
+    except (OSError, AttributeError):  # not glibc: its own allocator's rules
+        pass
+
+
 def _serve(conn, target: str, config) -> None:
     """The child: make the renderer, then answer calls until `close` or the pipe ends."""
+    _release_large_frees()
     try:
         os.nice(RENDER_NICENESS)
     except OSError:
