@@ -21,8 +21,9 @@ Criteria (the soak fails, exit 1, when one is not met):
   410 for a deleted volume's frame) and no transport error, 503 included;
 * every retried upload answered with its first one's record; the service alive;
 * memory: the mean RSS (service + render process) of the last minute within
-  RSS_MARGIN_MB of the mean of the minute after warm-up, and gpu_bytes never
-  over the budget at a sample;
+  RSS_MARGIN_MB of the mean of the minute after gpu_bytes first reached 90 % of
+  the budget (until then the caches grow by design), and gpu_bytes never over
+  the budget at a sample;
 * latency: camera frame p50 and p95 of the last two minutes within 20 % of
   the first two after warm-up.
 Fuzz: schemathesis `--checks all`, every phase, `--examples` per operation
@@ -241,7 +242,10 @@ def soak(minutes: float, users: int, tmp: Path) -> dict:
     lat_ok = bool(early["n"] and late["n"]) and all(late[k] <= (1 + LATENCY_MARGIN) * early[k]
                                                      for k in ("p50_ms", "p95_ms"))
     total = [(s["t_s"], s["service_rss_mb"] + s["render_rss_mb"]) for s in churn.samples]
-    first = [v for t, v in total if WARMUP_S <= t < WARMUP_S + 60]
+    # the caches grow by design until the budget is (nearly) full: memory is compared from then on
+    filled = next((s["t_s"] for s in churn.samples if s["t_s"] >= WARMUP_S and s["gpu_bytes"] >= 0.9 * BUDGET),
+                  WARMUP_S)
+    first = [v for t, v in total if filled <= t < filled + 60]
     last = [v for t, v in total if t >= seconds - 60]
     rss_first, rss_last = statistics.fmean(first or [0]), statistics.fmean(last or [0])
     gpu_max = max((s["gpu_bytes"] for s in churn.samples), default=0)
@@ -259,7 +263,7 @@ def soak(minutes: float, users: int, tmp: Path) -> dict:
         "errors": errors[:30], "error_count": len(errors), **churn.counts,
         "healthz_under_load": _pct([ms for t, ms in churn.healthz if t >= WARMUP_S]),
         "camera_latency": {"first_two_minutes_after_warmup": early, "last_two_minutes": late},
-        "rss_mb": {"margin_mb": RSS_MARGIN_MB, "minute_after_warmup": round(rss_first, 1),
+        "rss_mb": {"margin_mb": RSS_MARGIN_MB, "budget_filled_at_s": filled, "minute_after_budget_filled": round(rss_first, 1),
                    "last_minute": round(rss_last, 1), "max": round(max((v for _, v in total), default=0), 1),
                    "service_max": max((s["service_rss_mb"] for s in churn.samples), default=0),
                    "render_process_max": max((s["render_rss_mb"] for s in churn.samples), default=0)},
@@ -284,11 +288,13 @@ def fuzz(examples: int, tmp: Path) -> dict:
     finally:
         server.stop()
     summary = run.stdout.split("SUMMARY")[-1]
+    failures = run.stdout.split("FAILURES")[-1].split("WARNINGS")[0] if "FAILURES" in run.stdout else ""
     cases = re.search(r"Test cases:\s*([^\n]+)", summary)
     return {"examples_per_operation": examples, "phases": "examples,fuzzing,stateful", "checks": "all",
             "wall_s": round(time.perf_counter() - t, 1), "exit_code": run.returncode, "service_alive": alive,
             "test_cases": cases.group(1).strip() if cases else None,
             "summary": [line.strip() for line in summary.splitlines() if line.strip()][:40],
+            "failures": [line.rstrip() for line in failures.splitlines() if line.strip()][:80],
             "passed": run.returncode == 0 and alive}
 
 
@@ -298,14 +304,16 @@ def main() -> int:
     ap.add_argument("--users", type=int, default=4)
     ap.add_argument("--examples", type=int, default=200, help="schemathesis examples per operation")
     ap.add_argument("--no-fuzz", action="store_true", help="the load part only")
+    ap.add_argument("--no-load", action="store_true", help="the schemathesis part only")
     args = ap.parse_args()
     result = {"benchmark": "soak", "machine": machine(), "code": code_state(), "load_before": os.getloadavg()}
     with tempfile.TemporaryDirectory(prefix="voxlight-soak-") as d:
-        result["soak"] = soak(args.minutes, args.users, Path(d))
+        if not args.no_load:
+            result["soak"] = soak(args.minutes, args.users, Path(d))
         if not args.no_fuzz:
             result["fuzz"] = fuzz(args.examples, Path(d))
     result["load_after"] = os.getloadavg()
-    result["passed"] = result["soak"]["passed"] and result.get("fuzz", {"passed": True})["passed"]
+    result["passed"] = all(result[part]["passed"] for part in ("soak", "fuzz") if part in result)
     emit(result, "soak")
     return 0 if result["passed"] else 1
 
