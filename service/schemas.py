@@ -27,7 +27,9 @@ class _HTTPFields(BaseModel):
 
     preset: str | None = Field(None, max_length=80,
                                description="transfer function preset (see /presets); default by modality")
-    session: str | None = Field(None, min_length=1, max_length=128, pattern=r"^[\w.:\-]+$",
+    session: str | None = Field(None, min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:\-]+$",
+                                # ASCII spelled out: \w is Unicode in the service's regex engine, ASCII in
+                                # JSON Schema's (ECMA-262), so "é" passed here and broke the document
                                 description="viewer session: a newer frame replaces a waiting one (latest wins)")
     api_key: str | None = Field(None, description="alternative to the Authorization header (for <img>/WebSocket)",
                                 exclude=True)

@@ -111,6 +111,10 @@ def test_the_document_states_errors_and_bounds_as_served(app_client):
                                                           "background": "1e-1,0,0"}).status_code == 422
     assert app_client.post("/volumes/demo/render", json={"width": 16, "height": 16,
                                                          "converge": 0}).status_code == 422
+    # the session's pattern means the same in JSON Schema (ASCII \w) and here
+    assert body["session"]["anyOf"][0]["pattern"] == "^[A-Za-z0-9_.:\\-]+$"
+    assert app_client.get("/volumes/demo/render", params={"width": 16, "height": 16,
+                                                          "session": "caf\u00e9"}).status_code == 422
 
 
 def test_a_wrong_method_names_every_allowed_one(app_client):

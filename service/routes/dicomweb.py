@@ -23,7 +23,7 @@ router = APIRouter(prefix="/dicomweb", tags=["dicomweb"])
 SourceName = Annotated[str, Path(pattern=SOURCE_PATTERN, description="a configured source's name (GET /dicomweb)")]
 Uid = Annotated[str, Path(pattern=UID_PATTERN, max_length=UID_MAX, description="a DICOM UID (digits and dots)")]
 Text = Annotated[str | None, Query(max_length=64, pattern=r"^[^\x00-\x1f]*$")]
-DateQ = Annotated[str | None, Query(max_length=17, pattern=r"^(\d{8})?(-(\d{8})?)?$",
+DateQ = Annotated[str | None, Query(max_length=17, pattern=r"^([0-9]{8})?(-([0-9]{8})?)?$",
                                     description="YYYYMMDD or a range YYYYMMDD-YYYYMMDD")]
 
 _STUDY_FIELDS = ["0020000D", "00080020", "00080030", "00081030", "00080050", "00100010", "00100020",
