@@ -276,11 +276,9 @@ def soak(minutes: float, users: int, tmp: Path) -> dict:
 
 def fuzz(examples: int, tmp: Path) -> dict:
     sys.path.insert(0, str(ROOT / "tests"))
-    from test_openapi import schemathesis  # the suite's run: every check, its config and hooks
+    from test_openapi import FUZZ_SETTINGS, schemathesis  # the suite's run: every check, config, hooks
 
-    # the settings of tests/test_openapi.py's server: the smallest frame limit, a short refinement limit
-    server = ServiceProcess(tmp / "fuzz-data", tmp / "fuzz-server.log", idle_refine="false", max_image_size=512,
-                            max_refine_ms=300, max_upload_bytes=4 << 20).start()
+    server = ServiceProcess(tmp / "fuzz-data", tmp / "fuzz-server.log", **FUZZ_SETTINGS).start()
     t = time.perf_counter()
     try:
         run = schemathesis(server.url, examples=examples, timeout=3600)

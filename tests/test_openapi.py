@@ -29,6 +29,11 @@ from voxlight.volume import Volume
 CONFIG = Path(__file__).with_name("schemathesis.toml")
 HOOKS = Path(__file__).with_name("schemathesis_hooks.py")
 EXAMPLES = int(os.environ.get("VOXLIGHT_SCHEMATHESIS_EXAMPLES", "10"))
+# Each case cheap (also `make soak`'s): the smallest frame limit the service allows, a short
+# refinement limit, and a ray budget that degrades a large frame rather than spending 10 s
+# on it (schemathesis' response time check; 512^2 at 0.25 samples a voxel stays within it)
+FUZZ_SETTINGS = dict(idle_refine="false", max_image_size=512, max_refine_ms=300, max_ray_samples=1e8,
+                     max_upload_bytes=4 << 20)
 
 
 def schemathesis(url: str, *args: str, examples: int = EXAMPLES, phases: str = "examples,fuzzing,stateful",
@@ -45,9 +50,7 @@ def schemathesis(url: str, *args: str, examples: int = EXAMPLES, phases: str = "
 @pytest.fixture(scope="module")
 def fuzzed(tmp_path_factory):
     d = tmp_path_factory.mktemp("openapi")
-    # the smallest frame limit the service allows and a short refinement limit keep each case cheap
-    s = ServiceProcess(d / "data", d / "server.log", idle_refine="false", max_image_size=512,
-                       max_refine_ms=300, max_upload_bytes=4 << 20).start()
+    s = ServiceProcess(d / "data", d / "server.log", **FUZZ_SETTINGS).start()
     yield s
     s.stop()
 
@@ -68,8 +71,7 @@ def test_schemathesis_finds_no_mismatch(fuzzed):
 @pytest.mark.http
 def test_schemathesis_with_an_api_key(tmp_path):
     key = "fuzz-key"
-    s = ServiceProcess(tmp_path / "data", tmp_path / "server.log", idle_refine="false", max_image_size=512,
-                       max_refine_ms=300, api_key=key).start()
+    s = ServiceProcess(tmp_path / "data", tmp_path / "server.log", **FUZZ_SETTINGS, api_key=key).start()
     try:
         # ignored_auth: every protected operation refuses a request without the key
         _assert_clean(schemathesis(s.url, "-H", f"Authorization: Bearer {key}", examples=3,
