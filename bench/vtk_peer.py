@@ -62,7 +62,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import CT_HEAD, ROOT, ct_head, emit, machine  # noqa: E402
 
 from voxlight.camera import FOV_Y_DEG, Camera, direction_from_angles  # noqa: E402
-from voxlight.request import INTERACTIVE_ADAPTIVE_TOLERANCE, IlluminationParams, RenderRequest, Shading  # noqa: E402
+from voxlight.request import IlluminationParams, RenderRequest, Shading  # noqa: E402
 from voxlight.transfer import ALPHA_CLAMP, preset  # noqa: E402
 
 PRESET = "CT-Bone"
@@ -345,10 +345,10 @@ def interleaved(series: dict, frames: int, warmup: int, vox: VoxlightScene | Non
 
 
 CAMERA_MODES = ("diffuse", "lao", "lao_diffuse", "scattering")  # voxlight's camera frames against VTK's shaded ones
-# The same frames with image-space adaptive sampling (gpu/adaptive.py; opt-in for stills, what drag
-# frames use), in the same run: its A/B against the default, every ray cast.
+# The same frames with image-space adaptive sampling (gpu/adaptive.py, opt-in) at 4 levels, in the
+# same run: its A/B against the default, every ray cast.
 ADAPTIVE_MODES = ("diffuse", "lao_diffuse", "scattering")
-ADAPTIVE = {"adaptive_tolerance": INTERACTIVE_ADAPTIVE_TOLERANCE}
+ADAPTIVE = {"adaptive_tolerance": 4}
 
 
 def run(volume, tf, args) -> dict:

@@ -108,7 +108,7 @@ class RaycastPass:
 
     def run(self, vgpu: VolumeGPU, request: RenderRequest, gradient=None, illumination=None,
             composite: str = "dvr", preintegrate: bool = True, baked=None, prelit=None) -> moderngl.Texture:
-        adaptive = request.cast_tolerance > 0
+        adaptive = request.adaptive_tolerance > 0
         prog = self._program(vgpu, request, gradient, illumination, composite, preintegrate, baked, prelit,
                              {"PIXEL_LIST": 1} if adaptive else {})
         w, h = request.width, request.height
@@ -116,7 +116,7 @@ class RaycastPass:
         if adaptive:
             coarse = self._cast_list(prog, adaptive_sampling.coarse_pixels(w, h))
             image, todo = adaptive_sampling.upsample(
-                w, h, adaptive_sampling.coarse_image(w, h, coarse), int(request.cast_tolerance))
+                w, h, adaptive_sampling.coarse_image(w, h, coarse), int(request.adaptive_tolerance))
             adaptive_sampling.fill(image, todo, self._cast_list(prog, todo))
             target.write(np.ascontiguousarray(image[::-1]))  # row 0 of the texture: the top of the view
             return target

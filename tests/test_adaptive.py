@@ -106,12 +106,10 @@ def test_adaptive_ct_head_within_tolerance_of_the_full_frame(renderer, shared_da
     req = RenderRequest(tf=tf, mode="diffuse", width=256, height=256, light_azimuth=-50, light_elevation=35,
                         camera=Camera(azimuth=20, elevation=10, fit="volume"))
     full = renderer.render("adaptive-head", dataclasses.replace(req, adaptive_tolerance=0)).rgba
-    drag = dataclasses.replace(req, interactive=True)
-    fast = renderer.render("adaptive-head", drag).rgba
-    assert req.cast_tolerance == 0, "a still casts every ray by default"
-    assert drag.cast_tolerance > 0, "a drag frame is cast adaptively"
+    assert req.adaptive_tolerance == 0, "every ray is cast by default"
     np.testing.assert_array_equal(renderer.render("adaptive-head", req).rgba, full)
-    expected, cast = expected_adaptive(full[::-1], drag.cast_tolerance)
+    fast = renderer.render("adaptive-head", dataclasses.replace(req, adaptive_tolerance=4)).rgba
+    expected, cast = expected_adaptive(full[::-1], 4)
     assert np.array_equal(fast[::-1], expected)
     assert cast.mean() < 0.5
     assert_images_close("adaptive-ct-head", full, fast, mean_tol=0.3, p99_tol=6)

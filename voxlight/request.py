@@ -128,10 +128,6 @@ class Encoding:
     quality: int = param(90, "JPEG/WebP quality", ge=1, le=100)
 
 
-# The adaptive-sampling tolerance (8-bit levels) of drag frames (RenderRequest.cast_tolerance).
-INTERACTIVE_ADAPTIVE_TOLERANCE = 4
-
-
 @dataclass(frozen=True)
 class RenderRequest:
     tf: object  # voxlight.transfer.TransferFunction (kept loose to avoid an import cycle)
@@ -166,12 +162,11 @@ class RenderRequest:
                                      "may render it at a lower resolution and upsample it to the size asked "
                                      "for, to keep its frame-time target (VOXLIGHT_INTERACTIVE_FRAME_MS); "
                                      "stills (false) are always rendered in full")
-    adaptive_tolerance: int = param(0, "image-space adaptive sampling: cast every other ray in x and y first, "
-                                       "then only where the four around a pixel differ by more than this "
-                                       "many 8-bit levels in a channel, interpolating elsewhere "
-                                       "(gpu/adaptive.py); 0 (the default for stills): every ray cast; "
-                                       "drag frames (interactive) use at least "
-                                       f"{INTERACTIVE_ADAPTIVE_TOLERANCE}", ge=0, le=255)
+    adaptive_tolerance: int = param(0, "image-space adaptive sampling (opt-in): cast every other ray in x and "
+                                       "y first, then only where the four around a pixel differ by more than "
+                                       "this many 8-bit levels in a channel, interpolating elsewhere "
+                                       "(gpu/adaptive.py; it hides features thinner than two pixels); "
+                                       "0: every ray cast", ge=0, le=255)
     time_budget_ms: float | None = None
     """Per-frame refinement budget; None lets each step do its default amount."""
     refine_limit_ms: float | None = None
@@ -181,16 +176,6 @@ class RenderRequest:
     """Refine only a state that has not started yet (its first step: the shadow volume,
     the first LAO directions); one already under way waits.  The service sets this
     for frames that would otherwise hold up a busy queue (service/worker.py)."""
-
-    @property
-    def cast_tolerance(self) -> int:
-        """The adaptive-sampling tolerance this frame is cast with.  A still casts every ray unless
-        asked otherwise: interpolation between coarse rays that agree would hide a feature
-        thinner than two pixels (a fracture line, a small vessel) for a 1.1-1.2x speed-up
-        (BENCHMARKS.md); a drag frame is a preview and takes the speed."""
-        if self.interactive:
-            return max(self.adaptive_tolerance, INTERACTIVE_ADAPTIVE_TOLERANCE)
-        return self.adaptive_tolerance
 
     def __post_init__(self) -> None:
         _mode(self.mode)  # raises ValueError naming the modes
