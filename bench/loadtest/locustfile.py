@@ -43,7 +43,8 @@ Environment: ``LOADTEST_VOLUME`` (volume id, default ``demo``), ``LOADTEST_MODE`
 (default ``lao_diffuse``), ``LOADTEST_PRESETS`` (comma-separated; default
 depends on the volume), ``LOADTEST_SAMPLES`` (a JSONL file: every request's
 name, type, time and status, written when the test stops, for exact
-percentiles), ``LOADTEST_SEED``.
+percentiles), ``LOADTEST_SEED``, ``LOADTEST_FIT`` (``volume``: the framing before issue 9's ``fit=visible``
+default, for comparisons with runs before it).
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ _default_presets = "CT-Bone,CT-Soft-Tissue,CT-Muscle,CT-AAA"
 PRESETS = [p for p in os.environ.get("LOADTEST_PRESETS", _default_presets).split(",") if p]
 SAMPLES_PATH = os.environ.get("LOADTEST_SAMPLES")
 RETRY_AFTER_CAP = float(os.environ.get("LOADTEST_RETRY_AFTER_CAP", "5"))  # 0: retry at once
+FIT = os.environ.get("LOADTEST_FIT")  # what zoom 1 frames (visible / volume); unset: the service's default
 _rng = random.Random(int(os.environ.get("LOADTEST_SEED", "1")))
 _user_ids = itertools.count(1)
 
@@ -149,6 +151,8 @@ class Viewer(HttpUser):
             params.update(quality=70, samples_per_voxel=0.5)
         if kind == "camera":
             params["interactive"] = "true"
+        if FIT:
+            params["fit"] = FIT
         if self.preset:
             params["preset"] = self.preset
         if kind in ("start", "light", "preset"):
