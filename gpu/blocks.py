@@ -66,6 +66,19 @@ def _group_reduce(table: np.ndarray, k: int, pair) -> np.ndarray:
 MAX_EMPTY_RADIUS = 255  # stored as R8UI
 
 
+def dilated(mask: np.ndarray) -> np.ndarray:
+    """A boolean block grid grown by one block in every direction (the 3^3 neighbourhood,
+    separable: one axis at a time)."""
+    grown = np.asarray(mask, bool)
+    for axis in range(3):
+        a = np.moveaxis(grown, axis, 0)
+        b = a.copy()
+        b[1:] |= a[:-1]
+        b[:-1] |= a[1:]
+        grown = np.moveaxis(b, 0, axis)
+    return grown
+
+
 def empty_radius(occupied: np.ndarray) -> np.ndarray:
     """uint8 per block: its Chebyshev distance to the nearest occupied block
     (0 where occupied, capped at 255).  A block at distance r has only empty
@@ -79,13 +92,7 @@ def empty_radius(occupied: np.ndarray) -> np.ndarray:
     for r in range(1, MAX_EMPTY_RADIUS):
         if reached.all():
             break
-        grown = reached  # one more block in every direction (3^3 neighbourhood, separable)
-        for axis in range(3):
-            a = np.moveaxis(grown, axis, 0)
-            b = a.copy()
-            b[1:] |= a[:-1]
-            b[:-1] |= a[1:]
-            grown = np.moveaxis(b, 0, axis)
+        grown = dilated(reached)
         radius[grown & ~reached] = r
         reached = grown
     return radius

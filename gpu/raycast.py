@@ -12,6 +12,7 @@ from ..camera import direction_from_angles
 from ..modes import MODES
 from ..request import RenderRequest, Shading
 from . import adaptive as adaptive_sampling
+from .blocks import dilated
 from .shaderlib import ProgramCache, set_uniform
 from .volume_gpu import VolumeGPU
 
@@ -45,7 +46,7 @@ class GradientPass:
 
     def cover(self, tex: moderngl.Texture3D, vgpu: VolumeGPU, occupied: np.ndarray) -> None:
         """Compute the gradient in the `occupied` skip blocks (bool (z, y, x)) and around them."""
-        missing = _dilated(occupied) & ~tex.extra
+        missing = dilated(occupied) & ~tex.extra
         if not missing.any():
             return
         block = vgpu.skip_blocks.block
@@ -71,20 +72,6 @@ class GradientPass:
 
 
 MAX_WORK_GROUPS = 65535  # per dispatch axis: OpenGL 4.3's guaranteed minimum
-
-
-def _dilated(mask: np.ndarray) -> np.ndarray:
-    """`mask` grown by one entry in each of the 26 directions."""
-    out = mask.copy()
-    for axis in range(3):
-        grown = out.copy()
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[axis], hi[axis] = slice(1, None), slice(None, -1)
-        grown[tuple(lo)] |= out[tuple(hi)]
-        grown[tuple(hi)] |= out[tuple(lo)]
-        out = grown
-    return out
 
 
 class RaycastPass:

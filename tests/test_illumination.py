@@ -267,12 +267,16 @@ def test_shadow_sweep_matches_numpy(env, light):
     assert np.abs(got - brute).mean() < 0.02
 
 
-def test_shadow_sweep_of_a_uniform_medium(env):
-    ctx, programs, make = env
-    sigma = 0.05
+def uniform_medium(make, sigma=0.05):
+    """A box of constant extinction `sigma` (1/mm) at anisotropic spacing: (sigma, tf, volume, field)."""
     tf = tf_sigma([(0, 1, 1, 1, sigma), (1000, 1, 1, 1, sigma)])
     vg = make(np.full((20, 24, 16), 100, np.float32), spacing=(1.0, 1.2, 2.0))
-    field = Field(vg, tf)
+    return sigma, tf, vg, Field(vg, tf)
+
+
+def test_shadow_sweep_of_a_uniform_medium(env):
+    ctx, programs, make = env
+    sigma, tf, vg, field = uniform_medium(make)
     for light in (unit([0.4, -0.3, 0.85]), unit([-0.9, 0.2, 0.1])):
         for dims in ((12, 12, 12), (16, 24, 20)):
             got, _ = dense_shadow(ctx, programs, vg, tf, light, dims, sweep=True)
@@ -286,10 +290,7 @@ def test_shadow_sweep_of_a_uniform_medium(env):
 
 def test_uniform_medium_transmittance_is_exp_sigma_d(env):
     ctx, programs, make = env
-    sigma = 0.05
-    tf = tf_sigma([(0, 1, 1, 1, sigma), (1000, 1, 1, 1, sigma)])
-    vg = make(np.full((20, 24, 16), 100, np.float32), spacing=(1.0, 1.2, 2.0))
-    field = Field(vg, tf)
+    sigma, tf, vg, field = uniform_medium(make)
     light = unit([0.4, -0.3, 0.85])
     dims = (12, 12, 12)
     d = ref.exit_distance(field, grid_points(dims), light)

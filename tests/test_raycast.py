@@ -284,7 +284,7 @@ def test_gradient_is_computed_in_the_blocks_a_tf_shows_and_matches_numpy(rendere
     """The gradient texture is filled block by block as TFs need it: the occupied skip blocks
     and one block around them, never the rest; where it is filled it is gradient.comp's
     central differences (numpy reference)."""
-    from voxlight.gpu.raycast import _dilated
+    from voxlight.gpu.blocks import dilated
     vol = blobs(n=(48, 40, 36), seed=5)
     renderer.add_volume("grad", vol)
     vgpu = renderer.gpu("grad")
@@ -295,7 +295,7 @@ def test_gradient_is_computed_in_the_blocks_a_tf_shows_and_matches_numpy(rendere
         occ = vgpu.tf_textures(dense).occupancy
         assert 0 < occ.sum() < occ.size / 3, "the test TF should show a few blocks only"
         passes.cover(tex, vgpu, occ)
-        np.testing.assert_array_equal(tex.extra, _dilated(occ))
+        np.testing.assert_array_equal(tex.extra, dilated(occ))
         got = np.frombuffer(tex.read(), np.uint8).reshape(vol.data.shape + (4,)) / 255.0
         expected = _numpy_gradient_texels(vol)
         b = vgpu.skip_blocks.block
