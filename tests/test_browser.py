@@ -143,9 +143,12 @@ class Page:
         self.page.wait_for_function(cond, timeout=WAIT_MS)
 
     def pixels(self, n: int = 32) -> list[int]:
-        """The displayed frame drawn into an n x n canvas (RGBA, row 0 at the top)."""
-        return self.page.evaluate("""(n) => {
+        """The displayed frame drawn into an n x n canvas (RGBA, row 0 at the top), once it has
+        been decoded: the viewer labels a frame as it sets the image's source, so a frame that
+        is labelled converged may not be drawable yet (it drew as black)."""
+        return self.page.evaluate("""async (n) => {
             const img = document.getElementById('frame');
+            await img.decode();
             const c = document.createElement('canvas'); c.width = n; c.height = n;
             const g = c.getContext('2d'); g.drawImage(img, 0, 0, n, n);
             return Array.from(g.getImageData(0, 0, n, n).data);
