@@ -94,12 +94,15 @@ class RaycastPass:
         return tex
 
     def run(self, vgpu: VolumeGPU, request: RenderRequest, gradient=None, illumination=None,
-            composite: str = "dvr", preintegrate: bool = True, baked=None, prelit=None) -> moderngl.Texture:
+            composite: str = "dvr", preintegrate: bool = True, baked=None, prelit=None, target=None,
+            rows: tuple[int, int] | None = None) -> moderngl.Texture:
+        """Cast the frame into `target` (default: the kept target of its size); `rows`: only the
+        bands from rows[0] up to rows[1] (an idle pass cast in slices, gpu/renderer.py)."""
         adaptive = request.adaptive_tolerance > 0
         prog = self._program(vgpu, request, gradient, illumination, composite, preintegrate, baked, prelit,
                              {"PIXEL_LIST": 1} if adaptive else {})
         w, h = request.width, request.height
-        target = self.target(w, h)
+        target = self.target(w, h) if target is None else target
         if adaptive:
             coarse = self._cast_list(prog, adaptive_sampling.coarse_pixels(w, h))
             image, todo = adaptive_sampling.upsample(
@@ -109,7 +112,8 @@ class RaycastPass:
             return target
         target.bind_to_image(0, read=False, write=True)
         lx, ly = self.local_size
-        for row in range(0, h, self.band_rows):
+        first, last = rows if rows is not None else (0, h)
+        for row in range(first, min(last, h), self.band_rows):
             set_uniform(prog, "u_first_row", row)
             prog.run(-(-w // lx), -(-min(self.band_rows, h - row) // ly))
             time.sleep(0)
@@ -201,6 +205,7 @@ class RaycastPass:
             "u_occupied_max_tex": tables.occupied_box[1],
             "u_step_mm": step_mm,
             "u_seed": int(request.seed) & 0xFFFFFFFF,
+            "u_pixel_offset": tuple(float(v) for v in request.pixel_offset),
             "u_volume_size": tuple(int(n) for n in vgpu.shape),
             "u_block": int(vgpu.skip_blocks.block),
             "u_background": tuple(float(c) for c in request.background),

@@ -51,6 +51,7 @@ uniform vec3 u_clip_min_tex, u_clip_max_tex;
 uniform vec3 u_occupied_min_tex, u_occupied_max_tex;  // box of the blocks the TF makes visible
 uniform float u_step_mm;
 uniform uint u_seed;
+uniform vec2 u_pixel_offset;          // the ray's place in its pixel, from the centre (averaged passes)
 uniform ivec3 u_volume_size;
 uniform int u_block;
 uniform vec4 u_background;
@@ -171,7 +172,7 @@ void main() {
     ivec2 px = ivec2(gl_GlobalInvocationID.xy) + ivec2(0, u_first_row);
 #endif
     if (px.x >= u_size.x || px.y >= u_size.y) return;
-    vec2 ndc = (vec2(px) + 0.5) / vec2(u_size) * 2.0 - 1.0;
+    vec2 ndc = (vec2(px) + 0.5 + u_pixel_offset) / vec2(u_size) * 2.0 - 1.0;
     vec3 origin, dir;
     if (u_orthographic) {
         origin = u_eye_world + ndc.x * u_half.x * u_right_world + ndc.y * u_half.y * u_up_world;

@@ -152,6 +152,9 @@ class RenderRequest:
                                      ge=0.25, le=8)
     seed: int = param(0, "jitter seed (refinement step N is reproducible)", ge=0, le=2**31 - 1)
     jitter: bool = True
+    pixel_offset: tuple[float, float] = (0.0, 0.0)
+    """Where in each pixel its ray starts, in pixels from the centre (the passes of an averaged
+    frame, gpu/accumulate.py; not a parameter of the front ends)."""
     skip_empty: bool = param(True, "empty-space skipping (off only for comparisons)", cli=("--skip",))
     illumination: IlluminationParams = field(default_factory=IlluminationParams)
     shading: Shading = field(default_factory=Shading)
@@ -188,6 +191,12 @@ class RenderRequest:
 
 @dataclass(frozen=True)
 class RefinementState:
+    """Where a frame's refinement stands, in work units: the illumination state's (one per LAO or
+    in-scattering direction, one for the shadow volume; none for a mode without illumination) and
+    then the averaged passes of the still view (RendererConfig.averaged_frames, gpu/accumulate.py),
+    which start once the illumination has converged.  `total` is fixed by the state's parameters
+    and the averaged frames' count: it never moves while a view refines."""
+
     step: int
     total: int
 
