@@ -19,7 +19,7 @@ from ..modes import shader_constants
 
 GLSL_VERSION = "#version 430 core"
 # Sizes every shader may rely on at compile time (voxlight.gpu.volume_gpu's tables).
-COMMON_DEFINES = {"TF_TABLE_SIZE": 1024, "PREINT_SIZE": 256}
+COMMON_DEFINES = {"TF_TABLE_SIZE": 1024, "PREINT_SIZE": 256, "CUMULATIVE_SIZE": 4096}
 # The shading modes' MODE_<NAME> constants, from the table in voxlight/modes.py.
 MODE_DEFINES = shader_constants()
 _INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$')

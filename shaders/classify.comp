@@ -1,12 +1,37 @@
 // Pre-classification for the illumination passes: the TF's extinction sigma
 // (1/mm) at every voxel, stored R16F (gpu/illumination/passes.sigma_volume).
+//
+// Anti-aliased: the mean of sigma over the values a box of u_filter_mm across the local
+// gradient covers, [t - d, t + d] with d = |grad t| u_filter_mm / 2, from the TF's exact
+// cumulative extinction (TransferFunction.cumulative_extinction_table).  A point
+// classification of an opaque TF is a binary field at the voxels (CT-AAA's ramp spans 22 HU,
+// a hundredth of a millimetre of a bone edge): the passes then saw a sphere as a stack of
+// voxel terraces, and their light had rings wherever the surface ran tangent to a grid plane.
 layout(local_size_x = 4, local_size_y = 4, local_size_z = 4) in;
 #include "volume.glsl"
 layout(r16f, binding = 0) writeonly uniform image3D u_out;
+uniform sampler2D u_cumulative;   // (CUMULATIVE_SIZE, 1) R32F: C(t), the integral of sigma dt
 uniform ivec3 u_size;
+uniform vec3 u_spacing_mm;
+uniform float u_filter_mm;        // 0: point classification
+
+float cumulative(float t) {
+    return texture(u_cumulative, vec2(table_coord(vec2(clamp(t, 0.0, 1.0)), vec2(float(CUMULATIVE_SIZE))).x, 0.5)).r;
+}
+
+float value(ivec3 p) { return texelFetch(u_volume, clamp(p, ivec3(0), u_size - 1), 0).r; }
 
 void main() {
     ivec3 p = ivec3(gl_GlobalInvocationID);
     if (any(greaterThanEqual(p, u_size))) return;
-    imageStore(u_out, p, vec4(tf_lookup(texelFetch(u_volume, p, 0).r).a));
+    float t = value(p);
+    vec3 g = vec3(value(p + ivec3(1, 0, 0)) - value(p - ivec3(1, 0, 0)),
+                  value(p + ivec3(0, 1, 0)) - value(p - ivec3(0, 1, 0)),
+                  value(p + ivec3(0, 0, 1)) - value(p - ivec3(0, 0, 1))) / (2.0 * u_spacing_mm);
+    float d = 0.5 * length(g) * u_filter_mm;
+    float lo = clamp(t - d, 0.0, 1.0), hi = clamp(t + d, 0.0, 1.0);
+    // Below a 16th of a table entry the difference quotient loses precision: the point value.
+    float sigma = hi - lo > 1.0 / (16.0 * float(CUMULATIVE_SIZE)) ? (cumulative(hi) - cumulative(lo)) / (hi - lo)
+                                                                   : tf_lookup(t).a;
+    imageStore(u_out, p, vec4(max(sigma, 0.0)));
 }

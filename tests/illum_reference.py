@@ -18,7 +18,11 @@ import math
 import numpy as np
 
 from voxlight.gpu.illumination.sphere import direction_set, fibonacci_set, henyey_greenstein
+from voxlight.gpu.illumination.passes import default_filter_mm
+from voxlight.gpu.shaderlib import COMMON_DEFINES
 from voxlight.gpu.volume_gpu import TF_TABLE_SIZE
+
+CUMULATIVE_SIZE = COMMON_DEFINES["CUMULATIVE_SIZE"]
 from voxlight.transfer import TransferFunction
 
 
@@ -33,16 +37,37 @@ def tf_sigma(points) -> TransferFunction:
 class Field:
     """What the GPU samples: quantised normalised values, the TF table, the box."""
 
-    def __init__(self, vgpu, tf):
+    def __init__(self, vgpu, tf, filter_mm: float | None = None):
         data = vgpu.volume.data.astype(np.float32)
         norm = (data - vgpu.vmin) * (65535.0 / (vgpu.vmax - vgpu.vmin))
         self.t = (np.clip(np.rint(norm), 0, 65535) / 65535.0).astype(np.float64)
         self.table = np.asarray(tf.lookup_table(vgpu.vmin, vgpu.vmax, TF_TABLE_SIZE), np.float64)
         self.extent = np.asarray(vgpu.extent_mm, np.float64)
         self.step = float(np.min(vgpu.spacing))
-        # The passes sample the TF's extinction pre-classified per voxel, stored
-        # as half floats (gpu/illumination/passes.sigma_volume).
-        self.sigma_voxels = self.tf(self.t)[..., 3].astype(np.float16).astype(np.float64)
+        # The passes sample the TF's extinction pre-classified per voxel, anti-aliased across the
+        # local gradient and stored as half floats (gpu/illumination/passes.sigma_volume).
+        filter_mm = default_filter_mm(vgpu) if filter_mm is None else float(filter_mm)
+        self.sigma_voxels = self.classified(tf, vgpu, filter_mm).astype(np.float16).astype(np.float64)
+
+    def classified(self, tf, vgpu, filter_mm: float) -> np.ndarray:
+        """shaders/classify.comp: the mean of sigma over [t - d, t + d], d = |grad t| filter_mm / 2."""
+        t = self.t
+        pad = np.pad(t, 1, mode="edge")
+        sx, sy, sz = (float(v) for v in vgpu.spacing)
+        gx = (pad[1:-1, 1:-1, 2:] - pad[1:-1, 1:-1, :-2]) / (2 * sx)
+        gy = (pad[1:-1, 2:, 1:-1] - pad[1:-1, :-2, 1:-1]) / (2 * sy)
+        gz = (pad[2:, 1:-1, 1:-1] - pad[:-2, 1:-1, 1:-1]) / (2 * sz)
+        d = 0.5 * np.sqrt(gx * gx + gy * gy + gz * gz) * filter_mm
+        lo, hi = np.clip(t - d, 0.0, 1.0), np.clip(t + d, 0.0, 1.0)
+        n = CUMULATIVE_SIZE
+        table = np.asarray(tf.cumulative_extinction_table(vgpu.vmin, vgpu.vmax, n), np.float64)
+
+        def cumulative(v):
+            return np.interp(v * (n - 1), np.arange(n), table)  # table_coord: entry i at t = i / (n - 1)
+
+        wide = hi - lo > 1.0 / (16.0 * n)
+        mean = (cumulative(hi) - cumulative(lo)) / np.where(wide, hi - lo, 1.0)
+        return np.maximum(np.where(wide, mean, self.tf(t)[..., 3]), 0.0)
 
     def value(self, p: np.ndarray) -> np.ndarray:
         return trilinear(self.t, p)
@@ -91,6 +116,26 @@ def grid_points(dims) -> np.ndarray:
     z, y, x = np.meshgrid((np.arange(nz) + 0.5) / nz, (np.arange(ny) + 0.5) / ny,
                           (np.arange(nx) + 0.5) / nx, indexing="ij")
     return np.stack([x, y, z], axis=-1)
+
+
+def surface_point(field: Field, p: np.ndarray, offset_mm: float) -> np.ndarray:
+    """shaders/include/illum_pass.glsl surface_point: p moved offset_mm along the outward normal
+    of the extinction, weighted by |central difference| / the largest extinction seen."""
+    if offset_mm <= 0:
+        return p
+    h = offset_mm / field.extent
+    sig = []
+    for axis in range(3):
+        e = np.zeros(3)
+        e[axis] = h[axis]
+        sig.append((field.sigma(p + e), field.sigma(p - e)))
+    g = np.stack([a - b for a, b in sig], axis=-1)
+    top = np.max(np.stack([v for pair in sig for v in pair] + [field.sigma(p)], axis=-1), axis=-1)
+    length = np.linalg.norm(g, axis=-1)
+    moves = (length > 1e-6 * top) & (top > 0)
+    weight = np.where(moves, np.minimum(length / np.where(top > 0, top, 1.0), 1.0), 0.0)
+    unit = g / np.where(length > 0, length, 1.0)[..., None]
+    return p - unit * (weight * offset_mm)[..., None] / field.extent
 
 
 def samples(length: float, step: float) -> int:

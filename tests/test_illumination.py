@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import moderngl
 import numpy as np
 import pytest
 
@@ -440,7 +441,7 @@ def test_shadow_refines_from_a_quick_grid_to_the_full_one(env):
     ctx, programs, make = env
     vg = make(blob_volume(32).repeat(4, axis=1).repeat(4, axis=2).repeat(2, axis=0))
     assert tuple(vg.shape) == (128, 128, 64)
-    cache = IlluminationCache(ctx, programs, 1 << 30)
+    cache = IlluminationCache(ctx, programs, 1 << 30, surface_offset_voxels=0.0)  # the sweep alone
     light = unit([0.3, -0.5, 0.8])
     full = capped_shadow_dims(vg.shape, vg.extent_mm, 1.0, cache.config.shadow_max_cells)
     assert full == (128, 128, 64)
@@ -577,14 +578,17 @@ def test_atlas_equals_dense(env):
     occ = vg.blocks.occupancy(TF)
     assert 0 < occ.sum() < occ.size // 2
     assert lay.cells < np.prod(vg.shape)  # smaller than dense
-    dense = dense_lao(ctx, programs, vg, TF, 16, 5.0, offset_mm=cache.lao_offset_voxels * float(np.min(vg.spacing)))
+    surface_mm = cache.config.surface_offset_voxels * float(np.min(vg.spacing))
+    dense = dense_lao(ctx, programs, vg, TF, 16, 5.0, offset_mm=cache.lao_offset_voxels * float(np.min(vg.spacing)),
+                      surface_offset_mm=surface_mm)
     # dense scattering with the cache's own shadow volume
     dl = dense_layout(ctx, vg.shape)
     sc = dl.texture(ctx, 1, "f2")
     sdirs = fibonacci_set(4, pole=light)
     w = ref.henyey_greenstein(sdirs @ light, 0.0)
     buf = passes.direction_table(sdirs, w / w.mean())
-    passes.scatter(programs, vg, TF, dl, sc, st.shadow_texture, buf, 0, 4, 0.0, 4.0, 5.0, 1.0)
+    passes.scatter(programs, vg, TF, dl, sc, st.shadow_texture, buf, 0, 4, 0.0, 4.0, 5.0, 1.0,
+                   surface_offset_mm=surface_mm)
     dense_sc = passes.read_field(sc)
     for o in (dl, sc):
         o.release()
@@ -895,3 +899,31 @@ def test_cache_reuse_light_change_tf_change_and_eviction(env):
     for c_ in (cache, small, tiny):
         c_.drop_volume(vg)
         assert c_.nbytes == 0
+
+
+def test_shadow_surface_resamples_at_the_surface_point(env):
+    """passes.shadow_surface against numpy: the shadow volume read at each cell's surface_point
+    (moved outward along the extinction's normal), so a lit opaque face reads the light in front
+    of it, not its own attenuation."""
+    ctx, programs, make = env
+    vg = make(blob_volume(24), spacing=(1.0, 0.8, 1.5))
+    dims = tuple(int(d) for d in vg.shape)
+    lay = dense_layout(ctx, dims)
+    nx, ny, nz = dims
+    # a smooth known field: T = x + 2 y + 3 z (texture coordinates) / 6
+    pts = ref.grid_points(dims)
+    field_t = ((pts[..., 0] + 2 * pts[..., 1] + 3 * pts[..., 2]) / 6.0).astype(np.float16)
+    src = ctx.texture3d((nx, ny, nz), 1, np.ascontiguousarray(field_t).tobytes(), dtype="f2")
+    src.filter = (moderngl.LINEAR, moderngl.LINEAR)
+    src.repeat_x = src.repeat_y = src.repeat_z = False
+    out = passes.shadow_surface(programs, vg, TF, lay, src, 2.0)
+    got = passes.read_field(out)
+    moved = ref.surface_point(ref.Field(vg, TF), pts, 2.0)
+    want = np.clip(ref.trilinear(field_t.astype(np.float64), moved), 0, 1)
+    err = np.abs(got - want)
+    # (the GPU's trilinear weights are coarser than numpy's: a few cells where the weight is
+    # steep move a little differently)
+    assert np.percentile(err, 99) < 2e-3 and err.max() < 0.02, (np.percentile(err, 99), err.max())
+    assert np.abs(moved - pts).max() > 0.5 / max(dims)  # the surface points did move
+    for o in (out, src, lay):
+        o.release()

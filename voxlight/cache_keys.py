@@ -65,6 +65,8 @@ class LAOKey(CacheKey):
     emission_threshold: float  # 0 without emission
     step_mm: float
     offset_mm: float
+    surface_offset_mm: float = 0.0
+    classify_filter_mm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -74,6 +76,8 @@ class ShadowKey(CacheKey):
     segment_mm: float
     light: tuple[float, float, float] = field(metadata={"decimals": LIGHT_DECIMALS})
     step_mm: float
+    surface_offset_mm: float = 0.0
+    classify_filter_mm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -83,6 +87,7 @@ class ScatterKey(CacheKey):
     radius_mm: float
     step_mm: float
     shadow: ShadowKey
+    surface_offset_mm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -119,6 +124,18 @@ class IlluminationConfig:
     """How the shadow volume is built: "sweep" (one fetch of the slice before and the
     extinction along one slice's path per cell, so the grid can have the volume's resolution)
     or "piecewise" (Hernell et al.'s local piecewise integration; gpu/illumination/passes.py)."""
+    surface_offset_voxels: float = 3.0
+    """The illumination is stored as seen from this far (voxels of the finest spacing) outside
+    the surface a point lies in: the passes evaluate LAO and in-scattering, and the shadow
+    volume is resampled, at the point moved along the outward normal of the extinction
+    (shaders/include/illum_pass.glsl surface_point), as shadow-mapping renderers bias their
+    lookups.  Inside an opaque surface the light falls from lit to dark within a cell; a sample
+    of the ray caster there read a value that depended on how deep it landed (grain, moire rings)
+    and a lit surface shadowed itself.  0: no offset."""
+    classify_filter_voxels: float = 1.5
+    """The passes' extinction is the TF's mean over the values a box of this many voxels across
+    the local gradient covers (shaders/classify.comp): a point classification of an opaque TF is
+    a binary voxel field, and the light computed from it had the voxel terraces in it."""
     shadow_max_cells: int = 1 << 23
     """Shadow grids are capped at this many cells (the CT head's 7.4 M voxels fit at full
     resolution; a 512^3 volume gets a 203^3 grid: 16 MB, about 0.3 s to sweep on llvmpipe)."""
@@ -179,6 +196,8 @@ class StatePlan:
     offset_mm: float
     segment_mm: float
     light: np.ndarray = field(compare=False)  # unit vector towards the light
+    surface_offset_mm: float = 0.0
+    classify_filter_mm: float = 0.0
 
     @property
     def parts(self) -> tuple[CacheKey, ...]:
@@ -204,6 +223,8 @@ def plan_state(volume_key: Hashable, volume, tf_key: str, params, light_dir, nee
     light = light / np.linalg.norm(light)
     extent = np.asarray(volume.extent_mm, np.float64)
     segment = float(params.segment_length_mm or default_segment_mm(extent, step))
+    surface = float(config.surface_offset_voxels) * spacing
+    filt = float(config.classify_filter_voxels) * spacing
     v, tf = volume_key, tf_key
     layout = lao = shadow = scatter = None
     if needs & {"lao", "scatter"}:
@@ -212,10 +233,12 @@ def plan_state(volume_key: Hashable, volume, tf_key: str, params, light_dir, nee
         emission = bool(params.emission)
         lao = LAOKey(v, tf, int(params.lao_directions), radius, emission,
                      float(params.emission_strength) if emission else 0.0, config.lao_contribution,
-                     float(config.emission_threshold) if emission else 0.0, step, offset)
+                     float(config.emission_threshold) if emission else 0.0, step, offset, surface, filt)
     if needs & {"shadow", "scatter"}:
         dims = capped_shadow_dims(volume.shape, extent, params.shadow_size, config.shadow_max_cells)
-        shadow = ShadowKey(v, tf, dims, config.shadow_method, segment, tuple(float(c) for c in light), step)
+        shadow = ShadowKey(v, tf, dims, config.shadow_method, segment, tuple(float(c) for c in light), step,
+                           surface, filt)
     if "scatter" in needs:
-        scatter = ScatterKey(v, tf, int(params.scatter_directions), float(params.anisotropy), radius, step, shadow)
-    return StatePlan(layout, lao, shadow, scatter, step, radius, offset, segment, light)
+        scatter = ScatterKey(v, tf, int(params.scatter_directions), float(params.anisotropy), radius, step, shadow,
+                             surface)
+    return StatePlan(layout, lao, shadow, scatter, step, radius, offset, segment, light, surface, filt)

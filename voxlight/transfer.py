@@ -296,6 +296,17 @@ class TransferFunction:
             out[pos, :3] = np.clip(mean[pos, :3] / sig[pos, None], 0.0, 1.0)
         return out.astype(np.float32)
 
+    def cumulative_extinction_table(self, vmin: float, vmax: float, n: int = 4096) -> np.ndarray:
+        """(n,) float32: C(t_i) = integral of sigma over the normalised value t from 0 to t_i =
+        i/(n-1), exact (sigma in 1/mm; t = (v - vmin) / (vmax - vmin)).  (C(b) - C(a)) / (b - a)
+        is the mean extinction over a value interval: the anti-aliased classification of the
+        illumination passes (shaders/classify.comp)."""
+        vmin, vmax, n = _check_range(vmin, vmax, n)
+        v = table_values(vmin, vmax, n)
+        if n == 1 or vmax == vmin:
+            return np.zeros(n, np.float32)
+        return (self._cumulative(v)[:, 3] / (vmax - vmin)).astype(np.float32)
+
     def preintegration_table(self, vmin: float, vmax: float, n: int = 256) -> np.ndarray:
         """(n, n, 4) float32; entry [back, front] = segment averages of
         (sigma r, sigma g, sigma b, sigma); the diagonal holds point values."""

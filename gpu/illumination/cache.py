@@ -64,6 +64,11 @@ class _Entry:
         self._objects.append(obj)
         return obj
 
+    def replace_own(self, old, new) -> None:
+        """`new` takes owned `old`'s place; `old` is released."""
+        self._objects[self._objects.index(old)] = new
+        old.release()
+
     @property
     def nbytes(self) -> int:
         n = 0
@@ -283,7 +288,8 @@ class IlluminationCache:
         e.params = dict(radius_mm=plan.radius_mm, step_mm=plan.step_mm, offset_mm=plan.offset_mm,
                         uniform_contribution=key.contribution == "uniform",
                         emission=bool(params.emission), emission_strength=float(params.emission_strength),
-                        emission_threshold=float(self.config.emission_threshold))
+                        emission_threshold=float(self.config.emission_threshold),
+                        filter_mm=plan.classify_filter_mm, surface_offset_mm=plan.surface_offset_mm)
         passes.fill(self.programs, e.layout, e.tex, 1.0, fmt)
         return e
 
@@ -292,6 +298,7 @@ class IlluminationCache:
         e.grid = e.own(dense_layout(self.ctx, key.dims))
         e.tex = e.own(e.grid.texture(self.ctx, 1, "f2"))
         e.light, e.segment_mm, e.step_mm, e.dims = plan.light.copy(), plan.segment_mm, plan.step_mm, key.dims
+        e.filter_mm, e.surface_offset_mm = plan.classify_filter_mm, plan.surface_offset_mm
         return e
 
     def _new_scatter(self, key: ScatterKey, layout_e, shadow_e, params, plan: StatePlan):
@@ -307,6 +314,7 @@ class IlluminationCache:
         e.tex = e.own(e.layout.texture(self.ctx, 1, "f2"))
         e.dirs = passes.direction_table(dirs, w)
         e.radius_mm, e.step_mm = plan.radius_mm, plan.step_mm
+        e.filter_mm, e.surface_offset_mm = plan.classify_filter_mm, plan.surface_offset_mm
         passes.fill(self.programs, e.layout, e.tex, 0.0)
         return e
 
@@ -410,7 +418,8 @@ class IlluminationState:
             t0 = time.perf_counter()
             n = min(sc.per_step, sc.total_dirs - sc.done)
             passes.scatter(self.cache.programs, self.vgpu, self.tf, sc.layout, sc.tex, sc.shadow.lookup()[0], sc.dirs,
-                           sc.done, n, sc.cum[sc.done], sc.cum[sc.done + n], sc.radius_mm, sc.step_mm)
+                           sc.done, n, sc.cum[sc.done], sc.cum[sc.done + n], sc.radius_mm, sc.step_mm,
+                           filter_mm=sc.filter_mm, surface_offset_mm=sc.surface_offset_mm)
             ctx.finish()
             ms = (time.perf_counter() - t0) * 1e3
             sc.done += n
@@ -437,7 +446,8 @@ class IlluminationState:
         if sh.sweep is None:
             quick_dims = cache.quick_shadow_dims(self.vgpu, sh.dims)
             if budget_ms is None or quick_dims is None:  # the whole grid now
-                passes.shadow_sweep(progs, self.vgpu, self.tf, sh.grid, sh.tex, sh.light, sh.step_mm)
+                passes.shadow_sweep(progs, self.vgpu, self.tf, sh.grid, sh.tex, sh.light, sh.step_mm, sh.filter_mm)
+                sh.tex = self._surface_shadow(sh, sh.grid, sh.tex)
                 ctx.finish()
                 sh.built = True
                 sh.build_ms = {"shadow_sweep": (time.perf_counter() - t0) * 1e3}
@@ -446,10 +456,12 @@ class IlluminationState:
             # A coarse grid first (a few ms): frames right after a light change stay quick.
             grid = sh.own(dense_layout(ctx, quick_dims))
             tex = sh.own(grid.texture(ctx, 1, "f2"))
-            passes.shadow_sweep(progs, self.vgpu, self.tf, grid, tex, sh.light, sh.step_mm)
+            passes.shadow_sweep(progs, self.vgpu, self.tf, grid, tex, sh.light, sh.step_mm, sh.filter_mm)
+            tex = self._surface_shadow(sh, grid, tex)
             ctx.finish()
             sh.quick = (grid, tex)
-            sh.sweep = passes.ShadowSweep(progs, self.vgpu, self.tf, sh.grid, sh.tex, sh.light, sh.step_mm)
+            sh.sweep = passes.ShadowSweep(progs, self.vgpu, self.tf, sh.grid, sh.tex, sh.light, sh.step_mm,
+                                          sh.filter_mm)
             ms = (time.perf_counter() - t0) * 1e3
             # the full grid's slices cost about what its cells cost at the quick grid's rate
             sh.ms_per_slice = ms * sh.sweep.items / float(np.prod(quick_dims))
@@ -464,8 +476,19 @@ class IlluminationState:
         sh.build_ms["shadow_sweep"] = sh.build_ms.get("shadow_sweep", 0.0) + ms
         timings["shadow_sweep"] = ms
         if sh.sweep.done:
+            sh.tex = self._surface_shadow(sh, sh.grid, sh.tex)
+            ctx.finish()
             sh.built = True
             sh.drop_progress()
+
+    def _surface_shadow(self, sh: _ShadowEntry, grid: Layout, tex):
+        """`tex` (owned by sh) resampled at each cell's surface point (passes.shadow_surface);
+        the new texture takes the old one's place among sh's objects."""
+        out = passes.shadow_surface(self.cache.programs, self.vgpu, self.tf, grid, tex, sh.surface_offset_mm,
+                                    sh.filter_mm)
+        if out is not tex:
+            sh.replace_own(tex, out)
+        return out
 
     def _build_piecewise(self, timings) -> None:
         sh = self._shadow
@@ -474,7 +497,7 @@ class IlluminationState:
         try:
             t0 = time.perf_counter()
             passes.shadow_segments(progs, self.vgpu, self.tf, sh.grid, seg_tex, sh.light, sh.segment_mm,
-                                   sh.step_mm)
+                                   sh.step_mm, sh.filter_mm)
             ctx.finish()
             t1 = time.perf_counter()
             passes.shadow_composite(progs, self.vgpu, sh.grid, seg_tex, sh.tex, sh.light, sh.segment_mm)
@@ -482,6 +505,7 @@ class IlluminationState:
             t2 = time.perf_counter()
         finally:
             seg_tex.release()
+        sh.tex = self._surface_shadow(sh, sh.grid, sh.tex)
         sh.built = True
         sh.build_ms = {"shadow_local": (t1 - t0) * 1e3, "shadow_global": (t2 - t1) * 1e3}
         timings.update(sh.build_ms)

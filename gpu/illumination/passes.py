@@ -59,7 +59,7 @@ import moderngl
 import numpy as np
 
 from ...cache_keys import IlluminationConfig
-from ..shaderlib import ProgramCache, set_uniform
+from ..shaderlib import COMMON_DEFINES, ProgramCache, set_uniform
 from .layout import CHUNK, MAX_DISPATCH, Layout
 
 EMIT_THRESHOLD = IlluminationConfig().emission_threshold
@@ -132,35 +132,55 @@ def fill_aprons(programs: ProgramCache, layout: Layout, tex, fmt: str = "r16f") 
     dispatch(prog, layout, "apron")
 
 
-def sigma_volume(programs: ProgramCache, vgpu, tf) -> moderngl.Texture3D:
+def default_filter_mm(vgpu) -> float:
+    """IlluminationConfig's anti-aliasing box of the pre-classification, in mm of this volume."""
+    return IlluminationConfig().classify_filter_voxels * float(min(vgpu.spacing))
+
+
+def sigma_volume(programs: ProgramCache, vgpu, tf, filter_mm: float | None = None) -> moderngl.Texture3D:
     """The TF's extinction at every voxel (R16F, linear filtering), built once per TF.
 
     The illumination passes sample this pre-classified volume: one texture
     fetch a sample instead of the value fetch plus the TF lookup.  (The ray
-    caster keeps post-classification and pre-integration for the picture.)"""
+    caster keeps post-classification and pre-integration for the picture.)
+    Anti-aliased across the local gradient over a box of `filter_mm` (IlluminationConfig
+    classify_filter_voxels; 0: each voxel's value classified alone)."""
+    width = default_filter_mm(vgpu) if filter_mm is None else float(filter_mm)
+
     def build():
+        n = COMMON_DEFINES["CUMULATIVE_SIZE"]
+        table = np.ascontiguousarray(tf.cumulative_extinction_table(vgpu.vmin, vgpu.vmax, n), np.float32)
+        cumulative = programs.ctx.texture((n, 1), 1, table.tobytes(), dtype="f4")
+        cumulative.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        cumulative.repeat_x = cumulative.repeat_y = False
         tex = programs.ctx.texture3d(vgpu.shape, 1, dtype="f2")
         tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
         tex.repeat_x = tex.repeat_y = tex.repeat_z = False
         prog = programs.compute("classify.comp")
         vgpu.texture.use(0)
         vgpu.tf_textures(tf)[0].use(1)
+        cumulative.use(2)
         set_uniform(prog, "u_volume", 0)
         set_uniform(prog, "u_tf", 1)
+        set_uniform(prog, "u_cumulative", 2)
         set_uniform(prog, "u_size", tuple(int(n) for n in vgpu.shape))
+        set_uniform(prog, "u_spacing_mm", tuple(float(s) for s in vgpu.spacing))
+        set_uniform(prog, "u_filter_mm", width)
         tex.bind_to_image(0, read=False, write=True)
         nx, ny, nz = vgpu.shape
         prog.run(-(-nx // 4), -(-ny // 4), -(-nz // 4))
         programs.ctx.memory_barrier()
+        cumulative.release()
         return tex
-    return vgpu.derived(tf.key, "sigma", build)
+    return vgpu.derived(tf.key, f"sigma:{width:.6g}", build)
 
 
 SIGMA_UNIT = 7  # clear of the units the passes bind their own inputs to
 
 
-def _bind_volume(prog, vgpu, tf, programs: ProgramCache, unit: int = 0) -> None:
-    sigma = sigma_volume(programs, vgpu, tf)  # (may build it, using units 0 and 1)
+def _bind_volume(prog, vgpu, tf, programs: ProgramCache, unit: int = 0, filter_mm: float | None = None,
+                 surface_offset_mm: float = 0.0) -> None:
+    sigma = sigma_volume(programs, vgpu, tf, filter_mm)  # (may build it, using units 0 to 2)
     lut = vgpu.tf_textures(tf)[0]
     vgpu.texture.use(unit)
     lut.use(unit + 1)
@@ -169,6 +189,7 @@ def _bind_volume(prog, vgpu, tf, programs: ProgramCache, unit: int = 0) -> None:
     set_uniform(prog, "u_tf", unit + 1)
     set_uniform(prog, "u_sigma", SIGMA_UNIT)
     set_uniform(prog, "u_extent_mm", tuple(float(v) for v in vgpu.extent_mm))
+    set_uniform(prog, "u_surface_offset_mm", float(surface_offset_mm))
 
 
 def ray_samples(length_mm: float, step_mm: float) -> int:
@@ -216,9 +237,11 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs: np.ndar
         first: int, count: int, radius_mm: float, step_mm: float, *, offset_mm: float = 0.0,
         uniform_contribution: bool = False,
         emission: bool = False, emission_strength: float = 1.0,
-        emission_threshold: float = EMIT_THRESHOLD, aprons: bool = True) -> None:
+        emission_threshold: float = EMIT_THRESHOLD, aprons: bool = True, filter_mm: float | None = None,
+        surface_offset_mm: float = 0.0) -> None:
     """Fold directions [first, first + count) into the running LAO average at the layout's
-    interior cells, then (aprons) copy the atlas aprons from them."""
+    interior cells (each evaluated at its surface_point), then (aprons) copy the atlas aprons
+    from them."""
     fmt = lao_format(emission)[2]
     defines = {"LAO_FORMAT": fmt}
     if emission:
@@ -226,7 +249,7 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs: np.ndar
     if uniform_contribution:
         defines["LAO_UNIFORM"] = 1
     prog = programs.compute("lao.comp", defines)
-    _bind_volume(prog, vgpu, tf, programs)
+    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm)
     out_tex.bind_to_image(0, read=True, write=True)
     set_uniform(prog, "u_radius_mm", float(radius_mm))
     set_uniform(prog, "u_offset_mm", float(offset_mm))
@@ -240,9 +263,9 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs: np.ndar
 
 
 def shadow_segments(programs: ProgramCache, vgpu, tf, grid: Layout, seg_tex, light: np.ndarray,
-                    segment_mm: float, step_mm: float) -> None:
+                    segment_mm: float, step_mm: float, filter_mm: float | None = None) -> None:
     prog = programs.compute("shadow_local.comp")
-    _bind_volume(prog, vgpu, tf, programs)
+    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm)
     seg_tex.bind_to_image(0, read=False, write=True)
     set_uniform(prog, "u_light", tuple(float(v) for v in light))
     set_uniform(prog, "u_seg_mm", float(segment_mm))
@@ -289,8 +312,9 @@ class ShadowSweep:
     slices (all of them by default); `release()` frees the two slice textures it works with."""
 
     def __init__(self, programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, light: np.ndarray,
-                 step_mm: float):
+                 step_mm: float, filter_mm: float | None = None):
         self.programs, self.vgpu, self.tf, self.tex = programs, vgpu, tf, shadow_tex
+        self.filter_mm = filter_mm
         self.light = np.asarray(light, np.float64)
         self.dims = tuple(int(d) for d in grid.dims)
         self.axis, self.slice_mm = sweep_axis(self.dims, vgpu.extent_mm, self.light)
@@ -331,7 +355,7 @@ class ShadowSweep:
             return 0
         ctx = self.programs.ctx
         prog = self.programs.compute("shadow_sweep.comp")
-        _bind_volume(prog, self.vgpu, self.tf, self.programs)
+        _bind_volume(prog, self.vgpu, self.tf, self.programs, filter_mm=self.filter_mm)
         self.tex.bind_to_image(0, read=False, write=True)
         set_uniform(prog, "u_prev", 2)
         set_uniform(prog, "u_dims", self.dims)
@@ -363,9 +387,9 @@ class ShadowSweep:
 
 
 def shadow_sweep(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, light: np.ndarray,
-                 step_mm: float) -> None:
+                 step_mm: float, filter_mm: float | None = None) -> None:
     """The whole shadow volume by a slice sweep (ShadowSweep) in one go."""
-    sweep = ShadowSweep(programs, vgpu, tf, grid, shadow_tex, light, step_mm)
+    sweep = ShadowSweep(programs, vgpu, tf, grid, shadow_tex, light, step_mm, filter_mm)
     try:
         sweep.run()
     finally:
@@ -373,9 +397,9 @@ def shadow_sweep(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, lig
 
 
 def shadow_brute(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, light: np.ndarray,
-                 step_mm: float) -> None:
+                 step_mm: float, filter_mm: float | None = None) -> None:
     prog = programs.compute("shadow_brute.comp")
-    _bind_volume(prog, vgpu, tf, programs)
+    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm)
     shadow_tex.bind_to_image(0, read=False, write=True)
     set_uniform(prog, "u_light", tuple(float(v) for v in light))
     set_uniform(prog, "u_step_mm", float(step_mm))
@@ -384,11 +408,12 @@ def shadow_brute(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, lig
 
 def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_tex, dirs: np.ndarray,
             first: int, count: int, w_prev: float, w_total: float, radius_mm: float, step_mm: float,
-            aprons: bool = True) -> None:
-    """Fold directions [first, first + count) into the weighted running average; w_prev is the
-    weight already in out_tex, w_total = w_prev + the weights of these directions."""
+            aprons: bool = True, filter_mm: float | None = None, surface_offset_mm: float = 0.0) -> None:
+    """Fold directions [first, first + count) into the weighted running average (each cell
+    evaluated at its surface_point); w_prev is the weight already in out_tex, w_total = w_prev +
+    the weights of these directions."""
     prog = programs.compute("scatter.comp")
-    _bind_volume(prog, vgpu, tf, programs)
+    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm)
     shadow_tex.use(2)
     set_uniform(prog, "u_shadow", 2)
     out_tex.bind_to_image(0, read=True, write=True)
@@ -405,6 +430,23 @@ def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_te
         done = end
     if aprons:
         fill_aprons(programs, layout, out_tex)
+
+
+def shadow_surface(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, surface_offset_mm: float,
+                   filter_mm: float | None = None):
+    """The shadow volume resampled at every cell's surface_point (shaders/shadow_surface.comp):
+    a new texture like `shadow_tex` (the caller releases the old one); `shadow_tex` itself when
+    the offset is 0."""
+    if surface_offset_mm <= 0.0:
+        return shadow_tex
+    out = grid.texture(programs.ctx, 1, "f2")
+    prog = programs.compute("shadow_surface.comp")
+    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm)
+    shadow_tex.use(2)
+    set_uniform(prog, "u_shadow_in", 2)
+    out.bind_to_image(0, read=False, write=True)
+    dispatch(prog, grid)
+    return out
 
 
 def read_field(tex, components: int | None = None) -> np.ndarray:
