@@ -78,7 +78,9 @@ _TABLE = (
     Mode("scattering", 5, frozenset({"lao", "shadow", "scatter"}), "scattering",
          "shadows, first-order scattering (Henyey-Greenstein) and LAO-weighted ambient light",
          combined=True, prelit=True,
-         unoccluded_light=lambda s: s.light_intensity + s.scattering + s.ambient * s.lao_gain),
+         unoccluded_light=lambda s: ((s.light_intensity + s.scattering + s.ambient * s.lao_gain)
+                                     * (s.ambient + s.light_intensity)
+                                     / max(s.ambient + s.light_intensity + s.scattering, 1e-6))),
 )
 
 MODES: dict[str, Mode] = {m.name: m for m in _TABLE}

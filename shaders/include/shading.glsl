@@ -26,10 +26,15 @@ vec3 mode_light(vec3 lao, float shadow, float scatter) {
 #elif SHADING_MODE == MODE_GLOBAL
     return vec3(u_ambient) + vec3(u_light_intensity * shadow);
 #elif SHADING_MODE == MODE_SCATTERING
+    // Scaled by (ambient + light) / (ambient + light + scattering): unoccluded, a surface gets
+    // global's light, and `scattering` sets the share of in-scattered light, not the exposure.
+    // (Unscaled, a lit opaque surface got about twice diffuse's light and turned white, once it
+    // no longer shadowed itself; voxlight/modes.py's unoccluded_light is the same sum.)
     vec3 light = vec3(u_ambient);
     light *= u_lao_gain * lao;
     light += vec3(u_scattering * scatter);
-    return light + vec3(u_light_intensity * shadow);
+    light += vec3(u_light_intensity * shadow);
+    return light * ((u_ambient + u_light_intensity) / max(u_ambient + u_light_intensity + u_scattering, 1e-6));
 #else
     return vec3(1.0);
 #endif
