@@ -10,11 +10,14 @@ Access (when `VOXLIGHT_API_KEY` is set; without it every route is open):
   2. the session cookie `voxlight_session` that `POST /session` sets after
      checking the key once: HttpOnly (page scripts never see it), SameSite=Strict,
      with a lifetime (`VOXLIGHT_SESSION_LIFETIME_S`).  The value is the expiry
-     time signed with a key derived from the API key, so every replica accepts it
-     and changing the API key ends all sessions.  A request authenticated by the
-     cookie that could change something (not GET/HEAD/OPTIONS), and every
-     WebSocket, must come from the service's own origin (or a CORS origin):
-     another site cannot use a signed-in browser;
+     time and a random session id, signed with a key derived from the API key, so
+     every replica accepts it and changing the API key ends all sessions; signing
+     out (`DELETE /session`) revokes that id on every replica (a marker in the
+     shared data directory).  A malformed value is no session (401).  A request
+     authenticated by the cookie that could change something (not
+     GET/HEAD/OPTIONS), and every WebSocket, must come from the service's own
+     origin, scheme, host and port alike (or a CORS origin): another site, or
+     another port of this host, cannot use a signed-in browser;
   3. `?api_key=<key>` in the URL, for scripts that cannot send headers
      (`<img src=".../stream?...">`).  The viewer never puts the key in a URL
      (the access log masks it anyway).
@@ -24,6 +27,9 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import os
+import re
+import secrets
 import time
 from urllib.parse import urlsplit
 
@@ -77,25 +83,66 @@ def key_matches(given: str | None, settings: Settings) -> bool:
                                                                                 settings.api_key.encode())
 
 
-def _session_mac(key: str, expires: int) -> str:
+# expiry . session id . MAC, all ASCII: anything else (5000 digits, a non-ASCII stamp) is no session
+_TOKEN_RE = re.compile(r"^([0-9]{1,12})\.([0-9a-f]{32})\.([0-9a-f]{64})$")
+REVOKED_SESSIONS_DIR = ".revoked-sessions"
+"""data_dir/.revoked-sessions/<session id>: signed out (DELETE /session) before its expiry; the
+replicas share the data directory, so every one refuses the cookie from then on."""
+
+
+def _session_mac(key: str, expires: int, session_id: str) -> str:
     signing = hmac.new(key.encode(), b"voxlight session", hashlib.sha256).digest()
-    return hmac.new(signing, str(expires).encode(), hashlib.sha256).hexdigest()
+    return hmac.new(signing, f"{expires}.{session_id}".encode(), hashlib.sha256).hexdigest()
 
 
 def session_token(settings: Settings, now: float | None = None) -> tuple[str, int]:
     """A new session cookie value and its expiry (Unix seconds)."""
     expires = int((time.time() if now is None else now) + settings.session_lifetime_s)
-    return f"{expires}.{_session_mac(settings.api_key or '', expires)}", expires
+    session_id = secrets.token_hex(16)
+    return f"{expires}.{session_id}.{_session_mac(settings.api_key or '', expires, session_id)}", expires
+
+
+def _valid_session(token: str | None, settings: Settings) -> tuple[int, str] | None:
+    """(expiry, session id) of a well-formed, correctly signed, unexpired cookie value, else None."""
+    m = _TOKEN_RE.match(token or "")
+    if m is None or not settings.api_key:
+        return None
+    expires, session_id, mac = int(m.group(1)), m.group(2), m.group(3)
+    if expires <= time.time() or not hmac.compare_digest(mac, _session_mac(settings.api_key, expires, session_id)):
+        return None
+    return expires, session_id
+
+
+def _revoked_marker(settings: Settings, session_id: str):
+    return settings.data_dir / REVOKED_SESSIONS_DIR / session_id
 
 
 def session_expiry(token: str | None, settings: Settings) -> int | None:
-    """The expiry of a valid, unexpired session cookie value, else None."""
-    if not token or not settings.api_key or "." not in token:
+    """The expiry of a valid, unexpired session cookie value that was not signed out, else None."""
+    valid = _valid_session(token, settings)
+    if valid is None or _revoked_marker(settings, valid[1]).exists():
         return None
-    stamp, mac = token.split(".", 1)
-    if not stamp.isdigit() or int(stamp) <= time.time():
-        return None
-    return int(stamp) if hmac.compare_digest(mac, _session_mac(settings.api_key, int(stamp))) else None
+    return valid[0]
+
+
+def revoke_session(token: str | None, settings: Settings) -> None:
+    """Sign a session out on every replica (a marker in the shared data directory, kept until the
+    cookie would have expired anyway; sign-outs remove the expired ones)."""
+    valid = _valid_session(token, settings)
+    if valid is None:
+        return
+    folder = settings.data_dir / REVOKED_SESSIONS_DIR
+    folder.mkdir(parents=True, exist_ok=True)
+    marker = folder / valid[1]
+    marker.write_text(str(valid[0]), encoding="ascii")
+    os.utime(marker, (valid[0], valid[0]))  # its mtime is the cookie's expiry
+    now = time.time()
+    for old in folder.iterdir():
+        try:
+            if old.stat().st_mtime < now:
+                old.unlink()
+        except OSError:
+            pass  # another replica removed it first
 
 
 def authenticate(conn: HTTPConnection, settings: Settings) -> str | None:
@@ -112,14 +159,41 @@ def authenticate(conn: HTTPConnection, settings: Settings) -> str | None:
     return None
 
 
+_DEFAULT_PORTS = {"http": 80, "https": 443}
+_BROWSER_SCHEMES = {"ws": "http", "wss": "https"}
+
+
+def _origin_of(scheme: str, netloc: str) -> tuple[str, str, int] | None:
+    """(scheme, host, port) of a web origin, the port filled in from the scheme; None if malformed."""
+    try:
+        parts = urlsplit(f"{scheme}://{netloc}")
+        port = parts.port
+    except ValueError:
+        return None
+    if parts.scheme not in _DEFAULT_PORTS or not parts.hostname:
+        return None
+    return parts.scheme, parts.hostname, port if port is not None else _DEFAULT_PORTS[parts.scheme]
+
+
+def own_origin(conn: HTTPConnection) -> tuple[str, str, int] | None:
+    """The origin the browser reached the service at: scheme, host and port of the request, or of
+    X-Forwarded-Proto / X-Forwarded-Host where a router sets them (a page of another site cannot
+    set either on a WebSocket or a form post, and any other request from it needs CORS)."""
+    scheme = conn.headers.get("x-forwarded-proto") or _BROWSER_SCHEMES.get(conn.url.scheme, conn.url.scheme)
+    host = conn.headers.get("x-forwarded-host") or conn.headers.get("host") or ""
+    return _origin_of(scheme.split(",")[0].strip().lower(), host.split(",")[0].strip())
+
+
 def same_origin(conn: HTTPConnection, settings: Settings) -> bool:
-    """The request comes from the service's own pages (its Origin's host is the Host it was
-    sent to; a proxy may drop the port) or from a CORS origin, or names no origin (not a browser)."""
+    """The request comes from the service's own pages (its Origin's scheme, host and port are
+    those it was sent to: SameSite does not tell ports apart) or from a CORS origin, or names no
+    origin (not a browser)."""
     origin = conn.headers.get("origin")
     if origin is None or origin in settings.cors_origins:
         return True
-    host = (conn.headers.get("host") or "").rsplit(":", 1)[0].strip("[]").lower()
-    return (urlsplit(origin).hostname or "") == host
+    scheme, _, netloc = origin.partition("://")
+    theirs = _origin_of(scheme.lower(), netloc) if "/" not in netloc else None
+    return theirs is not None and theirs == own_origin(conn)
 
 
 def _cross_site_session(conn: HTTPConnection, settings: Settings, how: str | None) -> bool:

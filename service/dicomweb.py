@@ -6,12 +6,19 @@
   follows a redirect and never reads proxy or .netrc settings from the
   environment, so no request can make it contact a host the operator did not
   configure.
-* **Client**: QIDO-RS searches and the WADO-RS series metadata go through
-  `dicomweb-client`.  Instances are retrieved with `httpx` directly: with
-  httpx a transfer is streamed against the byte limit, a multipart body that
-  lacks its closing boundary is refused (dicomweb-client hands the rest of a
-  cut body on as a last part), and the same instances came 1.4-2.1x faster
-  (BENCHMARKS.md, "Series from a PACS").
+* **Client**: `httpx` for everything (QIDO-RS, the series metadata, the
+  instances; the same instances came 1.4-2.1x faster than with dicomweb-client,
+  BENCHMARKS.md, "Series from a PACS").  Every answer is streamed against a
+  byte limit (QIDO and metadata answers their own, a series' instances the
+  upload limit) and a deadline that a trickle cannot outlast (a read timeout
+  restarts with every byte); every UID is checked before it goes into a path;
+  a multipart body that lacks its closing boundary is refused.
+* **The PACS cannot take the service down**: the routes' requests (searches,
+  access checks) are async, so a slow PACS holds no thread; each source has a
+  concurrency limit (VOXLIGHT_DICOMWEB_SOURCE_CONCURRENCY: beyond it a request
+  waits up to VOXLIGHT_DICOMWEB_TIMEOUT_S for a slot, then 503); a client that
+  hangs up cancels its PACS request; `/readyz` says `degraded` while a source
+  times out or is at its limit.  Fetches run on threads of their own.
 * **Fetch**: the metadata is checked by the same `plan_series` as uploads
   (slice-normal order, one orientation, localizers left out) before any pixel
   is transferred; then the planned instances are retrieved with a bounded
@@ -40,21 +47,24 @@ import json
 import logging
 import os
 import re
+import ssl
 import threading
 import time
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+from contextlib import asynccontextmanager, contextmanager
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
-from urllib.parse import quote, urlsplit
+from urllib.parse import urlsplit
 
+import anyio
 import httpx
 
 from ..volume import VolumeError
 
 log = logging.getLogger("voxlight.service.dicomweb")
-# dicomweb-client logs request URLs (query values: patient IDs) and headers at debug level.
-# httpx logs every request URL (UIDs) at info level.
-for _name in ("dicomweb_client", "httpx", "httpcore"):
+# httpx logs every request URL (UIDs, query values: patient IDs) at info level.
+for _name in ("httpx", "httpcore"):
     logging.getLogger(_name).setLevel(logging.WARNING)
 
 SOURCE_PATTERN = r"^[A-Za-z0-9_-]{1,32}$"
@@ -187,92 +197,185 @@ def volume_id(source: str, study: str, series: str) -> str:
 
 
 # --------------------------------------------------------------------------- client
-class PacsClient:
-    """Requests to one source on behalf of one caller (whose credentials `passthrough` forwards)."""
+_UID_RE = re.compile(UID_PATTERN)
 
-    def __init__(self, source: Source, credential: str | None, *, timeout: float, parallel: int = 4) -> None:
+
+def valid_uid(uid) -> bool:
+    """A DICOM UID (digits and dots, at most 64 characters): the only thing voxlight puts in a PACS path."""
+    return isinstance(uid, str) and len(uid) <= UID_MAX and bool(_UID_RE.match(uid))
+
+
+@dataclass(frozen=True)
+class AnswerLimits:
+    """Bytes one PACS answer may take (VOXLIGHT_DICOMWEB_MAX_*_BYTES); a series' instances together are
+    bounded by the upload limit (ByteBudget)."""
+    qido: int
+    metadata: int
+
+
+class _Body:
+    """An answer's bytes as they arrive, against a byte limit and a deadline (one place for the sync and
+    the async reads): a flood cannot outgrow the limit, a trickle cannot outlast the deadline (a read
+    timeout alone restarts with every byte)."""
+
+    def __init__(self, take, deadline: float, late, cancel: threading.Event | None = None) -> None:
+        self.data = bytearray()  # one block, given back to the system as a whole when the answer goes
+        self._take, self._deadline, self.late, self._cancel = take, deadline, late, cancel
+        self._charged = False
+
+    def start(self, response: httpx.Response, client: "PacsClient", what: str) -> "_Body":
+        if response.status_code not in (200, 204):
+            raise client.http_error(response.status_code, what)
+        length = response.headers.get("content-length", "")
+        if length.isdigit():  # a declared size over the limit is refused before a byte is read
+            self._take(int(length))
+            self._charged = True
+        return self
+
+    def add(self, chunk: bytes) -> None:
+        if not self._charged:
+            self._take(len(chunk))
+        self.data += chunk
+        if self._cancel is not None and self._cancel.is_set():
+            raise _Cancelled()
+        if time.monotonic() > self._deadline:
+            raise self.late()
+
+
+def _limit(n: int, error) -> "callable":
+    """A `take` for _Body: counts bytes and raises `error()` past `n`."""
+    used = [0]
+
+    def take(k: int) -> None:
+        used[0] += k
+        if used[0] > n:
+            raise error()
+    return take
+
+
+class PacsClient:
+    """Requests to one source on behalf of one caller (whose credentials `passthrough` forwards).
+
+    Every answer is streamed against a byte limit and a deadline; every UID is checked before it
+    goes into a path; no redirect is followed and no proxy or .netrc setting is read."""
+
+    def __init__(self, source: Source, credential: str | None, *, timeout: float, limits: AnswerLimits,
+                 parallel: int = 4) -> None:
         self.source = source
         self.timeout = timeout
+        self.limits = limits
         self._headers = source.headers(credential)
         self._parallel = parallel
-        self._dw = None
         self._http: httpx.Client | None = None
         self._http_lock = threading.Lock()
 
-    # dicomweb-client for QIDO-RS and metadata
-    def _dicomweb(self):
-        if self._dw is None:
-            import requests
-            from dicomweb_client.api import DICOMwebClient
+    def url(self, study: str | None = None, series: str | None = None, sop: str | None = None,
+            tail: str = "") -> str:
+        """The source's URL of a study, series or instance; a UID that is not one is refused, never sent."""
+        path = ""
+        for segment, uid in (("studies", study), ("series", series), ("instances", sop)):
+            if uid is None:
+                break
+            if not valid_uid(uid):
+                raise DicomwebError(502, f"the PACS of source {self.source.name!r} named a {segment[:-1]} by "
+                                         f"something that is not a DICOM UID; voxlight does not request it")
+            path += f"/{segment}/{uid}"
+        return self.source.url + path + tail
 
-            session = requests.Session()
-            session.trust_env = False  # no proxies or .netrc credentials from the environment
-            session.max_redirects = 0  # a redirect is an error, never a new host
-            self._dw = DICOMwebClient(self.source.url, session=session, headers=dict(self._headers),
-                                      timeout=self.timeout)
-            self._dw.set_http_retry_params(retry=False)  # a failure answers now, not after back-off
-        return self._dw
+    def _request_timeout(self, deadline: float) -> httpx.Timeout:
+        return httpx.Timeout(max(0.05, min(self.timeout, deadline - time.monotonic())))
 
-    def _call(self, what: str, fn, *args, **kwargs):
-        import requests
+    # --- QIDO-RS (async: a route's request, cancelled when its client hangs up)
+    async def search(self, what: str, url: str, params: dict) -> list[dict]:
+        """One QIDO-RS answer, within VOXLIGHT_DICOMWEB_TIMEOUT_S as a whole and the QIDO byte limit."""
+        deadline = time.monotonic() + self.timeout
+        body = _Body(_limit(self.limits.qido, lambda: self.too_large_error(what, self.limits.qido)),
+                     deadline, self.timeout_error)
+        with self._transport_errors():
+            async with httpx.AsyncClient(headers=self._headers, follow_redirects=False, trust_env=False,
+                                         verify=_tls()) as http:
+                async with http.stream("GET", url, params=params, headers={"Accept": ACCEPT_JSON},
+                                       timeout=self._request_timeout(deadline)) as r:
+                    body.start(r, self, what)
+                    async for chunk in r.aiter_bytes():
+                        body.add(chunk)
+        if len(body.data) > 1 << 20:  # a large answer is parsed beside the event loop
+            return await anyio.to_thread.run_sync(self.json, body.data, what, limiter=_PARSE_LIMITER)
+        return self.json(body.data, what)
 
-        try:
-            return fn(*args, **kwargs)
-        except requests.HTTPError as exc:
-            raise self.http_error(exc.response.status_code if exc.response is not None else 502, what) from None
-        except requests.Timeout:
-            raise self.timeout_error() from None
-        except requests.TooManyRedirects:
-            raise DicomwebError(502, f"the PACS of source {self.source.name!r} answered with a redirect; "
-                                     f"voxlight does not follow redirects (configure the final URL)") from None
-        except requests.ConnectionError as exc:
-            broke = isinstance(exc, requests.exceptions.ChunkedEncodingError)
-            raise (self.broken_error() if broke else self.unreachable_error()) from None
-        except (ValueError, KeyError, TypeError) as exc:  # not JSON, not DICOM JSON
-            raise DicomwebError(502, f"the PACS of source {self.source.name!r} sent an answer voxlight cannot "
-                                     f"read for {what} ({type(exc).__name__})") from None
+    async def search_studies(self, filters: dict, fields: list[str], limit: int, offset: int) -> list[dict]:
+        return await self.search("the study search", self.url(tail="/studies"),
+                                 {**filters, "includefield": fields, "limit": limit, "offset": offset})
 
-    def search_studies(self, filters: dict, fields: list[str], limit: int, offset: int) -> list[dict]:
-        return self._call("the study search", self._dicomweb().search_for_studies, search_filters=filters,
-                          fields=fields, limit=limit, offset=offset) or []
+    async def search_series(self, study: str, filters: dict | None = None,
+                            fields: list[str] | None = None) -> list[dict]:
+        return await self.search("the study", self.url(study, tail="/series"),
+                                 {**(filters or {}), **({"includefield": fields} if fields else {})})
 
-    def search_series(self, study: str, filters: dict | None = None, fields: list[str] | None = None) -> list[dict]:
-        return self._call("the study", self._dicomweb().search_for_series, study_instance_uid=study,
-                          search_filters=filters or {}, fields=fields) or []
-
-    def series_metadata(self, study: str, series: str) -> list[dict]:
-        return self._call("the series", self._dicomweb().retrieve_series_metadata, study, series) or []
-
-    # httpx for the instances
-    def instance(self, study: str, series: str, sop: str, budget: "ByteBudget") -> bytes:
+    # --- WADO-RS (sync: a fetch's threads)
+    def _client(self) -> httpx.Client:
         with self._http_lock:  # one client (one connection pool) for the parallel requests
             if self._http is None:
                 self._http = httpx.Client(
                     headers=self._headers, timeout=httpx.Timeout(self.timeout), follow_redirects=False,
-                    trust_env=False, limits=httpx.Limits(max_connections=self._parallel,
-                                                         max_keepalive_connections=self._parallel))
-        url = f"{self.source.url}/studies/{quote(study)}/series/{quote(series)}/instances/{quote(sop)}"
-        chunks = []
+                    trust_env=False, verify=_tls(), limits=httpx.Limits(max_connections=self._parallel,
+                                                                         max_keepalive_connections=self._parallel))
+            return self._http
+
+    def _get(self, url: str, accept: str, what: str, body: _Body, deadline: float) -> httpx.Headers:
+        with self._transport_errors(deadline, body.late):
+            with self._client().stream("GET", url, headers={"Accept": accept},
+                                       timeout=self._request_timeout(deadline)) as r:
+                body.start(r, self, what)
+                for chunk in r.iter_bytes():
+                    body.add(chunk)
+                return r.headers
+
+    def series_metadata(self, study: str, series: str, deadline: float, late,
+                        cancel: threading.Event | None = None) -> list[dict]:
+        """The series' WADO-RS metadata, within `deadline` (raising `late()`) and the metadata byte limit."""
+        limit = self.limits.metadata
+        body = _Body(_limit(limit, lambda: DicomwebError(
+            413, f"the series metadata is larger than the limit of {limit} bytes "
+                 f"(VOXLIGHT_DICOMWEB_MAX_METADATA_BYTES)")), deadline, late, cancel)
+        self._get(self.url(study, series, tail="/metadata"), ACCEPT_JSON, "the series", body, deadline)
+        return self.json(body.data, "the series")
+
+    def instance(self, study: str, series: str, sop: str, budget: "ByteBudget", deadline: float, late) -> bytes:
+        body = _Body(budget.take, deadline, late)
+        headers = self._get(self.url(study, series, sop), ACCEPT_INSTANCE, "an instance of the series", body,
+                            deadline)
+        return single_part(body.data, headers.get("content-type", ""), self.source.name)
+
+    def json(self, data: bytes, what: str) -> list[dict]:
+        """A DICOM JSON answer: a list of data sets (some servers send a lone one unwrapped)."""
+        if not data.strip():
+            return []
         try:
-            with self._http.stream("GET", url, headers={"Accept": ACCEPT_INSTANCE}) as r:
-                if r.status_code != 200:
-                    raise self.http_error(r.status_code, "an instance of the series")
-                ctype = r.headers.get("content-type", "")
-                length = r.headers.get("content-length", "")
-                if length.isdigit():  # known size: charge it first, read in one go (httpx checks the length)
-                    budget.take(int(length))
-                    chunks.append(r.read())
-                else:
-                    for chunk in r.iter_bytes():
-                        budget.take(len(chunk))
-                        chunks.append(chunk)
+            found = json.loads(data)
+        except ValueError:
+            found = None
+        found = [found] if isinstance(found, dict) else found
+        if not isinstance(found, list) or not all(isinstance(m, dict) for m in found):
+            raise DicomwebError(502, f"the PACS of source {self.source.name!r} sent an answer voxlight cannot "
+                                     f"read for {what} (not DICOM JSON)")
+        return found
+
+    @contextmanager
+    def _transport_errors(self, deadline: float | None = None, late=None):
+        try:
+            yield
         except httpx.TimeoutException:
+            if late is not None and time.monotonic() >= deadline - 0.1:
+                raise late() from None  # the read timeout was cut to what was left of the deadline
             raise self.timeout_error() from None
         except (httpx.RemoteProtocolError, httpx.ReadError):
             raise self.broken_error() from None
         except httpx.TransportError:
             raise self.unreachable_error() from None
-        return single_part(b"".join(chunks), ctype, self.source.name)
+        except httpx.InvalidURL:
+            raise DicomwebError(502, f"the PACS of source {self.source.name!r} sent a value voxlight cannot "
+                                     f"put in a request") from None
 
     # error answers
     def http_error(self, status: int, what: str) -> DicomwebError:
@@ -295,6 +398,11 @@ class PacsClient:
         return DicomwebError(504, f"the PACS of source {self.source.name!r} did not answer within "
                                   f"{self.timeout:g} s")
 
+    def too_large_error(self, what: str, limit: int) -> DicomwebError:
+        return DicomwebError(502, f"the PACS of source {self.source.name!r} answered {what} with more than "
+                                  f"{limit} bytes, the limit (VOXLIGHT_DICOMWEB_MAX_QIDO_BYTES); narrow the "
+                                  f"search")
+
     def unreachable_error(self) -> DicomwebError:
         return DicomwebError(502, f"cannot reach the PACS of source {self.source.name!r} (connection failed)")
 
@@ -305,8 +413,18 @@ class PacsClient:
     def close(self) -> None:
         if self._http is not None:
             self._http.close()
-        if self._dw is not None:
-            self._dw._session.close()
+
+
+_PARSE_LIMITER = anyio.CapacityLimiter(2)  # large QIDO answers parsed at once, beside the event loop
+ACCEPT_JSON = "application/dicom+json, application/json"
+
+
+@lru_cache(maxsize=1)
+def _tls() -> ssl.SSLContext:
+    """One TLS context for every PACS client (making one reads the CA bundle: milliseconds each)."""
+    import certifi
+
+    return ssl.create_default_context(cafile=certifi.where())
 
 
 def single_part(body: bytes, content_type: str, source: str) -> bytes:
@@ -390,6 +508,10 @@ def plan_from_metadata(metadata: list[dict]):
     why = series_verdict(plan.modality, plan.n)
     if why:
         raise DicomwebError(422, f"the series is not a volume: {why}")
+    for label, hdr in plan.items:  # each goes into a path: refused before any instance is requested
+        if not valid_uid(str(hdr.get("SOPInstanceUID", ""))):
+            raise DicomwebError(502, f"the series metadata names {label} by a SOP Instance UID that is not a "
+                                     f"DICOM UID; voxlight does not request it")
     return plan
 
 
@@ -602,6 +724,95 @@ class RemoteFetch:
             self._m = m
 
 
+class SourceGate:
+    """The route requests (searches, access checks) in progress to one source: at most `limit` at once,
+    the others wait up to `wait_s` for a slot (holding no thread) and are then refused with 503; and how
+    the source answered lately, for /readyz."""
+
+    RECENT_S = 60.0  # a timeout or a refusal this recent (and no answer since) makes the source degraded
+
+    def __init__(self, name: str, limit: int, wait_s: float) -> None:
+        self.name, self.limit, self.wait_s = name, limit, wait_s
+        self.in_flight = 0
+        self.waiting = 0
+        self._sem: anyio.Semaphore | None = None  # made in the event loop, on first use
+        self._lock = threading.Lock()  # outcomes also come from fetch threads
+        self._last_ok = 0.0
+        self._last_trouble: tuple[float, str] | None = None
+
+    @asynccontextmanager
+    async def slot(self):
+        if self._sem is None:
+            self._sem = anyio.Semaphore(self.limit)
+        acquired = False
+        self.waiting += 1
+        try:
+            with anyio.move_on_after(self.wait_s):
+                await self._sem.acquire()
+                acquired = True
+        finally:
+            self.waiting -= 1
+        if not acquired:
+            self.outcome(503)
+            raise DicomwebError(503, f"source {self.name!r} has {self.limit} requests in progress, its limit "
+                                     f"(VOXLIGHT_DICOMWEB_SOURCE_CONCURRENCY), and none ended within "
+                                     f"{self.wait_s:g} s; retry later", retry_after=5)
+        self.in_flight += 1
+        try:
+            yield
+        finally:
+            self.in_flight -= 1
+            self._sem.release()
+
+    def outcome(self, status: int | None) -> None:
+        """How a request to the source ended: None answered; 503 (no slot), 502 (unreachable, broken)
+        or 504 (too slow) trouble; anything else is an answer about the request, not the source."""
+        now = time.monotonic()
+        with self._lock:
+            if status is None or status not in (502, 503, 504):
+                self._last_ok = now
+            else:
+                why = {503: "at its concurrency limit", 504: "not answering in time"}.get(status, "failing")
+                self._last_trouble = (now, why)
+
+    def health(self) -> dict:
+        now = time.monotonic()
+        with self._lock:
+            trouble = self._last_trouble
+            recent = trouble is not None and trouble[0] > self._last_ok and now - trouble[0] < self.RECENT_S
+        out = {"state": "degraded" if recent or self.waiting else "ok", "in_flight": self.in_flight,
+               "waiting": self.waiting, "limit": self.limit}
+        if out["state"] == "degraded":
+            out["detail"] = trouble[1] if recent else "at its concurrency limit"
+        return out
+
+
+async def unless_hung_up(conn, work):
+    """Await `work` (a coroutine); when the client of the HTTP request `conn` hangs up first, cancel it
+    (its PACS request ends with it) and raise ClientGone.  A request whose body is unread is not
+    watched (watching reads it)."""
+    from .frames import ClientGone, _disconnected
+
+    bodyless = conn is not None and conn.scope["type"] == "http" and not (
+        conn.headers.get("transfer-encoding") or conn.headers.get("content-length", "0") not in ("", "0"))
+    if not bodyless:
+        return await work
+    task = asyncio.ensure_future(work)
+    watcher = asyncio.ensure_future(_disconnected(conn))
+    try:
+        await asyncio.wait({task, watcher}, return_when=asyncio.FIRST_COMPLETED)
+    except asyncio.CancelledError:
+        task.cancel()
+        raise
+    finally:
+        watcher.cancel()
+    if task.done():
+        return task.result()
+    task.cancel()
+    await asyncio.gather(task, return_exceptions=True)
+    raise ClientGone()
+
+
 class Dicomweb:
     """The sources, the fetches in progress and the passthrough check cache of one app."""
 
@@ -617,10 +828,12 @@ class Dicomweb:
         self._lock = threading.Lock()
         self._checks: dict[tuple, tuple[float, DicomwebError | None]] = {}
         self._threads: list[threading.Thread] = []
-        if self.sources:  # import the clients now, not in the first fetch a viewer waits for
-            import dicomweb_client.api  # noqa: F401
+        self.limits = AnswerLimits(qido=settings.dicomweb_max_qido_bytes,
+                                   metadata=settings.dicomweb_max_metadata_bytes)
+        self.gates = {name: SourceGate(name, settings.dicomweb_source_concurrency, settings.dicomweb_timeout_s)
+                      for name in self.sources}
+        if self.sources:  # import the decoders now, not in the first fetch a viewer waits for
             import pydicom.pixels  # noqa: F401
-            import requests  # noqa: F401
 
     # --- sources and clients
     def source(self, name: str) -> Source:
@@ -635,11 +848,42 @@ class Dicomweb:
             raise DicomwebError(401, f"source {source.name!r} forwards your own credentials to the PACS: send "
                                      f"them in the {PACS_AUTH_HEADER} header (or Authorization when voxlight "
                                      f"has no API key of its own)")
-        return PacsClient(source, credential, timeout=self.settings.dicomweb_timeout_s,
+        return PacsClient(source, credential, timeout=self.settings.dicomweb_timeout_s, limits=self.limits,
                           parallel=self.settings.dicomweb_parallel)
+
+    async def request(self, conn, source: Source, credential: str | None, call):
+        """A route's request to a source, `await call(client)`: through the source's gate (its
+        concurrency limit), and cancelled when the client of `conn` hangs up."""
+        client = self.client(source, credential)
+        gate = self.gates[source.name]
+
+        async def through_gate():
+            async with gate.slot():
+                try:
+                    found = await call(client)
+                except DicomwebError as exc:
+                    gate.outcome(exc.status)
+                    raise
+                gate.outcome(None)
+                return found
+
+        return await unless_hung_up(conn, through_gate())
+
+    def readiness(self) -> dict:
+        """What /readyz adds: each source's state; `degraded` names those timing out or at their limit
+        (the service still renders, so it stays ready)."""
+        if not self.sources:
+            return {}
+        states = {name: gate.health() for name, gate in self.gates.items()}
+        bad = [f"DICOMweb source {n!r} is {h['detail']}" for n, h in states.items() if h["state"] != "ok"]
+        return {"dicomweb": states, **({"degraded": "; ".join(bad)} if bad else {})}
 
     # --- access
     def authorize(self, source: Source, study: str, series: str, credential: str | None) -> None:
+        """`check_access` from a worker thread (anyio.to_thread)."""
+        anyio.from_thread.run(self.check_access, None, source, study, series, credential)
+
+    async def check_access(self, conn, source: Source, study: str, series: str, credential: str | None) -> None:
         """For a passthrough source: does the PACS show this series to this caller? (cached)"""
         if not source.passthrough:
             return
@@ -653,9 +897,9 @@ class Dicomweb:
             if hit[1] is not None:
                 raise hit[1]
             return
-        c = self.client(source, credential)
         try:
-            found = c.search_series(study, {"SeriesInstanceUID": series}, ["0020000E"])
+            found = await self.request(conn, source, credential,
+                                       lambda c: c.search_series(study, {"SeriesInstanceUID": series}, ["0020000E"]))
             err = None if any(_value(m, "0020000E") == series for m in found) else \
                 DicomwebError(403, f"the PACS of source {source.name!r} does not show you this series")
         except DicomwebError as exc:
@@ -665,8 +909,6 @@ class Dicomweb:
                 err = exc
             else:
                 raise  # the PACS is down or broken: not an answer about the caller, not cached
-        finally:
-            c.close()
         if len(self._checks) > 4096:
             self._checks = {k: v for k, v in self._checks.items() if v[0] > now}
         self._checks[key] = (now + self.settings.dicomweb_auth_cache_s, err)
@@ -675,6 +917,10 @@ class Dicomweb:
             raise err
 
     def authorize_volume(self, meta: dict, credential: str | None) -> None:
+        """`check_volume_access` from a worker thread (anyio.to_thread)."""
+        anyio.from_thread.run(self.check_volume_access, None, meta, credential)
+
+    async def check_volume_access(self, conn, meta: dict, credential: str | None) -> None:
         """The passthrough check for a stored volume that came from a DICOMweb source."""
         info = meta.get("dicomweb") if isinstance(meta, dict) else None
         if not info:
@@ -685,7 +931,7 @@ class Dicomweb:
                 raise DicomwebError(403, "this volume came from a DICOMweb source that is no longer configured; "
                                          "its access cannot be checked")
             return
-        self.authorize(src, info["study"], info["series"], credential)
+        await self.check_access(conn, src, info["study"], info["series"], credential)
 
     def restricted(self, meta: dict) -> bool:
         """True for volumes that only callers the PACS accepts may see (left out of GET /volumes)."""
@@ -751,11 +997,13 @@ class Dicomweb:
             client = self.client(job.source, credential)
             rec = self._fetch(job, client)
             job.finish()  # served from memory from now on; written to disk next (not on the viewer's path)
+            self.gates[job.source.name].outcome(None)
             self.markers.write(job, "storing")
             self.store.persist_fetched(rec)
             self.markers.remove(job.id)
         except DicomwebError as exc:
             outcome = "failed"
+            self.gates[job.source.name].outcome(exc.status)
             job.finish(exc.status, exc.detail)
         except _Cancelled:
             outcome = "cancelled"
@@ -792,7 +1040,11 @@ class Dicomweb:
 
         s = self.settings
         deadline = time.monotonic() + s.dicomweb_fetch_timeout_s
-        metadata = client.series_metadata(job.study, job.series)
+
+        def late() -> DicomwebError:
+            return DicomwebError(504, f"the series was not fetched within {s.dicomweb_fetch_timeout_s:g} s")
+
+        metadata = client.series_metadata(job.study, job.series, deadline, late, job.cancel)
         if not metadata:
             raise DicomwebError(404, f"the series was not found on source {job.source.name!r} (no instances)")
         plan = plan_from_metadata(metadata)
@@ -810,8 +1062,8 @@ class Dicomweb:
             label, hdr = plan.items[k]
             sop = str(hdr.SOPInstanceUID)
             if time.monotonic() > deadline:
-                raise DicomwebError(504, f"the series was not fetched within {s.dicomweb_fetch_timeout_s:g} s")
-            part = client.instance(job.study, job.series, sop, budget)
+                raise late()
+            part = client.instance(job.study, job.series, sop, budget, deadline, late)
             try:
                 ds = pydicom.dcmread(io.BytesIO(part), force=True)
             except Exception:  # noqa: BLE001
@@ -838,7 +1090,7 @@ class Dicomweb:
                         f.cancel()
                     if failed:
                         raise failed[0].exception()
-                    raise DicomwebError(504, f"the series was not fetched within {s.dicomweb_fetch_timeout_s:g} s")
+                    raise late()
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
         job.enter("building")

@@ -8,15 +8,20 @@ checks affinity and failover with it.
 `BodyLimit`: a request body larger than its limit (`limit_for(scope)`: an
 upload's for multipart bodies, VOXLIGHT_MAX_BODY_BYTES for the rest) is
 answered 413 before any of it is read when its Content-Length says so, and as
-soon as a chunked body passes the limit otherwise; nothing past the limit is
-ever read or buffered.
+soon as the bytes that arrive pass the limit otherwise: the count is of what
+the socket delivers, whatever the headers claim (`Content-Length: 0` with
+`Transfer-Encoding: chunked` is a chunked body of any size); nothing past the
+limit is ever read or buffered.
 
-It also drains: an answer given before the request body was read (401
-without the key, 415, 413) made the server close the connection with unread
-bytes; the kernel then resets it, and nginx, still sending the body (uploads
-stream through it), got the reset instead of the answer: the client saw a 502
-and nginx took the replica out of the ring.  So the rest of a body within its
-limit is read first (the router refuses larger ones itself).
+It also drains: an answer given before the request body was read (415, 413)
+made the server close the connection with unread bytes; the kernel then
+resets it, and nginx, still sending the body (uploads stream through it), got
+the reset instead of the answer: the client saw a 502 and nginx took the
+replica out of the ring.  So the rest of a body within its limit is read
+first (the router refuses larger ones itself).  Not for a caller without the
+key (401): a body of more than UNAUTHENTICATED_DRAIN_BYTES, or of unknown
+size, is left unread and the connection closed, so nobody without the key
+can make a replica read a gigabyte.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from __future__ import annotations
 from starlette.exceptions import HTTPException
 
 REPLICA_HEADER = "X-Voxlight-Replica"
+UNAUTHENTICATED_DRAIN_BYTES = 65536
 
 
 class ReplicaHeader:
@@ -64,8 +70,6 @@ class BodyLimit:
         size, (limit, shown) = _body_size(scope), self.limit_for(scope)
         if size > limit:
             return await _too_large(send, f"request body of {size} bytes exceeds {shown}")  # refused unread
-        if size == 0:
-            return await self.app(scope, receive, send)
         state = {"done": False, "seen": 0, "started": False}
 
         async def limited_receive():
@@ -82,6 +86,10 @@ class BodyLimit:
         async def draining_send(message):
             if message["type"] == "http.response.start":
                 state["started"] = True
+                if message["status"] == 401 and not state["done"] and (
+                        size < 0 or size - state["seen"] > UNAUTHENTICATED_DRAIN_BYTES):
+                    state["done"] = True  # left unread: the server closes the connection after the answer
+                    message = {**message, "headers": [*message.get("headers", ()), (b"connection", b"close")]}
                 while not state["done"] and state["seen"] <= limit:
                     try:
                         await limited_receive()
@@ -108,10 +116,10 @@ async def _too_large(send, detail: str) -> None:
 
 
 def _body_size(scope) -> int:
-    """Content-Length, 0 without a body, -1 when chunked (size unknown)."""
-    for name, value in scope.get("headers", ()):
-        if name == b"content-length":
-            return int(value) if value.strip().isdigit() else 0
-        if name == b"transfer-encoding":
-            return -1
-    return 0
+    """Content-Length, 0 without a body, -1 when chunked (any Transfer-Encoding wins over a
+    Content-Length, as the server's parser frames the body by it)."""
+    headers = dict(scope.get("headers", ()))
+    if b"transfer-encoding" in headers:
+        return -1
+    value = headers.get(b"content-length", b"0").strip()
+    return int(value) if value.isdigit() and len(value) <= 18 else 0

@@ -150,9 +150,20 @@ class Settings(BaseSettings):
                           "may be defined once)")
     dicomweb_parallel: int = Field(8, ge=1, le=64, description="instances retrieved at once from one source "
                                                                "during a fetch")
-    dicomweb_timeout_s: float = Field(30.0, gt=0, description="connect/read timeout of one request to a PACS (a "
+    dicomweb_timeout_s: float = Field(30.0, gt=0, description="bound on one request to a PACS: a search or "
+                                                              "access check as a whole, each read of a fetch (a "
                                                               "slower answer is a 504)")
-    dicomweb_fetch_timeout_s: float = Field(900.0, gt=0, description="bound on a whole series fetch")
+    dicomweb_source_concurrency: int = Field(8, ge=1, le=256,
+                                             description="searches and access checks in progress to one source "
+                                                         "at once; more wait for a slot up to "
+                                                         "VOXLIGHT_DICOMWEB_TIMEOUT_S, then 503")
+    dicomweb_max_qido_bytes: int = Field(16 << 20, gt=0, description="largest answer of a PACS to a search "
+                                                                     "(502 beyond, before reading past it)")
+    dicomweb_max_metadata_bytes: int = Field(128 << 20, gt=0,
+                                             description="largest series metadata answer of a PACS (413 beyond, "
+                                                         "before reading past it)")
+    dicomweb_fetch_timeout_s: float = Field(900.0, gt=0, description="bound on a whole series fetch, its "
+                                                                     "metadata included (504 beyond)")
     dicomweb_open_wait_s: float = Field(2.0, ge=0, le=120, description="how long POST /dicomweb/... waits for "
                                                                        "the fetch before answering 202 (?wait= "
                                                                        "overrides)")

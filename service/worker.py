@@ -137,6 +137,9 @@ class RenderWorker:
         self._renderer: Renderer | None = None
         self._idle_pending = False
         self.error: str | None = None
+        self.lost: str | None = None
+        """Why the renderer was lost, while a new one is being made (RendererProcess.watch)."""
+        self._lost_renderer: Renderer | None = None
         self._stats: dict = {}
         self.counts = {"rendered": 0, "superseded": 0, "rejected": 0, "failed": 0, "idle_steps": 0,
                        "deferred_refinement": 0, "interactive_lowered": 0, "gone": 0, "cancelled": 0,
@@ -151,7 +154,7 @@ class RenderWorker:
 
     @property
     def ready(self) -> bool:
-        return self._ready.is_set() and self.error is None and not self._stopping
+        return self._ready.is_set() and self.error is None and self.lost is None and not self._stopping
 
     def stop(self, timeout: float = 30.0) -> None:
         with self._cond:
@@ -289,6 +292,7 @@ class RenderWorker:
             self._ready.set()
             return
         self._renderer = renderer
+        self._watch(renderer)
         try:
             self._refresh_stats(renderer)
             self._ready.set()
@@ -314,10 +318,18 @@ class RenderWorker:
         while True:
             with self._cond:
                 while not (self._control or self._jobs or self._background or self._stopping or
-                           (self.idle_refine and self._idle_pending)):
+                           (self.idle_refine and self._idle_pending) or self._lost_renderer is not None):
                     self._cond.wait()
                 if self._stopping:
                     return
+                lost, self._lost_renderer = self._lost_renderer, None
+            if lost is renderer:  # it died while idle: a new one before the next frame
+                renderer = self._restart(renderer)
+                if renderer is None:
+                    return
+                self._refresh_stats(renderer)
+                continue
+            with self._cond:
                 entry = (self._control.popleft() if self._control else
                          self._jobs.popleft() if self._jobs else
                          self._background.popleft() if self._background else None)
@@ -425,7 +437,25 @@ class RenderWorker:
             return None
         self.counts["renderer_restarts"] += 1
         self._renderer = renderer
+        self._watch(renderer)
+        self.lost = None
         return renderer
+
+    def _watch(self, renderer: Renderer) -> None:
+        """A renderer that can tell of its own end (RendererProcess) tells the render thread at once."""
+        watch = getattr(renderer, "watch", None)
+        if watch is None:
+            return
+
+        def ended(reason: str) -> None:
+            with self._cond:
+                if renderer is not self._renderer:
+                    return  # already replaced (a frame met the loss first)
+                log.error("%s; starting a new one", reason)
+                self.lost, self._lost_renderer = reason, renderer
+                self._cond.notify_all()
+
+        watch(ended)
 
     def _idle_step(self, renderer: Renderer) -> Renderer | None:
         try:

@@ -8,7 +8,8 @@ process killed as a driver crash would kill it.
 You should see: a 500 for the shader and a 503 + Retry-After for the others,
 each with a message, the next request answered 200; after the lost context a
 new renderer (`renderer_restarts` 1) that adds its volumes again, and after
-the killed process a new one rendering the same picture as before the crash.
+the killed process a new one, started before the next frame, rendering the same picture as
+before the crash.
 """
 
 from __future__ import annotations
@@ -131,8 +132,7 @@ def test_a_killed_render_process_is_replaced(tmp_path):
             assert pid != s.proc.pid
             os.kill(pid, signal.SIGKILL)  # what a driver fault does to the process holding the context
             time.sleep(0.2)
-            lost = c.get(f"/volumes/{vid}/render", params=p)
-            assert lost.status_code == 503 and "render process ended" in lost.json()["detail"], lost.text
+            # noticed while idle (issue 22): a new process takes the next frame, which is answered
             after = c.get(f"/volumes/{vid}/render", params=p)
             assert after.status_code == 200 and after.content == before.content
             stats = c.get("/stats").json()

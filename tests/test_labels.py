@@ -78,7 +78,7 @@ def test_the_header_names_the_volume_never_the_file(store, tmp_path):
     assert again.lookup(rec.id).volume.header == {"description": "T1w MPRAGE"}
 
 
-def test_a_broken_upload_names_the_uploaded_file_not_a_server_path(store, tmp_path):
+def test_a_broken_upload_names_neither_the_uploaded_file_nor_a_server_path(store, tmp_path):
     good = _nifti(tmp_path / "scan.nii.gz").read_bytes()
     cut = tmp_path / "cut.nii.gz"
     cut.write_bytes(good[: len(good) // 2])
@@ -88,7 +88,8 @@ def test_a_broken_upload_names_the_uploaded_file_not_a_server_path(store, tmp_pa
         with pytest.raises(UploadError) as err:
             ingest(store, data, "scan.nii.gz")
         detail = err.value.detail
-        assert err.value.status == 400 and "scan.nii.gz" in detail, detail
+        # its kind, not its name: the name may be a patient's (issue 22)
+        assert err.value.status == 400 and "the .nii.gz file" in detail and "scan" not in detail, detail
         assert str(store.data_dir) not in detail and ".incoming" not in detail and "upload" not in detail, detail
     assert not any((store.data_dir / ".incoming").iterdir())  # the work spaces are gone
 

@@ -23,6 +23,7 @@ import pytest
 
 from service_process import ServiceProcess
 from voxlight import __version__
+from voxlight.config import RendererConfig
 
 pytestmark = pytest.mark.http
 
@@ -171,7 +172,7 @@ def test_demo_listed_and_renders(client):
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     assert r.content[:8] == b"\x89PNG\r\n\x1a\n"
     step, total, conv = refinement(r)
-    assert conv and step >= total
+    assert 1 <= step <= total and conv == (step == total), "a frame of diffuse is one of its averaged passes"
     timing = r.headers["server-timing"]
     for stage in ("queue", "illumination", "raycast", "encode"):
         assert f"{stage};dur=" in timing
@@ -192,7 +193,8 @@ def test_png_frames_say_what_they_show_and_render_again(client, tmp_path):
     from voxlight.encode import read_text
 
     p = {"width": 48, "height": 40, "mode": "diffuse", "preset": "CT-Bone", "azimuth": 40, "elevation": 10,
-         "zoom": 1.3, "light_azimuth": -20, "tf_shift": 150, "tf_scale": 0.8, "clip_min": "0,0,0.2"}
+         "zoom": 1.3, "light_azimuth": -20, "tf_shift": 150, "tf_scale": 0.8, "clip_min": "0,0,0.2",
+         "converge": True}  # converged: a repeat renders the same picture (else it adds an averaged pass)
     r = client.get("/volumes/demo/render", params=p)
     assert r.status_code == 200, r.text
     (tmp_path / "frame.png").write_bytes(r.content)
@@ -204,7 +206,8 @@ def test_png_frames_say_what_they_show_and_render_again(client, tmp_path):
     assert meta["light"] == {"light_azimuth": -20, "light_elevation": 30}
     assert meta["window"] == {"tf_shift": 150, "tf_scale": 0.8}
     assert meta["crop"] == {"clip_min": [0, 0, 0.2], "clip_max": [1, 1, 1]}
-    assert meta["refinement"] == {"step": 0, "total": 0, "converged": True}
+    total = int(r.headers["x-refinement-total"])  # diffuse: its averaged passes alone
+    assert meta["refinement"] == {"step": total, "total": total, "converged": True} and total >= 1
     again = client.post("/volumes/demo/render", json=meta["request"])
     assert again.status_code == 200, again.text
     assert np.array_equal(_pixels(again.content, tmp_path), _pixels(r.content, tmp_path))
@@ -427,7 +430,9 @@ def test_camera_change_keeps_illumination(client):
     s1 = refinement(client.get("/volumes/demo/render", params=p))
     s2 = refinement(client.get("/volumes/demo/render", params=p))
     s3 = refinement(client.get("/volumes/demo/render", params={**p, "azimuth": 70, "elevation": 20, "zoom": 1.5}))
-    assert s1[0] < s2[0] <= s3[0], (s1, s2, s3)  # the orbit did not reset the refinement
+    light_total = s1[1] - RendererConfig().averaged_frames  # the illumination's part (a new view's average
+    light = [min(s[0], light_total) for s in (s1, s2, s3)]  # starts again)
+    assert s1[0] < s2[0] and light[1] <= light[2], (s1, s2, s3)  # the orbit did not reset the illumination
 
 
 @needs_illumination
@@ -459,9 +464,13 @@ def test_websocket_frames(server):
         err = json.loads(ws.recv(timeout=60))
         assert err["type"] == "error" and "width" in err["detail"]
         ws.send(json.dumps({**SMALL, "mode": "diffuse", "seq": 2}))
-        status = json.loads(ws.recv(timeout=60))
-        assert status["converged"] and status["seq"] == 2
-        assert ws.recv(timeout=60)[:4] == b"\x89PNG"
+        steps = []
+        while not steps or not status["converged"]:  # a still's frames follow until its average is done
+            status = json.loads(ws.recv(timeout=60))
+            assert status["seq"] == 2 and ws.recv(timeout=60)[:4] == b"\x89PNG"
+            steps.append(status["step"])
+            assert len(steps) <= status["total"]
+        assert steps == list(range(steps[0], status["total"] + 1)), steps
 
 
 def test_flooded_queue_answers_503_at_once(tmp_path):
@@ -575,8 +584,8 @@ def test_browser_sessions_without_the_key_in_urls(tmp_path):
             assert_problem(c.delete("/volumes/nope", headers=evil), 403)
             assert c.get("/volumes", headers=evil).status_code == 200  # reading is not (CORS decides)
             token = c.cookies["voxlight_session"]
-            expiry, mac = token.split(".")
-            forged = f"{int(expiry) + 3600}.{mac}"
+            expiry, session_id, mac = token.split(".")
+            forged = f"{int(expiry) + 3600}.{session_id}.{mac}"
             assert_problem(httpx.get(s.url + "/volumes", cookies={"voxlight_session": forged}), 401)
             assert_problem(httpx.get(s.url + "/volumes", cookies={"voxlight_session": "1.ab"}), 401)
             # the form post of a browser without JavaScript works too
@@ -585,6 +594,8 @@ def test_browser_sessions_without_the_key_in_urls(tmp_path):
             assert c.delete("/session").status_code == 204
             assert "voxlight_session" not in c.cookies
             assert_problem(c.get("/volumes"), 401)
+            assert_problem(httpx.get(s.url + "/volumes", cookies={"voxlight_session": token}), 401)  # revoked
+            token = form.cookies["voxlight_session"]  # the form's session is still signed in
         import websockets.sync.client as wsc
         from websockets.exceptions import ConnectionClosed, InvalidStatus
 

@@ -25,8 +25,10 @@ from __future__ import annotations
 import ctypes
 import importlib
 import multiprocessing as mp
+import multiprocessing.connection as mp_connection
 import os
 import pickle
+import threading
 
 from .renderer import RendererLost
 from .request import Frame, RenderRequest
@@ -43,6 +45,7 @@ class RendererProcess:
                                  daemon=True)
         self._proc.start()
         child.close()
+        self._closing = False
         if not self._conn.poll(start_timeout_s):
             self._kill()
             raise RendererLost(f"the render process did not start within {start_timeout_s:g} s")
@@ -86,7 +89,20 @@ class RendererProcess:
     def stats(self) -> dict:
         return {**self._call("stats"), "render_pid": self.pid}
 
+    def watch(self, on_exit) -> None:
+        """Call `on_exit(reason)`, from a thread of its own, as soon as the process ends other than
+        by close(): an idle renderer killed (a driver fault, the OOM killer) is noticed at once,
+        not by the next frame."""
+        def wait() -> None:
+            mp_connection.wait([self._proc.sentinel])
+            if not self._closing:
+                self._proc.join(1)
+                on_exit(f"the render process ended ({_ended(self._proc.exitcode)})")
+
+        threading.Thread(target=wait, name="voxlight-renderer-watch", daemon=True).start()
+
     def close(self) -> None:
+        self._closing = True
         try:
             if self._proc.is_alive():
                 self._call("close")
@@ -96,6 +112,7 @@ class RendererProcess:
         self._kill()
 
     def _kill(self) -> None:
+        self._closing = True
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join(5)

@@ -16,7 +16,7 @@ from fastapi.responses import JSONResponse
 
 from ..deps import StateDep
 from ..dicomweb import (PACS_AUTH_HEADER, SOURCE_PATTERN, UID_MAX, UID_PATTERN, DicomwebError,
-                        caller_credential, qido_value, qido_values, series_verdict, volume_id)
+                        caller_credential, qido_value, qido_values, series_verdict, valid_uid, volume_id)
 
 router = APIRouter(prefix="/dicomweb", tags=["dicomweb"])
 
@@ -60,17 +60,14 @@ async def studies(source: SourceName, state: StateDep, request: Request,
                                  "AccessionNumber": AccessionNumber, "ModalitiesInStudy": ModalitiesInStudy,
                                  "StudyDescription": StudyDescription,
                                  "StudyInstanceUID": StudyInstanceUID}.items() if v}
-    client = state.dicomweb.client(src, _credential(request, state))
-    try:
-        found = await anyio.to_thread.run_sync(client.search_studies, filters, _STUDY_FIELDS, limit, offset)
-    finally:
-        client.close()
+    found = await state.dicomweb.request(request, src, _credential(request, state),
+                                         lambda c: c.search_studies(filters, _STUDY_FIELDS, limit, offset))
     return [{"study": qido_value(m, "0020000D"), "date": qido_value(m, "00080020"),
              "time": qido_value(m, "00080030"), "description": qido_value(m, "00081030"),
              "accession": qido_value(m, "00080050"), "patient_name": qido_value(m, "00100010"),
              "patient_id": qido_value(m, "00100020"), "modalities": qido_values(m, "00080061"),
              "series": qido_value(m, "00201206"), "instances": qido_value(m, "00201208")}
-            for m in found if qido_value(m, "0020000D")]
+            for m in found if valid_uid(qido_value(m, "0020000D"))]
 
 
 @router.get("/{source}/studies/{study}/series", summary="A study's series, and which are volumes (QIDO-RS)",
@@ -80,17 +77,14 @@ async def studies(source: SourceName, state: StateDep, request: Request,
                         "null until it is opened.")
 async def series(source: SourceName, study: Uid, state: StateDep, request: Request) -> list[dict]:
     src = state.dicomweb.source(source)
-    client = state.dicomweb.client(src, _credential(request, state))
-    try:
-        found = await anyio.to_thread.run_sync(client.search_series, study, {}, _SERIES_FIELDS)
-    finally:
-        client.close()
+    found = await state.dicomweb.request(request, src, _credential(request, state),
+                                         lambda c: c.search_series(study, {}, _SERIES_FIELDS))
     if not found:
         raise DicomwebError(404, f"the study was not found on source {src.name!r} (no series)")
     out = []
     for m in found:
         uid = qido_value(m, "0020000E")
-        if not uid:
+        if not valid_uid(uid):  # not a series voxlight could open (nor put in a path)
             continue
         modality, n = qido_value(m, "00080060"), qido_value(m, "00201209")
         n = int(n) if isinstance(n, (int, float)) or (isinstance(n, str) and n.isdigit()) else None
@@ -128,7 +122,7 @@ async def open_series(source: SourceName, study: Uid, series: Uid, state: StateD
     dw = state.dicomweb
     src = dw.source(source)
     cred = _credential(request, state)
-    await anyio.to_thread.run_sync(dw.authorize, src, study, series, cred)
+    await dw.check_access(request, src, study, series, cred)
     record, job, created = await anyio.to_thread.run_sync(dw.open, src, study, series, cred)
     if job is not None:  # ours, joined, or run by another replica sharing the data directory
         await job.wait(state.settings.dicomweb_open_wait_s if wait is None else wait)

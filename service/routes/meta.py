@@ -78,6 +78,8 @@ async def readyz(state: StateDep) -> JSONResponse:
             "queue_depth": w.depth, "queue_size": w.queue_size}
     if w.error:
         body["detail"] = f"renderer unavailable: {w.error}"
+    elif w.lost:
+        body["detail"] = f"renderer restarting: {w.lost}"
     elif not body["ready"]:
         body["detail"] = "starting"
     return JSONResponse(body, status_code=200 if body["ready"] else 503)

@@ -190,7 +190,10 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
 
     async def reader():
         while True:
-            latest["raw"] = await websocket.receive_text()
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                raise WebSocketDisconnect(message.get("code", 1000))
+            latest["raw"] = message.get("text")  # None: a binary message, answered with an error
             arrived.set()
 
     async def deleted() -> None:
@@ -215,6 +218,10 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
                 return
             arrived.clear()
             raw = latest["raw"]
+            if raw is None:
+                await websocket.send_json({"type": "error", "detail": "messages are JSON text; a binary message "
+                                                                      "is not one"})
+                continue
             try:
                 msg = ViewerMessage.model_validate(json.loads(raw))
             except (ValueError, ValidationError) as exc:

@@ -12,10 +12,12 @@ import json
 from pathlib import Path
 from urllib.parse import urlencode
 
+import anyio
 from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 
-from ..deps import SESSION_COOKIE, SettingsDep, authenticate, key_matches, session_expiry, session_token
+from ..deps import (SESSION_COOKIE, SettingsDep, authenticate, key_matches, revoke_session, session_expiry,
+                    session_token)
 
 STATIC = Path(__file__).resolve().parents[1] / "static"
 STATIC_FILES = {"index.html": "text/html", "viewer.js": "text/javascript", "viewer.css": "text/css",
@@ -82,8 +84,10 @@ async def sign_in(request: Request, settings: SettingsDep) -> JSONResponse:
     return resp
 
 
-@session_router.delete("", status_code=204, summary="Sign out (the session cookie is removed)")
-async def sign_out(request: Request) -> Response:
+@session_router.delete("", status_code=204, summary="Sign out (the session cookie is revoked on every "
+                                                     "replica and removed)")
+async def sign_out(request: Request, settings: SettingsDep) -> Response:
+    await anyio.to_thread.run_sync(revoke_session, request.cookies.get(SESSION_COOKIE), settings)
     resp = Response(status_code=204)
     resp.delete_cookie(SESSION_COOKIE, path="/", httponly=True, samesite="strict",
                        secure=request.url.scheme == "https")

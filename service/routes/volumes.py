@@ -12,6 +12,7 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from starlette.formparsers import MultiPartException, MultiPartParser
 
 from ...io import formats
+from ...io._common import voxel_limit
 from ..deps import DEMO_ID, RecordDep, StateDep, VolumeId, find_volume
 from ..store import UploadError, VolumeRecord
 
@@ -122,8 +123,11 @@ async def upload_volume(request: Request, state: StateDep) -> dict:
             state.store.release_workspace(ws)
             raise
         try:
-            record = await anyio.to_thread.run_sync(functools.partial(
-                state.store.ingest, target, filename, name, idempotency_key=key, content_sha256=sha))
+            # every reader refuses a header over the voxel limit before it reads or allocates the
+            # data (the worker thread runs in a copy of this context)
+            with voxel_limit(state.settings.max_voxels):
+                record = await anyio.to_thread.run_sync(functools.partial(
+                    state.store.ingest, target, filename, name, idempotency_key=key, content_sha256=sha))
         except UploadError as exc:
             raise HTTPException(exc.status, exc.detail) from None
     finally:

@@ -9,8 +9,10 @@ has x towards Left, y towards Posterior and z towards Superior.
 """
 from __future__ import annotations
 
+import io
 import re
 import time
+import zlib
 from contextlib import contextmanager
 from contextvars import ContextVar
 
@@ -30,22 +32,45 @@ RAS_TO_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
 MAX_COMPRESSION_RATIO = 1100
 
 
-class ReadTimeout(VolumeError):
-    """Reading took longer than the `time_limit()` it runs under."""
+class OverLimit(VolumeError):
+    """Reading stopped at a limit it runs under: `time_limit()` or `voxel_limit()` (the
+    service answers 413)."""
 
+
+ReadTimeout = OverLimit  # its first name: service/store.py catches it for the 413
+
+# Values a volume may hold (after a header's scaling): CT is -1024..~30000 HU, MR and PET
+# counts stay far below; beyond this a header's scale is broken (scl_slope = 1e38), and
+# float32 ranges, histograms and transfer functions over it overflow.
+MAX_ABS_VALUE = 1e12
+
+READ_CHUNK_BYTES = 4 << 20  # voxel data is read (and decompressed) in steps of this, checking the time
 
 _deadline: ContextVar[tuple[float, float] | None] = ContextVar("voxlight_io_deadline", default=None)
+_max_voxels: ContextVar[int | None] = ContextVar("voxlight_io_max_voxels", default=None)
 
 
 @contextmanager
 def time_limit(seconds: float | None):
     """Loaders called inside stop with ReadTimeout once `seconds` have passed (they check
-    between zip members' chunks and between DICOM files: each step is bounded in size)."""
+    between chunks of voxel data, of zip members and between DICOM files: each step is
+    bounded in size)."""
     token = _deadline.set(None if seconds is None else (time.monotonic() + seconds, seconds))
     try:
         yield
     finally:
         _deadline.reset(token)
+
+
+@contextmanager
+def voxel_limit(voxels: int | None):
+    """Loaders called inside refuse a volume whose header claims more than `voxels` (OverLimit)
+    before any of its data is read or allocated."""
+    token = _max_voxels.set(voxels)
+    try:
+        yield
+    finally:
+        _max_voxels.reset(token)
 
 
 def check_time() -> None:
@@ -54,17 +79,80 @@ def check_time() -> None:
         raise ReadTimeout(f"reading the volume takes longer than the limit of {d[1]:g} s")
 
 
+_CODECS = ("gzip", "zlib", "bzip2")
+
+
+class _ZlibStream(io.RawIOBase):
+    """A zlib (or gzip) stream as a file, decompressed as it is read (MetaImage's CompressedData)."""
+
+    def __init__(self, fh) -> None:
+        self._fh = fh
+        self._z = zlib.decompressobj(zlib.MAX_WBITS | 32)  # either header
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        while True:
+            data = self._z.unconsumed_tail or (b"" if self._z.eof else self._fh.read(1 << 16))
+            if not data:
+                return 0
+            out = self._z.decompress(data, len(b))
+            if out:
+                b[:len(out)] = out
+                return len(out)
+
+
+def read_payload(fh, nbytes: int, what, *, codec: str | None = None, skip: int = 0) -> np.ndarray:
+    """`nbytes` of voxel data (a uint8 array of exactly that size) from the open binary file `fh`
+    at its position, decoded by `codec` (None, "gzip", "zlib" or "bzip2") after `skip` decoded
+    bytes: read in chunks with check_time() between them, so the time limit holds for every
+    format, and never more than the header's size.  A short or corrupt stream is a VolumeError."""
+    import bz2
+    import gzip
+
+    out = np.empty(nbytes, np.uint8)
+    stream = (fh if codec is None else gzip.GzipFile(fileobj=fh, mode="rb") if codec == "gzip" else
+              bz2.BZ2File(fh) if codec == "bzip2" else io.BufferedReader(_ZlibStream(fh), READ_CHUNK_BYTES))
+    view, filled = memoryview(out), 0
+    try:
+        if codec is None and skip:
+            fh.seek(skip, io.SEEK_CUR)
+        else:
+            while skip > 0:
+                check_time()
+                got = len(stream.read(min(skip, READ_CHUNK_BYTES)))
+                if not got:
+                    break
+                skip -= got
+        while filled < nbytes:
+            check_time()
+            got = stream.readinto(view[filled:filled + READ_CHUNK_BYTES])
+            if not got:
+                break
+            filled += got
+    except VolumeError:
+        raise  # the time limit
+    except (OSError, EOFError, zlib.error, ValueError) as e:
+        raise VolumeError(f"{name_of(what)}: truncated or corrupt voxel data: {reason(e)}") from None
+    if filled < nbytes:
+        raise VolumeError(f"{name_of(what)}: file is truncated: header needs {nbytes} bytes of voxel data, "
+                          f"the file holds {filled}")
+    return out
+
+
 # --- what a message may show ------------------------------------------------
 # The service reads uploads under `private()`: then an error names the problem but not
-# the content: no file name from inside an upload (it may be a patient's name) but the
-# uploaded file's own (the client sent it), no raw header value, no library's message
-# (which may quote either).  The CLI shows all three.
+# the content: no file name at all (the uploaded file's own may be a patient's name, and
+# so may one from inside an upload), no raw header value, no library's message (which may
+# quote either).  The CLI shows all three.
 _private: ContextVar[frozenset[str] | None] = ContextVar("voxlight_io_private", default=None)
 
 
 @contextmanager
 def private(own_names=()):
-    """Messages without content; `own_names`: file names that may still be shown."""
+    """Messages without content; `own_names`: the names of the file being read itself, shown
+    as "the .nii.gz file" (any other as "a .dcm file")."""
     token = _private.set(frozenset(own_names))
     try:
         yield
@@ -73,15 +161,22 @@ def private(own_names=()):
 
 
 def name_of(path) -> str:
-    """A file's name for a message ("a .dcm file" under private(), but for its own names)."""
+    """A file's name for a message (under private() only its kind: "the .nii.gz file" for its
+    own names, "a .dcm file" for others)."""
     name = getattr(path, "name", None) or str(path)
     own = _private.get()
-    if own is None or name in own:
+    if own is None:
         return name
     from . import formats
 
     suffix = formats.suffix_of(name)
-    return f"a {suffix} file" if suffix else "a file"
+    article = "the" if name in own else "a"
+    return f"{article} {suffix} file" if suffix else f"{article} file"
+
+
+def volume_name(name: str) -> str:
+    """A volume's name (the file's stem by default) for a message ("the volume" under private())."""
+    return "the volume" if _private.get() is not None else name
 
 
 def value_of(value) -> str:
@@ -121,6 +216,9 @@ def check_dims(shape, what: str = "volume") -> tuple[int, ...]:
         n *= d
     if n > MAX_VOXELS:
         raise VolumeError(f"{name_of(what)}: absurd dimensions {list(dims)} ({n} voxels, limit {MAX_VOXELS})")
+    limit = _max_voxels.get()
+    if limit is not None and n > limit:
+        raise OverLimit(f"the header gives {n} voxels {list(dims)}; the limit is {limit}")
     return dims
 
 
@@ -161,18 +259,31 @@ def check_payload(needed: int, available: int, what: str, compressed: bool = Fal
         )
 
 
-def to_volume_dtype(arr: np.ndarray) -> np.ndarray:
-    """int16 when every value is an integer that fits int16, else float32."""
+def check_value_range(lo: float, hi: float, what: str = "volume") -> None:
+    """Values (after any scaling) a volume may hold: finite and within MAX_ABS_VALUE."""
+    if not (np.isfinite(lo) and np.isfinite(hi)) or max(abs(lo), abs(hi)) > MAX_ABS_VALUE:
+        raise VolumeError(f"{volume_name(what)}: voxel values reach {lo:.3g} .. {hi:.3g}, beyond what an image "
+                          f"holds (finite, within +-{MAX_ABS_VALUE:.0e}); the header's scaling or type is wrong")
+
+
+def to_volume_dtype(arr: np.ndarray, what: str = "volume") -> np.ndarray:
+    """int16 when every value is an integer that fits int16, else float32.  NaN (no data) becomes 0;
+    an infinite value or one beyond MAX_ABS_VALUE is a VolumeError."""
     if arr.dtype == np.int16:
         return arr
     if arr.dtype.kind in "ui":
         if arr.size and (arr.min() < -32768 or arr.max() > 32767):
+            check_value_range(float(arr.min()), float(arr.max()), what)
             return arr.astype(np.float32)
         return arr.astype(np.int16)
     if arr.dtype.kind == "f":
-        if not np.all(np.isfinite(arr)):
-            arr = np.nan_to_num(arr, nan=0.0, posinf=0.0, neginf=0.0)
+        if arr.size and np.isinf(arr).any():
+            raise VolumeError(f"{volume_name(what)}: voxel values include infinity; the header's scaling or "
+                              f"type is wrong")
+        if np.isnan(arr).any():
+            arr = np.nan_to_num(arr, nan=0.0)
         lo, hi = (float(arr.min()), float(arr.max())) if arr.size else (0.0, 0.0)
+        check_value_range(lo, hi, what)
         if lo >= -32768 and hi <= 32767:
             # chunked integral test, to avoid a second full-size temporary
             flat = arr.reshape(-1)
@@ -245,17 +356,17 @@ def finish(
     normalized columns).
     """
     if arr_ijk.ndim != 3:
-        raise VolumeError(f"{name}: a volume must be 3-D, got shape {arr_ijk.shape}")
+        raise VolumeError(f"{volume_name(name)}: a volume must be 3-D, got shape {arr_ijk.shape}")
     check_dims(arr_ijk.shape, name)
     aff = np.asarray(affine_lps, dtype=float)
     if aff.shape != (4, 4) or not np.all(np.isfinite(aff)):
-        raise VolumeError(f"{name}: invalid geometry (affine {aff.tolist()})")
+        raise VolumeError(f"{volume_name(name)}: invalid geometry (affine {aff.tolist()})")
     lin = aff[:3, :3]
     norms = np.linalg.norm(lin, axis=0)
     if np.any(norms <= 0) or abs(np.linalg.det(lin)) < 1e-12 * max(float(np.prod(norms)), 1e-300):
-        raise VolumeError(f"{name}: degenerate voxel axes in the header (direction/spacing {lin.tolist()})")
+        raise VolumeError(f"{volume_name(name)}: degenerate voxel axes in the header (direction/spacing {lin.tolist()})")
 
-    data = to_volume_dtype(arr_ijk)
+    data = to_volume_dtype(arr_ijk, name)
     if modality is None:
         modality = guess_modality(data, name, *descriptions)
 
@@ -293,6 +404,6 @@ def ras_to_lps(affine_ras: np.ndarray) -> np.ndarray:
 
 
 __all__ = [
-    "check_dims", "check_numeric_dtype", "check_payload", "to_volume_dtype", "guess_modality",
+    "check_dims", "check_value_range", "read_payload", "voxel_limit", "time_limit", "OverLimit", "check_numeric_dtype", "check_payload", "to_volume_dtype", "guess_modality",
     "normalize_modality", "finish", "affine_from", "ras_to_lps", "orientation_code", "nib",
 ]

@@ -31,7 +31,7 @@ import pydicom
 from pydicom.errors import InvalidDicomError
 
 from ..volume import MAX_DIM, MAX_VOXELS, Volume, VolumeError
-from ._common import check_dims, check_time, finish, name_of, reason, value_of
+from ._common import check_dims, check_time, finish, name_of, reason, value_of, volume_name
 
 # Geometry tolerances, as fractions of a voxel.
 POS_TOL = 0.02
@@ -401,7 +401,7 @@ def _resample(stack, s, u, v, r, c, normal, di, dj, p0, name, modality, *, tilte
     ny = int(np.floor((v_hi - v_lo) / dj + 1e-6)) + 1
     nz = int(np.floor(s[-1] / dz + 1e-6)) + 1
     if nx > MAX_DIM or ny > MAX_DIM or nz > MAX_DIM or nx * ny * nz > MAX_VOXELS:
-        raise VolumeError(f"{name}: resampled tilted/irregular series would have absurd dimensions {[nx, ny, nz]}")
+        raise VolumeError(f"{volume_name(name)}: resampled tilted/irregular series would have absurd dimensions {[nx, ny, nz]}")
     check_dims((nx, ny, nz), name)
     fill = np.float32(stack.min())
 

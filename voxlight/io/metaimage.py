@@ -1,5 +1,6 @@
-"""MetaImage (.mha, .mhd + data file) via SimpleITK.  ITK geometry is LPS:
-direction columns are the i, j, k axes."""
+"""MetaImage (.mha, .mhd + data file): the header via SimpleITK, the voxels of one data file
+(raw or CompressedData) read here in chunks (voxlight.io._common.read_payload), several
+data files by ITK.  ITK geometry is LPS: direction columns are the i, j, k axes."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,7 +11,8 @@ import numpy as np
 import SimpleITK as sitk
 
 from ..volume import Volume, VolumeError
-from ._common import affine_from, check_dims, check_numeric_dtype, check_payload, finish, nvoxels, name_of, reason, value_of
+from ._common import (affine_from, check_dims, check_numeric_dtype, check_payload, check_time, finish, name_of, nvoxels,
+                      read_payload, reason, value_of)
 
 _PIXEL_DTYPES = {
     sitk.sitkUInt8: "u1", sitk.sitkInt8: "i1", sitk.sitkUInt16: "u2", sitk.sitkInt16: "i2",
@@ -20,8 +22,9 @@ _PIXEL_DTYPES = {
 
 
 def _itk_message(e: Exception) -> str:
-    """The useful line of an ITK exception ('File cannot be read: ...')."""
-    text = str(e)
+    """The useful line of an ITK exception ('File cannot be read: ...'; under private() only its
+    type: ITK names the file)."""
+    text = reason(e)
     m = re.search(r"ITK ERROR: [^:]*\): (.*)", text) or re.search(r"ERROR: (.*)", text)
     if m:
         return m.group(1).strip()
@@ -52,6 +55,17 @@ def _header_keys(path: Path) -> dict[str, str]:
     return keys
 
 
+def _header_size(keys: dict[str, str], data_file: Path, needed: int, compressed: bool) -> int:
+    """Where a detached data file's voxels start (HeaderSize; -1: they end the file)."""
+    try:
+        skip = int(keys.get("headersize", "0"))
+    except ValueError:
+        return 0
+    if skip == -1 and not compressed:
+        return max(data_file.stat().st_size - needed, 0)
+    return max(skip, 0)
+
+
 def load_metaimage(path: Path, name: str) -> Volume:
     reader = sitk.ImageFileReader()
     reader.SetImageIO("MetaImageIO")
@@ -80,28 +94,40 @@ def load_metaimage(path: Path, name: str) -> Volume:
     edf = keys.get("elementdatafile", "")
     compressed = keys.get("compresseddata", "false").lower() == "true"
     needed = nvoxels(size) * dtype.itemsize
+    data_file, offset = None, 0
     if edf.upper() == "LOCAL":
-        avail = path.stat().st_size - int(keys.get("_header_bytes", "0"))
-        check_payload(needed, avail, path.name, compressed=compressed)
+        offset = int(keys.get("_header_bytes", "0"))
+        check_payload(needed, path.stat().st_size - offset, path.name, compressed=compressed)
+        data_file = path
     elif edf and not edf.upper().startswith("LIST") and "%" not in edf and len(edf.split()) == 1:
         df = Path(edf)
         df = df if df.is_absolute() else path.parent / df
         if not df.is_file():
             raise VolumeError(f"{name_of(path)}: data file {value_of(df.name)} is missing")
-        check_payload(needed, df.stat().st_size, f"{name_of(path)} ({df.name})", compressed=compressed)
+        check_payload(needed, df.stat().st_size, f"{name_of(path)} ({name_of(df)})", compressed=compressed)
+        data_file, offset = df, _header_size(keys, df, needed, compressed)
 
-    try:
-        img = reader.Execute()
-    except Exception as e:
-        raise VolumeError(f"{name_of(path)}: truncated or corrupt MetaImage data: {_itk_message(e)}") from None
-
-    arr = sitk.GetArrayFromImage(img)  # [k, j, i] (or [j, i])
-    if arr.ndim == 2:
-        arr = arr[None]
-    arr = arr.transpose(2, 1, 0)  # -> [i, j, k]
-    spacing = list(img.GetSpacing())
-    origin = list(img.GetOrigin())
-    direction = np.asarray(img.GetDirection(), float).reshape(ndim, ndim)
+    if data_file is not None:  # one file: read here in chunks (the time limit holds), x fastest
+        big = any(keys.get(k, "false").lower() == "true" for k in ("binarydatabyteordermsb", "elementbyteordermsb"))
+        dtype = dtype.newbyteorder(">" if big else "<") if dtype.itemsize > 1 else dtype
+        with open(data_file, "rb") as fh:
+            fh.seek(offset)
+            raw = read_payload(fh, needed, data_file.name, codec="zlib" if compressed else None)
+        arr = np.ndarray(tuple(size) + (1,) * (3 - ndim), dtype=dtype, buffer=raw, order="F")  # [i, j, k]
+        image = reader  # the geometry and the metadata as the header gives them
+    else:  # several data files: ITK reads them
+        check_time()
+        try:
+            image = reader.Execute()
+        except Exception as e:
+            raise VolumeError(f"{name_of(path)}: truncated or corrupt MetaImage data: {_itk_message(e)}") from None
+        arr = sitk.GetArrayFromImage(image)  # [k, j, i] (or [j, i])
+        if arr.ndim == 2:
+            arr = arr[None]
+        arr = arr.transpose(2, 1, 0)  # -> [i, j, k]
+    spacing = list(image.GetSpacing())
+    origin = list(image.GetOrigin())
+    direction = np.asarray(image.GetDirection(), float).reshape(ndim, ndim)
     if ndim == 2:
         spacing.append(1.0)
         origin.append(0.0)
@@ -112,8 +138,8 @@ def load_metaimage(path: Path, name: str) -> Volume:
 
     texts = [path.name]
     modality = None
-    if img.HasMetaDataKey("Modality"):
-        m = img.GetMetaData("Modality").upper()
+    if image.HasMetaDataKey("Modality"):
+        m = image.GetMetaData("Modality").upper()
         if m.endswith("_CT"):
             modality = "CT"
         elif m.endswith("_MR"):

@@ -1,15 +1,18 @@
-"""NIfTI-1/-2 (.nii, .nii.gz) via nibabel.  The affine is RAS; it is turned
-into LPS before reorientation.  Scaling (scl_slope/scl_inter) is applied by
-nibabel's array proxy."""
+"""NIfTI-1/-2 (.nii, .nii.gz): the header via nibabel, the voxels read here in chunks
+(voxlight.io._common.read_payload).  The affine is RAS; it is turned into LPS before
+reorientation.  Scaling (scl_slope/scl_inter) is nibabel's, after a check that the range
+it makes is one an image holds."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import nibabel as nib
 import numpy as np
+from nibabel.volumeutils import apply_read_scaling
 
 from ..volume import Volume, VolumeError
-from ._common import check_dims, check_numeric_dtype, check_payload, finish, nvoxels, ras_to_lps, name_of, reason, value_of
+from ._common import (check_dims, check_numeric_dtype, check_payload, check_value_range, finish, name_of, nvoxels,
+                      ras_to_lps, read_payload, reason)
 
 
 def load_nifti(path: Path, name: str) -> Volume:
@@ -34,18 +37,29 @@ def load_nifti(path: Path, name: str) -> Volume:
         shape = shape + (1,)
     check_dims(shape, path.name)
 
-    itemsize = np.dtype(hdr.get_data_dtype()).itemsize
-    needed = int(hdr.get_data_offset()) + nvoxels(shape) * itemsize
+    dtype = np.dtype(hdr.get_data_dtype())
+    offset = int(img.dataobj.offset)  # the header may say 0: nibabel knows the real one (352)
+    nbytes = nvoxels(shape) * dtype.itemsize
     gz = path.name.lower().endswith(".gz")
-    check_payload(needed, path.stat().st_size, path.name, compressed=gz)
+    check_payload(offset + nbytes, path.stat().st_size, path.name, compressed=gz)
 
-    try:
-        data = np.asanyarray(img.dataobj)
-    except MemoryError:
-        raise VolumeError(f"{name_of(path)}: volume too large for memory") from None
-    except Exception as e:  # EOFError, zlib.error, OSError, ValueError on truncated data
-        raise VolumeError(f"{name_of(path)}: truncated or corrupt NIfTI voxel data: {reason(e)}") from None
-    data = np.asarray(data).reshape(shape)
+    # Read here rather than through nibabel's array proxy: in chunks, so the time limit holds
+    # while a .nii.gz inflates, and exactly the header's size.
+    with open(path, "rb") as fh:
+        if gz:
+            raw = read_payload(fh, nbytes, path.name, codec="gzip", skip=offset)
+        else:
+            fh.seek(offset)
+            raw = read_payload(fh, nbytes, path.name)
+    data = np.ndarray(shape, dtype=dtype, buffer=raw, order="F")
+    slope, inter = img.dataobj.slope, img.dataobj.inter
+    if (slope, inter) != (1.0, 0.0):
+        # scl_slope / scl_inter: the range they make, from the stored one, before the data is scaled
+        lo, hi = (float(data.min()), float(data.max())) if np.isfinite(data).all() else _finite_range(data)
+        with np.errstate(over="ignore", invalid="ignore"):
+            ends = np.float64(slope) * np.array([lo, hi]) + np.float64(inter)
+        check_value_range(float(ends.min()), float(ends.max()), name)
+        data = apply_read_scaling(data, slope, inter)
 
     affine = img.affine
     if affine is None or not np.all(np.isfinite(affine)):
@@ -53,6 +67,11 @@ def load_nifti(path: Path, name: str) -> Volume:
     descrip, intent, aux = (_text(hdr, k) for k in ("descrip", "intent_name", "aux_file"))
     return finish(data, ras_to_lps(affine), name=name, modality=None, descriptions=(path.name, descrip, intent, aux),
                   header={"description": descrip, "intent": intent})
+
+
+def _finite_range(data: np.ndarray) -> tuple[float, float]:
+    finite = data[np.isfinite(data)]
+    return (float(finite.min()), float(finite.max())) if finite.size else (0.0, 0.0)
 
 
 def _text(hdr, key: str) -> str:

@@ -1,6 +1,7 @@
-"""NRRD (.nrrd attached, .nhdr detached) via pynrrd.  "space directions" and
-"space origin" are honoured in the header's "space" (LPS, RAS or LAS);
-without them the axes are taken as LPS with the "spacings"."""
+"""NRRD (.nrrd attached, .nhdr detached): the header via pynrrd, the voxels of raw, gzip
+and bzip2 data read here in chunks (voxlight.io._common.read_payload), the rest by pynrrd.
+"space directions" and "space origin" are honoured in the header's "space" (LPS, RAS or
+LAS); without them the axes are taken as LPS with the "spacings"."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,7 +10,8 @@ import nrrd
 import numpy as np
 
 from ..volume import Volume, VolumeError
-from ._common import affine_from, check_dims, check_numeric_dtype, check_payload, finish, normalize_modality, nvoxels, name_of, reason, value_of
+from ._common import (affine_from, check_dims, check_numeric_dtype, check_payload, check_time, finish, name_of,
+                      normalize_modality, nvoxels, read_payload, reason, value_of)
 
 _TYPES = {
     "signed char": "i1", "int8": "i1", "int8_t": "i1",
@@ -42,6 +44,40 @@ def _data_files(path: Path, header: dict) -> list[Path] | None:
         return []  # multi-file data: pynrrd checks sizes itself
     p = Path(df)
     return [p if p.is_absolute() else path.parent / p]
+
+
+_CODECS = {"raw": None, "gzip": "gzip", "gz": "gzip", "bzip2": "bzip2", "bz2": "bzip2"}
+
+
+def _read_data(path: Path, header: dict, sizes: list[int], dtype: np.dtype, encoding: str,
+               files: list[Path] | None) -> np.ndarray:
+    """The voxels, [i, j, k]: raw, gzip and bzip2 data of one file read here in chunks (so the
+    time limit holds, and exactly the header's size); text encodings and multi-file data by pynrrd."""
+    line_skip = int(header.get("line skip", header.get("lineskip", 0)))
+    byte_skip = int(header.get("byte skip", header.get("byteskip", 0)))
+    if encoding not in _CODECS or files == [] or line_skip < 0 or byte_skip < -1 or (
+            byte_skip == -1 and encoding != "raw"):
+        check_time()
+        return nrrd.read(str(path), index_order="F")[0]
+    if dtype.itemsize > 1:
+        dtype = dtype.newbyteorder(">" if str(header.get("endian", "little")).lower() == "big" else "<")
+    nbytes = nvoxels(sizes) * dtype.itemsize
+    with open(path, "rb") as fh:
+        if files is None:
+            nrrd.read_header(fh)  # leaves the file at the first byte of the data
+            return _read_from(fh, path, sizes, dtype, nbytes, encoding, line_skip, byte_skip)
+    with open(files[0], "rb") as fh:
+        return _read_from(fh, path, sizes, dtype, nbytes, encoding, line_skip, byte_skip)
+
+
+def _read_from(fh, path: Path, sizes, dtype, nbytes: int, encoding: str, line_skip: int, byte_skip: int):
+    for _ in range(line_skip):
+        fh.readline()
+    if byte_skip == -1:  # raw data at the end of the file
+        fh.seek(-nbytes, 2)
+        byte_skip = 0
+    raw = read_payload(fh, nbytes, path.name, codec=_CODECS[encoding], skip=byte_skip)
+    return np.ndarray(tuple(sizes), dtype=dtype, buffer=raw, order="F")
 
 
 def load_nrrd(path: Path, name: str) -> Volume:
@@ -88,7 +124,9 @@ def load_nrrd(path: Path, name: str) -> Volume:
             check_payload(needed, f.stat().st_size, f"{name_of(path)} ({name_of(f)})", compressed=compressed)
 
     try:
-        data, header = nrrd.read(str(path), index_order="F")
+        data = _read_data(path, header, sizes, dtype, encoding, files)
+    except VolumeError:
+        raise
     except MemoryError:
         raise VolumeError(f"{name_of(path)}: volume too large for memory") from None
     except Exception as e:

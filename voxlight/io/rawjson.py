@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from ..volume import Volume, VolumeError
-from ._common import affine_from, check_dims, check_numeric_dtype, finish, normalize_modality, nvoxels, name_of, reason, value_of
+from ._common import (affine_from, check_dims, check_numeric_dtype, finish, name_of, normalize_modality, nvoxels,
+                      read_payload, reason, value_of)
 
 _DTYPES = {
     "uint8": "u1", "int8": "i1", "uint16": "u2", "int16": "i2", "uint32": "u4", "int32": "i4",
@@ -137,12 +138,13 @@ def load_rawjson(path: Path, name: str) -> Volume:
             f"the file holds {avail} (wrong shape or dtype in {name_of(src)}?)"
         )
     try:
-        arr = np.fromfile(raw, dtype=dtype, count=nx * ny * nz, offset=skip)
-    except (OSError, ValueError) as e:
+        with open(raw, "rb") as fh:  # in chunks: the time limit holds
+            fh.seek(skip)
+            buf = read_payload(fh, needed, raw.name)
+    except OSError as e:
         raise VolumeError(f"{name_of(raw)}: cannot read raw data: {reason(e)}") from None
-    if arr.size != nx * ny * nz:
-        raise VolumeError(f"{name_of(raw)}: raw file is truncated")
-    arr = arr.astype(dtype.newbyteorder("="), copy=False).reshape(nz, ny, nx).transpose(2, 1, 0)
+    arr = np.ndarray((nz, ny, nx), dtype=dtype, buffer=buf)
+    arr = arr.astype(dtype.newbyteorder("="), copy=False).transpose(2, 1, 0)
 
     modality = normalize_modality(meta.get("modality"))
     desc = [path.name, str(meta.get("description", "")), str(meta.get("modality", ""))]

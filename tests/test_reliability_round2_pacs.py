@@ -1,0 +1,353 @@
+"""A hostile PACS cannot take voxlight down (issue 22, rows 7-10): a fake DICOMweb server on
+loopback, made here, that trickles, floods, holds and lies, against the real server (with the
+tests' numpy renderer: rendering is not the point).
+
+You should see: series metadata dribbled a byte at a time failing at the fetch deadline
+(VOXLIGHT_DICOMWEB_FETCH_TIMEOUT_S), not when the PACS stops; a trickled search failing at
+VOXLIGHT_DICOMWEB_TIMEOUT_S; 42 searches held by a slow PACS leaving the volume record, a render
+and an upload answering at once, at most VOXLIGHT_DICOMWEB_SOURCE_CONCURRENCY of them reaching
+the PACS, `/readyz` saying `degraded`, and each PACS request ended when its client hung up; a
+300 MB metadata answer (and a 300 MB search answer) refused after the byte limit with the
+service's memory back where it was; a SOP Instance UID `../../../../admin/secret` refused
+before anything is requested, and never a request outside the source's path.
+"""
+
+from __future__ import annotations
+
+import http.server
+import json
+import select
+import socket
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import pytest
+
+from dicom_series import small_stack
+from test_service import Server, assert_problem
+
+pytestmark = pytest.mark.http
+
+ROOT = "/dicom-web"
+SMALL = {"width": 32, "height": 32}
+
+
+class HostilePacs:
+    """A DICOMweb server on 127.0.0.1 serving one small CT series, misbehaving as `mode` says:
+
+    mode["metadata"]: "ok" | "trickle" (a byte every `trickle_s`, then the rest when it is let go)
+                      | "flood" (`flood_bytes` of valid DICOM JSON, close-delimited) | "bad_uid" (one
+                      instance's SOP Instance UID is a path)
+    mode["qido"]:     "ok" | "hold" (no answer until the client hangs up or `hold_s` pass) | "trickle"
+                      | "flood"
+    `paths` lists every request's path; `held` is how many searches it holds now, `most_held` the
+    most at once; `hung_up` counts held searches whose client (voxlight) closed the connection, and
+    `sent` the bytes each flood got out.
+    """
+
+    def __init__(self, series: dict) -> None:
+        import pydicom
+
+        self.mode = {"metadata": "ok", "qido": "ok"}
+        self.trickle_s, self.hold_s, self.flood_bytes = 0.25, 30.0, 300 << 20
+        self.paths: list[str] = []
+        self.held = self.most_held = self.hung_up = 0
+        self.sent: list[int] = []
+        self.study, self.series = series["study"], series["series"]
+        self.instances, self.metadata = {}, []
+        for f in series["files"]:
+            ds = pydicom.dcmread(str(f))
+            self.instances[str(ds.SOPInstanceUID)] = Path(f).read_bytes()
+            del ds.PixelData
+            self.metadata.append(ds.to_json_dict())
+        self._lock = threading.Lock()
+        pacs = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def log_message(self, *args):
+                pass
+
+            def do_GET(self):
+                path = self.path.split("?")[0]
+                with pacs._lock:
+                    pacs.paths.append(path)
+                if not path.startswith(ROOT + "/"):
+                    return self._send(404, b"{}")
+                if path.endswith("/metadata"):
+                    return pacs._metadata(self)
+                if "/instances/" in path:
+                    body = pacs.instances.get(path.rsplit("/", 1)[1])
+                    if body is None:
+                        return self._send(404, b"{}")
+                    part = (b"--b\r\nContent-Type: application/dicom\r\n\r\n" + body + b"\r\n--b--\r\n")
+                    return self._send(200, part, 'multipart/related; type="application/dicom"; boundary=b')
+                return pacs._qido(self)
+
+            def _send(self, code, body, ctype="application/dicom+json"):
+                self.send_response(code)
+                self.send_header("Content-Type", ctype)
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+
+        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.server.daemon_threads = True
+        self.server.request_queue_size = 128
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}{ROOT}"
+        threading.Thread(target=self.server.serve_forever, name="hostile-pacs", daemon=True).start()
+
+    def stop(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+
+    # --- answers
+    def _metadata(self, h) -> None:
+        mode = self.mode["metadata"]
+        meta = json.loads(json.dumps(self.metadata))
+        if mode == "bad_uid":
+            meta[1]["00080018"]["Value"] = ["../../../../admin/secret"]
+        body = json.dumps(meta).encode()
+        if mode == "trickle":
+            return self._trickle(h, body)
+        if mode == "flood":
+            return self._flood(h, meta[0])
+        h._send(200, body)
+
+    def _qido(self, h) -> None:
+        mode = self.mode["qido"]
+        body = json.dumps([{"0020000D": {"vr": "UI", "Value": [self.study]},
+                            "00080061": {"vr": "CS", "Value": ["CT"]}}]).encode()
+        if mode == "hold":
+            return self._hold(h)
+        if mode == "trickle":
+            return self._trickle(h, body)
+        if mode == "flood":
+            return self._flood(h, {"0020000D": {"vr": "UI", "Value": [self.study]}})
+        h._send(200, body)
+
+    def _open(self, h) -> None:
+        """Status and headers of a close-delimited answer (no length: only its end says it is whole)."""
+        h.close_connection = True
+        h.send_response(200)
+        h.send_header("Content-Type", "application/dicom+json")
+        h.send_header("Connection", "close")
+        h.end_headers()
+
+    def _trickle(self, h, body: bytes) -> None:
+        self._open(h)
+        try:
+            for i in range(len(body)):
+                h.wfile.write(body[i:i + 1])
+                h.wfile.flush()
+                time.sleep(self.trickle_s)
+        except OSError:
+            pass  # voxlight gave up: what it should do
+
+    def _flood(self, h, item: dict) -> None:
+        pad = dict(item)
+        pad["00091010"] = {"vr": "LO", "Value": ["x" * 60000]}  # a private tag: valid JSON, all padding
+        one = json.dumps(pad).encode() + b","
+        chunk = one * max(1, (1 << 20) // len(one))
+        self._open(h)
+        sent = 0
+        try:
+            h.wfile.write(b"[")
+            while sent < self.flood_bytes:
+                h.wfile.write(chunk)
+                sent += len(chunk)
+            h.wfile.write(json.dumps(item).encode() + b"]")
+        except OSError:
+            pass
+        with self._lock:
+            self.sent.append(sent)
+
+    def _hold(self, h) -> None:
+        with self._lock:
+            self.held += 1
+            self.most_held = max(self.most_held, self.held)
+        try:
+            end = time.monotonic() + self.hold_s
+            sock = h.connection
+            while time.monotonic() < end:
+                ready, _, _ = select.select([sock], [], [], 0.05)
+                if ready and not sock.recv(1, socket.MSG_PEEK):  # EOF: the client closed the connection
+                    with self._lock:
+                        self.hung_up += 1
+                    return
+        finally:
+            with self._lock:
+                self.held -= 1
+        h._send(200, b"[]")
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    return small_stack(tmp_path_factory.mktemp("stack"), seed="hostile", n=4)
+
+
+@pytest.fixture()
+def pacs(stack):
+    p = HostilePacs(stack)
+    yield p
+    p.stop()
+
+
+def serve(tmp_path: Path, pacs: HostilePacs, **settings) -> Server:
+    return Server(tmp_path / "data", tmp_path / "server.log", fake_renderer=True, idle_refine="false",
+                  dicomweb_sources=json.dumps({"hostile": {"url": pacs.url}}), **settings).start()
+
+
+def open_path(pacs: HostilePacs) -> str:
+    return f"/dicomweb/hostile/studies/{pacs.study}/series/{pacs.series}"
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no VmRSS")
+
+
+# --------------------------------------------------------------------------- row 7: deadlines
+def test_a_trickled_answer_fails_at_the_deadline(pacs, tmp_path):
+    """A byte every 0.25 s never trips a 1 s read timeout; the deadlines hold anyway."""
+    srv = serve(tmp_path, pacs, dicomweb_timeout_s=1, dicomweb_fetch_timeout_s=4)
+    try:
+        with httpx.Client(base_url=srv.url, timeout=60) as c:
+            ok = c.post(open_path(pacs), params={"wait": 30})  # a well PACS first
+            assert ok.status_code == 201, ok.text
+            while not (srv.data_dir / ok.json()["id"] / "meta.json").exists():  # stored just after the 201
+                time.sleep(0.05)
+            assert c.delete(f"/volumes/{ok.json()['id']}").status_code == 204
+            pacs.mode["metadata"] = "trickle"
+            t0 = time.monotonic()
+            r = c.post(open_path(pacs), params={"wait": 30})
+            took = time.monotonic() - t0
+            assert_problem(r, 504, "not fetched within 4 s")
+            assert 3.5 < took < 6.0, f"the fetch ended after {took:.1f} s, its deadline is 4 s"
+
+            pacs.mode["qido"] = "trickle"
+            t0 = time.monotonic()
+            r = c.get("/dicomweb/hostile/studies")
+            took = time.monotonic() - t0
+            assert_problem(r, 504, "did not answer within 1 s")
+            assert took < 2.5, f"the search ended after {took:.1f} s, its bound is 1 s"
+            assert c.get("/healthz").status_code == 200
+    finally:
+        srv.stop()
+
+
+# --------------------------------------------------------------------------- row 8: isolation
+def test_a_slow_pacs_leaves_the_service_alone(pacs, tmp_path, shared_nifti):
+    """42 searches to a PACS that holds them: other routes answer at once, at most the source's
+    concurrency limit reach the PACS, /readyz is degraded, and clients that hang up end theirs."""
+    srv = serve(tmp_path, pacs, dicomweb_timeout_s=20, dicomweb_source_concurrency=4)
+    pacs.mode["qido"] = "hold"
+    results: list = []
+
+    def search(_):
+        try:  # the client gives up after 3 s and hangs up
+            with httpx.Client(base_url=srv.url, timeout=3) as c:
+                results.append(c.get("/dicomweb/hostile/studies").status_code)
+        except httpx.TimeoutException:
+            results.append("hung up")
+
+    try:
+        with httpx.Client(base_url=srv.url, timeout=30) as c, ThreadPoolExecutor(42) as pool:
+            futures = [pool.submit(search, i) for i in range(42)]
+            deadline = time.monotonic() + 5
+            while pacs.held < 4:
+                assert time.monotonic() < deadline, f"only {pacs.held} searches reached the PACS"
+                time.sleep(0.02)
+            time.sleep(0.3)  # every search has arrived: 4 at the PACS, 38 waiting for a slot
+
+            timings = {}
+            for what, call in (("record", lambda: c.get("/volumes/demo")),
+                               ("render", lambda: c.get("/volumes/demo/render", params=SMALL)),
+                               ("upload", lambda: c.post("/volumes", files={"file": ("v.nii.gz", shared_nifti)}))):
+                t0 = time.monotonic()
+                r = call()
+                timings[what] = time.monotonic() - t0
+                assert r.status_code in (200, 201), (what, r.status_code, r.text)
+            assert max(timings.values()) < 2.0, timings
+            ready = c.get("/readyz")
+            assert ready.status_code == 200 and ready.json()["ready"], ready.text
+            assert "hostile" in ready.json().get("degraded", ""), ready.text
+            assert ready.json()["dicomweb"]["hostile"]["in_flight"] == 4, ready.text
+            assert pacs.most_held == 4, f"{pacs.most_held} searches reached the PACS at once; the limit is 4"
+
+            for f in futures:
+                f.result()
+            hung_up_at = time.monotonic()
+            assert results == ["hung up"] * 42, results
+            while pacs.held:  # the PACS requests end with their clients, long before the 20 s timeout
+                assert time.monotonic() - hung_up_at < 2.0, f"{pacs.held} PACS requests outlived their clients"
+                time.sleep(0.02)
+            searches = [p for p in pacs.paths if p == ROOT + "/studies"]
+            assert pacs.hung_up == len(searches), "every search the PACS held ended by voxlight hanging up"
+            assert c.get("/readyz").json()["dicomweb"]["hostile"]["in_flight"] == 0
+            assert c.get("/volumes/demo").status_code == 200
+    finally:
+        pacs.hold_s = 0
+        srv.stop()
+
+
+@pytest.fixture(scope="module")
+def shared_nifti(tmp_path_factory) -> bytes:
+    import nibabel as nib
+    import numpy as np
+
+    a = np.full((16, 16, 16), -1000, np.int16)
+    a[4:12, 4:12, 4:12] = 400
+    path = tmp_path_factory.mktemp("nifti") / "v.nii.gz"
+    nib.save(nib.Nifti1Image(a, np.eye(4)), str(path))
+    return path.read_bytes()
+
+
+# --------------------------------------------------------------------------- row 9: byte limits
+def test_a_flood_is_refused_at_the_byte_limit_and_memory_returns(pacs, tmp_path):
+    srv = serve(tmp_path, pacs, dicomweb_timeout_s=20, dicomweb_max_metadata_bytes=32 << 20,
+                dicomweb_max_qido_bytes=4 << 20)
+    try:
+        with httpx.Client(base_url=srv.url, timeout=120) as c:
+            assert c.get("/dicomweb/hostile/studies").status_code == 200  # the paths used warmed up
+            before = rss_mb(srv.proc.pid)
+            pacs.mode["metadata"] = "flood"
+            t0 = time.monotonic()
+            r = c.post(open_path(pacs), params={"wait": 60})
+            took = time.monotonic() - t0
+            assert_problem(r, 413, "series metadata is larger than the limit of 33554432 bytes")
+            assert took < 10, f"refused after {took:.1f} s"
+
+            pacs.mode["qido"] = "flood"
+            assert_problem(c.get("/dicomweb/hostile/studies"), 502, "more than 4194304 bytes")
+            time.sleep(0.5)
+            after = rss_mb(srv.proc.pid)
+            assert after - before < 40, f"RSS {before:.0f} -> {after:.0f} MB after two refused floods"
+            deadline = time.monotonic() + 5
+            while len(pacs.sent) < 2:
+                assert time.monotonic() < deadline, "a flood was never cut off"
+                time.sleep(0.05)
+            assert max(pacs.sent) < 64 << 20, f"voxlight read {max(pacs.sent)} bytes of a 300 MB flood"
+            assert c.get("/healthz").status_code == 200
+    finally:
+        srv.stop()
+
+
+# --------------------------------------------------------------------------- row 10: UIDs
+def test_a_uid_that_is_a_path_is_never_requested(pacs, tmp_path):
+    srv = serve(tmp_path, pacs)
+    try:
+        with httpx.Client(base_url=srv.url, timeout=60) as c:
+            pacs.mode["metadata"] = "bad_uid"
+            r = c.post(open_path(pacs), params={"wait": 30})
+            assert_problem(r, 502, "not a DICOM UID", "instance 2")
+            assert "admin" not in r.text
+            assert [p for p in pacs.paths if not p.startswith(ROOT + "/")] == [], pacs.paths
+            assert not [p for p in pacs.paths if "/instances/" in p], "instances were requested"
+            assert c.get("/healthz").status_code == 200
+    finally:
+        srv.stop()
