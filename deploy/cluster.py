@@ -147,6 +147,7 @@ class Cluster:
     def replica_child(self, i: int, port: int) -> Child:
         addr = f"127.0.0.1:{port}"
         env = dict(os.environ)
+        env.setdefault("VOXLIGHT_TRUSTED_PROXIES", router.LOCAL_ROUTER_SOURCE)  # the router's address only
         a = self.args
         if a.image:
             settings = {k: v for k, v in env.items() if k.startswith("VOXLIGHT_")}

@@ -27,6 +27,10 @@ K8S_RESOLVER = f"kube-dns.kube-system.svc.{CLUSTER_DOMAIN} valid=10s"
 # ring; after it, the next request for one of its volumes tries it again.
 FAIL_TIMEOUT_S = 5
 SERVER_PARAMS = f"max_fails=1 fail_timeout={FAIL_TIMEOUT_S}s"
+# `make cluster`: the router connects to the replicas from this loopback address, the one address
+# whose X-Forwarded-For they trust (VOXLIGHT_TRUSTED_PROXIES), so a client on 127.0.0.1 that talks
+# to a replica directly cannot name its own address.
+LOCAL_ROUTER_SOURCE = "127.0.0.2"
 
 
 def volume_id_regex() -> str:
@@ -36,8 +40,10 @@ def volume_id_regex() -> str:
     return ID_PATTERN.removeprefix("^").removesuffix("$")
 
 
-def render(*, listen: str, servers: list[str], settings, resolver: str | None = None) -> str:
-    """The template filled in; `servers` are nginx `server` arguments, `settings` the replicas'."""
+def render(*, listen: str, servers: list[str], settings, resolver: str | None = None,
+           source: str | None = None) -> str:
+    """The template filled in; `servers` are nginx `server` arguments, `settings` the replicas';
+    `source`: the address the router connects to the replicas from (proxy_bind)."""
     values = {
         "LISTEN": listen,
         "MAX_BODY_BYTES": str(settings.max_request_bytes),
@@ -46,6 +52,8 @@ def render(*, listen: str, servers: list[str], settings, resolver: str | None = 
         "SERVERS": "\n".join(f"    server {s};" for s in servers),
         "RESOLVER": f"resolver {resolver};" if resolver else "# (no resolver: the replicas are addresses)",
         "VOLUME_ID": volume_id_regex(),
+        "PROXY_BIND": f"    proxy_bind {source};" if source else
+                      "    # (no proxy_bind: the replicas trust the router pods' network)",
     }
     text = TEMPLATE.read_text(encoding="utf-8")
     unknown = set(re.findall(r"@([A-Z_]+)@", text)) - values.keys()
@@ -59,7 +67,8 @@ def local_config(listen: str, replicas: list[str]) -> str:
     """`make cluster`: replicas are host:port addresses, their settings VOXLIGHT_* here."""
     from voxlight.service.settings import Settings
 
-    return render(listen=listen, servers=[f"{r} {SERVER_PARAMS}" for r in replicas], settings=Settings())
+    return render(listen=listen, servers=[f"{r} {SERVER_PARAMS}" for r in replicas], settings=Settings(),
+                  source=LOCAL_ROUTER_SOURCE)
 
 
 def _k8s_docs() -> tuple[str, list[dict]]:

@@ -194,9 +194,12 @@ def run(settings: Settings | None = None, make_renderer=None, **overrides) -> No
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     app = create_app(settings, make_renderer)
-    # One process, one GL context: never several workers.
+    # One process, one GL context: never several workers.  A client's address comes from
+    # X-Forwarded-For only on a connection from the router (VOXLIGHT_TRUSTED_PROXIES).
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                ws="websockets-sansio" if _has_ws_sansio() else "auto")
+                ws="websockets-sansio" if _has_ws_sansio() else "auto",
+                proxy_headers=bool(settings.trusted_proxies),
+                forwarded_allow_ips=",".join(settings.trusted_proxies) or None)
 
 
 def _has_ws_sansio() -> bool:

@@ -172,10 +172,9 @@ class StreamSlots:
 
     @staticmethod
     def client_of(conn) -> str:
-        """The client's address: X-Forwarded-For's first one behind the router, else the peer's."""
-        forwarded = conn.headers.get("x-forwarded-for", "")
-        first = forwarded.split(",")[0].strip()
-        return first or (conn.client.host if conn.client else "?")
+        """The client's address: the peer's, or on a connection from the router the address the router
+        saw (uvicorn reads X-Forwarded-For from VOXLIGHT_TRUSTED_PROXIES only; a client's own is ignored)."""
+        return conn.client.host if conn.client else "?"
 
     def acquire(self, client: str) -> str | None:
         """None when a slot was taken (release it later), else why not."""

@@ -83,7 +83,12 @@ class Settings(BaseSettings):
     max_streams: int = Field(8, ge=1, description="open /stream responses and viewer WebSockets together at most "
                                                   "(429, or the socket closed with 1013, beyond)")
     max_streams_per_client: int = Field(2, ge=1, description="open streams and sockets of one client address "
-                                                             "(X-Forwarded-For's first address behind a router)")
+                                                             "(behind the router: the address the router saw, "
+                                                             "see VOXLIGHT_TRUSTED_PROXIES)")
+    trusted_proxies: Annotated[list[str], NoDecode] = Field(
+        [], description="comma-separated addresses or networks (CIDR) of the router in front of this replica: "
+                        "only a connection from one of them has its client address taken from X-Forwarded-For "
+                        "(the per-client stream limit, the access log); empty: the peer's address, always")
     max_ray_samples: float = Field(float(1 << 32), gt=0,
                                    description="ray samples one frame may take (width x height x steps along the "
                                                "volume's diagonal): a frame over it is rendered with fewer "
@@ -191,11 +196,23 @@ class Settings(BaseSettings):
         host = socket.gethostname() if self.host in ("0.0.0.0", "::", "") else self.host
         return f"{host}:{self.port}"
 
-    @field_validator("cors_origins", mode="before")
+    @field_validator("cors_origins", "trusted_proxies", mode="before")
     @classmethod
     def _split_origins(cls, v):
         if isinstance(v, str):
             return [o.strip() for o in v.split(",") if o.strip()]
+        return v
+
+    @field_validator("trusted_proxies")
+    @classmethod
+    def _networks(cls, v):
+        import ipaddress
+
+        for item in v:
+            try:
+                ipaddress.ip_network(item, strict=False)
+            except ValueError:
+                raise ValueError(f"{item!r} is not an IP address or CIDR network") from None
         return v
 
     @field_validator("api_key", "egl_device", "illumination_voxels", "replica", "dicomweb_sources",

@@ -52,6 +52,7 @@ import socket
 import threading
 import time
 import zipfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Callable
@@ -73,6 +74,7 @@ MAX_ZIP_MEMBERS = 20000  # the loader itself refuses unsafe paths and links
 STALE_WORKSPACE_S = 3600.0
 OWNER_FILE = ".owner"
 IDEMPOTENCY_TTL_S = 24 * 3600.0  # how long a retry with the same Idempotency-Key gets the first upload
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
 
 
 class UploadError(Exception):
@@ -99,8 +101,32 @@ class VolumeRecord:
         return {"id": self.id, "state": "ready", **{k: v for k, v in self.meta.items() if k != "geometry"}}
 
 
+@contextmanager
+def _space_for(what: str):
+    """A full data directory (or quota) is the service's 507, not a 500: the upload is refused whole."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno not in NO_SPACE:
+            raise
+        raise UploadError(507, f"the service's data directory is full: there is no space to {what}; nothing "
+                               f"was stored (retry once the operator has freed space)") from None
+
+
 def valid_id(volume_id: str) -> bool:
     return bool(_ID_RE.match(volume_id))
+
+
+def _free_bytes(path: Path) -> int:
+    st = os.statvfs(path)
+    return st.f_bavail * st.f_frsize
+
+
+def _need_space(path: Path, nbytes: int) -> None:
+    """ENOSPC now rather than after writing most of `nbytes` (others may take space meanwhile: the
+    writes are checked too)."""
+    if _free_bytes(path) < nbytes:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
 
 def _fsync_dir(path: Path) -> None:
@@ -151,7 +177,6 @@ class VolumeStore:
         self._unpersisted: set[str] = set()  # DICOMweb series served before they are on disk
         self._lock = threading.Lock()
         self._owned: dict[Path, int] = {}  # this process's work spaces -> their locked .owner file
-        self._key_locks: dict[str, threading.Lock] = {}
 
     # --- start-up ---------------------------------------------------------
     def load_all(self) -> int:
@@ -285,6 +310,19 @@ class VolumeStore:
             self._records[volume_id] = rec
         return rec
 
+    def still_there(self, rec: VolumeRecord) -> bool:
+        """Whether a volume in use is still the one stored (blocking: one stat).  The streams and sockets
+        of every replica ask between frames, so a deletion or replacement by any replica sharing the
+        data directory (its directory renamed away: the store's marker) ends them within a frame."""
+        if rec.removed.is_set():
+            return False
+        if rec.stamp is None or rec.id in self._unpersisted:  # the demo; a fetched series not written yet
+            return True
+        if _stamp(self.data_dir / rec.id) == rec.stamp:
+            return True
+        self._forget(rec)  # its frames fail with VolumeGone, its GPU state goes
+        return False
+
     def _forget(self, rec: VolumeRecord) -> None:
         rec.removed.set()
         with self._lock:
@@ -326,13 +364,29 @@ class VolumeStore:
         what crashed uploads on this machine left is removed first."""
         self._sweep_incoming()
         ws = self.data_dir / ".incoming" / secrets.token_hex(8)
-        ws.mkdir(parents=True)
-        fd = os.open(ws / OWNER_FILE, os.O_CREAT | os.O_WRONLY, 0o600)
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        os.write(fd, f"{os.getpid()} {socket.gethostname()}\n".encode("ascii"))
-        with self._lock:
-            self._owned[ws] = fd
+        with _space_for("receive an upload"):
+            ws.mkdir(parents=True)
+            try:
+                fd = os.open(ws / OWNER_FILE, os.O_CREAT | os.O_WRONLY, 0o600)
+                with self._lock:
+                    self._owned[ws] = fd
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                os.write(fd, f"{os.getpid()} {socket.gethostname()}\n".encode("ascii"))
+            except OSError:
+                self.release_workspace(ws)
+                raise
         return ws
+
+    def receive(self, file, ws: Path) -> tuple[Path, str]:
+        """An upload's file object copied into the work space `ws` (blocking): its path and SHA-256."""
+        target = ws / "upload.bin"
+        digest = hashlib.sha256()
+        file.seek(0)
+        with _space_for("receive the upload"), open(target, "wb") as out:
+            while chunk := file.read(1 << 20):
+                out.write(chunk)
+                digest.update(chunk)
+        return target, digest.hexdigest()
 
     def release_workspace(self, ws: Path) -> None:
         shutil.rmtree(ws, ignore_errors=True)
@@ -355,7 +409,7 @@ class VolumeStore:
                 return self._ingest(ws, upload, filename, name)
             if content_sha256 is None:
                 content_sha256 = _sha256_file(upload)
-            with self._key_lock(idempotency_key):  # a concurrent retry waits for the first
+            with self._key_lock(idempotency_key):  # a concurrent retry, on any replica, waits for the first
                 first = self._idempotent(idempotency_key, content_sha256)
                 if first is not None:
                     return first
@@ -363,9 +417,20 @@ class VolumeStore:
         finally:
             self.release_workspace(ws)
 
-    def _key_lock(self, key: str) -> threading.Lock:
-        with self._lock:
-            return self._key_locks.setdefault(key, threading.Lock())
+    @contextmanager
+    def _key_lock(self, key: str):
+        """One upload with this Idempotency-Key at a time, in this process and every replica sharing the
+        data directory: an flock on .idempotency/<key hash>.lock (flock holds between open files, so
+        between threads as well as processes)."""
+        path = self._idempotency_marker(key).with_suffix(".lock")
+        with _space_for("receive an upload"):
+            path.parent.mkdir(exist_ok=True)
+            fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o600)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)  # and with it the lock
 
     def _idempotency_marker(self, key: str) -> Path:
         return self.data_dir / ".idempotency" / (hashlib.sha256(key.encode()).hexdigest() + ".json")
@@ -519,15 +584,26 @@ class VolumeStore:
         elif not valid_id(volume_id) or volume_id == DEMO_ID:
             raise ValueError(f"invalid volume id {volume_id!r}")
         meta = self._meta(volume, fmt, name, source=source)
-        if idempotency is not None:  # before the volume appears: a crash after its rename keeps the key
-            keys = self.data_dir / ".idempotency"
-            keys.mkdir(exist_ok=True)
-            marker = self._idempotency_marker(idempotency[0])
-            tmp = marker.with_suffix(f".{secrets.token_hex(4)}.tmp")
-            _write_synced(tmp, json.dumps({"id": volume_id, "sha256": idempotency[1]}).encode())
-            os.rename(tmp, marker)
-            _fsync_dir(keys)
-        if not self._write_dir(ws, volume_id, volume, meta):
+        marker = None
+        try:
+            with _space_for("store the volume"):
+                if idempotency is not None:  # before the volume appears: a crash after its rename keeps the key
+                    keys = self.data_dir / ".idempotency"
+                    keys.mkdir(exist_ok=True)
+                    marker = self._idempotency_marker(idempotency[0])
+                    tmp = marker.with_suffix(f".{secrets.token_hex(4)}.tmp")
+                    try:
+                        _write_synced(tmp, json.dumps({"id": volume_id, "sha256": idempotency[1]}).encode())
+                        os.rename(tmp, marker)
+                    finally:
+                        tmp.unlink(missing_ok=True)
+                    _fsync_dir(keys)
+                stored = self._write_dir(ws, volume_id, volume, meta)
+        except UploadError:
+            if marker is not None:
+                marker.unlink(missing_ok=True)  # it names a volume that never appeared
+            raise
+        if not stored:
             rec = self.lookup(volume_id)
             if rec is None:
                 raise UploadError(503, f"volume {volume_id!r} is being replaced; retry") from None
@@ -543,8 +619,15 @@ class VolumeStore:
         stored this id first (its directory appeared complete, by rename, so it is the volume)."""
         out = ws / "out"
         out.mkdir()
+        data = np.ascontiguousarray(volume.data)
+        _need_space(out, data.nbytes)
         with open(out / "volume.npy", "wb") as f:
-            np.save(f, np.ascontiguousarray(volume.data), allow_pickle=False)
+            try:
+                np.save(f, data, allow_pickle=False)
+            except OSError as exc:  # numpy says a short write as "N requested and M written", no errno
+                if exc.errno is None and _free_bytes(out) < data.nbytes:
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)) from None
+                raise
             f.flush()
             os.fsync(f.fileno())
         _write_synced(out / "meta.json", json.dumps(meta, indent=1).encode())

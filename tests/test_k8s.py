@@ -198,7 +198,8 @@ def test_router_runs_the_generated_configuration(objects):
     local = router.local_config("127.0.0.1:8080", ["127.0.0.1:8001"])
     differing = {line for line in set(text.splitlines()) ^ set(local.splitlines())}
     assert all(line.strip().startswith(("server ", "listen ", "resolver ", "client_max_body_size",
-                                        "return 413", "# (no resolver"))
+                                        "return 413", "# (no resolver", "proxy_bind ",
+                                        "# (no proxy_bind"))
                for line in differing), differing
     version = _container(dep)["image"].rsplit(":", 1)[1].split("-")[0]
     assert tuple(int(x) for x in version.split(".")) >= (1, 27), "`resolve` needs nginx >= 1.27.3"

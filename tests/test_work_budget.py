@@ -113,10 +113,11 @@ def test_streams_are_bounded_and_never_crowd_out_other_requests(server):
             assert s1.status_code == s2.status_code == 200
             third = c.get(url, params=p)
             assert third.status_code == 429 and "per client" in third.json()["detail"]
-            other = {"X-Forwarded-For": "10.1.2.3"}
-            with c.stream("GET", url, params=p, headers=other) as s3:
+            other, fourth_client = (httpx.Client(timeout=60, transport=httpx.HTTPTransport(local_address=a))
+                                    for a in ("127.0.0.3", "127.0.0.4"))  # other clients: other addresses
+            with other, fourth_client, other.stream("GET", url, params=p) as s3:
                 assert s3.status_code == 200
-                fourth = c.get(url, params=p, headers={"X-Forwarded-For": "10.9.9.9"})
+                fourth = fourth_client.get(url, params=p)
                 assert fourth.status_code == 429 and "streams open" in fourth.json()["detail"]
                 # three unread streams and a queue of 2: every ordinary request is still served
                 codes = [c.get(server.url + "/volumes/demo/render", params={**SMALL, "azimuth": i}).status_code

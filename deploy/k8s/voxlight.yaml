@@ -78,6 +78,8 @@ spec:
               value: "16"
             - name: VOXLIGHT_MAX_UPLOAD_BYTES     # the router refuses larger uploads (python deploy/router.py k8s)
               value: "1073741824"
+            - name: VOXLIGHT_TRUSTED_PROXIES      # the router pods' network: narrow it to your pod CIDR
+              value: "10.0.0.0/8"                 # (X-Forwarded-For is believed from these addresses only)
             - name: VOXLIGHT_CORS_ORIGINS
               value: "https://viewer.example.org"
             - name: VOXLIGHT_API_KEY

@@ -121,6 +121,9 @@ async def stream(record: RecordDep, state: StateDep, request: Request,
                 if done:
                     return
                 while True:
+                    if not await _still_there(state, record):  # deleted here or by another replica
+                        yield f"--{BOUNDARY}--\r\n".encode()
+                        return
                     try:  # the next frames wait behind every client's own requests
                         frame = await render_frame(state, record, params, session=session, background=True)
                         break
@@ -208,7 +211,7 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
             while not done:  # between messages: watch for the volume's deletion as well
                 done, _ = await asyncio.wait({waiter, reader_task}, timeout=DELETE_POLL_S,
                                              return_when=asyncio.FIRST_COMPLETED)
-                if not done and record.removed.is_set():
+                if not done and not await _still_there(state, record):
                     waiter.cancel()
                     await deleted()
                     return
@@ -233,6 +236,9 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
                 return
             first = True
             while True:
+                if not first and not await _still_there(state, record):
+                    await deleted()
+                    return
                 try:  # a still's refined frames after its first wait behind others' requests
                     frame = await render_frame(state, record, msg, session=session, background=not first)
                     first = False
@@ -270,6 +276,11 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
         return
     finally:
         reader_task.cancel()
+
+
+async def _still_there(state, record: VolumeRecord) -> bool:
+    """The volume of a stream or socket is still stored (not deleted on any replica since)."""
+    return await anyio.to_thread.run_sync(state.store.still_there, record)
 
 
 def _validation_text(exc: Exception) -> str:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import hashlib
 import re
 from typing import Annotated
 
@@ -105,24 +104,13 @@ async def upload_volume(request: Request, state: StateDep) -> dict:
         name = form.get("name")
         name = name if isinstance(name, str) and name.strip() else None
         filename = upload.filename or ""
-        ws = await anyio.to_thread.run_sync(state.store.workspace)
-        target = ws / "upload.bin"
-
-        def _copy() -> str:
-            digest = hashlib.sha256()
-            upload.file.seek(0)
-            with open(target, "wb") as out:
-                while chunk := upload.file.read(1 << 20):
-                    out.write(chunk)
-                    digest.update(chunk)
-            return digest.hexdigest()
-
         try:
-            sha = await anyio.to_thread.run_sync(_copy)
-        except BaseException:
-            state.store.release_workspace(ws)
-            raise
-        try:
+            ws = await anyio.to_thread.run_sync(state.store.workspace)
+            try:
+                target, sha = await anyio.to_thread.run_sync(state.store.receive, upload.file, ws)
+            except BaseException:
+                state.store.release_workspace(ws)
+                raise
             # every reader refuses a header over the voxel limit before it reads or allocates the
             # data (the worker thread runs in a copy of this context)
             with voxel_limit(state.settings.max_voxels):
