@@ -66,6 +66,19 @@ def _group_reduce(table: np.ndarray, k: int, pair) -> np.ndarray:
 MAX_EMPTY_RADIUS = 255  # stored as R8UI
 
 
+def _face_neighbours(shape) -> np.ndarray:
+    """(n, 6) flat indices of each block's face neighbours in a grid of `shape` (z, y, x),
+    clamped at the grid's faces (a block is then its own neighbour)."""
+    z, y, x = np.meshgrid(*[np.arange(n) for n in shape], indexing="ij")
+    out = []
+    for axis, coord in enumerate((z, y, x)):
+        for d in (-1, 1):
+            moved = [z, y, x]
+            moved[axis] = np.clip(coord + d, 0, shape[axis] - 1)
+            out.append(np.ravel_multi_index(tuple(moved), shape).ravel())
+    return np.stack(out, axis=1)
+
+
 def dilated(mask: np.ndarray) -> np.ndarray:
     """A boolean block grid grown by one block in every direction (the 3^3 neighbourhood,
     separable: one axis at a time)."""
@@ -158,9 +171,13 @@ class BlockTable:
         """Per-block level of detail (1, 2, 4, 8; 0 = empty) for illumination storage; a level's
         per-axis voxel strides are `axis_strides(level, spacing)`.
 
-        Blocks start at full resolution; when the non-empty blocks do not fit
-        the budget (stored cells), the least significant blocks (lowest peak
-        opacity) are coarsened first, one level at a time.
+        Blocks start at full resolution; when the non-empty blocks do not fit the budget (stored
+        cells), blocks are coarsened one level at a time: the interior ones first (those with no
+        empty neighbour: the rays reach them through the anatomy's outer surface), each group
+        least significant (lowest peak opacity) first, and never to more than twice a
+        neighbour's stride (a block next to one two levels finer drew a seam: the MR head's
+        scalp had bright streaks where level-4 blocks met level-1 ones).  Only if the budget
+        still is not met are the outer blocks and then the neighbour rule given up.
         """
         occ = self.occupancy(tf, margin)
         lod = np.where(occ, 1, 0).astype(np.int32)
@@ -168,14 +185,25 @@ class BlockTable:
             return lod
         cells = {lv: int(np.prod([self.block // s for s in axis_strides(lv, spacing)])) for lv in LODS}
         significance = tf.max_alpha_in(self.vmin.ravel(), self.vmax.ravel()).reshape(occ.shape)
-        order = np.argsort(significance[occ], kind="stable")  # least significant first
+        # occupied blocks with an empty neighbour or on the grid's faces (rays enter there)
+        outer = occ & dilated(np.pad(~occ, 1, constant_values=True))[1:-1, 1:-1, 1:-1]
+        # interior before outer, each least significant first
+        order = np.lexsort((significance[occ], outer[occ]))
         idx = np.flatnonzero(occ.ravel())[order]
         flat = lod.ravel()
         total = len(idx) * cells[1]
-        for level in LODS[1:]:
-            for i in idx:
-                if total <= budget_voxels:
-                    return flat.reshape(lod.shape)
-                total += cells[level] - cells[int(flat[i])]
-                flat[i] = level
+        neighbours = _face_neighbours(occ.shape)
+        for balanced in (True, False):
+            for level in LODS[1:]:
+                for i in idx:
+                    if total <= budget_voxels:
+                        return flat.reshape(lod.shape)
+                    if flat[i] >= level:
+                        continue
+                    if balanced:
+                        near = flat[neighbours[i]]
+                        if np.any((near > 0) & (near * 2 < level)):
+                            continue
+                    total += cells[level] - cells[int(flat[i])]
+                    flat[i] = level
         return flat.reshape(lod.shape)

@@ -666,6 +666,30 @@ def test_levels_of_detail_fit_the_budget_with_per_axis_strides():
     assert lod[:, :, 2:].mean() > lod[:, :, :2].mean()
 
 
+def test_levels_of_detail_keep_the_outer_blocks_fine_and_neighbours_within_one_level():
+    """Interior blocks (no empty neighbour: seen through the outer surface) are coarsened before
+    the outer ones, and no block is stored coarser than twice a neighbour's stride while the
+    budget allows: before, the least significant blocks went first wherever they were, and the
+    MR head's scalp had level-4 blocks beside level-1 ones (bright streaks at their faces)."""
+    from voxlight.gpu.blocks import BlockTable, dilated
+
+    data = np.zeros((96, 96, 96), np.float32)
+    data[8:88, 8:88, 8:88] = 60.0   # a faint cube...
+    data[40:56, 40:56, 40:56] = 100.0  # ...with a dense core: the most significant block is interior
+    table = BlockTable.build(data, 16)
+    occ = table.levels_of_detail(TF, None) > 0
+    outer = occ & dilated(np.pad(~occ, 1, constant_values=True))[1:-1, 1:-1, 1:-1]
+    assert outer.sum() and (occ & ~outer).sum()
+    budget = int(occ.sum()) * 16 ** 3 // 3
+    lod = table.levels_of_detail(TF, budget)
+    assert sum(16 ** 3 // int(lv) ** 3 for lv in lod[occ]) <= budget
+    assert lod[outer].max() <= lod[occ & ~outer].min()  # the outer blocks are the finest
+    for axis in range(3):
+        a, b = np.moveaxis(lod, axis, 0)[1:], np.moveaxis(lod, axis, 0)[:-1]
+        both = (a > 0) & (b > 0)
+        assert np.all(np.maximum(a, b)[both] <= 2 * np.minimum(a, b)[both])
+
+
 @pytest.mark.parametrize("spacing", [(1.0, 1.0, 1.0), (1.0, 1.0, 2.0)], ids=["isotropic", "z_2mm"])
 def test_atlas_coarse_levels_of_detail(env, spacing):
     """Blocks stored at levels 2/4/8 (on 1 x 1 x 2 mm voxels at the per-axis strides (2, 2, 1),
