@@ -71,6 +71,18 @@ class GradientPass:
         tex.extra |= missing
 
 
+COARSE_AXIS_RATIO = 1.2  # an axis whose spacing is over this times the finest has thick slices
+
+
+def smooth_axes(spacing, smooth_slices: bool) -> int:
+    """SMOOTH_AXES (shaders/include/volume.glsl) for a volume of `spacing` (x, y, z mm): the
+    bits of its coarse axes (bit 0 x, 1 y, 2 z) when the frame asks for smooth slices."""
+    if not smooth_slices:
+        return 0
+    finest = min(float(s) for s in spacing)
+    return sum(1 << axis for axis, s in enumerate(spacing) if float(s) > COARSE_AXIS_RATIO * finest)
+
+
 MAX_WORK_GROUPS = 65535  # per dispatch axis: OpenGL 4.3's guaranteed minimum
 
 
@@ -148,7 +160,8 @@ class RaycastPass:
         defines = {**variant, "SHADING_MODE": MODES[request.mode].number, "COMPOSITE": COMPOSITES[composite],
                    "LOCAL_X": self.local_size[0], "LOCAL_Y": self.local_size[1],
                    "SKIP_EMPTY": int(bool(request.skip_empty)), "PREINTEGRATE": int(bool(preintegrate)),
-                   "JITTER": int(bool(request.jitter))}
+                   "JITTER": int(bool(request.jitter)),
+                   "SMOOTH_AXES": smooth_axes(vgpu.spacing, request.smooth_slices)}
         if illumination is not None:
             defines.update(illumination.defines())
             if self.exact_shadows and "HAS_SHADOW" in defines:

@@ -9,6 +9,8 @@
 // PRELIT (value and baked light from one RG16 texture, gpu/illumination/combine.py),
 // SKIP_EMPTY, PREINTEGRATE, JITTER (0/1; constants, not uniforms: llvmpipe
 // does not hoist uniform branches out of the sample loop, 10 % of a frame).
+// SMOOTH_AXES (include/volume.glsl: the axes whose value and gradient are read as a cubic
+// B-spline, thick slices; 0 by default).
 // COUNT_SAMPLES (debug, never set in production): per-pixel work counters for
 // bench/frame_cost.py.  PIXEL_LIST: cast only the pixels of a list, one a lane
 // (image-space adaptive sampling, gpu/adaptive.py).  Everything else per request is a uniform.
@@ -85,7 +87,7 @@ uvec4 counts = uvec4(0u), counts_span = uvec4(0u);
 // light baked per voxel): one fetch gives a sample's value and its light.
 uniform sampler3D u_prelit;
 uniform float u_light_scale;
-vec2 value_and_light(vec3 p_tex) { return texture(u_prelit, p_tex).rg; }
+vec2 value_and_light(vec3 p_tex) { return texture_filtered(u_prelit, p_tex).rg; }
 // (The value alone, after a leap, is read from the R16 volume: measured faster.)
 #else
 vec2 value_and_light(vec3 p_tex) { return vec2(sample_value(p_tex), 0.0); }

@@ -150,6 +150,11 @@ class RenderRequest:
                                                  parse=parse_unit_box, json_schema={"prefixItems": [_UNIT_ITEM] * 3})
     samples_per_voxel: float = param(1.0, "sampling step = finest voxel spacing / samples_per_voxel",
                                      ge=0.25, le=8)
+    smooth_slices: bool = param(False, "thick slices: read the value and the shading gradient as a cubic B-spline "
+                                       "along the axes whose voxel spacing is over 1.2 times the finest (2 mm "
+                                       "slices of 1 mm pixels), where the linear reconstruction draws terraces "
+                                       "on curved surfaces; slightly blurred along them; no effect on an "
+                                       "isotropic volume")
     seed: int = param(0, "jitter seed (refinement step N is reproducible)", ge=0, le=2**31 - 1)
     jitter: bool = True
     pixel_offset: tuple[float, float] = (0.0, 0.0)

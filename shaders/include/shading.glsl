@@ -63,7 +63,7 @@ vec3 mode_light_at(vec3 p_tex) {
 // Blinn-Phong from the gradient (the modes with the gradient term).
 struct Surface { float lit; float weight; float spec; };
 Surface surface_at(vec3 p_tex, vec3 half_dir) {
-    vec4 g = texture(u_gradient, p_tex);
+    vec4 g = texture_filtered(u_gradient, p_tex);  // as the value is read (thick slices)
     vec3 n = normalize(g.xyz * 2.0 - 1.0 + 1e-6);
     Surface s;
     s.weight = smoothstep(0.0, 0.15, g.w);  // no shading in homogeneous tissue
