@@ -272,8 +272,10 @@ def converged_frame(renderer, key: str, request: RenderRequest) -> np.ndarray:
 
 def refinement_frames(renderer, key: str, request: RenderRequest) -> list[tuple[int, int, np.ndarray]]:
     """(step, total, frame) for every frame of a fresh refinement, one step a frame (the
-    service's frames each refine a step), the last one converged."""
+    service's frames each refine a step: an illumination step, then an averaged pass), the
+    last one converged."""
     renderer.illumination.clear()
+    renderer.averages.clear()  # the view's average starts again with its light
     out = []
     while True:
         frame = renderer.render(key, dataclasses.replace(request, converge=False, refine_steps=1))

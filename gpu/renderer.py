@@ -11,7 +11,15 @@ light, frame targets) and, after each frame and idle step, the least recently
 used of them are released until the total is within `memory_budget`; what
 the frame just used (its volume, TF, gradient, illumination state and baked
 light) is kept, so the total exceeds the budget only while one frame alone
-needs more.  Whatever is released is rebuilt when next needed.
+needs more.  Whatever is released is rebuilt when next needed.  The sums of
+averaged frames (gpu/accumulate.py) are on the CPU, bounded on their own and
+counted in `stats()`.
+
+Progressive refinement: a still frame whose illumination has converged (or
+whose mode has none) is the mean of the view's jittered passes so far
+(gpu/accumulate.py); each frame adds one (`converge`: all of them), idle time
+adds the rest.  A drag frame (`interactive`) is one pass and leaves the
+averages alone.
 """
 
 from __future__ import annotations
@@ -29,13 +37,14 @@ from ..modes import MODES
 from ..renderer import GpuOutOfMemory, RendererLost
 from ..request import Frame, RefinementState, RenderRequest, Shading
 from ..volume import Volume
+from .accumulate import Accumulator, Averaged, pass_request, view_key
 from .context import create_context, describe
 from .illumination.cache import StateEvicted
 from .raycast import GradientPass, RaycastPass, read_rgba
 from .shaderlib import ProgramCache
 from .volume_gpu import VolumeGPU
 
-CONVERGED = RefinementState(0, 0)
+NO_ILLUMINATION = RefinementState(0, 0)  # a mode without illumination state: no work before averaging
 
 # Illumination voxels kept at full resolution before blocks are coarsened
 # (levels of detail).  A software rasteriser samples ~50-80 M texels/s, so on
@@ -76,6 +85,17 @@ def _texture3d_bytes(tex) -> int:
     return int(tex.width * tex.height * tex.depth * 4)
 
 
+@dataclass(frozen=True)
+class _View:
+    """The latest still frame's view, as requested (before the LAO gain): what idle time averages."""
+
+    key: str
+    request: RenderRequest
+    composite: str
+    preintegrate: bool
+    state: object | None  # its illumination state (None: the mode has none)
+
+
 @dataclass
 class _Stats:
     frames: int = 0
@@ -113,6 +133,11 @@ class Renderer:
         self._uses: dict[tuple, int] = {}  # what a frame used -> when (a counter): the eviction order
         self._clock = 0
         self._recent_items: set[tuple] = set()  # what the latest frame used (kept by the budget)
+        self.averages = Accumulator(config.averaged_frames)
+        self._view: _View | None = None  # the latest still view (idle time averages its passes)
+        self._view_average: Averaged | None = None  # its average, once a frame or idle time started it
+        self._idle_target: moderngl.Texture | None = None  # an idle pass is cast into it, a slice at a time
+        self._idle_pass: tuple | None = None  # (average, pass index, rows cast) of the pass in _idle_target
 
     # --- volumes --------------------------------------------------------
     def add_volume(self, key: str, volume: Volume) -> None:
@@ -120,6 +145,9 @@ class Renderer:
         self._volumes[key] = _Resident(volume)
 
     def remove_volume(self, key: str) -> None:
+        self.averages.drop_volume(key)
+        if self._view is not None and self._view.key == key:
+            self._view = self._view_average = None
         res = self._volumes.pop(key, None)
         if res is not None:
             self._unload(res)
@@ -278,29 +306,31 @@ class Renderer:
                 for tf_key in res.gpu.tf_keys():
                     res.gpu.drop_tf(tf_key)
         self.raycaster.release()
+        self._release_idle_target()
 
     def _render(self, key: str, request: RenderRequest, composite: str, preintegrate: bool) -> Frame:
         timings: dict[str, float] = {}
         res = self._resident(key)
         t = time.perf_counter()
+        limit = request.refine_limit_ms
+
+        def in_time() -> bool:  # a step (or averaged pass) may start until the request's refinement limit
+            return limit is None or (time.perf_counter() - t) * 1e3 < limit
+
         state = self.illumination_state(key, request)
+        steps_left = max(0, request.refine_steps)  # what the illumination leaves to the averaged passes
         if state is not None:
-            limit = request.refine_limit_ms
-
-            def in_time() -> bool:  # a step may start until the request's refinement limit
-                return limit is None or (time.perf_counter() - t) * 1e3 < limit
-
             if request.converge:
                 while not state.refinement.converged and in_time():
                     state.refine()
             elif not (request.defer_refinement and state.refinement.step > 0):
-                for _ in range(max(0, request.refine_steps)):
-                    if state.refinement.converged or not in_time():
-                        break
+                while steps_left > 0 and not state.refinement.converged and in_time():
                     state.refine(request.time_budget_ms)
+                    steps_left -= 1
             self.ctx.finish()
         timings["illumination"] = (time.perf_counter() - t) * 1e3
 
+        asked = request
         shading, measure_ms = self._normalised_shading(key, request, state)
         if measure_ms is not None:
             timings["exposure"] = measure_ms  # the LAO gain was measured for this frame
@@ -309,23 +339,63 @@ class Renderer:
         if state is not None:
             self._recent = state
             self._recent_look = (request.mode, request.shading)
+        if not request.interactive:
+            self._view, self._view_average = _View(key, asked, composite, preintegrate, state), None
 
-        t = time.perf_counter()
-        target = self._cast(res, key, request, state, composite, preintegrate, self.bake_illumination)
-        timings["raycast"] = (time.perf_counter() - t) * 1e3
-
-        t = time.perf_counter()
-        rgba = read_rgba(target).copy()
-        timings["readback"] = (time.perf_counter() - t) * 1e3
+        if request.interactive or not (state is None or state.refinement.converged):
+            averaged = 0  # one pass: a drag frame, or the light is still refining
+            t = time.perf_counter()
+            target = self._cast(res, key, request, state, composite, preintegrate, self.bake_illumination)
+            timings["raycast"] = (time.perf_counter() - t) * 1e3
+            t = time.perf_counter()
+            rgba = read_rgba(target).copy()
+            timings["readback"] = (time.perf_counter() - t) * 1e3
+        else:
+            rgba, averaged = self._average(res, key, request, state, composite, preintegrate, steps_left,
+                                           in_time, timings)
         self._stats.frames += 1
         self._recent_items = self._frame_items(key, request, state, MODES[request.mode].gradient)
         self._use(self._recent_items)
         self._enforce_budget(self._recent_items)
-        refinement = state.refinement if state is not None else CONVERGED
-        return Frame(rgba=rgba, refinement=refinement, timings_ms=timings)
+        return Frame(rgba=rgba, refinement=self._refinement(state, averaged), timings_ms=timings)
+
+    def _refinement(self, state, averaged: int) -> RefinementState:
+        """The illumination's work, then the view's averaged passes (voxlight.request.RefinementState)."""
+        light = state.refinement if state is not None else NO_ILLUMINATION
+        return RefinementState(light.step + averaged, light.total + self.averages.frames)
+
+    def _view_key(self, key: str, request: RenderRequest, composite: str, preintegrate: bool, state) -> tuple:
+        return view_key(key, request, (composite, preintegrate, self.bake_illumination,
+                                       state.cache_keys() if state is not None else ()))
+
+    def _average(self, res: _Resident, key: str, request: RenderRequest, state, composite: str,
+                 preintegrate: bool, steps_left: int, in_time, timings: dict) -> tuple[np.ndarray, int]:
+        """The still view's mean after this request's passes: every one left for `converge`, else
+        one if a refinement step is left over from the illumination (none while refinement is
+        deferred; idle time casts the rest, so a frame costs at most the one pass it always did),
+        and always one when the view has none yet.  (rgba, the passes in it)."""
+        view = self._view_average = self.averages.view(
+            self._view_key(key, request, composite, preintegrate, state), request.height, request.width)
+        left = self.averages.frames - view.count
+        passes = left if request.converge else 0 if request.defer_refinement else min(left, steps_left, 1)
+        cast_ms = read_ms = 0.0
+        for _ in range(max(passes, 1 if view.count == 0 else 0)):
+            if view.count > 0 and not in_time():
+                break
+            t = time.perf_counter()
+            target = self._cast(res, key, pass_request(request, view.count), state, composite, preintegrate,
+                                self.bake_illumination)
+            t1 = time.perf_counter()
+            self.averages.add(view, read_rgba(target))
+            cast_ms, read_ms = cast_ms + (t1 - t) * 1e3, read_ms + (time.perf_counter() - t1) * 1e3
+        t = time.perf_counter()
+        rgba = view.mean().copy()
+        timings["raycast"] = cast_ms
+        timings["readback"] = read_ms + (time.perf_counter() - t) * 1e3  # with the sum and the mean
+        return rgba, view.count
 
     def _cast(self, res: _Resident, key: str, request: RenderRequest, state, composite: str,
-              preintegrate: bool, bake: bool) -> moderngl.Texture:
+              preintegrate: bool, bake: bool, target=None, rows=None) -> moderngl.Texture:
         gradient = None
         if MODES[request.mode].gradient:
             if res.gradient is None:
@@ -338,7 +408,8 @@ class Renderer:
             if prelit is None:
                 baked = self._baked.get(state, request.mode, request.shading)
         target = self.raycaster.run(res.gpu, request, gradient=gradient, illumination=state,
-                                    composite=composite, preintegrate=preintegrate, baked=baked, prelit=prelit)
+                                    composite=composite, preintegrate=preintegrate, baked=baked, prelit=prelit,
+                                    target=target, rows=rows)
         self.ctx.memory_barrier()
         self.ctx.finish()
         return target
@@ -389,23 +460,32 @@ class Renderer:
                      for m in ("lao_diffuse", "lao"))
 
     def refine_idle(self, budget_ms: float) -> bool:
-        """Idle work on the most recently used illumination state: refine it, and once it has
-        converged bake its pre-lit volume for the camera frames to come.  False when nothing is left."""
+        """Idle work, about `budget_ms` of it: refine the most recently used illumination state;
+        once it has converged, bake its pre-lit volume for the camera frames to come; then cast
+        the latest still view's averaged passes, a slice of rows at a time.  False when nothing
+        is left."""
         state = self._recent
-        if state is None:
-            return False
+        if state is not None:
+            try:
+                if self._refine_idle(state, budget_ms):
+                    return True
+            except StateEvicted:  # the memory budget released it for later frames' states
+                self._recent = None
         try:
-            return self._refine_idle(state, budget_ms)
-        except StateEvicted:  # the memory budget released it for later frames' states
-            self._recent = None
+            return self._average_idle(budget_ms)
+        except StateEvicted:
+            self._view = None
             return False
 
     def _refine_idle(self, state, budget_ms: float) -> bool:
+        """A slice of the state's refinement or of its pre-lit bake; False when neither is left."""
         if state.refinement.converged:
+            if not self._prelit_pending():
+                return False
             # Bake the pre-lit volume for the camera frames to come, a slice at a time.
-            more = self._prelit_pending() and self._baked.bake_prelit_slice(state, *self._recent_look, budget_ms)
+            more = self._baked.bake_prelit_slice(state, *self._recent_look, budget_ms)
             self._enforce_budget(self._recent_items)
-            return more
+            return more or not self._prelit_pending()  # finished now: the averaged passes come next
         deadline = time.perf_counter() + budget_ms / 1e3
         while not state.refinement.converged and time.perf_counter() < deadline:
             state.refine(budget_ms)
@@ -413,19 +493,79 @@ class Renderer:
         self._enforce_budget(self._recent_items)
         return True
 
+    def _average_idle(self, budget_ms: float) -> bool:
+        """Rows of the latest still view's next averaged pass, bands of them until `budget_ms` is
+        spent (so a frame that arrives waits about a slice, never a whole pass); the pass joins
+        the average once its last row is cast.  False when the view has all its passes."""
+        v = self._view
+        if v is None or not self._averaging_pending():
+            return False
+        deadline = time.perf_counter() + budget_ms / 1e3
+        res = self._resident(v.key)
+        shading, _ = self._normalised_shading(v.key, v.request, v.state)
+        request = replace(v.request, shading=shading)
+        view = self._view_average = self.averages.view(
+            self._view_key(v.key, request, v.composite, v.preintegrate, v.state), request.height, request.width)
+        if self.averages.done(view):
+            return False
+        w, h = request.width, request.height
+        if self._idle_target is None or self._idle_target.size != (w, h):
+            self._release_idle_target()
+            self._idle_target = self.ctx.texture((w, h), 4, dtype="f1")
+        same = self._idle_pass is not None and self._idle_pass[:2] == (view, view.count)
+        row = self._idle_pass[2] if same else 0
+        one = pass_request(request, view.count)
+        band = max(1, self.raycaster.band_rows)
+        while row < h:
+            self._cast(res, v.key, one, v.state, v.composite, v.preintegrate, self.bake_illumination,
+                       target=self._idle_target, rows=(row, row + band))
+            row += band
+            if time.perf_counter() >= deadline:
+                break
+        self._idle_pass = (view, view.count, row)
+        if row >= h:
+            self.averages.add(view, read_rgba(self._idle_target))
+            self._idle_pass = None
+        items = self._frame_items(v.key, request, v.state, MODES[request.mode].gradient)
+        self._use(items)
+        self._enforce_budget(self._recent_items | items)
+        return not self.averages.done(view)
+
+    def _averaging_pending(self) -> bool:
+        """Whether the latest still view waits for averaged passes: its illumination has converged
+        and its pre-lit bake is done, and it has fewer passes than the target (or none yet)."""
+        v = self._view
+        if v is None or v.key not in self._volumes:
+            return False
+        if v.state is not None and (not v.state.refinement.converged or
+                                    (v.state is self._recent and self._prelit_pending())):
+            return False
+        return not self.averages.done(self._view_average)
+
     def idle_pending(self) -> bool:
-        """Whether refine_idle has work: the latest state is refining or waits for its bake."""
+        """Whether refine_idle has work: the latest state is refining or waits for its bake, or the
+        latest still view for averaged passes."""
         state = self._recent
-        return state is not None and (not state.refinement.converged or self._prelit_pending())
+        if state is not None and (not state.refinement.converged or self._prelit_pending()):
+            return True
+        return self._averaging_pending()
 
     def _prelit_pending(self) -> bool:
         state = self._recent
         return (self.bake_illumination and state is not None and self._recent_look is not None
                 and self._baked.prelit_pending(state, *self._recent_look))
 
+    def _release_idle_target(self) -> None:
+        if self._idle_target is not None:
+            self._idle_target.release()
+            self._idle_target = None
+        self._idle_pass = None
+
     # --- bookkeeping ----------------------------------------------------
     def gpu_bytes(self) -> int:
         n = sum(r.nbytes for r in self._volumes.values()) + self.raycaster.nbytes
+        if self._idle_target is not None:
+            n += self._idle_target.width * self._idle_target.height * 4
         if self._illumination is not None:
             n += self._illumination.nbytes + self._baked.nbytes
         return n
@@ -443,6 +583,7 @@ class Renderer:
             "evictions": dict(self._stats.evictions),
             "illumination_voxels": self.illumination_voxels,
             "cache": cache,
+            "averaged": self.averages.stats(),  # the CPU-side sums of averaged frames (bytes included)
             "gl": describe(self.ctx),
         }
 
@@ -453,6 +594,7 @@ class Renderer:
             self._unload(res)
         self._volumes.clear()
         self.raycaster.release()
+        self._release_idle_target()
         self.programs.release()
         if self._own_ctx:
             self.ctx.release()

@@ -218,10 +218,11 @@ class _Body:
     the async reads): a flood cannot outgrow the limit, a trickle cannot outlast the deadline (a read
     timeout alone restarts with every byte)."""
 
-    def __init__(self, take, deadline: float, late, cancel: threading.Event | None = None) -> None:
+    def __init__(self, take, deadline: float, late, cancel: threading.Event | None = None, tick=None) -> None:
         self.data = bytearray()  # one block, given back to the system as a whole when the answer goes
         self._take, self._deadline, self.late, self._cancel = take, deadline, late, cancel
         self._charged = False
+        self._tick, self._ticked = tick, time.monotonic()  # tick(): twice a second while it arrives
 
     def start(self, response: httpx.Response, client: "PacsClient", what: str) -> "_Body":
         if response.status_code not in (200, 204):
@@ -238,8 +239,12 @@ class _Body:
         self.data += chunk
         if self._cancel is not None and self._cancel.is_set():
             raise _Cancelled()
-        if time.monotonic() > self._deadline:
+        now = time.monotonic()
+        if now > self._deadline:
             raise self.late()
+        if self._tick is not None and now - self._ticked > 0.5:
+            self._ticked = now
+            self._tick()
 
 
 def _limit(n: int, error) -> "callable":
@@ -332,12 +337,13 @@ class PacsClient:
                 return r.headers
 
     def series_metadata(self, study: str, series: str, deadline: float, late,
-                        cancel: threading.Event | None = None) -> list[dict]:
-        """The series' WADO-RS metadata, within `deadline` (raising `late()`) and the metadata byte limit."""
+                        cancel: threading.Event | None = None, tick=None) -> list[dict]:
+        """The series' WADO-RS metadata, within `deadline` (raising `late()`) and the metadata byte limit;
+        `tick()` twice a second while it arrives."""
         limit = self.limits.metadata
         body = _Body(_limit(limit, lambda: DicomwebError(
             413, f"the series metadata is larger than the limit of {limit} bytes "
-                 f"(VOXLIGHT_DICOMWEB_MAX_METADATA_BYTES)")), deadline, late, cancel)
+                 f"(VOXLIGHT_DICOMWEB_MAX_METADATA_BYTES)")), deadline, late, cancel, tick)
         self._get(self.url(study, series, tail="/metadata"), ACCEPT_JSON, "the series", body, deadline)
         return self.json(body.data, "the series")
 
@@ -530,7 +536,7 @@ class FetchJob:
         self.study = study
         self.series = series
         self.state = "fetching"
-        self.phase = "metadata"
+        self.phase = "queued"
         self.total = 0
         self.done = 0
         self.bytes = 0
@@ -539,6 +545,7 @@ class FetchJob:
         self.started = time.time()
         self.finished: float | None = None
         self.cancel = threading.Event()
+        self.slot: threading.BoundedSemaphore | None = None  # the source's fetch slot while it runs
         self.timings_ms: dict[str, float] = {}
         self._t_phase = time.perf_counter()
         self._lock = threading.Lock()
@@ -832,6 +839,8 @@ class Dicomweb:
                                    metadata=settings.dicomweb_max_metadata_bytes)
         self.gates = {name: SourceGate(name, settings.dicomweb_source_concurrency, settings.dicomweb_timeout_s)
                       for name in self.sources}
+        self._fetch_slots = {name: threading.BoundedSemaphore(settings.dicomweb_fetches_per_source)
+                             for name in self.sources}
         if self.sources:  # import the decoders now, not in the first fetch a viewer waits for
             import pydicom.pixels  # noqa: F401
 
@@ -1016,6 +1025,9 @@ class Dicomweb:
             log.error("dicomweb fetch of volume %s failed: %s", job.id, type(exc).__name__)
             job.finish(500, f"internal error ({type(exc).__name__}); see the service log")
         finally:
+            if job.slot is not None:
+                job.slot.release()
+                job.slot = None
             if client is not None:
                 client.close()
             if job.state == "failed":
@@ -1033,6 +1045,20 @@ class Dicomweb:
         log.info("dicomweb fetch of volume %s from source %s: %s (%s), %d/%d instances, %d bytes, %.2f s",
                  job.id, job.source.name, outcome, job.status or 200, job.done, job.total, job.bytes, dt)
 
+    def _wait_for_a_slot(self, job: FetchJob, deadline: float) -> None:
+        """One of the source's VOXLIGHT_DICOMWEB_FETCHES_PER_SOURCE fetch slots (the fetch holds it while
+        it runs: `_run` gives it back), waited for within the fetch's deadline."""
+        slot, limit = self._fetch_slots[job.source.name], self.settings.dicomweb_fetches_per_source
+        while not slot.acquire(timeout=0.5):
+            self.markers.write(job)  # waiting, alive
+            if job.cancel.is_set():
+                raise _Cancelled()
+            if time.monotonic() > deadline:
+                raise DicomwebError(503, f"source {job.source.name!r} has {limit} series fetches in progress, its "
+                                         f"limit (VOXLIGHT_DICOMWEB_FETCHES_PER_SOURCE); open the series again "
+                                         f"later", retry_after=10)
+        job.slot = slot
+
     def _fetch(self, job: FetchJob, client: PacsClient) -> None:
         import pydicom
 
@@ -1044,7 +1070,10 @@ class Dicomweb:
         def late() -> DicomwebError:
             return DicomwebError(504, f"the series was not fetched within {s.dicomweb_fetch_timeout_s:g} s")
 
-        metadata = client.series_metadata(job.study, job.series, deadline, late, job.cancel)
+        self._wait_for_a_slot(job, deadline)
+        job.enter("metadata")
+        metadata = client.series_metadata(job.study, job.series, deadline, late, job.cancel,
+                                          tick=lambda: self.markers.write(job))  # a heartbeat for the others
         if not metadata:
             raise DicomwebError(404, f"the series was not found on source {job.source.name!r} (no instances)")
         plan = plan_from_metadata(metadata)

@@ -76,7 +76,8 @@ class EncodedFrame:
 
     def status(self) -> dict:
         """The WebSocket's JSON message that precedes the binary frame: where refinement
-        stands (step of total work units, stable for one illumination state) and what the
+        stands (step of total work units: the illumination's, then the averaged passes of the
+        view, voxlight.request.RefinementState; the total is stable for one view) and what the
         frame shows (its parameters and transfer function), so a viewer labels the frame on
         screen by what it is rather than by what was asked for last."""
         return {"type": "frame", "step": self.refinement.step, "total": self.refinement.total,
@@ -130,8 +131,9 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
     level, width = request.tf.window()
     degraded = [lowered] if lowered else []
     ref = frame.refinement
+    refine_ms = frame.timings_ms.get("illumination", 0.0) + frame.timings_ms.get("raycast", 0.0)  # its passes
     if (request.converge or request.refine_steps > 1) and not ref.converged \
-            and frame.timings_ms.get("illumination", 0.0) >= s.max_refine_ms:  # a step was refused
+            and refine_ms >= s.max_refine_ms:  # a step (or an averaged pass) was refused
         degraded.append(f"refinement stopped at step {ref.step} of {ref.total} after the limit of "
                         f"{s.max_refine_ms:g} ms a frame; repeat the request to go on")
     if result.degraded:  # a drag frame lowered under load (service/worker.py)

@@ -19,7 +19,7 @@ from typing import Annotated
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from ..config import RendererConfig
+from ..config import MAX_AVERAGED_FRAMES, RendererConfig
 from ..request import MAX_IMAGE_SIZE
 
 _DEFAULT_RENDERER = RendererConfig()
@@ -144,6 +144,12 @@ class Settings(BaseSettings):
                                          description="LAO directions of a refinement step without a time budget")
     scatter_directions_per_step: int = Field(_DEFAULT_RENDERER.scatter_directions_per_step, ge=1, le=256,
                                              description="in-scattering directions of a refinement step")
+    averaged_frames: int = Field(_DEFAULT_RENDERER.averaged_frames, ge=1, le=MAX_AVERAGED_FRAMES,
+                                 description="jittered passes (each with its own seed and sub-pixel offset) "
+                                             "whose mean is a still view's converged frame, cast once its "
+                                             "illumination has converged: one with each refined frame, the "
+                                             "rest in idle time (converge=true: all); they count in "
+                                             "X-Refinement-Step/Total (1: one pass, no averaging)")
     # --- DICOMweb sources (service/dicomweb.py; the README's "From a PACS")
     dicomweb_sources: str | None = Field(
         None, description='JSON object: source name -> {"url": base URL of the DICOMweb root, "auth": one of '
@@ -158,6 +164,11 @@ class Settings(BaseSettings):
     dicomweb_timeout_s: float = Field(30.0, gt=0, description="bound on one request to a PACS: a search or "
                                                               "access check as a whole, each read of a fetch (a "
                                                               "slower answer is a 504)")
+    dicomweb_fetches_per_source: int = Field(4, ge=1, le=64,
+                                             description="series fetches from one source at once (each with "
+                                                         "VOXLIGHT_DICOMWEB_PARALLEL requests); more wait "
+                                                         "(state `fetching`, phase `queued`) within their "
+                                                         "VOXLIGHT_DICOMWEB_FETCH_TIMEOUT_S")
     dicomweb_source_concurrency: int = Field(8, ge=1, le=256,
                                              description="searches and access checks in progress to one source "
                                                          "at once; more wait for a slot up to "
@@ -231,7 +242,8 @@ def renderer_config(settings: Settings) -> RendererConfig:
         bake_illumination=settings.bake_illumination, prelit_max_bytes=settings.prelit_max_bytes,
         raycast_local_size=(w, h), dispatch_band_rows=settings.dispatch_band_rows,
         lao_directions_per_step=settings.lao_directions_per_step,
-        scatter_directions_per_step=settings.scatter_directions_per_step)
+        scatter_directions_per_step=settings.scatter_directions_per_step,
+        averaged_frames=settings.averaged_frames)
 
 
 @lru_cache

@@ -9,7 +9,8 @@ the queue), and the replaced job's future fails with `Superseded` (the route
 answers 409).  Control calls (add/remove a volume, stats) bypass the bound
 and run before waiting frames.  When nothing waits, the thread spends short
 slices refining the most recently used illumination state
-(`renderer.refine_idle`; once it has converged, baking its pre-lit volume),
+(`renderer.refine_idle`; once it has converged, baking its pre-lit volume,
+then casting the latest still view's averaged passes a few rows at a time),
 so a frame requested after a pause is further on.
 
 Streams: the frames a `/stream` or a viewer socket pushes after its first

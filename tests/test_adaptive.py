@@ -74,7 +74,8 @@ def test_pixel_lists_keep_each_simd_vector_together():
 def render_pair(renderer, key, volume, tolerance, **kw):
     if not renderer.has_volume(key):
         renderer.add_volume(key, volume)
-    req = RenderRequest(**{"tf": SOFT_TF, "mode": "diffuse", "width": 64, "height": 64, **kw})
+    # drag frames: one pass each (a still's repeat would be the mean of two, tests/test_accumulation.py)
+    req = RenderRequest(**{"tf": SOFT_TF, "mode": "diffuse", "width": 64, "height": 64, "interactive": True, **kw})
     full = renderer.render(key, dataclasses.replace(req, adaptive_tolerance=0)).rgba
     fast = renderer.render(key, dataclasses.replace(req, adaptive_tolerance=tolerance)).rgba
     return full, fast
@@ -107,7 +108,9 @@ def test_adaptive_ct_head_within_tolerance_of_the_full_frame(renderer, shared_da
                         camera=Camera(azimuth=20, elevation=10, fit="volume"))
     full = renderer.render("adaptive-head", dataclasses.replace(req, adaptive_tolerance=0)).rgba
     assert req.adaptive_tolerance == 0, "every ray is cast by default"
-    np.testing.assert_array_equal(renderer.render("adaptive-head", req).rgba, full)
+    # (a drag frame: one pass, where a still's repeat would be the mean of two, tests/test_accumulation.py)
+    np.testing.assert_array_equal(renderer.render("adaptive-head", dataclasses.replace(req, interactive=True)).rgba,
+                                  full)
     fast = renderer.render("adaptive-head", dataclasses.replace(req, adaptive_tolerance=4)).rgba
     expected, cast = expected_adaptive(full[::-1], 4)
     assert np.array_equal(fast[::-1], expected)

@@ -34,7 +34,7 @@ def frame(renderer, key, mode, bake, **kw):
 @pytest.mark.parametrize("mode", ["lao", "lao_diffuse", "global", "scattering"])
 def test_baked_light_matches_per_sample_light(renderer, demo_key, mode):
     baked = frame(renderer, demo_key, mode, True, converge=True).rgba.astype(int)
-    direct = frame(renderer, demo_key, mode, False, refine_steps=0).rgba.astype(int)
+    direct = frame(renderer, demo_key, mode, False, converge=True).rgba.astype(int)  # the same averaged passes
     assert baked[..., :3].mean() > 5, "the skull must be visible"
     diff = np.abs(baked - direct)
     # The shadow is baked at the voxels, then interpolated, and a pre-lit frame takes a segment's
@@ -82,7 +82,7 @@ def test_prelit_volume_only_for_converged_grey_light(renderer, demo_key):
         frame(renderer, key, "lao", True, converge=True)
         assert len(baked._prelit) == 1 and [k for k in baked._prelit if k.volume == vid and k.mode == "lao"]
         baked.prelit_max_bytes = 40**3 * 4 * 3
-        frame(renderer, key, "scattering", True, converge=True)
+        frame(renderer, key, "scattering", True, interactive=True)  # cast (its converged still is averaged)
         assert len(baked._prelit) == 2
     finally:
         baked.prelit_max_bytes = saved
@@ -120,13 +120,15 @@ def test_idle_time_bakes_the_prelit_volume_in_slices(renderer, monkeypatch):
 
 def test_a_crop_change_reuses_the_cached_illumination(renderer, demo_key):
     """The illumination is view-independent and the crop box only hides what it cuts away, so
-    a crop change is a cache hit: no miss, nothing refined, no new texture, still converged."""
+    a crop change is a cache hit: no miss, nothing refined, no new texture, the light still
+    converged (the picture changed: its averaged passes start again)."""
     full = frame(renderer, demo_key, "lao_diffuse", True, converge=True)
     renderer.refine_idle(1e4)  # let its pre-lit volume bake, as idle time would
     before = renderer.stats()
     cut = frame(renderer, demo_key, "lao_diffuse", True, clip_min=(0.0, 0.0, 0.5))
     after = renderer.stats()
-    assert cut.refinement.converged
+    light_total = full.refinement.total - renderer.averages.frames
+    assert cut.refinement.step == light_total + 1 and full.refinement.converged
     assert after["cache"]["misses"] == before["cache"]["misses"], (before["cache"], after["cache"])
     assert after["cache"]["hits"] > before["cache"]["hits"]
     assert after["gpu_bytes"] == before["gpu_bytes"], "nothing new was computed or stored for the crop"

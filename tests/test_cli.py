@@ -34,7 +34,7 @@ def test_info_reports_geometry_as_json(shared_data):
 def test_render_writes_png_and_turntable(tmp_path):
     out = tmp_path / "demo.png"
     proc = voxlight("render", "demo", "-o", out, "--preset", "CT-Bone", "--mode", "diffuse",
-                    "--size", "96x64", "--azimuth", "30")
+                    "--size", "96x64", "--azimuth", "30", "--converge")  # one frame alone is one averaged pass
     status = json.loads(proc.stdout.splitlines()[-1])
     assert status["converged"] is True
     img = read_image(str(out))
@@ -112,7 +112,7 @@ def test_render_writes_what_it_shows_into_the_png(tmp_path):
 
     out = tmp_path / "scratch" / "head.png"
     voxlight("render", "demo", "-o", out, "--preset", "CT-Bone", "--mode", "diffuse", "--size", "48x48",
-             "--azimuth", "30", "--tf-shift", "100", "--tf-scale", "1.5", "--clip-min", "0", "0", "0.5")
+             "--azimuth", "30", "--tf-shift", "100", "--tf-scale", "1.5", "--clip-min", "0", "0", "0.5", "--converge")
     meta = metadata.parse(read_text(str(out)))
     from voxlight.demo import demo_volume
     assert meta["volume"] == {"id": None, "name": demo_volume().label()}  # the header's label

@@ -36,9 +36,10 @@ def render(renderer, key, volume, **kw):
     preint = kw.pop("preintegrate", True)
     if not renderer.has_volume(key):
         renderer.add_volume(key, volume)
-    # every ray cast: these tests hold the ray caster to its oracles (tests/test_adaptive.py: the rest)
+    # every ray cast: these tests hold the ray caster to its oracles (tests/test_adaptive.py: the rest);
+    # one pass (a drag frame: a still's repeat would be the mean of its passes, tests/test_accumulation.py)
     req = RenderRequest(**{"tf": SOFT_TF, "mode": "emission", "width": 64, "height": 64, "adaptive_tolerance": 0,
-                           **kw})
+                           "interactive": True, **kw})
     return renderer.render(key, req, composite=composite, preintegrate=preint).rgba
 
 

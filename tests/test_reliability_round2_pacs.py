@@ -43,8 +43,9 @@ class HostilePacs:
                       instance's SOP Instance UID is a path)
     mode["qido"]:     "ok" | "hold" (no answer until the client hangs up or `hold_s` pass) | "trickle"
                       | "flood"
-    `paths` lists every request's path; `held` is how many searches it holds now, `most_held` the
-    most at once; `hung_up` counts held searches whose client (voxlight) closed the connection, and
+    Metadata is served for any series UID (the same instances). `paths` lists every request's path;
+    `held` is how many searches it holds now, `most_held` the most at once, `most_metadata` the most
+    metadata answers under way at once; `hung_up` counts held searches whose client (voxlight) closed the connection, and
     `sent` the bytes each flood got out.
     """
 
@@ -55,6 +56,7 @@ class HostilePacs:
         self.trickle_s, self.hold_s, self.flood_bytes = 0.25, 30.0, 300 << 20
         self.paths: list[str] = []
         self.held = self.most_held = self.hung_up = 0
+        self.metadata_now = self.most_metadata = 0
         self.sent: list[int] = []
         self.study, self.series = series["study"], series["series"]
         self.instances, self.metadata = {}, []
@@ -105,6 +107,16 @@ class HostilePacs:
 
     # --- answers
     def _metadata(self, h) -> None:
+        with self._lock:
+            self.metadata_now += 1
+            self.most_metadata = max(self.most_metadata, self.metadata_now)
+        try:
+            self._metadata_answer(h)
+        finally:
+            with self._lock:
+                self.metadata_now -= 1
+
+    def _metadata_answer(self, h) -> None:
         mode = self.mode["metadata"]
         meta = json.loads(json.dumps(self.metadata))
         if mode == "bad_uid":
@@ -142,7 +154,8 @@ class HostilePacs:
             for i in range(len(body)):
                 h.wfile.write(body[i:i + 1])
                 h.wfile.flush()
-                time.sleep(self.trickle_s)
+                if self.trickle_s:  # 0: let go, the rest at once
+                    time.sleep(self.trickle_s)
         except OSError:
             pass  # voxlight gave up: what it should do
 
@@ -249,8 +262,8 @@ def test_a_slow_pacs_leaves_the_service_alone(pacs, tmp_path, shared_nifti):
     results: list = []
 
     def search(_):
-        try:  # the client gives up after 3 s and hangs up
-            with httpx.Client(base_url=srv.url, timeout=3) as c:
+        try:  # the client gives up after 4 s and hangs up
+            with httpx.Client(base_url=srv.url, timeout=4) as c:
                 results.append(c.get("/dicomweb/hostile/studies").status_code)
         except httpx.TimeoutException:
             results.append("hung up")
@@ -263,6 +276,7 @@ def test_a_slow_pacs_leaves_the_service_alone(pacs, tmp_path, shared_nifti):
                 assert time.monotonic() < deadline, f"only {pacs.held} searches reached the PACS"
                 time.sleep(0.02)
             time.sleep(0.3)  # every search has arrived: 4 at the PACS, 38 waiting for a slot
+            most_held = pacs.most_held  # (once clients hang up, a slot passes on before the PACS sees the close)
 
             timings = {}
             for what, call in (("record", lambda: c.get("/volumes/demo")),
@@ -277,7 +291,7 @@ def test_a_slow_pacs_leaves_the_service_alone(pacs, tmp_path, shared_nifti):
             assert ready.status_code == 200 and ready.json()["ready"], ready.text
             assert "hostile" in ready.json().get("degraded", ""), ready.text
             assert ready.json()["dicomweb"]["hostile"]["in_flight"] == 4, ready.text
-            assert pacs.most_held == 4, f"{pacs.most_held} searches reached the PACS at once; the limit is 4"
+            assert most_held == 4, f"{most_held} searches reached the PACS at once; the limit is 4"
 
             for f in futures:
                 f.result()
@@ -292,6 +306,30 @@ def test_a_slow_pacs_leaves_the_service_alone(pacs, tmp_path, shared_nifti):
             assert c.get("/volumes/demo").status_code == 200
     finally:
         pacs.hold_s = 0
+        srv.stop()
+
+
+def test_fetches_from_one_source_are_bounded(pacs, tmp_path):
+    """With VOXLIGHT_DICOMWEB_FETCHES_PER_SOURCE 1, a second series waits (queued) for the first."""
+    srv = serve(tmp_path, pacs, dicomweb_timeout_s=2, dicomweb_fetch_timeout_s=30, dicomweb_fetches_per_source=1)
+    pacs.mode["metadata"] = "trickle"
+    try:
+        with httpx.Client(base_url=srv.url, timeout=60) as c:
+            first = c.post(open_path(pacs), params={"wait": 0})
+            second = c.post(open_path(pacs).rsplit("/", 1)[0] + "/1.2.826.0.1.3680043.8.498.22", params={"wait": 0})
+            assert first.status_code == second.status_code == 202, (first.text, second.text)
+            time.sleep(1.0)
+            waiting = c.get(f"/volumes/{second.json()['id']}").json()
+            assert waiting["state"] == "fetching" and waiting["progress"]["phase"] == "queued", waiting
+            pacs.trickle_s = 0  # the first one's metadata arrives; then the second may start
+            for r in (first, second):
+                deadline = time.monotonic() + 30
+                while (rec := c.get(f"/volumes/{r.json()['id']}").json())["state"] == "fetching":
+                    assert time.monotonic() < deadline, rec
+                    time.sleep(0.1)
+                assert rec["state"] == "ready", rec
+            assert pacs.most_metadata == 1, f"{pacs.most_metadata} fetches ran at once; the limit is 1"
+    finally:
         srv.stop()
 
 

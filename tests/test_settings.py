@@ -26,7 +26,7 @@ def test_the_settings_reference_is_current():
 def test_every_renderer_knob_is_a_setting():
     s = Settings(gpu_memory_budget=123 << 20, gl_backend="default", egl_device=1, illumination_voxels=4096,
                  bake_illumination=False, prelit_max_bytes=7, raycast_local_size="4x16", dispatch_band_rows=32,
-                 lao_directions_per_step=2, scatter_directions_per_step=3)
+                 lao_directions_per_step=2, scatter_directions_per_step=3, averaged_frames=5)
     config = renderer_config(s)
     default = RendererConfig()
     changed = {f.name for f in dataclasses.fields(RendererConfig)

@@ -12,6 +12,9 @@ from dataclasses import dataclass, field, replace
 
 from .cache_keys import IlluminationConfig
 
+MAX_AVERAGED_FRAMES = 256
+"""The most passes an averaged frame holds (their exact uint16 sum: 256 * 255 + 128 < 2^16)."""
+
 
 @dataclass(frozen=True)
 class RendererConfig:
@@ -37,6 +40,9 @@ class RendererConfig:
     """LAO directions of a refinement step without a time budget."""
     scatter_directions_per_step: int = 1
     """In-scattering directions of a refinement step."""
+    averaged_frames: int = 8
+    """Jittered passes (each with its own seed and sub-pixel offset) whose mean is a still view's
+    converged frame, cast once its illumination has converged (gpu/accumulate.py); 1: one pass."""
     illumination: IlluminationConfig = field(default_factory=IlluminationConfig)
     """The settings that enter the illumination cache keys (lod_budget_voxels is set from
     illumination_voxels once the GL renderer is known)."""
@@ -48,6 +54,8 @@ class RendererConfig:
             raise ValueError("raycast_local_size must be two positive integers")
         if self.dispatch_band_rows < 1 or self.lao_directions_per_step < 1 or self.scatter_directions_per_step < 1:
             raise ValueError("dispatch_band_rows and the directions per step must be positive")
+        if not 1 <= self.averaged_frames <= MAX_AVERAGED_FRAMES:
+            raise ValueError(f"averaged_frames must be within 1..{MAX_AVERAGED_FRAMES}")
 
     def with_(self, **changes) -> "RendererConfig":
         return replace(self, **changes)

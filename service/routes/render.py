@@ -30,10 +30,15 @@ log = logging.getLogger("voxlight.service.render")
 router = APIRouter(prefix="/volumes/{volume_id}", tags=["render"])
 
 FRAME_HEADERS = {
-    "X-Refinement-Step": {"description": "illumination work done: one unit per LAO or in-scattering direction, one "
-                                         "for the shadow volume", "schema": {"type": "integer"}},
-    "X-Refinement-Total": {"description": "the work of the converged state (fixed by its parameters: it never "
-                                          "changes while one state refines)", "schema": {"type": "integer"}},
+    "X-Refinement-Step": {"description": "refinement work done (voxlight.request.RefinementState): the "
+                                         "illumination's, one unit per LAO or in-scattering direction and one for "
+                                         "the shadow volume, then one per jittered pass averaged into the frame "
+                                         "(they start once the illumination has converged; a mode without "
+                                         "illumination starts with them)", "schema": {"type": "integer"}},
+    "X-Refinement-Total": {"description": "the work of the converged frame: the illumination state's (fixed by "
+                                          "its parameters) plus the averaged passes of a converged frame "
+                                          "(VOXLIGHT_AVERAGED_FRAMES); it never changes while one view refines",
+                           "schema": {"type": "integer"}},
     "X-Converged": {"description": "true when further requests would not change the frame",
                     "schema": {"type": "string", "enum": ["true", "false"]}},
     "Server-Timing": {"description": "queue, illumination, raycast, readback, encode, total (ms)",
