@@ -57,6 +57,8 @@ GPU_ILLUMINATION_VOXELS = 1 << 28
 AMBIENT_PROBE_VIEWS = ((0.0, 20.0), (120.0, 20.0), (240.0, 20.0))
 AMBIENT_PROBE_SIZE = 48
 MAX_AMBIENT_GAIN = 8.0
+EXPOSURE_GAINS_KEPT = 256  # the matched exposures of the latest states (Renderer._matched_exposure)
+PROBE_EXPOSURE = 0.5  # its probes at half the light: a saturated lit face would hide how bright it is
 LUMA = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709
 
 
@@ -131,6 +133,7 @@ class Renderer:
         self._baked = None  # CombinedIllumination, created with the illumination cache
         self.bake_illumination = config.bake_illumination and not exact_shadows
         self._uses: dict[tuple, int] = {}  # what a frame used -> when (a counter): the eviction order
+        self._exposure_gains: OrderedDict[tuple, tuple[float, bool]] = OrderedDict()  # _matched_exposure
         self._clock = 0
         self._recent_items: set[tuple] = set()  # what the latest frame used (kept by the budget)
         self.averages = Accumulator(config.averaged_frames)
@@ -333,7 +336,7 @@ class Renderer:
         asked = request
         shading, measure_ms = self._normalised_shading(key, request, state)
         if measure_ms is not None:
-            timings["exposure"] = measure_ms  # the LAO gain was measured for this frame
+            timings["exposure"] = measure_ms  # the LAO gain or the matched exposure was measured for this frame
         if shading is not request.shading:
             request = replace(request, shading=shading)
         if state is not None:
@@ -416,6 +419,16 @@ class Renderer:
 
     # --- exposure of the ambient (LAO) light ------------------------------
     def _normalised_shading(self, key: str, request: RenderRequest, state) -> tuple[Shading, float | None]:
+        """The request's shading with the LAO gain (_lao_shading) and the exposure matched to
+        diffuse's (_matched_exposure); returns (shading, ms spent measuring or None)."""
+        shading, lao_ms = self._lao_shading(key, request, state)
+        if shading is not request.shading:
+            request = replace(request, shading=shading)
+        shading, exposure_ms = self._matched_exposure(key, request, state)
+        spent = [ms for ms in (lao_ms, exposure_ms) if ms is not None]
+        return shading, (sum(spent) if spent else None)
+
+    def _lao_shading(self, key: str, request: RenderRequest, state) -> tuple[Shading, float | None]:
         """The request's shading with the LAO gain that keeps the picture as bright as `diffuse`.
 
         LAO is ambient light attenuated by the material around a point: in semi-transparent
@@ -437,6 +450,44 @@ class Renderer:
             measure_ms = (time.perf_counter() - t) * 1e3
         scale = state.ambient_scales[1 if request.mode == "lao" else 0]
         return replace(request.shading, lao_gain=request.shading.lao_gain * scale), measure_ms
+
+    def _matched_exposure(self, key: str, request: RenderRequest, state) -> tuple[Shading, float | None]:
+        """The request's shading (LAO gain applied) with its exposure matched to `diffuse` for a
+        mode with `exposure_from_diffuse` (global, scattering).  Such a mode lights a lit opaque
+        surface with the full light, without diffuse's cosine: CT-AAA's near-white bone turned
+        white.  The gain is the ratio of the mean luminance of probe frames of `diffuse` and of
+        the mode seen from the light's side (at PROBE_EXPOSURE, so that saturation does not hide
+        the difference), at most 1 (a mode darker than diffuse stays as dark as its shadows make
+        it); measured per state once its shadow exists and again once it has converged.  Returns (shading, ms spent measuring or None)."""
+        if state is None or not MODES[request.mode].exposure_from_diffuse:
+            return request.shading, None
+        ident = (key, request.mode, request.tf.key, state.cache_keys())
+        known = self._exposure_gains.get(ident)
+        converged = state.refinement.converged
+        measure_ms = None
+        if known is None or (converged and not known[1]):
+            t = time.perf_counter()
+            res = self._resident(key)
+            lum = {"diffuse": 0.0, request.mode: 0.0}
+            # seen from the light's side, where the two differ: diffuse lights both sides of a surface
+            az, el = request.light_azimuth, max(-60.0, min(60.0, request.light_elevation))
+            for azimuth, elevation in ((az, el), (az - 45.0, el), (az + 45.0, el)):
+                for mode in lum:
+                    probe = replace(request, mode=mode, width=AMBIENT_PROBE_SIZE, height=AMBIENT_PROBE_SIZE,
+                                    camera=Camera(azimuth=azimuth, elevation=elevation),
+                                    shading=replace(request.shading, exposure=PROBE_EXPOSURE), seed=1,
+                                    background=(0.0, 0.0, 0.0, 1.0), refine_steps=0, converge=False)
+                    target = self._cast(res, key, probe, None if mode == "diffuse" else state, "dvr", True, False)
+                    lum[mode] += float((read_rgba(target)[..., :3].astype(np.float64) @ LUMA).sum())
+            gain = 1.0 if lum[request.mode] <= 0.0 else min(1.0, max(lum["diffuse"] / lum[request.mode],
+                                                                      1.0 / MAX_AMBIENT_GAIN))
+            known = (gain, converged)
+            self._exposure_gains[ident] = known
+            self._exposure_gains.move_to_end(ident)
+            while len(self._exposure_gains) > EXPOSURE_GAINS_KEPT:
+                self._exposure_gains.popitem(last=False)
+            measure_ms = (time.perf_counter() - t) * 1e3
+        return replace(request.shading, exposure=request.shading.exposure * known[0]), measure_ms
 
     def _measure_ambient_scales(self, key: str, request: RenderRequest, state) -> tuple[float, float]:
         """(gain for lao_diffuse and the ambient term of global / scattering, gain for lao)."""

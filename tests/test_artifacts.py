@@ -71,3 +71,16 @@ def test_a_lit_wall_does_not_shadow_itself_and_the_occluder_shadows_it(single_pa
         assert figures[mode]["lit_ratio"] >= 0.6, figures
         assert figures[mode]["shadow_ratio"] <= 0.5, figures
         assert figures[mode]["lit_std"] < 8.0, figures
+
+
+@pytest.mark.parametrize("mode", ["global", "scattering"])
+def test_global_and_scattering_are_no_brighter_than_diffuse(single_pass, sphere, mode):
+    """Lit without diffuse's cosine, an opaque surface in global and scattering got the TF's full
+    colour and more (CT-AAA's bone turned white); their exposure is matched to diffuse's
+    (Renderer._matched_exposure, seen from the light's side; this view is from the front).
+    Before: global 1.61x diffuse's mean luminance, scattering 1.38x; now about 1.06x."""
+    def mean(m):
+        rgba = sphere_frame(single_pass, sphere, m)
+        return float(luminance(rgba)[rgba[..., 3] > 128].mean())
+
+    assert mean(mode) <= 1.10 * mean("diffuse")

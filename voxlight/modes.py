@@ -32,6 +32,10 @@ class Mode:
     prelit: bool = False
     """Once converged, bake its (grey) light per voxel beside the value: the pre-lit volume
     (dense, so also for a mode without the atlas: global's shadow at the volume's resolution)."""
+    exposure_from_diffuse: bool = False
+    """Its exposure is matched to `diffuse`'s where it would be brighter (a lit opaque surface
+    gets the full light, without diffuse's cosine): the renderer measures the gain per
+    illumination state (gpu.renderer.Renderer._matched_exposure)."""
     unoccluded_light: Callable[[object], float] | None = None
     """shading.glsl's mode_light() with every term 1, from the frame's `Shading`: the
     light where a baked atlas stores nothing, and the pre-lit volume's scale.  Needed
@@ -74,10 +78,10 @@ _TABLE = (
          prelit=True, unoccluded_light=lambda s: 1.0),
     Mode("global", 4, frozenset({"shadow"}), "global shadows",
          "ambient light plus the directional light through the shadow volume",
-         prelit=True, unoccluded_light=lambda s: s.ambient + s.light_intensity),
+         prelit=True, exposure_from_diffuse=True, unoccluded_light=lambda s: s.ambient + s.light_intensity),
     Mode("scattering", 5, frozenset({"lao", "shadow", "scatter"}), "scattering",
          "shadows, first-order scattering (Henyey-Greenstein) and LAO-weighted ambient light",
-         combined=True, prelit=True,
+         combined=True, prelit=True, exposure_from_diffuse=True,
          unoccluded_light=lambda s: ((s.light_intensity + s.scattering + s.ambient * s.lao_gain)
                                      * (s.ambient + s.light_intensity)
                                      / max(s.ambient + s.light_intensity + s.scattering, 1e-6))),
