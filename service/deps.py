@@ -232,11 +232,11 @@ async def find_volume(conn: HTTPConnection, state: AppState, volume_id: str):
     cred = caller_credential(conn, state.settings.api_key)
     if rec is not None:
         if state.dicomweb.restricted(rec.meta):
-            await anyio.to_thread.run_sync(state.dicomweb.authorize_volume, rec.meta, cred)
+            await state.dicomweb.check_volume_access(conn, rec.meta, cred)  # async: no thread held
         return rec
     job = state.dicomweb.job(volume_id)
     if job is not None:
-        await anyio.to_thread.run_sync(state.dicomweb.authorize, job.source, job.study, job.series, cred)
+        await state.dicomweb.check_access(conn, job.source, job.study, job.series, cred)
     return job
 
 

@@ -888,10 +888,6 @@ class Dicomweb:
         return {"dicomweb": states, **({"degraded": "; ".join(bad)} if bad else {})}
 
     # --- access
-    def authorize(self, source: Source, study: str, series: str, credential: str | None) -> None:
-        """`check_access` from a worker thread (anyio.to_thread)."""
-        anyio.from_thread.run(self.check_access, None, source, study, series, credential)
-
     async def check_access(self, conn, source: Source, study: str, series: str, credential: str | None) -> None:
         """For a passthrough source: does the PACS show this series to this caller? (cached)"""
         if not source.passthrough:
@@ -924,10 +920,6 @@ class Dicomweb:
         self._count_check(source, "denied" if err else "allowed")
         if err is not None:
             raise err
-
-    def authorize_volume(self, meta: dict, credential: str | None) -> None:
-        """`check_volume_access` from a worker thread (anyio.to_thread)."""
-        anyio.from_thread.run(self.check_volume_access, None, meta, credential)
 
     async def check_volume_access(self, conn, meta: dict, credential: str | None) -> None:
         """The passthrough check for a stored volume that came from a DICOMweb source."""

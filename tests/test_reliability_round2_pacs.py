@@ -131,6 +131,7 @@ class HostilePacs:
     def _qido(self, h) -> None:
         mode = self.mode["qido"]
         body = json.dumps([{"0020000D": {"vr": "UI", "Value": [self.study]},
+                            "0020000E": {"vr": "UI", "Value": [self.series]},  # (a series search's answer)
                             "00080061": {"vr": "CS", "Value": ["CT"]}}]).encode()
         if mode == "hold":
             return self._hold(h)
@@ -278,15 +279,7 @@ def test_a_slow_pacs_leaves_the_service_alone(pacs, tmp_path, shared_nifti):
             time.sleep(0.3)  # every search has arrived: 4 at the PACS, 38 waiting for a slot
             most_held = pacs.most_held  # (once clients hang up, a slot passes on before the PACS sees the close)
 
-            timings = {}
-            for what, call in (("record", lambda: c.get("/volumes/demo")),
-                               ("render", lambda: c.get("/volumes/demo/render", params=SMALL)),
-                               ("upload", lambda: c.post("/volumes", files={"file": ("v.nii.gz", shared_nifti)}))):
-                t0 = time.monotonic()
-                r = call()
-                timings[what] = time.monotonic() - t0
-                assert r.status_code in (200, 201), (what, r.status_code, r.text)
-            assert max(timings.values()) < 2.0, timings
+            assert_the_service_answers(c, shared_nifti)
             ready = c.get("/readyz")
             assert ready.status_code == 200 and ready.json()["ready"], ready.text
             assert "hostile" in ready.json().get("degraded", ""), ready.text
@@ -330,6 +323,54 @@ def test_fetches_from_one_source_are_bounded(pacs, tmp_path):
                 assert rec["state"] == "ready", rec
             assert pacs.most_metadata == 1, f"{pacs.most_metadata} fetches ran at once; the limit is 1"
     finally:
+        srv.stop()
+
+
+def assert_the_service_answers(c: httpx.Client, nifti: bytes) -> None:
+    """The volume record, a render and an upload, each within 2 s."""
+    timings = {}
+    for what, call in (("record", lambda: c.get("/volumes/demo")),
+                       ("render", lambda: c.get("/volumes/demo/render", params=SMALL)),
+                       ("upload", lambda: c.post("/volumes", files={"file": ("v.nii.gz", nifti)}))):
+        t0 = time.monotonic()
+        r = call()
+        timings[what] = time.monotonic() - t0
+        assert r.status_code in (200, 201), (what, r.status_code, r.text)
+    assert max(timings.values()) < 2.0, timings
+
+
+def test_access_checks_of_a_slow_pacs_hold_no_thread(pacs, tmp_path, shared_nifti):
+    """42 callers of a passthrough volume, each with its own credentials (so each needs the PACS's
+    word), while the PACS holds the checks: the rest of the service answers at once."""
+    srv = Server(tmp_path / "data", tmp_path / "server.log", fake_renderer=True, idle_refine="false",
+                 dicomweb_sources=json.dumps({"hostile": {"url": pacs.url, "auth": "passthrough"}}),
+                 dicomweb_timeout_s=20, dicomweb_source_concurrency=4).start()
+    pt = {"X-PACS-Authorization": "Basic opener"}
+    try:
+        with httpx.Client(base_url=srv.url, timeout=30) as c:
+            opened = c.post(open_path(pacs), params={"wait": 30}, headers=pt)
+            assert opened.status_code == 201, opened.text
+            pacs.mode["qido"] = "hold"
+
+            def look(i):
+                try:
+                    with httpx.Client(base_url=srv.url, timeout=4) as c2:
+                        return c2.get(f"/volumes/{opened.json()['id']}",
+                                      headers={"X-PACS-Authorization": f"Basic caller-{i}"}).status_code
+                except httpx.TimeoutException:
+                    return "hung up"
+
+            with ThreadPoolExecutor(42) as pool:
+                futures = [pool.submit(look, i) for i in range(42)]
+                deadline = time.monotonic() + 5
+                while pacs.held < 4:
+                    assert time.monotonic() < deadline, f"only {pacs.held} checks reached the PACS"
+                    time.sleep(0.02)
+                time.sleep(0.3)
+                assert_the_service_answers(c, shared_nifti)
+                assert [f.result() for f in futures] == ["hung up"] * 42
+    finally:
+        pacs.hold_s = 0
         srv.stop()
 
 
