@@ -306,11 +306,11 @@ def test_values_no_image_holds_are_a_400_at_upload(client):
     with_inf[0, 0, 0] = np.inf
     cases = {"scaled to 1e38": _nifti(ramp, 1e38, 1e38), "scaled to -1e20": _nifti(ramp, -1e17, 0.0),
              "infinite": _nifti(with_inf), "float 1e30": _nifti(ramp.astype(np.float32) * np.float32(1e30))}
+    stored = len(client.get("/volumes", headers=AUTH).json())
     for what, data in cases.items():
         r = _upload(client, data, "scaled.nii")
         assert r.status_code == 400 and "voxel values" in r.json()["detail"], (what, r.status_code, r.text)
-    assert [v["id"] for v in client.get("/volumes", headers=AUTH).json()] == ["demo"] or all(
-        v["name"] != "scaled" for v in client.get("/volumes", headers=AUTH).json())
+    assert len(client.get("/volumes", headers=AUTH).json()) == stored  # none of them stored
     ok = _upload(client, _nifti(ramp, 0.5, -1000.0), "scaled.nii")  # an ordinary scale still loads
     assert ok.status_code == 201 and ok.json()["range"] == [-1000.0, -1000.0 + 0.5 * 511], ok.text
     assert client.get(f"/volumes/{ok.json()['id']}/histogram", headers=AUTH).status_code == 200

@@ -79,9 +79,6 @@ def check_time() -> None:
         raise ReadTimeout(f"reading the volume takes longer than the limit of {d[1]:g} s")
 
 
-_CODECS = ("gzip", "zlib", "bzip2")
-
-
 class _ZlibStream(io.RawIOBase):
     """A zlib (or gzip) stream as a file, decompressed as it is read (MetaImage's CompressedData)."""
 
