@@ -86,19 +86,17 @@ def _ws_url(server, path: str) -> str:
 
 
 def _ws_close_code(server, path: str, headers: dict) -> int | None:
-    """The close code the socket at `path` ends with (None: it stayed open to a first message)."""
+    """The close code the socket at `path` ends with (None: it answered a frame request with a frame)."""
     import websockets.sync.client as wsc
     from websockets.exceptions import ConnectionClosed
 
     with wsc.connect(_ws_url(server, path), additional_headers=headers, open_timeout=30) as ws:
         try:
-            ws.recv(timeout=10)
             ws.send(json.dumps(SMALL))
-            ws.recv(timeout=30)
+            status = json.loads(ws.recv(timeout=30))
         except ConnectionClosed as exc:
-            return exc.rcvd.code if exc.rcvd else None
-        except TimeoutError:
-            return None
+            return exc.rcvd.code if exc.rcvd else -1
+    assert status["type"] == "frame", status
     return None
 
 
