@@ -431,6 +431,30 @@ def test_scatter_matches_numpy(env, g):
     assert want.min() < 0.5 < want.max()
 
 
+def test_the_surface_resampling_of_a_swept_shadow_is_spread_over_steps(env):
+    """With a time budget, after the sweep the full grid is resampled at the surface points a
+    budget's worth of cells a step (the quick grid standing in): the result is the one-go one."""
+    ctx, programs, make = env
+    vg = make(blob_volume(32).repeat(4, axis=1).repeat(4, axis=2).repeat(2, axis=0))
+    light = unit([0.3, -0.5, 0.8])
+    params = IlluminationParams(shadow_size=1.0)
+    stepped = IlluminationCache(ctx, programs, 1 << 30)
+    st = stepped.state(vg, TF, params, light, frozenset({"shadow"}))
+    steps = 0
+    while not st.converged:
+        st.refine(budget_ms=1.0)
+        steps += 1
+        assert steps < 400
+    assert stepped.config.surface_offset_voxels > 0 and st._shadow.build_ms.get("shadow_surface", 0) > 0
+    whole = IlluminationCache(ctx, programs, 1 << 30)
+    one = whole.state(vg, TF, params, light, frozenset({"shadow"}))
+    one.refine()
+    assert one.converged
+    assert np.array_equal(passes.read_field(st.shadow_texture), passes.read_field(one.shadow_texture))
+    stepped.clear()
+    whole.clear()
+
+
 def test_shadow_refines_from_a_quick_grid_to_the_full_one(env):
     """With a time budget the first step sweeps a coarse grid (frames right after a light change
     stay quick) and later steps sweep the full grid a few slices at a time; the result is the

@@ -65,8 +65,11 @@ class _Entry:
         return obj
 
     def replace_own(self, old, new) -> None:
-        """`new` takes owned `old`'s place; `old` is released."""
-        self._objects[self._objects.index(old)] = new
+        """`new` takes owned `old`'s place (or keeps its own, if already owned); `old` is released."""
+        if new in self._objects:
+            self._objects.remove(old)
+        else:
+            self._objects[self._objects.index(old)] = new
         old.release()
 
     @property
@@ -148,6 +151,8 @@ class _ShadowEntry(_Entry):
         self.quick: tuple[Layout, moderngl.Texture3D] | None = None
         self.sweep: passes.ShadowSweep | None = None
         self.ms_per_slice: float | None = None
+        self.surface: list | None = None  # [texture, next cell] of the resampling in progress
+        self.ms_per_cell: float | None = None
         self.build_ms: dict[str, float] = {}
 
     def refinement(self) -> tuple[int, int]:
@@ -468,18 +473,51 @@ class IlluminationState:
             sh.build_ms = {"shadow_quick": ms}
             timings["shadow_quick"] = ms
             return
-        n = max(1, int(budget_ms // sh.ms_per_slice)) if budget_ms is not None else None
-        sh.sweep.run(n)
-        ctx.finish()
-        ms = (time.perf_counter() - t0) * 1e3
-        sh.ms_per_slice = ms / max(1, n if n is not None else sh.sweep.total)
-        sh.build_ms["shadow_sweep"] = sh.build_ms.get("shadow_sweep", 0.0) + ms
-        timings["shadow_sweep"] = ms
-        if sh.sweep.done:
-            sh.tex = self._surface_shadow(sh, sh.grid, sh.tex)
+        if not sh.sweep.done:
+            n = max(1, int(budget_ms // sh.ms_per_slice)) if budget_ms is not None else None
+            sh.sweep.run(n)
             ctx.finish()
-            sh.built = True
-            sh.drop_progress()
+            ms = (time.perf_counter() - t0) * 1e3
+            sh.ms_per_slice = ms / max(1, n if n is not None else sh.sweep.total)
+            sh.build_ms["shadow_sweep"] = sh.build_ms.get("shadow_sweep", 0.0) + ms
+            timings["shadow_sweep"] = ms
+            if sh.sweep.done:
+                sh.sweep.release()  # (the object stays: it says the sweep is done)
+            if budget_ms is not None:
+                return
+        self._surface_step(timings, budget_ms)
+
+    def _surface_step(self, timings, budget_ms: float | None) -> None:
+        """After a sweep over several steps: the full grid resampled at the surface points
+        (passes.shadow_surface) a budget's worth of cells a step, the quick grid standing in
+        until the last; then the shadow is built."""
+        sh = self._shadow
+        ctx = self.cache.ctx
+        total = int(np.prod(sh.dims))
+        if sh.surface_offset_mm > 0.0:
+            if sh.surface is None:
+                sh.surface = [sh.own(sh.grid.texture(ctx, 1, "f2")), 0]
+                # its cells cost about twice a swept cell (measured on the CT head, llvmpipe)
+                sh.ms_per_cell = 2.0 * sh.ms_per_slice / max(1, sh.sweep.items)
+            out, first = sh.surface
+            n = total if budget_ms is None else max(1 << 14, int(budget_ms / max(sh.ms_per_cell, 1e-9)))
+            end = min(total, first + n)
+            t0 = time.perf_counter()
+            passes.shadow_surface(self.cache.programs, self.vgpu, self.tf, sh.grid, sh.tex, sh.surface_offset_mm,
+                                  sh.filter_mm, out=out, span=(first, end))
+            ctx.finish()
+            ms = (time.perf_counter() - t0) * 1e3
+            sh.ms_per_cell = ms / (end - first)
+            sh.build_ms["shadow_surface"] = sh.build_ms.get("shadow_surface", 0.0) + ms
+            timings["shadow_surface"] = ms
+            sh.surface[1] = end
+            if end < total:
+                return
+            sh.replace_own(sh.tex, out)
+            sh.tex = out
+            sh.surface = None
+        sh.built = True
+        sh.drop_progress()
 
     def _surface_shadow(self, sh: _ShadowEntry, grid: Layout, tex):
         """`tex` (owned by sh) resampled at each cell's surface point (passes.shadow_surface);

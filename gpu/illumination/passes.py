@@ -433,19 +433,23 @@ def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_te
 
 
 def shadow_surface(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, surface_offset_mm: float,
-                   filter_mm: float | None = None):
+                   filter_mm: float | None = None, out=None, span: tuple[int, int] | None = None):
     """The shadow volume resampled at every cell's surface_point (shaders/shadow_surface.comp):
-    a new texture like `shadow_tex` (the caller releases the old one); `shadow_tex` itself when
-    the offset is 0."""
+    into `out` (a new texture like `shadow_tex` by default; the caller releases the old one),
+    only cells [first, end) of `span` if given; `shadow_tex` itself when the offset is 0."""
     if surface_offset_mm <= 0.0:
         return shadow_tex
-    out = grid.texture(programs.ctx, 1, "f2")
+    out = grid.texture(programs.ctx, 1, "f2") if out is None else out
     prog = programs.compute("shadow_surface.comp")
     _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm)
     shadow_tex.use(2)
     set_uniform(prog, "u_shadow_in", 2)
+    vgpu.tf_textures(tf).occupancy_texture.use(3)
+    set_uniform(prog, "u_occupancy", 3)
+    set_uniform(prog, "u_volume_size", tuple(int(n) for n in vgpu.shape))
+    set_uniform(prog, "u_block", int(vgpu.skip_blocks.block))
     out.bind_to_image(0, read=False, write=True)
-    dispatch(prog, grid)
+    dispatch(prog, grid, span=span)
     return out
 
 
