@@ -12,7 +12,6 @@ message, with nothing half-written and the service serving on.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import socket
@@ -27,23 +26,12 @@ import httpx
 import numpy as np
 import pytest
 
-from test_cluster import HEADER, Cluster, nginx_chash, phantom_nifti
+from test_cluster import HEADER, cluster, nginx_chash, phantom_nifti  # noqa: F401 (cluster: the fixture)
 from test_service import Server, assert_problem
 
 pytestmark = pytest.mark.http
 
 BOUNDARY = b"--voxlightframe"
-
-
-@pytest.fixture(scope="module")
-def cluster(tmp_path_factory):
-    if shutil.which("nginx") is None and not Path("/usr/sbin/nginx").exists():
-        if os.environ.get("CI") == "true":
-            pytest.fail("nginx is missing in CI (deploy/install-system-deps.sh --cluster installs it)")
-        pytest.skip("nginx is not installed (deploy/install-system-deps.sh --cluster)")
-    c = Cluster(tmp_path_factory.mktemp("cluster")).start()
-    yield c
-    c.stop()
 
 
 def upload(c: httpx.Client, path: Path, **headers) -> httpx.Response:
