@@ -3,7 +3,7 @@
 Errors are DicomwebError, answered as JSON by the handler in `service.errors`:
 404 unknown source/UIDs, 401/403 (passthrough: the PACS refused the caller),
 413 too large, 422 not a volume, 502 the PACS failed or sent something broken,
-504 the PACS was too slow.
+503 the source is at its concurrency limit, 504 the PACS was too slow.
 """
 
 from __future__ import annotations
@@ -32,7 +32,9 @@ _SERIES_FIELDS = ["0020000E", "00080060", "0008103E", "00200011", "00201209"]
 _ERRORS = {404: {"description": "unknown source, study or series"},
            401: {"description": "passthrough source: the PACS did not accept the caller's credentials"},
            403: {"description": "passthrough source: the PACS denies the caller this series"},
-           502: {"description": "the PACS failed, refused voxlight, or sent a broken answer"},
+           502: {"description": "the PACS failed, refused voxlight, or sent a broken or too large answer"},
+           503: {"description": "the source is at its concurrency limit (VOXLIGHT_DICOMWEB_SOURCE_CONCURRENCY, "
+                                "VOXLIGHT_DICOMWEB_FETCHES_PER_SOURCE); Retry-After"},
            504: {"description": "the PACS did not answer in time"}}
 
 
