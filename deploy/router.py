@@ -31,6 +31,9 @@ SERVER_PARAMS = f"max_fails=1 fail_timeout={FAIL_TIMEOUT_S}s"
 # whose X-Forwarded-For they trust (VOXLIGHT_TRUSTED_PROXIES), so a client on 127.0.0.1 that talks
 # to a replica directly cannot name its own address.
 LOCAL_ROUTER_SOURCE = "127.0.0.2"
+# Kubernetes: the Ingress controller in front of the router is the edge; its pods' network is trusted
+# to name the client (nginx's realip: $remote_addr becomes the address the Ingress saw).
+K8S_INGRESS_NETWORK = "10.0.0.0/8"
 
 
 def volume_id_regex() -> str:
@@ -41,9 +44,11 @@ def volume_id_regex() -> str:
 
 
 def render(*, listen: str, servers: list[str], settings, resolver: str | None = None,
-           source: str | None = None) -> str:
+           source: str | None = None, edge: str | None = None) -> str:
     """The template filled in; `servers` are nginx `server` arguments, `settings` the replicas';
-    `source`: the address the router connects to the replicas from (proxy_bind)."""
+    `source`: the address the router connects to the replicas from (proxy_bind); `edge`: the
+    network of a proxy in front of the router whose X-Forwarded-For names the client (none: the
+    router is the edge)."""
     values = {
         "LISTEN": listen,
         "MAX_BODY_BYTES": str(settings.max_request_bytes),
@@ -54,6 +59,8 @@ def render(*, listen: str, servers: list[str], settings, resolver: str | None = 
         "VOLUME_ID": volume_id_regex(),
         "PROXY_BIND": f"    proxy_bind {source};" if source else
                       "    # (no proxy_bind: the replicas trust the router pods' network)",
+        "REAL_IP": (f"    set_real_ip_from {edge};\n    real_ip_header X-Forwarded-For;\n    real_ip_recursive on;"
+                    if edge else "    # (no set_real_ip_from: the router is the edge, $remote_addr the client)"),
     }
     text = TEMPLATE.read_text(encoding="utf-8")
     unknown = set(re.findall(r"@([A-Z_]+)@", text)) - values.keys()
@@ -112,6 +119,7 @@ def k8s_settings():
 def k8s_config() -> str:
     # `resolve` (nginx >= 1.27.3) follows the pods' addresses as they come and go.
     return render(listen=str(K8S_ROUTER_PORT), resolver=K8S_RESOLVER, settings=k8s_settings(),
+                  edge=K8S_INGRESS_NETWORK,
                   servers=[f"{r} resolve {SERVER_PARAMS}" for r in k8s_replicas()])
 
 

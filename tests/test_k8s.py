@@ -199,7 +199,8 @@ def test_router_runs_the_generated_configuration(objects):
     differing = {line for line in set(text.splitlines()) ^ set(local.splitlines())}
     assert all(line.strip().startswith(("server ", "listen ", "resolver ", "client_max_body_size",
                                         "return 413", "# (no resolver", "proxy_bind ",
-                                        "# (no proxy_bind"))
+                                        "# (no proxy_bind", "set_real_ip_from ", "real_ip_",
+                                        "# (no set_real_ip_from"))
                for line in differing), differing
     version = _container(dep)["image"].rsplit(":", 1)[1].split("-")[0]
     assert tuple(int(x) for x in version.split(".")) >= (1, 27), "`resolve` needs nginx >= 1.27.3"
