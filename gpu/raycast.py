@@ -10,7 +10,7 @@ import moderngl
 
 from ..camera import direction_from_angles
 from ..modes import MODES
-from ..request import RenderRequest, Shading
+from ..request import SLICE_FILTERS, RenderRequest, Shading
 from . import adaptive as adaptive_sampling
 from .blocks import dilated
 from .shaderlib import ProgramCache, set_uniform
@@ -74,13 +74,14 @@ class GradientPass:
 COARSE_AXIS_RATIO = 1.2  # an axis whose spacing is over this times the finest has thick slices
 
 
-def smooth_axes(spacing, smooth_slices: bool) -> int:
-    """SMOOTH_AXES (shaders/include/volume.glsl) for a volume of `spacing` (x, y, z mm): the
-    bits of its coarse axes (bit 0 x, 1 y, 2 z) when the frame asks for smooth slices."""
-    if not smooth_slices:
-        return 0
+def slice_defines(spacing, slice_filter: str) -> dict[str, int]:
+    """SLICE_FILTER and SLICE_AXES (shaders/include/volume.glsl) for a volume of `spacing`
+    (x, y, z mm) and the frame's `slice_filter`: its number in SLICE_FILTERS and the bits of the
+    coarse axes it applies to (bit 0 x, 1 y, 2 z); none for linear or an isotropic volume."""
     finest = min(float(s) for s in spacing)
-    return sum(1 << axis for axis, s in enumerate(spacing) if float(s) > COARSE_AXIS_RATIO * finest)
+    axes = sum(1 << axis for axis, s in enumerate(spacing) if float(s) > COARSE_AXIS_RATIO * finest)
+    number = SLICE_FILTERS.index(slice_filter)
+    return {"SLICE_FILTER": number, "SLICE_AXES": axes} if number and axes else {}
 
 
 MAX_WORK_GROUPS = 65535  # per dispatch axis: OpenGL 4.3's guaranteed minimum
@@ -160,8 +161,7 @@ class RaycastPass:
         defines = {**variant, "SHADING_MODE": MODES[request.mode].number, "COMPOSITE": COMPOSITES[composite],
                    "LOCAL_X": self.local_size[0], "LOCAL_Y": self.local_size[1],
                    "SKIP_EMPTY": int(bool(request.skip_empty)), "PREINTEGRATE": int(bool(preintegrate)),
-                   "JITTER": int(bool(request.jitter)),
-                   "SMOOTH_AXES": smooth_axes(vgpu.spacing, request.smooth_slices)}
+                   "JITTER": int(bool(request.jitter)), **slice_defines(vgpu.spacing, request.slice_filter)}
         if illumination is not None:
             defines.update(illumination.defines())
             if self.exact_shadows and "HAS_SHADOW" in defines:

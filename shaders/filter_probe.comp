@@ -1,5 +1,5 @@
-// Test probe: volume.glsl's sample_value() (texture_filtered() with SMOOTH_AXES) at given points
-// (tests/test_thick_slices.py compares it with a numpy cubic B-spline).
+// Test probe: volume.glsl's sample_value() (texture_filtered() with SLICE_FILTER, SLICE_AXES) at given points
+// (tests/test_thick_slices.py compares it with numpy's cubic filters).
 #include "volume.glsl"
 layout(local_size_x = 1) in;
 layout(std430, binding = 0) readonly buffer Points { vec4 points[]; };  // xyz: p_tex

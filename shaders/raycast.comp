@@ -9,8 +9,8 @@
 // PRELIT (value and baked light from one RG16 texture, gpu/illumination/combine.py),
 // SKIP_EMPTY, PREINTEGRATE, JITTER (0/1; constants, not uniforms: llvmpipe
 // does not hoist uniform branches out of the sample loop, 10 % of a frame).
-// SMOOTH_AXES (include/volume.glsl: the axes whose value and gradient are read as a cubic
-// B-spline, thick slices; 0 by default).
+// SLICE_FILTER, SLICE_AXES (include/volume.glsl: the cubic filter the value and the gradient are
+// read with along thick slices, and the axes; none by default).
 // COUNT_SAMPLES (debug, never set in production): per-pixel work counters for
 // bench/frame_cost.py.  PIXEL_LIST: cast only the pixels of a list, one a lane
 // (image-space adaptive sampling, gpu/adaptive.py).  Everything else per request is a uniform.

@@ -1,8 +1,8 @@
-"""Thick slices (issue 18, item 4): `smooth_slices` reads the value and the shading gradient as a
-cubic B-spline along the coarse axes (shaders/include/volume.glsl texture_filtered), where the
-linear filter is C0 across each slice and draws terraces on a surface at a slant to the slices.
+"""Thick slices (issue 18, item 4): `slice_filter` reads the value and the shading gradient with a
+cubic filter along the coarse axes (shaders/include/volume.glsl texture_filtered), where the
+linear filter has a kink at each slice and draws terraces on a surface at a slant to the slices.
 
-The fetch is checked against a numpy B-spline of its four taps (the GLSL builds it from two
+The fetch is checked against numpy's four-tap kernels (the GLSL builds them from two or three
 linear fetches an axis), and the terraces on a sphere of 1x1x2 mm voxels by the high-pass
 energy of its diffuse picture, as tests/test_artifacts.py measures grain and rings."""
 
@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 from voxlight import phantoms
-from voxlight.gpu.raycast import smooth_axes
+from voxlight.gpu.raycast import slice_defines
 from voxlight.phantoms import high_pass, lit_face, luminance
+from voxlight.request import SLICE_FILTERS
 from voxlight.service.schemas import RenderParams, to_request
 
 SIZE = 128
@@ -25,13 +26,22 @@ SIZE = 128
 @pytest.mark.parametrize("spacing, axes", [((1, 1, 2), 0b100), ((1, 1, 1), 0), ((1, 1, 1.1), 0),
                                            ((0.5, 0.5, 3), 0b100), ((2, 1, 1), 0b001), ((3, 3, 1), 0b011)])
 def test_the_coarse_axes_are_those_over_1_2_times_the_finest_spacing(spacing, axes):
-    assert smooth_axes(spacing, True) == axes
-    assert smooth_axes(spacing, False) == 0
+    assert slice_defines(spacing, "bspline") == ({"SLICE_FILTER": 2, "SLICE_AXES": axes} if axes else {})
+    assert slice_defines(spacing, "cubic") == ({"SLICE_FILTER": 1, "SLICE_AXES": axes} if axes else {})
+    assert slice_defines(spacing, "linear") == {}
 
 
-def bspline_reference(data: np.ndarray, points_tex: np.ndarray, axes: int) -> np.ndarray:
-    """The value at each point (x, y, z texture coordinates) of `data` (z, y, x): a cubic B-spline
-    of four taps along the axes in `axes` (bit 0 x), linear along the others, edges clamped."""
+def cubic_kernel(name: str, d: np.ndarray) -> np.ndarray:
+    """The weight of a tap at distance d (voxels): Catmull-Rom ("cubic") or the cubic B-spline."""
+    if name == "cubic":
+        return np.where(d < 1, 1.5 * d ** 3 - 2.5 * d * d + 1,
+                        np.where(d < 2, -0.5 * d ** 3 + 2.5 * d * d - 4 * d + 2, 0.0))
+    return np.where(d < 1, 2 / 3 - d * d + d ** 3 / 2, np.where(d < 2, (2 - d) ** 3 / 6, 0.0))
+
+
+def filtered_reference(data: np.ndarray, points_tex: np.ndarray, kernel: str, axes: int) -> np.ndarray:
+    """The value at each point (x, y, z texture coordinates) of `data` (z, y, x): four taps of
+    `kernel` along the axes in `axes` (bit 0 x), linear along the others, edges clamped."""
     out = np.zeros(len(points_tex))
     for k, p in enumerate(points_tex):
         taps = []
@@ -42,7 +52,7 @@ def bspline_reference(data: np.ndarray, points_tex: np.ndarray, axes: int) -> np
             if axes >> axis & 1:
                 idx = np.arange(i - 1, i + 3)
                 d = np.abs(x - idx)
-                w = np.where(d < 1, 2 / 3 - d * d + d ** 3 / 2, np.where(d < 2, (2 - d) ** 3 / 6, 0.0))
+                w = cubic_kernel(kernel, d)
             else:
                 idx = np.array([i, i + 1])
                 w = np.array([1 - (x - i), x - i])
@@ -53,18 +63,20 @@ def bspline_reference(data: np.ndarray, points_tex: np.ndarray, axes: int) -> np
     return out
 
 
-@pytest.mark.parametrize("axes", [0, 0b100, 0b111])
-def test_the_filtered_fetch_is_the_cubic_b_spline_along_the_smoothed_axes(renderer, axes):
+@pytest.mark.parametrize("kernel, axes", [("bspline", 0b100), ("bspline", 0b111), ("cubic", 0b100),
+                                         ("cubic", 0b011)])
+def test_the_filtered_fetch_is_the_cubic_kernel_along_the_thick_axes(renderer, kernel, axes):
     rng = np.random.default_rng(3)
     data = rng.random((7, 5, 6)).astype(np.float32)  # (z, y, x)
     points = rng.uniform(-0.05, 1.05, (200, 3))
-    # and the voxel centres along z, where the B-spline reads (v[i-1] + 4 v[i] + v[i+1]) / 6
+    # and voxel centres along z (the B-spline reads (v[i-1] + 4 v[i] + v[i+1]) / 6, Catmull-Rom v[i])
     points[:7] = [(0.5 / 6, 2.5 / 5, (k + 0.5) / 7) for k in range(7)]
     ctx = renderer.ctx
     tex = ctx.texture3d(data.shape[::-1], 1, data.tobytes(), dtype="f4")
     tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
     tex.repeat_x = tex.repeat_y = tex.repeat_z = False
-    prog = renderer.programs.compute("filter_probe.comp", {"SMOOTH_AXES": axes})
+    prog = renderer.programs.compute("filter_probe.comp", {"SLICE_FILTER": SLICE_FILTERS.index(kernel),
+                                                           "SLICE_AXES": axes})
     src = ctx.buffer(np.hstack([points, np.zeros((len(points), 1))]).astype(np.float32).tobytes())
     dst = ctx.buffer(reserve=4 * len(points))
     tex.use(0)
@@ -76,17 +88,17 @@ def test_the_filtered_fetch_is_the_cubic_b_spline_along_the_smoothed_axes(render
     got = np.frombuffer(dst.read(), np.float32)
     for obj in (src, dst, tex):
         obj.release()
-    want = bspline_reference(data, points, axes)
+    want = filtered_reference(data, points, kernel, axes)
     # llvmpipe: within 2e-7; a GPU's linear filter weighs with 8-bit fractions (about 2e-3 here)
     np.testing.assert_allclose(got, want, atol=4e-3)
 
 
-def sphere_frame(renderer, key, volume, smooth: bool) -> np.ndarray:
+def sphere_frame(renderer, key, volume, slice_filter: str) -> np.ndarray:
     """The diffuse picture of the sphere's upper half (camera and light 45 degrees above it: the
-    slices cross its surface at a slant there)."""
+    slices cross its surface at a slant there), CT-Bones."""
     query = dict(mode="diffuse", preset="CT-Bones", width=SIZE, height=SIZE, azimuth=0.0, elevation=45.0,
                  light_azimuth=0.0, light_elevation=45.0, background="#00000000", fit="volume", zoom=1.8,
-                 seed=1, smooth_slices=smooth)
+                 seed=1, slice_filter=slice_filter)
     req = to_request(RenderParams(**query), volume, frame_budget_ms=None, max_image_size=4096)
     return renderer.render(key, dataclasses.replace(req, converge=True)).rgba
 
@@ -102,30 +114,40 @@ def single_pass(renderer):
     r.close()
 
 
-def test_smooth_slices_remove_the_terraces_on_a_sphere_of_2_mm_slices(single_pass):
-    # a 1.5 mm partial-volume edge: sharper than the slices, as a skull's is
-    thick = phantoms.sphere(radius_mm=30.0, field_mm=80.0, spacing=(1, 1, 2), edge_mm=1.5)
-    single_pass.add_volume("thick", thick)
+def lit_face_energy(renderer, key, volume, slice_filter: str, mask=None) -> tuple[float, np.ndarray]:
+    """High-pass energy (grey levels) of the sphere's lit face, and the face's mask."""
+    renderer.add_volume(key, volume)
     try:
-        energy = {}
-        for smooth in (False, True):
-            image = sphere_frame(single_pass, "thick", thick, smooth)
-            mask = lit_face(image)
-            assert mask.sum() > 3000
-            energy[smooth] = float(high_pass(luminance(image))[mask].mean())
+        image = sphere_frame(renderer, key, volume, slice_filter)
     finally:
-        single_pass.remove_volume("thick")
-    # measured: linear 2.05 grey levels, B-spline 1.40 (the value alone 1.54: the gradient read as
-    # the value is counts); the same sphere at 1 mm isotropic, linear: 1.77
-    assert energy[False] > 1.8, energy
-    assert energy[True] < 1.6, energy
+        renderer.remove_volume(key)
+    mask = lit_face(image) if mask is None else mask
+    assert mask.sum() > 3000
+    return float(high_pass(luminance(image))[mask].mean()), mask
 
 
-def test_smooth_slices_leave_an_isotropic_volume_as_it_was(single_pass):
-    iso = phantoms.sphere(radius_mm=30.0, field_mm=80.0, edge_mm=1.5)
+# a 2 mm partial-volume edge: about the slices' own profile
+SPHERE = dict(radius_mm=30.0, field_mm=80.0, edge_mm=2.0)
+
+
+def test_a_cubic_slice_filter_removes_the_terraces_on_a_sphere_of_2_mm_slices(single_pass):
+    isotropic, mask = lit_face_energy(single_pass, "iso", phantoms.sphere(**SPHERE), "linear")
+    thick = phantoms.sphere(spacing=(1, 1, 2), **SPHERE)
+    excess = {f: lit_face_energy(single_pass, "thick", thick, f, mask)[0] - isotropic for f in SLICE_FILTERS}
+    # measured (grey levels over the 1 mm isotropic sphere's 1.59): linear +0.37, cubic +0.10,
+    # bspline -0.25.  The gradient filtered as the value counts: with a 1.5 mm edge the B-spline
+    # gave 1.40, and 1.54 with the value alone filtered (linear 2.05)
+    assert excess["linear"] > 0.25, excess
+    assert excess["cubic"] < 0.5 * excess["linear"], excess
+    assert excess["bspline"] < 0.0, excess
+
+
+def test_a_slice_filter_leaves_an_isotropic_volume_as_it_was(single_pass):
+    iso = phantoms.sphere(**SPHERE)
     single_pass.add_volume("iso", iso)
     try:
-        frames = [sphere_frame(single_pass, "iso", iso, smooth) for smooth in (False, True)]
+        frames = [sphere_frame(single_pass, "iso", iso, f) for f in SLICE_FILTERS]
     finally:
         single_pass.remove_volume("iso")
     np.testing.assert_array_equal(frames[0], frames[1])
+    np.testing.assert_array_equal(frames[0], frames[2])

@@ -50,6 +50,9 @@ def parse_shadow_size(v: float) -> int | float:
     return int(v) if v > 1 else v
 
 
+SLICE_FILTERS = ("linear", "cubic", "bspline")
+"""RenderRequest.slice_filter's choices; the ray caster's SLICE_FILTER is the index (include/volume.glsl)."""
+
 _UNIT_ITEM = {"type": "number", "minimum": 0, "maximum": 1}
 
 
@@ -150,11 +153,12 @@ class RenderRequest:
                                                  parse=parse_unit_box, json_schema={"prefixItems": [_UNIT_ITEM] * 3})
     samples_per_voxel: float = param(1.0, "sampling step = finest voxel spacing / samples_per_voxel",
                                      ge=0.25, le=8)
-    smooth_slices: bool = param(False, "thick slices: read the value and the shading gradient as a cubic B-spline "
-                                       "along the axes whose voxel spacing is over 1.2 times the finest (2 mm "
-                                       "slices of 1 mm pixels), where the linear reconstruction draws terraces "
-                                       "on curved surfaces; slightly blurred along them; no effect on an "
-                                       "isotropic volume")
+    slice_filter: str = param("linear", "reconstruction along thick slices (the axes whose voxel spacing is over "
+                                        "1.2 times the finest, as 2 mm slices of 1 mm pixels), where the linear one "
+                                        "has a kink at every slice and draws terraces on curved surfaces: cubic "
+                                        "(Catmull-Rom: interpolating, keeps detail) or bspline (cubic B-spline: "
+                                        "smoother, also softens the ripple of slices coarser than an edge, blurs "
+                                        "along them); no effect on an isotropic volume", choices=SLICE_FILTERS)
     seed: int = param(0, "jitter seed (refinement step N is reproducible)", ge=0, le=2**31 - 1)
     jitter: bool = True
     pixel_offset: tuple[float, float] = (0.0, 0.0)
@@ -187,6 +191,8 @@ class RenderRequest:
 
     def __post_init__(self) -> None:
         _mode(self.mode)  # raises ValueError naming the modes
+        if self.slice_filter not in SLICE_FILTERS:
+            raise ValueError(f"slice_filter {self.slice_filter!r}: one of {', '.join(SLICE_FILTERS)}")
         if not all(lo < hi for lo, hi in zip(self.clip_min, self.clip_max)):
             raise ValueError(f"crop box: clip_min {list(self.clip_min)} must be below clip_max "
                              f"{list(self.clip_max)} on every axis")
