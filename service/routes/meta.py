@@ -82,6 +82,7 @@ async def readyz(state: StateDep) -> JSONResponse:
         body["detail"] = f"renderer restarting: {w.lost}"
     elif not body["ready"]:
         body["detail"] = "starting"
+    body.update(state.dicomweb.readiness())  # a wedged PACS degrades the service, it stays ready
     return JSONResponse(body, status_code=200 if body["ready"] else 503)
 
 
