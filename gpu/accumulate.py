@@ -25,8 +25,8 @@ import numpy as np
 from ..config import MAX_AVERAGED_FRAMES
 from ..request import RenderRequest
 
-# R2, the low-discrepancy sequence of the plastic number (M. Roberts 2018): the
-# offsets of the first n passes cover the pixel evenly for every n.
+# R2, the low-discrepancy sequence of the plastic number (M. Roberts 2018): its first
+# points cover the pixel evenly for every count.
 _PLASTIC = 1.32471795724474602596
 R2_STEP = (1.0 / _PLASTIC, 1.0 / _PLASTIC ** 2)
 SEED_STEP = 0x9E3779B9  # the shader hashes the seed (PCG), so any odd step decorrelates the passes
@@ -43,8 +43,14 @@ def pass_seed(seed: int, index: int) -> int:
 
 
 def pass_offset(index: int) -> tuple[float, float]:
-    """Pass `index`'s sub-pixel offset in pixels, within [-0.5, 0.5)^2 (0: the pixel centre)."""
-    return tuple(float((0.5 + index * a) % 1.0 - 0.5) for a in R2_STEP)  # type: ignore[return-value]
+    """Pass `index`'s sub-pixel offset in pixels, within the pixel: passes 0 and 1 at its centre,
+    then pairs of opposite R2 points, so the mean offset of an even number of passes is the
+    centre.  (Plain R2 from pass 0 left the mean of two passes 0.13 px off: on the CT head that
+    sub-pixel shift of every edge made their FLIP against the limit worse than one pass's.)"""
+    if index < 2:
+        return (0.0, 0.0)
+    k, sign = index // 2, 1.0 if index % 2 == 0 else -1.0
+    return tuple(sign * float((0.5 + k * a) % 1.0 - 0.5) for a in R2_STEP)  # type: ignore[return-value]
 
 
 def pass_request(request: RenderRequest, index: int) -> RenderRequest:
@@ -67,8 +73,6 @@ class Averaged:
         self.sum = np.zeros((height, width, 4), np.uint16)
         self.count = 0
         self._mean: np.ndarray | None = None
-        self.idle_rows = 0
-        """Rows of pass `count` cast so far into the idle target (the renderer's slices)."""
 
     def add(self, rgba: np.ndarray) -> None:
         if self.count >= MAX_AVERAGED_FRAMES:
@@ -76,7 +80,6 @@ class Averaged:
         np.add(self.sum, rgba, out=self.sum, casting="unsafe")
         self.count += 1
         self._mean = None
-        self.idle_rows = 0  # a part-cast idle pass had this index: it starts again
 
     def mean(self) -> np.ndarray:
         """The (height, width, 4) uint8 mean, rounded to nearest."""

@@ -126,9 +126,10 @@ class RaycastPass:
         target.bind_to_image(0, read=False, write=True)
         lx, ly = self.local_size
         first, last = rows if rows is not None else (0, h)
-        for row in range(first, min(last, h), self.band_rows):
+        last = min(last, h)
+        for row in range(first, last, self.band_rows):
             set_uniform(prog, "u_first_row", row)
-            prog.run(-(-w // lx), -(-min(self.band_rows, h - row) // ly))
+            prog.run(-(-w // lx), -(-min(self.band_rows, last - row) // ly))
             time.sleep(0)
         return target
 

@@ -44,6 +44,7 @@ from .raycast import GradientPass, RaycastPass, read_rgba
 from .shaderlib import ProgramCache
 from .volume_gpu import VolumeGPU
 
+IDLE_COST_SMOOTHING = 0.5  # weight of the newest slice in the cost of a row of an idle pass
 NO_ILLUMINATION = RefinementState(0, 0)  # a mode without illumination state: no work before averaging
 
 # Illumination voxels kept at full resolution before blocks are coarsened
@@ -141,6 +142,7 @@ class Renderer:
         self._view_average: Averaged | None = None  # its average, once a frame or idle time started it
         self._idle_target: moderngl.Texture | None = None  # an idle pass is cast into it, a slice at a time
         self._idle_pass: tuple | None = None  # (average, pass index, rows cast) of the pass in _idle_target
+        self._idle_row_ms = 1.0  # what a row of an idle pass costs (an average of the latest slices)
 
     # --- volumes --------------------------------------------------------
     def add_volume(self, key: str, volume: Volume) -> None:
@@ -566,11 +568,17 @@ class Renderer:
         same = self._idle_pass is not None and self._idle_pass[:2] == (view, view.count)
         row = self._idle_pass[2] if same else 0
         one = pass_request(request, view.count)
-        band = max(1, self.raycaster.band_rows)
+        group = self.raycaster.local_size[1]
         while row < h:
+            # as many rows as the budget allows at the last slices' cost (a work group's rows at least)
+            left_ms = max(0.0, (deadline - time.perf_counter()) * 1e3)
+            n = min(self.raycaster.band_rows, max(group, int(left_ms / self._idle_row_ms) // group * group))
+            t = time.perf_counter()
             self._cast(res, v.key, one, v.state, v.composite, v.preintegrate, self.bake_illumination,
-                       target=self._idle_target, rows=(row, row + band))
-            row += band
+                       target=self._idle_target, rows=(row, row + n))
+            row += n
+            per_row = (time.perf_counter() - t) * 1e3 / n
+            self._idle_row_ms += IDLE_COST_SMOOTHING * (per_row - self._idle_row_ms)
             if time.perf_counter() >= deadline:
                 break
         self._idle_pass = (view, view.count, row)

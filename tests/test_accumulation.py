@@ -58,11 +58,13 @@ def single_pass(renderer, key, request: RenderRequest, index: int) -> np.ndarray
 
 def test_pass_seeds_and_offsets():
     assert pass_seed(5, 0) == 5 and pass_offset(0) == (0.0, 0.0), "pass 0 is the request itself"
-    offsets = np.array([pass_offset(k) for k in range(8)])
-    assert (np.abs(offsets) <= 0.5).all() and len({pass_seed(5, k) for k in range(8)}) == 8
-    # low discrepancy: every quarter of the pixel holds two of the first eight
-    quarters = np.histogram2d(offsets[:, 0], offsets[:, 1], bins=2, range=[[-0.5, 0.5]] * 2)[0]
-    assert quarters.min() >= 1 and quarters.max() <= 3, quarters
+    offsets = np.array([pass_offset(k) for k in range(16)])
+    assert (np.abs(offsets) <= 0.5).all() and len({pass_seed(5, k) for k in range(16)}) == 16
+    for n in (2, 4, 8, 16):  # an even number of passes is centred on the pixel (no sub-pixel shift)
+        assert np.abs(offsets[:n].mean(axis=0)).max() < 1e-9
+    # and they spread over it: every quarter of the pixel holds some of the first eight off the centre
+    quarters = np.histogram2d(offsets[2:8, 0], offsets[2:8, 1], bins=2, range=[[-0.5, 0.5]] * 2)[0]
+    assert quarters.min() >= 1, quarters
 
 
 @pytest.mark.parametrize("mode", ["lao_diffuse", "global"])
@@ -121,11 +123,11 @@ def test_a_drag_frame_leaves_the_average_alone(renderer, ball):
 
 
 def test_idle_time_finishes_the_average_a_slice_at_a_time(renderer, ball):
-    """With bands of 16 rows an idle slice of no budget casts one band: a pass takes SIZE / 16
-    slices, so a frame that arrives waits for a band, never for a whole pass."""
+    """An idle slice of no budget casts one work group's rows (8): a pass takes SIZE / 8 slices,
+    so a frame that arrives waits for a few rows, never for a whole pass."""
     from voxlight.gpu.renderer import Renderer
 
-    r = Renderer(ctx=renderer.ctx, dispatch_band_rows=16, averaged_frames=3, memory_budget_bytes=1 << 30)
+    r = Renderer(ctx=renderer.ctx, averaged_frames=3, memory_budget_bytes=1 << 30)
     try:
         r.add_volume("ball", sphere())
         req = still(seed=41)
@@ -137,7 +139,7 @@ def test_idle_time_finishes_the_average_a_slice_at_a_time(renderer, ball):
             r.refine_idle(0.0)
             slices += 1
             assert slices < 100
-        assert slices >= 2 * SIZE // 16, slices  # two passes, a band a slice (and the bake's slices)
+        assert slices >= 2 * SIZE // 8, slices  # two passes, 8 rows a slice (and the bake's slices)
         done = r.render("ball", replace(req, refine_steps=0))
         assert done.refinement.converged and done.refinement.step == light.total + 3
         mean = np.mean([single_pass(r, "ball", req, k) for k in range(3)], axis=0)
