@@ -384,6 +384,7 @@ class Renderer:
         left = self.averages.frames - view.count
         passes = left if request.converge else 0 if request.defer_refinement else min(left, steps_left, 1)
         cast_ms = read_ms = 0.0
+        cast = 0
         for _ in range(max(passes, 1 if view.count == 0 else 0)):
             if view.count > 0 and not in_time():
                 break
@@ -392,7 +393,9 @@ class Renderer:
                                 self.bake_illumination)
             t1 = time.perf_counter()
             self.averages.add(view, read_rgba(target))
-            cast_ms, read_ms = cast_ms + (t1 - t) * 1e3, read_ms + (time.perf_counter() - t1) * 1e3
+            cast_ms, read_ms, cast = cast_ms + (t1 - t) * 1e3, read_ms + (time.perf_counter() - t1) * 1e3, cast + 1
+        if cast:  # the idle slices of this view start from what its rows cost here
+            self._idle_row_ms = cast_ms / (cast * request.height)
         t = time.perf_counter()
         rgba = view.mean().copy()
         timings["raycast"] = cast_ms
