@@ -32,6 +32,8 @@ from test_service import Server, assert_problem
 pytestmark = pytest.mark.http
 
 ROOT = "/dicom-web"
+JSON = "application/dicom+json"
+MULTIPART = 'multipart/related; type="application/dicom"; boundary=b'
 SMALL = {"width": 32, "height": 32}
 
 
@@ -43,6 +45,7 @@ class HostilePacs:
                       instance's SOP Instance UID is a path)
     mode["qido"]:     "ok" | "hold" (no answer until the client hangs up or `hold_s` pass) | "trickle"
                       | "flood"
+    mode["instance"]: "ok" | "trickle" | "flood" (`flood_bytes` of one part, close-delimited)
     Metadata is served for any series UID (the same instances). `paths` lists every request's path;
     `held` is how many searches it holds now, `most_held` the most at once, `most_metadata` the most
     metadata answers under way at once; `hung_up` counts held searches whose client (voxlight) closed the connection, and
@@ -52,7 +55,7 @@ class HostilePacs:
     def __init__(self, series: dict) -> None:
         import pydicom
 
-        self.mode = {"metadata": "ok", "qido": "ok"}
+        self.mode = {"metadata": "ok", "qido": "ok", "instance": "ok"}
         self.trickle_s, self.hold_s, self.flood_bytes = 0.25, 30.0, 300 << 20
         self.paths: list[str] = []
         self.held = self.most_held = self.hung_up = 0
@@ -85,7 +88,12 @@ class HostilePacs:
                     if body is None:
                         return self._send(404, b"{}")
                     part = (b"--b\r\nContent-Type: application/dicom\r\n\r\n" + body + b"\r\n--b--\r\n")
-                    return self._send(200, part, 'multipart/related; type="application/dicom"; boundary=b')
+                    if pacs.mode["instance"] == "trickle":
+                        return pacs._trickle(self, part, MULTIPART)
+                    if pacs.mode["instance"] == "flood":
+                        return pacs._flood(self, part[:part.index(b"\r\n\r\n") + 4], b"\0" * (1 << 20),
+                                           b"\r\n--b--\r\n", MULTIPART)
+                    return self._send(200, part, MULTIPART)
                 return pacs._qido(self)
 
             def _send(self, code, body, ctype="application/dicom+json"):
@@ -125,7 +133,7 @@ class HostilePacs:
         if mode == "trickle":
             return self._trickle(h, body)
         if mode == "flood":
-            return self._flood(h, meta[0])
+            return self._flood_json(h, meta[0])
         h._send(200, body)
 
     def _qido(self, h) -> None:
@@ -138,19 +146,19 @@ class HostilePacs:
         if mode == "trickle":
             return self._trickle(h, body)
         if mode == "flood":
-            return self._flood(h, {"0020000D": {"vr": "UI", "Value": [self.study]}})
+            return self._flood_json(h, {"0020000D": {"vr": "UI", "Value": [self.study]}})
         h._send(200, body)
 
-    def _open(self, h) -> None:
+    def _open(self, h, ctype: str) -> None:
         """Status and headers of a close-delimited answer (no length: only its end says it is whole)."""
         h.close_connection = True
         h.send_response(200)
-        h.send_header("Content-Type", "application/dicom+json")
+        h.send_header("Content-Type", ctype)
         h.send_header("Connection", "close")
         h.end_headers()
 
-    def _trickle(self, h, body: bytes) -> None:
-        self._open(h)
+    def _trickle(self, h, body: bytes, ctype: str = JSON) -> None:
+        self._open(h, ctype)
         try:
             for i in range(len(body)):
                 h.wfile.write(body[i:i + 1])
@@ -160,19 +168,21 @@ class HostilePacs:
         except OSError:
             pass  # voxlight gave up: what it should do
 
-    def _flood(self, h, item: dict) -> None:
+    def _flood_json(self, h, item: dict) -> None:
         pad = dict(item)
         pad["00091010"] = {"vr": "LO", "Value": ["x" * 60000]}  # a private tag: valid JSON, all padding
         one = json.dumps(pad).encode() + b","
-        chunk = one * max(1, (1 << 20) // len(one))
-        self._open(h)
+        self._flood(h, b"[", one * max(1, (1 << 20) // len(one)), json.dumps(item).encode() + b"]", JSON)
+
+    def _flood(self, h, first: bytes, chunk: bytes, last: bytes, ctype: str) -> None:
+        self._open(h, ctype)
         sent = 0
         try:
-            h.wfile.write(b"[")
+            h.wfile.write(first)
             while sent < self.flood_bytes:
                 h.wfile.write(chunk)
                 sent += len(chunk)
-            h.wfile.write(json.dumps(item).encode() + b"]")
+            h.wfile.write(last)
         except OSError:
             pass
         with self._lock:
@@ -237,6 +247,13 @@ def test_a_trickled_answer_fails_at_the_deadline(pacs, tmp_path):
                 time.sleep(0.05)
             assert c.delete(f"/volumes/{ok.json()['id']}").status_code == 204
             pacs.mode["metadata"] = "trickle"
+            t0 = time.monotonic()
+            r = c.post(open_path(pacs), params={"wait": 30})
+            took = time.monotonic() - t0
+            assert_problem(r, 504, "not fetched within 4 s")
+            assert 3.5 < took < 6.0, f"the fetch ended after {took:.1f} s, its deadline is 4 s"
+
+            pacs.mode["metadata"], pacs.mode["instance"] = "ok", "trickle"  # an instance, a byte at a time
             t0 = time.monotonic()
             r = c.post(open_path(pacs), params={"wait": 30})
             took = time.monotonic() - t0
@@ -327,7 +344,8 @@ def test_fetches_from_one_source_are_bounded(pacs, tmp_path):
 
 
 def assert_the_service_answers(c: httpx.Client, nifti: bytes) -> None:
-    """The volume record, a render and an upload, each within 2 s."""
+    """The volume record, a render and an upload, each within 5 s (a thread held by a PACS request
+    would hold them for its 20 s timeout)."""
     timings = {}
     for what, call in (("record", lambda: c.get("/volumes/demo")),
                        ("render", lambda: c.get("/volumes/demo/render", params=SMALL)),
@@ -336,7 +354,7 @@ def assert_the_service_answers(c: httpx.Client, nifti: bytes) -> None:
         r = call()
         timings[what] = time.monotonic() - t0
         assert r.status_code in (200, 201), (what, r.status_code, r.text)
-    assert max(timings.values()) < 2.0, timings
+    assert max(timings.values()) < 5.0, timings
 
 
 def test_access_checks_of_a_slow_pacs_hold_no_thread(pacs, tmp_path, shared_nifti):
@@ -389,7 +407,7 @@ def shared_nifti(tmp_path_factory) -> bytes:
 # --------------------------------------------------------------------------- row 9: byte limits
 def test_a_flood_is_refused_at_the_byte_limit_and_memory_returns(pacs, tmp_path):
     srv = serve(tmp_path, pacs, dicomweb_timeout_s=20, dicomweb_max_metadata_bytes=32 << 20,
-                dicomweb_max_qido_bytes=4 << 20)
+                dicomweb_max_qido_bytes=4 << 20, max_upload_bytes=32 << 20)
     try:
         with httpx.Client(base_url=srv.url, timeout=120) as c:
             assert c.get("/dicomweb/hostile/studies").status_code == 200  # the paths used warmed up
@@ -403,11 +421,13 @@ def test_a_flood_is_refused_at_the_byte_limit_and_memory_returns(pacs, tmp_path)
 
             pacs.mode["qido"] = "flood"
             assert_problem(c.get("/dicomweb/hostile/studies"), 502, "more than 4194304 bytes")
+            pacs.mode["metadata"], pacs.mode["instance"] = "ok", "flood"  # a 300 MB instance: the upload limit
+            assert_problem(c.post(open_path(pacs), params={"wait": 60}), 413, "larger than the limit of 33554432")
             time.sleep(0.5)
             after = rss_mb(srv.proc.pid)
-            assert after - before < 40, f"RSS {before:.0f} -> {after:.0f} MB after two refused floods"
+            assert after - before < 40, f"RSS {before:.0f} -> {after:.0f} MB after three refused floods"
             deadline = time.monotonic() + 5
-            while len(pacs.sent) < 2:
+            while len(pacs.sent) < 3:
                 assert time.monotonic() < deadline, "a flood was never cut off"
                 time.sleep(0.05)
             assert max(pacs.sent) < 64 << 20, f"voxlight read {max(pacs.sent)} bytes of a 300 MB flood"
