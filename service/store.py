@@ -324,11 +324,11 @@ class VolumeStore:
         return False
 
     def _forget(self, rec: VolumeRecord) -> None:
-        rec.removed.set()
         with self._lock:
             if self._records.get(rec.id) is not rec:
-                return
+                return  # replaced meanwhile (a fetched series written to disk): not a deletion
             del self._records[rec.id]
+        rec.removed.set()
         if self.on_removed is not None:
             self.on_removed(rec.id)
 
@@ -341,7 +341,7 @@ class VolumeStore:
         with self._lock:
             known = dict(self._records)
         for vid, rec in list(known.items()):
-            if vid != DEMO_ID and rec.stamp != _stamp(self.data_dir / vid):
+            if vid != DEMO_ID and vid not in self._unpersisted and rec.stamp != _stamp(self.data_dir / vid):
                 self._forget(rec)
                 del known[vid]
         for vid in names - known.keys():

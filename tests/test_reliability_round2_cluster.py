@@ -184,3 +184,28 @@ def test_a_full_data_directory_is_507_and_nothing_half_written(small_disk, tmp_p
             assert c.get(f"/volumes/{ok.json()['id']}/render", params={"width": 32, "height": 32}).status_code == 200
     finally:
         srv.stop()
+
+
+# --------------------------------------------------------------------------- the store's own races
+def test_a_listing_while_a_fetched_series_is_written_keeps_it(tmp_path):
+    """A DICOMweb series is served from memory, then written: a listing (GET /volumes rescans the
+    directory) between its rename into place and its record's update must not take it for a
+    deletion (found while testing row 14: the listing forgot the record, and the write, seeing it
+    gone, removed the directory it had just stored)."""
+    from voxlight.demo import demo_volume
+    from voxlight.service.store import VolumeStore
+
+    store = VolumeStore(tmp_path, max_voxels=1 << 24, max_extracted_bytes=1 << 24)
+    store.load_all()
+    rec = store.add_fetched("dw-a", demo_volume(24), name="n", dicomweb={"source": "s", "study": "1", "series": "2"})
+    write = store._write_dir
+
+    def write_then_list(*args):
+        stored = write(*args)
+        store.refresh()  # another request's listing, right after the rename
+        return stored
+
+    store._write_dir = write_then_list
+    store.persist_fetched(rec)
+    assert (tmp_path / "dw-a" / "volume.npy").is_file(), "the fetched series was removed as it was written"
+    assert store.lookup("dw-a") is not None and not rec.removed.is_set()
