@@ -19,44 +19,63 @@ uniform vec3 u_extent_mm;     // physical size of the volume box
 // voxels where the linear filter gives the ratio of their weights (Sigg and Hadwiger, "Fast
 // third-order texture filtering", GPU Gems 2, ch. 20): along each axis the B-spline takes 2 fetches,
 // Catmull-Rom 3 (its negative outer taps at voxel centres); one axis: 2 or 3 fetches a lookup.
+// The skip blocks' one-voxel apron (gpu/blocks.py) misses the farther outer tap, of weight at most
+// 1/48 (B-spline) or 1/16 (Catmull-Rom) at a block's face: blocks are skipped by the linear reach.
 #if SLICE_FILTER == 1
 #define SLICE_TAPS 3
 #else
 #define SLICE_TAPS 2
 #endif
+#if SLICE_FILTER != 0 && SLICE_AXES != 0
+// Along one axis at voxel coordinate x (voxel i's centre at i) of n voxels: each fetch's texture
+// coordinate and weight (a third fetch of weight 0 for the B-spline).
+void slice_taps(float x, float n, out vec3 pos, out vec3 w) {
+    float i = floor(x), f = x - i;
+#if SLICE_FILTER == 1
+    float w0 = f * (-0.5 + f * (1.0 - 0.5 * f)), w3 = f * f * (-0.5 + 0.5 * f);  // at voxels i-1, i+2
+    float w1 = 1.0 + f * f * (-2.5 + 1.5 * f);                                     // at i
+    float w12 = 1.0 - w0 - w3;                                                     // at i and i+1
+    pos = vec3(i + 0.5 + (w12 - w1) / w12, i - 0.5, i + 2.5) / n;
+    w = vec3(w12, w0, w3);
+#else
+    float g = 1.0 - f;
+    float w0 = g * g * g / 6.0, w3 = f * f * f / 6.0;  // at voxels i-1 and i+2
+    float w1 = 2.0 / 3.0 - 0.5 * f * f * (2.0 - f);    // at i
+    float lo = w0 + w1;                                // between i-1 and i, the rest between i+1 and i+2
+    pos = vec3(i - 0.5 + w1 / lo, i + 1.5 + w3 / (1.0 - lo), 0.0) / n;
+    w = vec3(lo, 1.0 - lo, 0.0);
+#endif
+}
+#endif
+
 vec4 texture_filtered(sampler3D s, vec3 p_tex) {
 #if SLICE_FILTER == 0 || SLICE_AXES == 0
     return texture(s, p_tex);
+#elif SLICE_AXES == 1 || SLICE_AXES == 2 || SLICE_AXES == 4
+    // one thick axis (the usual case: the slice direction)
+    const int a = SLICE_AXES == 1 ? 0 : SLICE_AXES == 2 ? 1 : 2;
+    float n = float(textureSize(s, 0)[a]);
+    vec3 pos, w;
+    slice_taps(p_tex[a] * n - 0.5, n, pos, w);
+    vec4 sum = vec4(0.0);
+    for (int t = 0; t < SLICE_TAPS; ++t) {
+        vec3 q = p_tex;
+        q[a] = pos[t];
+        sum += w[t] * texture(s, q);
+    }
+    return sum;
 #else
-    const bvec3 filtered = bvec3((SLICE_AXES & 1) != 0, (SLICE_AXES & 2) != 0, (SLICE_AXES & 4) != 0);
-    vec3 n = vec3(textureSize(s, 0));
-    vec3 x = p_tex * n - 0.5;  // voxel coordinates: voxel i's centre at i
-    vec3 i = floor(x), f = x - i;
-    vec3 pos[SLICE_TAPS], w[SLICE_TAPS];  // per axis: each fetch's texture coordinate and weight
-#if SLICE_FILTER == 1
-    vec3 w0 = f * (-0.5 + f * (1.0 - 0.5 * f)), w3 = f * f * (-0.5 + 0.5 * f);  // at voxels i-1, i+2
-    vec3 w1 = 1.0 + f * f * (-2.5 + 1.5 * f);                                     // at i
-    vec3 w12 = 1.0 - w0 - w3;                                                     // at i and i+1
-    pos[0] = (i + 0.5 + (w12 - w1) / w12) / n;  w[0] = w12;
-    pos[1] = (i - 0.5) / n;                     w[1] = w0;
-    pos[2] = (i + 2.5) / n;                     w[2] = w3;
-#else
-    vec3 g = 1.0 - f;
-    vec3 w0 = g * g * g / 6.0, w3 = f * f * f / 6.0;  // at voxels i-1 and i+2
-    vec3 w1 = 2.0 / 3.0 - 0.5 * f * f * (2.0 - f);    // at i
-    w[0] = w0 + w1;     pos[0] = (i - 0.5 + w1 / w[0]) / n;  // between i-1 and i
-    w[1] = 1.0 - w[0];  pos[1] = (i + 1.5 + w3 / w[1]) / n;  // between i+1 and i+2
-#endif
-    for (int t = 0; t < SLICE_TAPS; ++t) {  // a linear axis: its first fetch at p, weight 1
-        pos[t] = mix(p_tex, pos[t], filtered);
-        w[t] = mix(vec3(t == 0 ? 1.0 : 0.0), w[t], filtered);
+    vec3 n = vec3(textureSize(s, 0)), x = p_tex * n - 0.5;
+    vec3 pos[3], w[3];  // [axis]: each fetch's coordinate and weight along it
+    for (int a = 0; a < 3; ++a) {
+        if ((SLICE_AXES >> a & 1) != 0) slice_taps(x[a], n[a], pos[a], w[a]);
+        else { pos[a] = vec3(p_tex[a]); w[a] = vec3(1.0, 0.0, 0.0); }  // linear: one fetch at p
     }
     vec4 sum = vec4(0.0);
-    // constant bounds (unrolled): SLICE_TAPS fetches along each filtered axis, one along the others
     for (int tz = 0; tz < ((SLICE_AXES & 4) != 0 ? SLICE_TAPS : 1); ++tz)
         for (int ty = 0; ty < ((SLICE_AXES & 2) != 0 ? SLICE_TAPS : 1); ++ty)
             for (int tx = 0; tx < ((SLICE_AXES & 1) != 0 ? SLICE_TAPS : 1); ++tx)
-                sum += (w[tx].x * w[ty].y * w[tz].z) * texture(s, vec3(pos[tx].x, pos[ty].y, pos[tz].z));
+                sum += (w[0][tx] * w[1][ty] * w[2][tz]) * texture(s, vec3(pos[0][tx], pos[1][ty], pos[2][tz]));
     return sum;
 #endif
 }
