@@ -120,17 +120,20 @@ def grid_points(dims) -> np.ndarray:
 
 def surface_point(field: Field, p: np.ndarray, offset_mm: float) -> np.ndarray:
     """shaders/include/illum_pass.glsl surface_point: p moved offset_mm along the outward normal
-    of the extinction, weighted by |central difference| / the largest extinction seen."""
+    of the extinction (central differences over +-offset_mm and +-offset_mm / 3, summed),
+    weighted by |difference| / the largest extinction seen."""
     if offset_mm <= 0:
         return p
-    h = offset_mm / field.extent
-    sig = []
-    for axis in range(3):
-        e = np.zeros(3)
-        e[axis] = h[axis]
-        sig.append((field.sigma(p + e), field.sigma(p - e)))
-    g = np.stack([a - b for a, b in sig], axis=-1)
-    top = np.max(np.stack([v for pair in sig for v in pair] + [field.sigma(p)], axis=-1), axis=-1)
+    g = np.zeros(p.shape, np.float64)
+    top = field.sigma(p)
+    for d in (offset_mm, offset_mm / 3.0):
+        h = d / field.extent
+        for axis in range(3):
+            e = np.zeros(3)
+            e[axis] = h[axis]
+            a, b = field.sigma(p + e), field.sigma(p - e)
+            g[..., axis] += a - b
+            top = np.maximum(top, np.maximum(a, b))
     length = np.linalg.norm(g, axis=-1)
     moves = (length > 1e-6 * top) & (top > 0)
     weight = np.where(moves, np.minimum(length / np.where(top > 0, top, 1.0), 1.0), 0.0)
