@@ -12,6 +12,7 @@ message, with nothing half-written and the service serving on.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import socket
@@ -119,19 +120,28 @@ def test_a_delete_on_one_replica_ends_a_stream_on_another(cluster, tmp_path):
                     ended.append(time.monotonic())
                     return
 
+    import websockets.sync.client as wsc
+    from websockets.exceptions import ConnectionClosed
+
     t = threading.Thread(target=watch, daemon=True)
-    t.start()
-    deadline = time.monotonic() + 60
-    while len(frames) < 3:
-        assert time.monotonic() < deadline and t.is_alive(), "the stream never got going"
-        time.sleep(0.02)
-    deleted_at = time.monotonic()
-    assert httpx.delete(f"http://{elsewhere}/volumes/{vid}", timeout=30).status_code == 204
-    t.join(30)
-    assert ended, "the stream did not end"
-    late = [f for f in frames if f > deleted_at]
-    assert ended[0] - deleted_at < 2.0 and len(late) <= 2, \
-        f"the stream ended {ended[0] - deleted_at:.1f} s after the delete elsewhere, {len(late)} frames later"
+    with wsc.connect(f"ws://{owner}/volumes/{vid}/ws") as idle:  # a viewer socket on it, idle
+        t.start()
+        deadline = time.monotonic() + 60
+        while len(frames) < 3:
+            assert time.monotonic() < deadline and t.is_alive(), "the stream never got going"
+            time.sleep(0.02)
+        deleted_at = time.monotonic()
+        assert httpx.delete(f"http://{elsewhere}/volumes/{vid}", timeout=30).status_code == 204
+        t.join(30)
+        assert ended, "the stream did not end"
+        late = [f for f in frames if f > deleted_at]
+        assert ended[0] - deleted_at < 2.0 and len(late) <= 2, \
+            f"the stream ended {ended[0] - deleted_at:.1f} s after the delete elsewhere, {len(late)} frames later"
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                message = idle.recv(timeout=max(0.1, deleted_at + 3.0 - time.monotonic()))
+                assert "deleted" in json.loads(message)["detail"]
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 4410, closed.value
 
 
 # --------------------------------------------------------------------------- row 15
