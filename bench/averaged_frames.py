@@ -2,7 +2,7 @@
 of the ray caster's grain each number of averaged passes takes away.
 
     .venv/bin/python bench/averaged_frames.py [--size 512] [--preset CT-AAA] [--mode lao_diffuse]
-                                              [--reference-passes 64] [--out NAME]
+                                              [--reference-passes 64] [--progression] [--out NAME]
 
 Prints JSON:
 - `cost_ms`: after the illumination has converged, the median time of a single pass (a drag
@@ -46,7 +46,7 @@ def passes(renderer, key, request, seed: int, n: int) -> np.ndarray:
 
 def mean_of(stack: np.ndarray) -> np.ndarray:
     """The renderer's mean of the passes (gpu/accumulate.py)."""
-    average = Averaged(*stack.shape[1:3])
+    average = Averaged(*stack.shape[1:3], frames=len(stack))  # all of them shown
     for rgba in stack:
         average.add(rgba)
     return average.mean()
@@ -58,14 +58,26 @@ def main(argv=None):
     p.add_argument("--preset", default="CT-AAA")
     p.add_argument("--mode", default="lao_diffuse")
     p.add_argument("--reference-passes", type=int, default=64)
+    p.add_argument("--progression", action="store_true",
+                   help="only FLIP by refinement step (bench/quality.py refinement_frames: one step a frame, "
+                        "illumination then averaged passes) against --reference-passes passes of seed 3")
     p.add_argument("--out", default=None, help="results name under bench/results (default: print only)")
     args = p.parse_args(argv)
-    from quality import metrics
+    from quality import metrics, refinement_frames
 
     r = Renderer(memory_budget_bytes=2 << 30)
     r.add_volume("head", ct_head())
     request = frame_params.to_request({"mode": args.mode, "width": args.size, "height": args.size,
                                        "azimuth": 30, "elevation": 10}, preset(args.preset))
+    if args.progression:
+        frames = refinement_frames(r, "head", request)
+        reference = mean_of(passes(r, "head", request, 3, args.reference_passes))
+        covered = reference[..., :3].max(axis=2) > 10
+        emit({"benchmark": "averaged_frames_progression", "preset": args.preset, "mode": args.mode,
+              "size": args.size, "steps": [[s, t, round(metrics(reference, f, covered)["flip"], 4)]
+                                           for s, t, f in frames]}, args.out)
+        r.close()
+        return
     t = time.perf_counter()
     first = r.render("head", replace(request, converge=True))
     converge_ms = (time.perf_counter() - t) * 1e3

@@ -67,12 +67,15 @@ def view_key(volume_key: str, request: RenderRequest, extra: tuple = ()) -> tupl
 
 
 class Averaged:
-    """The exact sum of one view's passes and their count."""
+    """The exact sum of one view's passes and their count.  `frames`: the passes of the converged
+    view (the last one is always shown)."""
 
-    def __init__(self, height: int, width: int) -> None:
+    def __init__(self, height: int, width: int, frames: int) -> None:
         self.sum = np.zeros((height, width, 4), np.uint16)
         self.count = 0
+        self.frames = frames
         self._mean: np.ndarray | None = None
+        self._unpaired: np.ndarray | None = None  # the latest pass while its opposite offset is to come
 
     def add(self, rgba: np.ndarray) -> None:
         if self.count >= MAX_AVERAGED_FRAMES:
@@ -80,16 +83,26 @@ class Averaged:
         np.add(self.sum, rgba, out=self.sum, casting="unsafe")
         self.count += 1
         self._mean = None
+        self._unpaired = rgba.copy() if self.count >= 3 and self.count % 2 else None
+
+    @property
+    def shown(self) -> int:
+        """The passes the mean shows: all but one whose opposite offset has not been cast (an odd
+        count from 3 on, before the last: their mean would sit off the pixel centre, and on the
+        CT head at 256^2 its FLIP rose at every odd step)."""
+        return self.count - 1 if self._unpaired is not None and self.count < self.frames else self.count
 
     def mean(self) -> np.ndarray:
-        """The (height, width, 4) uint8 mean, rounded to nearest."""
+        """The (height, width, 4) uint8 mean of the shown passes, rounded to nearest."""
         if self._mean is None:
-            self._mean = ((self.sum + self.count // 2) // max(self.count, 1)).astype(np.uint8)
+            n = self.shown
+            total = self.sum - self._unpaired if n < self.count else self.sum
+            self._mean = ((total + n // 2) // max(n, 1)).astype(np.uint8)
         return self._mean
 
     @property
     def nbytes(self) -> int:
-        return self.sum.nbytes + (self._mean.nbytes if self._mean is not None else 0)
+        return sum(a.nbytes for a in (self.sum, self._mean, self._unpaired) if a is not None)
 
 
 @dataclass
@@ -120,7 +133,7 @@ class Accumulator:
         """The view's average, started (empty) if there is none."""
         view = self.get(key)
         if view is None:
-            view = self._views[key] = Averaged(height, width)
+            view = self._views[key] = Averaged(height, width, self.frames)
             self.counts.started += 1
             while len(self._views) > 1 and (len(self._views) > self.max_views or self.nbytes > self.max_bytes):
                 self._views.popitem(last=False)

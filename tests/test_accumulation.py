@@ -17,7 +17,7 @@ import pytest
 
 from service_process import ServiceProcess
 from voxlight.camera import Camera
-from voxlight.gpu.accumulate import pass_offset, pass_request, pass_seed
+from voxlight.gpu.accumulate import Averaged, pass_offset, pass_request, pass_seed
 from voxlight.request import IlluminationParams, RenderRequest
 from voxlight.transfer import TransferFunction
 from voxlight.volume import Volume
@@ -110,16 +110,29 @@ def test_steps_count_the_averaged_passes_and_a_camera_change_restarts_them(rende
 
 def test_a_drag_frame_leaves_the_average_alone(renderer, ball):
     req = still(seed=31)
-    for _ in range(2):
+    for _ in range(3):
         renderer.render(ball, req)
     drag = renderer.render(ball, replace(req, interactive=True, camera=Camera(azimuth=50, fit="volume")))
     same_view_drag = renderer.render(ball, replace(req, interactive=True))
     light = renderer.illumination_state(ball, req).refinement
     assert not drag.refinement.converged and same_view_drag.refinement.step == light.total, "one pass"
-    third = renderer.render(ball, req)
-    assert third.refinement.step == light.total + 3
-    mean = np.mean([single_pass(renderer, ball, req, k) for k in range(3)], axis=0)
-    assert np.abs(third.rgba - mean).max() <= 1.0
+    fourth = renderer.render(ball, req)
+    assert fourth.refinement.step == light.total + 4
+    mean = np.mean([single_pass(renderer, ball, req, k) for k in range(4)], axis=0)
+    assert np.abs(fourth.rgba - mean).max() <= 1.0
+
+
+def test_an_unpaired_pass_waits_for_its_opposite():
+    """Passes 2k and 2k+1 have opposite sub-pixel offsets: a mean with one of them alone would
+    sit off the pixel centre, so it shows the passes before it until its opposite comes (the
+    last pass of the view is always shown)."""
+    average = Averaged(2, 2, frames=5)
+    frames = [np.full((2, 2, 4), v, np.uint8) for v in (10, 20, 90, 30, 250)]
+    shown = []
+    for rgba in frames:
+        average.add(rgba)
+        shown.append((average.shown, int(average.mean()[0, 0, 0])))
+    assert shown == [(1, 10), (2, 15), (2, 15), (4, 38), (5, 80)], shown
 
 
 def test_idle_time_finishes_the_average_a_slice_at_a_time(renderer, ball):
