@@ -71,16 +71,18 @@ def nginx_chash(key: str, servers: list[str], dead: set[str] = frozenset()) -> s
 
 
 class Cluster:
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, replicas: int = REPLICAS, env: dict | None = None) -> None:
         self.tmp = tmp
+        self.replicas = int(replicas)
+        self.env = dict(env or {})  # VOXLIGHT_* settings of every replica
         self.log_path = tmp / "cluster.log"
         self.proc: subprocess.Popen | None = None
         self.info: dict = {}
 
     def start(self, timeout: float = 240.0) -> "Cluster":
         env = {k: v for k, v in os.environ.items() if not k.startswith("VOXLIGHT_")}
-        env.update(VOXLIGHT_IDLE_REFINE="false", VOXLIGHT_MAX_UPLOAD_BYTES=str(8 << 20))
-        cmd = [sys.executable, str(ROOT / "deploy" / "cluster.py"), "--replicas", str(REPLICAS),
+        env.update(VOXLIGHT_IDLE_REFINE="false", VOXLIGHT_MAX_UPLOAD_BYTES=str(8 << 20), **self.env)
+        cmd = [sys.executable, str(ROOT / "deploy" / "cluster.py"), "--replicas", str(self.replicas),
                "--listen", "127.0.0.1:0", "--replica-ports", "0",
                "--data-dir", str(self.tmp / "data"), "--state-dir", str(self.tmp / "state"),
                *shlex.split(os.environ.get("CLUSTER_TEST_ARGS", ""))]  # make test-containers: --image ...
