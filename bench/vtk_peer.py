@@ -139,14 +139,14 @@ class VoxlightScene:
         """A camera frame from cached, converged illumination (nothing refined in the frame)."""
         def one(i):
             f = self.render(mode, azimuth=i % 360, refine_steps=0, **kw)
-            if not f.refinement.converged:
+            if not f.refinement.illumination_converged:  # (each new view: one averaged pass)
                 raise RuntimeError(f"{mode}: cached illumination not converged ({f.refinement})")
         return one
 
     def light_change_frame(self, i):
         """A new light direction: the shadow volume is rebuilt and complete in this frame."""
         f = self.render("global", light_azimuth=i, refine_steps=64)  # stops as soon as converged
-        if not f.refinement.converged or f.refinement.total < 1:
+        if not f.refinement.illumination_converged or f.refinement.total - f.refinement.frames < 1:
             raise RuntimeError(f"global shadow not complete after one frame: {f.refinement}")
 
     def close(self):
@@ -383,7 +383,7 @@ def run(volume, tf, args) -> dict:
     t = time.perf_counter()
     f = vox.render("scattering", converge=True)
     vox_out["scattering_converge_ms"] = round((time.perf_counter() - t) * 1e3, 1)
-    vox_out["scattering_refinement_steps"] = f.refinement.total
+    vox_out["scattering_refinement_steps"] = f.refinement.total - f.refinement.frames  # the illumination's
     for mode in ("global", "lao", "lao_diffuse"):
         vox.render(mode, converge=True)
     for mode in (*CAMERA_MODES, "global"):

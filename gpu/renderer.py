@@ -367,7 +367,8 @@ class Renderer:
     def _refinement(self, state, averaged: int) -> RefinementState:
         """The illumination's work, then the view's averaged passes (voxlight.request.RefinementState)."""
         light = state.refinement if state is not None else NO_ILLUMINATION
-        return RefinementState(light.step + averaged, light.total + self.averages.frames)
+        frames = self.averages.frames
+        return RefinementState(light.step + averaged, light.total + frames, averaged, frames)
 
     def _view_key(self, key: str, request: RenderRequest, composite: str, preintegrate: bool, state) -> tuple:
         return view_key(key, request, (composite, preintegrate, self.bake_illumination,

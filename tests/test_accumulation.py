@@ -194,3 +194,15 @@ def test_refinement_headers_count_the_averaged_frames(server):
         parts = [x for x in body.split(b"--voxlightframe") if b"Content-Type: image/png" in x]
         assert [b"X-Refinement-Step: %d" % k in part for k, part in enumerate(parts, 1)] == [True] * 4
         assert b"X-Converged: true" in parts[-1]
+
+
+def test_the_refinement_state_says_when_the_light_is_done(renderer, ball):
+    req = still(seed=51)
+    first = renderer.render(ball, req).refinement
+    drag = renderer.render(ball, replace(req, interactive=True)).refinement
+    assert first.illumination_converged and not first.converged
+    assert (first.averaged, first.frames) == (1, renderer.averages.frames)
+    assert drag.illumination_converged and drag.averaged == 0
+    more = IlluminationParams(lao_directions=16, shadow_size=32)  # four steps of 4 directions
+    fresh = renderer.render(ball, replace(req, illumination=more)).refinement
+    assert not fresh.illumination_converged and fresh.averaged == 0, "a new state refines first"

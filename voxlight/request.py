@@ -210,10 +210,19 @@ class RefinementState:
 
     step: int
     total: int
+    averaged: int = 0
+    """Of `step`: the averaged passes (0 while the illumination refines, and in a drag frame)."""
+    frames: int = 0
+    """Of `total`: the averaged passes of the converged frame."""
 
     @property
     def converged(self) -> bool:
         return self.step >= self.total
+
+    @property
+    def illumination_converged(self) -> bool:
+        """The illumination's part is done (the averaged passes may not be)."""
+        return self.step - self.averaged >= self.total - self.frames
 
 
 @dataclass
