@@ -1,4 +1,4 @@
-"""Flat blocking (DESIGN.md section 2): blocks of B^3 voxels with min/max,
+"""Flat blocking (docs/architecture.md, "Blocks and levels of detail"): blocks of B^3 voxels with min/max,
 TF-dependent empty flags and a per-block level of detail.
 
 Plain numpy; `VolumeGPU` uploads the tables as small textures.

@@ -1,5 +1,5 @@
-"""The renderer interface the service's render thread drives (DESIGN.md: the
-service talks to the GPU code through a small renderer interface).
+"""The renderer interface the service's render thread drives: the service talks to
+the GPU code only through it (docs/architecture.md, "Layers").
 
 `voxlight.gpu.renderer.Renderer` implements it; so does the tests' numpy
 stand-in (tests/fake_renderer.py), and tests/test_renderer_protocol.py checks

@@ -1,6 +1,6 @@
 """The one in-memory volume type every loader produces.
 
-Convention (see DESIGN.md "Conventions"): after loading, the voxel grid is
+Convention (docs/architecture.md, "Conventions"): after loading, the voxel grid is
 brought to the patient frame LPS -- array axis x grows towards the patient's
 Left, y towards Posterior, z towards Superior.  `data` is indexed
 ``data[z, y, x]`` (C order, x fastest), which is exactly the memory layout

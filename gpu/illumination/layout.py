@@ -1,5 +1,5 @@
 """Where an illumination field lives on the GPU: a dense grid or a packed
-block atlas (flat blocking, DESIGN.md section 2).
+block atlas (flat blocking: docs/architecture.md, "Blocks and levels of detail").
 
 Every pass iterates over *targets*: a target is a box of cells with an
 origin and a per-axis stride in the voxel-centre coordinates of a grid (voxel
