@@ -14,7 +14,9 @@ session):
   ``converge=true``, then the azimuth varies) for diffuse, lao and scattering;
 * ``light_change``: the first frame after a light change (steps=1) for global
   and scattering;
-* ``time_to_converged``: from a light change to ``X-Converged: true``,
+* ``time_to_converged``: from a light change to the illumination's convergence
+  (``X-Refinement-Step`` - ``Averaged`` = ``Total`` - ``Averaged-Total``: each frame
+  turns the camera, so its averaged passes start again and ``X-Converged`` would never come),
   requesting frames of the same session one after another (steps=1), capped by
   ``--converge-timeout`` seconds per run (a capped run reports the step reached).
 
@@ -215,7 +217,8 @@ class HTTP:
         if r.status_code != 200:
             raise RuntimeError(f"GET {self.path} -> {r.status_code}: {r.text[:300]}")
         assert body
-        ref = RefinementState(int(r.headers["x-refinement-step"]), int(r.headers["x-refinement-total"]))
+        ref = RefinementState(*(int(r.headers[f"x-refinement-{h}"]) for h in
+                                ("step", "total", "averaged", "averaged-total")))
         return ms, ref, parse_server_timing(r.headers.get("server-timing", ""))
 
     def close(self) -> None:
@@ -270,10 +273,12 @@ def measure(side, size: int, frames: int, converge_runs: int, converge_timeout: 
                 ms, ref, _ = side.frame(params(mode, size, 20.0 + n, light, steps=1, **extra))
                 n += 1
                 first_ms = ms if first_ms is None else first_ms
-                if ref.converged or time.perf_counter() > deadline:
+                # the light's convergence: the camera moves every frame, so each frame is a new
+                # view whose averaged passes start again (gpu/accumulate.py)
+                if ref.illumination_converged or time.perf_counter() > deadline:
                     break
             runs.append({"ms": round((time.perf_counter() - t) * 1e3, 1), "frames": n,
-                         "converged": ref.converged, "step": ref.step, "total": ref.total,
+                         "converged": ref.illumination_converged, "step": ref.step, "total": ref.total,
                          "first_frame_ms": round(first_ms, 1)})
         conv = [r["ms"] for r in runs if r["converged"]]
         out["time_to_converged"][mode] = {

@@ -161,7 +161,8 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
                            allow_methods=["GET", "POST", "DELETE", "OPTIONS"],
                            allow_headers=["Authorization", "Content-Type", PACS_AUTH_HEADER, "Idempotency-Key"],
-                           expose_headers=["X-Refinement-Step", "X-Refinement-Total", "X-Converged",
+                           expose_headers=["X-Refinement-Step", "X-Refinement-Total", "X-Refinement-Averaged",
+                                           "X-Refinement-Averaged-Total", "X-Converged",
                                            "Server-Timing", "Retry-After", DEGRADED_HEADER, REPLICA_HEADER])
     app.add_middleware(BodyLimit, limit_for=settings.body_limit)
     if settings.replica_header:

@@ -68,6 +68,8 @@ class EncodedFrame:
         return {
             "X-Refinement-Step": str(self.refinement.step),
             "X-Refinement-Total": str(self.refinement.total),
+            "X-Refinement-Averaged": str(self.refinement.averaged),
+            "X-Refinement-Averaged-Total": str(self.refinement.frames),
             "X-Converged": "true" if self.converged else "false",
             "Server-Timing": self.server_timing(),
             "Cache-Control": "no-store",
@@ -81,6 +83,7 @@ class EncodedFrame:
         frame shows (its parameters and transfer function), so a viewer labels the frame on
         screen by what it is rather than by what was asked for last."""
         return {"type": "frame", "step": self.refinement.step, "total": self.refinement.total,
+                "averaged": self.refinement.averaged, "averaged_total": self.refinement.frames,
                 "converged": self.converged, "format": self.format, "width": self.width,
                 "height": self.height, "bytes": len(self.body),
                 "timings": {k: round(v, 2) for k, v in self.timings_ms.items()},

@@ -186,9 +186,11 @@ def test_refinement_headers_count_the_averaged_frames(server):
         assert refinement(c.get("/volumes/demo/render", params={**p, "azimuth": 40})) == (1, 4, False)
         q = {**p, "mode": "lao", "lao_directions": 8, "converge": "true"}
         assert refinement(c.get("/volumes/demo/render", params=q)) == (12, 12, True), "8 directions + 4 frames"
-        drag = refinement(c.get("/volumes/demo/render", params={**q, "converge": "false", "interactive": "true",
-                                                                 "steps": 0}))
-        assert drag == (8, 12, False), "a drag frame is one pass"
+        r = c.get("/volumes/demo/render", params={**q, "converge": "false", "interactive": "true", "steps": 0})
+        assert refinement(r) == (8, 12, False), "a drag frame is one pass"
+        assert (r.headers["x-refinement-averaged"], r.headers["x-refinement-averaged-total"]) == ("0", "4")
+        r = c.get("/volumes/demo/render", params=q)
+        assert (r.headers["x-refinement-averaged"], r.headers["x-refinement-averaged-total"]) == ("4", "4")
         with c.stream("GET", "/volumes/demo/stream", params={**p, "azimuth": 70}) as r:
             body = r.read()
         parts = [x for x in body.split(b"--voxlightframe") if b"Content-Type: image/png" in x]

@@ -24,7 +24,9 @@ light and preset changes (and the first frame) carry ``steps=LOADTEST_STEPS``
 (default 1), so refinement advances with them and with the service's idle
 refinement.  After each change
 (and the user's first frame) the time until a response says
-``X-Converged: true`` is recorded as a custom entry of request type
+the illumination's convergence (``X-Refinement-Step`` - ``Averaged`` =
+``Total`` - ``Averaged-Total``; the viewers orbit, so each frame is a new view whose
+averaged passes start again and ``X-Converged`` never comes) is recorded as a custom entry of request type
 ``CONVERGE`` named ``after_light_change`` / ``after_preset_change`` /
 ``after_start`` (changes that overlap, say a light move while the preset
 change before it is still refining, each get their own time to the same
@@ -114,6 +116,14 @@ def _write_samples(environment, **kw):
                 f.write(json.dumps(s) + "\n")
 
 
+def light_converged(headers) -> bool:
+    """Whether a frame's illumination has converged (voxlight.request.RefinementState
+    illumination_converged, from its X-Refinement-* headers)."""
+    step, total, averaged, averaged_total = (int(headers.get(f"x-refinement-{h}", 0)) for h in
+                                             ("step", "total", "averaged", "averaged-total"))
+    return step - averaged >= total - averaged_total
+
+
 class Viewer(HttpUser):
     """One web viewer: orbit, sometimes move the light, rarely switch preset."""
 
@@ -161,7 +171,7 @@ class Viewer(HttpUser):
                              catch_response=True) as r:
             if r.status_code == 200:
                 r.success()
-                if self.pending and r.headers.get("x-converged") == "true":
+                if self.pending and light_converged(r.headers):
                     for change in self.pending:
                         self._fire("CONVERGE", change)
                     self.pending = []

@@ -16,7 +16,7 @@ Reported per N, from every request's exact time (the locustfile's sample
 log): p50/p95/p99/mean latency per category (``camera`` drag frames,
 ``camera_still`` 512 PNG stills, ``camera_only`` both, ``light_change``,
 ``preset_change``, ``first_frame``, ``all_frames``), time from a change to
-``X-Converged: true`` (``converged_after_*``) and the changes still
+the illumination's convergence (``converged_after_*``; the locustfile's ``light_converged``) and the changes still
 unconverged when the run ended (with how long they had waited), throughput (200 frames per second over the run), error counts
 (non-200 other than 503/409, transport errors), 503 (back-pressure) and 409
 (superseded) counts, and the service's /stats worker counters.

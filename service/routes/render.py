@@ -39,6 +39,13 @@ FRAME_HEADERS = {
                                           "its parameters) plus the averaged passes of a converged frame "
                                           "(VOXLIGHT_AVERAGED_FRAMES); it never changes while one view refines",
                            "schema": {"type": "integer"}},
+    "X-Refinement-Averaged": {"description": "of X-Refinement-Step: the jittered passes averaged into this frame "
+                                             "(0 while the illumination refines, and in a drag frame)",
+                              "schema": {"type": "integer"}},
+    "X-Refinement-Averaged-Total": {"description": "of X-Refinement-Total: the averaged passes of the converged "
+                                                   "frame; the illumination has converged once Step - Averaged "
+                                                   "reaches Total - Averaged-Total",
+                                    "schema": {"type": "integer"}},
     "X-Converged": {"description": "true when further requests would not change the frame",
                     "schema": {"type": "string", "enum": ["true", "false"]}},
     "Server-Timing": {"description": "queue, illumination, raycast, readback, encode, total (ms)",
