@@ -13,9 +13,8 @@
 
 The surfaces measured (`SURFACES`): the sphere at 1 mm voxels and at 1 x 1 x 2 mm (a thick-slice
 CT's grid, where the rings of a grid plane are further apart) and the thin shell; each mode at
-the exposure that lights an unoccluded surface as `diffuse` does (`surface_exposure`: global's and
-scattering's unoccluded light is ambient + light, 1.35 with the defaults, and a lit face clipped
-at 255 would hide its grain; `clipped` says what share of the face still clips).
+the service's exposure (the renderer matches global's and scattering's to diffuse's), and
+`clipped` says what share of the face clips at 255 (where a picture cannot show its grain).
 bench/quality.py runs the same figures (`phantom_figures`) beside its reference comparisons and
 judges them against the issue's targets (`TARGETS`).
 
@@ -64,15 +63,6 @@ def converged(renderer, key: str, req: RenderRequest) -> np.ndarray:
     return renderer.render(key, dataclasses.replace(req, converge=True)).rgba
 
 
-def surface_exposure(mode: str) -> float:
-    """The exposure at which an unoccluded surface in `mode` is as bright as in `diffuse`:
-    1 / its unoccluded light (voxlight.modes) with the default shading, at most 1."""
-    from voxlight.request import Shading
-
-    light = MODE_TABLE[mode].unoccluded_light
-    return min(1.0, 1.0 / light(Shading())) if light is not None else 1.0
-
-
 # The smooth opaque surfaces: convex, so on their lit face every illumination term is smooth.
 SURFACES = {
     "sphere": lambda: phantoms.sphere(),
@@ -85,15 +75,15 @@ def surface_figures(renderer, modes, size: int, preset: str, volume=None, name: 
                     exposure: dict[str, float] | None = None) -> dict:
     """{mode: {high_pass, ring_ratio, seed_difference, mean, clipped, exposure}} on a smooth
     surface's lit face (grey levels; ring_ratio: high_pass over diffuse's, the floor of a picture
-    without cached light; clipped: the share of the face with a channel at 255), at
-    `surface_exposure` unless `exposure` names the mode's."""
+    without cached light; clipped: the share of the face with a channel at 255), at the
+    service's exposure unless `exposure` names the mode's."""
     volume = volume if volume is not None else phantoms.sphere()
     renderer.add_volume(name, volume)
     base = converged(renderer, name, request(volume, "diffuse", size, preset))
     mask = lit_face(base)
     out = {"lit_pixels": int(mask.sum())}
     for mode in ["diffuse"] + [m for m in modes if m != "diffuse"]:
-        exp = (exposure or {}).get(mode, surface_exposure(mode))
+        exp = (exposure or {}).get(mode, 1.0)
         a = base if mode == "diffuse" else converged(renderer, name, request(volume, mode, size, preset, seed=1,
                                                                               exposure=exp))
         b = converged(renderer, name, request(volume, mode, size, preset, seed=2, exposure=exp))

@@ -54,9 +54,11 @@ def machine(ctx=None) -> dict:
     return info
 
 
-def emit(result: dict, name: str | None = None) -> None:
+def emit(result: dict, name: str | None = None, echo: bool = True) -> None:
+    """Print the result as JSON (unless not `echo`) and write it to bench/results/<name>.json."""
     text = json.dumps(result, indent=2)
-    print(text)
+    if echo:
+        print(text)
     if name:
         out = ROOT / "bench" / "results" / f"{name}.json"
         out.parent.mkdir(parents=True, exist_ok=True)
