@@ -1,6 +1,7 @@
 """Render the pictures of README.md in docs/: the CT head in all six modes, LAO vs
-diffuse side by side (as on the poster), the CT head in scattering and the MR head in
-lao_diffuse (the README's first row), and the embedded demo head in scattering.  Every
+diffuse side by side (as on the poster), the CT head in scattering with CT-Bone and with
+the opaque CT-AAA and the MR head in lao_diffuse (the README's first row), and the embedded
+demo head in scattering.  Every
 frame uses the service's defaults (framing, illumination parameters, exposure) and is
 refined to convergence.  (docs/viewer.png comes from the browser test with
 VOXLIGHT_UPDATE_DOCS=1; docs/quality_worst.png from bench/quality.py.)
@@ -53,9 +54,10 @@ def main():
         print("rendered", mode, flush=True)
     write_image(str(DOCS / "ct_head_modes.png"), label_free_grid([images[m] for m in MODES], 3))
     write_image(str(DOCS / "lao_vs_diffuse.png"), np.concatenate([images["diffuse"], images["lao"]], axis=1))
-    write_image(str(DOCS / "ct_head_scattering.png"),
-                r.render("head", request("CT-Bone", "scattering", 512, Camera(azimuth=30, elevation=10),
-                                         (75, 35))).rgba)
+    for tf_name, name in (("CT-Bone", "ct_head_scattering.png"), ("CT-AAA", "ct_head_aaa_scattering.png")):
+        write_image(str(DOCS / name),
+                    r.render("head", request(tf_name, "scattering", 512, Camera(azimuth=30, elevation=10),
+                                             (75, 35))).rgba)
     r.remove_volume("head")
     r.add_volume("mr", load_volume(SHARED_DATA / "mr_head_seg3d" / "MR.nii.gz"))
     write_image(str(DOCS / "mr_head_lao_diffuse.png"),
