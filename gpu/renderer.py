@@ -153,6 +153,7 @@ class Renderer:
         self.averages.drop_volume(key)
         if self._view is not None and self._view.key == key:
             self._view = self._view_average = None
+            self._release_idle_target()
         res = self._volumes.pop(key, None)
         if res is not None:
             self._unload(res)
@@ -589,6 +590,8 @@ class Renderer:
         if row >= h:
             self.averages.add(view, read_rgba(self._idle_target))
             self._idle_pass = None
+            if self.averages.done(view):
+                self._release_idle_target()  # nothing left to cast into it
         items = self._frame_items(v.key, request, v.state, MODES[request.mode].gradient)
         self._use(items)
         self._enforce_budget(self._recent_items | items)

@@ -158,6 +158,7 @@ def test_idle_time_finishes_the_average_a_slice_at_a_time(renderer, ball):
         mean = np.mean([single_pass(r, "ball", req, k) for k in range(3)], axis=0)
         assert np.abs(done.rgba - mean).max() <= 1.0
         assert r.stats()["averaged"]["bytes"] >= SIZE * SIZE * 4 * 2
+        assert r._idle_target is None, "the texture of idle passes goes once the view has all of them"
     finally:
         r.close()
 
