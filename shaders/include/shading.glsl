@@ -63,7 +63,10 @@ vec3 mode_light_at(vec3 p_tex) {
 // Blinn-Phong from the gradient (the modes with the gradient term).
 struct Surface { float lit; float weight; float spec; };
 Surface surface_at(vec3 p_tex, vec3 half_dir) {
-    vec4 g = texture_filtered(u_gradient, p_tex);  // as the value is read (thick slices)
+    // Read with the value's filter (thick slices, volume.glsl): gradient.comp's central differences
+    // are at each voxel centre the derivative of the Catmull-Rom and of the B-spline curve along
+    // the thick axis, so between the centres the normal follows the surface as filtered.
+    vec4 g = texture_filtered(u_gradient, p_tex);
     vec3 n = normalize(g.xyz * 2.0 - 1.0 + 1e-6);
     Surface s;
     s.weight = smoothstep(0.0, 0.15, g.w);  // no shading in homogeneous tissue
