@@ -490,6 +490,34 @@ def test_shadow_refines_from_a_quick_grid_to_the_full_one(env):
     cache.clear()
 
 
+def test_a_frame_before_the_first_shadow_step_sees_the_light_unshadowed(renderer):
+    """`steps=0` asks a frame for no refinement: a `global` or `scattering` frame of a state
+    whose shadow has no step yet read no shadow texture (found by the cluster soak's warm-up:
+    500 "cannot unpack non-iterable NoneType object"). It reads the full grid filled with 1,
+    the light unshadowed, as the LAO is 1 before its first direction; the next step sweeps it."""
+    from dataclasses import replace
+
+    from voxlight.camera import Camera
+    from voxlight.demo import demo_volume
+    from voxlight.request import RenderRequest
+    from voxlight.transfer import preset
+
+    key = "shadow-before-its-first-step"
+    renderer.add_volume(key, demo_volume(24))
+    try:
+        for i, mode in enumerate(("global", "scattering")):
+            req = RenderRequest(tf=preset("CT-Bone"), mode=mode, width=32, height=32, refine_steps=0,
+                                light_azimuth=40.0 + 70 * i, camera=Camera(azimuth=30, elevation=10),
+                                illumination=IlluminationParams(shadow_size=16, scatter_directions=2))
+            frame = renderer.render(key, req)
+            assert frame.refinement.step == 0 and np.isfinite(frame.rgba).all() and frame.rgba.any(), mode
+            shadow = passes.read_field(renderer.illumination_state(key, req).shadow_texture)
+            assert np.all(shadow == 1.0), f"{mode}: the shadow before its first step is not 1 everywhere"
+            assert renderer.render(key, replace(req, refine_steps=1)).refinement.step > 0, mode
+    finally:
+        renderer.remove_volume(key)
+
+
 def test_scatter_in_transparent_neighbourhood_equals_shadow(env):
     ctx, programs, make = env
     tf = tf_sigma([(0, 1, 1, 1, 0.0), (50, 1, 1, 1, 0.0), (200, 1, 1, 1, 5.0)])

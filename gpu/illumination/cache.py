@@ -147,6 +147,7 @@ class _ShadowEntry(_Entry):
     def __init__(self, key, deps=()):
         super().__init__(key, deps)
         self.built = False  # `tex` is complete
+        self.unshadowed = False  # `tex` is 1 everywhere: what a frame before the first step reads
         self.steps = 0
         self.quick: tuple[Layout, moderngl.Texture3D] | None = None
         self.sweep: passes.ShadowSweep | None = None
@@ -161,11 +162,14 @@ class _ShadowEntry(_Entry):
 
     def lookup(self) -> tuple[moderngl.Texture3D, tuple[int, int, int]] | None:
         """The shadow texture the frame reads now and its grid: the full one once complete,
-        else the quick one (None before the first step)."""
+        else the quick one; before the first step the full one if it was filled with 1
+        (`unshadowed`), else None."""
         if self.built:
             return self.tex, self.dims
         if self.quick is not None:
             return self.quick[1], self.quick[0].dims
+        if self.unshadowed:
+            return self.tex, self.dims
         return None
 
     @property
@@ -622,6 +626,9 @@ class IlluminationState:
             unit += 1
         if self._shadow is not None:
             sh = self._shadow
+            if sh.lookup() is None:  # a frame asked for no refinement (steps=0) before the first step:
+                passes.fill(self.cache.programs, sh.grid, sh.tex, 1.0)  # the light unshadowed, as the LAO is 1
+                sh.unshadowed = True
             tex, dims = sh.lookup()
             tex.use(unit)
             set_u(program, "u_shadow_volume", unit)
