@@ -17,7 +17,7 @@ head (1 x 1 x 2 mm voxels).
 - docs/thick_slices.png: the cranium (diffuse, CT-AAA, 512^2): linear | cubic over
   bspline | reference.
 
-    .venv/bin/python bench/thick_slices.py [--rounds 7] [--size 384] [--quick]
+    .venv/bin/python bench/thick_slices.py [--rounds 7] [--size 384] [--quick] [--cost-only]
 
 Prints JSON and writes bench/results/thick_slices_cpu.json.
 """
@@ -167,6 +167,8 @@ def main() -> None:
     ap.add_argument("--lit-size", type=int, default=256, help="frame size of the FLIP comparison (scattering)")
     ap.add_argument("--quick", action="store_true", help="the quick reference settings (fewer directions, seeds)")
     ap.add_argument("--no-cache", action="store_true", help="render the references again")
+    ap.add_argument("--cost-only", action="store_true",
+                    help="only the paired frame times (bench/results/thick_slices_cost_cpu.json)")
     ap.add_argument("--picture", type=Path, default=ROOT / "docs" / "thick_slices.png")
     args = ap.parse_args()
 
@@ -181,6 +183,9 @@ def main() -> None:
                   "camera_azimuth": VIEW.azimuth, "light": list(LIGHT), "machine": machine(renderer.ctx)}
         result["cost"] = cost(renderer, volume, args.cost_size, args.rounds)
         result["cost"]["size"] = args.cost_size
+        if args.cost_only:
+            emit(result, "thick_slices_cost_cpu")
+            return
         ref_settings = QUICK_REFERENCE if args.quick else REFERENCE
         result["quality"], pictures = quality(renderer, volume, args.size, args.lit_size, ref_settings,
                                               not args.no_cache)
