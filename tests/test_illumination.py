@@ -1003,3 +1003,28 @@ def test_shadow_surface_resamples_at_the_surface_point(env):
     assert np.abs(moved - pts).max() > 0.5 / max(dims)  # the surface points did move
     for o in (out, src, lay):
         o.release()
+
+
+def test_in_scattering_waits_for_the_full_shadow(env):
+    """Refined with a time budget, the shadow is first a quick coarse grid; in-scattering folds
+    no direction in until the full shadow is built, so the converged light is the one-go one
+    (before: the directions of the first steps kept the quick grid's shadow for good)."""
+    ctx, programs, make = env
+    vg = make(blob_volume(32).repeat(4, axis=1).repeat(4, axis=2).repeat(2, axis=0))
+    light = unit([0.3, -0.5, 0.8])
+    params = IlluminationParams(shadow_size=1.0, scatter_directions=4, lao_directions=4)
+    needs = frozenset({"lao", "shadow", "scatter"})
+    stepped = IlluminationCache(ctx, programs, 1 << 30, scatter_directions_per_step=1)
+    st = stepped.state(vg, TF, params, light, needs)
+    steps = 0
+    while not st.converged:
+        st.refine(budget_ms=1.0)
+        steps += 1
+        assert steps < 400
+    whole = IlluminationCache(ctx, programs, 1 << 30, scatter_directions_per_step=1)
+    one = whole.state(vg, TF, params, light, needs)
+    one.converge()
+    got, want = (passes.read_field(s._scatter.tex) for s in (st, one))
+    assert np.abs(got - want).max() < 1e-3
+    stepped.clear()
+    whole.clear()

@@ -423,7 +423,9 @@ class IlluminationState:
         if sh is not None and not sh.built:
             self._shadow_step(timings, budget_ms)
         sc = self._scatter
-        if sc is not None and not sc.converged:
+        # In-scattering reads the shadow at its sphere's points: a direction folded in while the
+        # quick grid stood in would keep the quick grid's coarse shadow in the converged light.
+        if sc is not None and not sc.converged and sc.shadow.built:
             t0 = time.perf_counter()
             n = min(sc.per_step, sc.total_dirs - sc.done)
             passes.scatter(self.cache.programs, self.vgpu, self.tf, sc.layout, sc.tex, sc.shadow.lookup()[0], sc.dirs,
