@@ -233,6 +233,7 @@ class RaycastPass:
             # half the finest voxel spacing: enough for the reference (a much finer step, 0.125 mm,
             # made llvmpipe drop whole tiles of samples on the CT head, cause not found)
             values["u_shadow_step_mm"] = 0.5 * float(vgpu.spacing.min())
+            values["u_surface_offset_mm"] = illumination.surface_offset_mm if illumination is not None else 0.0
         for name, value in values.items():
             set_uniform(prog, name, value)
         return prog

@@ -644,6 +644,13 @@ class IlluminationState:
         return unit
 
     @property
+    def surface_offset_mm(self) -> float:
+        """How far outside its surface a point's light is evaluated (IlluminationConfig
+        surface_offset_voxels; the reference renders' exact shadows follow it)."""
+        part = self._shadow or self._scatter or self._lao
+        return float(part.key.surface_offset_mm) if part is not None else 0.0
+
+    @property
     def has_lao(self) -> bool:
         return self._lao is not None
 

@@ -129,39 +129,6 @@ float optical_depth(vec3 p_tex, vec3 dir_mm, float length_mm, int n) {
     return tau * dt;
 }
 
-// The point the light at p_tex is evaluated at: moved u_surface_offset_mm along the outward
-// normal of the extinction where p_tex lies in a surface (IlluminationConfig
-// surface_offset_voxels).  The normal and how much of a surface p_tex is in come from central
-// differences over +-u_surface_offset_mm and over a third of it, summed; the weight is
-// |difference| / the largest extinction seen (1 at a sharp surface with empty space on one
-// side, 0 in homogeneous material, small in soft, slowly varying tissue).  So inside an opaque
-// layer, down to about the offset's depth, the light is the one just outside it: smooth across
-// the surface, where inside it fell from lit to dark within a cell.
-uniform float u_surface_offset_mm;  // 0: no offset
-
-// Central differences of the extinction over +-d mm: (the differences, the largest value seen).
-vec4 sigma_differences(vec3 p_tex, float d_mm) {
-    vec3 h = vec3(d_mm) / u_extent_mm;
-    float xp = sigma_clip(p_tex + vec3(h.x, 0.0, 0.0)), xm = sigma_clip(p_tex - vec3(h.x, 0.0, 0.0));
-    float yp = sigma_clip(p_tex + vec3(0.0, h.y, 0.0)), ym = sigma_clip(p_tex - vec3(0.0, h.y, 0.0));
-    float zp = sigma_clip(p_tex + vec3(0.0, 0.0, h.z)), zm = sigma_clip(p_tex - vec3(0.0, 0.0, h.z));
-    return vec4(xp - xm, yp - ym, zp - zm, max(max(max(xp, xm), max(yp, ym)), max(zp, zm)));
-}
-
-vec3 surface_point(vec3 p_tex) {
-    if (u_surface_offset_mm <= 0.0) return p_tex;
-    // The same distance at every level of detail: scaled with a block's stride, the coarse
-    // blocks' light (seen from further out) made a seam against the finer ones.
-    float offset_mm = u_surface_offset_mm;
-    // Two scales: the offset's own reaches down to its depth in a thick layer; a third of it
-    // sees both faces of a layer thinner than the offset, where the wide differences cancel
-    // (a 2 mm skull-like shell kept its rings with the wide ones alone).
-    vec4 wide = sigma_differences(p_tex, offset_mm);
-    vec4 near = sigma_differences(p_tex, offset_mm / 3.0);
-    vec3 g = wide.xyz + near.xyz;
-    float top = max(max(wide.w, near.w), sigma_clip(p_tex));
-    float len = length(g);
-    if (len <= 1e-6 * top || top <= 0.0) return p_tex;
-    float weight = min(len / top, 1.0);
-    return p_tex - (g / len) * (weight * offset_mm) / u_extent_mm;
-}
+// The light is evaluated at surface_point(p) (include/surface.glsl), from the pre-classified extinction.
+float surface_sigma(vec3 p_tex) { return sigma_clip(p_tex); }
+#include "surface.glsl"

@@ -53,11 +53,16 @@ vec3 ambient_at(vec3 p_tex) {
 #if defined(HAS_SHADOW) && defined(SHADOW_EXACT)
 // Reference renders only (gpu.renderer.Renderer(exact_shadows=True), bench/quality.py): the
 // transmittance marched from p_tex to the volume box along the light at u_shadow_step_mm,
-// the TF's extinction post-classified per sample.  No shadow volume, no bias; far too slow
-// for frames.
+// the TF's extinction post-classified per sample.  No shadow volume, no grid bias; far too
+// slow for frames.
+// Marched from the sample's surface_point, as the shadow volume is resampled
+// (include/surface.glsl), so that the reference has the product's model of a surface.
 uniform vec3 u_shadow_light_mm;     // unit vector towards the light
 uniform float u_shadow_step_mm;
+float surface_sigma(vec3 q) { return inside_tex(q) ? tf_lookup(sample_value(q)).a : 0.0; }
+#include "surface.glsl"
 float shadow_at(vec3 p_tex) {
+    p_tex = surface_point(p_tex);
     vec3 d_tex = u_shadow_light_mm / u_extent_mm;
     float len = 1e30;
     for (int i = 0; i < 3; ++i) {
