@@ -43,9 +43,10 @@ Also measured:
   illuminated mode.
 
 The worst view of each group is written side by side (reference | default | FLIP error map) to
-docs/quality_worst_<group>[_quick].png.  References are cached under bench/.cache/quality/ keyed
-by every input (volume file, view, composite, reference settings and a hash of the rendering
-code), so a rerun only renders the default frames.  The results file is rewritten after each
+docs/quality_worst_<group>[_quick].png (with --out NAME: docs/NAME_worst_<group>.png).
+References are cached under bench/.cache/quality/ keyed by every input (volume file, view,
+composite, reference settings and a hash of the rendering code), so a rerun only renders the
+default frames.  The results file is rewritten after each
 view ("complete": false until the end), so a long run can be read while it runs.
 
     .venv/bin/python bench/quality.py            # every preset (first run: the references take hours on 2 cores)
@@ -752,7 +753,8 @@ def table(results: dict) -> str:
                                                 for r in results["not_visible"]) else ""
             out.append(f"| {volume} | {name} | {g['group']} | {g['ramp_mm']:.2f} | " + " | ".join(cells) + " |")
     if results.get("progression"):
-        out += ["", "| volume | preset | mode | FLIP by refinement step (first .. converged) | falls | converged lowest |",
+        out += ["", "| volume | preset | mode | FLIP by refinement step (first .. converged) | falls "
+                    "| converged lowest |",
                 "|---|---|---|---|---|---|"]
         for p in results["progression"]:
             flips = [s["flip"] for s in p["steps"]]
@@ -870,7 +872,8 @@ def main(argv=None):
         return
     if not args.frames_from:
         for group, images in worst.items():
-            write_worst(DOCS / f"quality_worst_{group}{'_quick' if args.quick else ''}.png", *images)
+            name = f"{args.out}_worst_{group}" if args.out else f"quality_worst_{group}{'_quick' if args.quick else ''}"
+            write_worst(DOCS / f"{name}.png", *images)
     emit({**head, **results}, out_name)
     print("\n" + table(results), file=sys.stderr)
 
