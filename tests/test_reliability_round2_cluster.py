@@ -144,6 +144,63 @@ def test_a_delete_on_one_replica_ends_a_stream_on_another(cluster, tmp_path):
         assert closed.value.rcvd is not None and closed.value.rcvd.code == 4410, closed.value
 
 
+def test_a_delete_elsewhere_ends_a_stream_whose_next_frame_waits_behind_others(tmp_path, monkeypatch):
+    """Row 14 under load (found by the cluster soak: a stream on the replica holding the demo, whose
+    viewers kept its queue full, went on 54 s after the delete elsewhere): a stream's next frame
+    waits until no client's own frame does, so asking the store only between frames saw the delete
+    when the load paused. Two replicas sharing one data directory (the tests' renderer, 0.2 s a
+    frame), three clients keeping the stream's replica busy: the stream ends within 2 s of the
+    delete on the other one."""
+    monkeypatch.setenv("FAKE_RENDER_DELAY_S", "0.2")
+    data = tmp_path / "data"
+    here = Server(data, tmp_path / "here.log", fake_renderer=True, idle_refine="false").start()
+    there = Server(data, tmp_path / "there.log", fake_renderer=True, idle_refine="false").start()
+    stop = threading.Event()
+
+    def keep_busy():
+        with httpx.Client(base_url=here.url, timeout=60) as c:
+            while not stop.is_set():
+                c.get("/volumes/demo/render", params={"width": 32, "height": 32, "session": f"busy-{time.monotonic()}"})
+
+    try:
+        with httpx.Client(base_url=here.url, timeout=60) as c:
+            r = upload(c, _nifti(tmp_path / "streamed.nii.gz", (16, 16, 16), fill=300))
+            assert r.status_code == 201, r.text
+        vid = r.json()["id"]
+        frames: list[float] = []
+        ended: list[float] = []
+
+        def watch():
+            params = {"mode": "scattering", "width": 32, "height": 32, "scatter_directions": 256}
+            with httpx.Client(base_url=here.url, timeout=60) as c, \
+                    c.stream("GET", f"/volumes/{vid}/stream", params=params) as s:
+                for chunk in s.iter_bytes():
+                    frames.extend(time.monotonic() for _ in range(chunk.count(BOUNDARY + b"\r\n")))
+                    if BOUNDARY + b"--" in chunk:
+                        break
+            ended.append(time.monotonic())
+
+        t = threading.Thread(target=watch, daemon=True)
+        t.start()
+        deadline = time.monotonic() + 30
+        while len(frames) < 2:
+            assert time.monotonic() < deadline and t.is_alive(), "the stream never got going"
+            time.sleep(0.02)
+        busy = [threading.Thread(target=keep_busy, daemon=True) for _ in range(3)]
+        for b in busy:
+            b.start()
+        time.sleep(1.0)  # the stream's next frame waits behind theirs
+        deleted_at = time.monotonic()
+        assert httpx.delete(f"{there.url}/volumes/{vid}", timeout=30).status_code == 204
+        t.join(8)
+        assert ended, "the stream went on 8 s after the delete on the other replica"
+        assert ended[0] - deleted_at < 2.0, f"the stream ended {ended[0] - deleted_at:.1f} s after the delete"
+    finally:
+        stop.set()
+        here.stop()
+        there.stop()
+
+
 # --------------------------------------------------------------------------- row 15
 @pytest.fixture()
 def small_disk(tmp_path):

@@ -133,15 +133,12 @@ async def stream(record: RecordDep, state: StateDep, request: Request,
                 if done:
                     return
                 while True:
-                    if not await _still_there(state, record):  # deleted here or by another replica
-                        yield f"--{BOUNDARY}--\r\n".encode()
-                        return
                     try:  # the next frames wait behind every client's own requests
-                        frame = await render_frame(state, record, params, session=session, background=True)
+                        frame = await _background_frame(state, record, params, session)
                         break
                     except QueueFull:
                         await asyncio.sleep(0.05)
-                    except (Superseded, VolumeGone, WorkerStopped):  # VolumeGone: deleted meanwhile
+                    except (Superseded, VolumeGone, WorkerStopped):  # VolumeGone: deleted, here or elsewhere
                         yield f"--{BOUNDARY}--\r\n".encode()
                         return
                 n += 1
@@ -248,11 +245,9 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
                 return
             first = True
             while True:
-                if not first and not await _still_there(state, record):
-                    await deleted()
-                    return
                 try:  # a still's refined frames after its first wait behind others' requests
-                    frame = await render_frame(state, record, msg, session=session, background=not first)
+                    frame = await (render_frame(state, record, msg, session=session) if first else
+                                   _background_frame(state, record, msg, session))
                     first = False
                 except QueueFull:
                     await websocket.send_json({"type": "busy", "detail": "render queue full; retrying"})
@@ -293,6 +288,23 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
 async def _still_there(state, record: VolumeRecord) -> bool:
     """The volume of a stream or socket is still stored (not deleted on any replica since)."""
     return await anyio.to_thread.run_sync(state.store.still_there, record)
+
+
+async def _background_frame(state, record: VolumeRecord, params, session: str) -> EncodedFrame:
+    """A stream's or socket's next frame.  It waits until no client's own frame does, which under
+    load may be long, so the store is asked every DELETE_POLL_S while it waits, not only between
+    frames: a delete on another replica is seen only so.  Raises VolumeGone once it is gone (and
+    what render_frame raises)."""
+    if not await _still_there(state, record):
+        raise VolumeGone(f"volume {record.id!r} was deleted")
+    task = asyncio.ensure_future(render_frame(state, record, params, session=session, background=True))
+    try:
+        while not (await asyncio.wait({task}, timeout=DELETE_POLL_S))[0]:
+            if not await _still_there(state, record):  # forgotten: the worker drops its waiting frame
+                raise VolumeGone(f"volume {record.id!r} was deleted")
+        return task.result()
+    finally:
+        task.cancel()
 
 
 def _validation_text(exc: Exception) -> str:
