@@ -56,12 +56,17 @@ test-containers: setup test-deps image
 	  $(foreach a,$(CONTAINER_ARGS),--run-arg=$(a))" $(PY) -m pytest -q -ra tests/test_cluster.py
 
 # Not part of `make test`: 10 minutes of the load scenario with uploads, TF changes and
-# deletes, then schemathesis with a large example budget (bench/soak.py; RELIABILITY.md)
+# deletes, then schemathesis with a large example budget; then 10 minutes of `make cluster`
+# under the same load with hostile fake PACSes as sources (bench/soak.py, bench/soak_cluster.py;
+# RELIABILITY.md). Both run, each prints its own verdict; the target fails if either did.
 SOAK_MINUTES  ?= 10
 SOAK_EXAMPLES ?= 200
 soak: setup
 	@$(PY) -m pip install -qq -e '.[bench]'
-	$(PY) bench/soak.py --minutes $(SOAK_MINUTES) --examples $(SOAK_EXAMPLES)
+	@rc=0; \
+	$(PY) bench/soak.py --minutes $(SOAK_MINUTES) --examples $(SOAK_EXAMPLES) || rc=1; \
+	$(PY) bench/soak.py --cluster --minutes $(SOAK_MINUTES) || rc=1; \
+	exit $$rc
 
 bench: setup
 	@$(PY) -m pip install -qq -e '.[bench]'

@@ -29,6 +29,11 @@ Criteria (the soak fails, exit 1, when one is not met):
 Fuzz: schemathesis `--checks all`, every phase, `--examples` per operation
 (tests/test_openapi.py's run with a large budget): no failure, the service alive.
 Prints JSON (bench/results/soak.json).
+
+`--cluster` runs the second scenario instead (bench/soak_cluster.py, issue 22): `make cluster`'s
+3 replicas behind nginx under the same load through the router, with hostile fake PACSes as
+DICOMweb sources (bench/results/soak_cluster.json; no schemathesis: that part is the single
+replica's). `make soak` runs both.
 """
 
 from __future__ import annotations
@@ -303,16 +308,23 @@ def main() -> int:
     ap.add_argument("--examples", type=int, default=200, help="schemathesis examples per operation")
     ap.add_argument("--no-fuzz", action="store_true", help="the load part only")
     ap.add_argument("--no-load", action="store_true", help="the schemathesis part only")
+    ap.add_argument("--cluster", action="store_true",
+                    help="the cluster and hostile PACS scenario (bench/soak_cluster.py) instead, without schemathesis")
     args = ap.parse_args()
-    result = {"benchmark": "soak", "machine": machine(), "code": code_state(), "load_before": os.getloadavg()}
+    name = "soak_cluster" if args.cluster else "soak"
+    result = {"benchmark": name, "machine": machine(), "code": code_state(), "load_before": os.getloadavg()}
     with tempfile.TemporaryDirectory(prefix="voxlight-soak-") as d:
-        if not args.no_load:
+        if args.cluster:
+            from soak_cluster import soak_cluster
+
+            result["soak_cluster"] = soak_cluster(args.minutes, args.users, Path(d))
+        elif not args.no_load:
             result["soak"] = soak(args.minutes, args.users, Path(d))
-        if not args.no_fuzz:
+        if not (args.no_fuzz or args.cluster):
             result["fuzz"] = fuzz(args.examples, Path(d))
     result["load_after"] = os.getloadavg()
-    result["passed"] = all(result[part]["passed"] for part in ("soak", "fuzz") if part in result)
-    emit(result, "soak")
+    result["passed"] = all(result[part]["passed"] for part in ("soak", "soak_cluster", "fuzz") if part in result)
+    emit(result, name)
     return 0 if result["passed"] else 1
 
 
