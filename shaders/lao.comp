@@ -25,7 +25,7 @@ uniform float u_emit_threshold; // normalised value where emission starts (ramp 
 void main() {
     ivec3 store; vec3 p;
     if (!target_item(store, p)) return;
-    p = surface_point(p);
+    p = shifted(store, p);
     float dt = (u_radius_mm - u_offset_mm) / float(u_nsamples);
     vec3 sum = vec3(0.0);
     for (int j = u_dir_first; j < u_dir_first + u_dir_count; ++j) {

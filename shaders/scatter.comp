@@ -16,7 +16,7 @@ uniform float u_wtotal;  // u_wprev + the weights of this batch
 void main() {
     ivec3 store; vec3 p;
     if (!target_item(store, p)) return;
-    p = surface_point(p);
+    p = shifted(store, p);
     float sum = 0.0;
     for (int j = u_dir_first; j < u_dir_first + u_dir_count; ++j) {
         vec3 w = sphere_dir(j);

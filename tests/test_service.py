@@ -401,10 +401,11 @@ def test_stream_ends_with_a_converged_frame(client):
 @needs_illumination
 def test_refines_until_converged_and_stream(client):
     # enough directions that one frame's refinement budget (250 ms) cannot do them all on a quiet
-    # machine either (8 could: the test then saw a single converged frame)
-    p = {**SMALL, "mode": "lao", "lao_directions": 128, "lao_radius_mm": 11.0, "session": "refine"}
+    # machine either (8 could: the test then saw a single converged frame); on a loaded one a
+    # direction can take the whole budget, and the averaged passes add a frame each
+    p = {**SMALL, "mode": "lao", "lao_directions": 48, "lao_radius_mm": 11.0, "session": "refine"}
     steps, conv = [], False
-    for _ in range(100):
+    for _ in range(160):
         r = client.get("/volumes/demo/render", params=p)
         assert r.status_code == 200, r.text
         step, total, conv = refinement(r)

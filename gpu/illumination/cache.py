@@ -256,11 +256,11 @@ class IlluminationCache:
             layout_e = self._get(plan.layout, lambda k: _LayoutEntry(k, self._build_layout(vgpu, tf)), pinned,
                                  count=False)
         if plan.lao is not None:
-            lao_e = self._get(plan.lao, lambda k: self._new_lao(k, layout_e, params, plan), pinned)
+            lao_e = self._get(plan.lao, lambda k: self._new_lao(k, layout_e, params, plan, vgpu, tf), pinned)
         if plan.shadow is not None:
             shadow_e = self._get(plan.shadow, lambda k: self._new_shadow(k, plan), pinned)
         if plan.scatter is not None:
-            scatter_e = self._get(plan.scatter, lambda k: self._new_scatter(k, layout_e, shadow_e, params, plan),
+            scatter_e = self._get(plan.scatter, lambda k: self._new_scatter(k, layout_e, shadow_e, params, plan, vgpu, tf),
                                   pinned)
         # dependencies more recent than dependants
         for e in (lao_e, scatter_e, shadow_e, layout_e):
@@ -287,7 +287,13 @@ class IlluminationCache:
         lod = vgpu.blocks.levels_of_detail(tf, self.lod_budget_voxels, spacing=vgpu.spacing)
         return atlas_layout(self.ctx, vgpu.blocks.block, lod, vgpu.shape, spacing=vgpu.spacing)
 
-    def _new_lao(self, key: LAOKey, layout_e, params, plan: StatePlan):
+    def _surface_shift(self, e: _Entry, vgpu, tf, plan: StatePlan):
+        """The layout's cells' moves to their surface points (passes.surface_shift), owned by e."""
+        shift = passes.surface_shift(self.programs, vgpu, tf, e.layout, plan.surface_offset_mm,
+                                     plan.classify_filter_mm)
+        return e.own(shift) if shift is not None else None
+
+    def _new_lao(self, key: LAOKey, layout_e, params, plan: StatePlan, vgpu, tf):
         e = _LAOEntry(key, (layout_e.key,), params.lao_directions, self.lao_directions_per_step)
         e.layout = layout_e.layout
         comps, dtype, fmt = passes.lao_format(params.emission)
@@ -298,7 +304,8 @@ class IlluminationCache:
                         uniform_contribution=key.contribution == "uniform",
                         emission=bool(params.emission), emission_strength=float(params.emission_strength),
                         emission_threshold=float(self.config.emission_threshold),
-                        filter_mm=plan.classify_filter_mm, surface_offset_mm=plan.surface_offset_mm)
+                        filter_mm=plan.classify_filter_mm, surface_offset_mm=plan.surface_offset_mm,
+                        surface_shift=self._surface_shift(e, vgpu, tf, plan))
         passes.fill(self.programs, e.layout, e.tex, 1.0, fmt)
         return e
 
@@ -310,7 +317,7 @@ class IlluminationCache:
         e.filter_mm, e.surface_offset_mm = plan.classify_filter_mm, plan.surface_offset_mm
         return e
 
-    def _new_scatter(self, key: ScatterKey, layout_e, shadow_e, params, plan: StatePlan):
+    def _new_scatter(self, key: ScatterKey, layout_e, shadow_e, params, plan: StatePlan, vgpu, tf):
         e = _ScatterEntry(key, (layout_e.key, shadow_e.key), params.scatter_directions,
                           self.scatter_directions_per_step)
         e.layout = layout_e.layout
@@ -324,6 +331,7 @@ class IlluminationCache:
         e.dirs = passes.direction_table(dirs, w)
         e.radius_mm, e.step_mm = plan.radius_mm, plan.step_mm
         e.filter_mm, e.surface_offset_mm = plan.classify_filter_mm, plan.surface_offset_mm
+        e.surface_shift = self._surface_shift(e, vgpu, tf, plan)
         passes.fill(self.programs, e.layout, e.tex, 0.0)
         return e
 
@@ -430,7 +438,8 @@ class IlluminationState:
             n = min(sc.per_step, sc.total_dirs - sc.done)
             passes.scatter(self.cache.programs, self.vgpu, self.tf, sc.layout, sc.tex, sc.shadow.lookup()[0], sc.dirs,
                            sc.done, n, sc.cum[sc.done], sc.cum[sc.done + n], sc.radius_mm, sc.step_mm,
-                           filter_mm=sc.filter_mm, surface_offset_mm=sc.surface_offset_mm)
+                           filter_mm=sc.filter_mm, surface_offset_mm=sc.surface_offset_mm,
+                           surface_shift=sc.surface_shift)
             ctx.finish()
             ms = (time.perf_counter() - t0) * 1e3
             sc.done += n

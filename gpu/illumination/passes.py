@@ -233,23 +233,57 @@ def fill(programs: ProgramCache, layout: Layout, tex, value, fmt: str = "r16f") 
     dispatch(prog, layout, "all")
 
 
+SHIFT_UNIT = 8  # the surface shift texture of the LAO and scattering passes
+
+
+def surface_shift(programs: ProgramCache, vgpu, tf, layout: Layout, surface_offset_mm: float,
+                  filter_mm: float | None = None):
+    """Each interior cell's move to its surface point (shaders/surface_shift.comp), an RGBA16F
+    texture of the layout's shape; None when the offset is 0 (the passes then read the cell)."""
+    if surface_offset_mm <= 0.0:
+        return None
+    out = layout.texture(programs.ctx, 4, "f2")
+    out.filter = (moderngl.NEAREST, moderngl.NEAREST)
+    prog = programs.compute("surface_shift.comp")
+    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm)
+    out.bind_to_image(0, read=False, write=True)
+    dispatch(prog, layout)
+    return out
+
+
+def _shifted_pass(programs: ProgramCache, name: str, defines: dict, vgpu, tf, layout: Layout, filter_mm,
+                  surface_offset_mm: float, shift):
+    """`name`'s program with its volume bound and, where the offset is on, the cells' surface
+    shift bound: `shift`, or one made here (returned in the list: the caller releases it)."""
+    made = []
+    if shift is None and surface_offset_mm > 0.0:
+        shift = surface_shift(programs, vgpu, tf, layout, surface_offset_mm, filter_mm)
+        made.append(shift)
+    prog = programs.compute(name, {**defines, **({"SURFACE_SHIFT": 1} if shift is not None else {})})
+    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm)
+    if shift is not None:
+        shift.use(SHIFT_UNIT)
+        set_uniform(prog, "u_surface_shift", SHIFT_UNIT)
+    return prog, made
+
+
 def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs: np.ndarray,
         first: int, count: int, radius_mm: float, step_mm: float, *, offset_mm: float = 0.0,
         uniform_contribution: bool = False,
         emission: bool = False, emission_strength: float = 1.0,
         emission_threshold: float = EMIT_THRESHOLD, aprons: bool = True, filter_mm: float | None = None,
-        surface_offset_mm: float = 0.0) -> None:
+        surface_offset_mm: float = 0.0, surface_shift=None) -> None:
     """Fold directions [first, first + count) into the running LAO average at the layout's
-    interior cells (each evaluated at its surface_point), then (aprons) copy the atlas aprons
-    from them."""
+    interior cells (each evaluated at its surface point: `surface_shift`, made here if not given),
+    then (aprons) copy the atlas aprons from them."""
     fmt = lao_format(emission)[2]
     defines = {"LAO_FORMAT": fmt}
     if emission:
         defines["LAO_EMISSION"] = 1
     if uniform_contribution:
         defines["LAO_UNIFORM"] = 1
-    prog = programs.compute("lao.comp", defines)
-    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm)
+    prog, made = _shifted_pass(programs, "lao.comp", defines, vgpu, tf, layout, filter_mm, surface_offset_mm,
+                               surface_shift)
     out_tex.bind_to_image(0, read=True, write=True)
     set_uniform(prog, "u_radius_mm", float(radius_mm))
     set_uniform(prog, "u_offset_mm", float(offset_mm))
@@ -258,6 +292,8 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs: np.ndar
     set_uniform(prog, "u_emit_threshold", float(emission_threshold))
     for _ in _direction_batches(prog, dirs, first, count):
         dispatch(prog, layout)
+    for t in made:
+        t.release()
     if aprons:
         fill_aprons(programs, layout, out_tex, fmt)
 
@@ -408,12 +444,13 @@ def shadow_brute(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, lig
 
 def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_tex, dirs: np.ndarray,
             first: int, count: int, w_prev: float, w_total: float, radius_mm: float, step_mm: float,
-            aprons: bool = True, filter_mm: float | None = None, surface_offset_mm: float = 0.0) -> None:
+            aprons: bool = True, filter_mm: float | None = None, surface_offset_mm: float = 0.0,
+            surface_shift=None) -> None:
     """Fold directions [first, first + count) into the weighted running average (each cell
     evaluated at its surface_point); w_prev is the weight already in out_tex, w_total = w_prev +
     the weights of these directions."""
-    prog = programs.compute("scatter.comp")
-    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm)
+    prog, made = _shifted_pass(programs, "scatter.comp", {}, vgpu, tf, layout, filter_mm, surface_offset_mm,
+                               surface_shift)
     shadow_tex.use(2)
     set_uniform(prog, "u_shadow", 2)
     out_tex.bind_to_image(0, read=True, write=True)
@@ -428,6 +465,8 @@ def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_te
         set_uniform(prog, "u_wtotal", end)
         dispatch(prog, layout)
         done = end
+    for t in made:
+        t.release()
     if aprons:
         fill_aprons(programs, layout, out_tex)
 

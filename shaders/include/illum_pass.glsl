@@ -132,3 +132,12 @@ float optical_depth(vec3 p_tex, vec3 dir_mm, float length_mm, int n) {
 // The light is evaluated at surface_point(p) (include/surface.glsl), from the pre-classified extinction.
 float surface_sigma(vec3 p_tex) { return sigma_clip(p_tex); }
 #include "surface.glsl"
+
+// A target cell's surface point from its stored move (SURFACE_SHIFT: the LAO and scattering
+// passes, surface_shift.comp), else the cell itself.
+#ifdef SURFACE_SHIFT
+uniform sampler3D u_surface_shift;
+vec3 shifted(ivec3 store, vec3 p_tex) { return p_tex + texelFetch(u_surface_shift, store, 0).xyz; }
+#else
+vec3 shifted(ivec3 store, vec3 p_tex) { return p_tex; }
+#endif
