@@ -1111,8 +1111,8 @@ class Dicomweb:
                 done, pending = wait(pending, timeout=0.5, return_when=FIRST_EXCEPTION)
                 self.markers.write(job)  # progress, and a heartbeat for the other replicas
                 failed = [f for f in done if f.exception() is not None]
-                late = pending and time.monotonic() > deadline
-                if failed or late:
+                overdue = pending and time.monotonic() > deadline  # (not `late`: one() calls that)
+                if failed or overdue:
                     job.cancel.set()
                     for f in pending:
                         f.cancel()

@@ -95,6 +95,21 @@ def test_a_trickled_answer_fails_at_the_deadline(pacs, tmp_path):
         srv.stop()
 
 
+def test_an_instance_requested_after_the_fetch_began_still_fails_at_the_deadline_with_504(pacs, tmp_path):
+    """The fetch's watch of its deadline set a flag named like the function that makes the 504, so
+    an instance requested after the watch's first look (0.5 s) had a bool for it and its deadline
+    answered 500 "internal error (TypeError)" (found by the cluster soak: 3 of 17 trickled
+    instances). One instance at a time, each about 1.5 s, deadline 2 s: the second one's is a 504."""
+    srv = serve(tmp_path, pacs, dicomweb_timeout_s=10, dicomweb_fetch_timeout_s=2, dicomweb_parallel=1)
+    pacs.mode["instance"], pacs.trickle_s = "trickle", 0.0002  # ~5 KB a byte at a time
+    try:
+        with httpx.Client(base_url=srv.url, timeout=60) as c:
+            assert_problem(c.post(open_path(pacs), params={"wait": 30}), 504, "not fetched within 2 s")
+    finally:
+        pacs.trickle_s = 0
+        srv.stop()
+
+
 # --------------------------------------------------------------------------- row 8: isolation
 def test_a_slow_pacs_leaves_the_service_alone(pacs, tmp_path, shared_nifti):
     """42 searches to a PACS that holds them: other routes answer at once, at most the source's
