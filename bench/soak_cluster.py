@@ -240,7 +240,7 @@ class ClusterSoak:
                 self.counts["retries"] += 1
                 self.counts["retries_answered_with_first"] += again.json().get("id") == vid
             self._check("frame-of-upload", c.get(f"/volumes/{vid}/render", params={
-                "width": 128, "height": 128, "mode": "lao", "session": "churn"}), 200)
+                "width": 128, "height": 128, "mode": "lao", "session": "soak-upload"}), 200)
         with self._lock:
             self.uploads.append(vid)
 
@@ -251,7 +251,7 @@ class ClusterSoak:
         tf = {"points": [[-1000, 0, 0, 0, 0], [lo, 1, 0.8, 0.6, 0], [lo + 250 + n % 50, 1, 1, 1, 0.3],
                          [3000, 1, 1, 1, 0.5]]}
         r = httpx.post(f"{self.url}/volumes/{vids[n % len(vids)]}/render", timeout=180, json={
-            "width": 192, "height": 192, "mode": ("lao", "scattering", "global")[n % 3], "session": "churn", "tf": tf})
+            "width": 192, "height": 192, "mode": ("lao", "scattering", "global")[n % 3], "session": "soak-tf", "tf": tf})
         if self._check("tf-change", r, 200, 404, 410) and r.status_code == 200:  # 404/410: deleted meanwhile
             self.counts["tf_changes"] += 1
 
