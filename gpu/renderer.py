@@ -59,6 +59,10 @@ AMBIENT_PROBE_VIEWS = ((0.0, 20.0), (120.0, 20.0), (240.0, 20.0))
 AMBIENT_PROBE_SIZE = 48
 MAX_AMBIENT_GAIN = 8.0
 EXPOSURE_GAINS_KEPT = 256  # the matched exposures of the latest states (Renderer._matched_exposure)
+# Idle time casts averaged passes only once no frame has been rendered for this long (with
+# several viewers the latest still view is soon superseded), checking every AVERAGING_WAIT_S.
+AVERAGING_QUIET_S = 0.3
+AVERAGING_WAIT_S = 0.01
 PROBE_EXPOSURE = 0.5  # its probes at half the light: a saturated lit face would hide how bright it is
 LUMA = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709
 
@@ -135,6 +139,7 @@ class Renderer:
         self.bake_illumination = config.bake_illumination and not exact_shadows
         self._uses: dict[tuple, int] = {}  # what a frame used -> when (a counter): the eviction order
         self._exposure_gains: OrderedDict[tuple, tuple[float, bool]] = OrderedDict()  # _matched_exposure
+        self._last_frame_end = 0.0  # when the latest frame was rendered (refine_idle's quiet spell)
         self._clock = 0
         self._recent_items: set[tuple] = set()  # what the latest frame used (kept by the budget)
         self.averages = Accumulator(config.averaged_frames)
@@ -360,6 +365,7 @@ class Renderer:
             rgba, averaged = self._average(res, key, request, state, composite, preintegrate, steps_left,
                                            in_time, timings)
         self._stats.frames += 1
+        self._last_frame_end = time.perf_counter()
         self._recent_items = self._frame_items(key, request, state, MODES[request.mode].gradient)
         self._use(self._recent_items)
         self._enforce_budget(self._recent_items)
@@ -529,6 +535,15 @@ class Renderer:
                     return True
             except StateEvicted:  # the memory budget released it for later frames' states
                 self._recent = None
+        if not self._averaging_pending():
+            return False
+        quiet = time.perf_counter() - self._last_frame_end
+        if quiet < AVERAGING_QUIET_S:
+            # The averaged passes serve one view: while frames keep coming (other viewers, a
+            # drag) they would delay them and be superseded.  Wait for a quiet spell, a short
+            # sleep at a time, so that a frame arriving meanwhile waits no longer than that.
+            time.sleep(min(AVERAGING_WAIT_S, AVERAGING_QUIET_S - quiet))
+            return True
         try:
             return self._average_idle(budget_ms)
         except StateEvicted:

@@ -163,6 +163,36 @@ def test_idle_time_finishes_the_average_a_slice_at_a_time(renderer, ball):
         r.close()
 
 
+def test_idle_averaging_waits_for_a_quiet_spell(renderer, ball):
+    """Idle time casts averaged passes only once no frame has come for AVERAGING_QUIET_S: with
+    several viewers the latest still view is soon superseded, and its passes delayed the others'
+    frames (the load test's p95, BENCHMARKS.md).  Meanwhile an idle call only sleeps a little."""
+    import time
+
+    from voxlight.gpu import renderer as renderer_module
+    from voxlight.gpu.renderer import Renderer
+
+    r = Renderer(ctx=renderer.ctx, averaged_frames=3, memory_budget_bytes=1 << 30)
+    try:
+        r.add_volume("ball", sphere())
+        req = still(seed=43)
+        r.render("ball", req)
+        light = r.illumination_state("ball", req).refinement.total
+        while r._recent is not None and r._refine_idle(r._recent, 1e9):
+            pass  # the light's own idle work (the bake) first
+        t = time.perf_counter()
+        assert r.refine_idle(1e9)  # too soon after the frame: nothing cast
+        assert time.perf_counter() - t <= renderer_module.AVERAGING_WAIT_S + 0.05
+        look = replace(req, refine_steps=0)
+        assert r.render("ball", look).refinement.step == light + 1  # still the frame's one pass
+        time.sleep(renderer_module.AVERAGING_QUIET_S)
+        r.refine_idle(1e9)
+        r.refine_idle(1e9)
+        assert r.render("ball", look).refinement.step > light + 1  # a quiet spell: idle passes
+    finally:
+        r.close()
+
+
 # --------------------------------------------------------------------------- HTTP
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
