@@ -130,8 +130,8 @@ def test_a_delete_on_one_replica_ends_a_stream_on_another(cluster, tmp_path):
         while len(frames) < 3:
             assert time.monotonic() < deadline and t.is_alive(), "the stream never got going"
             time.sleep(0.02)
-        deleted_at = time.monotonic()
         assert httpx.delete(f"http://{elsewhere}/volumes/{vid}", timeout=30).status_code == 204
+        deleted_at = time.monotonic()  # frames count from the 204: while it travelled, ~3 frames of ~30 ms came
         t.join(30)
         assert ended, "the stream did not end"
         late = [f for f in frames if f > deleted_at]
