@@ -120,13 +120,13 @@ def grid_points(dims) -> np.ndarray:
 
 def surface_point(field: Field, p: np.ndarray, offset_mm: float) -> np.ndarray:
     """shaders/include/illum_pass.glsl surface_point: p moved offset_mm along the outward normal
-    of the extinction (central differences over +-offset_mm and +-offset_mm / 3, summed),
-    weighted by |difference| / the largest extinction seen."""
+    of the extinction (central differences over +-offset_mm), weighted by |difference| / the
+    largest extinction seen."""
     if offset_mm <= 0:
         return p
     g = np.zeros(p.shape, np.float64)
     top = field.sigma(p)
-    for d in (offset_mm, offset_mm / 3.0):
+    for d in (offset_mm,):  # (one scale: shaders/include/surface.glsl)
         h = d / field.extent
         for axis in range(3):
             e = np.zeros(3)

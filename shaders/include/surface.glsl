@@ -6,7 +6,7 @@
 // p_tex is moved u_surface_offset_mm along the outward
 // normal of the extinction where p_tex lies in a surface (IlluminationConfig
 // surface_offset_voxels).  The normal and how much of a surface p_tex is in come from central
-// differences over +-u_surface_offset_mm and over a third of it, summed; the weight is
+// differences over +-u_surface_offset_mm (so they reach down to the offset's depth); the weight is
 // |difference| / the largest extinction seen (1 at a sharp surface with empty space on one
 // side, 0 in homogeneous material, small in soft, slowly varying tissue).  So inside an opaque
 // layer, down to about the offset's depth, the light is the one just outside it: smooth across
@@ -27,13 +27,11 @@ vec3 surface_point(vec3 p_tex) {
     // The same distance at every level of detail: scaled with a block's stride, the coarse
     // blocks' light (seen from further out) made a seam against the finer ones.
     float offset_mm = u_surface_offset_mm;
-    // Two scales: the offset's own reaches down to its depth in a thick layer; a third of it
-    // sees both faces of a layer thinner than the offset, where the wide differences cancel
-    // (a 2 mm skull-like shell kept its rings with the wide ones alone).
+    // (Differences at a third of the offset added to these, for layers thinner than it, made
+    // the 2 mm shell phantom's rings worse: global 7.6 -> 10.7 grey levels at 256^2.)
     vec4 wide = sigma_differences(p_tex, offset_mm);
-    vec4 near = sigma_differences(p_tex, offset_mm / 3.0);
-    vec3 g = wide.xyz + near.xyz;
-    float top = max(max(wide.w, near.w), surface_sigma(p_tex));
+    vec3 g = wide.xyz;
+    float top = max(wide.w, surface_sigma(p_tex));
     float len = length(g);
     if (len <= 1e-6 * top || top <= 0.0) return p_tex;
     float weight = min(len / top, 1.0);
