@@ -721,13 +721,25 @@ class RemoteFetch:
     def reason(self):
         return self._m.get("reason")
 
+    MISSING_READS = 3  # a marker missing this many reads in a row is gone, not being rewritten
+
     async def wait(self, timeout: float) -> None:
         end = time.monotonic() + timeout
+        missing = 0
         while self.state == "fetching" and time.monotonic() < end:
             await asyncio.sleep(0.2)
             m = await asyncio.to_thread(self._markers.read, self.id)
-            if m is None or m.get("state") == "storing":
-                return  # done (or its replica died): the caller looks in the store again
+            if m is not None and m.get("state") == "storing":
+                return  # done: the caller looks in the store again
+            if m is None:
+                # Gone (stored, or its replica died) -- or read while its owner claimed or
+                # refreshed it: on a loaded machine one read in the middle made a join that
+                # asked to wait answer 202 at once.
+                missing += 1
+                if missing >= self.MISSING_READS:
+                    return
+                continue
+            missing = 0
             self._m = m
 
 
