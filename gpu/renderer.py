@@ -471,7 +471,8 @@ class Renderer:
         white.  The gain is the ratio of the mean luminance of probe frames of `diffuse` and of
         the mode seen from the light's side (at PROBE_EXPOSURE, so that saturation does not hide
         the difference), at most 1 (a mode darker than diffuse stays as dark as its shadows make
-        it); measured per state once its shadow exists and again once it has converged.  Returns (shading, ms spent measuring or None)."""
+        it); measured per state once its shadow exists and again once it has converged.
+        Returns (shading, ms spent measuring or None)."""
         if state is None or not MODES[request.mode].exposure_from_diffuse:
             return request.shading, None
         ident = (key, request.mode, request.tf.key, state.cache_keys())
@@ -480,18 +481,11 @@ class Renderer:
         measure_ms = None
         if known is None or (converged and not known[1]):
             t = time.perf_counter()
-            res = self._resident(key)
-            lum = {"diffuse": 0.0, request.mode: 0.0}
             # seen from the light's side, where the two differ: diffuse lights both sides of a surface
             az, el = request.light_azimuth, max(-60.0, min(60.0, request.light_elevation))
-            for azimuth, elevation in ((az, el), (az - 45.0, el), (az + 45.0, el)):
-                for mode in lum:
-                    probe = replace(request, mode=mode, width=AMBIENT_PROBE_SIZE, height=AMBIENT_PROBE_SIZE,
-                                    camera=Camera(azimuth=azimuth, elevation=elevation),
-                                    shading=replace(request.shading, exposure=PROBE_EXPOSURE), seed=1,
-                                    background=(0.0, 0.0, 0.0, 1.0), refine_steps=0, converge=False)
-                    target = self._cast(res, key, probe, None if mode == "diffuse" else state, "dvr", True, False)
-                    lum[mode] += float((read_rgba(target)[..., :3].astype(np.float64) @ LUMA).sum())
+            lum = self._probe_luminance(key, request, state, ("diffuse", request.mode),
+                                        ((az, el), (az - 45.0, el), (az + 45.0, el)),
+                                        replace(request.shading, exposure=PROBE_EXPOSURE))
             gain = 1.0 if lum[request.mode] <= 0.0 else min(1.0, max(lum["diffuse"] / lum[request.mode],
                                                                       1.0 / MAX_AMBIENT_GAIN))
             known = (gain, converged)
@@ -504,24 +498,30 @@ class Renderer:
 
     def _measure_ambient_scales(self, key: str, request: RenderRequest, state) -> tuple[float, float]:
         """(gain for lao_diffuse and the ambient term of global / scattering, gain for lao)."""
-        res = self._resident(key)
-        raw = replace(request.shading, lao_gain=1.0)
-        lao_state = self.illumination.state(res.gpu, request.tf, request.illumination,
+        lao_state = self.illumination.state(self._resident(key).gpu, request.tf, request.illumination,
                                             direction_from_angles(request.light_azimuth, request.light_elevation),
                                             frozenset({"lao"}))
-        lum = {"diffuse": 0.0, "lao_diffuse": 0.0, "lao": 0.0}
-        for azimuth, elevation in AMBIENT_PROBE_VIEWS:
-            for mode in lum:
-                probe = replace(request, mode=mode, width=AMBIENT_PROBE_SIZE, height=AMBIENT_PROBE_SIZE,
-                                camera=Camera(azimuth=azimuth, elevation=elevation), shading=raw, seed=1,
-                                background=(0.0, 0.0, 0.0, 1.0), refine_steps=0, converge=False)
-                target = self._cast(res, key, probe, None if mode == "diffuse" else lao_state, "dvr", True, False)
-                rgb = read_rgba(target)[..., :3].astype(np.float64)
-                lum[mode] += float((rgb @ LUMA).sum())
+        lum = self._probe_luminance(key, request, lao_state, ("diffuse", "lao_diffuse", "lao"), AMBIENT_PROBE_VIEWS,
+                                    replace(request.shading, lao_gain=1.0))
         if lum["diffuse"] <= 0.0:
             return (1.0, 1.0)  # nothing visible: nothing to match
         return tuple(float(np.clip(lum["diffuse"] / max(lum[m], 1e-9), 1.0 / MAX_AMBIENT_GAIN, MAX_AMBIENT_GAIN))
                      for m in ("lao_diffuse", "lao"))
+
+    def _probe_luminance(self, key: str, request: RenderRequest, state, modes, views, shading) -> dict[str, float]:
+        """{mode: summed luminance} of small probe frames of `request`'s volume and TF from `views`
+        ((azimuth, elevation) pairs) with `shading`, `diffuse` without illumination, the other
+        modes with `state`'s: what the LAO gain and the matched exposure compare."""
+        res = self._resident(key)
+        lum = dict.fromkeys(modes, 0.0)
+        for azimuth, elevation in views:
+            for mode in modes:
+                probe = replace(request, mode=mode, width=AMBIENT_PROBE_SIZE, height=AMBIENT_PROBE_SIZE,
+                                camera=Camera(azimuth=azimuth, elevation=elevation), shading=shading, seed=1,
+                                background=(0.0, 0.0, 0.0, 1.0), refine_steps=0, converge=False)
+                target = self._cast(res, key, probe, None if mode == "diffuse" else state, "dvr", True, False)
+                lum[mode] += float((read_rgba(target)[..., :3].astype(np.float64) @ LUMA).sum())
+        return lum
 
     def refine_idle(self, budget_ms: float) -> bool:
         """Idle work, about `budget_ms` of it: refine the most recently used illumination state;

@@ -260,8 +260,8 @@ class IlluminationCache:
         if plan.shadow is not None:
             shadow_e = self._get(plan.shadow, lambda k: self._new_shadow(k, plan), pinned)
         if plan.scatter is not None:
-            scatter_e = self._get(plan.scatter, lambda k: self._new_scatter(k, layout_e, shadow_e, params, plan, vgpu, tf),
-                                  pinned)
+            scatter_e = self._get(plan.scatter,
+                                  lambda k: self._new_scatter(k, layout_e, shadow_e, params, plan, vgpu, tf), pinned)
         # dependencies more recent than dependants
         for e in (lao_e, scatter_e, shadow_e, layout_e):
             if e is not None:
