@@ -19,15 +19,11 @@ float cumulative(float t) {
     return texture(u_cumulative, vec2(table_coord(vec2(clamp(t, 0.0, 1.0)), vec2(float(CUMULATIVE_SIZE))).x, 0.5)).r;
 }
 
-float value(ivec3 p) { return texelFetch(u_volume, clamp(p, ivec3(0), u_size - 1), 0).r; }
-
 void main() {
     ivec3 p = ivec3(gl_GlobalInvocationID);
     if (any(greaterThanEqual(p, u_size))) return;
-    float t = value(p);
-    vec3 g = vec3(value(p + ivec3(1, 0, 0)) - value(p - ivec3(1, 0, 0)),
-                  value(p + ivec3(0, 1, 0)) - value(p - ivec3(0, 1, 0)),
-                  value(p + ivec3(0, 0, 1)) - value(p - ivec3(0, 0, 1))) / (2.0 * u_spacing_mm);
+    float t = texelFetch(u_volume, p, 0).r;
+    vec3 g = voxel_gradient(p, u_size, u_spacing_mm);
     float d = 0.5 * length(g) * u_filter_mm;
     float lo = clamp(t - d, 0.0, 1.0), hi = clamp(t + d, 0.0, 1.0);
     // Below a 16th of a table entry the difference quotient loses precision: the point value.

@@ -9,7 +9,7 @@
 // neighbouring invocations in one SIMD vector, and rows keep their fetches together
 // (half the time of 4x4x4 groups).
 layout(local_size_x = LX, local_size_y = LY, local_size_z = LZ) in;
-uniform sampler3D u_volume;
+#include "volume.glsl"
 uniform ivec3 u_volume_size;
 uniform vec3 u_spacing_mm;
 uniform float u_magnitude_scale;
@@ -19,17 +19,13 @@ layout(std430, binding = 0) readonly buffer Blocks { ivec4 block_origin[]; };
 
 const int GZ = BLOCK / LZ;  // work groups along z per block
 
-float v(ivec3 p) { return texelFetch(u_volume, clamp(p, ivec3(0), u_volume_size - 1), 0).r; }
-
 void main() {
     ivec3 group = ivec3(gl_WorkGroupID);
     int block = u_first_block + group.z / GZ;
     ivec3 in_block = ivec3(LX, LY, LZ) * ivec3(group.x, group.y, group.z % GZ) + ivec3(gl_LocalInvocationID);
     ivec3 p = block_origin[block].xyz + in_block;
     if (any(greaterThanEqual(p, u_volume_size))) return;
-    vec3 g = vec3(v(p + ivec3(1, 0, 0)) - v(p - ivec3(1, 0, 0)),
-                  v(p + ivec3(0, 1, 0)) - v(p - ivec3(0, 1, 0)),
-                  v(p + ivec3(0, 0, 1)) - v(p - ivec3(0, 0, 1))) / (2.0 * u_spacing_mm);
+    vec3 g = voxel_gradient(p, u_volume_size, u_spacing_mm);
     float m = length(g);
     vec3 n = m > 1e-9 ? -g / m : vec3(0.0);
     imageStore(u_gradient, p, vec4(n * 0.5 + 0.5, clamp(m * u_magnitude_scale, 0.0, 1.0)));

@@ -5,6 +5,19 @@ uniform sampler3D u_volume;   // R16 normalised value t
 uniform sampler2D u_tf;       // (N,1) rgb + extinction sigma [1/mm]
 uniform vec3 u_extent_mm;     // physical size of the volume box
 
+// Central differences of the normalised value at voxel p, per mm (a volume of `size` voxels of
+// `spacing_mm`, clamped at its faces): the gradient texture's (gradient.comp) and the
+// pre-classification's (classify.comp).
+vec3 voxel_gradient(ivec3 p, ivec3 size, vec3 spacing_mm) {
+    ivec3 hi = size - 1;
+    return vec3(texelFetch(u_volume, clamp(p + ivec3(1, 0, 0), ivec3(0), hi), 0).r
+                    - texelFetch(u_volume, clamp(p - ivec3(1, 0, 0), ivec3(0), hi), 0).r,
+                texelFetch(u_volume, clamp(p + ivec3(0, 1, 0), ivec3(0), hi), 0).r
+                    - texelFetch(u_volume, clamp(p - ivec3(0, 1, 0), ivec3(0), hi), 0).r,
+                texelFetch(u_volume, clamp(p + ivec3(0, 0, 1), ivec3(0), hi), 0).r
+                    - texelFetch(u_volume, clamp(p - ivec3(0, 0, 1), ivec3(0), hi), 0).r) / (2.0 * spacing_mm);
+}
+
 #ifndef SLICE_FILTER
 #define SLICE_FILTER 0
 #define SLICE_AXES 0
