@@ -176,8 +176,8 @@ class BlockTable:
         empty neighbour: the rays reach them through the anatomy's outer surface), each group
         least significant (lowest peak opacity) first, and never to more than twice a
         neighbour's stride (a block next to one two levels finer drew a seam: the MR head's
-        scalp had bright streaks where level-4 blocks met level-1 ones).  Only if the budget
-        still is not met are the outer blocks and then the neighbour rule given up.
+        scalp had bright streaks where level-4 blocks met level-1 ones).  Only if the budget is
+        still not met with that rule is it given up.
         """
         occ = self.occupancy(tf, margin)
         lod = np.where(occ, 1, 0).astype(np.int32)

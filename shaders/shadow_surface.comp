@@ -1,5 +1,5 @@
 // The shadow volume as seen from just outside the surface each cell lies in: T'(x) =
-// T(surface_point(x)) (include/illum_pass.glsl), resampled once a sweep is done
+// T(surface_point(x)) (include/surface.glsl), resampled once a sweep is done
 // (gpu/illumination/passes.shadow_surface).  So a lit opaque surface does not shadow itself.
 #include "illum_pass.glsl"
 

@@ -119,7 +119,7 @@ def grid_points(dims) -> np.ndarray:
 
 
 def surface_point(field: Field, p: np.ndarray, offset_mm: float) -> np.ndarray:
-    """shaders/include/illum_pass.glsl surface_point: p moved offset_mm along the outward normal
+    """shaders/include/surface.glsl surface_point: p moved offset_mm along the outward normal
     of the extinction (central differences over +-offset_mm), weighted by |difference| / the
     largest extinction seen."""
     if offset_mm <= 0:

@@ -128,7 +128,7 @@ class IlluminationConfig:
     """The illumination is stored as seen from this far (voxels of the finest spacing) outside
     the surface a point lies in: the passes evaluate LAO and in-scattering, and the shadow
     volume is resampled, at the point moved along the outward normal of the extinction
-    (shaders/include/illum_pass.glsl surface_point), as shadow-mapping renderers bias their
+    (shaders/include/surface.glsl surface_point), as shadow-mapping renderers bias their
     lookups.  Inside an opaque surface the light falls from lit to dark within a cell; a sample
     of the ray caster there read a value that depended on how deep it landed (grain, moire rings)
     and a lit surface shadowed itself.  0: no offset."""
