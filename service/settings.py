@@ -32,6 +32,9 @@ def default_data_dir() -> Path:
     return (Path(base) if os.path.isabs(base) else Path.home() / ".local" / "share") / "voxlight"
 
 
+# The largest study the defaults take: a 512 x 512 x 2048 CT (whole-body angiography, a 0.6 mm run-off;
+# 1 GiB of int16 voxels).  The upload, body and zip limits follow from it.
+MAX_VOXELS_DEFAULT = 512 * 512 * 2048
 MULTIPART_FRAMING_BYTES = 65536
 UPLOAD_PATH = "/volumes"  # the one route that takes an upload's body
 
@@ -64,14 +67,18 @@ class Settings(BaseSettings):
     log_level: str = Field("info", pattern=r"^(?i:critical|error|warning|info|debug|trace)$",
                            description="log level of the service and uvicorn")
     # --- uploads
-    max_upload_bytes: int = Field(1 << 30, gt=0, description="largest upload accepted (413 beyond)")
+    max_upload_bytes: int = Field(MAX_VOXELS_DEFAULT * 4, gt=0,
+                                  description="largest upload accepted (413 beyond); the default takes a "
+                                              "float32 file at the voxel limit, or its DICOM series")
     max_body_bytes: int = Field(1 << 20, gt=0, description="largest request body other than an upload (a POST "
                                                           "render's JSON, inline TF included): 413 beyond, before "
                                                           "reading past it")
     ingest_timeout_s: float = Field(300.0, gt=0, description="an upload that takes longer than this to unpack and "
                                                              "read is refused (413)")
     max_extracted_bytes: int = Field(4 << 30, gt=0, description="limit on the uncompressed size of an uploaded zip")
-    max_voxels: int = Field(512 * 512 * 1024, gt=0, description="largest volume accepted, in voxels")
+    max_voxels: int = Field(MAX_VOXELS_DEFAULT, gt=0,
+                            description="largest volume accepted, in voxels (the default: a 512 x 512 x 2048 "
+                                        "study; see Memory below for what a volume costs)")
     # --- frames and the render thread
     queue_size: int = Field(8, ge=1, description="render jobs waiting for the render thread; beyond that: "
                                                  "503 + Retry-After")
@@ -263,7 +270,35 @@ def reference() -> str:
         shown = (f.json_schema_extra or {}).get("shown") or ("unset" if default is None else ", ".join(
             default) or "empty" if isinstance(default, list) else str(default))
         lines.append(f"| `VOXLIGHT_{name.upper()}` | `{shown}` | {f.description} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + [""] + memory_note()) + "\n"
+
+
+def memory_note() -> list[str]:
+    """The "Memory" section of docs/settings.md: what the limits cost, from the defaults."""
+    gib = 1 << 30
+    voxels, budget, upload = (Settings.model_fields[name].default
+                              for name in ("max_voxels", "gpu_memory_budget", "max_upload_bytes"))
+    return [
+        "## Memory",
+        "",
+        "What a volume costs follows from `VOXLIGHT_MAX_VOXELS` (N voxels) and `VOXLIGHT_GPU_MEMORY_BUDGET`:",
+        "",
+        "- **upload**: the file in the data directory's work space (at most `VOXLIGHT_MAX_UPLOAD_BYTES`,",
+        "  a zip's members at most `VOXLIGHT_MAX_EXTRACTED_BYTES` more), then `volume.npy`: 2 bytes a voxel",
+        "  (int16; 4 for float data);",
+        "- **service process**: the voxels of every volume in use, 2 bytes a voxel (4 for float), about",
+        "  twice that while a file is read and converted;",
+        "- **render process**: its own copy of the voxels of the volumes it renders (2 or 4 bytes a voxel)",
+        "  and, on a software rasteriser (Mesa llvmpipe), every GPU texture in its own memory: at most",
+        "  about `VOXLIGHT_GPU_MEMORY_BUDGET` (a large volume's textures are stored at the coarser levels",
+        "  that fit it, BENCHMARKS.md \"Large volumes\"), more only while one frame alone needs more.",
+        "",
+        f"At the defaults (N = {voxels} = 512 x 512 x 2048, a {budget / gib:g} GiB budget) the largest int16 "
+        f"study is {2 * voxels / gib:g} GiB in the service and {2 * voxels / gib:g} GiB in the render process "
+        f"plus its {budget / gib:g} GiB of textures: about {(4 * voxels + budget) / gib:g} GiB besides the "
+        f"processes' own (about 0.3 GiB each). On a smaller machine lower `VOXLIGHT_MAX_VOXELS` and "
+        f"`VOXLIGHT_GPU_MEMORY_BUDGET`; the upload limit ({upload} bytes) is 4 bytes a voxel of the default N.",
+    ]
 
 
 if __name__ == "__main__":  # python -m voxlight.service.settings > docs/settings.md

@@ -77,7 +77,7 @@ spec:
             - name: VOXLIGHT_QUEUE_SIZE
               value: "16"
             - name: VOXLIGHT_MAX_UPLOAD_BYTES     # the router refuses larger uploads (python deploy/router.py k8s)
-              value: "1073741824"
+              value: "2147483648"
             - name: VOXLIGHT_TRUSTED_PROXIES      # the router pods' network: narrow it to your pod CIDR
               value: "10.0.0.0/8"                 # (X-Forwarded-For is believed from these addresses only)
             - name: VOXLIGHT_CORS_ORIGINS
