@@ -66,19 +66,6 @@ def _group_reduce(table: np.ndarray, k: int, pair) -> np.ndarray:
 MAX_EMPTY_RADIUS = 255  # stored as R8UI
 
 
-def _face_neighbours(shape) -> np.ndarray:
-    """(n, 6) flat indices of each block's face neighbours in a grid of `shape` (z, y, x),
-    clamped at the grid's faces (a block is then its own neighbour)."""
-    z, y, x = np.meshgrid(*[np.arange(n) for n in shape], indexing="ij")
-    out = []
-    for axis, coord in enumerate((z, y, x)):
-        for d in (-1, 1):
-            moved = [z, y, x]
-            moved[axis] = np.clip(coord + d, 0, shape[axis] - 1)
-            out.append(np.ravel_multi_index(tuple(moved), shape).ravel())
-    return np.stack(out, axis=1)
-
-
 def dilated(mask: np.ndarray) -> np.ndarray:
     """A boolean block grid grown by one block in every direction (the 3^3 neighbourhood,
     separable: one axis at a time)."""
@@ -176,8 +163,11 @@ class BlockTable:
         empty neighbour: the rays reach them through the anatomy's outer surface), each group
         least significant (lowest peak opacity) first, and never to more than twice a
         neighbour's stride (a block next to one two levels finer drew a seam: the MR head's
-        scalp had bright streaks where level-4 blocks met level-1 ones).  Only if the budget is
-        still not met with that rule is it given up.
+        scalp had bright streaks where level-4 blocks met level-1 ones).  The coarsening sweeps the
+        order once a level, so while it coarsens to level L every other non-empty block is at L or
+        L / 2: the neighbour rule holds by construction.  Vectorised (a Python loop over the blocks
+        took ~1 s per TF for 128k blocks): a sweep stops at the first block before which the total
+        is within the budget, found on the running sum of the cells each block gives up.
         """
         occ = self.occupancy(tf, margin)
         lod = np.where(occ, 1, 0).astype(np.int32)
@@ -192,18 +182,15 @@ class BlockTable:
         idx = np.flatnonzero(occ.ravel())[order]
         flat = lod.ravel()
         total = len(idx) * cells[1]
-        neighbours = _face_neighbours(occ.shape)
-        for balanced in (True, False):
-            for level in LODS[1:]:
-                for i in idx:
-                    if total <= budget_voxels:
-                        return flat.reshape(lod.shape)
-                    if flat[i] >= level:
-                        continue
-                    if balanced:
-                        near = flat[neighbours[i]]
-                        if np.any((near > 0) & (near * 2 < level)):
-                            continue
-                    total += cells[level] - cells[int(flat[i])]
-                    flat[i] = level
+        cost = np.array([cells.get(lv, 0) for lv in range(max(LODS) + 1)], np.int64)  # cells of a level
+        for level in LODS[1:]:
+            if total <= budget_voxels or len(idx) == 0:
+                break
+            current = flat[idx]
+            saved = np.where(current < level, cost[current] - cells[level], 0)  # >= 0: coarser is smaller
+            before = total - np.concatenate([[0], np.cumsum(saved)[:-1]])  # the total before each block
+            within = np.flatnonzero(before <= budget_voxels)
+            n = within[0] if len(within) else len(idx)  # blocks coarsened in this sweep
+            flat[idx[:n]] = np.maximum(current[:n], level)
+            total -= int(saved[:n].sum())
         return flat.reshape(lod.shape)
