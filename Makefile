@@ -9,7 +9,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 CLUSTER_LISTEN   ?= 127.0.0.1:8080
 CLUSTER_REPLICAS ?= 3
-CLUSTER_DATA     ?= cluster-data
+CLUSTER_DATA     ?=
 # Container images (deploy/README.md, "Container images"): the engine with its
 # global options, options for both its build and run, a CA bundle for PyPI.
 CONTAINER_ENGINE ?= podman
@@ -43,7 +43,8 @@ test: setup test-deps
 
 cluster: setup
 	@deploy/install-system-deps.sh --cluster
-	$(PY) deploy/cluster.py --listen $(CLUSTER_LISTEN) --replicas $(CLUSTER_REPLICAS) --data-dir $(CLUSTER_DATA)
+	$(PY) deploy/cluster.py --listen $(CLUSTER_LISTEN) --replicas $(CLUSTER_REPLICAS) \
+	  $(if $(CLUSTER_DATA),--data-dir $(CLUSTER_DATA))
 
 image:
 	@deploy/install-system-deps.sh --containers

@@ -6,12 +6,16 @@ It runs in the foreground and prints every process's output with its name;
 Ctrl-C or SIGTERM stops everything.  A replica that exits is started again, as
 Kubernetes would restart its pod, so failover and the return of a replica can
 be watched.  Replica settings come from VOXLIGHT_* in the environment
-(`VOXLIGHT_API_KEY=... make cluster`).  Once every replica is ready,
-<state-dir>/cluster.json names the router's URL and each replica's address and
-PID (the cluster test reads it).
+(`VOXLIGHT_API_KEY=... make cluster`).  nginx starts only once every replica
+answers /readyz, so the router never answers 502 for a cluster that is still
+starting; then <state-dir>/cluster.json names the router's URL and each
+replica's address and PID (the cluster test reads it).  The data directory is
+the service's own (`$XDG_DATA_HOME/voxlight`, else ~/.local/share/voxlight:
+outside the checkout, like every way of starting the service) unless
+--data-dir names another.
 
     python deploy/cluster.py [--replicas 3] [--listen 127.0.0.1:8080] [--replica-ports 8001]
-                             [--data-dir cluster-data] [--state-dir DIR]
+                             [--data-dir DIR] [--state-dir DIR]
                              [--image voxlight:cpu [--engine podman] [--run-arg=...]]
 
 --replica-ports P: replica i listens on P+i (0: free ports).  --listen HOST:0
@@ -41,6 +45,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import router  # noqa: E402  (deploy/router.py, beside this file)
+from voxlight.service.settings import default_data_dir  # noqa: E402  (the one rule for where data lives)
 
 READY_TIMEOUT_S = 180.0
 STOP_TIMEOUT_S = 20.0
@@ -183,13 +188,9 @@ class Cluster:
         test = subprocess.run([*base_argv, "-t", "-q"], capture_output=True, text=True)
         if test.returncode != 0:
             raise ClusterError(f"nginx refuses the router configuration:\n{test.stderr}")
-        self.router = Child("router", [*base_argv, "-g", "daemon off;"], dict(os.environ))
-        self.spawn(self.router)
-
         deadline = time.monotonic() + READY_TIMEOUT_S
         pending = list(self.replicas)
-        while pending:
-            self._check_router()
+        while pending:  # before the router listens: a client then meets a refused connection, not a 502
             for r in list(pending):
                 if r.proc.poll() is not None:
                     raise ClusterError(f"replica {r.name} ({r.addr}) exited with {r.proc.returncode} "
@@ -199,6 +200,8 @@ class Cluster:
             if time.monotonic() > deadline:
                 raise ClusterError(f"replicas {[r.name for r in pending]} not ready in {READY_TIMEOUT_S:.0f} s")
             time.sleep(0.25)
+        self.router = Child("router", [*base_argv, "-g", "daemon off;"], dict(os.environ))
+        self.spawn(self.router)
         while http_status(f"http://{self.listen}/healthz") != 200:
             self._check_router()
             if time.monotonic() > deadline:
@@ -210,7 +213,7 @@ class Cluster:
                  + f" (data {self.data_dir}); Ctrl-C stops")
 
     def _check_router(self) -> None:
-        if self.router.proc.poll() is not None:
+        if self.router is not None and self.router.proc.poll() is not None:
             raise ClusterError(f"nginx exited with {self.router.proc.returncode}:\n{''.join(self.router.output)}")
 
     def write_state(self) -> None:
@@ -276,7 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", default="127.0.0.1:8080", help="the router's address (port 0: a free one)")
     p.add_argument("--replica-ports", type=int, default=8001,
                    help="replica i listens on this port + i (0: free ports)")
-    p.add_argument("--data-dir", default="cluster-data", help="the volume store all replicas share")
+    p.add_argument("--data-dir", type=Path, default=default_data_dir(),
+                   help="the volume store all replicas share (default: the service's own, outside the checkout)")
     p.add_argument("--state-dir", help="nginx's files and cluster.json (default: a temporary folder)")
     p.add_argument("--image", help="run the replicas as containers of this image")
     p.add_argument("--engine", default="podman", help="container engine command (with --image)")

@@ -49,6 +49,14 @@ SLOW_FRAME = {"mode": "lao", "converge": True, "lao_directions": 256, "width": 1
 HEADER = "x-voxlight-replica"
 
 
+def router_free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def nginx_chash(key: str, servers: list[str], dead: set[str] = frozenset()) -> str:
     """Which server nginx's `hash $key consistent` picks (ngx_http_upstream_hash_module.c):
     160 points per server at crc32(host \\0 port prev_hash), the first point >= crc32(key),
@@ -78,12 +86,14 @@ class Cluster:
         self.log_path = tmp / "cluster.log"
         self.proc: subprocess.Popen | None = None
         self.info: dict = {}
+        self.listen = f"127.0.0.1:{router_free_port()}"
+        self.startup_statuses: list[int | None] = []  # /healthz through the router while it started
 
     def start(self, timeout: float = 240.0) -> "Cluster":
         env = {k: v for k, v in os.environ.items() if not k.startswith("VOXLIGHT_")}
         env.update(VOXLIGHT_IDLE_REFINE="false", VOXLIGHT_MAX_UPLOAD_BYTES=str(8 << 20), **self.env)
         cmd = [sys.executable, str(ROOT / "deploy" / "cluster.py"), "--replicas", str(self.replicas),
-               "--listen", "127.0.0.1:0", "--replica-ports", "0",
+               "--listen", self.listen, "--replica-ports", "0",
                "--data-dir", str(self.tmp / "data"), "--state-dir", str(self.tmp / "state"),
                *shlex.split(os.environ.get("CLUSTER_TEST_ARGS", ""))]  # make test-containers: --image ...
         log = open(self.log_path, "wb")
@@ -97,7 +107,11 @@ class Cluster:
             if time.monotonic() > deadline:
                 self.stop()
                 raise RuntimeError(f"cluster not ready in {timeout:.0f} s:\n{self.log_tail()}")
-            time.sleep(0.25)
+            try:
+                self.startup_statuses.append(httpx.get(f"http://{self.listen}/healthz", timeout=1).status_code)
+            except httpx.TransportError:
+                self.startup_statuses.append(None)  # nobody listens yet
+            time.sleep(0.1)
         self.info = json.loads(state.read_text())
         return self
 
@@ -271,6 +285,24 @@ def test_volume_affinity_failover_and_return(cluster, tmp_path):
             time.sleep(0.2)
         assert c.get(f"/volumes/{a}/render", params=FRAME).status_code == 404
         assert render(c, b).status_code == 200
+
+
+def test_the_router_accepts_traffic_only_once_every_replica_is_ready(cluster):
+    """nginx starts after every replica answers /readyz: while the cluster starts, a client finds
+    nobody listening (it used to get the router's 502 for the seconds the replicas took)."""
+    seen = cluster.startup_statuses
+    assert seen and set(seen) <= {None, 200}, sorted(set(seen), key=str)
+
+
+def test_make_cluster_keeps_its_data_outside_the_checkout(monkeypatch, tmp_path):
+    import cluster as cluster_script  # deploy/cluster.py
+
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg"))
+    assert cluster_script.build_parser().parse_args([]).data_dir == tmp_path / "xdg" / "voxlight"
+    monkeypatch.delenv("XDG_DATA_HOME")
+    default = cluster_script.build_parser().parse_args([]).data_dir
+    assert default == Path.home() / ".local" / "share" / "voxlight" and ROOT not in default.parents
+    assert "$(if $(CLUSTER_DATA),--data-dir $(CLUSTER_DATA))" in (ROOT / "Makefile").read_text()  # only when given
 
 
 def test_router_errors_are_json(cluster):
