@@ -24,7 +24,9 @@ Per mode:
   TF lookup instead of the pre-integration table, and a transparent transfer function (ray
   set-up and the image store only: the fixed cost per ray);
 * cost per sample: (ray caster time - the fixed per-ray cost) / samples fetched, against
-  bench/sampling_rate.py's bare trilinear rate of the same context and volume;
+  bench/sampling_rate.py's bare trilinear rate of the same context and volume (R16, 64x1x1)
+  and as a multiple of the best bare fetch of its ceiling table (every texture format and
+  work-group shape, `format_rates`): how close a frame is to the limit of the context;
 * the share of the occupied skip blocks' volume that blocks of half and a quarter the edge
   would find empty (numpy): the most finer empty-space skipping could leave out.
 
@@ -50,7 +52,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import ct_head, emit, machine  # noqa: E402
-from sampling_rate import sampling_rate  # noqa: E402
+from sampling_rate import format_rates, sampling_rate  # noqa: E402
 
 from voxlight.camera import Camera  # noqa: E402
 from voxlight.gpu import shaderlib  # noqa: E402
@@ -209,7 +211,9 @@ def paired(a: dict, b: dict) -> float:
 
 
 def counted_frame(inst: Instrumented, key, req) -> dict:
-    """The debug variant's counters for one frame; its picture must be the production one's."""
+    """The debug variant's counters for one frame; its picture must be the production one's.
+    Both are drag frames (one pass each: a still view already averaged would cast nothing)."""
+    req = dataclasses.replace(req, interactive=True)
     production = inst.r.render(key, req).rgba
     inst.counting = True
     try:
@@ -223,7 +227,7 @@ def counted_frame(inst: Instrumented, key, req) -> dict:
     return out
 
 
-def frame_costs(inst: Instrumented, key, tf, size, repeat, bare_ns) -> dict:
+def frame_costs(inst: Instrumented, key, tf, size, repeat, bare_ns, best_ns) -> dict:
     """Every mode's production and no-skipping frames, an `emission` frame of the same TF and a
     transparent-TF frame, interleaved; then the counters and the derived costs per mode."""
     series = {"emission_same_tf": lambda i: request(tf, "emission", size, i),
@@ -257,6 +261,7 @@ def frame_costs(inst: Instrumented, key, tf, size, repeat, bare_ns) -> dict:
                 "skipping_speedup": round(paired(timed[f"{mode}_no_skipping"], prod), 2),
                 "ns_per_sample_fetched": round(per_sample_ns, 2),
                 "ns_per_sample_over_bare_trilinear": round(per_sample_ns / bare_ns, 2),
+                "ns_per_sample_over_best_bare_fetch": round(per_sample_ns / best_ns, 2),
                 "ns_per_lane_slot": round(per_lane_slot_ns, 2),
                 "ns_per_lane_slot_over_bare_trilinear": round(per_lane_slot_ns / bare_ns, 2),
             }}
@@ -322,6 +327,8 @@ def main(argv=None):
     vgpu = renderer.gpu("head")
     bare = sampling_rate(renderer.ctx, renderer.programs, vgpu)
     bare_ns = 1e9 / bare["trilinear_samples_per_s"]
+    ceiling = format_rates(renderer.ctx, renderer.programs, vgpu)
+    best_ns = 1e9 / ceiling["best"]["samples_per_s"]
     t = time.perf_counter()
     for mode in MODES:
         renderer.render("head", dataclasses.replace(request(tf, mode, 64), converge=True))
@@ -329,9 +336,10 @@ def main(argv=None):
     result = {"benchmark": "frame_cost", "machine": machine(renderer.ctx), "image": f"{size}x{size}",
               "volume": "CT head 256x256x113, CT-Bone", "illumination_voxels": renderer.illumination_voxels,
               "bare_trilinear_samples_per_s": round(bare["trilinear_samples_per_s"]),
-              "bare_ns_per_sample": round(bare_ns, 3), "illumination_converge_s": round(converge_s, 1),
+              "bare_ns_per_sample": round(bare_ns, 3), "ceiling": ceiling, "best_bare_ns_per_sample": round(best_ns, 3),
+              "illumination_converge_s": round(converge_s, 1),
               }
-    result["modes"] = frame_costs(inst, "head", tf, size, repeat, bare_ns)
+    result["modes"] = frame_costs(inst, "head", tf, size, repeat, bare_ns, best_ns)
     result["finer_occupancy"] = finer_occupancy(volume, tf, int(vgpu.skip_blocks.block))
     for mode in MODES:
         print(mode, result["modes"][mode]["production"]["raycast_ms"], result["modes"][mode]["derived"],
