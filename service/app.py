@@ -27,7 +27,7 @@ from .frames import DEGRADED_HEADER, StreamSlots
 from .dicomweb import PACS_AUTH_HEADER, Dicomweb, SourceConfigError
 from .metrics import Metrics
 from .middleware import REPLICA_HEADER, BodyLimit, ReplicaHeader
-from .routes import dicomweb, meta, render, viewer, volumes
+from .routes import dicomweb, meta, render, slices, viewer, volumes
 from .settings import Settings, get_settings, renderer_config
 from .store import VolumeStore
 from .frames import DEGRADED_HEADER
@@ -163,7 +163,8 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
                            allow_headers=["Authorization", "Content-Type", PACS_AUTH_HEADER, "Idempotency-Key"],
                            expose_headers=["X-Refinement-Step", "X-Refinement-Total", "X-Refinement-Averaged",
                                            "X-Refinement-Averaged-Total", "X-Converged",
-                                           "Server-Timing", "Retry-After", DEGRADED_HEADER, REPLICA_HEADER])
+                                           "Server-Timing", "Retry-After", DEGRADED_HEADER, REPLICA_HEADER,
+                                           slices.SLICE_HEADER])
     app.add_middleware(BodyLimit, limit_for=settings.body_limit)
     if settings.replica_header:
         app.add_middleware(ReplicaHeader, replica=settings.replica_name)
@@ -174,6 +175,7 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     app.include_router(meta.docs_router, dependencies=auth)
     app.include_router(volumes.router, dependencies=auth)
     app.include_router(render.router, dependencies=auth)  # the WebSocket checks key_ok itself
+    app.include_router(slices.router, dependencies=auth)
     app.include_router(dicomweb.router, dependencies=auth)
 
     # the 500 answer is made outside the middleware stack, so it carries the replica header itself
