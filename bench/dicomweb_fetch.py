@@ -102,7 +102,7 @@ def client_comparison(orthanc_dw: str, s: dict, sops: list[str], parallel: int) 
     import pydicom
     from dicomweb_client.api import DICOMwebClient
 
-    from voxlight.service.dicomweb import single_part
+    from voxlight.service.dicomweb.client import single_part
 
     dw = DICOMwebClient(orthanc_dw)
     dw.set_http_retry_params(retry=False)

@@ -229,16 +229,16 @@ async def find_volume(conn: HTTPConnection, state: AppState, volume_id: str):
     credentials its PACS accepts for that series (DicomwebError 401/403).
     """
     rec = await anyio.to_thread.run_sync(state.store.lookup, volume_id)
-    job = state.dicomweb.job(volume_id) if rec is None else None
+    job = state.dicomweb.fetches.job(volume_id) if rec is None else None
     if job is not None and job.state == "ready":  # finished since the lookup: the store has it now
         rec, job = await anyio.to_thread.run_sync(state.store.lookup, volume_id), None
     cred = caller_credential(conn, state.settings.api_key)
     if rec is not None:
-        if state.dicomweb.restricted(rec.meta):
-            await state.dicomweb.check_volume_access(conn, rec.meta, cred)  # async: no thread held
+        if state.dicomweb.access.restricted(rec.meta):
+            await state.dicomweb.access.check_volume(conn, rec.meta, cred)  # async: no thread held
         return rec
     if job is not None:
-        await state.dicomweb.check_access(conn, job.source, job.study, job.series, cred)
+        await state.dicomweb.access.check(conn, job.source, job.study, job.series, cred)
     return job
 
 

@@ -595,7 +595,7 @@ def test_no_patient_data_in_logs_metrics_or_errors(client, server, series):
 
 # --------------------------------------------------------------------------- units
 def test_source_configuration_is_checked(monkeypatch, tmp_path):
-    from voxlight.service.dicomweb import SourceConfigError, load_sources, volume_id
+    from voxlight.service.dicomweb.sources import SourceConfigError, load_sources, volume_id
 
     monkeypatch.setenv("VOXTEST_TOKEN", "t0k")
     srcs = load_sources(json.dumps({"a": {"url": "http://h:1/dw/", "auth": "bearer", "token_env": "VOXTEST_TOKEN"},
@@ -619,7 +619,8 @@ def test_source_configuration_is_checked(monkeypatch, tmp_path):
 
 
 def test_multipart_framing():
-    from voxlight.service.dicomweb import DicomwebError, single_part
+    from voxlight.service.dicomweb import DicomwebError
+    from voxlight.service.dicomweb.client import single_part
 
     ct = 'multipart/related; type="application/dicom"; boundary=XyZ'
     body = b"--XyZ\r\nContent-Type: application/dicom\r\n\r\nDICMDATA\r\n--XyZ--\r\n"

@@ -101,7 +101,7 @@ async def series(source: SourceName, study: Uid, state: StateDep, request: Reque
 def _state(state, vid: str) -> str | None:
     if state.store.get(vid) is not None:
         return "ready"
-    job = state.dicomweb.job(vid)
+    job = state.dicomweb.fetches.job(vid)
     return job.state if job is not None else None
 
 
@@ -124,8 +124,8 @@ async def open_series(source: SourceName, study: Uid, series: Uid, state: StateD
     dw = state.dicomweb
     src = dw.source(source)
     cred = _credential(request, state)
-    await dw.check_access(request, src, study, series, cred)
-    record, job, created = await anyio.to_thread.run_sync(dw.open, src, study, series, cred)
+    await dw.access.check(request, src, study, series, cred)
+    record, job, created = await anyio.to_thread.run_sync(dw.fetches.open, src, study, series, cred)
     if job is not None:  # ours, joined, or run by another replica sharing the data directory
         await job.wait(state.settings.dicomweb_open_wait_s if wait is None else wait)
         record = await anyio.to_thread.run_sync(state.store.lookup, job.id)

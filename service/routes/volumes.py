@@ -43,7 +43,7 @@ _UPLOAD_DOC = {
 @router.get("", summary="List volumes (not those of passthrough DICOMweb sources: GET each by id)")
 async def list_volumes(state: StateDep) -> list[dict]:
     await anyio.to_thread.run_sync(state.store.refresh)
-    return [r.describe() for r in state.store.list() if not state.dicomweb.restricted(r.meta)]
+    return [r.describe() for r in state.store.list() if not state.dicomweb.access.restricted(r.meta)]
 
 
 @router.get("/{volume_id}", summary="Describe a volume (the `voxlight info` fields and its `state`)",
