@@ -67,6 +67,23 @@ PROBE_EXPOSURE = 0.5  # its probes at half the light: a saturated lit face would
 LUMA = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709
 
 
+def gain_probes(term: str) -> tuple[str, ...]:
+    """The modes whose probe frames measure a term's gain (Renderer._term_gains): every mode that
+    uses the term, or the mode its `gain_probe` names.  A probe is cast with a state of the term
+    alone, so a mode that also needs other illumination terms must name a probe mode."""
+    probes = []
+    for m in MODES.values():
+        if term not in m.terms:
+            continue
+        probe = MODES[m.gain_probe or m.name]
+        if probe.illumination != {term}:
+            raise ValueError(f"mode {m.name}: its {term} gain is measured on {probe.name}, which needs "
+                             f"{sorted(probe.illumination)}; give it a gain_probe that needs only {term}")
+        if probe.name not in probes:
+            probes.append(probe.name)
+    return tuple(probes)
+
+
 def default_illumination_voxels(ctx: moderngl.Context) -> int:
     renderer = (ctx.info.get("GL_RENDERER") or "").lower()
     software = any(name in renderer for name in ("llvmpipe", "softpipe", "swrast", "lavapipe"))
@@ -432,37 +449,43 @@ class Renderer:
 
     # --- exposure of the ambient (LAO) light ------------------------------
     def _normalised_shading(self, key: str, request: RenderRequest, state) -> tuple[Shading, float | None]:
-        """The request's shading with the LAO gain (_lao_shading) and the exposure matched to
-        diffuse's (_matched_exposure); returns (shading, ms spent measuring or None)."""
-        shading, lao_ms = self._lao_shading(key, request, state)
+        """The request's shading with its terms' gains (_term_gains: the LAO gain) and the exposure
+        matched to diffuse's (_matched_exposure); returns (shading, ms spent measuring or None)."""
+        shading, lao_ms = self._term_gains(key, request, state)
         if shading is not request.shading:
             request = replace(request, shading=shading)
         shading, exposure_ms = self._matched_exposure(key, request, state)
         spent = [ms for ms in (lao_ms, exposure_ms) if ms is not None]
         return shading, (sum(spent) if spent else None)
 
-    def _lao_shading(self, key: str, request: RenderRequest, state) -> tuple[Shading, float | None]:
-        """The request's shading with the LAO gain that keeps the picture as bright as `diffuse`.
+    def _term_gains(self, key: str, request: RenderRequest, state) -> tuple[Shading, float | None]:
+        """The request's shading with the gain of each of its state's terms that has one (a
+        `gain_field`: the LAO's `lao_gain`), which keeps the picture as bright as `diffuse`.
 
         LAO is ambient light attenuated by the material around a point: in semi-transparent
         tissue (an MR head's skin, soft tissue in CT) every point the ray sees is occluded in
         most directions, so LAO times the diffuse light is much darker than the diffuse picture
         (MR head: about half), however well a flat surface would be lit.  The gain is measured
         per LAO state, as the ratio of the mean luminance of small probe frames of `diffuse`
-        and of the mode with the raw LAO (AMBIENT_PROBE_VIEWS around the volume), so the depth
-        cues stay and the overall brightness is the diffuse picture's; Shading.lao_gain
-        multiplies it.  Before the LAO has a first direction the gain is 1; it is measured again
-        once the LAO has converged.  Returns (shading, ms spent measuring or None)."""
-        if state is None or not state.has_lao or not state.lao_started:
-            return request.shading, None
-        measure_ms = None
-        if state.ambient_scales is None or (state.lao_converged and not state.ambient_scales_converged):
-            # from the first directions, then again from the converged LAO
-            t = time.perf_counter()
-            state.ambient_scales = self._measure_ambient_scales(key, request, state)
-            measure_ms = (time.perf_counter() - t) * 1e3
-        scale = state.ambient_scales[1 if request.mode == "lao" else 0]
-        return replace(request.shading, lao_gain=request.shading.lao_gain * scale), measure_ms
+        and of the mode with the raw LAO (AMBIENT_PROBE_VIEWS around the volume; the mode's
+        `gain_probe` where it names another: gain_probes()), so the depth cues stay and the
+        overall brightness is the diffuse picture's; Shading.lao_gain multiplies it.  Before the
+        LAO has a first direction the gain is 1; it is measured again once the LAO has
+        converged.  Returns (shading, ms spent measuring or None)."""
+        shading, measure_ms = request.shading, None
+        if state is None:
+            return shading, None
+        for term in state.terms():
+            if term.gain_field is None or not term.started:
+                continue
+            if term.gains is None or (term.converged and not term.gains_converged):
+                # from the first directions, then again from the converged term
+                t = time.perf_counter()
+                term.set_gains(self._measure_gains(key, request, term))
+                measure_ms = (measure_ms or 0.0) + (time.perf_counter() - t) * 1e3
+            gain = term.gains[MODES[request.mode].gain_probe or request.mode]
+            shading = replace(shading, **{term.gain_field: getattr(shading, term.gain_field) * gain})
+        return shading, measure_ms
 
     def _matched_exposure(self, key: str, request: RenderRequest, state) -> tuple[Shading, float | None]:
         """The request's shading (LAO gain applied) with its exposure matched to `diffuse` for a
@@ -496,17 +519,19 @@ class Renderer:
             measure_ms = (time.perf_counter() - t) * 1e3
         return replace(request.shading, exposure=request.shading.exposure * known[0]), measure_ms
 
-    def _measure_ambient_scales(self, key: str, request: RenderRequest, state) -> tuple[float, float]:
-        """(gain for lao_diffuse and the ambient term of global / scattering, gain for lao)."""
-        lao_state = self.illumination.state(self._resident(key).gpu, request.tf, request.illumination,
-                                            direction_from_angles(request.light_azimuth, request.light_elevation),
-                                            frozenset({"lao"}))
-        lum = self._probe_luminance(key, request, lao_state, ("diffuse", "lao_diffuse", "lao"), AMBIENT_PROBE_VIEWS,
-                                    replace(request.shading, lao_gain=1.0))
+    def _measure_gains(self, key: str, request: RenderRequest, term) -> dict[str, float]:
+        """{probe mode: gain} of a term with a gain (_term_gains), for every mode gain_probes() lists,
+        from probes of a state of the term alone with the gain at 1."""
+        probes = gain_probes(term.name)
+        own = self.illumination.state(self._resident(key).gpu, request.tf, request.illumination,
+                                      direction_from_angles(request.light_azimuth, request.light_elevation),
+                                      frozenset({term.name}))
+        lum = self._probe_luminance(key, request, own, ("diffuse", *probes), AMBIENT_PROBE_VIEWS,
+                                    replace(request.shading, **{term.gain_field: 1.0}))
         if lum["diffuse"] <= 0.0:
-            return (1.0, 1.0)  # nothing visible: nothing to match
-        return tuple(float(np.clip(lum["diffuse"] / max(lum[m], 1e-9), 1.0 / MAX_AMBIENT_GAIN, MAX_AMBIENT_GAIN))
-                     for m in ("lao_diffuse", "lao"))
+            return dict.fromkeys(probes, 1.0)  # nothing visible: nothing to match
+        return {m: float(np.clip(lum["diffuse"] / max(lum[m], 1e-9), 1.0 / MAX_AMBIENT_GAIN, MAX_AMBIENT_GAIN))
+                for m in probes}
 
     def _probe_luminance(self, key: str, request: RenderRequest, state, modes, views, shading) -> dict[str, float]:
         """{mode: summed luminance} of small probe frames of `request`'s volume and TF from `views`

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
-from typing import Hashable
+from typing import Callable, Hashable
 
 import numpy as np
 
@@ -180,17 +180,83 @@ def default_segment_mm(extent_mm, step_mm: float) -> float:
     return max(step_mm, math.sqrt(diag * step_mm))
 
 
-ILLUMINATION_PARTS = frozenset({"lao", "shadow", "scatter"})
+@dataclass(frozen=True)
+class PlanValues:
+    """What a state's keys are made from: the request's illumination parameters, the renderer's
+    settings, the volume's geometry and the (unrounded) values derived from them once."""
+
+    volume_key: Hashable
+    tf: str
+    volume: object  # its geometry: `shape`, `spacing`, `extent_mm`
+    params: object  # the request's IlluminationParams
+    config: IlluminationConfig
+    step_mm: float
+    radius_mm: float
+    offset_mm: float
+    segment_mm: float
+    light: np.ndarray  # unit vector towards the light
+    surface_offset_mm: float
+    classify_filter_mm: float
+
+
+@dataclass(frozen=True)
+class PartPlan:
+    """How one part of an illumination state is keyed: `key(values, keys)` makes its key from the
+    state's values and the keys of the parts it `uses` (planned with it whenever it is)."""
+
+    name: str
+    uses: tuple[str, ...]
+    key: Callable[[PlanValues, dict], CacheKey]
+    term: bool = True
+    """An illumination term a mode can name (voxlight/modes.py); the layout is not one."""
+
+
+def _layout_key(v: PlanValues, keys) -> LayoutKey:
+    return LayoutKey(v.volume_key, v.tf, v.config.lod_budget_voxels)
+
+
+def _lao_key(v: PlanValues, keys) -> LAOKey:
+    p, c = v.params, v.config
+    emission = bool(p.emission)
+    return LAOKey(v.volume_key, v.tf, int(p.lao_directions), v.radius_mm, emission,
+                  float(p.emission_strength) if emission else 0.0, c.lao_contribution,
+                  float(c.emission_threshold) if emission else 0.0, v.step_mm, v.offset_mm, v.surface_offset_mm,
+                  v.classify_filter_mm)
+
+
+def _shadow_key(v: PlanValues, keys) -> ShadowKey:
+    dims = capped_shadow_dims(v.volume.shape, v.volume.extent_mm, v.params.shadow_size, v.config.shadow_max_cells)
+    return ShadowKey(v.volume_key, v.tf, dims, v.config.shadow_method, v.segment_mm, tuple(float(c) for c in v.light),
+                     v.step_mm, v.surface_offset_mm, v.classify_filter_mm)
+
+
+def _scatter_key(v: PlanValues, keys) -> ScatterKey:
+    p = v.params
+    return ScatterKey(v.volume_key, v.tf, int(p.scatter_directions), float(p.anisotropy), v.radius_mm, v.step_mm,
+                      keys["shadow"], v.surface_offset_mm)
+
+
+PART_PLANS: dict[str, PartPlan] = {p.name: p for p in (
+    PartPlan("layout", (), _layout_key, term=False),
+    PartPlan("lao", ("layout",), _lao_key),
+    PartPlan("shadow", (), _shadow_key),
+    PartPlan("scatter", ("layout", "shadow"), _scatter_key),
+)}
+"""Every part a state can combine, each after the parts it uses; a part's GPU class is
+gpu/illumination/terms.py PARTS[name]."""
+ILLUMINATION_PARTS = frozenset(name for name, p in PART_PLANS.items() if p.term)
+"""The illumination terms (voxlight/modes.py TERMS lists them after `gradient`)."""
+assert all(set(p.uses) <= set(list(PART_PLANS)[:i]) for i, p in enumerate(PART_PLANS.values())), \
+    "a part is planned after the parts it uses"
 
 
 @dataclass(frozen=True)
 class StatePlan:
-    """The keys of one illumination state's parts and the (unrounded) values they are built with."""
+    """The keys of one illumination state's parts (`keys`, by part name, in PART_PLANS order;
+    also as attributes: `plan.lao`, None when the state has no such part) and the (unrounded)
+    values they are built with."""
 
-    layout: LayoutKey | None
-    lao: LAOKey | None
-    shadow: ShadowKey | None
-    scatter: ScatterKey | None
+    keys: dict
     step_mm: float
     radius_mm: float
     offset_mm: float
@@ -199,14 +265,20 @@ class StatePlan:
     surface_offset_mm: float = 0.0
     classify_filter_mm: float = 0.0
 
+    def __getattr__(self, name: str):
+        if name in PART_PLANS:
+            return self.keys.get(name)
+        raise AttributeError(name)
+
     @property
     def parts(self) -> tuple[CacheKey, ...]:
-        return tuple(k for k in (self.layout, self.lao, self.shadow, self.scatter) if k is not None)
+        return tuple(self.keys.values())
 
 
 def plan_state(volume_key: Hashable, volume, tf_key: str, params, light_dir, needs: frozenset[str],
                config: IlluminationConfig) -> StatePlan:
-    """The keys of the parts a state with `needs` (a subset of lao, shadow, scatter) is made of.
+    """The keys of the parts a state with `needs` (a subset of ILLUMINATION_PARTS) is made of:
+    those terms and the parts they use.
 
     `volume` gives the geometry (`shape`, `spacing`, `extent_mm`: a Volume or a VolumeGPU);
     `params` is the request's IlluminationParams, `light_dir` the direction towards the light.
@@ -225,20 +297,14 @@ def plan_state(volume_key: Hashable, volume, tf_key: str, params, light_dir, nee
     segment = float(params.segment_length_mm or default_segment_mm(extent, step))
     surface = float(config.surface_offset_voxels) * spacing
     filt = float(config.classify_filter_voxels) * spacing
-    v, tf = volume_key, tf_key
-    layout = lao = shadow = scatter = None
-    if needs & {"lao", "scatter"}:
-        layout = LayoutKey(v, tf, config.lod_budget_voxels)
-    if "lao" in needs:
-        emission = bool(params.emission)
-        lao = LAOKey(v, tf, int(params.lao_directions), radius, emission,
-                     float(params.emission_strength) if emission else 0.0, config.lao_contribution,
-                     float(config.emission_threshold) if emission else 0.0, step, offset, surface, filt)
-    if needs & {"shadow", "scatter"}:
-        dims = capped_shadow_dims(volume.shape, extent, params.shadow_size, config.shadow_max_cells)
-        shadow = ShadowKey(v, tf, dims, config.shadow_method, segment, tuple(float(c) for c in light), step,
-                           surface, filt)
-    if "scatter" in needs:
-        scatter = ScatterKey(v, tf, int(params.scatter_directions), float(params.anisotropy), radius, step, shadow,
-                             surface)
-    return StatePlan(layout, lao, shadow, scatter, step, radius, offset, segment, light, surface, filt)
+    values = PlanValues(volume_key, tf_key, volume, params, config, step, radius, offset, segment, light, surface,
+                        filt)
+    wanted = set(needs)
+    for name in reversed(PART_PLANS):  # a part after those it uses: so every use is added in time
+        if name in wanted:
+            wanted.update(PART_PLANS[name].uses)
+    keys: dict = {}
+    for name, part in PART_PLANS.items():
+        if name in wanted:
+            keys[name] = part.key(values, keys)
+    return StatePlan(keys, step, radius, offset, segment, light, surface, filt)

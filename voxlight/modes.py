@@ -12,9 +12,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-TERMS = ("gradient", "lao", "shadow", "scatter")
+from .cache_keys import PART_PLANS
+
+TERMS = ("gradient", *(name for name, part in PART_PLANS.items() if part.term))
 """What a mode can sample: the per-volume gradient texture and the cached
-illumination terms (LAO, the shadow volume, in-scattering)."""
+illumination terms (LAO, the shadow volume, in-scattering: voxlight/cache_keys.py
+PART_PLANS, gpu/illumination/terms.py)."""
 ILLUMINATION_TERMS = frozenset(TERMS) - {"gradient"}
 
 
@@ -36,6 +39,9 @@ class Mode:
     """Its exposure is matched to `diffuse`'s where it would be brighter (a lit opaque surface
     gets the full light, without diffuse's cosine): the renderer measures the gain per
     illumination state (gpu.renderer.Renderer._matched_exposure)."""
+    gain_probe: str | None = None
+    """The mode whose probe frames measure the gains of its terms (the LAO's `lao_gain`:
+    gpu.renderer.Renderer._term_gains); None: its own."""
     unoccluded_light: Callable[[object], float] | None = None
     """shading.glsl's mode_light() with every term 1, from the frame's `Shading`: the
     light where a baked atlas stores nothing, and the pre-lit volume's scale.  Needed
@@ -81,7 +87,7 @@ _TABLE = (
          prelit=True, exposure_from_diffuse=True, unoccluded_light=lambda s: s.ambient + s.light_intensity),
     Mode("scattering", 5, frozenset({"lao", "shadow", "scatter"}), "scattering",
          "shadows, first-order scattering (Henyey-Greenstein) and LAO-weighted ambient light",
-         combined=True, prelit=True, exposure_from_diffuse=True,
+         combined=True, prelit=True, exposure_from_diffuse=True, gain_probe="lao_diffuse",
          unoccluded_light=lambda s: ((s.light_intensity + s.scattering + s.ambient * s.lao_gain)
                                      * (s.ambient + s.light_intensity)
                                      / max(s.ambient + s.light_intensity + s.scattering, 1e-6))),
@@ -90,6 +96,7 @@ _TABLE = (
 MODES: dict[str, Mode] = {m.name: m for m in _TABLE}
 MODE_NAMES = tuple(MODES)
 assert len({m.number for m in _TABLE}) == len(_TABLE), "mode numbers must be unique"
+assert all(m.gain_probe in (None, *MODES) for m in _TABLE), "a gain_probe names a mode"
 
 
 def mode(name: str) -> Mode:

@@ -34,10 +34,8 @@ from ...modes import MODES
 from ..shaderlib import set_uniform
 from . import passes
 from .layout import dense_layout
+from .terms import BAKED_INTENSITIES
 
-# The frame intensities (Shading fields) that shading.glsl's mode_light() reads: a baked
-# texture holds them, so they are part of its key (tests/test_modes.py checks the shader).
-BAKED_INTENSITIES = ("ambient", "light_intensity", "scattering", "lao_gain")
 KEEP = 2
 # The pre-lit volume stores light / scale in 16-bit unorm.  No term exceeds
 # its unoccluded value; the headroom covers rounding.

@@ -1,6 +1,8 @@
 // Cached illumination lookups for the ray caster (and any other consumer).
-// Produced by gpu/illumination (IlluminationState.bind sets everything here).
-// Variant defines (IlluminationState.defines()):
+// One lookup a term, compiled under the term's define: each term class of
+// gpu/illumination/terms.py names its `define` and `lookup` here and its bind()
+// sets the lookup's uniforms (tests/test_terms.py checks the two agree).
+// Variant defines (IlluminationState.defines(), each term's defines()):
 //   HAS_LAO      vec3  ambient_at(vec3 p_tex)  LAO light (rgb; 1.0 in empty blocks)
 //   LAO_RGB      the LAO atlas is RGBA16F (LAO with emission), else R16F grey
 //   HAS_SHADOW   float shadow_at(vec3 p_tex)   transmittance to the light
