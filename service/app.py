@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import re
 import sys
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -25,6 +24,7 @@ from .openapi import route_table  # noqa: F401 - the tests walk it
 from .deps import AppState, require_api_key
 from .frames import DEGRADED_HEADER, StreamSlots
 from .dicomweb import PACS_AUTH_HEADER, Dicomweb, SourceConfigError
+from .logmask import AccessLogMask, query_kinds
 from .metrics import Metrics
 from .middleware import REPLICA_HEADER, BodyLimit, ReplicaHeader
 from .routes import dicomweb, meta, render, slices, viewer, volumes
@@ -60,40 +60,6 @@ def renderer_factory(settings: Settings):
     return make
 
 
-class _RedactKey(logging.Filter):
-    """Access logs keep a query's values only for frame parameters that are numbers, flags
-    or one of a fixed set (width=512, mode=lao): every other value (?api_key=, ?pacs_auth=,
-    a session name, a preset, anything a client may fill with an identifier) shows as ***;
-    of a DICOMweb path nothing of its query (patient names and IDs) nor its study/series UIDs."""
-
-    _query = re.compile(r"\?(\S*)")
-    _dicomweb_query = re.compile(r"^(/dicomweb/[^?\s]*)\?\S*")
-    _uid = re.compile(r"(/(?:studies|series)/)[^/?\s]+")
-
-    def __init__(self) -> None:
-        super().__init__()
-        import typing
-
-        from ..params import flat_params
-
-        self._safe = {p.name for p in flat_params()
-                      if p.type in (int, float, bool) or typing.get_origin(p.type) is typing.Literal}
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        if isinstance(record.args, tuple):
-            record.args = tuple(self._redact(a) if isinstance(a, str) else a for a in record.args)
-        return True
-
-    def _redact(self, text: str) -> str:
-        if "/dicomweb/" in text:
-            text = self._uid.sub(r"\1***", self._dicomweb_query.sub(r"\1?***", text))
-        return self._query.sub(lambda m: "?" + "&".join(self._mask(p) for p in m.group(1).split("&")), text)
-
-    def _mask(self, pair: str) -> str:
-        name, eq, _ = pair.partition("=")
-        return pair if not eq or name in self._safe else f"{name}=***"
-
-
 def _load_demo(store: VolumeStore) -> None:
     try:
         from ..demo import demo_volume
@@ -106,8 +72,9 @@ def _load_demo(store: VolumeStore) -> None:
 @asynccontextmanager
 async def lifespan(app: FastAPI):
     state: AppState = app.state.voxlight
+    mask = AccessLogMask(query_kinds(app.openapi()))  # one masking rule: service/logmask.py
     for name in ("uvicorn.access", "uvicorn.error"):  # the WebSocket lines go to uvicorn.error
-        logging.getLogger(name).addFilter(_RedactKey())
+        logging.getLogger(name).addFilter(mask)
     s = state.settings
     await anyio.to_thread.run_sync(state.store.load_all)
     if s.demo:

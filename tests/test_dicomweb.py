@@ -633,15 +633,6 @@ def test_multipart_framing():
         single_part(body, "text/html", "s")
 
 
-def test_access_log_redaction():
-    from voxlight.service.app import _RedactKey
-
-    r = _RedactKey()
-    assert r._redact("/dicomweb/pacs/studies?PatientID=PHI-1&PatientName=Doe") == "/dicomweb/pacs/studies?***"
-    assert r._redact("/dicomweb/pacs/studies/1.2.3/series/4.5.6?wait=0") == "/dicomweb/pacs/studies/***/series/***?***"
-    assert r._redact("/volumes/x/ws?api_key=k&pacs_auth=Basic%20abc") == "/volumes/x/ws?api_key=***&pacs_auth=***"
-
-
 # --------------------------------------------------------------------------- the viewer
 README = Path(__file__).resolve().parents[1] / "README.md"
 
