@@ -16,7 +16,7 @@ from .blocks import dilated
 from .shaderlib import ProgramCache, set_uniform
 from .volume_gpu import VolumeGPU
 
-COMPOSITES = {"dvr": 0, "mip": 1, "average": 2}
+COMPOSITES = {"dvr": 0, "mip": 1, "average": 2, "minip": 3}  # raycast.comp COMPOSITE; a mode's: Mode.composite
 GRADIENT_SCALE = 8.0  # |grad| of 1/8 normalised units per mm saturates the stored magnitude
 # A frame is dispatched in bands of rows (RendererConfig.dispatch_band_rows).
 # moderngl keeps the GIL while a dispatch runs (on llvmpipe the whole compute
@@ -159,6 +159,7 @@ class RaycastPass:
     def _program(self, vgpu: VolumeGPU, request: RenderRequest, gradient, illumination, composite: str,
                  preintegrate: bool, baked, prelit, variant: dict):
         """The ray caster's program for the request, its textures bound and uniforms set."""
+        composite = MODES[request.mode].composite if composite == "dvr" else composite
         defines = {**variant, "SHADING_MODE": MODES[request.mode].number, "COMPOSITE": COMPOSITES[composite],
                    "LOCAL_X": self.local_size[0], "LOCAL_Y": self.local_size[1],
                    "SKIP_EMPTY": int(bool(request.skip_empty)), "PREINTEGRATE": int(bool(preintegrate)),
@@ -223,6 +224,8 @@ class RaycastPass:
             "u_volume_size": tuple(int(n) for n in vgpu.shape),
             "u_block": int(vgpu.skip_blocks.block),
             "u_background": tuple(float(c) for c in request.background),
+            # the TF's largest opacity per mm (shading.glsl projected())
+            "u_tf_alpha_max": float(max(min(float(request.tf.points[:, 4].max()), 0.999), 1e-6)),
             "u_light_world": tuple(float(v) for v in direction_from_angles(request.light_azimuth,
                                                                              request.light_elevation)),
             # every per-frame intensity is the uniform u_<field> (shaders/include/shading.glsl)

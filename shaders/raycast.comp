@@ -4,7 +4,7 @@
 //
 // Variant defines (compile time, few): SHADING_MODE (one of the MODE_*
 // constants of voxlight/modes.py; what each does is include/shading.glsl),
-// COMPOSITE (0 dvr, 1 mip, 2 average), HAS_LAO / HAS_SHADOW / HAS_SCATTER
+// COMPOSITE (0 dvr, 1 mip, 2 average, 3 minip: Mode.composite), HAS_LAO / HAS_SHADOW / HAS_SCATTER
 // (from the illumination state), HAS_COMBINED (the mode's light baked on the atlas),
 // PRELIT (value and baked light from one RG16 texture, gpu/illumination/combine.py),
 // SKIP_EMPTY, PREINTEGRATE, JITTER (0/1; constants, not uniforms: llvmpipe
@@ -198,7 +198,7 @@ void main() {
     // Blinn-Phong half vector: the view direction is the ray's, so once per ray.
     vec3 half_dir = normalize(u_light_world - dir);
     vec4 acc = vec4(0.0);
-    float acc_value = 0.0;
+    float acc_value = COMPOSITE == 3 ? 1.0 : 0.0;  // normalised values: 1 is the largest
     int n_samples = 0;
     COUNT(counts_span, 1, max(0.0, (span.y - span.x) / u_step_mm));
     if (t1 > t0) {
@@ -287,6 +287,8 @@ void main() {
             }
 #elif COMPOSITE == 1
             acc_value = max(acc_value, value);
+#elif COMPOSITE == 3
+            acc_value = min(acc_value, value);
 #else
             acc_value += value;
 #endif
@@ -296,10 +298,8 @@ void main() {
             t = t0 + (k + offset) * step;
         }
     }
-#if COMPOSITE == 1
-    acc = vec4(vec3(acc_value), 1.0);
-#elif COMPOSITE == 2
-    acc = vec4(vec3(n_samples > 0 ? acc_value / float(n_samples) : 0.0), 1.0);
+#if COMPOSITE != 0
+    acc = projected(COMPOSITE == 2 ? acc_value / float(max(n_samples, 1)) : acc_value, n_samples);
 #endif
     // Exposure scales the rendered light (not the background, not the coverage).
     vec4 outc = vec4(acc.rgb * u_exposure + (1.0 - acc.a) * u_background.rgb * u_background.a,

@@ -42,6 +42,13 @@ class Mode:
     gain_probe: str | None = None
     """The mode whose probe frames measure the gains of its terms (the LAO's `lao_gain`:
     gpu.renderer.Renderer._term_gains); None: its own."""
+    composite: str = "dvr"
+    """How a ray combines its samples: `dvr` composites shaded segments front to back; `mip`,
+    `minip` and `average` project the maximum, minimum or mean value along the ray and show it
+    through the TF (shading.glsl projected(); gpu/raycast.py COMPOSITES)."""
+    presets: tuple[str, ...] = ()
+    """The transfer-function presets made for this mode (GET /presets says so; the viewer
+    switches to it with them)."""
     unoccluded_light: Callable[[object], float] | None = None
     """shading.glsl's mode_light() with every term 1, from the frame's `Shading`: the
     light where a baked atlas stores nothing, and the pre-lit volume's scale.  Needed
@@ -52,6 +59,8 @@ class Mode:
             raise ValueError(f"mode {self.name}: unknown terms {sorted(self.terms - set(TERMS))}")
         if (self.combined or self.prelit) and self.unoccluded_light is None:
             raise ValueError(f"mode {self.name}: a baked mode needs its unoccluded_light")
+        if self.composite != "dvr" and (self.terms or self.combined or self.prelit):
+            raise ValueError(f"mode {self.name}: a projection ({self.composite}) has no terms to shade with")
         if self.combined and not self.terms & {"lao", "scatter"}:
             raise ValueError(f"mode {self.name}: only light on the LAO/scattering atlas can be combined")
 
@@ -67,7 +76,7 @@ class Mode:
     def describe(self) -> dict:
         """What GET /modes lists."""
         return {"name": self.name, "label": self.label, "description": self.description,
-                "terms": sorted(self.terms), "refines": bool(self.illumination)}
+                "terms": sorted(self.terms), "refines": bool(self.illumination), "composite": self.composite}
 
 
 _TABLE = (
@@ -91,6 +100,16 @@ _TABLE = (
          unoccluded_light=lambda s: ((s.light_intensity + s.scattering + s.ambient * s.lao_gain)
                                      * (s.ambient + s.light_intensity)
                                      / max(s.ambient + s.light_intensity + s.scattering, 1e-6))),
+    Mode("mip", 6, frozenset(), "MIP",
+         "maximum intensity projection: the largest value along each ray, through the transfer "
+         "function (the CT-MIP and MR-MIP presets' ramp is its window)", composite="mip",
+         presets=("CT-MIP", "MR-MIP")),
+    Mode("minip", 7, frozenset(), "MinIP",
+         "minimum intensity projection: the smallest value along each ray inside the crop box "
+         "(airways, lung; crop to a slab)", composite="minip"),
+    Mode("average", 8, frozenset(), "average",
+         "mean value along each ray, through the transfer function (a radiograph-like projection)",
+         composite="average"),
 )
 
 MODES: dict[str, Mode] = {m.name: m for m in _TABLE}
@@ -104,6 +123,11 @@ def mode(name: str) -> Mode:
         return MODES[name]
     except KeyError:
         raise ValueError(f"unknown mode {name!r}; expected one of {', '.join(MODE_NAMES)}") from None
+
+
+def mode_for_preset(preset: str) -> str | None:
+    """The mode a transfer-function preset is made for (Mode.presets), or None: any."""
+    return next((m.name for m in _TABLE if preset in m.presets), None)
 
 
 def shader_constants() -> dict[str, int]:

@@ -20,10 +20,13 @@ router = APIRouter(tags=["service"])
 async def presets() -> list[dict]:
     from ... import transfer
 
+    from ...modes import mode_for_preset
+
     out = []
     for name in transfer.preset_names():
         tf = transfer.preset(name)
-        out.append({"name": name, "range": list(tf.value_range), "points": len(tf.points)})
+        out.append({"name": name, "range": list(tf.value_range), "points": len(tf.points),
+                    "mode": mode_for_preset(name)})  # the mode it is made for (null: any)
     return out
 
 

@@ -533,10 +533,24 @@
   $("shading-reset").addEventListener("click", () => { view.shading = {}; still(); });
 
   // --- mode, preset, volume, upload ---------------------------------------------------------------
-  $("mode").addEventListener("change", () => { view.mode = $("mode").value; still(); });
+  $("mode").addEventListener("change", () => {
+    view.mode = $("mode").value;
+    if (modeComposite[view.mode] === "dvr") lastShadedMode = view.mode;
+    still();
+  });
+  // A preset made for a mode (CT-MIP, MR-MIP: GET /presets "mode") brings its mode; leaving it for
+  // one made for any mode brings back the last mode that composites shaded samples.
+  let presetModes = {}, modeComposite = {}, lastShadedMode = view.mode;
+  function pickModeFor(preset) {
+    const made = presetModes[preset];
+    if (made) view.mode = made;
+    else if (modeComposite[view.mode] !== "dvr") view.mode = lastShadedMode;
+    $("mode").value = view.mode;
+  }
   $("preset").addEventListener("change", () => {
     view.preset = $("preset").value; view.tf = null; view.tf_shift = 0; view.tf_scale = 1;
     $("preset").options[0].textContent = "default for modality";
+    pickModeFor(view.preset);
     still();
   });
   $("emission").addEventListener("change", () => { view.emission = $("emission").checked; still(); });
@@ -608,6 +622,7 @@
     for (const p of presets) {
       const o = document.createElement("option");
       o.value = o.textContent = p.name;
+      if (p.mode) { presetModes[p.name] = p.mode; o.title = `made for the ${p.mode} mode`; }
       $("preset").appendChild(o);
     }
     $("preset").value = view.tf ? "" : view.preset;
@@ -619,11 +634,13 @@
       const o = document.createElement("option");
       o.value = m.name;
       o.textContent = modeLabels[m.name] = m.label;
+      modeComposite[m.name] = m.composite || "dvr";
       o.title = m.description;
       $("mode").appendChild(o);
     }
     if (!modes.some((m) => m.name === view.mode) && modes.length) view.mode = modes[0].name;
     $("mode").value = view.mode;
+    lastShadedMode = modeComposite[view.mode] === "dvr" ? view.mode : "scattering";
   }
 
   async function loadFormats() {   // what an upload may be: GET /formats

@@ -92,3 +92,21 @@ vec3 shade(vec3 rgb, float alpha, vec3 p_tex, vec3 half_dir, vec3 light) {
     return rgb * (light + u_emission);
 #endif
 }
+
+// The projection modes (Mode.composite: mip, minip, average): the colour of the value a ray
+// projects (its maximum, minimum or mean) from `samples` samples.  Shown through the TF: its
+// colour with its opacity relative to the TF's largest (u_tf_alpha_max), premultiplied, so the
+// opacity ramp of a MIP preset (CT-MIP, MR-MIP) is the grey ramp of its window and window/level
+// moves it; a ray that met no sample shows the background.  Other modes cast with a projection
+// (gpu/raycast.py composite=) show the normalised value itself (the tests' oracles).
+uniform float u_tf_alpha_max;
+vec4 projected(float value, int samples) {
+#if SHADING_MODE == MODE_MIP || SHADING_MODE == MODE_MINIP || SHADING_MODE == MODE_AVERAGE
+    if (samples == 0) return vec4(0.0);
+    vec4 s = tf_lookup(value);
+    float a = clamp((1.0 - exp(-s.a)) / u_tf_alpha_max, 0.0, 1.0);
+    return vec4(s.rgb * a, a);
+#else
+    return vec4(vec3(value), 1.0);
+#endif
+}
