@@ -36,7 +36,7 @@ def test_import_contracts_hold(tmp_path):
                           timeout=300)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out
-    assert "3 kept, 0 broken" in out, out
+    assert f"{len(CONFIG['tool']['importlinter']['contracts'])} kept, 0 broken" in out, out
 
 
 def test_the_core_contract_names_every_core_module():

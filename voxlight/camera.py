@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .params import param
+from .param import param
 
 FOV_Y_DEG = 30.0
 FITS = ("visible", "volume")

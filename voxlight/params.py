@@ -2,7 +2,7 @@
 
 A parameter is declared once, on its field of the request dataclasses
 (`RenderRequest`, `Camera`, `IlluminationParams`, `Shading`, `Encoding`),
-with `param(default, help=..., ge=..., le=...)`.  From that field list come:
+with `param(default, help=..., ge=..., le=...)` (`voxlight/param.py`).  From that field list come:
 
 - `frame_model()`: the pydantic model of the HTTP query / JSON body (and the
   validation of the CLI's values), with the bounds and help of each field;
@@ -25,47 +25,13 @@ import argparse
 import dataclasses
 import math
 import typing
-from dataclasses import dataclass, field
-from typing import Any, Callable, Literal
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from .param import UNSET, Param
+from .request import Encoding, RenderRequest, Window
 
 MISSING = dataclasses.MISSING
-UNSET = type('Unset', (), {'__repr__': lambda self: 'UNSET'})()
-
-
-@dataclass(frozen=True)
-class Param:
-    """How a request field appears in the front ends (dataclass field metadata)."""
-
-    help: str
-    ge: float | None = None
-    gt: float | None = None
-    le: float | None = None
-    choices: tuple | None = None
-    name: str | None = None
-    """Its flat name (HTTP query / JSON, CLI --flag), when not the field's own."""
-    split: tuple[str, ...] | None = None
-    """A tuple field offered as one flat scalar parameter per component (pan_x, pan_y)."""
-    tf_default: str | None = None
-    """Left out by a front end: the transfer function's attribute of this name, not the field default."""
-    front: Any = UNSET
-    """The value a front end offers (str) for a field held as another type; `parse` converts it."""
-    parse: Callable[[Any], Any] | None = None
-    """Front-end value -> field value; raises ValueError with the reason."""
-    show: Callable[[Any], Any] | None = None
-    """Field value -> front-end value (the inverse of `parse`, for `request_values`)."""
-    cli: bool | tuple[str, ...] = True
-    """False: not a CLI flag (`format` comes from the output name); a tuple: extra flag spellings."""
-    pattern: str | None = None
-    """A front-end string's regular expression (the HTTP schema's `pattern`; `parse` agrees)."""
-    json_schema: dict | None = None
-    """Keys that replace or add to the field's generated JSON Schema, where the bounds above
-    cannot say it (one of two ranges, per-item bounds)."""
-
-
-def param(default, help: str, **spec) -> Any:
-    """A dataclass field that is also a front-end parameter."""
-    kw = {"default_factory": default} if callable(default) else {"default": default}
-    return field(**kw, metadata={"param": Param(help=help, **spec)})
 
 
 @dataclass(frozen=True)
@@ -114,8 +80,6 @@ _FRONT_ONLY = ("window", "encoding")
 
 def flat_params() -> tuple[FlatParam, ...]:
     """Every front-end parameter, in the request's field order."""
-    from .request import Encoding, RenderRequest, Window
-
     out: list[FlatParam] = []
     _walk(RenderRequest, (), out)
     _walk(Window, ("window",), out)
@@ -215,8 +179,6 @@ def to_request(values, tf, **fixed):
     """The RenderRequest of a frame's flat parameter values (a frame_model instance or a
     mapping; names left out take their defaults).  `fixed`: RenderRequest fields that are
     not front-end parameters (time_budget_ms, ...).  Raises ValueError."""
-    from .request import RenderRequest
-
     get = _getter(values)
     tf = window_of(values).apply(tf)
     nested: dict[tuple[str, ...], dict[str, Any]] = {}
@@ -260,14 +222,10 @@ def _front_only(cls, head: str, values):
 
 
 def encoding_of(values):
-    from .request import Encoding
-
     return _front_only(Encoding, "encoding", values)
 
 
 def window_of(values):
-    from .request import Window
-
     return _front_only(Window, "window", values)
 
 
@@ -275,8 +233,6 @@ def request_values(request, window=None, encoding=None) -> dict[str, Any]:
     """The flat parameter values of a RenderRequest (and of the Window / Encoding it was made
     with): the inverse of `to_request`, JSON-ready (tuples as lists, the background as
     #rrggbbaa).  The TF is not among them (it is `request.tf`, already windowed)."""
-    from .request import Encoding, Window
-
     roots = {"window": window or Window(), "encoding": encoding or Encoding()}
     out: dict[str, Any] = {}
     for p in flat_params():

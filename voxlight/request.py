@@ -14,7 +14,7 @@ import numpy as np
 from .camera import Camera
 from .modes import MODE_NAMES
 from .modes import mode as _mode
-from .params import param
+from .param import param
 
 MAX_IMAGE_SIZE = 4096  # the ray caster's largest frame edge (the service may allow less)
 _HEX = re.compile(r"^#?([0-9a-fA-F]{6}|[0-9a-fA-F]{8})$")
