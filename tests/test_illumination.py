@@ -1028,3 +1028,46 @@ def test_in_scattering_waits_for_the_full_shadow(env):
     assert np.abs(got - want).max() < 1e-3
     stepped.clear()
     whole.clear()
+
+
+def test_shadow_surface_records_the_moves_once_and_reads_them_after(env):
+    """A cell's move to its surface point depends on the TF and the grid, not on the light: the
+    first resampling stores it with the TF's textures (8 bytes a cell), later ones (a light change)
+    read it back, in whole or in spans, and give what computing it again gives."""
+    ctx, programs, make = env
+    vg = make(blob_volume(24), spacing=(1.0, 0.8, 1.5))
+    dims = tuple(int(d) for d in vg.shape)
+    cells = int(np.prod(dims))
+    lay = dense_layout(ctx, dims)
+    pts = ref.grid_points(dims)
+
+    def field(wx, wy, wz):
+        f = ((wx * pts[..., 0] + wy * pts[..., 1] + wz * pts[..., 2]) / (wx + wy + wz)).astype(np.float16)
+        tex = ctx.texture3d(dims, 1, np.ascontiguousarray(f).tobytes(), dtype="f2")
+        tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        tex.repeat_x = tex.repeat_y = tex.repeat_z = False
+        return tex, f
+
+    (first, _), (second, second_t) = field(3, 1, 2), field(1, 2, 3)  # the second: the field above
+    passes.sigma_volume(programs, vg, TF)
+    before = vg.tf_nbytes(TF.key)
+    passes.shadow_surface(programs, vg, TF, lay, first, 2.0).release()  # the first light: recorded
+    assert vg.tf_nbytes(TF.key) == before + 8 * cells
+    read = passes.read_field(passes.shadow_surface(programs, vg, TF, lay, second, 2.0))  # read back
+    vg.drop_tf(TF.key)
+    computed = passes.read_field(passes.shadow_surface(programs, vg, TF, lay, second, 2.0))  # recorded again
+    assert np.array_equal(read, computed)  # (recorded as the half floats it reads back)
+    moved = ref.surface_point(ref.Field(vg, TF), pts, 2.0)
+    want = np.clip(ref.trilinear(second_t.astype(np.float64), moved), 0, 1)
+    err = np.abs(read - want)
+    assert np.percentile(err, 99) < 2e-3 and err.max() < 0.02, (np.percentile(err, 99), err.max())
+    # a resampling spread over steps: a third recorded, then a light change reads that third
+    # and records the rest
+    vg.drop_tf(TF.key)
+    out = lay.texture(ctx, 1, "f2")
+    passes.shadow_surface(programs, vg, TF, lay, first, 2.0, out=out, span=(0, cells // 3))
+    for span in ((0, cells // 2), (cells // 2, cells)):
+        passes.shadow_surface(programs, vg, TF, lay, second, 2.0, out=out, span=span)
+    assert np.array_equal(passes.read_field(out), computed)
+    for o in (out, first, second, lay):
+        o.release()

@@ -54,6 +54,7 @@ directions w_j = fibonacci_set(M, pole=l))::
 from __future__ import annotations
 
 import math
+import weakref
 
 import moderngl
 import numpy as np
@@ -471,24 +472,57 @@ def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_te
         fill_aprons(programs, layout, out_tex)
 
 
+# Cells [0, n) whose move to the surface point is stored in a shadow grid's shift texture
+# (shadow_surface), by texture: the texture is per TF (VolumeGPU.derived), filled as resamplings go.
+_SHIFTS_RECORDED: "weakref.WeakKeyDictionary[moderngl.Texture3D, int]" = weakref.WeakKeyDictionary()
+
+
 def shadow_surface(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, surface_offset_mm: float,
                    filter_mm: float | None = None, out=None, span: tuple[int, int] | None = None):
     """The shadow volume resampled at every cell's surface_point (shaders/shadow_surface.comp):
     into `out` (a new texture like `shadow_tex` by default; the caller releases the old one),
-    only cells [first, end) of `span` if given; `shadow_tex` itself when the offset is 0."""
+    only cells [first, end) of `span` if given; `shadow_tex` itself when the offset is 0.
+
+    Each cell's move to its surface point does not depend on the light: the first resampling
+    of a TF on a grid stores it (RGBA16F, 8 bytes a cell, kept with the TF's textures), later
+    ones (a light change) read it instead of seven extinction values a cell."""
     if surface_offset_mm <= 0.0:
         return shadow_tex
-    out = grid.texture(programs.ctx, 1, "f2") if out is None else out
-    prog = programs.compute("shadow_surface.comp")
-    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm)
-    shadow_tex.use(2)
-    set_uniform(prog, "u_shadow_in", 2)
-    vgpu.tf_textures(tf).occupancy_texture.use(3)
-    set_uniform(prog, "u_occupancy", 3)
-    set_uniform(prog, "u_volume_size", tuple(int(n) for n in vgpu.shape))
-    set_uniform(prog, "u_block", int(vgpu.skip_blocks.block))
-    out.bind_to_image(0, read=False, write=True)
-    dispatch(prog, grid, span=span)
+    ctx = programs.ctx
+    out = grid.texture(ctx, 1, "f2") if out is None else out
+    total = grid.groups[0].interior_items if grid.kind == "dense" else None
+    if total is None:
+        raise ValueError("the shadow is a dense grid")
+    first, end = (0, total) if span is None else (max(0, span[0]), min(total, span[1]))
+    width = default_filter_mm(vgpu) if filter_mm is None else float(filter_mm)
+    dims = "x".join(str(int(d)) for d in grid.dims)
+
+    def new_shifts():
+        tex = grid.texture(ctx, 4, "f2")
+        tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        return tex
+    shifts = vgpu.derived(tf.key, f"shadow_shift:{dims}:{surface_offset_mm:.6g}:{width:.6g}", new_shifts)
+    recorded = _SHIFTS_RECORDED.get(shifts, 0)
+    for record, lo, hi in ((False, first, min(end, recorded)), (True, max(first, recorded), end)):
+        if lo >= hi:
+            continue
+        prog = programs.compute("shadow_surface.comp", {"SHIFT_RECORD" if record else "SURFACE_SHIFT": 1})
+        _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm)
+        shadow_tex.use(2)
+        set_uniform(prog, "u_shadow_in", 2)
+        if record:
+            vgpu.tf_textures(tf).occupancy_texture.use(3)
+            set_uniform(prog, "u_occupancy", 3)
+            set_uniform(prog, "u_volume_size", tuple(int(n) for n in vgpu.shape))
+            set_uniform(prog, "u_block", int(vgpu.skip_blocks.block))
+            shifts.bind_to_image(1, read=False, write=True)
+        else:
+            shifts.use(SHIFT_UNIT)
+            set_uniform(prog, "u_surface_shift", SHIFT_UNIT)
+        out.bind_to_image(0, read=False, write=True)
+        dispatch(prog, grid, span=(lo, hi))
+    if first <= recorded < end:
+        _SHIFTS_RECORDED[shifts] = end
     return out
 
 
