@@ -54,7 +54,7 @@ def renderer_factory(settings: Settings):
         return Renderer(config)
 
     if settings.render_process:
-        from ..render_process import RendererProcess
+        from .render_process import RendererProcess
 
         return lambda: RendererProcess("voxlight.gpu.renderer:Renderer", config)
     return make

@@ -11,7 +11,7 @@ import pytest
 
 from fake_renderer import FakeRenderer
 from voxlight.gpu.renderer import Renderer as GPURenderer
-from voxlight.render_process import RendererProcess
+from voxlight.service.render_process import RendererProcess
 from voxlight.renderer import Renderer
 
 METHODS = [n for n, v in vars(Renderer).items() if callable(v) and not n.startswith("_")]

@@ -68,12 +68,12 @@ class Dicomweb:
         if self.sources:  # import the decoders now, not in the first fetch a viewer waits for
             import pydicom.pixels  # noqa: F401
 
-            from ...render_process import _release_large_frees
+            from ..render_process import release_large_frees
 
             # A PACS's answers are read up to their limits (tens of MB) and let go when refused: with
             # glibc's rising mmap threshold they came from the heap and stayed (RSS +52 MB after a
             # 32 MiB instance flood); with a fixed one they go back to the system when freed.
-            _release_large_frees()
+            release_large_frees()
 
     def source(self, name: str) -> Source:
         src = self.sources.get(name)

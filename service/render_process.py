@@ -30,9 +30,9 @@ import os
 import pickle
 import threading
 
-from .renderer import RendererLost
-from .request import Frame, RenderRequest
-from .volume import Volume
+from ..renderer import RendererLost
+from ..request import Frame, RenderRequest
+from ..volume import Volume
 
 _CALLS = ("add_volume", "remove_volume", "render", "refine_idle", "idle_pending", "stats", "close")
 
@@ -148,7 +148,9 @@ MMAP_THRESHOLD_BYTES = 128 << 10
 _M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
 
 
-def _release_large_frees() -> None:
+def release_large_frees() -> None:
+    """Have glibc give large freed blocks back to the system (render process, and the service
+    process while it reads PACS answers)."""
     if "MALLOC_MMAP_THRESHOLD_" in os.environ:
         return
     try:
@@ -159,7 +161,7 @@ def _release_large_frees() -> None:
 
 def _serve(conn, target: str, config) -> None:
     """The child: make the renderer, then answer calls until `close` or the pipe ends."""
-    _release_large_frees()
+    release_large_frees()
     try:
         os.nice(RENDER_NICENESS)
     except OSError:
