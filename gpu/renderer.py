@@ -40,6 +40,7 @@ from ..volume import Volume
 from .accumulate import Accumulator, Averaged, pass_request, view_key
 from .context import create_context, describe
 from .illumination.cache import StateEvicted
+from .levels import LevelUpload, open_levels
 from .raycast import GradientPass, RaycastPass, read_rgba
 from .shaderlib import ProgramCache
 from .volume_gpu import VolumeGPU
@@ -93,14 +94,18 @@ def default_illumination_voxels(ctx: moderngl.Context) -> int:
 @dataclass
 class _Resident:
     volume: Volume
-    gpu: VolumeGPU | None = None
+    gpu: VolumeGPU | None = None  # the level frames are cast from (gpu/levels.py)
     gradient: moderngl.Texture3D | None = None
+    pending: LevelUpload | None = None  # the stored level, uploading behind a large volume's first level
+    levels: int = 0  # 1 when it opened with a first level: its refinement counts the stored level's upload
 
     @property
     def nbytes(self) -> int:
         n = self.gpu.nbytes if self.gpu else 0
         if self.gradient is not None:
             n += _texture3d_bytes(self.gradient)
+        if self.pending is not None:
+            n += self.pending.nbytes
         return n
 
 
@@ -195,6 +200,9 @@ class Renderer:
         if res.gradient is not None:
             res.gradient.release()
             res.gradient = None
+        if res.pending is not None:
+            res.pending.release()
+            res.pending = None
 
     def _resident(self, key: str) -> _Resident:
         res = self._volumes.get(key)
@@ -202,9 +210,24 @@ class Renderer:
             raise KeyError(f"no volume {key!r} was added to this renderer")
         self._volumes.move_to_end(key)
         if res.gpu is None:
-            res.gpu = VolumeGPU(self.ctx, res.volume)
+            # at the level the budget allows; a large volume at a coarse first level, the stored one behind it
+            res.gpu, res.pending = open_levels(self.ctx, res.volume, self.memory_budget)
+            res.levels = int(res.pending is not None)
             self._stats.uploads += 1
         return res
+
+    def _advance_level(self, key: str, res: _Resident, budget_ms: float | None) -> None:
+        """A budget's worth of the stored level's upload (None: all of it); once complete, it
+        replaces the first level, whose states, gradient and averaged passes go with it."""
+        if not res.pending.step(budget_ms):
+            return
+        upload, res.pending = res.pending, None
+        self._unload(res)
+        res.gpu = upload.finish()
+        self.averages.drop_volume(key)
+        if self._view is not None and self._view.key == key:
+            self._view_average = None
+            self._release_idle_target()
 
     # --- memory budget --------------------------------------------------
     def _use(self, items: set[tuple]) -> None:
@@ -338,7 +361,14 @@ class Renderer:
 
     def _render(self, key: str, request: RenderRequest, composite: str, preintegrate: bool) -> Frame:
         timings: dict[str, float] = {}
+        opened = key in self._volumes and self._volumes[key].gpu is None
         res = self._resident(key)
+        if res.pending is not None and not request.interactive and not (opened and not request.converge):
+            # a still frame takes the stored level's upload a step further (not the one that opens the
+            # volume: it is cast from the first level at once)
+            t = time.perf_counter()
+            self._advance_level(key, res, None if request.converge else request.time_budget_ms)
+            timings["level"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         limit = request.refine_limit_ms
 
@@ -386,13 +416,15 @@ class Renderer:
         self._recent_items = self._frame_items(key, request, state, MODES[request.mode].gradient)
         self._use(self._recent_items)
         self._enforce_budget(self._recent_items)
-        return Frame(rgba=rgba, refinement=self._refinement(state, averaged), timings_ms=timings)
+        return Frame(rgba=rgba, refinement=self._refinement(res, state, averaged), timings_ms=timings)
 
-    def _refinement(self, state, averaged: int) -> RefinementState:
-        """The illumination's work, then the view's averaged passes (voxlight.request.RefinementState)."""
+    def _refinement(self, res: _Resident, state, averaged: int) -> RefinementState:
+        """The stored level's upload (one unit, for a volume that opened with a first level), the
+        illumination's work, then the view's averaged passes (voxlight.request.RefinementState)."""
         light = state.refinement if state is not None else NO_ILLUMINATION
         frames = self.averages.frames
-        return RefinementState(light.step + averaged, light.total + frames, averaged, frames)
+        level = res.levels if res.pending is None else 0
+        return RefinementState(level + light.step + averaged, res.levels + light.total + frames, averaged, frames)
 
     def _view_key(self, key: str, request: RenderRequest, composite: str, preintegrate: bool, state) -> tuple:
         return view_key(key, request, (composite, preintegrate, self.bake_illumination,
@@ -552,7 +584,11 @@ class Renderer:
         """Idle work, about `budget_ms` of it: refine the most recently used illumination state;
         once it has converged, bake its pre-lit volume for the camera frames to come; then cast
         the latest still view's averaged passes, a slice of rows at a time.  False when nothing
-        is left."""
+        is left.  Before all that, the stored level of a large volume is uploaded behind its first."""
+        for key, res in reversed(self._volumes.items()):  # the most recently used first
+            if res.pending is not None:
+                self._advance_level(key, res, budget_ms)
+                return True
         state = self._recent
         if state is not None:
             try:
@@ -650,7 +686,9 @@ class Renderer:
 
     def idle_pending(self) -> bool:
         """Whether refine_idle has work: the latest state is refining or waits for its bake, or the
-        latest still view for averaged passes."""
+        latest still view for averaged passes, or a stored level its upload."""
+        if any(res.pending is not None for res in self._volumes.values()):
+            return True
         state = self._recent
         if state is not None and (not state.refinement.converged or self._prelit_pending()):
             return True

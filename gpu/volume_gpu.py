@@ -71,17 +71,20 @@ def normalised_u16(data: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
 
 
 class VolumeGPU:
-    def __init__(self, ctx: moderngl.Context, volume: Volume, block: int = 16, skip_block: int = 8):
+    """`texture`: the value texture already uploaded (gpu/levels.py writes a large volume's a slab
+    at a time); else it is made from `volume` here."""
+
+    def __init__(self, ctx: moderngl.Context, volume: Volume, block: int = 16, skip_block: int = 8,
+                 texture: moderngl.Texture3D | None = None):
         self.ctx = ctx
         self.volume = volume
-        vmin, vmax = volume.value_range
-        if vmax <= vmin:
-            vmax = vmin + 1.0
-        self.vmin, self.vmax = float(vmin), float(vmax)
-        tex_data = normalised_u16(volume.data, self.vmin, self.vmax)
-        self.texture = ctx.texture3d(volume.shape, 1, tex_data, dtype="nu2")  # the array itself: no copy
-        del tex_data
-        _linear_clamp(self.texture)
+        self.vmin, self.vmax = self.normalisation(volume)
+        if texture is None:
+            tex_data = normalised_u16(volume.data, self.vmin, self.vmax)
+            texture = ctx.texture3d(volume.shape, 1, tex_data, dtype="nu2")  # the array itself: no copy
+            del tex_data
+            linear_clamp(texture)
+        self.texture = texture
         # The ray caster skips empty space in finer blocks than illumination is
         # stored in: 8^3 blocks leave fewer samples in air next to tissue.
         self.skip_blocks = BlockTable.build(volume.data, skip_block)
@@ -89,6 +92,14 @@ class VolumeGPU:
         self._tf_textures: dict[str, tuple] = {}
         self._derived: dict[str, dict[str, moderngl.Texture3D]] = {}  # tf key -> name -> texture
         self._alpha_tables: dict[str, dict[float, moderngl.Texture]] = {}  # tf key -> step -> table
+
+    @staticmethod
+    def normalisation(volume: Volume) -> tuple[float, float]:
+        """(vmin, vmax) that the value texture's 0 and 1 stand for."""
+        vmin, vmax = volume.value_range
+        if vmax <= vmin:
+            vmax = vmin + 1.0
+        return float(vmin), float(vmax)
 
     # --- geometry -----------------------------------------------------
     @property
@@ -115,7 +126,7 @@ class VolumeGPU:
         if entry is None:
             table = np.ascontiguousarray(tf.lookup_table(self.vmin, self.vmax, TF_TABLE_SIZE), np.float32)
             lut = self.ctx.texture((TF_TABLE_SIZE, 1), 4, table.tobytes(), dtype="f4")
-            _linear_clamp(lut)
+            linear_clamp(lut)
             preint = np.ascontiguousarray(tf.preintegration_table(self.vmin, self.vmax, PREINT_SIZE), np.float32)
             occ = self.skip_blocks.occupancy(tf, self.table_margin)
             # The ray caster's skip texture holds each block's distance to the
@@ -140,7 +151,7 @@ class VolumeGPU:
             rgb = np.where(mean[..., 3:] > 1e-8, mean[..., :3] / np.maximum(mean[..., 3:], 1e-30), 0.0)
             table = np.concatenate([rgb * alpha[..., None], alpha[..., None]], axis=-1).astype(np.float32)
             tex = self.ctx.texture((PREINT_SIZE, PREINT_SIZE), 4, np.ascontiguousarray(table).tobytes(), dtype="f4")
-            _linear_clamp(tex)
+            linear_clamp(tex)
             while len(tables) >= ALPHA_TABLES_PER_TF:
                 tables.pop(next(iter(tables))).release()
         tables[key] = tex  # most recently used last
@@ -213,7 +224,7 @@ class VolumeGPU:
         self.texture.release()
 
 
-def _linear_clamp(tex) -> None:
+def linear_clamp(tex) -> None:
     tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
     tex.repeat_x = False
     tex.repeat_y = False

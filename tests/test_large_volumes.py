@@ -142,3 +142,119 @@ def test_levels_of_detail_of_128k_blocks_take_well_under_a_second():
     t = time.perf_counter()
     table.levels_of_detail(preset("CT-Bone"), occupied * 16 ** 3 // 100)
     assert time.perf_counter() - t < 0.25
+
+
+# --- levels: a large volume's textures within the budget, its first frame from a coarse level ---
+
+def test_the_stored_level_is_the_finest_within_the_budget_and_halves_the_finest_cells_first():
+    from voxlight.gpu.levels import DENSE_BYTES_PER_VOXEL, level_shape, level_strides, stored_voxels
+
+    budget = Settings.model_fields["gpu_memory_budget"].default
+    allowed = stored_voxels(budget)
+    assert allowed == budget // 2 // DENSE_BYTES_PER_VOXEL
+    assert level_strides((256, 256, 113), (1.0, 1.0, 2.0), allowed) == (1, 1, 1)  # the CT head: as it is
+    strides = level_strides(STUDY, (0.8, 0.8, 0.6), allowed)  # 0.6 mm slices: z first, then y
+    assert strides == (1, 2, 2) and np.prod(level_shape(STUDY, strides)) <= allowed
+    assert np.prod(level_shape(STUDY, (1, 1, 2))) > allowed  # the finest that fits
+    assert level_strides((256, 256, 113), (1.0, 1.0, 2.0), 256 * 256 * 113 // 4) == (2, 2, 1)  # 2 mm cells
+
+
+def test_box_filtered_levels_are_the_mean_of_their_cells():
+    from voxlight.gpu.levels import _reduce_slab
+
+    rng = np.random.default_rng(3)
+    for _ in range(30):
+        shape = tuple(int(n) for n in rng.integers(1, 20, 3))
+        strides = tuple(int(s) for s in 2 ** rng.integers(0, 4, 3))
+        a = rng.integers(-1000, 3000, shape).astype(np.int16)
+        sx, sy, sz = strides
+        padded = np.pad(a, ((0, -shape[0] % sz), (0, -shape[1] % sy), (0, -shape[2] % sx)), mode="edge")
+        mean = padded.reshape(padded.shape[0] // sz, sz, padded.shape[1] // sy, sy, padded.shape[2] // sx,
+                              sx).mean(axis=(1, 3, 5))
+        assert np.allclose(_reduce_slab(a, strides), mean, atol=1e-3), (shape, strides)
+
+
+def _request(**kw):
+    from voxlight.camera import Camera
+    from voxlight.request import RenderRequest
+    from voxlight.transfer import preset
+
+    return RenderRequest(tf=preset("CT-Bone"), mode="diffuse", width=64, height=64,
+                         camera=Camera(azimuth=30, elevation=10), **kw)
+
+
+@pytest.fixture(scope="module")
+def phantom():
+    from voxlight.volume import Volume
+
+    n = 96
+    c = (np.arange(n, dtype=np.float32) - (n - 1) / 2) / (n / 2)
+    r = np.sqrt(c[:, None, None] ** 2 + (1.3 * c[None, :, None]) ** 2 + c[None, None, :] ** 2)
+    data = np.where(r < 0.8, 40, -1000) + np.where(np.abs(r - 0.7) < 0.06, 1200, 0)  # a skull in soft tissue
+    return Volume(data.astype(np.int16), (1.0, 1.0, 1.5), "CT")
+
+
+def test_a_volume_over_a_small_budget_is_stored_at_a_coarser_level_within_it(renderer, phantom):
+    from voxlight.gpu.renderer import Renderer
+
+    full = Renderer(ctx=renderer.ctx)
+    full.add_volume("v", phantom)
+    want = full.render("v", _request(converge=True)).rgba
+    assert full.gpu("v").shape == phantom.shape
+    budget = 8 << 20  # its dense textures at full resolution: 96 x 96 x 96 x 8 bytes = 6.75 MiB > 4 MiB
+    small = Renderer(ctx=renderer.ctx, memory_budget_bytes=budget)
+    small.add_volume("v", phantom)
+    got = small.render("v", _request(converge=True)).rgba
+    assert small.gpu("v").shape == (96, 48, 96)  # one of the 1 mm axes halved: 1 x 2 x 1.5 mm cells
+    assert small.gpu_bytes() <= budget
+    assert np.abs(got.astype(int) - want).mean() < 3.0
+    full.close()
+    small.close()
+
+
+def test_a_large_volume_opens_at_a_first_level_and_refines_to_the_stored_one(renderer, phantom, monkeypatch):
+    """Its first frame is cast from a coarse level at once; each later still frame (and idle time)
+    uploads a slab more of the stored level; the refinement counts the upload as one unit, so a
+    stream goes on until the stored level is in; then frames are those of the stored level."""
+    from voxlight.gpu import levels
+    from voxlight.gpu.renderer import Renderer
+
+    at_once = Renderer(ctx=renderer.ctx)
+    at_once.add_volume("v", phantom)
+    want_first = at_once.render("v", _request())
+    want = at_once.render("v", _request(converge=True))
+    at_once.close()
+
+    monkeypatch.setattr(levels, "FIRST_LEVEL_VOXELS", 48 ** 3)
+    monkeypatch.setattr(levels, "UPLOAD_SLAB_VOXELS", 96 * 96 * 8)
+    r = Renderer(ctx=renderer.ctx)
+    r.add_volume("v", phantom)
+    first = r.render("v", _request(time_budget_ms=0.0))
+    assert r.gpu("v").shape == (48, 48, 48)
+    assert first.refinement.total == want.refinement.total + 1 and not first.refinement.converged
+    assert np.abs(first.rgba.astype(int) - want_first.rgba).mean() < 12.0  # a coarser picture of the same
+    frames = 0
+    while r._volumes["v"].pending is not None:
+        r.render("v", _request(time_budget_ms=0.0))  # a slab a frame
+        frames += 1
+        assert frames < 20
+    assert frames == 96 // 8 and r.gpu("v").shape == phantom.shape
+    last = r.render("v", _request(converge=True))
+    assert last.refinement.converged and last.refinement.total == want.refinement.total + 1
+    assert np.array_equal(last.rgba, want.rgba)
+    r.close()
+
+
+def test_idle_time_uploads_the_stored_level(renderer, phantom, monkeypatch):
+    from voxlight.gpu import levels
+    from voxlight.gpu.renderer import Renderer
+
+    monkeypatch.setattr(levels, "FIRST_LEVEL_VOXELS", 48 ** 3)
+    r = Renderer(ctx=renderer.ctx)
+    r.add_volume("v", phantom)
+    r.render("v", _request())
+    assert r.idle_pending() and r._volumes["v"].pending is not None
+    while r._volumes["v"].pending is not None:
+        assert r.refine_idle(50.0)
+    assert r.gpu("v").shape == phantom.shape
+    r.close()
