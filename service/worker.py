@@ -30,6 +30,13 @@ and refinement goes on with later frames and in idle time.
 Drag frames under load: an `interactive` frame that starts while other frames
 wait is rendered with fewer rays to keep its frame-time target and upsampled
 to the size asked for (service/interactive.py); stills are never lowered.
+
+Encoding: a rendered frame is encoded (PNG/JPEG/WebP) on an encoder thread,
+which answers its request, while the render thread starts the next frame
+(the render process casts it meanwhile).  At most `MAX_ENCODING` frames are
+encoding or waiting for the encoder; past that the render thread waits, so
+raw frames never pile up.  Idle refinement starts only once every frame is
+out (on llvmpipe it takes every core).
 """
 
 from __future__ import annotations
@@ -38,7 +45,7 @@ import logging
 import threading
 import time
 from collections import deque
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
@@ -51,6 +58,8 @@ from .interactive import InteractiveTarget, upsample
 IDLE_GRACE_S = 0.02
 # Refinement's share of the render thread is measured over this window.
 REFINE_WINDOW_S = 5.0
+# Frames encoding or waiting for the encoder thread before the render thread waits for it.
+MAX_ENCODING = 2
 log = logging.getLogger("voxlight.service.worker")
 
 
@@ -79,7 +88,7 @@ class RenderJob:
     request: RenderRequest
     session: str | None = None
     image_format: str | None = None
-    """Encode on the render thread too (png|jpeg|webp); None: leave the frame raw."""
+    """Encode it on the worker's encoder thread (png|jpeg|webp); None: leave the frame raw."""
     quality: int = 90
     text: Callable[[Frame], dict[str, str]] | None = None
     """The PNG text chunks of the rendered frame (voxlight/metadata.py), if any."""
@@ -137,6 +146,9 @@ class RenderWorker:
         self._registered: dict[str, Volume] = {}
         self._renderer: Renderer | None = None
         self._idle_pending = False
+        self._encode_pool: ThreadPoolExecutor | None = None
+        self._encoding = 0  # frames handed to the encoder thread and not yet answered
+        self._encoded_at = 0.0  # when the encoder last answered a frame
         self.error: str | None = None
         self.lost: str | None = None
         """Why the renderer was lost, while a new one is being made (RendererProcess.watch)."""
@@ -149,6 +161,8 @@ class RenderWorker:
     # --- lifecycle --------------------------------------------------------
     def start(self, timeout: float = 120.0) -> None:
         """Start the render thread and wait until the renderer exists (or failed)."""
+        if self._encoder is not None:
+            self._encode_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="voxlight-encode")
         self._thread = threading.Thread(target=self._run, name="voxlight-render", daemon=True)
         self._thread.start()
         self._ready.wait(timeout)
@@ -170,6 +184,8 @@ class RenderWorker:
                 e.future.set_exception(WorkerStopped("the service is shutting down"))
         if self._thread is not None:
             self._thread.join(timeout)
+        if self._encode_pool is not None:
+            self._encode_pool.shutdown(wait=False)  # the frames it holds are still answered
 
     # --- submission (any thread) ------------------------------------------
     @property
@@ -335,10 +351,13 @@ class RenderWorker:
                          self._jobs.popleft() if self._jobs else
                          self._background.popleft() if self._background else None)
                 if entry is None:
+                    if self._encoding:  # a frame is still being encoded: refinement would slow it
+                        self._cond.wait()  # (woken by the encoder's answer or a new job)
+                        continue
                     # moderngl keeps the GIL during GL calls: an idle step started
                     # right after a frame would hold back the event loop that is
                     # sending that frame.  Give it a moment (new jobs still wake us).
-                    grace = IDLE_GRACE_S - (time.perf_counter() - answered)
+                    grace = IDLE_GRACE_S - (time.perf_counter() - max(answered, self._encoded_at))
                     if grace > 0:
                         self._cond.wait(grace)
                         continue
@@ -368,7 +387,10 @@ class RenderWorker:
                 entry.future.set_exception(exc)
             else:
                 self._refresh_stats(renderer)  # before the answer: a client may ask /stats next
-                entry.future.set_result(result)
+                if isinstance(result, RenderResult) and self._encodes(entry.job):
+                    self._encode_later(entry, result)  # the encoder thread answers
+                else:
+                    entry.future.set_result(result)
             answered = time.perf_counter()
 
     def _render(self, renderer: Renderer, entry: _Entry, started: float) -> RenderResult:
@@ -396,14 +418,46 @@ class RenderWorker:
         self._recent_frames.append((done, (done - started) * 1e3, frame.timings_ms.get("illumination", 0.0)))
         self.counts["rendered"] += 1
         self._idle_pending = renderer.idle_pending()
-        result = RenderResult(frame, (started - entry.submitted) * 1e3, (done - started) * 1e3, degraded=lowered)
-        if job.image_format is not None and self._encoder is not None:
-            # Encoding here, not in a thread pool, keeps idle refinement from starting
-            # (and, on llvmpipe, taking every core) before this frame is out.
-            text = job.text(frame) if job.text is not None else None
-            result.body = self._encoder(frame.rgba, job.image_format, job.quality, text)
-            result.encode_ms = (time.perf_counter() - done) * 1e3
-        return result
+        return RenderResult(frame, (started - entry.submitted) * 1e3, (done - started) * 1e3, degraded=lowered)
+
+    def _encodes(self, job: RenderJob | None) -> bool:
+        return job is not None and job.image_format is not None and self._encode_pool is not None
+
+    def _encode_later(self, entry: _Entry, result: RenderResult) -> None:
+        """Hand the frame to the encoder thread, which answers the request; waits while
+        MAX_ENCODING frames are there already."""
+        with self._cond:
+            while self._encoding >= MAX_ENCODING:
+                self._cond.wait()
+            self._encoding += 1
+        try:
+            self._encode_pool.submit(self._encode, entry, result, time.perf_counter())
+        except RuntimeError as exc:  # the pool is shut down (the service is stopping)
+            self._encoded(entry, WorkerStopped(f"the service is shutting down ({exc})"))
+
+    def _encode(self, entry: _Entry, result: RenderResult, handed: float) -> None:
+        """On the encoder thread: encode the frame with its PNG text and answer its request."""
+        job = entry.job
+        try:
+            text = job.text(result.frame) if job.text is not None else None
+            result.body = self._encoder(result.frame.rgba, job.image_format, job.quality, text)
+            result.encode_ms = (time.perf_counter() - handed) * 1e3  # with its wait for the encoder
+        except BaseException as exc:  # noqa: BLE001 - handed to the awaiting request
+            self.counts["failed"] += 1
+            log.warning("encoding failed: %s: %s", type(exc).__name__, exc)
+            self._encoded(entry, exc)
+        else:
+            self._encoded(entry, result)
+
+    def _encoded(self, entry: _Entry, outcome) -> None:
+        with self._cond:
+            self._encoding -= 1
+            self._encoded_at = time.perf_counter()
+            self._cond.notify_all()
+        if isinstance(outcome, BaseException):
+            entry.future.set_exception(outcome)
+        else:
+            entry.future.set_result(outcome)
 
     def refine_share(self, now: float | None = None) -> float:
         """Refinement's share of the render thread's frame time over the last REFINE_WINDOW_S."""

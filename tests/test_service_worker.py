@@ -295,3 +295,67 @@ def test_a_lowered_frame_says_so_in_its_headers_and_socket_status():
     assert frame.headers()[DEGRADED_HEADER] == note and frame.status()["degraded"] == [note]
     full = EncodedFrame(b"x", "jpeg", 256, 256, RefinementState(1, 1), {})
     assert DEGRADED_HEADER not in full.headers() and "degraded" not in full.status()
+
+
+def test_the_next_frame_renders_while_the_last_one_is_encoded():
+    """Encoding runs on the encoder thread, which answers the request: the render thread starts
+    the next frame meanwhile, waits only when MAX_ENCODING frames are with the encoder, and
+    idle refinement waits until every frame is out; an encoding error reaches its caller."""
+    from voxlight.service.worker import MAX_ENCODING
+
+    release = threading.Event()
+    idle_while_encoding = []
+
+    class Counting(FakeRenderer):
+        rendered = 0
+
+        def render(self, key, request):
+            Counting.rendered += 1
+            return super().render(key, request)
+
+        def refine_idle(self, budget_ms):
+            idle_while_encoding.append(not release.is_set())
+            return super().refine_idle(budget_ms)
+
+    def slow_encoder(rgba, fmt, quality, text):
+        if fmt == "webp":
+            raise ValueError("cannot encode this")
+        release.wait(10)
+        return b"encoded"
+
+    w = RenderWorker(lambda: Counting(), queue_size=8, idle_refine=True, idle_budget_ms=5, encoder=slow_encoder)
+
+    def still(k):
+        return w.submit(RenderJob("v", VOL, RenderRequest(tf=TF, mode="lao", width=16, height=16, refine_steps=1,
+                                                          seed=k), image_format="png"))
+
+    def rendered(n):
+        deadline = time.monotonic() + 5
+        while Counting.rendered < n and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)
+        return Counting.rendered
+
+    w.start()
+    try:
+        encoded = [still(0)]
+        assert rendered(1) == 1 and not idle_while_encoding  # its state refines on, but not while it encodes
+        encoded += [still(k) for k in range(1, MAX_ENCODING + 2)]
+        # the first is encoding, the next MAX_ENCODING - 1 wait for the encoder, one more is rendered
+        # and waits for room; the last has not started
+        assert rendered(MAX_ENCODING + 1) == MAX_ENCODING + 1 and not any(f.done() for f in encoded)
+        assert w.depth == 1
+        release.set()
+        assert [f.result(10).body for f in encoded] == [b"encoded"] * len(encoded)
+        assert all(f.result(0).encode_ms > 0 for f in encoded)
+        deadline = time.monotonic() + 5
+        while not idle_while_encoding and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert idle_while_encoding and not any(idle_while_encoding)
+        with pytest.raises(ValueError, match="cannot encode"):
+            w.submit(RenderJob("v", VOL, RenderRequest(tf=TF, mode="diffuse", width=16, height=16),
+                               image_format="webp")).result(10)
+        assert w.submit(job()).result(10).frame.refinement.converged  # the thread lives on
+    finally:
+        release.set()
+        w.stop()
