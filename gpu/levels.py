@@ -33,6 +33,15 @@ FIRST_LEVEL_VOXELS = 1 << 23
 UPLOAD_SLAB_VOXELS = 1 << 21  # stored-level voxels a step of the upload converts and writes (~10-30 ms)
 
 
+def probe_sampling(shape) -> float:
+    """The factor on samples_per_voxel of a level's exposure probes (Renderer._probe_luminance): a
+    level over FIRST_LEVEL_VOXELS is probed about as densely as a first level is (the probes
+    compare mean luminance, which a coarser step hardly moves), so that their cost does not grow
+    with the volume; 1 for the others."""
+    voxels = float(np.prod(shape, dtype=np.float64))
+    return min(1.0, (FIRST_LEVEL_VOXELS / voxels) ** (1.0 / 3.0))
+
+
 def stored_voxels(budget_bytes: int) -> int:
     """The most voxels a volume is stored with under a GPU memory budget of `budget_bytes`."""
     return max(1, int(budget_bytes * DENSE_SHARE) // DENSE_BYTES_PER_VOXEL)

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field, replace
 import moderngl
 import numpy as np
 
+from ..budget import MIN_SAMPLES_PER_VOXEL
 from ..camera import Camera, direction_from_angles
 from ..config import RendererConfig
 from ..modes import MODES
@@ -40,7 +41,7 @@ from ..volume import Volume
 from .accumulate import Accumulator, Averaged, pass_request, view_key
 from .context import create_context, describe
 from .illumination.cache import StateEvicted
-from .levels import LevelUpload, open_levels
+from .levels import LevelUpload, open_levels, probe_sampling
 from .raycast import GradientPass, RaycastPass, read_rgba
 from .shaderlib import ProgramCache
 from .volume_gpu import VolumeGPU
@@ -568,14 +569,17 @@ class Renderer:
     def _probe_luminance(self, key: str, request: RenderRequest, state, modes, views, shading) -> dict[str, float]:
         """{mode: summed luminance} of small probe frames of `request`'s volume and TF from `views`
         ((azimuth, elevation) pairs) with `shading`, `diffuse` without illumination, the other
-        modes with `state`'s: what the LAO gain and the matched exposure compare."""
+        modes with `state`'s: what the LAO gain and the matched exposure compare; a large volume's
+        at a coarser step (levels.probe_sampling: 7.9 s of probes on a 512x512x1100 CT)."""
         res = self._resident(key)
         lum = dict.fromkeys(modes, 0.0)
+        samples = max(MIN_SAMPLES_PER_VOXEL, request.samples_per_voxel * probe_sampling(res.gpu.shape))
         for azimuth, elevation in views:
             for mode in modes:
                 probe = replace(request, mode=mode, width=AMBIENT_PROBE_SIZE, height=AMBIENT_PROBE_SIZE,
                                 camera=Camera(azimuth=azimuth, elevation=elevation), shading=shading, seed=1,
-                                background=(0.0, 0.0, 0.0, 1.0), refine_steps=0, converge=False)
+                                background=(0.0, 0.0, 0.0, 1.0), refine_steps=0, converge=False,
+                                samples_per_voxel=samples)
                 target = self._cast(res, key, probe, None if mode == "diffuse" else state, "dvr", True, False)
                 lum[mode] += float((read_rgba(target)[..., :3].astype(np.float64) @ LUMA).sum())
         return lum

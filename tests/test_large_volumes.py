@@ -128,20 +128,24 @@ def test_levels_of_detail_are_the_loops_on_random_cases():
             assert np.array_equal(fast, slow), (case, grid, budget, spacing)
 
 
-def test_levels_of_detail_of_128k_blocks_take_well_under_a_second():
+def test_levels_of_detail_are_many_times_faster_than_the_loop():
+    """Timed against the loop in the same test (the machine is shared: absolute times vary 10x);
+    131072 blocks took 2.5 s by the loop, 0.05 s vectorised."""
     import time
 
     from voxlight.gpu.blocks import BlockTable
     from voxlight.transfer import preset
 
     rng = np.random.default_rng(1)
-    grid = (32, 64, 64)  # 131072 blocks: a 1024 x 1024 x 512 volume's
-    lo = rng.uniform(-1000, 1200, grid).astype(np.float32)
-    table = BlockTable(16, lo, lo + 300)
-    occupied = int(table.occupancy(preset("CT-Bone")).sum())
+    lo = rng.uniform(-1000, 1200, (16, 32, 32)).astype(np.float32)  # 16384 blocks
+    table, tf = BlockTable(16, lo, lo + 300), preset("CT-Bone")
+    budget = int(table.occupancy(tf).sum()) * 16 ** 3 // 100
     t = time.perf_counter()
-    table.levels_of_detail(preset("CT-Bone"), occupied * 16 ** 3 // 100)
-    assert time.perf_counter() - t < 0.25
+    fast = table.levels_of_detail(tf, budget)
+    t1 = time.perf_counter()
+    slow = _levels_by_loop(table, tf, budget, None)
+    t2 = time.perf_counter()
+    assert np.array_equal(fast, slow) and 10 * (t1 - t) < t2 - t1, (t1 - t, t2 - t1)
 
 
 # --- levels: a large volume's textures within the budget, its first frame from a coarse level ---
@@ -179,8 +183,8 @@ def _request(**kw):
     from voxlight.request import RenderRequest
     from voxlight.transfer import preset
 
-    return RenderRequest(tf=preset("CT-Bone"), mode="diffuse", width=64, height=64,
-                         camera=Camera(azimuth=30, elevation=10), **kw)
+    kw.setdefault("mode", "diffuse")
+    return RenderRequest(tf=preset("CT-Bone"), width=64, height=64, camera=Camera(azimuth=30, elevation=10), **kw)
 
 
 @pytest.fixture(scope="module")
@@ -258,3 +262,29 @@ def test_idle_time_uploads_the_stored_level(renderer, phantom, monkeypatch):
         assert r.refine_idle(50.0)
     assert r.gpu("v").shape == phantom.shape
     r.close()
+
+
+def test_a_large_levels_exposure_probes_cast_at_a_coarser_step(renderer, phantom, monkeypatch):
+    """The LAO gain's probes of a level over FIRST_LEVEL_VOXELS sample about as densely as a first
+    level (they took 7.9 s on a 512x512x1100 CT); a small volume's are as before."""
+    from voxlight.gpu import levels
+    from voxlight.gpu.renderer import AMBIENT_PROBE_SIZE, Renderer
+
+    def probe_samples(first_level_voxels):
+        monkeypatch.setattr(levels, "FIRST_LEVEL_VOXELS", first_level_voxels)
+        r = Renderer(ctx=renderer.ctx)
+        r.add_volume("v", phantom)
+        while r.gpu("v") is not None and r._volumes["v"].pending is not None:
+            r.refine_idle(1000.0)
+        seen = []
+        run = r.raycaster.run
+        monkeypatch.setattr(r.raycaster, "run", lambda vgpu, request, **kw: (
+            seen.append(request.samples_per_voxel) if request.width == AMBIENT_PROBE_SIZE else None,
+            run(vgpu, request, **kw))[1])
+        r.render("v", _request(mode="lao_diffuse", refine_steps=1))
+        r.close()
+        assert seen
+        return set(seen)
+
+    assert probe_samples(1 << 23) == {1.0}  # 96^3 is small: probed at the frame's step
+    assert probe_samples(48 ** 3) == {0.5}  # probed like its 48^3 first level
