@@ -26,13 +26,29 @@
     $("pacs-auth").value = V.pacsAuth();
   }
 
-  function item(text, title, buttonText, onClick, cls = "") {
+  // A study's columns in the list: [data-col, label, its text from a QIDO study of GET
+  // /dicomweb/{source}/studies]; a value the PACS did not send is an empty cell, never "?".
+  const STUDY_COLUMNS = [
+    ["date", "Date", (st) => studyDate(st.date)],
+    ["patient_id", "Patient ID", (st) => st.patient_id || ""],
+    ["patient_name", "Name", (st) => (st.patient_name || "").replaceAll("^", " ").trim()],
+    ["accession", "Accession", (st) => st.accession || ""],
+    ["description", "Description", (st) => st.description || ""],
+    ["modalities", "Modalities", (st) => (st.modalities || []).join("/")],
+  ];
+  const studyDate = (d) => (/^\d{8}$/.test(d || "") ? `${d.slice(0, 4)}-${d.slice(4, 6)}-${d.slice(6)}` : d || "");
+
+  // A list row: `cells` is its text, or [[data-col, label, text], ...] for columns.
+  function item(cells, title, buttonText, onClick, cls = "") {
     const li = document.createElement("li");
     if (cls) li.className = cls;
-    const span = document.createElement("span");
-    span.textContent = text;
-    span.title = title || text;
-    li.appendChild(span);
+    for (const [col, label, text] of typeof cells === "string" ? [[null, null, cells]] : cells) {
+      const span = document.createElement("span");
+      span.textContent = text;
+      span.title = label ? `${label}: ${text}` : title || text;
+      if (col) span.dataset.col = col;
+      li.appendChild(span);
+    }
     if (buttonText) {
       const b = document.createElement("button");
       b.type = "button";
@@ -55,8 +71,8 @@
     $("pacs-studies").innerHTML = ""; $("pacs-series").innerHTML = "";
     const studies = await (await V.api(`dicomweb/${enc(s.name)}/studies?${q}`)).json();
     for (const st of studies) {
-      const text = `${st.date || "?"} ${st.patient_name || ""} ${st.description || ""} (${(st.modalities || []).join("/")})`;
-      $("pacs-studies").appendChild(item(text, text, "Series", () => showSeries(s.name, st.study).catch(fail)));
+      const cells = STUDY_COLUMNS.map(([col, label, value]) => [col, label, value(st)]);
+      $("pacs-studies").appendChild(item(cells, null, "Series", () => showSeries(s.name, st.study).catch(fail)));
     }
     status(`${studies.length} stud${studies.length === 1 ? "y" : "ies"}`);
   }

@@ -1,0 +1,73 @@
+"""The viewer's PACS panel lists a study's date, patient ID, name and accession number in columns
+of their own, and leaves a date the PACS did not send empty (issue 24; service/static/pacs.js).
+
+A stand-in DICOMweb source on loopback answers the study search (QIDO-RS) with two studies,
+one without a date; the page searches it in headless Chromium.
+"""
+
+from __future__ import annotations
+
+import http.server
+import json
+import threading
+
+import pytest
+
+pytestmark = [pytest.mark.http, pytest.mark.browser]
+
+STUDIES = [
+    {"0020000D": {"vr": "UI", "Value": ["1.2.840.1.1"]}, "00080020": {"vr": "DA", "Value": ["20240131"]},
+     "00100020": {"vr": "LO", "Value": ["ID-4711"]}, "00100010": {"vr": "PN", "Value": [{"Alphabetic": "Roe^Richard"}]},
+     "00080050": {"vr": "SH", "Value": ["ACC-99"]}, "00081030": {"vr": "LO", "Value": ["CT head"]},
+     "00080061": {"vr": "CS", "Value": ["CT"]}},
+    {"0020000D": {"vr": "UI", "Value": ["1.2.840.1.2"]}, "00100020": {"vr": "LO", "Value": ["ID-4712"]},
+     "00080050": {"vr": "SH", "Value": ["ACC-100"]}, "00080061": {"vr": "CS", "Value": ["MR"]}},
+]
+
+
+class _Qido(http.server.BaseHTTPRequestHandler):
+    def do_GET(self):  # noqa: N802 - http.server's name
+        body = json.dumps(STUDIES if self.path.split("?")[0].endswith("/studies") else []).encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/dicom+json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture
+def qido():
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Qido)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    yield f"http://127.0.0.1:{server.server_address[1]}/dicom-web"
+    server.shutdown()
+    server.server_close()
+
+
+def test_the_study_list_has_date_patient_id_and_accession_columns(tmp_path, qido):
+    from service_process import ServiceProcess
+    from test_browser import chromium_page
+
+    sources = json.dumps({"pacs": {"url": qido}})
+    with ServiceProcess(tmp_path / "data", fake_renderer=True, dicomweb_sources=sources, demo="true") as server, \
+            chromium_page(viewport={"width": 1000, "height": 700}) as (page, errors):
+        page.goto(server.url + "/")
+        page.wait_for_selector("#pacs:not([hidden])", timeout=30_000)
+        page.click("#pacs-go")
+        page.wait_for_selector("#pacs-studies li", timeout=30_000)
+        rows = page.locator("#pacs-studies li")
+        assert rows.count() == 2
+
+        def cells(i):
+            return {c: rows.nth(i).locator(f"[data-col={c}]").text_content()
+                    for c in ("date", "patient_id", "patient_name", "accession", "description", "modalities")}
+
+        assert cells(0) == {"date": "2024-01-31", "patient_id": "ID-4711", "patient_name": "Roe Richard",
+                            "accession": "ACC-99", "description": "CT head", "modalities": "CT"}
+        assert cells(1) == {"date": "", "patient_id": "ID-4712", "patient_name": "", "accession": "ACC-100",
+                            "description": "", "modalities": "MR"}
+        assert "?" not in rows.nth(1).text_content()
+        assert not errors, errors
