@@ -1,31 +1,31 @@
 """Frames: single (GET/POST .../render), streamed (.../stream) and the viewer's WebSocket.
 
 Errors of the render path are raised as ParameterError / QueueFull /
-Superseded / WorkerStopped and turned into JSON answers by the handlers in
-`service.app` (422 / 503 + Retry-After / 409 / 503).
+Superseded / WorkerStopped / ... and answered by `service.errors.answer_for`
+(422 / 503 + Retry-After / 409 / 503 ...): as JSON for HTTP, as an error
+message with the same status and detail on the viewer socket.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
-import logging
 import secrets
 from typing import Annotated
 
 import anyio
 from fastapi import APIRouter, Body, Depends, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response, StreamingResponse
 from pydantic import ValidationError
 
 from ..deps import RecordDep, StateDep, find_volume, key_ok
 from ..dicomweb import DicomwebError
+from ..errors import answer_for
 from ..frames import EncodedFrame, render_frame
 from ..schemas import ParameterError, RenderBody, RenderParams, ViewerMessage
 from ..store import VolumeRecord, valid_id
 from ..worker import QueueFull, Superseded, VolumeGone, WorkerStopped
-
-log = logging.getLogger("voxlight.service.render")
 
 router = APIRouter(prefix="/volumes/{volume_id}", tags=["render"])
 
@@ -178,7 +178,7 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
     try:
         record = await find_volume(websocket, state, volume_id) if valid_id(volume_id) else None
     except DicomwebError as exc:  # a passthrough source's PACS refused the caller (?pacs_auth=)
-        await websocket.close(code=1008, reason=exc.detail[:120])
+        await websocket.close(code=1008, reason=answer_for(exc, SOCKET).detail[:120])
         return
     if not isinstance(record, VolumeRecord):
         await websocket.close(code=1008, reason="unknown volume; GET /volumes lists them" if record is None else
@@ -229,15 +229,10 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
                 reader_task.result()  # re-raises the disconnect
                 return
             arrived.clear()
-            raw = latest["raw"]
-            if raw is None:
-                await websocket.send_json({"type": "error", "detail": "messages are JSON text; a binary message "
-                                                                      "is not one"})
-                continue
             try:
-                msg = ViewerMessage.model_validate(json.loads(raw))
-            except (ValueError, ValidationError) as exc:
-                await websocket.send_json({"type": "error", "detail": _validation_text(exc)})
+                msg = _message(latest["raw"])
+            except (ParameterError, RequestValidationError) as exc:
+                await _send_error(websocket, exc)
                 continue
             record = await anyio.to_thread.run_sync(state.store.lookup, volume_id)  # another replica may
             if record is None:                                                        # have deleted it
@@ -255,22 +250,14 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
                     if arrived.is_set():
                         break
                     continue
-                except ParameterError as exc:
-                    await websocket.send_json({"type": "error", "detail": str(exc)})
-                    break
                 except VolumeGone:
                     await deleted()
                     return
-                except WorkerStopped as exc:
-                    await websocket.send_json({"type": "error", "detail": str(exc)})
-                    await websocket.close(code=1011)
-                    return
-                except Exception as exc:  # noqa: BLE001 - a bug: say so, log it, close
-                    log.error("internal error on the viewer socket: %s", type(exc).__name__, exc_info=exc)
-                    await websocket.send_json({"type": "error", "detail": f"internal error "
-                                                                          f"({type(exc).__name__}); see the service log"})
-                    await websocket.close(code=1011)
-                    return
+                except Exception as exc:  # noqa: BLE001 - answered as HTTP would; the service's own fault closes
+                    if (await _send_error(websocket, exc)).status >= 500:
+                        await websocket.close(code=1011)
+                        return
+                    break
                 status = frame.status()
                 status["interactive"] = msg.interactive
                 status["seq"] = msg.seq
@@ -307,8 +294,25 @@ async def _background_frame(state, record: VolumeRecord, params, session: str) -
         task.cancel()
 
 
-def _validation_text(exc: Exception) -> str:
-    if isinstance(exc, ValidationError):
-        return "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'message'}: {e['msg']}"
-                         for e in exc.errors())
-    return f"message is not valid JSON: {exc}"
+SOCKET = "the viewer socket"  # where a socket's errors are logged from
+
+
+def _message(raw: str | None) -> ViewerMessage:
+    """A socket message's parameters; ParameterError or RequestValidationError (answered 422)."""
+    if raw is None:
+        raise ParameterError("messages are JSON text; a binary message is not one")
+    try:
+        value = json.loads(raw)
+    except ValueError as exc:
+        raise ParameterError(f"message is not valid JSON: {exc}") from None
+    try:
+        return ViewerMessage.model_validate(value)
+    except ValidationError as exc:
+        raise RequestValidationError(exc.errors()) from None
+
+
+async def _send_error(websocket: WebSocket, exc: BaseException):
+    """The socket's error message: the status and detail HTTP would answer."""
+    answer = answer_for(exc, SOCKET)
+    await websocket.send_json({"type": "error", "status": answer.status, "detail": answer.detail})
+    return answer
