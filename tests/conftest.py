@@ -12,6 +12,19 @@ ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "tests" / "artifacts"
 
 
+def pytest_configure(config):
+    """A run tests this checkout: it stops at once when Python would import voxlight from another tree
+    (an environment installed from another clone), instead of testing that tree unnoticed."""
+    import importlib.util
+
+    for name in ("voxlight", "voxlight.gpu", "voxlight.service", "voxlight.shaders"):
+        spec = importlib.util.find_spec(name)
+        origin = Path(spec.origin).resolve() if spec is not None and spec.origin else None
+        if origin is None or not origin.is_relative_to(ROOT):
+            raise pytest.UsageError(f"{name} is imported from {origin}, not from this checkout ({ROOT}): install "
+                                    f"it from here (make setup, or pip install -e . in this checkout's environment)")
+
+
 def shared_data_dir() -> Path:
     env = os.environ.get("VOXLIGHT_SHARED_DATA")
     return Path(env) if env else ROOT.parent / "shared" / "data"
