@@ -377,6 +377,7 @@ class Renderer:
             return limit is None or (time.perf_counter() - t) * 1e3 < limit
 
         state = self.illumination_state(key, request)
+        lit_before = state is None or state.refinement.converged
         steps_left = max(0, request.refine_steps)  # what the illumination leaves to the averaged passes
         if state is not None:
             if request.converge:
@@ -401,10 +402,15 @@ class Renderer:
         if not request.interactive:
             self._view, self._view_average = _View(key, asked, composite, preintegrate, state), None
 
-        if request.interactive or not (state is None or state.refinement.converged):
-            averaged = 0  # one pass: a drag frame, or the light is still refining
+        # The frame whose refinement completed the light (a light change refined to the end) shows
+        # it at once: its pre-lit volume is baked by idle time or the next frame, not before this one.
+        bake_later = (not lit_before and not request.converge and state.refinement.converged
+                      and self.bake_illumination and self._baked.prelit_pending(state, request.mode, request.shading))
+        if request.interactive or bake_later or not (state is None or state.refinement.converged):
+            averaged = 0  # one pass: a drag frame, the light still refining or just lit
             t = time.perf_counter()
-            target = self._cast(res, key, request, state, composite, preintegrate, self.bake_illumination)
+            target = self._cast(res, key, request, state, composite, preintegrate,
+                                self.bake_illumination and not bake_later)
             timings["raycast"] = (time.perf_counter() - t) * 1e3
             t = time.perf_counter()
             rgba = read_rgba(target).copy()

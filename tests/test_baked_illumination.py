@@ -135,3 +135,31 @@ def test_a_crop_change_reuses_the_cached_illumination(renderer, demo_key):
     # the lower (inferior) half is cut away; the top keeps its picture
     assert cut.rgba[72:, :, :3].mean() < 0.2 * full.rgba[72:, :, :3].mean()
     assert np.abs(cut.rgba[:24].astype(int) - full.rgba[:24]).mean() < 2
+
+
+def test_the_frame_that_completes_a_light_change_leaves_the_prelit_bake_for_later(renderer):
+    """A light change refined to the end in one frame (bench/vtk_peer.py's light-change frame) is
+    one pass without the pre-lit volume: baking it would add a pass's worth of work to the frame
+    the viewer waits for.  Idle time bakes it, and the next frames are averaged from it."""
+    key = "prelit-later"
+    renderer.add_volume(key, demo_volume(40))
+    lit = frame(renderer, key, "global", True, refine_steps=64)
+    baked = renderer._baked
+    vid = id(renderer.gpu(key))
+    ref = lit.refinement
+    assert ref.illumination_converged and ref.averaged == 0
+    assert not [k for k in baked._prelit if k.volume == vid], "no pre-lit volume baked in the frame"
+    assert renderer.idle_pending()
+    for _ in range(50):
+        if not renderer.refine_idle(budget_ms=1000.0):
+            break
+    mine = [k for k in baked._prelit if k.volume == vid]
+    assert len(mine) == 1, "idle time baked it"
+    drag = frame(renderer, key, "global", True, refine_steps=0, interactive=True)  # one pass, from the bake
+    assert [k for k in baked._prelit if k.volume == vid] == mine
+    diff = np.abs(drag.rgba.astype(int) - lit.rgba.astype(int))
+    assert lit.rgba[..., :3].mean() > 5
+    # (as test_baked_light_matches_per_sample_light: a few pixels on sharp shadow edges differ)
+    assert diff.mean() < 0.5 and np.percentile(diff, 99) <= 10 and diff.max() <= 40, (diff.mean(), diff.max())
+    assert frame(renderer, key, "global", True, refine_steps=1).refinement.averaged >= 1
+    renderer.remove_volume(key)
