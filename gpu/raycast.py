@@ -10,13 +10,14 @@ import moderngl
 
 from ..camera import direction_from_angles
 from ..modes import MODES
-from ..request import SLICE_FILTERS, RenderRequest, Shading
+from ..request import RenderRequest, Shading
 from . import adaptive as adaptive_sampling
 from .blocks import dilated
 from .shaderlib import ProgramCache, set_uniform
+from .variant import COMPOSITES, slice_defines  # noqa: F401  (gpu/variant.py; named here by tests and docs)
+from .variant import variant as program_variant
 from .volume_gpu import VolumeGPU
 
-COMPOSITES = {"dvr": 0, "mip": 1, "average": 2, "minip": 3}  # raycast.comp COMPOSITE; a mode's: Mode.composite
 GRADIENT_SCALE = 8.0  # |grad| of 1/8 normalised units per mm saturates the stored magnitude
 # A frame is dispatched in bands of rows (RendererConfig.dispatch_band_rows).
 # moderngl keeps the GIL while a dispatch runs (on llvmpipe the whole compute
@@ -69,19 +70,6 @@ class GradientPass:
         self.programs.ctx.memory_barrier()
         buf.release()
         tex.extra |= missing
-
-
-COARSE_AXIS_RATIO = 1.2  # an axis whose spacing is over this times the finest has thick slices
-
-
-def slice_defines(spacing, slice_filter: str) -> dict[str, int]:
-    """SLICE_FILTER and SLICE_AXES (shaders/include/volume.glsl) for a volume of `spacing`
-    (x, y, z mm) and the frame's `slice_filter`: its number in SLICE_FILTERS and the bits of the
-    coarse axes it applies to (bit 0 x, 1 y, 2 z); none for linear or an isotropic volume."""
-    finest = min(float(s) for s in spacing)
-    axes = sum(1 << axis for axis, s in enumerate(spacing) if float(s) > COARSE_AXIS_RATIO * finest)
-    number = SLICE_FILTERS.index(slice_filter)
-    return {"SLICE_FILTER": number, "SLICE_AXES": axes} if number and axes else {}
 
 
 MAX_WORK_GROUPS = 65535  # per dispatch axis: OpenGL 4.3's guaranteed minimum
@@ -159,19 +147,10 @@ class RaycastPass:
     def _program(self, vgpu: VolumeGPU, request: RenderRequest, gradient, illumination, composite: str,
                  preintegrate: bool, baked, prelit, variant: dict):
         """The ray caster's program for the request, its textures bound and uniforms set."""
-        composite = MODES[request.mode].composite if composite == "dvr" else composite
-        defines = {**variant, "SHADING_MODE": MODES[request.mode].number, "COMPOSITE": COMPOSITES[composite],
-                   "LOCAL_X": self.local_size[0], "LOCAL_Y": self.local_size[1],
-                   "SKIP_EMPTY": int(bool(request.skip_empty)), "PREINTEGRATE": int(bool(preintegrate)),
-                   "JITTER": int(bool(request.jitter)), **slice_defines(vgpu.spacing, request.slice_filter)}
-        if illumination is not None:
-            defines.update(illumination.defines())
-            if self.exact_shadows and "HAS_SHADOW" in defines:
-                defines["SHADOW_EXACT"] = 1
-        if prelit is not None:
-            defines["PRELIT"] = 1
-        elif baked is not None:
-            defines["HAS_COMBINED"] = 1
+        defines = {**variant, "LOCAL_X": self.local_size[0], "LOCAL_Y": self.local_size[1],
+                   **program_variant(request.mode, illumination, request, vgpu=vgpu, composite=composite,
+                                     preintegrate=preintegrate, prelit=prelit, combined=baked is not None,
+                                     exact_shadows=self.exact_shadows)}
         prog = self.programs.compute("raycast.comp", defines)
         tables = vgpu.tf_textures(request.tf)
         step_mm = float(vgpu.spacing.min() / max(request.samples_per_voxel, 1e-3))

@@ -32,6 +32,7 @@ import numpy as np
 from ...cache_keys import BakedKey
 from ...modes import MODES
 from ..shaderlib import set_uniform
+from ..variant import variant
 from . import passes
 from .layout import dense_layout
 from .terms import BAKED_INTENSITIES
@@ -83,7 +84,7 @@ class CombinedIllumination:
         if tex is not None:
             self._baked.move_to_end(key)
             return tex
-        defines = {**state.defines(), "SHADING_MODE": MODES[mode].number}
+        defines = variant(mode, state)
         rgb = "LAO_RGB" in defines
         defines["COMBINE_FORMAT"] = "rgba16f" if rgb else "r16f"
         tex = state.layout.texture(self.programs.ctx, 4 if rgb else 1, "f2")
@@ -130,7 +131,7 @@ class CombinedIllumination:
             self._pending = [key, layout.texture(ctx, 2, "nu2"), scale, layout, 0]
         _, tex, scale, layout, done = self._pending
         total = layout.groups[0].interior_items
-        prog = self.programs.compute("illum_prelit.comp", {**state.defines(), "SHADING_MODE": MODES[mode].number})
+        prog = self.programs.compute("illum_prelit.comp", variant(mode, state))
         state.vgpu.texture.use(0)
         set_uniform(prog, "u_volume", 0)
         set_uniform(prog, "u_inv_light_scale", 1.0 / scale)
