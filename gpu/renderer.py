@@ -171,6 +171,13 @@ class Renderer:
         self._idle_target: moderngl.Texture | None = None  # an idle pass is cast into it, a slice at a time
         self._idle_pass: tuple | None = None  # (average, pass index, rows cast) of the pass in _idle_target
         self._idle_row_ms = 1.0  # what a row of an idle pass costs (an average of the latest slices)
+        self._persist = None  # converged illumination parts on disk (gpu/illumination/persist.py)
+        if config.illumination_store_dir is not None:
+            from ..illumination_store import IlluminationStore
+            from .illumination.persist import StatePersistence
+
+            self._persist = StatePersistence(IlluminationStore(config.illumination_store_dir,
+                                                               config.illumination_store_bytes))
 
     # --- volumes --------------------------------------------------------
     def add_volume(self, key: str, volume: Volume) -> None:
@@ -215,6 +222,8 @@ class Renderer:
             res.gpu, res.pending = open_levels(self.ctx, res.volume, self.memory_budget)
             res.levels = int(res.pending is not None)
             self._stats.uploads += 1
+            if self._persist is not None:
+                self._persist.name_volume(res.gpu, key)
         return res
 
     def _advance_level(self, key: str, res: _Resident, budget_ms: float | None) -> None:
@@ -229,6 +238,8 @@ class Renderer:
         if self._view is not None and self._view.key == key:
             self._view_average = None
             self._release_idle_target()
+        if self._persist is not None:
+            self._persist.name_volume(res.gpu, key)
 
     # --- memory budget --------------------------------------------------
     def _use(self, items: set[tuple]) -> None:
@@ -305,6 +316,7 @@ class Renderer:
                 lao_directions_per_step=c.lao_directions_per_step,
                 scatter_directions_per_step=c.scatter_directions_per_step)
             self._baked = CombinedIllumination(self.programs, prelit_max_bytes=c.prelit_max_bytes)
+            self._illumination.persistence = self._persist
         return self._illumination
 
     def illumination_state(self, key: str, request: RenderRequest):
@@ -624,6 +636,8 @@ class Renderer:
     def _refine_idle(self, state, budget_ms: float) -> bool:
         """A slice of the state's refinement or of its pre-lit bake; False when neither is left."""
         if state.refinement.converged:
+            if self._persist is not None and self._persist.save(state):
+                return True  # its parts go to the store first (a restarted replica's first frames)
             if not self._prelit_pending():
                 return False
             # Bake the pre-lit volume for the camera frames to come, a slice at a time.
@@ -700,7 +714,8 @@ class Renderer:
         if any(res.pending is not None for res in self._volumes.values()):
             return True
         state = self._recent
-        if state is not None and (not state.refinement.converged or self._prelit_pending()):
+        if state is not None and (not state.refinement.converged or self._prelit_pending() or
+                                  (self._persist is not None and self._persist.pending(state))):
             return True
         return self._averaging_pending()
 
@@ -737,11 +752,14 @@ class Renderer:
             "evictions": dict(self._stats.evictions),
             "illumination_voxels": self.illumination_voxels,
             "cache": cache,
+            "illumination_store": self._persist.stats() if self._persist is not None else None,
             "averaged": self.averages.stats(),  # the CPU-side sums of averaged frames (bytes included)
             "gl": describe(self.ctx),
         }
 
     def close(self) -> None:
+        if self._persist is not None:
+            self._persist.store.flush(timeout=10.0)  # the parts handed to the writer reach the disk
         if self._baked is not None:
             self._baked.release()
         for res in self._volumes.values():

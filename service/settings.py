@@ -20,6 +20,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from ..config import MAX_AVERAGED_FRAMES, RendererConfig
+from ..illumination_store import STORE_DIR
 from ..request import MAX_IMAGE_SIZE
 
 _DEFAULT_RENDERER = RendererConfig()
@@ -141,6 +142,11 @@ class Settings(BaseSettings):
                                                 "per-sample lookups, for comparisons)")
     prelit_max_bytes: int = Field(_DEFAULT_RENDERER.prelit_max_bytes, ge=0,
                                   description="GPU bytes of all pre-lit volumes together")
+    illumination_store_bytes: int = Field(_DEFAULT_RENDERER.illumination_store_bytes, ge=0,
+                                          description="disk bytes of converged illumination states kept in the "
+                                                      "data directory (.illumination/, shared by the replicas: a "
+                                                      "restarted replica or one taking over a volume answers from "
+                                                      "them); least recently used removed first; 0: none kept")
     raycast_local_size: str = Field("x".join(map(str, _DEFAULT_RENDERER.raycast_local_size)),
                                     pattern=r"^\d{1,2}x\d{1,2}$",
                                     description="ray caster work-group shape WxH (8x8 measured best on llvmpipe)")
@@ -250,7 +256,10 @@ def renderer_config(settings: Settings) -> RendererConfig:
         raycast_local_size=(w, h), dispatch_band_rows=settings.dispatch_band_rows,
         lao_directions_per_step=settings.lao_directions_per_step,
         scatter_directions_per_step=settings.scatter_directions_per_step,
-        averaged_frames=settings.averaged_frames)
+        averaged_frames=settings.averaged_frames,
+        illumination_store_dir=(str(Path(settings.data_dir) / STORE_DIR) if settings.illumination_store_bytes
+                                else None),
+        illumination_store_bytes=settings.illumination_store_bytes)
 
 
 @lru_cache

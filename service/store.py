@@ -8,6 +8,9 @@ Layout of the data directory::
                                too); <ws>/.owner names the owning process and is locked by it
     data_dir/.idempotency/     which volume an upload's Idempotency-Key stored
     data_dir/.trash/           deleted volumes on their way out
+    data_dir/.illumination/<id>/  converged illumination states of a volume (voxlight/illumination_store.py,
+                               written by the renderer); made here when the volume is first used and
+                               removed with it, so a state written after a delete finds no folder
 
 A volume directory appears only by `rename` of a complete, fsynced directory,
 so after a crash a volume is either all there or not there at all; an
@@ -59,6 +62,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..illumination_store import STORE_DIR, remove_volume_states
 from ..io import formats
 from ..volume import Volume, VolumeError
 
@@ -202,6 +206,7 @@ class VolumeStore:
         """Remove what dead uploads and deletions left (not another replica's live upload)."""
         shutil.rmtree(self.data_dir / ".trash", ignore_errors=True)  # only ever removed
         self._sweep_incoming()
+        self._sweep_states()
         keys = self.data_dir / ".idempotency"
         if keys.is_dir():
             cutoff = time.time() - IDEMPOTENCY_TTL_S
@@ -211,6 +216,16 @@ class VolumeStore:
                         marker.unlink()
                 except OSError:
                     pass
+
+    def _sweep_states(self) -> None:
+        """Remove the illumination states of volumes that are gone (deleted while a replica was
+        writing one of their states)."""
+        states = self.data_dir / STORE_DIR
+        if not states.is_dir():
+            return
+        for d in states.iterdir():
+            if d.name != DEMO_ID and _stamp(self.data_dir / d.name) is None:
+                shutil.rmtree(d, ignore_errors=True)
 
     def _sweep_incoming(self) -> None:
         incoming = self.data_dir / ".incoming"
@@ -260,13 +275,23 @@ class VolumeStore:
                      direction=np.asarray(g["direction"], float), origin=tuple(g["origin"]),
                      source_orientation=g["source_orientation"], name=rec.meta.get("name", d.name),
                      header=rec.meta.get("header", {}))
+        self._allow_states(rec.id)
         return VolumeRecord(rec.id, vol, rec.meta, rec.stamp, rec.removed)
+
+    def _allow_states(self, volume_id: str) -> None:
+        """The folder the renderer stores the volume's illumination states in (it never makes one:
+        a volume deleted meanwhile gets none)."""
+        try:
+            (self.data_dir / STORE_DIR / volume_id).mkdir(parents=True, exist_ok=True)
+        except OSError:
+            pass  # a full disk: its states are computed, not stored
 
     def add_demo(self, volume: Volume) -> None:
         meta = {"name": "demo", "format": "generated", "source": "demo", "created": None,
                 **volume.info()}
         with self._lock:
             self._records[DEMO_ID] = VolumeRecord(DEMO_ID, volume, meta)
+        self._allow_states(DEMO_ID)
 
     # --- queries ----------------------------------------------------------
     def get(self, volume_id: str) -> VolumeRecord | None:
@@ -501,6 +526,7 @@ class VolumeStore:
         with self._lock:
             self._records[volume_id] = rec
             self._unpersisted.add(volume_id)
+        self._allow_states(volume_id)
         return rec
 
     def persist_fetched(self, rec: VolumeRecord) -> None:
@@ -611,6 +637,7 @@ class VolumeStore:
         rec = VolumeRecord(volume_id, volume, meta, _stamp(self.data_dir / volume_id))
         with self._lock:
             self._records[volume_id] = rec
+        self._allow_states(volume_id)
         log.info("stored volume %s (%s, %d voxels)", volume_id, fmt, volume.data.size)
         return rec
 
@@ -650,6 +677,7 @@ class VolumeStore:
         if volume_id == DEMO_ID or not valid_id(volume_id):
             return False
         found = self._remove_dir(volume_id)
+        remove_volume_states(self.data_dir, volume_id)  # its illumination states go with it
         with self._lock:
             self._unpersisted.discard(volume_id)
         rec = self.get(volume_id)

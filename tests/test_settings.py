@@ -26,14 +26,19 @@ def test_the_settings_reference_is_current():
 def test_every_renderer_knob_is_a_setting():
     s = Settings(gpu_memory_budget=123 << 20, gl_backend="default", egl_device=1, illumination_voxels=4096,
                  bake_illumination=False, prelit_max_bytes=7, raycast_local_size="4x16", dispatch_band_rows=32,
-                 lao_directions_per_step=2, scatter_directions_per_step=3, averaged_frames=5)
+                 lao_directions_per_step=2, scatter_directions_per_step=3, averaged_frames=5,
+                 illumination_store_bytes=9 << 20)
     config = renderer_config(s)
     default = RendererConfig()
     changed = {f.name for f in dataclasses.fields(RendererConfig)
                if getattr(config, f.name) != getattr(default, f.name)}
     assert changed == {f.name for f in dataclasses.fields(RendererConfig)} - {"illumination"}
     assert config.raycast_local_size == (4, 16)
-    assert renderer_config(Settings()) == default, "the settings' defaults are the renderer's"
+    # but where the illumination states are stored: in the data directory (which the renderer has not)
+    stored = renderer_config(Settings())
+    assert stored.illumination_store_dir == str(Settings().data_dir / ".illumination")
+    assert dataclasses.replace(stored, illumination_store_dir=None) == default, \
+        "the settings' defaults are the renderer's"
 
 
 @pytest.mark.parametrize("env, value", [("VOXLIGHT_QUEUE_SIZE", "0"), ("VOXLIGHT_RAYCAST_LOCAL_SIZE", "8"),

@@ -53,6 +53,23 @@ def test_another_replicas_upload_is_seen_and_read_on_first_use(tmp_path):
     assert c.get(rec.id).volume is None and c.lookup(rec.id).volume.shape == rec.volume.shape
 
 
+def test_a_volumes_illumination_states_go_with_it_on_any_replica(tmp_path):
+    """The folder of a volume's stored illumination states (voxlight/illumination_store.py) is made
+    when the volume is first used and removed with the volume, by whichever replica deletes it;
+    a start-up removes the folders of volumes that are gone."""
+    a, b = replica(tmp_path), replica(tmp_path)
+    rec = a.save(volume(300), fmt="test", name="x", source="test")
+    states = tmp_path / ".illumination" / rec.id
+    assert states.is_dir()
+    (states / "part.npz").write_bytes(b"a state")
+    assert b.lookup(rec.id) is not None and b.delete(rec.id)
+    assert not states.exists(), "deleted with the volume, by the other replica"
+    orphan = tmp_path / ".illumination" / "gone-volume"
+    orphan.mkdir()
+    replica(tmp_path)  # a start-up
+    assert not orphan.exists() and (tmp_path / ".illumination").is_dir()
+
+
 def test_delete_on_one_replica_is_seen_by_the_others(tmp_path):
     removed_a: list[str] = []
     a, b = replica(tmp_path, removed_a), replica(tmp_path)
@@ -104,7 +121,7 @@ def test_two_replicas_storing_the_same_volume_at_once(tmp_path):
     assert len(names) == 1  # every replica answers with the one that was stored first
     fresh = replica(tmp_path).lookup(vid)
     assert fresh.meta["name"] in names and np.all(fresh.volume.data[1:] == 700)
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".incoming", vid]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".illumination", ".incoming", vid]
     assert list((tmp_path / ".incoming").iterdir()) == []  # the losers' copies are gone
 
 

@@ -43,6 +43,11 @@ class RendererConfig:
     averaged_frames: int = 8
     """Jittered passes (each with its own seed and sub-pixel offset) whose mean is a still view's
     converged frame, cast once its illumination has converged (gpu/accumulate.py); 1: one pass."""
+    illumination_store_dir: str | None = None
+    """Where converged illumination parts are stored and read back on a miss
+    (voxlight/illumination_store.py; the service: its data directory's .illumination/); None: nowhere."""
+    illumination_store_bytes: int = 2 << 30
+    """Disk bytes of the stored parts at most (least recently used removed first)."""
     illumination: IlluminationConfig = field(default_factory=IlluminationConfig)
     """The settings that enter the illumination cache keys (lod_budget_voxels is set from
     illumination_voxels once the GL renderer is known)."""

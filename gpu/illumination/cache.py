@@ -55,6 +55,8 @@ class IlluminationCache:
         self._entries: OrderedDict[CacheKey, Part] = OrderedDict()
         self._volumes: dict[int, weakref.ref] = {}  # id -> the VolumeGPU it stands for
         self._hits = self._misses = self._evictions = 0
+        self.persistence = None
+        """Stored converged parts (gpu/illumination/persist.py StatePersistence), or None."""
 
     @property
     def lod_budget_voxels(self) -> int | None:
@@ -93,6 +95,8 @@ class IlluminationCache:
             parts[name] = self._get(key, lambda k: cls.build(k, parts, self, plan, params, vgpu, tf), pinned,
                                     count=cls.counted)
         terms = [parts[t.name] for t in TERMS if t.name in parts]
+        if self.persistence is not None:  # a part computed nowhere yet may be stored: read before computing
+            self.persistence.restore(vgpu, terms)
         # dependencies more recent than dependants: the terms, last refined first, then the layout
         for e in [*reversed(terms), parts.get("layout")]:
             if e is not None:

@@ -229,6 +229,22 @@ def _surface_shift(e: Part, cache, vgpu, tf, layout: Layout, plan):
     return e.own(shift) if shift is not None else None
 
 
+class _Shift:
+    """A term's surface shift, made by its first step: a term installed whole from the store
+    (gpu/illumination/persist.py) never steps, and needs neither it nor the extinction it is
+    made from (a second of a restarted replica's first frame of the CT head on llvmpipe)."""
+
+    def __init__(self, e: Part, cache, vgpu, tf, plan):
+        self._make = lambda: _surface_shift(e, cache, vgpu, tf, e.layout, plan)
+        self._made = False
+        self._shift = None
+
+    def get(self):
+        if not self._made:
+            self._shift, self._made, self._make = self._make(), True, None
+        return self._shift
+
+
 class LAO(_Progressive):
     """Local ambient occlusion (passes.lao, lao.comp) on the block atlas: R16F, RGBA16F with
     emission."""
@@ -254,8 +270,8 @@ class LAO(_Progressive):
                         uniform_contribution=key.contribution == "uniform",
                         emission=bool(params.emission), emission_strength=float(params.emission_strength),
                         emission_threshold=float(cache.config.emission_threshold),
-                        filter_mm=plan.classify_filter_mm, surface_offset_mm=plan.surface_offset_mm,
-                        surface_shift=_surface_shift(e, cache, vgpu, tf, e.layout, plan))
+                        filter_mm=plan.classify_filter_mm, surface_offset_mm=plan.surface_offset_mm)
+        e.shift = _Shift(e, cache, vgpu, tf, plan)
         passes.fill(cache.programs, e.layout, e.tex, 1.0, fmt)
         return e
 
@@ -280,7 +296,7 @@ class LAO(_Progressive):
                 break
             t0 = time.perf_counter()
             passes.lao(state.cache.programs, state.vgpu, state.tf, self.layout, self.tex, self.dirs, self.done, n,
-                       **self.params)
+                       surface_shift=self.shift.get(), **self.params)
             ctx.finish()
             ms = (time.perf_counter() - t0) * 1e3
             self.ms_per_dir = ms / n if self.ms_per_dir is None else 0.5 * (self.ms_per_dir + ms / n)
@@ -550,7 +566,7 @@ class Scatter(_Progressive):
         e.dirs = passes.direction_table(dirs, w)
         e.radius_mm, e.step_mm = plan.radius_mm, plan.step_mm
         e.filter_mm, e.surface_offset_mm = plan.classify_filter_mm, plan.surface_offset_mm
-        e.surface_shift = _surface_shift(e, cache, vgpu, tf, e.layout, plan)
+        e.shift = _Shift(e, cache, vgpu, tf, plan)
         passes.fill(cache.programs, e.layout, e.tex, 0.0)
         return e
 
@@ -565,7 +581,7 @@ class Scatter(_Progressive):
         passes.scatter(state.cache.programs, state.vgpu, state.tf, self.layout, self.tex,
                        self.shadow.lookup_texture()[0], self.dirs, self.done, n, self.cum[self.done],
                        self.cum[self.done + n], self.radius_mm, self.step_mm, filter_mm=self.filter_mm,
-                       surface_offset_mm=self.surface_offset_mm, surface_shift=self.surface_shift)
+                       surface_offset_mm=self.surface_offset_mm, surface_shift=self.shift.get())
         state.cache.ctx.finish()
         ms = (time.perf_counter() - t0) * 1e3
         self.done += n
