@@ -163,7 +163,7 @@ class Settings(BaseSettings):
                                              "illumination has converged: one with each refined frame, the "
                                              "rest in idle time (converge=true: all); they count in "
                                              "X-Refinement-Step/Total (1: one pass, no averaging)")
-    # --- DICOMweb sources (service/dicomweb.py; the README's "From a PACS")
+    # --- DICOMweb sources (service/dicomweb/; the README's "From a PACS")
     dicomweb_sources: str | None = Field(
         None, description='JSON object: source name -> {"url": base URL of the DICOMweb root, "auth": one of '
                           '"none", "basic" (with "user_env"/"password_env": environment variables holding '

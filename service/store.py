@@ -32,7 +32,7 @@ before that volume's directory appears, so a retry (after a crash between
 the rename and the 201, or a lost answer) gets the first upload's record
 instead of a second copy.
 
-A series fetched over DICOMweb (service/dicomweb.py) is served from memory as
+A series fetched over DICOMweb (service/dicomweb/) is served from memory as
 soon as it is complete and written to disk just after (`add_fetched`, then
 `persist_fetched`): it is a copy of what the PACS holds, so the viewer does not
 wait for the fsync.
