@@ -4,7 +4,7 @@ One Renderer owns one GL context and must be used from the thread that
 created it (construction included).  It delegates view-independent
 illumination to the illumination cache.
 
-Memory: every GPU allocation is counted in `gpu_bytes()` (volume textures,
+Memory (gpu/memory.py MemoryBudget): every GPU allocation is counted in `gpu_bytes()` (volume textures,
 each TF's lookup, skip and alpha tables and derived volumes such as the
 pre-classified extinction, gradients, illumination states, baked and pre-lit
 light, frame targets) and, after each frame and idle step, the least recently
@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import moderngl
 import numpy as np
@@ -42,6 +42,7 @@ from .accumulate import Accumulator, Averaged, pass_request, view_key
 from .context import create_context, describe
 from .illumination.cache import StateEvicted
 from .levels import LevelUpload, open_levels, probe_sampling
+from .memory import MemoryBudget, Pool
 from .raycast import GradientPass, RaycastPass, read_rgba
 from .shaderlib import ProgramCache
 from .volume_gpu import VolumeGPU
@@ -131,7 +132,6 @@ class _Stats:
     frames: int = 0
     uploads: int = 0
     volume_evictions: int = 0
-    evictions: dict = field(default_factory=dict)  # kind -> how many parts the budget released
 
 
 class Renderer:
@@ -152,7 +152,9 @@ class Renderer:
         self.raycaster = RaycastPass(self.programs, config.raycast_local_size, config.dispatch_band_rows,
                                      exact_shadows)
         self.gradients = GradientPass(self.programs)
-        self.memory_budget = int(config.memory_budget_bytes)
+        self.budget = MemoryBudget(config.memory_budget_bytes, config.prelit_max_bytes)
+        self.budget.add(Pool(lambda: sum(r.nbytes for r in self._volumes.values()), self._resident_parts))
+        self.budget.add(Pool(self._target_bytes))  # frame targets: counted, released with the renderer
         self._volumes: OrderedDict[str, _Resident] = OrderedDict()
         self._stats = _Stats()
         self._recent = None  # the illumination state of the latest frame (idle refinement)
@@ -160,10 +162,8 @@ class Renderer:
         self._illumination = None
         self._baked = None  # CombinedIllumination, created with the illumination cache
         self.bake_illumination = config.bake_illumination and not exact_shadows
-        self._uses: dict[tuple, int] = {}  # what a frame used -> when (a counter): the eviction order
         self._exposure_gains: OrderedDict[tuple, tuple[float, bool]] = OrderedDict()  # _matched_exposure
         self._last_frame_end = 0.0  # when the latest frame was rendered (refine_idle's quiet spell)
-        self._clock = 0
         self._recent_items: set[tuple] = set()  # what the latest frame used (kept by the budget)
         self.averages = Accumulator(config.averaged_frames)
         self._view: _View | None = None  # the latest still view (idle time averages its passes)
@@ -242,13 +242,13 @@ class Renderer:
             self._persist.name_volume(res.gpu, key)
 
     # --- memory budget --------------------------------------------------
-    def _use(self, items: set[tuple]) -> None:
-        self._clock += 1
-        for item in items:
-            self._uses[item] = self._clock
+    @property
+    def memory_budget(self) -> int:
+        return self.budget.limit
 
-    def _parts(self):
-        """(item, bytes, release) of everything evictable; item names it as _use does."""
+    def _resident_parts(self):
+        """(item, bytes, release) of the volumes' textures (value, gradient, TF tables); an item
+        names a part as _frame_items does."""
         for key, res in self._volumes.items():
             vgpu = res.gpu
             if vgpu is None:
@@ -258,24 +258,13 @@ class Renderer:
                 yield ("gradient", key), _texture3d_bytes(res.gradient), lambda r=res: self._drop_gradient(r)
             for tf_key in vgpu.tf_keys():
                 yield ("tf", key, tf_key), vgpu.tf_nbytes(tf_key), lambda r=res, k=tf_key: r.gpu and r.gpu.drop_tf(k)
-        if self._illumination is not None:
-            for ckey, n in self._illumination.entries():
-                yield ("illum", ckey), n, lambda k=ckey: self._illumination.evict(k)
-            for item, n in self._baked.entries():
-                yield ("bake", item), n, lambda i=item: self._baked.evict(i)
 
-    def _enforce_budget(self, keep: set[tuple]) -> None:
-        """Release the least recently used parts, never those in `keep`, until within the budget."""
-        if self.gpu_bytes() <= self.memory_budget:
-            return
-        for item, _, release in sorted(self._parts(), key=lambda p: self._uses.get(p[0], 0)):
-            if self.gpu_bytes() <= self.memory_budget:
-                break
-            if item in keep:
-                continue
-            release()
-            self._uses.pop(item, None)
-            self._stats.evictions[item[0]] = self._stats.evictions.get(item[0], 0) + 1
+    def _illumination_parts(self):
+        """(item, bytes, release) of the illumination cache's parts and the baked light."""
+        for ckey, n in self._illumination.entries():
+            yield ("illum", ckey), n, lambda k=ckey: self._illumination.evict(k)
+        for item, n in self._baked.entries():
+            yield ("bake", item), n, lambda i=item: self._baked.evict(i)
 
     def _evict_volume(self, res: _Resident) -> None:
         if res.gpu is not None:
@@ -312,10 +301,11 @@ class Renderer:
             c = self.config
             keys = replace(c.illumination, lod_budget_voxels=self.illumination_voxels)
             self._illumination = IlluminationCache(
-                self.ctx, self.programs, self.memory_budget // 2, keys,
+                self.ctx, self.programs, self.budget.illumination_bytes, keys,
                 lao_directions_per_step=c.lao_directions_per_step,
                 scatter_directions_per_step=c.scatter_directions_per_step)
-            self._baked = CombinedIllumination(self.programs, prelit_max_bytes=c.prelit_max_bytes)
+            self._baked = CombinedIllumination(self.programs, prelit_max_bytes=self.budget.prelit_bytes)
+            self.budget.add(Pool(lambda: self._illumination.nbytes + self._baked.nbytes, self._illumination_parts))
             self._illumination.persistence = self._persist
         return self._illumination
 
@@ -433,8 +423,8 @@ class Renderer:
         self._stats.frames += 1
         self._last_frame_end = time.perf_counter()
         self._recent_items = self._frame_items(key, request, state, MODES[request.mode].gradient)
-        self._use(self._recent_items)
-        self._enforce_budget(self._recent_items)
+        self.budget.use(self._recent_items)
+        self.budget.enforce(self._recent_items)
         return Frame(rgba=rgba, refinement=self._refinement(res, state, averaged), timings_ms=timings)
 
     def _refinement(self, res: _Resident, state, averaged: int) -> RefinementState:
@@ -642,13 +632,13 @@ class Renderer:
                 return False
             # Bake the pre-lit volume for the camera frames to come, a slice at a time.
             more = self._baked.bake_prelit_slice(state, *self._recent_look, budget_ms)
-            self._enforce_budget(self._recent_items)
+            self.budget.enforce(self._recent_items)
             return more or not self._prelit_pending()  # finished now: the averaged passes come next
         deadline = time.perf_counter() + budget_ms / 1e3
         while not state.refinement.converged and time.perf_counter() < deadline:
             state.refine(budget_ms)
         self.ctx.finish()
-        self._enforce_budget(self._recent_items)
+        self.budget.enforce(self._recent_items)
         return True
 
     def _average_idle(self, budget_ms: float) -> bool:
@@ -693,8 +683,8 @@ class Renderer:
             if self.averages.done(view):
                 self._release_idle_target()  # nothing left to cast into it
         items = self._frame_items(v.key, request, v.state, MODES[request.mode].gradient)
-        self._use(items)
-        self._enforce_budget(self._recent_items | items)
+        self.budget.use(items)
+        self.budget.enforce(self._recent_items | items)
         return not self.averages.done(view)
 
     def _averaging_pending(self) -> bool:
@@ -732,11 +722,13 @@ class Renderer:
 
     # --- bookkeeping ----------------------------------------------------
     def gpu_bytes(self) -> int:
-        n = sum(r.nbytes for r in self._volumes.values()) + self.raycaster.nbytes
+        """Every GPU allocation (gpu/memory.py MemoryBudget.used)."""
+        return self.budget.used
+
+    def _target_bytes(self) -> int:
+        n = self.raycaster.nbytes
         if self._idle_target is not None:
             n += self._idle_target.width * self._idle_target.height * 4
-        if self._illumination is not None:
-            n += self._illumination.nbytes + self._baked.nbytes
         return n
 
     def stats(self) -> dict:
@@ -749,7 +741,7 @@ class Renderer:
             "frames": self._stats.frames,
             "uploads": self._stats.uploads,
             "volume_evictions": self._stats.volume_evictions,
-            "evictions": dict(self._stats.evictions),
+            "evictions": dict(self.budget.evictions),
             "illumination_voxels": self.illumination_voxels,
             "cache": cache,
             "illumination_store": self._persist.stats() if self._persist is not None else None,
