@@ -93,7 +93,7 @@ class ScatterKey(CacheKey):
 @dataclass(frozen=True)
 class BakedKey:
     """A texture baked from a state's parts at one refinement step for one mode and the
-    intensities that enter the bake (gpu/illumination/combine.py BAKED_INTENSITIES)."""
+    intensities that enter the bake (gpu/illumination/terms.py BAKED_INTENSITIES)."""
 
     volume: Hashable
     parts: tuple[CacheKey, ...]

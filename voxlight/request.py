@@ -88,7 +88,7 @@ class IlluminationParams:
 @dataclass(frozen=True)
 class Shading:
     """Per-frame intensities: uniforms, not part of any cache key (the baked textures
-    are keyed by the ones they hold, gpu/illumination/combine.py BAKED_INTENSITIES)."""
+    are keyed by the ones they hold, gpu/illumination/terms.py BAKED_INTENSITIES)."""
 
     ambient: float = param(0.35, "ambient light", ge=0, le=10, tf_default="ambient")
     diffuse: float = param(0.75, "diffuse reflection", ge=0, le=10, tf_default="diffuse")

@@ -11,7 +11,7 @@
 // shade(): a sample's shaded colour from that light.
 
 // The intensities mode_light() reads: a baked texture is keyed by them
-// (gpu/illumination/combine.py BAKED_INTENSITIES).
+// (gpu/illumination/terms.py BAKED_INTENSITIES: the light's and each term's).
 uniform float u_ambient, u_light_intensity, u_scattering, u_lao_gain;
 // The per-frame rest.
 uniform float u_diffuse, u_specular, u_shininess, u_emission;
