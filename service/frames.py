@@ -14,6 +14,7 @@ import anyio
 
 from .. import budget
 from .. import params as frame_params
+from ..camera import Camera
 from ..encode import MEDIA_TYPES
 from ..metadata import frame_text
 from ..request import RefinementState
@@ -87,8 +88,17 @@ class EncodedFrame:
                 "converged": self.converged, "format": self.format, "width": self.width,
                 "height": self.height, "bytes": len(self.body),
                 "timings": {k: round(v, 2) for k, v in self.timings_ms.items()},
-                "rendered": self.rendered, "tf": self.tf,
+                "rendered": self.rendered, "tf": self.tf, "axes": view_axes(self.rendered),
                 **({"degraded": list(self.degraded)} if self.degraded else {})}
+
+
+def view_axes(rendered: dict) -> dict | None:
+    """The patient-frame (LPS) directions of the frame's screen right and up, from the camera it
+    was rendered with: the viewer labels the frame's edges by them (A/P/L/R/S/I)."""
+    if "azimuth" not in rendered or "elevation" not in rendered:
+        return None
+    right, up, _ = Camera(azimuth=rendered["azimuth"], elevation=rendered["elevation"]).basis()
+    return {"right": [round(float(v), 4) for v in right], "up": [round(float(v), 4) for v in up]}
 
 
 async def render_frame(state, record: VolumeRecord, params: RenderParams, *,

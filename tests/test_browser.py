@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import time
 from contextlib import contextmanager
@@ -187,7 +188,8 @@ class Page:
             assert not self.errors, self.errors
 
 
-DOCS_SHOTS = {"converged": "viewer.png", "window-level": "viewer-window.png", "phone": "viewer-phone.png"}
+DOCS_SHOTS = {"converged": "viewer.png", "window-level": "viewer-window.png", "phone": "viewer-phone.png",
+              "2x2": "viewer-2x2.png"}
 
 
 def mean_diff(a: list[int], b: list[int]) -> float:
@@ -382,6 +384,9 @@ def test_touch_pinch_zooms_and_the_page_fits_a_phone(browser, viewer_server):
         for sel in ("#volume", "#mode", "#preset", "#save", "#copy-link", "#conn"):
             box = page.locator(sel).bounding_box()
             assert box["x"] >= 0 and box["x"] + box["width"] <= 390, (sel, box)
+        # one view with a switcher (no 2x2), the frame rendered at the screen's pixel ratio (2)
+        assert not page.locator("#layout").is_visible() and page.locator("#view-tabs").is_visible()
+        assert page.evaluate("document.getElementById('frame').naturalWidth") == 2 * round(stage["width"])
         v.shot("phone")
         before = v.pixels()
         x, y = v.stage_centre()
@@ -417,7 +422,8 @@ def test_save_png_with_its_parameters_and_a_link_that_reopens_the_view(browser, 
         saved = ARTIFACTS / "browser-export.png"
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
         dl.value.save_as(str(saved))
-        assert dl.value.suggested_filename == "voxlight-demo-lao.png"
+        assert re.fullmatch(r"demo_lao_\d{4}-\d\d-\d\d_\d{4}\.png", dl.value.suggested_filename), \
+            dl.value.suggested_filename  # the volume's name, the mode, the date and time
         meta = metadata.parse(read_text(str(saved)))
         assert meta["volume"] == {"id": "demo", "name": "demo"} and meta["mode"] == "lao"
         assert meta["preset"] == "CT-Bone" and meta["refinement"]["converged"] is True
@@ -441,6 +447,14 @@ def test_an_uploaded_mr_nifti_is_labelled_mr(browser, viewer_server, shared_data
     with Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse")) as v:
         page = v.page
         n, logged = v.frame_count(), len(v.frames())
+        page.evaluate("""() => {   // what the page showed whenever the frame's picture changed
+            window.__pictures = [];
+            const img = document.getElementById('frame');
+            new MutationObserver(() => window.__pictures.push({src: img.getAttribute('src'),
+                text: document.getElementById('progress-text').textContent,
+                label: document.getElementById('frame-label').textContent}))
+              .observe(img, {attributes: true, attributeFilter: ['src']});
+        }""")
         page.set_input_files("#file", str(shared_data / "mr_head_seg3d" / "MR.nii.gz"))
         page.wait_for_function("document.getElementById('message').dataset.kind === 'done'", timeout=WAIT_MS)
         msg = page.locator("#message").inner_text()
@@ -451,11 +465,79 @@ def test_an_uploaded_mr_nifti_is_labelled_mr(browser, viewer_server, shared_data
         selected = page.locator("#volume option:checked").inner_text()
         assert "(MR, 160×232×160)" in selected and "MR.nii" not in selected, selected
         assert page.locator("#frame-label").inner_text().startswith("diffuse · MR-Default")
+        name = page.locator("#volume option:checked").get_attribute("data-name")
+        assert page.locator("#frame-label").inner_text().endswith(f" · {name}"), "the label names the volume"
+        pictures = page.evaluate("window.__pictures")
+        cleared = next(i for i, p in enumerate(pictures) if p["src"] is None)
+        assert pictures[cleared]["text"] == f"loading {name}…" and pictures[cleared]["label"] == "", pictures
+        assert all(p["label"].endswith(f" · {name}") for p in pictures[cleared + 1:]), pictures
         # every frame since the upload, the first included, has the new volume's own preset
         new = v.frames()[logged:]
         assert new and all(" · MR-Default · " in f["label"] for f in new), new
         assert page.locator("#message").inner_text() == msg, "the upload's message stays"
         v.shot("upload-mr")
+
+
+# --------------------------------------------------------------------------- 7. the 2x2 layout, orientation
+def test_the_2x2_layout_links_the_slices_and_labels_the_patient_directions(browser, viewer_server):
+    """The three planes beside the 3D view: a click in one moves the crosshair and the other two
+    planes, the wheel scrolls through the slices; patient directions on every view's edges (the 3D
+    view's from the camera its frame was rendered with), the standard views, a MIP preset's mode."""
+    cell = 300 if UPDATE_DOCS else SIZE  # the README's picture: the issue's desktop window
+    with Page(browser, viewport={"width": 1400, "height": 950}).open(
+            url(viewer_server, mode="diffuse", layout="2x2", size=cell)) as v:
+        page = v.page
+        edges = lambda view: page.evaluate(  # noqa: E731
+            f"Object.fromEntries([...document.querySelectorAll('[data-view=\"{view}\"] .orient')]"
+            ".map(e => [e.dataset.edge, e.textContent]))")
+        page.wait_for_function("[...document.querySelectorAll('.slice')].every(c => c.dataset.point)",
+                               timeout=WAIT_MS)
+        assert edges("3d") == {"left": "RA", "right": "LP", "top": "S", "bottom": "I"}  # azimuth 30, elevation 10
+        assert edges("axial") == {"left": "R", "right": "L", "top": "A", "bottom": "P"}
+        assert edges("coronal") == {"left": "R", "right": "L", "top": "S", "bottom": "I"}
+        assert edges("sagittal") == {"left": "A", "right": "P", "top": "S", "bottom": "I"}
+        assert page.locator("#frame-label").inner_text().endswith(" · demo")
+        v.shot("2x2")
+        point = lambda plane: [float(c) for c in  # noqa: E731
+                               page.locator(f".slice[data-plane={plane}]").get_attribute("data-point").split(",")]
+        coronal = page.locator(".slice[data-plane=coronal] img").get_attribute("src")
+
+        # a click in the axial slice, left of and above its centre: towards the patient's right and anterior
+        box = page.locator(".slice[data-plane=axial]").bounding_box()
+        page.mouse.click(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.4)
+        page.wait_for_function(f"document.querySelector('.slice[data-plane=coronal] img').getAttribute('src') "
+                               f"!== {json.dumps(coronal)}", timeout=WAIT_MS)
+        x, y, z = point("axial")
+        assert x < -20 and y < -10, (x, y)
+        page.wait_for_function("[...document.querySelectorAll('.slice')].every(c => c.dataset.point === "
+                               "document.querySelector('.slice[data-plane=axial]').dataset.point)", timeout=WAIT_MS)
+        assert "point=" in page.url
+        # the wheel: the next axial slice up, one voxel (the demo head's 1.6 mm)
+        page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+        page.mouse.wheel(0, -100)
+        page.wait_for_function(f"+document.querySelector('.slice[data-plane=axial]').dataset.point.split(',')[2] > {z}",
+                               timeout=WAIT_MS)
+        assert point("axial")[2] == pytest.approx(z + 1.6, abs=0.02) and point("coronal")[:2] == [x, y]
+
+        # the standard views: labels from the camera of the frame on screen
+        for button, want in (("A", {"left": "R", "right": "L", "top": "S", "bottom": "I"}),
+                             ("L", {"left": "A", "right": "P", "top": "S", "bottom": "I"})):
+            seq = v.seq()
+            page.click(f"#standard-views button[data-view-from={button}]")
+            v.wait_converged(after_seq=seq)
+            assert edges("3d") == want, (button, edges("3d"))
+
+        # a MIP preset brings the mode it is made for
+        seq = v.seq()
+        page.select_option("#preset", "CT-MIP")
+        assert page.input_value("#mode") == "mip"
+        v.wait_converged(after_seq=seq)
+        assert page.locator("#frame-label").inner_text().startswith("MIP · CT-MIP")
+        # one view: the tabs pick it
+        page.click("#layout")
+        page.click("#view-tabs button[data-show=sagittal]")
+        assert page.locator(".slice[data-plane=sagittal]").is_visible() and not page.locator("#stage").is_visible()
+        assert "show=sagittal" in page.url and "layout=" not in page.url
 
 
 # --------------------------------------------------------------------------- 8. sign-in

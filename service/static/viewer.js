@@ -92,6 +92,10 @@
     const v = (params.get(name) || "").split(",").map(Number);
     return v.length === 3 && v.every(Number.isFinite) ? v : dflt;
   };
+  const pair = (name) => {
+    const v = (params.get(name) || "").split(",").map(Number);
+    return v.length === 2 && v.every(Number.isFinite) && v[1] > 0 ? v : null;
+  };
   const json = (name) => { try { return JSON.parse(params.get(name)); } catch (_) { return null; } };
   // The viewer opens on the view that shows the illumination best: scattering (global light with
   // first-order in-scattering), the head from the front-left above, lit from the patient's left above
@@ -109,8 +113,30 @@
     tf_shift: num("tf_shift", 0), tf_scale: num("tf_scale", 1),
     clip_min: triple("clip_min", [0, 0, 0]), clip_max: triple("clip_max", [1, 1, 1]),
     shading: {},                                 // shading / quality values the user set (name -> value)
+    layout: params.get("layout") === "2x2" ? "2x2" : "1x1",   // one view, or the planes and the 3D view
+    show: ["axial", "coronal", "sagittal"].includes(params.get("show")) ? params.get("show") : "3d",  // the one view
+    point: triple("point", [0, 0, 0]),           // the crosshair: mm, LPS, the volume box's centre at 0
+    slice_window: pair("slice_window"),          // the slices' [level, width]; null: the service's default
   };
-  const SIZE = Math.round(num("size", Math.min(512, Math.max(160, Math.min(innerWidth - 24, innerHeight - 200)))));
+
+  // --- layout and frame size -----------------------------------------------------------------------
+  // A cell is as large as the window allows (?size=N fixes it, and the frame's edge with it); the 3D
+  // frame is rendered at the cell's size times the screen's pixel ratio, up to the service's largest
+  // image (VOXLIGHT_MAX_IMAGE_SIZE, from its API description), so it is sharp on a 2x screen.  A
+  // phone shows one view, with the switcher.
+  const phone = () => matchMedia("(max-width: 640px)").matches;
+  const layout = () => (phone() ? "1x1" : view.layout);
+  let maxImage = 2048, CELL = 512;
+  function cellEdge() {
+    if (params.has("size")) return Math.max(16, Math.round(num("size", 512)));
+    const cols = layout() === "2x2" ? 2 : 1;
+    const page = document.documentElement.clientWidth;
+    const w = page - 24 - (page > 900 ? 410 : 0);   // the controls beside the view on a wide page
+    const h = innerHeight - document.querySelector("header").offsetHeight - 150;    // the view bar, progress and labels below
+    const edge = phone() ? w : Math.min(w, h);
+    return Math.max(120, Math.floor((edge - (cols - 1) * 4) / cols));
+  }
+  const frameEdge = () => Math.min(maxImage, params.has("size") ? CELL : Math.round(CELL * (devicePixelRatio || 1)));
 
   function viewQuery() {
     const q = new URLSearchParams();
@@ -130,24 +156,28 @@
     if (view.clip_min.some((c) => c !== 0)) q.set("clip_min", view.clip_min.join(","));
     if (view.clip_max.some((c) => c !== 1)) q.set("clip_max", view.clip_max.join(","));
     for (const [k, v] of Object.entries(view.shading)) q.set(k, v);
-    if (params.has("size")) q.set("size", SIZE);
+    if (params.has("size")) q.set("size", CELL);
+    if (view.layout !== "1x1") q.set("layout", view.layout);
+    if (view.show !== "3d") q.set("show", view.show);
+    if (view.point.some((c) => c !== 0)) q.set("point", view.point.map((c) => +c.toFixed(2)).join(","));
+    if (view.slice_window) q.set("slice_window", view.slice_window.map((c) => +c.toFixed(1)).join(","));
     return q;
   }
   const viewLink = () => `${location.origin}${location.pathname}?${viewQuery()}`;
 
   // --- frames over the socket --------------------------------------------------------------------
-  let dragScale = 0.4;          // fraction of SIZE used while dragging (adapted to the frame time)
+  let dragScale = 0.4;          // fraction of the frame's edge used while dragging (adapted to the frame time)
   let ws = null, inFlight = false, pendingInteractive = false, wantStill = false, refineDrag = false;
   let meta = null;              // the JSON status preceding the next binary frame
   let frameCount = 0, lastUrl = null, seq = 0, stillSeq = 0, shown = null;
   let modeLabels = {}, base = null;   // base: the window of the TF before tf_shift/tf_scale (from a frame)
 
   const stage = $("stage"), img = $("frame");
-  stage.style.width = SIZE + "px";   // the height follows (aspect-ratio 1)
-  for (const id of ["progress-row", "frame-label", "message"]) $(id).style.maxWidth = SIZE + "px";
+  let volumeName = "";          // the name of the volume whose socket is open (the frame label says it)
 
   function message(interactive) {
-    const w = interactive ? Math.max(64, Math.round(SIZE * dragScale)) : SIZE;
+    const edge = frameEdge();
+    const w = interactive ? Math.max(64, Math.round(edge * dragScale)) : edge;
     const spv = view.shading.samples_per_voxel ?? 1;
     const m = {
       mode: view.mode, width: w, height: w, emission: view.emission,
@@ -267,12 +297,28 @@
     const tf = (m.tf && m.tf.name) || "edited transfer function";
     const windowed = r.tf_shift || (r.tf_scale !== undefined && r.tf_scale !== 1) ? " (windowed)" : "";
     $("frame-label").textContent = `${modeLabels[r.mode] || r.mode} · ${tf}${windowed} · light ` +
-      `${Math.round(r.light_azimuth)}°/${Math.round(r.light_elevation)}°`;
+      `${Math.round(r.light_azimuth)}°/${Math.round(r.light_elevation)}° · ${volumeName}`;
+    orient(m.axes);
     Object.assign(img.dataset, { frames: String(frameCount), kind, converged: String(kind === "converged"),
                                  step: String(m.step), total: String(m.total), mode: r.mode || "",
                                  preset: (m.tf && m.tf.name) || "", seq: String(m.seq) });
     $("progress").dataset.converged = img.dataset.converged;
     $("save").disabled = !(kind === "converged" && m.format === "png");
+  }
+
+  // Patient directions at the 3D view's edges, from the camera the frame on screen was rendered with
+  // (the status's `axes`: its screen right and up in LPS).
+  function orient(axes) {
+    for (const span of stage.querySelectorAll(".orient")) {
+      const v = !axes ? null : { right: axes.right, left: axes.right.map((c) => -c),
+                                  top: axes.up, bottom: axes.up.map((c) => -c) }[span.dataset.edge];
+      span.textContent = v ? directionLetters(v) : "";
+    }
+  }
+  const LETTERS = [["R", "L"], ["A", "P"], ["I", "S"]];   // each LPS axis: its negative end, its positive end
+  function directionLetters(v) {   // "L", or "LA" for an oblique direction: its main axes, the largest first
+    return [0, 1, 2].filter((a) => Math.abs(v[a]) > 0.3).sort((a, b) => Math.abs(v[b]) - Math.abs(v[a]))
+      .map((a) => LETTERS[a][v[a] > 0 ? 1 : 0]).join("");
   }
 
   // The controls follow the frame's own parameters where the user is not changing them.
@@ -348,8 +394,8 @@
         if (pointers.size < 2) return;
         const now = pinch();
         if (gesture.d > 0 && now.d > 0) view.zoom = clamp(view.zoom * now.d / gesture.d, 0.1, 20);
-        view.pan_x = clamp(view.pan_x - (now.x - gesture.x) / SIZE, -10, 10);
-        view.pan_y = clamp(view.pan_y + (now.y - gesture.y) / SIZE, -10, 10);
+        view.pan_x = clamp(view.pan_x - (now.x - gesture.x) / CELL, -10, 10);
+        view.pan_y = clamp(view.pan_y + (now.y - gesture.y) / CELL, -10, 10);
         Object.assign(gesture, now);
         return interactive();
       }
@@ -362,8 +408,8 @@
         windowBy(dy * 0.002, Math.exp(dx * 0.005));
         return interactive(true);
       case "pan":
-        view.pan_x = clamp(view.pan_x - dx / SIZE, -10, 10);
-        view.pan_y = clamp(view.pan_y + dy / SIZE, -10, 10);
+        view.pan_x = clamp(view.pan_x - dx / CELL, -10, 10);
+        view.pan_y = clamp(view.pan_y + dy / CELL, -10, 10);
         return interactive();
       default:
         view.azimuth = wrap(view.azimuth - dx * 0.4);
@@ -389,11 +435,20 @@
   }, { passive: false });
   stage.addEventListener("dblclick", resetView);
   $("reset").addEventListener("click", resetView);
+  // the six standard views: the camera on the patient's anterior, posterior, left ... side
+  const VIEWS_FROM = { A: [0, 0], P: [180, 0], L: [90, 0], R: [-90, 0], S: [0, 90], I: [0, -90] };
+  for (const b of document.querySelectorAll("#standard-views button")) {
+    b.addEventListener("click", () => {
+      [view.azimuth, view.elevation] = VIEWS_FROM[b.dataset.viewFrom];
+      view.pan_x = view.pan_y = 0;
+      still();
+    });
+  }
   function resetView() { Object.assign(view, HOME); still(); }
 
   // arrows orbit (shift: larger steps), + and - zoom, R resets; not while typing in a field
   document.addEventListener("keydown", (e) => {
-    if (e.target.closest && e.target.closest("input, select, textarea, dialog, canvas") || e.metaKey || e.ctrlKey || e.altKey) return;
+    if (e.target.closest && e.target.closest("input, select, textarea, dialog, canvas, .slice") || e.metaKey || e.ctrlKey || e.altKey) return;
     const step = e.shiftKey ? 15 : 5;
     switch (e.key) {
       case "ArrowLeft": view.azimuth = wrap(view.azimuth + step); break;
@@ -479,6 +534,224 @@
   }
   $("crop-reset").addEventListener("click", () => { view.clip_min = [0, 0, 0]; view.clip_max = [1, 1, 1]; syncCrop(); still(); });
 
+  // --- layout: one view (the tabs pick it) or the three planes and the 3D view ----------------------
+  function applyLayout() {
+    const lay = layout();
+    const views = $("views");
+    views.dataset.layout = lay;
+    CELL = cellEdge();
+    views.style.setProperty("--cell", CELL + "px");
+    for (const cell of views.querySelectorAll(".cell")) cell.hidden = lay === "1x1" && cell.dataset.view !== view.show;
+    for (const b of document.querySelectorAll("#view-tabs button")) {
+      b.setAttribute("aria-selected", String(b.dataset.show === view.show));
+    }
+    $("view-tabs").hidden = lay === "2x2";
+    $("layout").textContent = lay === "2x2" ? "1×1" : "2×2";
+    const width = lay === "2x2" ? 2 * CELL + 4 : CELL;
+    for (const id of ["view-bar", "progress-row", "frame-label", "message"]) $(id).style.maxWidth = width + "px";
+    for (const sl of Object.values(slices)) {
+      if (sl.cell.hidden) { sl.geom = null; sl.img.removeAttribute("src"); }
+    }
+    loadSlices();
+  }
+  $("layout").addEventListener("click", () => {
+    view.layout = view.layout === "2x2" ? "1x1" : "2x2";
+    relayout();
+  });
+  for (const b of document.querySelectorAll("#view-tabs button")) {
+    b.addEventListener("click", () => { view.show = b.dataset.show; relayout(); });
+  }
+  function relayout() {   // a new layout, window size or screen: a still of the new frame size if it changed
+    const before = frameEdge();
+    applyLayout();
+    history.replaceState(null, "", "?" + viewQuery());
+    if (frameEdge() !== before) still();
+  }
+  let resizeTimer = null;
+  addEventListener("resize", () => { clearTimeout(resizeTimer); resizeTimer = setTimeout(relayout, 200); });
+
+  // --- slices: the three planes through the crosshair point (GET /volumes/{id}/slice) ----------------
+  // The point is in mm of the centred LPS frame (the render camera's); each slice says where its picture
+  // lies (X-Voxlight-Slice: pixel (0, 0)'s centre and a pixel's step along x and y), so a click maps to
+  // a point and the point to each picture.  A slice request at a time per plane, the newest next.
+  const PLANES = ["axial", "coronal", "sagittal"];
+  const PLANE_NORMALS = { axial: [0, 0, 1], coronal: [0, 1, 0], sagittal: [1, 0, 0] };
+  const PLANE_COLOURS = { axial: "#e05555", coronal: "#55c055", sagittal: "#d8d050" };
+  let volumeInfo = null;   // the record of the volume on screen: its shape and spacing
+  const slices = Object.fromEntries(PLANES.map((plane) => {
+    const cell = document.querySelector(`.slice[data-plane=${plane}]`);
+    const im = Object.assign(document.createElement("img"), { alt: `${plane} slice`, draggable: false });
+    const canvas = document.createElement("canvas");
+    const label = Object.assign(document.createElement("span"), { className: "slice-label" });
+    const windowText = Object.assign(document.createElement("span"), { className: "slice-window" });
+    const edges = ["left", "right", "top", "bottom"].map((edge) => {
+      const span = Object.assign(document.createElement("span"), { className: "orient" });
+      span.dataset.edge = edge;
+      return span;
+    });
+    cell.append(im, canvas, label, windowText, ...edges);
+    return [plane, { plane, cell, img: im, canvas, label, windowText, geom: null, busy: false, again: false, url: null }];
+  }));
+  const dot = (a, b) => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+
+  function sliceQuery(plane) {
+    const q = new URLSearchParams({ plane, position: view.point.map((v) => +v.toFixed(2)).join(","), format: "png" });
+    if (view.slice_window) { q.set("level", +view.slice_window[0].toFixed(1)); q.set("width", +view.slice_window[1].toFixed(1)); }
+    return q;
+  }
+  async function loadSlice(sl) {
+    if (sl.cell.hidden || !volumeInfo) return;
+    if (sl.busy) { sl.again = true; return; }
+    sl.busy = true;
+    const volume = view.volume;
+    try {
+      const resp = await api(`volumes/${enc(volume)}/slice?${sliceQuery(sl.plane)}`);
+      const geom = JSON.parse(resp.headers.get("X-Voxlight-Slice"));
+      const blob = await resp.blob();
+      if (volume !== view.volume) return;   // a late slice of the previous volume
+      const u = URL.createObjectURL(blob);
+      await new Promise((done) => { sl.img.onload = sl.img.onerror = done; sl.img.src = u; });
+      if (sl.url) URL.revokeObjectURL(sl.url);
+      sl.url = u;
+      sl.geom = geom;
+      drawSlice(sl);
+    } catch (err) {
+      note(`${sl.plane} slice: ${err.message}`, "error");
+    } finally {
+      sl.busy = false;
+      if (sl.again) { sl.again = false; loadSlice(sl); }
+    }
+  }
+  function loadSlices(except = null) { for (const sl of Object.values(slices)) if (sl !== except) loadSlice(sl); }
+  async function openSlices(id, rec) {
+    volumeInfo = null;
+    for (const sl of Object.values(slices)) { sl.geom = null; sl.img.removeAttribute("src"); drawSlice(sl); }
+    try {
+      volumeInfo = rec && rec.spacing ? rec : await (await api(`volumes/${enc(id)}`)).json();
+    } catch (err) {
+      note(`volume ${id}: ${err.message}`, "error");
+      return;
+    }
+    if (id !== view.volume) return;
+    if (!keepPoint) { view.point = [0, 0, 0]; view.slice_window = null; }
+    keepPoint = false;
+    view.point = clampPoint(view.point);
+    loadSlices();
+  }
+  let keepPoint = true;   // the first volume keeps the link's point and slice window
+
+  // The point stays within the voxel centres of the volume.
+  function clampPoint(p) {
+    if (!volumeInfo) return p;
+    return p.map((v, a) => {
+      const half = (volumeInfo.shape[a] - 1) * volumeInfo.spacing[a] / 2;
+      return clamp(v, -half, half);
+    });
+  }
+  // where a slice's picture lies in its cell (object-fit: contain), and its pixels <-> mm
+  function placement(sl) {
+    const g = sl.geom, w = sl.cell.clientWidth, h = sl.cell.clientHeight;
+    const scale = Math.min(w / g.width, h / g.height);
+    return { scale, x0: (w - g.width * scale) / 2, y0: (h - g.height * scale) / 2 };
+  }
+  function toScreen(sl, p) {
+    const g = sl.geom, k = placement(sl), d = p.map((v, i) => v - g.origin_mm[i]);
+    const c = dot(d, g.column_mm) / dot(g.column_mm, g.column_mm), r = dot(d, g.row_mm) / dot(g.row_mm, g.row_mm);
+    return [k.x0 + (c + 0.5) * k.scale, k.y0 + (r + 0.5) * k.scale];
+  }
+  function toPoint(sl, x, y) {
+    const g = sl.geom, k = placement(sl);
+    const c = (x - k.x0) / k.scale - 0.5, r = (y - k.y0) / k.scale - 0.5;
+    return g.origin_mm.map((o, i) => o + c * g.column_mm[i] + r * g.row_mm[i]);
+  }
+  // the crosshair (where the other two planes cut this one: a line through the point each, in their
+  // colours) and the patient directions at the edges
+  function drawSlice(sl) {
+    const { canvas, geom: g } = sl;
+    const w = sl.cell.clientWidth, h = sl.cell.clientHeight, dpr = devicePixelRatio || 1;
+    canvas.width = Math.round(w * dpr);
+    canvas.height = Math.round(h * dpr);
+    const ctx = canvas.getContext("2d");
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    ctx.clearRect(0, 0, w, h);
+    const edges = Object.fromEntries([...sl.cell.querySelectorAll(".orient")].map((e) => [e.dataset.edge, e]));
+    if (!g) {
+      for (const e of Object.values(edges)) e.textContent = "";
+      sl.label.textContent = sl.windowText.textContent = "";
+      return;
+    }
+    const [x, y] = toScreen(sl, view.point);
+    for (const other of PLANES) {
+      if (other === sl.plane) continue;
+      const n = PLANE_NORMALS[other];   // its line runs across the picture's axis along which n lies
+      const vertical = Math.abs(dot(n, g.column_mm)) > Math.abs(dot(n, g.row_mm));
+      ctx.strokeStyle = PLANE_COLOURS[other];
+      ctx.lineWidth = 1;
+      ctx.beginPath();
+      if (vertical) { ctx.moveTo(x, 0); ctx.lineTo(x, h); } else { ctx.moveTo(0, y); ctx.lineTo(w, y); }
+      ctx.stroke();
+    }
+    const neg = (v) => v.map((c) => -c);
+    edges.left.textContent = directionLetters(neg(g.column_mm));
+    edges.right.textContent = directionLetters(g.column_mm);
+    edges.top.textContent = directionLetters(neg(g.row_mm));
+    edges.bottom.textContent = directionLetters(g.row_mm);
+    const along = PLANE_NORMALS[sl.plane].findIndex((c) => c !== 0);
+    sl.label.textContent = `${sl.plane} ${view.point[along].toFixed(1)} mm` + (g.planes > 1 ? ` · slab ${g.thickness_mm} mm` : "");
+    sl.windowText.textContent = `L ${+g.window[0].toFixed(0)} W ${+g.window[1].toFixed(0)}`;
+    sl.cell.dataset.point = view.point.map((c) => c.toFixed(2)).join(",");
+  }
+  function pointMoved(from) {   // the other planes move to the point; this one's crosshair follows it
+    drawSlice(from);
+    loadSlices(from);
+    history.replaceState(null, "", "?" + viewQuery());
+  }
+  for (const sl of Object.values(slices)) {
+    const cell = sl.cell;
+    let drag = null;
+    const at = (e) => {
+      const box = cell.getBoundingClientRect();
+      return [e.clientX - box.left - cell.clientLeft, e.clientY - box.top - cell.clientTop];
+    };
+    cell.addEventListener("contextmenu", (e) => e.preventDefault());
+    cell.addEventListener("pointerdown", (e) => {
+      if (!sl.geom) return;
+      cell.setPointerCapture(e.pointerId);
+      cell.focus();
+      drag = e.button === 2 || e.ctrlKey ? { kind: "window", x: e.clientX, y: e.clientY } : { kind: "point" };
+      if (drag.kind === "point") { view.point = clampPoint(toPoint(sl, ...at(e))); pointMoved(sl); }
+      e.preventDefault();
+    });
+    cell.addEventListener("pointermove", (e) => {
+      if (!drag || !sl.geom) return;
+      if (drag.kind === "point") { view.point = clampPoint(toPoint(sl, ...at(e))); pointMoved(sl); return; }
+      // as on the 3D view: horizontal changes the width, vertical the level (down raises it)
+      const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
+      drag.x = e.clientX; drag.y = e.clientY;
+      const [level, width] = view.slice_window || sl.geom.window;
+      view.slice_window = [level + dy * 0.002 * width, clamp(width * Math.exp(dx * 0.005), 1e-3, 1e6)];
+      loadSlices();
+    });
+    const end = () => { if (drag) { drag = null; history.replaceState(null, "", "?" + viewQuery()); } };
+    cell.addEventListener("pointerup", end);
+    cell.addEventListener("pointercancel", end);
+    // wheel or arrow keys: the next or previous slice (a voxel along the plane's normal)
+    const scroll = (dir) => {
+      if (!sl.geom || !volumeInfo) return;
+      const n = sl.geom.normal;
+      const step = n.reduce((sum, c, a) => sum + Math.abs(c) * volumeInfo.spacing[a], 0);
+      view.point = clampPoint(view.point.map((v, a) => v + dir * step * n[a]));
+      loadSlice(sl);
+      for (const other of Object.values(slices)) if (other !== sl && other.geom) drawSlice(other);
+      history.replaceState(null, "", "?" + viewQuery());
+    };
+    cell.addEventListener("wheel", (e) => { e.preventDefault(); scroll(e.deltaY > 0 ? -1 : 1); }, { passive: false });
+    cell.addEventListener("keydown", (e) => {
+      const dir = { ArrowUp: 1, PageUp: 1, ArrowDown: -1, PageDown: -1 }[e.key];
+      if (dir) { e.preventDefault(); scroll(dir); }
+    });
+  }
+
   // --- light --------------------------------------------------------------------------------------
   function syncLightInputs() {
     $("light-az").value = view.light_azimuth; $("light-el").value = view.light_elevation;
@@ -503,6 +776,7 @@
     let schema;
     try {
       schema = (await (await api("openapi.json")).json()).components.schemas.RenderBody.properties;
+      maxImage = (schema.width && schema.width.maximum) || maxImage;   // VOXLIGHT_MAX_IMAGE_SIZE
     } catch (err) {
       $("shading-panel").hidden = true;   // a service without its schema: the defaults it is
       return;
@@ -565,6 +839,7 @@
       const o = document.createElement("option");
       o.value = id;
       o.textContent = `${rec.name} (${rec.modality}, ${rec.shape.join("×")})`;
+      o.dataset.name = rec.name;
       $("volume").appendChild(o);
     }
     view.volume = id;
@@ -578,10 +853,20 @@
     keepLinkView = false;
     if (rec) note(`opened ${rec.name} (${rec.modality}, ${rec.shape.join("×")})`, "done");
     $("volume").value = id;
+    // the previous volume's picture goes at once: nothing on screen claims to be this volume before it is
+    const option = [...$("volume").options].find((o) => o.value === id);
+    volumeName = (rec && rec.name) || (option && option.dataset.name) || id;
     base = null; shown = null;
+    img.removeAttribute("src");
+    orient(null);
+    $("save").disabled = true;
+    $("progress").value = 0;
+    $("progress").dataset.kind = "";
+    $("progress-text").textContent = `loading ${volumeName}…`;
+    $("frame-label").textContent = "";
     syncCrop();
     connect();
-    await loadHistogram();
+    await Promise.all([loadHistogram(), openSlices(id, rec)]);
   }
 
   $("file").addEventListener("change", async () => {
@@ -611,6 +896,7 @@
       const o = document.createElement("option");
       o.value = v.id;
       o.textContent = `${v.name} (${v.modality}, ${v.shape.join("×")})`;
+      o.dataset.name = v.name;
       sel.appendChild(o);
     }
     if (!vols.some((v) => v.id === view.volume) && vols.length) view.volume = vols[0].id;
@@ -656,13 +942,20 @@
     if (!shown || $("save").disabled) return;
     const a = document.createElement("a");
     a.href = URL.createObjectURL(shown.blob);
-    a.download = `voxlight-${view.volume}-${(shown.m.rendered || {}).mode || view.mode}.png`;
+    a.download = saveName(shown.m);
     document.body.appendChild(a);
     a.click();
     a.remove();
     setTimeout(() => URL.revokeObjectURL(a.href), 5000);
     note(`saved ${a.download} (its parameters are in its PNG text chunks)`, "done");
   });
+  // volume name, mode and the date and time it was saved: "CT head_scattering_2026-12-20_0130.png"
+  function saveName(m) {
+    const d = new Date(), two = (n) => String(n).padStart(2, "0");
+    const stamp = `${d.getFullYear()}-${two(d.getMonth() + 1)}-${two(d.getDate())}_${two(d.getHours())}${two(d.getMinutes())}`;
+    const safe = (t) => String(t).replace(/[^A-Za-z0-9 ._-]+/g, "_").replace(/^[ ._]+|[ ._]+$/g, "").slice(0, 60) || "volume";
+    return `${safe(volumeName)}_${(m.rendered || {}).mode || view.mode}_${stamp}.png`;
+  }
   $("copy-link").addEventListener("click", async () => {
     const link = viewLink();
     const field = $("link");
@@ -681,6 +974,7 @@
     if (session.key_required && !session.signed_in) await signIn();
     $("sign-out").hidden = !session.key_required;
     $("emission").checked = view.emission;
+    applyLayout();
     syncLightInputs();
     syncCrop();
     await Promise.all([loadVolumes(), loadPresets(), loadModes(), loadFormats(), loadShading()]);
