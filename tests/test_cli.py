@@ -117,7 +117,8 @@ def test_render_writes_what_it_shows_into_the_png(tmp_path):
     from voxlight.demo import demo_volume
     assert meta["volume"] == {"id": None, "name": demo_volume().label()}  # the header's label
     assert (meta["mode"], meta["preset"]) == ("diffuse", "CT-Bone")
-    assert meta["camera"]["azimuth"] == 30 and meta["light"] == {"light_azimuth": 30, "light_elevation": 30}
+    # the light: the front ends' default, the viewer's and the API's (voxlight/camera.py DEFAULT_LIGHT)
+    assert meta["camera"]["azimuth"] == 30 and meta["light"] == {"light_azimuth": 75, "light_elevation": 35}
     assert meta["window"] == {"tf_shift": 100, "tf_scale": 1.5}
     assert meta["crop"] == {"clip_min": [0, 0, 0.5], "clip_max": [1, 1, 1]}
     from voxlight.transfer import TransferFunction, preset

@@ -83,9 +83,12 @@ def test_defaults_are_one_set():
     request, encoding = answers["cli"]
     from voxlight.request import Encoding, RenderRequest, Shading
     shading = Shading(ambient=TF.ambient, diffuse=TF.diffuse, specular=TF.specular, shininess=TF.specular_power)
-    assert request == RenderRequest(tf=TF, shading=shading), "the front ends' defaults are the request model's"
+    # the front ends' defaults are the request model's, but for the view they open on (camera.py)
+    from voxlight.camera import DEFAULT_LIGHT, DEFAULT_VIEW, Camera
+    assert request == RenderRequest(tf=TF, shading=shading, camera=Camera(**DEFAULT_VIEW), **DEFAULT_LIGHT), \
+        "the front ends' defaults are the request model's"
     assert encoding == Encoding()
-    assert (request.light_azimuth, request.light_elevation) == (30.0, 30.0)
+    assert (request.light_azimuth, request.light_elevation) == (75.0, 35.0)
 
 
 @pytest.mark.parametrize("p", PARAMS, ids=[p.name for p in PARAMS])
@@ -146,3 +149,21 @@ def test_crop_box_in_the_query_and_its_checks():
     inverted = RenderParams.model_validate({"clip_min": "0,0,0.8", "clip_max": "1,1,0.2"})
     with pytest.raises(ParameterError, match="clip_min .* below clip_max"):
         to_request(inverted, VOLUME, frame_budget_ms=None, max_image_size=4096)
+
+
+def test_the_front_ends_share_one_default_view():
+    """The viewer, the HTTP API (its schema, which the viewer reads) and the CLI open on the same
+    camera and light (voxlight/camera.py DEFAULT_VIEW, DEFAULT_LIGHT; every front end's request is
+    the same: test_defaults_are_one_set); the model's own default stays the anterior view the
+    numerical oracles are written for."""
+    from voxlight.camera import DEFAULT_LIGHT, DEFAULT_VIEW, Camera
+    from voxlight.params import flat_params
+
+    want = {**DEFAULT_VIEW, **DEFAULT_LIGHT}
+    assert want == {"azimuth": 30, "elevation": 10, "light_azimuth": 75, "light_elevation": 35}
+    assert {p.name: p.default for p in flat_params() if p.name in want} == want
+    schema = RenderBody.model_json_schema()["properties"]
+    assert {k: schema[k]["default"] for k in want} == want
+    r = frame_params.to_request({}, preset("CT-Bone"))
+    assert (r.camera.azimuth, r.camera.elevation, r.light_azimuth, r.light_elevation) == (30, 10, 75, 35)
+    assert (Camera().azimuth, Camera().elevation) == (0, 0)

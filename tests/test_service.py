@@ -203,7 +203,7 @@ def test_png_frames_say_what_they_show_and_render_again(client, tmp_path):
     assert (meta["mode"], meta["preset"]) == ("diffuse", "CT-Bone")
     assert meta["camera"] == {"azimuth": 40, "elevation": 10, "zoom": 1.3, "pan_x": 0, "pan_y": 0,
                               "projection": "perspective", "fit": "visible"}
-    assert meta["light"] == {"light_azimuth": -20, "light_elevation": 30}
+    assert meta["light"] == {"light_azimuth": -20, "light_elevation": 35}  # the front ends' default elevation
     assert meta["window"] == {"tf_shift": 150, "tf_scale": 0.8}
     assert meta["crop"] == {"clip_min": [0, 0, 0.2], "clip_max": [1, 1, 1]}
     total = int(r.headers["x-refinement-total"])  # diffuse: its averaged passes alone

@@ -20,6 +20,12 @@ from .param import param
 FOV_Y_DEG = 30.0
 FITS = ("visible", "volume")
 FRAME_MARGIN = 1.06  # fit "visible": the outline fits with 6 % to spare
+# The front ends' default view (the viewer, HTTP, the CLI and its --server client all take it from
+# the fields' `front`): the head from the front-left above, lit from the patient's left above, the
+# view that shows the illumination best.  The model's own default stays the anterior view and the
+# light 30/30, which the numerical tests' oracles (rays along y) are written for.
+DEFAULT_VIEW = {"azimuth": 30.0, "elevation": 10.0}
+DEFAULT_LIGHT = {"light_azimuth": 75.0, "light_elevation": 35.0}
 
 
 def direction_from_angles(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
@@ -30,8 +36,9 @@ def direction_from_angles(azimuth_deg: float, elevation_deg: float) -> np.ndarra
 
 @dataclass(frozen=True)
 class Camera:
-    azimuth: float = param(0.0, "camera degrees about the superior axis; 0 = anterior view", ge=-1e6, le=1e6)
-    elevation: float = param(0.0, "camera degrees towards superior", ge=-90, le=90)
+    azimuth: float = param(0.0, "camera degrees about the superior axis; 0 = anterior view", ge=-1e6, le=1e6,
+                           front=DEFAULT_VIEW["azimuth"])
+    elevation: float = param(0.0, "camera degrees towards superior", ge=-90, le=90, front=DEFAULT_VIEW["elevation"])
     zoom: float = param(1.0, "zoom (1: what `fit` names fits with a small margin)", ge=0.1, le=20)
     pan: tuple[float, float] = param((0.0, 0.0), "view centre shift in fractions of the view height "
                                                  "(x right, y up)", ge=-10, le=10, split=("pan_x", "pan_y"))

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .camera import Camera
+from .camera import DEFAULT_LIGHT, Camera
 from .modes import MODE_NAMES
 from .modes import mode as _mode
 from .param import param
@@ -139,8 +139,9 @@ class RenderRequest:
     height: int = param(512, "image height in pixels", ge=16, le=MAX_IMAGE_SIZE)
     camera: Camera = field(default_factory=Camera)
     light_azimuth: float = param(30.0, "direction towards the light: degrees about the superior axis "
-                                       "(0: from the anterior)", ge=-1e6, le=1e6)
-    light_elevation: float = param(30.0, "direction towards the light: degrees towards superior", ge=-90, le=90)
+                                       "(0: from the anterior)", ge=-1e6, le=1e6, front=DEFAULT_LIGHT["light_azimuth"])
+    light_elevation: float = param(30.0, "direction towards the light: degrees towards superior", ge=-90, le=90,
+                                   front=DEFAULT_LIGHT["light_elevation"])
     background: tuple[float, float, float, float] = param(
         (0.0, 0.0, 0.0, 1.0), "background colour #rrggbb[aa] or r,g,b[,a]", front="#000000", parse=parse_colour,
         show=format_colour, pattern=COLOUR_PATTERN)

@@ -98,9 +98,12 @@
   };
   const json = (name) => { try { return JSON.parse(params.get(name)); } catch (_) { return null; } };
   // The viewer opens on the view that shows the illumination best: scattering (global light with
-  // first-order in-scattering), the head from the front-left above, lit from the patient's left above
-  // (the demo head in CT-Bone: docs/viewer.png); Reset view returns here.
-  const HOME = { azimuth: 30, elevation: 10, zoom: 1, pan_x: 0, pan_y: 0 };
+  // first-order in-scattering; the demo head in CT-Bone: docs/viewer.png).
+  // The camera and light a view opens with are the service's defaults (one set for the viewer, the
+  // API and the CLI: voxlight/camera.py DEFAULT_VIEW, DEFAULT_LIGHT), read from its API description
+  // before the first frame (loadShading); Reset view returns to them.
+  const HOME = { azimuth: 0, elevation: 0, zoom: 1, pan_x: 0, pan_y: 0 };
+  const LIGHT_HOME = { light_azimuth: 0, light_elevation: 0 };
   const CAMERA = Object.keys(HOME);
   const view = {
     volume: params.get("volume") || "demo",
@@ -109,7 +112,8 @@
     tf: json("tf"),                              // an edited transfer function (its window applied), or null
     emission: params.get("emission") === "1",
     ...Object.fromEntries(CAMERA.map((k) => [k, num(k, HOME[k])])),
-    light_azimuth: num("light_azimuth", 75), light_elevation: num("light_elevation", 35),
+    light_azimuth: num("light_azimuth", LIGHT_HOME.light_azimuth),
+    light_elevation: num("light_elevation", LIGHT_HOME.light_elevation),
     tf_shift: num("tf_shift", 0), tf_scale: num("tf_scale", 1),
     clip_min: triple("clip_min", [0, 0, 0]), clip_max: triple("clip_max", [1, 1, 1]),
     shading: {},                                 // shading / quality values the user set (name -> value)
@@ -777,6 +781,13 @@
     try {
       schema = (await (await api("openapi.json")).json()).components.schemas.RenderBody.properties;
       maxImage = (schema.width && schema.width.maximum) || maxImage;   // VOXLIGHT_MAX_IMAGE_SIZE
+      for (const [home, keys] of [[HOME, ["azimuth", "elevation"]], [LIGHT_HOME, ["light_azimuth", "light_elevation"]]]) {
+        for (const k of keys) {
+          if (typeof (schema[k] || {}).default !== "number") continue;
+          home[k] = schema[k].default;
+          if (!params.has(k)) view[k] = home[k];
+        }
+      }
     } catch (err) {
       $("shading-panel").hidden = true;   // a service without its schema: the defaults it is
       return;
@@ -978,6 +989,7 @@
     syncLightInputs();
     syncCrop();
     await Promise.all([loadVolumes(), loadPresets(), loadModes(), loadFormats(), loadShading()]);
+    syncLightInputs();   // the service's default light, unless the link has one
   }
   const ready = start();   // the lists (GET /volumes, /presets, /modes, /formats) are in place
   ready.then(() => { if (!launching) return openVolume(view.volume); })   // a launch: pacs.js opens the series
