@@ -306,6 +306,17 @@ def test_window_level_and_the_tf_editor_change_the_picture(browser, viewer_serve
         assert "tf=" in page.url
         edited = v.pixels()
         assert changed_share(before, edited) > 0.1, "a point with opacity at lower values shows more tissue"
+        # the point just added is picked: the colour picker colours it (pure red)
+        assert page.locator("#tf-colour").is_enabled()
+        seq = v.seq()
+        page.locator("#tf-colour").fill("#ff0000")
+        page.locator("#tf-colour").dispatch_event("change")
+        v.wait_converged(after_seq=seq)
+        tf = json.loads(dict(p.split("=", 1) for p in page.evaluate("decodeURIComponent(location.search)")[1:]
+                             .split("&"))["tf"])
+        assert [1, 0, 0] in [q[1:4] for q in tf["points"]], tf
+        red = lambda px: sum(px[i] - px[i + 1] for i in range(0, len(px), 4))  # noqa: E731 - red over green
+        assert red(v.pixels()) > red(edited) + 0.02 * len(edited), "the tissue the point shows turns red"
         v.shot("tf-editor")
         seq = v.seq()
         page.mouse.dblclick(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.25)

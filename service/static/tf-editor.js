@@ -5,8 +5,10 @@
 //
 //   drag a point: move it (between its neighbours)   click on the curve's area: add a point
 //   double-click or right-click a point: remove it (two stay at least)
+//   a point clicked or added is selected (ringed): setColour() colours it (the viewer's picker)
 //
-// `onChange(points, final)` is called while dragging (final false) and once at the end.
+// `onChange(points, final)` is called while dragging (final false) and once at the end;
+// `onSelect(point or null)` when the selection changes.
 "use strict";
 
 (() => {
@@ -20,6 +22,8 @@
       this.points = [];
       this.hist = null;           // {range: [lo, hi], counts: [...]}
       this.drag = null;           // index of the point being dragged
+      this.selected = null;       // index of the point the colour picker colours
+      this.onSelect = () => {};
       this.moved = false;
       canvas.addEventListener("pointerdown", (e) => this.down(e));
       canvas.addEventListener("pointermove", (e) => this.move(e));
@@ -34,8 +38,23 @@
 
     setPoints(points) {
       if (this.drag !== null) return;   // the user's drag wins over a frame that arrives meanwhile
+      const before = this.points.length;
       this.points = points.map((p) => p.slice());
+      if (this.selected !== null && (this.points.length !== before || this.selected >= this.points.length)) {
+        this.select(null);   // another TF (a preset, a new volume): its points are not the one picked
+      }
       this.draw();
+    }
+    select(i) {
+      this.selected = i;
+      this.onSelect(i === null ? null : this.points[i]);
+    }
+    // the selected point's colour, [r, g, b] in 0..1; `final` false while the picker moves
+    setColour(rgb, final = true) {
+      if (this.selected === null) return;
+      this.points[this.selected].splice(1, 3, ...rgb);
+      this.draw();
+      this.onChange(this.points, final);
     }
 
     // --- geometry --------------------------------------------------------------
@@ -88,6 +107,7 @@
         this.moved = false;
       }
       this.drag = i;
+      this.select(i);
       this.canvas.setPointerCapture(e.pointerId);
       this.draw();
       if (this.moved) this.onChange(this.points, false);
@@ -111,6 +131,7 @@
     remove(i) {
       if (i === null || this.points.length <= 2) return;
       this.points.splice(i, 1);
+      if (this.selected !== null) this.select(this.selected === i ? null : this.selected - (this.selected > i));
       this.draw();
       this.onChange(this.points, true);
     }
@@ -158,6 +179,12 @@
           g.fillStyle = `rgb(${p[1] * 255},${p[2] * 255},${p[3] * 255})`;
           g.fill();
           g.strokeStyle = "#fff"; g.lineWidth = 1 * dpr; g.stroke();
+        }
+        const sel = this.selected !== null ? pts[this.selected] : null;
+        if (sel && sel[0] >= lo && sel[0] <= hi) {   // the point the colour picker colours
+          g.beginPath();
+          g.arc(this.toX(sel[0]), this.toY(sel[4]), 8 * dpr, 0, 2 * Math.PI);
+          g.strokeStyle = "#4fa3ff"; g.lineWidth = 2 * dpr; g.stroke();
         }
         g.fillStyle = "#8a94a3";
         g.font = `${10 * dpr}px system-ui, sans-serif`;

@@ -505,6 +505,15 @@
     $("preset").options[0].textContent = "edited (see the curve)";
     if (final) still(); else interactive(true);
   });
+  // the colour picker colours the point picked on the curve
+  const hex = (p) => "#" + p.slice(1, 4).map((c) => Math.round(clamp(c, 0, 1) * 255).toString(16).padStart(2, "0")).join("");
+  editor.onSelect = (p) => {
+    $("tf-colour").disabled = !p;
+    if (p) $("tf-colour").value = hex(p);
+  };
+  const pickedColour = () => [1, 3, 5].map((i) => parseInt($("tf-colour").value.slice(i, i + 2), 16) / 255);
+  $("tf-colour").addEventListener("input", () => editor.setColour(pickedColour(), false));
+  $("tf-colour").addEventListener("change", () => editor.setColour(pickedColour(), true));
   async function loadHistogram() {
     try {
       editor.setHistogram(await (await api(`volumes/${enc(view.volume)}/histogram?bins=128`)).json());
@@ -552,7 +561,7 @@
     $("view-tabs").hidden = lay === "2x2";
     $("layout").textContent = lay === "2x2" ? "1×1" : "2×2";
     const width = lay === "2x2" ? 2 * CELL + 4 : CELL;
-    for (const id of ["view-bar", "progress-row", "frame-label", "message"]) $(id).style.maxWidth = width + "px";
+    for (const id of ["progress-row", "frame-label", "message"]) $(id).style.maxWidth = width + "px";
     for (const sl of Object.values(slices)) {
       if (sl.cell.hidden) { sl.geom = null; sl.img.removeAttribute("src"); }
     }
