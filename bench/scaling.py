@@ -5,6 +5,7 @@ go to docs/scaling.png, JSON to bench/results/scaling_cpu.json.
 
     .venv/bin/python bench/scaling.py [--quick]   # --quick: up to 256^3, fewer points
     .venv/bin/python bench/scaling.py --large [--largest 2000]
+    .venv/bin/python bench/scaling.py --service 1100   # through `voxlight serve`: issue 20's table
 
 --large (issue 20): from 64^3 to 512x512x2000, the benchmark's phantom (cubes, then the 512^3
 one stretched along z) and the CT head of ../shared/data upsampled to 512x512 x 1100 and 2000,
@@ -12,7 +13,7 @@ each opened as the service opens it (default renderer settings, 250 ms refinemen
 frame, 50 ms idle slices): time to the first frame, to the stored level, a cached camera frame,
 converged scattering and its cached camera frame, GPU bytes and the process's RSS;
 JSON to bench/results/scaling_large_cpu.json, and docs/scaling.png is redrawn with it (its other
-panels from scaling_cpu.json).  The largest sizes hold about 4 GiB at once.
+panels from scaling_cpu.json).  The largest sizes hold about 3 GiB at once.
 
 Every figure is the median of a few frames after a warm-up, measured in this
 one run on the renderer the context reports (Mesa llvmpipe here).
@@ -31,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ROOT, ct_head, emit, machine, synthetic_ct, timed  # noqa: E402
+from common import ROOT, ServiceProcess, ct_head, emit, machine, synthetic_ct, timed  # noqa: E402
 
 from voxlight.camera import Camera  # noqa: E402
 from voxlight.gpu.renderer import Renderer  # noqa: E402
@@ -178,12 +179,75 @@ def large(largest: int) -> dict:
     return out
 
 
+def process_rss_mb(pid: int) -> float:
+    """A process's resident memory now (MB)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def service_open(nz: int) -> dict:
+    """The CT head upsampled to 512x512x<nz> opened through `voxlight serve` with its defaults, as
+    issue 20's table measured it: the upload (an uncompressed NIfTI), the first `diffuse` frame
+    512², `converge=true` (the stored level in, then the averaged passes), camera frames, the first
+    `scattering` frame, `converge=true` and a cached camera frame; RSS of both processes."""
+    import tempfile
+
+    import httpx
+    import nibabel as nib
+
+    from http_latency import upload
+
+    out = {"benchmark": "scaling_service", "shape": [512, 512, nz], "load_before": os.getloadavg()}
+    with tempfile.TemporaryDirectory(prefix="voxlight-large-") as tmp:
+        volume = head_upsampled(nz)
+        path = Path(tmp) / "head.nii"  # LPS data, RAS affine: the loader brings it back unchanged
+        affine = np.diag([-volume.spacing[0], -volume.spacing[1], volume.spacing[2], 1.0])
+        nib.save(nib.Nifti1Image(np.ascontiguousarray(volume.data.transpose(2, 1, 0)), affine), str(path))
+        out["file_mb"] = round(path.stat().st_size / 2**20, 1)
+        del volume
+        gc.collect()
+        with ServiceProcess(Path(tmp) / "data") as server, httpx.Client(base_url=server.url, timeout=900) as c:
+            t = time.perf_counter()
+            vid = upload(server.url, path, timeout=900)
+            out["upload_s"] = round(time.perf_counter() - t, 2)
+
+            def frame(mode, azimuth=30.0, **extra):
+                q = {"mode": mode, "preset": "CT-Bone", "width": 512, "height": 512, "azimuth": azimuth,
+                     "elevation": 10, **{k: str(v).lower() if isinstance(v, bool) else v for k, v in extra.items()}}
+                t = time.perf_counter()
+                r = c.get(f"/volumes/{vid}/render", params=q)
+                r.raise_for_status()
+                return round(time.perf_counter() - t, 2), r.headers.get("server-timing", "")
+
+            out["first_diffuse_frame_s"], out["first_diffuse_timing"] = frame("diffuse")
+            out["diffuse_converged_s"], _ = frame("diffuse", converge=True)
+            out["diffuse_camera_frames_s"] = [frame("diffuse", 40.0 + 5 * k, interactive=True)[0] for k in range(3)]
+            out["first_scattering_frame_s"], out["first_scattering_timing"] = frame("scattering")
+            out["scattering_converged_s"], out["scattering_converged_timing"] = frame("scattering", converge=True)
+            out["scattering_camera_frames_s"] = [frame("scattering", 60.0 + 5 * k, interactive=True)[0]
+                                                 for k in range(3)]
+            children = [pid for task in Path(f"/proc/{server.proc.pid}/task").iterdir()  # any thread's
+                        for pid in (task / "children").read_text().split()]
+            out["service_rss_mb"] = round(process_rss_mb(server.proc.pid), 1)
+            out["render_process_rss_mb"] = [round(process_rss_mb(int(pid)), 1) for pid in children]
+    out["load_after"] = os.getloadavg()
+    print(out, file=sys.stderr, flush=True)
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--quick", action="store_true")
     p.add_argument("--large", action="store_true", help="the issue-20 sweep to 512x512x2000 (see above)")
     p.add_argument("--largest", type=int, default=2000, help="slices of the largest --large volumes")
+    p.add_argument("--service", type=int, metavar="SLICES",
+                   help="open the CT head upsampled to 512x512xSLICES through voxlight serve (issue 20's table)")
     args = p.parse_args(argv)
+    if args.service:
+        emit(service_open(args.service), f"scaling_service_{args.service}_cpu")
+        return
     if args.large:
         out = large(args.largest)
         emit(out, "scaling_large_cpu")
