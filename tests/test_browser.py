@@ -189,7 +189,7 @@ class Page:
 
 
 DOCS_SHOTS = {"converged": "viewer.png", "window-level": "viewer-window.png", "phone": "viewer-phone.png",
-              "2x2": "viewer-2x2.png"}
+              "2x2": "viewer-2x2.png", "mip": "viewer-mip.png"}
 
 
 def mean_diff(a: list[int], b: list[int]) -> float:
@@ -529,6 +529,13 @@ def test_the_2x2_layout_links_the_slices_and_labels_the_patient_directions(brows
         page.wait_for_function(f"+document.querySelector('.slice[data-plane=axial]').dataset.point.split(',')[2] > {z}",
                                timeout=WAIT_MS)
         assert point("axial")[2] == pytest.approx(z + 1.6, abs=0.02) and point("coronal")[:2] == [x, y]
+        # thick slabs: a 10 mm MIP of each plane
+        page.fill("#slab", "10")
+        page.locator("#slab").dispatch_event("change")
+        page.wait_for_function("[...document.querySelectorAll('.slice-slab')].every(e => e.textContent.includes('MIP'))",
+                               timeout=WAIT_MS)
+        # the slab as made: 6 slices of the demo head's 1.6 mm, the nearest to 10 mm
+        assert page.locator(".slice[data-plane=axial] .slice-slab").inner_text() == "MIP 9.6 mm" and "slab=10" in page.url
 
         # the standard views: labels from the camera of the frame on screen
         for button, want in (("A", {"left": "R", "right": "L", "top": "S", "bottom": "I"}),
@@ -544,6 +551,8 @@ def test_the_2x2_layout_links_the_slices_and_labels_the_patient_directions(brows
         assert page.input_value("#mode") == "mip"
         v.wait_converged(after_seq=seq)
         assert page.locator("#frame-label").inner_text().startswith("MIP · CT-MIP")
+        page.evaluate("window.scrollTo(0, 0)")
+        v.shot("mip")
         # one view: the tabs pick it
         page.click("#layout")
         page.click("#view-tabs button[data-show=sagittal]")

@@ -109,12 +109,13 @@ def test_the_endpoint_answers_the_windowed_slice_and_where_it_lies(client, tmp_p
     want = slices.windowed(vol.data[::-1, 11, :].astype(np.float32), 0, 2000)
     assert np.array_equal(_grey(r, tmp_path), want)
     info = json.loads(r.headers["x-voxlight-slice"])
-    assert info["window"] == [0, 2000] and info["width"] == 40 and info["height"] == 20
+    assert info["window"] == [0, 2000] and info["width"] == 40 and info["height"] == 20 and info["slab"] is None
     assert "slice;dur=" in r.headers["server-timing"]
     r = client.get("/volumes/demo/slice", params={"plane": "axial", "position": p, "thickness": 5, "slab": "mip",
                                                   "level": 0, "width": 2000})
     assert np.array_equal(_grey(r, tmp_path), slices.windowed(vol.data[5:10].max(axis=0).astype(np.float32), 0, 2000))
     assert json.loads(r.headers["x-voxlight-slice"])["window"] == [0, 2000]
+    assert json.loads(r.headers["x-voxlight-slice"])["slab"] == "mip"
     jpeg = client.get("/volumes/demo/slice", params={"format": "jpeg"})
     assert jpeg.status_code == 200 and jpeg.content[:2] == b"\xff\xd8"
     spec = client.get("/openapi.json").json()["paths"]["/volumes/{volume_id}/slice"]["get"]

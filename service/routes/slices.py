@@ -24,7 +24,8 @@ SLICE_HEADER = "X-Voxlight-Slice"
 _SLICE_DOC = ("JSON: where the picture lies (`origin_mm`: pixel (0, 0)'s centre, `column_mm` and `row_mm`: "
               "one pixel along the image's x and y, `normal`, in mm of the centred LPS frame the render "
               "endpoint's camera uses), `width`, `height`, `thickness_mm` and `planes` of the slab, and the "
-              "`window` it was windowed with: [level, width]")
+              "`window` it was windowed with: [level, width], and `slab`: how a slab's planes were combined "
+              "(null: one plane)")
 _RESPONSES = {200: {"content": {"image/png": {}, "image/jpeg": {}}, "description": "the slice (8-bit grey)",
                     "headers": {SLICE_HEADER: {"description": _SLICE_DOC, "schema": {"type": "string"}}}},
               400: {"description": "the plane misses the volume"}}
@@ -86,7 +87,7 @@ async def slice_image(
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
     done = time.perf_counter()
-    info = {**geometry.describe(), "window": [lv, wd]}
+    info = {**geometry.describe(), "window": [lv, wd], "slab": slab if geometry.planes > 1 else None}
     state.metrics.requests.labels("slice", "200").inc()
     return Response(body, media_type=f"image/{format}", headers={
         SLICE_HEADER: json.dumps(info, separators=(",", ":")),

@@ -121,6 +121,10 @@
     show: ["axial", "coronal", "sagittal"].includes(params.get("show")) ? params.get("show") : "3d",  // the one view
     point: triple("point", [0, 0, 0]),           // the crosshair: mm, LPS, the volume box's centre at 0
     slice_window: pair("slice_window"),          // the slices' [level, width]; null: the service's default
+    slab: (() => {                               // the slices' slab: [thickness mm, how combined]; 0: thin
+      const [mm, how] = (params.get("slab") || "").split(",");
+      return Number.isFinite(+mm) && +mm > 0 ? [Math.min(+mm, 500), ["mip", "minip", "average"].includes(how) ? how : "mip"] : [0, "mip"];
+    })(),
   };
 
   // --- layout and frame size -----------------------------------------------------------------------
@@ -165,6 +169,7 @@
     if (view.show !== "3d") q.set("show", view.show);
     if (view.point.some((c) => c !== 0)) q.set("point", view.point.map((c) => +c.toFixed(2)).join(","));
     if (view.slice_window) q.set("slice_window", view.slice_window.map((c) => +c.toFixed(1)).join(","));
+    if (view.slab[0] > 0) q.set("slab", view.slab.join(","));
     return q;
   }
   const viewLink = () => `${location.origin}${location.pathname}?${viewQuery()}`;
@@ -560,6 +565,7 @@
     }
     $("view-tabs").hidden = lay === "2x2";
     $("layout").textContent = lay === "2x2" ? "1×1" : "2×2";
+    $("slab-row").hidden = lay === "1x1" && view.show === "3d";   // for the slices
     const width = lay === "2x2" ? 2 * CELL + 4 : CELL;
     for (const id of ["progress-row", "frame-label", "message"]) $(id).style.maxWidth = width + "px";
     for (const sl of Object.values(slices)) {
@@ -573,6 +579,16 @@
   });
   for (const b of document.querySelectorAll("#view-tabs button")) {
     b.addEventListener("click", () => { view.show = b.dataset.show; relayout(); });
+  }
+  $("slab").value = view.slab[0];
+  $("slab-mode").value = view.slab[1];
+  for (const id of ["slab", "slab-mode"]) {
+    $(id).addEventListener("change", () => {
+      const mm = +$("slab").value;
+      view.slab = [Number.isFinite(mm) && mm > 0 ? Math.min(mm, 500) : 0, $("slab-mode").value];
+      loadSlices();
+      history.replaceState(null, "", "?" + viewQuery());
+    });
   }
   function relayout() {   // a new layout, window size or screen: a still of the new frame size if it changed
     const before = frameEdge();
@@ -597,19 +613,22 @@
     const canvas = document.createElement("canvas");
     const label = Object.assign(document.createElement("span"), { className: "slice-label" });
     const windowText = Object.assign(document.createElement("span"), { className: "slice-window" });
+    const slabText = Object.assign(document.createElement("span"), { className: "slice-slab" });
     const edges = ["left", "right", "top", "bottom"].map((edge) => {
       const span = Object.assign(document.createElement("span"), { className: "orient" });
       span.dataset.edge = edge;
       return span;
     });
-    cell.append(im, canvas, label, windowText, ...edges);
-    return [plane, { plane, cell, img: im, canvas, label, windowText, geom: null, busy: false, again: false, url: null }];
+    cell.append(im, canvas, label, windowText, slabText, ...edges);
+    return [plane, { plane, cell, img: im, canvas, label, windowText, slabText, geom: null, busy: false, again: false,
+                     url: null }];
   }));
   const dot = (a, b) => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
 
   function sliceQuery(plane) {
     const q = new URLSearchParams({ plane, position: view.point.map((v) => +v.toFixed(2)).join(","), format: "png" });
     if (view.slice_window) { q.set("level", +view.slice_window[0].toFixed(1)); q.set("width", +view.slice_window[1].toFixed(1)); }
+    if (view.slab[0] > 0) { q.set("thickness", view.slab[0]); q.set("slab", view.slab[1]); }
     return q;
   }
   async function loadSlice(sl) {
@@ -690,7 +709,7 @@
     const edges = Object.fromEntries([...sl.cell.querySelectorAll(".orient")].map((e) => [e.dataset.edge, e]));
     if (!g) {
       for (const e of Object.values(edges)) e.textContent = "";
-      sl.label.textContent = sl.windowText.textContent = "";
+      sl.label.textContent = sl.windowText.textContent = sl.slabText.textContent = "";
       return;
     }
     const [x, y] = toScreen(sl, view.point);
@@ -710,7 +729,9 @@
     edges.top.textContent = directionLetters(neg(g.row_mm));
     edges.bottom.textContent = directionLetters(g.row_mm);
     const along = PLANE_NORMALS[sl.plane].findIndex((c) => c !== 0);
-    sl.label.textContent = `${sl.plane} ${view.point[along].toFixed(1)} mm` + (g.planes > 1 ? ` · slab ${g.thickness_mm} mm` : "");
+    sl.label.textContent = `${sl.plane} ${view.point[along].toFixed(1)} mm`;
+    sl.slabText.textContent = g.slab ? `${$("slab-mode").querySelector(`[value=${g.slab}]`).textContent} ` +
+      `${+g.thickness_mm.toFixed(1)} mm` : "";
     sl.windowText.textContent = `L ${+g.window[0].toFixed(0)} W ${+g.window[1].toFixed(0)}`;
     sl.cell.dataset.point = view.point.map((c) => c.toFixed(2)).join(",");
   }
