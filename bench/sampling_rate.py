@@ -48,8 +48,10 @@ def _grid(vgpu, grid: int) -> tuple[int, int, int]:
     return tuple(int(max(1, round(grid * s / max(vgpu.shape)))) for s in vgpu.shape)
 
 
-def _march(ctx, programs, texture, dims, samples, repeat, defines, local=(64, 1, 1), tf_table=None) -> float:
-    """Samples/s of bench_sampling.comp marching `texture` from every point of `dims`."""
+def _march(ctx, programs, texture, dims, samples, repeat, defines, local=(64, 1, 1), tf_table=None,
+           sums: list | None = None) -> float:
+    """Samples/s of bench_sampling.comp marching `texture` from every point of `dims`; with
+    `sums`, each point's sum of its samples ((z, y, x) float32) is appended to it."""
     from voxlight.gpu.shaderlib import set_uniform
 
     out = ctx.texture3d(dims, 1, dtype="f4")
@@ -67,7 +69,10 @@ def _march(ctx, programs, texture, dims, samples, repeat, defines, local=(64, 1,
         set_uniform(prog, "u_step_tex", tuple(float(v) for v in step_tex))
         out.bind_to_image(0, read=False, write=True)
         groups = tuple(-(-d // g) for d, g in zip(dims, local))
-        return _run(ctx, prog, groups, int(np.prod(dims)), samples, repeat)
+        rate = _run(ctx, prog, groups, int(np.prod(dims)), samples, repeat)
+        if sums is not None:
+            sums.append(np.frombuffer(out.read(), np.float32).reshape(tuple(reversed(dims))).copy())
+        return rate
     finally:
         out.release()
 
@@ -83,7 +88,7 @@ def sampling_rate(ctx, programs, vgpu, tf=None, grid: int = 96, samples: int = 6
     return result
 
 
-def _format_texture(ctx, values_u16: np.ndarray, shape, name: str):
+def format_texture(ctx, values_u16: np.ndarray, shape, name: str):
     """The value texture (uint16 unorm contents, (z, y, x)) copied into format `name`."""
     import moderngl
 
@@ -109,7 +114,7 @@ def format_rates(ctx, programs, vgpu, grid: int = 64, samples: int = 64, rounds:
 
     dims = _grid(vgpu, grid)
     values = np.frombuffer(vgpu.texture.read(), np.uint16).reshape(tuple(reversed(vgpu.shape)))
-    textures = {name: _format_texture(ctx, values, vgpu.shape, name) for name in formats}
+    textures = {name: format_texture(ctx, values, vgpu.shape, name) for name in formats}
     out = ctx.texture3d(dims, 1, dtype="f4")
     step_tex = np.array([0.36, -0.48, 0.8]) / np.asarray(vgpu.shape, np.float64)  # oblique, a voxel a step
     runs = []  # (format, label, program, groups)
