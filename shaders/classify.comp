@@ -7,20 +7,32 @@
 // classification of an opaque TF is a binary field at the voxels (CT-AAA's ramp spans 22 HU,
 // a hundredth of a millimetre of a bone edge): the passes then saw a sphere as a stack of
 // voxel terraces, and their light had rings wherever the surface ran tangent to a grid plane.
-layout(local_size_x = 4, local_size_y = 4, local_size_z = 4) in;
+//
+// Only the skip blocks whose values can classify to some extinction are computed (the rest of
+// the texture is 0, as the TF gives there: gpu/illumination/passes.sigma_volume), listed like
+// gradient.comp's: BLOCK/LX x BLOCK/LY x (n * BLOCK/LZ) work groups for n blocks whose voxel
+// origins are in `Blocks`, u_first_block onwards (a whole-volume pass took 5.8 s of a large
+// volume's first frame, issue 20).
+layout(local_size_x = LX, local_size_y = LY, local_size_z = LZ) in;
 #include "volume.glsl"
 layout(r16f, binding = 0) writeonly uniform image3D u_out;
 uniform sampler2D u_cumulative;   // (CUMULATIVE_SIZE, 1) R32F: C(t), the integral of sigma dt
 uniform ivec3 u_size;
 uniform vec3 u_spacing_mm;
 uniform float u_filter_mm;        // 0: point classification
+uniform int u_first_block;
+layout(std430, binding = 0) readonly buffer Blocks { ivec4 block_origin[]; };
+
+const int GZ = BLOCK / LZ;  // work groups along z per block
 
 float cumulative(float t) {
     return texture(u_cumulative, vec2(table_coord(vec2(clamp(t, 0.0, 1.0)), vec2(float(CUMULATIVE_SIZE))).x, 0.5)).r;
 }
 
 void main() {
-    ivec3 p = ivec3(gl_GlobalInvocationID);
+    ivec3 group = ivec3(gl_WorkGroupID);
+    ivec3 p = block_origin[u_first_block + group.z / GZ].xyz
+              + ivec3(LX, LY, LZ) * ivec3(group.x, group.y, group.z % GZ) + ivec3(gl_LocalInvocationID);
     if (any(greaterThanEqual(p, u_size))) return;
     float t = texelFetch(u_volume, p, 0).r;
     vec3 g = voxel_gradient(p, u_size, u_spacing_mm);

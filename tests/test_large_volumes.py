@@ -288,3 +288,31 @@ def test_a_large_levels_exposure_probes_cast_at_a_coarser_step(renderer, phantom
 
     assert probe_samples(1 << 23) == {1.0}  # 96^3 is small: probed at the frame's step
     assert probe_samples(48 ** 3) == {0.5}  # probed like its 48^3 first level
+
+
+@pytest.mark.parametrize("preset_name", ["CT-Bone", "CT-AAA", "CT-Muscle"])
+def test_the_extinction_volume_is_classified_where_the_tf_reaches_and_equals_the_whole_volume_pass(
+        renderer, shared_data, monkeypatch, preset_name):
+    """classify.comp runs on the skip blocks whose widened value range the TF gives extinction
+    (a whole-volume pass took 5.8 s of a 512x512x275 level's first scattering frame); the
+    texture is bit for bit what classifying every voxel gives."""
+    from voxlight.gpu.illumination import passes
+    from voxlight.gpu.volume_gpu import VolumeGPU
+    from voxlight.io import load_volume
+    from voxlight.transfer import preset
+
+    head = load_volume(shared_data / "ct_head_cthead" / "cthead.nii.gz")
+    tf = preset(preset_name)
+    vgpu = VolumeGPU(renderer.ctx, head)
+    try:
+        some = passes.classified_blocks(vgpu, tf, passes.default_filter_mm(vgpu))
+        got = np.frombuffer(passes.sigma_volume(renderer.programs, vgpu, tf).read(), np.float16)
+        vgpu.drop_tf(tf.key)
+        monkeypatch.setattr(passes, "classified_blocks", lambda v, t, w: np.ones(v.skip_blocks.vmin.shape, bool))
+        every = np.frombuffer(passes.sigma_volume(renderer.programs, vgpu, tf).read(), np.float16)
+    finally:
+        vgpu.release()
+    assert np.array_equal(got, every), np.abs(got.astype(np.float32) - every).max()
+    assert every.max() > 0 and 0 < some.mean() < 1
+    if preset_name == "CT-Bone":
+        assert some.mean() < 0.5, some.mean()

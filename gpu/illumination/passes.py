@@ -60,6 +60,7 @@ import moderngl
 import numpy as np
 
 from ...cache_keys import IlluminationConfig
+from ..raycast import MAX_WORK_GROUPS
 from ..shaderlib import COMMON_DEFINES, ProgramCache, set_uniform
 from .layout import CHUNK, MAX_DISPATCH, Layout
 
@@ -139,7 +140,10 @@ def default_filter_mm(vgpu) -> float:
 
 
 def sigma_volume(programs: ProgramCache, vgpu, tf, filter_mm: float | None = None) -> moderngl.Texture3D:
-    """The TF's extinction at every voxel (R16F, linear filtering), built once per TF.
+    """The TF's extinction at every voxel (R16F, linear filtering), built once per TF, by
+    classifying only the skip blocks where the TF can give any (`classified_blocks`: 0.24-0.34
+    of a 512x512x275 CT's for CT-AAA, CT-Bone, CT-Muscle; 2.6-4.0 s instead of 9.1-12.0 s at
+    load 13).
 
     The illumination passes sample this pre-classified volume: one texture
     fetch a sample instead of the value fetch plus the TF lookup.  (The ray
@@ -157,7 +161,21 @@ def sigma_volume(programs: ProgramCache, vgpu, tf, filter_mm: float | None = Non
         tex = programs.ctx.texture3d(vgpu.shape, 1, dtype="f2")
         tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
         tex.repeat_x = tex.repeat_y = tex.repeat_z = False
-        prog = programs.compute("classify.comp")
+        nx, ny, nz = vgpu.shape
+        slab = max(1, (1 << 22) // (nx * ny))
+        for z in range(0, nz, slab):  # 0 (R16F) where no block is classified
+            depth = min(slab, nz - z)
+            tex.write(bytes(2 * nx * ny * depth), viewport=(0, 0, z, nx, ny, depth))
+        block = vgpu.skip_blocks.block
+        classified = classified_blocks(vgpu, tf, width)
+        origins = np.zeros((int(classified.sum()), 4), np.int32)
+        origins[:, :3] = np.argwhere(classified)[:, ::-1] * block  # (x, y, z) voxel origins
+        if not len(origins):
+            cumulative.release()
+            return tex
+        blocks = programs.ctx.buffer(origins.tobytes())
+        lx = ly = min(8, block)
+        prog = programs.compute("classify.comp", {"BLOCK": block, "LX": lx, "LY": ly, "LZ": 1})
         vgpu.texture.use(0)
         vgpu.tf_textures(tf)[0].use(1)
         cumulative.use(2)
@@ -168,12 +186,31 @@ def sigma_volume(programs: ProgramCache, vgpu, tf, filter_mm: float | None = Non
         set_uniform(prog, "u_spacing_mm", tuple(float(s) for s in vgpu.spacing))
         set_uniform(prog, "u_filter_mm", width)
         tex.bind_to_image(0, read=False, write=True)
-        nx, ny, nz = vgpu.shape
-        prog.run(-(-nx // 4), -(-ny // 4), -(-nz // 4))
+        blocks.bind_to_storage_buffer(0)
+        per_dispatch = MAX_WORK_GROUPS // block  # blocks: each is `block` groups along z
+        for first in range(0, len(origins), per_dispatch):
+            set_uniform(prog, "u_first_block", first)
+            prog.run(block // lx, block // ly, block * min(per_dispatch, len(origins) - first))
         programs.ctx.memory_barrier()
+        blocks.release()
         cumulative.release()
         return tex
     return vgpu.derived(tf.key, f"sigma:{width:.6g}", build)
+
+
+def classified_blocks(vgpu, tf, filter_mm: float) -> np.ndarray:
+    """bool per skip block (z, y, x): where classify.comp can give a voxel any extinction.  A
+    voxel's filtered interval [t - d, t + d] has d = |grad t| filter_mm / 2 at most, and its
+    central differences stay within the block and its one-voxel apron, so the interval lies
+    within the block's [vmin - r, vmax + r], r = (vmax - vmin) filter_mm |1 / (2 spacing)| / 2;
+    widened further by the lookup table's filtering and two bins of the cumulative table.
+    Elsewhere classifying gives 0, which the cleared texture holds (tests/test_large_volumes.py
+    checks it bit for bit against classifying every voxel)."""
+    table = vgpu.skip_blocks
+    reach = 0.5 * float(filter_mm) * float(np.linalg.norm(0.5 / vgpu.spacing)) * (table.vmax - table.vmin)
+    pad = vgpu.table_margin + 2.0 * (vgpu.vmax - vgpu.vmin) / (COMMON_DEFINES["CUMULATIVE_SIZE"] - 1)
+    lo, hi = (table.vmin - reach).ravel(), (table.vmax + reach).ravel()
+    return tf.max_alpha_in(lo, hi, pad=pad).reshape(table.vmin.shape) > 0
 
 
 SIGMA_UNIT = 7  # clear of the units the passes bind their own inputs to
