@@ -231,7 +231,9 @@ async def find_volume(conn: HTTPConnection, state: AppState, volume_id: str):
     rec = await anyio.to_thread.run_sync(state.store.lookup, volume_id)
     job = state.dicomweb.fetches.job(volume_id) if rec is None else None
     if job is not None and job.state == "ready":  # finished since the lookup: the store has it now
-        rec, job = await anyio.to_thread.run_sync(state.store.lookup, volume_id), None
+        rec, job = await anyio.to_thread.run_sync(state.store.lookup, job.volume_id), None
+    if rec is None and job is None:  # a DICOMweb id whose series was stored already under another id
+        rec = await anyio.to_thread.run_sync(state.store.alias, volume_id)
     cred = caller_credential(conn, state.settings.api_key)
     if rec is not None:
         if state.dicomweb.access.restricted(rec.meta):

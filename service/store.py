@@ -8,6 +8,9 @@ Layout of the data directory::
                                too); <ws>/.owner names the owning process and is locked by it
     data_dir/.idempotency/     which volume an upload's Idempotency-Key stored
     data_dir/.trash/           deleted volumes on their way out
+    data_dir/.series/<key>.json   which volume holds a DICOM series (its Series Instance UID and
+                               instances: voxlight.io.dicom.series_key), however it came;
+                               alias-<id>.json: a DICOMweb id whose series was stored already
     data_dir/.illumination/<id>/  converged illumination states of a volume (voxlight/illumination_store.py,
                                written by the renderer); made here when the volume is first used and
                                removed with it, so a state written after a delete finds no folder
@@ -79,6 +82,19 @@ STALE_WORKSPACE_S = 3600.0
 OWNER_FILE = ".owner"
 IDEMPOTENCY_TTL_S = 24 * 3600.0  # how long a retry with the same Idempotency-Key gets the first upload
 NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
+
+SERIES_DIR = ".series"
+UPLOADED_SERIES_PREFIX = "se-"  # an uploaded DICOM series' id: derived from its series key
+
+
+class AlreadyStored(Exception):
+    """An upload of a DICOM series that is stored already (the same Series Instance UID and
+    instances, uploaded or fetched over DICOMweb): `record` is that volume."""
+
+    def __init__(self, record: "VolumeRecord") -> None:
+        super().__init__(record.id)
+        self.record = record
 
 
 class UploadError(Exception):
@@ -207,6 +223,15 @@ class VolumeStore:
         shutil.rmtree(self.data_dir / ".trash", ignore_errors=True)  # only ever removed
         self._sweep_incoming()
         self._sweep_states()
+        series = self.data_dir / SERIES_DIR
+        if series.is_dir():  # entries whose volume is gone
+            for entry in series.glob("*.json"):
+                try:
+                    vid = json.loads(entry.read_text(encoding="utf-8")).get("id", "")
+                    if not valid_id(str(vid)) or _stamp(self.data_dir / str(vid)) is None:
+                        entry.unlink()
+                except (OSError, ValueError):
+                    pass
         keys = self.data_dir / ".idempotency"
         if keys.is_dir():
             cutoff = time.time() - IDEMPOTENCY_TTL_S
@@ -515,7 +540,62 @@ class VolumeStore:
                                    f"the limit is {self.max_voxels}")
         # The listed name: the client's, else the header's label -- never the file name,
         # which may identify a patient ("Doe^Jane_12345.zip").
+        key = volume.header.get("series_key")
+        if key:  # a DICOM series: one volume however often and however it comes
+            same = self.stored_series(key)
+            if same is not None:
+                raise AlreadyStored(same)
+            return self._persist(ws, volume, fmt_name, name or volume.label(), idempotency=idempotency,
+                                 volume_id=UPLOADED_SERIES_PREFIX + key[:40])
         return self._persist(ws, volume, fmt_name, name or volume.label(), idempotency=idempotency)
+
+    def stored_series(self, key: str) -> VolumeRecord | None:
+        """The stored volume of the DICOM series with this key (voxlight.io.dicom.series_key), if any
+        (blocking: reads the data directory)."""
+        try:
+            vid = str(json.loads(self._series_entry(key).read_text(encoding="utf-8")).get("id", ""))
+        except (OSError, ValueError):
+            return None
+        rec = self.lookup(vid) if valid_id(vid) else None
+        if rec is None or rec.meta.get("header", {}).get("series_key") != key:
+            return None  # deleted, or replaced by another series
+        return rec
+
+    def _series_entry(self, key: str) -> Path:
+        return self.data_dir / SERIES_DIR / f"{key[:40]}.json"
+
+    def _index_series(self, rec: VolumeRecord) -> None:
+        """Record which volume holds its DICOM series (after the volume is stored; an entry whose
+        volume is gone is ignored, and removed at start-up)."""
+        key = rec.meta.get("header", {}).get("series_key")
+        if key:
+            self._write_entry(self._series_entry(key), rec.id)
+
+    def add_alias(self, volume_id: str, target: str) -> None:
+        """`volume_id` (a DICOMweb series' id) names volume `target`, which held the series already."""
+        self._write_entry(self.data_dir / SERIES_DIR / f"alias-{volume_id}.json", target)
+
+    def alias(self, volume_id: str) -> VolumeRecord | None:
+        """The volume `volume_id` names by `add_alias`, if it is still stored (blocking)."""
+        if not valid_id(volume_id):
+            return None
+        try:
+            target = str(json.loads((self.data_dir / SERIES_DIR / f"alias-{volume_id}.json")
+                                    .read_text(encoding="utf-8")).get("id", ""))
+        except (OSError, ValueError):
+            return None
+        return self.lookup(target) if valid_id(target) else None
+
+    def _write_entry(self, entry: Path, volume_id: str) -> None:
+        tmp = entry.with_suffix(f".{secrets.token_hex(4)}.tmp")
+        try:
+            entry.parent.mkdir(exist_ok=True)
+            _write_synced(tmp, json.dumps({"id": volume_id}).encode())
+            os.rename(tmp, entry)
+        except OSError as exc:  # without it the series is stored again (or fetched again): no loss
+            log.warning("cannot record the series of volume %s (%s)", volume_id, exc.strerror)
+        finally:
+            tmp.unlink(missing_ok=True)
 
     def add_fetched(self, volume_id: str, volume: Volume, *, name: str, dicomweb: dict) -> VolumeRecord:
         """Serve a series fetched over DICOMweb under its derived id at once; `persist_fetched` then
@@ -547,6 +627,8 @@ class VolumeStore:
                 self._records[rec.id] = VolumeRecord(rec.id, rec.volume, rec.meta, stamp)
         if not current:  # deleted while it was being written
             self._remove_dir(rec.id)
+            return
+        self._index_series(rec)
         log.info("stored volume %s (dicomweb, %d voxels)", rec.id, rec.volume.data.size)
 
     def save(self, volume: Volume, *, fmt: str, name: str, source: str,
@@ -638,6 +720,7 @@ class VolumeStore:
         with self._lock:
             self._records[volume_id] = rec
         self._allow_states(volume_id)
+        self._index_series(rec)
         log.info("stored volume %s (%s, %d voxels)", volume_id, fmt, volume.data.size)
         return rec
 

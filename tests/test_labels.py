@@ -126,7 +126,9 @@ def test_a_dicom_series_is_named_by_its_description_and_keeps_its_uids(store, tm
     rec = ingest(store, archive, "Doe^Jane_PHI-12345.zip")
     assert (rec.meta["modality"], rec.meta["name"]) == ("MR", "AX T1 POST")
     assert rec.meta["header"] == {"description": "AX T1 POST", "study_instance_uid": study,
-                                  "series_instance_uid": series}
+                                  "series_instance_uid": series,
+                                  "series_key": rec.meta["header"]["series_key"]}  # a hash of the UIDs (issue 24)
+    assert len(rec.meta["header"]["series_key"]) == 64
     stored = (store.data_dir / rec.id / "meta.json").read_text()
     for phi in (*PHI.values(), "Doe", "12345"):
         assert phi not in stored, phi

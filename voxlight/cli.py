@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     tf.add_argument("--tf", help="transfer function JSON file {\"points\": [[value,r,g,b,alpha],...]}")
     r.add_argument("--turntable", type=int, default=0, metavar="N", help="write N frames around the volume")
     r.add_argument("--server", help="render through a running voxlight service at this URL")
+    r.add_argument("--keep", action="store_true",
+                   help="with --server: keep the copy of INPUT uploaded to the service (deleted after use otherwise)")
     shorthand = r.add_argument_group("shorthands")
     shorthand.add_argument("--size", type=_size, default=argparse.SUPPRESS, metavar="WxH", help="--width W --height H")
     shorthand.add_argument("--pan", type=float, nargs=2, default=argparse.SUPPRESS, metavar=("X", "Y"),
@@ -107,7 +109,8 @@ def cmd_render(args) -> int:
             values["tf"] = load_tf(args.tf).to_json()
         elif args.preset:
             values["preset"] = args.preset
-        return render_via_server(args.server, args.input, args.output, values, turntable=args.turntable)
+        return render_via_server(args.server, args.input, args.output, values, turntable=args.turntable,
+                                 keep=args.keep)
     volume = _load(args.input)
     tf = choose(load_tf(args.tf) if args.tf else None, args.preset, volume.modality)
     from .encode import write_image

@@ -80,8 +80,16 @@ class Client:
     def volumes(self) -> list[dict]:
         return self._request("GET", "/volumes").json()
 
-    def upload(self, path: str | os.PathLike) -> dict:
-        p = Path(path)
+    def upload(self, path: str | os.PathLike) -> tuple[dict, bool]:
+        """(the volume's record, whether this upload stored it): a DICOM series the service holds
+        already answers with that volume (200), which is not this client's to delete."""
+        resp = self._upload(Path(path))
+        return resp.json(), resp.status_code == 201
+
+    def delete(self, volume_id: str) -> None:
+        self._request("DELETE", f"/volumes/{volume_id}", retries=3)
+
+    def _upload(self, p: Path) -> httpx.Response:
         if p.is_dir():  # a DICOM series (or a header + data file): send the folder as one zip
             buf = io.BytesIO()
             with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
@@ -89,10 +97,10 @@ class Client:
                     if f.is_file():
                         zf.write(f, f.relative_to(p).as_posix())
             files = {"file": (p.name + ".zip", buf.getvalue(), "application/zip")}
-            return self._request("POST", "/volumes", retries=1, files=files).json()
+            return self._request("POST", "/volumes", retries=1, files=files)
         with open(p, "rb") as f:
             return self._request("POST", "/volumes", retries=1,
-                                 files={"file": (p.name, f, "application/octet-stream")}).json()
+                                 files={"file": (p.name, f, "application/octet-stream")})
 
     def render(self, volume_id: str, params: dict) -> tuple[bytes, dict]:
         """One frame; returns (image bytes, refinement/timing headers)."""
@@ -104,8 +112,10 @@ class Client:
 
 
 def render_via_server(url: str, source, out_path: str, params: dict | None = None, *,
-                      api_key: str | None = None, turntable: int = 0) -> int:
-    """Render `source` (a volume id or a local file/folder to upload) to `out_path`.
+                      api_key: str | None = None, turntable: int = 0, keep: bool = False) -> int:
+    """Render `source` (a volume id or a local file/folder to upload) to `out_path`.  A copy this
+    call uploaded is deleted from the service after its frames unless `keep` (a series the service
+    held already stays: it is not this call's).
 
     Returns an exit code (0 ok); errors raise ServerError (a RuntimeError) or
     EncodeError for an output name that is not .png/.jpg/.webp.
@@ -115,14 +125,20 @@ def render_via_server(url: str, source, out_path: str, params: dict | None = Non
     params = {**(params or {}), "format": format_of(out_path)}
     with Client(url, api_key=api_key) as client:
         src = Path(str(source))
+        uploaded = False
         if src.exists():
-            volume_id = client.upload(src)["id"]
+            record, uploaded = client.upload(src)
+            volume_id = record["id"]
         else:
             volume_id = str(source)
-        for out, azimuth in turntable_frames(out_path, turntable, float(params.get("azimuth", 0.0))):
-            p = {**params, "azimuth": azimuth}
-            body, info = client.render(volume_id, p)
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_bytes(body)
-            print(json.dumps({"output": str(out), "volume": volume_id, **info}), file=sys.stdout)
+        try:
+            for out, azimuth in turntable_frames(out_path, turntable, float(params.get("azimuth", 0.0))):
+                p = {**params, "azimuth": azimuth}
+                body, info = client.render(volume_id, p)
+                out.parent.mkdir(parents=True, exist_ok=True)
+                out.write_bytes(body)
+                print(json.dumps({"output": str(out), "volume": volume_id, **info}), file=sys.stdout)
+        finally:
+            if uploaded and not keep:
+                client.delete(volume_id)
     return 0

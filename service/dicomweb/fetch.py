@@ -109,6 +109,8 @@ class FetchJob:
         self.cancel = threading.Event()
         self.slot: threading.BoundedSemaphore | None = None  # the source's fetch slot while it runs
         self.timings_ms: dict[str, float] = {}
+        self.volume_id = vid
+        """The volume the fetch ends with: its own id, or that of the same series stored already."""
         self._t_phase = time.perf_counter()
         self._lock = threading.Lock()
         self._waiters: list = []
@@ -251,7 +253,7 @@ class RemoteFetch:
 
     def __init__(self, marker: dict, source: Source, markers: FetchMarkers) -> None:
         self._m = marker
-        self.id = marker["id"]
+        self.id = self.volume_id = marker["id"]
         self.source = source
         self.study = marker["dicomweb"]["study"]
         self.series = marker["dicomweb"]["series"]
@@ -338,7 +340,7 @@ class Fetches:
         Blocking (reads the data directory): call from a worker thread.
         """
         vid = volume_id(source.name, study, series)
-        rec = self.store.lookup(vid)
+        rec = self.store.lookup(vid) or self.store.alias(vid)
         if rec is not None:
             return rec, None, False
         with self._lock:
@@ -372,8 +374,9 @@ class Fetches:
             rec = self._fetch(job, client)
             job.finish()  # served from memory from now on; written to disk next (not on the viewer's path)
             self.pacs.gates[job.source.name].outcome(None)
-            self.markers.write(job, "storing")
-            self.store.persist_fetched(rec)
+            if rec.id == job.id:  # fetched now (not a series stored already under another id)
+                self.markers.write(job, "storing")
+                self.store.persist_fetched(rec)
             self.markers.remove(job.id)
         except DicomwebError as exc:
             outcome = "failed"
@@ -427,7 +430,7 @@ class Fetches:
     def _fetch(self, job: FetchJob, client: PacsClient) -> None:
         import pydicom
 
-        from ...io.dicom import SliceStack, build_volume, decode_slice
+        from ...io.dicom import SliceStack, build_volume, decode_slice, series_key
 
         s = self.settings
         deadline = time.monotonic() + s.dicomweb_fetch_timeout_s
@@ -443,6 +446,12 @@ class Fetches:
             raise DicomwebError(404, f"the series was not found on source {job.source.name!r} (no instances)")
         plan = plan_from_metadata(metadata)
         del metadata
+        key = series_key(plan)
+        same = self.store.stored_series(key) if key else None
+        if same is not None:  # stored already (an upload, another source): that volume, nothing transferred
+            job.volume_id = same.id
+            self.store.add_alias(job.id, same.id)  # later opens and GET /volumes/<this id> find it
+            return same
         if plan.voxels > self.store.max_voxels:
             raise DicomwebError(413, f"the series has {plan.voxels} voxels {[plan.cols, plan.rows, plan.n]}; "
                                      f"the limit is {self.store.max_voxels}")

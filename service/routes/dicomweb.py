@@ -128,7 +128,7 @@ async def open_series(source: SourceName, study: Uid, series: Uid, state: StateD
     record, job, created = await anyio.to_thread.run_sync(dw.fetches.open, src, study, series, cred)
     if job is not None:  # ours, joined, or run by another replica sharing the data directory
         await job.wait(state.settings.dicomweb_open_wait_s if wait is None else wait)
-        record = await anyio.to_thread.run_sync(state.store.lookup, job.id)
+        record = await anyio.to_thread.run_sync(state.store.lookup, job.volume_id)
         if record is None and job.state == "failed":
             raise DicomwebError(job.status or 502, job.reason or "the fetch failed")
         if record is None and job.state == "ready":

@@ -8,12 +8,13 @@ from typing import Annotated
 
 import anyio
 from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi.responses import JSONResponse
 from starlette.formparsers import MultiPartException, MultiPartParser
 
 from ...io import formats
 from ...io._common import voxel_limit
 from ..deps import DEMO_ID, RecordDep, StateDep, VolumeId, find_volume
-from ..store import UploadError, VolumeRecord
+from ..store import AlreadyStored, UploadError, VolumeRecord
 
 router = APIRouter(prefix="/volumes", tags=["volumes"])
 
@@ -76,7 +77,9 @@ async def delete_volume(volume_id: VolumeId, state: StateDep, request: Request) 
         raise HTTPException(404, f"unknown volume {volume_id!r}")
 
 
-@router.post("", status_code=201, summary="Upload a volume", openapi_extra=_UPLOAD_DOC)
+@router.post("", status_code=201, summary="Upload a volume", openapi_extra=_UPLOAD_DOC,
+             responses={200: {"description": "a DICOM series stored already (the same Series Instance UID and "
+                                             "instances, uploaded or fetched over DICOMweb): that volume's record"}})
 async def upload_volume(request: Request, state: StateDep) -> dict:
     limit, body_limit = state.settings.max_upload_bytes, state.settings.max_request_bytes
     ctype = request.headers.get("content-type", "")
@@ -118,6 +121,9 @@ async def upload_volume(request: Request, state: StateDep) -> dict:
                     state.store.ingest, target, filename, name, idempotency_key=key, content_sha256=sha))
         except UploadError as exc:
             raise HTTPException(exc.status, exc.detail) from None
+        except AlreadyStored as same:
+            return JSONResponse(same.record.describe(), status_code=200,
+                                headers={"Location": f"/volumes/{same.record.id}"})
     finally:
         await form.close()
     return record.describe()

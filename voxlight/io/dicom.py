@@ -21,6 +21,8 @@ slice into a `SliceStack` (rescaled, int16 where that is exact), `build_volume` 
 """
 from __future__ import annotations
 
+import hashlib
+
 import os
 import threading
 from dataclasses import dataclass, replace
@@ -340,10 +342,25 @@ def series_header(ds) -> dict[str, str]:
             "series_instance_uid": ds.get("SeriesInstanceUID", "")}
 
 
+def series_key(plan: "SeriesPlan") -> str | None:
+    """What makes two copies of a series one volume: a hash of its Series Instance UID and the SOP
+    Instance UIDs of the slices the volume is built from (an upload of the series' files and its
+    DICOMweb fetch plan the same slices); None without the UIDs."""
+    uid = str(plan.items[0][1].get("SeriesInstanceUID", "")) if plan.items else ""
+    sops = sorted(str(ds.get("SOPInstanceUID", "")) for _, ds in plan.items)
+    if not uid or not all(sops):
+        return None
+    return hashlib.sha256("\n".join([uid, *sops]).encode()).hexdigest()
+
+
 def build_volume(plan: SeriesPlan, stack: np.ndarray, name: str) -> Volume:
     """The planned slices' pixels (n, rows, cols) in plan order -> the Volume in LPS (labelled by
     `series_header`): a regular stack keeps its grid; gantry tilt or irregular gaps are resampled."""
-    return replace(_build_grid(plan, stack, name), header=series_header(plan.items[0][1]))
+    header = series_header(plan.items[0][1])
+    key = series_key(plan)
+    if key is not None:
+        header["series_key"] = key
+    return replace(_build_grid(plan, stack, name), header=header)
 
 
 def _build_grid(plan: SeriesPlan, stack: np.ndarray, name: str) -> Volume:
