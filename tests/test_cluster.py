@@ -91,7 +91,7 @@ class Cluster:
 
     def start(self, timeout: float = 240.0) -> "Cluster":
         env = {k: v for k, v in os.environ.items() if not k.startswith("VOXLIGHT_")}
-        env.update(VOXLIGHT_IDLE_REFINE="false", VOXLIGHT_MAX_UPLOAD_BYTES=str(8 << 20), **self.env)
+        env.update({"VOXLIGHT_IDLE_REFINE": "false", "VOXLIGHT_MAX_UPLOAD_BYTES": str(8 << 20), **self.env})
         cmd = [sys.executable, str(ROOT / "deploy" / "cluster.py"), "--replicas", str(self.replicas),
                "--listen", self.listen, "--replica-ports", "0",
                "--data-dir", str(self.tmp / "data"), "--state-dir", str(self.tmp / "state"),
@@ -341,3 +341,33 @@ def test_sigterm_stops_everything(cluster):
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
     assert "stopped" in cluster.log_tail(300)
+
+
+def test_failover_answers_from_the_stored_illumination(tmp_path):
+    """The replica that takes over a dead one's volume answers its first frame converged from the
+    illumination states the dead one stored in the shared data directory (issue 24), with the
+    same picture and no refinement step."""
+    if shutil.which("nginx") is None and not Path("/usr/sbin/nginx").exists():
+        pytest.skip("nginx is not installed (deploy/install-system-deps.sh --cluster)")
+    frame = {"mode": "lao", "width": 64, "height": 64, "lao_directions": 16, "azimuth": 30}
+    c2 = Cluster(tmp_path, replicas=2, env={"VOXLIGHT_IDLE_REFINE": "true", "VOXLIGHT_AVERAGED_FRAMES": "1"})
+    c2.start()
+    try:
+        with httpx.Client(base_url=c2.url, timeout=120) as c:
+            with open(phantom_nifti(tmp_path / "f.nii.gz", 3), "rb") as f:
+                vid = c.post("/volumes", files={"file": ("f.nii.gz", f)}).json()["id"]
+            cold = c.get(f"/volumes/{vid}/render", params={**frame, "converge": "true"})
+            assert cold.status_code == 200 and cold.headers["x-converged"] == "true"
+            owner = cold.headers[HEADER]
+            states = tmp_path / "data" / ".illumination" / vid
+            deadline = time.monotonic() + 60
+            while not list(states.glob("*.npz")) and time.monotonic() < deadline:  # written from idle time
+                time.sleep(0.2)
+            assert list(states.glob("*.npz")), "the owner stored the converged LAO"
+            os.kill(healthz(owner)["pid"], signal.SIGKILL)
+            warm = c.get(f"/volumes/{vid}/render", params={**frame, "steps": 0})  # no refinement allowed
+            assert warm.status_code == 200 and warm.headers[HEADER] != owner
+            assert warm.headers["x-converged"] == "true", dict(warm.headers)
+            assert np.array_equal(decode(warm.content, tmp_path), decode(cold.content, tmp_path))
+    finally:
+        c2.stop()
