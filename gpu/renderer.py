@@ -36,7 +36,7 @@ from ..camera import Camera, direction_from_angles
 from ..config import RendererConfig
 from ..modes import MODES
 from ..renderer import GpuOutOfMemory, RendererLost
-from ..request import Frame, RefinementState, RenderRequest, Shading
+from ..request import NO_POLICY, Frame, RefinementState, RefinePolicy, RenderRequest, Shading
 from ..volume import Volume
 from .accumulate import Accumulator, Averaged, pass_request, view_key
 from .context import create_context, describe
@@ -318,13 +318,13 @@ class Renderer:
         return self.illumination.state(vgpu, request.tf, request.illumination, light, needs)
 
     # --- frames ---------------------------------------------------------
-    def render(self, key: str, request: RenderRequest, composite: str = "dvr",
+    def render(self, key: str, request: RenderRequest, policy: RefinePolicy = NO_POLICY, composite: str = "dvr",
                preintegrate: bool = True) -> Frame:
         """One frame; a failure of the GPU is raised as a voxlight.renderer.GpuFault (an
         out-of-memory after releasing every cache, a lost context for the caller to replace
         this renderer)."""
         try:
-            return self._render(key, request, composite, preintegrate)
+            return self._render(key, request, policy, composite, preintegrate)
         except moderngl.Error as exc:
             fault = self._fault(exc)
             if fault is None:
@@ -362,7 +362,8 @@ class Renderer:
         self.raycaster.release()
         self._release_idle_target()
 
-    def _render(self, key: str, request: RenderRequest, composite: str, preintegrate: bool) -> Frame:
+    def _render(self, key: str, request: RenderRequest, policy: RefinePolicy, composite: str,
+                preintegrate: bool) -> Frame:
         timings: dict[str, float] = {}
         opened = key in self._volumes and self._volumes[key].gpu is None
         res = self._resident(key)
@@ -373,7 +374,7 @@ class Renderer:
             self._advance_level(key, res, None if request.converge else request.time_budget_ms)
             timings["level"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
-        limit = request.refine_limit_ms
+        limit = policy.limit_ms
 
         def in_time() -> bool:  # a step (or averaged pass) may start until the request's refinement limit
             return limit is None or (time.perf_counter() - t) * 1e3 < limit
@@ -385,7 +386,7 @@ class Renderer:
             if request.converge:
                 while not state.refinement.converged and in_time():
                     state.refine()
-            elif not (request.defer_refinement and state.refinement.step > 0):
+            elif not (policy.defer and state.refinement.step > 0):
                 while steps_left > 0 and not state.refinement.converged and in_time():
                     state.refine(request.time_budget_ms)
                     steps_left -= 1
@@ -419,7 +420,7 @@ class Renderer:
             timings["readback"] = (time.perf_counter() - t) * 1e3
         else:
             rgba, averaged = self._average(res, key, request, state, composite, preintegrate, steps_left,
-                                           in_time, timings)
+                                           policy.defer, in_time, timings)
         self._stats.frames += 1
         self._last_frame_end = time.perf_counter()
         self._recent_items = self._frame_items(key, request, state, MODES[request.mode].gradient)
@@ -440,7 +441,8 @@ class Renderer:
                                        state.cache_keys() if state is not None else ()))
 
     def _average(self, res: _Resident, key: str, request: RenderRequest, state, composite: str,
-                 preintegrate: bool, steps_left: int, in_time, timings: dict) -> tuple[np.ndarray, int]:
+                 preintegrate: bool, steps_left: int, deferred: bool, in_time,
+                 timings: dict) -> tuple[np.ndarray, int]:
         """The still view's mean after this request's passes: every one left for `converge`, else
         one if a refinement step is left over from the illumination (none while refinement is
         deferred; idle time casts the rest, so a frame costs at most the one pass it always did),
@@ -448,7 +450,7 @@ class Renderer:
         view = self._view_average = self.averages.view(
             self._view_key(key, request, composite, preintegrate, state), request.height, request.width)
         left = self.averages.frames - view.count
-        passes = left if request.converge else 0 if request.defer_refinement else min(left, steps_left, 1)
+        passes = left if request.converge else 0 if deferred else min(left, steps_left, 1)
         cast_ms = read_ms = 0.0
         cast = 0
         for _ in range(max(passes, 1 if view.count == 0 else 0)):

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import anyio
 
@@ -17,7 +17,7 @@ from .. import params as frame_params
 from ..camera import Camera
 from ..encode import MEDIA_TYPES
 from ..metadata import frame_text
-from ..request import RefinementState
+from ..request import RefinementState, RefinePolicy
 from .schemas import ParameterError, RenderParams, to_request
 from .store import VolumeRecord
 from .worker import RenderJob
@@ -115,7 +115,6 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
         request, lowered = budget.fit(record.volume, request, s.max_ray_samples)
     except budget.OverBudget as exc:
         raise ParameterError(str(exc)) from None
-    request = replace(request, refine_limit_ms=s.max_refine_ms)
     window, encoding = frame_params.window_of(params), frame_params.encoding_of(params)
     name = record.meta.get("name")
 
@@ -124,8 +123,8 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
                           window=window, encoding=encoding)
 
     job = RenderJob(record.id, record.volume, request, session if session is not None else params.session,
-                    image_format=params.format, quality=params.quality, text=text, gone=record.removed,
-                    background=background)
+                    policy=RefinePolicy(limit_ms=s.max_refine_ms), image_format=params.format,
+                    quality=params.quality, text=text, gone=record.removed, background=background)
     future = state.worker.submit(job)
     result = await (asyncio.wrap_future(future) if connection is None else
                     _unless_disconnected(state.worker, future, connection))

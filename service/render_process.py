@@ -31,7 +31,7 @@ import pickle
 import threading
 
 from ..renderer import RendererLost
-from ..request import Frame, RenderRequest
+from ..request import NO_POLICY, Frame, RefinePolicy, RenderRequest
 from ..volume import Volume
 
 _CALLS = ("add_volume", "remove_volume", "render", "refine_idle", "idle_pending", "stats", "close")
@@ -77,8 +77,8 @@ class RendererProcess:
     def remove_volume(self, key: str) -> None:
         self._call("remove_volume", key)
 
-    def render(self, key: str, request: RenderRequest) -> Frame:
-        return self._call("render", key, request)
+    def render(self, key: str, request: RenderRequest, policy: RefinePolicy = NO_POLICY) -> Frame:
+        return self._call("render", key, request, policy)
 
     def refine_idle(self, budget_ms: float) -> bool:
         return self._call("refine_idle", budget_ms)

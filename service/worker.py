@@ -23,7 +23,7 @@ Refinement under load: a frame's refinement step (a few hundred ms on a
 software rasteriser) delays every frame queued behind it.  While frames
 wait, refinement may take at most `refine_share_under_load` of the render
 thread's time over the last `REFINE_WINDOW_S` seconds; past that share a
-frame is rendered with `defer_refinement` (a state that has not started
+frame is rendered with a deferring `RefinePolicy` (a state that has not started
 still gets its first step, so a new light or preset is never shown unlit),
 and refinement goes on with later frames and in idle time.
 
@@ -50,7 +50,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 from ..renderer import Renderer, RendererLost
-from ..request import Frame, RenderRequest
+from ..request import NO_POLICY, Frame, RefinePolicy, RenderRequest
 from ..volume import Volume
 from .interactive import InteractiveTarget, upsample
 
@@ -87,6 +87,8 @@ class RenderJob:
     volume: Volume
     request: RenderRequest
     session: str | None = None
+    policy: RefinePolicy = NO_POLICY
+    """How much refinement the service lets the frame do (its work bound per request)."""
     image_format: str | None = None
     """Encode it on the worker's encoder thread (png|jpeg|webp); None: leave the frame raw."""
     quality: int = 90
@@ -404,12 +406,12 @@ class RenderWorker:
                 renderer.remove_volume(job.volume_id)
             renderer.add_volume(job.volume_id, job.volume)
             self._registered[job.volume_id] = job.volume
-        request = job.request
-        if (self._jobs or self._background) and self._should_defer(request, started):
-            request = replace(request, defer_refinement=True)
+        request, policy = job.request, job.policy
+        if (self._jobs or self._background) and self._should_defer(request, policy, started):
+            policy = replace(policy, defer=True)
             self.counts["deferred_refinement"] += 1
         request, lowered = self.interactive.plan(job.volume_id, request, len(self._jobs))
-        frame = renderer.render(job.volume_id, request)
+        frame = renderer.render(job.volume_id, request, policy)
         self.interactive.observe(job.volume_id, request, frame)
         if lowered is not None:
             self.counts["interactive_lowered"] += 1
@@ -467,8 +469,8 @@ class RenderWorker:
         busy = sum(f[1] for f in self._recent_frames)
         return sum(f[2] for f in self._recent_frames) / busy if busy > 0 else 0.0
 
-    def _should_defer(self, request: RenderRequest, now: float) -> bool:
-        if request.converge or request.refine_steps <= 0 or request.defer_refinement:
+    def _should_defer(self, request: RenderRequest, policy: RefinePolicy, now: float) -> bool:
+        if request.converge or request.refine_steps <= 0 or policy.defer:
             return False
         return self.refine_share(now) >= self.refine_share_under_load
 

@@ -20,7 +20,7 @@ import numpy as np
 from voxlight.cache_keys import IlluminationConfig, plan_state
 from voxlight.camera import direction_from_angles
 from voxlight.modes import MODES
-from voxlight.request import Frame, RefinementState, RenderRequest
+from voxlight.request import NO_POLICY, Frame, RefinementState, RefinePolicy, RenderRequest
 from voxlight.volume import Volume
 
 
@@ -59,7 +59,7 @@ class FakeRenderer:
                           MODES[request.mode].illumination, self.illumination_config)
         return (key, plan.parts)
 
-    def render(self, key: str, request: RenderRequest) -> Frame:
+    def render(self, key: str, request: RenderRequest, policy: RefinePolicy = NO_POLICY) -> Frame:
         vol = self._volumes[key]
         t0 = time.perf_counter()
         total = self._total(request)
@@ -70,9 +70,8 @@ class FakeRenderer:
             self.cache["misses"] += 1
             self._states[sk] = [0, total]
         st = self._states[sk]
-        steps = total if request.converge else 0 if (request.defer_refinement and st[0] > 0) else \
-            request.refine_steps
-        limit = request.refine_limit_ms
+        steps = total if request.converge else 0 if (policy.defer and st[0] > 0) else request.refine_steps
+        limit = policy.limit_ms
         for _ in range(steps):  # like the renderer: no step starts after the refinement limit
             if st[0] >= total or (limit is not None and (time.perf_counter() - t0) * 1e3 >= limit):
                 break

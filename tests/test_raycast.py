@@ -227,14 +227,15 @@ def test_clip_box_cuts_the_volume(renderer):
 
 def test_deferred_refinement_only_starts_a_state(renderer):
     from voxlight.demo import demo_volume
+    from voxlight.request import RefinePolicy
 
     renderer.add_volume("defer64", demo_volume(64))
-    kw = dict(tf=preset("CT-Bone"), mode="lao", width=32, height=32)
-    first = renderer.render("defer64", RenderRequest(**kw, defer_refinement=True)).refinement
+    request = RenderRequest(tf=preset("CT-Bone"), mode="lao", width=32, height=32)
+    first = renderer.render("defer64", request, RefinePolicy(defer=True)).refinement
     assert first.step >= 1, "a state that has not started gets its first step"
-    again = renderer.render("defer64", RenderRequest(**kw, defer_refinement=True)).refinement
+    again = renderer.render("defer64", request, RefinePolicy(defer=True)).refinement
     assert again.step == first.step, "a started state waits"
-    later = renderer.render("defer64", RenderRequest(**kw)).refinement
+    later = renderer.render("defer64", request).refinement
     assert later.step > first.step
     renderer.remove_volume("defer64")
 

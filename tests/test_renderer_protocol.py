@@ -4,6 +4,7 @@ same parameters and types, so the double cannot drift from the real thing."""
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import typing
 
@@ -13,6 +14,7 @@ from fake_renderer import FakeRenderer
 from voxlight.gpu.renderer import Renderer as GPURenderer
 from voxlight.service.render_process import RendererProcess
 from voxlight.renderer import Renderer
+from voxlight.request import RefinePolicy, RenderRequest
 
 METHODS = [n for n, v in vars(Renderer).items() if callable(v) and not n.startswith("_")]
 
@@ -44,3 +46,13 @@ def test_implementation_matches_the_protocol(impl, name):
 
 def test_the_double_is_a_renderer():
     assert isinstance(FakeRenderer(), Renderer)
+
+
+def test_the_service_s_refinement_policy_travels_beside_the_request():
+    """The request says what the frame shows; how much refinement the service allows (its time limit,
+    deferral under load) is a RefinePolicy passed beside it to render(), not fields of the request
+    that every view key and cache has to leave out."""
+    assert not {f.name for f in dataclasses.fields(RenderRequest)} & {"refine_limit_ms", "defer_refinement"}
+    assert [p.name for p in inspect.signature(Renderer.render).parameters.values()][:4] == \
+        ["self", "key", "request", "policy"]
+    assert {f.name for f in dataclasses.fields(RefinePolicy)} == {"limit_ms", "defer"}

@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 
 from fake_renderer import FakeRenderer
 from voxlight.renderer import GpuOutOfMemory, ShaderError
+from voxlight.request import NO_POLICY
 from voxlight.service.app import create_app
 from voxlight.service.settings import Settings
 from voxlight.volume import Volume
@@ -22,10 +23,10 @@ class Buggy(FakeRenderer):
               14: lambda: GpuOutOfMemory("the test's GPU is full"),
               15: lambda: ShaderError("the test's shader did not link")}
 
-    def render(self, key, request):
+    def render(self, key, request, policy=NO_POLICY):
         if request.seed in self.FAULTS:
             raise self.FAULTS[request.seed]()
-        return super().render(key, request)
+        return super().render(key, request, policy)
 
 
 @pytest.fixture()

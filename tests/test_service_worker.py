@@ -14,7 +14,7 @@ from concurrent.futures import CancelledError
 import numpy as np
 import pytest
 
-from voxlight.request import RenderRequest
+from voxlight.request import NO_POLICY, RenderRequest
 from fake_renderer import FakeRenderer
 from voxlight.service.worker import QueueFull, RenderJob, RenderWorker, Superseded, WorkerStopped
 from voxlight.transfer import preset
@@ -30,11 +30,11 @@ class ThreadCheckingRenderer(FakeRenderer):
         self.thread = threading.get_ident()
         self.gate = gate
 
-    def render(self, key, request):
+    def render(self, key, request, policy=NO_POLICY):
         assert threading.get_ident() == self.thread, "renderer used from two threads"
         if self.gate is not None:
             self.gate.wait(10)
-        return super().render(key, request)
+        return super().render(key, request, policy)
 
 
 def job(session=None, mode="diffuse", tf=TF, **kw):
@@ -133,10 +133,10 @@ def test_renderer_start_failure_is_reported():
 
 def test_render_errors_reach_the_caller_and_the_thread_survives():
     class Failing(FakeRenderer):
-        def render(self, key, request):
+        def render(self, key, request, policy=NO_POLICY):
             if request.seed == 13:
                 raise ValueError("bad request for the renderer")
-            return super().render(key, request)
+            return super().render(key, request, policy)
 
     w = RenderWorker(lambda: Failing(), idle_refine=False)
     w.start()
@@ -157,11 +157,11 @@ class RefineTimingRenderer(FakeRenderer):
         super().__init__()
         self.hold = hold
 
-    def render(self, key, request):
+    def render(self, key, request, policy=NO_POLICY):
         if request.seed == 99:
             self.hold.wait(10)
         before = dict((k, v[0]) for k, v in self._states.items())
-        frame = super().render(key, request)
+        frame = super().render(key, request, policy)
         refined = frame.refinement.step > before.get(self._last, 0)
         time.sleep(0.045 if refined else 0.005)
         frame.timings_ms["illumination"] = 40.0 if refined else 0.0
@@ -213,8 +213,8 @@ class RayCostRenderer(ThreadCheckingRenderer):
         super().__init__(gate)
         self.sizes = []
 
-    def render(self, key, request):
-        frame = super().render(key, request)
+    def render(self, key, request, policy=NO_POLICY):
+        frame = super().render(key, request, policy)
         self.sizes.append((request.width, request.height, request.interactive))
         frame.timings_ms.update(raycast=1e-3 * request.width * request.height, readback=0.0)
         return frame
@@ -309,9 +309,9 @@ def test_the_next_frame_renders_while_the_last_one_is_encoded():
     class Counting(FakeRenderer):
         rendered = 0
 
-        def render(self, key, request):
+        def render(self, key, request, policy=NO_POLICY):
             Counting.rendered += 1
-            return super().render(key, request)
+            return super().render(key, request, policy)
 
         def refine_idle(self, budget_ms):
             idle_while_encoding.append(not release.is_set())

@@ -8,7 +8,8 @@ by lowering `samples_per_voxel` (a coarser step; the picture barely changes
 since opacity is per millimetre), down to its minimum; a request still over
 budget there is refused naming the parameters to lower.  The refinement a
 request asks for (`converge`, `steps`) is bounded in time instead
-(`RenderRequest.refine_limit_ms`, checked by the renderer between steps).
+(`RefinePolicy.limit_ms`, passed beside the request and checked by the renderer
+between steps).
 """
 
 from __future__ import annotations

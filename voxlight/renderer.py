@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
-from .request import Frame, RenderRequest
+from .request import NO_POLICY, Frame, RefinePolicy, RenderRequest
 from .volume import Volume
 
 
@@ -45,9 +45,9 @@ class Renderer(Protocol):
     def remove_volume(self, key: str) -> None:
         """Forget a volume and release what was built for it (no-op if unknown)."""
 
-    def render(self, key: str, request: RenderRequest) -> Frame:
-        """One frame, after the refinement the request asks for (no refinement step starting
-        after `request.refine_limit_ms`)."""
+    def render(self, key: str, request: RenderRequest, policy: RefinePolicy = NO_POLICY) -> Frame:
+        """One frame, after the refinement the request asks for, within what `policy` allows (no
+        refinement step starting after `policy.limit_ms`)."""
 
     def refine_idle(self, budget_ms: float) -> bool:
         """About `budget_ms` of idle work on the latest illumination state; False when none is left."""

@@ -182,13 +182,6 @@ class RenderRequest:
                                        "0: every ray cast", ge=0, le=255)
     time_budget_ms: float | None = None
     """Per-frame refinement budget; None lets each step do its default amount."""
-    refine_limit_ms: float | None = None
-    """The most time the refinement of this request (`converge`, `steps`) may take: no
-    step starts after it (the service's work bound per request); None: no limit."""
-    defer_refinement: bool = False
-    """Refine only a state that has not started yet (its first step: the shadow volume,
-    the first LAO directions); one already under way waits.  The service sets this
-    for frames that would otherwise hold up a busy queue (service/worker.py)."""
 
     def __post_init__(self) -> None:
         _mode(self.mode)  # raises ValueError naming the modes
@@ -199,6 +192,24 @@ class RenderRequest:
                              f"{list(self.clip_max)} on every axis")
         if not (1 <= self.width <= MAX_IMAGE_SIZE and 1 <= self.height <= MAX_IMAGE_SIZE):
             raise ValueError(f"image size {self.width}x{self.height} outside 1..{MAX_IMAGE_SIZE}")
+
+
+@dataclass(frozen=True)
+class RefinePolicy:
+    """How much refinement the caller lets one frame do: the service's policy, passed beside the
+    request (`Renderer.render(key, request, policy)`), not part of what the frame shows."""
+
+    limit_ms: float | None = None
+    """The most time the refinement of the frame (`converge`, `steps`, the averaged passes) may
+    take: no step starts after it (the service's work bound per request, VOXLIGHT_MAX_REFINE_MS);
+    None: no limit."""
+    defer: bool = False
+    """Refine only a state that has not started yet (its first step: the shadow volume, the first
+    LAO directions); one already under way waits.  The service sets this for frames that would
+    otherwise hold up a busy queue (service/worker.py)."""
+
+
+NO_POLICY = RefinePolicy()
 
 
 @dataclass(frozen=True)

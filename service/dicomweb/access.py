@@ -52,8 +52,8 @@ class AccessChecks:
                 raise hit[1]
             return
         try:
-            found = await self.pacs.request(conn, source, credential,
-                                            lambda c: c.search_series(study, {"SeriesInstanceUID": series}, ["0020000E"]))
+            found = await self.pacs.request(
+                conn, source, credential, lambda c: c.search_series(study, {"SeriesInstanceUID": series}, ["0020000E"]))
             err = None if any(first_value(m, "0020000E") == series for m in found) else \
                 DicomwebError(403, f"the PACS of source {source.name!r} does not show you this series")
         except DicomwebError as exc:
