@@ -123,7 +123,7 @@
     slice_window: pair("slice_window"),          // the slices' [level, width]; null: the service's default
     slab: (() => {                               // the slices' slab: [thickness mm, how combined]; 0: thin
       const [mm, how] = (params.get("slab") || "").split(",");
-      return Number.isFinite(+mm) && +mm > 0 ? [Math.min(+mm, 500), ["mip", "minip", "average"].includes(how) ? how : "mip"] : [0, "mip"];
+      return Number.isFinite(+mm) && +mm > 0 ? [Math.min(+mm, 500), how || "mip"] : [0, how || "mip"];
     })(),
   };
 
@@ -730,8 +730,8 @@
     edges.bottom.textContent = directionLetters(g.row_mm);
     const along = PLANE_NORMALS[sl.plane].findIndex((c) => c !== 0);
     sl.label.textContent = `${sl.plane} ${view.point[along].toFixed(1)} mm`;
-    sl.slabText.textContent = g.slab ? `${$("slab-mode").querySelector(`[value=${g.slab}]`).textContent} ` +
-      `${+g.thickness_mm.toFixed(1)} mm` : "";
+    const how = g.slab && $("slab-mode").querySelector(`[value=${g.slab}]`);
+    sl.slabText.textContent = g.slab ? `${how ? how.textContent : g.slab} ${+g.thickness_mm.toFixed(1)} mm` : "";
     sl.windowText.textContent = `L ${+g.window[0].toFixed(0)} W ${+g.window[1].toFixed(0)}`;
     sl.cell.dataset.point = view.point.map((c) => c.toFixed(2)).join(",");
   }
@@ -809,7 +809,16 @@
   async function loadShading() {
     let schema;
     try {
-      schema = (await (await api("openapi.json")).json()).components.schemas.RenderBody.properties;
+      const doc = await (await api("openapi.json")).json();
+      schema = doc.components.schemas.RenderBody.properties;
+      // how a slab may be combined: the slice endpoint's `slab` choices
+      const slab = doc.paths["/volumes/{volume_id}/slice"].get.parameters.find((p) => p.name === "slab");
+      const SLAB_LABELS = { mip: "MIP", minip: "MinIP" };
+      for (const how of slab.schema.enum) {
+        $("slab-mode").append(Object.assign(document.createElement("option"), { value: how, textContent: SLAB_LABELS[how] || how }));
+      }
+      if (!slab.schema.enum.includes(view.slab[1])) view.slab[1] = slab.schema.enum[0];
+      $("slab-mode").value = view.slab[1];
       maxImage = (schema.width && schema.width.maximum) || maxImage;   // VOXLIGHT_MAX_IMAGE_SIZE
       for (const [home, keys] of [[HOME, ["azimuth", "elevation"]], [LIGHT_HOME, ["light_azimuth", "light_elevation"]]]) {
         for (const k of keys) {
