@@ -133,6 +133,9 @@ class LayoutPart(Part):
         super().__init__(key)
         self.layout = self.own(layout)
 
+    def defines(self) -> dict:
+        return {"HAS_ILLUM_ATLAS": 1}  # illumination.glsl's atlas lookup, for every term stored on it
+
     @classmethod
     def build(cls, key, deps, cache, plan, params, vgpu, tf):
         lod = vgpu.blocks.levels_of_detail(tf, cache.lod_budget_voxels, spacing=vgpu.spacing)

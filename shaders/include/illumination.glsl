@@ -7,6 +7,7 @@
 //   LAO_RGB      the LAO atlas is RGBA16F (LAO with emission), else R16F grey
 //   HAS_SHADOW   float shadow_at(vec3 p_tex)   transmittance to the light
 //   HAS_SCATTER  float scatter_at(vec3 p_tex)  in-scattered global light (needs HAS_SHADOW)
+//   HAS_ILLUM_ATLAS  the block atlas's index and illum_atlas_coord() (with LAO, scattering)
 // p_tex is the volume's texture coordinate ([0,1]^3, voxel centres at (i+0.5)/n).
 // LAO and scattering live in a block atlas (flat blocking): the index texture
 // gives, per block of u_illum_block voxels, the atlas cell offset and the
@@ -20,7 +21,7 @@
 #include "volume.glsl"
 #include "lod.glsl"
 
-#if defined(HAS_LAO) || defined(HAS_SCATTER)
+#ifdef HAS_ILLUM_ATLAS  // the state has the block atlas (its layout part: a term stored on it)
 uniform usampler3D u_illum_index;   // (bx, by, bz) RGBA16UI: atlas offset xyz, stride code (lod.glsl)
 uniform vec3 u_illum_voxels;        // volume dims (nx, ny, nz)
 uniform float u_illum_block;        // block edge B in voxels
