@@ -293,6 +293,16 @@ def test_window_level_and_the_tf_editor_change_the_picture(browser, viewer_serve
             return d.converged === 'true' && Math.abs(+document.getElementById('wl-width').value - 300) < 0.5
                 && Math.abs(+document.getElementById('wl-level').value - 900) < 0.5; }""", timeout=WAIT_MS)
         assert changed_share(windowed, v.pixels()) > 0.1
+        # the narrow window brings CT-Bone's last point (3071 HU, a range marker) into the histogram's
+        # range: it is no handle (a click there grabs nothing)
+        marker = page.evaluate("""() => { const c = document.getElementById('tf-editor'), e = c.editor;
+            const p = e.points[e.points.length - 1], [lo, hi] = e.range(), r = c.getBoundingClientRect();
+            const at = {clientX: r.left + e.toX(p[0]) * r.width / c.width, clientY: r.top + e.toY(p[4]) * r.height / c.height};
+            const inner = e.points[e.points.length - 2];
+            const near = {clientX: r.left + e.toX(inner[0]) * r.width / c.width,
+                          clientY: r.top + e.toY(inner[4]) * r.height / c.height};
+            return {inside: p[0] > lo && p[0] < hi, hit: e.hit(at), inner: e.hit(near), n: e.points.length}; }""")
+        assert marker["inside"] and marker["hit"] is None and marker["inner"] == marker["n"] - 2, marker
         seq = v.seq()
         page.click("#wl-reset")
         v.wait_converged(after_seq=seq)

@@ -6,6 +6,9 @@
 //   drag a point: move it (between its neighbours)   click on the curve's area: add a point
 //   double-click or right-click a point: remove it (two stay at least)
 //   a point clicked or added is selected (ringed): setColour() colours it (the viewer's picker)
+//   the first and last points of a TF of four or more only mark its value range (a Slicer
+//   preset's -3024 / 3071; voxlight/transfer.py TransferFunction.window): no handles, so a
+//   window that brings one into the histogram's range does not show it as a point to edit
 //
 // `onChange(points, final)` is called while dragging (final false) and once at the end;
 // `onSelect(point or null)` when the selection changes.
@@ -72,10 +75,12 @@
       const r = this.canvas.getBoundingClientRect();
       return { x: (e.clientX - r.left) * this.canvas.width / r.width, y: (e.clientY - r.top) * this.canvas.height / r.height };
     }
+    marker(i) { return this.points.length >= 4 && (i === 0 || i === this.points.length - 1); }
     hit(e) {
       const { x, y } = this.local(e);
       let best = null, bestD = HIT_PX * (this.canvas.width / this.canvas.getBoundingClientRect().width || 1);
       this.points.forEach((p, i) => {
+        if (this.marker(i)) return;
         const d = Math.hypot(this.toX(p[0]) - x, this.toY(p[4]) - y);
         if (d <= bestD) { best = i; bestD = d; }
       });
@@ -172,8 +177,8 @@
         path(); g.lineTo(this.toX(hi), base); g.lineTo(this.toX(lo), base); g.closePath();
         g.fillStyle = grad; g.fill();
         path(); g.strokeStyle = "#d9dee5"; g.lineWidth = 1.5 * dpr; g.stroke();
-        for (const p of pts) {
-          if (p[0] < lo || p[0] > hi) continue;
+        for (const [i, p] of pts.entries()) {
+          if (p[0] < lo || p[0] > hi || this.marker(i)) continue;
           g.beginPath();
           g.arc(this.toX(p[0]), this.toY(p[4]), 4.5 * dpr, 0, 2 * Math.PI);
           g.fillStyle = `rgb(${p[1] * 255},${p[2] * 255},${p[3] * 255})`;

@@ -503,7 +503,7 @@
   // An edit takes the curve as drawn (the window applied) as the new, inline TF, with the shading
   // defaults of the TF on screen (a preset's ambient, diffuse, specular), so the light stays.
   let tfShading = {};
-  const editor = new window.TFEditor($("tf-editor"), (points, final) => {
+  const editor = $("tf-editor").editor = new window.TFEditor($("tf-editor"), (points, final) => {
     view.tf = { ...tfShading, points: points.map((p) => p.slice()) };
     view.tf_shift = 0; view.tf_scale = 1;
     $("preset").value = "";
