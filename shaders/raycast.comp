@@ -12,7 +12,8 @@
 // SLICE_FILTER, SLICE_AXES (include/volume.glsl: the cubic filter the value and the gradient are
 // read with along thick slices, and the axes; none by default).
 // COUNT_SAMPLES (debug, never set in production): per-pixel work counters for
-// bench/frame_cost.py.  PIXEL_LIST: cast only the pixels of a list, one a lane
+// bench/frame_cost.py.  OPAQUE_ALPHA (bench/raycast_variants.py): the early termination's opacity
+// (0.995).  PIXEL_LIST: cast only the pixels of a list, one a lane
 // (image-space adaptive sampling, gpu/adaptive.py).  Everything else per request is a uniform.
 #ifndef SKIP_EMPTY
 #define SKIP_EMPTY 1
@@ -68,7 +69,12 @@ layout(std430, binding = 4) writeonly buffer PixelColours { uint u_colours[]; };
 uniform int u_first_pixel, u_pixel_count;  // this dispatch's part of the list
 #endif
 
-const float OPAQUE = 0.995;
+#ifndef OPAQUE_ALPHA
+#define OPAQUE_ALPHA 0.995
+#endif
+// Early ray termination: measured at 0.99 / 0.98 / 0.95 on llvmpipe (issue 19), the gain was
+// within the shared machine's noise (0.9-1.2x) for up to 12 grey levels of change: kept.
+const float OPAQUE = OPAQUE_ALPHA;
 
 #ifdef COUNT_SAMPLES
 // Per pixel: (samples fetched, samples leapt over, occupancy lookups, loop
