@@ -33,7 +33,7 @@ def variant(mode: str, state=None, request=None, *, vgpu=None, composite: str = 
     - `SHADING_MODE`; each term's defines (IlluminationState.defines(): HAS_LAO, LAO_RGB, ...);
       `SHADOW_EXACT` with `exact_shadows` where the state has a shadow (reference renders);
     - the baked light the program reads instead of the terms: a pre-lit volume (`prelit`,
-      gpu/illumination/combine.py: `PRELIT`, and `PRELIT_RGBA` for the one-fetch one) or else
+      gpu/illumination/combine.py: `PRELIT`) or else
       the combined atlas (`combined`: `HAS_COMBINED`);
     - with the frame's `request` (the ray caster; `vgpu` for its spacing): `COMPOSITE` (the
       mode's own unless `composite` asks for a projection), `SKIP_EMPTY`, `PREINTEGRATE`,
@@ -50,8 +50,6 @@ def variant(mode: str, state=None, request=None, *, vgpu=None, composite: str = 
             defines["SHADOW_EXACT"] = 1
     if prelit is not None:
         defines["PRELIT"] = 1
-        if getattr(prelit, "rgba", False):
-            defines["PRELIT_RGBA"] = 1
     elif combined:
         defines["HAS_COMBINED"] = 1
     return defines

@@ -34,7 +34,6 @@ def test_the_mode_the_terms_and_the_baked_light_make_the_variant():
     assert variant("lao", lao, prelit=prelit, combined=True)["PRELIT"] == 1
     assert "HAS_COMBINED" not in variant("lao", lao, prelit=prelit, combined=True), "the pre-lit volume wins"
     assert variant("lao", lao, combined=True)["HAS_COMBINED"] == 1
-    assert variant("lao", lao, prelit=SimpleNamespace(rgba=True))["PRELIT_RGBA"] == 1
 
 
 def test_the_frame_adds_the_ray_casters_defines():
