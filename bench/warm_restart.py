@@ -35,7 +35,7 @@ def stored_terms(folder: Path) -> list[dict]:
         with np.load(f, allow_pickle=False) as z:
             meta = json.loads(bytes(z["meta"]).decode())
             raw = sum(z[n].nbytes for n in z.files if n != "meta")
-        out.append({"term": meta["kind"], "bytes_on_disk": f.stat().st_size, "texel_bytes": raw})
+        out.append({"part": meta["kind"], "bytes_on_disk": f.stat().st_size, "texel_bytes": raw})
     return out
 
 
@@ -52,7 +52,7 @@ def one(path: Path, frame: dict, work: Path) -> dict:
         folder = data / ".illumination" / vid
         deadline = time.monotonic() + 600
         t = time.perf_counter()
-        while len(list(folder.glob("*.npz"))) < 3 and time.monotonic() < deadline:
+        while len(list(folder.glob("*.npz"))) < 5 and time.monotonic() < deadline:  # 3 terms, pre-lit, exposure
             time.sleep(0.2)
         stored_s = time.perf_counter() - t
         stored = stored_terms(folder)

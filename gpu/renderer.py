@@ -306,7 +306,7 @@ class Renderer:
                 scatter_directions_per_step=c.scatter_directions_per_step)
             self._baked = CombinedIllumination(self.programs, prelit_max_bytes=self.budget.prelit_bytes)
             self.budget.add(Pool(lambda: self._illumination.nbytes + self._baked.nbytes, self._illumination_parts))
-            self._illumination.persistence = self._persist
+            self._illumination.persistence = self._baked.persistence = self._persist
         return self._illumination
 
     def illumination_state(self, key: str, request: RenderRequest):
@@ -545,6 +545,11 @@ class Renderer:
         known = self._exposure_gains.get(ident)
         converged = state.refinement.converged
         measure_ms = None
+        stored_as = ("exposure", request.mode, request.tf.key)
+        if known is None and converged and self._persist is not None:  # measured by an earlier process?
+            stored = self._persist.load_gain(state, stored_as)
+            if stored is not None:
+                known = self._exposure_gains[ident] = (stored, True)
         if known is None or (converged and not known[1]):
             t = time.perf_counter()
             # seen from the light's side, where the two differ: diffuse lights both sides of a surface
@@ -556,6 +561,8 @@ class Renderer:
                                                                       1.0 / MAX_AMBIENT_GAIN))
             known = (gain, converged)
             self._exposure_gains[ident] = known
+            if converged and self._persist is not None:
+                self._persist.save_gain(state, stored_as, gain)
             self._exposure_gains.move_to_end(ident)
             while len(self._exposure_gains) > EXPOSURE_GAINS_KEPT:
                 self._exposure_gains.popitem(last=False)

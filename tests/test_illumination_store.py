@@ -1,7 +1,8 @@
 """Converged illumination parts kept on disk (voxlight/illumination_store.py, gpu/illumination/persist.py)
 and read back by a renderer that has never computed them (issue 24).
 
-You should see: a converged scattering state written from idle time; a second renderer
+You should see: a converged scattering state (its three terms and its pre-lit volume) written
+from idle time; a second renderer
 (a restarted replica) answering its first frame converged, with the same picture and no
 refinement step; a damaged file ignored (and removed) and the part computed again; the
 budget removing the least recently used files; a state not used for another volume.
@@ -52,6 +53,13 @@ def stored_files(store_dir):
     return sorted(p for p in store_dir.rglob("*.npz"))
 
 
+def kind(path) -> str:
+    import json
+
+    with np.load(path, allow_pickle=False) as z:
+        return json.loads(bytes(z["meta"]).decode())["kind"]
+
+
 @pytest.fixture(scope="module")
 def volume():
     return demo_volume(48)
@@ -64,7 +72,9 @@ def test_a_restarted_renderer_answers_its_first_frame_from_the_stored_state(tmp_
     finally:
         first.close()
     files = stored_files(tmp_path)
-    assert [p.parent.name for p in files] == ["v1"] * 3, files  # LAO, shadow, scattering
+    # LAO, shadow, scattering, the pre-lit volume and scattering's matched exposure
+    assert sorted(kind(p) for p in files) == ["gain", "lao", "prelit", "scatter", "shadow"], files
+    assert {p.parent.name for p in files} == {"v1"}
     again = make_renderer(tmp_path)
     try:
         again.add_volume("v1", volume)
@@ -75,7 +85,7 @@ def test_a_restarted_renderer_answers_its_first_frame_from_the_stored_state(tmp_
         again.close()
     r = first_frame.refinement
     assert r.step - r.averaged == r.total - r.frames > 0, f"the light converged without a step: {r}"
-    assert stats["restored"] == 3 and stats["ignored"] == 0, stats
+    assert stats["restored"] == 4 and stats["ignored"] == 0, stats
     np.testing.assert_array_equal(warm.rgba, cold.rgba)
 
 
@@ -85,7 +95,7 @@ def test_a_damaged_file_is_ignored_and_the_part_computed_again(tmp_path, volume)
         cold = converge_and_store(first, "v2", volume)
     finally:
         first.close()
-    files = stored_files(tmp_path)
+    files = [p for p in stored_files(tmp_path) if kind(p) != "gain"]
     raw = files[0].read_bytes()
     files[0].write_bytes(raw[: len(raw) // 2])  # truncated
     files[1].write_bytes(b"not a state at all")
@@ -96,7 +106,7 @@ def test_a_damaged_file_is_ignored_and_the_part_computed_again(tmp_path, volume)
         stats = again.stats()["illumination_store"]
     finally:
         again.close()
-    assert stats["ignored"] == 2 and stats["restored"] == 1, stats
+    assert stats["ignored"] == 2 and stats["restored"] == 2, stats
     assert not files[0].exists() and not files[1].exists(), "a damaged file is removed"
     assert warm.refinement.converged
     np.testing.assert_array_equal(warm.rgba, cold.rgba)
@@ -192,9 +202,9 @@ def test_a_restarted_service_answers_its_first_frame_from_the_stored_state(tmp_p
         assert cold.status_code == 200 and cold.headers["x-converged"] == "true"
         folder = data / ".illumination" / vid
         deadline = time.monotonic() + 60
-        while len(list(folder.glob("*.npz"))) < 3 and time.monotonic() < deadline:  # idle time writes them
+        while len(list(folder.glob("*.npz"))) < 5 and time.monotonic() < deadline:  # idle time writes them
             time.sleep(0.2)
-        assert len(list(folder.glob("*.npz"))) == 3, list(folder.iterdir()) if folder.exists() else None
+        assert len(list(folder.glob("*.npz"))) == 5, list(folder.iterdir()) if folder.exists() else None
 
     with server() as s, httpx.Client(base_url=s.url, timeout=120) as c:
         warm = c.get(f"/volumes/{vid}/render", params={**FRAME, "steps": 0})  # no refinement step allowed
@@ -202,7 +212,7 @@ def test_a_restarted_service_answers_its_first_frame_from_the_stored_state(tmp_p
         assert warm.headers["x-converged"] == "true", dict(warm.headers)
         assert warm.headers["x-refinement-step"] == cold.headers["x-refinement-step"]
         np.testing.assert_array_equal(_pixels(warm.content, tmp_path), _pixels(cold.content, tmp_path))
-        assert c.get("/stats").json()["renderer"]["illumination_store"]["restored"] == 3
+        assert c.get("/stats").json()["renderer"]["illumination_store"]["restored"] == 4
         # what is left of the illumination stage: the layout and the shaders a first frame compiles
         assert _timing(warm, "illumination") < 0.5 * _timing(cold, "illumination"), \
             (warm.headers["server-timing"], cold.headers["server-timing"])

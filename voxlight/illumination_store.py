@@ -72,14 +72,20 @@ def volume_fingerprint(volume) -> str:
 
 
 def stable_key(key, volume_token: str):
-    """`key` (a frozen cache key, nested keys included) with its `volume` field replaced by
-    `volume_token`: the in-process key names the volume by an object id, which a restarted
-    process does not share."""
+    """`key` (a frozen cache key or a BakedKey, the keys inside it included) with its `volume`
+    field replaced by `volume_token`: the in-process key names the volume by an object id, which
+    a restarted process does not share."""
+    def stable(value):
+        if hasattr(value, "__dataclass_fields__") and hasattr(value, "volume"):
+            return stable_key(value, volume_token)
+        if isinstance(value, tuple):
+            return tuple(stable(v) for v in value)
+        return value
+
     changes = {"volume": volume_token}
     for f in fields(key):
-        value = getattr(key, f.name)
-        if hasattr(value, "__dataclass_fields__") and hasattr(value, "volume"):
-            changes[f.name] = stable_key(value, volume_token)
+        if f.name != "volume":
+            changes[f.name] = stable(getattr(key, f.name))
     return replace(key, **changes)
 
 

@@ -51,6 +51,8 @@ class CombinedIllumination:
         self._baked: OrderedDict[BakedKey, object] = OrderedDict()
         self._prelit: OrderedDict[BakedKey, tuple] = OrderedDict()  # key -> (RG16 texture, light scale)
         self._pending: list | None = None  # the bake under way: [key, texture, scale, layout, items done]
+        self.persistence = None
+        """Stored pre-lit volumes (gpu/illumination/persist.py StatePersistence), or None."""
 
     @staticmethod
     def _key(state, mode: str, shading) -> BakedKey:
@@ -110,10 +112,22 @@ class CombinedIllumination:
         if not self._prelit_applies(state, mode):
             return None
         key = self._key(state, mode, shading)
+        if key not in self._prelit and self.persistence is not None:  # stored by an earlier process?
+            stored = self.persistence.restore_prelit(state, key, lambda: self._prelit_texture(state.vgpu))
+            if stored is not None:
+                self._prelit[key] = stored
         if key not in self._prelit:
             self.bake_prelit_slice(state, mode, shading, None)  # no budget: finishes it
         self._prelit.move_to_end(key)
         return self._prelit[key]
+
+    def _prelit_texture(self, vgpu):
+        """An empty pre-lit volume of `vgpu`, as a bake makes it (a stored one is installed in it)."""
+        layout = dense_layout(self.programs.ctx, vgpu.shape)
+        try:
+            return layout.texture(self.programs.ctx, 2, "nu2")
+        finally:
+            layout.release()
 
     def bake_prelit_slice(self, state, mode: str, shading, budget_ms: float | None) -> bool:
         """Bake part of a state's pre-lit volume, about `budget_ms` of it (None: all of it), so
@@ -150,6 +164,8 @@ class CombinedIllumination:
         layout.release()
         self._pending = None
         self._prelit[key] = (tex, scale)
+        if self.persistence is not None:
+            self.persistence.prelit_baked(state, key, tex, scale)
         # Kept while they fit prelit_max_bytes together (viewers on several presets
         # each have one; re-baking on every switch would cost a pass each time).
         while len(self._prelit) > 1 and self._prelit_bytes() > self.prelit_max_bytes:
