@@ -72,3 +72,22 @@ def test_the_filter_masks_a_log_records_arguments(mask):
         "127.0.0.1:5", "GET", "/volumes/demo/histogram?bins=64&api_key=k"), None)
     mask.filter(record)
     assert record.getMessage() == '127.0.0.1:5 - "GET /volumes/demo/histogram?bins=64&api_key=***"'
+
+
+def test_the_start_up_log_names_the_sources_without_their_secrets(tmp_path, monkeypatch, caplog):
+    import json
+
+    monkeypatch.setenv("PACS_USER", "radiology")
+    monkeypatch.setenv("PACS_PASSWORD", "pw-s3cret")
+    monkeypatch.setenv("PACS_TOKEN", "tok-s3cret")
+    sources = {"pacs": {"url": "http://127.0.0.1:8042/dicom-web"},
+               "secure": {"url": "https://pacs.example/dicom-web", "auth": "basic",
+                          "user_env": "PACS_USER", "password_env": "PACS_PASSWORD"},
+               "cloud": {"url": "https://dicom.example:8443/v1", "auth": "bearer", "token_env": "PACS_TOKEN"}}
+    with caplog.at_level(logging.INFO, logger="voxlight.service.dicomweb"):
+        create_app(Settings(data_dir=tmp_path, dicomweb_sources=json.dumps(sources)))
+    line = next(r.getMessage() for r in caplog.records if r.getMessage().startswith("DICOMweb sources"))
+    assert line == ("DICOMweb sources: pacs (http://127.0.0.1:8042, auth none), secure (https://pacs.example, "
+                    "auth basic), cloud (https://dicom.example:8443, auth bearer)")
+    for secret in ("radiology", "pw-s3cret", "tok-s3cret"):
+        assert secret not in caplog.text

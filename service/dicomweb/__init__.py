@@ -39,6 +39,9 @@ line, a metric or an error message; logs name the volume id and the source.
 
 from __future__ import annotations
 
+import logging
+from urllib.parse import urlsplit
+
 from .access import AccessChecks, caller_credential
 from .client import AnswerLimits, PacsClient, SourceGate, qido_value, qido_values, unless_hung_up
 from .errors import DicomwebError
@@ -50,6 +53,19 @@ from .sources import (PACS_AUTH_HEADER, SOURCE_PATTERN, UID_MAX, UID_PATTERN, So
 __all__ = ["Dicomweb", "DicomwebError", "PACS_AUTH_HEADER", "SOURCE_PATTERN", "Source", "SourceConfigError",
            "UID_MAX", "UID_PATTERN", "caller_credential", "qido_value", "qido_values", "series_verdict",
            "valid_uid", "volume_id"]
+
+
+log = logging.getLogger("voxlight.service.dicomweb")
+
+
+def describe_sources(sources: dict[str, Source]) -> str:
+    """The configured sources for the start-up log: name, host and auth mode, never a credential
+    (those come from the environment; a URL may hold none: sources.py)."""
+    def host(url: str) -> str:
+        u = urlsplit(url)
+        return f"{u.scheme}://{u.hostname}" + (f":{u.port}" if u.port else "")
+
+    return ", ".join(f"{s.name} ({host(s.url)}, auth {s.auth})" for s in sources.values()) or "none"
 
 
 class Dicomweb:
@@ -65,6 +81,7 @@ class Dicomweb:
                       for name in self.sources}
         self.fetches = Fetches(self, settings, store, metrics)
         self.access = AccessChecks(self, settings, metrics)
+        log.info("DICOMweb sources: %s", describe_sources(self.sources))
         if self.sources:  # import the decoders now, not in the first fetch a viewer waits for
             import pydicom.pixels  # noqa: F401
 
