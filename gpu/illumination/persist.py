@@ -5,11 +5,14 @@ What it needs of a term (gpu/illumination/terms.py `Term`): `textures()` (the
 GPU textures frames read, by name), `fresh`, `converged`, `mark_converged()`,
 and the gains the renderer measured on it (`gains`, `gains_converged`,
 `set_gains()`), stored with it so a restored term needs no probe frames.  A
-converged state's pre-lit volume (combine.py) is stored too: baking it again
-from the terms cost a restarted replica's first frame of the CT head 1.3 s.  The cache calls
-`restore()` on the parts of a state it has just made (before any of them is
-computed: a stored part costs one file read and one texture upload), the
-renderer calls `save()` from idle time once a state has converged.
+converged state's pre-lit volume (combine.py) and the matched exposure the
+renderer measured for its mode are stored too (baking the one and probing the
+other cost a restarted replica's first frame of the CT head 1.3 s and 0.5 s).
+
+The cache calls `restore()` on the parts of a state it has just made (before
+any of them is computed: a stored part costs one file read and one texture
+upload), combine.py `restore_prelit()` before it would bake, and the renderer
+`save()` from idle time once a state has converged.
 """
 
 from __future__ import annotations
@@ -22,7 +25,6 @@ import numpy as np
 from ...illumination_store import IlluminationStore, stable_key, volume_fingerprint
 
 log = logging.getLogger("voxlight.gpu.illumination.persist")
-
 
 
 def _stable(key, token: str):
