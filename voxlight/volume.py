@@ -80,6 +80,16 @@ class Volume:
             object.__setattr__(self, "_range", cached)
         return cached
 
+    def __reduce_ex__(self, protocol):
+        # Voxels in shared memory (voxlight.shared_array: a DICOMweb fetch's) travel to the
+        # render process as a reference, not through its pipe; others as any dataclass does.
+        from .shared_array import shared_ref
+
+        ref = shared_ref(self.data)
+        if ref is None:
+            return super().__reduce_ex__(protocol)
+        return _volume_with_shared_data, (ref, {k: v for k, v in self.__dict__.items() if k != "data"})
+
     def histogram(self, bins: int = 256) -> dict:
         """Voxel counts in `bins` equal bins over `value_range` (for a transfer-function
         editor); computed once per volume and bin count (volumes are immutable)."""
@@ -116,3 +126,14 @@ class Volume:
                 "origin": [round(float(o), 4) for o in self.origin],
             },
         }
+
+
+def _volume_with_shared_data(ref, fields: dict) -> Volume:
+    """A pickled Volume whose voxels are in shared memory (Volume.__reduce_ex__): checked when made."""
+    from .shared_array import attach
+
+    volume = Volume.__new__(Volume)
+    object.__setattr__(volume, "data", attach(ref))
+    for k, v in fields.items():
+        object.__setattr__(volume, k, v)
+    return volume

@@ -431,6 +431,7 @@ class Fetches:
         import pydicom
 
         from ...io.dicom import SliceStack, build_volume, decode_slice, series_key
+        from ...shared_array import shared_empty
 
         s = self.settings
         deadline = time.monotonic() + s.dicomweb_fetch_timeout_s
@@ -458,7 +459,7 @@ class Fetches:
         job.total = plan.n
         job.enter("instances")
         self.markers.write(job)
-        stack = SliceStack(plan.n, plan.rows, plan.cols)
+        stack = SliceStack(plan.n, plan.rows, plan.cols, empty=shared_empty)  # decoded into what the renderer maps
         budget = ByteBudget(s.max_upload_bytes, job.cancel)
 
         def one(k: int) -> None:

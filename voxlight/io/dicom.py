@@ -315,11 +315,12 @@ class SliceStack:
     int16 while every slice is integer pixels with an integer rescale that fits
     int16 (most CT), so no float32 copy is made and nothing is converted later;
     the first slice that does not fit turns the stack into float32.  `put` may
-    be called from several threads.
+    be called from several threads.  `empty` makes the int16 array (a DICOMweb fetch's is in
+    shared memory, voxlight.shared_array, so the volume reaches the render process uncopied).
     """
 
-    def __init__(self, n: int, rows: int, cols: int) -> None:
-        self.data = np.empty((n, rows, cols), dtype=np.int16)
+    def __init__(self, n: int, rows: int, cols: int, empty=np.empty) -> None:
+        self.data = empty((n, rows, cols), np.int16)
         self._lock = threading.Lock()
 
     def put(self, k: int, px: np.ndarray, slope: float, inter: float) -> None:

@@ -1,0 +1,90 @@
+"""A DICOMweb fetch's voxels reach the render process without going through its pipe (issue 20,
+"DICOMweb cold open"): the fetch decodes each instance into shared memory (voxlight.shared_array),
+and its Volume pickles as a reference that another process maps copy-on-write, where a 210 MB
+volume took 1-2.6 s through the pipe on these 2 cores."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import pickle
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from dicom_series import small_stack
+from fake_renderer import FakeRenderer
+from hostile_pacs import HostilePacs
+from voxlight.shared_array import shared_empty, shared_ref
+from voxlight.volume import Volume
+
+
+def _sum_and_scribble(conn) -> None:
+    """In a spawned process: the voxels' sum, value range and label as unpickled, then a write."""
+    volume = conn.recv()
+    total = int(volume.data.astype(np.int64).sum())
+    volume.data[0, 0, 0] = 1234  # copy-on-write: the sender's array keeps its value
+    conn.send((total, volume.value_range, volume.header.get("description"), int(volume.data[0, 0, 0])))
+
+
+def _through_a_spawned_process(volume: Volume):
+    ctx = mp.get_context("spawn")  # as the render process is started
+    here, there = ctx.Pipe()
+    proc = ctx.Process(target=_sum_and_scribble, args=(there,))
+    proc.start()
+    try:
+        here.send(volume)
+        assert here.poll(60)
+        return here.recv()
+    finally:
+        proc.join(30)
+
+
+def test_a_volume_in_shared_memory_travels_as_a_reference():
+    data = shared_empty((40, 64, 64), np.int16)
+    data[...] = np.arange(data.size, dtype=np.int64).reshape(data.shape) % 3000 - 1000
+    volume = Volume(data=data, spacing=(0.5, 0.5, 1.0), modality="CT", header={"description": "shared"})
+    assert shared_ref(volume.data) is not None
+    assert len(pickle.dumps(volume)) < 4096  # not its 327 kB of voxels
+    first = int(data[0, 0, 0])
+    total, value_range, description, scribbled = _through_a_spawned_process(volume)
+    assert total == int(data.astype(np.int64).sum()) and value_range == volume.value_range
+    assert description == "shared" and scribbled == 1234
+    assert int(volume.data[0, 0, 0]) == first  # the other process's write stayed there
+    again = pickle.loads(pickle.dumps(volume))  # in this process: the same memory
+    assert np.shares_memory(again.data, volume.data)
+
+
+def test_other_volumes_and_parts_of_a_shared_array_still_travel_as_bytes():
+    plain = Volume(data=np.full((8, 16, 16), 7, np.int16), spacing=(1.0, 1.0, 1.0), modality="CT")
+    assert shared_ref(plain.data) is None and len(pickle.dumps(plain)) > plain.data.nbytes
+    whole = shared_empty((8, 16, 16), np.int16)
+    whole[...] = 3
+    part = Volume(data=whole[2:6], spacing=(1.0, 1.0, 1.0), modality="CT")  # a view is not the whole file
+    assert shared_ref(part.data) is None
+    back = pickle.loads(pickle.dumps(part))
+    assert back.shape == (16, 16, 4) and int(back.data.sum()) == 3 * 4 * 16 * 16
+
+
+@pytest.fixture()
+def pacs(tmp_path):
+    p = HostilePacs(small_stack(tmp_path / "stack", seed="shared-volume", n=6))
+    yield p
+    p.stop()
+
+
+def test_a_fetched_series_is_decoded_into_shared_memory(tmp_path, pacs):
+    from voxlight.service.app import create_app
+    from voxlight.service.settings import Settings
+
+    settings = Settings(data_dir=tmp_path / "data", demo=False, idle_refine=False,
+                        dicomweb_sources=json.dumps({"pacs": {"url": pacs.url}}))
+    app = create_app(settings, make_renderer=FakeRenderer)
+    with TestClient(app, raise_server_exceptions=False) as c:
+        r = c.post(f"/dicomweb/pacs/studies/{pacs.study}/series/{pacs.series}", params={"wait": 30})
+        assert r.status_code == 201, r.text
+        volume = app.state.voxlight.store.lookup(r.json()["id"]).volume
+        assert shared_ref(volume.data) is not None and len(pickle.dumps(volume)) < 4096
+        total, value_range, _, _ = _through_a_spawned_process(volume)
+        assert total == int(volume.data.astype(np.int64).sum()) and value_range == volume.value_range

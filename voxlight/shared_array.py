@@ -1,0 +1,96 @@
+"""Voxel arrays that reach the render process without being copied through its pipe.
+
+A volume handed to the render process is pickled through a pipe: for a 512x512x400 int16 CT
+(210 MB) that trip took 1.8-2.6 s on the shared 2 cores, most of the first frame after a DICOMweb
+fetch (BENCHMARKS.md, "DICOMweb cold open").  An array made by `shared_empty` lives in an
+anonymous in-memory file (memfd) instead: whoever fills it (the fetch decodes each instance
+straight into it) writes the pages the render process then maps, and a Volume around it pickles
+as a reference (`shared_ref`), not as its bytes.  The render process maps it copy-on-write, so
+nothing it does can change the service's copy.
+
+Linux only (memfd, /proc/<pid>/fd); elsewhere `shared_empty` gives an ordinary array and volumes
+travel as before.  The file lives while the creating process holds the array (its descriptor is
+closed with it), so a render process restarted later maps it again.
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+
+_SHARED: "weakref.WeakValueDictionary[int, np.ndarray]" = weakref.WeakValueDictionary()
+"""Base arrays made here, by the address of their first byte: how `shared_ref` knows one."""
+_FDS: dict[int, int] = {}
+
+
+@dataclass(frozen=True)
+class SharedRef:
+    """Where another process of this machine finds an array of `shared_empty`."""
+
+    pid: int
+    fd: int
+    shape: tuple[int, ...]
+    dtype: str
+
+
+def shared_empty(shape, dtype) -> np.ndarray:
+    """An uninitialised C-ordered array in a memfd (an ordinary np.empty where there is none)."""
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if nbytes == 0 or not hasattr(os, "memfd_create"):
+        return np.empty(shape, dtype)
+    try:
+        fd = os.memfd_create("voxlight-volume", os.MFD_CLOEXEC)
+    except OSError:
+        return np.empty(shape, dtype)
+    try:
+        os.ftruncate(fd, nbytes)
+        buf = mmap.mmap(fd, nbytes, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
+    except OSError:
+        os.close(fd)
+        return np.empty(shape, dtype)
+    arr = np.ndarray(shape, dtype, buffer=buf)  # its views have it as their base: it lives while they do
+    key = arr.__array_interface__["data"][0]
+    _SHARED[key] = arr
+    _FDS[key] = fd
+    weakref.finalize(arr, _release, key, fd)  # the file goes with the last view of it
+    return arr
+
+
+def _release(key: int, fd: int) -> None:
+    if _FDS.get(key) == fd:
+        del _FDS[key]
+    os.close(fd)
+
+
+def shared_ref(arr: np.ndarray) -> SharedRef | None:
+    """The reference to pickle instead of `arr`, if `arr` is a whole array of `shared_empty`."""
+    key = arr.__array_interface__["data"][0]
+    base = _SHARED.get(key)
+    if base is None or key not in _FDS or not arr.flags.c_contiguous or arr.nbytes != base.nbytes:
+        return None
+    return SharedRef(os.getpid(), _FDS[key], tuple(arr.shape), arr.dtype.str)
+
+
+def attach(ref: SharedRef) -> np.ndarray:
+    """The array behind `ref`, mapped copy-on-write (its writes stay in this process)."""
+    dtype = np.dtype(ref.dtype)
+    nbytes = int(np.prod(ref.shape, dtype=np.int64)) * dtype.itemsize
+    if ref.pid == os.getpid():  # the same process (a pickle round trip): its own array
+        base = _SHARED.get(_key_of(ref))
+        if base is not None:
+            return base.reshape(ref.shape)
+    with open(f"/proc/{ref.pid}/fd/{ref.fd}", "rb") as fh:
+        buf = mmap.mmap(fh.fileno(), nbytes, access=mmap.ACCESS_COPY)
+    return np.ndarray(ref.shape, dtype, buffer=buf)
+
+
+def _key_of(ref: SharedRef) -> int:
+    for key, fd in _FDS.items():
+        if fd == ref.fd:
+            return key
+    return -1
