@@ -27,7 +27,7 @@ from .dicomweb import PACS_AUTH_HEADER, Dicomweb, SourceConfigError
 from .logmask import AccessLogMask, query_kinds
 from .metrics import Metrics
 from .middleware import REPLICA_HEADER, BodyLimit, ReplicaHeader
-from .routes import dicomweb, meta, render, slices, viewer, volumes
+from .routes import dicomweb, export, meta, render, slices, viewer, volumes
 from .settings import Settings, get_settings, renderer_config
 from .store import VolumeStore
 from .frames import DEGRADED_HEADER
@@ -143,6 +143,7 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     app.include_router(volumes.router, dependencies=auth)
     app.include_router(render.router, dependencies=auth)  # the WebSocket checks key_ok itself
     app.include_router(slices.router, dependencies=auth)
+    app.include_router(export.router, dependencies=auth)
     app.include_router(dicomweb.router, dependencies=auth)
 
     # the 500 answer is made outside the middleware stack, so it carries the replica header itself

@@ -137,8 +137,8 @@ def _finish_param(name: str | None, schema: dict, settings, transfer, sources) -
         schema.setdefault("examples", ["demo"])
     elif name == "source" and sources:
         schema["enum"] = sources
-    elif name in ("width", "height"):
-        schema["maximum"] = settings.max_image_size
+    elif name in ("width", "height"):  # this service's limit, or a smaller one of the operation's (turntables)
+        schema["maximum"] = min(schema.get("maximum", settings.max_image_size), settings.max_image_size)
     elif name == "preset":
         schema["anyOf"] = [{"type": "string", "enum": transfer.preset_names()}, {"type": "null"}]
     elif name == "tf":

@@ -453,6 +453,13 @@ def test_save_png_with_its_parameters_and_a_link_that_reopens_the_view(browser, 
         assert meta["window"] == {"tf_shift": 40, "tf_scale": 1} and meta["crop"]["clip_min"] == [0.1, 0, 0]
         assert meta["tf"]["points"] and meta["request"]["width"] == SIZE
 
+        # a turntable from this view: an animated GIF of 24 frames, named like the PNG
+        with page.expect_download(timeout=WAIT_MS * 2) as turn:
+            page.click("#save-turn")
+        assert re.fullmatch(r"demo_lao_\d{4}-\d\d-\d\d_\d{4}\.gif", turn.value.suggested_filename)
+        gif = Path(turn.value.path()).read_bytes()
+        assert gif[:6] == b"GIF89a" and gif.count(b"\x21\xf9\x04") == 24, "24 frames"
+
         page.click("#copy-link")
         link = page.input_value("#link")
         assert link.startswith(viewer_server.url) and "azimuth=35" in link and "api_key" not in link

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import tempfile
 import threading
+from contextlib import contextmanager
 
 import numpy as np
 import OpenImageIO as oiio
@@ -110,3 +111,52 @@ def read_image(path: str) -> np.ndarray:
         return np.asarray(inp.read_image(format=oiio.UINT8))
     finally:
         inp.close()
+
+
+
+@contextmanager
+def _scratch(ext: str):
+    """A temporary file's path in the memory-backed directory, removed afterwards."""
+    path = _temp_path(ext)
+    try:
+        yield path
+    finally:
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            pass
+
+
+def decode_image(data: bytes, ext: str = ".png") -> np.ndarray:
+    """An encoded image's pixels, (h, w, c) uint8."""
+    with _scratch(ext) as path:
+        with open(path, "wb") as f:
+            f.write(data)
+        return read_image(path)
+
+
+def encode_animation(frames: list[np.ndarray], fps: int = 12) -> bytes:
+    """An animated GIF (looping) of (h, w, 3|4) uint8 frames of one size, `fps` frames a second
+    (GIF counts in hundredths: 12 is 8/100 s a frame)."""
+    if not frames:
+        raise EncodeError("an animation needs at least one frame")
+    images = [np.ascontiguousarray(f[..., :3], dtype=np.uint8) for f in frames]
+    h, w, _ = images[0].shape
+    if any(i.shape != (h, w, 3) for i in images):
+        raise EncodeError("an animation's frames must have one size")
+    specs = []
+    for _ in images:
+        spec = oiio.ImageSpec(w, h, 3, oiio.UINT8)
+        spec.attribute("FramesPerSecond", oiio.TypeRational, (int(fps), 1))
+        specs.append(spec)
+    with _scratch(".gif") as path:
+        out = oiio.ImageOutput.create(path)
+        if out is None or not out.open(path, specs):
+            raise EncodeError(f"cannot open {path} for writing: {oiio.geterror()}")
+        for k, img in enumerate(images):
+            if (k and not out.open(path, specs[k], "AppendSubimage")) or not out.write_image(img):
+                out.close()
+                raise EncodeError(f"cannot encode the animation's frame {k}: {out.geterror()}")
+        out.close()
+        with open(path, "rb") as f:
+            return f.read()

@@ -999,6 +999,35 @@
     setTimeout(() => URL.revokeObjectURL(a.href), 5000);
     note(`saved ${a.download} (its parameters are in its PNG text chunks)`, "done");
   });
+  // one turn from this view: GET .../turntable (24 converged frames of at most 256 px: its work bound);
+  // an edited TF cannot go into its query (only a POST body carries one), a preset's can
+  const TURN_EDGE = 256;
+  $("save-turn").addEventListener("click", async () => {
+    if (view.tf) { note("a turntable takes a preset's transfer function; this one is edited", "error"); return; }
+    const m = message(false);
+    const edge = Math.min(m.width, TURN_EDGE);
+    const q = new URLSearchParams();
+    for (const [k, v] of Object.entries({ ...m, width: edge, height: edge, frames: 24 })) {
+      if (!["interactive", "seq", "steps", "format", "quality"].includes(k)) q.set(k, v);
+    }
+    $("save-turn").disabled = true;
+    note(`rendering a turntable of 24 converged frames (${edge}×${edge})…`, "task");
+    try {
+      const resp = await api(`volumes/${enc(view.volume)}/turntable?${q}`);
+      const name = (/filename="([^"]+)"/.exec(resp.headers.get("Content-Disposition") || "") || [])[1] || "turntable.gif";
+      const a = Object.assign(document.createElement("a"), { href: URL.createObjectURL(await resp.blob()), download: name });
+      document.body.appendChild(a);
+      a.click();
+      a.remove();
+      setTimeout(() => URL.revokeObjectURL(a.href), 5000);
+      note(`saved ${name}`, "done");
+    } catch (err) {
+      note(`turntable: ${err.message}`, "error");
+    } finally {
+      $("save-turn").disabled = false;
+    }
+  });
+
   // volume name, mode and the date and time it was saved: "CT head_scattering_2026-12-20_0130.png"
   function saveName(m) {
     const d = new Date(), two = (n) => String(n).padStart(2, "0");

@@ -1,0 +1,65 @@
+"""GET /volumes/{id}/turntable: the view turned once about the superior axis, an animated GIF of
+converged frames (the viewer's Save turntable; the CLI's --turntable writes PNGs)."""
+
+from __future__ import annotations
+
+import re
+import time
+from typing import Annotated
+
+import anyio
+from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi.responses import Response
+from pydantic import Field
+
+from ...encode import decode_image, encode_animation
+from ..deps import RecordDep, StateDep
+from ..frames import render_frame
+from ..schemas import RenderParams
+
+router = APIRouter(prefix="/volumes/{volume_id}", tags=["render"])
+
+# A turntable is many converged frames: its work is bounded by its pixels in all (24 frames of 256^2,
+# about 40 s of lao on llvmpipe) and its frames are smaller than a still's limit.
+MAX_TURNTABLE_EDGE = 384
+MAX_TURNTABLE_PIXELS = 24 * 256 * 256
+
+
+class TurntableParams(RenderParams):
+    """A frame's parameters (the view the turn starts from) and the turn's."""
+
+    width: int = Field(256, ge=16, le=MAX_TURNTABLE_EDGE, description="frame width in pixels")
+    height: int = Field(256, ge=16, le=MAX_TURNTABLE_EDGE, description="frame height in pixels")
+    frames: int = Field(24, ge=4, le=72, description="frames in one turn: the azimuth steps by 360/frames from "
+                                                     "the view's")
+    fps: int = Field(12, ge=1, le=50, description="frames a second of the animation")
+
+
+def file_name(volume_name: str, mode: str, ext: str) -> str:
+    """A readable file name: the volume's name, the mode and the time ("demo_mip_2026-12-20_0130.gif")."""
+    safe = re.sub(r"[^A-Za-z0-9 ._-]+", "_", volume_name).strip(" ._")[:60] or "volume"
+    return f"{safe}_{mode}_{time.strftime('%Y-%m-%d_%H%M')}.{ext}"
+
+
+@router.get("/turntable", summary="One turn about the superior axis as an animated GIF of converged frames",
+            response_class=Response,
+            responses={200: {"content": {"image/gif": {}}, "description": "the animation (looping)"},
+                       503: {"description": "render queue full (Retry-After) or renderer unavailable"}})
+async def turntable(record: RecordDep, state: StateDep, request: Request,
+                    params: Annotated[TurntableParams, Query()]) -> Response:
+    if params.frames * params.width * params.height > MAX_TURNTABLE_PIXELS:
+        raise HTTPException(422, f"a turntable is at most {MAX_TURNTABLE_PIXELS} pixels in all (frames x width x "
+                                 f"height: 24 frames of 256x256), got {params.frames} of {params.width}x{params.height}")
+    base = params.model_dump(exclude={"frames", "fps", "session"})
+    images = []
+    for k in range(params.frames):
+        # each frame converged (its illumination is the first frame's: only the camera moves)
+        one = RenderParams.model_validate({**base, "azimuth": params.azimuth + 360.0 * k / params.frames,
+                                           "converge": True, "interactive": False, "format": "png"})
+        frame = await render_frame(state, record, one, connection=request)
+        images.append(await anyio.to_thread.run_sync(decode_image, frame.body))
+    body = await anyio.to_thread.run_sync(encode_animation, images, params.fps)
+    state.metrics.requests.labels("turntable", "200").inc()
+    name = file_name(record.meta.get("name") or record.id, params.mode, "gif")
+    return Response(body, media_type="image/gif",
+                    headers={"Content-Disposition": f'attachment; filename="{name}"', "Cache-Control": "no-store"})
