@@ -159,3 +159,16 @@ def test_a_512_slice_takes_tens_of_milliseconds():
         times[name] = (time.perf_counter() - t) * 1000
     print(times)
     assert times["axial"] < 100 and times["oblique"] < 400, times
+
+
+def test_a_tilted_plane_keeps_its_neighbours_orientation_and_covers_its_section():
+    """A plane tilted 20 degrees from axial is seen as the axial is (rows towards posterior,
+    columns towards the patient's left) and its picture spans the plane's section of the box,
+    not the box's whole outline (before: 48 % of such a picture lay outside the volume)."""
+    vol = Volume(np.zeros((64, 128, 128), np.int16), (1.0, 1.0, 1.0), "CT")
+    values, g = slices.make_slice(vol, "oblique", normal=(0.3, 0.2, 1.0))
+    column, row = np.array(g.column_mm), np.array(g.row_mm)
+    assert column[0] > 0.9 and row[1] > 0.9, (column, row)
+    assert np.isnan(values).mean() < 0.1
+    _, coronal = slices.make_slice(vol, "oblique", normal=(0.1, 1.0, 0.2))  # nearer coronal: superior up
+    assert coronal.row_mm[2] < -0.9

@@ -10,9 +10,10 @@ Pictures are in the radiological orientation:
 - coronal: seen from the front, superior at the top (column +x, row -z: ``data[::-1, j, :]``);
 - sagittal: seen from the patient's left, anterior on the left, superior at the top
   (column +y, row -z: ``data[::-1, :, i]``);
-- oblique: a plane through a point with a normal; its row runs along superior's downward
-  projection (posterior's for a plane near axial), its column is row x normal, so the normals
-  of the three planes above give their pictures (`plane_axes`).
+- oblique: a plane through a point with a normal; its row runs along the projection of the
+  row of the axis plane it is nearest (posterior for a plane nearer axial, inferior otherwise),
+  its column is row x normal, so the normals of the three planes above give their pictures and
+  a tilted plane keeps its neighbour's orientation (`plane_axes`).
 
 Axis planes at the volume's own in-plane spacing are numpy slices of the voxels (nearest
 slice, no interpolation); other planes are sampled trilinearly on a grid of the finest spacing.
@@ -83,7 +84,8 @@ def plane_axes(normal) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise ValueError("normal must be a non-zero vector x,y,z")
     n = n / largest  # no overflow in the norm of 1e308,0,0
     n /= np.linalg.norm(n)
-    down = np.array([0.0, 0.0, -1.0]) if abs(n[2]) < 0.999 else np.array([0.0, 1.0, 0.0])
+    nearer_axial = abs(n[2]) >= max(abs(n[0]), abs(n[1]))
+    down = np.array([0.0, 1.0, 0.0]) if nearer_axial else np.array([0.0, 0.0, -1.0])
     row = down - n * float(down @ n)
     row /= np.linalg.norm(row)
     column = np.cross(row, n)
@@ -133,12 +135,11 @@ def make_slice(volume: Volume, plane: str, position=None, normal=None, thickness
         return _voxel_slice(volume, plane, depth, thickness_mm, reduce, column, row, n)
 
     # a grid of the finest in-plane spacing (of the finest overall for an oblique plane) over the
-    # box's outline in the plane, coarser if it would exceed max_size pixels a side
+    # plane's section of the box, coarser if it would exceed max_size pixels a side
     step = float(min(spacing[c_axis], spacing[r_axis]) if plane != "oblique" else spacing.min())
-    corners = (np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, -1).T
-               * extent / 2)
     centre = n * depth
-    cu, rv = (corners - centre) @ column, (corners - centre) @ row
+    section = box_section(extent, n, depth) - centre
+    cu, rv = section @ column, section @ row
     span = max(cu.max() - cu.min(), rv.max() - rv.min())
     step = max(step, span / max_size)
     width = max(1, int(np.ceil((cu.max() - cu.min()) / step)))
@@ -155,6 +156,23 @@ def make_slice(volume: Volume, plane: str, position=None, normal=None, thickness
                              tuple((row * step).tolist()), tuple(n.tolist()), width, height,
                              planes * depth_step if thickness_mm else 0.0, planes)
     return values.astype(np.float32), geometry
+
+
+def box_section(extent, n, depth: float) -> np.ndarray:
+    """The corners of the polygon where the plane n . p = depth cuts the box of `extent` (mm,
+    centred): where it crosses the box's 12 edges (both ends of an edge that lies in it)."""
+    corners = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, -1).T * np.asarray(extent) / 2
+    found = []
+    for a in range(8):
+        for b in range(a + 1, 8):
+            if np.count_nonzero(corners[a] != corners[b]) != 1:
+                continue  # not an edge
+            d0, d1 = corners[a] @ n - depth, corners[b] @ n - depth
+            if d0 == d1 == 0:
+                found += [corners[a], corners[b]]
+            elif d0 * d1 <= 0 and d0 != d1:
+                found.append(corners[a] + d0 / (d0 - d1) * (corners[b] - corners[a]))
+    return np.array(found) if found else np.zeros((1, 3)) + n * depth
 
 
 def _reduce_nan(stack: np.ndarray, reduce) -> np.ndarray:
