@@ -521,6 +521,8 @@ def test_the_2x2_layout_links_the_slices_and_labels_the_patient_directions(brows
         page.wait_for_function("[...document.querySelectorAll('.slice')].every(c => c.dataset.point)",
                                timeout=WAIT_MS)
         assert edges("3d") == {"left": "RA", "right": "LP", "top": "S", "bottom": "I"}  # azimuth 30, elevation 10
+        cube = lambda: page.locator("#orientation-cube").get_attribute("data-faces")  # noqa: E731
+        assert cube() == "A,L,S", cube()  # the faces towards the viewer, the most facing first
         assert edges("axial") == {"left": "R", "right": "L", "top": "A", "bottom": "P"}
         assert edges("coronal") == {"left": "R", "right": "L", "top": "S", "bottom": "I"}
         assert edges("sagittal") == {"left": "A", "right": "P", "top": "S", "bottom": "I"}
@@ -561,6 +563,7 @@ def test_the_2x2_layout_links_the_slices_and_labels_the_patient_directions(brows
             page.click(f"#standard-views button[data-view-from={button}]")
             v.wait_converged(after_seq=seq)
             assert edges("3d") == want, (button, edges("3d"))
+            assert cube() == button, cube()  # one face straight on
 
         # a MIP preset brings the mode it is made for
         seq = v.seq()

@@ -323,6 +323,52 @@
                                   top: axes.up, bottom: axes.up.map((c) => -c) }[span.dataset.edge];
       span.textContent = v ? directionLetters(v) : "";
     }
+    drawCube(axes);
+  }
+  // A small cube in the corner, turned as the patient is in the frame: its faces that face the viewer
+  // carry their letters (data-faces lists them, the most facing first).
+  function drawCube(axes) {
+    const c = $("orientation-cube"), dpr = devicePixelRatio || 1, size = 64;
+    c.width = c.height = Math.round(size * dpr);
+    const g = c.getContext("2d");
+    g.setTransform(dpr, 0, 0, dpr, 0, 0);
+    g.clearRect(0, 0, size, size);
+    if (!axes) { c.dataset.faces = ""; return; }
+    const { right, up } = axes;
+    const towards = [right[1] * up[2] - right[2] * up[1], right[2] * up[0] - right[0] * up[2],
+                     right[0] * up[1] - right[1] * up[0]];   // right x up: from the volume towards the viewer
+    const at = (v) => [size / 2 + 17 * dot(v, right), size / 2 - 17 * dot(v, up)];
+    const faces = [];
+    for (let a = 0; a < 3; a++) {
+      for (const sign of [-1, 1]) {
+        const n = [0, 0, 0];
+        n[a] = sign;
+        const facing = dot(n, towards);
+        if (facing <= 0.05) continue;
+        // the face's square: its four corners n + (+-u) + (+-w) of the other two axes
+        const [u, w] = [0, 1, 2].filter((b) => b !== a);
+        const corner = (su, sw) => { const v = n.slice(); v[u] = su; v[w] = sw; return at(v); };
+        faces.push({ letter: LETTERS[a][sign > 0 ? 1 : 0], facing, quad: [corner(-1, -1), corner(1, -1), corner(1, 1), corner(-1, 1)],
+                     centre: at(n) });
+      }
+    }
+    faces.sort((p, q) => p.facing - q.facing);   // the most facing drawn last
+    for (const f of faces) {
+      g.beginPath();
+      f.quad.forEach(([x, y], i) => (i ? g.lineTo(x, y) : g.moveTo(x, y)));
+      g.closePath();
+      g.fillStyle = `rgba(79, 163, 255, ${0.25 + 0.45 * f.facing})`;
+      g.fill();
+      g.strokeStyle = "#cfe3ff";
+      g.lineWidth = 1;
+      g.stroke();
+      g.fillStyle = "#fff";
+      g.font = "600 12px system-ui, sans-serif";
+      g.textAlign = "center";
+      g.textBaseline = "middle";
+      g.fillText(f.letter, ...f.centre);
+    }
+    c.dataset.faces = faces.reverse().map((f) => f.letter).join(",");
   }
   const LETTERS = [["R", "L"], ["A", "P"], ["I", "S"]];   // each LPS axis: its negative end, its positive end
   function directionLetters(v) {   // "L", or "LA" for an oblique direction: its main axes, the largest first
