@@ -328,7 +328,7 @@ def main(argv=None):
     bare = sampling_rate(renderer.ctx, renderer.programs, vgpu)
     bare_ns = 1e9 / bare["trilinear_samples_per_s"]
     ceiling = format_rates(renderer.ctx, renderer.programs, vgpu)
-    best_ns = 1e9 / ceiling["best"]["samples_per_s"]
+    best_ns = min(bare_ns, 1e9 / ceiling["best"]["samples_per_s"])  # the fastest bare fetch either measured
     t = time.perf_counter()
     for mode in MODES:
         renderer.render("head", dataclasses.replace(request(tf, mode, 64), converge=True))
