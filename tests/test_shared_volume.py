@@ -74,7 +74,7 @@ def pacs(tmp_path):
     p.stop()
 
 
-def test_a_fetched_series_is_decoded_into_shared_memory(tmp_path, pacs):
+def _fetched(tmp_path, pacs) -> Volume:
     from voxlight.service.app import create_app
     from voxlight.service.settings import Settings
 
@@ -84,7 +84,41 @@ def test_a_fetched_series_is_decoded_into_shared_memory(tmp_path, pacs):
     with TestClient(app, raise_server_exceptions=False) as c:
         r = c.post(f"/dicomweb/pacs/studies/{pacs.study}/series/{pacs.series}", params={"wait": 30})
         assert r.status_code == 201, r.text
-        volume = app.state.voxlight.store.lookup(r.json()["id"]).volume
-        assert shared_ref(volume.data) is not None and len(pickle.dumps(volume)) < 4096
-        total, value_range, _, _ = _through_a_spawned_process(volume)
-        assert total == int(volume.data.astype(np.int64).sum()) and value_range == volume.value_range
+        return app.state.voxlight.store.lookup(r.json()["id"]).volume
+
+
+def test_a_fetched_series_is_decoded_into_shared_memory(tmp_path, pacs):
+    volume = _fetched(tmp_path, pacs)
+    assert shared_ref(volume.data) is not None and len(pickle.dumps(volume)) < 4096
+    total, value_range, _, _ = _through_a_spawned_process(volume)
+    assert total == int(volume.data.astype(np.int64).sum()) and value_range == volume.value_range
+
+
+def _coronal_stack(out, seed: str, n: int = 5) -> dict:
+    """Coronal slices (rows along x, columns towards the feet, stacked along y): the volume in LPS
+    is their stack transposed, a copy of the decoded slices."""
+    from dicom_series import _save, _slice, _uid
+
+    study, series = _uid(seed + "-study"), _uid(seed + "-series")
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    for k in range(n):
+        px = np.full((32, 40), -1000, np.int16)
+        px[4:20, 6:30] = 50 * k
+        files.append(_save(_slice(_uid(f"{seed}-{k}"), study=study, series=series, k=k, rows=32, cols=40,
+                                  pixels=px, position=(0, 3.0 * k, 0), orientation=(1, 0, 0, 0, 0, -1),
+                                  spacing=(1.0, 1.0), thickness=3.0, image_type=("ORIGINAL", "PRIMARY")),
+                           out / f"IM{k:04d}.dcm"))
+    return {"study": study, "series": series, "files": files}
+
+
+def test_a_reoriented_series_is_also_handed_over_in_shared_memory(tmp_path):
+    pacs = HostilePacs(_coronal_stack(tmp_path / "coronal", "shared-coronal"))
+    try:
+        volume = _fetched(tmp_path, pacs)
+    finally:
+        pacs.stop()
+    assert volume.shape == (40, 5, 32)  # (x, y, z): the slices' columns, the stack, their rows
+    assert shared_ref(volume.data) is not None and len(pickle.dumps(volume)) < 4096
+    total, _, _, _ = _through_a_spawned_process(volume)
+    assert total == int(volume.data.astype(np.int64).sum())

@@ -61,6 +61,13 @@ def shared_empty(shape, dtype) -> np.ndarray:
     return arr
 
 
+def shared_copy(arr: np.ndarray) -> np.ndarray:
+    """`arr` copied into a `shared_empty` array."""
+    out = shared_empty(arr.shape, arr.dtype)
+    out[...] = arr
+    return out
+
+
 def _release(key: int, fd: int) -> None:
     if _FDS.get(key) == fd:
         del _FDS[key]

@@ -14,6 +14,7 @@ import os
 import threading
 import time
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -431,7 +432,7 @@ class Fetches:
         import pydicom
 
         from ...io.dicom import SliceStack, build_volume, decode_slice, series_key
-        from ...shared_array import shared_empty
+        from ...shared_array import shared_copy, shared_empty, shared_ref
 
         s = self.settings
         deadline = time.monotonic() + s.dicomweb_fetch_timeout_s
@@ -503,6 +504,8 @@ class Fetches:
         except VolumeError as exc:
             raise DicomwebError(422, f"the series is not a volume: {_unprefixed(exc)}") from None
         del stack
+        if shared_ref(volume.data) is None:  # reoriented (sagittal, coronal) or resampled: a copy to share too
+            volume = replace(volume, data=shared_copy(volume.data))
         if volume.data.size > self.store.max_voxels:
             raise DicomwebError(413, f"the resampled series has {volume.data.size} voxels; the limit is "
                                      f"{self.store.max_voxels}")
