@@ -107,6 +107,7 @@ if [ "$MODE" = gpu ]; then
     "sampling_rate|30|bench/sampling_rate.py"
     "frame|60|bench/frame.py --quick --repeat 5 --out frame_gpu"
     "frame_cost|60|bench/frame_cost.py --out frame_cost_gpu"
+    "raycast_variants|45|bench/raycast_variants.py --out raycast_variants_gpu 8x8 16x16 32x4 32x8 64x1 8x4"
     "refinement_step|30|bench/refinement_step.py --out refinement_step_gpu"
     "illumination|90|bench/illumination.py --quick --tag gpu --no-plot"
     "scaling|90|bench/scaling.py --quick"
@@ -117,6 +118,7 @@ else
     "sampling_rate|60|bench/sampling_rate.py --size 48 --samples 16"
     "frame|300|bench/frame.py --quick --size 48 --repeat 1 --out frame_tiny_quick"
     "frame_cost|300|bench/frame_cost.py --size 48 --repeat 1 --out frame_cost_tiny_quick"
+    "raycast_variants|300|bench/raycast_variants.py --size 48 --frames 1 --modes diffuse --out raycast_variants_tiny_quick 8x8 16x4"
     "refinement_step|300|bench/refinement_step.py --per-step 1 --steps 1"
   )
   BUDGET_S=${BUDGET_S:-900}

@@ -29,8 +29,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import ct_head, emit, machine  # noqa: E402
 from frame_cost import request  # noqa: E402
-from frame_quality import covered_on_black  # noqa: E402
-from quality import metrics  # noqa: E402
 
 from voxlight.gpu.renderer import Renderer  # noqa: E402
 from voxlight.transfer import preset  # noqa: E402
@@ -41,6 +39,18 @@ def parse_variant(text: str) -> tuple[tuple[int, int], dict]:
     lx, ly = (int(v) for v in shape.lower().split("x"))
     defines = dict(item.split("=", 1) for item in rest.split(",") if item)
     return (lx, ly), defines
+
+
+def flip(reference: np.ndarray, test: np.ndarray) -> float | None:
+    """FLIP over the covered pixels; None where the metric's packages are missing (the GPU
+    machine's environment, bench/gpu_quick.sh, has neither flip_evaluator nor scikit-image)."""
+    try:
+        from frame_quality import covered_on_black
+        from quality import metrics
+
+        return round(metrics(reference, test, covered_on_black(reference, test))["flip"], 4)
+    except ImportError:
+        return None
 
 
 def main(argv=None):
@@ -89,11 +99,10 @@ def main(argv=None):
         rows = {}
         for name in names:
             diff = np.abs(first[name].astype(int) - first[base])
-            flip = 0.0 if name == base else metrics(first[base], first[name],
-                                                    covered_on_black(first[base], first[name]))["flip"]
+            flip_first = 0.0 if name == base else flip(first[base], first[name])
             rows[name] = {"raycast_ms": round(statistics.median(ms[name]), 1),
                           "paired_speedup": round(statistics.median(b / a for a, b in zip(ms[name], ms[base])), 3),
-                          "flip_vs_first": round(flip, 4), "max_diff": int(diff.max()),
+                          "flip_vs_first": flip_first, "max_diff": int(diff.max()),
                           "mean_diff": round(float(diff[..., :3].mean()), 3)}
         result["modes"][mode] = rows
         print(mode, rows, file=sys.stderr, flush=True)
