@@ -234,7 +234,8 @@ def test_ct_head_over_dicomweb_equals_the_files(client, server, series, orthanc,
                                "instances": 113}
     # named and labelled by its header as an upload is (voxlight.io.dicom.series_header)
     assert rec["name"] == "Head 2.0" and rec["header"] == {
-        "description": "Head 2.0", "study_instance_uid": s["study"], "series_instance_uid": s["series"],
+        "description": "Head 2.0", "study_description": "voxlight test study",
+        "study_instance_uid": s["study"], "series_instance_uid": s["series"],
         "series_key": rec["header"]["series_key"]}
     assert r.headers["location"] == f"/volumes/{rec['id']}"
     assert client.get(f"/volumes/{rec['id']}").json()["state"] == "ready"

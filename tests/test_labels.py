@@ -125,7 +125,8 @@ def test_a_dicom_series_is_named_by_its_description_and_keeps_its_uids(store, tm
             zf.write(f, f.name)
     rec = ingest(store, archive, "Doe^Jane_PHI-12345.zip")
     assert (rec.meta["modality"], rec.meta["name"]) == ("MR", "AX T1 POST")
-    assert rec.meta["header"] == {"description": "AX T1 POST", "study_instance_uid": study,
+    assert rec.meta["header"] == {"description": "AX T1 POST", "study_description": "voxlight test study",
+                                  "study_instance_uid": study,
                                   "series_instance_uid": series,
                                   "series_key": rec.meta["header"]["series_key"]}  # a hash of the UIDs (issue 24)
     assert len(rec.meta["header"]["series_key"]) == 64

@@ -45,7 +45,7 @@ class Volume:
     header: Mapping[str, str] = field(default_factory=dict)
     """Non-identifying fields of the file's own header: "description" (DICOM
     SeriesDescription, NIfTI descrip, NRRD content), "intent" (NIfTI intent_name),
-    "study_instance_uid" and "series_instance_uid" (DICOM)."""
+    "study_description", "study_instance_uid", "series_instance_uid" and "series_key" (DICOM)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "header", {k: str(v).strip() for k, v in dict(self.header).items()

@@ -36,10 +36,11 @@ VOLUME_MODALITIES = ("CT", "MR", "PT", "NM")
 """Cross-sectional modalities whose series are slice stacks (projection X-ray, ultrasound,
 documents, ... are not volumes)."""
 
-# Header attributes the planning and the volume's labels (Series Description, Study/Series
+# Header attributes the planning and the volume's labels (Series and Study Description, Study/Series
 # Instance UIDs: voxlight.io.dicom.series_header) need; WADO-RS metadata carries them all;
 # the rest, names and dates among it, is dropped at once.
-_PLAN_TAGS = ("00080008", "00080016", "00080018", "00080060", "0008103E", "0020000D", "0020000E", "00200013",
+_PLAN_TAGS = ("00080008", "00080016", "00080018", "00080060", "0008103E", "00081030", "0020000D", "0020000E",
+              "00200013",
               "00200032", "00200037", "00280030", "00181164", "00180088", "00180050", "00280010", "00280011",
               "00280002", "00280008")
 

@@ -339,8 +339,8 @@ class SliceStack:
 
 def series_header(ds) -> dict[str, str]:
     """The labels of a series that identify no patient (`Volume.header`): its description and UIDs."""
-    return {"description": ds.get("SeriesDescription", ""), "study_instance_uid": ds.get("StudyInstanceUID", ""),
-            "series_instance_uid": ds.get("SeriesInstanceUID", "")}
+    return {"description": ds.get("SeriesDescription", ""), "study_description": ds.get("StudyDescription", ""),
+            "study_instance_uid": ds.get("StudyInstanceUID", ""), "series_instance_uid": ds.get("SeriesInstanceUID", "")}
 
 
 def series_key(plan: "SeriesPlan") -> str | None:
