@@ -315,7 +315,8 @@ class Renderer:
             return None
         vgpu = self.gpu(key)
         light = direction_from_angles(request.light_azimuth, request.light_elevation)
-        return self.illumination.state(vgpu, request.tf, request.illumination, light, needs)
+        return self.illumination.state(vgpu, request.tf, request.illumination, light, needs,
+                                       request.illumination_box)
 
     # --- frames ---------------------------------------------------------
     def render(self, key: str, request: RenderRequest, policy: RefinePolicy = NO_POLICY, composite: str = "dvr",
@@ -575,7 +576,7 @@ class Renderer:
         probes = gain_probes(term.name)
         own = self.illumination.state(self._resident(key).gpu, request.tf, request.illumination,
                                       direction_from_angles(request.light_azimuth, request.light_elevation),
-                                      frozenset({term.name}))
+                                      frozenset({term.name}), request.illumination_box)
         lum = self._probe_luminance(key, request, own, ("diffuse", *probes), AMBIENT_PROBE_VIEWS,
                                     replace(request.shading, **{term.gain_field: 1.0}))
         if lum["diffuse"] <= 0.0:

@@ -41,6 +41,11 @@ void main() {
             float t = sample_value(q);
             vec4 c = tf_lookup(t);
             float s = c.a;
+#ifdef MEDIUM_BOX
+            if (!inside_medium(q)) { s = 0.0; t = 0.0; }  // cut away: neither occludes nor glows
+#endif
+#elif defined(MEDIUM_BOX)
+            float s = sigma_clip(q);  // the samples inside the volume box: some may be cut away
 #else
             float s = texture(u_sigma, q).r;
 #endif

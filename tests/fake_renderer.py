@@ -56,7 +56,7 @@ class FakeRenderer:
     def _state_key(self, key, request: RenderRequest) -> tuple:
         light = direction_from_angles(request.light_azimuth, request.light_elevation)
         plan = plan_state(key, self._volumes[key], request.tf.key, request.illumination, light,
-                          MODES[request.mode].illumination, self.illumination_config)
+                          MODES[request.mode].illumination, self.illumination_config, request.illumination_box)
         return (key, plan.parts)
 
     def render(self, key: str, request: RenderRequest, policy: RefinePolicy = NO_POLICY) -> Frame:

@@ -91,6 +91,29 @@ class ScatterKey(CacheKey):
 
 
 @dataclass(frozen=True)
+class CroppedLAOKey(LAOKey):
+    """An LAOKey of a state whose medium is the crop box (IlluminationParams.crop_light): the
+    box's (near, far) corners, 0..1 per axis.  Its own class, so a state without the option keeps
+    the key it had before (its repr names stored states, gpu/illumination/persist.py)."""
+
+    medium_box: tuple = ()
+
+
+@dataclass(frozen=True)
+class CroppedShadowKey(ShadowKey):
+    """A ShadowKey whose medium is the crop box (as CroppedLAOKey)."""
+
+    medium_box: tuple = ()
+
+
+@dataclass(frozen=True)
+class CroppedScatterKey(ScatterKey):
+    """A ScatterKey whose medium is the crop box (as CroppedLAOKey)."""
+
+    medium_box: tuple = ()
+
+
+@dataclass(frozen=True)
 class BakedKey:
     """A texture baked from a state's parts at one refinement step for one mode and the
     intensities that enter the bake (gpu/illumination/terms.py BAKED_INTENSITIES)."""
@@ -197,6 +220,16 @@ class PlanValues:
     light: np.ndarray  # unit vector towards the light
     surface_offset_mm: float
     classify_filter_mm: float
+    medium_box: tuple | None = None
+    """The crop box the illumination's medium is cut to ((near, far) corners, 0..1 per axis), or
+    None: the whole volume box."""
+
+
+def _medium(key_class, cropped_class, v: PlanValues, *args):
+    """The key of `key_class`, or of its cropped class with the state's medium box."""
+    if v.medium_box is None:
+        return key_class(*args)
+    return cropped_class(*args, medium_box=v.medium_box)
 
 
 @dataclass(frozen=True)
@@ -218,22 +251,22 @@ def _layout_key(v: PlanValues, keys) -> LayoutKey:
 def _lao_key(v: PlanValues, keys) -> LAOKey:
     p, c = v.params, v.config
     emission = bool(p.emission)
-    return LAOKey(v.volume_key, v.tf, int(p.lao_directions), v.radius_mm, emission,
-                  float(p.emission_strength) if emission else 0.0, c.lao_contribution,
-                  float(c.emission_threshold) if emission else 0.0, v.step_mm, v.offset_mm, v.surface_offset_mm,
-                  v.classify_filter_mm)
+    return _medium(LAOKey, CroppedLAOKey, v, v.volume_key, v.tf, int(p.lao_directions), v.radius_mm, emission,
+                   float(p.emission_strength) if emission else 0.0, c.lao_contribution,
+                   float(c.emission_threshold) if emission else 0.0, v.step_mm, v.offset_mm, v.surface_offset_mm,
+                   v.classify_filter_mm)
 
 
 def _shadow_key(v: PlanValues, keys) -> ShadowKey:
     dims = capped_shadow_dims(v.volume.shape, v.volume.extent_mm, v.params.shadow_size, v.config.shadow_max_cells)
-    return ShadowKey(v.volume_key, v.tf, dims, v.config.shadow_method, v.segment_mm, tuple(float(c) for c in v.light),
-                     v.step_mm, v.surface_offset_mm, v.classify_filter_mm)
+    return _medium(ShadowKey, CroppedShadowKey, v, v.volume_key, v.tf, dims, v.config.shadow_method, v.segment_mm,
+                   tuple(float(c) for c in v.light), v.step_mm, v.surface_offset_mm, v.classify_filter_mm)
 
 
 def _scatter_key(v: PlanValues, keys) -> ScatterKey:
     p = v.params
-    return ScatterKey(v.volume_key, v.tf, int(p.scatter_directions), float(p.anisotropy), v.radius_mm, v.step_mm,
-                      keys["shadow"], v.surface_offset_mm)
+    return _medium(ScatterKey, CroppedScatterKey, v, v.volume_key, v.tf, int(p.scatter_directions),
+                   float(p.anisotropy), v.radius_mm, v.step_mm, keys["shadow"], v.surface_offset_mm)
 
 
 PART_PLANS: dict[str, PartPlan] = {p.name: p for p in (
@@ -264,6 +297,8 @@ class StatePlan:
     light: np.ndarray = field(compare=False)  # unit vector towards the light
     surface_offset_mm: float = 0.0
     classify_filter_mm: float = 0.0
+    medium_box: tuple | None = None
+    """PlanValues.medium_box, rounded as in the keys (what the passes cut the medium to)."""
 
     def __getattr__(self, name: str):
         if name in PART_PLANS:
@@ -276,12 +311,14 @@ class StatePlan:
 
 
 def plan_state(volume_key: Hashable, volume, tf_key: str, params, light_dir, needs: frozenset[str],
-               config: IlluminationConfig) -> StatePlan:
+               config: IlluminationConfig, medium_box=None) -> StatePlan:
     """The keys of the parts a state with `needs` (a subset of ILLUMINATION_PARTS) is made of:
     those terms and the parts they use.
 
     `volume` gives the geometry (`shape`, `spacing`, `extent_mm`: a Volume or a VolumeGPU);
-    `params` is the request's IlluminationParams, `light_dir` the direction towards the light.
+    `params` is the request's IlluminationParams, `light_dir` the direction towards the light,
+    `medium_box` the crop box the medium is cut to ((near, far), 0..1 per axis:
+    RenderRequest.illumination_box) or None.
     """
     needs = frozenset(needs)
     if not needs <= ILLUMINATION_PARTS:
@@ -297,8 +334,10 @@ def plan_state(volume_key: Hashable, volume, tf_key: str, params, light_dir, nee
     segment = float(params.segment_length_mm or default_segment_mm(extent, step))
     surface = float(config.surface_offset_voxels) * spacing
     filt = float(config.classify_filter_voxels) * spacing
+    if medium_box is not None:
+        medium_box = tuple(_rounded(tuple(float(c) for c in corner), KEY_DECIMALS) for corner in medium_box)
     values = PlanValues(volume_key, tf_key, volume, params, config, step, radius, offset, segment, light, surface,
-                        filt)
+                        filt, medium_box)
     wanted = set(needs)
     for name in reversed(PART_PLANS):  # a part after those it uses: so every use is added in time
         if name in wanted:
@@ -307,4 +346,4 @@ def plan_state(volume_key: Hashable, volume, tf_key: str, params, light_dir, nee
     for name, part in PART_PLANS.items():
         if name in wanted:
             keys[name] = part.key(values, keys)
-    return StatePlan(keys, step, radius, offset, segment, light, surface, filt)
+    return StatePlan(keys, step, radius, offset, segment, light, surface, filt, medium_box)

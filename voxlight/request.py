@@ -83,6 +83,9 @@ class IlluminationParams:
     anisotropy: float = param(0.0, "Henyey-Greenstein g (> 0: forward scattering)", ge=-0.95, le=0.95)
     emission: bool = param(False, "LAO with emission: emissive material lights its neighbourhood")
     emission_strength: float = param(1.0, "strength of the LAO emission", ge=0, le=100)
+    crop_illumination: bool = param(False, "the crop box cuts the illumination too: the cut-away matter "
+                                           "neither occludes (LAO, shadows) nor scatters, so cut faces are lit "
+                                           "(each crop box then has illumination of its own to compute)")
 
 
 @dataclass(frozen=True)
@@ -182,6 +185,16 @@ class RenderRequest:
                                        "0: every ray cast", ge=0, le=255)
     time_budget_ms: float | None = None
     """Per-frame refinement budget; None lets each step do its default amount."""
+
+    @property
+    def illumination_box(self) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+        """The crop box (near, far) the illumination's medium is cut to (IlluminationParams
+        crop_illumination), or None: the whole volume (the option off, or no crop)."""
+        if not self.illumination.crop_illumination:
+            return None
+        if all(lo <= 0.0 for lo in self.clip_min) and all(hi >= 1.0 for hi in self.clip_max):
+            return None
+        return tuple(self.clip_min), tuple(self.clip_max)
 
     def __post_init__(self) -> None:
         _mode(self.mode)  # raises ValueError naming the modes

@@ -81,9 +81,10 @@ class IlluminationCache:
 
     # ------------------------------------------------------------ lookup
     def state(self, vgpu, tf, params: IlluminationParams, light_dir: np.ndarray,
-              needs: frozenset[str]) -> "IlluminationState":
+              needs: frozenset[str], medium_box=None) -> "IlluminationState":
+        """`medium_box`: the crop box the medium is cut to (RenderRequest.illumination_box)."""
         vid = id(vgpu)
-        plan = plan_state(vid, vgpu, tf.key, params, light_dir, needs, self.config)
+        plan = plan_state(vid, vgpu, tf.key, params, light_dir, needs, self.config, medium_box)
         known = self._volumes.get(vid)
         if known is not None and known() is not vgpu:  # a new volume reusing a dead one's id
             self.drop_volume(vid)

@@ -2,8 +2,9 @@
 shadow_global.comp, shadow_brute.comp, scatter.comp) as small functions over
 a Layout.  All integrals are in mm with the TF's extinction sigma(x) per mm
 (sampled trilinearly from the value texture, then through the TF table), and
-sigma = 0 outside the volume box.  tests/illum_reference.py implements the
-same sums in numpy.
+sigma = 0 outside the volume box (with a `medium_box`, outside the crop box:
+IlluminationParams.crop_illumination; the cut-away matter then neither occludes nor
+scatters).  tests/illum_reference.py implements the same sums in numpy.
 
 LAO (per point x, directions w_j of sphere.direction_set(K), j < K)::
 
@@ -216,8 +217,14 @@ def classified_blocks(vgpu, tf, filter_mm: float) -> np.ndarray:
 SIGMA_UNIT = 7  # clear of the units the passes bind their own inputs to
 
 
+def _program(programs: ProgramCache, name: str, defines: dict | None = None, medium_box=None):
+    """A pass's program; with a `medium_box` ((near, far) corners, 0..1 per axis) its variant whose
+    medium is that box (shaders/include/illum_pass.glsl MEDIUM_BOX; _bind_volume sets the box)."""
+    return programs.compute(name, {**(defines or {}), **({"MEDIUM_BOX": 1} if medium_box is not None else {})})
+
+
 def _bind_volume(prog, vgpu, tf, programs: ProgramCache, unit: int = 0, filter_mm: float | None = None,
-                 surface_offset_mm: float = 0.0) -> None:
+                 surface_offset_mm: float = 0.0, medium_box=None) -> None:
     sigma = sigma_volume(programs, vgpu, tf, filter_mm)  # (may build it, using units 0 to 2)
     lut = vgpu.tf_textures(tf)[0]
     vgpu.texture.use(unit)
@@ -228,6 +235,9 @@ def _bind_volume(prog, vgpu, tf, programs: ProgramCache, unit: int = 0, filter_m
     set_uniform(prog, "u_sigma", SIGMA_UNIT)
     set_uniform(prog, "u_extent_mm", tuple(float(v) for v in vgpu.extent_mm))
     set_uniform(prog, "u_surface_offset_mm", float(surface_offset_mm))
+    if medium_box is not None:
+        set_uniform(prog, "u_medium_min", tuple(float(c) for c in medium_box[0]))
+        set_uniform(prog, "u_medium_max", tuple(float(c) for c in medium_box[1]))
 
 
 def ray_samples(length_mm: float, step_mm: float) -> int:
@@ -275,30 +285,32 @@ SHIFT_UNIT = 8  # the surface shift texture of the LAO and scattering passes
 
 
 def surface_shift(programs: ProgramCache, vgpu, tf, layout: Layout, surface_offset_mm: float,
-                  filter_mm: float | None = None):
+                  filter_mm: float | None = None, medium_box=None):
     """Each interior cell's move to its surface point (shaders/surface_shift.comp), an RGBA16F
     texture of the layout's shape; None when the offset is 0 (the passes then read the cell)."""
     if surface_offset_mm <= 0.0:
         return None
     out = layout.texture(programs.ctx, 4, "f2")
     out.filter = (moderngl.NEAREST, moderngl.NEAREST)
-    prog = programs.compute("surface_shift.comp")
-    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm)
+    prog = _program(programs, "surface_shift.comp", medium_box=medium_box)
+    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm,
+                 medium_box=medium_box)
     out.bind_to_image(0, read=False, write=True)
     dispatch(prog, layout)
     return out
 
 
 def _shifted_pass(programs: ProgramCache, name: str, defines: dict, vgpu, tf, layout: Layout, filter_mm,
-                  surface_offset_mm: float, shift):
+                  surface_offset_mm: float, shift, medium_box=None):
     """`name`'s program with its volume bound and, where the offset is on, the cells' surface
     shift bound: `shift`, or one made here (returned in the list: the caller releases it)."""
     made = []
     if shift is None and surface_offset_mm > 0.0:
-        shift = surface_shift(programs, vgpu, tf, layout, surface_offset_mm, filter_mm)
+        shift = surface_shift(programs, vgpu, tf, layout, surface_offset_mm, filter_mm, medium_box)
         made.append(shift)
-    prog = programs.compute(name, {**defines, **({"SURFACE_SHIFT": 1} if shift is not None else {})})
-    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm)
+    prog = _program(programs, name, {**defines, **({"SURFACE_SHIFT": 1} if shift is not None else {})}, medium_box)
+    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm,
+                 medium_box=medium_box)
     if shift is not None:
         shift.use(SHIFT_UNIT)
         set_uniform(prog, "u_surface_shift", SHIFT_UNIT)
@@ -310,7 +322,7 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs: np.ndar
         uniform_contribution: bool = False,
         emission: bool = False, emission_strength: float = 1.0,
         emission_threshold: float = EMIT_THRESHOLD, aprons: bool = True, filter_mm: float | None = None,
-        surface_offset_mm: float = 0.0, surface_shift=None) -> None:
+        surface_offset_mm: float = 0.0, surface_shift=None, medium_box=None) -> None:
     """Fold directions [first, first + count) into the running LAO average at the layout's
     interior cells (each evaluated at its surface point: `surface_shift`, made here if not given),
     then (aprons) copy the atlas aprons from them."""
@@ -321,7 +333,7 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs: np.ndar
     if uniform_contribution:
         defines["LAO_UNIFORM"] = 1
     prog, made = _shifted_pass(programs, "lao.comp", defines, vgpu, tf, layout, filter_mm, surface_offset_mm,
-                               surface_shift)
+                               surface_shift, medium_box)
     out_tex.bind_to_image(0, read=True, write=True)
     set_uniform(prog, "u_radius_mm", float(radius_mm))
     set_uniform(prog, "u_offset_mm", float(offset_mm))
@@ -337,9 +349,9 @@ def lao(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, dirs: np.ndar
 
 
 def shadow_segments(programs: ProgramCache, vgpu, tf, grid: Layout, seg_tex, light: np.ndarray,
-                    segment_mm: float, step_mm: float, filter_mm: float | None = None) -> None:
-    prog = programs.compute("shadow_local.comp")
-    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm)
+                    segment_mm: float, step_mm: float, filter_mm: float | None = None, medium_box=None) -> None:
+    prog = _program(programs, "shadow_local.comp", medium_box=medium_box)
+    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, medium_box=medium_box)
     seg_tex.bind_to_image(0, read=False, write=True)
     set_uniform(prog, "u_light", tuple(float(v) for v in light))
     set_uniform(prog, "u_seg_mm", float(segment_mm))
@@ -386,9 +398,9 @@ class ShadowSweep:
     slices (all of them by default); `release()` frees the two slice textures it works with."""
 
     def __init__(self, programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, light: np.ndarray,
-                 step_mm: float, filter_mm: float | None = None):
+                 step_mm: float, filter_mm: float | None = None, medium_box=None):
         self.programs, self.vgpu, self.tf, self.tex = programs, vgpu, tf, shadow_tex
-        self.filter_mm = filter_mm
+        self.filter_mm, self.medium_box = filter_mm, medium_box
         self.light = np.asarray(light, np.float64)
         self.dims = tuple(int(d) for d in grid.dims)
         self.axis, self.slice_mm = sweep_axis(self.dims, vgpu.extent_mm, self.light)
@@ -428,8 +440,8 @@ class ShadowSweep:
         if n == 0:
             return 0
         ctx = self.programs.ctx
-        prog = self.programs.compute("shadow_sweep.comp")
-        _bind_volume(prog, self.vgpu, self.tf, self.programs, filter_mm=self.filter_mm)
+        prog = _program(self.programs, "shadow_sweep.comp", medium_box=self.medium_box)
+        _bind_volume(prog, self.vgpu, self.tf, self.programs, filter_mm=self.filter_mm, medium_box=self.medium_box)
         self.tex.bind_to_image(0, read=False, write=True)
         set_uniform(prog, "u_prev", 2)
         set_uniform(prog, "u_dims", self.dims)
@@ -461,9 +473,9 @@ class ShadowSweep:
 
 
 def shadow_sweep(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, light: np.ndarray,
-                 step_mm: float, filter_mm: float | None = None) -> None:
+                 step_mm: float, filter_mm: float | None = None, medium_box=None) -> None:
     """The whole shadow volume by a slice sweep (ShadowSweep) in one go."""
-    sweep = ShadowSweep(programs, vgpu, tf, grid, shadow_tex, light, step_mm, filter_mm)
+    sweep = ShadowSweep(programs, vgpu, tf, grid, shadow_tex, light, step_mm, filter_mm, medium_box)
     try:
         sweep.run()
     finally:
@@ -471,9 +483,9 @@ def shadow_sweep(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, lig
 
 
 def shadow_brute(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, light: np.ndarray,
-                 step_mm: float, filter_mm: float | None = None) -> None:
-    prog = programs.compute("shadow_brute.comp")
-    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm)
+                 step_mm: float, filter_mm: float | None = None, medium_box=None) -> None:
+    prog = _program(programs, "shadow_brute.comp", medium_box=medium_box)
+    _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, medium_box=medium_box)
     shadow_tex.bind_to_image(0, read=False, write=True)
     set_uniform(prog, "u_light", tuple(float(v) for v in light))
     set_uniform(prog, "u_step_mm", float(step_mm))
@@ -483,12 +495,12 @@ def shadow_brute(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, lig
 def scatter(programs: ProgramCache, vgpu, tf, layout: Layout, out_tex, shadow_tex, dirs: np.ndarray,
             first: int, count: int, w_prev: float, w_total: float, radius_mm: float, step_mm: float,
             aprons: bool = True, filter_mm: float | None = None, surface_offset_mm: float = 0.0,
-            surface_shift=None) -> None:
+            surface_shift=None, medium_box=None) -> None:
     """Fold directions [first, first + count) into the weighted running average (each cell
     evaluated at its surface_point); w_prev is the weight already in out_tex, w_total = w_prev +
     the weights of these directions."""
     prog, made = _shifted_pass(programs, "scatter.comp", {}, vgpu, tf, layout, filter_mm, surface_offset_mm,
-                               surface_shift)
+                               surface_shift, medium_box)
     shadow_tex.use(2)
     set_uniform(prog, "u_shadow", 2)
     out_tex.bind_to_image(0, read=True, write=True)
@@ -515,7 +527,8 @@ _SHIFTS_RECORDED: "weakref.WeakKeyDictionary[moderngl.Texture3D, int]" = weakref
 
 
 def shadow_surface(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, surface_offset_mm: float,
-                   filter_mm: float | None = None, out=None, span: tuple[int, int] | None = None):
+                   filter_mm: float | None = None, out=None, span: tuple[int, int] | None = None,
+                   medium_box=None):
     """The shadow volume resampled at every cell's surface_point (shaders/shadow_surface.comp):
     into `out` (a new texture like `shadow_tex` by default; the caller releases the old one),
     only cells [first, end) of `span` if given; `shadow_tex` itself when the offset is 0.
@@ -538,13 +551,18 @@ def shadow_surface(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, s
         tex = grid.texture(ctx, 4, "f2")
         tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
         return tex
-    shifts = vgpu.derived(tf.key, f"shadow_shift:{dims}:{surface_offset_mm:.6g}:{width:.6g}", new_shifts)
+    if medium_box is None:
+        shifts = vgpu.derived(tf.key, f"shadow_shift:{dims}:{surface_offset_mm:.6g}:{width:.6g}", new_shifts)
+    else:  # the moves depend on the crop box too: recorded for this call only, not kept per box
+        shifts = new_shifts()
     recorded = _SHIFTS_RECORDED.get(shifts, 0)
     for record, lo, hi in ((False, first, min(end, recorded)), (True, max(first, recorded), end)):
         if lo >= hi:
             continue
-        prog = programs.compute("shadow_surface.comp", {"SHIFT_RECORD" if record else "SURFACE_SHIFT": 1})
-        _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm)
+        prog = _program(programs, "shadow_surface.comp", {"SHIFT_RECORD" if record else "SURFACE_SHIFT": 1},
+                        medium_box)
+        _bind_volume(prog, vgpu, tf, programs, filter_mm=filter_mm, surface_offset_mm=surface_offset_mm,
+                     medium_box=medium_box)
         shadow_tex.use(2)
         set_uniform(prog, "u_shadow_in", 2)
         if record:
@@ -558,7 +576,9 @@ def shadow_surface(programs: ProgramCache, vgpu, tf, grid: Layout, shadow_tex, s
             set_uniform(prog, "u_surface_shift", SHIFT_UNIT)
         out.bind_to_image(0, read=False, write=True)
         dispatch(prog, grid, span=(lo, hi))
-    if first <= recorded < end:
+    if medium_box is not None:
+        shifts.release()
+    elif first <= recorded < end:
         _SHIFTS_RECORDED[shifts] = end
     return out
 

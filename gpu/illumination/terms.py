@@ -228,7 +228,8 @@ class _Progressive(Term):
 
 def _surface_shift(e: Part, cache, vgpu, tf, layout: Layout, plan):
     """The layout's cells' moves to their surface points (passes.surface_shift), owned by e."""
-    shift = passes.surface_shift(cache.programs, vgpu, tf, layout, plan.surface_offset_mm, plan.classify_filter_mm)
+    shift = passes.surface_shift(cache.programs, vgpu, tf, layout, plan.surface_offset_mm, plan.classify_filter_mm,
+                                 plan.medium_box)
     return e.own(shift) if shift is not None else None
 
 
@@ -273,7 +274,8 @@ class LAO(_Progressive):
                         uniform_contribution=key.contribution == "uniform",
                         emission=bool(params.emission), emission_strength=float(params.emission_strength),
                         emission_threshold=float(cache.config.emission_threshold),
-                        filter_mm=plan.classify_filter_mm, surface_offset_mm=plan.surface_offset_mm)
+                        filter_mm=plan.classify_filter_mm, surface_offset_mm=plan.surface_offset_mm,
+                        medium_box=plan.medium_box)
         e.shift = _Shift(e, cache, vgpu, tf, plan)
         passes.fill(cache.programs, e.layout, e.tex, 1.0, fmt)
         return e
@@ -356,6 +358,7 @@ class Shadow(Term):
         e.tex = e.own(e.grid.texture(cache.ctx, 1, "f2"))
         e.light, e.segment_mm, e.step_mm, e.dims = plan.light.copy(), plan.segment_mm, plan.step_mm, key.dims
         e.filter_mm, e.surface_offset_mm = plan.classify_filter_mm, plan.surface_offset_mm
+        e.medium_box = plan.medium_box
         return e
 
     @property
@@ -437,7 +440,8 @@ class Shadow(Term):
         if self.sweep is None:
             quick_dims = self.quick_dims(vgpu, self.dims)
             if budget_ms is None or quick_dims is None:  # the whole grid now
-                passes.shadow_sweep(progs, vgpu, tf, self.grid, self.tex, self.light, self.step_mm, self.filter_mm)
+                passes.shadow_sweep(progs, vgpu, tf, self.grid, self.tex, self.light, self.step_mm, self.filter_mm,
+                                    self.medium_box)
                 self.tex = self._surface_shadow(state, self.grid, self.tex)
                 ctx.finish()
                 self.built = True
@@ -447,12 +451,12 @@ class Shadow(Term):
             # A coarse grid first (a few ms): frames right after a light change stay quick.
             grid = self.own(dense_layout(ctx, quick_dims))
             tex = self.own(grid.texture(ctx, 1, "f2"))
-            passes.shadow_sweep(progs, vgpu, tf, grid, tex, self.light, self.step_mm, self.filter_mm)
+            passes.shadow_sweep(progs, vgpu, tf, grid, tex, self.light, self.step_mm, self.filter_mm, self.medium_box)
             tex = self._surface_shadow(state, grid, tex)
             ctx.finish()
             self.quick = (grid, tex)
             self.sweep = passes.ShadowSweep(progs, vgpu, tf, self.grid, self.tex, self.light, self.step_mm,
-                                            self.filter_mm)
+                                            self.filter_mm, self.medium_box)
             ms = (time.perf_counter() - t0) * 1e3
             # the full grid's slices cost about what its cells cost at the quick grid's rate
             self.ms_per_slice = ms * self.sweep.items / float(np.prod(quick_dims))
@@ -489,7 +493,8 @@ class Shadow(Term):
             end = min(total, first + n)
             t0 = time.perf_counter()
             passes.shadow_surface(state.cache.programs, state.vgpu, state.tf, self.grid, self.tex,
-                                  self.surface_offset_mm, self.filter_mm, out=out, span=(first, end))
+                                  self.surface_offset_mm, self.filter_mm, out=out, span=(first, end),
+                                  medium_box=self.medium_box)
             ctx.finish()
             ms = (time.perf_counter() - t0) * 1e3
             self.ms_per_cell = ms / (end - first)
@@ -508,7 +513,7 @@ class Shadow(Term):
         """`tex` (owned) resampled at each cell's surface point (passes.shadow_surface); the new
         texture takes the old one's place among the owned objects."""
         out = passes.shadow_surface(state.cache.programs, state.vgpu, state.tf, grid, tex, self.surface_offset_mm,
-                                    self.filter_mm)
+                                    self.filter_mm, medium_box=self.medium_box)
         if out is not tex:
             self.replace_own(tex, out)
         return out
@@ -519,7 +524,7 @@ class Shadow(Term):
         try:
             t0 = time.perf_counter()
             passes.shadow_segments(progs, vgpu, tf, self.grid, seg_tex, self.light, self.segment_mm,
-                                   self.step_mm, self.filter_mm)
+                                   self.step_mm, self.filter_mm, self.medium_box)
             ctx.finish()
             t1 = time.perf_counter()
             passes.shadow_composite(progs, vgpu, self.grid, seg_tex, self.tex, self.light, self.segment_mm)
@@ -569,6 +574,7 @@ class Scatter(_Progressive):
         e.dirs = passes.direction_table(dirs, w)
         e.radius_mm, e.step_mm = plan.radius_mm, plan.step_mm
         e.filter_mm, e.surface_offset_mm = plan.classify_filter_mm, plan.surface_offset_mm
+        e.medium_box = plan.medium_box
         e.shift = _Shift(e, cache, vgpu, tf, plan)
         passes.fill(cache.programs, e.layout, e.tex, 0.0)
         return e
@@ -584,7 +590,8 @@ class Scatter(_Progressive):
         passes.scatter(state.cache.programs, state.vgpu, state.tf, self.layout, self.tex,
                        self.shadow.lookup_texture()[0], self.dirs, self.done, n, self.cum[self.done],
                        self.cum[self.done + n], self.radius_mm, self.step_mm, filter_mm=self.filter_mm,
-                       surface_offset_mm=self.surface_offset_mm, surface_shift=self.shift.get())
+                       surface_offset_mm=self.surface_offset_mm, surface_shift=self.shift.get(),
+                       medium_box=self.medium_box)
         state.cache.ctx.finish()
         ms = (time.perf_counter() - t0) * 1e3
         self.done += n

@@ -115,8 +115,22 @@ int samples_inside(vec3 p_tex, vec3 dir_mm, float t0, float dt, int n) {
     return clamp(int(floor((exit_distance(p_tex, dir_mm) - t0) / dt - 0.5)) + 1, 0, n);
 }
 
-// Extinction with the volume box as the medium: zero outside (no clamp-to-edge smear).
-float sigma_clip(vec3 p_tex) { return inside_tex(p_tex) ? texture(u_sigma, p_tex).r : 0.0; }
+// MEDIUM_BOX: the medium is the crop box [u_medium_min, u_medium_max] (tex coordinates;
+// IlluminationParams.crop_illumination), so the cut-away matter neither occludes nor scatters
+// and cut faces are lit.  The volume box still bounds the marching (exit_distance): the crop box
+// lies within it.
+#ifdef MEDIUM_BOX
+uniform vec3 u_medium_min;
+uniform vec3 u_medium_max;
+bool inside_medium(vec3 p_tex) {
+    return all(greaterThanEqual(p_tex, u_medium_min)) && all(lessThanEqual(p_tex, u_medium_max));
+}
+#else
+bool inside_medium(vec3 p_tex) { return inside_tex(p_tex); }
+#endif
+
+// Extinction with the volume box (or the crop box) as the medium: zero outside (no clamp-to-edge smear).
+float sigma_clip(vec3 p_tex) { return inside_medium(p_tex) ? texture(u_sigma, p_tex).r : 0.0; }
 
 // Optical depth of the segment p_tex + [0, length_mm] * dir_mm, midpoint rule with n equal steps.
 // (A per-sample inside test: marching samples_inside() instead measured no faster here.)
