@@ -48,6 +48,7 @@ def shared_empty(shape, dtype) -> np.ndarray:
     except OSError:
         return np.empty(shape, dtype)
     try:
+        os.close(os.open(f"/proc/{os.getpid()}/fd/{fd}", os.O_RDONLY))  # how `attach` reaches it: is /proc there?
         os.ftruncate(fd, nbytes)
         buf = mmap.mmap(fd, nbytes, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
     except OSError:
