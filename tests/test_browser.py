@@ -189,7 +189,7 @@ class Page:
 
 
 DOCS_SHOTS = {"converged": "viewer.png", "window-level": "viewer-window.png", "phone": "viewer-phone.png",
-              "2x2": "viewer-2x2.png", "mip": "viewer-mip.png"}
+              "2x2": "viewer-2x2.png", "mip": "viewer-mip.png", "crop-lit": "viewer-crop-lit.png"}
 
 
 def mean_diff(a: list[int], b: list[int]) -> float:
@@ -351,6 +351,25 @@ def test_the_crop_box_hides_the_cut_away_part(browser, viewer_server):
         assert max(c for i, c in enumerate(top(cut)) if i % 4 != 3) == 0, "the superior half is cut away"
         assert "clip_max=1%2C1%2C0.5" in page.url or "clip_max=1,1,0.5" in page.url
         v.shot("crop")
+
+
+def test_the_cut_face_is_lit_unless_the_option_is_off(browser, viewer_server):
+    """The demo head cropped at half its height and seen from above in global: the viewer
+    lights the cut face by default (the crop box cuts the illumination too); unticked, the
+    cut-away half shades it again and the link says so."""
+    link = url(viewer_server, mode="global", elevation=70, clip_max="1,1,0.5")
+    with Page(browser, viewport={"width": 1000, "height": 760}).open(link) as v:
+        page = v.page
+        assert page.locator("#crop-light").is_checked()
+        lum = lambda px: sum(px[i] + px[i + 1] + px[i + 2] for i in range(0, len(px), 4)) / len(px)  # noqa: E731
+        lit = lum(v.pixels())
+        v.shot("crop-lit")
+        seq = v.seq()
+        page.locator("#crop-light").uncheck()
+        v.wait_converged(after_seq=seq)
+        dark = lum(v.pixels())
+        assert lit > 1.3 * dark, (lit, dark)  # measured: 12.6 against 3.5 (the frame's mean, 192^2)
+        assert "crop_light=0" in page.url
 
 
 def test_the_viewer_opens_on_scattering_and_exposure_brightens_it(browser, viewer_server):

@@ -111,6 +111,7 @@
     preset: params.get("preset") || "",          // "": the volume's default for its modality
     tf: json("tf"),                              // an edited transfer function (its window applied), or null
     emission: params.get("emission") === "1",
+    crop_light: params.get("crop_light") !== "0",   // the crop box cuts the illumination too: cut faces lit
     ...Object.fromEntries(CAMERA.map((k) => [k, num(k, HOME[k])])),
     light_azimuth: num("light_azimuth", LIGHT_HOME.light_azimuth),
     light_elevation: num("light_elevation", LIGHT_HOME.light_elevation),
@@ -156,6 +157,7 @@
     if (view.tf) q.set("tf", JSON.stringify(view.tf));
     else if (view.preset) q.set("preset", view.preset);
     if (view.emission) q.set("emission", "1");
+    if (!view.crop_light) q.set("crop_light", "0");
     for (const k of CAMERA) if (view[k] !== HOME[k]) q.set(k, +view[k].toFixed(4));
     q.set("light_azimuth", +view.light_azimuth.toFixed(2));
     q.set("light_elevation", +view.light_elevation.toFixed(2));
@@ -189,7 +191,7 @@
     const w = interactive ? Math.max(64, Math.round(edge * dragScale)) : edge;
     const spv = view.shading.samples_per_voxel ?? 1;
     const m = {
-      mode: view.mode, width: w, height: w, emission: view.emission,
+      mode: view.mode, width: w, height: w, emission: view.emission, crop_illumination: view.crop_light,
       ...Object.fromEntries(CAMERA.map((k) => [k, view[k]])),
       light_azimuth: view.light_azimuth, light_elevation: view.light_elevation,
       tf_shift: view.tf_shift, tf_scale: view.tf_scale, clip_min: view.clip_min, clip_max: view.clip_max,
@@ -924,6 +926,7 @@
     still();
   });
   $("emission").addEventListener("change", () => { view.emission = $("emission").checked; still(); });
+  $("crop-light").addEventListener("change", () => { view.crop_light = $("crop-light").checked; still(); });
   $("volume").addEventListener("change", () => openVolume($("volume").value));
 
   // A new volume starts from its own default preset, window and crop -- except the first one,
@@ -1099,6 +1102,7 @@
     if (session.key_required && !session.signed_in) await signIn();
     $("sign-out").hidden = !session.key_required;
     $("emission").checked = view.emission;
+    $("crop-light").checked = view.crop_light;
     applyLayout();
     syncLightInputs();
     syncCrop();
