@@ -1,7 +1,9 @@
 """Series fetches: the metadata checked by the upload loader's `plan_series` before any pixel is
 transferred, the planned instances retrieved in parallel and decoded into the HU `SliceStack` as they
-arrive, `build_volume` making the LPS volume.  One fetch per series at a time, across the replicas
-that share the data directory (`FetchMarkers`: a fetch another replica runs is joined, not repeated).
+arrive, `build_volume` making the LPS volume.  The stack is in shared memory (voxlight.shared_array), so
+the volume reaches the render process as a reference, not copied through its pipe.  One fetch per
+series at a time, across the replicas that share the data directory (`FetchMarkers`: a fetch another
+replica runs is joined, not repeated).
 """
 
 from __future__ import annotations
