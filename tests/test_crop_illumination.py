@@ -59,12 +59,14 @@ def test_lao_at_the_cut_face_sees_the_cut_away_side_open(block):
     ctx, programs, vg, tf = block
     dirs = direction_set(32)
 
-    def lao(box):
+    def lao(box, emission=False):
         return dense_field(ctx, lambda lay, tex: passes.lao(
             programs, vg, tf, lay, tex, passes.direction_table(dirs), 0, 32, RADIUS, SPACING,
-            medium_box=box), vg.shape)
+            medium_box=box, emission=emission), vg.shape, 4 if emission else 1)
 
     cut, whole = lao(BOX), lao(None)
+    # the emission variant (post-classified) cuts the same medium; nothing glows in this block
+    assert np.allclose(lao(BOX, emission=True)[..., 0], cut, atol=2e-3)
     n = passes.ray_samples(RADIUS, SPACING)
     dt = RADIUS / n
     t = (np.arange(n) + 0.5) * dt
@@ -85,11 +87,18 @@ def test_shadow_below_the_cut_is_the_path_to_the_cut_only(block):
     ctx, programs, vg, tf = block
     light = np.array([0.0, 0.0, 1.0])
 
-    def shadow(box):
-        return dense_field(ctx, lambda lay, tex: passes.shadow_sweep(
+    def shadow(box, method=passes.shadow_sweep):
+        return dense_field(ctx, lambda lay, tex: method(
             programs, vg, tf, lay, tex, light, SPACING, medium_box=box), vg.shape)
 
     cut, whole = shadow(BOX), shadow(None)
+    # the brute-force reference: n = ceil(d / step) equal steps h = d / n up to the volume's top
+    z_mm = (np.arange(N) + 0.5) * SPACING
+    d = N * SPACING - z_mm
+    n = np.ceil(d / SPACING - 1e-9).astype(int)
+    brute = np.array([np.exp(-SIGMA * h * np.sum(z + (np.arange(k) + 0.5) * h <= CUT * N * SPACING))
+                      for z, k, h in zip(z_mm, n, d / n)])
+    assert np.allclose(shadow(BOX, passes.shadow_brute)[:, N // 2, N // 2], brute, rtol=3e-3)
     z_mm = (np.arange(N) + 0.5) * SPACING
     mids = z_mm[:, None] + (np.arange(N) + 0.5)[None, :] * SPACING  # midpoints on the way to the top
     inside = (mids <= CUT * N * SPACING) & (mids <= N * SPACING)
