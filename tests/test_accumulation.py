@@ -146,13 +146,15 @@ def test_idle_time_finishes_the_average_a_slice_at_a_time(renderer, ball):
         req = still(seed=41)
         first = r.render("ball", req)
         light = r.illumination_state("ball", req).refinement
-        assert first.refinement.step == light.total + 1
+        # the frame that completes the light is one pass without the pre-lit volume (not yet one of
+        # the averaged passes): idle time bakes the light and casts all three
+        assert first.refinement.step == light.total and first.refinement.averaged == 0
         slices = 0
         while r.idle_pending():
             r.refine_idle(0.0)
             slices += 1
             assert slices < 100
-        assert slices >= 2 * SIZE // 8, slices  # two passes, 8 rows a slice (and the bake's slices)
+        assert slices >= 3 * SIZE // 8, slices  # three passes, 8 rows a slice (and the bake's slices)
         done = r.render("ball", replace(req, refine_steps=0))
         assert done.refinement.converged and done.refinement.step == light.total + 3
         mean = np.mean([single_pass(r, "ball", req, k) for k in range(3)], axis=0)
