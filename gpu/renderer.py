@@ -407,8 +407,10 @@ class Renderer:
             self._view, self._view_average = _View(key, asked, composite, preintegrate, state), None
 
         # The frame whose refinement completed the light (a light change refined to the end) shows
-        # it at once: its pre-lit volume is baked by idle time or the next frame, not before this one.
-        bake_later = (not lit_before and not request.converge and state.refinement.converged
+        # it at once: its pre-lit volume is baked by idle time or the next frame, not before this one
+        # (a drag frame bakes in the frame, as before: the next drag frame reads the same bake).
+        bake_later = (not lit_before and not request.converge and not request.interactive
+                      and state.refinement.converged
                       and self.bake_illumination and self._baked.prelit_pending(state, request.mode, request.shading))
         if request.interactive or bake_later or not (state is None or state.refinement.converged):
             averaged = 0  # one pass: a drag frame, the light still refining or just lit
