@@ -31,10 +31,14 @@ def request(**kw) -> RenderRequest:
                          light_elevation=30, illumination=PARAMS, **kw)
 
 
-def make_renderer(store_dir, budget=1 << 30):
+def make_renderer(ctx, store_dir, budget=1 << 30):
+    """A renderer with caches of its own on the session's GL context: a renderer that made its
+    own context would leave it current once closed, and the next test's GL calls on the session
+    context would go to a destroyed one (llvmpipe aborts the process)."""
     from voxlight.gpu.renderer import Renderer
 
-    return Renderer(illumination_store_dir=str(store_dir), illumination_store_bytes=budget, averaged_frames=2)
+    return Renderer(ctx=ctx, illumination_store_dir=str(store_dir), illumination_store_bytes=budget,
+                    averaged_frames=2)
 
 
 def converge_and_store(r, key, volume, **kw):
@@ -65,8 +69,8 @@ def volume():
     return demo_volume(48)
 
 
-def test_a_restarted_renderer_answers_its_first_frame_from_the_stored_state(tmp_path, volume):
-    first = make_renderer(tmp_path)
+def test_a_restarted_renderer_answers_its_first_frame_from_the_stored_state(renderer, tmp_path, volume):
+    first = make_renderer(renderer.ctx, tmp_path)
     try:
         cold = converge_and_store(first, "v1", volume)
     finally:
@@ -75,7 +79,7 @@ def test_a_restarted_renderer_answers_its_first_frame_from_the_stored_state(tmp_
     # LAO, shadow, scattering, the pre-lit volume and scattering's matched exposure
     assert sorted(kind(p) for p in files) == ["gain", "lao", "prelit", "scatter", "shadow"], files
     assert {p.parent.name for p in files} == {"v1"}
-    again = make_renderer(tmp_path)
+    again = make_renderer(renderer.ctx, tmp_path)
     try:
         again.add_volume("v1", volume)
         first_frame = again.render("v1", request(refine_steps=0))  # no refinement step allowed
@@ -89,8 +93,8 @@ def test_a_restarted_renderer_answers_its_first_frame_from_the_stored_state(tmp_
     np.testing.assert_array_equal(warm.rgba, cold.rgba)
 
 
-def test_a_damaged_file_is_ignored_and_the_part_computed_again(tmp_path, volume):
-    first = make_renderer(tmp_path)
+def test_a_damaged_file_is_ignored_and_the_part_computed_again(renderer, tmp_path, volume):
+    first = make_renderer(renderer.ctx, tmp_path)
     try:
         cold = converge_and_store(first, "v2", volume)
     finally:
@@ -99,7 +103,7 @@ def test_a_damaged_file_is_ignored_and_the_part_computed_again(tmp_path, volume)
     raw = files[0].read_bytes()
     files[0].write_bytes(raw[: len(raw) // 2])  # truncated
     files[1].write_bytes(b"not a state at all")
-    again = make_renderer(tmp_path)
+    again = make_renderer(renderer.ctx, tmp_path)
     try:
         again.add_volume("v2", volume)
         warm = again.render("v2", request(converge=True))
@@ -112,14 +116,14 @@ def test_a_damaged_file_is_ignored_and_the_part_computed_again(tmp_path, volume)
     np.testing.assert_array_equal(warm.rgba, cold.rgba)
 
 
-def test_a_state_is_not_used_for_another_volume_under_the_same_id(tmp_path, volume):
-    first = make_renderer(tmp_path)
+def test_a_state_is_not_used_for_another_volume_under_the_same_id(renderer, tmp_path, volume):
+    first = make_renderer(renderer.ctx, tmp_path)
     try:
         converge_and_store(first, "v3", volume)
     finally:
         first.close()
     other = demo_volume(40)
-    again = make_renderer(tmp_path)
+    again = make_renderer(renderer.ctx, tmp_path)
     try:
         again.add_volume("v3", other)
         frame = again.render("v3", request(refine_steps=1))
