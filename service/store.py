@@ -299,7 +299,7 @@ class VolumeStore:
         vol = Volume(data=data, spacing=tuple(g["spacing"]), modality=g["modality"],
                      direction=np.asarray(g["direction"], float), origin=tuple(g["origin"]),
                      source_orientation=g["source_orientation"], name=rec.meta.get("name", d.name),
-                     header=rec.meta.get("header", {}))
+                     header=rec.meta.get("header", {}), corrected=rec.meta.get("corrected", {}))
         self._allow_states(rec.id)
         return VolumeRecord(rec.id, vol, rec.meta, rec.stamp, rec.removed)
 

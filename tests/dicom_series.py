@@ -142,17 +142,22 @@ def single_xray(out: Path, seed: str = "xray") -> dict:
     return {"study": study, "series": series, "files": [_save(ds, out / "DX0.dcm")]}
 
 
-def small_stack(out: Path, *, seed: str, n: int = 12, extra: str | None = None) -> dict:
-    """A 48x48xn CT stack; `extra` adds one image that does not belong to it:
-    "localizer" (ImageType LOCALIZER, coronal) or "oblique" (a coronal slice with no flag)."""
+def small_stack(out: Path, *, seed: str, n: int = 12, extra: str | None = None, tilt_deg: float = 0.0,
+                gaps_mm=None) -> dict:
+    """A 48x48xn CT stack, 2 mm apart; `extra` adds one image that does not belong to it:
+    "localizer" (ImageType LOCALIZER, coronal) or "oblique" (a coronal slice with no flag).
+    `tilt_deg`: a gantry tilt (each slice shifted along the column direction by gap x tan(tilt));
+    `gaps_mm`: the n-1 gaps between slices instead of 2 mm each."""
     study, series = _uid(seed + "-study"), _uid(seed + "-series")
     out.mkdir(parents=True, exist_ok=True)
+    z = np.concatenate([[0.0], np.cumsum(gaps_mm)]) if gaps_mm is not None else 2.0 * np.arange(n)
     files = []
     for k in range(n):
         px = np.full((48, 48), -1000, np.int16)
         px[10:38, 10:38] = 100 + 20 * k
+        position = (0, z[k] * np.tan(np.radians(tilt_deg)), z[k])
         files.append(_save(_slice(_uid(f"{seed}-{k}"), study=study, series=series, k=k, rows=48, cols=48,
-                                  pixels=px, position=(0, 0, 2.0 * k), orientation=(1, 0, 0, 0, 1, 0),
+                                  pixels=px, position=position, orientation=(1, 0, 0, 0, 1, 0),
                                   spacing=(1.0, 1.0), thickness=2.0), out / f"IM{k:04d}.dcm"))
     if extra:
         kind = ("ORIGINAL", "PRIMARY", "LOCALIZER") if extra == "localizer" else ("ORIGINAL", "PRIMARY", "AXIAL")

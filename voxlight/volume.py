@@ -46,6 +46,10 @@ class Volume:
     """Non-identifying fields of the file's own header: "description" (DICOM
     SeriesDescription, NIfTI descrip, NRRD content), "intent" (NIfTI intent_name),
     "study_description", "study_instance_uid", "series_instance_uid" and "series_key" (DICOM)."""
+    corrected: Mapping[str, object] = field(default_factory=dict)
+    """What the loader corrected in the acquired geometry by resampling, so a reader knows the grid
+    is not the scanner's: "gantry_tilt_deg" (a tilted DICOM stack), "slice_gaps_mm" ([smallest,
+    largest] gap of an irregularly spaced one, resampled to the median gap)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "header", {k: str(v).strip() for k, v in dict(self.header).items()
@@ -113,6 +117,7 @@ class Volume:
         """The fields of `voxlight info` and of the service's volume records."""
         return {
             "header": dict(self.header),
+            **({"corrected": dict(self.corrected)} if self.corrected else {}),
             "shape": list(self.shape),
             "spacing": [round(float(s), 6) for s in self.spacing],
             "extent_mm": [round(float(e), 4) for e in self.extent_mm],

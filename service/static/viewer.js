@@ -935,11 +935,7 @@
   let keepLinkView = true, launched = null;
   async function openVolume(id, rec) {
     if (rec && ![...$("volume").options].some((o) => o.value === id)) {   // not listed (a passthrough series)
-      const o = document.createElement("option");
-      o.value = id;
-      o.textContent = `${rec.name} (${rec.modality}, ${rec.shape.join("×")})`;
-      o.dataset.name = rec.name;
-      $("volume").appendChild(o);
+      $("volume").appendChild(volumeOption(rec));
     }
     view.volume = id;
     if (keepLinkView && launching) launched = id;
@@ -955,6 +951,9 @@
     // the previous volume's picture goes at once: nothing on screen claims to be this volume before it is
     const option = [...$("volume").options].find((o) => o.value === id);
     volumeName = (rec && rec.name) || (option && option.dataset.name) || id;
+    const corrected = rec ? correctionNote(rec) : (option && option.dataset.corrected) || "";
+    $("volume-note").textContent = corrected;
+    $("volume-note").title = corrected && "the loader resampled the acquired slices onto a regular grid";
     base = null; shown = null;
     img.removeAttribute("src");
     orient(null);
@@ -987,17 +986,30 @@
     }
   });
 
+  // The record's "corrected": what the loader resampled (a gantry tilt, irregular slice gaps), said
+  // beside the volume's name so no one measures on the grid believing it is the scanner's.
+  function correctionNote(rec) {
+    const c = rec.corrected || {};
+    const parts = [];
+    if (c.gantry_tilt_deg !== undefined) parts.push(`gantry tilt ${c.gantry_tilt_deg}° corrected`);
+    if (c.slice_gaps_mm) parts.push(`slice gaps ${c.slice_gaps_mm.join("–")} mm resampled to ${rec.spacing[2]} mm`);
+    return parts.join(" · ");
+  }
+
+  function volumeOption(v) {
+    const o = document.createElement("option");
+    o.value = v.id;
+    o.textContent = `${v.name} (${v.modality}, ${v.shape.join("×")})`;
+    o.dataset.name = v.name;
+    o.dataset.corrected = correctionNote(v);
+    return o;
+  }
+
   async function loadVolumes() {
     const vols = await (await api("volumes")).json();
     const sel = $("volume");
     sel.innerHTML = "";
-    for (const v of vols) {
-      const o = document.createElement("option");
-      o.value = v.id;
-      o.textContent = `${v.name} (${v.modality}, ${v.shape.join("×")})`;
-      o.dataset.name = v.name;
-      sel.appendChild(o);
-    }
+    for (const v of vols) sel.appendChild(volumeOption(v));
     if (!vols.some((v) => v.id === view.volume) && vols.length) view.volume = vols[0].id;
     sel.value = view.volume;
   }

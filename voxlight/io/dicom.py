@@ -451,4 +451,16 @@ def _resample(stack, s, u, v, r, c, normal, di, dj, p0, name, modality, *, tilte
 
     origin = p0 + u_lo * r + v_lo * c
     vol = _finish_grid(out, r, c, normal, di, dj, dz, origin, name, modality)
-    return vol
+    return replace(vol, corrected=_corrections(s, u, v, gaps, tilted=tilted, irregular=irregular))
+
+
+def _corrections(s, u, v, gaps, *, tilted: bool, irregular: bool) -> dict:
+    """`Volume.corrected` of a resampled stack: the tilt between the slice normal and the line
+    through the slices' origins, and the extreme gaps of an irregular stack."""
+    corrected = {}
+    if tilted:
+        shift = float(np.hypot(u[-1] - u[0], v[-1] - v[0]))
+        corrected["gantry_tilt_deg"] = round(float(np.degrees(np.arctan2(shift, s[-1] - s[0]))), 2)
+    if irregular:
+        corrected["slice_gaps_mm"] = [round(float(gaps.min()), 4), round(float(gaps.max()), 4)]
+    return corrected
