@@ -162,11 +162,20 @@ vec2 box_span(vec3 origin, vec3 inv_dir, vec3 lo_tex, vec3 hi_tex) {
     return vec2(near, far);
 }
 
-void main() {
+// ---------------------------------------------------------------- a frame's path
+// main() runs the stages in order: entry (the pixel's ray and its span in the clip and occupied
+// boxes), march (the sample loop with empty-space leaping), and per sample shade and composite;
+// composite_end() and the output then give the pixel its colour.  The composite stage is the
+// hook the projection modes change (COMPOSITE: front-to-back over for dvr, max for mip, min for
+// minip, a sum for average); the march is the same for all of them.
+
+// The pixel this invocation casts; false: none (outside the image or past the list).
+bool invocation_pixel(out ivec2 px, out int item) {
+    item = 0;
 #if defined(PIXEL_LIST)
-    int item = u_first_pixel + int(gl_GlobalInvocationID.x);
-    if (item >= u_pixel_count) return;
-    ivec2 px = ivec2(int(u_pixels[item] & 0xFFFFu), int(u_pixels[item] >> 16u));
+    item = u_first_pixel + int(gl_GlobalInvocationID.x);
+    if (item >= u_pixel_count) return false;
+    px = ivec2(int(u_pixels[item] & 0xFFFFu), int(u_pixels[item] >> 16u));
 #elif LOCAL_X == 8 && LOCAL_Y == 8
     // A work group covers an 8x8 tile of pixels.  llvmpipe runs 8 consecutive
     // invocations in one SIMD vector, so each 8 of them take a 4x2 block (not
@@ -175,138 +184,225 @@ void main() {
     uint li = gl_LocalInvocationIndex;
     uint lane = li & 7u, vec = li >> 3u;
     ivec2 in_tile = ivec2(int((lane & 3u) + 4u * (vec & 1u)), int((lane >> 2u) + 2u * (vec >> 1u)));
-    ivec2 px = ivec2(gl_WorkGroupID.xy) * ivec2(LOCAL_X, LOCAL_Y) + in_tile + ivec2(0, u_first_row);
+    px = ivec2(gl_WorkGroupID.xy) * ivec2(LOCAL_X, LOCAL_Y) + in_tile + ivec2(0, u_first_row);
 #else
-    ivec2 px = ivec2(gl_GlobalInvocationID.xy) + ivec2(0, u_first_row);
+    px = ivec2(gl_GlobalInvocationID.xy) + ivec2(0, u_first_row);
 #endif
-    if (px.x >= u_size.x || px.y >= u_size.y) return;
+    return px.x < u_size.x && px.y < u_size.y;
+}
+
+// ------------------------------------------------ entry
+struct Ray {
+    vec3 origin, dir;   // world (mm)
+    float t0, t1;       // samples lie in [t0, t1): the clip box's span (t0 fixes the sample grid),
+                        // dvr: t1 cut at the occupied box's exit
+    float t_occupied;   // dvr: where the occupied box starts (the first sample is taken there)
+};
+
+Ray entry(ivec2 px) {
+    Ray ray;
     vec2 ndc = (vec2(px) + 0.5 + u_pixel_offset) / vec2(u_size) * 2.0 - 1.0;
-    vec3 origin, dir;
     if (u_orthographic) {
-        origin = u_eye_world + ndc.x * u_half.x * u_right_world + ndc.y * u_half.y * u_up_world;
-        dir = u_forward_world;
+        ray.origin = u_eye_world + ndc.x * u_half.x * u_right_world + ndc.y * u_half.y * u_up_world;
+        ray.dir = u_forward_world;
     } else {
-        origin = u_eye_world;
-        dir = normalize(u_forward_world + ndc.x * u_half.x * u_right_world + ndc.y * u_half.y * u_up_world);
+        ray.origin = u_eye_world;
+        ray.dir = normalize(u_forward_world + ndc.x * u_half.x * u_right_world + ndc.y * u_half.y * u_up_world);
     }
     // Intersect the clip box (world): it fixes the sample grid.
-    vec3 inv = 1.0 / dir;
-    vec2 span = box_span(origin, inv, u_clip_min_tex, u_clip_max_tex);
-    float t0 = span.x, t1 = span.y;
+    vec3 inv = 1.0 / ray.dir;
+    vec2 span = box_span(ray.origin, inv, u_clip_min_tex, u_clip_max_tex);
+    ray.t0 = span.x;
+    ray.t1 = span.y;
+    ray.t_occupied = span.x;
 #if COMPOSITE == 0
     // Samples outside the box of the occupied blocks see nothing: start and
     // stop there, on the same sample grid.
-    vec2 occupied = SKIP_EMPTY == 1 ? box_span(origin, inv, u_occupied_min_tex, u_occupied_max_tex) : span;
-    t1 = min(t1, occupied.y);
-    if (SKIP_EMPTY == 1 && any(greaterThan(u_occupied_min_tex, u_occupied_max_tex))) t1 = t0;  // nothing visible
+    vec2 occupied = SKIP_EMPTY == 1 ? box_span(ray.origin, inv, u_occupied_min_tex, u_occupied_max_tex) : span;
+    ray.t1 = min(ray.t1, occupied.y);
+    if (SKIP_EMPTY == 1 && any(greaterThan(u_occupied_min_tex, u_occupied_max_tex))) ray.t1 = ray.t0;  // nothing visible
+    ray.t_occupied = occupied.x;
 #endif
-
-    // Blinn-Phong half vector: the view direction is the ray's, so once per ray.
-    vec3 half_dir = normalize(u_light_world - dir);
-    vec4 acc = vec4(0.0);
-    float acc_value = COMPOSITE == 3 ? 1.0 : 0.0;  // normalised values: 1 is the largest
-    int n_samples = 0;
     COUNT(counts_span, 1, max(0.0, (span.y - span.x) / u_step_mm));
-    if (t1 > t0) {
-        float offset = JITTER == 1 ? jitter_at(px) : 0.5;
-        vec3 dir_tex = dir / u_extent_mm;
-        vec3 origin_tex = world_to_tex(origin);  // p_tex(t) = origin_tex + t * dir_tex
-        float step = u_step_mm;
-        // Sample k sits at t0 + (k + offset) * step, computed from k (not
-        // accumulated) so skipping lands on exactly the same samples.
-        float k = 0.0;
-#if COMPOSITE == 0
-        k = max(0.0, floor((occupied.x - t0) / step - offset));
-#endif
-        float t = t0 + (k + offset) * step;
-        vec3 p_tex;
-        vec2 prev = value_and_light(origin_tex + (t - step) * dir_tex);
-        // the extinction at the segment's front: its predecessor's back (0 after an unshaded one)
-        float sigma_prev = 0.0;
-        bool was_skipping = false;
-        float t_block_end = -1.0;  // the occupancy is looked up once per block entered
-        COUNT(counts_span, 2, max(0.0, (t1 - t) / step + 1.0));
-        while (t < t1) {
-            COUNT(counts, 3, 1);
-            p_tex = origin_tex + t * dir_tex;
-#if COMPOSITE == 0
-            if (SKIP_EMPTY == 1 && t >= t_block_end) {
-                ivec3 b = skip_block(p_tex);
-                int empty_radius = int(texelFetch(u_occupancy, b, 0).r);
-                COUNT(counts, 2, 1);
-                // An empty block at distance r from any occupied one sits in a
-                // cube of empty blocks (radius r - 1): leap to the first sample beyond it.
-                float t_exit = t + cube_exit(p_tex, dir_tex, b, max(empty_radius - 1, 0));
-                if (empty_radius > 0) {
-                    COUNT(counts, 1, max(k + 1.0, ceil((t_exit - t0) / step - offset + 1e-4)) - k);
-                    k = max(k + 1.0, ceil((t_exit - t0) / step - offset + 1e-4));
-                    t = t0 + (k + offset) * step;
-                    was_skipping = true;
-                    continue;
-                }
-                t_block_end = t_exit;
-            }
-            if (was_skipping) {
-                prev = value_and_light(origin_tex + (t - step) * dir_tex);
-                sigma_prev = 0.0;  // empty space before
-                was_skipping = false;
-            }
-#endif
-            COUNT(counts, 0, 1);
-            vec2 here = value_and_light(p_tex);
-            float value = here.x;
-#if COMPOSITE == 0
-            vec4 seg = classify(prev.x, value, step);
-            if (seg.a > 0.0) {
-                COUNT(counts_span, 0, 1);
-                // Shaded (gradient) at the segment's midpoint, not at its back end: the back end
-                // made every picture darker the coarser the step (midpoint rule, O(step^2)).
-                vec3 p_mid = p_tex - (0.5 * step) * dir_tex;
-                // The light is read where the segment's colour comes from: the extinction-weighted
-                // mean position of a segment whose extinction runs linearly from front to back
-                // (the pre-integration table's model: mean extinction, no attenuation inside),
-                // (sf + 2 sb) / 3 (sf + sb) of the way in.  A segment entering bone takes its
-                // colour from its back (2/3), where the light has already fallen; the midpoint
-                // read the brighter light outside (CT head, grazing light, FLIP against the
-                // reference: lao 0.097 -> 0.092, lao_diffuse 0.085 -> 0.078, scattering 0.164 ->
-                // 0.141; bench/quality.py).  One TF fetch a shaded sample.
-                float sigma_here = tf_lookup(value).a, sigma_sum = sigma_prev + sigma_here;
-                float s_light = sigma_sum > 0.0 ? (sigma_prev + 2.0 * sigma_here) / (3.0 * sigma_sum) : 0.5;
-                sigma_prev = sigma_here;
-                vec3 p_light = p_tex - ((1.0 - s_light) * step) * dir_tex;
-#if defined(PRELIT) && (SHADING_MODE == MODE_LAO_DIFFUSE || SHADING_MODE == MODE_GLOBAL)
-                // lao_diffuse fetches the gradient per sample anyway: its pre-lit LAO read inside
-                // the segment too costs nothing measurable; global's pre-lit light (the shadow at
-                // the volume's resolution) there keeps the accuracy of the per-sample lookup at 7 %
-                // of a frame.  Both are closer to the reference than the ends' mix (bench/quality.py).
-                // (lao and scattering keep the mix: the fetch costs them 10-15 % of a frame, for
-                // FLIP 0.092 -> 0.076 and 0.141 -> 0.123 on the CT head.)
-                float prelit_light = value_and_light(p_light).y;
-#else
-                float prelit_light = mix(prev.y, here.y, s_light);
-#endif
-                acc += (1.0 - acc.a) * vec4(shade(seg.rgb, seg.a, p_mid, half_dir, sample_light(p_light, prelit_light)),
-                                            seg.a);
-                if (acc.a >= OPAQUE) { COUNT(counts_span, 3, 1); break; }
-            } else {
-                sigma_prev = 0.0;
-            }
-#elif COMPOSITE == 1
-            acc_value = max(acc_value, value);
+    return ray;
+}
+
+// ------------------------------------------------ composite (the modes' hook)
+struct Composite {
+    vec4 colour;        // dvr: premultiplied, front to back
+    float value;        // mip / minip / average: the running max, min or sum of the values
+    int samples;        // the values taken
+};
+
+Composite composite_begin() {
+    return Composite(vec4(0.0), COMPOSITE == 3 ? 1.0 : 0.0, 0);  // normalised values: 1 is the largest
+}
+
+// dvr: one shaded segment (premultiplied) behind what is there; true once the ray is opaque.
+bool composite_over(inout Composite c, vec4 segment) {
+    c.colour += (1.0 - c.colour.a) * segment;
+    return c.colour.a >= OPAQUE;
+}
+
+// The projection modes: one sample's value.
+void composite_value(inout Composite c, float value) {
+#if COMPOSITE == 1
+    c.value = max(c.value, value);
 #elif COMPOSITE == 3
-            acc_value = min(acc_value, value);
+    c.value = min(c.value, value);
 #else
-            acc_value += value;
+    c.value += value;
 #endif
-            n_samples += 1;
-            prev = here;
-            k += 1.0;
-            t = t0 + (k + offset) * step;
-        }
-    }
+    c.samples += 1;
+}
+
+// The ray's colour and coverage (premultiplied).
+vec4 composite_end(Composite c) {
 #if COMPOSITE != 0
-    acc = projected(COMPOSITE == 2 ? acc_value / float(max(n_samples, 1)) : acc_value, n_samples);
+    return projected(COMPOSITE == 2 ? c.value / float(max(c.samples, 1)) : c.value, c.samples);
+#else
+    return c.colour;
 #endif
+}
+
+// ------------------------------------------------ shade (dvr)
+// The colour of one classified segment ending at p_tex, premultiplied: shaded at its midpoint,
+// lit where its colour comes from.  `sigma_prev`: the extinction at its front (its
+// predecessor's back), replaced by its own back's.
+vec4 shade_segment(vec4 seg, vec2 prev, vec2 here, inout float sigma_prev, vec3 p_tex, vec3 dir_tex,
+                   float step, vec3 half_dir) {
+    // Shaded (gradient) at the segment's midpoint, not at its back end: the back end
+    // made every picture darker the coarser the step (midpoint rule, O(step^2)).
+    vec3 p_mid = p_tex - (0.5 * step) * dir_tex;
+    // The light is read where the segment's colour comes from: the extinction-weighted
+    // mean position of a segment whose extinction runs linearly from front to back
+    // (the pre-integration table's model: mean extinction, no attenuation inside),
+    // (sf + 2 sb) / 3 (sf + sb) of the way in.  A segment entering bone takes its
+    // colour from its back (2/3), where the light has already fallen; the midpoint
+    // read the brighter light outside (CT head, grazing light, FLIP against the
+    // reference: lao 0.097 -> 0.092, lao_diffuse 0.085 -> 0.078, scattering 0.164 ->
+    // 0.141; bench/quality.py).  One TF fetch a shaded sample.
+    float sigma_here = tf_lookup(here.x).a, sigma_sum = sigma_prev + sigma_here;
+    float s_light = sigma_sum > 0.0 ? (sigma_prev + 2.0 * sigma_here) / (3.0 * sigma_sum) : 0.5;
+    sigma_prev = sigma_here;
+    vec3 p_light = p_tex - ((1.0 - s_light) * step) * dir_tex;
+#if defined(PRELIT) && (SHADING_MODE == MODE_LAO_DIFFUSE || SHADING_MODE == MODE_GLOBAL)
+    // lao_diffuse fetches the gradient per sample anyway: its pre-lit LAO read inside
+    // the segment too costs nothing measurable; global's pre-lit light (the shadow at
+    // the volume's resolution) there keeps the accuracy of the per-sample lookup at 7 %
+    // of a frame.  Both are closer to the reference than the ends' mix (bench/quality.py).
+    // (lao and scattering keep the mix: the fetch costs them 10-15 % of a frame, for
+    // FLIP 0.092 -> 0.076 and 0.141 -> 0.123 on the CT head.)
+    float prelit_light = value_and_light(p_light).y;
+#else
+    float prelit_light = mix(prev.y, here.y, s_light);
+#endif
+    return vec4(shade(seg.rgb, seg.a, p_mid, half_dir, sample_light(p_light, prelit_light)), seg.a);
+}
+
+// ------------------------------------------------ march
+struct March {
+    vec3 origin_tex, dir_tex;  // p_tex(t) = origin_tex + t * dir_tex
+    float offset;       // the sample grid's place in a step (jitter)
+    float k, t;         // sample k sits at t = t0 + (k + offset) * step
+    vec2 prev;          // value_and_light() of the sample before
+    float sigma_prev;   // the extinction at the next segment's front (0 after an unshaded one)
+    bool was_skipping;
+    float t_block_end;  // the occupancy is looked up once per block entered
+};
+
+March march_begin(Ray ray, ivec2 px) {
+    March m;
+    m.offset = JITTER == 1 ? jitter_at(px) : 0.5;
+    m.dir_tex = ray.dir / u_extent_mm;
+    m.origin_tex = world_to_tex(ray.origin);
+    // Sample k sits at t0 + (k + offset) * step, computed from k (not
+    // accumulated) so skipping lands on exactly the same samples.
+    m.k = 0.0;
+#if COMPOSITE == 0
+    m.k = max(0.0, floor((ray.t_occupied - ray.t0) / u_step_mm - m.offset));
+#endif
+    m.t = ray.t0 + (m.k + m.offset) * u_step_mm;
+    m.prev = value_and_light(m.origin_tex + (m.t - u_step_mm) * m.dir_tex);
+    m.sigma_prev = 0.0;
+    m.was_skipping = false;
+    m.t_block_end = -1.0;
+    COUNT(counts_span, 2, max(0.0, (ray.t1 - m.t) / u_step_mm + 1.0));
+    return m;
+}
+
+// Empty-space leaping (dvr), at the sample p_tex: true if it leapt over empty blocks to a later
+// sample (m.t moved on: march from there).
+bool leap(inout March m, Ray ray, vec3 p_tex) {
+#if COMPOSITE == 0
+    float step = u_step_mm;
+    if (SKIP_EMPTY == 1 && m.t >= m.t_block_end) {
+        ivec3 b = skip_block(p_tex);
+        int empty_radius = int(texelFetch(u_occupancy, b, 0).r);
+        COUNT(counts, 2, 1);
+        // An empty block at distance r from any occupied one sits in a
+        // cube of empty blocks (radius r - 1): leap to the first sample beyond it.
+        float t_exit = m.t + cube_exit(p_tex, m.dir_tex, b, max(empty_radius - 1, 0));
+        if (empty_radius > 0) {
+            COUNT(counts, 1, max(m.k + 1.0, ceil((t_exit - ray.t0) / step - m.offset + 1e-4)) - m.k);
+            m.k = max(m.k + 1.0, ceil((t_exit - ray.t0) / step - m.offset + 1e-4));
+            m.t = ray.t0 + (m.k + m.offset) * step;
+            m.was_skipping = true;
+            return true;
+        }
+        m.t_block_end = t_exit;
+    }
+    if (m.was_skipping) {
+        m.prev = value_and_light(m.origin_tex + (m.t - step) * m.dir_tex);
+        m.sigma_prev = 0.0;  // empty space before
+        m.was_skipping = false;
+    }
+#endif
+    return false;
+}
+
+// The samples of [t0, t1) front to back, each shaded and composited.
+Composite march(Ray ray, ivec2 px) {
+    Composite c = composite_begin();
+    if (ray.t1 <= ray.t0) return c;
+    // Blinn-Phong half vector: the view direction is the ray's, so once per ray.
+    vec3 half_dir = normalize(u_light_world - ray.dir);
+    March m = march_begin(ray, px);
+    float step = u_step_mm;
+    while (m.t < ray.t1) {
+        COUNT(counts, 3, 1);
+        vec3 p_tex = m.origin_tex + m.t * m.dir_tex;
+        if (leap(m, ray, p_tex)) continue;
+        COUNT(counts, 0, 1);
+        vec2 here = value_and_light(p_tex);
+#if COMPOSITE == 0
+        vec4 seg = classify(m.prev.x, here.x, step);
+        if (seg.a > 0.0) {
+            COUNT(counts_span, 0, 1);
+            if (composite_over(c, shade_segment(seg, m.prev, here, m.sigma_prev, p_tex, m.dir_tex, step,
+                                                half_dir))) {
+                COUNT(counts_span, 3, 1);
+                break;
+            }
+        } else {
+            m.sigma_prev = 0.0;
+        }
+#else
+        composite_value(c, here.x);
+#endif
+        m.prev = here;
+        m.k += 1.0;
+        m.t = ray.t0 + (m.k + m.offset) * step;
+    }
+    return c;
+}
+
+// ------------------------------------------------ output
+void main() {
+    ivec2 px;
+    int item;
+    if (!invocation_pixel(px, item)) return;
+    vec4 acc = composite_end(march(entry(px), px));
     // Exposure scales the rendered light (not the background, not the coverage).
     vec4 outc = vec4(acc.rgb * u_exposure + (1.0 - acc.a) * u_background.rgb * u_background.a,
                      acc.a + (1.0 - acc.a) * u_background.a);
