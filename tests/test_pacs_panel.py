@@ -8,6 +8,7 @@ one without a date; the page searches it in headless Chromium.
 from __future__ import annotations
 
 import http.server
+import io
 import json
 import threading
 
@@ -25,11 +26,36 @@ STUDIES = [
 ]
 
 
+SERIES = [  # of the first study: the PACS renders the first series, not the second
+    {"0020000E": {"vr": "UI", "Value": ["1.2.840.1.1.1"]}, "00080060": {"vr": "CS", "Value": ["CT"]},
+     "00200011": {"vr": "IS", "Value": [1]}, "00201209": {"vr": "IS", "Value": [40]}},
+    {"0020000E": {"vr": "UI", "Value": ["1.2.840.1.1.2"]}, "00080060": {"vr": "CS", "Value": ["CT"]},
+     "00200011": {"vr": "IS", "Value": [2]}, "00201209": {"vr": "IS", "Value": [40]}},
+]
+
+
+def _png() -> bytes:
+    from PIL import Image
+
+    out = io.BytesIO()
+    Image.new("L", (32, 32), 200).save(out, "PNG")
+    return out.getvalue()
+
+
 class _Qido(http.server.BaseHTTPRequestHandler):
     def do_GET(self):  # noqa: N802 - http.server's name
-        body = json.dumps(STUDIES if self.path.split("?")[0].endswith("/studies") else []).encode()
-        self.send_response(200)
-        self.send_header("Content-Type", "application/dicom+json")
+        path = self.path.split("?")[0]
+        if path.endswith("/rendered"):
+            rendered = "/series/1.2.840.1.1.1/" in path
+            return self._send(200 if rendered else 404, _png() if rendered else b"{}",
+                              "image/png" if rendered else "application/json")
+        body = json.dumps(STUDIES if path.endswith("/studies") else
+                          SERIES if path.endswith("/series") else []).encode()
+        self._send(200, body, "application/dicom+json")
+
+    def _send(self, status, body, ctype):
+        self.send_response(status)
+        self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
         self.end_headers()
         self.wfile.write(body)
@@ -70,4 +96,26 @@ def test_the_study_list_has_date_patient_id_and_accession_columns(tmp_path, qido
         assert cells(1) == {"date": "", "patient_id": "ID-4712", "patient_name": "", "accession": "ACC-100",
                             "description": "", "modalities": "MR"}
         assert "?" not in rows.nth(1).text_content()
+        assert not errors, errors
+
+
+def test_a_series_has_the_thumbnail_the_pacs_renders_and_none_where_it_renders_none(tmp_path, qido):
+    from service_process import ServiceProcess
+    from test_browser import chromium_page
+
+    sources = json.dumps({"pacs": {"url": qido}})
+    with ServiceProcess(tmp_path / "data", fake_renderer=True, dicomweb_sources=sources, demo="true") as server, \
+            chromium_page(viewport={"width": 1000, "height": 700}) as (page, errors):
+        page.goto(server.url + "/")
+        page.wait_for_selector("#pacs:not([hidden])", timeout=30_000)
+        page.click("#pacs-go")
+        page.locator("#pacs-studies li").first.locator("button").click()
+        page.wait_for_selector("#pacs-series li img.thumb", timeout=30_000)
+        rows = page.locator("#pacs-series li")
+        assert rows.count() == 2
+        page.wait_for_function("() => document.querySelector('#pacs-series li img.thumb').naturalWidth === 32")
+        page.wait_for_timeout(500)  # the second row's thumbnail request has answered 404 by now
+        assert rows.nth(0).locator("img.thumb").count() == 1 and rows.nth(1).locator("img.thumb").count() == 0
+        assert not page.locator("#pacs-status.error").count(), page.locator("#pacs-status").text_content()
+        assert page.locator("#pacs-status").text_content().startswith("2 series")
         assert not errors, errors

@@ -28,6 +28,9 @@ for _name in ("httpx", "httpcore"):
 
 ACCEPT_INSTANCE = 'multipart/related; type="application/dicom"; transfer-syntax=*'
 ACCEPT_JSON = "application/dicom+json, application/json"
+RENDERED_TYPES = ("image/jpeg", "image/png", "image/gif")  # what a thumbnail may be (never HTML or SVG)
+ACCEPT_RENDERED = "image/jpeg"  # one type: Orthanc's DICOMweb plugin (1.7) answers a list with 400
+RENDERED_MAX_BYTES = 1 << 20  # a thumbnail; a larger answer is not one
 _PARSE_LIMITER = anyio.CapacityLimiter(2)  # large QIDO answers parsed at once, beside the event loop
 
 
@@ -82,6 +85,10 @@ def _limit(n: int, error) -> "callable":
         if used[0] > n:
             raise error()
     return take
+
+
+class _NotAThumbnail(Exception):
+    """A rendered image over RENDERED_MAX_BYTES."""
 
 
 class PacsClient:
@@ -142,6 +149,33 @@ class PacsClient:
                             fields: list[str] | None = None) -> list[dict]:
         return await self.search("the study", self.url(study, tail="/series"),
                                  {**(filters or {}), **({"includefield": fields} if fields else {})})
+
+    async def rendered(self, study: str, series: str, size: int) -> tuple[bytes, str] | None:
+        """The series' WADO-RS rendered image (`.../series/{uid}/rendered`) fitted in size x size pixels:
+        (bytes, content type), or None where the PACS offers none (any answer but an image of
+        RENDERED_TYPES within RENDERED_MAX_BYTES: a PACS without the endpoint, or one that sends
+        something else). A refused passthrough credential is still the caller's 401/403."""
+        deadline = time.monotonic() + self.timeout
+        body = _Body(_limit(RENDERED_MAX_BYTES, _NotAThumbnail), deadline, self.timeout_error)
+        with self._transport_errors():
+            async with httpx.AsyncClient(headers=self._headers, follow_redirects=False, trust_env=False,
+                                         verify=_tls()) as http:
+                # the comma as it is: Orthanc does not decode a %2C in viewport=
+                async with http.stream("GET", self.url(study, series, tail=f"/rendered?viewport={size},{size}"),
+                                       headers={"Accept": ACCEPT_RENDERED},
+                                       timeout=self._request_timeout(deadline)) as r:
+                    ctype = r.headers.get("content-type", "").split(";")[0].strip().lower()
+                    if r.status_code in (401, 403):
+                        raise self.http_error(r.status_code, "the series")
+                    if r.status_code != 200 or ctype not in RENDERED_TYPES:
+                        return None
+                    try:
+                        body.start(r, self, "the series' rendered image")
+                        async for chunk in r.aiter_bytes():
+                            body.add(chunk)
+                    except _NotAThumbnail:
+                        return None
+        return bytes(body.data), ctype
 
     # --- WADO-RS (sync: a fetch's threads)
     def _client(self) -> httpx.Client:

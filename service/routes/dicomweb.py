@@ -12,7 +12,7 @@ from typing import Annotated
 
 import anyio
 from fastapi import APIRouter, Path, Query, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 
 from ..deps import StateDep
 from ..dicomweb import (PACS_AUTH_HEADER, SOURCE_PATTERN, UID_MAX, UID_PATTERN, DicomwebError,
@@ -139,3 +139,25 @@ async def open_series(source: SourceName, study: Uid, series: Uid, state: StateD
     return JSONResponse(record.describe(), status_code=201 if created else 200,
                         headers={"Location": f"/volumes/{record.id}"})
 
+
+@router.get("/{source}/studies/{study}/series/{series}/thumbnail",
+            summary="A series' thumbnail, from the PACS's rendered endpoint (WADO-RS)",
+            responses={200: {"description": "the image the PACS rendered (JPEG, PNG or GIF)",
+                             "content": {"image/jpeg": {}, "image/png": {}, "image/gif": {}}},
+                       404: {"description": "unknown source, study or series, or the PACS offers no rendered "
+                                            "image of the series (no thumbnail)"},
+                       **{k: v for k, v in _ERRORS.items() if k != 404}},
+            description="voxlight asks the PACS for `.../series/{series}/rendered?viewport=size,size` and passes "
+                        "the image on, so a browser never talks to the PACS nor sees its credentials.")
+async def thumbnail(source: SourceName, study: Uid, series: Uid, state: StateDep, request: Request,
+                    size: Annotated[int, Query(ge=16, le=256, description="the image's largest edge in pixels")] = 96):
+    dw = state.dicomweb
+    src = dw.source(source)
+    cred = _credential(request, state)
+    await dw.access.check(request, src, study, series, cred)
+    found = await dw.request(request, src, cred, lambda c: c.rendered(study, series, size))
+    if found is None:
+        raise DicomwebError(404, f"the PACS of source {src.name!r} offers no rendered image of this series")
+    image, ctype = found
+    return Response(image, media_type=ctype, headers={"Cache-Control": "private, max-age=300",
+                                                      "X-Content-Type-Options": "nosniff"})

@@ -81,12 +81,32 @@
     status("listing series…");
     const list = await (await V.api(`dicomweb/${enc(src)}/studies/${enc(study)}/series`)).json();
     $("pacs-series").innerHTML = "";
+    const rows = [];
     for (const se of list) {
       const text = `${se.number != null ? "#" + se.number + " " : ""}${se.modality || ""} ${se.description || ""} · ${se.instances ?? "?"} images`;
       const open = se.volume ? () => openSeries(src, study, se.series).catch(fail) : null;
-      $("pacs-series").appendChild(item(text, se.reason || text, "Render", open, se.volume ? "" : "not-volume"));
+      const li = item(text, se.reason || text, "Render", open, se.volume ? "" : "not-volume");
+      $("pacs-series").appendChild(li);
+      rows.push([li, se.series]);
     }
     status(`${list.length} series; ${list.filter((x) => x.volume).length} can be rendered`);
+    thumbnails(src, study, rows);
+  }
+
+  // Each series' thumbnail, one at a time (the PACS's source gate is shared with searches), through
+  // voxlight (GET .../thumbnail: the browser never talks to the PACS). A PACS without a rendered
+  // endpoint answers 404: that row has no picture, and nothing is an error.
+  async function thumbnails(src, study, rows) {
+    for (const [li, series] of rows) {
+      if (!li.isConnected) return;   // another study listed meanwhile
+      try {
+        const resp = await V.api(`dicomweb/${enc(src)}/studies/${enc(study)}/series/${enc(series)}/thumbnail`);
+        const img = Object.assign(document.createElement("img"), { className: "thumb", alt: "" });
+        img.src = URL.createObjectURL(await resp.blob());
+        img.addEventListener("load", () => URL.revokeObjectURL(img.src), { once: true });
+        li.prepend(img);
+      } catch (_) { /* no thumbnail */ }
+    }
   }
 
   async function openSeries(src, study, series) {
