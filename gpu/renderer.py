@@ -40,7 +40,7 @@ from ..request import NO_POLICY, Frame, RefinementState, RefinePolicy, RenderReq
 from ..volume import Volume
 from .accumulate import Accumulator, Averaged, pass_request, view_key
 from .context import create_context, describe
-from .illumination.cache import StateEvicted
+from .illumination.terms import StateEvicted
 from .levels import LevelUpload, open_levels, probe_sampling
 from .memory import MemoryBudget, Pool
 from .raycast import GradientPass, RaycastPass, read_rgba

@@ -18,7 +18,8 @@ import illum_reference as ref  # noqa: E402
 from illum_reference import Field, grid_points, tf_sigma  # noqa: E402
 
 from voxlight.gpu.illumination import passes  # noqa: E402
-from voxlight.gpu.illumination.cache import IlluminationCache, StateEvicted  # noqa: E402
+from voxlight.gpu.illumination.cache import IlluminationCache  # noqa: E402
+from voxlight.gpu.illumination.terms import StateEvicted  # noqa: E402
 from voxlight.cache_keys import default_segment_mm, shadow_grid_dims  # noqa: E402
 from voxlight.gpu.illumination.layout import atlas_layout, dense_layout  # noqa: E402
 from voxlight.gpu.illumination.sphere import direction_set, fibonacci_set  # noqa: E402
@@ -460,7 +461,7 @@ def test_shadow_refines_from_a_quick_grid_to_the_full_one(env):
     stay quick) and later steps sweep the full grid a few slices at a time; the result is the
     one-go sweep.  Without a budget the full grid is swept in one step."""
     from voxlight.cache_keys import capped_shadow_dims
-    from voxlight.gpu.illumination.cache import QUICK_SHADOW_EDGE
+    from voxlight.gpu.illumination.terms import QUICK_SHADOW_EDGE
 
     ctx, programs, make = env
     vg = make(blob_volume(32).repeat(4, axis=1).repeat(4, axis=2).repeat(2, axis=0))

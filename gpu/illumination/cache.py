@@ -1,6 +1,6 @@
-"""Illumination cache: view-independent illumination states per volume x TF
-x parameters x light, refined a step at a time, LRU-evicted under a GPU
-memory budget.
+"""Illumination cache: the LRU of the parts that view-independent illumination states per
+volume x TF x parameters x light are made of, under a GPU memory budget (the states
+themselves, and their refinement, are gpu/illumination/state.py).
 
 A state combines parts (gpu/illumination/terms.py: the block layout and the
 terms LAO, Shadow, Scatter), each an LRU entry with exact GPU byte accounting,
@@ -32,13 +32,15 @@ import moderngl
 import numpy as np
 
 from ...cache_keys import CacheKey, IlluminationConfig, plan_state
-from ...request import IlluminationParams, RefinementState
+from ...request import IlluminationParams
 from ..shaderlib import ProgramCache
-from .layout import Layout
-from .terms import PARTS, QUICK_SHADOW_EDGE, TERMS, Part, Shadow, StateEvicted, StepBudget, Term  # noqa: F401
+from .state import IlluminationState
+from .terms import PARTS, TERMS, Part, Shadow
+
 
 class IlluminationCache:
-    """Per-context cache of illumination states (one render thread owns it)."""
+    """Per-context LRU of the parts illumination states are made of (one render thread owns it);
+    state() hands out the IlluminationState a request needs."""
 
     def __init__(self, ctx: moderngl.Context, programs: ProgramCache, budget_bytes: int,
                  config: IlluminationConfig | None = None, *, lao_directions_per_step: int = 4,
@@ -81,7 +83,7 @@ class IlluminationCache:
 
     # ------------------------------------------------------------ lookup
     def state(self, vgpu, tf, params: IlluminationParams, light_dir: np.ndarray,
-              needs: frozenset[str], medium_box=None) -> "IlluminationState":
+              needs: frozenset[str], medium_box=None) -> IlluminationState:
         """`medium_box`: the crop box the medium is cut to (RenderRequest.illumination_box)."""
         vid = id(vgpu)
         plan = plan_state(vid, vgpu, tf.key, params, light_dir, needs, self.config, medium_box)
@@ -168,124 +170,8 @@ class IlluminationCache:
         return {"hits": self._hits, "misses": self._misses, "evictions": self._evictions,
                 "bytes": self.nbytes, "budget_bytes": self.budget_bytes, "entries": kinds}
 
-    def touch(self, state: "IlluminationState") -> None:
+    def touch(self, state: IlluminationState) -> None:
+        """The state's parts become the most recently used (after a refinement step)."""
         for e in state.recency_order():
             if e.key in self._entries:
                 self._entries.move_to_end(e.key)
-
-
-class IlluminationState:
-    """The illumination one request needs: its parts (`parts`, by name: the layout and its
-    terms); refine() advances every unconverged term one step."""
-
-    def __init__(self, cache: IlluminationCache, vgpu, tf, needs, parts: dict[str, Part]):
-        self.cache = cache
-        self.vgpu = vgpu
-        self.tf = tf
-        self.needs = needs
-        self.parts = parts
-        self.last_timings_ms: dict[str, float] = {}
-
-    def __getattr__(self, name: str):
-        # state._lao, state._shadow ...: a part by name (None if the state has none; tests, benchmarks)
-        if name.startswith("_") and name[1:] in PARTS:
-            return self.__dict__["parts"].get(name[1:])
-        raise AttributeError(name)
-
-    def terms(self) -> list[Term]:
-        """Its terms in the order a step refines them (terms.TERMS)."""
-        return [self.parts[t.name] for t in TERMS if t.name in self.parts]
-
-    def term(self, name: str) -> Term | None:
-        return self.parts.get(name)
-
-    def recency_order(self) -> list[Part]:
-        """Its parts, the ones others are built on last (the cache keeps those more recent)."""
-        layout = self.parts.get("layout")
-        return [*reversed(self.terms()), *([layout] if layout is not None else [])]
-
-    # ------------------------------------------------------------ progress
-    @property
-    def refinement(self) -> RefinementState:
-        step = total = 0
-        for e in self.terms():
-            s, t = e.refinement()
-            step, total = step + s, total + t
-        return RefinementState(step, total)
-
-    @property
-    def converged(self) -> bool:
-        return self.refinement.converged
-
-    def refine(self, budget_ms: float | None = None) -> RefinementState:
-        """One refinement step of every unconverged term (terms.TERMS order): the shadow volume
-        (once, or a budget's worth of its sweep), one batch of scattering directions, and a batch
-        of LAO directions sized to what is left of `budget_ms` (timed with ctx.finish(); None:
-        the cache's fixed directions per step)."""
-        terms = self.terms()
-        for e in terms:
-            e.check()
-        budget = StepBudget(budget_ms)
-        timings: dict[str, float] = {}
-        for e in terms:
-            if not e.converged:
-                e.step(self, budget, timings)
-        self.cache.touch(self)
-        self.last_timings_ms = timings
-        return self.refinement
-
-    def converge(self) -> RefinementState:
-        while not self.converged:
-            self.refine()
-        return self.refinement
-
-    # ------------------------------------------------------------ ray caster interface
-    def cache_keys(self) -> tuple:
-        """The keys of the cached parts this state combines (identifies its textures)."""
-        return tuple(e.key for e in self.parts.values())
-
-    def defines(self) -> dict:
-        d = {}
-        for e in self.parts.values():
-            d.update(e.defines())
-        return d
-
-    def bind(self, program, first_unit: int) -> int:
-        """Bind the textures to units first_unit.. and set illumination.glsl's uniforms; next free unit."""
-        for e in self.terms():
-            e.check()
-        unit = first_unit
-        for e in self.parts.values():
-            unit = e.bind(program, unit, self)
-        return unit
-
-    @property
-    def surface_offset_mm(self) -> float:
-        """How far outside its surface a point's light is evaluated (IlluminationConfig
-        surface_offset_voxels; the reference renders' exact shadows follow it)."""
-        terms = self.terms()
-        return float(terms[0].key.surface_offset_mm) if terms else 0.0
-
-    # ------------------------------------------------------------ introspection (tests, benchmarks)
-    @property
-    def layout(self) -> Layout | None:
-        part = self.parts.get("layout")
-        return part.layout if part is not None else None
-
-    @property
-    def lao_texture(self):
-        return self._lao.tex if self._lao else None
-
-    @property
-    def shadow_texture(self):
-        """The shadow texture frames read now (the quick grid's while the full one is swept)."""
-        sh = self._shadow
-        return sh.lookup_texture()[0] if sh and sh.lookup_texture() else None
-
-    @property
-    def scatter_texture(self):
-        return self._scatter.tex if self._scatter else None
-
-    def components(self) -> dict:
-        """Per-term progress and timings."""
-        return {e.name: e.info() for e in self.parts.values() if isinstance(e, Term)}
