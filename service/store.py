@@ -575,8 +575,8 @@ class VolumeStore:
         """`volume_id` (a DICOMweb series' id) names volume `target`, which held the series already."""
         self._write_entry(self.data_dir / SERIES_DIR / f"alias-{volume_id}.json", target)
 
-    def alias(self, volume_id: str) -> VolumeRecord | None:
-        """The volume `volume_id` names by `add_alias`, if it is still stored (blocking)."""
+    def _alias_target(self, volume_id: str) -> str | None:
+        """The id `volume_id` names by `add_alias` (stored or not), or None (blocking)."""
         if not valid_id(volume_id):
             return None
         try:
@@ -584,7 +584,24 @@ class VolumeStore:
                                     .read_text(encoding="utf-8")).get("id", ""))
         except (OSError, ValueError):
             return None
-        return self.lookup(target) if valid_id(target) else None
+        return target if valid_id(target) else None
+
+    def alias(self, volume_id: str) -> VolumeRecord | None:
+        """The volume `volume_id` names by `add_alias`, if it is still stored (blocking)."""
+        target = self._alias_target(volume_id)
+        return self.lookup(target) if target else None
+
+    def stored(self, volume_id: str) -> VolumeRecord | None:
+        """The volume stored under `volume_id`, or the one it names as an alias (blocking: reads the voxels)."""
+        return self.lookup(volume_id) or self.alias(volume_id)
+
+    def stored_id(self, volume_id: str) -> str | None:
+        """The id `volume_id` is stored under: itself, or the volume its alias names; None when neither
+        is stored (blocking: a file read and a stat or two, no voxels)."""
+        if volume_id in self._unpersisted or (valid_id(volume_id) and _stamp(self.data_dir / volume_id)):
+            return volume_id
+        target = self._alias_target(volume_id)
+        return target if target and _stamp(self.data_dir / target) is not None else None
 
     def _write_entry(self, entry: Path, volume_id: str) -> None:
         tmp = entry.with_suffix(f".{secrets.token_hex(4)}.tmp")

@@ -22,6 +22,7 @@ import pytest
 from dicom_series import small_stack
 from hostile_pacs import HostilePacs
 from service_process import ServiceProcess
+from voxlight.service.dicomweb import volume_id
 
 pytestmark = pytest.mark.http
 SMALL = {"width": 32, "height": 32, "mode": "diffuse"}
@@ -77,7 +78,8 @@ def test_a_dicomweb_open_and_an_upload_of_one_series_resolve_to_one_id(tmp_path,
         assert not [p for p in pacs.paths if "/instances/" in p], "nothing transferred for a stored series"
         asked = len(pacs.paths)
         listed = c.get(f"/dicomweb/pacs/studies/{pacs.study}/series").json()
-        dw_id = listed[0]["volume_id"]
+        assert listed[0]["volume_id"] == uploaded and listed[0]["state"] == "ready"  # the id it is stored under
+        dw_id = volume_id("pacs", pacs.study, pacs.series)
         assert c.get(f"/volumes/{dw_id}").json()["id"] == uploaded  # its DICOMweb id names the upload
         again = c.post(path, params={"wait": 30})
         assert again.status_code == 200 and again.json()["id"] == uploaded
@@ -95,6 +97,40 @@ def test_a_dicomweb_open_and_an_upload_of_one_series_resolve_to_one_id(tmp_path,
             time.sleep(0.05)
         again = upload(c, stack["files"])
         assert again.status_code == 200 and again.json()["id"] == vid, again.text
+
+
+def test_a_replica_joining_a_fetch_that_finds_the_series_stored_answers_with_the_record(tmp_path, stack, pacs):
+    """Replica A's fetch finds the series stored already (an upload); replica B, which joined it while
+    the metadata arrived, answers 200 with that volume at once, not 202 and the record on a later poll."""
+    import threading
+    import time
+
+    path = f"/dicomweb/pacs/studies/{pacs.study}/series/{pacs.series}"
+    sources = json.dumps({"pacs": {"url": pacs.url}})
+    a = ServiceProcess(tmp_path / "data", tmp_path / "a.log", fake_renderer=True, idle_refine="false",
+                       dicomweb_sources=sources)
+    b = ServiceProcess(tmp_path / "data", tmp_path / "b.log", fake_renderer=True, idle_refine="false",
+                       dicomweb_sources=sources)
+    with a, b, httpx.Client(base_url=a.url, timeout=60) as ca, httpx.Client(base_url=b.url, timeout=60) as cb:
+        uploaded = upload(ca, stack["files"]).json()["id"]
+        pacs.mode["metadata"], pacs.trickle_s = "trickle", 0.05  # A's fetch holds in its metadata
+        opened = ca.post(path, params={"wait": 0})
+        assert opened.status_code == 202, opened.text
+        vid = opened.json()["id"]
+        for _ in range(100):  # B sees A's fetch (its marker)
+            if cb.get(f"/volumes/{vid}").json().get("state") == "fetching":
+                break
+            time.sleep(0.05)
+        answers = []
+        join = threading.Thread(target=lambda: answers.append(cb.post(path, params={"wait": 30})))
+        join.start()
+        time.sleep(0.5)
+        pacs.trickle_s = 0  # let the metadata go: A finds the series stored, nothing transferred
+        join.join(60)
+        joined = answers[0]
+        assert joined.status_code == 200, (joined.status_code, joined.text)
+        assert joined.json()["id"] == uploaded and joined.json()["state"] == "ready"
+        assert not [p for p in pacs.paths if "/instances/" in p]
 
 
 def test_the_clis_copy_is_removed_after_use_unless_kept(tmp_path, stack, pacs, capsys):

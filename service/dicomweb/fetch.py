@@ -344,7 +344,7 @@ class Fetches:
         Blocking (reads the data directory): call from a worker thread.
         """
         vid = volume_id(source.name, study, series)
-        rec = self.store.lookup(vid) or self.store.alias(vid)
+        rec = self.store.stored(vid)
         if rec is not None:
             return rec, None, False
         with self._lock:
@@ -378,8 +378,8 @@ class Fetches:
             rec = self._fetch(job, client)
             job.finish()  # served from memory from now on; written to disk next (not on the viewer's path)
             self.pacs.gates[job.source.name].outcome(None)
+            self.markers.write(job, "storing")  # the replicas that joined look in the store now
             if rec.id == job.id:  # fetched now (not a series stored already under another id)
-                self.markers.write(job, "storing")
                 self.store.persist_fetched(rec)
             self.markers.remove(job.id)
         except DicomwebError as exc:

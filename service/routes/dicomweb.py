@@ -75,34 +75,31 @@ async def studies(source: SourceName, state: StateDep, request: Request,
 @router.get("/{source}/studies/{study}/series", summary="A study's series, and which are volumes (QIDO-RS)",
             responses=_ERRORS,
             description="`volume` says whether voxlight renders the series (`reason` when not: a projection "
-                        "modality, a single image); `volume_id` is the id it has or will have, `state` is "
-                        "null until it is opened.")
+                        "modality, a single image); `volume_id` is the id it has or will have (a series stored "
+                        "already, uploaded or from another source: that volume's id), `state` is null until "
+                        "it is opened.")
 async def series(source: SourceName, study: Uid, state: StateDep, request: Request) -> list[dict]:
     src = state.dicomweb.source(source)
     found = await state.dicomweb.request(request, src, _credential(request, state),
                                          lambda c: c.search_series(study, {}, _SERIES_FIELDS))
     if not found:
         raise DicomwebError(404, f"the study was not found on source {src.name!r} (no series)")
+    # a series without a valid UID is not one voxlight could open (nor put in a path)
+    found = [m for m in found if valid_uid(qido_value(m, "0020000E"))]
+    vids = [volume_id(src.name, study, qido_value(m, "0020000E")) for m in found]
+    stored = await anyio.to_thread.run_sync(lambda: [state.store.stored_id(v) for v in vids])
     out = []
-    for m in found:
-        uid = qido_value(m, "0020000E")
-        if not valid_uid(uid):  # not a series voxlight could open (nor put in a path)
-            continue
+    for m, vid, stored_as in zip(found, vids, stored):
         modality, n = qido_value(m, "00080060"), qido_value(m, "00201209")
         n = int(n) if isinstance(n, (int, float)) or (isinstance(n, str) and n.isdigit()) else None
         why = series_verdict(modality, n)
-        vid = volume_id(src.name, study, uid)
-        out.append({"series": uid, "modality": modality, "description": qido_value(m, "0008103E"),
-                    "number": qido_value(m, "00200011"), "instances": n, "volume": why is None, "reason": why,
-                    "volume_id": vid, "state": _state(state, vid)})
+        job = state.dicomweb.fetches.job(vid) if stored_as is None else None
+        out.append({"series": qido_value(m, "0020000E"), "modality": modality,
+                    "description": qido_value(m, "0008103E"), "number": qido_value(m, "00200011"),
+                    "instances": n, "volume": why is None, "reason": why,
+                    "volume_id": stored_as or vid,  # a series stored already under another id: that id
+                    "state": "ready" if stored_as else job.state if job is not None else None})
     return sorted(out, key=lambda s: (s["number"] is None, s["number"] or 0))
-
-
-def _state(state, vid: str) -> str | None:
-    if state.store.get(vid) is not None:
-        return "ready"
-    job = state.dicomweb.fetches.job(vid)
-    return job.state if job is not None else None
 
 
 @router.post("/{source}/studies/{study}/series/{series}", summary="Open a series as a volume",
@@ -128,7 +125,9 @@ async def open_series(source: SourceName, study: Uid, series: Uid, state: StateD
     record, job, created = await anyio.to_thread.run_sync(dw.fetches.open, src, study, series, cred)
     if job is not None:  # ours, joined, or run by another replica sharing the data directory
         await job.wait(state.settings.dicomweb_open_wait_s if wait is None else wait)
-        record = await anyio.to_thread.run_sync(state.store.lookup, job.volume_id)
+        # stored under job.volume_id, or (another replica's fetch found the series stored already)
+        # under the id its alias names
+        record = await anyio.to_thread.run_sync(state.store.stored, job.volume_id)
         if record is None and job.state == "failed":
             raise DicomwebError(job.status or 502, job.reason or "the fetch failed")
         if record is None and job.state == "ready":
