@@ -62,3 +62,21 @@ def test_the_record_says_what_was_corrected(tmp_path, stacks):
             assert listed[regular.json()["id"]] is None
     finally:
         pacs.stop()
+
+
+@pytest.mark.browser
+def test_the_viewer_says_what_was_corrected_beside_the_name(tmp_path, stacks):
+    from test_browser import chromium_page
+
+    with ServiceProcess(tmp_path / "data", tmp_path / "server.log", fake_renderer=True, idle_refine="false") as s, \
+            httpx.Client(base_url=s.url, timeout=60) as c, \
+            chromium_page(viewport={"width": 1000, "height": 700}) as (page, errors):
+        tilted = upload(c, stacks["tilted"]["files"]).json()["id"]
+        regular = upload(c, stacks["regular"]["files"]).json()["id"]
+        page.goto(f"{s.url}/?volume={tilted}")
+        page.wait_for_function("() => document.getElementById('volume-note').textContent !== ''", timeout=30_000)
+        assert page.locator("#volume-note").text_content() == "gantry tilt 18.5° corrected"
+        page.select_option("#volume", regular)  # a regular stack: no note
+        page.wait_for_function("() => document.getElementById('volume-note').textContent === ''", timeout=30_000)
+        assert not page.locator("#volume-note").is_visible()
+        assert not errors, errors
