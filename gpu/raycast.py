@@ -13,7 +13,7 @@ from ..modes import MODES
 from ..request import RenderRequest, Shading
 from . import adaptive as adaptive_sampling
 from .blocks import dilated
-from .shaderlib import ProgramCache, set_uniform
+from .shaderlib import ProgramCache, run_on_blocks, set_uniform
 from .variant import COMPOSITES, slice_defines  # noqa: F401  (gpu/variant.py; named here by tests and docs)
 from .variant import variant as program_variant
 from .volume_gpu import VolumeGPU
@@ -50,29 +50,16 @@ class GradientPass:
         missing = dilated(occupied) & ~tex.extra
         if not missing.any():
             return
-        block = vgpu.skip_blocks.block
-        origins = np.zeros((int(missing.sum()), 4), np.int32)
-        origins[:, :3] = np.argwhere(missing)[:, ::-1] * block  # (x, y, z) voxel origins
-        buf = self.programs.ctx.buffer(origins.tobytes())
-        lx = ly = min(8, block)
-        prog = self.programs.compute("gradient.comp", {"BLOCK": block, "LX": lx, "LY": ly, "LZ": 1})
-        vgpu.texture.use(0)
-        set_uniform(prog, "u_volume", 0)
-        set_uniform(prog, "u_volume_size", tuple(vgpu.shape))
-        set_uniform(prog, "u_spacing_mm", tuple(float(s) for s in vgpu.spacing))
-        set_uniform(prog, "u_magnitude_scale", GRADIENT_SCALE)
-        tex.bind_to_image(0, read=False, write=True)
-        buf.bind_to_storage_buffer(0)
-        per_dispatch = MAX_WORK_GROUPS // block  # blocks: each is `block` groups along z
-        for first in range(0, len(origins), per_dispatch):
-            set_uniform(prog, "u_first_block", first)
-            prog.run(block // lx, block // ly, block * min(per_dispatch, len(origins) - first))
-        self.programs.ctx.memory_barrier()
-        buf.release()
+        def bind(prog):
+            vgpu.texture.use(0)
+            set_uniform(prog, "u_volume", 0)
+            set_uniform(prog, "u_volume_size", tuple(vgpu.shape))
+            set_uniform(prog, "u_spacing_mm", tuple(float(s) for s in vgpu.spacing))
+            set_uniform(prog, "u_magnitude_scale", GRADIENT_SCALE)
+            tex.bind_to_image(0, read=False, write=True)
+
+        run_on_blocks(self.programs, "gradient.comp", missing, vgpu.skip_blocks.block, bind)
         tex.extra |= missing
-
-
-MAX_WORK_GROUPS = 65535  # per dispatch axis: OpenGL 4.3's guaranteed minimum
 
 
 class RaycastPass:

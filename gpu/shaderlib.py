@@ -12,6 +12,7 @@ from importlib import resources
 from pathlib import Path
 
 import moderngl
+import numpy as np
 
 from .. import renderer as renderer_faults
 
@@ -104,6 +105,33 @@ def set_uniform(program, name: str, value) -> None:
                               f"{name!r}") from None
         return
     member.value = value
+
+
+MAX_WORK_GROUPS = 65535  # per dispatch axis: OpenGL 4.3's guaranteed minimum
+
+
+def run_on_blocks(programs: "ProgramCache", name: str, mask, block: int, bind) -> None:
+    """Run the compute shader `name` on the blocks set in `mask` (bool (z, y, x), `block` voxels
+    an edge): the blocks' (x, y, z) voxel origins go to storage buffer 0, one column of work groups
+    of 8x8x1 (BLOCK, LX, LY, LZ defined) covers a block, `u_first_block` says which block the
+    dispatch starts at.  `bind(prog)` binds the shader's own textures, images and uniforms."""
+    origins = np.zeros((int(mask.sum()), 4), np.int32)
+    origins[:, :3] = np.argwhere(mask)[:, ::-1] * block
+    if not len(origins):
+        return
+    lx = ly = min(8, block)
+    prog = programs.compute(name, {"BLOCK": block, "LX": lx, "LY": ly, "LZ": 1})
+    buf = programs.ctx.buffer(origins.tobytes())
+    try:
+        bind(prog)
+        buf.bind_to_storage_buffer(0)
+        per_dispatch = MAX_WORK_GROUPS // block  # blocks: each is `block` groups along z
+        for first in range(0, len(origins), per_dispatch):
+            set_uniform(prog, "u_first_block", first)
+            prog.run(block // lx, block // ly, block * min(per_dispatch, len(origins) - first))
+        programs.ctx.memory_barrier()
+    finally:
+        buf.release()
 
 
 class ProgramCache:

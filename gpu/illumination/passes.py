@@ -61,8 +61,7 @@ import moderngl
 import numpy as np
 
 from ...cache_keys import IlluminationConfig
-from ..raycast import MAX_WORK_GROUPS
-from ..shaderlib import COMMON_DEFINES, ProgramCache, set_uniform
+from ..shaderlib import COMMON_DEFINES, ProgramCache, run_on_blocks, set_uniform
 from .layout import CHUNK, MAX_DISPATCH, Layout
 
 EMIT_THRESHOLD = IlluminationConfig().emission_threshold
@@ -167,33 +166,20 @@ def sigma_volume(programs: ProgramCache, vgpu, tf, filter_mm: float | None = Non
         for z in range(0, nz, slab):  # 0 (R16F) where no block is classified
             depth = min(slab, nz - z)
             tex.write(bytes(2 * nx * ny * depth), viewport=(0, 0, z, nx, ny, depth))
-        block = vgpu.skip_blocks.block
-        classified = classified_blocks(vgpu, tf, width)
-        origins = np.zeros((int(classified.sum()), 4), np.int32)
-        origins[:, :3] = np.argwhere(classified)[:, ::-1] * block  # (x, y, z) voxel origins
-        if not len(origins):
-            cumulative.release()
-            return tex
-        blocks = programs.ctx.buffer(origins.tobytes())
-        lx = ly = min(8, block)
-        prog = programs.compute("classify.comp", {"BLOCK": block, "LX": lx, "LY": ly, "LZ": 1})
-        vgpu.texture.use(0)
-        vgpu.tf_textures(tf)[0].use(1)
-        cumulative.use(2)
-        set_uniform(prog, "u_volume", 0)
-        set_uniform(prog, "u_tf", 1)
-        set_uniform(prog, "u_cumulative", 2)
-        set_uniform(prog, "u_size", tuple(int(n) for n in vgpu.shape))
-        set_uniform(prog, "u_spacing_mm", tuple(float(s) for s in vgpu.spacing))
-        set_uniform(prog, "u_filter_mm", width)
-        tex.bind_to_image(0, read=False, write=True)
-        blocks.bind_to_storage_buffer(0)
-        per_dispatch = MAX_WORK_GROUPS // block  # blocks: each is `block` groups along z
-        for first in range(0, len(origins), per_dispatch):
-            set_uniform(prog, "u_first_block", first)
-            prog.run(block // lx, block // ly, block * min(per_dispatch, len(origins) - first))
-        programs.ctx.memory_barrier()
-        blocks.release()
+
+        def bind(prog):
+            vgpu.texture.use(0)
+            vgpu.tf_textures(tf)[0].use(1)
+            cumulative.use(2)
+            set_uniform(prog, "u_volume", 0)
+            set_uniform(prog, "u_tf", 1)
+            set_uniform(prog, "u_cumulative", 2)
+            set_uniform(prog, "u_size", tuple(int(n) for n in vgpu.shape))
+            set_uniform(prog, "u_spacing_mm", tuple(float(s) for s in vgpu.spacing))
+            set_uniform(prog, "u_filter_mm", width)
+            tex.bind_to_image(0, read=False, write=True)
+
+        run_on_blocks(programs, "classify.comp", classified_blocks(vgpu, tf, width), vgpu.skip_blocks.block, bind)
         cumulative.release()
         return tex
     return vgpu.derived(tf.key, f"sigma:{width:.6g}", build)
