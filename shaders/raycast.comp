@@ -197,7 +197,25 @@ struct Ray {
     float t0, t1;       // samples lie in [t0, t1): the clip box's span (t0 fixes the sample grid),
                         // dvr: t1 cut at the occupied box's exit
     float t_occupied;   // dvr: where the occupied box starts (the first sample is taken there)
+    vec4 cut;           // the crop plane the ray enters through: its normal (world, towards the
+                        // eye) and two voxels (mm) along it, the depth it shades alone; w 0: none
 };
+
+// The crop plane a ray enters the clip box through (near: where), as `Ray.cut`.  A face of the
+// volume itself, or a ray that starts inside the box, is no cut.
+vec4 cut_entry(vec3 origin, vec3 inv_dir, float near) {
+    vec3 ta = ((u_clip_min_tex - 0.5) * u_extent_mm - origin) * inv_dir;
+    vec3 tb = ((u_clip_max_tex - 0.5) * u_extent_mm - origin) * inv_dir;
+    vec3 t_in = min(ta, tb);
+    int axis = t_in.x >= t_in.y && t_in.x >= t_in.z ? 0 : (t_in.y >= t_in.z ? 1 : 2);
+    bool from_below = inv_dir[axis] > 0.0;  // entering through the box's lower face on that axis
+    bool is_cut = near > 0.0 && (from_below ? u_clip_min_tex[axis] > 0.0 : u_clip_max_tex[axis] < 1.0);
+    if (!is_cut) return vec4(0.0);
+    vec3 n = vec3(0.0);
+    n[axis] = from_below ? -1.0 : 1.0;
+    vec3 voxel_mm = u_extent_mm / vec3(textureSize(u_volume, 0));
+    return vec4(n, 2.0 * voxel_mm[axis]);
+}
 
 Ray entry(ivec2 px) {
     Ray ray;
@@ -215,6 +233,7 @@ Ray entry(ivec2 px) {
     ray.t0 = span.x;
     ray.t1 = span.y;
     ray.t_occupied = span.x;
+    ray.cut = cut_entry(ray.origin, inv, span.x);
 #if COMPOSITE == 0
     // Samples outside the box of the occupied blocks see nothing: start and
     // stop there, on the same sample grid.
@@ -379,6 +398,7 @@ Composite march(Ray ray, ivec2 px) {
         vec4 seg = classify(m.prev.x, here.x, step);
         if (seg.a > 0.0) {
             COUNT(counts_span, 0, 1);
+            if (ray.cut.w > 0.0) cut_face = vec4(ray.cut.xyz, 1.0 - smoothstep(ray.cut.w, 2.0 * ray.cut.w, m.t - ray.t0));
             if (composite_over(c, shade_segment(seg, m.prev, here, m.sigma_prev, p_tex, m.dir_tex, step,
                                                 half_dir))) {
                 COUNT(counts_span, 3, 1);

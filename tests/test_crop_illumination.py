@@ -158,3 +158,25 @@ def test_a_sphere_cut_through_the_middle_shows_its_cut_face_lit(single_pass, mod
     lit, dark = face(True), face(False)
     # measured (96^2, llvmpipe): lao_diffuse 229 against 0, global 180 against 23
     assert lit > 100 and lit > dark + 60, (lit, dark)
+
+
+def test_a_cut_face_is_shaded_from_its_plane_not_from_the_noise_inside(single_pass):
+    """A cut through noisy bone is a flat face: the gradient modes shade it from the crop plane's
+    normal over the first two voxels, where the matter's own gradient is the data's noise (the
+    cut face was salt and pepper in diffuse and lao_diffuse; shaders/include/shading.glsl cut_face)."""
+    r, vol = single_pass
+    rng = np.random.default_rng(7)
+    noisy = Volume(vol.data + rng.normal(0.0, 60.0, vol.data.shape).astype(np.float32), vol.spacing)
+    r.add_volume("noisy-sphere", noisy)
+
+    def face(**kw):
+        req = artifacts.request(noisy, "diffuse", 96, "CT-AAA", zoom=1.8, azimuth=90.0, **kw)
+        rgba = r.render("noisy-sphere", dataclasses.replace(req, converge=True)).rgba
+        assert (rgba[32:64, 32:64, 3] >= 250).all()  # the middle of the frame is the cut disc
+        return luminance(rgba)[32:64, 32:64]
+
+    cut = face(clip_max=(0.5, 1.0, 1.0))
+    # measured (96^2, llvmpipe, one pass): grey-level spread 1.9 with the plane's normal, 54 from
+    # the noise's gradient (2 from the plane on the sphere without noise: the face is the same)
+    assert cut.std() < 5.0, cut.std()
+    assert 100 < cut.mean() < 160, cut.mean()  # the plane lit at its angle to the light

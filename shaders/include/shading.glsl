@@ -60,6 +60,12 @@ vec3 mode_light_at(vec3 p_tex) {
     return mode_light(lao, shadow, scatter);
 }
 
+// A crop plane the ray entered through, set by the ray caster per shaded sample: xyz its normal
+// (world, towards the viewer), w how far it replaces the gradient's normal (1 over the first two
+// voxels behind the cut, where an opaque cut face takes its colour, fading to 0 at four).  A cut is a surface whatever the matter's own gradient there: inside bone that
+// is the noise of the data, and the cut face was salt and pepper.  0: no cut (every other shader).
+vec4 cut_face = vec4(0.0);
+
 // Blinn-Phong from the gradient (the modes with the gradient term).
 struct Surface { float lit; float weight; float spec; };
 Surface surface_at(vec3 p_tex, vec3 half_dir) {
@@ -70,6 +76,10 @@ Surface surface_at(vec3 p_tex, vec3 half_dir) {
     vec3 n = normalize(g.xyz * 2.0 - 1.0 + 1e-6);
     Surface s;
     s.weight = smoothstep(0.0, 0.15, g.w);  // no shading in homogeneous tissue
+    if (cut_face.w > 0.0) {
+        n = normalize(mix(dot(n, cut_face.xyz) < 0.0 ? -n : n, cut_face.xyz, cut_face.w));
+        s.weight = max(s.weight, cut_face.w);
+    }
     float ndl = abs(dot(n, u_light_world));
     s.spec = u_specular * pow(abs(dot(n, half_dir)), u_shininess);
     s.lit = mix(u_ambient + u_diffuse, u_ambient + u_diffuse * ndl * u_light_intensity, s.weight);
