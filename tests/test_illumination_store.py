@@ -53,6 +53,16 @@ def converge_and_store(r, key, volume, **kw):
     return frame
 
 
+def stored_by_a_first_renderer(ctx, store_dir, key, volume):
+    """Volume `key` converged and its state stored by a renderer that is then closed (the replica
+    before its restart): its converged frame."""
+    first = make_renderer(ctx, store_dir)
+    try:
+        return converge_and_store(first, key, volume)
+    finally:
+        first.close()
+
+
 def stored_files(store_dir):
     return sorted(p for p in store_dir.rglob("*.npz"))
 
@@ -70,11 +80,7 @@ def volume():
 
 
 def test_a_restarted_renderer_answers_its_first_frame_from_the_stored_state(renderer, tmp_path, volume):
-    first = make_renderer(renderer.ctx, tmp_path)
-    try:
-        cold = converge_and_store(first, "v1", volume)
-    finally:
-        first.close()
+    cold = stored_by_a_first_renderer(renderer.ctx, tmp_path, "v1", volume)
     files = stored_files(tmp_path)
     # LAO, shadow, scattering, the pre-lit volume and scattering's matched exposure
     assert sorted(kind(p) for p in files) == ["gain", "lao", "prelit", "scatter", "shadow"], files
@@ -94,11 +100,7 @@ def test_a_restarted_renderer_answers_its_first_frame_from_the_stored_state(rend
 
 
 def test_a_damaged_file_is_ignored_and_the_part_computed_again(renderer, tmp_path, volume):
-    first = make_renderer(renderer.ctx, tmp_path)
-    try:
-        cold = converge_and_store(first, "v2", volume)
-    finally:
-        first.close()
+    cold = stored_by_a_first_renderer(renderer.ctx, tmp_path, "v2", volume)
     files = [p for p in stored_files(tmp_path) if kind(p) != "gain"]
     raw = files[0].read_bytes()
     files[0].write_bytes(raw[: len(raw) // 2])  # truncated
@@ -117,11 +119,7 @@ def test_a_damaged_file_is_ignored_and_the_part_computed_again(renderer, tmp_pat
 
 
 def test_a_state_is_not_used_for_another_volume_under_the_same_id(renderer, tmp_path, volume):
-    first = make_renderer(renderer.ctx, tmp_path)
-    try:
-        converge_and_store(first, "v3", volume)
-    finally:
-        first.close()
+    stored_by_a_first_renderer(renderer.ctx, tmp_path, "v3", volume)
     other = demo_volume(40)
     again = make_renderer(renderer.ctx, tmp_path)
     try:

@@ -7,6 +7,7 @@ one without a date; the page searches it in headless Chromium.
 
 from __future__ import annotations
 
+import contextlib
 import http.server
 import io
 import json
@@ -73,7 +74,10 @@ def qido():
     server.server_close()
 
 
-def test_the_study_list_has_date_patient_id_and_accession_columns(tmp_path, qido):
+@contextlib.contextmanager
+def searched_studies(tmp_path, qido):
+    """The viewer of a service whose one DICOMweb source is `qido`, its studies searched:
+    (page, the page's console errors)."""
     from service_process import ServiceProcess
     from test_browser import chromium_page
 
@@ -83,6 +87,11 @@ def test_the_study_list_has_date_patient_id_and_accession_columns(tmp_path, qido
         page.goto(server.url + "/")
         page.wait_for_selector("#pacs:not([hidden])", timeout=30_000)
         page.click("#pacs-go")
+        yield page, errors
+
+
+def test_the_study_list_has_date_patient_id_and_accession_columns(tmp_path, qido):
+    with searched_studies(tmp_path, qido) as (page, errors):
         page.wait_for_selector("#pacs-studies li", timeout=30_000)
         rows = page.locator("#pacs-studies li")
         assert rows.count() == 2
@@ -100,15 +109,7 @@ def test_the_study_list_has_date_patient_id_and_accession_columns(tmp_path, qido
 
 
 def test_a_series_has_the_thumbnail_the_pacs_renders_and_none_where_it_renders_none(tmp_path, qido):
-    from service_process import ServiceProcess
-    from test_browser import chromium_page
-
-    sources = json.dumps({"pacs": {"url": qido}})
-    with ServiceProcess(tmp_path / "data", fake_renderer=True, dicomweb_sources=sources, demo="true") as server, \
-            chromium_page(viewport={"width": 1000, "height": 700}) as (page, errors):
-        page.goto(server.url + "/")
-        page.wait_for_selector("#pacs:not([hidden])", timeout=30_000)
-        page.click("#pacs-go")
+    with searched_studies(tmp_path, qido) as (page, errors):
         page.locator("#pacs-studies li").first.locator("button").click()
         page.wait_for_selector("#pacs-series li img.thumb", timeout=30_000)
         rows = page.locator("#pacs-series li")
