@@ -73,9 +73,10 @@ def test_schemathesis_with_an_api_key(tmp_path):
     key = "fuzz-key"
     s = ServiceProcess(tmp_path / "data", tmp_path / "server.log", **FUZZ_SETTINGS, api_key=key).start()
     try:
-        # ignored_auth: every protected operation refuses a request without the key
+        # ignored_auth: every protected operation refuses a request without the key.  Fuzzing
+        # alone: the examples phase sends the same requests as the run without a key
         _assert_clean(schemathesis(s.url, "-H", f"Authorization: Bearer {key}", examples=3,
-                                   phases="examples,fuzzing"))
+                                   phases="fuzzing"))
     finally:
         s.stop()
 
