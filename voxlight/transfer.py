@@ -33,6 +33,14 @@ Both tables come from exact cumulative integrals: between adjacent nodes
 (control points, table values and the points where alpha crosses 0.999) the
 TF is linear, and sigma and sigma*rgb are integrated in closed form.
 
+**Gradient opacity** (3D Slicer's second transfer function, optional): points
+``[magnitude, opacity]``, the gradient magnitude in the volume's units per mm (HU/mm for CT)
+and a factor 0..1, piecewise linear and clamped at the ends like the TF.  It scales the
+extinction of a sample by its factor at the local gradient magnitude: 0 removes matter where
+the values are flat (the homogeneous inside of an organ), 1 keeps it; for a thin sample this
+is Slicer's multiplication of the opacity.  The ray caster and the illumination passes both
+apply it (so shadows and LAO see the matter that is shown), and it enters `key`.
+
 Presets are 3D Slicer's volume rendering presets (see
 `presets/convert_slicer.py`), stored in the package's `presets/slicer.json`.
 """
@@ -69,7 +77,7 @@ _SHADING_DEFAULTS = {"ambient": 0.2, "diffuse": 0.8, "specular": 0.2, "specular_
 # "shade" is 3D Slicer's on/off flag for shading; here the mode decides, so it is accepted
 # (Slicer's exports carry it) and ignored.
 _IGNORED_JSON_KEYS = {"shade"}
-_JSON_KEYS = {"name", "points", *_IGNORED_JSON_KEYS, *_SHADING_DEFAULTS}
+_JSON_KEYS = {"name", "points", "gradient_opacity", *_IGNORED_JSON_KEYS, *_SHADING_DEFAULTS}
 
 
 class TransferFunctionError(ValueError):
@@ -109,14 +117,17 @@ def _fmt(row) -> str:
 class TransferFunction:
     """Immutable piecewise-linear RGBA transfer function (alpha per mm)."""
 
-    __slots__ = ("points", "name", "ambient", "diffuse", "specular", "specular_power", "_key", "_sparse")
+    __slots__ = ("points", "name", "ambient", "diffuse", "specular", "specular_power", "gradient_opacity",
+                 "_key", "_sparse")
 
     def __init__(self, points, *, name: str | None = None, ambient: float = 0.2,
                  diffuse: float = 0.8, specular: float = 0.2, specular_power: float = 10.0,
-                 _max_abs: float | None = None) -> None:
+                 gradient_opacity=None, _max_abs: float | None = None) -> None:
         pts = _validate_points(points, MAX_ABS_VALUE if _max_abs is None else _max_abs)
+        gop = None if gradient_opacity is None else _validate_gradient_opacity(gradient_opacity)
         set_ = object.__setattr__
         set_(self, "points", pts)
+        set_(self, "gradient_opacity", gop)
         if name is not None and not isinstance(name, str):
             raise TransferFunctionError(f"name must be a string, got {type(name).__name__}")
         set_(self, "name", name)
@@ -127,12 +138,17 @@ class TransferFunction:
                 raise TransferFunctionError(f"{field} must be a finite number >= 0, got {value!r}")
             set_(self, field, float(value))
         rounded = np.round(pts, 6) + 0.0  # + 0.0 turns -0.0 into 0.0
-        digest = hashlib.sha1(np.ascontiguousarray(rounded, dtype="<f8").tobytes()).hexdigest()
+        digest = hashlib.sha1(np.ascontiguousarray(rounded, dtype="<f8").tobytes())
+        if gop is not None:  # a TF without it keeps its key (and its stored illumination)
+            digest.update(b"gradient_opacity")
+            digest.update(np.ascontiguousarray(np.round(gop, 6) + 0.0, dtype="<f8").tobytes())
+        digest = digest.hexdigest()
         set_(self, "_key", digest[:16])
         set_(self, "_sparse", None)
 
     def __reduce__(self):  # immutable: rebuilt from its points and shading (e.g. for a render process)
-        return (_rebuild, (self.points, self.name, self.ambient, self.diffuse, self.specular, self.specular_power))
+        return (_rebuild, (self.points, self.name, self.ambient, self.diffuse, self.specular, self.specular_power,
+                           self.gradient_opacity))
 
     def __setattr__(self, name, value):
         raise AttributeError("TransferFunction is immutable")
@@ -159,13 +175,16 @@ class TransferFunction:
     def __repr__(self) -> str:
         label = self.name if self.name is not None else "inline"
         lo, hi = self.points[0, 0], self.points[-1, 0]
-        return f"TransferFunction({label!r}, {len(self.points)} points over [{lo:g}, {hi:g}], key={self._key})"
+        gop = "" if self.gradient_opacity is None else f", gradient opacity of {len(self.gradient_opacity)} points"
+        return (f"TransferFunction({label!r}, {len(self.points)} points over [{lo:g}, {hi:g}]{gop}, "
+                f"key={self._key})")
 
     # --- JSON -------------------------------------------------------------
     @classmethod
     def from_json(cls, obj: dict) -> "TransferFunction":
-        """From ``{"points": [[value, r, g, b, alpha], ...]}`` plus optional
-        "name", "ambient", "diffuse", "specular", "specular_power" (and Slicer's "shade", ignored)."""
+        """From ``{"points": [[value, r, g, b, alpha], ...]}`` plus optional "gradient_opacity"
+        ``[[magnitude per mm, opacity], ...]``, "name", "ambient", "diffuse", "specular",
+        "specular_power" (and Slicer's "shade", ignored)."""
         if not isinstance(obj, dict):
             raise TransferFunctionError(
                 f'a transfer function must be a JSON object with "points", got {type(obj).__name__}')
@@ -176,7 +195,7 @@ class TransferFunction:
                 f"allowed: {', '.join(sorted(_JSON_KEYS))}")
         if "points" not in obj:
             raise TransferFunctionError('a transfer function needs "points": [[value, r, g, b, alpha], ...]')
-        kwargs = {k: obj[k] for k in (*_SHADING_DEFAULTS, "name") if k in obj}
+        kwargs = {k: obj[k] for k in (*_SHADING_DEFAULTS, "name", "gradient_opacity") if k in obj}
         return cls(obj["points"], **kwargs)
 
     def to_json(self) -> dict:
@@ -184,6 +203,8 @@ class TransferFunction:
         if self.name is not None:
             out["name"] = self.name
         out["points"] = [[float(v) for v in row] for row in self.points]
+        if self.gradient_opacity is not None:
+            out["gradient_opacity"] = [[float(v) for v in row] for row in self.gradient_opacity]
         out.update(ambient=self.ambient, diffuse=self.diffuse, specular=self.specular,
                    specular_power=self.specular_power)
         return out
@@ -212,6 +233,21 @@ class TransferFunction:
         """Extinction coefficient (1/mm) at physical values."""
         return extinction(self.alpha(values))
 
+    def gradient_factor(self, magnitudes) -> np.ndarray:
+        """The gradient opacity's factor at gradient magnitudes (the volume's units per mm; 1
+        everywhere without one): what a sample's extinction is multiplied by."""
+        m = np.asarray(magnitudes, dtype=np.float64)
+        if self.gradient_opacity is None:
+            return np.ones_like(m)
+        return np.interp(m, self.gradient_opacity[:, 0], self.gradient_opacity[:, 1])
+
+    def gradient_opacity_table(self, max_magnitude: float, n: int = 256) -> np.ndarray:
+        """(n,) float32: `gradient_factor` at magnitudes i/(n-1) * max_magnitude (the GPU's table,
+        read at a gradient magnitude clamped to max_magnitude: gpu/gradient_opacity.py)."""
+        if not (math.isfinite(max_magnitude) and max_magnitude > 0):
+            raise TransferFunctionError(f"bad gradient magnitude range {max_magnitude!r}")
+        return self.gradient_factor(table_values(0.0, float(max_magnitude), n)).astype(np.float32)
+
     @staticmethod
     def extinction(alpha_per_mm) -> np.ndarray:
         """sigma = -ln(1 - min(alpha, 0.999)) in 1/mm."""
@@ -235,7 +271,7 @@ class TransferFunction:
     def windowed(self, shift: float = 0.0, scale: float = 1.0) -> "TransferFunction":
         """Window/level: every value v becomes ``level + shift + (v - level) * scale`` (level
         from `window()`), so the window's centre moves by `shift` and its width is multiplied
-        by `scale`; colours, opacities, name and shading are kept."""
+        by `scale`; colours, opacities, name, shading and the gradient opacity are kept."""
         shift, scale = float(shift), float(scale)
         if not (math.isfinite(shift) and math.isfinite(scale) and scale > 0):
             raise TransferFunctionError(f"window shift {shift:g} / scale {scale:g}: the scale must be > 0 "
@@ -248,7 +284,8 @@ class TransferFunction:
         # a window of a TF at the bound reaches beyond it (tf_scale up to 100): MAX_ABS_VALUE
         # bounds what a client sends, not what it derives
         return TransferFunction(pts, name=self.name, ambient=self.ambient, diffuse=self.diffuse,
-                                specular=self.specular, specular_power=self.specular_power, _max_abs=math.inf)
+                                specular=self.specular, specular_power=self.specular_power,
+                                gradient_opacity=self.gradient_opacity, _max_abs=math.inf)
 
     # --- exact integrals --------------------------------------------------
     def _cumulative(self, queries: np.ndarray) -> np.ndarray:
@@ -423,6 +460,8 @@ MAX_POINTS = 1024
 with the service's body limit this bounds the work of parsing one."""
 MAX_ABS_VALUE = 1e9
 """Largest magnitude of a control point's value (far beyond any CT or MR unit)."""
+MAX_GRADIENT_POINTS = 64
+"""Points a gradient opacity may have (Slicer's presets have two to four)."""
 
 
 def json_schema() -> dict:
@@ -435,15 +474,64 @@ def json_schema() -> dict:
     props = {"points": {"type": "array", "minItems": 1, "maxItems": MAX_POINTS, "items": row,
                         "description": "control points in any order; two at the same value make a step (the "
                                        "one given later applies from that value up)"},
+             "gradient_opacity": {
+                 "type": "array", "minItems": 1, "maxItems": MAX_GRADIENT_POINTS,
+                 "items": {"type": "array", "minItems": 2, "maxItems": 2,
+                           "prefixItems": [{"type": "number", "minimum": 0, "maximum": MAX_ABS_VALUE}, unit],
+                           "items": False, "description": "[gradient magnitude per mm, opacity factor]"},
+                 "description": "gradient opacity (3D Slicer's second transfer function): the factor 0..1 of the "
+                                "extinction at a gradient magnitude in the volume's units per mm (HU/mm for CT), "
+                                "linear between points, clamped beyond them; 0 at low magnitudes removes the "
+                                "homogeneous inside of matter and keeps its boundaries"},
              "name": {"type": ["string", "null"]}, **{k: {"type": "number", "minimum": 0} for k in _SHADING_DEFAULTS},
              **{k: {"description": "accepted and ignored (3D Slicer's)"} for k in _IGNORED_JSON_KEYS}}
     return {"type": "object", "required": ["points"], "properties": props, "additionalProperties": False}
 
 
-def _rebuild(points, name, ambient, diffuse, specular, specular_power) -> "TransferFunction":
+def _rebuild(points, name, ambient, diffuse, specular, specular_power, gradient_opacity=None) -> "TransferFunction":
     # validated when first made (a step at the bound sits just above it, a window beyond it)
     return TransferFunction(points, name=name, ambient=ambient, diffuse=diffuse, specular=specular,
-                            specular_power=specular_power, _max_abs=math.inf)
+                            specular_power=specular_power, gradient_opacity=gradient_opacity, _max_abs=math.inf)
+
+
+def _validate_gradient_opacity(points) -> np.ndarray:
+    """[[magnitude >= 0, opacity 0..1], ...] -> (n, 2) float64 sorted by magnitude (read-only)."""
+    what = "gradient_opacity must be a list of [gradient magnitude per mm, opacity]"
+    if isinstance(points, (str, bytes, dict)):
+        raise TransferFunctionError(f"{what}, got {type(points).__name__}")
+    try:
+        rows = list(points)
+    except TypeError:
+        raise TransferFunctionError(f"{what}, got {type(points).__name__}") from None
+    if not rows:
+        raise TransferFunctionError("gradient_opacity needs at least one point (or leave it out)")
+    if len(rows) > MAX_GRADIENT_POINTS:
+        raise TransferFunctionError(f"gradient_opacity has at most {MAX_GRADIENT_POINTS} points, got {len(rows)}")
+    out = np.empty((len(rows), 2))
+    for i, row in enumerate(rows):
+        try:
+            items = list(row) if not isinstance(row, (str, bytes, dict)) else None
+        except TypeError:
+            items = None
+        if items is None or len(items) != 2:
+            raise TransferFunctionError(f"gradient_opacity point {i} {row!r}: expected [magnitude, opacity]")
+        for j, item in enumerate(items):
+            name = ("magnitude", "opacity")[j]
+            if isinstance(item, (bool, np.bool_)) or not isinstance(item, (int, float, np.integer, np.floating)):
+                raise TransferFunctionError(f"gradient_opacity point {i} {_fmt(items)}: {name} {item!r} is not a number")
+            x = float(item)
+            if not math.isfinite(x):
+                raise TransferFunctionError(f"gradient_opacity point {i} {_fmt(items)}: {name} is {x} (must be finite)")
+            if j == 0 and not 0.0 <= x <= MAX_ABS_VALUE:
+                raise TransferFunctionError(f"gradient_opacity point {i} {_fmt(items)}: the magnitude {x:g} must be "
+                                            f"within 0..{MAX_ABS_VALUE:g} (the volume's units per mm)")
+            if j == 1 and not 0.0 <= x <= 1.0:
+                raise TransferFunctionError(f"gradient_opacity point {i} {_fmt(items)}: the opacity {x:g} is "
+                                            "outside 0..1")
+            out[i, j] = x
+    out = out[np.argsort(out[:, 0], kind="stable")]
+    out.setflags(write=False)
+    return out
 
 
 def _validate_points(points, max_abs: float = MAX_ABS_VALUE) -> np.ndarray:
