@@ -64,3 +64,59 @@ def test_bad_turntables_are_422(client, query, words):
     r = client.get("/volumes/demo/turntable", params={"width": 32, "height": 32, **query})
     assert r.status_code == 422, r.text
     assert all(w in str(r.json()["detail"]) for w in words), r.json()
+
+
+@pytest.mark.parametrize("fmt,media,magic", [("webp", "image/webp", (0, b"RIFF")), ("mp4", "video/mp4", (4, b"ftyp"))])
+def test_a_turntable_as_animated_webp_or_mp4(client, tmp_path, fmt, media, magic):
+    q = {"width": 33, "height": 32, "mode": "diffuse", "frames": 5, "fps": 10, "format": fmt}
+    r = client.get("/volumes/demo/turntable", params=q)
+    assert r.status_code == 200 and r.headers["content-type"] == media, r.text
+    at, word = magic
+    assert r.content[at:at + len(word)] == word
+    assert r.headers["content-disposition"].endswith(f'.{fmt}"')
+    path = tmp_path / f"turn.{fmt}"
+    path.write_bytes(r.content)
+    if fmt == "webp":
+        from PIL import Image
+
+        with Image.open(path) as im:
+            assert im.n_frames == 5 and im.size == (33, 32) and im.info.get("loop") == 0
+    else:
+        import imageio_ffmpeg
+
+        frames, seconds = imageio_ffmpeg.count_frames_and_secs(str(path))
+        assert frames == 5 and abs(seconds - 0.5) < 0.05, (frames, seconds)
+
+
+def test_a_posted_turntable_renders_the_body_s_inline_tf(tmp_path):
+    """The viewer's edited TF goes in a POST body (a query cannot carry it): every frame of the
+    turn is rendered with it, converged."""
+    seen = []
+
+    class Recording(FakeRenderer):
+        def render(self, key, request, *args, **kw):
+            seen.append(request)
+            return super().render(key, request, *args, **kw)
+
+    app = create_app(Settings(data_dir=tmp_path / "data", demo=False, idle_refine=False), make_renderer=Recording)
+    edited = {"points": [[-1000, 0, 0, 0, 0], [300, 1, 0.5, 0.2, 0.4]], "gradient_opacity": [[0, 0], [50, 1]]}
+    with TestClient(app, raise_server_exceptions=False) as c:
+        app.state.voxlight.store.add_demo(Volume(np.full((8, 8, 8), 100, np.int16), (1.0, 1.0, 1.0), "CT"))
+        r = c.post("/volumes/demo/turntable", json={"width": 32, "height": 32, "frames": 4, "tf": edited,
+                                                    "azimuth": 5, "mode": "lao"})
+        assert r.status_code == 200 and r.headers["content-type"] == "image/gif", r.text
+        assert len(gif_frames(r.content, tmp_path)) == 4
+        turn = [q for q in seen if q.width == 32]
+        assert len(turn) == 4 and all(q.converge for q in turn)
+        assert [q.camera.azimuth for q in turn] == [5, 95, 185, 275]
+        assert all(q.tf.points[:, 0].tolist() == [-1000, 300] and q.tf.gradient_opacity.tolist() == [[0, 0], [50, 1]]
+                   for q in turn)
+        bad = c.post("/volumes/demo/turntable", json={"width": 32, "height": 32, "tf": {"points": [[0, 2, 0, 0, 0]]}})
+        assert bad.status_code == 422 and "outside 0..1" in bad.text, bad.text
+        bad = c.post("/volumes/demo/turntable",
+                     json={"width": 32, "height": 32, "tf": {**edited, "gradient_opacity": [[-5, 1]]}})
+        assert bad.status_code == 422 and "magnitude -5" in bad.text, bad.text
+        assert c.get("/volumes/demo/turntable", params={"format": "avi"}).status_code == 422
+        paths = c.get("/openapi.json").json()["paths"]["/volumes/{volume_id}/turntable"]
+        assert set(paths) == {"get", "post"}
+        assert set(paths["get"]["responses"]["200"]["content"]) == {"image/gif", "image/webp", "video/mp4"}

@@ -135,15 +135,28 @@ def decode_image(data: bytes, ext: str = ".png") -> np.ndarray:
         return read_image(path)
 
 
-def encode_animation(frames: list[np.ndarray], fps: int = 12) -> bytes:
-    """An animated GIF (looping) of (h, w, 3|4) uint8 frames of one size, `fps` frames a second
-    (GIF counts in hundredths: 12 is 8/100 s a frame)."""
+ANIMATION_TYPES = {"gif": "image/gif", "webp": "image/webp", "mp4": "video/mp4"}
+"""The animations `encode_animation` writes and their media types."""
+
+
+def encode_animation(frames: list[np.ndarray], fps: int = 12, fmt: str = "gif", quality: int = 90) -> bytes:
+    """A looping animation of (h, w, 3|4) uint8 frames of one size, `fps` frames a second: an
+    animated GIF (OpenImageIO; GIF counts in hundredths: 12 is 8/100 s a frame), an animated WebP
+    (Pillow's libwebp, lossy at `quality`) or an H.264 MP4 (the ffmpeg of imageio-ffmpeg, yuv420p
+    for every player: an odd edge is padded by repeating the last row or column; `quality` maps to
+    x264's constant rate factor, 90 -> 20)."""
+    if fmt not in ANIMATION_TYPES:
+        raise EncodeError(f"unsupported animation format {fmt!r}; use {', '.join(ANIMATION_TYPES)}")
     if not frames:
         raise EncodeError("an animation needs at least one frame")
     images = [np.ascontiguousarray(f[..., :3], dtype=np.uint8) for f in frames]
     h, w, _ = images[0].shape
     if any(i.shape != (h, w, 3) for i in images):
         raise EncodeError("an animation's frames must have one size")
+    if fmt == "webp":
+        return _animated_webp(images, fps, quality)
+    if fmt == "mp4":
+        return _mp4(images, fps, quality)
     specs = []
     for _ in images:
         spec = oiio.ImageSpec(w, h, 3, oiio.UINT8)
@@ -158,5 +171,41 @@ def encode_animation(frames: list[np.ndarray], fps: int = 12) -> bytes:
                 out.close()
                 raise EncodeError(f"cannot encode the animation's frame {k}: {out.geterror()}")
         out.close()
+        with open(path, "rb") as f:
+            return f.read()
+
+
+def _animated_webp(images: list[np.ndarray], fps: int, quality: int) -> bytes:
+    # OpenImageIO's WebP writer takes one image (no subimages): Pillow's, with libwebp's animation
+    import io
+
+    from PIL import Image
+
+    frames = [Image.fromarray(img, "RGB") for img in images]
+    out = io.BytesIO()
+    frames[0].save(out, format="WEBP", save_all=True, append_images=frames[1:], duration=round(1000 / fps),
+                   loop=0, quality=int(quality), method=2)
+    return out.getvalue()
+
+
+def _mp4(images: list[np.ndarray], fps: int, quality: int) -> bytes:
+    import imageio_ffmpeg
+
+    h, w, _ = images[0].shape
+    pad = ((0, h % 2), (0, w % 2), (0, 0))  # yuv420p needs even edges
+    crf = round(51 - 0.34 * int(quality))  # quality 90 -> 20, 100 -> 17, 1 -> 51
+    with _scratch(".mp4") as path:
+        writer = imageio_ffmpeg.write_frames(
+            path, (w + w % 2, h + h % 2), fps=int(fps), codec="libx264", pix_fmt_in="rgb24", pix_fmt_out="yuv420p",
+            macro_block_size=1, quality=None, ffmpeg_log_level="error",
+            output_params=["-crf", str(crf), "-preset", "veryfast", "-movflags", "+faststart"])
+        try:
+            writer.send(None)  # start ffmpeg
+            for img in images:
+                writer.send(np.ascontiguousarray(np.pad(img, pad, mode="edge")))
+        except (OSError, RuntimeError) as exc:
+            raise EncodeError(f"cannot encode the MP4: {exc}") from None
+        finally:
+            writer.close()
         with open(path, "rb") as f:
             return f.read()
