@@ -98,6 +98,45 @@ def empty_radius(occupied: np.ndarray) -> np.ndarray:
     return radius
 
 
+# The ray caster leaps over blocks finer than the skip blocks the other passes use: most of the
+# samples it fetched in occupied 8^3 blocks were transparent (CT head, CT-Bone: 68 %); 2^3 blocks
+# leave 40 % fewer samples to fetch (BENCHMARKS.md, "Speed against VTK, round 3").  The finest
+# edge whose grid stays within LEAP_MAX_BLOCKS: a per-TF table costs about 0.1 s a million blocks.
+LEAP_BLOCKS = (2, 4, 8)
+LEAP_MAX_BLOCKS = 1 << 21
+
+
+def leap_block(shape) -> int:
+    """The edge of the ray caster's leap blocks for a volume of `shape` (any axis order)."""
+    for b in LEAP_BLOCKS:
+        if int(np.prod([-(-int(n) // b) for n in shape])) <= LEAP_MAX_BLOCKS:
+            return b
+    return LEAP_BLOCKS[-1]
+
+
+def leap_radius(occupied: np.ndarray, coarse_radius: np.ndarray, k: int) -> np.ndarray:
+    """`empty_radius(occupied)` where it is at most k, a lower bound of it elsewhere, for a fine
+    block grid whose k^3 blocks make the blocks of `coarse_radius` (= empty_radius of the coarse
+    occupancy).  Exact dilation over the whole fine grid took 0.17 s a TF on the CT head's 2^3
+    blocks; k steps and the coarse bound take a tenth of that.  A fine block not reached in k
+    steps is more than k blocks from any occupied one, and every occupied fine block lies in an
+    occupied coarse block, R >= 1 coarse blocks away, so at least (R - 1) k + 1 fine ones away:
+    a lower bound only shortens a leap, it never leaps over anything occupied."""
+    reached = np.asarray(occupied, bool).copy()
+    radius = np.zeros(reached.shape, np.int32)
+    for r in range(1, k + 1):
+        if reached.all():
+            break
+        grown = dilated(reached)
+        radius[grown & ~reached] = r
+        reached = grown
+    if not reached.all():
+        fine = np.repeat(np.repeat(np.repeat(coarse_radius.astype(np.int32), k, 0), k, 1), k, 2)
+        fine = fine[: reached.shape[0], : reached.shape[1], : reached.shape[2]]
+        radius[~reached] = np.maximum(k + 1, (fine[~reached] - 1) * k + 1)
+    return np.minimum(radius, MAX_EMPTY_RADIUS).astype(np.uint8)
+
+
 def main_components(mask: np.ndarray, share: float = 0.05) -> np.ndarray:
     """The 26-connected components of a boolean block grid with at least `share` of the
     largest one's blocks (all False if none); labelled by SimpleITK (a speckled 64^3 grid in

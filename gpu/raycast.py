@@ -141,7 +141,7 @@ class RaycastPass:
         prog = self.programs.compute("raycast.comp", defines)
         tables = vgpu.tf_textures(request.tf)
         step_mm = float(vgpu.spacing.min() / max(request.samples_per_voxel, 1e-3))
-        lut, occ_tex = tables.lookup, tables.occupancy_texture
+        lut, occ_tex = tables.lookup, tables.leap_texture
         preint = vgpu.alpha_table(request.tf, step_mm)
         vgpu.texture.use(0)
         lut.use(1)
@@ -188,7 +188,7 @@ class RaycastPass:
             "u_seed": int(request.seed) & 0xFFFFFFFF,
             "u_pixel_offset": tuple(float(v) for v in request.pixel_offset),
             "u_volume_size": tuple(int(n) for n in vgpu.shape),
-            "u_block": int(vgpu.skip_blocks.block),
+            "u_block": int(vgpu.leap_blocks.block),
             "u_background": tuple(float(c) for c in request.background),
             # the TF's largest opacity per mm (shading.glsl projected())
             "u_tf_alpha_max": float(max(min(float(request.tf.points[:, 4].max()), 0.999), 1e-6)),

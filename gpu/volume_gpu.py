@@ -23,7 +23,7 @@ import moderngl
 
 from ..camera import Framing
 from ..volume import Volume
-from .blocks import BlockTable, empty_radius, main_components
+from .blocks import BlockTable, empty_radius, leap_block, leap_radius, main_components
 
 from .shaderlib import COMMON_DEFINES
 
@@ -41,6 +41,7 @@ class TFTextures(NamedTuple):
     occupancy: np.ndarray  # bool (bz, by, bx) per skip block
     occupied_box: tuple[tuple, tuple]  # texture-space box of the occupied skip blocks
     framing: Framing | None  # a cylinder around their main connected components (Camera fit "visible")
+    leap_texture: moderngl.Texture3D  # the same per leap block (the ray caster's; may be occupancy_texture)
 
 
 def normalised_u16(data: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
@@ -86,8 +87,10 @@ class VolumeGPU:
             linear_clamp(texture)
         self.texture = texture
         # The ray caster skips empty space in finer blocks than illumination is
-        # stored in: 8^3 blocks leave fewer samples in air next to tissue.
-        self.skip_blocks = BlockTable.build(volume.data, skip_block)
+        # stored in: 8^3 blocks leave fewer samples in air next to tissue, and it leaps in finer
+        # ones still (gpu/blocks.py leap_block); the coarser tables are reduced from the finest.
+        self.leap_blocks = BlockTable.build(volume.data, min(leap_block(volume.shape), skip_block))
+        self.skip_blocks = self.leap_blocks.coarsened(skip_block)
         self.blocks = self.skip_blocks.coarsened(block)
         self._tf_textures: dict[str, tuple] = {}
         self._derived: dict[str, dict[str, moderngl.Texture3D]] = {}  # tf key -> name -> texture
@@ -134,8 +137,14 @@ class VolumeGPU:
             leap = empty_radius(occ)
             occ_tex = self.ctx.texture3d(self.skip_blocks.grid, 1, leap.tobytes(), dtype="u1")
             occ_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            leap_tex = occ_tex
+            if self.leap_blocks is not self.skip_blocks:
+                k = self.skip_blocks.block // self.leap_blocks.block
+                fine = leap_radius(self.leap_blocks.occupancy(tf, self.table_margin), leap, k)
+                leap_tex = self.ctx.texture3d(self.leap_blocks.grid, 1, fine.tobytes(), dtype="u1")
+                leap_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
             entry = TFTextures(lut, preint, occ_tex, occ, self._occupied_box(occ),
-                               self._framing(main_components(occ)))
+                               self._framing(main_components(occ)), leap_tex)
             self._tf_textures[tf.key] = entry
         return entry
 
@@ -196,6 +205,8 @@ class VolumeGPU:
         if entry:
             entry.lookup.release()
             entry.occupancy_texture.release()
+            if entry.leap_texture is not entry.occupancy_texture:
+                entry.leap_texture.release()
         for tex in self._alpha_tables.pop(tf_key, {}).values():
             tex.release()
         for tex in self._derived.pop(tf_key, {}).values():
@@ -207,7 +218,11 @@ class VolumeGPU:
 
     def tf_nbytes(self, tf_key: str) -> int:
         """GPU bytes of one TF's textures: lookup and skip tables, alpha tables, derived volumes."""
-        n = TF_TABLE_SIZE * 16 + int(np.prod(self.skip_blocks.grid)) if tf_key in self._tf_textures else 0
+        n = 0
+        if tf_key in self._tf_textures:
+            n = TF_TABLE_SIZE * 16 + int(np.prod(self.skip_blocks.grid))
+            if self.leap_blocks is not self.skip_blocks:
+                n += int(np.prod(self.leap_blocks.grid))
         n += len(self._alpha_tables.get(tf_key, ())) * PREINT_SIZE * PREINT_SIZE * 16
         for t in self._derived.get(tf_key, {}).values():
             n += t.width * t.height * t.depth * t.components * {"f1": 1, "f2": 2, "f4": 4}.get(t.dtype, 4)

@@ -42,7 +42,8 @@ layout(local_size_x = LOCAL_X, local_size_y = LOCAL_Y) in;
 
 layout(rgba8, binding = 0) writeonly uniform image2D u_image;
 uniform sampler2D u_preint;          // (front t, back t) -> rgb * alpha, alpha of a segment of u_step_mm
-uniform usampler3D u_occupancy;      // per skip block: distance in blocks to the nearest occupied one (0 = occupied)
+uniform usampler3D u_occupancy;      // per leap block (u_block voxels, gpu/blocks.py leap_block): distance in
+                                     // blocks to the nearest occupied one (0 = occupied)
 
 uniform ivec2 u_size;
 uniform int u_first_row;             // the band of rows this dispatch covers starts here
@@ -56,7 +57,7 @@ uniform float u_step_mm;
 uniform uint u_seed;
 uniform vec2 u_pixel_offset;          // the ray's place in its pixel, from the centre (averaged passes)
 uniform ivec3 u_volume_size;
-uniform int u_block;
+uniform int u_block;                 // the leap blocks' edge (voxels)
 uniform vec4 u_background;
 uniform float u_exposure;            // multiplies the composited colour (Shading.exposure)
 uniform vec3 u_unoccluded_light;     // HAS_COMBINED: light where no illumination is stored
@@ -110,19 +111,20 @@ float jitter_at(ivec2 px) {
     return float(pcg(uint(px.x) + pcg(uint(px.y) + pcg(u_seed)))) / 4294967296.0;
 }
 
-// The skip block of p (the clamp keeps samples just outside the box in an edge block).
+// The leap block of p (the clamp keeps samples just outside the box in an edge block).  In
+// floats: an integer division by u_block is a scalar division per lane on llvmpipe, and a
+// sample a rounding away from a face reads no voxel beyond the apron of either block.
 ivec3 skip_block(vec3 p_tex) {
-    return ivec3(clamp(p_tex, 0.0, 0.99999) * vec3(u_volume_size)) / u_block;
+    return ivec3(clamp(p_tex, 0.0, 0.99999) * (vec3(u_volume_size) / float(u_block)));
 }
 
 // Distance along the ray from p to the exit of the cube of blocks
-// [b - r, b + r] (world units); r = 0: the block itself.
-float cube_exit(vec3 p_tex, vec3 dir_tex, ivec3 b, int r) {
+// [b - r, b + r] (world units); r = 0: the block itself.  inv_dir_tex: 1 / the ray's direction.
+float cube_exit(vec3 p_tex, vec3 inv_dir_tex, ivec3 b, int r) {
     vec3 bsize_tex = float(u_block) / vec3(u_volume_size);
     vec3 lo = vec3(b - r) * bsize_tex;
     vec3 hi = vec3(b + r + 1) * bsize_tex;
-    vec3 inv = 1.0 / dir_tex;
-    vec3 t = max((lo - p_tex) * inv, (hi - p_tex) * inv);
+    vec3 t = max((lo - p_tex) * inv_dir_tex, (hi - p_tex) * inv_dir_tex);
     return min(min(t.x, t.y), t.z);
 }
 
@@ -322,6 +324,7 @@ vec4 shade_segment(vec4 seg, vec2 prev, vec2 here, inout float sigma_prev, vec3 
 // ------------------------------------------------ march
 struct March {
     vec3 origin_tex, dir_tex;  // p_tex(t) = origin_tex + t * dir_tex
+    vec3 inv_dir_tex;          // 1 / dir_tex, for the leaps' block exits
     float offset;       // the sample grid's place in a step (jitter)
     float k, t;         // sample k sits at t = t0 + (k + offset) * step
     vec2 prev;          // value_and_light() of the sample before
@@ -334,6 +337,7 @@ March march_begin(Ray ray, ivec2 px) {
     March m;
     m.offset = JITTER == 1 ? jitter_at(px) : 0.5;
     m.dir_tex = ray.dir / u_extent_mm;
+    m.inv_dir_tex = 1.0 / m.dir_tex;
     m.origin_tex = world_to_tex(ray.origin);
     // Sample k sits at t0 + (k + offset) * step, computed from k (not
     // accumulated) so skipping lands on exactly the same samples.
@@ -361,7 +365,7 @@ bool leap(inout March m, Ray ray, vec3 p_tex) {
         COUNT(counts, 2, 1);
         // An empty block at distance r from any occupied one sits in a
         // cube of empty blocks (radius r - 1): leap to the first sample beyond it.
-        float t_exit = m.t + cube_exit(p_tex, m.dir_tex, b, max(empty_radius - 1, 0));
+        float t_exit = m.t + cube_exit(p_tex, m.inv_dir_tex, b, max(empty_radius - 1, 0));
         if (empty_radius > 0) {
             COUNT(counts, 1, max(m.k + 1.0, ceil((t_exit - ray.t0) / step - m.offset + 1e-4)) - m.k);
             m.k = max(m.k + 1.0, ceil((t_exit - ray.t0) / step - m.offset + 1e-4));

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -11,6 +14,8 @@ from voxlight.transfer import TransferFunction, preset
 from voxlight.volume import Volume
 
 import raycast_reference as ref
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # bench/frame_cost.py's counters
 
 
 def blobs(n=(40, 36, 32), spacing=(1.0, 1.0, 1.0), seed=1) -> Volume:
@@ -126,6 +131,28 @@ def test_empty_radius_is_the_chebyshev_distance_to_occupied_blocks():
         assert np.array_equal(radius, want)
 
 
+def test_leap_radius_is_exact_near_occupied_blocks_and_never_more_than_the_distance():
+    """The fine leap table (gpu/blocks.py leap_radius): the Chebyshev distance where it is at most
+    k fine blocks, a lower bound from the coarse table beyond: a leap may be shorter, never past
+    an occupied block."""
+    from voxlight.gpu.blocks import empty_radius, leap_radius
+
+    rng = np.random.default_rng(7)
+    for _ in range(12):
+        k = int(rng.choice([2, 4]))
+        shape = tuple(int(v) for v in rng.integers(3, 30, 3))
+        fine = rng.random(shape) < rng.choice([0.0, 0.002, 0.02, 0.3])
+        padded = np.pad(fine, [(0, -n % k) for n in shape])
+        z, y, x = (n // k for n in padded.shape)
+        coarse = padded.reshape(z, k, y, k, x, k).any(axis=(1, 3, 5))
+        exact = empty_radius(fine).astype(int)
+        got = leap_radius(fine, empty_radius(coarse), k).astype(int)
+        assert (got <= exact).all()
+        near = exact <= k
+        assert np.array_equal(got[near], exact[near])
+        assert (got[~near] > k).all()
+
+
 def test_leaping_through_wide_empty_space_gives_the_same_image(renderer):
     # One small blob in a corner of a large empty box: empty blocks far from it
     # leap over cubes of many blocks at once; the image must not change.
@@ -145,6 +172,53 @@ def test_leaping_through_wide_empty_space_gives_the_same_image(renderer):
         diff = np.abs(skip.astype(int) - full)
         assert diff.max() <= 2, f"leaping changed the image by up to {diff.max()}"
     renderer.remove_volume("corner_blob")
+
+
+PLATE_TF = TransferFunction([[-1000, 0, 0, 0, 0], [700, 0, 0, 0, 0], [900, 1.0, 0.9, 0.8, 0.6],
+                             [3000, 1.0, 0.9, 0.8, 0.6]])
+
+
+def plate_volume(n=48, at=29) -> Volume:
+    """Tissue the TF hides (40 HU) with a bone plate one voxel thick across it at y = at: the plate
+    sits inside one 8^3 skip block, [24, 32), whose other voxels are all transparent."""
+    data = np.full((n, n, n), 40.0, np.float32)
+    data[:, at, :] = 1500.0
+    return Volume(data, (1.0, 1.0, 1.0), "CT")
+
+
+def test_rays_leap_the_transparent_part_of_an_occupied_skip_block_and_a_thin_plate_still_renders(renderer):
+    """The ray caster leaps in blocks finer than the skip blocks (gpu/blocks.py leap_block): rays
+    looking at the plate from the front fetch no sample before the 2^3 block in front of it (with
+    8^3 blocks they fetched every sample from the skip block's face, five before the plate); the
+    plate renders, the frame is the frame without leaping, from the front and obliquely."""
+    from frame_cost import Instrumented, counted_frame
+    from voxlight.gpu.renderer import Renderer
+
+    vol = plate_volume()
+    counting = Renderer(memory_budget_bytes=256 << 20, ctx=renderer.ctx)
+    try:
+        counting.add_volume("plate", vol)
+        vgpu = counting.gpu("plate")
+        assert (vgpu.leap_blocks.block, vgpu.skip_blocks.block) == (2, 8)
+        req = RenderRequest(tf=PLATE_TF, mode="emission", width=48, height=48, adaptive_tolerance=0, seed=2,
+                            camera=Camera(azimuth=0, elevation=0, projection="orthographic", zoom=1.5))
+        counters = counted_frame(Instrumented(counting), "plate", req)
+        assert counters["debug_frame_equals_production"]
+        assert counters["rays_in_occupied_box"] > 1000
+        # the plate's 2^3 block and the one behind it (its apron reaches the plate): about 4 samples
+        assert counters["samples_fetched_per_ray"]["max"] <= 5, counters["samples_fetched_per_ray"]
+        assert counters["shaded_fraction_of_fetched"] > 0.3, counters
+    finally:
+        counting.close()
+    for cam in (Camera(azimuth=0, elevation=0, projection="orthographic", zoom=1.5),
+                Camera(azimuth=35, elevation=25)):
+        kw = dict(tf=PLATE_TF, width=64, height=64, camera=cam, seed=4)
+        leapt = render(renderer, "plate", vol, skip_empty=True, **kw)
+        full = render(renderer, "plate", vol, skip_empty=False, **kw)
+        assert leapt[..., :3].mean() > 40, "the plate must be visible"
+        diff = np.abs(leapt.astype(int) - full)
+        assert diff.max() <= 1, f"leaping changed the image by up to {diff.max()}"
+    renderer.remove_volume("plate")
 
 
 def test_preintegration_makes_coarse_steps_match_fine_ones(renderer):
