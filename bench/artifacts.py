@@ -56,7 +56,7 @@ def request(volume, mode: str, size: int, preset: str = "CT-AAA", light=SPHERE_L
                  light_azimuth=light[0], light_elevation=light[1], background="#00000000", fit="volume",
                  seed=seed)
     query.update(params)
-    return to_request(RenderParams(**query), volume, frame_budget_ms=None, max_image_size=4096)
+    return to_request(RenderParams(**query), volume, max_image_size=4096)
 
 
 def converged(renderer, key: str, req: RenderRequest) -> np.ndarray:

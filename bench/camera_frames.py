@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import ct_head  # noqa: E402
 
-from voxlight.camera import Camera  # noqa: E402
+from voxlight.camera import Camera, Light  # noqa: E402
 from voxlight.gpu.renderer import Renderer  # noqa: E402
 from voxlight.request import RenderRequest  # noqa: E402
 from voxlight.transfer import preset  # noqa: E402
@@ -37,7 +37,7 @@ def main() -> int:
     for tf_name in ("CT-Bone", "CT-AAA"):
         tf = preset(tf_name)
         for mode in ("diffuse", "lao_diffuse", "global", "scattering"):
-            base = RenderRequest(tf=tf, mode=mode, width=512, height=512, light_azimuth=60, light_elevation=30,
+            base = RenderRequest(tf=tf, mode=mode, width=512, height=512, light=Light(60, 30),
                                  camera=Camera(azimuth=30, elevation=10, fit="volume"))
             r.render("h", dataclasses.replace(base, converge=True))
             for _ in range(40):  # idle time: the pre-lit bake

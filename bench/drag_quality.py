@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import ct_head, emit, machine  # noqa: E402
 from frame_quality import against_own_reference  # noqa: E402
 
-from voxlight.camera import Camera  # noqa: E402
+from voxlight.camera import Camera, Light  # noqa: E402
 from voxlight.gpu.renderer import Renderer  # noqa: E402
 from voxlight.request import RenderRequest  # noqa: E402
 from voxlight.service.interactive import upsample  # noqa: E402
@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     renderer = Renderer(memory_budget_bytes=4 << 30)
     renderer.add_volume("head", ct_head())
     base = RenderRequest(tf=preset("CT-Bone"), mode="lao_diffuse", width=DRAG_EDGE, height=DRAG_EDGE,
-                         samples_per_voxel=DRAG_SAMPLES_PER_VOXEL, light_azimuth=75.0, light_elevation=35.0,
+                         samples_per_voxel=DRAG_SAMPLES_PER_VOXEL, light=Light(75.0, 35.0),
                          refine_steps=0, interactive=True)
     renderer.render("head", dataclasses.replace(base, converge=True))
     while renderer.refine_idle(200.0):  # the pre-lit volume of the converged state, as the service bakes it

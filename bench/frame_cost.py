@@ -54,7 +54,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import ct_head, emit, machine  # noqa: E402
 from sampling_rate import format_rates, sampling_rate  # noqa: E402
 
-from voxlight.camera import Camera  # noqa: E402
+from voxlight.camera import Camera, Light  # noqa: E402
 from voxlight.gpu import shaderlib  # noqa: E402
 from voxlight.gpu.renderer import Renderer  # noqa: E402
 from voxlight.request import RenderRequest, Shading  # noqa: E402
@@ -70,7 +70,7 @@ def request(tf, mode, size, i=0, **kw) -> RenderRequest:
     of the full frame's rays; image-space adaptive sampling casts a subset of them)."""
     kw.setdefault("adaptive_tolerance", 0)
     return RenderRequest(tf=tf, mode=mode, width=size, height=size, camera=Camera(azimuth=20.0 + i, elevation=10.0, fit="volume"),
-                         light_azimuth=-50.0, light_elevation=35.0, samples_per_voxel=1.0, jitter=True, seed=0,
+                         light=Light(-50.0, 35.0), samples_per_voxel=1.0, jitter=True, seed=0,
                          shading=Shading(ambient=tf.ambient, diffuse=tf.diffuse, specular=tf.specular,
                                          shininess=tf.specular_power), refine_steps=0, **kw)
 

@@ -169,6 +169,7 @@ class InProcess:
         from voxlight.encode import encode_image
         from voxlight.gpu.renderer import Renderer
         from voxlight.io import load_volume
+        from voxlight.request import RefinePolicy
         from voxlight.service.schemas import RenderParams, to_request
         from voxlight.service.settings import renderer_config
 
@@ -176,6 +177,7 @@ class InProcess:
         self._params = RenderParams
         self._to_request = to_request
         self.settings = settings
+        self._policy = RefinePolicy(step_ms=settings.frame_budget_ms)  # the service's step budget
         self.volume = load_volume(CT_HEAD)
         self.renderer = Renderer(renderer_config(settings))
         self.renderer.add_volume("head", self.volume)
@@ -183,10 +185,9 @@ class InProcess:
     def frame(self, p: dict) -> tuple[float, object, dict]:
         """One frame as the render thread does it: (ms, refinement, timings)."""
         rp = self._params(**p)
-        req = self._to_request(rp, self.volume, frame_budget_ms=self.settings.frame_budget_ms,
-                               max_image_size=self.settings.max_image_size)
+        req = self._to_request(rp, self.volume, max_image_size=self.settings.max_image_size)
         t = time.perf_counter()
-        frame = self.renderer.render("head", req)
+        frame = self.renderer.render("head", req, self._policy)
         t1 = time.perf_counter()
         self._encode(frame.rgba, rp.format, rp.quality)
         t2 = time.perf_counter()

@@ -23,6 +23,16 @@ from voxlight.transfer import preset
 from voxlight.volume import Volume
 
 
+def lit(azimuth: float, elevation: float) -> dict:
+    """The request's light, as this tree spells it (one `Light` since issue 21; two angle fields before),
+    so that an older tree's package renders the same frames."""
+    try:
+        from voxlight.camera import Light
+    except ImportError:
+        return {"light_azimuth": azimuth, "light_elevation": elevation}
+    return {"light": Light(azimuth, elevation)}
+
+
 def main(path: str) -> None:
     n = 40
     z, y, x = np.mgrid[:n, :n, :n]
@@ -39,7 +49,7 @@ def main(path: str) -> None:
     for mode in ("emission", "diffuse", "lao", "lao_diffuse", "global", "scattering"):
         for light in ((30.0, 20.0), (120.0, -10.0)):
             base = dict(tf=tf, mode=mode, width=64, height=64, camera=Camera(azimuth=20, elevation=15),
-                        light_azimuth=light[0], light_elevation=light[1], illumination=il, seed=1)
+                        **lit(*light), illumination=il, seed=1)
             for i in range(2):
                 f = rend.render("v", RenderRequest(**base, refine_steps=1))
                 out[f"{mode}_{light[0]}_step{i}"] = f.rgba

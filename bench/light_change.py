@@ -37,7 +37,7 @@ def child(size: int) -> int:
 
     from common import ct_head
 
-    from voxlight.camera import Camera, direction_from_angles
+    from voxlight.camera import Camera, Light, direction_from_angles
     from voxlight.gpu.illumination import passes
     from voxlight.gpu.illumination.layout import dense_layout
     from voxlight.gpu.renderer import Renderer
@@ -54,7 +54,7 @@ def child(size: int) -> int:
     def request(light_offset: float) -> RenderRequest:  # bench/vtk_peer.py's defaults
         return RenderRequest(tf=tf, mode="global", width=size, height=size,
                              camera=Camera(azimuth=20.0, elevation=10.0, fit="volume"),
-                             light_azimuth=-50.0 + light_offset, light_elevation=35.0, jitter=True, seed=0,
+                             light=Light(-50.0 + light_offset, 35.0), jitter=True, seed=0,
                              illumination=IlluminationParams(), shading=shading, refine_steps=64)
 
     print(json.dumps({"ready": str(Path(sys.modules["voxlight"].__file__).parent)}), flush=True)

@@ -46,11 +46,21 @@ def sphere_volume():
     return Volume(data=(-1000.0 + 2000.0 * inside).astype(np.int16), spacing=(1.0, 1.0, 1.0), modality="CT")
 
 
+def lit(azimuth: float, elevation: float) -> dict:
+    """The request's light, as this tree spells it (one `Light` since issue 21; two angle fields before),
+    so that an older tree's package renders the same frames."""
+    try:
+        from voxlight.camera import Light
+    except ImportError:
+        return {"light_azimuth": azimuth, "light_elevation": elevation}
+    return {"light": Light(azimuth, elevation)}
+
+
 def frame(renderer, key, mode, camera, light):
     tf = preset("CT-AAA")
     shading = Shading(ambient=tf.ambient, diffuse=tf.diffuse, specular=tf.specular, shininess=tf.specular_power)
-    req = RenderRequest(tf=tf, mode=mode, width=SIZE, height=SIZE, camera=camera, light_azimuth=light[0],
-                        light_elevation=light[1], converge=True, shading=shading, seed=1)
+    req = RenderRequest(tf=tf, mode=mode, width=SIZE, height=SIZE, camera=camera, **lit(*light), converge=True,
+                        shading=shading, seed=1)
     return renderer.render(key, dataclasses.replace(req)).rgba[..., :3]
 
 

@@ -19,7 +19,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import ROOT, SHARED_DATA, ct_head  # noqa: E402
 
-from voxlight.camera import Camera  # noqa: E402
+from voxlight.camera import Camera, Light  # noqa: E402
 from voxlight.encode import write_image  # noqa: E402
 from voxlight.gpu.renderer import Renderer  # noqa: E402
 from voxlight.modes import MODE_NAMES as MODES  # noqa: E402
@@ -38,8 +38,8 @@ def label_free_grid(images, columns):
 def request(tf_name: str, mode: str, size: int, camera: Camera, light: tuple[float, float]) -> RenderRequest:
     tf = preset(tf_name)
     shading = Shading(ambient=tf.ambient, diffuse=tf.diffuse, specular=tf.specular, shininess=tf.specular_power)
-    return RenderRequest(tf=tf, mode=mode, width=size, height=size, camera=camera, light_azimuth=light[0],
-                         light_elevation=light[1], converge=True, shading=shading, seed=1)
+    return RenderRequest(tf=tf, mode=mode, width=size, height=size, camera=camera, light=Light(light[0], light[1]),
+                         converge=True, shading=shading, seed=1)
 
 
 def main():

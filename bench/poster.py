@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import emit, machine  # noqa: E402
 from scaling import lion_sized  # noqa: E402
 
-from voxlight.camera import Camera  # noqa: E402
+from voxlight.camera import Camera, Light  # noqa: E402
 from voxlight.gpu.renderer import Renderer  # noqa: E402
 from voxlight.request import RenderRequest  # noqa: E402
 from voxlight.transfer import preset  # noqa: E402
@@ -76,7 +76,7 @@ def main(argv=None):
 
     def req(mode, light_az=30.0, az=20.0, w=size, **kw):
         return RenderRequest(tf=tf, mode=mode, width=w, height=w, camera=Camera(azimuth=az, elevation=10.0, fit="volume"),
-                             light_azimuth=light_az, light_elevation=35.0, **kw)
+                             light=Light(light_az, 35.0), **kw)
 
     def wall(fn):
         t0 = time.perf_counter()

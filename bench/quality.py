@@ -260,7 +260,7 @@ def default_request(volume, view: VolumeView, mode: str, light: tuple[float, flo
                  elevation=view.elevation, light_azimuth=light[0], light_elevation=light[1],
                  background="#00000000")
     query.update(params)
-    return to_request(RenderParams(**query), volume, frame_budget_ms=None, max_image_size=4096)
+    return to_request(RenderParams(**query), volume, max_image_size=4096)
 
 
 REFERENCE_SEED = 1000  # the reference's passes are jittered independently of the default frame's

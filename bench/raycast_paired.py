@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import ct_head  # noqa: E402
 
-from voxlight.camera import Camera  # noqa: E402
+from voxlight.camera import Camera, Light  # noqa: E402
 from voxlight.gpu import shaderlib  # noqa: E402
 from voxlight.gpu.renderer import Renderer  # noqa: E402
 from voxlight.request import RenderRequest  # noqa: E402
@@ -58,8 +58,8 @@ def main(argv=None) -> int:
     renderer.add_volume("h", ct_head())
     tf = preset("CT-Bone")
     for mode in MODES:
-        base = RenderRequest(tf=tf, mode=mode, width=args.size, height=args.size, light_azimuth=60,
-                             light_elevation=30, camera=Camera(azimuth=30, elevation=10, fit="volume"))
+        base = RenderRequest(tf=tf, mode=mode, width=args.size, height=args.size, light=Light(60, 30),
+                             camera=Camera(azimuth=30, elevation=10, fit="volume"))
         use("after")
         renderer.render("h", dataclasses.replace(base, converge=True))
         for version in programs:

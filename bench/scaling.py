@@ -34,9 +34,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import ROOT, ServiceProcess, ct_head, emit, machine, synthetic_ct, timed  # noqa: E402
 
-from voxlight.camera import Camera  # noqa: E402
+from voxlight.camera import Camera, Light  # noqa: E402
 from voxlight.gpu.renderer import Renderer  # noqa: E402
-from voxlight.request import IlluminationParams, RenderRequest  # noqa: E402
+from voxlight.request import IlluminationParams, RefinePolicy, RenderRequest  # noqa: E402
 from voxlight.transfer import TransferFunction, preset  # noqa: E402
 from voxlight.volume import Volume  # noqa: E402
 
@@ -81,7 +81,7 @@ def shadow_build_ms(r, key, tf, shadow_size, light_az):
     volume's build).  A frame at another light first builds what a light change keeps (the
     TF's pre-classified extinction volume, the layouts), so only the light change is timed."""
     def req(az):
-        return RenderRequest(tf=tf, mode="global", width=64, height=64, light_azimuth=az,
+        return RenderRequest(tf=tf, mode="global", width=64, height=64, light=Light(az),
                              illumination=IlluminationParams(shadow_size=shadow_size), refine_steps=1)
     r.render(key, req(light_az + 90.0))
     return r.render(key, req(light_az)).timings_ms["illumination"]
@@ -111,10 +111,10 @@ def large_row(r, volume, source: str) -> dict:
     """One volume opened as the service opens it (see the module docstring)."""
     tf = preset("CT-Bone")
     n = [0]
+    step = RefinePolicy(step_ms=FRAME_BUDGET_MS)  # the service's step budget (VOXLIGHT_FRAME_BUDGET_MS)
 
     def req(mode, **kw):
         n[0] += 1
-        kw.setdefault("time_budget_ms", FRAME_BUDGET_MS)
         return RenderRequest(tf=tf, mode=mode, width=512, height=512, seed=n[0],
                              camera=Camera(azimuth=20 + 7 * n[0], elevation=10), **kw)
 
@@ -122,7 +122,7 @@ def large_row(r, volume, source: str) -> dict:
            "volume_mb": round(volume.data.nbytes / 2**20, 1), "rss_before_mb": round(rss_mb(), 1)}
     t = time.perf_counter()
     r.add_volume("v", volume)
-    first = r.render("v", req("diffuse"))
+    first = r.render("v", req("diffuse"), step)
     row["first_frame_s"] = round(time.perf_counter() - t, 2)
     row["first_level"] = list(r.gpu("v").shape)
     row["first_frame_timings_ms"] = {k: round(v, 1) for k, v in first.timings_ms.items()}
@@ -135,14 +135,14 @@ def large_row(r, volume, source: str) -> dict:
     row["stored_level"] = list(r.gpu("v").shape)
     row["stored_level_idle_slices"] = slices
     t = time.perf_counter()
-    r.render("v", req("diffuse"))  # the stored level's first frame: its gradient around what the TF shows
+    r.render("v", req("diffuse"), step)  # the stored level's first frame: its gradient around what the TF shows
     row["stored_first_frame_s"] = round(time.perf_counter() - t, 2)
-    row["camera_frame_ms"] = timed(lambda: r.render("v", req("diffuse", interactive=True)), repeat=3)["median_ms"]
+    row["camera_frame_ms"] = timed(lambda: r.render("v", req("diffuse", interactive=True), step), repeat=3)["median_ms"]
     t = time.perf_counter()
-    conv = r.render("v", req("scattering", converge=True, time_budget_ms=None))
+    conv = r.render("v", req("scattering", converge=True))
     row["scattering_converged_s"] = round(time.perf_counter() - t, 2)
     row["scattering_converged_timings_ms"] = {k: round(v, 1) for k, v in conv.timings_ms.items()}
-    row["scattering_camera_frame_ms"] = timed(lambda: r.render("v", req("scattering", interactive=True)),
+    row["scattering_camera_frame_ms"] = timed(lambda: r.render("v", req("scattering", interactive=True), step),
                                               repeat=2)["median_ms"]
     row["gpu_bytes"] = r.stats()["gpu_bytes"]
     row["rss_mb"] = round(rss_mb(), 1)

@@ -61,7 +61,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import CT_HEAD, ROOT, ct_head, emit, machine  # noqa: E402
 
-from voxlight.camera import FOV_Y_DEG, Camera, direction_from_angles  # noqa: E402
+from voxlight.camera import FOV_Y_DEG, Camera, Light, direction_from_angles  # noqa: E402
 from voxlight.request import IlluminationParams, RenderRequest, Shading  # noqa: E402
 from voxlight.transfer import ALPHA_CLAMP, preset  # noqa: E402
 
@@ -118,7 +118,7 @@ class VoxlightScene:
         kw.setdefault("samples_per_voxel", a.samples_per_voxel)
         return RenderRequest(tf=self.tf, mode=mode, width=a.size, height=a.size,
                              camera=Camera(azimuth=a.azimuth + azimuth, elevation=a.elevation, fit="volume"),
-                             light_azimuth=a.light_azimuth + light_azimuth, light_elevation=a.light_elevation,
+                             light=Light(a.light_azimuth + light_azimuth, a.light_elevation),
                              jitter=True, seed=0,
                              illumination=self.illumination, shading=self.shading, **kw)
 

@@ -33,8 +33,7 @@ SEED_STEP = 0x9E3779B9  # the shader hashes the seed (PCG), so any odd step deco
 
 # Fields that say how far to refine, not what the picture is: a view's average
 # is shared by requests that differ only in them.
-REFINEMENT_ONLY = {"refine_steps": 0, "converge": False, "interactive": False, "time_budget_ms": None,
-                   "pixel_offset": (0.0, 0.0)}
+REFINEMENT_ONLY = {"refine_steps": 0, "converge": False, "interactive": False, "pixel_offset": (0.0, 0.0)}
 
 
 def pass_seed(seed: int, index: int) -> int:

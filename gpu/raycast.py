@@ -8,7 +8,6 @@ from dataclasses import fields
 import numpy as np
 import moderngl
 
-from ..camera import direction_from_angles
 from ..modes import MODES
 from ..request import RenderRequest, Shading
 from . import adaptive as adaptive_sampling
@@ -192,8 +191,7 @@ class RaycastPass:
             "u_background": tuple(float(c) for c in request.background),
             # the TF's largest opacity per mm (shading.glsl projected())
             "u_tf_alpha_max": float(max(min(float(request.tf.points[:, 4].max()), 0.999), 1e-6)),
-            "u_light_world": tuple(float(v) for v in direction_from_angles(request.light_azimuth,
-                                                                             request.light_elevation)),
+            "u_light_world": request.light.direction,
             # every per-frame intensity is the uniform u_<field> (shaders/include/shading.glsl)
             **{f"u_{f.name}": float(getattr(request.shading, f.name)) for f in fields(Shading)},
         }

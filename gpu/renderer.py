@@ -32,7 +32,7 @@ import moderngl
 import numpy as np
 
 from ..budget import MIN_SAMPLES_PER_VOXEL
-from ..camera import Camera, direction_from_angles
+from ..camera import Camera
 from ..config import RendererConfig
 from ..modes import MODES
 from ..renderer import GpuOutOfMemory, RendererLost
@@ -314,8 +314,7 @@ class Renderer:
         if not needs:
             return None
         vgpu = self.gpu(key)
-        light = direction_from_angles(request.light_azimuth, request.light_elevation)
-        return self.illumination.state(vgpu, request.tf, request.illumination, light, needs,
+        return self.illumination.state(vgpu, request.tf, request.illumination, request.light.direction, needs,
                                        request.illumination_box)
 
     # --- frames ---------------------------------------------------------
@@ -372,7 +371,7 @@ class Renderer:
             # a still frame takes the stored level's upload a step further (not the one that opens the
             # volume: it is cast from the first level at once)
             t = time.perf_counter()
-            self._advance_level(key, res, None if request.converge else request.time_budget_ms)
+            self._advance_level(key, res, None if request.converge else policy.step_ms)
             timings["level"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         limit = policy.limit_ms
@@ -389,7 +388,7 @@ class Renderer:
                     state.refine()
             elif not (policy.defer and state.refinement.step > 0):
                 while steps_left > 0 and not state.refinement.converged and in_time():
-                    state.refine(request.time_budget_ms)
+                    state.refine(policy.step_ms)
                     steps_left -= 1
             self.ctx.finish()
         timings["illumination"] = (time.perf_counter() - t) * 1e3
@@ -556,7 +555,7 @@ class Renderer:
         if known is None or (converged and not known[1]):
             t = time.perf_counter()
             # seen from the light's side, where the two differ: diffuse lights both sides of a surface
-            az, el = request.light_azimuth, max(-60.0, min(60.0, request.light_elevation))
+            az, el = request.light.azimuth, max(-60.0, min(60.0, request.light.elevation))
             lum = self._probe_luminance(key, request, state, ("diffuse", request.mode),
                                         ((az, el), (az - 45.0, el), (az + 45.0, el)),
                                         replace(request.shading, exposure=PROBE_EXPOSURE))
@@ -577,7 +576,7 @@ class Renderer:
         from probes of a state of the term alone with the gain at 1."""
         probes = gain_probes(term.name)
         own = self.illumination.state(self._resident(key).gpu, request.tf, request.illumination,
-                                      direction_from_angles(request.light_azimuth, request.light_elevation),
+                                      request.light.direction,
                                       frozenset({term.name}), request.illumination_box)
         lum = self._probe_luminance(key, request, own, ("diffuse", *probes), AMBIENT_PROBE_VIEWS,
                                     replace(request.shading, **{term.gain_field: 1.0}))

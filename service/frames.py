@@ -109,8 +109,7 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
     waits; `background`: a stream's follow-up frame (service/worker.py)."""
     t0 = time.perf_counter()
     s = state.settings
-    request = to_request(params, record.volume, frame_budget_ms=s.frame_budget_ms,
-                         max_image_size=s.max_image_size, steps=steps)
+    request = to_request(params, record.volume, max_image_size=s.max_image_size, steps=steps)
     try:
         request, lowered = budget.fit(record.volume, request, s.max_ray_samples)
     except budget.OverBudget as exc:
@@ -123,8 +122,8 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
                           window=window, encoding=encoding)
 
     job = RenderJob(record.id, record.volume, request, session if session is not None else params.session,
-                    policy=RefinePolicy(limit_ms=s.max_refine_ms), image_format=params.format,
-                    quality=params.quality, text=text, gone=record.removed, background=background)
+                    policy=RefinePolicy(limit_ms=s.max_refine_ms, step_ms=s.frame_budget_ms),
+                    image_format=params.format, quality=params.quality, text=text, gone=record.removed, background=background)
     future = state.worker.submit(job)
     result = await (asyncio.wrap_future(future) if connection is None else
                     _unless_disconnected(state.worker, future, connection))

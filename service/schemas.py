@@ -71,8 +71,7 @@ def resolve_tf(params, volume: Volume):
         raise ParameterError(f"transfer function: {exc}") from None
 
 
-def to_request(params, volume: Volume, *, frame_budget_ms: float | None, max_image_size: int,
-               steps: int | None = None) -> RenderRequest:
+def to_request(params, volume: Volume, *, max_image_size: int, steps: int | None = None) -> RenderRequest:
     """Build the immutable render request; raises ParameterError."""
     tf = resolve_tf(params, volume)
     if max(params.width, params.height) > max_image_size:
@@ -80,7 +79,7 @@ def to_request(params, volume: Volume, *, frame_budget_ms: float | None, max_ima
                              f"{max_image_size} pixels a side (width, height)")
     values = params.model_dump() if steps is None else {**params.model_dump(), "steps": steps}
     try:
-        return frame_params.to_request(values, tf, time_budget_ms=frame_budget_ms)
+        return frame_params.to_request(values, tf)
     except ValueError as exc:
         raise ParameterError(str(exc)) from None
 

@@ -18,7 +18,6 @@ import time
 import numpy as np
 
 from voxlight.cache_keys import IlluminationConfig, plan_state
-from voxlight.camera import direction_from_angles
 from voxlight.modes import MODES
 from voxlight.request import NO_POLICY, Frame, RefinementState, RefinePolicy, RenderRequest
 from voxlight.volume import Volume
@@ -54,8 +53,7 @@ class FakeRenderer:
         return math.ceil(il.lao_directions / 4)
 
     def _state_key(self, key, request: RenderRequest) -> tuple:
-        light = direction_from_angles(request.light_azimuth, request.light_elevation)
-        plan = plan_state(key, self._volumes[key], request.tf.key, request.illumination, light,
+        plan = plan_state(key, self._volumes[key], request.tf.key, request.illumination, request.light.direction,
                           MODES[request.mode].illumination, self.illumination_config, request.illumination_box)
         return (key, plan.parts)
 
@@ -100,7 +98,7 @@ class FakeRenderer:
         xs = (np.arange(request.width) * norm.shape[1] // request.width)
         img = norm[np.ix_(ys, xs)]
         shade = 0.5 + 0.5 * step / total
-        tint = 0.5 + 0.5 * math.cos(math.radians(request.light_azimuth - cam.azimuth))
+        tint = 0.5 + 0.5 * math.cos(math.radians(request.light.azimuth - cam.azimuth))
         out = np.empty((request.height, request.width, 4), np.uint8)
         out[..., 0] = np.clip(img * 255 * shade, 0, 255)
         out[..., 1] = np.clip(img * 255 * shade * (0.6 + 0.4 * tint), 0, 255)

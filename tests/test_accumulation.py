@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from service_process import ServiceProcess
-from voxlight.camera import Camera
+from voxlight.camera import Camera, Light
 from voxlight.gpu.accumulate import Averaged, pass_offset, pass_request, pass_seed
 from voxlight.request import IlluminationParams, RenderRequest
 from voxlight.transfer import TransferFunction
@@ -45,7 +45,7 @@ def ball(renderer):
 
 def still(mode: str = "lao_diffuse", **kw) -> RenderRequest:
     return RenderRequest(**{"tf": OPAQUE, "mode": mode, "width": SIZE, "height": SIZE, "seed": 5,
-                            "camera": Camera(azimuth=30, elevation=20, zoom=1.6, fit="volume"), "light_azimuth": 60,
+                            "camera": Camera(azimuth=30, elevation=20, zoom=1.6, fit="volume"), "light": Light(60),
                             "illumination": IlluminationParams(lao_directions=4, scatter_directions=2,
                                                                shadow_size=32), **kw})
 

@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from voxlight.camera import Camera
+from voxlight.camera import Camera, Light
 from voxlight.gpu import adaptive
 from voxlight.request import RenderRequest
 from voxlight.transfer import preset
@@ -104,7 +104,7 @@ def test_adaptive_ct_head_within_tolerance_of_the_full_frame(renderer, shared_da
     if not renderer.has_volume("adaptive-head"):
         renderer.add_volume("adaptive-head", load_volume(str(path)))
     tf = preset("CT-Bone")
-    req = RenderRequest(tf=tf, mode="diffuse", width=256, height=256, light_azimuth=-50, light_elevation=35,
+    req = RenderRequest(tf=tf, mode="diffuse", width=256, height=256, light=Light(-50, 35),
                         camera=Camera(azimuth=20, elevation=10, fit="volume"))
     full = renderer.render("adaptive-head", dataclasses.replace(req, adaptive_tolerance=0)).rgba
     assert req.adaptive_tolerance == 0, "every ray is cast by default"

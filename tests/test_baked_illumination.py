@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from voxlight.camera import Camera
+from voxlight.camera import Camera, Light
 from voxlight.demo import demo_volume
 from voxlight.request import IlluminationParams, RenderRequest, Shading
 from voxlight.transfer import preset
@@ -23,7 +23,7 @@ def frame(renderer, key, mode, bake, **kw):
     renderer.bake_illumination = bake
     try:
         req = RenderRequest(tf=preset("CT-Bone"), mode=mode, width=96, height=96, seed=2,
-                            camera=Camera(azimuth=30, elevation=15, fit="volume"), light_azimuth=-40, light_elevation=30,
+                            camera=Camera(azimuth=30, elevation=15, fit="volume"), light=Light(-40, 30),
                             illumination=IlluminationParams(lao_directions=8, scatter_directions=4, shadow_size=32),
                             **kw)
         return renderer.render(key, req)
@@ -75,15 +75,17 @@ def test_prelit_volume_only_for_converged_grey_light(renderer, demo_key):
                         illumination=IlluminationParams(lao_directions=4, emission=True))
     assert renderer.render(key, req).refinement.converged
     assert set(baked._prelit) == keys
-    # Pre-lit volumes are kept while they fit the budget together, the least recently used go.
+    # Pre-lit volumes have no share of their own: prelit_max_bytes bounds one volume's, and those
+    # baked stay side by side until the renderer's one memory budget needs their room
+    # (tests/test_gpu_memory.py).
     saved = baked.prelit_max_bytes
     try:
-        baked.prelit_max_bytes = int(40**3 * 4 * 1.5)
+        baked.prelit_max_bytes = 40**3 * 4  # one volume's: it was the bound of all of them together
         frame(renderer, key, "lao", True, converge=True)
-        assert len(baked._prelit) == 1 and [k for k in baked._prelit if k.volume == vid and k.mode == "lao"]
-        baked.prelit_max_bytes = 40**3 * 4 * 3
-        frame(renderer, key, "scattering", True, interactive=True)  # cast (its converged still is averaged)
-        assert len(baked._prelit) == 2
+        assert {k.mode for k in baked._prelit if k.volume == vid} == {"scattering", "lao"}
+        baked.prelit_max_bytes = 40**3 * 4 - 1
+        frame(renderer, key, "lao_diffuse", True, converge=True)
+        assert "lao_diffuse" not in {k.mode for k in baked._prelit if k.volume == vid}, "too large to pre-light"
     finally:
         baked.prelit_max_bytes = saved
     renderer.remove_volume(key)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from voxlight.cache_keys import (BakedKey, IlluminationConfig, LAOKey, ShadowKey, plan_state)
+from voxlight.camera import Light
 from voxlight.request import IlluminationParams
 from voxlight.volume import Volume
 
@@ -65,7 +66,7 @@ def test_the_fake_renderer_keys_its_states_like_the_cache():
     fake = FakeRenderer()
     fake.add_volume("v", VOL)
     tf = preset("CT-Bone")
-    base = dict(tf=tf, width=16, height=16, light_azimuth=30, light_elevation=20)
+    base = dict(tf=tf, width=16, height=16, light=Light(30, 20))
     fake.render("v", RenderRequest(mode="lao", **base))
     fake.render("v", RenderRequest(mode="lao_diffuse", **base, illumination=IlluminationParams(scatter_directions=3)))
     assert fake.cache == {"hits": 1, "misses": 1, "evictions": 0}, "lao and lao_diffuse share the LAO state"

@@ -498,7 +498,7 @@ def test_a_frame_before_the_first_shadow_step_sees_the_light_unshadowed(renderer
     the light unshadowed, as the LAO is 1 before its first direction; the next step sweeps it."""
     from dataclasses import replace
 
-    from voxlight.camera import Camera
+    from voxlight.camera import Camera, Light
     from voxlight.demo import demo_volume
     from voxlight.request import RenderRequest
     from voxlight.transfer import preset
@@ -508,7 +508,7 @@ def test_a_frame_before_the_first_shadow_step_sees_the_light_unshadowed(renderer
     try:
         for i, mode in enumerate(("global", "scattering")):
             req = RenderRequest(tf=preset("CT-Bone"), mode=mode, width=32, height=32, refine_steps=0,
-                                light_azimuth=40.0 + 70 * i, camera=Camera(azimuth=30, elevation=10),
+                                light=Light(40.0 + 70 * i), camera=Camera(azimuth=30, elevation=10),
                                 illumination=IlluminationParams(shadow_size=16, scatter_directions=2))
             frame = renderer.render(key, req)
             assert frame.refinement.step == 0 and np.isfinite(frame.rgba).all() and frame.rgba.any(), mode

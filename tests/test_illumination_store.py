@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from voxlight.camera import Camera
+from voxlight.camera import Camera, Light
 from voxlight.demo import demo_volume
 from voxlight.illumination_store import IlluminationStore
 from voxlight.request import IlluminationParams, RenderRequest
@@ -27,8 +27,8 @@ PARAMS = IlluminationParams(lao_directions=8, scatter_directions=4, shadow_size=
 
 def request(**kw) -> RenderRequest:
     return RenderRequest(tf=preset("CT-Bone"), mode="scattering", width=64, height=64, seed=3,
-                         camera=Camera(azimuth=30, elevation=15, fit="volume"), light_azimuth=-40,
-                         light_elevation=30, illumination=PARAMS, **kw)
+                         camera=Camera(azimuth=30, elevation=15, fit="volume"), light=Light(-40, 30),
+                         illumination=PARAMS, **kw)
 
 
 def make_renderer(ctx, store_dir, budget=1 << 30):

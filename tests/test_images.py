@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from voxlight.camera import Camera
+from voxlight.camera import Camera, Light
 from voxlight.request import RenderRequest, Shading
 from voxlight.transfer import preset
 
@@ -36,7 +36,7 @@ def test_real_volume_matches_reference(name, loaded, renderer):
     rel, preset_name, camera = CASES[name]
     tf = preset(preset_name)
     req = RenderRequest(tf=tf, mode="diffuse", width=160, height=160, camera=camera, seed=1,
-                        light_azimuth=30, light_elevation=30,
+                        light=Light(30, 30),
                         shading=Shading(ambient=tf.ambient, diffuse=tf.diffuse, specular=tf.specular,
                                         shininess=tf.specular_power))
     frame = renderer.render(loaded[rel], req)
@@ -56,7 +56,7 @@ def test_ct_head_illumination_modes_match_references(mode, loaded, renderer):
     rel = "ct_head_cthead/cthead.nii.gz"
     tf = preset("CT-Bone")
     req = RenderRequest(tf=tf, mode=mode, width=128, height=128, camera=Camera(azimuth=20, zoom=1.4, fit="volume"), seed=1,
-                        light_azimuth=60, light_elevation=40, converge=True,
+                        light=Light(60, 40), converge=True,
                         illumination=IlluminationParams(lao_directions=8, scatter_directions=4))
     frame = renderer.render(loaded[rel], req)
     assert frame.refinement.converged

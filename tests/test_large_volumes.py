@@ -222,6 +222,7 @@ def test_a_large_volume_opens_at_a_first_level_and_refines_to_the_stored_one(ren
     stream goes on until the stored level is in; then frames are those of the stored level."""
     from voxlight.gpu import levels
     from voxlight.gpu.renderer import Renderer
+    from voxlight.request import RefinePolicy
 
     at_once = Renderer(ctx=renderer.ctx)
     at_once.add_volume("v", phantom)
@@ -233,13 +234,14 @@ def test_a_large_volume_opens_at_a_first_level_and_refines_to_the_stored_one(ren
     monkeypatch.setattr(levels, "UPLOAD_SLAB_VOXELS", 96 * 96 * 8)
     r = Renderer(ctx=renderer.ctx)
     r.add_volume("v", phantom)
-    first = r.render("v", _request(time_budget_ms=0.0))
+    step = RefinePolicy(step_ms=0.0)  # the service's step budget: a slab of the upload a frame
+    first = r.render("v", _request(), step)
     assert r.gpu("v").shape == (48, 48, 48)
     assert first.refinement.total == want.refinement.total + 1 and not first.refinement.converged
     assert np.abs(first.rgba.astype(int) - want_first.rgba).mean() < 12.0  # a coarser picture of the same
     frames = 0
     while r._volumes["v"].pending is not None:
-        r.render("v", _request(time_budget_ms=0.0))  # a slab a frame
+        r.render("v", _request(), step)  # a slab a frame
         frames += 1
         assert frames < 20
     assert frames == 96 // 8 and r.gpu("v").shape == phantom.shape

@@ -72,7 +72,7 @@ def requests_from_every_front_end(values: dict, argv: list[str]) -> dict:
     cli = frame_values(build_parser().parse_args(["render", "demo", *argv]))
     out["cli"] = cli
     out["client"] = RenderBody.model_validate(json.loads(json.dumps(cli)))
-    return {k: (to_request(v, VOLUME, frame_budget_ms=None, max_image_size=4096)
+    return {k: (to_request(v, VOLUME, max_image_size=4096)
                 if not isinstance(v, dict) else frame_params.to_request(v, TF),
                 frame_params.encoding_of(v)) for k, v in out.items()}
 
@@ -84,11 +84,12 @@ def test_defaults_are_one_set():
     from voxlight.request import Encoding, RenderRequest, Shading
     shading = Shading(ambient=TF.ambient, diffuse=TF.diffuse, specular=TF.specular, shininess=TF.specular_power)
     # the front ends' defaults are the request model's, but for the view they open on (camera.py)
-    from voxlight.camera import DEFAULT_LIGHT, DEFAULT_VIEW, Camera
-    assert request == RenderRequest(tf=TF, shading=shading, camera=Camera(**DEFAULT_VIEW), **DEFAULT_LIGHT), \
+    from voxlight.camera import DEFAULT_LIGHT, DEFAULT_VIEW, Camera, Light
+    light = Light(DEFAULT_LIGHT["light_azimuth"], DEFAULT_LIGHT["light_elevation"])
+    assert request == RenderRequest(tf=TF, shading=shading, camera=Camera(**DEFAULT_VIEW), light=light), \
         "the front ends' defaults are the request model's"
     assert encoding == Encoding()
-    assert (request.light_azimuth, request.light_elevation) == (75.0, 35.0)
+    assert (request.light.azimuth, request.light.elevation) == (75.0, 35.0)
 
 
 @pytest.mark.parametrize("p", PARAMS, ids=[p.name for p in PARAMS])
@@ -135,7 +136,7 @@ def test_window_level_moves_the_transfer_function():
     assert request.tf.window() == pytest.approx((level + 100, width * 2))
     assert request.tf.key != TF.key and request.tf.name == TF.name  # a new cache state, the same label
     query = RenderParams.model_validate({"tf_shift": "100", "tf_scale": "2"})
-    assert to_request(query, VOLUME, frame_budget_ms=None, max_image_size=4096).tf == request.tf
+    assert to_request(query, VOLUME, max_image_size=4096).tf == request.tf
     from pydantic import ValidationError
     with pytest.raises(ValidationError, match="tf_scale"):
         RenderParams.model_validate({"tf_scale": "0"})
@@ -143,12 +144,12 @@ def test_window_level_moves_the_transfer_function():
 
 def test_crop_box_in_the_query_and_its_checks():
     q = RenderParams.model_validate({"clip_min": "0,0.25,0.5", "clip_max": "1,1,0.75"})
-    request = to_request(q, VOLUME, frame_budget_ms=None, max_image_size=4096)
+    request = to_request(q, VOLUME, max_image_size=4096)
     assert request.clip_min == (0, 0.25, 0.5) and request.clip_max == (1, 1, 0.75)
     from voxlight.service.schemas import ParameterError
     inverted = RenderParams.model_validate({"clip_min": "0,0,0.8", "clip_max": "1,1,0.2"})
     with pytest.raises(ParameterError, match="clip_min .* below clip_max"):
-        to_request(inverted, VOLUME, frame_budget_ms=None, max_image_size=4096)
+        to_request(inverted, VOLUME, max_image_size=4096)
 
 
 def test_the_front_ends_share_one_default_view():
@@ -165,7 +166,7 @@ def test_the_front_ends_share_one_default_view():
     schema = RenderBody.model_json_schema()["properties"]
     assert {k: schema[k]["default"] for k in want} == want
     r = frame_params.to_request({}, preset("CT-Bone"))
-    assert (r.camera.azimuth, r.camera.elevation, r.light_azimuth, r.light_elevation) == (30, 10, 75, 35)
+    assert (r.camera.azimuth, r.camera.elevation, r.light.azimuth, r.light.elevation) == (30, 10, 75, 35)
     assert (Camera().azimuth, Camera().elevation) == (0, 0)
 
 

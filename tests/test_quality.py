@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from voxlight.camera import Camera
+from voxlight.camera import Camera, Light
 from voxlight.gpu.renderer import LUMA
 from voxlight.request import RenderRequest, Shading
 from voxlight.transfer import preset
@@ -25,8 +25,8 @@ def mr_head(shared_data, renderer):
 
 def frame(renderer, key, mode, camera, size=128):
     tf = preset("MR-Default")
-    req = RenderRequest(tf=tf, mode=mode, width=size, height=size, camera=camera, light_azimuth=45,
-                        light_elevation=30, converge=True, seed=1,
+    req = RenderRequest(tf=tf, mode=mode, width=size, height=size, camera=camera, light=Light(45, 30),
+                        converge=True, seed=1,
                         shading=Shading(ambient=tf.ambient, diffuse=tf.diffuse, specular=tf.specular,
                                         shininess=tf.specular_power))
     return renderer.render(key, req).rgba[..., :3].astype(np.float64)

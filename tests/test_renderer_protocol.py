@@ -50,9 +50,10 @@ def test_the_double_is_a_renderer():
 
 def test_the_service_s_refinement_policy_travels_beside_the_request():
     """The request says what the frame shows; how much refinement the service allows (its time limit,
-    deferral under load) is a RefinePolicy passed beside it to render(), not fields of the request
-    that every view key and cache has to leave out."""
-    assert not {f.name for f in dataclasses.fields(RenderRequest)} & {"refine_limit_ms", "defer_refinement"}
+    a step's time, deferral under load) is a RefinePolicy passed beside it to render(), not fields of
+    the request that every view key and cache has to leave out."""
+    assert not {f.name for f in dataclasses.fields(RenderRequest)} & {"refine_limit_ms", "defer_refinement",
+                                                                       "time_budget_ms"}
     assert [p.name for p in inspect.signature(Renderer.render).parameters.values()][:4] == \
         ["self", "key", "request", "policy"]
-    assert {f.name for f in dataclasses.fields(RefinePolicy)} == {"limit_ms", "defer"}
+    assert {f.name for f in dataclasses.fields(RefinePolicy)} == {"limit_ms", "step_ms", "defer"}

@@ -99,7 +99,7 @@ def sphere_frame(renderer, key, volume, slice_filter: str) -> np.ndarray:
     query = dict(mode="diffuse", preset="CT-Bones", width=SIZE, height=SIZE, azimuth=0.0, elevation=45.0,
                  light_azimuth=0.0, light_elevation=45.0, background="#00000000", fit="volume", zoom=1.8,
                  seed=1, slice_filter=slice_filter)
-    req = to_request(RenderParams(**query), volume, frame_budget_ms=None, max_image_size=4096)
+    req = to_request(RenderParams(**query), volume, max_image_size=4096)
     return renderer.render(key, dataclasses.replace(req, converge=True)).rgba
 
 

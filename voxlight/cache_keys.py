@@ -316,7 +316,8 @@ def plan_state(volume_key: Hashable, volume, tf_key: str, params, light_dir, nee
     those terms and the parts they use.
 
     `volume` gives the geometry (`shape`, `spacing`, `extent_mm`: a Volume or a VolumeGPU);
-    `params` is the request's IlluminationParams, `light_dir` the direction towards the light,
+    `params` is the request's IlluminationParams, `light_dir` the unit vector towards the light
+    (`RenderRequest.light.direction`),
     `medium_box` the crop box the medium is cut to ((near, far), 0..1 per axis:
     RenderRequest.illumination_box) or None.
     """
@@ -329,7 +330,6 @@ def plan_state(volume_key: Hashable, volume, tf_key: str, params, light_dir, nee
     radius = float(params.lao_radius_mm or 8.0 * spacing)
     offset = min(config.lao_offset_voxels * spacing, 0.5 * radius)
     light = np.asarray(light_dir, np.float64)
-    light = light / np.linalg.norm(light)
     extent = np.asarray(volume.extent_mm, np.float64)
     segment = float(params.segment_length_mm or default_segment_mm(extent, step))
     surface = float(config.surface_offset_voxels) * spacing

@@ -11,7 +11,7 @@ angles for the direction *towards* the light.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -113,6 +113,27 @@ class Camera:
             "half_h": half_h,
             "orthographic": not perspective,
         }
+
+
+@dataclass(frozen=True)
+class Light:
+    """The directional light, by the angles of the direction towards it (the camera's angles).
+    Its unit vector `direction` is worked out here, once per request: the ray caster's uniform,
+    the illumination's keys and its passes all read it, and a request rebuilt with `replace()`
+    (a shading, a probe view) carries the same Light."""
+
+    azimuth: float = param(30.0, "direction towards the light: degrees about the superior axis "
+                                 "(0: from the anterior)", ge=-1e6, le=1e6, front=DEFAULT_LIGHT["light_azimuth"],
+                           name="light_azimuth")
+    elevation: float = param(30.0, "direction towards the light: degrees towards superior", ge=-90, le=90,
+                             front=DEFAULT_LIGHT["light_elevation"], name="light_elevation")
+    direction: tuple[float, float, float] = field(init=False, repr=False, compare=False)
+    """Unit vector from the volume centre towards the light (normalised: the trigonometry leaves
+    it an ulp off unit, and the illumination's keys are made from the normalised one)."""
+
+    def __post_init__(self) -> None:
+        v = direction_from_angles(self.azimuth, self.elevation)
+        object.__setattr__(self, "direction", tuple(float(c) for c in v / np.linalg.norm(v)))
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ from . import params as frame_params
 PREFIX = "voxlight:"
 _GROUPS = {
     "camera": lambda p: p.path[0] == "camera",
-    "light": lambda p: p.name in ("light_azimuth", "light_elevation"),
+    "light": lambda p: p.path[0] == "light",
     "window": lambda p: p.path[0] == "window",
     "crop": lambda p: p.name in ("clip_min", "clip_max"),
 }

@@ -180,7 +180,7 @@ def _finite_tuple(cls, v):
 def to_request(values, tf, **fixed):
     """The RenderRequest of a frame's flat parameter values (a frame_model instance or a
     mapping; names left out take their defaults).  `fixed`: RenderRequest fields that are
-    not front-end parameters (time_budget_ms, ...).  Raises ValueError."""
+    not front-end parameters (jitter, pixel_offset).  Raises ValueError."""
     get = _getter(values)
     tf = window_of(values).apply(tf)
     nested: dict[tuple[str, ...], dict[str, Any]] = {}

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .camera import DEFAULT_LIGHT, Camera
+from .camera import Camera, Light
 from .modes import MODE_NAMES
 from .modes import mode as _mode
 from .param import param
@@ -141,10 +141,7 @@ class RenderRequest:
     width: int = param(512, "image width in pixels", ge=16, le=MAX_IMAGE_SIZE)
     height: int = param(512, "image height in pixels", ge=16, le=MAX_IMAGE_SIZE)
     camera: Camera = field(default_factory=Camera)
-    light_azimuth: float = param(30.0, "direction towards the light: degrees about the superior axis "
-                                       "(0: from the anterior)", ge=-1e6, le=1e6, front=DEFAULT_LIGHT["light_azimuth"])
-    light_elevation: float = param(30.0, "direction towards the light: degrees towards superior", ge=-90, le=90,
-                                   front=DEFAULT_LIGHT["light_elevation"])
+    light: Light = field(default_factory=Light)
     background: tuple[float, float, float, float] = param(
         (0.0, 0.0, 0.0, 1.0), "background colour #rrggbb[aa] or r,g,b[,a]", front="#000000", parse=parse_colour,
         show=format_colour, pattern=COLOUR_PATTERN)
@@ -183,8 +180,6 @@ class RenderRequest:
                                        "this many 8-bit levels in a channel, interpolating elsewhere "
                                        "(gpu/adaptive.py; it hides features thinner than two pixels); "
                                        "0: every ray cast", ge=0, le=255)
-    time_budget_ms: float | None = None
-    """Per-frame refinement budget; None lets each step do its default amount."""
 
     @property
     def illumination_box(self) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
@@ -216,6 +211,10 @@ class RefinePolicy:
     """The most time the refinement of the frame (`converge`, `steps`, the averaged passes) may
     take: no step starts after it (the service's work bound per request, VOXLIGHT_MAX_REFINE_MS);
     None: no limit."""
+    step_ms: float | None = None
+    """The time one refinement step of the frame may take (its `steps`, and a step of a large
+    volume's stored level upload; the service's VOXLIGHT_FRAME_BUDGET_MS); None: each step does
+    its default amount."""
     defer: bool = False
     """Refine only a state that has not started yet (its first step: the shadow volume, the first
     LAO directions); one already under way waits.  The service sets this for frames that would
