@@ -11,13 +11,14 @@ import moderngl
 from ..modes import MODES
 from ..request import RenderRequest, Shading
 from . import adaptive as adaptive_sampling
+from . import gradient_opacity
 from .blocks import dilated
+from .gradient_opacity import GRADIENT_SCALE  # the stored magnitude's scale (named here by tests)
 from .shaderlib import ProgramCache, run_on_blocks, set_uniform
 from .variant import COMPOSITES, slice_defines  # noqa: F401  (gpu/variant.py; named here by tests and docs)
 from .variant import variant as program_variant
 from .volume_gpu import VolumeGPU
 
-GRADIENT_SCALE = 8.0  # |grad| of 1/8 normalised units per mm saturates the stored magnitude
 # A frame is dispatched in bands of rows (RendererConfig.dispatch_band_rows).
 # moderngl keeps the GIL while a dispatch runs (on llvmpipe the whole compute
 # job runs inside the call), so between bands the render thread lets go of
@@ -153,6 +154,8 @@ class RaycastPass:
             unit += 1
         for name, u in (("u_volume", 0), ("u_tf", 1), ("u_preint", 2), ("u_occupancy", 3)):
             set_uniform(prog, name, u)
+        if "GRADIENT_OPACITY" in defines:
+            unit = gradient_opacity.bind(prog, unit, vgpu, request.tf)
         if illumination is not None:
             unit = illumination.bind(prog, unit)
         if prelit is not None:

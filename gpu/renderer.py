@@ -40,6 +40,7 @@ from ..request import NO_POLICY, Frame, RefinementState, RefinePolicy, RenderReq
 from ..volume import Volume
 from .accumulate import Accumulator, Averaged, pass_request, view_key
 from .context import create_context, describe
+from . import gradient_opacity
 from .illumination.terms import StateEvicted
 from .levels import LevelUpload, open_levels, probe_sampling
 from .memory import MemoryBudget, Pool
@@ -109,6 +110,13 @@ class _Resident:
         if self.pending is not None:
             n += self.pending.nbytes
         return n
+
+
+def _reads_gradient(request: RenderRequest, composite: str = "dvr") -> bool:
+    """Whether the frame's ray caster reads the gradient texture: its mode shades with it, or its
+    TF has a gradient opacity (and it composites, not projects: gpu/variant.py)."""
+    composite = MODES[request.mode].composite if composite == "dvr" else composite
+    return MODES[request.mode].gradient or gradient_opacity.applies(request.tf, composite)
 
 
 def _texture3d_bytes(tex) -> int:
@@ -425,7 +433,7 @@ class Renderer:
                                            policy.defer, in_time, timings)
         self._stats.frames += 1
         self._last_frame_end = time.perf_counter()
-        self._recent_items = self._frame_items(key, request, state, MODES[request.mode].gradient)
+        self._recent_items = self._frame_items(key, request, state, _reads_gradient(request))
         self.budget.use(self._recent_items)
         self.budget.enforce(self._recent_items)
         return Frame(rgba=rgba, refinement=self._refinement(res, state, averaged), timings_ms=timings)
@@ -475,7 +483,7 @@ class Renderer:
     def _cast(self, res: _Resident, key: str, request: RenderRequest, state, composite: str,
               preintegrate: bool, bake: bool, target=None, rows=None) -> moderngl.Texture:
         gradient = None
-        if MODES[request.mode].gradient:
+        if _reads_gradient(request, composite):
             if res.gradient is None:
                 res.gradient = self.gradients.create(res.gpu)
             self.gradients.cover(res.gradient, res.gpu, res.gpu.tf_textures(request.tf).occupancy)
@@ -693,7 +701,7 @@ class Renderer:
             self._idle_pass = None
             if self.averages.done(view):
                 self._release_idle_target()  # nothing left to cast into it
-        items = self._frame_items(v.key, request, v.state, MODES[request.mode].gradient)
+        items = self._frame_items(v.key, request, v.state, _reads_gradient(request))
         self.budget.use(items)
         self.budget.enforce(self._recent_items | items)
         return not self.averages.done(view)

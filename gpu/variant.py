@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from ..modes import MODES
 from ..request import SLICE_FILTERS
+from . import gradient_opacity
 
 COMPOSITES = {"dvr": 0, "mip": 1, "average": 2, "minip": 3}  # raycast.comp COMPOSITE; a mode's: Mode.composite
 COARSE_AXIS_RATIO = 1.2  # an axis whose spacing is over this times the finest has thick slices
@@ -37,13 +38,16 @@ def variant(mode: str, state=None, request=None, *, vgpu=None, composite: str = 
       the combined atlas (`combined`: `HAS_COMBINED`);
     - with the frame's `request` (the ray caster; `vgpu` for its spacing): `COMPOSITE` (the
       mode's own unless `composite` asks for a projection), `SKIP_EMPTY`, `PREINTEGRATE`,
-      `JITTER` and the thick-slice filter's `SLICE_FILTER` / `SLICE_AXES`."""
+      `JITTER`, the thick-slice filter's `SLICE_FILTER` / `SLICE_AXES`, `GRADIENT_OPACITY` for a TF
+      with a gradient opacity (gpu/gradient_opacity.py)."""
     defines = {"SHADING_MODE": MODES[mode].number}
     if request is not None:
         composite = MODES[mode].composite if composite == "dvr" else composite
         defines.update({"COMPOSITE": COMPOSITES[composite], "SKIP_EMPTY": int(bool(request.skip_empty)),
                         "PREINTEGRATE": int(bool(preintegrate)), "JITTER": int(bool(request.jitter)),
                         **slice_defines(vgpu.spacing, request.slice_filter)})
+        if gradient_opacity.applies(request.tf, composite):
+            defines["GRADIENT_OPACITY"] = gradient_opacity.TABLE_SIZE
     if state is not None:
         defines.update(state.defines())
         if exact_shadows and "HAS_SHADOW" in defines:

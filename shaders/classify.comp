@@ -41,5 +41,8 @@ void main() {
     // Below a 16th of a table entry the difference quotient loses precision: the point value.
     float sigma = hi - lo > 1.0 / (16.0 * float(CUMULATIVE_SIZE)) ? (cumulative(hi) - cumulative(lo)) / (hi - lo)
                                                                    : tf_lookup(t).a;
+#ifdef GRADIENT_OPACITY
+    sigma *= gradient_factor(length(g) * u_magnitude_scale);  // as the ray caster scales it
+#endif
     imageStore(u_out, p, vec4(max(sigma, 0.0)));
 }

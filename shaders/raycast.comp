@@ -9,6 +9,7 @@
 // PRELIT (value and baked light from one RG16 texture, gpu/illumination/combine.py),
 // SKIP_EMPTY, PREINTEGRATE, JITTER (0/1; constants, not uniforms: llvmpipe
 // does not hoist uniform branches out of the sample loop, 10 % of a frame).
+// GRADIENT_OPACITY (the factor table's size; TransferFunction.gradient_opacity, gpu/gradient_opacity.py).
 // SLICE_FILTER, SLICE_AXES (include/volume.glsl: the cubic filter the value and the gradient are
 // read with along thick slices, and the axes; none by default).
 // COUNT_SAMPLES (debug, never set in production): per-pixel work counters for
@@ -138,6 +139,16 @@ vec4 classify(float t_front, float t_back, float step_mm) {
     float alpha = 1.0 - exp(-s.a * step_mm);
     return vec4(s.rgb * alpha, alpha);
 }
+
+#ifdef GRADIENT_OPACITY
+// A segment's extinction times the gradient opacity at p_tex, its midpoint (include/volume.glsl
+// gradient_factor(); the gradient texture's magnitude): opacity 1 - (1 - a)^g, colour kept.
+vec4 gradient_weighted(vec4 seg, vec3 p_tex) {
+    float g = gradient_factor(texture_filtered(u_gradient, p_tex).w);
+    float a = g > 0.0 ? 1.0 - pow(max(1.0 - seg.a, 1e-30), g) : 0.0;
+    return seg * (a / seg.a);
+}
+#endif
 
 // mode_light() at a sample: from the pre-lit volume, the baked atlas, or its terms.
 vec3 sample_light(vec3 p_tex, float prelit_light) {
@@ -400,6 +411,9 @@ Composite march(Ray ray, ivec2 px) {
         vec2 here = value_and_light(p_tex);
 #if COMPOSITE == 0
         vec4 seg = classify(m.prev.x, here.x, step);
+#ifdef GRADIENT_OPACITY
+        if (seg.a > 0.0) seg = gradient_weighted(seg, p_tex - (0.5 * step) * m.dir_tex);
+#endif
         if (seg.a > 0.0) {
             COUNT(counts_span, 0, 1);
             if (ray.cut.w > 0.0) cut_face = vec4(ray.cut.xyz, 1.0 - smoothstep(ray.cut.w, 2.0 * ray.cut.w, m.t - ray.t0));

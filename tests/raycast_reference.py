@@ -55,6 +55,8 @@ def emission_absorption(volume, tf, background=(0, 0, 0, 1), samples_per_voxel: 
     rgb = np.stack([np.interp(vals, grid, table[:, c]) for c in range(3)], axis=-1)
     sigma = np.interp(vals, grid, table[:, 3])
     alpha = 1 - np.exp(-sigma * step)
+    if tf.gradient_opacity is not None:  # the extinction times the factor: opacity 1 - (1 - a)^g
+        alpha = 1 - (1 - alpha) ** gradient_factors_along_y(volume, tf, samples_per_voxel)
     acc = np.zeros(vals.shape[1:] + (4,))
     for k in range(vals.shape[0]):
         live = acc[..., 3] < 0.995  # early ray termination, as on the GPU
@@ -66,6 +68,34 @@ def emission_absorption(volume, tf, background=(0, 0, 0, 1), samples_per_voxel: 
     out[..., :3] = acc[..., :3] + (1 - acc[..., 3:4]) * bg[:3] * bg[3]
     out[..., 3] = acc[..., 3] + (1 - acc[..., 3]) * bg[3]
     return out[::-1]
+
+
+def gradient_factors_along_y(volume, tf, samples_per_voxel: float = 1.0) -> np.ndarray:
+    """The gradient opacity's factor [k, z, x] of each ray segment, as the GPU reads it at the
+    segment's midpoint: central differences of the normalised value per mm at the voxels
+    (clamped at the faces, gradient.comp), the magnitude stored as |grad| * GRADIENT_SCALE in
+    8 bits (clamped to 1), linear along y, then the factor's table (gpu/gradient_opacity.py)."""
+    from voxlight.gpu.gradient_opacity import GRADIENT_SCALE, TABLE_SIZE
+
+    t = normalised(volume)  # (z, y, x)
+    grad = []
+    for axis, spacing in ((2, volume.spacing[0]), (1, volume.spacing[1]), (0, volume.spacing[2])):
+        n = t.shape[axis]
+        idx = np.arange(n)
+        up, down = np.take(t, np.minimum(idx + 1, n - 1), axis=axis), np.take(t, np.maximum(idx - 1, 0), axis=axis)
+        grad.append((up - down) / (2 * spacing))
+    stored = np.rint(np.clip(np.sqrt(sum(g * g for g in grad)) * GRADIENT_SCALE, 0, 1) * 255) / 255
+    ny, sy = t.shape[1], volume.spacing[1]
+    step = min(volume.spacing) / samples_per_voxel
+    n = int(np.ceil(ny * sy / step - 0.5 - 1e-9))
+    pos = np.clip(np.arange(n) * step / (ny * sy) * ny - 0.5, 0, ny - 1)  # sample k's midpoint: k * step
+    i0 = np.floor(pos).astype(int)
+    i1 = np.minimum(i0 + 1, ny - 1)
+    w = (pos - i0)[:, None, None]
+    along = stored[:, i0, :].transpose(1, 0, 2) * (1 - w) + stored[:, i1, :].transpose(1, 0, 2) * w
+    vmin, vmax = volume.value_range
+    table = tf.gradient_opacity_table((vmax - vmin) / GRADIENT_SCALE, TABLE_SIZE).astype(np.float64)
+    return np.interp(along, np.linspace(0, 1, TABLE_SIZE), table)
 
 
 def mip(volume, samples_per_voxel: float = 1.0) -> np.ndarray:

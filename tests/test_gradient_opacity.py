@@ -8,7 +8,7 @@ import pytest
 
 from voxlight.transfer import TransferFunction, TransferFunctionError
 
-FLAT_TF = [[-1000, 1, 1, 1, 0], [0, 1, 0.9, 0.8, 0.0], [200, 1, 0.9, 0.8, 0.25], [1000, 1, 0.9, 0.8, 0.25]]
+FLAT_TF = [[-1000, 1, 1, 1, 0], [0, 1, 0.9, 0.8, 0.0], [200, 1, 0.9, 0.8, 0.1], [1000, 1, 0.9, 0.8, 0.1]]
 EDGES_ONLY = [[0, 0], [20, 0], [100, 1]]  # HU/mm: flat matter gone, boundaries kept
 
 
@@ -36,3 +36,84 @@ def test_the_model_evaluates_validates_and_keys_it():
         with pytest.raises(TransferFunctionError, match=None) as err:
             TransferFunction(FLAT_TF, gradient_opacity=bad)
         assert says in str(err.value), (bad, str(err.value))
+
+
+def hollow_candidate(n: int = 48) -> "Volume":
+    """A homogeneous sphere (500 HU in air, a one-voxel ramp at its boundary): its inside has no
+    gradient, its boundary a strong one."""
+    from voxlight.volume import Volume
+
+    z, y, x = np.mgrid[0:n, 0:n, 0:n].astype(np.float32)
+    r = np.sqrt((x - (n - 1) / 2) ** 2 + (y - (n - 1) / 2) ** 2 + (z - (n - 1) / 2) ** 2)
+    inside = np.clip(n / 3 - r + 0.5, 0.0, 1.0)
+    return Volume((-1000.0 + 1500.0 * inside).astype(np.float32), (1.0, 1.0, 1.0), "CT")
+
+
+def render(renderer, key, volume, tf, **kw):
+    from voxlight.request import RenderRequest
+
+    if not renderer.has_volume(key):
+        renderer.add_volume(key, volume)
+    req = RenderRequest(**{"tf": tf, "mode": "emission", "width": 48, "height": 48, "adaptive_tolerance": 0,
+                           "interactive": True, **kw})
+    return renderer.render(key, req, preintegrate=kw.pop("preintegrate", True)).rgba.astype(np.float64) / 255
+
+
+def test_the_ray_caster_removes_the_homogeneous_inside_as_the_numpy_reference_does(renderer):
+    import raycast_reference as ref
+
+    vol = hollow_candidate()
+    n = vol.shape[0]
+    common = dict(width=n, height=n, camera=ref.fitting_camera(vol), jitter=False, skip_empty=False)
+    plain, edges = TransferFunction(FLAT_TF), TransferFunction(FLAT_TF, gradient_opacity=EDGES_ONLY)
+    from voxlight.request import RenderRequest
+
+    images = {}
+    for name, tf in (("plain", plain), ("edges", edges)):
+        renderer.add_volume("hollow", vol) if not renderer.has_volume("hollow") else None
+        req = RenderRequest(tf=tf, mode="emission", adaptive_tolerance=0, interactive=True, **common)
+        got = renderer.render("hollow", req, preintegrate=False).rgba.astype(np.float64) / 255
+        expected = ref.emission_absorption(vol, tf)
+        np.testing.assert_allclose(got, expected, atol=3 / 255, err_msg=name)
+        images[name] = got
+    centre, limb = (n // 2, n // 2), (n // 2, n // 2 - n // 3 + 1)  # the disc's middle, just inside its rim
+    # without it the sphere is a solid disc; with it the middle shows only the front and back shells
+    # (red: the colour in front of the black background)
+    assert images["plain"][centre][0] > 0.9 and images["edges"][centre][0] < 0.5, (images["plain"][centre],
+                                                                                   images["edges"][centre])
+    # the boundary stays: a ray along the rim runs in the shell
+    assert images["edges"][limb][0] > 0.8 * images["plain"][limb][0] > 0.4, (images["edges"][limb],
+                                                                             images["plain"][limb])
+
+
+def test_the_illumination_passes_classify_with_it(renderer):
+    """The pre-classified extinction the shadow, LAO and scattering passes march (classify.comp) is
+    scaled by the same factor, so the light sees the matter the frame shows: 0 inside, kept at the
+    boundary; and a lit frame of the hollow sphere differs from the solid one's."""
+    from voxlight.gpu.gradient_opacity import GRADIENT_SCALE, TABLE_SIZE
+    from voxlight.gpu.illumination import passes
+    from voxlight.gpu.volume_gpu import VolumeGPU
+    import raycast_reference as ref
+
+    vol = hollow_candidate(32)
+    plain, edges = TransferFunction(FLAT_TF), TransferFunction(FLAT_TF, gradient_opacity=EDGES_ONLY)
+    vgpu = VolumeGPU(renderer.ctx, vol)
+    try:
+        # point classification (filter 0): the factor alone makes the difference
+        sig = {name: np.frombuffer(passes.sigma_volume(renderer.programs, vgpu, tf, 0.0).read(), np.float16)
+               .astype(np.float64).reshape(vol.data.shape) for name, tf in (("plain", plain), ("edges", edges))}
+    finally:
+        vgpu.release()
+    t = ref.normalised(vol)
+    g = np.stack([(np.take(t, np.minimum(np.arange(32) + 1, 31), axis=a) - np.take(t, np.maximum(np.arange(32) - 1, 0), axis=a)) / 2
+                  for a in range(3)])
+    vmin, vmax = vol.value_range
+    factor = np.interp(np.clip(np.sqrt((g * g).sum(axis=0)) * GRADIENT_SCALE, 0, 1), np.linspace(0, 1, TABLE_SIZE),
+                       edges.gradient_opacity_table((vmax - vmin) / GRADIENT_SCALE, TABLE_SIZE))
+    assert sig["plain"][16, 16, 16] > 0.1 and sig["edges"][16, 16, 16] == 0  # -ln(1 - 0.1) inside
+    np.testing.assert_allclose(sig["edges"], sig["plain"] * factor, rtol=2e-3, atol=2e-3)
+    boundary = (factor > 0.99) & (sig["plain"] > 0.05)
+    assert boundary.sum() > 100
+    lit = {name: render(renderer, "hollow32", vol, tf, mode="global", width=32, height=32)
+           for name, tf in (("plain", plain), ("edges", edges))}
+    assert np.abs(lit["plain"] - lit["edges"]).max() > 0.2

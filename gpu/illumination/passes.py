@@ -61,6 +61,7 @@ import moderngl
 import numpy as np
 
 from ...cache_keys import IlluminationConfig
+from .. import gradient_opacity
 from ..shaderlib import COMMON_DEFINES, ProgramCache, run_on_blocks, set_uniform
 from .layout import CHUNK, MAX_DISPATCH, Layout
 
@@ -149,7 +150,8 @@ def sigma_volume(programs: ProgramCache, vgpu, tf, filter_mm: float | None = Non
     fetch a sample instead of the value fetch plus the TF lookup.  (The ray
     caster keeps post-classification and pre-integration for the picture.)
     Anti-aliased across the local gradient over a box of `filter_mm` (IlluminationConfig
-    classify_filter_voxels; 0: each voxel's value classified alone)."""
+    classify_filter_voxels; 0: each voxel's value classified alone).  A TF's gradient opacity
+    scales it as the ray caster scales a sample's (gpu/gradient_opacity.py)."""
     width = default_filter_mm(vgpu) if filter_mm is None else float(filter_mm)
 
     def build():
@@ -177,9 +179,13 @@ def sigma_volume(programs: ProgramCache, vgpu, tf, filter_mm: float | None = Non
             set_uniform(prog, "u_size", tuple(int(n) for n in vgpu.shape))
             set_uniform(prog, "u_spacing_mm", tuple(float(s) for s in vgpu.spacing))
             set_uniform(prog, "u_filter_mm", width)
+            if with_gradient:
+                gradient_opacity.bind(prog, 3, vgpu, tf)
             tex.bind_to_image(0, read=False, write=True)
 
-        run_on_blocks(programs, "classify.comp", classified_blocks(vgpu, tf, width), vgpu.skip_blocks.block, bind)
+        with_gradient = gradient_opacity.applies(tf)
+        run_on_blocks(programs, "classify.comp", classified_blocks(vgpu, tf, width), vgpu.skip_blocks.block, bind,
+                      {"GRADIENT_OPACITY": gradient_opacity.TABLE_SIZE} if with_gradient else None)
         cumulative.release()
         return tex
     return vgpu.derived(tf.key, f"sigma:{width:.6g}", build)

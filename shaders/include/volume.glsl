@@ -106,6 +106,19 @@ vec4 tf_lookup(float t) {
 
 float sigma_at(vec3 p_tex) { return tf_lookup(sample_value(p_tex)).a; }
 
+#ifdef GRADIENT_OPACITY
+// Gradient opacity (TransferFunction.gradient_opacity; gpu/gradient_opacity.py): the factor of the
+// extinction at the stored gradient magnitude w = |grad t| * u_magnitude_scale (gradient.comp's;
+// clamped to 1), tabled over w in GRADIENT_OPACITY entries.  The ray caster and classify.comp
+// both apply it, so the illumination sees the matter the frame shows.
+uniform sampler3D u_gradient_opacity;
+uniform float u_magnitude_scale;
+float gradient_factor(float w) {
+    float x = table_coord(vec2(clamp(w, 0.0, 1.0)), vec2(float(GRADIENT_OPACITY))).x;
+    return texture(u_gradient_opacity, vec3(x, 0.5, 0.5)).r;
+}
+#endif
+
 vec3 world_to_tex(vec3 p_world) { return p_world / u_extent_mm + 0.5; }
 
 bool inside_tex(vec3 p_tex) { return all(greaterThanEqual(p_tex, vec3(0.0))) && all(lessThanEqual(p_tex, vec3(1.0))); }
