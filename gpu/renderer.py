@@ -436,7 +436,10 @@ class Renderer:
         self._recent_items = self._frame_items(key, request, state, _reads_gradient(request))
         self.budget.use(self._recent_items)
         self.budget.enforce(self._recent_items)
-        return Frame(rgba=rgba, refinement=self._refinement(res, state, averaged), timings_ms=timings)
+        view = request.camera.rays(res.gpu.extent_mm, request.width, request.height,
+                                   framing=res.gpu.tf_textures(request.tf).framing)  # as the ray caster's
+        return Frame(rgba=rgba, refinement=self._refinement(res, state, averaged), timings_ms=timings,
+                     view={k: v.tolist() if hasattr(v, "tolist") else v for k, v in view.items()})
 
     def _refinement(self, res: _Resident, state, averaged: int) -> RefinementState:
         """The stored level's upload (one unit, for a volume that opened with a first level), the

@@ -50,6 +50,9 @@ class EncodedFrame:
     """What the frame was rendered with: every flat parameter (params.request_values)."""
     tf: dict = field(default_factory=dict)
     """The transfer function it was rendered with (window applied) and its "window": [level, width]."""
+    view: dict | None = None
+    """The camera it was cast with (voxlight.request.Frame.view): the viewer marks the crosshair
+    point in the 3D view by it."""
     degraded: tuple[str, ...] = ()
     """What was lowered or cut short to render it (X-Voxlight-Degraded): the work budget's samples or
     refinement, a drag frame under load."""
@@ -88,7 +91,7 @@ class EncodedFrame:
                 "converged": self.converged, "format": self.format, "width": self.width,
                 "height": self.height, "bytes": len(self.body),
                 "timings": {k: round(v, 2) for k, v in self.timings_ms.items()},
-                "rendered": self.rendered, "tf": self.tf, "axes": view_axes(self.rendered),
+                "rendered": self.rendered, "tf": self.tf, "axes": view_axes(self.rendered), "view": self.view,
                 **({"degraded": list(self.degraded)} if self.degraded else {})}
 
 
@@ -151,7 +154,8 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
         degraded.append(result.degraded)
     return EncodedFrame(body, params.format, w, h, frame.refinement, timings,
                         rendered=frame_params.request_values(request, window, encoding),
-                        tf={**request.tf.to_json(), "window": [level, width]}, degraded=tuple(degraded))
+                        tf={**request.tf.to_json(), "window": [level, width]}, view=frame.view,
+                        degraded=tuple(degraded))
 
 
 async def _unless_disconnected(worker, future, connection):

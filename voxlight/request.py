@@ -255,3 +255,7 @@ class Frame:
     refinement: RefinementState
     timings_ms: dict[str, float] = field(default_factory=dict)
     """Stage durations, e.g. {"illumination": .., "raycast": .., "readback": ..}."""
+    view: dict | None = None
+    """The camera the frame was cast with (Camera.rays(): eye, right, up, forward in world mm,
+    the image plane's half sizes, orthographic), so a front end can project a point onto it;
+    None from a renderer that does not say."""

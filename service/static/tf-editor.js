@@ -12,6 +12,9 @@
 //
 // `onChange(points, final)` is called while dragging (final false) and once at the end;
 // `onSelect(point or null)` when the selection changes.
+//
+// GradientOpacityEditor: the same curve editing for a TF's gradient opacity, points [magnitude per
+// mm, factor] over 0..setMaximum()'s magnitude (the GPU's: a larger one reads the last point's).
 "use strict";
 
 (() => {
@@ -22,6 +25,8 @@
     constructor(canvas, onChange) {
       this.canvas = canvas;
       this.onChange = onChange;
+      this.Y = 4;                 // a point's channel on the y axis: its opacity
+      this.suffix = "";           // after the axis's largest value
       this.points = [];
       this.hist = null;           // {range: [lo, hi], counts: [...]}
       this.drag = null;           // index of the point being dragged
@@ -81,7 +86,7 @@
       let best = null, bestD = HIT_PX * (this.canvas.width / this.canvas.getBoundingClientRect().width || 1);
       this.points.forEach((p, i) => {
         if (this.marker(i)) return;
-        const d = Math.hypot(this.toX(p[0]) - x, this.toY(p[4]) - y);
+        const d = Math.hypot(this.toX(p[0]) - x, this.toY(p[this.Y]) - y);
         if (d <= bestD) { best = i; bestD = d; }
       });
       return best;
@@ -95,6 +100,7 @@
       return pts[pts.length - 1][c];
     }
     colourAt(v) { return this.points.length ? [1, 2, 3].map((c) => this.at(v, c)) : [1, 1, 1]; }
+    newPoint(v, a) { return [v, ...this.colourAt(v), a]; }   // coloured as the TF is there
 
     // --- interaction -----------------------------------------------------------
     down(e) {
@@ -104,7 +110,7 @@
         const { x, y } = this.local(e);
         const v = this.fromX(x), a = Math.min(1, Math.max(0, this.fromY(y)));
         if (this.points.some((p) => p[0] === v)) return;
-        this.points.push([v, ...this.colourAt(v), a]);
+        this.points.push(this.newPoint(v, a));
         this.points.sort((p, q) => p[0] - q[0]);
         i = this.points.findIndex((p) => p[0] === v);
         this.moved = true;
@@ -123,7 +129,7 @@
       const [lo, hi] = this.range(), eps = (hi - lo) * 1e-4;
       const left = i > 0 ? pts[i - 1][0] + eps : -Infinity, right = i < pts.length - 1 ? pts[i + 1][0] - eps : Infinity;
       pts[i][0] = Math.min(right, Math.max(left, this.fromX(x)));
-      pts[i][4] = Math.min(1, Math.max(0, this.fromY(y)));
+      pts[i][this.Y] = Math.min(1, Math.max(0, this.fromY(y)));
       this.moved = true;
       this.draw();
       this.onChange(pts, false);
@@ -171,7 +177,7 @@
         const path = () => {
           g.beginPath();
           g.moveTo(this.toX(lo), this.toY(this.alphaAt(lo)));
-          for (const p of pts) if (p[0] > lo && p[0] < hi) g.lineTo(this.toX(p[0]), this.toY(p[4]));
+          for (const p of pts) if (p[0] > lo && p[0] < hi) g.lineTo(this.toX(p[0]), this.toY(p[this.Y]));
           g.lineTo(this.toX(hi), this.toY(this.alphaAt(hi)));
         };
         path(); g.lineTo(this.toX(hi), base); g.lineTo(this.toX(lo), base); g.closePath();
@@ -180,7 +186,7 @@
         for (const [i, p] of pts.entries()) {
           if (p[0] < lo || p[0] > hi || this.marker(i)) continue;
           g.beginPath();
-          g.arc(this.toX(p[0]), this.toY(p[4]), 4.5 * dpr, 0, 2 * Math.PI);
+          g.arc(this.toX(p[0]), this.toY(p[this.Y]), 4.5 * dpr, 0, 2 * Math.PI);
           g.fillStyle = `rgb(${p[1] * 255},${p[2] * 255},${p[3] * 255})`;
           g.fill();
           g.strokeStyle = "#fff"; g.lineWidth = 1 * dpr; g.stroke();
@@ -188,18 +194,33 @@
         const sel = this.selected !== null ? pts[this.selected] : null;
         if (sel && sel[0] >= lo && sel[0] <= hi) {   // the point the colour picker colours
           g.beginPath();
-          g.arc(this.toX(sel[0]), this.toY(sel[4]), 8 * dpr, 0, 2 * Math.PI);
+          g.arc(this.toX(sel[0]), this.toY(sel[this.Y]), 8 * dpr, 0, 2 * Math.PI);
           g.strokeStyle = "#4fa3ff"; g.lineWidth = 2 * dpr; g.stroke();
         }
         g.fillStyle = "#8a94a3";
         g.font = `${10 * dpr}px system-ui, sans-serif`;
         g.fillText(String(Math.round(lo)), PAD.left, h - 2 * dpr);
-        const label = String(Math.round(hi));
+        const label = String(Math.round(hi)) + this.suffix;
         g.fillText(label, w - PAD.right - g.measureText(label).width, h - 2 * dpr);
       }
     }
-    alphaAt(v) { return this.at(v, 4); }
+    alphaAt(v) { return this.at(v, this.Y); }
+  }
+
+  class GradientOpacityEditor extends TFEditor {
+    constructor(canvas, onChange) {
+      super(canvas, onChange);
+      this.Y = 1;
+      this.max = 1;
+      this.suffix = " /mm";
+    }
+    setMaximum(max) { this.max = max > 0 ? max : 1; this.draw(); }
+    range() { return [0, this.max]; }
+    marker() { return false; }    // every point has a handle
+    newPoint(v, a) { return [v, a]; }
+    colourAt() { return [0.85, 0.87, 0.9]; }
   }
 
   window.TFEditor = TFEditor;
+  window.GradientOpacityEditor = GradientOpacityEditor;
 })();

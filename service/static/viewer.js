@@ -310,11 +310,33 @@
     $("frame-label").textContent = `${modeLabels[r.mode] || r.mode} · ${tf}${windowed} · light ` +
       `${Math.round(r.light_azimuth)}°/${Math.round(r.light_elevation)}° · ${volumeName}`;
     orient(m.axes);
+    frameView = m.view || null;
+    markPoint();
     Object.assign(img.dataset, { frames: String(frameCount), kind, converged: String(kind === "converged"),
                                  step: String(m.step), total: String(m.total), mode: r.mode || "",
                                  preset: (m.tf && m.tf.name) || "", seq: String(m.seq) });
     $("progress").dataset.converged = img.dataset.converged;
     $("save").disabled = !(kind === "converged" && m.format === "png");
+  }
+
+  // The crosshair point marked in the 3D view: projected with the camera the frame on screen was cast
+  // with (the status's `view`: eye, right, up, forward in the world's mm, the image plane's half
+  // sizes, as raycast.comp's rays), shown with the slices (2x2) or once the point has moved.
+  let frameView = null;
+  function markPoint() {
+    const mark = $("point-3d"), v = frameView;
+    let at = null;
+    if (v && (view.layout === "2x2" || view.point.some((c) => c !== 0))) {
+      const d = view.point.map((c, i) => c - v.eye[i]), depth = dot(d, v.forward);
+      if (v.orthographic) at = [dot(d, v.right) / v.half_w, dot(d, v.up) / v.half_h];
+      else if (depth > 0) at = [dot(d, v.right) / (depth * v.half_w), dot(d, v.up) / (depth * v.half_h)];
+    }
+    const inside = at && Math.abs(at[0]) <= 1 && Math.abs(at[1]) <= 1;
+    mark.hidden = !inside;
+    if (!inside) { delete mark.dataset.x; delete mark.dataset.y; return; }
+    const x = (at[0] + 1) / 2, y = (1 - at[1]) / 2;   // of the frame's width and height, from its top left
+    Object.assign(mark.style, { left: `${100 * x}%`, top: `${100 * y}%` });
+    Object.assign(mark.dataset, { x: x.toFixed(4), y: y.toFixed(4) });
   }
 
   // Patient directions at the 3D view's edges, from the camera the frame on screen was rendered with
@@ -389,6 +411,10 @@
         $("wl-width").value = +width.toFixed(1);
       }
       editor.setPoints(m.tf.points);
+      const gop = m.tf.gradient_opacity || (view.tf && view.tf.gradient_opacity);   // a frame of it, or on its way
+      if (m.tf.gradient_opacity) gopEditor.setPoints(m.tf.gradient_opacity);
+      $("gop-on").checked = !!gop;
+      $("gop-editor").hidden = !gop;
       tfShading = Object.fromEntries(["ambient", "diffuse", "specular", "specular_power"]
         .filter((k) => typeof m.tf[k] === "number").map((k) => [k, m.tf[k]]));
     }
@@ -550,13 +576,28 @@
 
   // An edit takes the curve as drawn (the window applied) as the new, inline TF, with the shading
   // defaults of the TF on screen (a preset's ambient, diffuse, specular), so the light stays.
+  // The gradient opacity (its own small curve, on with its box) goes with the curve into the TF.
   let tfShading = {};
-  const editor = $("tf-editor").editor = new window.TFEditor($("tf-editor"), (points, final) => {
-    view.tf = { ...tfShading, points: points.map((p) => p.slice()) };
+  function editTF(final) {
+    view.tf = { ...tfShading, points: editor.points.map((p) => p.slice()) };
+    if ($("gop-on").checked) view.tf.gradient_opacity = gopEditor.points.map((p) => p.slice());
     view.tf_shift = 0; view.tf_scale = 1;
     $("preset").value = "";
     $("preset").options[0].textContent = "edited (see the curve)";
     if (final) still(); else interactive(true);
+  }
+  const editor = $("tf-editor").editor = new window.TFEditor($("tf-editor"), (points, final) => editTF(final));
+  // the gradient magnitude (the volume's units per mm) the GPU's table spans: its value range / 8
+  // (gpu/gradient_opacity.py GRADIENT_SCALE); a larger magnitude reads the last point
+  const GRADIENT_SCALE = 8;
+  const gopEditor = $("gop-editor").editor = new window.GradientOpacityEditor($("gop-editor"), (points, final) => editTF(final));
+  $("gop-on").addEventListener("change", () => {
+    $("gop-editor").hidden = !$("gop-on").checked;
+    if ($("gop-on").checked && !gopEditor.points.length) {   // flat matter removed, boundaries kept
+      gopEditor.setPoints([[0, 0], [gopEditor.max / 10, 1], [gopEditor.max, 1]]);
+    }
+    gopEditor.draw();
+    editTF(true);
   });
   // the colour picker colours the point picked on the curve
   const hex = (p) => "#" + p.slice(1, 4).map((c) => Math.round(clamp(c, 0, 1) * 255).toString(16).padStart(2, "0")).join("");
@@ -569,7 +610,9 @@
   $("tf-colour").addEventListener("change", () => editor.setColour(pickedColour(), true));
   async function loadHistogram() {
     try {
-      editor.setHistogram(await (await api(`volumes/${enc(view.volume)}/histogram?bins=128`)).json());
+      const h = await (await api(`volumes/${enc(view.volume)}/histogram?bins=128`)).json();
+      editor.setHistogram(h);
+      gopEditor.setMaximum((h.range[1] - h.range[0]) / GRADIENT_SCALE);
     } catch (err) {
       note(`histogram: ${err.message}`, "error");
     }
@@ -620,6 +663,7 @@
       if (sl.cell.hidden) { sl.geom = null; sl.img.removeAttribute("src"); }
     }
     loadSlices();
+    markPoint();
   }
   $("layout").addEventListener("click", () => {
     view.layout = view.layout === "2x2" ? "1x1" : "2x2";
@@ -785,6 +829,7 @@
   }
   function pointMoved(from) {   // the other planes move to the point; this one's crosshair follows it
     drawSlice(from);
+    markPoint();
     loadSlices(from);
     history.replaceState(null, "", "?" + viewQuery());
   }
@@ -957,6 +1002,8 @@
     base = null; shown = null;
     img.removeAttribute("src");
     orient(null);
+    frameView = null;
+    markPoint();
     $("save").disabled = true;
     $("progress").value = 0;
     $("progress").dataset.kind = "";
@@ -1060,22 +1107,20 @@
     setTimeout(() => URL.revokeObjectURL(a.href), 5000);
     note(`saved ${a.download} (its parameters are in its PNG text chunks)`, "done");
   });
-  // one turn from this view: GET .../turntable (24 converged frames of at most 256 px: its work bound);
-  // an edited TF cannot go into its query (only a POST body carries one), a preset's can
+  // one turn from this view: POST .../turntable (24 converged frames of at most 256 px: its work bound),
+  // its body the view as a frame's, so an edited TF (and its gradient opacity) goes with it
   const TURN_EDGE = 256;
   $("save-turn").addEventListener("click", async () => {
-    if (view.tf) { note("a turntable takes a preset's transfer function; this one is edited", "error"); return; }
     const m = message(false);
-    const edge = Math.min(m.width, TURN_EDGE);
-    const q = new URLSearchParams();
-    for (const [k, v] of Object.entries({ ...m, width: edge, height: edge, frames: 24 })) {
-      if (!["interactive", "seq", "steps", "format", "quality"].includes(k)) q.set(k, v);
-    }
+    const edge = Math.min(m.width, TURN_EDGE), format = $("turn-format").value;
+    const body = { ...m, width: edge, height: edge, frames: 24, format };
+    for (const k of ["interactive", "seq", "steps", "quality"]) delete body[k];
     $("save-turn").disabled = true;
-    note(`rendering a turntable of 24 converged frames (${edge}×${edge})…`, "task");
+    note(`rendering a turntable of 24 converged frames (${edge}×${edge}, ${format.toUpperCase()})…`, "task");
     try {
-      const resp = await api(`volumes/${enc(view.volume)}/turntable?${q}`);
-      const name = (/filename="([^"]+)"/.exec(resp.headers.get("Content-Disposition") || "") || [])[1] || "turntable.gif";
+      const resp = await api(`volumes/${enc(view.volume)}/turntable`, {
+        method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+      const name = (/filename="([^"]+)"/.exec(resp.headers.get("Content-Disposition") || "") || [])[1] || `turntable.${format}`;
       const a = Object.assign(document.createElement("a"), { href: URL.createObjectURL(await resp.blob()), download: name });
       document.body.appendChild(a);
       a.click();
