@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import moderngl
 import numpy as np
 
+from ..illumination_store import LEVEL_OF
 from ..volume import Volume
 
 # value R16 (2) + gradient RGBA8 (4) + one TF's pre-classified extinction R16F (2)
@@ -101,6 +102,7 @@ def _level_volume(volume: Volume, strides, data: np.ndarray) -> Volume:
                    direction=volume.direction, origin=volume.origin, source_orientation=volume.source_orientation,
                    name=volume.name, header=volume.header)
     object.__setattr__(level, "_range", volume.value_range)  # the volume's normalisation at every level
+    object.__setattr__(level, LEVEL_OF, (volume, tuple(strides)))  # its fingerprint follows from the volume's
     return level
 
 

@@ -59,14 +59,15 @@ import threading
 import time
 import zipfile
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path, PurePosixPath
 from typing import Callable
 
 import numpy as np
 
-from ..illumination_store import STORE_DIR, remove_volume_states
+from ..illumination_store import FINGERPRINT, STORE_DIR, remove_volume_states, volume_fingerprint
 from ..io import formats
+from ..shared_array import shared_file
 from ..volume import Volume, VolumeError
 
 log = logging.getLogger("voxlight.service.store")
@@ -294,12 +295,16 @@ class VolumeStore:
         return VolumeRecord(d.name, None, meta, stamp)
 
     def _read_volume(self, d: Path, rec: VolumeRecord) -> VolumeRecord:
-        data = np.load(d / "volume.npy", allow_pickle=False)
+        data = shared_file(d / "volume.npy")  # mapped: its pages are read as the render process uses them
         g = rec.meta["geometry"]
         vol = Volume(data=data, spacing=tuple(g["spacing"]), modality=g["modality"],
                      direction=np.asarray(g["direction"], float), origin=tuple(g["origin"]),
                      source_orientation=g["source_orientation"], name=rec.meta.get("name", d.name),
                      header=rec.meta.get("header", {}), corrected=rec.meta.get("corrected", {}))
+        if "range" in rec.meta:  # computed when it was stored: not a pass over every voxel again
+            object.__setattr__(vol, "_range", tuple(float(v) for v in rec.meta["range"]))
+        if "fingerprint" in g:
+            object.__setattr__(vol, FINGERPRINT, g["fingerprint"])
         self._allow_states(rec.id)
         return VolumeRecord(rec.id, vol, rec.meta, rec.stamp, rec.removed)
 
@@ -699,6 +704,9 @@ class VolumeStore:
                 "direction": np.asarray(volume.direction, float).tolist(),
                 "origin": [float(o) for o in volume.origin],
                 "source_orientation": volume.source_orientation,
+                # what its stored illumination is valid for, hashed here rather than on the render
+                # thread at its first lit frame (0.5 s for 512x512x1100 int16)
+                "fingerprint": volume_fingerprint(volume),
             },
         }
 
@@ -733,6 +741,7 @@ class VolumeStore:
             if rec is None:
                 raise UploadError(503, f"volume {volume_id!r} is being replaced; retry") from None
             return rec
+        volume = _mapped(volume, self.data_dir / volume_id / "volume.npy")
         rec = VolumeRecord(volume_id, volume, meta, _stamp(self.data_dir / volume_id))
         with self._lock:
             self._records[volume_id] = rec
@@ -802,6 +811,23 @@ class VolumeStore:
         _fsync_dir(self.data_dir)
         shutil.rmtree(moved, ignore_errors=True)
         return True
+
+
+def _mapped(volume: Volume, path: Path) -> Volume:
+    """`volume` around its voxels as just stored in `path`, mapped (voxlight.shared_array.shared_file):
+    the service keeps no heap copy, and the volume reaches the render process as a reference, not
+    through its pipe (512x512x1100 int16: 2.6 s).  What was computed of the voxels (their range,
+    the fingerprint) goes with it."""
+    try:
+        data = shared_file(path)
+    except OSError as exc:  # removed meanwhile (a delete on another replica): serve the copy in hand
+        log.warning("stored volume %s cannot be mapped (%s)", path.parent.name, exc.strerror)
+        return volume
+    mapped = replace(volume, data=data)
+    for name, value in volume.__dict__.items():
+        if name.startswith("_"):
+            object.__setattr__(mapped, name, value)
+    return mapped
 
 
 def _upload_name(filename: str, suffix: str) -> str:

@@ -122,3 +122,71 @@ def test_a_reoriented_series_is_also_handed_over_in_shared_memory(tmp_path):
     assert shared_ref(volume.data) is not None and len(pickle.dumps(volume)) < 4096
     total, _, _, _ = _through_a_spawned_process(volume)
     assert total == int(volume.data.astype(np.int64).sum())
+
+
+def _stored_upload(tmp_path, volume: Volume):
+    from voxlight.service.store import VolumeStore
+
+    store = VolumeStore(tmp_path / "data", max_voxels=1 << 24, max_extracted_bytes=1 << 24)
+    (tmp_path / "data").mkdir()
+    return store, store.save(volume, fmt="nifti", name="upload", source="upload")
+
+
+def test_an_uploaded_volume_is_served_from_its_stored_file_and_travels_as_a_reference(tmp_path, monkeypatch):
+    data = (np.arange(30 * 48 * 40, dtype=np.int64).reshape(30, 48, 40) % 2000 - 1000).astype(np.int16)
+    store, rec = _stored_upload(tmp_path, Volume(data=data.copy(), spacing=(0.5, 0.5, 1.0), modality="CT"))
+    assert not rec.volume.data.flags.writeable  # the stored file, mapped: no heap copy in the service
+    assert shared_ref(rec.volume.data) is not None and len(pickle.dumps(rec.volume)) < 4096
+    assert np.array_equal(rec.volume.data, data)
+    total, value_range, _, scribbled = _through_a_spawned_process(rec.volume)
+    assert total == int(data.astype(np.int64).sum()) and value_range == (-1000.0, 999.0) and scribbled == 1234
+    assert int(rec.volume.data[0, 0, 0]) == int(data[0, 0, 0])  # the render process's write stayed there
+
+    # read back after a restart: mapped too, its range and fingerprint from meta.json, not the voxels
+    import voxlight.illumination_store as illumination_store
+    from voxlight.service.store import VolumeStore
+
+    fingerprint = illumination_store.volume_fingerprint(rec.volume)
+    again = VolumeStore(tmp_path / "data", max_voxels=1 << 24, max_extracted_bytes=1 << 24)
+    back = again.lookup(rec.id).volume
+    monkeypatch.setattr(illumination_store.hashlib, "blake2b", None)  # hashing the voxels would fail
+    assert back.value_range == (-1000.0, 999.0) and illumination_store.volume_fingerprint(back) == fingerprint
+    assert shared_ref(back.data) is not None and np.array_equal(back.data, data)
+
+
+def test_the_fingerprint_is_computed_once_travels_with_the_volume_and_a_levels_follows_from_it(monkeypatch):
+    import voxlight.illumination_store as illumination_store
+    from voxlight.gpu.levels import downsampled
+    from voxlight.illumination_store import volume_fingerprint
+
+    data = (np.arange(16 * 32 * 32, dtype=np.int64).reshape(16, 32, 32) % 500).astype(np.int16)
+    volume = Volume(data=data, spacing=(1.0, 1.0, 1.0), modality="CT")
+    other = Volume(data=data.copy(), spacing=(1.0, 1.0, 1.0), modality="CT")
+    other.data[3, 4, 5] += 1
+    fingerprint = volume_fingerprint(volume)
+    assert fingerprint != volume_fingerprint(other)
+    level, level_of_other = downsampled(volume, (2, 2, 2)), downsampled(other, (2, 2, 2))
+    hashed = []
+    real = illumination_store.hashlib.blake2b
+
+    def counting(*args, **kw):
+        h = real(*args, **kw)
+        update = h.update
+
+        class Counted:
+            def update(self, b):
+                hashed.append(len(memoryview(b).cast("B")))
+                update(b)
+
+            def hexdigest(self):
+                return h.hexdigest()
+        return Counted()
+
+    monkeypatch.setattr(illumination_store.hashlib, "blake2b", counting)
+    # a level's fingerprint follows from its volume's (another volume's level: another), hashing no voxel
+    assert volume_fingerprint(level) != volume_fingerprint(level_of_other)
+    assert volume_fingerprint(level) != fingerprint and max(hashed) < 1024
+    assert volume_fingerprint(downsampled(volume, (2, 2, 2))) == volume_fingerprint(level)
+    hashed.clear()
+    assert pickle.loads(pickle.dumps(volume)).__dict__[illumination_store.FINGERPRINT] == fingerprint
+    assert volume_fingerprint(volume) == fingerprint and not hashed  # kept on the volume

@@ -60,15 +60,34 @@ WRITE_QUEUE = 8  # parts waiting for the writer thread; beyond that a part is no
 _SAFE_DIR = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
+FINGERPRINT = "_fingerprint"
+"""The attribute a volume keeps its fingerprint in once computed (it pickles with the volume, so the
+render process gets the one the service computed at ingest, off the frame path)."""
+LEVEL_OF = "_level_of"
+"""(source volume, strides) of a level of detail (gpu/levels.py): its fingerprint follows from the
+source's, as its voxels do, so no level is hashed on the render thread."""
+
+
 def volume_fingerprint(volume) -> str:
-    """A hash of a volume's voxels and geometry: what a stored part is valid for."""
+    """A hash of a volume's voxels and geometry: what a stored part is valid for.  Hashing every
+    voxel takes 0.5 s for a 512x512x1100 int16 CT on these cores, so it is computed once per
+    volume (the service does it when a volume is stored or fetched) and kept on it."""
+    known = volume.__dict__.get(FINGERPRINT)
+    if known is not None:
+        return known
     h = hashlib.blake2b(digest_size=16)
-    data = np.ascontiguousarray(volume.data)
-    h.update(repr((data.shape, data.dtype.str, tuple(float(s) for s in volume.spacing),
+    level_of = volume.__dict__.get(LEVEL_OF)
+    h.update(repr((tuple(volume.data.shape), volume.data.dtype.str, tuple(float(s) for s in volume.spacing),
                    tuple(float(o) for o in volume.origin),
                    np.asarray(volume.direction, float).round(9).tolist())).encode())
-    h.update(memoryview(data).cast("B"))
-    return h.hexdigest()
+    if level_of is not None:
+        source, strides = level_of
+        h.update(repr(("level", volume_fingerprint(source), tuple(int(s) for s in strides))).encode())
+    else:
+        h.update(memoryview(np.ascontiguousarray(volume.data)).cast("B"))
+    known = h.hexdigest()
+    object.__setattr__(volume, FINGERPRINT, known)
+    return known
 
 
 def stable_key(key, volume_token: str):
