@@ -70,12 +70,13 @@ def dilated(mask: np.ndarray) -> np.ndarray:
     """A boolean block grid grown by one block in every direction (the 3^3 neighbourhood,
     separable: one axis at a time)."""
     grown = np.asarray(mask, bool)
-    for axis in range(3):
-        a = np.moveaxis(grown, axis, 0)
-        b = a.copy()
-        b[1:] |= a[:-1]
-        b[:-1] |= a[1:]
-        grown = np.moveaxis(b, 0, axis)
+    for axis in range(grown.ndim):
+        lo = tuple(slice(None, -1) if i == axis else slice(None) for i in range(grown.ndim))
+        hi = tuple(slice(1, None) if i == axis else slice(None) for i in range(grown.ndim))
+        b = grown.copy()
+        b[hi] |= grown[lo]
+        b[lo] |= grown[hi]
+        grown = b
     return grown
 
 
@@ -114,27 +115,60 @@ def leap_block(shape) -> int:
     return LEAP_BLOCKS[-1]
 
 
+def visible_spans(tf) -> tuple[np.ndarray, np.ndarray]:
+    """Closed value intervals (starts, ends; sorted, disjoint) whose union holds every value the
+    TF gives opacity: its linear pieces with an opaque end, and beyond the end points when those
+    are opaque (np.interp holds them)."""
+    xs, a = tf.points[:, 0].astype(np.float64), tf.points[:, 4]
+    spans = [[-np.inf, xs[0]]] if a[0] > 0 else []
+    spans += [[xs[i], xs[i + 1]] for i in range(len(xs) - 1) if a[i] > 0 or a[i + 1] > 0]
+    spans += [[xs[-1], np.inf]] if a[-1] > 0 else []
+    merged: list[list[float]] = []
+    for lo, hi in spans:
+        if merged and lo <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], hi)
+        else:
+            merged.append([lo, hi])
+    starts, ends = (np.array([m[i] for m in merged], np.float64) for i in (0, 1))
+    return starts, ends
+
+
+def touches_visible(tf, lo: np.ndarray, hi: np.ndarray, pad: float) -> np.ndarray:
+    """bool: [lo - pad, hi + pad] meets one of the TF's visible spans.  Never False where
+    tf.max_alpha_in(lo, hi, pad) > 0 (it may be True where the interval only touches a span's
+    transparent end); two searches a block, where the exact maximum took 60 ms a million."""
+    starts, ends = visible_spans(tf)
+    lo = np.asarray(lo, np.float64) - pad
+    hi = np.asarray(hi, np.float64) + pad
+    if len(starts) == 0:
+        return np.zeros(lo.shape, bool)
+    j = np.minimum(np.searchsorted(ends, lo, side="left"), len(ends) - 1)  # the first span ending at or after lo
+    return (ends[j] >= lo) & (starts[j] <= hi) | np.isnan(lo) | np.isnan(hi)
+
+
+def refined(coarse: np.ndarray, k: int, shape) -> np.ndarray:
+    """A coarse block grid's values on the grid of blocks k times finer, of `shape` (z, y, x)."""
+    fine = np.repeat(np.repeat(np.repeat(coarse, k, 0), k, 1), k, 2)
+    return fine[: shape[0], : shape[1], : shape[2]]
+
+
 def leap_radius(occupied: np.ndarray, coarse_radius: np.ndarray, k: int) -> np.ndarray:
     """`empty_radius(occupied)` where it is at most k, a lower bound of it elsewhere, for a fine
     block grid whose k^3 blocks make the blocks of `coarse_radius` (= empty_radius of the coarse
     occupancy).  Exact dilation over the whole fine grid took 0.17 s a TF on the CT head's 2^3
-    blocks; k steps and the coarse bound take a tenth of that.  A fine block not reached in k
+    blocks; k steps and the coarse bound take a fraction of that.  A fine block not reached in k
     steps is more than k blocks from any occupied one, and every occupied fine block lies in an
     occupied coarse block, R >= 1 coarse blocks away, so at least (R - 1) k + 1 fine ones away:
     a lower bound only shortens a leap, it never leaps over anything occupied."""
-    reached = np.asarray(occupied, bool).copy()
-    radius = np.zeros(reached.shape, np.int32)
+    bound = np.clip((coarse_radius.astype(np.int32) - 1) * k + 1, k + 1, MAX_EMPTY_RADIUS).astype(np.uint8)
+    radius = refined(bound, k, occupied.shape).copy()
+    reached = np.asarray(occupied, bool)
+    radius[reached] = 0
     for r in range(1, k + 1):
-        if reached.all():
-            break
         grown = dilated(reached)
         radius[grown & ~reached] = r
         reached = grown
-    if not reached.all():
-        fine = np.repeat(np.repeat(np.repeat(coarse_radius.astype(np.int32), k, 0), k, 1), k, 2)
-        fine = fine[: reached.shape[0], : reached.shape[1], : reached.shape[2]]
-        radius[~reached] = np.maximum(k + 1, (fine[~reached] - 1) * k + 1)
-    return np.minimum(radius, MAX_EMPTY_RADIUS).astype(np.uint8)
+    return radius
 
 
 def main_components(mask: np.ndarray, share: float = 0.05) -> np.ndarray:
@@ -166,7 +200,8 @@ class BlockTable:
     def build(cls, data: np.ndarray, block: int = BLOCK) -> "BlockTable":
         lo = _block_reduce(data, block, np.min, np.minimum)
         hi = _block_reduce(data, block, np.max, np.maximum)
-        return cls(block, lo.astype(np.float32), hi.astype(np.float32))
+        # C order: a TF's occupancy reads them flat (ravel() of the reduction's strided result copied)
+        return cls(block, np.ascontiguousarray(lo, np.float32), np.ascontiguousarray(hi, np.float32))
 
     def coarsened(self, block: int) -> "BlockTable":
         """The table for blocks `block` = k * self.block, from this one: a coarse block with its
@@ -185,12 +220,21 @@ class BlockTable:
         bz, by, bx = self.vmin.shape
         return (bx, by, bz)
 
-    def occupancy(self, tf, margin: float = 0.0) -> np.ndarray:
+    def occupancy(self, tf, margin: float = 0.0, within: np.ndarray | None = None) -> np.ndarray:
         """bool (bz, by, bx): True where the TF gives the block any opacity.
 
         `margin` widens each block's value range: the GPU's tables are sampled
-        with linear filtering, which spreads opacity by up to a table bin."""
-        return tf.max_alpha_in(self.vmin.ravel(), self.vmax.ravel(), pad=margin).reshape(self.vmin.shape) > 0
+        with linear filtering, which spreads opacity by up to a table bin.  `within`: a bool grid
+        of the blocks that may be occupied (those in a coarser table's occupied blocks, whose
+        ranges hold theirs; the leap table's 2^3 blocks: a third of the CT head's under
+        CT-Bone); the others are not looked at, and these by `touches_visible` (3-5x faster, as
+        occupied or more: a TF change waits for the finest table)."""
+        if within is None:
+            return tf.max_alpha_in(self.vmin.ravel(), self.vmax.ravel(), pad=margin).reshape(self.vmin.shape) > 0
+        idx = np.flatnonzero(within)
+        occupied = np.zeros(self.vmin.size, bool)
+        occupied[idx] = touches_visible(tf, self.vmin.ravel()[idx], self.vmax.ravel()[idx], margin)
+        return occupied.reshape(self.vmin.shape)
 
     def levels_of_detail(self, tf, budget_voxels: int | None = None, margin: float = 0.0,
                          spacing=None) -> np.ndarray:

@@ -23,7 +23,7 @@ import moderngl
 
 from ..camera import Framing
 from ..volume import Volume
-from .blocks import BlockTable, empty_radius, leap_block, leap_radius, main_components
+from .blocks import BlockTable, empty_radius, leap_block, leap_radius, main_components, refined
 
 from .shaderlib import COMMON_DEFINES
 
@@ -140,7 +140,9 @@ class VolumeGPU:
             leap_tex = occ_tex
             if self.leap_blocks is not self.skip_blocks:
                 k = self.skip_blocks.block // self.leap_blocks.block
-                fine = leap_radius(self.leap_blocks.occupancy(tf, self.table_margin), leap, k)
+                fine_occ = self.leap_blocks.occupancy(tf, self.table_margin,
+                                                      within=refined(occ, k, self.leap_blocks.vmin.shape))
+                fine = leap_radius(fine_occ, leap, k)
                 leap_tex = self.ctx.texture3d(self.leap_blocks.grid, 1, fine.tobytes(), dtype="u1")
                 leap_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
             entry = TFTextures(lut, preint, occ_tex, occ, self._occupied_box(occ),

@@ -153,6 +153,28 @@ def test_leap_radius_is_exact_near_occupied_blocks_and_never_more_than_the_dista
         assert (got[~near] > k).all()
 
 
+def test_the_leap_table_s_visibility_test_never_calls_a_block_empty_that_the_tf_shows():
+    """gpu/blocks.py touches_visible (the fine leap table's fast test) against the exact maximum
+    of the TF's opacity over a block's range: True wherever that is > 0, random TFs and ranges."""
+    from voxlight.gpu.blocks import touches_visible
+
+    rng = np.random.default_rng(11)
+    extra = 0
+    for _ in range(300):
+        n = int(rng.integers(2, 7))
+        xs = np.sort(rng.choice(np.arange(-50, 50), n, replace=False)).astype(float)
+        alpha = np.where(rng.random(n) < 0.5, 0.0, rng.random(n))
+        tf = TransferFunction([[x, 1, 1, 1, a] for x, a in zip(xs, alpha)])
+        lo = rng.integers(-70, 70, 200).astype(float)
+        hi = lo + rng.integers(0, 20, 200)
+        pad = float(rng.choice([0.0, 0.5, 3.0]))
+        exact = tf.max_alpha_in(lo, hi, pad=pad) > 0
+        fast = touches_visible(tf, lo, hi, pad)
+        assert not (exact & ~fast).any()
+        extra += int((fast & ~exact).sum())
+    assert extra < 0.02 * 300 * 200, "only ranges that touch a transparent end of a visible span"
+
+
 def test_leaping_through_wide_empty_space_gives_the_same_image(renderer):
     # One small blob in a corner of a large empty box: empty blocks far from it
     # leap over cubes of many blocks at once; the image must not change.
