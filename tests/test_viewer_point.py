@@ -93,3 +93,39 @@ def test_a_click_in_a_slice_marks_the_point_in_the_3d_view(browser, two_beads): 
                       (box["y"] + box["height"] / 2 - frame["y"]) / frame["height"])
             assert abs(centre[0] - at[0]) < 0.02 and abs(centre[1] - at[1]) < 0.02, (centre, at)
         v.shot("point-3d")
+
+
+def test_the_gradient_opacity_curve_and_a_turntable_of_the_edited_tf(browser, two_beads, tmp_path):  # noqa: F811
+    """The gradient opacity box brings its curve and an inline TF with it (the picture changes, the
+    link carries it); Save turntable then renders that TF, as WebP here (24 frames)."""
+    from test_browser import SIZE, UPDATE_DOCS, changed_share
+
+    server, _ = two_beads
+    with Page(browser, viewport={"width": 1000, "height": 760}).open(
+            f"{server.url}/?preset=CT-Muscle&mode=diffuse&size={SIZE}") as v:
+        page = v.page
+        assert not page.locator("#gop-editor").is_visible()
+        before, seq = v.pixels(), v.seq()
+        page.check("#gop-on")
+        assert page.locator("#gop-editor").is_visible()
+        v.wait_converged(after_seq=seq)
+        assert "gradient_opacity" in page.url and "edited transfer function" in page.inner_text("#frame-label")
+        assert changed_share(before, v.pixels()) > 0.2, "the flat soft tissue goes"
+        v.shot("gradient-opacity")
+        if UPDATE_DOCS:
+            from test_browser import ROOT, ARTIFACTS
+            import shutil
+            shutil.copyfile(ARTIFACTS / "browser-gradient-opacity.png", ROOT / "docs" / "viewer-gradient-opacity.png")
+        page.select_option("#turn-format", "webp")
+        with page.expect_download(timeout=WAIT_MS * 2) as turn:
+            page.click("#save-turn")
+        assert turn.value.suggested_filename.endswith(".webp"), turn.value.suggested_filename
+        from PIL import Image
+
+        with Image.open(turn.value.path()) as im:
+            assert im.n_frames == 24 and im.size == (min(SIZE, 256),) * 2
+        # unchecked: the TF as before, without it
+        seq = v.seq()
+        page.uncheck("#gop-on")
+        v.wait_converged(after_seq=seq)
+        assert "gradient_opacity" not in page.url

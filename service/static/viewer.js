@@ -593,8 +593,9 @@
   const gopEditor = $("gop-editor").editor = new window.GradientOpacityEditor($("gop-editor"), (points, final) => editTF(final));
   $("gop-on").addEventListener("change", () => {
     $("gop-editor").hidden = !$("gop-on").checked;
-    if ($("gop-on").checked && !gopEditor.points.length) {   // flat matter removed, boundaries kept
-      gopEditor.setPoints([[0, 0], [gopEditor.max / 10, 1], [gopEditor.max, 1]]);
+    if ($("gop-on").checked && !gopEditor.points.length) {   // flat matter removed, strong boundaries kept
+      const max = gopEditor.max;
+      gopEditor.setPoints([[0, 0], [0.15 * max, 0], [0.5 * max, 1], [max, 1]]);
     }
     gopEditor.draw();
     editTF(true);
