@@ -117,3 +117,38 @@ def test_the_illumination_passes_classify_with_it(renderer):
     lit = {name: render(renderer, "hollow32", vol, tf, mode="global", width=32, height=32)
            for name, tf in (("plain", plain), ("edges", edges))}
     assert np.abs(lit["plain"] - lit["edges"]).max() > 0.2
+
+
+def test_http_takes_it_in_an_inline_tf_and_says_what_is_wrong(tmp_path):
+    """POST .../render with a gradient opacity renders (the request's TF has it); a bad one is a
+    422 naming the point and what is wrong with it; the OpenAPI document describes it."""
+    from fastapi.testclient import TestClient
+
+    from fake_renderer import FakeRenderer
+    from voxlight.service.app import create_app
+    from voxlight.service.settings import Settings
+    from voxlight.volume import Volume
+
+    seen = []
+
+    class Recording(FakeRenderer):
+        def render(self, key, request, *args, **kw):
+            seen.append(request)
+            return super().render(key, request, *args, **kw)
+
+    app = create_app(Settings(data_dir=tmp_path / "data", demo=False, idle_refine=False), make_renderer=Recording)
+    with TestClient(app, raise_server_exceptions=False) as c:
+        app.state.voxlight.store.add_demo(Volume(np.full((8, 8, 8), 100, np.int16), (1.0, 1.0, 1.0), "CT"))
+        tf = {"points": FLAT_TF, "gradient_opacity": EDGES_ONLY}
+        r = c.post("/volumes/demo/render", json={"width": 32, "height": 32, "tf": tf})
+        assert r.status_code == 200, r.text
+        assert seen[-1].tf.gradient_opacity.tolist() == EDGES_ONLY
+        for bad, says in (([[0, 0], [50, 1.5]], "point 1 [50, 1.5]: the opacity 1.5 is outside 0..1"),
+                          ([[-2, 0]], "the magnitude -2 must be within"), ("edges", "must be a list"),
+                          ([], "at least one point"), ([[0, 1, 2]], "expected [magnitude, opacity]")):
+            r = c.post("/volumes/demo/render", json={"width": 32, "height": 32,
+                                                      "tf": {"points": FLAT_TF, "gradient_opacity": bad}})
+            assert r.status_code == 422 and says in r.text, (bad, r.status_code, r.text)
+        assert c.get("/healthz").status_code == 200  # still serving
+        doc = c.get("/openapi.json").json()
+        assert "gradient_opacity" in str(doc["components"]["schemas"])
