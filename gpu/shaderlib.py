@@ -43,6 +43,14 @@ def _read(name: str) -> str:
     return path.read_text()
 
 
+def _matching(name: str) -> list[str]:
+    """`name`, or with a `*` the files it matches in name order (`#include "include/terms/*.glsl"`:
+    every illumination term's lookup, so a new term's file needs no line elsewhere)."""
+    if "*" not in name:
+        return [name]
+    return sorted(p.relative_to(shader_dir()).as_posix() for p in shader_dir().glob(name) if p.is_file())
+
+
 def preprocess(name: str, defines: dict | None = None) -> tuple[str, list[str]]:
     """Return (full source, file table).  Each include is pasted once."""
     files: list[str] = []
@@ -59,7 +67,8 @@ def preprocess(name: str, defines: dict | None = None) -> tuple[str, list[str]]:
             m = _INCLUDE.match(line)
             if m:
                 inc = m.group(1) if "/" in m.group(1) else f"include/{m.group(1)}"
-                out.extend(expand(inc))
+                for one in _matching(inc):
+                    out.extend(expand(one))
                 out.append(f"#line {lineno + 1} {fid}")
             else:
                 out.append(line)

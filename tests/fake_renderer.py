@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+import voxlight.gpu.illumination.terms  # noqa: F401  (the terms register their key plans: the same keys as the cache)
 from voxlight.cache_keys import IlluminationConfig, plan_state
 from voxlight.modes import MODES
 from voxlight.request import NO_POLICY, Frame, RefinementState, RefinePolicy, RenderRequest

@@ -8,9 +8,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from voxlight.cache_keys import (BakedKey, IlluminationConfig, LAOKey, ShadowKey, plan_state)
+from voxlight.cache_keys import BakedKey, IlluminationConfig, plan_state
 from voxlight.camera import Light
 from voxlight.request import IlluminationParams
+from voxlight.gpu.illumination.terms import LAOKey, ShadowKey  # (the terms register their key plans)
 from voxlight.volume import Volume
 
 VOL = Volume(np.zeros((20, 30, 40), np.int16), (0.5, 0.5, 1.25), "CT")

@@ -18,10 +18,11 @@ import artifacts  # noqa: E402
 from illum_reference import tf_sigma  # noqa: E402
 
 from voxlight import phantoms  # noqa: E402
-from voxlight.cache_keys import CroppedLAOKey, CroppedShadowKey, IlluminationConfig, LAOKey, plan_state  # noqa: E402
+from voxlight.cache_keys import IlluminationConfig, plan_state  # noqa: E402
 from voxlight.gpu.illumination import passes  # noqa: E402
 from voxlight.gpu.illumination.layout import dense_layout  # noqa: E402
 from voxlight.gpu.illumination.sphere import direction_set  # noqa: E402
+from voxlight.gpu.illumination.terms import CroppedLAOKey, CroppedShadowKey, LAOKey  # noqa: E402
 from voxlight.gpu.volume_gpu import VolumeGPU  # noqa: E402
 from voxlight.phantoms import luminance  # noqa: E402
 from voxlight.request import IlluminationParams, RenderRequest  # noqa: E402

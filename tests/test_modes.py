@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from voxlight.gpu.illumination.combine import BAKED_INTENSITIES
-from voxlight.modes import MODE_NAMES, MODES, TERMS, Mode, shader_constants
+from voxlight.modes import MODE_NAMES, MODES, Mode, check_terms, shader_constants
 from voxlight.request import Shading
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,9 +36,8 @@ def test_the_viewer_and_the_api_list_the_table():
 def test_a_baked_mode_must_say_its_unoccluded_light():
     with pytest.raises(ValueError, match="unoccluded"):
         Mode("x", 9, frozenset({"lao"}), "x", "x", combined=True)
-    with pytest.raises(ValueError, match="unknown terms"):
-        Mode("x", 9, frozenset({"fog"}), "x", "x")
-    assert set(TERMS) == {"gradient", "lao", "shadow", "scatter"}
+    with pytest.raises(ValueError, match="mode x: unknown terms"):  # checked against the registered terms
+        check_terms(frozenset({"lao", "shadow", "scatter"}), [Mode("x", 9, frozenset({"gradient", "fog"}), "x", "x")])
 
 
 def mode_light(renderer, mode: Mode, shading: Shading, terms) -> np.ndarray:

@@ -2,11 +2,13 @@
 
 `plan_state()` turns a request's illumination parameters, the light and a
 volume's geometry into the keys of the parts an illumination state combines
-(block layout, LAO, shadow volume, scattering) and the values they are built
-with; the illumination cache (gpu/illumination/cache.py) and the service's
-test double both key their states by them, so they cannot disagree on what
-counts as "the same".  `BakedKey` names a texture baked from a state (the
-combined atlas, the pre-lit volume).
+(block layout, LAO, shadow volume, scattering: each part class of
+gpu/illumination/terms.py declares its key and registers its plan here,
+`register_part`) and the values they are built with; the illumination cache
+(gpu/illumination/cache.py) and the service's test double both key their
+states by them, so they cannot disagree on what counts as "the same".
+`BakedKey` names a texture baked from a state (the combined atlas, the pre-lit
+volume).
 
 Plain Python and numpy: no GL.
 """
@@ -48,69 +50,6 @@ class CacheKey:
         for f in fields(self):
             value = getattr(self, f.name)
             object.__setattr__(self, f.name, _rounded(value, f.metadata.get("decimals", KEY_DECIMALS)))
-
-
-@dataclass(frozen=True)
-class LayoutKey(CacheKey):
-    lod_budget_voxels: int | None
-
-
-@dataclass(frozen=True)
-class LAOKey(CacheKey):
-    directions: int
-    radius_mm: float
-    emission: bool
-    emission_strength: float  # 0 without emission: it changes nothing then
-    contribution: str
-    emission_threshold: float  # 0 without emission
-    step_mm: float
-    offset_mm: float
-    surface_offset_mm: float = 0.0
-    classify_filter_mm: float = 0.0
-
-
-@dataclass(frozen=True)
-class ShadowKey(CacheKey):
-    dims: tuple[int, int, int]
-    method: str
-    segment_mm: float
-    light: tuple[float, float, float] = field(metadata={"decimals": LIGHT_DECIMALS})
-    step_mm: float
-    surface_offset_mm: float = 0.0
-    classify_filter_mm: float = 0.0
-
-
-@dataclass(frozen=True)
-class ScatterKey(CacheKey):
-    directions: int
-    anisotropy: float
-    radius_mm: float
-    step_mm: float
-    shadow: ShadowKey
-    surface_offset_mm: float = 0.0
-
-
-@dataclass(frozen=True)
-class CroppedLAOKey(LAOKey):
-    """An LAOKey of a state whose medium is the crop box (IlluminationParams.crop_light): the
-    box's (near, far) corners, 0..1 per axis.  Its own class, so a state without the option keeps
-    the key it had before (its repr names stored states, gpu/illumination/persist.py)."""
-
-    medium_box: tuple = ()
-
-
-@dataclass(frozen=True)
-class CroppedShadowKey(ShadowKey):
-    """A ShadowKey whose medium is the crop box (as CroppedLAOKey)."""
-
-    medium_box: tuple = ()
-
-
-@dataclass(frozen=True)
-class CroppedScatterKey(ScatterKey):
-    """A ScatterKey whose medium is the crop box (as CroppedLAOKey)."""
-
-    medium_box: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -225,8 +164,9 @@ class PlanValues:
     None: the whole volume box."""
 
 
-def _medium(key_class, cropped_class, v: PlanValues, *args):
-    """The key of `key_class`, or of its cropped class with the state's medium box."""
+def medium_key(key_class, cropped_class, v: PlanValues, *args):
+    """The key of `key_class`, or of its cropped class with the state's medium box (a part whose
+    passes read the medium: gpu/illumination/terms.py)."""
     if v.medium_box is None:
         return key_class(*args)
     return cropped_class(*args, medium_box=v.medium_box)
@@ -244,43 +184,26 @@ class PartPlan:
     """An illumination term a mode can name (voxlight/modes.py); the layout is not one."""
 
 
-def _layout_key(v: PlanValues, keys) -> LayoutKey:
-    return LayoutKey(v.volume_key, v.tf, v.config.lod_budget_voxels)
+PART_PLANS: dict[str, PartPlan] = {}
+"""Every part a state can combine, each after the parts it uses, as the GPU code registers them:
+each part class of gpu/illumination/terms.py declares its key and registers its plan when it is
+defined (`register_part`), so this module keys states without a line for any one part (and
+without importing the GPU code)."""
 
 
-def _lao_key(v: PlanValues, keys) -> LAOKey:
-    p, c = v.params, v.config
-    emission = bool(p.emission)
-    return _medium(LAOKey, CroppedLAOKey, v, v.volume_key, v.tf, int(p.lao_directions), v.radius_mm, emission,
-                   float(p.emission_strength) if emission else 0.0, c.lao_contribution,
-                   float(c.emission_threshold) if emission else 0.0, v.step_mm, v.offset_mm, v.surface_offset_mm,
-                   v.classify_filter_mm)
+def register_part(plan: PartPlan) -> None:
+    """Add a part's plan to PART_PLANS, after the parts it uses."""
+    if plan.name in PART_PLANS:
+        raise ValueError(f"illumination part {plan.name!r} is registered twice")
+    missing = set(plan.uses) - set(PART_PLANS)
+    if missing:
+        raise ValueError(f"illumination part {plan.name!r} uses {sorted(missing)}, registered after it")
+    PART_PLANS[plan.name] = plan
 
 
-def _shadow_key(v: PlanValues, keys) -> ShadowKey:
-    dims = capped_shadow_dims(v.volume.shape, v.volume.extent_mm, v.params.shadow_size, v.config.shadow_max_cells)
-    return _medium(ShadowKey, CroppedShadowKey, v, v.volume_key, v.tf, dims, v.config.shadow_method, v.segment_mm,
-                   tuple(float(c) for c in v.light), v.step_mm, v.surface_offset_mm, v.classify_filter_mm)
-
-
-def _scatter_key(v: PlanValues, keys) -> ScatterKey:
-    p = v.params
-    return _medium(ScatterKey, CroppedScatterKey, v, v.volume_key, v.tf, int(p.scatter_directions),
-                   float(p.anisotropy), v.radius_mm, v.step_mm, keys["shadow"], v.surface_offset_mm)
-
-
-PART_PLANS: dict[str, PartPlan] = {p.name: p for p in (
-    PartPlan("layout", (), _layout_key, term=False),
-    PartPlan("lao", ("layout",), _lao_key),
-    PartPlan("shadow", (), _shadow_key),
-    PartPlan("scatter", ("layout", "shadow"), _scatter_key),
-)}
-"""Every part a state can combine, each after the parts it uses; a part's GPU class is
-gpu/illumination/terms.py PARTS[name]."""
-ILLUMINATION_PARTS = frozenset(name for name, p in PART_PLANS.items() if p.term)
-"""The illumination terms (voxlight/modes.py TERMS lists them after `gradient`)."""
-assert all(set(p.uses) <= set(list(PART_PLANS)[:i]) for i, p in enumerate(PART_PLANS.values())), \
-    "a part is planned after the parts it uses"
+def illumination_parts() -> frozenset[str]:
+    """The registered illumination terms (the parts a mode can name; voxlight/modes.py)."""
+    return frozenset(name for name, p in PART_PLANS.items() if p.term)
 
 
 @dataclass(frozen=True)
@@ -312,7 +235,7 @@ class StatePlan:
 
 def plan_state(volume_key: Hashable, volume, tf_key: str, params, light_dir, needs: frozenset[str],
                config: IlluminationConfig, medium_box=None) -> StatePlan:
-    """The keys of the parts a state with `needs` (a subset of ILLUMINATION_PARTS) is made of:
+    """The keys of the parts a state with `needs` (a subset of illumination_parts()) is made of:
     those terms and the parts they use.
 
     `volume` gives the geometry (`shape`, `spacing`, `extent_mm`: a Volume or a VolumeGPU);
@@ -322,9 +245,9 @@ def plan_state(volume_key: Hashable, volume, tf_key: str, params, light_dir, nee
     RenderRequest.illumination_box) or None.
     """
     needs = frozenset(needs)
-    if not needs <= ILLUMINATION_PARTS:
-        raise ValueError(f"unknown illumination needs {sorted(needs - ILLUMINATION_PARTS)}; "
-                         f"expected a subset of {sorted(ILLUMINATION_PARTS)}")
+    known = illumination_parts()
+    if not needs <= known:
+        raise ValueError(f"unknown illumination needs {sorted(needs - known)}; expected a subset of {sorted(known)}")
     spacing = float(np.min(np.asarray(volume.spacing, np.float64)))
     step = float(config.step_mm or spacing)
     radius = float(params.lao_radius_mm or 8.0 * spacing)

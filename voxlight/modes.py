@@ -12,13 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-from .cache_keys import PART_PLANS
-
-TERMS = ("gradient", *(name for name, part in PART_PLANS.items() if part.term))
-"""What a mode can sample: the per-volume gradient texture and the cached
-illumination terms (LAO, the shadow volume, in-scattering: voxlight/cache_keys.py
-PART_PLANS, gpu/illumination/terms.py)."""
-ILLUMINATION_TERMS = frozenset(TERMS) - {"gradient"}
+GRADIENT = "gradient"
+"""What a mode can sample: the per-volume gradient texture and the cached illumination terms
+(LAO `lao`, the shadow volume `shadow`, in-scattering `scatter`: the classes of
+gpu/illumination/terms.py, which check every mode's terms when they register, `check_terms`)."""
 
 
 @dataclass(frozen=True)
@@ -55,8 +52,6 @@ class Mode:
     by the modes that are combined or pre-lit."""
 
     def __post_init__(self) -> None:
-        if not self.terms <= set(TERMS):
-            raise ValueError(f"mode {self.name}: unknown terms {sorted(self.terms - set(TERMS))}")
         if (self.combined or self.prelit) and self.unoccluded_light is None:
             raise ValueError(f"mode {self.name}: a baked mode needs its unoccluded_light")
         if self.composite != "dvr" and (self.terms or self.combined or self.prelit):
@@ -67,11 +62,11 @@ class Mode:
     @property
     def illumination(self) -> frozenset[str]:
         """The cached illumination terms it needs (empty: nothing to refine)."""
-        return self.terms & ILLUMINATION_TERMS
+        return self.terms - {GRADIENT}
 
     @property
     def gradient(self) -> bool:
-        return "gradient" in self.terms
+        return GRADIENT in self.terms
 
     def describe(self) -> dict:
         """What GET /modes lists."""
@@ -116,6 +111,15 @@ MODES: dict[str, Mode] = {m.name: m for m in _TABLE}
 MODE_NAMES = tuple(MODES)
 assert len({m.number for m in _TABLE}) == len(_TABLE), "mode numbers must be unique"
 assert all(m.gain_probe in (None, *MODES) for m in _TABLE), "a gain_probe names a mode"
+
+
+def check_terms(known: frozenset[str], modes=None) -> None:
+    """Every mode's illumination terms are among the `known` ones (the terms the GPU code
+    registered: the core does not import it); a ValueError names the mode and the term."""
+    for m in (modes if modes is not None else _TABLE):
+        if not m.illumination <= known:
+            raise ValueError(f"mode {m.name}: unknown terms {sorted(m.illumination - known)}; "
+                             f"expected {GRADIENT!r} or one of {sorted(known)}")
 
 
 def mode(name: str) -> Mode:

@@ -1,8 +1,12 @@
 """The illumination terms, one class each: what a term keeps on the GPU, how a refinement step
 advances it, and how the ray caster reads it.
 
-A term's key (its fields, and the parts it is built on) is declared in voxlight/cache_keys.py
-(`PART_PLANS`: the core keys states without GL); here each class declares
+Each class declares
+- its key: `uses` (the parts it is built on) and `plan_key(values, keys)`, a `CacheKey` of the
+  fields that change what it computes (a key class of its own, so it never equals another
+  part's key); a class registers its plan in voxlight/cache_keys.py (`PART_PLANS`: the core
+  keys states without GL, and without a line for any one part) when it is defined, in the
+  order of this file (a part after the parts it uses);
 
 - `build()`: its GPU parts, made unbuilt from the state's plan (`textures()` names the ones
   frames read: what a converged term is, e.g. to store it and install it back);
@@ -10,26 +14,31 @@ A term's key (its fields, and the parts it is built on) is declared in voxlight/
 - `refinement()`: (work done, work in all), one unit a direction (the shadow: one in all);
 - `defines()` and `bind()`: its variant `#define` and its textures and uniforms for the
   programs that read it (the ray caster, the bakes);
-- `lookup`: the function of shaders/include/illumination.glsl that reads it, compiled under
-  its `#define` (tests/test_terms.py checks both are there);
+- `lookup`: the GLSL function that reads it, in its own shaders/include/terms/<name>.glsl
+  (illumination.glsl includes every file there), compiled under its `#define`
+  (tests/test_terms.py checks both are there);
 - `intensities`: the frame's `Shading` fields it brings into mode_light() (the bakes' keys);
 - `gain_field`: a `Shading` field the renderer scales by a gain it measures per term (LAO's
   `lao_gain`; gpu.renderer.Renderer._term_gains).
 
-`TERMS` lists the classes in the order a step refines them: a term after the ones it reads
-(scattering reads the shadow), LAO last because it fills what is left of the budget.
+`TERMS` lists the classes in the order a step refines them: the order they are defined in (a term
+after the ones it reads: scattering reads the shadow), those that fill what is left of the
+step's budget (`fills_budget`: LAO) last.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import moderngl
 import numpy as np
 
-from ...cache_keys import PART_PLANS, shadow_grid_dims
+from ...cache_keys import (LIGHT_DECIMALS, CacheKey, PartPlan, PlanValues, capped_shadow_dims, medium_key,
+                           register_part, shadow_grid_dims)
+from ...modes import check_terms
 from ..shaderlib import set_uniform
 from . import passes
 from .layout import Layout, atlas_layout, dense_layout
@@ -59,12 +68,30 @@ class StepBudget:
         return None if self.ms is None else self.ms - (time.perf_counter() - self._start) * 1e3
 
 
+PARTS: dict[str, type["Part"]] = {}
+"""Every part class by its name (as in voxlight/cache_keys.py PART_PLANS), in the order defined."""
+
+
 class Part:
     """A cached GPU part of an illumination state (an LRU entry of the cache with exact byte
-    accounting: the GL objects it owns)."""
+    accounting: the GL objects it owns).  A class that names itself (`name`) is a part: it is
+    registered, with its key plan, when it is defined."""
 
     name: ClassVar[str] = "part"
+    uses: ClassVar[tuple[str, ...]] = ()  # the parts its key and build() take (planned with it)
+    term: ClassVar[bool] = False  # an illumination term a mode can name
     counted: ClassVar[bool] = True  # in the cache's hits, misses and evictions
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "name" in cls.__dict__:
+            register_part(PartPlan(cls.name, cls.uses, cls.plan_key, term=cls.term))
+            PARTS[cls.name] = cls
+
+    @staticmethod
+    def plan_key(values: PlanValues, keys: dict) -> CacheKey:
+        """Its key from the state's values and the keys of the parts it uses (by name)."""
+        raise NotImplementedError
 
     def __init__(self, key, deps=()):
         self.key = key
@@ -123,11 +150,20 @@ class Part:
         return unit
 
 
+@dataclass(frozen=True)
+class LayoutKey(CacheKey):
+    lod_budget_voxels: int | None
+
+
 class LayoutPart(Part):
     """The block atlas (index texture and target lists) LAO and scattering are stored on."""
 
     name = "layout"
     counted = False
+
+    @staticmethod
+    def plan_key(v, keys) -> LayoutKey:
+        return LayoutKey(v.volume_key, v.tf, v.config.lod_budget_voxels)
 
     def __init__(self, key, layout: Layout):
         super().__init__(key)
@@ -154,10 +190,12 @@ class LayoutPart(Part):
 class Term(Part):
     """An illumination term a mode can name (voxlight/modes.py `terms`)."""
 
+    term = True
     define: ClassVar[str]  # its variant #define (HAS_<NAME>)
-    lookup: ClassVar[str]  # its function in shaders/include/illumination.glsl
+    lookup: ClassVar[str]  # its function in shaders/include/terms/<name>.glsl
     intensities: ClassVar[tuple[str, ...]] = ()
     gain_field: ClassVar[str | None] = None
+    fills_budget: ClassVar[bool] = False  # refined after the others, with what is left of the step's budget
     steps: int = 0
 
     @property
@@ -249,18 +287,52 @@ class _Shift:
         return self._shift
 
 
+@dataclass(frozen=True)
+class LAOKey(CacheKey):
+    directions: int
+    radius_mm: float
+    emission: bool
+    emission_strength: float  # 0 without emission: it changes nothing then
+    contribution: str
+    emission_threshold: float  # 0 without emission
+    step_mm: float
+    offset_mm: float
+    surface_offset_mm: float = 0.0
+    classify_filter_mm: float = 0.0
+
+
+@dataclass(frozen=True)
+class CroppedLAOKey(LAOKey):
+    """An LAOKey of a state whose medium is the crop box (IlluminationParams.crop_light): the
+    box's (near, far) corners, 0..1 per axis.  Its own class, so a state without the option keeps
+    the key it had before (its repr names stored states, gpu/illumination/persist.py)."""
+
+    medium_box: tuple = ()
+
+
 class LAO(_Progressive):
     """Local ambient occlusion (passes.lao, lao.comp) on the block atlas: R16F, RGBA16F with
     emission."""
 
     name = "lao"
+    uses = ("layout",)
     define = "HAS_LAO"
     lookup = "ambient_at"
     intensities = ("lao_gain",)
     gain_field = "lao_gain"
+    fills_budget = True
     # {probe mode: gain} that keep the picture as bright as diffuse, measured by the Renderer
     gains: dict[str, float] | None = None
     gains_converged = False  # measured on the converged LAO
+
+    @staticmethod
+    def plan_key(v, keys) -> LAOKey:
+        p, c = v.params, v.config
+        emission = bool(p.emission)
+        return medium_key(LAOKey, CroppedLAOKey, v, v.volume_key, v.tf, int(p.lao_directions), v.radius_mm, emission,
+                          float(p.emission_strength) if emission else 0.0, c.lao_contribution,
+                          float(c.emission_threshold) if emission else 0.0, v.step_mm, v.offset_mm,
+                          v.surface_offset_mm, v.classify_filter_mm)
 
     @classmethod
     def build(cls, key, deps, cache, plan, params, vgpu, tf):
@@ -321,12 +393,30 @@ class LAO(_Progressive):
         self.gains_converged = self.converged
 
     def defines(self) -> dict:
-        return {"HAS_LAO": 1, **({"LAO_RGB": 1} if self.params["emission"] else {})}
+        return {self.define: 1, **({"LAO_RGB": 1} if self.params["emission"] else {})}
 
     def bind(self, program, unit, state):
         self.tex.use(unit)
         set_uniform(program, "u_lao_atlas", unit)
         return unit + 1
+
+
+@dataclass(frozen=True)
+class ShadowKey(CacheKey):
+    dims: tuple[int, int, int]
+    method: str
+    segment_mm: float
+    light: tuple[float, float, float] = field(metadata={"decimals": LIGHT_DECIMALS})
+    step_mm: float
+    surface_offset_mm: float = 0.0
+    classify_filter_mm: float = 0.0
+
+
+@dataclass(frozen=True)
+class CroppedShadowKey(ShadowKey):
+    """A ShadowKey whose medium is the crop box (as CroppedLAOKey)."""
+
+    medium_box: tuple = ()
 
 
 class Shadow(Term):
@@ -350,6 +440,13 @@ class Shadow(Term):
         self.surface: list | None = None  # [texture, next cell] of the resampling in progress
         self.ms_per_cell: float | None = None
         self.build_ms: dict[str, float] = {}
+
+    @staticmethod
+    def plan_key(v, keys) -> ShadowKey:
+        dims = capped_shadow_dims(v.volume.shape, v.volume.extent_mm, v.params.shadow_size, v.config.shadow_max_cells)
+        return medium_key(ShadowKey, CroppedShadowKey, v, v.volume_key, v.tf, dims, v.config.shadow_method,
+                          v.segment_mm, tuple(float(c) for c in v.light), v.step_mm, v.surface_offset_mm,
+                          v.classify_filter_mm)
 
     @classmethod
     def build(cls, key, deps, cache, plan, params, vgpu, tf):
@@ -550,14 +647,38 @@ class Shadow(Term):
         return unit + 1
 
 
+@dataclass(frozen=True)
+class ScatterKey(CacheKey):
+    directions: int
+    anisotropy: float
+    radius_mm: float
+    step_mm: float
+    shadow: ShadowKey
+    surface_offset_mm: float = 0.0
+
+
+@dataclass(frozen=True)
+class CroppedScatterKey(ScatterKey):
+    """A ScatterKey whose medium is the crop box (as CroppedLAOKey)."""
+
+    medium_box: tuple = ()
+
+
 class Scatter(_Progressive):
     """First-order in-scattering (passes.scatter, scatter.comp) on the block atlas, R16F: a
     phase-weighted running average over directions about the light; reads the shadow."""
 
     name = "scatter"
+    uses = ("layout", "shadow")
     define = "HAS_SCATTER"
     lookup = "scatter_at"
     intensities = ("scattering",)
+
+    @staticmethod
+    def plan_key(v, keys) -> ScatterKey:
+        p = v.params
+        return medium_key(ScatterKey, CroppedScatterKey, v, v.volume_key, v.tf, int(p.scatter_directions),
+                          float(p.anisotropy), v.radius_mm, v.step_mm, keys["shadow"], v.surface_offset_mm)
 
     @classmethod
     def build(cls, key, deps, cache, plan, params, vgpu, tf):
@@ -606,13 +727,11 @@ class Scatter(_Progressive):
         return unit + 1
 
 
-TERMS: tuple[type[Term], ...] = (Shadow, Scatter, LAO)
-"""The terms in the order a refinement step advances them."""
-PARTS: dict[str, type[Part]] = {"layout": LayoutPart, **{t.name: t for t in TERMS}}
-"""Every part class by its name in voxlight/cache_keys.py PART_PLANS."""
-assert set(PARTS) == set(PART_PLANS), "every planned part has its class and every class its plan"
+TERMS: tuple[type[Term], ...] = tuple(sorted((c for c in PARTS.values() if c.term), key=lambda c: c.fills_budget))
+"""The terms in the order a refinement step advances them (Shadow, Scatter, LAO)."""
+check_terms(frozenset(t.name for t in TERMS))  # every mode's terms are registered
 
 # The frame intensities (Shading fields) that shading.glsl's mode_light() reads: the light's own
 # and each term's.  A baked texture holds them, so they are part of its key
 # (gpu/illumination/combine.py; tests/test_modes.py checks the shader).
-BAKED_INTENSITIES = ("ambient", "light_intensity", *(i for t in TERMS for i in t.intensities))
+BAKED_INTENSITIES = ("ambient", "light_intensity", *dict.fromkeys(i for t in TERMS for i in t.intensities))
