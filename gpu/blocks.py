@@ -102,13 +102,19 @@ def empty_radius(occupied: np.ndarray) -> np.ndarray:
 # The ray caster leaps over blocks finer than the skip blocks the other passes use: most of the
 # samples it fetched in occupied 8^3 blocks were transparent (CT head, CT-Bone: 68 %); 2^3 blocks
 # leave 40 % fewer samples to fetch (BENCHMARKS.md, "Speed against VTK, round 3").  The finest
-# edge whose grid stays within LEAP_MAX_BLOCKS: a per-TF table costs about 0.1 s a million blocks.
+# edge whose grid stays within LEAP_MAX_BLOCKS (a TF change builds its table: 20-45 ms for the
+# CT head's 0.9 M blocks), for volumes up to LEAP_MAX_VOXELS: the finer table's build at open
+# costs about 10 ms a million voxels more than the 8^3 one (a 512x512x400 CT: 0.9 -> 3.0 s at
+# 4^3), so larger volumes (gpu/levels.py's) leap in the 8^3 skip blocks as before.
 LEAP_BLOCKS = (2, 4, 8)
 LEAP_MAX_BLOCKS = 1 << 21
+LEAP_MAX_VOXELS = 1 << 25
 
 
 def leap_block(shape) -> int:
     """The edge of the ray caster's leap blocks for a volume of `shape` (any axis order)."""
+    if int(np.prod([int(n) for n in shape])) > LEAP_MAX_VOXELS:
+        return LEAP_BLOCKS[-1]
     for b in LEAP_BLOCKS:
         if int(np.prod([-(-int(n) // b) for n in shape])) <= LEAP_MAX_BLOCKS:
             return b

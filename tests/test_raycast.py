@@ -153,6 +153,15 @@ def test_leap_radius_is_exact_near_occupied_blocks_and_never_more_than_the_dista
         assert (got[~near] > k).all()
 
 
+def test_leap_blocks_are_fine_for_volumes_whose_tables_are_cheap_and_the_skip_blocks_beyond():
+    from voxlight.gpu.blocks import LEAP_MAX_BLOCKS, leap_block
+
+    assert leap_block((256, 256, 113)) == 2  # the CT head: 0.9 M leap blocks
+    assert leap_block((512, 512, 120)) == 4  # 2^3 blocks would be 3.9 M
+    assert 512 * 512 * 120 // 4 ** 3 <= LEAP_MAX_BLOCKS
+    assert leap_block((512, 512, 400)) == 8  # a large CT: the 8^3 skip blocks, its open as before
+
+
 def test_the_leap_table_s_visibility_test_never_calls_a_block_empty_that_the_tf_shows():
     """gpu/blocks.py touches_visible (the fine leap table's fast test) against the exact maximum
     of the TF's opacity over a block's range: True wherever that is > 0, random TFs and ranges."""
