@@ -13,12 +13,12 @@ from dataclasses import dataclass, field
 import anyio
 
 from .. import budget
-from .. import params as frame_params
 from ..camera import Camera
 from ..encode import MEDIA_TYPES
-from ..metadata import frame_text
+from ..metadata import FrameValues, frame_text
 from ..request import RefinementState, RefinePolicy
-from .schemas import ParameterError, RenderParams, to_request
+from .schemas import ParameterError, RenderParams, resolve
+from .segmentations import UnknownSegmentation
 from .store import VolumeRecord
 from .worker import RenderJob
 
@@ -33,6 +33,7 @@ TIMING_ORDER = ("queue", "illumination", "raycast", "readback", "encode", "total
 
 
 def encoder():
+    """The worker's encoder (service/app.py): every frame is encoded on its encoder thread."""
     from ..encode import encode_image  # numpy + OpenImageIO only: no GL
 
     return encode_image
@@ -112,17 +113,17 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
     waits; `background`: a stream's follow-up frame (service/worker.py)."""
     t0 = time.perf_counter()
     s = state.settings
-    request = to_request(params, record.volume, max_image_size=s.max_image_size, steps=steps)
+    resolved = resolve(params, record.volume, max_image_size=s.max_image_size, steps=steps)
+    request = resolved.request
     try:
         request, lowered = budget.fit(record.volume, request, s.max_ray_samples)
     except budget.OverBudget as exc:
         raise ParameterError(str(exc)) from None
-    window, encoding = frame_params.window_of(params), frame_params.encoding_of(params)
+    described = FrameValues.of(request, resolved.window, resolved.encoding)  # once: the PNG text and the status
     name = record.meta.get("name")
 
     def text(frame) -> dict[str, str]:
-        return frame_text(request, frame.refinement, volume_id=record.id, volume_name=name,
-                          window=window, encoding=encoding)
+        return frame_text(described, frame.refinement, volume_id=record.id, volume_name=name)
 
     job = RenderJob(record.id, record.volume, request, session if session is not None else params.session,
                     policy=RefinePolicy(limit_ms=s.max_refine_ms, step_ms=s.frame_budget_ms),
@@ -131,14 +132,9 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
     result = await (asyncio.wrap_future(future) if connection is None else
                     _unless_disconnected(state.worker, future, connection))
     frame = result.frame
-    body, encode_ms = result.body, result.encode_ms
-    if body is None:  # a worker without an encoder
-        t1 = time.perf_counter()
-        body = await anyio.to_thread.run_sync(encoder(), frame.rgba, params.format, params.quality, text(frame))
-        encode_ms = (time.perf_counter() - t1) * 1e3
     timings = {"queue": result.queue_ms}
     timings.update({k: float(v) for k, v in (frame.timings_ms or {}).items()})
-    timings["encode"] = encode_ms
+    timings["encode"] = result.encode_ms
     timings["total"] = (time.perf_counter() - t0) * 1e3
     state.metrics.observe(timings)
     h, w = frame.rgba.shape[:2]
@@ -146,15 +142,16 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
     degraded = [lowered] if lowered else []
     ref = frame.refinement
     refine_ms = frame.timings_ms.get("illumination", 0.0) + frame.timings_ms.get("raycast", 0.0)  # its passes
+    if "preview" in record.meta:  # a DICOMweb series still being fetched (service/deps.py get_frame_record)
+        degraded.append(record.meta["preview"])
     if (request.converge or request.refine_steps > 1) and not ref.converged \
             and refine_ms >= s.max_refine_ms:  # a step (or an averaged pass) was refused
         degraded.append(f"refinement stopped at step {ref.step} of {ref.total} after the limit of "
                         f"{s.max_refine_ms:g} ms a frame; repeat the request to go on")
     if result.degraded:  # a drag frame lowered under load (service/worker.py)
         degraded.append(result.degraded)
-    return EncodedFrame(body, params.format, w, h, frame.refinement, timings,
-                        rendered=frame_params.request_values(request, window, encoding),
-                        tf={**request.tf.to_json(), "window": [level, width]}, view=frame.view,
+    return EncodedFrame(result.body, params.format, w, h, frame.refinement, timings, rendered=described.values,
+                        tf={**described.tf, "window": [level, width]}, view=frame.view,
                         degraded=tuple(degraded))
 
 

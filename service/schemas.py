@@ -71,17 +71,23 @@ def resolve_tf(params, volume: Volume):
         raise ParameterError(f"transfer function: {exc}") from None
 
 
-def to_request(params, volume: Volume, *, max_image_size: int, steps: int | None = None) -> RenderRequest:
-    """Build the immutable render request; raises ParameterError."""
+def resolve(params, volume: Volume, *, max_image_size: int, steps: int | None = None) -> frame_params.Resolved:
+    """A frame's parameters resolved once (params.resolve: the immutable render request, its window
+    and encoding); raises ParameterError."""
     tf = resolve_tf(params, volume)
     if max(params.width, params.height) > max_image_size:
         raise ParameterError(f"image size {params.width}x{params.height}: this service renders at most "
                              f"{max_image_size} pixels a side (width, height)")
     values = params.model_dump() if steps is None else {**params.model_dump(), "steps": steps}
     try:
-        return frame_params.to_request(values, tf)
+        return frame_params.resolve(values, tf)
     except ValueError as exc:
         raise ParameterError(str(exc)) from None
+
+
+def to_request(params, volume: Volume, *, max_image_size: int, steps: int | None = None) -> RenderRequest:
+    """Only the render request of `resolve`; raises ParameterError."""
+    return resolve(params, volume, max_image_size=max_image_size, steps=steps).request
 
 
 class VolumeOut(BaseModel):

@@ -171,18 +171,17 @@ def test_the_front_ends_share_one_default_view():
 
 
 def test_a_frame_s_values_are_mapped_without_walking_the_field_list_again(monkeypatch):
-    """The field list is walked once a process: a frame's mapping (to_request, window_of,
-    encoding_of, request_values, the PNG text) reads it as made.  Each walk took 0.8 ms, nine a
-    frame (8 ms of the service's CPU a frame before, 1 ms after)."""
-    from voxlight.metadata import frame_text
+    """The field list is walked once a process: a frame's mapping (resolve, request_values, the
+    PNG text) reads it as made.  Each walk took 0.8 ms, nine a frame (8 ms of the service's CPU a
+    frame before, 1 ms after)."""
+    from voxlight.metadata import FrameValues, frame_text
     from voxlight.request import RefinementState
 
     values = {"width": 64, "height": 64, "mode": "lao", "tf_shift": 10.0}
     frame_params.to_request(values, preset("CT-Bone"))  # the first use walks the list
     walks = []
     monkeypatch.setattr(frame_params, "_walk", lambda *a: walks.append(a) or None)
-    request = frame_params.to_request(values, preset("CT-Bone"))
-    window, encoding = frame_params.window_of(values), frame_params.encoding_of(values)
-    frame_text(request, RefinementState(1, 8), volume_id="v", window=window, encoding=encoding)
-    rendered = frame_params.request_values(request, window, encoding)
-    assert walks == [] and rendered["tf_shift"] == 10.0 and rendered["width"] == 64
+    resolved = frame_params.resolve(values, preset("CT-Bone"))
+    described = FrameValues.of(resolved.request, resolved.window, resolved.encoding)
+    frame_text(described, RefinementState(1, 8), volume_id="v")
+    assert walks == [] and described.values["tf_shift"] == 10.0 and described.values["width"] == 64

@@ -115,21 +115,21 @@ def cmd_render(args) -> int:
     tf = choose(load_tf(args.tf) if args.tf else None, args.preset, volume.modality)
     from .encode import write_image
     from .gpu.renderer import Renderer
-    from .metadata import frame_text
+    from .metadata import FrameValues, frame_text
     from .service.settings import get_settings, renderer_config
 
-    encoding, window = frame_params.encoding_of(values), frame_params.window_of(values)
     renderer = Renderer(renderer_config(get_settings()))  # VOXLIGHT_GL_BACKEND etc., as the service
     try:
         renderer.add_volume("cli", volume)
         azimuth = float(values.get("azimuth", 0.0))
         for out, az in turntable_frames(args.output, args.turntable, azimuth):
-            request = frame_params.to_request({**values, "azimuth": az}, tf)
-            frame = renderer.render("cli", request)
+            resolved = frame_params.resolve({**values, "azimuth": az}, tf)
+            frame = renderer.render("cli", resolved.request)
             out.parent.mkdir(parents=True, exist_ok=True)
             # the same text chunks as the service's PNGs (the volume by its label, not its file name)
-            text = frame_text(request, frame.refinement, volume_id=None, volume_name=volume.label(),
-                              window=window, encoding=encoding)
+            described = FrameValues.of(resolved.request, resolved.window, resolved.encoding)
+            text = frame_text(described, frame.refinement, volume_id=None, volume_name=volume.label())
+            encoding = resolved.encoding
             write_image(str(out), frame.rgba, encoding.format, quality=encoding.quality, text=text)
             ref = frame.refinement
             print(json.dumps({"output": str(out), "step": ref.step, "total": ref.total,

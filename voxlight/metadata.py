@@ -19,11 +19,14 @@ too) and can be rendered again.  Every value is JSON in ASCII:
 
 The groups are picked from `params.request_values()`, the one inverse of the
 request model, so they name parameters exactly as the HTTP API and the CLI do.
+`FrameValues` works that inverse and the TF's JSON out once a frame, for the text
+chunks and for the service's frame status alike.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 
 from . import __version__
 from . import params as frame_params
@@ -41,13 +44,27 @@ def _json(value) -> str:
     return json.dumps(value, ensure_ascii=True, separators=(",", ":"))
 
 
-def frame_text(request, refinement, *, volume_id: str | None, volume_name: str | None = None,
-               window=None, encoding=None) -> dict[str, str]:
-    """The text chunks of a frame rendered from `request` (a RenderRequest, its TF windowed)
-    made with `window` and `encoding` (voxlight.request.Window / Encoding)."""
-    values = frame_params.request_values(request, window, encoding)
+@dataclass(frozen=True)
+class FrameValues:
+    """What a frame is rendered with, worked out once a frame (`of`): the request, its flat
+    parameter values (params.request_values) and its TF as JSON (the window applied)."""
+
+    request: object  # voxlight.request.RenderRequest
+    values: dict
+    tf: dict
+
+    @classmethod
+    def of(cls, request, window=None, encoding=None) -> "FrameValues":
+        """Of `request` (its TF windowed) made with `window` and `encoding` (voxlight.request
+        Window / Encoding; None: their defaults)."""
+        return cls(request, frame_params.request_values(request, window, encoding), request.tf.to_json())
+
+
+def frame_text(frame: FrameValues, refinement, *, volume_id: str | None,
+               volume_name: str | None = None) -> dict[str, str]:
+    """The text chunks of a frame rendered with `frame` (FrameValues)."""
+    request, values, tf = frame.request, frame.values, frame.tf
     groups = {g: [p.name for p in frame_params.flat_params() if member(p)] for g, member in _GROUPS.items()}
-    tf = request.tf.to_json()
     # the TF is inline with its window applied, so the replay leaves the window out
     replay = {k: v for k, v in values.items() if k not in groups["window"]}
     out = {

@@ -7,9 +7,12 @@ with `param(default, help=..., ge=..., le=...)` (`voxlight/param.py`).  From tha
 - `frame_model()`: the pydantic model of the HTTP query / JSON body (and the
   validation of the CLI's values), with the bounds and help of each field;
 - `add_cli_arguments()`: the `voxlight render` flags (`--lao-directions` ...);
-- `to_request()`: the one mapping from those flat values to a `RenderRequest`,
-  and `request_values()` its inverse (what a frame was rendered with: the
-  viewer's frame status, the metadata of a written PNG).
+- `resolve()`: the one mapping from those flat values to what a frame is made
+  of, once a frame: the `RenderRequest` the renderer gets (the window applied
+  to its TF, the light a vector) and the `Window` and `Encoding` beside it
+  (`to_request()`: only the request); `request_values()` is its inverse (what a
+  frame was rendered with: the viewer's frame status, the metadata of a
+  written PNG).
 
 Besides the request's own fields, two small dataclasses hold front-end
 parameters that are not part of what the renderer gets: `Encoding` (format,
@@ -177,12 +180,32 @@ def _finite_tuple(cls, v):
 
 
 # --------------------------------------------------------------------------- the flat values -> RenderRequest
-def to_request(values, tf, **fixed):
-    """The RenderRequest of a frame's flat parameter values (a frame_model instance or a
-    mapping; names left out take their defaults).  `fixed`: RenderRequest fields that are
-    not front-end parameters (jitter, pixel_offset).  Raises ValueError."""
+@dataclass(frozen=True)
+class Resolved:
+    """A frame's flat values resolved once (`resolve`): what the renderer gets and what the front
+    ends keep beside it; the frame's path carries these, it does not read the values again."""
+
+    request: RenderRequest
+    """The window already applied to its TF; the light's vector worked out (camera.Light)."""
+    window: Window
+    encoding: Encoding
+
+
+def resolve(values, tf, **fixed) -> Resolved:
+    """A frame's flat parameter values (a frame_model instance or a mapping; names left out take
+    their defaults) resolved into its RenderRequest, Window and Encoding.  `fixed`: RenderRequest
+    fields that are not front-end parameters (jitter, pixel_offset).  Raises ValueError."""
+    window = window_of(values)
+    return Resolved(_request(values, window.apply(tf), fixed), window, encoding_of(values))
+
+
+def to_request(values, tf, **fixed) -> RenderRequest:
+    """Only the RenderRequest of `resolve(values, tf, **fixed)`."""
+    return resolve(values, tf, **fixed).request
+
+
+def _request(values, tf, fixed: dict) -> RenderRequest:
     get = _getter(values)
-    tf = window_of(values).apply(tf)
     nested: dict[tuple[str, ...], dict[str, Any]] = {}
     splits: dict[tuple[str, ...], list] = {}
     for p in flat_params():
