@@ -170,6 +170,8 @@ class RaycastPass:
             set_uniform(prog, "u_unoccluded_light",
                         (MODES[request.mode].unoccluded_light(request.shading),) * 3)
             unit += 1
+        if "LABELS" in defines:  # a segmentation's textures (gpu/labels.py)
+            unit = request.tf.bind_labels(prog, unit)
 
         w, h = request.width, request.height
         rays = request.camera.rays(vgpu.extent_mm, w, h, framing=tables.framing)

@@ -36,10 +36,12 @@ from ..camera import Camera
 from ..config import RendererConfig
 from ..modes import MODES
 from ..renderer import GpuOutOfMemory, RendererLost
+from ..segmentation import LABELS_KEY_SEP, label_colours, labels_key
 from ..request import NO_POLICY, Frame, RefinementState, RefinePolicy, RenderRequest, Shading
 from ..volume import Volume
 from .accumulate import Accumulator, Averaged, pass_request, view_key
 from .context import create_context, describe
+from .labels import LabelGPU, LabelledTF
 from . import gradient_opacity
 from .illumination.terms import StateEvicted
 from .levels import LevelUpload, open_levels, probe_sampling
@@ -164,6 +166,9 @@ class Renderer:
         self.budget.add(Pool(lambda: sum(r.nbytes for r in self._volumes.values()), self._resident_parts))
         self.budget.add(Pool(self._target_bytes))  # frame targets: counted, released with the renderer
         self._volumes: OrderedDict[str, _Resident] = OrderedDict()
+        self._label_maps: dict[str, Volume] = {}  # segmentations' label maps (add_volume), by labels_key
+        self._labels: dict[str, LabelGPU] = {}  # their textures, made by a frame that draws them
+        self.budget.add(Pool(lambda: sum(lab.nbytes for lab in self._labels.values())))
         self._stats = _Stats()
         self._recent = None  # the illumination state of the latest frame (idle refinement)
         self._recent_look = None  # (mode, shading) of that frame: what a converged state is baked for
@@ -190,9 +195,17 @@ class Renderer:
     # --- volumes --------------------------------------------------------
     def add_volume(self, key: str, volume: Volume) -> None:
         self.remove_volume(key)
+        if LABELS_KEY_SEP in key:  # a segmentation's label map (voxlight/segmentation.py labels_key)
+            self._label_maps[key] = volume
+            return
         self._volumes[key] = _Resident(volume)
 
     def remove_volume(self, key: str) -> None:
+        for lkey in [k for k in self._label_maps if k == key or k.startswith(labels_key(key, ""))]:
+            del self._label_maps[lkey]
+            lab = self._labels.pop(lkey, None)
+            if lab is not None:
+                lab.release()
         self.averages.drop_volume(key)
         if self._view is not None and self._view.key == key:
             self._view = self._view_average = None
@@ -248,6 +261,23 @@ class Renderer:
             self._release_idle_target()
         if self._persist is not None:
             self._persist.name_volume(res.gpu, key)
+
+    def _labelled_tf(self, key: str, vgpu: VolumeGPU, request: RenderRequest) -> LabelledTF:
+        """The request's TF and its segmentation as one classification (gpu/labels.py), on the grid
+        of the volume's level on the GPU."""
+        sid = request.labels.segmentation
+        lkey = labels_key(key, sid)
+        volume = self._label_maps.get(lkey)
+        if volume is None:
+            raise KeyError(f"segmentation {sid!r} of volume {key!r} was not added to this renderer")
+        lab = self._labels.get(lkey)
+        if lab is None or lab.shape != tuple(vgpu.shape):
+            if lab is not None:
+                lab.release()
+            lab = self._labels[lkey] = LabelGPU(self.ctx, volume.data, vgpu.shape, vgpu.spacing,
+                                                label_colours(volume.header))
+        blocks = {vgpu.skip_blocks.block, vgpu.blocks.block, getattr(vgpu, "leap_blocks", vgpu.skip_blocks).block}
+        return LabelledTF(request.tf, lab, request.labels, sid, tuple(sorted(blocks)))
 
     # --- memory budget --------------------------------------------------
     @property
@@ -381,6 +411,8 @@ class Renderer:
             t = time.perf_counter()
             self._advance_level(key, res, None if request.converge else policy.step_ms)
             timings["level"] = (time.perf_counter() - t) * 1e3
+        if request.labels.active:
+            request = replace(request, tf=self._labelled_tf(key, res.gpu, request))
         t = time.perf_counter()
         limit = policy.limit_ms
 
@@ -779,6 +811,9 @@ class Renderer:
         for res in self._volumes.values():
             self._unload(res)
         self._volumes.clear()
+        for lab in self._labels.values():
+            lab.release()
+        self._labels.clear()
         self.raycaster.release()
         self._release_idle_target()
         self.programs.release()

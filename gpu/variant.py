@@ -12,6 +12,7 @@ from __future__ import annotations
 from ..modes import MODES
 from ..request import SLICE_FILTERS
 from . import gradient_opacity
+from .labels import LabelledTF
 
 COMPOSITES = {"dvr": 0, "mip": 1, "average": 2, "minip": 3}  # raycast.comp COMPOSITE; a mode's: Mode.composite
 COARSE_AXIS_RATIO = 1.2  # an axis whose spacing is over this times the finest has thick slices
@@ -48,6 +49,8 @@ def variant(mode: str, state=None, request=None, *, vgpu=None, composite: str = 
                         **slice_defines(vgpu.spacing, request.slice_filter)})
         if gradient_opacity.applies(request.tf, composite):
             defines["GRADIENT_OPACITY"] = gradient_opacity.TABLE_SIZE
+        if isinstance(request.tf, LabelledTF):  # a segmentation's surfaces (gpu/labels.py)
+            defines["LABELS"] = 1
     if state is not None:
         defines.update(state.defines())
         if exact_shadows and "HAS_SHADOW" in defines:

@@ -27,8 +27,9 @@ from .dicomweb import PACS_AUTH_HEADER, Dicomweb, SourceConfigError
 from .logmask import AccessLogMask, query_kinds
 from .metrics import Metrics
 from .middleware import REPLICA_HEADER, BodyLimit, ReplicaHeader
-from .routes import dicomweb, export, meta, render, slices, viewer, volumes
+from .routes import dicomweb, export, meta, render, segmentations as segmentation_routes, slices, viewer, volumes
 from .settings import Settings, get_settings, renderer_config
+from .segmentations import SegmentationStore
 from .store import VolumeStore
 from .frames import DEGRADED_HEADER
 from .worker import RenderWorker, WorkerStopped
@@ -106,6 +107,7 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     metrics.bind(worker)
 
     def release(volume_id: str) -> None:  # deleted here or by another replica
+        segmentations.forget_volume(volume_id)  # their files went with the volume's directory
         try:
             worker.forget_volume(volume_id)
         except WorkerStopped:
@@ -114,6 +116,8 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     store = VolumeStore(settings.data_dir, max_voxels=settings.max_voxels,
                         max_extracted_bytes=settings.max_extracted_bytes, on_removed=release,
                         ingest_timeout_s=settings.ingest_timeout_s)
+    segmentations = SegmentationStore(settings.data_dir, max_voxels=settings.max_voxels,
+                                      ingest_timeout_s=settings.ingest_timeout_s)
     pacs = Dicomweb(settings, store, metrics)  # a wrong source configuration stops start-up here
 
     # The API description and its pages need the key like every route but the probes
@@ -121,7 +125,8 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     app = FastAPI(title="voxlight", version=__version__, description=DESCRIPTION, lifespan=lifespan,
                   docs_url=None, redoc_url=None, openapi_url=None)
     app.state.voxlight = AppState(settings, store, worker, metrics, pacs,
-                                  StreamSlots(settings.max_streams, settings.max_streams_per_client))
+                                  StreamSlots(settings.max_streams, settings.max_streams_per_client),
+                                  segmentations=segmentations)
 
     app.add_middleware(openapi.MethodNotAllowed, routes=lambda: route_table(app))
     if settings.cors_origins:
@@ -141,6 +146,7 @@ def create_app(settings: Settings | None = None, make_renderer=None) -> FastAPI:
     app.include_router(meta.router, dependencies=auth)
     app.include_router(meta.docs_router, dependencies=auth)
     app.include_router(volumes.router, dependencies=auth)
+    app.include_router(segmentation_routes.router, dependencies=auth)
     app.include_router(render.router, dependencies=auth)  # the WebSocket checks key_ok itself
     app.include_router(slices.router, dependencies=auth)
     app.include_router(export.router, dependencies=auth)

@@ -43,6 +43,7 @@ from starlette.requests import HTTPConnection
 from .dicomweb import Dicomweb, caller_credential
 from .frames import StreamSlots
 from .metrics import Metrics
+from .segmentations import SegmentationStore
 from .settings import Settings
 from .store import ID_PATTERN, DEMO_ID, VolumeRecord, VolumeStore
 from .worker import RenderWorker
@@ -57,6 +58,7 @@ class AppState:
     dicomweb: Dicomweb
     streams: StreamSlots
     loaded: bool = False
+    segmentations: SegmentationStore | None = None  # label maps beside the volumes (service/segmentations.py)
 
 
 async def get_state(conn: HTTPConnection) -> AppState:

@@ -20,6 +20,7 @@ from .dicomweb import DicomwebError
 from ..renderer import GpuFault, ShaderError
 from .frames import ClientGone
 from .schemas import ParameterError
+from .segmentations import UnknownSegmentation
 from .worker import QueueFull, Superseded, VolumeGone, WorkerStopped
 
 log = logging.getLogger("voxlight.service")
@@ -66,6 +67,11 @@ def _dicomweb(exc, where):
     if exc.status == 401:
         headers = {**(headers or {}), "WWW-Authenticate": 'Bearer realm="pacs"'}  # not voxlight's own key
     return Answer(exc.status, exc.detail, headers)
+
+
+@_answers(UnknownSegmentation)
+def _unknown_segmentation(exc, where):
+    return Answer(404, str(exc))
 
 
 @_answers(Superseded)

@@ -125,9 +125,11 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
     def text(frame) -> dict[str, str]:
         return frame_text(described, frame.refinement, volume_id=record.id, volume_name=name)
 
+    labels = await _label_map(state, record, request)
     job = RenderJob(record.id, record.volume, request, session if session is not None else params.session,
                     policy=RefinePolicy(limit_ms=s.max_refine_ms, step_ms=s.frame_budget_ms),
-                    image_format=params.format, quality=params.quality, text=text, gone=record.removed, background=background)
+                    image_format=params.format, quality=params.quality, text=text, gone=record.removed, background=background,
+                    labels=labels)
     future = state.worker.submit(job)
     result = await (asyncio.wrap_future(future) if connection is None else
                     _unless_disconnected(state.worker, future, connection))
@@ -153,6 +155,19 @@ async def render_frame(state, record: VolumeRecord, params: RenderParams, *,
     return EncodedFrame(result.body, params.format, w, h, frame.refinement, timings, rendered=described.values,
                         tf={**described.tf, "window": [level, width]}, view=frame.view,
                         degraded=tuple(degraded))
+
+
+async def _label_map(state, record: VolumeRecord, request):
+    """The label map of the segmentation the frame draws (None: it draws none); UnknownSegmentation
+    when the volume has no such segmentation."""
+    sid = request.labels.segmentation
+    if sid is None:
+        return None
+    labels = await anyio.to_thread.run_sync(state.segmentations.label_map, record, sid)
+    if labels is None:
+        raise UnknownSegmentation(f"volume {record.id!r} has no segmentation {sid!r}; GET /volumes/"
+                                  f"{record.id}/segmentations lists them")
+    return labels
 
 
 async def _unless_disconnected(worker, future, connection):

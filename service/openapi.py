@@ -45,7 +45,15 @@ ERRORS: list[tuple[str, str, dict[int, str]]] = [
                              422: "the field 'file' is missing, or the Idempotency-Key was used for another file",
                              503: "a volume with this id is being replaced; retry",
                              507: "the service's data directory is full; nothing was stored"}),
-    ("DELETE", r"^/volumes/", {409: "the demo volume cannot be deleted"}),
+    ("POST", r"/segmentations$", {400: "the file is not a readable label map, or the multipart body is malformed",
+                                  413: "the file, its voxels or its reading time is over a limit",
+                                  415: "not multipart/form-data, or a file type that is not accepted",
+                                  422: "the field 'file' is missing, the label map is not on the volume's grid "
+                                       "(`detail` says what differs) or holds no whole-number labels, or the "
+                                       "label table cannot be read",
+                                  507: "the service's data directory is full; nothing was stored"}),
+    ("*", r"/render$|/stream$", {404: "unknown volume, or a `segmentation` the volume does not have"}),
+    ("DELETE", r"^/volumes/\{volume_id\}$", {409: "the demo volume cannot be deleted"}),
     ("GET", r"^/presets/\{name\}$", {404: "unknown preset"}),
     ("GET", r"^/readyz$", {503: "not ready yet (starting) or the renderer is unavailable"}),
 ]

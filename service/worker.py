@@ -51,6 +51,7 @@ from typing import Any, Callable
 
 from ..renderer import Renderer, RendererLost
 from ..request import NO_POLICY, Frame, RefinePolicy, RenderRequest
+from ..segmentation import labels_key
 from ..volume import Volume
 from .interactive import InteractiveTarget, upsample
 
@@ -96,6 +97,9 @@ class RenderJob:
     """The PNG text chunks of the rendered frame (voxlight/metadata.py), if any."""
     background: bool = False
     """A stream's follow-up frame: queued apart, run when no other frame waits."""
+    labels: Volume | None = None
+    """The label map of the segmentation `request.labels` draws (voxlight/segmentation.py), added to
+    the renderer beside the volume."""
     gone: threading.Event | None = None
     """Set when the volume is deleted (the store's record flag): the job is then refused,
     so a job captured before a delete can never bring the volume back."""
@@ -284,8 +288,20 @@ class RenderWorker:
 
         def _remove(renderer: Renderer) -> None:
             if self._registered.pop(volume_id, None) is not None:
-                renderer.remove_volume(volume_id)
+                renderer.remove_volume(volume_id)  # its segmentations' label maps too
+            for key in [k for k in self._registered if k.startswith(labels_key(volume_id, ""))]:
+                del self._registered[key]
             self._idle_pending = renderer.idle_pending()
+
+        return self.call(_remove)
+
+    def forget_labels(self, volume_id: str, segmentation: str) -> Future:
+        """A segmentation was deleted: its label map leaves the renderer."""
+        key = labels_key(volume_id, segmentation)
+
+        def _remove(renderer: Renderer) -> None:
+            if self._registered.pop(key, None) is not None:
+                renderer.remove_volume(key)
 
         return self.call(_remove)
 
@@ -406,6 +422,11 @@ class RenderWorker:
                 renderer.remove_volume(job.volume_id)
             renderer.add_volume(job.volume_id, job.volume)
             self._registered[job.volume_id] = job.volume
+        if job.labels is not None:
+            key = labels_key(job.volume_id, job.request.labels.segmentation)
+            if self._registered.get(key) is not job.labels:
+                renderer.add_volume(key, job.labels)
+                self._registered[key] = job.labels
         request, policy = job.request, job.policy
         if (self._jobs or self._background) and self._should_defer(request, policy, started):
             policy = replace(policy, defer=True)

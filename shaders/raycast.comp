@@ -12,6 +12,7 @@
 // GRADIENT_OPACITY (the factor table's size; TransferFunction.gradient_opacity, gpu/gradient_opacity.py).
 // SLICE_FILTER, SLICE_AXES (include/volume.glsl: the cubic filter the value and the gradient are
 // read with along thick slices, and the axes; none by default).
+// LABELS (a segmentation's surfaces, include/labels.glsl and gpu/labels.py).
 // COUNT_SAMPLES (debug, never set in production): per-pixel work counters for
 // bench/frame_cost.py.  OPAQUE_ALPHA (bench/raycast_variants.py): the early termination's opacity
 // (0.995).  PIXEL_LIST: cast only the pixels of a list, one a lane
@@ -40,6 +41,7 @@ layout(local_size_x = LOCAL_X, local_size_y = LOCAL_Y) in;
 #include "volume.glsl"
 #include "illumination.glsl"
 #include "shading.glsl"
+#include "labels.glsl"
 
 layout(rgba8, binding = 0) writeonly uniform image2D u_image;
 uniform sampler2D u_preint;          // (front t, back t) -> rgb * alpha, alpha of a segment of u_step_mm
@@ -101,6 +103,22 @@ vec2 value_and_light(vec3 p_tex) { return texture_filtered(u_prelit, p_tex).rg; 
 vec2 value_and_light(vec3 p_tex) { return vec2(sample_value(p_tex), 0.0); }
 #endif
 
+#ifdef LABELS
+// The colour of a label's segment ending at p_tex (label_segment's, premultiplied), shaded as a
+// surface of the volume is: the label field's normal in place of the gradient's, the mode's light
+// at the segment's midpoint.
+vec4 shade_label(vec4 lab, vec3 p_tex, vec3 dir_tex, float step, vec3 half_dir) {
+    vec3 p_mid = p_tex - (0.5 * step) * dir_tex;
+    vec3 n = label_normal(p_mid);
+    label_surface = vec4(n, 1.0);
+    // The light just outside the surface (LABEL_LIGHT_OFFSET voxels along the outward normal, -n): in
+    // the middle of its own extinction an opaque surface had most of its light taken by itself.
+    vec3 p_lit = p_mid - n * (LABEL_LIGHT_OFFSET / vec3(textureSize(u_label_field, 0)));
+    vec3 rgb = shade(lab.rgb, lab.a, p_mid, half_dir, sample_light(p_lit, value_and_light(p_lit).y));
+    label_surface = vec4(0.0);
+    return vec4(rgb, lab.a);
+}
+#endif
 
 // PCG hash: deterministic per pixel and seed (refinement step N reproducible).
 uint pcg(uint v) {
@@ -403,13 +421,31 @@ Composite march(Ray ray, ivec2 px) {
     vec3 half_dir = normalize(u_light_world - ray.dir);
     March m = march_begin(ray, px);
     float step = u_step_mm;
+#ifdef LABELS
+    float cover_prev = 0.0;  // the labels' coverage at the sample before: none before the first
+#endif
     while (m.t < ray.t1) {
         COUNT(counts, 3, 1);
         vec3 p_tex = m.origin_tex + m.t * m.dir_tex;
-        if (leap(m, ray, p_tex)) continue;
+        if (leap(m, ray, p_tex)) {
+#ifdef LABELS
+            cover_prev = 0.0;  // the leap blocks include the labels' (LabelledTF): none leapt over
+#endif
+            continue;
+        }
         COUNT(counts, 0, 1);
         vec2 here = value_and_light(p_tex);
 #if COMPOSITE == 0
+#ifdef LABELS
+        // a label surface crossed in this segment, in front of the volume's matter of the segment
+        float cover = label_cover(p_tex);
+        vec4 lab = label_segment(cover_prev, cover, p_tex - (0.5 * step) * m.dir_tex);
+        cover_prev = cover;
+        if (lab.a > 0.0) {
+            if (ray.cut.w > 0.0) cut_face = vec4(ray.cut.xyz, 1.0 - smoothstep(ray.cut.w, 2.0 * ray.cut.w, m.t - ray.t0));
+            if (composite_over(c, shade_label(lab, p_tex, m.dir_tex, step, half_dir))) break;
+        }
+#endif
         vec4 seg = classify(m.prev.x, here.x, step);
 #ifdef GRADIENT_OPACITY
         if (seg.a > 0.0) seg = gradient_weighted(seg, p_tex - (0.5 * step) * m.dir_tex);

@@ -22,9 +22,15 @@ TF = preset("CT-Bone")
 PARAMS = frame_params.flat_params()
 
 
+# Parameters whose text has a syntax of its own (voxlight/segmentation.py LabelView).
+TEXT_EXAMPLES = {"segmentation": "seg-1", "labels": "5:#ff0000:0.5,7:off"}
+
+
 def example(p: frame_params.FlatParam):
     """A valid value of p that differs from its default."""
     t, d, s = p.type, p.default, p.spec
+    if p.name in TEXT_EXAMPLES:
+        return TEXT_EXAMPLES[p.name]
     if t is bool:
         return not d
     if typing.get_origin(t) is typing.Literal:

@@ -15,6 +15,7 @@ from .camera import Camera, Light
 from .modes import MODE_NAMES
 from .modes import mode as _mode
 from .param import param
+from .segmentation import LabelView
 
 MAX_IMAGE_SIZE = 4096  # the ray caster's largest frame edge (the service may allow less)
 _HEX = re.compile(r"^#?([0-9a-fA-F]{6}|[0-9a-fA-F]{8})$")
@@ -168,6 +169,8 @@ class RenderRequest:
     skip_empty: bool = param(True, "empty-space skipping (off only for comparisons)", cli=("--skip",))
     illumination: IlluminationParams = field(default_factory=IlluminationParams)
     shading: Shading = field(default_factory=Shading)
+    labels: LabelView = field(default_factory=LabelView)
+    """A segmentation drawn with the volume (voxlight/segmentation.py); none by default."""
     refine_steps: int = param(1, "illumination refinement steps before this frame (0: only cached)",
                               name="steps", ge=0, le=64)
     converge: bool = param(False, "refine the illumination to convergence before this frame")

@@ -187,6 +187,8 @@ def sigma_volume(programs: ProgramCache, vgpu, tf, filter_mm: float | None = Non
         run_on_blocks(programs, "classify.comp", classified_blocks(vgpu, tf, width), vgpu.skip_blocks.block, bind,
                       {"GRADIENT_OPACITY": gradient_opacity.TABLE_SIZE} if with_gradient else None)
         cumulative.release()
+        if hasattr(tf, "add_extinction"):  # a segmentation's labels take part (gpu/labels.py LabelledTF)
+            tf.add_extinction(tex)
         return tex
     return vgpu.derived(tf.key, f"sigma:{width:.6g}", build)
 

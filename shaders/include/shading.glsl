@@ -65,6 +65,11 @@ vec3 mode_light_at(vec3 p_tex) {
 // voxels behind the cut, where an opaque cut face takes its colour, fading to 0 at four).  A cut is a surface whatever the matter's own gradient there: inside bone that
 // is the noise of the data, and the cut face was salt and pepper.  0: no cut (every other shader).
 vec4 cut_face = vec4(0.0);
+#ifdef LABELS
+// A label's surface normal (world), set by the ray caster while it shades a label's segment (w 1:
+// it replaces the gradient's; raycast.comp shade_label).  0: a sample of the volume.
+vec4 label_surface = vec4(0.0);
+#endif
 
 // Blinn-Phong from the gradient (the modes with the gradient term).
 struct Surface { float lit; float weight; float spec; };
@@ -76,6 +81,12 @@ Surface surface_at(vec3 p_tex, vec3 half_dir) {
     vec3 n = normalize(g.xyz * 2.0 - 1.0 + 1e-6);
     Surface s;
     s.weight = smoothstep(0.0, 0.15, g.w);  // no shading in homogeneous tissue
+#ifdef LABELS
+    if (label_surface.w > 0.0) {
+        n = label_surface.xyz;
+        s.weight = 1.0;
+    }
+#endif
     if (cut_face.w > 0.0) {
         n = normalize(mix(dot(n, cut_face.xyz) < 0.0 ? -n : n, cut_face.xyz, cut_face.w));
         s.weight = max(s.weight, cut_face.w);

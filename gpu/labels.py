@@ -1,0 +1,215 @@
+"""A segmentation on the GPU: what the ray caster's LABELS variant reads, and the classification
+that makes the labels take part in everything else.
+
+A frame with a segmentation (RenderRequest.labels) is rendered with `LabelledTF` in place of its
+transfer function.  It is the volume's TF (its opacity 0 with `show_volume` off) and the labels
+as one medium: its skip blocks, occupied box and framing include the visible labels' blocks, so
+the ray caster does not leap over an organ the CT's TF leaves empty, and its illumination (the
+same cache, keyed by its own key) stores light there and sees the label matter: the
+pre-classified extinction the LAO, shadow and scattering passes integrate (passes.sigma_volume)
+gets each visible label's, `add_extinction`.
+
+The ray caster (shaders/raycast.comp, LABELS) reads three textures of `LabelGPU`:
+- `u_label_field` (R8, linear): the visible labels' smoothed mask (voxlight/segmentation.py
+  coverage_field); its 0.5 level is the surface, its gradient the surface's normal;
+- `u_label_ids` (R8UI, nearest): the label index a sample is coloured by (segmentation.colour_ids);
+- `u_label_style` (256 x 1 RGBA32F): per index rgb and opacity (0: hidden).
+A segment of the ray adds the label's colour with opacity 1 - (1 - opacity)^|coverage change|: a
+surface crossed has that opacity however the samples fall (an opaque organ is opaque, a 0.5 one
+lets half through at each of its two surfaces), shaded like the CT's surfaces (the gradient of the
+field as normal, the mode's light at the point).
+
+Label extinction for the illumination: opacity per crossing as extinction, -ln(1 - opacity) times
+|grad coverage| (per mm), so the optical depth through a surface is about -ln(1 - opacity).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import moderngl
+import numpy as np
+
+from ..segmentation import (LabelView, colour_ids, coverage_field, index_map, label_index, label_values,
+                            style_table)
+from .blocks import _block_reduce
+
+MAX_OPACITY = 0.999  # an opaque surface's extinction stays finite
+FIELDS_KEPT = 2  # visible sets whose textures are kept (the viewer toggles one label at a time)
+
+
+def _nearest(data: np.ndarray, shape_xyz) -> np.ndarray:
+    """A label map brought to another grid of the same box by nearest voxel (a large volume's
+    coarse first level)."""
+    nx, ny, nz = shape_xyz
+    if data.shape == (nz, ny, nx):
+        return data
+    idx = [np.minimum(((np.arange(n) + 0.5) * data.shape[a] / n).astype(np.int64), data.shape[a] - 1)
+           for a, n in enumerate((nz, ny, nx))]
+    return data[np.ix_(*idx)]
+
+
+@dataclass
+class _Visible:
+    field: np.ndarray  # uint8 coverage (z, y, x)
+    field_tex: moderngl.Texture3D
+    ids_tex: moderngl.Texture3D
+    occupied: dict  # block size -> bool (bz, by, bx) of blocks the field reaches
+
+
+class LabelGPU:
+    """One segmentation's label map for one volume grid; textures per visible set."""
+
+    def __init__(self, ctx: moderngl.Context, data: np.ndarray, shape_xyz, spacing, colours: dict | None = None):
+        self.ctx = ctx
+        self.values, _ = label_values(data)
+        self.index = label_index(self.values)
+        self.ids = index_map(_nearest(np.asarray(data), shape_xyz), self.index)
+        self.shape = tuple(int(n) for n in shape_xyz)
+        self.spacing = np.asarray(spacing, np.float64)
+        self.colours = colours or {}
+        self._visible: dict[bytes, _Visible] = {}
+        self._styles: dict[str, moderngl.Texture] = {}
+
+    # --- per request ---------------------------------------------------
+    def table(self, view: LabelView) -> np.ndarray:
+        return style_table(self.values, view.styles, {v: {"color": c} for v, c in self.colours.items()})
+
+    def visible(self, view: LabelView) -> _Visible:
+        shown = self.table(view)[:, 3] > 0.0
+        key = shown.tobytes()
+        entry = self._visible.pop(key, None)
+        if entry is None:
+            field = coverage_field(self.ids, shown)
+            ids = colour_ids(self.ids, shown)
+            field_tex = self.ctx.texture3d(self.shape, 1, np.ascontiguousarray(field), dtype="f1")
+            field_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            ids_tex = self.ctx.texture3d(self.shape, 1, np.ascontiguousarray(ids), dtype="u1")
+            ids_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            for tex in (field_tex, ids_tex):
+                tex.repeat_x = tex.repeat_y = tex.repeat_z = False
+            entry = _Visible(field, field_tex, ids_tex, {})
+            while len(self._visible) >= FIELDS_KEPT:
+                self._release(self._visible.pop(next(iter(self._visible))))
+        self._visible[key] = entry  # most recently used last
+        return entry
+
+    def occupied(self, view: LabelView, block: int) -> np.ndarray:
+        """bool (bz, by, bx): the blocks of `block` voxels (with their one-voxel apron, as the
+        block tables) where the visible labels' field is not 0."""
+        entry = self.visible(view)
+        if block not in entry.occupied:
+            entry.occupied[block] = _block_reduce((entry.field > 0).view(np.uint8), block, np.max, np.maximum) > 0
+        return entry.occupied[block]
+
+    def extinction(self, view: LabelView) -> np.ndarray:
+        """float32 (z, y, x): the visible labels' extinction per mm (module docstring)."""
+        entry = self.visible(view)
+        field = entry.field.astype(np.float32) / 255.0
+        grad = np.gradient(field, *self.spacing[::-1])
+        magnitude = np.sqrt(sum(g * g for g in grad))
+        opacity = np.minimum(self.table(view)[:, 3], MAX_OPACITY)
+        ids = colour_ids(self.ids, opacity > 0)
+        return (-np.log1p(-opacity[ids]) * magnitude).astype(np.float32)
+
+    def bind(self, prog, view: LabelView, unit: int) -> int:
+        """Bind the textures to units unit.. and set labels.glsl's samplers; the next free unit."""
+        entry = self.visible(view)
+        table = self.table(view)
+        style_key = hashlib.sha1(table.tobytes()).hexdigest()
+        style = self._styles.get(style_key)
+        if style is None:
+            for old in self._styles.values():
+                old.release()
+            self._styles.clear()
+            style = self.ctx.texture((table.shape[0], 1), 4, table.tobytes(), dtype="f4")
+            style.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            self._styles[style_key] = style
+        for i, (name, tex) in enumerate((("u_label_field", entry.field_tex), ("u_label_ids", entry.ids_tex),
+                                         ("u_label_style", style))):
+            tex.use(unit + i)
+            if name in prog:
+                prog[name].value = unit + i
+        return unit + 3
+
+    # --- bookkeeping ---------------------------------------------------
+    @property
+    def nbytes(self) -> int:
+        voxels = int(np.prod(self.shape))
+        return len(self._visible) * 2 * voxels + len(self._styles) * 256 * 16
+
+    @staticmethod
+    def _release(entry: _Visible) -> None:
+        entry.field_tex.release()
+        entry.ids_tex.release()
+
+    def release(self) -> None:
+        for entry in self._visible.values():
+            self._release(entry)
+        self._visible.clear()
+        for tex in self._styles.values():
+            tex.release()
+        self._styles.clear()
+
+
+class LabelledTF:
+    """The volume's TF and a segmentation as one classification (module docstring): what a frame
+    with labels is rendered with in place of `tf`.  The tables are the TF's (with zero opacity
+    when `view.show_volume` is off); `max_alpha_in`, which the block tables ask per block, adds
+    the visible labels' blocks; `add_extinction` the labels' extinction to the pre-classified
+    volume.  Anything else is the TF's."""
+
+    def __init__(self, tf, labels: LabelGPU, view: LabelView, labels_id: str, block_sizes=(8, 16)):
+        self.tf, self.labels, self.view = tf, labels, view
+        self.block_sizes = tuple(int(b) for b in block_sizes)  # the volume's skip and illumination blocks
+        digest = hashlib.sha1(labels.table(view).tobytes()).hexdigest()[:16]
+        self.key = f"{tf.key}|labels:{labels_id}:{digest}:{int(view.show_volume)}"
+
+    def __getattr__(self, name):
+        return getattr(self.tf, name)
+
+    def lookup_table(self, vmin, vmax, n=1024):
+        table = np.array(self.tf.lookup_table(vmin, vmax, n))
+        if not self.view.show_volume:
+            table[:, 3] = 0.0
+        return table
+
+    def preintegration_table(self, vmin, vmax, n=256):
+        table = self.tf.preintegration_table(vmin, vmax, n)
+        return table if self.view.show_volume else np.zeros_like(table)
+
+    def cumulative_extinction_table(self, vmin, vmax, n=4096):
+        table = self.tf.cumulative_extinction_table(vmin, vmax, n)
+        return table if self.view.show_volume else np.zeros_like(table)
+
+    def max_alpha_in(self, lo, hi, pad: float = 0.0):
+        alpha = self.tf.max_alpha_in(lo, hi, pad=pad) if self.view.show_volume else np.zeros(np.shape(lo))
+        blocks = self._blocks_of(np.size(lo))
+        return alpha if blocks is None else np.maximum(alpha, blocks.ravel().astype(float))
+
+    def _blocks_of(self, count: int):
+        """The labels' occupancy of the block grid with `count` blocks (the skip blocks' or the
+        illumination blocks'; the block tables hand over their ranges in grid order)."""
+        for block in self.block_sizes:
+            grid = [-(-n // block) for n in self.labels.shape]
+            if int(np.prod(grid)) == count:
+                return self.labels.occupied(self.view, block)
+        return None
+
+    def bind_labels(self, prog, unit: int) -> int:
+        """The ray caster's label textures (LABELS), from texture unit `unit`; the next free one."""
+        return self.labels.bind(prog, self.view, unit)
+
+    def add_extinction(self, sigma_tex) -> None:
+        """Add the visible labels' extinction to the pre-classified R16F volume (passes.sigma_volume)."""
+        sigma_tex.ctx.memory_barrier()  # the classification's image stores first
+        sigma = np.frombuffer(sigma_tex.read(), np.float16).reshape(self.labels.ids.shape).astype(np.float32)
+        sigma += self.labels.extinction(self.view)
+        sigma_tex.write(np.ascontiguousarray(np.minimum(sigma, 6e4).astype(np.float16)))
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, LabelledTF) and other.key == self.key
+
+    def __hash__(self) -> int:
+        return hash(self.key)

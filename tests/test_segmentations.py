@@ -1,0 +1,231 @@
+"""Segmentations (issue 23 item 8): a label map attached to a volume over HTTP, validated, listed,
+kept across a restart, deleted with its volume; drawn as lit coloured surfaces with or without the
+CT, in the ray caster and its illumination.
+
+You should see: 201 with the labels (value, name, voxel count, colour) for a label map on the
+volume's grid; 422 saying which grid differs, 422 for fractional values, 413 over the upload limit,
+404 for an unknown volume; a frame of a labelled sphere whose covered pixels and shading match a
+numpy ray-sphere reference; with the CT hidden only the label; a label that shadows the CT in
+`global`.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import json
+
+import httpx
+import nibabel as nib
+import numpy as np
+import pytest
+
+from service_process import ServiceProcess
+from voxlight.camera import Camera, Light
+from voxlight.request import RenderRequest
+from voxlight.segmentation import LabelView, labels_key, parse_label_styles
+from voxlight.transfer import preset
+from voxlight.volume import Volume
+
+N = 32  # the phantoms' edge (voxels of 1 mm)
+
+
+def _nifti(array_xyz: np.ndarray, spacing=(1.0, 1.0, 1.0)) -> bytes:
+    img = nib.Nifti1Image(array_xyz, np.diag([*spacing, 1.0]))
+    return gzip.compress(img.to_bytes())
+
+
+def _ball(radius: float, n: int = N) -> np.ndarray:
+    x, y, z = np.meshgrid(*(np.arange(n) - (n - 1) / 2,) * 3, indexing="ij")
+    return np.sqrt(x * x + y * y + z * z) < radius
+
+
+def _ct() -> np.ndarray:
+    return np.where(_ball(6), 1000, -1000).astype(np.int16)  # [x, y, z]: a bone ball in air
+
+
+def _labels() -> np.ndarray:
+    lab = np.zeros((N, N, N), np.uint8)
+    lab[_ball(12)] = 2
+    lab[:4, :4, :4] = 5
+    return lab
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    d = tmp_path_factory.mktemp("segmentations")
+    s = ServiceProcess(d / "data", d / "server.log", idle_refine="false", max_upload_bytes=1 << 20,
+                       render_process="false").start()
+    yield s
+    s.stop()
+
+
+@pytest.fixture()
+def client(server):
+    with httpx.Client(base_url=server.url, timeout=120) as c:
+        yield c
+
+
+def _upload_volume(client) -> str:
+    r = client.post("/volumes", files={"file": ("ct.nii.gz", _nifti(_ct()))})
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def _attach(client, vid: str, labels: bytes, filename="labels.nii.gz", **extra):
+    files = {"file": (filename, labels)}
+    if "table" in extra:
+        files["labels"] = ("labels.json", extra.pop("table"))
+    return client.post(f"/volumes/{vid}/segmentations", files=files, data=extra)
+
+
+def test_a_label_map_is_attached_listed_kept_across_a_restart_and_deleted_with_its_volume(server, client):
+    vid = _upload_volume(client)
+    r = _attach(client, vid, _nifti(_labels()), table=json.dumps({"2": {"name": "liver", "color": "#c04020"}}),
+                name="organs")
+    assert r.status_code == 201, r.text
+    seg = r.json()
+    assert seg["name"] == "organs" and seg["shape"] == [N, N, N]
+    by_value = {lab["value"]: lab for lab in seg["labels"]}
+    assert sorted(by_value) == [2, 5]
+    assert by_value[2] == {"value": 2, "name": "liver", "voxels": int(_ball(12).sum()) - 0, "color": "#c04020"}
+    assert by_value[5]["name"] == "label 5" and by_value[5]["voxels"] == 64
+    assert by_value[5]["color"].startswith("#") and len(by_value[5]["color"]) == 7
+    assert client.get(f"/volumes/{vid}/segmentations").json() == [seg]
+    assert client.get(f"/volumes/{vid}/segmentations/{seg['id']}").json() == seg
+
+    # a frame draws it: the label's colour where the label is, the background around it
+    q = {"mode": "diffuse", "width": 48, "height": 48, "segmentation": seg["id"], "labels": "2:#ff0000",
+         "show_volume": "false"}
+    r = client.get(f"/volumes/{vid}/render", params=q)
+    assert r.status_code == 200, r.text
+    from PIL import Image
+    rgba = np.asarray(Image.open(io.BytesIO(r.content)).convert("RGBA")).astype(int)
+    centre, corner = rgba[24, 24], rgba[2, 2]
+    assert centre[0] > 100 and centre[1] < 40 and centre[2] < 40, centre
+    assert corner[:3].max() < 10, corner
+    assert client.get(f"/volumes/{vid}/render", params={**q, "segmentation": "nosuchseg"}).status_code == 422
+
+    server.stop()  # the segmentation is on disk beside its volume
+    server.start()
+    with httpx.Client(base_url=server.url, timeout=120) as again:
+        assert again.get(f"/volumes/{vid}/segmentations").json() == [seg]
+        r = again.delete(f"/volumes/{vid}/segmentations/{seg['id']}")
+        assert r.status_code == 204
+        assert again.get(f"/volumes/{vid}/segmentations/{seg['id']}").status_code == 404
+        assert again.delete(f"/volumes/{vid}/segmentations/{seg['id']}").status_code == 404
+        second = _attach(again, vid, _nifti(_labels())).json()
+        assert again.delete(f"/volumes/{vid}").status_code == 204
+        assert again.get(f"/volumes/{vid}/segmentations").status_code == 404
+        assert not (server.data_dir / vid).exists() and second["id"]
+
+
+def test_bad_label_maps_are_refused_saying_what_is_wrong(client):
+    vid = _upload_volume(client)
+
+    def problem(r, status, *words):
+        assert r.status_code == status, (r.status_code, r.text)
+        detail = r.json()["detail"]
+        for w in words:
+            assert w in detail, detail
+        assert "/tmp" not in detail and "labels.nii" not in detail, detail
+
+    problem(_attach(client, vid, _nifti(np.zeros((N, N, N - 2), np.uint8) + 1)), 422,
+            f"{N}x{N}x{N - 2}", f"{N}x{N}x{N}")
+    problem(_attach(client, vid, _nifti(_labels(), spacing=(1.0, 1.0, 2.0))), 422, "spacing")
+    problem(_attach(client, vid, _nifti(_labels().astype(np.float32) * 0.5)), 422, "whole numbers")
+    problem(_attach(client, vid, _nifti(np.zeros((N, N, N), np.uint8))), 422, "no label")
+    problem(_attach(client, vid, _nifti(-_labels().astype(np.int16))), 422, "0..")
+    noise = np.random.default_rng(1).integers(-30000, 30000, (N, N, N * 20), dtype=np.int16).tobytes()
+    problem(_attach(client, vid, gzip.compress(noise, 0)), 413, "limit")
+    problem(_attach(client, vid, b"not a volume"), 400, "cannot read")
+    problem(_attach(client, vid, b"x", filename="labels.docx"), 415, "unsupported")
+    problem(_attach(client, vid, _nifti(_labels()), table="{not json"), 422, "JSON")
+    problem(client.post("/volumes/nosuchvolume/segmentations", files={"file": ("l.nii.gz", _nifti(_labels()))}),
+            404, "unknown volume")
+    problem(client.post(f"/volumes/{vid}/segmentations", files={"name": (None, "x")}), 422, "'file'")
+    assert client.get(f"/volumes/{vid}/segmentations").json() == []
+    assert client.get("/healthz").status_code == 200
+
+
+# --------------------------------------------------------------------------- the GPU
+SIZE = 64
+
+
+def _frame(renderer, key, labels: LabelView, mode="diffuse", ct=None, lab=None, **kw):
+    if not renderer.has_volume(key):
+        renderer.add_volume(key, Volume(np.ascontiguousarray(ct.transpose(2, 1, 0)), (1.0, 1.0, 1.0), "CT"))
+        renderer.add_volume(labels_key(key, "s"), Volume(np.ascontiguousarray(lab.transpose(2, 1, 0))
+                                                         .astype(np.int16), (1.0, 1.0, 1.0), "OT"))
+    camera = kw.pop("camera", Camera(fit="volume"))
+    request = RenderRequest(tf=preset("CT-Bone"), mode=mode, width=SIZE, height=SIZE, camera=camera,
+                            labels=labels, converge=True, **kw)
+    return renderer.render(key, request).rgba.astype(float)
+
+
+def _sphere_reference(radius_mm: float, light):
+    """Per pixel: whether the ray hits the sphere about the volume's centre, and the diffuse term
+    |n . l| at the hit point (numpy ray-sphere intersection with the renderer's camera rays)."""
+    rays = Camera(fit="volume").rays(np.array([N, N, N], float), SIZE, SIZE)
+    ys, xs = np.mgrid[:SIZE, :SIZE]
+    ndc_x = (xs + 0.5) / SIZE * 2 - 1
+    ndc_y = 1 - (ys + 0.5) / SIZE * 2  # row 0 is the top
+    d = rays["forward"] + ndc_x[..., None] * rays["half_w"] * rays["right"] + ndc_y[..., None] * rays["half_h"] * rays["up"]
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    o = np.asarray(rays["eye"], float)
+    b = d @ o
+    disc = b * b - (o @ o - radius_mm ** 2)
+    hit = disc > 0
+    t = -b - np.sqrt(np.maximum(disc, 0))
+    n = o + t[..., None] * d
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    return hit, np.abs(n @ light)
+
+
+def test_a_labelled_sphere_is_drawn_in_its_colour_where_the_label_is_and_lit(renderer):
+    from voxlight.camera import direction_from_angles
+
+    view = LabelView("s", parse_label_styles("2:#ff0000"), show_volume=False)
+    rgba = _frame(renderer, "sphere", view, ct=_ct(), lab=_labels() * (_labels() == 2))
+    light = direction_from_angles(30.0, 30.0)
+    hit, lambert = _sphere_reference(12.0, light)
+    drawn = rgba[..., 0] > 30
+    near = [np.roll(np.roll(hit, dy, 0), dx, 1) for dy in (-2, -1, 0, 1, 2) for dx in (-2, -1, 0, 1, 2)]
+    inner, grown = np.logical_and.reduce(near), np.logical_or.reduce(near)  # 2 px inside / outside the rim
+    # the covered pixels are the sphere's, within its rim of a pixel or two
+    assert (drawn == hit).mean() > 0.97, (drawn != hit).sum()
+    assert drawn[inner].all() and not drawn[~grown].any()
+    # in the label's colour (red, only the white specular added), shaded like a surface lit from `light`
+    red, green = rgba[..., 0][inner], rgba[..., 1][inner]
+    assert np.median(green) < 0.1 * np.median(red)
+    assert np.corrcoef(red, lambert[inner])[0, 1] > 0.9
+    assert red.max() - red.min() > 60  # lit, not flat
+
+
+def test_with_the_ct_hidden_only_the_label_is_drawn_and_with_it_shown_the_ct_inside(renderer):
+    lab = _labels() * (_labels() == 2)
+    seen = _frame(renderer, "both", LabelView("s", parse_label_styles("2:#ff0000:0.4"), show_volume=True),
+                  ct=_ct(), lab=lab)
+    alone = _frame(renderer, "both", LabelView("s", parse_label_styles("2:#ff0000:0.4"), show_volume=False))
+    nothing = _frame(renderer, "both", LabelView("s", parse_label_styles("2:off"), show_volume=False))
+    c = SIZE // 2
+    assert seen[c, c, 1] > 80  # the bone ball shows through the translucent label (CT-Bone: whitish)
+    assert alone[c, c, 0] > 40 and alone[c, c, 1] < 15  # only the label: red
+    assert nothing[..., :3].max() == 0  # neither
+
+
+def test_a_label_casts_its_shadow_on_the_ct_in_global(renderer):
+    """A label ball over a bone floor, the light from above and in front: the floor behind the ball is darker when
+    the label is shown (the shadow volume integrates the label's extinction)."""
+    ct = np.full((N, N, N), -1000, np.int16)
+    ct[:, :, :6] = 1000  # a bone floor (z inferior)
+    lab = np.zeros((N, N, N), np.uint8)
+    x, y, z = np.meshgrid(*(np.arange(N) - (N - 1) / 2,) * 3, indexing="ij")
+    lab[np.sqrt(x * x + y * y + (z - 4) ** 2) < 7] = 1
+    kw = dict(light=Light(azimuth=0.0, elevation=45.0), camera=Camera(azimuth=180.0, elevation=60.0, fit="volume"))
+    shown = _frame(renderer, "shadow", LabelView("s", parse_label_styles("1:#00ff00")), "global", ct=ct, lab=lab, **kw)
+    hidden = _frame(renderer, "shadow", LabelView("s", parse_label_styles("1:off")), "global", **kw)
+    floor_shown, floor_hidden = shown[..., 0], hidden[..., 0]  # the green ball adds no red: red is the floor
+    assert floor_hidden.max() > 100
+    darker = floor_hidden - floor_shown
+    assert darker.max() > 40 and (darker > 20).sum() > 20, (darker.max(), (darker > 20).sum())
