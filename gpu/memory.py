@@ -9,11 +9,11 @@ renderer registers its volumes (value textures, gradients, each TF's tables), it
 light.  `enforce(keep)` runs after each frame and idle slice and never releases what the latest
 frame used, so the total exceeds the limit only while one frame alone needs more.
 
-Within the limit two pools also keep their own bounds, which this object sets:
-`illumination_bytes` (half the limit) for the illumination cache's LRU of parts, where the
-parts of the state a request asks for are pinned (gpu/illumination/cache.py), and
-`prelit_bytes` for the pre-lit volumes (gpu/illumination/combine.py, which also keeps only
-its latest baked atlases, KEEP).
+It is the only eviction: no pool keeps a share of its own, so the least recently used go first
+whatever their kind -- a volume nobody looks at makes room for another volume's illumination,
+an old illumination state for a pre-lit volume.  The illumination cache and the bakes add their
+own pools (gpu/illumination/cache.py, combine.py); what a cache drops that can never be asked for
+again (a bake of a state's earlier step) it drops at once.
 """
 
 from __future__ import annotations
@@ -21,23 +21,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
-ILLUMINATION_SHARE_DIVISOR = 2  # the illumination cache keeps its parts within limit // 2
-
 
 @dataclass(frozen=True)
 class Pool:
     """GPU allocations of one kind: `nbytes()` what they hold, `parts()` the releasable ones as
-    (item, bytes, release) in the order ties in last use are released."""
+    (item, bytes, release) in the order ties in last use are released (a pool's parts after those
+    of the pools added after it: add a pool after the pools its parts are made from)."""
 
     nbytes: Callable[[], int]
     parts: Callable[[], Iterable[tuple]] = tuple
 
 
 class MemoryBudget:
-    def __init__(self, limit_bytes: int, prelit_bytes: int):
+    def __init__(self, limit_bytes: int):
         self.limit = int(limit_bytes)
-        self.illumination_bytes = self.limit // ILLUMINATION_SHARE_DIVISOR
-        self.prelit_bytes = int(prelit_bytes)
         self.evictions: dict[str, int] = {}  # item kind -> how many the budget released
         self._pools: list[Pool] = []
         self._uses: dict[tuple, int] = {}  # what a frame used -> when (a counter): the eviction order
@@ -52,6 +49,9 @@ class MemoryBudget:
         """Bytes of every GPU allocation in the pools."""
         return sum(pool.nbytes() for pool in self._pools)
 
+    def _present(self) -> set:
+        return {part[0] for pool in self._pools for part in pool.parts()}
+
     def use(self, items: set[tuple]) -> None:
         """Mark `items` as used now (one tick of the clock for all of them)."""
         self._clock += 1
@@ -62,11 +62,14 @@ class MemoryBudget:
         """Release the least recently used parts, never those in `keep`, until within the limit."""
         if self.used <= self.limit:
             return
-        parts = [part for pool in self._pools for part in pool.parts()]
-        for item, _, release in sorted(parts, key=lambda p: self._uses.get(p[0], 0)):
+        # among parts last used together, those of the pools added later first: what is made from a
+        # volume (its illumination, bakes) goes before the volume it is made from
+        parts = [(-i, part) for i, pool in enumerate(self._pools) for part in pool.parts()]
+        parts.sort(key=lambda p: (self._uses.get(p[1][0], 0), p[0]))
+        for item, _, release in (part for _, part in parts):
             if self.used <= self.limit:
                 break
-            if item in keep:
+            if item in keep or item not in self._present():  # (released with an earlier one: a volume's gradient)
                 continue
             release()
             self._uses.pop(item, None)

@@ -162,7 +162,7 @@ class Renderer:
         self.raycaster = RaycastPass(self.programs, config.raycast_local_size, config.dispatch_band_rows,
                                      exact_shadows)
         self.gradients = GradientPass(self.programs)
-        self.budget = MemoryBudget(config.memory_budget_bytes, config.prelit_max_bytes)
+        self.budget = MemoryBudget(config.memory_budget_bytes)
         self.budget.add(Pool(lambda: sum(r.nbytes for r in self._volumes.values()), self._resident_parts))
         self.budget.add(Pool(self._target_bytes))  # frame targets: counted, released with the renderer
         self._volumes: OrderedDict[str, _Resident] = OrderedDict()
@@ -297,13 +297,6 @@ class Renderer:
             for tf_key in vgpu.tf_keys():
                 yield ("tf", key, tf_key), vgpu.tf_nbytes(tf_key), lambda r=res, k=tf_key: r.gpu and r.gpu.drop_tf(k)
 
-    def _illumination_parts(self):
-        """(item, bytes, release) of the illumination cache's parts and the baked light."""
-        for ckey, n in self._illumination.entries():
-            yield ("illum", ckey), n, lambda k=ckey: self._illumination.evict(k)
-        for item, n in self._baked.entries():
-            yield ("bake", item), n, lambda i=item: self._baked.evict(i)
-
     def _evict_volume(self, res: _Resident) -> None:
         if res.gpu is not None:
             self._unload(res)
@@ -339,11 +332,10 @@ class Renderer:
             c = self.config
             keys = replace(c.illumination, lod_budget_voxels=self.illumination_voxels)
             self._illumination = IlluminationCache(
-                self.ctx, self.programs, self.budget.illumination_bytes, keys,
+                self.ctx, self.programs, self.budget, keys,
                 lao_directions_per_step=c.lao_directions_per_step,
                 scatter_directions_per_step=c.scatter_directions_per_step)
-            self._baked = CombinedIllumination(self.programs, prelit_max_bytes=self.budget.prelit_bytes)
-            self.budget.add(Pool(lambda: self._illumination.nbytes + self._baked.nbytes, self._illumination_parts))
+            self._baked = CombinedIllumination(self.programs, c.prelit_max_bytes, self.budget)  # each adds its pool
             self._illumination.persistence = self._baked.persistence = self._persist
         return self._illumination
 

@@ -141,7 +141,8 @@ class Settings(BaseSettings):
                                     description="bake a mode's light into one atlas / a pre-lit volume (off: "
                                                 "per-sample lookups, for comparisons)")
     prelit_max_bytes: int = Field(_DEFAULT_RENDERER.prelit_max_bytes, ge=0,
-                                  description="GPU bytes of all pre-lit volumes together")
+                                  description="GPU bytes of the largest pre-lit volume baked (4 bytes a voxel; a larger "
+                                              "volume's frames read the illumination terms)")
     illumination_store_bytes: int = Field(_DEFAULT_RENDERER.illumination_store_bytes, ge=0,
                                           description="disk bytes of converged illumination states kept in the "
                                                       "data directory (.illumination/, shared by the replicas: a "

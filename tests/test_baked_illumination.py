@@ -165,3 +165,20 @@ def test_the_frame_that_completes_a_light_change_leaves_the_prelit_bake_for_late
     assert diff.mean() < 0.5 and np.percentile(diff, 99) <= 10 and diff.max() <= 40, (diff.mean(), diff.max())
     assert frame(renderer, key, "global", True, refine_steps=1).refinement.averaged >= 1
     renderer.remove_volume(key)
+
+
+def test_a_states_bake_of_an_earlier_step_goes_when_the_next_is_baked(renderer):
+    """The bakes keep no count of their own (the memory budget evicts them with everything else),
+    but a state's atlas baked at an earlier step can never be asked for again: it goes at once."""
+    key = "superseded-bakes"
+    renderer.add_volume(key, demo_volume(32))
+    try:
+        vid = id(renderer.gpu(key))
+        req = RenderRequest(tf=preset("CT-Bone"), mode="lao", width=32, height=32, refine_steps=1, interactive=True,
+                            illumination=IlluminationParams(lao_directions=16))
+        steps = [renderer.render(key, req).refinement for _ in range(3)]
+        assert len({s.step for s in steps}) == 3 and not steps[-1].converged
+        mine = [k for k in renderer._baked._baked if k.volume == vid]
+        assert [k.step for k in mine] == [steps[-1].step], mine
+    finally:
+        renderer.remove_volume(key)

@@ -19,8 +19,8 @@ MAX_AVERAGED_FRAMES = 256
 @dataclass(frozen=True)
 class RendererConfig:
     memory_budget_bytes: int = 2 << 30
-    """GPU bytes for volumes, illumination states and baked light (LRU eviction beyond);
-    the illumination cache gets half of it."""
+    """GPU bytes for volumes, illumination states and baked light: beyond it the least recently
+    used of any kind are released (gpu/memory.py)."""
     gl_backend: str = "egl"
     """moderngl/glcontext backend ("egl": Mesa llvmpipe without a GPU, the NVIDIA driver with one)."""
     egl_device: int | None = None
@@ -31,7 +31,8 @@ class RendererConfig:
     bake_illumination: bool = True
     """Bake a mode's light into one atlas / a pre-lit volume (off: per-sample lookups, for comparisons)."""
     prelit_max_bytes: int = 256 << 20
-    """GPU bytes of all pre-lit volumes together (least recently used dropped first)."""
+    """GPU bytes of the largest pre-lit volume baked (a larger volume's frames read the terms);
+    those baked are released by the memory budget as everything else."""
     raycast_local_size: tuple[int, int] = (8, 8)
     """Ray caster work-group shape (8x8 measured best on llvmpipe; 4x4 is twice as slow)."""
     dispatch_band_rows: int = 64

@@ -1,11 +1,12 @@
-"""Illumination cache: the LRU of the parts that view-independent illumination states per
-volume x TF x parameters x light are made of, under a GPU memory budget (the states
-themselves, and their refinement, are gpu/illumination/state.py).
+"""Illumination cache: the parts that view-independent illumination states per volume x TF x
+parameters x light are made of, counted and evicted by the renderer's one GPU memory budget
+(gpu/memory.py MemoryBudget; the states themselves, and their refinement, are
+gpu/illumination/state.py).
 
 A state combines parts (gpu/illumination/terms.py: the block layout and the
 terms LAO, Shadow, Scatter), each an LRU entry with exact GPU byte accounting,
-keyed by the typed keys of voxlight/cache_keys.py (`plan_state`, one rounding
-rule):
+keyed by the typed keys each part class declares (`plan_state` of voxlight/cache_keys.py, one
+rounding rule):
 
 - layout  (LayoutKey: volume, TF, LOD budget): block atlas index + target lists;
 - lao     (LAOKey: volume, TF, LAO parameters): LAO atlas + direction buffer;
@@ -15,11 +16,10 @@ rule):
 
 So a camera change reuses everything, a light change builds a new shadow
 and scattering state (LAO kept) and returning to an earlier light is a hit,
-and a TF change starts that TF's states afresh.  Entries a state depends on
-are always more recently used than the state, so eviction takes dependants
-first; evicting an entry takes its dependants with it.  Entries used by the
-current request are pinned and never evicted while it is built (the cache
-may then stay over budget until the next request).
+and a TF change starts that TF's states afresh.  The budget releases the least recently used
+parts of every kind (volumes, parts, bakes) alike; among parts used together, dependants first
+(a part's dependencies are listed after it), and evicting a part takes its dependants with it.
+The parts of the state a request asks for are never evicted while its frame is built.
 """
 
 from __future__ import annotations
@@ -33,23 +33,29 @@ import numpy as np
 
 from ...cache_keys import CacheKey, IlluminationConfig, plan_state
 from ...request import IlluminationParams
+from ..memory import MemoryBudget, Pool
 from ..shaderlib import ProgramCache
 from .state import IlluminationState
 from .terms import PARTS, TERMS, Part, Shadow
 
 
 class IlluminationCache:
-    """Per-context LRU of the parts illumination states are made of (one render thread owns it);
+    """Per-context cache of the parts illumination states are made of (one render thread owns it);
     state() hands out the IlluminationState a request needs."""
 
-    def __init__(self, ctx: moderngl.Context, programs: ProgramCache, budget_bytes: int,
+    def __init__(self, ctx: moderngl.Context, programs: ProgramCache, budget: MemoryBudget | int,
                  config: IlluminationConfig | None = None, *, lao_directions_per_step: int = 4,
                  scatter_directions_per_step: int = 1, shadow_bias_cells: float = 1.0, **config_overrides):
-        """`config`: the settings that enter the keys; `config_overrides` replace fields of it
+        """`budget`: the renderer's MemoryBudget, which counts the parts among every GPU allocation
+        and evicts them when its owner enforces it (after each frame); or bytes, a budget of the
+        cache's own that state() enforces (the cache alone: tests, benchmarks).  `config`: the
+        settings that enter the keys; `config_overrides` replace fields of it
         (lod_budget_voxels=..., lao_contribution=...)."""
         self.ctx = ctx
         self.programs = programs
-        self.budget_bytes = int(budget_bytes)
+        self._owns_budget = not isinstance(budget, MemoryBudget)
+        self.budget = MemoryBudget(budget) if self._owns_budget else budget
+        self.budget.add(Pool(lambda: self.nbytes, self._budget_parts))
         self.config = replace(config or IlluminationConfig(), **config_overrides)
         self.lao_directions_per_step = lao_directions_per_step
         self.scatter_directions_per_step = scatter_directions_per_step
@@ -104,7 +110,10 @@ class IlluminationCache:
         for e in [*reversed(terms), parts.get("layout")]:
             if e is not None:
                 self._entries.move_to_end(e.key)
-        self._evict(pinned)
+        used = {("illum", k) for k in pinned}
+        self.budget.use(used)
+        if self._owns_budget:
+            self.budget.enforce(used)
         return IlluminationState(self, vgpu, tf, frozenset(needs), parts)
 
     def _get(self, key, factory, pinned, count=True):
@@ -121,12 +130,15 @@ class IlluminationCache:
         return entry
 
     # ------------------------------------------------------------ eviction
-    def _evict(self, pinned: set) -> None:
-        while self.nbytes > self.budget_bytes:
-            victim = next((k for k in self._entries if k not in pinned), None)
-            if victim is None:
-                return
-            self._drop(victim)
+    @property
+    def budget_bytes(self) -> int:
+        return self.budget.limit
+
+    def _budget_parts(self):
+        """(("illum", key), bytes, release) of every part for the budget, least recently used first
+        (the order ties in the budget's last use are released in)."""
+        for key, e in list(self._entries.items()):
+            yield ("illum", key), e.nbytes, lambda k=key: self.evict(k)
 
     def _drop(self, key, count=True) -> None:
         entry = self._entries.pop(key, None)
@@ -175,3 +187,4 @@ class IlluminationCache:
         for e in state.recency_order():
             if e.key in self._entries:
                 self._entries.move_to_end(e.key)
+        self.budget.use({("illum", e.key) for e in state.recency_order()})

@@ -11,7 +11,9 @@ index and one atlas lookup a sample.  The direct light through the shadow
 volume is baked too, i.e. the (coarser) shadow grid is resampled onto the
 atlas cells: that changes a few pixels on sharp shadow edges by a few grey
 levels (tests/test_baked_illumination.py) and makes the frame ~18 % cheaper
-on llvmpipe than keeping the shadow lookup per sample.  A few baked atlases are kept, least recently used first out.
+on llvmpipe than keeping the shadow lookup per sample.  A state's bake of an earlier step goes when
+its next step is baked (it can never be asked for again); the others stay until the renderer's
+memory budget (gpu/memory.py) needs their room, least recently used of every kind first.
 
 Once a state has converged its light no longer changes and camera frames
 are all that is left: for those `prelit` bakes the light densely beside the
@@ -19,25 +21,27 @@ value, one RG16 texture over the volume grid (r = value, g = light / scale,
 shaders/illum_prelit.comp), so the ray caster reads both with one fetch a
 sample and no block index (CT head, 512^2 `scattering` on llvmpipe: 182 ->
 145 ms a frame).  It costs 4 bytes a voxel, so it is made only for grey
-light (not LAO with emission) and while it fits `prelit_max_bytes`.
+light (not LAO with emission) and for a volume whose pre-lit texture takes at most
+`prelit_max_bytes`; those baked stay as the bakes do, until the memory budget needs their room.
 """
 
 from __future__ import annotations
 
 import time
 from collections import OrderedDict
+from dataclasses import replace
 
 import numpy as np
 
 from ...cache_keys import BakedKey
 from ...modes import MODES
+from ..memory import MemoryBudget, Pool
 from ..shaderlib import set_uniform
 from ..variant import variant
 from . import passes
 from .layout import dense_layout
 from .terms import BAKED_INTENSITIES
 
-KEEP = 2
 # The pre-lit volume stores light / scale in 16-bit unorm.  No term exceeds
 # its unoccluded value; the headroom covers rounding.
 PRELIT_HEADROOM = 2.0
@@ -45,9 +49,13 @@ PRELIT_SLICE_ITEMS = 1 << 18  # voxels per dispatch of an idle-time bake (~10 ms
 
 
 class CombinedIllumination:
-    def __init__(self, programs, prelit_max_bytes: int = 256 << 20):
+    def __init__(self, programs, prelit_max_bytes: int = 256 << 20, budget: MemoryBudget | None = None):
+        """`budget`: the renderer's MemoryBudget, which counts and evicts the bakes (None: kept until
+        released)."""
         self.programs = programs
         self.prelit_max_bytes = int(prelit_max_bytes)
+        if budget is not None:
+            budget.add(Pool(lambda: self.nbytes, self._budget_parts))
         self._baked: OrderedDict[BakedKey, object] = OrderedDict()
         self._prelit: OrderedDict[BakedKey, tuple] = OrderedDict()  # key -> (RG16 texture, light scale)
         self._pending: list | None = None  # the bake under way: [key, texture, scale, layout, items done]
@@ -92,9 +100,9 @@ class CombinedIllumination:
         tex = state.layout.texture(self.programs.ctx, 4 if rgb else 1, "f2")
         self._bake(self.programs.compute("illum_combine.comp", defines), state, shading, tex, state.layout, 0)
         passes.fill_aprons(self.programs, state.layout, tex, defines["COMBINE_FORMAT"])  # interior baked above
+        for old in [k for k in self._baked if k.step < key.step and replace(k, step=key.step) == key]:
+            self._baked.pop(old).release()  # the same state's earlier step: superseded
         self._baked[key] = tex
-        while len(self._baked) > KEEP:
-            self._baked.popitem(last=False)[1].release()
         return tex
 
     def _prelit_applies(self, state, mode: str) -> bool:
@@ -166,10 +174,6 @@ class CombinedIllumination:
         self._prelit[key] = (tex, scale)
         if self.persistence is not None:
             self.persistence.prelit_baked(state, key, tex, scale)
-        # Kept while they fit prelit_max_bytes together (viewers on several presets
-        # each have one; re-baking on every switch would cost a pass each time).
-        while len(self._prelit) > 1 and self._prelit_bytes() > self.prelit_max_bytes:
-            self._prelit.popitem(last=False)[1][0].release()
         return False
 
     def entries(self) -> list[tuple[tuple, int]]:
@@ -179,6 +183,11 @@ class CombinedIllumination:
         if self._pending is not None:
             out.append((("pending", self._pending[0]), _texture_bytes(self._pending[1])))
         return out
+
+    def _budget_parts(self):
+        """(("bake", (kind, key)), bytes, release) of every baked texture for the memory budget."""
+        for item, n in self.entries():
+            yield ("bake", item), n, lambda i=item: self.evict(i)
 
     def evict(self, item: tuple) -> None:
         kind, key = item
@@ -199,9 +208,6 @@ class CombinedIllumination:
             self._pending[1].release()
             self._pending[3].release()
             self._pending = None
-
-    def _prelit_bytes(self) -> int:
-        return sum(_texture_bytes(t) for t, _ in self._prelit.values())
 
     @property
     def nbytes(self) -> int:
