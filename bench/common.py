@@ -25,6 +25,15 @@ def ct_head():
     return load_volume(CT_HEAD)
 
 
+def lit(azimuth: float, elevation: float) -> dict:
+    """The request's light, as this tree spells it (one `Light` since issue 21; two angle fields before),
+    so that an older tree's package renders the same frames."""
+    try:
+        from voxlight.camera import Light
+    except ImportError:
+        return {"light_azimuth": azimuth, "light_elevation": elevation}
+    return {"light": Light(azimuth, elevation)}
+
 def synthetic_ct(size: int):
     """A CT-like head phantom of size^3 voxels (bench/phantom.py: the demo head the earlier
     figures were measured on)."""

@@ -16,21 +16,12 @@ import sys
 
 import numpy as np
 
+from common import lit  # bench/common.py (the script's folder is on the path)
 from voxlight.camera import Camera
 from voxlight.gpu.renderer import Renderer
 from voxlight.request import IlluminationParams, RenderRequest
 from voxlight.transfer import preset
 from voxlight.volume import Volume
-
-
-def lit(azimuth: float, elevation: float) -> dict:
-    """The request's light, as this tree spells it (one `Light` since issue 21; two angle fields before),
-    so that an older tree's package renders the same frames."""
-    try:
-        from voxlight.camera import Light
-    except ImportError:
-        return {"light_azimuth": azimuth, "light_elevation": elevation}
-    return {"light": Light(azimuth, elevation)}
 
 
 def main(path: str) -> None:

@@ -23,7 +23,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import ct_head  # noqa: E402
+from common import ct_head, lit  # noqa: E402
 
 from voxlight.camera import Camera  # noqa: E402
 from voxlight.encode import write_image  # noqa: E402
@@ -44,16 +44,6 @@ def sphere_volume():
     r = np.sqrt(c[:, None, None] ** 2 + c[None, :, None] ** 2 + c[None, None, :] ** 2)
     inside = np.clip(0.5 - (r - radius) / edge, 0.0, 1.0)
     return Volume(data=(-1000.0 + 2000.0 * inside).astype(np.int16), spacing=(1.0, 1.0, 1.0), modality="CT")
-
-
-def lit(azimuth: float, elevation: float) -> dict:
-    """The request's light, as this tree spells it (one `Light` since issue 21; two angle fields before),
-    so that an older tree's package renders the same frames."""
-    try:
-        from voxlight.camera import Light
-    except ImportError:
-        return {"light_azimuth": azimuth, "light_elevation": elevation}
-    return {"light": Light(azimuth, elevation)}
 
 
 def frame(renderer, key, mode, camera, light):

@@ -1,4 +1,4 @@
-"""The one place an OpenGL context is created.
+"""The one place an OpenGL context is created (and how its objects are let go).
 
 EGL by default: Mesa llvmpipe on a machine without a GPU, the NVIDIA driver
 where one exists.  The context must stay on the thread that created it
@@ -52,3 +52,14 @@ def describe(ctx: moderngl.Context) -> dict:
         "vendor": ctx.info.get("GL_VENDOR"),
         "max_3d_texture_size": ctx.info.get("GL_MAX_3D_TEXTURE_SIZE"),
     }
+
+
+def release_fields(owner, *names: str) -> None:
+    """Release the GL objects (anything with a `release()`) that `owner` holds in its attributes
+    `names`, and set those to None, so that a second release (or an eviction after a close) finds
+    nothing to release; an attribute already None is left alone."""
+    for name in names:
+        held = getattr(owner, name)
+        if held is not None:
+            held.release()
+            setattr(owner, name, None)

@@ -40,7 +40,7 @@ from ..segmentation import LABELS_KEY_SEP, label_colours, labels_key
 from ..request import NO_POLICY, Frame, RefinementState, RefinePolicy, RenderRequest, Shading
 from ..volume import Volume
 from .accumulate import Accumulator, Averaged, pass_request, view_key
-from .context import create_context, describe
+from .context import create_context, describe, release_fields
 from .labels import LabelGPU, LabelledTF
 from . import gradient_opacity
 from .illumination.terms import StateEvicted
@@ -224,14 +224,7 @@ class Renderer:
                 self._baked.drop_volume(res.gpu)
             if self._recent is not None and getattr(self._recent, "vgpu", None) is res.gpu:
                 self._recent = None
-            res.gpu.release()
-            res.gpu = None
-        if res.gradient is not None:
-            res.gradient.release()
-            res.gradient = None
-        if res.pending is not None:
-            res.pending.release()
-            res.pending = None
+        release_fields(res, "gpu", "gradient", "pending")
 
     def _resident(self, key: str) -> _Resident:
         res = self._volumes.get(key)
@@ -304,9 +297,7 @@ class Renderer:
 
     @staticmethod
     def _drop_gradient(res: _Resident) -> None:
-        if res.gradient is not None:
-            res.gradient.release()
-            res.gradient = None
+        release_fields(res, "gradient")
 
     def _frame_items(self, key: str, request: RenderRequest, state, gradient: bool) -> set[tuple]:
         items = {("volume", key), ("tf", key, request.tf.key)}

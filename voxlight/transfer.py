@@ -460,6 +460,8 @@ MAX_POINTS = 1024
 with the service's body limit this bounds the work of parsing one."""
 MAX_ABS_VALUE = 1e9
 """Largest magnitude of a control point's value (far beyond any CT or MR unit)."""
+POINT_COLUMNS = ("value", "r", "g", "b", "alpha")
+"""A control point's numbers, as its errors name them."""
 MAX_GRADIENT_POINTS = 64
 """Points a gradient opacity may have (Slicer's presets have two to four)."""
 
@@ -494,88 +496,81 @@ def _rebuild(points, name, ambient, diffuse, specular, specular_power, gradient_
                             specular_power=specular_power, gradient_opacity=gradient_opacity, _max_abs=math.inf)
 
 
-def _validate_gradient_opacity(points) -> np.ndarray:
-    """[[magnitude >= 0, opacity 0..1], ...] -> (n, 2) float64 sorted by magnitude (read-only)."""
-    what = "gradient_opacity must be a list of [gradient magnitude per mm, opacity]"
-    if isinstance(points, (str, bytes, dict)):
-        raise TransferFunctionError(f"{what}, got {type(points).__name__}")
+def _listed(value) -> list | None:
+    """`value` as a list, or None where it is no list of things (a string, a mapping, a number)."""
+    if isinstance(value, (str, bytes, dict)):
+        return None
     try:
-        rows = list(points)
+        return list(value)
     except TypeError:
-        raise TransferFunctionError(f"{what}, got {type(points).__name__}") from None
+        return None
+
+
+def _number_rows(points, columns: tuple[str, ...], *, what: str, point: str, empty: str, too_many: str,
+                 most: int, bound) -> np.ndarray:
+    """A TF's table of numbers (its control points, its gradient opacity) as an (n, len(columns))
+    float64 array: a list of 1..`most` rows, each of len(columns) finite real numbers, and
+    `bound(j, x)` says what is wrong with a value x of column j (None: nothing).  Each error names
+    the table (`what` a list of ..., `empty`, `too_many`) or the point (`point` i)."""
+    rows = _listed(points)
+    if rows is None:
+        raise TransferFunctionError(f"{what}, got {type(points).__name__}")
     if not rows:
-        raise TransferFunctionError("gradient_opacity needs at least one point (or leave it out)")
-    if len(rows) > MAX_GRADIENT_POINTS:
-        raise TransferFunctionError(f"gradient_opacity has at most {MAX_GRADIENT_POINTS} points, got {len(rows)}")
-    out = np.empty((len(rows), 2))
+        raise TransferFunctionError(empty)
+    if len(rows) > most:
+        raise TransferFunctionError(f"{too_many}, got {len(rows)}")
+    expected = f"[{', '.join(columns)}]"
+    out = np.empty((len(rows), len(columns)))
     for i, row in enumerate(rows):
-        try:
-            items = list(row) if not isinstance(row, (str, bytes, dict)) else None
-        except TypeError:
-            items = None
-        if items is None or len(items) != 2:
-            raise TransferFunctionError(f"gradient_opacity point {i} {row!r}: expected [magnitude, opacity]")
+        items = _listed(row)
+        if items is None:
+            raise TransferFunctionError(f"{point} {i} {row!r}: expected {expected}")
+        if len(items) != len(columns):
+            raise TransferFunctionError(f"{point} {i} {_fmt(items)}: expected {expected}, got {len(items)} numbers")
         for j, item in enumerate(items):
-            name = ("magnitude", "opacity")[j]
             if isinstance(item, (bool, np.bool_)) or not isinstance(item, (int, float, np.integer, np.floating)):
-                raise TransferFunctionError(f"gradient_opacity point {i} {_fmt(items)}: {name} {item!r} is not a number")
+                raise TransferFunctionError(f"{point} {i} {_fmt(items)}: {columns[j]} {item!r} is not a number")
             x = float(item)
             if not math.isfinite(x):
-                raise TransferFunctionError(f"gradient_opacity point {i} {_fmt(items)}: {name} is {x} (must be finite)")
-            if j == 0 and not 0.0 <= x <= MAX_ABS_VALUE:
-                raise TransferFunctionError(f"gradient_opacity point {i} {_fmt(items)}: the magnitude {x:g} must be "
-                                            f"within 0..{MAX_ABS_VALUE:g} (the volume's units per mm)")
-            if j == 1 and not 0.0 <= x <= 1.0:
-                raise TransferFunctionError(f"gradient_opacity point {i} {_fmt(items)}: the opacity {x:g} is "
-                                            "outside 0..1")
+                raise TransferFunctionError(f"{point} {i} {_fmt(items)}: {columns[j]} is {x} (must be finite)")
+            wrong = bound(j, x)
+            if wrong:
+                raise TransferFunctionError(f"{point} {i} {_fmt(items)}: {wrong}")
             out[i, j] = x
+    return out
+
+
+def _validate_gradient_opacity(points) -> np.ndarray:
+    """[[magnitude >= 0, opacity 0..1], ...] -> (n, 2) float64 sorted by magnitude (read-only)."""
+    def bound(j: int, x: float) -> str | None:
+        if j == 0 and not 0.0 <= x <= MAX_ABS_VALUE:
+            return f"the magnitude {x:g} must be within 0..{MAX_ABS_VALUE:g} (the volume's units per mm)"
+        if j == 1 and not 0.0 <= x <= 1.0:
+            return f"the opacity {x:g} is outside 0..1"
+        return None
+
+    out = _number_rows(points, ("magnitude", "opacity"), point="gradient_opacity point", bound=bound,
+                       what="gradient_opacity must be a list of [gradient magnitude per mm, opacity]",
+                       empty="gradient_opacity needs at least one point (or leave it out)",
+                       too_many=f"gradient_opacity has at most {MAX_GRADIENT_POINTS} points",
+                       most=MAX_GRADIENT_POINTS)
     out = out[np.argsort(out[:, 0], kind="stable")]
     out.setflags(write=False)
     return out
 
 
 def _validate_points(points, max_abs: float = MAX_ABS_VALUE) -> np.ndarray:
-    if isinstance(points, (str, bytes, dict)) or points is None:
-        raise TransferFunctionError(
-            f"points must be a list of [value, r, g, b, alpha], got {type(points).__name__}")
-    if isinstance(points, np.ndarray):
-        rows = list(points) if points.ndim >= 1 else None
-    else:
-        try:
-            rows = list(points)
-        except TypeError:
-            rows = None
-    if rows is None:
-        raise TransferFunctionError(
-            f"points must be a list of [value, r, g, b, alpha], got {type(points).__name__}")
-    if not rows:
-        raise TransferFunctionError("a transfer function needs at least one control point")
-    if len(rows) > MAX_POINTS:
-        raise TransferFunctionError(f"a transfer function has at most {MAX_POINTS} control points, "
-                                    f"got {len(rows)}")
-    out = np.empty((len(rows), 5))
-    names = ("value", "r", "g", "b", "alpha")
-    for i, row in enumerate(rows):
-        if isinstance(row, (str, bytes, dict)):
-            raise TransferFunctionError(f"point {i} {row!r}: expected [value, r, g, b, alpha]")
-        try:
-            items = list(row)
-        except TypeError:
-            raise TransferFunctionError(f"point {i} {row!r}: expected [value, r, g, b, alpha]") from None
-        if len(items) != 5:
-            raise TransferFunctionError(
-                f"point {i} {_fmt(items)}: expected 5 numbers [value, r, g, b, alpha], got {len(items)}")
-        for j, item in enumerate(items):
-            if isinstance(item, (bool, np.bool_)) or not isinstance(item, (int, float, np.integer, np.floating)):
-                raise TransferFunctionError(f"point {i} {_fmt(items)}: {names[j]} {item!r} is not a number")
-            x = float(item)
-            if not math.isfinite(x):
-                raise TransferFunctionError(f"point {i} {_fmt(items)}: {names[j]} is {x} (must be finite)")
-            if j == 0 and abs(x) > max_abs:
-                raise TransferFunctionError(f"point {i} {_fmt(items)}: value {x:g} is beyond +-{MAX_ABS_VALUE:g}")
-            if j > 0 and not 0.0 <= x <= 1.0:
-                raise TransferFunctionError(f"point {i} {_fmt(items)}: {names[j]} {x:g} is outside 0..1")
-            out[i, j] = x
+    def bound(j: int, x: float) -> str | None:
+        if j == 0 and abs(x) > max_abs:
+            return f"value {x:g} is beyond +-{MAX_ABS_VALUE:g}"
+        if j > 0 and not 0.0 <= x <= 1.0:
+            return f"{POINT_COLUMNS[j]} {x:g} is outside 0..1"
+        return None
+
+    out = _number_rows(points, POINT_COLUMNS, point="point", bound=bound,
+                       what="points must be a list of [value, r, g, b, alpha]",
+                       empty="a transfer function needs at least one control point",
+                       too_many=f"a transfer function has at most {MAX_POINTS} control points", most=MAX_POINTS)
     order = np.argsort(out[:, 0], kind="stable")
     sorted_pts = out[order]
     # Points at the same value make a step: the later one starts just above the earlier.

@@ -45,6 +45,7 @@ import moderngl
 import numpy as np
 
 from ..blocks import LODS, axis_strides, stride_code
+from ..context import release_fields
 
 CHUNK = 65535 * 64  # items per dispatch (64 invocations per work group)
 TARGET_ROW = 1024  # targets per row of a group's target table (illum_pass.glsl load_target)
@@ -149,12 +150,8 @@ class Layout:
         if self.released:
             return
         for g in self.groups:
-            if g.table is not None:
-                g.table.release()
-                g.table = None
-        if self.index is not None:
-            self.index.release()
-            self.index = None
+            release_fields(g, "table")
+        release_fields(self, "index")
         self.released = True
 
 
