@@ -117,6 +117,11 @@ def test_the_illumination_passes_classify_with_it(renderer):
     lit = {name: render(renderer, "hollow32", vol, tf, mode="global", width=32, height=32)
            for name, tf in (("plain", plain), ("edges", edges))}
     assert np.abs(lit["plain"] - lit["edges"]).max() > 0.2
+    from voxlight.request import RenderRequest
+
+    states = [renderer.illumination_state("hollow32", RenderRequest(tf=tf, mode="global", width=32, height=32))
+              for tf in (plain, edges)]
+    assert set(states[0].cache_keys()).isdisjoint(states[1].cache_keys()), "an illumination state of its own"
 
 
 def test_http_takes_it_in_an_inline_tf_and_says_what_is_wrong(tmp_path):
