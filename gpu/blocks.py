@@ -235,12 +235,15 @@ class BlockTable:
         ranges hold theirs; the leap table's 2^3 blocks: a third of the CT head's under
         CT-Bone); the others are not looked at, and these by `touches_visible` (3-5x faster, as
         occupied or more: a TF change waits for the finest table)."""
+        extra = getattr(tf, "occupied_blocks", None)  # blocks a TF occupies besides its values' (gpu/labels.py)
         if within is None:
-            return tf.max_alpha_in(self.vmin.ravel(), self.vmax.ravel(), pad=margin).reshape(self.vmin.shape) > 0
+            occupied = tf.max_alpha_in(self.vmin.ravel(), self.vmax.ravel(), pad=margin).reshape(self.vmin.shape) > 0
+            return occupied | extra(self.block) if extra is not None else occupied
         idx = np.flatnonzero(within)
         occupied = np.zeros(self.vmin.size, bool)
         occupied[idx] = touches_visible(tf, self.vmin.ravel()[idx], self.vmax.ravel()[idx], margin)
-        return occupied.reshape(self.vmin.shape)
+        occupied = occupied.reshape(self.vmin.shape)
+        return occupied | extra(self.block) if extra is not None else occupied
 
     def levels_of_detail(self, tf, budget_voxels: int | None = None, margin: float = 0.0,
                          spacing=None) -> np.ndarray:

@@ -156,13 +156,12 @@ class LabelGPU:
 class LabelledTF:
     """The volume's TF and a segmentation as one classification (module docstring): what a frame
     with labels is rendered with in place of `tf`.  The tables are the TF's (with zero opacity
-    when `view.show_volume` is off); `max_alpha_in`, which the block tables ask per block, adds
-    the visible labels' blocks; `add_extinction` the labels' extinction to the pre-classified
-    volume.  Anything else is the TF's."""
+    when `view.show_volume` is off); `occupied_blocks`, which the block tables ask
+    (gpu/blocks.py BlockTable.occupancy), names the visible labels' blocks; `add_extinction` adds
+    the labels' extinction to the pre-classified volume.  Anything else is the TF's."""
 
-    def __init__(self, tf, labels: LabelGPU, view: LabelView, labels_id: str, block_sizes=(8, 16)):
+    def __init__(self, tf, labels: LabelGPU, view: LabelView, labels_id: str):
         self.tf, self.labels, self.view = tf, labels, view
-        self.block_sizes = tuple(int(b) for b in block_sizes)  # the volume's skip and illumination blocks
         digest = hashlib.sha1(labels.table(view).tobytes()).hexdigest()[:16]
         self.key = f"{tf.key}|labels:{labels_id}:{digest}:{int(view.show_volume)}"
 
@@ -184,18 +183,12 @@ class LabelledTF:
         return table if self.view.show_volume else np.zeros_like(table)
 
     def max_alpha_in(self, lo, hi, pad: float = 0.0):
-        alpha = self.tf.max_alpha_in(lo, hi, pad=pad) if self.view.show_volume else np.zeros(np.shape(lo))
-        blocks = self._blocks_of(np.size(lo))
-        return alpha if blocks is None else np.maximum(alpha, blocks.ravel().astype(float))
+        return self.tf.max_alpha_in(lo, hi, pad=pad) if self.view.show_volume else np.zeros(np.shape(lo))
 
-    def _blocks_of(self, count: int):
-        """The labels' occupancy of the block grid with `count` blocks (the skip blocks' or the
-        illumination blocks'; the block tables hand over their ranges in grid order)."""
-        for block in self.block_sizes:
-            grid = [-(-n // block) for n in self.labels.shape]
-            if int(np.prod(grid)) == count:
-                return self.labels.occupied(self.view, block)
-        return None
+    def occupied_blocks(self, block: int) -> np.ndarray:
+        """The blocks of `block` voxels the visible labels occupy, besides those the TF's values do
+        (gpu/blocks.py BlockTable.occupancy asks: the skip, leap and illumination blocks)."""
+        return self.labels.occupied(self.view, block)
 
     def bind_labels(self, prog, unit: int) -> int:
         """The ray caster's label textures (LABELS), from texture unit `unit`; the next free one."""

@@ -269,8 +269,7 @@ class Renderer:
                 lab.release()
             lab = self._labels[lkey] = LabelGPU(self.ctx, volume.data, vgpu.shape, vgpu.spacing,
                                                 label_colours(volume.header))
-        blocks = {vgpu.skip_blocks.block, vgpu.blocks.block, getattr(vgpu, "leap_blocks", vgpu.skip_blocks).block}
-        return LabelledTF(request.tf, lab, request.labels, sid, tuple(sorted(blocks)))
+        return LabelledTF(request.tf, lab, request.labels, sid)
 
     # --- memory budget --------------------------------------------------
     @property

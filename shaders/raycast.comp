@@ -103,22 +103,6 @@ vec2 value_and_light(vec3 p_tex) { return texture_filtered(u_prelit, p_tex).rg; 
 vec2 value_and_light(vec3 p_tex) { return vec2(sample_value(p_tex), 0.0); }
 #endif
 
-#ifdef LABELS
-// The colour of a label's segment ending at p_tex (label_segment's, premultiplied), shaded as a
-// surface of the volume is: the label field's normal in place of the gradient's, the mode's light
-// at the segment's midpoint.
-vec4 shade_label(vec4 lab, vec3 p_tex, vec3 dir_tex, float step, vec3 half_dir) {
-    vec3 p_mid = p_tex - (0.5 * step) * dir_tex;
-    vec3 n = label_normal(p_mid);
-    label_surface = vec4(n, 1.0);
-    // The light just outside the surface (LABEL_LIGHT_OFFSET voxels along the outward normal, -n): in
-    // the middle of its own extinction an opaque surface had most of its light taken by itself.
-    vec3 p_lit = p_mid - n * (LABEL_LIGHT_OFFSET / vec3(textureSize(u_label_field, 0)));
-    vec3 rgb = shade(lab.rgb, lab.a, p_mid, half_dir, sample_light(p_lit, value_and_light(p_lit).y));
-    label_surface = vec4(0.0);
-    return vec4(rgb, lab.a);
-}
-#endif
 
 // PCG hash: deterministic per pixel and seed (refinement step N reproducible).
 uint pcg(uint v) {
@@ -349,6 +333,23 @@ vec4 shade_segment(vec4 seg, vec2 prev, vec2 here, inout float sigma_prev, vec3 
 #endif
     return vec4(shade(seg.rgb, seg.a, p_mid, half_dir, sample_light(p_light, prelit_light)), seg.a);
 }
+
+#ifdef LABELS
+// The colour of a label's segment ending at p_tex (label_segment's, premultiplied), shaded as a
+// surface of the volume is: the label field's normal in place of the gradient's, the mode's light
+// at the segment's midpoint.
+vec4 shade_label(vec4 lab, vec3 p_tex, vec3 dir_tex, float step, vec3 half_dir) {
+    vec3 p_mid = p_tex - (0.5 * step) * dir_tex;
+    vec3 n = label_normal(p_mid);
+    label_surface = vec4(n, 1.0);
+    // The light just outside the surface (LABEL_LIGHT_OFFSET voxels along the outward normal, -n): in
+    // the middle of its own extinction an opaque surface had most of its light taken by itself.
+    vec3 p_lit = p_mid - n * (LABEL_LIGHT_OFFSET / vec3(textureSize(u_label_field, 0)));
+    vec3 rgb = shade(lab.rgb, lab.a, p_mid, half_dir, sample_light(p_lit, value_and_light(p_lit).y));
+    label_surface = vec4(0.0);
+    return vec4(rgb, lab.a);
+}
+#endif
 
 // ------------------------------------------------ march
 struct March {

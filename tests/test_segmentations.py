@@ -104,7 +104,7 @@ def test_a_label_map_is_attached_listed_kept_across_a_restart_and_deleted_with_i
     centre, corner = rgba[24, 24], rgba[2, 2]
     assert centre[0] > 100 and centre[1] < 40 and centre[2] < 40, centre
     assert corner[:3].max() < 10, corner
-    assert client.get(f"/volumes/{vid}/render", params={**q, "segmentation": "nosuchseg"}).status_code == 422
+    assert client.get(f"/volumes/{vid}/render", params={**q, "segmentation": "nosuchseg"}).status_code == 404
 
     server.stop()  # the segmentation is on disk beside its volume
     server.start()
