@@ -109,7 +109,8 @@ def test_the_gradient_opacity_curve_and_a_turntable_of_the_edited_tf(browser, tw
         page.check("#gop-on")
         assert page.locator("#gop-editor").is_visible()
         v.wait_converged(after_seq=seq)
-        assert "gradient_opacity" in page.url and "edited transfer function" in page.inner_text("#frame-label")
+        assert "gradient_opacity" in page.url
+        assert "edited transfer function + gradient opacity" in page.inner_text("#frame-label")
         assert changed_share(before, v.pixels()) > 0.2, "the flat soft tissue goes"
         v.shot("gradient-opacity")
         if UPDATE_DOCS:

@@ -307,7 +307,8 @@
       kind === "converged" ? "converged" : `refining ${m.step}/${m.total}`;
     const tf = (m.tf && m.tf.name) || "edited transfer function";
     const windowed = r.tf_shift || (r.tf_scale !== undefined && r.tf_scale !== 1) ? " (windowed)" : "";
-    $("frame-label").textContent = `${modeLabels[r.mode] || r.mode} · ${tf}${windowed} · light ` +
+    const gop = m.tf && m.tf.gradient_opacity ? " + gradient opacity" : "";
+    $("frame-label").textContent = `${modeLabels[r.mode] || r.mode} · ${tf}${windowed}${gop} · light ` +
       `${Math.round(r.light_azimuth)}°/${Math.round(r.light_elevation)}° · ${volumeName}`;
     orient(m.axes);
     frameView = m.view || null;
