@@ -14,6 +14,9 @@ RUN /tmp/install-system-deps.sh && rm -rf /var/lib/apt/lists/* /tmp/install-syst
 # Where PyPI is reached through a TLS-inspecting proxy: its CA bundle, mounted for the build.
 ARG PIP_CERT
 WORKDIR /opt/voxlight/src
+# voxlight/gpu, voxlight/service and voxlight/shaders are links to the top-level folders: COPY
+# keeps a folder's links as links, so the folders they point to are copied beside it; the wheel
+# pip builds holds their files (tests/test_package_build.py does this build without an engine).
 COPY pyproject.toml README.md ./
 COPY voxlight voxlight
 COPY gpu gpu
