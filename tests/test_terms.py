@@ -56,6 +56,10 @@ def test_a_term_class_alone_keys_its_state_and_its_lookup_file_alone_is_compiled
     monkeypatch.setattr(cache_keys, "PART_PLANS", dict(PART_PLANS))
     monkeypatch.setattr(term_classes, "PARTS", dict(PARTS))
 
+    @dataclasses.dataclass(frozen=True)
+    class ProbeKey(LAOKey):  # a key class of its own: it never equals the LAO's
+        pass
+
     class WideLAO(LAO):
         name = "lao_probe"
         define = "HAS_LAO_PROBE"
@@ -63,13 +67,13 @@ def test_a_term_class_alone_keys_its_state_and_its_lookup_file_alone_is_compiled
 
         @staticmethod
         def plan_key(v, keys):
-            return LAO.plan_key(v, keys)
+            return ProbeKey(**vars(LAO.plan_key(v, keys)))
 
     assert cache_keys.PART_PLANS["lao_probe"].uses == ("layout",) and term_classes.PARTS["lao_probe"] is WideLAO
     vol = Volume(np.zeros((8, 8, 8), np.int16), (1.0, 1.0, 1.0), "CT")
     plan = plan_state("v", vol, "tf", IlluminationParams(), (0.0, 0.0, 1.0), frozenset({"lao_probe"}),
                       IlluminationConfig())
-    assert list(plan.keys) == ["layout", "lao_probe"] and isinstance(plan.lao_probe, LAOKey)
+    assert list(plan.keys) == ["layout", "lao_probe"] and type(plan.lao_probe) is ProbeKey
     with pytest.raises(ValueError, match="registered twice"):
         type("Again", (LAO,), {"name": "lao_probe"})
     with pytest.raises(ValueError, match="registered after it"):
@@ -81,11 +85,13 @@ def test_a_term_class_alone_keys_its_state_and_its_lookup_file_alone_is_compiled
         (shaders / src.relative_to(ROOT / "shaders")).parent.mkdir(parents=True, exist_ok=True)
         (shaders / src.relative_to(ROOT / "shaders")).write_text(src.read_text())
     (shaders / "probe.comp").write_text('#include "illumination.glsl"\nvoid main() {}\n')
-    (shaders / "include" / "terms" / "lao_probe.glsl").write_text("#ifdef HAS_LAO_PROBE\nfloat probe_at(vec3 p_tex) { return 1.0; }\n#endif\n")
+    (shaders / "include" / "terms" / "lao_probe.glsl").write_text(
+        "#ifdef HAS_LAO_PROBE\nfloat probe_at(vec3 p_tex) { return 1.0; }\n#endif\n")
     monkeypatch.setattr("voxlight.gpu.shaderlib.shader_dir", lambda: shaders)
     source, files = preprocess("probe.comp", {"HAS_LAO_PROBE": 1})
     assert "include/terms/lao_probe.glsl" in files and "float probe_at(vec3 p_tex)" in source
-    assert source.index("float shadow_at(vec3 p_tex) {") < source.index("float scatter_at(vec3 p_tex) {"), "a term's file includes what it reads"
+    assert source.index("float shadow_at(vec3 p_tex) {") < source.index("float scatter_at(vec3 p_tex) {"), \
+        "a term's file includes what it reads"
 
 
 def test_a_mode_is_matched_on_its_own_probes_unless_it_names_one(monkeypatch):
