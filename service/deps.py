@@ -248,12 +248,26 @@ async def find_volume(conn: HTTPConnection, state: AppState, volume_id: str):
 
 async def get_record(volume_id: VolumeId, state: StateDep, conn: HTTPConnection) -> VolumeRecord:
     """A stored volume; one still being fetched answers 503 + Retry-After, a failed fetch its error."""
+    return await _record(volume_id, state, conn, preview=False)
+
+
+async def _record(volume_id: str, state: AppState, conn: HTTPConnection, *, preview: bool) -> VolumeRecord:
     found = await find_volume(conn, state, volume_id)
     if found is None:
         raise HTTPException(404, f"unknown volume {volume_id!r}; GET /volumes lists them")
-    if not isinstance(found, VolumeRecord):
+    if isinstance(found, VolumeRecord):
+        return found
+    record = found.preview_record() if preview else None
+    if record is None:
         raise found.error()
-    return found
+    return record
+
+
+async def get_frame_record(volume_id: VolumeId, state: StateDep, conn: HTTPConnection) -> VolumeRecord:
+    """The record a frame is cast from: a DICOMweb series still being fetched is rendered from the
+    instances in so far (service/dicomweb/fetch.py Preview) rather than answered 503."""
+    return await _record(volume_id, state, conn, preview=True)
 
 
 RecordDep = Annotated[VolumeRecord, Depends(get_record)]
+FrameRecordDep = Annotated[VolumeRecord, Depends(get_frame_record)]

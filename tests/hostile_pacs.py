@@ -26,6 +26,8 @@ class HostilePacs:
     mode["qido"]:     "ok" | "hold" (no answer until the client hangs up or `hold_s` pass) | "trickle"
                       | "flood"
     mode["instance"]: "ok" | "trickle" | "flood" (`flood_bytes` of one part, close-delimited)
+    `held_instances`: SOP Instance UIDs whose answer waits until `let_go` is set (or `hold_s` pass),
+    so a fetch is caught with its other instances in.
     Metadata is served for any series UID (the same instances). `paths` lists every request's path;
     `held` is how many searches it holds now, `most_held` the most at once, `most_metadata` the most
     metadata answers under way at once; `hung_up` counts held searches whose client (voxlight) closed the connection, and
@@ -41,6 +43,8 @@ class HostilePacs:
         self.held = self.most_held = self.hung_up = 0
         self.metadata_now = self.most_metadata = 0
         self.sent: list[int] = []
+        self.held_instances: set[str] = set()
+        self.let_go = threading.Event()
         self.study, self.series = series["study"], series["series"]
         self.instances, self.metadata = {}, []
         for f in series["files"]:
@@ -64,9 +68,12 @@ class HostilePacs:
                 if path.endswith("/metadata"):
                     return pacs._metadata(self)
                 if "/instances/" in path:
-                    body = pacs.instances.get(path.rsplit("/", 1)[1])
+                    sop = path.rsplit("/", 1)[1]
+                    body = pacs.instances.get(sop)
                     if body is None:
                         return self._send(404, b"{}")
+                    if sop in pacs.held_instances:
+                        pacs.let_go.wait(pacs.hold_s)
                     part = (b"--b\r\nContent-Type: application/dicom\r\n\r\n" + body + b"\r\n--b--\r\n")
                     if pacs.mode["instance"] == "trickle":
                         return pacs._trickle(self, part, MULTIPART)

@@ -312,8 +312,11 @@ def test_fetching_state_and_renders_wait(client, series, proxy):
         assert mid["state"] == "fetching" and mid["progress"]["instances_total"] == 16
         assert 0 <= mid["progress"]["instances_done"] < 16
         render = client.get(f"/volumes/{rec['id']}/render", params=SMALL)
-        assert_problem(render, 503, "still being fetched")
-        assert render.headers["retry-after"] == "1"
+        if render.status_code == 200:  # its first instances are in: a preview (tests/test_fetch_preview.py)
+            assert "a preview while the series is fetched" in render.headers["x-voxlight-degraded"]
+        else:  # none is in yet
+            assert_problem(render, 503, "still being fetched")
+            assert render.headers["retry-after"] == "1"
         assert rec["id"] not in {v["id"] for v in client.get("/volumes").json()}  # never listed half-done
         assert open_series(client, "flaky", s, wait=0).status_code == 202  # joins, no second fetch
     finally:

@@ -1,7 +1,9 @@
 """Series fetches: the metadata checked by the upload loader's `plan_series` before any pixel is
 transferred, the planned instances retrieved in parallel and decoded into the HU `SliceStack` as they
 arrive, `build_volume` making the LPS volume.  The stack is in shared memory (voxlight.shared_array), so
-the volume reaches the render process as a reference, not copied through its pipe.  One fetch per
+the volume reaches the render process as a reference, not copied through its pipe; while the
+instances arrive, the frames of the volume are cast from that stack (`Preview`: the slices in so far,
+the others air), not refused with a 503 until the last one is in.  One fetch per
 series at a time, across the replicas that share the data directory (`FetchMarkers`: a fetch another
 replica runs is joined, not repeated).
 """
@@ -88,6 +90,71 @@ def plan_from_metadata(metadata: list[dict]):
     return plan
 
 
+PREVIEW_EVERY_S = 1.0
+"""How often a fetch under way publishes a new preview of the instances in so far (each one a new
+volume, which the renderer opens again: a few hundred ms for 512x512x400 on these cores)."""
+PREVIEW_AIR = {"CT": -1024}
+"""What a slice that has not arrived shows as in a preview, by modality (HU air; others 0)."""
+
+
+class Preview:
+    """The volume of a fetch's instances in so far, served while the others arrive (service/deps.py
+    `get_frame_record`): the decoded stack itself (shared memory, so nothing is copied), the slices not
+    in yet air, normalised by the range of the slices in so far.  The complete volume, with its own
+    range, replaces it when the fetch ends (a new volume: the renderer opens it again).
+
+    Offered only for a series whose volume is its stack in the same memory (a regular stack, as most
+    are): a reoriented or resampled one would cost a copy of the volume at every preview."""
+
+    def __init__(self, plan, stack) -> None:
+        self.plan, self.stack = plan, stack
+        air = PREVIEW_AIR.get(str(plan.modality).upper(), 0)
+        if air:
+            stack.data[...] = air  # each slice overwrites its part as it is decoded
+        self._lock = threading.Lock()
+        self._lo, self._hi = float("inf"), float("-inf")
+        self.arrived = 0
+        self._published = 0
+        self._next = 0.0
+        self.possible = True
+
+    def add(self, k: int) -> None:
+        """Slice `k` is decoded into the stack (a download thread)."""
+        part = self.stack.data[k]
+        lo, hi = float(part.min()), float(part.max())
+        with self._lock:
+            self._lo, self._hi = min(self._lo, lo), max(self._hi, hi)
+            self.arrived += 1
+
+    def volume(self):
+        """(a new preview volume, the instances in it) if slices arrived since the last one and
+        PREVIEW_EVERY_S has passed, else None; `possible` turns False for a series that cannot have one."""
+        import numpy as np
+
+        from ...illumination_store import FINGERPRINT
+        from ...io.dicom import build_volume
+        from ...shared_array import shared_ref
+
+        with self._lock:
+            arrived, lo, hi = self.arrived, self._lo, self._hi
+        now = time.monotonic()
+        if not self.possible or arrived == self._published or now < self._next:
+            return None
+        data = self.stack.data
+        try:
+            volume = build_volume(self.plan, data, "dicomweb") \
+                if data.dtype == np.int16 and shared_ref(data) is not None else None
+        except VolumeError:
+            volume = None
+        if volume is None or shared_ref(volume.data) is None:  # float, reoriented or resampled: a copy
+            self.possible = False
+            return None
+        object.__setattr__(volume, "_range", (lo, hi))  # the slices in so far (the volume's own at the end)
+        object.__setattr__(volume, FINGERPRINT, f"preview-{os.urandom(8).hex()}")  # nothing stored is for it
+        self._published, self._next = arrived, now + PREVIEW_EVERY_S
+        return volume, arrived
+
+
 def _unprefixed(exc: Exception) -> str:
     text = str(exc)
     return text[len("series: "):] if text.startswith("series: ") else text
@@ -115,6 +182,8 @@ class FetchJob:
         self.timings_ms: dict[str, float] = {}
         self.volume_id = vid
         """The volume the fetch ends with: its own id, or that of the same series stored already."""
+        self.preview = None
+        """(volume, instances in) of the latest `Preview` while the instances arrive, else None."""
         self._t_phase = time.perf_counter()
         self._lock = threading.Lock()
         self._waiters: list = []
@@ -139,6 +208,18 @@ class FetchJob:
     def error(self) -> DicomwebError:
         return fetch_error(self)
 
+    def preview_record(self):
+        """The record the frames of this fetch are cast from while it runs (its latest preview), or None."""
+        from ..store import VolumeRecord
+
+        preview = self.preview
+        if self.state != "fetching" or preview is None:
+            return None
+        volume, arrived = preview
+        note = (f"a preview while the series is fetched: {arrived} of {self.total} instances in, the others "
+                f"empty; repeat the request for the rest")
+        return VolumeRecord(self.id, volume, {"name": volume.label(), "preview": note})
+
     def count(self, nbytes: int) -> None:
         with self._lock:
             self.done += 1
@@ -148,6 +229,7 @@ class FetchJob:
         with self._lock:
             self.state = "ready" if status is None else "failed"
             self.status, self.reason = status, reason
+            self.preview = None  # its shared memory goes with the last frame cast from it
             self.finished = time.time()
             waiters, self._waiters = self._waiters, []
         for loop, fut in waiters:
@@ -272,6 +354,10 @@ class RemoteFetch:
 
     def error(self) -> DicomwebError:
         return fetch_error(self)
+
+    def preview_record(self) -> None:
+        """None: the slices decoded so far are in the other replica's memory (its frames answer 503)."""
+        return None
 
     @property
     def done(self) -> int:
@@ -464,6 +550,7 @@ class Fetches:
         job.enter("instances")
         self.markers.write(job)
         stack = SliceStack(plan.n, plan.rows, plan.cols, empty=shared_empty)  # decoded into what the renderer maps
+        preview = Preview(plan, stack)
         budget = ByteBudget(s.max_upload_bytes, job.cancel)
 
         def one(k: int) -> None:
@@ -482,6 +569,7 @@ class Fetches:
                 stack.put(k, *decode_slice(ds, label, plan.rows, plan.cols))
             except VolumeError as exc:
                 raise DicomwebError(502, f"{exc}") from None
+            preview.add(k)
             job.count(len(part))
 
         pool = ThreadPoolExecutor(s.dicomweb_parallel, thread_name_prefix=f"dw-{job.id[3:11]}")
@@ -490,6 +578,9 @@ class Fetches:
             while pending:
                 done, pending = wait(pending, timeout=0.5, return_when=FIRST_EXCEPTION)
                 self.markers.write(job)  # progress, and a heartbeat for the other replicas
+                shown = preview.volume() if pending else None
+                if shown is not None:
+                    job.preview = shown
                 failed = [f for f in done if f.exception() is not None]
                 overdue = pending and time.monotonic() > deadline  # (not `late`: one() calls that)
                 if failed or overdue:
@@ -501,7 +592,7 @@ class Fetches:
                     raise late()
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
-        job.enter("building")
+        job.enter("building")  # its preview is served until the volume is
         try:
             volume = build_volume(plan, stack.data, "dicomweb")
         except VolumeError as exc:

@@ -19,7 +19,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response, StreamingResponse
 from pydantic import ValidationError
 
-from ..deps import RecordDep, StateDep, find_volume, key_ok
+from ..deps import FrameRecordDep, RecordDep, StateDep, find_volume, key_ok
 from ..dicomweb import DicomwebError
 from ..errors import answer_for
 from ..frames import EncodedFrame, render_frame
@@ -78,7 +78,7 @@ async def _queue_open(request: Request) -> None:
 
 @router.get("/render", summary="Render one frame", responses=_IMAGE_RESPONSES, response_class=Response,
             dependencies=[Depends(_queue_open)])
-async def render_get(record: RecordDep, state: StateDep, request: Request,
+async def render_get(record: FrameRecordDep, state: StateDep, request: Request,
                      params: Annotated[RenderParams, Query()]) -> Response:
     frame = await render_frame(state, record, params, connection=request)
     state.metrics.requests.labels("render", "200").inc()
@@ -87,7 +87,7 @@ async def render_get(record: RecordDep, state: StateDep, request: Request,
 
 @router.post("/render", summary="Render one frame (JSON body: the query parameters and an inline TF)",
              responses=_IMAGE_RESPONSES, response_class=Response)
-async def render_post(record: RecordDep, state: StateDep, request: Request,
+async def render_post(record: FrameRecordDep, state: StateDep, request: Request,
                       params: Annotated[RenderBody, Body()]) -> Response:
     frame = await render_frame(state, record, params, connection=request)
     state.metrics.requests.labels("render", "200").inc()

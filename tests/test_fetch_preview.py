@@ -1,0 +1,113 @@
+"""A DICOMweb fetch serves frames before its last instance arrives (issue 20, item 3): the frames of a
+series still being fetched are cast from the instances in so far (service/dicomweb/fetch.py Preview;
+the others air, normalised by the range of those in), where they were answered 503 until the end;
+the complete volume, with its own range, replaces the preview when the fetch ends."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pydicom
+import pytest
+from fastapi.testclient import TestClient
+
+from dicom_series import small_stack
+from fake_renderer import FakeRenderer
+from hostile_pacs import HostilePacs
+from voxlight.shared_array import shared_ref
+
+SMALL = {"width": 32, "height": 32, "mode": "diffuse", "format": "png"}
+HELD = 2  # the last instances, held by the PACS until let go
+
+
+class Recording(FakeRenderer):
+    """The fake renderer, keeping each volume it was given (the render process's view of it)."""
+
+    added: list = []
+
+    def add_volume(self, key, volume) -> None:
+        type(self).added.append(volume)
+        super().add_volume(key, volume)
+
+
+@pytest.fixture()
+def service(tmp_path):
+    from voxlight.service.app import create_app
+    from voxlight.service.settings import Settings
+
+    def start(stack: dict):
+        pacs = HostilePacs(stack)
+        pacs.held_instances = {str(pydicom.dcmread(str(f), stop_before_pixels=True).SOPInstanceUID)
+                               for f in stack["files"][-HELD:]}
+        settings = Settings(data_dir=tmp_path / "data", demo=False, idle_refine=False,
+                            dicomweb_sources=json.dumps({"pacs": {"url": pacs.url}}))
+        Recording.added = []
+        app = create_app(settings, make_renderer=Recording)
+        started.append(pacs)
+        return pacs, TestClient(app, raise_server_exceptions=False)
+
+    started: list = []
+    yield start
+    for pacs in started:
+        pacs.let_go.set()
+        pacs.stop()
+
+
+def _frame_until(client, vid: str, done, timeout: float = 30.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        r = client.get(f"/volumes/{vid}/render", params=SMALL)
+        if done(r):
+            return r
+        time.sleep(0.1)
+    raise AssertionError(f"no such frame within {timeout} s (last: {r.status_code} {r.headers})")
+
+
+def test_frames_come_from_the_instances_in_before_the_last_arrives(tmp_path, service):
+    n = 8
+    stack = small_stack(tmp_path / "stack", seed="fetch-preview", n=n)  # slice k: a square of 100 + 20 k HU
+    pacs, client = service(stack)
+    with client:
+        r = client.post(f"/dicomweb/pacs/studies/{pacs.study}/series/{pacs.series}", params={"wait": 0})
+        assert r.status_code == 202, r.text
+        vid = r.json()["id"]
+        note = f"{n - HELD} of {n} instances in"
+        first = _frame_until(client, vid, lambda r: r.status_code == 200 and note in r.headers.get(
+            "x-voxlight-degraded", ""))
+        assert "a preview while the series is fetched" in first.headers["x-voxlight-degraded"]
+        state = client.get(f"/volumes/{vid}").json()
+        assert state["state"] == "fetching" and state["progress"]["instances_done"] == n - HELD
+        preview = Recording.added[-1]
+        assert shared_ref(preview.data) is not None  # the fetch's own stack, not a copy
+        assert preview.shape == (48, 48, n) and preview.value_range == (-1000.0, 100.0 + 20 * (n - HELD - 1))
+        assert np.all(preview.data[n - HELD:] == -1024)  # not in yet: air
+        for k in range(n - HELD):
+            assert int(preview.data[k, 20, 20]) == 100 + 20 * k and int(preview.data[k, 2, 2]) == -1000
+        assert client.get(f"/volumes/{vid}/slice", params={"plane": "axial"}).status_code == 503  # frames only
+
+        pacs.let_go.set()
+        last = _frame_until(client, vid, lambda r: r.status_code == 200 and "x-voxlight-degraded" not in r.headers)
+        assert last.headers["x-converged"] in ("true", "false")
+        assert client.get(f"/volumes/{vid}").json()["state"] == "ready"
+        final = Recording.added[-1]
+        assert final is not preview and final.value_range == (-1000.0, 100.0 + 20 * (n - 1))  # the range corrected
+        assert [int(final.data[k, 20, 20]) for k in range(n)] == [100 + 20 * k for k in range(n)]
+
+
+def test_a_series_that_is_resampled_is_not_previewed(tmp_path, service):
+    stack = small_stack(tmp_path / "tilted", seed="fetch-preview-tilt", n=6, tilt_deg=15.0)  # resampled: a copy
+    pacs, client = service(stack)
+    with client:
+        r = client.post(f"/dicomweb/pacs/studies/{pacs.study}/series/{pacs.series}", params={"wait": 0})
+        vid = r.json()["id"]
+        end = time.monotonic() + 30
+        while client.get(f"/volumes/{vid}").json()["progress"]["instances_done"] < 6 - HELD:
+            assert time.monotonic() < end
+            time.sleep(0.1)
+        time.sleep(1.2)  # a preview would have been published by now
+        frame = client.get(f"/volumes/{vid}/render", params=SMALL)
+        assert frame.status_code == 503 and "still being fetched" in frame.json()["detail"]
+        pacs.let_go.set()
+        assert _frame_until(client, vid, lambda r: r.status_code == 200).headers.get("x-voxlight-degraded") is None
