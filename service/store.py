@@ -704,9 +704,6 @@ class VolumeStore:
                 "direction": np.asarray(volume.direction, float).tolist(),
                 "origin": [float(o) for o in volume.origin],
                 "source_orientation": volume.source_orientation,
-                # what its stored illumination is valid for, hashed here rather than on the render
-                # thread at its first lit frame (0.5 s for 512x512x1100 int16)
-                "fingerprint": volume_fingerprint(volume),
             },
         }
 
@@ -753,6 +750,10 @@ class VolumeStore:
     def _write_dir(self, ws: Path, volume_id: str, volume: Volume, meta: dict) -> bool:
         """data_dir/<id>/ by rename of a complete, fsynced directory; False when another replica
         stored this id first (its directory appeared complete, by rename, so it is the volume)."""
+        # What its stored illumination is valid for, hashed here (the volume keeps it, and an upload
+        # reaches the render process with it) rather than on the render thread at its first lit frame
+        # (0.5 s for 512x512x1100 int16); a fetched series is served before it is written.
+        meta["geometry"]["fingerprint"] = volume_fingerprint(volume)
         out = ws / "out"
         out.mkdir()
         data = np.ascontiguousarray(volume.data)
