@@ -70,6 +70,17 @@ class RaycastPass:
         self.band_rows = int(band_rows)
         self.exact_shadows = exact_shadows  # reference renders: see Renderer(exact_shadows=)
         self._targets: dict[tuple[int, int], moderngl.Texture] = {}
+        self._rays: tuple[tuple, dict] | None = None  # (what they depend on, the latest view's rays)
+
+    def rays(self, vgpu: VolumeGPU, request: RenderRequest) -> dict:
+        """The frame's camera rays (Camera.rays over the volume, framed by the TF's visible parts),
+        worked out once a view: every pass of an averaged frame, its idle slices and the frame's
+        `view` (gpu/renderer.py) share them."""
+        framing = vgpu.tf_textures(request.tf).framing
+        key = (request.camera, tuple(float(e) for e in vgpu.extent_mm), request.width, request.height, framing)
+        if self._rays is None or self._rays[0] != key:
+            self._rays = (key, request.camera.rays(vgpu.extent_mm, request.width, request.height, framing=framing))
+        return self._rays[1]
 
     def target(self, width: int, height: int) -> moderngl.Texture:
         tex = self._targets.get((width, height))
@@ -174,7 +185,7 @@ class RaycastPass:
             unit = request.tf.bind_labels(prog, unit)
 
         w, h = request.width, request.height
-        rays = request.camera.rays(vgpu.extent_mm, w, h, framing=tables.framing)
+        rays = self.rays(vgpu, request)
         values = {
             "u_size": (w, h),
             "u_extent_mm": tuple(float(e) for e in vgpu.extent_mm),

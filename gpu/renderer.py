@@ -450,8 +450,7 @@ class Renderer:
         self._recent_items = self._frame_items(key, request, state, _reads_gradient(request))
         self.budget.use(self._recent_items)
         self.budget.enforce(self._recent_items)
-        view = request.camera.rays(res.gpu.extent_mm, request.width, request.height,
-                                   framing=res.gpu.tf_textures(request.tf).framing)  # as the ray caster's
+        view = self.raycaster.rays(res.gpu, request)  # the ray caster's
         return Frame(rgba=rgba, refinement=self._refinement(res, state, averaged), timings_ms=timings,
                      view={k: v.tolist() if hasattr(v, "tolist") else v for k, v in view.items()})
 

@@ -3,7 +3,8 @@ what the renderer needs (the request: the window applied to its TF, the light a 
 what the front ends keep beside it (window, encoding), and carried as such.  Counted through one
 frame of the service (GET .../render, the real renderer on its render thread) and of the CLI
 (`voxlight render`, in process): the light's angles become a vector once, `window_of`,
-`request_values` and the TF's `to_json` each run once, nothing else converts the light."""
+`request_values` and the TF's `to_json` each run once, nothing else converts the light, and
+the camera's rays are worked out once for all the frame's averaged passes and its `view`."""
 
 from __future__ import annotations
 
@@ -21,8 +22,9 @@ from voxlight.volume import Volume
 
 # light and camera at angles of their own, so a conversion of the light's angles is told apart
 LIGHT, VIEW = (75.0, 35.0), (30.0, 10.0)
-# global: a shadow volume along the light and the exposure probes seen from the light's side
-FRAME = {"width": 32, "height": 32, "mode": "global", "shadow_size": 0.5, "preset": "CT-Bone",
+# global: a shadow volume along the light and the exposure probes seen from the light's side;
+# converged: its averaged passes too
+FRAME = {"width": 32, "height": 32, "mode": "global", "shadow_size": 0.5, "preset": "CT-Bone", "converge": True,
          "azimuth": VIEW[0], "elevation": VIEW[1], "light_azimuth": LIGHT[0], "light_elevation": LIGHT[1]}
 
 
@@ -36,8 +38,17 @@ def ball() -> Volume:
 def calls(monkeypatch) -> Counter:
     """Counts the value conversions of a frame's path: "light" (the light's angles to its vector,
     in camera.Light), "elsewhere" (direction_from_angles called by anything but Light and
-    Camera.basis, the camera's own vector), window_of, request_values, to_json."""
+    Camera.basis, the camera's own vector), window_of, request_values, to_json, and "rays" (the
+    rays of the frame's own camera; the gain and exposure probes look from other views)."""
     counts: Counter = Counter()
+    frame_camera = camera.Camera(azimuth=VIEW[0], elevation=VIEW[1])
+    real_rays = camera.Camera.rays
+
+    def rays(self, *args, **kw):
+        counts["rays"] += self == frame_camera
+        return real_rays(self, *args, **kw)
+
+    monkeypatch.setattr(camera.Camera, "rays", rays)
 
     def counted(owner, name):
         real = getattr(owner, name)
@@ -63,10 +74,10 @@ def calls(monkeypatch) -> Counter:
 
 
 def conversions(counts: Counter) -> dict:
-    return {k: counts[k] for k in ("light", "elsewhere", "window_of", "request_values", "to_json")}
+    return {k: counts[k] for k in ("light", "elsewhere", "window_of", "request_values", "to_json", "rays")}
 
 
-ONCE = {"light": 1, "elsewhere": 0, "window_of": 1, "request_values": 1, "to_json": 1}
+ONCE = {"light": 1, "elsewhere": 0, "window_of": 1, "request_values": 1, "to_json": 1, "rays": 1}
 
 
 def test_a_service_frame_resolves_its_values_once(tmp_path, calls):
@@ -80,7 +91,7 @@ def test_a_service_frame_resolves_its_values_once(tmp_path, calls):
         app.state.voxlight.store.add_demo(ball())
         calls.clear()
         r = c.get("/volumes/demo/render", params=FRAME)
-        assert r.status_code == 200, r.text
+        assert r.status_code == 200 and r.headers["x-refinement-averaged"] == "8", r.headers
         got = conversions(calls)
         assert calls["camera"] > 0  # the spy sees the frame's path (the camera's vector is cast with)
     assert got == ONCE, got
@@ -99,7 +110,7 @@ def test_a_cli_frame_resolves_its_values_once(tmp_path, calls, monkeypatch, rend
     args = ["render", "ball", "-o", str(out), "--size", "32x32"]
     for name, value in FRAME.items():
         if name not in ("width", "height"):
-            args += [f"--{name.replace('_', '-')}", str(value)]
+            args += [f"--{name.replace('_', '-')}"] + ([] if value is True else [str(value)])
     calls.clear()
     assert cli.main(args) == 0
     assert conversions(calls) == ONCE, conversions(calls)
