@@ -21,7 +21,8 @@ from ..deps import (SESSION_COOKIE, SettingsDep, authenticate, key_matches, revo
 
 STATIC = Path(__file__).resolve().parents[1] / "static"
 STATIC_FILES = {"index.html": "text/html", "viewer.js": "text/javascript", "viewer.css": "text/css",
-                "tf-editor.js": "text/javascript", "pacs.js": "text/javascript", "favicon.svg": "image/svg+xml"}
+                "tf-editor.js": "text/javascript", "pacs.js": "text/javascript",
+                "segmentations.js": "text/javascript", "favicon.svg": "image/svg+xml"}
 WRONG_KEY_DELAY_S = 0.5  # slows down guessing
 
 router = APIRouter(include_in_schema=False)

@@ -128,6 +128,13 @@
     })(),
   };
 
+  // The Segmentations panel (static/segmentations.js): its labels' colours, visibility and opacity
+  // go into every frame; a change is a new still.
+  const segs = window.VoxlightSegmentations($("seg-panel"), {
+    api, note, changed: () => still(),
+    initial: Object.fromEntries(["segmentation", "labels", "show_volume"].map((k) => [k, params.get(k)])),
+  });
+
   // --- layout and frame size -----------------------------------------------------------------------
   // A cell is as large as the window allows (?size=N fixes it, and the frame's edge with it); the 3D
   // frame is rendered at the cell's size times the screen's pixel ratio, up to the service's largest
@@ -172,6 +179,7 @@
     if (view.point.some((c) => c !== 0)) q.set("point", view.point.map((c) => +c.toFixed(2)).join(","));
     if (view.slice_window) q.set("slice_window", view.slice_window.map((c) => +c.toFixed(1)).join(","));
     if (view.slab[0] > 0) q.set("slab", view.slab.join(","));
+    segs.link(q);
     return q;
   }
   const viewLink = () => `${location.origin}${location.pathname}?${viewQuery()}`;
@@ -204,6 +212,7 @@
     };
     if (view.tf) m.tf = view.tf;
     else if (view.preset) m.preset = view.preset;
+    Object.assign(m, segs.fields());   // the segmentation drawn, if any
     return m;
   }
 
@@ -1013,7 +1022,7 @@
     $("frame-label").textContent = "";
     syncCrop();
     connect();
-    await Promise.all([loadHistogram(), openSlices(id, rec)]);
+    await Promise.all([loadHistogram(), openSlices(id, rec), segs.open(id)]);
   }
 
   $("file").addEventListener("change", async () => {
