@@ -28,7 +28,10 @@ Per mode:
   and as a multiple of the best bare fetch of its ceiling table (every texture format and
   work-group shape, `format_rates`): how close a frame is to the limit of the context;
 * the share of the occupied skip blocks' volume that blocks of half and a quarter the edge
-  would find empty (numpy): the most finer empty-space skipping could leave out.
+  would find empty (numpy).  A share of the volume, not of the samples: rays fetch their
+  samples mostly in front of the surfaces they end at, where finer blocks find more empty (the
+  ray caster's 2^3 leap blocks, gpu/blocks.py, left 40 % fewer samples to fetch where this says
+  20 % of the volume); bench/leap_blocks.py counts the samples.
 
 --baseline-shaders DIR: also time the production frames with the shaders of DIR (e.g. a
 `git archive main shaders` export), interleaved with the current ones, to show that the
@@ -270,7 +273,8 @@ def frame_costs(inst: Instrumented, key, tf, size, repeat, bare_ns, best_ns) -> 
 
 def finer_occupancy(volume, tf, skip_block: int) -> dict:
     """How much of the occupied skip blocks' volume finer blocks would find empty (numpy, the
-    renderer's block rule): what finer empty-space skipping could leave out at best."""
+    renderer's block rule, without the table margin): a share of the volume, not of the samples
+    fetched (see the module docstring)."""
     from voxlight.gpu.blocks import BlockTable
 
     occupied = BlockTable.build(volume.data, skip_block).occupancy(tf)
