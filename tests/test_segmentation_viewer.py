@@ -88,8 +88,7 @@ def test_the_panel_lists_the_labels_and_draws_them_in_the_frame(browser, segment
         page.wait_for_function(f"document.getElementById('seg-pick').value === '{seg['id']}'", timeout=WAIT_MS)
         assert page.locator("#seg-labels li[data-value='5'] .seg-colour").input_value() == "#ff0000"
         assert not page.is_checked("#seg-volume")
-        page.check("#seg-volume")
-        p.wait_converged(after_seq=p.seq() - 1)
+        _still(p, lambda: page.check("#seg-volume"))
         p.shot("segmentation")
         if UPDATE_DOCS:
             shutil.copyfile(ARTIFACTS / "browser-segmentation.png", ROOT / "docs" / "viewer-segmentation.png")
