@@ -88,6 +88,10 @@ class Settings(BaseSettings):
                                             f"the default frame's 512; the ray caster's own limit is "
                                             f"{MAX_IMAGE_SIZE})")
     max_stream_frames: int = Field(512, ge=1, description="frames of one /stream response at most")
+    max_turntable_pixels: int = Field(24 * 256 * 256, ge=4 * 16 * 16,
+                                      description="pixels of one turntable in all (frames x width x height; the "
+                                                  "default: 24 converged frames of 256 x 256, about 40 s of lao "
+                                                  "on llvmpipe); beyond that: 422")
     max_streams: int = Field(8, ge=1, description="open /stream responses and viewer WebSockets together at most "
                                                   "(429, or the socket closed with 1013, beyond)")
     max_streams_per_client: int = Field(2, ge=1, description="open streams and sockets of one client address "

@@ -31,9 +31,10 @@ HOOKS = Path(__file__).with_name("schemathesis_hooks.py")
 EXAMPLES = int(os.environ.get("VOXLIGHT_SCHEMATHESIS_EXAMPLES", "10"))
 # Each case cheap (also `make soak`'s): the smallest frame limit the service allows, a short
 # refinement limit, and a ray budget that degrades a large frame rather than spending 10 s
-# on it (schemathesis' response time check; 512^2 at 0.25 samples a voxel stays within it)
+# on it (schemathesis' response time check; 512^2 at 0.25 samples a voxel stays within it), and
+# turntables of small frames (the default's 24 converged frames of 256^2 took 6 s each, most of a run)
 FUZZ_SETTINGS = dict(idle_refine="false", max_image_size=512, max_refine_ms=300, max_ray_samples=1e8,
-                     max_upload_bytes=4 << 20)
+                     max_upload_bytes=4 << 20, max_turntable_pixels=8 * 64 * 64)
 
 
 def schemathesis(url: str, *args: str, examples: int = EXAMPLES, phases: str = "examples,fuzzing,stateful",

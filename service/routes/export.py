@@ -21,10 +21,9 @@ from ..schemas import RenderBody, RenderParams
 
 router = APIRouter(prefix="/volumes/{volume_id}", tags=["render"])
 
-# A turntable is many converged frames: its work is bounded by its pixels in all (24 frames of 256^2,
-# about 40 s of lao on llvmpipe) and its frames are smaller than a still's limit.
+# A turntable is many converged frames: its work is bounded by its pixels in all (the setting
+# VOXLIGHT_MAX_TURNTABLE_PIXELS) and its frames are smaller than a still's limit.
 MAX_TURNTABLE_EDGE = 384
-MAX_TURNTABLE_PIXELS = 24 * 256 * 256
 _TURN_FIELDS = {
     "width": (int, Field(256, ge=16, le=MAX_TURNTABLE_EDGE, description="frame width in pixels")),
     "height": (int, Field(256, ge=16, le=MAX_TURNTABLE_EDGE, description="frame height in pixels")),
@@ -65,9 +64,10 @@ async def turntable_of_body(record: RecordDep, state: StateDep, request: Request
 
 
 async def _turn(record, state, request: Request, params, frame_model) -> Response:
-    if params.frames * params.width * params.height > MAX_TURNTABLE_PIXELS:
-        raise HTTPException(422, f"a turntable is at most {MAX_TURNTABLE_PIXELS} pixels in all (frames x width x "
-                                 f"height: 24 frames of 256x256), got {params.frames} of {params.width}x{params.height}")
+    limit = state.settings.max_turntable_pixels
+    if params.frames * params.width * params.height > limit:
+        raise HTTPException(422, f"a turntable is at most {limit} pixels in all (frames x width x height), "
+                                 f"got {params.frames} of {params.width}x{params.height}")
     base = params.model_dump(exclude=_TURN_ONLY)
     images = []
     for k in range(params.frames):
