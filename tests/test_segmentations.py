@@ -214,18 +214,44 @@ def test_with_the_ct_hidden_only_the_label_is_drawn_and_with_it_shown_the_ct_ins
     assert nothing[..., :3].max() == 0  # neither
 
 
-def test_a_label_casts_its_shadow_on_the_ct_in_global(renderer):
-    """A label ball over a bone floor, the light from above and in front: the floor behind the ball is darker when
-    the label is shown (the shadow volume integrates the label's extinction)."""
+def _grown(mask: np.ndarray, px: int) -> np.ndarray:
+    for _ in range(px):
+        mask = mask | np.roll(mask, 1, 0) | np.roll(mask, -1, 0) | np.roll(mask, 1, 1) | np.roll(mask, -1, 1)
+    return mask
+
+
+def _ball_on_a_floor():
     ct = np.full((N, N, N), -1000, np.int16)
     ct[:, :, :6] = 1000  # a bone floor (z inferior)
     lab = np.zeros((N, N, N), np.uint8)
     x, y, z = np.meshgrid(*(np.arange(N) - (N - 1) / 2,) * 3, indexing="ij")
     lab[np.sqrt(x * x + y * y + (z - 4) ** 2) < 7] = 1
+    return ct, lab
+
+
+def test_a_label_occludes_the_ambient_light_of_the_ct_around_it(renderer):
+    """lao_diffuse: the bone floor next to a label ball resting on it is darker with the label shown
+    (the LAO integrates the label's extinction), the floor far from it as it was."""
+    ct, lab = _ball_on_a_floor()
+    kw = dict(light=Light(azimuth=0.0, elevation=45.0), camera=Camera(azimuth=180.0, elevation=60.0, fit="volume"))
+    shown = _frame(renderer, "lao", LabelView("s", parse_label_styles("1:#00ff00")), "lao_diffuse", ct=ct, lab=lab, **kw)
+    hidden = _frame(renderer, "lao", LabelView("s", parse_label_styles("1:off")), "lao_diffuse", **kw)
+    ball = shown[..., 1] > shown[..., 0] + 20
+    floor = hidden[..., 0] > 50
+    near, far = floor & _grown(ball, 4) & ~_grown(ball, 1), floor & ~_grown(ball, 12)
+    darker = hidden[..., 0] - shown[..., 0]
+    assert near.sum() > 50 and far.sum() > 100
+    assert darker[near].mean() > 6 and abs(darker[far].mean()) < 2, (darker[near].mean(), darker[far].mean())
+
+
+def test_a_label_casts_its_shadow_on_the_ct_in_global(renderer):
+    """A label ball over a bone floor, the light from above and in front: the floor behind the ball is darker when
+    the label is shown (the shadow volume integrates the label's extinction)."""
+    ct, lab = _ball_on_a_floor()
     kw = dict(light=Light(azimuth=0.0, elevation=45.0), camera=Camera(azimuth=180.0, elevation=60.0, fit="volume"))
     shown = _frame(renderer, "shadow", LabelView("s", parse_label_styles("1:#00ff00")), "global", ct=ct, lab=lab, **kw)
     hidden = _frame(renderer, "shadow", LabelView("s", parse_label_styles("1:off")), "global", **kw)
-    floor_shown, floor_hidden = shown[..., 0], hidden[..., 0]  # the green ball adds no red: red is the floor
-    assert floor_hidden.max() > 100
-    darker = floor_hidden - floor_shown
-    assert darker.max() > 40 and (darker > 20).sum() > 20, (darker.max(), (darker > 20).sum())
+    ball = shown[..., 1] > shown[..., 0] + 20  # the green ball, where it hides the floor
+    floor = (hidden[..., 0] > 100) & ~_grown(ball, 1)
+    darker = (hidden[..., 0] - shown[..., 0])[floor]
+    assert (darker > 40).sum() > 40, ((darker > 40).sum(), darker.max())  # the shadow, beside the ball
