@@ -162,7 +162,10 @@ class LabelledTF:
 
     def __init__(self, tf, labels: LabelGPU, view: LabelView, labels_id: str):
         self.tf, self.labels, self.view = tf, labels, view
-        digest = hashlib.sha1(labels.table(view).tobytes()).hexdigest()[:16]
+        # Keyed by the labels' opacities (0: hidden), not their colours: the tables, the skip blocks and
+        # the illumination are the same for any colour, so a recoloured label keeps the converged light
+        # (the frame's colours are the request's, in its view key: gpu/accumulate.py view_key).
+        digest = hashlib.sha1(np.ascontiguousarray(labels.table(view)[:, 3]).tobytes()).hexdigest()[:16]
         self.key = f"{tf.key}|labels:{labels_id}:{digest}:{int(view.show_volume)}"
 
     def __getattr__(self, name):

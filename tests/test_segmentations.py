@@ -255,3 +255,22 @@ def test_a_label_casts_its_shadow_on_the_ct_in_global(renderer):
     floor = (hidden[..., 0] > 100) & ~_grown(ball, 1)
     darker = (hidden[..., 0] - shown[..., 0])[floor]
     assert (darker > 40).sum() > 40, ((darker > 40).sum(), darker.max())  # the shadow, beside the ball
+
+
+def test_a_recoloured_label_keeps_the_converged_illumination(renderer):
+    """A label's colour is the frame's alone: the illumination state (and its refinement) stays, the
+    picture takes the new colour; its opacity is the medium's, a new state."""
+    ct, lab = _ball_on_a_floor()
+    green = _frame(renderer, "recolour", LabelView("s", parse_label_styles("1:#00ff00")), "lao", ct=ct, lab=lab)
+    stats = renderer.stats()["cache"]
+    request = RenderRequest(tf=preset("CT-Bone"), mode="lao", width=SIZE, height=SIZE, camera=Camera(fit="volume"),
+                            labels=LabelView("s", parse_label_styles("1:#0000ff")), refine_steps=0)
+    blue = renderer.render("recolour", request)
+    assert blue.refinement.illumination_converged  # no step asked for, none needed: the same state
+    assert renderer.stats()["cache"].get("misses") == stats.get("misses")
+    ball = green[..., 1] > green[..., 0] + 60  # the green ball
+    assert blue.rgba[..., 2][ball].mean() > 100 and blue.rgba[..., 1][ball].mean() < 30
+    half = renderer.render("recolour", RenderRequest(
+        tf=preset("CT-Bone"), mode="lao", width=SIZE, height=SIZE, camera=Camera(fit="volume"),
+        labels=LabelView("s", parse_label_styles("1:#0000ff:0.5")), refine_steps=0))
+    assert not half.refinement.illumination_converged  # another medium: its light is to be computed
