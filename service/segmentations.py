@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import os
 import secrets
-import shutil
 import threading
 import time
 from collections import OrderedDict
@@ -26,12 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import formats
 from ..io._common import ReadTimeout, private, time_limit, voxel_limit
 from ..segmentation import COLOURS_HEADER, SegmentationError, check_labels, describe_labels, grid_difference
 from ..segmentation import parse_label_table
 from ..volume import Volume, VolumeError
-from .store import DEMO_ID, UploadError, VolumeRecord, _fsync_dir, _space_for, _write_synced, valid_id
+from .store import (DEMO_ID, UploadError, VolumeRecord, _fsync_dir, _space_for, _write_synced,
+                    move_to_trash, upload_format, valid_id)
 
 class UnknownSegmentation(LookupError):
     """A frame names a segmentation its volume does not have (answered 404)."""
@@ -111,14 +110,7 @@ class SegmentationStore:
 
         if record.volume is None:
             raise UploadError(409, f"volume {record.id!r} is not loaded")
-        suffix = formats.suffix_of(filename)
-        fmt = formats.format_of(filename)
-        if fmt is not None and fmt.companions:
-            raise UploadError(415, f"{fmt.companions}: upload them together in one .zip")
-        if suffix not in formats.single_file_suffixes():
-            raise UploadError(415, f"unsupported label file type {suffix or '(no extension)'!r}; accepted: "
-                                   f"{formats.summary()}")
-        fmt_name = fmt.name if fmt is not None else "zip"
+        suffix, fmt_name = upload_format(filename, "label file")
         try:
             names = parse_label_table(table) if table else {}
         except SegmentationError as exc:
@@ -173,16 +165,8 @@ class SegmentationStore:
         if not valid_id(seg_id):
             return False
         d = self._root(volume_id) / seg_id
-        if not (d / "meta.json").exists():
+        if not (d / "meta.json").exists() or not move_to_trash(self.data_dir, d, f"seg-{seg_id}"):
             return False
-        trash = self.data_dir / ".trash"
-        trash.mkdir(exist_ok=True)
-        moved = trash / f"seg-{seg_id}-{secrets.token_hex(4)}"
-        try:
-            os.rename(d, moved)
-        except FileNotFoundError:
-            return False  # another replica deleted it at the same moment
-        shutil.rmtree(moved, ignore_errors=True)
         with self._lock:
             self._maps.pop((volume_id, seg_id), None)
         return True

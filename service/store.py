@@ -107,6 +107,35 @@ class UploadError(Exception):
         self.detail = detail
 
 
+def upload_format(filename: str, what: str = "file") -> tuple[str, str]:
+    """(suffix, format: a loader's name or "zip") of an uploaded `what` named `filename`; UploadError
+    415 for a type no loader reads alone (one that needs its companion files, say, in one .zip)."""
+    suffix = formats.suffix_of(filename)
+    fmt = formats.format_of(filename)
+    if fmt is not None and fmt.companions:
+        raise UploadError(415, f"{fmt.companions}: upload them together in one .zip")
+    if suffix not in formats.single_file_suffixes():
+        raise UploadError(415, f"unsupported {what} type {suffix or '(no extension)'!r}; accepted: "
+                               f"{formats.summary()}")
+    return suffix, (fmt.name if fmt is not None else "zip")
+
+
+def move_to_trash(data_dir: Path, d: Path, name: str) -> bool:
+    """Take the folder `d` out of the store by one rename into data_dir/.trash/ (as `name` and a
+    random tail: the delete marker every replica sees) and remove it there; False when it was gone
+    already (another replica deleted it at the same moment)."""
+    trash = data_dir / ".trash"
+    trash.mkdir(exist_ok=True)
+    moved = trash / f"{name}-{secrets.token_hex(4)}"
+    try:
+        os.rename(d, moved)
+    except FileNotFoundError:
+        return False
+    _fsync_dir(d.parent)
+    shutil.rmtree(moved, ignore_errors=True)
+    return True
+
+
 @dataclass(frozen=True, eq=False)
 class VolumeRecord:
     id: str
@@ -512,19 +541,12 @@ class VolumeStore:
                 idempotency: tuple[str, str] | None = None) -> VolumeRecord:
         from ..io import load_volume  # import here: the loaders pull in nibabel, pydicom, ...
 
-        suffix = formats.suffix_of(filename)
-        fmt = formats.format_of(filename)
-        if fmt is not None and fmt.companions:
-            raise UploadError(415, f"{fmt.companions}: upload them together in one .zip")
-        if suffix not in formats.single_file_suffixes():
-            raise UploadError(415, f"unsupported file type {suffix or '(no extension)'!r}; accepted: "
-                                   f"{formats.summary()}")
-        fmt_name = fmt.name if fmt is not None else "zip"
+        suffix, fmt_name = upload_format(filename)
         # Under the uploader's own file name: the loader guesses the modality from it too
         # ("MR.nii.gz"), and its messages then name the file the uploader sent.
         path = ws / _upload_name(filename, suffix)
         upload.rename(path)
-        if fmt is None:
+        if fmt_name == "zip":
             fmt_name = self._check_zip(path)
         from ..io._common import ReadTimeout, private, time_limit
 
@@ -800,18 +822,7 @@ class VolumeStore:
 
     def _remove_dir(self, volume_id: str) -> bool:
         d = self.data_dir / volume_id
-        if not d.is_dir():
-            return False
-        trash = self.data_dir / ".trash"
-        trash.mkdir(exist_ok=True)
-        moved = trash / f"{volume_id}-{secrets.token_hex(4)}"
-        try:
-            os.rename(d, moved)
-        except FileNotFoundError:
-            return False  # another replica deleted it at the same moment
-        _fsync_dir(self.data_dir)
-        shutil.rmtree(moved, ignore_errors=True)
-        return True
+        return d.is_dir() and move_to_trash(self.data_dir, d, volume_id)
 
 
 def _mapped(volume: Volume, path: Path) -> Volume:

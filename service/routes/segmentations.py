@@ -11,13 +11,13 @@ from typing import Annotated
 
 import anyio
 from fastapi import APIRouter, HTTPException, Path, Request
-from starlette.formparsers import MultiPartException, MultiPartParser
 
 from ...io import formats
 from ...segmentation import ID_PATTERN, MAX_LABELS
 from ..deps import RecordDep, StateDep
 from ..segmentations import MAX_TABLE_BYTES, read_table
 from ..store import UploadError
+from .uploads import multipart_upload, upload_body
 
 router = APIRouter(prefix="/volumes/{volume_id}/segmentations", tags=["segmentations"])
 
@@ -27,19 +27,10 @@ _LABELS_DOC = ("a label table: JSON {\"1\": \"spleen\", \"2\": {\"name\": \"kidn
                "or a colour table as 3D Slicer and ITK-SNAP write it (`value name r g b [a]` a line, 0..255); "
                f"at most {MAX_TABLE_BYTES} bytes")
 _UPLOAD_DOC = {
-    "requestBody": {
-        "required": True,
-        "content": {"multipart/form-data": {"schema": {
-            "type": "object", "required": ["file"],
-            "properties": {
-                "file": {"type": "string", "format": "binary",
-                         "description": "the label map: whole numbers on the volume's grid (0 background, at most "
-                                        f"{MAX_LABELS} labels), in any volume format: {formats.summary()}"},
-                "labels": {"type": "string", "format": "binary", "description": _LABELS_DOC},
-                "name": {"type": "string", "description": "display name (default: the file header's "
-                                                          "description; never the file name)"},
-            }}}},
-    }
+    "requestBody": upload_body("the label map: whole numbers on the volume's grid (0 background, at most "
+                               f"{MAX_LABELS} labels), in any volume format: {formats.summary()}",
+                               "display name (default: the file header's description; never the file name)",
+                               labels={"type": "string", "format": "binary", "description": _LABELS_DOC}),
 }
 _RECORD = ("`labels`: per label its `value`, `name` (the label table's, else `label <value>`), `voxels` "
            "(count) and default `color`")
@@ -69,23 +60,7 @@ async def delete_segmentation(record: RecordDep, state: StateDep, segmentation_i
 @router.post("", status_code=201, summary="Attach a segmentation (a label map on the volume's grid)",
              openapi_extra=_UPLOAD_DOC, description=_RECORD)
 async def upload_segmentation(record: RecordDep, request: Request, state: StateDep) -> dict:
-    limit, body_limit = state.settings.max_upload_bytes, state.settings.max_request_bytes
-    if not request.headers.get("content-type", "").startswith("multipart/form-data"):
-        raise HTTPException(415, "upload as multipart/form-data with the label map in the field 'file'")
-    length = request.headers.get("content-length")
-    if length is not None and length.isdigit() and int(length) > body_limit:
-        raise HTTPException(413, f"upload of {length} bytes exceeds the limit of {limit} bytes")
-    parser = MultiPartParser(request.headers, request.stream(), max_files=2, max_fields=4)
-    try:
-        form = await parser.parse()
-    except MultiPartException as exc:
-        raise HTTPException(400, f"malformed multipart upload: {exc.message}") from None
-    try:
-        upload = form.get("file")
-        if upload is None or isinstance(upload, str):
-            raise HTTPException(422, "the multipart field 'file' with the label map is missing")
-        if upload.size is not None and upload.size > limit:
-            raise HTTPException(413, f"file of {upload.size} bytes exceeds the limit of {limit} bytes")
+    async with multipart_upload(request, state.settings, "the label map", max_files=2) as (form, upload):
         name = form.get("name")
         name = " ".join(name.split())[:64] if isinstance(name, str) and name.strip() else None
         try:
@@ -100,5 +75,3 @@ async def upload_segmentation(record: RecordDep, request: Request, state: StateD
                 state.store.release_workspace(ws)
         except UploadError as exc:
             raise HTTPException(exc.status, exc.detail) from None
-    finally:
-        await form.close()

@@ -9,12 +9,12 @@ from typing import Annotated
 import anyio
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import JSONResponse
-from starlette.formparsers import MultiPartException, MultiPartParser
 
 from ...io import formats
 from ...io._common import voxel_limit
 from ..deps import DEMO_ID, RecordDep, StateDep, VolumeId, find_volume
 from ..store import AlreadyStored, UploadError, VolumeRecord
+from .uploads import multipart_upload, upload_body
 
 router = APIRouter(prefix="/volumes", tags=["volumes"])
 
@@ -27,17 +27,9 @@ _UPLOAD_DOC = {
                     "description": "any unique string per upload (a UUID): a retry with the same key and "
                                    "file answers with the first upload's record instead of storing it again "
                                    "(for 24 h; the same key with another file: 422)"}],
-    "requestBody": {
-        "required": True,
-        "content": {"multipart/form-data": {"schema": {
-            "type": "object", "required": ["file"],
-            "properties": {
-                "file": {"type": "string", "format": "binary",
-                         "description": formats.summary() + " (GET /formats lists them)"},
-                "name": {"type": "string", "description": "display name (default: the header's description, "
-                                                          "else modality and size; never the file name)"},
-            }}}},
-    }
+    "requestBody": upload_body(formats.summary() + " (GET /formats lists them)",
+                               "display name (default: the header's description, else modality and size; never "
+                               "the file name)"),
 }
 
 
@@ -81,29 +73,10 @@ async def delete_volume(volume_id: VolumeId, state: StateDep, request: Request) 
              responses={200: {"description": "a DICOM series stored already (the same Series Instance UID and "
                                              "instances, uploaded or fetched over DICOMweb): that volume's record"}})
 async def upload_volume(request: Request, state: StateDep) -> dict:
-    limit, body_limit = state.settings.max_upload_bytes, state.settings.max_request_bytes
-    ctype = request.headers.get("content-type", "")
-    if not ctype.startswith("multipart/form-data"):
-        raise HTTPException(415, "upload as multipart/form-data with the volume in the field 'file'")
-    length = request.headers.get("content-length")
-    if length is not None and length.isdigit() and int(length) > body_limit:
-        raise HTTPException(413, f"upload of {length} bytes exceeds the limit of {limit} bytes")
     key = request.headers.get(IDEMPOTENCY_HEADER)
     if key is not None and not _KEY_RE.match(key):
         raise HTTPException(400, f"{IDEMPOTENCY_HEADER} must be 1 to 255 visible ASCII characters")
-
-    # a chunked body past the limit is stopped by middleware.BodyLimit (413)
-    parser = MultiPartParser(request.headers, request.stream(), max_files=1, max_fields=4)
-    try:
-        form = await parser.parse()
-    except MultiPartException as exc:
-        raise HTTPException(400, f"malformed multipart upload: {exc.message}") from None
-    try:
-        upload = form.get("file")
-        if upload is None or isinstance(upload, str):
-            raise HTTPException(422, "the multipart field 'file' with the volume is missing")
-        if upload.size is not None and upload.size > limit:
-            raise HTTPException(413, f"file of {upload.size} bytes exceeds the limit of {limit} bytes")
+    async with multipart_upload(request, state.settings, "the volume") as (form, upload):
         name = form.get("name")
         name = name if isinstance(name, str) and name.strip() else None
         filename = upload.filename or ""
@@ -124,6 +97,4 @@ async def upload_volume(request: Request, state: StateDep) -> dict:
         except AlreadyStored as same:
             return JSONResponse(same.record.describe(), status_code=200,
                                 headers={"Location": f"/volumes/{same.record.id}"})
-    finally:
-        await form.close()
     return record.describe()
