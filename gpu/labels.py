@@ -32,7 +32,7 @@ import moderngl
 import numpy as np
 
 from ..segmentation import (LabelView, colour_ids, coverage_field, index_map, label_index, label_values,
-                            style_table)
+                            occupied_box, style_table)
 from .blocks import _block_reduce
 
 MAX_OPACITY = 0.999  # an opaque surface's extinction stays finite
@@ -53,6 +53,8 @@ def _nearest(data: np.ndarray, shape_xyz) -> np.ndarray:
 @dataclass
 class _Visible:
     field: np.ndarray  # uint8 coverage (z, y, x)
+    ids: np.ndarray  # uint8 colour index (z, y, x)
+    box: tuple | None  # the box of the field's non-zero voxels, grown by one (segmentation.occupied_box)
     field_tex: moderngl.Texture3D
     ids_tex: moderngl.Texture3D
     occupied: dict  # block size -> bool (bz, by, bx) of blocks the field reaches
@@ -89,7 +91,7 @@ class LabelGPU:
             ids_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
             for tex in (field_tex, ids_tex):
                 tex.repeat_x = tex.repeat_y = tex.repeat_z = False
-            entry = _Visible(field, field_tex, ids_tex, {})
+            entry = _Visible(field, ids, occupied_box(field > 0, 1), field_tex, ids_tex, {})
             while len(self._visible) >= FIELDS_KEPT:
                 self._release(self._visible.pop(next(iter(self._visible))))
         self._visible[key] = entry  # most recently used last
@@ -100,18 +102,30 @@ class LabelGPU:
         block tables) where the visible labels' field is not 0."""
         entry = self.visible(view)
         if block not in entry.occupied:
-            entry.occupied[block] = _block_reduce((entry.field > 0).view(np.uint8), block, np.max, np.maximum) > 0
+            occupied = np.zeros(tuple(-(-n // block) for n in entry.field.shape), bool)
+            if entry.box is not None:  # the blocks about the box (zero beyond it: so are the aprons there)
+                lo = [b.start // block * block for b in entry.box]
+                hi = [min(n, -(-b.stop // block) * block) for b, n in zip(entry.box, entry.field.shape)]
+                sub = entry.field[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] > 0
+                reduced = _block_reduce(sub.view(np.uint8), block, np.max, np.maximum) > 0
+                at = [v // block for v in lo]
+                occupied[at[0]:at[0] + reduced.shape[0], at[1]:at[1] + reduced.shape[1],
+                         at[2]:at[2] + reduced.shape[2]] = reduced
+            entry.occupied[block] = occupied
         return entry.occupied[block]
 
-    def extinction(self, view: LabelView) -> np.ndarray:
-        """float32 (z, y, x): the visible labels' extinction per mm (module docstring)."""
+    def extinction(self, view: LabelView):
+        """(box, float32 extinction per mm in it): the visible labels' (module docstring) in the box of
+        their field (None: no label visible)."""
         entry = self.visible(view)
-        field = entry.field.astype(np.float32) / 255.0
+        box = entry.box
+        if box is None or any(b.stop - b.start < 2 for b in box):
+            return None
+        field = entry.field[box].astype(np.float32) / 255.0
         grad = np.gradient(field, *self.spacing[::-1])
         magnitude = np.sqrt(sum(g * g for g in grad))
         opacity = np.minimum(self.table(view)[:, 3], MAX_OPACITY)
-        ids = colour_ids(self.ids, opacity > 0)
-        return (-np.log1p(-opacity[ids]) * magnitude).astype(np.float32)
+        return box, (-np.log1p(-opacity[entry.ids[box]]) * magnitude).astype(np.float32)
 
     def bind(self, prog, view: LabelView, unit: int) -> int:
         """Bind the textures to units unit.. and set labels.glsl's samplers; the next free unit."""
@@ -199,10 +213,15 @@ class LabelledTF:
 
     def add_extinction(self, sigma_tex) -> None:
         """Add the visible labels' extinction to the pre-classified R16F volume (passes.sigma_volume)."""
+        found = self.labels.extinction(self.view)
+        if found is None:
+            return
+        (zs, ys, xs), labels = found
         sigma_tex.ctx.memory_barrier()  # the classification's image stores first
-        sigma = np.frombuffer(sigma_tex.read(), np.float16).reshape(self.labels.ids.shape).astype(np.float32)
-        sigma += self.labels.extinction(self.view)
-        sigma_tex.write(np.ascontiguousarray(np.minimum(sigma, 6e4).astype(np.float16)))
+        sigma = np.frombuffer(sigma_tex.read(), np.float16).reshape(self.labels.ids.shape)[zs, ys, xs]
+        total = np.minimum(sigma.astype(np.float32) + labels, 6e4).astype(np.float16)
+        sigma_tex.write(np.ascontiguousarray(total), viewport=(xs.start, ys.start, zs.start, xs.stop - xs.start,
+                                                               ys.stop - ys.start, zs.stop - zs.start))
 
     def __eq__(self, other) -> bool:
         return isinstance(other, LabelledTF) and other.key == self.key

@@ -274,3 +274,40 @@ def test_a_recoloured_label_keeps_the_converged_illumination(renderer):
         tf=preset("CT-Bone"), mode="lao", width=SIZE, height=SIZE, camera=Camera(fit="volume"),
         labels=LabelView("s", parse_label_styles("1:#0000ff:0.5")), refine_steps=0))
     assert not half.refinement.illumination_converged  # another medium: its light is to be computed
+
+
+def test_the_smoothed_field_and_the_label_blocks_taken_in_boxes_equal_the_whole_volume_s(renderer):
+    """coverage_field and LabelGPU.occupied work in the labels' box, a slab at a time (a 512^2 x 300
+    CT's 3 labels: 3.6 s -> 0.75 s); the same numbers as the whole volume's filter and block table,
+    at the volume's faces too."""
+    from voxlight.gpu.blocks import _block_reduce
+    from voxlight.gpu.labels import LabelGPU
+    from voxlight.segmentation import coverage_field
+
+    def whole(ids, visible):   # the filter over the whole volume, the mask's faces replicated
+        mask = visible[ids].astype(np.float32)
+        field = np.pad(mask, 2, mode="edge")
+        for axis in (0, 1, 2, 0, 1, 2):
+            a = np.moveaxis(field, axis, 0)
+            field = np.moveaxis(0.25 * a[:-2] + 0.5 * a[1:-1] + 0.25 * a[2:], 0, axis)
+        return np.clip(np.rint(np.maximum(field, 0.52 * mask) * 255.0), 0, 255).astype(np.uint8)
+
+    rng = np.random.default_rng(3)
+    for _ in range(6):
+        shape = tuple(int(v) for v in rng.integers(9, 40, 3))
+        zz, yy, xx = np.ogrid[:shape[0], :shape[1], :shape[2]]
+        c, r = [int(rng.integers(0, s)) for s in shape], int(rng.integers(1, 6))
+        data = ((zz - c[0]) ** 2 + (yy - c[1]) ** 2 + (xx - c[2]) ** 2 < r * r).astype(np.uint8) * 3
+        data[c[0], c[1], c[2]] = 3
+        data[0, 0, :3] = 1  # at a face
+        visible = np.zeros(256, bool)
+        visible[[1, 2]] = True  # label 3's index is 2
+        assert np.array_equal(coverage_field(data.clip(0, 2), visible), whole(data.clip(0, 2), visible))
+        lab = LabelGPU(renderer.ctx, data, shape[::-1], (1.0, 1.0, 1.0))
+        try:
+            field = lab.visible(LabelView("s")).field
+            for block in (2, 4, 8, 16):
+                want = _block_reduce((field > 0).view(np.uint8), block, np.max, np.maximum) > 0
+                assert np.array_equal(lab.occupied(LabelView("s"), block), want), (shape, block)
+        finally:
+            lab.release()

@@ -125,7 +125,12 @@ def hex_colour(rgb) -> str:
 
 def label_values(data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(values, voxel counts) of the non-zero labels of an integer label map."""
-    counts = np.bincount(np.asarray(data).ravel().astype(np.int64), minlength=1)
+    data = np.asarray(data)
+    counts = np.zeros(1, np.int64)
+    for z in range(0, data.shape[0], SLAB):  # a slab at a time: no volume-sized int64 copy
+        part = np.bincount(data[z:z + SLAB].ravel().astype(np.intp), minlength=len(counts))
+        part[:len(counts)] += counts
+        counts = part
     values = np.flatnonzero(counts)
     values = values[values > 0]
     return values, counts[values]
@@ -280,25 +285,52 @@ def colour_ids(ids: np.ndarray, visible: np.ndarray) -> np.ndarray:
     up to half a voxel outside a label's voxels, still finds its colour.  `visible`: bool per
     index (0 included, False)."""
     shown = np.where(visible[ids], ids, 0).astype(np.uint8)
-    return _grow_ids(shown)
+    box = occupied_box(shown > 0, 1)
+    if box is not None:  # the labels' box only (grown by the voxel the colour reaches)
+        shown[box] = _grow_ids(shown[box])
+    return shown
+
+
+SLAB = 16  # slices of a label map smoothed at a time (bounded temporaries: a 512^2 x 300 CT's is 80 M voxels)
+
+
+def occupied_box(mask: np.ndarray, margin: int) -> tuple[slice, slice, slice] | None:
+    """The box of the True voxels grown by `margin` on every side (within the array), or None."""
+    box = []
+    for axis in range(3):
+        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != axis)))
+        if len(hit) == 0:
+            return None
+        box.append(slice(max(0, hit[0] - margin), min(mask.shape[axis], hit[-1] + 1 + margin)))
+    return tuple(box)  # type: ignore[return-value]
 
 
 def coverage_field(ids: np.ndarray, visible: np.ndarray) -> np.ndarray:
     """uint8 (z, y, x), 0..255: the visible labels' mask smoothed by a [1, 2, 1] / 4 filter twice
-    along each axis (about a Gaussian of one voxel), read trilinearly by the ray caster, whose surface
-    is its 0.5 level: a smooth surface through the voxel faces of a large label instead of a
-    staircase.  A voxel of a visible label never falls below 0.5 + a bit (the max with 0.52 of
-    the mask), so a one-voxel vessel keeps its voxels inside rather than fading out."""
-    mask = visible[ids].astype(np.float32)
-    field = mask
-    for axis in (0, 1, 2, 0, 1, 2):  # twice: about a Gaussian of one voxel
-        pad = [(0, 0)] * 3
-        pad[axis] = (1, 1)
-        p = np.pad(field, pad, mode="edge")
-        a = np.moveaxis(p, axis, 0)
-        field = np.moveaxis(0.25 * a[:-2] + 0.5 * a[1:-1] + 0.25 * a[2:], 0, axis)
-    field = np.maximum(field, 0.52 * mask)
-    return np.clip(np.rint(field * 255.0), 0, 255).astype(np.uint8)
+    along each axis (about a Gaussian of one voxel; the volume's faces replicated), read trilinearly
+    by the ray caster, whose surface is its 0.5 level: a smooth surface through the voxel faces of a
+    large label instead of a staircase.  A voxel of a visible label never falls below 0.5 + a bit
+    (the max with 0.52 of the mask), so a one-voxel vessel keeps its voxels inside rather than fading
+    out.  Computed in the box of the visible labels only, SLAB slices at a time (one organ of a
+    512^2 x 300 CT in a fraction of a second, all of TotalSegmentator's in about 2 s)."""
+    mask = visible[ids]
+    out = np.zeros(ids.shape, np.uint8)
+    box = occupied_box(mask, 2)
+    if box is None:
+        return out
+    halo = 2  # two passes of a 3-tap filter
+    ys, xs = (np.clip(np.arange(b.start - halo, b.stop + halo), 0, n - 1) for b, n in zip(box[1:], ids.shape[1:]))
+    for z0 in range(box[0].start, box[0].stop, SLAB):
+        z1 = min(z0 + SLAB, box[0].stop)
+        zs = np.clip(np.arange(z0 - halo, z1 + halo), 0, ids.shape[0] - 1)
+        field = mask[np.ix_(zs, ys, xs)].astype(np.float32)  # the faces replicated, as edge padding
+        for axis in (0, 1, 2, 0, 1, 2):  # each pass keeps the inner part ("valid"): 2 voxels less
+            a = np.moveaxis(field, axis, 0)
+            field = np.moveaxis(0.25 * a[:-2] + 0.5 * a[1:-1] + 0.25 * a[2:], 0, axis)
+        inner = mask[z0:z1, box[1], box[2]]
+        field = np.maximum(field, 0.52 * inner)
+        out[z0:z1, box[1], box[2]] = np.clip(np.rint(field * 255.0), 0, 255).astype(np.uint8)
+    return out
 
 
 def style_table(values, styles: tuple[LabelStyle, ...], table: dict[int, dict] | None = None) -> np.ndarray:
