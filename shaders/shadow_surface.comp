@@ -20,7 +20,7 @@ void main() {
     if (!target_item(store, p)) return;
 #ifdef SHIFT_RECORD
     // Two skip blocks or more from anything visible no surface is within reach: one fetch
-    // instead of surface_point's seven (most of a head's box is air).
+    // instead of surface_point's 7 to 34 (most of a head's box is air).
     ivec3 b = ivec3(clamp(p, 0.0, 0.99999) * vec3(u_volume_size)) / u_block;
     bool far = texelFetch(u_occupancy, b, 0).r >= 2u;
     vec3 move = far ? vec3(0.0) : surface_point(p) - p;

@@ -1,6 +1,6 @@
 // Each cell's move to its surface point, surface_point(p) - p (include/surface.glsl), stored
 // once per LAO or scattering state (gpu/illumination/passes.surface_shift): the passes then
-// read one texel a cell instead of thirteen extinction values each batch of directions.
+// read one texel a cell instead of up to 34 extinction values each batch of directions.
 #include "illum_pass.glsl"
 
 layout(rgba16f, binding = 0) writeonly uniform image3D u_out;

@@ -118,10 +118,22 @@ def grid_points(dims) -> np.ndarray:
     return np.stack([x, y, z], axis=-1)
 
 
+SURFACE_SEARCH_STEPS = 24  # shaders/include/surface.glsl
+
+
+def _smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:
+    t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
 def surface_point(field: Field, p: np.ndarray, offset_mm: float) -> np.ndarray:
-    """shaders/include/surface.glsl surface_point: p moved offset_mm along the outward normal
-    of the extinction (central differences over +-offset_mm), weighted by |difference| / the
-    largest extinction seen."""
+    """shaders/include/surface.glsl surface_point: the outward normal n of the extinction
+    (central differences over +-offset_mm) and the largest extinction seen (top); where the
+    extinction falls through top / 2 along n within +-2 offset_mm (the outermost such crossing,
+    linear between SURFACE_SEARCH_STEPS + 1 samples), the point offset_mm out from it, mixed
+    (by how much of top falls across +-offset_mm about the crossing, smoothstep 0.6..0.9, times
+    how opaque the offset's depth beneath it is, its optical depth smoothstep 1..3) with p moved
+    offset_mm |difference| / top along n, which is all a point with no crossing gets."""
     if offset_mm <= 0:
         return p
     g = np.zeros(p.shape, np.float64)
@@ -136,9 +148,30 @@ def surface_point(field: Field, p: np.ndarray, offset_mm: float) -> np.ndarray:
             top = np.maximum(top, np.maximum(a, b))
     length = np.linalg.norm(g, axis=-1)
     moves = (length > 1e-6 * top) & (top > 0)
-    weight = np.where(moves, np.minimum(length / np.where(top > 0, top, 1.0), 1.0), 0.0)
-    unit = g / np.where(length > 0, length, 1.0)[..., None]
-    return p - unit * (weight * offset_mm)[..., None] / field.extent
+    safe_top = np.where(top > 0, top, 1.0)
+    weight = np.where(moves, np.minimum(length / safe_top, 1.0), 0.0)
+    n = -g / np.where(length > 0, length, 1.0)[..., None]
+    soft = p + n * (weight * offset_mm)[..., None] / field.extent
+    # the crossing
+    reach = 2.0 * offset_mm
+    dt = 2.0 * reach / SURFACE_SEARCH_STEPS
+    level = 0.5 * top
+    prev = field.sigma(p - n * reach / field.extent)
+    t = np.zeros(top.shape)
+    found = np.zeros(top.shape, bool)
+    for k in range(1, SURFACE_SEARCH_STEPS + 1):
+        s = field.sigma(p + n * (-reach + k * dt) / field.extent)
+        cross = (prev >= level) & (s < level)
+        t = np.where(cross, -reach + dt * (k - (level - s) / np.maximum(prev - s, 1e-9)), t)
+        found |= cross
+        prev = s
+    c = p + n * t[..., None] / field.extent
+    out_by = n * offset_mm / field.extent
+    drop = (field.sigma(c - out_by) - field.sigma(c + out_by)) / safe_top
+    tau = sum(field.sigma(c - out_by * ((i + 0.5) / 4.0)) for i in range(4)) * offset_mm / 4.0
+    a = (_smoothstep(0.6, 0.9, drop) * _smoothstep(1.0, 3.0, tau))[..., None]
+    projected = soft * (1.0 - a) + (c + out_by) * a
+    return np.where((moves & found)[..., None], projected, np.where(moves[..., None], soft, p))
 
 
 def samples(length: float, step: float) -> int:
@@ -347,11 +380,13 @@ def atlas_from_interior(layout, values, components: int = 1) -> np.ndarray:
     return atlas
 
 
-def fill_aprons(atlas: np.ndarray, layout) -> np.ndarray:
-    """shaders/illum_apron.comp: every apron cell l of a block k (box edges e = n + 2) copies an
-    interior cell.  dn = +1 / -1 / 0 per axis where l is n + 1 / 0 / inside; if the block
-    k + dn is in the grid and stored at the same strides, its interior cell l - dn n (the apron
-    cell's position), else the own cell clamp(l, 1, n)."""
+def fill_aprons(atlas: np.ndarray, layout, interpolate: bool = True) -> np.ndarray:
+    """shaders/illum_apron.comp: every apron cell l of a block k (box edges e = n + 2) is filled
+    from the block k + dn (dn = +1 / -1 / 0 per axis where l is n + 1 / 0 / inside), which holds
+    the apron cell's position: stored at the same strides, its interior cell l - dn n is copied;
+    at other strides, it is read there trilinearly from its interior cells (the continuous cell
+    index clamped to 1..n of that block); empty or outside the grid, the own cell clamp(l, 1, n).
+    interpolate=False: the other strides' cells left as the own cell's copy (the rule before)."""
     out = atlas.copy()
     stride, offset = block_offsets(layout)
     nblocks = np.array(stride.shape[:3][::-1])  # (bx, by, bz)
@@ -371,10 +406,29 @@ def fill_aprons(atlas: np.ndarray, layout) -> np.ndarray:
             kb = k + dn
             inb = np.all((kb >= 0) & (kb < nblocks), axis=1)
             kc = np.clip(kb, 0, nblocks - 1)
-            same = inb & np.all(stride[kc[:, 2], kc[:, 1], kc[:, 0]] == s, axis=1)
+            nb_stride = stride[kc[:, 2], kc[:, 1], kc[:, 0]]
+            same = inb & np.all(nb_stride == s, axis=1)
+            other = inb & ~same & np.any(nb_stride > 0, axis=1)
             src[same] = offset[kc[same, 2], kc[same, 1], kc[same, 0]] + l[same] - dn[same] * n
             dst = own + l
             out[dst[:, 2], dst[:, 1], dst[:, 0]] = atlas[src[:, 2], src[:, 1], src[:, 0]]
+            if interpolate and other.any():
+                so = nb_stride[other].astype(np.float64)
+                no = layout.block / so
+                pos = g.origin[i].astype(np.float64) + l[other] * s
+                c = np.clip((pos - kb[other] * layout.block) / so + 0.5, 1.0, no)
+                c0 = np.minimum(np.floor(c), no - 1).astype(np.int64)
+                f = c - c0
+                base = offset[kc[other, 2], kc[other, 1], kc[other, 0]] + c0
+                value = 0.0
+                for d in np.ndindex(2, 2, 2):
+                    d = np.array(d[::-1])  # x, y, z
+                    w = np.prod(np.where(d == 1, f, 1.0 - f), axis=1)
+                    q = base + d
+                    cell = atlas[q[:, 2], q[:, 1], q[:, 0]].astype(np.float64)
+                    value = value + (w if cell.ndim == 1 else w[:, None]) * cell
+                do = dst[other]
+                out[do[:, 2], do[:, 1], do[:, 0]] = value
     return out
 
 

@@ -775,9 +775,10 @@ def test_atlas_coarse_levels_of_detail(env, spacing):
     # the pass evaluates the interior only and leaves the apron at its fill value ...
     assert np.abs(interior_only[inner] - want_interior[inner]).max() < 3e-3
     assert np.all(interior_only[apron] == -1.0)
-    # ... the apron pass copies interior cells into the apron and changes nothing else
+    # ... the apron pass fills the apron from interior cells and changes nothing else (half
+    # floats: a neighbour at other strides is interpolated, then rounded)
     assert np.array_equal(atlas[inner], interior_only[inner])
-    assert np.array_equal(atlas[apron], ref.fill_aprons(interior_only, lay)[apron])
+    assert np.abs(atlas[apron] - ref.fill_aprons(interior_only, lay)[apron]).max() < 2e-3
     want = ref.fill_aprons(want_interior, lay)
     for g in lay.groups:
         ex, ey, ez = g.cells
@@ -794,8 +795,9 @@ def test_atlas_coarse_levels_of_detail(env, spacing):
 def test_apron_pass_copies_the_rule(env, components, spacing):
     """shaders/illum_apron.comp on arbitrary data, a small grid of blocks with mixed strides, empty
     blocks and a partial block layer: a neighbour at the same stride gives an exact copy of its
-    interior cell at the apron position; empty, other-stride or outside neighbours give the block's
-    own clamped cell; the interior is untouched."""
+    interior cell at the apron position, one at another stride its trilinear reading there (so two
+    levels of detail meet at their face: a copy of the block's own border cell drew a seam); empty
+    or outside neighbours give the block's own clamped cell; the interior is untouched."""
     ctx, programs, _ = env
     block, grid = 8, (32, 24, 20)  # 4 x 3 x 3 blocks, the last z layer partial
     rng = np.random.default_rng(7)
@@ -816,7 +818,14 @@ def test_apron_pass_copies_the_rule(env, components, spacing):
     assert np.array_equal(got[inner], before[inner])
     assert np.array_equal(got[~inner & ~apron], before[~inner & ~apron])  # packing slack
     want = ref.fill_aprons(before, lay)
-    assert np.array_equal(got[apron], want[apron])
+    copied = ref.fill_aprons(before, lay, interpolate=False)  # the copies alone, exact
+    exact = np.all(want == copied, axis=-1)
+    assert np.array_equal(got[apron & exact], want[apron & exact])
+    interpolated = apron & ~exact
+    assert interpolated.sum() > 50
+    assert np.abs(got[interpolated] - want[interpolated]).max() < 2e-3  # half floats
+    # (what the copy of the own cell gave there instead: the step a seam drew)
+    assert np.abs(copied[interpolated] - want[interpolated]).mean() > 0.05
     # the cases are all there: count where an apron cell copies a neighbour's cell
     stride, offset = ref.block_offsets(lay)
     kinds = {"face": 0, "edge": 0, "corner": 0, "outside": 0, "empty": 0, "other stride": 0}
