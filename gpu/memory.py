@@ -6,8 +6,16 @@ Allocations live in pools (`Pool`): each says how many bytes it holds and lists 
 released, as (item, bytes, release) with `item` the name a frame marks as used (`use()`).  The
 renderer registers its volumes (value textures, gradients, each TF's tables), its frame targets
 (counted, never released here), and, once made, the illumination cache's parts and the baked
-light.  `enforce(keep)` runs after each frame and idle slice and never releases what the latest
-frame used, so the total exceeds the limit only while one frame alone needs more.
+light.
+
+Room is made before an allocation, not after it: the renderer's GL context is a
+`BudgetedContext`, whose texture(), texture3d() and buffer() ask `make_room(bytes)` first, which
+releases the least recently used parts that the frame under way has not touched (`pin()`, and
+whatever it `use()`s; `begin()` starts a frame or idle slice with nothing pinned) until the
+allocation fits.  What cannot fit even then is refused with `OverBudget` (a GpuOutOfMemory):
+an optional allocation (a bake) is skipped and the frame cast without it, any other fails the
+frame as a GPU out-of-memory does.  So the GPU holds at most the limit at every allocation, not
+only after each frame.  `enforce(keep)` still runs after each frame and idle slice.
 
 It is the only eviction: no pool keeps a share of its own, so the least recently used go first
 whatever their kind -- a volume nobody looks at makes room for another volume's illumination,
@@ -18,8 +26,20 @@ again (a bake of a state's earlier step) it drops at once.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 from typing import Callable, Iterable
+
+from moderngl import InvalidObject
+
+from ..renderer import GpuOutOfMemory
+
+_COMPONENT_BYTES = {"1": 1, "2": 2, "4": 4}  # moderngl dtypes: f1, nu2, u4, ... end in their size
+
+
+class OverBudget(GpuOutOfMemory):
+    """An allocation that does not fit within the budget even after every part the frame under way
+    has not touched was released."""
 
 
 @dataclass(frozen=True)
@@ -39,6 +59,13 @@ class MemoryBudget:
         self._pools: list[Pool] = []
         self._uses: dict[tuple, int] = {}  # what a frame used -> when (a counter): the eviction order
         self._clock = 0
+        self._pinned: set[tuple] = set()  # what the frame under way touched: make_room never releases it
+        self._live: list[tuple[weakref.ref, int]] = []  # GL objects made through context(), with their bytes
+        self.refused = 0  # allocations make_room could not fit
+
+    def context(self, ctx) -> "BudgetedContext":
+        """`ctx` (a moderngl context) with its allocations made room for by this budget."""
+        return BudgetedContext(ctx, self)
 
     def add(self, pool: Pool) -> Pool:
         self._pools.append(pool)
@@ -52,25 +79,94 @@ class MemoryBudget:
     def _present(self) -> set:
         return {part[0] for pool in self._pools for part in pool.parts()}
 
+    @property
+    def resident(self) -> int:
+        """Bytes of the GL objects made through context() and not yet released: what the GPU holds
+        now, a part still being built (not yet in its pool) included."""
+        live = [(ref, n) for ref, n in self._live if ref() is not None and not isinstance(ref().mglo, InvalidObject)]
+        self._live = live
+        return sum(n for _, n in live)
+
+    def begin(self, keep: Iterable[tuple] = ()) -> None:
+        """A frame or idle slice starts: only `keep` is pinned (what it will touch is pinned as it goes)."""
+        self._pinned = set(keep)
+
+    def pin(self, items: Iterable[tuple]) -> None:
+        """The frame under way touches `items`: make_room does not release them."""
+        self._pinned.update(items)
+
     def use(self, items: set[tuple]) -> None:
-        """Mark `items` as used now (one tick of the clock for all of them)."""
+        """Mark `items` as used now (one tick of the clock for all of them); they are pinned."""
         self._clock += 1
         for item in items:
             self._uses[item] = self._clock
+        self._pinned.update(items)
+
+    def make_room(self, nbytes: int) -> None:
+        """Before an allocation of `nbytes`: release the least recently used unpinned parts until it
+        fits within the limit beside what the GPU holds; OverBudget when it cannot."""
+        def fits() -> bool:
+            return max(self.used, self.resident) + nbytes <= self.limit
+
+        if fits():
+            return
+        self._release(self._pinned, fits)
+        if not fits():
+            self.refused += 1
+            held = max(self.used, self.resident)
+            raise OverBudget(f"an allocation of {nbytes / 2**20:.1f} MiB does not fit beside the "
+                             f"{held / 2**20:.1f} MiB this frame holds within the GPU memory budget of "
+                             f"{self.limit / 2**20:.1f} MiB (VOXLIGHT_GPU_MEMORY_BUDGET)")
 
     def enforce(self, keep: set[tuple]) -> None:
         """Release the least recently used parts, never those in `keep`, until within the limit."""
-        if self.used <= self.limit:
+        self._release(keep, lambda: self.used <= self.limit)
+
+    def _release(self, keep: set[tuple], fits: Callable[[], bool]) -> None:
+        if fits():
             return
         # among parts last used together, those of the pools added later first: what is made from a
         # volume (its illumination, bakes) goes before the volume it is made from
         parts = [(-i, part) for i, pool in enumerate(self._pools) for part in pool.parts()]
         parts.sort(key=lambda p: (self._uses.get(p[1][0], 0), p[0]))
         for item, _, release in (part for _, part in parts):
-            if self.used <= self.limit:
+            if fits():
                 break
             if item in keep or item not in self._present():  # (released with an earlier one: a volume's gradient)
                 continue
             release()
             self._uses.pop(item, None)
             self.evictions[item[0]] = self.evictions.get(item[0], 0) + 1
+
+    def _made(self, obj, nbytes: int):
+        self._live.append((weakref.ref(obj), int(nbytes)))
+        return obj
+
+
+class BudgetedContext:
+    """A moderngl context whose allocations (texture, texture3d, buffer) ask the budget to make room
+    for their bytes first (MemoryBudget.make_room); everything else is the context's own."""
+
+    def __init__(self, ctx, budget: MemoryBudget):
+        self.inner = ctx.inner if isinstance(ctx, BudgetedContext) else ctx  # another renderer's: its own
+        self.budget = budget
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def _alloc(self, nbytes: int, make, *args, **kwargs):
+        self.budget.make_room(nbytes)
+        return self.budget._made(make(*args, **kwargs), nbytes)
+
+    def texture(self, size, components, *args, **kwargs):
+        n = int(size[0]) * int(size[1]) * int(components) * _COMPONENT_BYTES[kwargs.get("dtype", "f1")[-1]]
+        return self._alloc(n, self.inner.texture, size, components, *args, **kwargs)
+
+    def texture3d(self, size, components, *args, **kwargs):
+        n = int(size[0]) * int(size[1]) * int(size[2]) * int(components) * \
+            _COMPONENT_BYTES[kwargs.get("dtype", "f1")[-1]]
+        return self._alloc(n, self.inner.texture3d, size, components, *args, **kwargs)
+
+    def buffer(self, data=None, reserve=0, dynamic=False):
+        n = len(memoryview(data).cast("B")) if data is not None else int(reserve)
+        return self._alloc(n, self.inner.buffer, data, reserve, dynamic)

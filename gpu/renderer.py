@@ -7,11 +7,14 @@ illumination to the illumination cache.
 Memory (gpu/memory.py MemoryBudget): every GPU allocation is counted in `gpu_bytes()` (volume textures,
 each TF's lookup, skip and alpha tables and derived volumes such as the
 pre-classified extinction, gradients, illumination states, baked and pre-lit
-light, frame targets) and, after each frame and idle step, the least recently
-used of them are released until the total is within `memory_budget`; what
-the frame just used (its volume, TF, gradient, illumination state and baked
-light) is kept, so the total exceeds the budget only while one frame alone
-needs more.  Whatever is released is rebuilt when next needed.  The sums of
+light, frame targets).  Room is made before each allocation: `self.ctx` asks the
+budget for the bytes first, and the budget releases the least recently used of
+them that this frame has not touched (its volume, TF, gradient, illumination
+state and baked light are pinned as the frame reaches them) until it fits, so
+the total never exceeds `memory_budget`; a bake that cannot fit is skipped (the
+frame is cast from the state's parts), anything else fails the frame with
+GpuOutOfMemory before it is made.  After each frame and idle step the total is
+enforced again.  Whatever is released is rebuilt when next needed.  The sums of
 averaged frames (gpu/accumulate.py) are on the CPU, bounded on their own and
 counted in `stats()`.
 
@@ -45,7 +48,7 @@ from .labels import LabelGPU, LabelledTF
 from . import gradient_opacity
 from .illumination.terms import StateEvicted
 from .levels import LevelUpload, open_levels, probe_sampling
-from .memory import MemoryBudget, Pool
+from .memory import MemoryBudget, OverBudget, Pool
 from .raycast import GradientPass, RaycastPass, read_rgba
 from .shaderlib import ProgramCache
 from .volume_gpu import VolumeGPU
@@ -155,14 +158,15 @@ class Renderer:
                  exact_shadows: bool = False, **overrides):
         config = config or RendererConfig()
         self.config = config = replace(config, **overrides) if overrides else config
-        self.ctx = ctx or create_context(config.gl_backend, config.egl_device)
+        self.budget = MemoryBudget(config.memory_budget_bytes)
+        # every allocation through self.ctx asks the budget to make room first (gpu/memory.py)
+        self.ctx = self.budget.context(ctx or create_context(config.gl_backend, config.egl_device))
         self.illumination_voxels = config.illumination_voxels or default_illumination_voxels(self.ctx)
         self._own_ctx = ctx is None
         self.programs = ProgramCache(self.ctx)
         self.raycaster = RaycastPass(self.programs, config.raycast_local_size, config.dispatch_band_rows,
                                      exact_shadows)
         self.gradients = GradientPass(self.programs)
-        self.budget = MemoryBudget(config.memory_budget_bytes)
         self.budget.add(Pool(lambda: sum(r.nbytes for r in self._volumes.values()), self._resident_parts))
         self.budget.add(Pool(self._target_bytes))  # frame targets: counted, released with the renderer
         self._volumes: OrderedDict[str, _Resident] = OrderedDict()
@@ -231,6 +235,7 @@ class Renderer:
         if res is None:
             raise KeyError(f"no volume {key!r} was added to this renderer")
         self._volumes.move_to_end(key)
+        self.budget.pin({("volume", key)})
         if res.gpu is None:
             # at the level the budget allows; a large volume at a coarse first level, the stored one behind it
             res.gpu, res.pending = open_levels(self.ctx, res.volume, self.memory_budget)
@@ -385,6 +390,7 @@ class Renderer:
     def _render(self, key: str, request: RenderRequest, policy: RefinePolicy, composite: str,
                 preintegrate: bool) -> Frame:
         timings: dict[str, float] = {}
+        self.budget.begin()  # nothing pinned until this frame touches it
         opened = key in self._volumes and self._volumes[key].gpu is None
         res = self._resident(key)
         if res.pending is not None and not request.interactive and not (opened and not request.converge):
@@ -499,6 +505,7 @@ class Renderer:
     def _cast(self, res: _Resident, key: str, request: RenderRequest, state, composite: str,
               preintegrate: bool, bake: bool, target=None, rows=None) -> moderngl.Texture:
         gradient = None
+        self.budget.pin(self._frame_items(key, request, state, _reads_gradient(request, composite)))
         if _reads_gradient(request, composite):
             if res.gradient is None:
                 res.gradient = self.gradients.create(res.gpu)
@@ -632,6 +639,7 @@ class Renderer:
         once it has converged, bake its pre-lit volume for the camera frames to come; then cast
         the latest still view's averaged passes, a slice of rows at a time.  False when nothing
         is left.  Before all that, the stored level of a large volume is uploaded behind its first."""
+        self.budget.begin(self._recent_items)  # the latest frame's parts stay; the slice pins what it touches
         for key, res in reversed(self._volumes.items()):  # the most recently used first
             if res.pending is not None:
                 self._advance_level(key, res, budget_ms)
@@ -641,8 +649,8 @@ class Renderer:
             try:
                 if self._refine_idle(state, budget_ms):
                     return True
-            except StateEvicted:  # the memory budget released it for later frames' states
-                self._recent = None
+            except (StateEvicted, OverBudget):  # the budget released it for later frames' states, or its
+                self._recent = None  # next step does not fit (the next frame that asks for it says so)
         if not self._averaging_pending():
             return False
         quiet = time.perf_counter() - self._last_frame_end
@@ -654,7 +662,7 @@ class Renderer:
             return True
         try:
             return self._average_idle(budget_ms)
-        except StateEvicted:
+        except (StateEvicted, OverBudget):
             self._view = None
             return False
 

@@ -2,6 +2,7 @@
 used parts, never those kept, until the total is within the limit (the first test needs no GL)."""
 
 import numpy as np
+import pytest
 
 from voxlight.gpu.memory import MemoryBudget, Pool
 
@@ -73,3 +74,96 @@ def test_one_budget_evicts_across_kinds_a_volume_makes_room_for_another_volumes_
         assert r.stats()["cache"]["misses"] == misses and np.array_equal(again.rgba, pictures[1])
     finally:
         r.close()
+
+
+class _Recording:
+    """The session's GL context, noting the renderer's counted bytes (MemoryBudget.used) at every
+    allocation (what the previous allocations left counted) and after each frame."""
+
+    def __init__(self, ctx):
+        self.inner, self.renderer, self.counted = getattr(ctx, "inner", ctx), None, []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def _made(self, make, *args, **kwargs):
+        if self.renderer is not None:
+            self.counted.append(self.renderer.budget.used)
+        return make(*args, **kwargs)
+
+    def texture(self, *args, **kwargs):
+        return self._made(self.inner.texture, *args, **kwargs)
+
+    def texture3d(self, *args, **kwargs):
+        return self._made(self.inner.texture3d, *args, **kwargs)
+
+    def buffer(self, *args, **kwargs):
+        return self._made(self.inner.buffer, *args, **kwargs)
+
+
+# a volume switch, a TF change, a mode change to scattering (layout, shadow and scattering parts,
+# the atlas's bakes and a pre-lit volume), and the first volume's scattering
+_SEQUENCE = (("a", "lao", "CT-Bone"), ("b", "lao", "CT-Bone"), ("b", "lao", "CT-AAA"), ("b", "scattering", "CT-AAA"),
+             ("a", "scattering", "CT-Bone"))
+
+
+def _sequence(renderer, budget, frames=_SEQUENCE, **overrides):
+    """(the frames, the counted bytes at every allocation and after each frame, the stats) of
+    `frames` rendered by a renderer with `budget` on the session's context."""
+    from voxlight.demo import demo_volume
+    from voxlight.gpu.renderer import Renderer
+    from voxlight.request import IlluminationParams, RenderRequest
+    from voxlight.transfer import preset
+
+    ctx = _Recording(renderer.ctx)
+    r = Renderer(renderer.config, ctx=ctx, memory_budget_bytes=budget, **overrides)
+    ctx.renderer = r
+    try:
+        r.add_volume("a", demo_volume(40))
+        r.add_volume("b", demo_volume(36))
+        pictures = []
+        for key, mode, tf in frames:
+            pictures.append(r.render(key, RenderRequest(tf=preset(tf), mode=mode, width=32, height=32, converge=True,
+                                                        illumination=IlluminationParams(lao_directions=4,
+                                                                                        shadow_size=32))).rgba)
+            ctx.counted.append(r.budget.used)
+        return pictures, ctx.counted, r.stats()
+    finally:
+        r.close()
+
+
+def test_room_is_made_before_each_allocation_so_a_frame_never_holds_more_than_the_budget(renderer):
+    """Under a budget about half of what the sequence leaves resident, the budget's counted bytes
+    stay within it at every allocation, not only after each frame, and the frames are those of an
+    unconstrained renderer byte for byte (what was released is rebuilt the same).  Before: eviction
+    ran only after each frame, so a frame's new parts were made beside the old ones (15.4 MB
+    counted at the peak under 8 MB)."""
+    roomy, counted, _ = _sequence(renderer, 1 << 30)
+    budget = 8_000_000
+    assert max(counted) > 1.8 * budget, "the sequence needs the budget to release parts"
+    pictures, counted, stats = _sequence(renderer, budget)
+    assert max(counted) <= budget, (max(counted), budget)
+    assert all(np.array_equal(a, b) for a, b in zip(pictures, roomy))
+    evicted = stats["evictions"]
+    assert evicted.get("illum", 0) > 0 and evicted.get("bake", 0) > 0 and evicted.get("volume", 0) > 0, evicted
+
+
+def test_a_frame_that_cannot_fit_its_bakes_is_cast_without_them_and_one_that_cannot_fit_fails(renderer):
+    """What does not fit even after everything the frame has not touched is released: a bake is
+    skipped (the frame is the unbaked renderer's, byte for byte, as the probes are cast), anything
+    else fails the frame as the GPU's out-of-memory does (GpuOutOfMemory: the service answers 503)
+    before it is made.  Before: both frames were made over the budget."""
+    from voxlight.gpu.memory import OverBudget
+    from voxlight.renderer import GpuOutOfMemory
+
+    frame = (("b", "scattering", "CT-AAA"),)
+    unbaked, counted, _ = _sequence(renderer, 1 << 30, frame, bake_illumination=False)
+    need = max(counted)
+    baked, counted, _ = _sequence(renderer, 1 << 30, frame)
+    assert max(counted) > need + 30_000, "its bakes take room of their own"
+    pictures, counted, stats = _sequence(renderer, need + 10_000, frame)
+    assert max(counted) <= need + 10_000 and np.array_equal(pictures[0], unbaked[0])
+    assert not np.array_equal(pictures[0], baked[0]), "the baked frame differs: the bakes were skipped"
+    with pytest.raises(GpuOutOfMemory, match="VOXLIGHT_GPU_MEMORY_BUDGET") as failed:
+        _sequence(renderer, need // 2, frame)
+    assert isinstance(failed.value, OverBudget)

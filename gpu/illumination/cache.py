@@ -19,7 +19,8 @@ and scattering state (LAO kept) and returning to an earlier light is a hit,
 and a TF change starts that TF's states afresh.  The budget releases the least recently used
 parts of every kind (volumes, parts, bakes) alike; among parts used together, dependants first
 (a part's dependencies are listed after it), and evicting a part takes its dependants with it.
-The parts of the state a request asks for are never evicted while its frame is built.
+The parts of the state a request asks for are never evicted while its frame is built: each is
+pinned in the budget as it is found or built, before the next one makes room for itself.
 """
 
 from __future__ import annotations
@@ -127,6 +128,7 @@ class IlluminationCache:
             self._hits += 1
         pinned.add(key)
         pinned.update(entry.deps)
+        self.budget.pin(("illum", k) for k in (key, *entry.deps))  # the next part's room is not made from it
         return entry
 
     # ------------------------------------------------------------ eviction

@@ -13,7 +13,9 @@ atlas cells: that changes a few pixels on sharp shadow edges by a few grey
 levels (tests/test_baked_illumination.py) and makes the frame ~18 % cheaper
 on llvmpipe than keeping the shadow lookup per sample.  A state's bake of an earlier step goes when
 its next step is baked (it can never be asked for again); the others stay until the renderer's
-memory budget (gpu/memory.py) needs their room, least recently used of every kind first.
+memory budget (gpu/memory.py) needs their room, least recently used of every kind first.  A bake
+the budget has no room for beside what its frame holds (OverBudget) is skipped, and remembered:
+the frame is cast from the state's parts, as the probes are, a few grey levels from the baked one.
 
 Once a state has converged its light no longer changes and camera frames
 are all that is left: for those `prelit` bakes the light densely beside the
@@ -35,7 +37,7 @@ import numpy as np
 
 from ...cache_keys import BakedKey
 from ...modes import MODES
-from ..memory import MemoryBudget, Pool
+from ..memory import MemoryBudget, OverBudget, Pool
 from ..shaderlib import set_uniform
 from ..variant import variant
 from . import passes
@@ -46,6 +48,7 @@ from .terms import BAKED_INTENSITIES
 # its unoccluded value; the headroom covers rounding.
 PRELIT_HEADROOM = 2.0
 PRELIT_SLICE_ITEMS = 1 << 18  # voxels per dispatch of an idle-time bake (~10 ms on llvmpipe)
+REFUSED_KEPT = 64  # the latest bakes the memory budget had no room for (not tried again)
 
 
 class CombinedIllumination:
@@ -59,6 +62,7 @@ class CombinedIllumination:
         self._baked: OrderedDict[BakedKey, object] = OrderedDict()
         self._prelit: OrderedDict[BakedKey, tuple] = OrderedDict()  # key -> (RG16 texture, light scale)
         self._pending: list | None = None  # the bake under way: [key, texture, scale, layout, items done]
+        self._refused: OrderedDict[BakedKey, None] = OrderedDict()  # no room beside their frame: cast unbaked
         self.persistence = None
         """Stored pre-lit volumes (gpu/illumination/persist.py StatePersistence), or None."""
 
@@ -94,10 +98,16 @@ class CombinedIllumination:
         if tex is not None:
             self._baked.move_to_end(key)
             return tex
+        if key in self._refused:
+            return None
         defines = variant(mode, state)
         rgb = "LAO_RGB" in defines
         defines["COMBINE_FORMAT"] = "rgba16f" if rgb else "r16f"
-        tex = state.layout.texture(self.programs.ctx, 4 if rgb else 1, "f2")
+        try:
+            tex = state.layout.texture(self.programs.ctx, 4 if rgb else 1, "f2")
+        except OverBudget:  # no room beside what the frame holds: the ray caster reads the state's parts
+            self._refuse(key)
+            return None
         self._bake(self.programs.compute("illum_combine.comp", defines), state, shading, tex, state.layout, 0)
         passes.fill_aprons(self.programs, state.layout, tex, defines["COMBINE_FORMAT"])  # interior baked above
         for old in [k for k in self._baked if k.step < key.step and replace(k, step=key.step) == key]:
@@ -112,7 +122,8 @@ class CombinedIllumination:
 
     def prelit_pending(self, state, mode: str, shading) -> bool:
         """Whether `prelit` would bake (the state qualifies and has none yet)."""
-        return self._prelit_applies(state, mode) and self._key(state, mode, shading) not in self._prelit
+        key = self._key(state, mode, shading) if self._prelit_applies(state, mode) else None
+        return key is not None and key not in self._prelit and key not in self._refused
 
     def prelit(self, state, mode: str, shading):
         """(RG16 texture, light scale) of the pre-lit volume of a converged state, else None
@@ -120,12 +131,18 @@ class CombinedIllumination:
         if not self._prelit_applies(state, mode):
             return None
         key = self._key(state, mode, shading)
-        if key not in self._prelit and self.persistence is not None:  # stored by an earlier process?
-            stored = self.persistence.restore_prelit(state, key, lambda: self._prelit_texture(state.vgpu))
+        if key not in self._prelit and key not in self._refused and self.persistence is not None:
+            try:  # stored by an earlier process?
+                stored = self.persistence.restore_prelit(state, key, lambda: self._prelit_texture(state.vgpu))
+            except OverBudget:
+                self._refuse(key)
+                stored = None
             if stored is not None:
                 self._prelit[key] = stored
         if key not in self._prelit:
             self.bake_prelit_slice(state, mode, shading, None)  # no budget: finishes it
+        if key not in self._prelit:
+            return None  # no room for it (bake_prelit_slice): the atlas's light, or the state's parts
         self._prelit.move_to_end(key)
         return self._prelit[key]
 
@@ -143,14 +160,21 @@ class CombinedIllumination:
         if not self._prelit_applies(state, mode):
             return False
         key = self._key(state, mode, shading)
-        if key in self._prelit:
+        if key in self._prelit or key in self._refused:
             return False
         if self._pending is None or self._pending[0] != key:
             self._drop_pending()
             ctx, vgpu = self.programs.ctx, state.vgpu
             scale = max(MODES[mode].unoccluded_light(shading), 1e-6) * PRELIT_HEADROOM
-            layout = dense_layout(ctx, vgpu.shape)
-            self._pending = [key, layout.texture(ctx, 2, "nu2"), scale, layout, 0]
+            layout = None
+            try:
+                layout = dense_layout(ctx, vgpu.shape)
+                self._pending = [key, layout.texture(ctx, 2, "nu2"), scale, layout, 0]
+            except OverBudget:  # no room beside what the frame holds: it goes on without one
+                if layout is not None:
+                    layout.release()
+                self._refuse(key)
+                return False
         _, tex, scale, layout, done = self._pending
         total = layout.groups[0].interior_items
         prog = self.programs.compute("illum_prelit.comp", variant(mode, state))
@@ -175,6 +199,13 @@ class CombinedIllumination:
         if self.persistence is not None:
             self.persistence.prelit_baked(state, key, tex, scale)
         return False
+
+    def _refuse(self, key: BakedKey) -> None:
+        """The budget had no room for this bake beside its frame: frames are cast without it (from
+        the atlas's bake or the state's parts), and it is not tried again."""
+        self._refused[key] = None
+        while len(self._refused) > REFUSED_KEPT:
+            self._refused.popitem(last=False)
 
     def entries(self) -> list[tuple[tuple, int]]:
         """((kind, key), GPU bytes) of every baked texture, the bake under way included."""
