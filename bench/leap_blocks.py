@@ -15,7 +15,14 @@ of converged illumination), per mode:
                                           [--size 512] [--frames 9] [--tf CT-Bone] [--tf-change] [--out NAME]
 
 An edge list is gpu/blocks.py's LEAP_BLOCKS for that renderer ("8": the 8^3 skip blocks, how the
-ray caster leapt before fdab516).  Prints JSON (bench/results/NAME.json, default leap_blocks_cpu).
+ray caster leapt before fdab516).  --baseline-shader FILE: the first edge's renderer compiles that
+raycast.comp (its includes and the Python are this tree's), for a before / after of a change to
+the march as well, e.g. the tree before fdab516:
+
+    git show 895abbf:shaders/raycast.comp > /tmp/raycast_before.comp
+    .venv/bin/python bench/leap_blocks.py --edges "8;2,4,8" --baseline-shader /tmp/raycast_before.comp
+
+Prints JSON (bench/results/NAME.json, default leap_blocks_cpu).
 """
 
 from __future__ import annotations
@@ -35,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import ct_head, emit, machine  # noqa: E402
 from frame_cost import Instrumented, counted_frame, request  # noqa: E402
 
-from voxlight.gpu import blocks  # noqa: E402
+from voxlight.gpu import blocks, shaderlib  # noqa: E402
 from voxlight.gpu.renderer import Renderer  # noqa: E402
 from voxlight.transfer import TransferFunction, preset  # noqa: E402
 
@@ -65,13 +72,24 @@ def main(argv=None) -> None:
     p.add_argument("--frames", type=int, default=9)
     p.add_argument("--tf", default="CT-Bone")
     p.add_argument("--tf-change", action="store_true", help="also time a TF change's tables")
+    p.add_argument("--baseline-shader", type=Path, default=None, metavar="FILE",
+                   help="the raycast.comp the first edge's renderer compiles")
     p.add_argument("--out", default="leap_blocks_cpu")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     load = {"start": round(os.getloadavg()[0], 2)}
     volume, tf = ct_head(), preset(args.tf)
     edges = args.edges.split(";")
-    insts, ctx, result = {}, None, {"benchmark": "leap_blocks", "tf": args.tf, "image": f"{args.size}x{args.size}"}
+    source = [None]  # the raycast.comp text of the renderer about to render (None: this tree's)
+    read = shaderlib._read
+    shaderlib._read = lambda name: source[0] if name == "raycast.comp" and source[0] is not None else read(name)
+    baseline = args.baseline_shader.read_text() if args.baseline_shader else None
+
+    def use(e):
+        source[0] = baseline if e == edges[0] else None
+        return insts[e]
+    insts, ctx, result = {}, None, {"benchmark": "leap_blocks", "tf": args.tf,
+                                    "baseline_shader": str(args.baseline_shader) if args.baseline_shader else None, "image": f"{args.size}x{args.size}"}
     default = blocks.LEAP_BLOCKS
     try:
         for e in edges:
@@ -87,7 +105,8 @@ def main(argv=None) -> None:
     for mode in args.modes.split(","):
         out = result.setdefault("modes", {}).setdefault(mode, {})
         frames = {}
-        for e, inst in insts.items():
+        for e in edges:
+            inst = use(e)
             inst.r.render("head", dataclasses.replace(request(tf, mode, 64), converge=True))
             out.setdefault("counters", {})[e] = {k: v for k, v in
                                                  counted_frame(inst, "head", request(tf, mode, args.size)).items()
@@ -98,9 +117,10 @@ def main(argv=None) -> None:
         times = {e: [] for e in edges}
         for i in range(1, args.frames + 1):
             for e in alternating(edges, i):
-                insts[e].raycast_ms.clear()
-                insts[e].r.render("head", dataclasses.replace(request(tf, mode, args.size, i), interactive=True))
-                times[e].append(sum(insts[e].raycast_ms))
+                inst = use(e)
+                inst.raycast_ms.clear()
+                inst.r.render("head", dataclasses.replace(request(tf, mode, args.size, i), interactive=True))
+                times[e].append(sum(inst.raycast_ms))
         out["raycast"] = paired_medians(times)
         print(mode, out["raycast"], file=sys.stderr, flush=True)
     if args.tf_change:
