@@ -426,7 +426,10 @@ def test_touch_pinch_zooms_and_the_page_fits_a_phone(browser, viewer_server):
             assert box["x"] >= 0 and box["x"] + box["width"] <= 390, (sel, box)
         # one view with a switcher (no 2x2), the frame rendered at the screen's pixel ratio (2)
         assert not page.locator("#layout").is_visible() and page.locator("#view-tabs").is_visible()
-        assert page.evaluate("document.getElementById('frame').naturalWidth") == 2 * round(stage["width"])
+        # pixel for pixel: the frame is the view's inner box (its border outside) times 2, not resampled
+        frame = page.locator("#frame").bounding_box()
+        assert frame["width"] == frame["height"] > 300
+        assert page.evaluate("document.getElementById('frame').naturalWidth") == 2 * frame["width"]
         v.shot("phone")
         before = v.pixels()
         x, y = v.stage_centre()

@@ -142,7 +142,8 @@
   // phone shows one view, with the switcher.
   const phone = () => matchMedia("(max-width: 640px)").matches;
   const layout = () => (phone() ? "1x1" : view.layout);
-  let maxImage = 2048, CELL = 512;
+  let maxImage = 2048, CELL = 512;   // a view's inner edge (the frame's, in CSS pixels), inside its border
+  const BORDERS = 2;   // a view's border, both sides (viewer.css #stage, .slice): the frame is its inner box
   function cellEdge() {
     if (params.has("size")) return Math.max(16, Math.round(num("size", 512)));
     const cols = layout() === "2x2" ? 2 : 1;
@@ -150,7 +151,7 @@
     const w = page - 24 - (page > 900 ? 410 : 0);   // the controls beside the view on a wide page
     const h = innerHeight - document.querySelector("header").offsetHeight - 150;    // the view bar, progress and labels below
     const edge = phone() ? w : Math.min(w, h);
-    return Math.max(120, Math.floor((edge - (cols - 1) * 4) / cols));
+    return Math.max(120, Math.floor((edge - (cols - 1) * 4) / cols) - BORDERS);
   }
   const frameEdge = () => Math.min(maxImage, params.has("size") ? CELL : Math.round(CELL * (devicePixelRatio || 1)));
 
@@ -660,7 +661,7 @@
     const views = $("views");
     views.dataset.layout = lay;
     CELL = cellEdge();
-    views.style.setProperty("--cell", CELL + "px");
+    views.style.setProperty("--cell", CELL + BORDERS + "px");
     for (const cell of views.querySelectorAll(".cell")) cell.hidden = lay === "1x1" && cell.dataset.view !== view.show;
     for (const b of document.querySelectorAll("#view-tabs button")) {
       b.setAttribute("aria-selected", String(b.dataset.show === view.show));
@@ -668,7 +669,7 @@
     $("view-tabs").hidden = lay === "2x2";
     $("layout").textContent = lay === "2x2" ? "1×1" : "2×2";
     $("slab-row").hidden = lay === "1x1" && view.show === "3d";   // for the slices
-    const width = lay === "2x2" ? 2 * CELL + 4 : CELL;
+    const width = (lay === "2x2" ? 2 : 1) * (CELL + BORDERS) + (lay === "2x2" ? 4 : 0);
     for (const id of ["progress-row", "frame-label", "message"]) $(id).style.maxWidth = width + "px";
     for (const sl of Object.values(slices)) {
       if (sl.cell.hidden) { sl.geom = null; sl.img.removeAttribute("src"); }
