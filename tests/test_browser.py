@@ -494,7 +494,7 @@ def test_save_png_with_its_parameters_and_a_link_that_reopens_the_view(browser, 
 
 # --------------------------------------------------------------------------- 6. upload labels
 def test_an_uploaded_mr_nifti_is_labelled_mr(browser, viewer_server, shared_data):
-    with Page(browser, viewport={"width": 1000, "height": 760}).open(url(viewer_server, mode="diffuse")) as v:
+    with Page(browser, viewport={"width": 1000, "height": 760}, accept_downloads=True).open(url(viewer_server, mode="diffuse")) as v:
         page = v.page
         n, logged = v.frame_count(), len(v.frames())
         page.evaluate("""() => {   // what the page showed whenever the frame's picture changed
@@ -526,6 +526,11 @@ def test_an_uploaded_mr_nifti_is_labelled_mr(browser, viewer_server, shared_data
         assert new and all(" · MR-Default · " in f["label"] for f in new), new
         assert page.locator("#message").inner_text() == msg, "the upload's message stays"
         v.shot("upload-mr")
+        # Save PNG names the file by the volume's name ("NRRD i2nii v1.0.0707"), a run of spaces and signs one "_"
+        with page.expect_download(timeout=WAIT_MS) as dl:
+            page.click("#save")
+        assert re.fullmatch(r"NRRD_i2nii_v1\.0\.0707_diffuse_\d{4}-\d\d-\d\d_\d{4}\.png",
+                            dl.value.suggested_filename), dl.value.suggested_filename
 
 
 # --------------------------------------------------------------------------- 7. the 2x2 layout, orientation

@@ -6,6 +6,8 @@ others turned about the superior axis; a readable file name; bad sizes and count
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import OpenImageIO as oiio
 import pytest
@@ -38,6 +40,14 @@ def gif_frames(body: bytes, tmp_path) -> list[np.ndarray]:
         k += 1
     inp.close()
     return frames
+
+
+def test_a_file_name_is_the_volume_mode_and_time_without_spaces():
+    from voxlight.service.routes.export import file_name
+
+    name = file_name("Stanford/UNC CThead cadaver CT; value=raw-1024", "mip", "gif")
+    assert re.fullmatch(r"Stanford_UNC_CThead_cadaver_CT_value_raw-1024_mip_\d{4}-\d\d-\d\d_\d{4}\.gif", name), name
+    assert file_name(" ;; ", "lao", "mp4").startswith("volume_lao_")
 
 
 def test_a_turntable_is_one_turn_of_converged_frames(client, tmp_path):

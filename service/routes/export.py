@@ -41,8 +41,10 @@ TurntableBody = create_model("TurntableBody", __base__=RenderBody, **_TURN_FIELD
 
 
 def file_name(volume_name: str, mode: str, ext: str) -> str:
-    """A readable file name: the volume's name, the mode and the time ("demo_mip_2026-12-20_0130.gif")."""
-    safe = re.sub(r"[^A-Za-z0-9 ._-]+", "_", volume_name).strip(" ._")[:60] or "volume"
+    """A readable file name: the volume's name, the mode and the time ("demo_mip_2026-12-20_0130.gif"),
+    nothing in it that a shell or a file system minds (every run of other characters, spaces too, one
+    "_"; the viewer's Save PNG names its files by the same rule, viewer.js saveName)."""
+    safe = re.sub(r"[^A-Za-z0-9.-]+", "_", volume_name).strip("._-")[:60].rstrip("._-") or "volume"
     return f"{safe}_{mode}_{time.strftime('%Y-%m-%d_%H%M')}.{ext}"
 
 

@@ -1150,7 +1150,9 @@
   function saveName(m) {
     const d = new Date(), two = (n) => String(n).padStart(2, "0");
     const stamp = `${d.getFullYear()}-${two(d.getMonth() + 1)}-${two(d.getDate())}_${two(d.getHours())}${two(d.getMinutes())}`;
-    const safe = (t) => String(t).replace(/[^A-Za-z0-9 ._-]+/g, "_").replace(/^[ ._]+|[ ._]+$/g, "").slice(0, 60) || "volume";
+    // as the service's turntables (service/routes/export.py file_name): every run of other characters, spaces too, one "_"
+    const trim = (t) => t.replace(/^[._-]+|[._-]+$/g, "");
+    const safe = (t) => trim(trim(String(t).replace(/[^A-Za-z0-9.-]+/g, "_")).slice(0, 60)) || "volume";
     return `${safe(volumeName)}_${(m.rendered || {}).mode || view.mode}_${stamp}.png`;
   }
   $("copy-link").addEventListener("click", async () => {
