@@ -27,7 +27,7 @@ import numpy as np
 
 from ..io._common import ReadTimeout, private, time_limit, voxel_limit
 from ..segmentation import COLOURS_HEADER, SegmentationError, check_labels, describe_labels, grid_difference
-from ..segmentation import parse_label_table
+from ..segmentation import on_grid_of, parse_label_table
 from ..volume import Volume, VolumeError
 from .store import (DEMO_ID, UploadError, VolumeRecord, _fsync_dir, _space_for, _write_synced,
                     move_to_trash, upload_format, valid_id)
@@ -89,12 +89,8 @@ class SegmentationStore:
             data = np.load(self._root(record.id) / seg_id / "labels.npy", allow_pickle=False)
         except (OSError, ValueError):
             return None
-        vol = record.volume
         colours = {str(lab["value"]): lab["color"] for lab in meta.get("labels", [])}
-        # int16 as a Volume holds it (values up to 32767 stay exact; uint16 beyond wraps, as the index maps)
-        labels = Volume(data=data.astype(np.int16) if data.dtype == np.uint8 else data.view(np.int16),
-                        spacing=vol.spacing, modality="SEG", direction=vol.direction, origin=vol.origin,
-                        name=meta.get("name", seg_id), header={COLOURS_HEADER: json.dumps(colours)})
+        labels = on_grid_of(record.volume, data, meta.get("name", seg_id), {COLOURS_HEADER: json.dumps(colours)})
         with self._lock:
             self._maps[key] = labels
             while len(self._maps) > MAPS_KEPT:

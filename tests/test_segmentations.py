@@ -311,3 +311,40 @@ def test_the_smoothed_field_and_the_label_blocks_taken_in_boxes_equal_the_whole_
                 assert np.array_equal(lab.occupied(LabelView("s"), block), want), (shape, block)
         finally:
             lab.release()
+
+
+# --------------------------------------------------------------------------- the command line
+def _cli(*args):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "voxlight.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_the_cli_draws_a_label_map_locally_and_through_the_service(tmp_path, server):
+    from PIL import Image
+
+    (tmp_path / "ct.nii.gz").write_bytes(_nifti(_ct()))
+    (tmp_path / "labels.nii.gz").write_bytes(_nifti(_labels()))
+    (tmp_path / "other.nii.gz").write_bytes(_nifti(_labels()[:, :, :-3]))
+    common = ["--mode", "diffuse", "--size", "48x48", "--labels", "2:#ff0000", "--no-show-volume"]
+    before = httpx.get(f"{server.url}/volumes").json()
+    for where, extra in (("local", []), ("service", ["--server", server.url])):
+        out = tmp_path / f"{where}.png"
+        proc = _cli("render", tmp_path / "ct.nii.gz", "-o", out, "--label-map", tmp_path / "labels.nii.gz",
+                    *common, *extra)
+        assert proc.returncode == 0, proc.stderr
+        rgba = np.asarray(Image.open(out).convert("RGBA")).astype(int)
+        assert rgba[24, 24, 0] > 100 and rgba[24, 24, 1] < 40, (where, rgba[24, 24])
+    assert httpx.get(f"{server.url}/volumes").json() == before  # the uploaded copy went after use
+    with httpx.Client(base_url=server.url, timeout=120) as c:  # a volume the service holds keeps no segmentation
+        vid = _upload_volume(c)
+        proc = _cli("render", vid, "-o", tmp_path / "held.png", "--label-map", tmp_path / "labels.nii.gz",
+                    "--server", server.url, *common)
+        assert proc.returncode == 0, proc.stderr
+        assert c.get(f"/volumes/{vid}/segmentations").json() == []
+    bad = _cli("render", tmp_path / "ct.nii.gz", "-o", tmp_path / "x.png", "--label-map", tmp_path / "other.nii.gz")
+    assert bad.returncode == 2 and f"{N}x{N}x{N - 3}" in bad.stderr, bad.stderr
+    alone = _cli("render", tmp_path / "ct.nii.gz", "-o", tmp_path / "y.png", "--segmentation", "abc")
+    assert alone.returncode == 2 and "--label-map" in alone.stderr, alone.stderr

@@ -60,6 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     tf.add_argument("--tf", help="transfer function JSON file {\"points\": [[value,r,g,b,alpha],...]}")
     r.add_argument("--turntable", type=int, default=0, metavar="N", help="write N frames around the volume")
     r.add_argument("--server", help="render through a running voxlight service at this URL")
+    r.add_argument("--label-map", metavar="FILE",
+                   help="a label map on INPUT's grid (any volume format: 0 background, 1, 2, ... the labels) drawn "
+                        "as lit coloured surfaces; --labels and --show-volume say how (with --server it is "
+                        "attached to the volume as a segmentation, and removed after use unless --keep)")
     r.add_argument("--keep", action="store_true",
                    help="with --server: keep the copy of INPUT uploaded to the service (deleted after use otherwise)")
     shorthand = r.add_argument_group("shorthands")
@@ -75,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("presets", help="list transfer-function presets")
     return p
+
+
+CLI_KEY = "cli"  # the renderer's key of the volume (and of the label map) `render` draws
 
 
 FrameParams = frame_params.frame_model("FrameParams", doc="The frame parameters of `voxlight render`.")
@@ -110,8 +117,17 @@ def cmd_render(args) -> int:
         elif args.preset:
             values["preset"] = args.preset
         return render_via_server(args.server, args.input, args.output, values, turntable=args.turntable,
-                                 keep=args.keep)
+                                 keep=args.keep, label_map=args.label_map)
     volume = _load(args.input)
+    labels = None
+    if args.label_map:
+        from .segmentation import label_volume
+
+        labels = label_volume(_load(args.label_map), volume)
+        values["segmentation"] = CLI_KEY
+    elif values.get("segmentation"):
+        raise VolumeError("--segmentation names a segmentation the service holds: use it with --server, or "
+                          "give the label map file with --label-map")
     tf = choose(load_tf(args.tf) if args.tf else None, args.preset, volume.modality)
     from .encode import write_image
     from .gpu.renderer import Renderer
@@ -120,11 +136,15 @@ def cmd_render(args) -> int:
 
     renderer = Renderer(renderer_config(get_settings()))  # VOXLIGHT_GL_BACKEND etc., as the service
     try:
-        renderer.add_volume("cli", volume)
+        renderer.add_volume(CLI_KEY, volume)
+        if labels is not None:
+            from .segmentation import labels_key
+
+            renderer.add_volume(labels_key(CLI_KEY, CLI_KEY), labels)
         azimuth = float(values.get("azimuth", 0.0))
         for out, az in turntable_frames(args.output, args.turntable, azimuth):
             resolved = frame_params.resolve({**values, "azimuth": az}, tf)
-            frame = renderer.render("cli", resolved.request)
+            frame = renderer.render(CLI_KEY, resolved.request)
             out.parent.mkdir(parents=True, exist_ok=True)
             # the same text chunks as the service's PNGs (the volume by its label, not its file name)
             described = FrameValues.of(resolved.request, resolved.window, resolved.encoding)
@@ -172,7 +192,9 @@ def _classify(exc: Exception) -> tuple[int, str]:
     from .client import ServerError
     from .encode import EncodeError
 
-    if isinstance(exc, (VolumeError, TransferFunctionError, OSError, EncodeError)):
+    from .segmentation import SegmentationError
+
+    if isinstance(exc, (VolumeError, TransferFunctionError, OSError, EncodeError, SegmentationError)):
         return EXIT_USAGE, str(exc)
     if isinstance(exc, ServerError):
         return EXIT_SERVICE, str(exc)

@@ -102,6 +102,12 @@ class Client:
             return self._request("POST", "/volumes", retries=1,
                                  files={"file": (p.name, f, "application/octet-stream")})
 
+    def attach_labels(self, volume_id: str, path: str | os.PathLike) -> dict:
+        """Attach a label map file to a volume (POST /volumes/{id}/segmentations); its record."""
+        with open(path, "rb") as f:
+            return self._request("POST", f"/volumes/{volume_id}/segmentations", retries=1,
+                                 files={"file": (Path(path).name, f, "application/octet-stream")}).json()
+
     def render(self, volume_id: str, params: dict) -> tuple[bytes, dict]:
         """One frame; returns (image bytes, refinement/timing headers)."""
         resp = self._request("POST", f"/volumes/{volume_id}/render", json=params)
@@ -112,10 +118,12 @@ class Client:
 
 
 def render_via_server(url: str, source, out_path: str, params: dict | None = None, *,
-                      api_key: str | None = None, turntable: int = 0, keep: bool = False) -> int:
+                      api_key: str | None = None, turntable: int = 0, keep: bool = False,
+                      label_map: str | None = None) -> int:
     """Render `source` (a volume id or a local file/folder to upload) to `out_path`.  A copy this
     call uploaded is deleted from the service after its frames unless `keep` (a series the service
-    held already stays: it is not this call's).
+    held already stays: it is not this call's); so is the segmentation it attached from `label_map`
+    (a label map file on the volume's grid, drawn with it).
 
     Returns an exit code (0 ok); errors raise ServerError (a RuntimeError) or
     EncodeError for an output name that is not .png/.jpg/.webp.
@@ -131,7 +139,11 @@ def render_via_server(url: str, source, out_path: str, params: dict | None = Non
             volume_id = record["id"]
         else:
             volume_id = str(source)
+        segmentation = None
         try:
+            if label_map is not None:
+                segmentation = client.attach_labels(volume_id, label_map)["id"]
+                params["segmentation"] = segmentation
             for out, azimuth in turntable_frames(out_path, turntable, float(params.get("azimuth", 0.0))):
                 p = {**params, "azimuth": azimuth}
                 body, info = client.render(volume_id, p)
@@ -140,5 +152,7 @@ def render_via_server(url: str, source, out_path: str, params: dict | None = Non
                 print(json.dumps({"output": str(out), "volume": volume_id, **info}), file=sys.stdout)
         finally:
             if uploaded and not keep:
-                client.delete(volume_id)
+                client.delete(volume_id)  # its segmentations go with it
+            elif segmentation is not None and not keep:
+                client._request("DELETE", f"/volumes/{volume_id}/segmentations/{segmentation}", retries=3)
     return 0

@@ -23,12 +23,13 @@ import numpy as np
 from .param import param
 
 MAX_LABELS = 255  # distinct non-zero labels of one segmentation: the ray caster's R8UI index
-MAX_LABEL_VALUE = 65535
+MAX_LABEL_VALUE = 32767  # a label map is held as a Volume holds integers: int16
 NAME_MAX = 64
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 GRID_TOLERANCE_MM = 1e-3  # spacing and origin may differ by float rounding, not more (mm, relative)
 
-_STYLE_ITEM = r"[0-9]{1,5}:(off|on|#?[0-9a-fA-F]{6}(:(0(\.[0-9]*)?|1(\.0*)?|\.[0-9]+))?)"
+_VALUE = r"([1-9][0-9]{0,3}|[12][0-9]{4}|3[01][0-9]{3}|32[0-6][0-9]{2}|327[0-5][0-9]|3276[0-7])"  # 1..32767
+_STYLE_ITEM = _VALUE + r":(off|on|#?[0-9a-fA-F]{6}(:(0(\.[0-9]*)?|1(\.0*)?|\.[0-9]+))?)"
 STYLES_PATTERN = rf"^({_STYLE_ITEM}(,{_STYLE_ITEM})*)?$"
 """`labels` of a frame: comma-separated `value:#rrggbb[:opacity]`, `value:off`, `value:on`."""
 _STYLES = re.compile(STYLES_PATTERN)
@@ -248,6 +249,26 @@ def label_colours(header) -> dict[int, tuple[float, float, float]]:
     except ValueError:
         return {}
     return {int(v): tuple(int(h.lstrip("#")[i:i + 2], 16) / 255 for i in (0, 2, 4)) for v, h in table.items()}
+
+
+def label_volume(labels, volume):
+    """A label map file's Volume (voxlight.io.load_volume's) checked against `volume` (grid and
+    labels) and held as the renderer takes it: int16 on the volume's grid, its modality SEG.
+    Raises SegmentationError saying what is wrong."""
+    differs = grid_difference(labels, volume)
+    if differs:
+        raise SegmentationError(differs)
+    return on_grid_of(volume, check_labels(labels.data))
+
+
+def on_grid_of(volume, data: np.ndarray, name: str = "labels", header=None):
+    """A checked label map (check_labels: uint8 or uint16, values up to MAX_LABEL_VALUE) as a Volume on
+    `volume`'s grid, as the renderer takes it: int16, modality SEG."""
+    from .volume import Volume
+
+    return Volume(data=data.astype(np.int16),
+                  spacing=volume.spacing, modality="SEG", direction=volume.direction, origin=volume.origin,
+                  name=name, header=header or {})
 
 
 # --------------------------------------------------------------------------- what the ray caster reads
