@@ -583,12 +583,17 @@ def test_the_2x2_layout_links_the_slices_and_labels_the_patient_directions(brows
         # the slab as made: 6 slices of the demo head's 1.6 mm, the nearest to 10 mm
         assert page.locator(".slice[data-plane=axial] .slice-slab").inner_text() == "MIP 9.6 mm" and "slab=10" in page.url
 
-        # the standard views: labels from the camera of the frame on screen
+        # the standard views: labels from the camera of the frame on screen; the buttons beside the 3D
+        # view, so that it stays in sight (the page does not scroll to reach them)
+        page.evaluate("window.scrollTo(0, 0)")
         for button, want in (("A", {"left": "R", "right": "L", "top": "S", "bottom": "I"}),
                              ("L", {"left": "A", "right": "P", "top": "S", "bottom": "I"})):
+            box = page.locator(f"#standard-views button[data-view-from={button}]").bounding_box()
+            assert box["y"] + box["height"] < page.locator("#stage").bounding_box()["y"] + 10, box
             seq = v.seq()
             page.click(f"#standard-views button[data-view-from={button}]")
             v.wait_converged(after_seq=seq)
+            assert page.evaluate("window.scrollY") == 0
             assert edges("3d") == want, (button, edges("3d"))
             assert cube() == button, cube()  # one face straight on
 
@@ -598,12 +603,13 @@ def test_the_2x2_layout_links_the_slices_and_labels_the_patient_directions(brows
         assert page.input_value("#mode") == "mip"
         v.wait_converged(after_seq=seq)
         assert page.locator("#frame-label").inner_text().startswith("MIP · CT-MIP")
-        page.evaluate("window.scrollTo(0, 0)")
+        assert "light" not in page.locator("#frame-label").inner_text(), "a projection is not lit"
         v.shot("mip")
         # one view: the tabs pick it
         page.click("#layout")
         page.click("#view-tabs button[data-show=sagittal]")
         assert page.locator(".slice[data-plane=sagittal]").is_visible() and not page.locator("#stage").is_visible()
+        assert not page.locator("#standard-views").is_visible(), "the standard views are the 3D view's"
         assert "show=sagittal" in page.url and "layout=" not in page.url
 
 

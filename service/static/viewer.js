@@ -190,7 +190,9 @@
   let ws = null, inFlight = false, pendingInteractive = false, wantStill = false, refineDrag = false;
   let meta = null;              // the JSON status preceding the next binary frame
   let frameCount = 0, lastUrl = null, seq = 0, stillSeq = 0, shown = null;
-  let modeLabels = {}, base = null;   // base: the window of the TF before tf_shift/tf_scale (from a frame)
+  // the terms (GET /modes) that read the light's direction: Blinn-Phong's gradient, the shadow volume's
+  const LIGHT_TERMS = ["gradient", "shadow", "scatter"];
+  let modeLabels = {}, modeLit = {}, base = null;   // base: the window of the TF before tf_shift/tf_scale (from a frame)
 
   const stage = $("stage"), img = $("frame");
   let volumeName = "";          // the name of the volume whose socket is open (the frame label says it)
@@ -318,8 +320,9 @@
     const tf = (m.tf && m.tf.name) || "edited transfer function";
     const windowed = r.tf_shift || (r.tf_scale !== undefined && r.tf_scale !== 1) ? " (windowed)" : "";
     const gop = m.tf && m.tf.gradient_opacity ? " + gradient opacity" : "";
-    $("frame-label").textContent = `${modeLabels[r.mode] || r.mode} · ${tf}${windowed}${gop} · light ` +
-      `${Math.round(r.light_azimuth)}°/${Math.round(r.light_elevation)}° · ${volumeName}`;
+    // the light only where the frame's mode reads its direction (not in emission, LAO or a projection)
+    const light = modeLit[r.mode] === false ? "" : ` · light ${Math.round(r.light_azimuth)}°/${Math.round(r.light_elevation)}°`;
+    $("frame-label").textContent = `${modeLabels[r.mode] || r.mode} · ${tf}${windowed}${gop}${light} · ${volumeName}`;
     orient(m.axes);
     frameView = m.view || null;
     markPoint();
@@ -669,6 +672,7 @@
     $("view-tabs").hidden = lay === "2x2";
     $("layout").textContent = lay === "2x2" ? "1×1" : "2×2";
     $("slab-row").hidden = lay === "1x1" && view.show === "3d";   // for the slices
+    $("standard-views").hidden = lay === "1x1" && view.show !== "3d";   // for the 3D view
     const width = (lay === "2x2" ? 2 : 1) * (CELL + BORDERS) + (lay === "2x2" ? 4 : 0);
     for (const id of ["progress-row", "frame-label", "message"]) $(id).style.maxWidth = width + "px";
     for (const sl of Object.values(slices)) {
@@ -1091,6 +1095,7 @@
       o.value = m.name;
       o.textContent = modeLabels[m.name] = m.label;
       modeComposite[m.name] = m.composite || "dvr";
+      modeLit[m.name] = (m.terms || []).some((t) => LIGHT_TERMS.includes(t));
       o.title = m.description;
       $("mode").appendChild(o);
     }
