@@ -47,6 +47,32 @@ def test_render_writes_png_and_turntable(tmp_path):
     assert np.abs(frames[0].astype(int) - frames[1]).mean() > 1, "turntable frames differ"
 
 
+def test_a_turntable_into_a_gif_webp_or_mp4_is_one_animation(tmp_path):
+    """--turntable N into a .gif, .webp or .mp4: one looping animation of N frames, encoded as the
+    service's /turntable encodes (voxlight/encode.py encode_animation); a .gif without N is a usage error."""
+    from PIL import Image
+
+    for fmt in ("gif", "webp"):
+        out = tmp_path / f"turn.{fmt}"
+        proc = voxlight("render", "demo", "-o", out, "--size", "32x32", "--turntable", "4", "--mode", "emission",
+                        "--fps", "10")
+        assert json.loads(proc.stdout.splitlines()[-1])["frames"] == 4
+        with Image.open(out) as im:
+            assert im.n_frames == 4 and im.size == (32, 32)
+            frames = []
+            for i in range(4):
+                im.seek(i)
+                frames.append(np.asarray(im.convert("RGB"), dtype=int))
+            assert np.abs(frames[0] - frames[1]).mean() > 1, "the frames turn"
+            assert im.info.get("duration") == 100, "10 frames a second"
+    out = tmp_path / "turn.mp4"
+    voxlight("render", "demo", "-o", out, "--size", "32x32", "--turntable", "4", "--mode", "emission")
+    assert out.read_bytes()[4:8] == b"ftyp"
+    assert not list(tmp_path.glob("turn_*")), "no frame files beside the animation"
+    proc = voxlight("render", "demo", "-o", tmp_path / "x.gif", "--size", "32x32", check=False)
+    assert proc.returncode == 2 and "--turntable" in proc.stderr, proc.stderr
+
+
 def test_render_exposure_and_fit(tmp_path):
     def render(*extra):
         out = tmp_path / f"e{len(list(tmp_path.iterdir()))}.png"

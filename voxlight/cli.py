@@ -58,7 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
     tf = r.add_mutually_exclusive_group()
     tf.add_argument("--preset", help="transfer-function preset name (see `voxlight presets`)")
     tf.add_argument("--tf", help="transfer function JSON file {\"points\": [[value,r,g,b,alpha],...]}")
-    r.add_argument("--turntable", type=int, default=0, metavar="N", help="write N frames around the volume")
+    r.add_argument("--turntable", type=int, default=0, metavar="N",
+                   help="N frames around the volume: one looping animation of converged frames for an output "
+                        "ending in .gif, .webp or .mp4 (as the service's /turntable), else OUT_000.png ...")
+    r.add_argument("--fps", type=int, default=12, help="frames a second of a --turntable animation (default 12)")
     r.add_argument("--server", help="render through a running voxlight service at this URL")
     r.add_argument("--label-map", metavar="FILE",
                    help="a label map on INPUT's grid (any volume format: 0 background, 1, 2, ... the labels) drawn "
@@ -99,13 +102,32 @@ def frame_values(args: argparse.Namespace) -> dict:
         values.setdefault("pan_y", args.pan[1])
     from .encode import format_of
 
-    values["format"] = format_of(args.output)
+    if animation_format(args):  # the frames cast as PNGs and encoded together, converged as the service's
+        values["format"] = "png"
+        values.setdefault("converge", True)
+    else:
+        values["format"] = format_of(args.output)
     FrameParams.model_validate(values)
     return values
 
 
+def animation_format(args: argparse.Namespace) -> str | None:
+    """gif | webp | mp4 when `render` writes one animation (--turntable N into a .gif, .webp or .mp4),
+    else None; raises EncodeError for a .gif or .mp4 without a turntable."""
+    from .encode import ANIMATION_TYPES, EncodeError
+
+    suffix = Path(args.output).suffix.lstrip(".").lower()
+    if suffix not in ANIMATION_TYPES:
+        return None
+    if args.turntable > 1:
+        return suffix
+    if suffix == "webp":
+        return None  # one frame: a still WebP
+    raise EncodeError(f"a .{suffix} output is an animation: give --turntable N (N >= 2 frames)")
+
+
 def cmd_render(args) -> int:
-    from .client import turntable_frames
+    from .client import turntable_frames, write_animation
     from .transfer import choose, load_tf
 
     values = frame_values(args)
@@ -117,7 +139,8 @@ def cmd_render(args) -> int:
         elif args.preset:
             values["preset"] = args.preset
         return render_via_server(args.server, args.input, args.output, values, turntable=args.turntable,
-                                 keep=args.keep, label_map=args.label_map)
+                                 keep=args.keep, label_map=args.label_map, animation=animation_format(args),
+                                 fps=args.fps)
     volume = _load(args.input)
     labels = None
     if args.label_map:
@@ -129,7 +152,7 @@ def cmd_render(args) -> int:
         raise VolumeError("--segmentation names a segmentation the service holds: use it with --server, or "
                           "give the label map file with --label-map")
     tf = choose(load_tf(args.tf) if args.tf else None, args.preset, volume.modality)
-    from .encode import write_image
+    from .encode import encode_animation, write_image
     from .gpu.renderer import Renderer
     from .metadata import FrameValues, frame_text
     from .service.settings import get_settings, renderer_config
@@ -142,9 +165,13 @@ def cmd_render(args) -> int:
 
             renderer.add_volume(labels_key(CLI_KEY, CLI_KEY), labels)
         azimuth = float(values.get("azimuth", 0.0))
+        animation, frames = animation_format(args), []
         for out, az in turntable_frames(args.output, args.turntable, azimuth):
             resolved = frame_params.resolve({**values, "azimuth": az}, tf)
             frame = renderer.render(CLI_KEY, resolved.request)
+            if animation:  # one encoder for the CLI's and the service's turntables
+                frames.append(frame.rgba)
+                continue
             out.parent.mkdir(parents=True, exist_ok=True)
             # the same text chunks as the service's PNGs (the volume by its label, not its file name)
             described = FrameValues.of(resolved.request, resolved.window, resolved.encoding)
@@ -155,6 +182,8 @@ def cmd_render(args) -> int:
             print(json.dumps({"output": str(out), "step": ref.step, "total": ref.total,
                               "converged": ref.converged,
                               "timings_ms": {k: round(v, 2) for k, v in frame.timings_ms.items()}}))
+        if animation:
+            write_animation(args.output, encode_animation(frames, args.fps, animation), len(frames))
     finally:
         renderer.close()
     return EXIT_OK

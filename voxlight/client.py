@@ -48,6 +48,15 @@ def turntable_frames(path: str, n: int, azimuth: float) -> list[tuple[Path, floa
     return [(out.with_name(f"{out.stem}_{i:03d}{out.suffix}"), azimuth + 360.0 * i / n) for i in range(n)]
 
 
+def write_animation(path: str, data: bytes, frames: int) -> None:
+    """Write a turntable's encoded animation and say so (one JSON line, as a frame's;
+    shared by local and `--server` rendering)."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(data)
+    print(json.dumps({"output": str(out), "frames": frames, "bytes": len(data)}))
+
+
 class Client:
     def __init__(self, url: str, api_key: str | None = None, timeout: float = 600.0) -> None:
         key = api_key if api_key is not None else os.environ.get("VOXLIGHT_API_KEY")
@@ -119,18 +128,22 @@ class Client:
 
 def render_via_server(url: str, source, out_path: str, params: dict | None = None, *,
                       api_key: str | None = None, turntable: int = 0, keep: bool = False,
-                      label_map: str | None = None) -> int:
+                      label_map: str | None = None, animation: str | None = None, fps: int = 12) -> int:
     """Render `source` (a volume id or a local file/folder to upload) to `out_path`.  A copy this
     call uploaded is deleted from the service after its frames unless `keep` (a series the service
     held already stays: it is not this call's); so is the segmentation it attached from `label_map`
     (a label map file on the volume's grid, drawn with it).
 
+    With `animation` (gif | webp | mp4) the turntable's frames are encoded into one animation at
+    `out_path`, `fps` frames a second, by the encoder of the service's /turntable.
+
     Returns an exit code (0 ok); errors raise ServerError (a RuntimeError) or
     EncodeError for an output name that is not .png/.jpg/.webp.
     """
-    from .encode import format_of
+    from .encode import decode_image, encode_animation, format_of
 
-    params = {**(params or {}), "format": format_of(out_path)}
+    params = {**(params or {}), "format": "png" if animation else format_of(out_path)}
+    frames = []
     with Client(url, api_key=api_key) as client:
         src = Path(str(source))
         uploaded = False
@@ -147,9 +160,14 @@ def render_via_server(url: str, source, out_path: str, params: dict | None = Non
             for out, azimuth in turntable_frames(out_path, turntable, float(params.get("azimuth", 0.0))):
                 p = {**params, "azimuth": azimuth}
                 body, info = client.render(volume_id, p)
+                if animation:
+                    frames.append(decode_image(body))
+                    continue
                 out.parent.mkdir(parents=True, exist_ok=True)
                 out.write_bytes(body)
                 print(json.dumps({"output": str(out), "volume": volume_id, **info}), file=sys.stdout)
+            if animation:
+                write_animation(out_path, encode_animation(frames, fps, animation), len(frames))
         finally:
             if uploaded and not keep:
                 client.delete(volume_id)  # its segmentations go with it
