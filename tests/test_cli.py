@@ -73,6 +73,20 @@ def test_a_turntable_into_a_gif_webp_or_mp4_is_one_animation(tmp_path):
     assert proc.returncode == 2 and "--turntable" in proc.stderr, proc.stderr
 
 
+def test_the_cli_renders_the_front_ends_default_view(tmp_path):
+    """Without --azimuth the CLI's frame is the viewer's and the service's (voxlight/camera.py
+    DEFAULT_VIEW, DEFAULT_LIGHT), not the model's anterior view: its PNG text says the camera."""
+    from PIL import Image
+
+    from voxlight.camera import DEFAULT_LIGHT, DEFAULT_VIEW
+
+    out = tmp_path / "default.png"
+    voxlight("render", "demo", "-o", out, "--size", "16x16", "--mode", "emission")
+    with Image.open(out) as im:
+        camera, light = json.loads(im.text["voxlight:camera"]), json.loads(im.text["voxlight:light"])
+    assert {k: camera[k] for k in DEFAULT_VIEW} == DEFAULT_VIEW and light == DEFAULT_LIGHT, (camera, light)
+
+
 def test_render_exposure_and_fit(tmp_path):
     def render(*extra):
         out = tmp_path / f"e{len(list(tmp_path.iterdir()))}.png"

@@ -127,6 +127,7 @@ def animation_format(args: argparse.Namespace) -> str | None:
 
 
 def cmd_render(args) -> int:
+    from .camera import DEFAULT_VIEW
     from .client import turntable_frames, write_animation
     from .transfer import choose, load_tf
 
@@ -164,7 +165,7 @@ def cmd_render(args) -> int:
             from .segmentation import labels_key
 
             renderer.add_volume(labels_key(CLI_KEY, CLI_KEY), labels)
-        azimuth = float(values.get("azimuth", 0.0))
+        azimuth = float(values.get("azimuth", DEFAULT_VIEW["azimuth"]))  # the front ends' view, not the model's 0
         animation, frames = animation_format(args), []
         for out, az in turntable_frames(args.output, args.turntable, azimuth):
             resolved = frame_params.resolve({**values, "azimuth": az}, tf)

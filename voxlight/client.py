@@ -140,6 +140,7 @@ def render_via_server(url: str, source, out_path: str, params: dict | None = Non
     Returns an exit code (0 ok); errors raise ServerError (a RuntimeError) or
     EncodeError for an output name that is not .png/.jpg/.webp.
     """
+    from .camera import DEFAULT_VIEW
     from .encode import decode_image, encode_animation, format_of
 
     params = {**(params or {}), "format": "png" if animation else format_of(out_path)}
@@ -157,7 +158,8 @@ def render_via_server(url: str, source, out_path: str, params: dict | None = Non
             if label_map is not None:
                 segmentation = client.attach_labels(volume_id, label_map)["id"]
                 params["segmentation"] = segmentation
-            for out, azimuth in turntable_frames(out_path, turntable, float(params.get("azimuth", 0.0))):
+            start = float(params.get("azimuth", DEFAULT_VIEW["azimuth"]))  # the front ends' view, not the model's 0
+            for out, azimuth in turntable_frames(out_path, turntable, start):
                 p = {**params, "azimuth": azimuth}
                 body, info = client.render(volume_id, p)
                 if animation:
