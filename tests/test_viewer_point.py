@@ -6,6 +6,8 @@ the frame status's `view`), and a click on the other bead moves it there.
 
 from __future__ import annotations
 
+import re
+
 import httpx
 import numpy as np
 import pytest
@@ -110,6 +112,9 @@ def test_the_gradient_opacity_curve_and_a_turntable_of_the_edited_tf(browser, tw
         assert page.locator("#gop-editor").is_visible()
         v.wait_converged(after_seq=seq)
         assert "gradient_opacity" in page.url
+        from urllib.parse import unquote
+
+        assert not re.search(r"\.\d{9,}", unquote(page.url)), unquote(page.url)  # its numbers short in the link
         assert "edited transfer function + gradient opacity" in page.inner_text("#frame-label")
         assert changed_share(before, v.pixels()) > 0.2, "the flat soft tissue goes"
         v.shot("gradient-opacity")

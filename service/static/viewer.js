@@ -591,10 +591,12 @@
   // An edit takes the curve as drawn (the window applied) as the new, inline TF, with the shading
   // defaults of the TF on screen (a preset's ambient, diffuse, specular), so the light stays.
   // The gradient opacity (its own small curve, on with its box) goes with the curve into the TF.
+  // Its numbers to 6 significant digits, so that the link carries 61.35, not 61.349999999999994.
   let tfShading = {};
+  const short = (points) => points.map((p) => p.map((c) => +c.toPrecision(6)));
   function editTF(final) {
-    view.tf = { ...tfShading, points: editor.points.map((p) => p.slice()) };
-    if ($("gop-on").checked) view.tf.gradient_opacity = gopEditor.points.map((p) => p.slice());
+    view.tf = { ...tfShading, points: short(editor.points) };
+    if ($("gop-on").checked) view.tf.gradient_opacity = short(gopEditor.points);
     view.tf_shift = 0; view.tf_scale = 1;
     $("preset").value = "";
     $("preset").options[0].textContent = "edited (see the curve)";
