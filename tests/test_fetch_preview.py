@@ -80,7 +80,7 @@ def test_frames_come_from_the_instances_in_before_the_last_arrives(tmp_path, ser
         state = client.get(f"/volumes/{vid}").json()
         assert state["state"] == "fetching" and state["progress"]["instances_done"] == n - HELD
         preview = Recording.added[-1]
-        assert shared_ref(preview.data) is not None  # the fetch's own stack, not a copy
+        assert shared_ref(preview.data) is not None  # in shared memory: not through the render process's pipe
         assert preview.shape == (48, 48, n) and preview.value_range == (-1000.0, 100.0 + 20 * (n - HELD - 1))
         assert np.all(preview.data[n - HELD:] == -1024)  # not in yet: air
         for k in range(n - HELD):
@@ -94,6 +94,26 @@ def test_frames_come_from_the_instances_in_before_the_last_arrives(tmp_path, ser
         final = Recording.added[-1]
         assert final is not preview and final.value_range == (-1000.0, 100.0 + 20 * (n - 1))  # the range corrected
         assert [int(final.data[k, 20, 20]) for k in range(n)] == [100 + 20 * k for k in range(n)]
+
+
+def test_a_large_series_is_previewed_at_every_nth_voxel(tmp_path, service, monkeypatch):
+    from voxlight.service.dicomweb import fetch
+
+    monkeypatch.setattr(fetch, "PREVIEW_VOXELS", 48 * 48 * 8 // 8)  # a lowered limit: the 48x48x8 stack is large
+    n = 8
+    pacs, client = service(small_stack(tmp_path / "stack", seed="fetch-preview-large", n=n))
+    with client:
+        vid = client.post(f"/dicomweb/pacs/studies/{pacs.study}/series/{pacs.series}", params={"wait": 0}).json()["id"]
+        _frame_until(client, vid, lambda r: r.status_code == 200 and "x-voxlight-degraded" in r.headers)
+        preview = Recording.added[-1]
+        pacs.let_go.set()
+        _frame_until(client, vid, lambda r: r.status_code == 200 and "x-voxlight-degraded" not in r.headers)
+        final = Recording.added[-1]
+    assert preview.data.size <= 48 * 48 * 8 // 8 and final.shape == (48, 48, n)
+    assert np.allclose(preview.extent_mm, final.extent_mm)  # the same box, coarser cells
+    sz, sy, sx = (n // preview.shape[2], 48 // preview.shape[1], 48 // preview.shape[0])
+    arrived = [i for i in range(preview.shape[2]) if preview.data[i, 0, 0] != -1024]  # the slices in then
+    assert arrived and all(np.array_equal(preview.data[i], final.data[i * sz, ::sy, ::sx]) for i in arrived)
 
 
 def test_a_series_that_is_resampled_is_not_previewed(tmp_path, service):

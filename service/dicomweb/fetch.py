@@ -92,19 +92,25 @@ def plan_from_metadata(metadata: list[dict]):
 
 PREVIEW_EVERY_S = 1.0
 """How often a fetch under way publishes a new preview of the instances in so far (each one a new
-volume, which the renderer opens again: a few hundred ms for 512x512x400 on these cores)."""
+volume, which the renderer opens again)."""
 PREVIEW_AIR = {"CT": -1024}
 """What a slice that has not arrived shows as in a preview, by modality (HU air; others 0)."""
+PREVIEW_VOXELS = 1 << 23
+"""The most voxels of a preview (a large volume's first level has as many, gpu/levels.py): a larger
+series is previewed at every 2nd, 4th ... voxel along its axes with the most, so that a preview costs
+the renderer a small upload and cast, not a first level box-filtered from the whole stack each time
+(a 512x512x400 series, 105 M voxels, is previewed at 6.6 M)."""
 
 
 class Preview:
     """The volume of a fetch's instances in so far, served while the others arrive (service/deps.py
-    `get_frame_record`): the decoded stack itself (shared memory, so nothing is copied), the slices not
-    in yet air, normalised by the range of the slices in so far.  The complete volume, with its own
-    range, replaces it when the fetch ends (a new volume: the renderer opens it again).
+    `get_frame_record`): the decoded stack (the slices not in yet air) as `build_volume` makes it, at
+    most PREVIEW_VOXELS of it, copied into shared memory, normalised by the range of the slices in so
+    far.  The complete volume, with its own range, replaces it when the fetch ends.
 
-    Offered only for a series whose volume is its stack in the same memory (a regular stack, as most
-    are): a reoriented or resampled one would cost a copy of the volume at every preview."""
+    Offered only for a series whose volume is a view of its stack (a regular stack, whatever its
+    orientation): one that is resampled (a gantry tilt, irregular gaps) would be resampled again at
+    every preview."""
 
     def __init__(self, plan, stack) -> None:
         self.plan, self.stack = plan, stack
@@ -133,7 +139,7 @@ class Preview:
 
         from ...illumination_store import FINGERPRINT
         from ...io.dicom import build_volume
-        from ...shared_array import shared_ref
+        from ...shared_array import shared_copy
 
         with self._lock:
             arrived, lo, hi = self.arrived, self._lo, self._hi
@@ -142,17 +148,32 @@ class Preview:
             return None
         data = self.stack.data
         try:
-            volume = build_volume(self.plan, data, "dicomweb") \
-                if data.dtype == np.int16 and shared_ref(data) is not None else None
+            full = build_volume(self.plan, data, "dicomweb")
         except VolumeError:
-            volume = None
-        if volume is None or shared_ref(volume.data) is None:  # float, reoriented or resampled: a copy
+            full = None
+        if full is None or not np.shares_memory(full.data, data):  # resampled (or turned float): a copy
             self.possible = False
             return None
+        strides = preview_strides(full.data.shape)
+        part = shared_copy(np.ascontiguousarray(full.data[::strides[0], ::strides[1], ::strides[2]]))
+        nz, ny, nx = part.shape
+        volume = replace(full, data=part, spacing=tuple(e / n for e, n in zip(full.extent_mm, (nx, ny, nz))))
         object.__setattr__(volume, "_range", (lo, hi))  # the slices in so far (the volume's own at the end)
         object.__setattr__(volume, FINGERPRINT, f"preview-{os.urandom(8).hex()}")  # nothing stored is for it
         self._published, self._next = arrived, now + PREVIEW_EVERY_S
         return volume, arrived
+
+
+def preview_strides(shape) -> tuple[int, int, int]:
+    """Strides per array axis (powers of two) that leave at most PREVIEW_VOXELS of `shape`: the axis
+    with the most voxels halved first."""
+    strides = [1, 1, 1]
+    cells = list(shape)
+    while cells[0] * cells[1] * cells[2] > PREVIEW_VOXELS:
+        a = max(range(3), key=lambda a: cells[a])
+        strides[a] *= 2
+        cells[a] = -(-shape[a] // strides[a])
+    return tuple(strides)
 
 
 def _unprefixed(exc: Exception) -> str:
