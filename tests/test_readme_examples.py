@@ -161,6 +161,9 @@ def _example_files(cwd: Path) -> None:
     nib.save(nib.Nifti1Image(a, np.diag([2.0, 2.0, 2.0, 1.0])), str(cwd / "cthead.nii.gz"))
     with zipfile.ZipFile(cwd / "series.zip", "w") as zf:
         zf.write(cwd / "cthead.nii.gz", "head.nii.gz")
+    labels = np.where(x * x + y * y + z * z < 0.3, 5, np.where(x > 0.5, 20, 0)).astype(np.uint8)  # on its grid
+    nib.save(nib.Nifti1Image(labels, np.diag([2.0, 2.0, 2.0, 1.0])), str(cwd / "seg.nii.gz"))
+    (cwd / "labels.json").write_text(json.dumps({"5": "liver", "20": "colon"}))
 
 
 def _route_matches(routes, method: str, path: str) -> bool:
@@ -200,7 +203,7 @@ def test_every_curl_line_of_the_readmes_runs(tmp_path):
         routes = route_table(create_app(Settings(data_dir=tmp_path / "unused")))
         env = {"U": server.url, "O": f"--create-dirs -o {tmp_path / 'scratch'}", "STUDY": "1.2.3", "SERIES": "4.5.6"}
         host = server.url.removeprefix("http://")
-        volume_id = None
+        volume_id = segmentation_id = None
         lines = [(p, ln) for p in (README, DEPLOY_README) for ln in shell_lines(p) if "curl " in ln]
         lines.sort(key=lambda pl: "-X DELETE" in pl[1])  # the delete of <id> after the lines that use it
         ran = checked = 0
@@ -219,10 +222,13 @@ def test_every_curl_line_of_the_readmes_runs(tmp_path):
                     if "<id>" in a:
                         assert volume_id is not None, "an upload line comes first"
                         a = a.replace("<id>", volume_id)
+                    if "<sid>" in a:
+                        assert segmentation_id is not None, "the segmentation's upload line comes first"
+                        a = a.replace("<sid>", segmentation_id)
                     args.append(a)
                 method, route = _method_and_path(cmd)
-                assert _route_matches(routes, method, route.replace("<id>", "x").replace("$STUDY", "s")
-                                      .replace("$SERIES", "s")), f"{path.name}: no route for `{line}`"
+                template = route.replace("<id>", "x").replace("<sid>", "x").replace("$STUDY", "s").replace("$SERIES", "s")
+                assert _route_matches(routes, method, template), f"{path.name}: no route for `{line}`"
                 checked += 1
                 if re.match(r"^/dicomweb/[^/]+/", route):
                     continue  # a PACS's series: no PACS here (tests/test_dicomweb.py runs them on Orthanc)
@@ -233,6 +239,8 @@ def test_every_curl_line_of_the_readmes_runs(tmp_path):
                     f"{path.name}: `{line}` -> {status} {out.stdout[-300:]!r} {out.stderr[-300:]!r}"
                 if "file=@cthead.nii.gz" in args:  # the upload whose id the later lines' <id> stands for
                     volume_id = json.loads(out.stdout.rsplit(b"\n", 1)[0])["id"]
+                if "file=@seg.nii.gz" in args:  # the segmentation <sid> stands for
+                    segmentation_id = json.loads(out.stdout.rsplit(b"\n", 1)[0])["id"]
                 ran += 1
         assert ran >= 20 and checked >= ran + 3, (ran, checked)
         client = [ln for ln in shell_lines(README) if "--server $U" in ln]
