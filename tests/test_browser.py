@@ -314,6 +314,8 @@ def test_window_level_and_the_tf_editor_change_the_picture(browser, viewer_serve
         page.wait_for_selector('#frame[data-converged=true][data-preset=""]', timeout=WAIT_MS)
         assert page.locator("#frame-label").inner_text().startswith("diffuse · edited transfer function")
         assert "tf=" in page.url
+        link = page.evaluate("decodeURIComponent(location.search)")
+        assert not re.search(r"\.\d{9,}", link), link  # the point's numbers short in the link
         edited = v.pixels()
         assert changed_share(before, edited) > 0.1, "a point with opacity at lower values shows more tissue"
         # the point just added is picked: the colour picker colours it (pure red)
