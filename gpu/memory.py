@@ -26,7 +26,9 @@ again (a bake of a state's earlier step) it drops at once.
 
 from __future__ import annotations
 
+import itertools
 import weakref
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
@@ -60,7 +62,8 @@ class MemoryBudget:
         self._uses: dict[tuple, int] = {}  # what a frame used -> when (a counter): the eviction order
         self._clock = 0
         self._pinned: set[tuple] = set()  # what the frame under way touched: make_room never releases it
-        self._live: list[tuple[weakref.ref, int]] = []  # GL objects made through context(), with their bytes
+        self._live: list[tuple[int, weakref.ref, int]] = []  # GL objects made through context(): (order, ref, bytes)
+        self._made_count = itertools.count(1)
         self.refused = 0  # allocations make_room could not fit
 
     def context(self, ctx) -> "BudgetedContext":
@@ -83,9 +86,24 @@ class MemoryBudget:
     def resident(self) -> int:
         """Bytes of the GL objects made through context() and not yet released: what the GPU holds
         now, a part still being built (not yet in its pool) included."""
-        live = [(ref, n) for ref, n in self._live if ref() is not None and not isinstance(ref().mglo, InvalidObject)]
+        live = [(i, ref, n) for i, ref, n in self._live
+                if ref() is not None and not isinstance(ref().mglo, InvalidObject)]
         self._live = live
-        return sum(n for _, n in live)
+        return sum(n for _, _, n in live)
+
+    @contextmanager
+    def whole(self):
+        """What is made inside goes whole or not at all: when OverBudget ends it, the GL objects it
+        made are released (a part half built would hold them unreleased, out of every pool)."""
+        mark = next(self._made_count)
+        try:
+            yield
+        except OverBudget:
+            for i, ref, _ in self._live:
+                obj = ref()
+                if i > mark and obj is not None:
+                    obj.release()
+            raise
 
     def begin(self, keep: Iterable[tuple] = ()) -> None:
         """A frame or idle slice starts: only `keep` is pinned (what it will touch is pinned as it goes)."""
@@ -139,7 +157,7 @@ class MemoryBudget:
             self.evictions[item[0]] = self.evictions.get(item[0], 0) + 1
 
     def _made(self, obj, nbytes: int):
-        self._live.append((weakref.ref(obj), int(nbytes)))
+        self._live.append((next(self._made_count), weakref.ref(obj), int(nbytes)))
         return obj
 
 

@@ -238,7 +238,8 @@ class Renderer:
         self.budget.pin({("volume", key)})
         if res.gpu is None:
             # at the level the budget allows; a large volume at a coarse first level, the stored one behind it
-            res.gpu, res.pending = open_levels(self.ctx, res.volume, self.memory_budget)
+            with self.budget.whole():  # (its first level is not left behind when the stored one cannot fit)
+                res.gpu, res.pending = open_levels(self.ctx, res.volume, self.memory_budget)
             res.levels = int(res.pending is not None)
             self._stats.uploads += 1
             if self._persist is not None:
@@ -401,6 +402,7 @@ class Renderer:
             timings["level"] = (time.perf_counter() - t) * 1e3
         if request.labels.active:
             request = replace(request, tf=self._labelled_tf(key, res.gpu, request))
+        self.budget.pin({("tf", key, request.tf.key)})  # its tables, made by the state's passes or the cast
         t = time.perf_counter()
         limit = policy.limit_ms
 

@@ -78,10 +78,11 @@ def test_one_budget_evicts_across_kinds_a_volume_makes_room_for_another_volumes_
 
 class _Recording:
     """The session's GL context, noting the renderer's counted bytes (MemoryBudget.used) at every
-    allocation (what the previous allocations left counted) and after each frame."""
+    allocation (what the previous allocations left counted) and after each frame, and holding what
+    it made (so that nothing made and dropped unreleased escapes `unreleased()`)."""
 
     def __init__(self, ctx):
-        self.inner, self.renderer, self.counted = getattr(ctx, "inner", ctx), None, []
+        self.inner, self.renderer, self.counted, self.made = getattr(ctx, "inner", ctx), None, [], []
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
@@ -89,7 +90,17 @@ class _Recording:
     def _made(self, make, *args, **kwargs):
         if self.renderer is not None:
             self.counted.append(self.renderer.budget.used)
-        return make(*args, **kwargs)
+        obj = make(*args, **kwargs)
+        self.made.append(obj)
+        return obj
+
+    def unreleased(self) -> int:
+        """GPU bytes of what it made and nobody released."""
+        import moderngl
+
+        live = [o for o in self.made if not isinstance(o.mglo, moderngl.InvalidObject)]
+        return sum(o.size if isinstance(o, moderngl.Buffer) else
+                   int(np.prod(o.size)) * o.components * int(o.dtype[-1]) for o in live)
 
     def texture(self, *args, **kwargs):
         return self._made(self.inner.texture, *args, **kwargs)
@@ -107,7 +118,7 @@ _SEQUENCE = (("a", "lao", "CT-Bone"), ("b", "lao", "CT-Bone"), ("b", "lao", "CT-
              ("a", "scattering", "CT-Bone"))
 
 
-def _sequence(renderer, budget, frames=_SEQUENCE, **overrides):
+def _sequence(renderer, budget, frames=_SEQUENCE, on_fault=None, **overrides):
     """(the frames, the counted bytes at every allocation and after each frame, the stats) of
     `frames` rendered by a renderer with `budget` on the session's context."""
     from voxlight.demo import demo_volume
@@ -128,6 +139,10 @@ def _sequence(renderer, budget, frames=_SEQUENCE, **overrides):
                                                                                         shadow_size=32))).rgba)
             ctx.counted.append(r.budget.used)
         return pictures, ctx.counted, r.stats()
+    except Exception:
+        if on_fault is not None:
+            on_fault(r, ctx)
+        raise
     finally:
         r.close()
 
@@ -165,5 +180,12 @@ def test_a_frame_that_cannot_fit_its_bakes_is_cast_without_them_and_one_that_can
     assert max(counted) <= need + 10_000 and np.array_equal(pictures[0], unbaked[0])
     assert not np.array_equal(pictures[0], baked[0]), "the baked frame differs: the bakes were skipped"
     with pytest.raises(GpuOutOfMemory, match="VOXLIGHT_GPU_MEMORY_BUDGET") as failed:
-        _sequence(renderer, need // 2, frame)
+        _sequence(renderer, int(need * 0.8), frame, on_fault=_nothing_half_built)
     assert isinstance(failed.value, OverBudget)
+
+
+def _nothing_half_built(r, ctx) -> None:
+    """A frame that did not fit was refused before its allocation, and left the GPU holding only what
+    the pools count (what could not be finished released what it had made: MemoryBudget.whole)."""
+    assert max(ctx.counted) <= r.budget.limit, (max(ctx.counted), r.budget.limit)
+    assert ctx.unreleased() == r.budget.used, (ctx.unreleased(), r.budget.used)
