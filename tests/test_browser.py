@@ -552,6 +552,8 @@ def test_the_2x2_layout_links_the_slices_and_labels_the_patient_directions(brows
         assert edges("3d") == {"left": "RA", "right": "LP", "top": "S", "bottom": "I"}  # azimuth 30, elevation 10
         cube = lambda: page.locator("#orientation-cube").get_attribute("data-faces")  # noqa: E731
         assert cube() == "A,L,S", cube()  # the faces towards the viewer, the most facing first
+        # lettered where a letter fits: not the top, seen nearly edge-on (its letter stuck out of the cube)
+        assert page.locator("#orientation-cube").get_attribute("data-lettered") == "A,L"
         assert edges("axial") == {"left": "R", "right": "L", "top": "A", "bottom": "P"}
         assert edges("coronal") == {"left": "R", "right": "L", "top": "S", "bottom": "I"}
         assert edges("sagittal") == {"left": "A", "right": "P", "top": "S", "bottom": "I"}

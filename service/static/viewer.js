@@ -364,7 +364,8 @@
     drawCube(axes);
   }
   // A small cube in the corner, turned as the patient is in the frame: its faces that face the viewer
-  // carry their letters (data-faces lists them, the most facing first).
+  // (data-faces lists them, the most facing first) carry their letters where a letter fits in the
+  // face as seen (data-lettered): a face seen nearly edge-on (the top at elevation 10) stays plain.
   function drawCube(axes) {
     const c = $("orientation-cube"), dpr = devicePixelRatio || 1, size = 64;
     c.width = c.height = Math.round(size * dpr);
@@ -400,14 +401,18 @@
       g.strokeStyle = "#cfe3ff";
       g.lineWidth = 1;
       g.stroke();
+      if (f.facing < LETTER_FITS) continue;
       g.fillStyle = "#fff";
       g.font = "600 12px system-ui, sans-serif";
       g.textAlign = "center";
       g.textBaseline = "middle";
       g.fillText(f.letter, ...f.centre);
     }
-    c.dataset.faces = faces.reverse().map((f) => f.letter).join(",");
+    faces.reverse();
+    c.dataset.faces = faces.map((f) => f.letter).join(",");
+    c.dataset.lettered = faces.filter((f) => f.facing >= LETTER_FITS).map((f) => f.letter).join(",");
   }
+  const LETTER_FITS = 0.3;   // a face's 34 px edge foreshortened to 10 px: a 12 px letter's capital (9 px) fits
   const LETTERS = [["R", "L"], ["A", "P"], ["I", "S"]];   // each LPS axis: its negative end, its positive end
   function directionLetters(v) {   // "L", or "LA" for an oblique direction: its main axes, the largest first
     return [0, 1, 2].filter((a) => Math.abs(v[a]) > 0.3).sort((a, b) => Math.abs(v[b]) - Math.abs(v[a]))
