@@ -79,9 +79,15 @@ class SegmentationStore:
         its header), or None when there is no such segmentation."""
         key = (record.id, seg_id)
         with self._lock:
-            if key in self._maps:
-                self._maps.move_to_end(key)
-                return self._maps[key]
+            cached = self._maps.get(key)
+        if cached is not None:
+            if valid_id(seg_id) and (self._root(record.id) / seg_id / "meta.json").exists():  # one stat: not
+                with self._lock:                                               # deleted by another replica
+                    self._maps[key] = self._maps.pop(key, cached)  # most recently used last
+                return cached
+            with self._lock:
+                self._maps.pop(key, None)
+            return None
         meta = self.get(record.id, seg_id)
         if meta is None:
             return None

@@ -348,3 +348,26 @@ def test_the_cli_draws_a_label_map_locally_and_through_the_service(tmp_path, ser
     assert bad.returncode == 2 and f"{N}x{N}x{N - 3}" in bad.stderr, bad.stderr
     alone = _cli("render", tmp_path / "ct.nii.gz", "-o", tmp_path / "y.png", "--segmentation", "abc")
     assert alone.returncode == 2 and "--label-map" in alone.stderr, alone.stderr
+
+
+def test_a_segmentation_deleted_by_another_replica_is_not_drawn_from_memory(tmp_path):
+    """Two stores over one data directory (two replicas): a label map the first holds in memory is
+    not served once the second deleted its segmentation."""
+    from voxlight.service.segmentations import SegmentationStore
+    from voxlight.service.store import VolumeStore
+
+    volumes = VolumeStore(tmp_path, max_voxels=1 << 24, max_extracted_bytes=1 << 26)
+    volumes.load_all()
+    ws = volumes.workspace()
+    (ws / "ct.nii.gz").write_bytes(_nifti(_ct()))
+    record = volumes.ingest(ws / "ct.nii.gz", "ct.nii.gz")
+    one, other = (SegmentationStore(tmp_path, max_voxels=1 << 24) for _ in range(2))
+    ws = volumes.workspace()
+    try:
+        (ws / "upload.bin").write_bytes(_nifti(_labels()))
+        seg = one.add(record, ws / "upload.bin", "labels.nii.gz")
+    finally:
+        volumes.release_workspace(ws)
+    assert one.label_map(record, seg["id"]) is not None  # now in the first one's memory
+    assert other.delete(record.id, seg["id"])
+    assert one.label_map(record, seg["id"]) is None
