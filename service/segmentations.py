@@ -27,7 +27,7 @@ import numpy as np
 
 from ..io._common import ReadTimeout, private, time_limit, voxel_limit
 from ..segmentation import COLOURS_HEADER, SegmentationError, check_labels, describe_labels, grid_difference
-from ..segmentation import on_grid_of, parse_label_table
+from ..segmentation import on_grid_of, parse_label_table, slicer_segments
 from ..volume import Volume, VolumeError
 from .store import (DEMO_ID, UploadError, VolumeRecord, _fsync_dir, _space_for, _write_synced,
                     move_to_trash, upload_format, valid_id)
@@ -131,6 +131,8 @@ class SegmentationStore:
             raise UploadError(413, "the label file does not fit in memory") from None
         except Exception as exc:  # noqa: BLE001 - a broken file must give a 400, not a 500
             raise UploadError(400, f"cannot read the {fmt_name} label file ({type(exc).__name__})") from None
+        if fmt_name == "nrrd":  # a 3D Slicer segmentation's names and colours, the sent table over them
+            names = {**_nrrd_segments(path), **names}
         differs = grid_difference(labels, record.volume)
         if differs:
             raise UploadError(422, differs)
@@ -178,6 +180,16 @@ class SegmentationStore:
         with self._lock:
             for key in [k for k in self._maps if k[0] == volume_id]:
                 del self._maps[key]
+
+
+def _nrrd_segments(path: Path) -> dict[int, dict]:
+    """The label table in a .nrrd label map's header (3D Slicer's SegmentN_ fields), or none."""
+    try:
+        import nrrd
+
+        return slicer_segments(nrrd.read_header(str(path)))
+    except Exception:  # noqa: BLE001 - the loader read the file: a header it cannot parse has no table
+        return {}
 
 
 def read_table(upload_file) -> str:

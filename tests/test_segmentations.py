@@ -371,3 +371,26 @@ def test_a_segmentation_deleted_by_another_replica_is_not_drawn_from_memory(tmp_
     assert one.label_map(record, seg["id"]) is not None  # now in the first one's memory
     assert other.delete(record.id, seg["id"])
     assert one.label_map(record, seg["id"]) is None
+
+
+def test_a_slicer_segmentation_brings_its_names_and_colours(client):
+    """A .seg.nrrd from 3D Slicer (one layer: a label map) names its segments and colours them in its
+    header (SegmentN_Name, _LabelValue, _Color); the list says them, a sent table overrides one."""
+    import tempfile
+
+    import nrrd
+
+    vid = _upload_volume(client)
+    # the CT's grid (_nifti: RAS axes, the origin at 0) as an LPS NRRD says it
+    header = {"space": "left-posterior-superior", "space directions": np.diag([-1.0, -1.0, 1.0]),
+              "space origin": [0.0, 0.0, 0.0],
+              "Segment0_Name": "liver", "Segment0_LabelValue": "2", "Segment0_Color": "0.8 0.2 0.1",
+              "Segment1_Name": "spleen", "Segment1_LabelValue": "5", "Segment1_Color": "0.1 0.3 0.9"}
+    with tempfile.TemporaryDirectory() as d:
+        nrrd.write(f"{d}/organs.seg.nrrd", _labels(), header)
+        data = open(f"{d}/organs.seg.nrrd", "rb").read()
+    seg = _attach(client, vid, data, filename="organs.seg.nrrd", table=json.dumps({"5": "spleen (sent)"}))
+    assert seg.status_code == 201, seg.text
+    labels = {lab["value"]: lab for lab in seg.json()["labels"]}
+    assert labels[2]["name"] == "liver" and labels[2]["color"] == "#cc331a"
+    assert labels[5]["name"] == "spleen (sent)"

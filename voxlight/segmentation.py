@@ -222,6 +222,33 @@ def parse_label_table(text: str) -> dict[int, dict]:
     return out
 
 
+_SEGMENT_KEY = re.compile(r"^Segment([0-9]{1,4})_(Name|LabelValue|Color)$")
+
+
+def slicer_segments(header: dict) -> dict[int, dict]:
+    """The label table a 3D Slicer segmentation file (.seg.nrrd) carries in its NRRD header:
+    SegmentN_Name, SegmentN_LabelValue and SegmentN_Color ("r g b", 0..1), as parse_label_table's
+    {value: {"name", "color"?}} (a segment without a whole label value is left out)."""
+    segments: dict[str, dict] = {}
+    for key, value in header.items():
+        m = _SEGMENT_KEY.match(str(key))
+        if m:
+            segments.setdefault(m.group(1), {})[m.group(2)] = str(value)
+    out: dict[int, dict] = {}
+    for seg in segments.values():
+        if not seg.get("LabelValue", "").strip().isdigit():
+            continue
+        item: dict = {"name": _clean_name(seg.get("Name", ""))}
+        try:
+            rgb = tuple(float(c) for c in seg.get("Color", "").split())
+        except ValueError:
+            rgb = ()
+        if len(rgb) == 3 and all(0.0 <= c <= 1.0 for c in rgb):
+            item["color"] = rgb
+        out[int(seg["LabelValue"])] = item
+    return out
+
+
 def _clean_name(name: str) -> str:
     return "".join(c for c in str(name) if c.isprintable())[:NAME_MAX].strip()
 
