@@ -614,6 +614,8 @@ def test_the_2x2_layout_links_the_slices_and_labels_the_patient_directions(brows
         page.click("#view-tabs button[data-show=sagittal]")
         assert page.locator(".slice[data-plane=sagittal]").is_visible() and not page.locator("#stage").is_visible()
         assert not page.locator("#standard-views").is_visible(), "the standard views are the 3D view's"
+        # and so is the frame label: 'MIP · CT-MIP' under a thin sagittal slice would misdescribe it
+        assert not page.locator("#frame-label").is_visible()
         assert "show=sagittal" in page.url and "layout=" not in page.url
 
 

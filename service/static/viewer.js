@@ -131,7 +131,7 @@
   // The Segmentations panel (static/segmentations.js): its labels' colours, visibility and opacity
   // go into every frame; a change is a new still.
   const segs = window.VoxlightSegmentations($("seg-panel"), {
-    api, note, changed: () => still(),
+    api, note, changed: () => { still(); loadSlices(); },
     initial: Object.fromEntries(["segmentation", "labels", "show_volume"].map((k) => [k, params.get(k)])),
   });
 
@@ -680,6 +680,7 @@
     $("layout").textContent = lay === "2x2" ? "1×1" : "2×2";
     $("slab-row").hidden = lay === "1x1" && view.show === "3d";   // for the slices
     $("standard-views").hidden = lay === "1x1" && view.show !== "3d";   // for the 3D view
+    $("frame-label").hidden = lay === "1x1" && view.show !== "3d";   // it says the 3D frame's mode and TF, not a slice's
     const width = (lay === "2x2" ? 2 : 1) * (CELL + BORDERS) + (lay === "2x2" ? 4 : 0);
     for (const id of ["progress-row", "frame-label", "message"]) $(id).style.maxWidth = width + "px";
     for (const sl of Object.values(slices)) {
@@ -744,6 +745,8 @@
     const q = new URLSearchParams({ plane, position: view.point.map((v) => +v.toFixed(2)).join(","), format: "png" });
     if (view.slice_window) { q.set("level", +view.slice_window[0].toFixed(1)); q.set("width", +view.slice_window[1].toFixed(1)); }
     if (view.slab[0] > 0) { q.set("thickness", view.slab[0]); q.set("slab", view.slab[1]); }
+    const seg = segs.fields();   // the segmentation drawn over the slices too
+    if (seg.segmentation) { q.set("segmentation", seg.segmentation); if (seg.labels) q.set("labels", seg.labels); }
     return q;
   }
   async function loadSlice(sl) {
