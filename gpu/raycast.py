@@ -152,7 +152,11 @@ class RaycastPass:
         prog = self.programs.compute("raycast.comp", defines)
         tables = vgpu.tf_textures(request.tf)
         step_mm = float(vgpu.spacing.min() / max(request.samples_per_voxel, 1e-3))
-        lut, occ_tex = tables.lookup, tables.leap_texture
+        # A thick-slice filter's cubic reads reach past a block's one-voxel apron, and Catmull-Rom's
+        # overshoot past its range: in 2^3 leap blocks that hid up to 18 grey levels of a surface
+        # (tests/test_raycast.py); those frames leap in the 8^3 skip blocks, as before fdab516.
+        fine = "SLICE_FILTER" not in defines
+        lut, occ_tex = tables.lookup, tables.leap_texture if fine else tables.occupancy_texture
         preint = vgpu.alpha_table(request.tf, step_mm)
         vgpu.texture.use(0)
         lut.use(1)
@@ -203,7 +207,7 @@ class RaycastPass:
             "u_seed": int(request.seed) & 0xFFFFFFFF,
             "u_pixel_offset": tuple(float(v) for v in request.pixel_offset),
             "u_volume_size": tuple(int(n) for n in vgpu.shape),
-            "u_block": int(vgpu.leap_blocks.block),
+            "u_block": int((vgpu.leap_blocks if fine else vgpu.skip_blocks).block),
             "u_background": tuple(float(c) for c in request.background),
             # the TF's largest opacity per mm (shading.glsl projected())
             "u_tf_alpha_max": float(max(min(float(request.tf.points[:, 4].max()), 0.999), 1e-6)),

@@ -131,6 +131,29 @@ def test_empty_radius_is_the_chebyshev_distance_to_occupied_blocks():
         assert np.array_equal(radius, want)
 
 
+def test_thick_slice_frames_leap_no_surface_away(renderer):
+    """A cubic thick-slice filter reads two voxels along the slice axis and Catmull-Rom overshoots
+    its taps: tissue just under the TF's ramp (100 HU, ramp from 150) next to air reads above it,
+    in 2^3 blocks whose values and apron are all under the ramp.  Those frames leap in the 8^3 skip
+    blocks (as before the finer leaping): the leapt frame is the unleapt one (in the 2^3 blocks it
+    lost up to 18 grey levels over a fifth of the pixels)."""
+    n, nz = 32, 16
+    data = np.full((nz, n, n), -1000.0, np.float32)
+    data[0:2] = 1000.0
+    data[2:5] = 100.0
+    vol = Volume(data, (1.0, 1.0, 3.0), "CT")
+    tf = TransferFunction([[-1000, 0, 0, 0, 0], [150, 0, 0, 0, 0], [200, 1.0, 0.3, 0.2, 0.3],
+                           [3000, 1.0, 1.0, 1.0, 0.3]])
+    kw = dict(tf=tf, camera=Camera(azimuth=20, elevation=60), slice_filter="cubic", seed=1)
+    leapt = render(renderer, "thick_layers", vol, skip_empty=True, **kw)
+    full = render(renderer, "thick_layers", vol, skip_empty=False, **kw)
+    assert renderer.gpu("thick_layers").leap_blocks.block == 2
+    assert full[..., :3].mean() > 20, "the layers must be visible"
+    diff = np.abs(leapt.astype(int) - full)
+    assert diff.max() <= 1, f"leaping changed the thick-slice frame by up to {diff.max()}"
+    renderer.remove_volume("thick_layers")
+
+
 def test_leap_radius_is_exact_near_occupied_blocks_and_never_more_than_the_distance():
     """The fine leap table (gpu/blocks.py leap_radius): the Chebyshev distance where it is at most
     k fine blocks, a lower bound from the coarse table beyond: a leap may be shorter, never past
