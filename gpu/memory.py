@@ -94,7 +94,8 @@ class MemoryBudget:
     @contextmanager
     def whole(self):
         """What is made inside goes whole or not at all: when OverBudget ends it, the GL objects it
-        made are released (a part half built would hold them unreleased, out of every pool)."""
+        made are released.  Only around what registers nothing on the way (a volume's levels): a part's
+        build also makes its TF's tables, which their volume keeps."""
         mark = next(self._made_count)
         try:
             yield

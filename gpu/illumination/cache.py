@@ -122,8 +122,7 @@ class IlluminationCache:
         if entry is None:
             if count:
                 self._misses += 1
-            with self.budget.whole():  # a part that does not fit leaves nothing of itself behind
-                entry = factory(key)
+            entry = factory(key)
             self._entries[key] = entry
         elif count:
             self._hits += 1
