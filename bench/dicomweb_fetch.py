@@ -17,6 +17,10 @@ For each series, in the same run and alternating, ``--repeat`` times:
   is not in the store (it is deleted before each run), then the first frame
   (GET .../render, ``diffuse``, 512x512 PNG) -- what a viewer waits for;
   ``fetch_timings_ms`` are the service's own phases of that fetch;
+* ``streamed_first_frame``: POST ...?wait=0 on a series not in the store, then GET .../render
+  repeated until it answers 200: since issue 20 the first frame comes from the instances in so
+  far (a preview, while the others arrive); ``streamed_complete_frame``: from the same POST until
+  the first frame of the complete volume (no preview note).  Alternated with ``cold``;
 * ``warm``: the same two requests once the series is stored and has been
   rendered (the open answers 200 from the store; the frame is another view);
 * ``uploaded``: the same frame request for an uploaded copy of the same voxels
@@ -125,6 +129,28 @@ def client_comparison(orthanc_dw: str, s: dict, sops: list[str], parallel: int) 
     return {"dicomweb_client_ms": round(t_dw, 1), "httpx_ms": round(t_httpx, 1)}
 
 
+def streamed(c, path: str, rep: int, runs: dict) -> str:
+    """A viewer's open that does not wait for the fetch: the first frame (a preview while instances
+    arrive) and the first of the complete volume, both from the POST; the volume's id."""
+    t = time.perf_counter()
+    r = c.post(path, params={"wait": 0})
+    assert r.status_code in (201, 202), r.text
+    vid = r.json()["id"]
+    first = None
+    while True:
+        f = c.get(f"/volumes/{vid}/render", params={**FRAME, "azimuth": 10 * rep + 5})
+        if f.status_code == 200:
+            first = first or time.perf_counter()
+            if "x-voxlight-degraded" not in f.headers or "preview" not in f.headers["x-voxlight-degraded"]:
+                break
+        else:
+            assert f.status_code == 503, f.text
+            time.sleep(0.05)
+    runs["streamed_first_frame"].append((first - t) * 1e3)
+    runs["streamed_complete_frame"].append((time.perf_counter() - t) * 1e3)
+    return vid
+
+
 def run_series(name: str, s: dict, orthanc: Orthanc, server: ServiceProcess, repeat: int, parallel: int,
                workdir: Path) -> dict:
     import httpx
@@ -134,8 +160,8 @@ def run_series(name: str, s: dict, orthanc: Orthanc, server: ServiceProcess, rep
     sops = instances(orthanc.dicomweb, s)
     path = f"/dicomweb/pacs/studies/{s['study']}/series/{s['series']}"
     c = httpx.Client(base_url=server.url, timeout=600)
-    runs = {k: [] for k in ("bare_transfer", "decode", "cold", "cold_open", "warm", "uploaded",
-                            "upload_first_frame")}
+    runs = {k: [] for k in ("bare_transfer", "decode", "cold", "cold_open", "streamed_first_frame",
+                            "streamed_complete_frame", "warm", "uploaded", "upload_first_frame")}
     fetch_timings = []
     nbytes = 0
     vid = uploaded = None
@@ -146,18 +172,22 @@ def run_series(name: str, s: dict, orthanc: Orthanc, server: ServiceProcess, rep
         runs["decode"].append(decode(bodies))
         del bodies
 
-        if vid is not None:
-            assert c.delete(f"/volumes/{vid}").status_code == 204
-        t = time.perf_counter()
-        r = c.post(path, params={"wait": 120})
-        t_open = time.perf_counter()
-        assert r.status_code == 201, r.text
-        vid = r.json()["id"]
-        f = c.get(f"/volumes/{vid}/render", params={**FRAME, "azimuth": 10 * rep})
-        assert f.status_code == 200, f.text
-        runs["cold"].append((time.perf_counter() - t) * 1e3)
-        runs["cold_open"].append((t_open - t) * 1e3)
-        fetch_timings.append(r.json()["dicomweb"].get("timings_ms", {}))
+        for kind in (("cold", "streamed") if rep % 2 == 0 else ("streamed", "cold")):
+            if vid is not None:
+                assert c.delete(f"/volumes/{vid}").status_code == 204
+            if kind == "streamed":
+                vid = streamed(c, path, rep, runs)
+                continue
+            t = time.perf_counter()
+            r = c.post(path, params={"wait": 120})
+            t_open = time.perf_counter()
+            assert r.status_code == 201, r.text
+            vid = r.json()["id"]
+            f = c.get(f"/volumes/{vid}/render", params={**FRAME, "azimuth": 10 * rep})
+            assert f.status_code == 200, f.text
+            runs["cold"].append((time.perf_counter() - t) * 1e3)
+            runs["cold_open"].append((t_open - t) * 1e3)
+            fetch_timings.append(r.json()["dicomweb"].get("timings_ms", {}))
 
         if uploaded is None:  # an uploaded copy of the same voxels, for the warm comparison
             d = server.data_dir / vid
@@ -192,6 +222,8 @@ def run_series(name: str, s: dict, orthanc: Orthanc, server: ServiceProcess, rep
         "runs_ms": {k: [round(x, 1) for x in v] for k, v in runs.items()},
         "fetch_timings_ms": fetch_timings,
         "cold_over_transfer_plus_decode": round(med["cold"] / base, 2),
+        "streamed_first_frame_over_transfer_plus_decode": round(med["streamed_first_frame"] / base, 2),
+        "streamed_complete_frame_over_transfer_plus_decode": round(med["streamed_complete_frame"] / base, 2),
         "cold_minus_first_frame_over_transfer_plus_decode":
             round((med["cold"] - med["upload_first_frame"]) / base, 2),
         "warm_over_uploaded": round(med["warm"] / med["uploaded"], 2),
@@ -231,7 +263,8 @@ def main(argv=None) -> int:
         "benchmark": "dicomweb_fetch", "machine": machine(), "frame": FRAME, "parallel": args.parallel,
         "repeat": args.repeat, "load_average_before": [round(x, 2) for x in load_before],
         "load_average_after": [round(x, 2) for x in os.getloadavg()], "series": results,
-        "targets": {"cold_over_transfer_plus_decode": 1.5, "warm_over_uploaded": 1.0},
+        "targets": {"cold_over_transfer_plus_decode": 1.5, "streamed_first_frame_over_transfer_plus_decode": 1.5,
+                    "warm_over_uploaded": 1.0},
         "wall_s": round(time.perf_counter() - t_start, 1),
     }
     emit(result, args.out or ("dicomweb_fetch_cpu_quick" if args.quick else "dicomweb_fetch_cpu"))

@@ -223,11 +223,14 @@ def service_open(nz: int) -> dict:
 
             out["first_diffuse_frame_s"], out["first_diffuse_timing"] = frame("diffuse")
             out["diffuse_converged_s"], _ = frame("diffuse", converge=True)
-            out["diffuse_camera_frames_s"] = [frame("diffuse", 40.0 + 5 * k, interactive=True)[0] for k in range(3)]
+            cameras = [frame("diffuse", 40.0 + 5 * k, interactive=True) for k in range(3)]
+            out["diffuse_camera_frames_s"] = [s for s, _ in cameras]
+            out["diffuse_camera_timing"] = cameras[-1][1]
             out["first_scattering_frame_s"], out["first_scattering_timing"] = frame("scattering")
             out["scattering_converged_s"], out["scattering_converged_timing"] = frame("scattering", converge=True)
-            out["scattering_camera_frames_s"] = [frame("scattering", 60.0 + 5 * k, interactive=True)[0]
-                                                 for k in range(3)]
+            cameras = [frame("scattering", 60.0 + 5 * k, interactive=True) for k in range(3)]
+            out["scattering_camera_frames_s"] = [s for s, _ in cameras]
+            out["scattering_camera_timing"] = cameras[-1][1]
             children = [pid for task in Path(f"/proc/{server.proc.pid}/task").iterdir()  # any thread's
                         for pid in (task / "children").read_text().split()]
             out["service_rss_mb"] = round(process_rss_mb(server.proc.pid), 1)

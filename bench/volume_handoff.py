@@ -1,13 +1,15 @@
 """A volume's trip to the render process and its first frame there, its voxels pickled through
-the pipe (an upload's volume) against in shared memory (a DICOMweb fetch's, voxlight.shared_array):
+the pipe (an upload's volume before issue 20's second round) against in shared memory (a DICOMweb
+fetch's, voxlight.shared_array) and mapped from a stored .npy file (an upload's since then):
 
     .venv/bin/python bench/volume_handoff.py [--size 512 512 400] [--rounds 3]
 
 A sphere phantom (int16, `--size` x y z) is added to a real `RendererProcess` (the service's
 render process, default renderer config) and rendered once (`diffuse`, CT-Bone, 512x512): the
 `add_volume` call is the trip, the render includes the volume's open (its first level, the
-texture upload) and the ray cast.  The two kinds alternate within each round, so both see the
-same load; the load average before and after is printed.
+texture upload) and the ray cast.  The kinds alternate within each round, so all see the same
+load; the load average before and after is printed.  The .npy file is written before each round
+(its pages in the page cache, as the store has just written them).
 """
 
 from __future__ import annotations
@@ -24,7 +26,10 @@ def main(argv=None) -> int:
     from voxlight.request import RenderRequest
     from voxlight.service.render_process import RendererProcess
     from voxlight.service.settings import Settings, renderer_config
-    from voxlight.shared_array import shared_copy
+    import tempfile
+    from pathlib import Path
+
+    from voxlight.shared_array import shared_copy, shared_file
     from voxlight.transfer import preset
     from voxlight.volume import Volume
 
@@ -39,11 +44,15 @@ def main(argv=None) -> int:
     request = RenderRequest(tf=preset("CT-Bone"), width=512, height=512, mode="diffuse")
     load = os.getloadavg()
     renderer = RendererProcess("voxlight.gpu.renderer:Renderer", renderer_config(Settings(demo=False)))
-    times = {kind: {"add_volume_ms": [], "first_frame_ms": []} for kind in ("pipe", "shared")}
+    kinds = ("pipe", "shared", "file")
+    times = {kind: {"add_volume_ms": [], "first_frame_ms": []} for kind in kinds}
+    stored = Path(tempfile.mkdtemp(prefix="voxlight-handoff-")) / "volume.npy"
     try:
         for rnd in range(args.rounds):
-            for kind in (("pipe", "shared") if rnd % 2 == 0 else ("shared", "pipe")):
-                data = phantom.copy() if kind == "pipe" else shared_copy(phantom)
+            np.save(stored, phantom)
+            for kind in (kinds if rnd % 2 == 0 else kinds[::-1]):
+                data = {"pipe": phantom.copy, "shared": lambda: shared_copy(phantom),
+                        "file": lambda: shared_file(stored)}[kind]()
                 key = f"{kind}-{rnd}"
                 t0 = time.perf_counter()
                 renderer.add_volume(key, Volume(data=data, spacing=(0.7, 0.7, 1.0), modality="CT"))
@@ -55,6 +64,8 @@ def main(argv=None) -> int:
                 times[kind]["first_frame_ms"].append(round((t2 - t1) * 1e3, 1))
     finally:
         renderer.close()
+        stored.unlink(missing_ok=True)
+        stored.parent.rmdir()
     print(f"{nx}x{ny}x{nz} int16 ({phantom.nbytes / 1e6:.0f} MB), load {load[0]:.1f} -> {os.getloadavg()[0]:.1f}")
     for kind, t in times.items():
         print(f"{kind:6} add_volume ms {t['add_volume_ms']} (median {statistics.median(t['add_volume_ms']):.0f}); "
