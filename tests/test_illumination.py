@@ -899,6 +899,12 @@ def test_refinement_step_size_follows_the_time_budget(env):
     ctx, programs, make = env
     vg = make(blob_volume(32), block=8)
     params = IlluminationParams(lao_directions=128, lao_radius_mm=6.0)
+    # The programs compiled first (by a state of another radius): a first dispatch that compiles
+    # would enter the cost estimate, and the budgeted step then fit every direction
+    warm = IlluminationCache(ctx, programs, 1 << 30)
+    warm.state(vg, TF, IlluminationParams(lao_directions=128, lao_radius_mm=4.0), np.array([0, 0, 1.0]),
+               frozenset({"lao"})).refine(budget_ms=1e-3)
+    warm.clear()
     cache = IlluminationCache(ctx, programs, 1 << 30)
     st = cache.state(vg, TF, params, np.array([0, 0, 1.0]), frozenset({"lao"}))
     st.refine(budget_ms=1e-3)  # tiny budget: one direction
