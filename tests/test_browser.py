@@ -432,6 +432,10 @@ def test_touch_pinch_zooms_and_the_page_fits_a_phone(browser, viewer_server):
         frame = page.locator("#frame").bounding_box()
         assert frame["width"] == frame["height"] > 300
         assert page.evaluate("document.getElementById('frame').naturalWidth") == 2 * frame["width"]
+        # the TF curve's axis labels under its base at the screen's pixel ratio, not over the curve
+        base = page.evaluate("(() => { const c = document.getElementById('tf-editor');"
+                             " return (c.height - c.editor.toY(0)) / devicePixelRatio; })()")
+        assert base >= 12, f"the curve's base {base} CSS px above the canvas's foot: its labels overlap it"
         v.shot("phone")
         before = v.pixels()
         x, y = v.stage_centre()

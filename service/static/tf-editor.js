@@ -19,7 +19,13 @@
 
 (() => {
   const HIT_PX = 9;
+  // the plot's margins in CSS pixels (the axis labels, 10 px high, under its base), in the canvas's
+  // device pixels as drawn
   const PAD = { left: 6, right: 6, top: 8, bottom: 14 };
+  const pad = () => {
+    const d = window.devicePixelRatio || 1;
+    return { left: PAD.left * d, right: PAD.right * d, top: PAD.top * d, bottom: PAD.bottom * d };
+  };
 
   class TFEditor {
     constructor(canvas, onChange) {
@@ -72,10 +78,10 @@
       return xs.length > 1 ? [Math.min(...xs), Math.max(...xs)] : [0, 1];
     }
     size() { return { w: this.canvas.width, h: this.canvas.height }; }
-    toX(v) { const [lo, hi] = this.range(), { w } = this.size(); return PAD.left + (v - lo) / (hi - lo) * (w - PAD.left - PAD.right); }
-    toY(a) { const { h } = this.size(); return h - PAD.bottom - a * (h - PAD.top - PAD.bottom); }
-    fromX(x) { const [lo, hi] = this.range(), { w } = this.size(); return lo + (x - PAD.left) / (w - PAD.left - PAD.right) * (hi - lo); }
-    fromY(y) { const { h } = this.size(); return (h - PAD.bottom - y) / (h - PAD.top - PAD.bottom); }
+    toX(v) { const [lo, hi] = this.range(), { w } = this.size(); return pad().left + (v - lo) / (hi - lo) * (w - pad().left - pad().right); }
+    toY(a) { const { h } = this.size(); return h - pad().bottom - a * (h - pad().top - pad().bottom); }
+    fromX(x) { const [lo, hi] = this.range(), { w } = this.size(); return lo + (x - pad().left) / (w - pad().left - pad().right) * (hi - lo); }
+    fromY(y) { const { h } = this.size(); return (h - pad().bottom - y) / (h - pad().top - pad().bottom); }
     local(e) {
       const r = this.canvas.getBoundingClientRect();
       return { x: (e.clientX - r.left) * this.canvas.width / r.width, y: (e.clientY - r.top) * this.canvas.height / r.height };
@@ -156,20 +162,20 @@
       g.clearRect(0, 0, w, h);
       g.fillStyle = "#0c0f13";
       g.fillRect(0, 0, w, h);
-      const base = h - PAD.bottom;
+      const base = h - pad().bottom;
       if (this.hist) {   // log-scaled histogram
         const n = this.hist.counts.length, top = Math.log1p(Math.max(...this.hist.counts)) || 1;
         g.fillStyle = "#3a4452";
-        const bw = (w - PAD.left - PAD.right) / n;
+        const bw = (w - pad().left - pad().right) / n;
         this.hist.counts.forEach((k, i) => {
-          const bh = Math.log1p(k) / top * (h - PAD.top - PAD.bottom);
-          g.fillRect(PAD.left + i * bw, base - bh, Math.max(1, bw - 0.5), bh);
+          const bh = Math.log1p(k) / top * (h - pad().top - pad().bottom);
+          g.fillRect(pad().left + i * bw, base - bh, Math.max(1, bw - 0.5), bh);
         });
       }
       const pts = this.points;
       if (pts.length) {
         const [lo, hi] = this.range();
-        const grad = g.createLinearGradient(PAD.left, 0, w - PAD.right, 0);
+        const grad = g.createLinearGradient(pad().left, 0, w - pad().right, 0);
         for (let k = 0; k <= 16; k++) {
           const [r, gg, b] = this.colourAt(lo + (hi - lo) * k / 16);
           grad.addColorStop(k / 16, `rgba(${r * 255},${gg * 255},${b * 255},0.45)`);
@@ -199,9 +205,9 @@
         }
         g.fillStyle = "#8a94a3";
         g.font = `${10 * dpr}px system-ui, sans-serif`;
-        g.fillText(String(Math.round(lo)), PAD.left, h - 2 * dpr);
+        g.fillText(String(Math.round(lo)), pad().left, h - 2 * dpr);
         const label = String(Math.round(hi)) + this.suffix;
-        g.fillText(label, w - PAD.right - g.measureText(label).width, h - 2 * dpr);
+        g.fillText(label, w - pad().right - g.measureText(label).width, h - 2 * dpr);
       }
     }
     alphaAt(v) { return this.at(v, this.Y); }
