@@ -92,3 +92,28 @@ def test_the_panel_lists_the_labels_and_draws_them_in_the_frame(browser, segment
         p.shot("segmentation")
         if UPDATE_DOCS:
             shutil.copyfile(ARTIFACTS / "browser-segmentation.png", ROOT / "docs" / "viewer-segmentation.png")
+
+
+def test_the_slices_draw_the_segmentation_too(browser, segmented):  # noqa: F811
+    """In the 2x2 layout the axial, coronal and sagittal slices carry the picked segmentation: their
+    pictures are asked for with it, and show the labels' colours over the grey."""
+    server, vid, seg = segmented
+    with Page(browser, viewport={"width": 1400, "height": 950}) as p:
+        asked = []
+        p.page.on("request", lambda r: asked.append(r.url) if "/slice?" in r.url else None)
+        p.open(f"{server.url}/?volume={vid}&mode=diffuse&size={SIZE}&layout=2x2&segmentation={seg['id']}")
+        coloured = """() => [...document.querySelectorAll('.slice img')].map((img) => {
+            if (!img.complete || !img.naturalWidth) return 0;
+            const c = document.createElement('canvas'); c.width = img.naturalWidth; c.height = img.naturalHeight;
+            const g = c.getContext('2d'); g.drawImage(img, 0, 0);
+            const d = g.getImageData(0, 0, c.width, c.height).data;
+            let n = 0;
+            for (let i = 0; i < d.length; i += 4) if (Math.max(d[i], d[i + 1], d[i + 2]) - Math.min(d[i], d[i + 1], d[i + 2]) > 40) n++;
+            return n / (d.length / 4);
+        })"""
+        p.page.wait_for_function(f"() => ({coloured})().every((share) => share > 0.02)", timeout=WAIT_MS)
+        assert {u.split("plane=")[1].split("&")[0] for u in asked if f"segmentation={seg['id']}" in u} == \
+            {"axial", "coronal", "sagittal"}
+        p.shot("segmentation-slices")
+        if UPDATE_DOCS:
+            shutil.copyfile(ARTIFACTS / "browser-segmentation-slices.png", ROOT / "docs" / "viewer-segmentation-2x2.png")

@@ -394,3 +394,28 @@ def test_a_slicer_segmentation_brings_its_names_and_colours(client):
     labels = {lab["value"]: lab for lab in seg.json()["labels"]}
     assert labels[2]["name"] == "liver" and labels[2]["color"] == "#cc331a"
     assert labels[5]["name"] == "spleen (sent)"
+
+
+def test_a_slice_draws_the_labels_over_the_grey(client):
+    """GET /slice with segmentation=: the label filled and outlined in its colour where it is on the
+    plane, the grey elsewhere; a hidden label is not drawn; an unknown segmentation is a 404."""
+    from PIL import Image
+
+    vid = _upload_volume(client)
+    sid = _attach(client, vid, _nifti(_labels())).json()["id"]
+    q = {"plane": "axial", "position": "0,0,0", "level": 0, "width": 2000}
+    plain = np.asarray(Image.open(io.BytesIO(client.get(f"/volumes/{vid}/slice", params=q).content)).convert("RGB"))
+    r = client.get(f"/volumes/{vid}/slice", params={**q, "segmentation": sid, "labels": "2:#ff0000"})
+    assert r.status_code == 200, r.text
+    drawn = np.asarray(Image.open(io.BytesIO(r.content)).convert("RGB")).astype(int)
+    assert drawn.shape == plain.shape
+    inside = _ball(12)[:, :, N // 2].T  # the axial plane through the centre: [y, x] as the slice's rows
+    ring = inside & ~_ball(10)[:, :, N // 2].T
+    core = _ball(8)[:, :, N // 2].T & ~_ball(6.5)[:, :, N // 2].T  # label, not bone, away from the outline
+    red = drawn[..., 0] - drawn[..., 1]
+    assert red[core].min() > 40 and red[core].max() < 140  # filled, the grey showing through
+    assert (red[ring] > 150).any()  # the outline at full opacity
+    assert np.array_equal(drawn[~_ball(13)[:, :, N // 2].T], plain[~_ball(13)[:, :, N // 2].T].astype(int))
+    hidden = client.get(f"/volumes/{vid}/slice", params={**q, "segmentation": sid, "labels": "2:off,5:off"})
+    assert np.array_equal(np.asarray(Image.open(io.BytesIO(hidden.content)).convert("RGB")), plain)
+    assert client.get(f"/volumes/{vid}/slice", params={**q, "segmentation": "nosuch"}).status_code == 404

@@ -298,6 +298,48 @@ def on_grid_of(volume, data: np.ndarray, name: str = "labels", header=None):
                   name=name, header=header or {})
 
 
+# --------------------------------------------------------------------------- on a slice
+SLICE_FILL = 0.35  # a label's fill over a slice, of its opacity; its outline is drawn at full opacity
+
+
+def slice_labels(labels, origin_mm, column_mm, row_mm, width: int, height: int) -> np.ndarray:
+    """The label map's values at a slice's pixel centres, nearest voxel (int (height, width), 0
+    outside): origin + c * column + r * row in mm of the centred LPS frame (voxlight/slices.py's
+    SliceGeometry); a slab's labels are its middle plane's."""
+    data = labels.data
+    size = np.array(data.shape[::-1])
+    spacing = np.array(labels.spacing, float)
+    start = np.asarray(origin_mm, float) / spacing + size / 2 - 0.5
+    dc, dr = np.asarray(column_mm, float) / spacing, np.asarray(row_mm, float) / spacing
+    cols, rows = np.arange(width)[None, :], np.arange(height)[:, None]
+    index, inside = [], np.ones((height, width), bool)
+    for a in range(3):
+        v = np.rint(start[a] + cols * dc[a] + rows * dr[a]).astype(np.intp)
+        inside &= (v >= 0) & (v < size[a])
+        index.append(np.clip(v, 0, size[a] - 1))
+    return np.where(inside, data[index[2], index[1], index[0]], 0)
+
+
+def overlay(grey: np.ndarray, values: np.ndarray, table: np.ndarray, index: dict[int, int]) -> np.ndarray:
+    """An 8-bit grey slice (height, width) with the labels at `values` drawn over it (RGB uint8): each
+    visible label filled at SLICE_FILL of its opacity and outlined (its pixels with a neighbour of
+    another label) at its opacity; `table` and `index` as the ray caster's (style_table, label_index)."""
+    lut = np.zeros(int(max(values.max(initial=0), max(index, default=0))) + 1, np.intp)
+    for v, i in index.items():
+        lut[v] = i
+    ids = lut[np.clip(values, 0, len(lut) - 1)]
+    style = table[ids]  # (h, w, 4)
+    edge = np.zeros(ids.shape, bool)
+    edge[:, 1:] |= ids[:, 1:] != ids[:, :-1]
+    edge[:, :-1] |= ids[:, :-1] != ids[:, 1:]
+    edge[1:] |= ids[1:] != ids[:-1]
+    edge[:-1] |= ids[:-1] != ids[1:]
+    alpha = style[..., 3] * np.where(edge, 1.0, SLICE_FILL)
+    rgb = grey[..., None].astype(np.float32) / 255.0
+    out = rgb * (1.0 - alpha[..., None]) + style[..., :3] * alpha[..., None]
+    return np.clip(np.rint(out * 255.0), 0, 255).astype(np.uint8)
+
+
 # --------------------------------------------------------------------------- what the ray caster reads
 def label_index(values) -> dict[int, int]:
     """Label value -> its index 1..n in the ray caster's style table (0: background)."""

@@ -12,7 +12,9 @@ import anyio
 from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import Response
 
+from ... import segmentation as seg
 from ... import slices
+from ...segmentation import ID_PATTERN, STYLES_PATTERN
 from ...encode import encode_image
 from ..deps import RecordDep, StateDep
 
@@ -59,6 +61,12 @@ async def slice_image(
                                                                   "99.5th percentile")] = None,
     format: Annotated[Literal["png", "jpeg"], Query(description="image format")] = "png",
     quality: Annotated[int, Query(ge=1, le=100, description="JPEG quality")] = 90,
+    segmentation: Annotated[str | None, Query(pattern=ID_PATTERN, description=(
+        "a segmentation of the volume (GET /volumes/{id}/segmentations) drawn over the slice: each "
+        "visible label filled and outlined in its colour (a slab: its middle plane's labels)"))] = None,
+    labels: Annotated[str, Query(pattern=STYLES_PATTERN, max_length=8000, description=(
+        "with segmentation: the labels' colours, opacities and visibility, as the render endpoint's "
+        "labels"))] = "",
 ) -> Response:
     volume = record.volume
     try:
@@ -68,6 +76,12 @@ async def slice_image(
             raise ValueError("normal must be three numbers x,y,z")
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
+    label_map = None
+    if segmentation is not None:
+        label_map = await anyio.to_thread.run_sync(state.segmentations.label_map, record, segmentation)
+        if label_map is None:
+            raise HTTPException(404, f"volume {record.id!r} has no segmentation {segmentation!r}; GET /volumes/"
+                                     f"{record.id}/segmentations lists them")
     started = time.perf_counter()
 
     def make():
@@ -76,8 +90,16 @@ async def slice_image(
         lv, wd = slices.default_window(volume)
         lv, wd = (lv if level is None else level), (wd if width is None else width)
         grey = slices.windowed(values, lv, wd)
+        image = grey[..., None]
+        if label_map is not None:  # the labels over the grey (voxlight/segmentation.py overlay)
+            drawn = seg.slice_labels(label_map, geometry.origin_mm, geometry.column_mm, geometry.row_mm,
+                                     geometry.width, geometry.height)
+            colours = seg.label_colours(label_map.header)  # every label's (the store's record lists them all)
+            values_of = sorted(colours)
+            table = seg.style_table(values_of, seg.parse_label_styles(labels), {v: {"color": c} for v, c in colours.items()})
+            image = seg.overlay(grey, drawn, table, seg.label_index(values_of))
         made = time.perf_counter()
-        body = encode_image(grey[..., None], format, quality)
+        body = encode_image(image, format, quality)
         return body, geometry, lv, wd, made
 
     try:
