@@ -26,9 +26,9 @@ again (a bake of a state's earlier step) it drops at once.
 
 from __future__ import annotations
 
-import itertools
+import gc
+import sys
 import weakref
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
@@ -62,9 +62,10 @@ class MemoryBudget:
         self._uses: dict[tuple, int] = {}  # what a frame used -> when (a counter): the eviction order
         self._clock = 0
         self._pinned: set[tuple] = set()  # what the frame under way touched: make_room never releases it
-        self._live: list[tuple[int, weakref.ref, int]] = []  # GL objects made through context(): (order, ref, bytes)
-        self._made_count = itertools.count(1)
+        self._live: list[tuple[weakref.ref, int]] = []  # GL objects made through context(), with their bytes
+        self._made_now: list = []  # what the frame under way made (release_dropped), until the next begin()
         self.refused = 0  # allocations make_room could not fit
+        self.dropped = 0  # GL objects a refused frame had made and dropped, released by release_dropped()
 
     def context(self, ctx) -> "BudgetedContext":
         """`ctx` (a moderngl context) with its allocations made room for by this budget."""
@@ -86,29 +87,29 @@ class MemoryBudget:
     def resident(self) -> int:
         """Bytes of the GL objects made through context() and not yet released: what the GPU holds
         now, a part still being built (not yet in its pool) included."""
-        live = [(i, ref, n) for i, ref, n in self._live
-                if ref() is not None and not isinstance(ref().mglo, InvalidObject)]
+        live = [(ref, n) for ref, n in self._live if ref() is not None and not isinstance(ref().mglo, InvalidObject)]
         self._live = live
-        return sum(n for _, _, n in live)
-
-    @contextmanager
-    def whole(self):
-        """What is made inside goes whole or not at all: when OverBudget ends it, the GL objects it
-        made are released.  Only around what registers nothing on the way (a volume's levels): a part's
-        build also makes its TF's tables, which their volume keeps."""
-        mark = next(self._made_count)
-        try:
-            yield
-        except OverBudget:
-            for i, ref, _ in self._live:
-                obj = ref()
-                if i > mark and obj is not None:
-                    obj.release()
-            raise
+        return sum(n for _, n in live)
 
     def begin(self, keep: Iterable[tuple] = ()) -> None:
         """A frame or idle slice starts: only `keep` is pinned (what it will touch is pinned as it goes)."""
         self._pinned = set(keep)
+        self._made_now = []
+
+    def release_dropped(self) -> int:
+        """After a refused frame (its traceback gone): release what it made that nothing holds any
+        more -- the first textures of a part it was building.  moderngl frees a GL object only when
+        it is released; dropped, it would stay on the GPU, out of every pool.  How many it released."""
+        gc.collect()  # (a part half built and what it refers to may form cycles)
+        made, self._made_now = self._made_now, []
+        n = 0
+        for i in range(len(made)):
+            # the list's reference and getrefcount's argument only: nobody else holds it
+            if sys.getrefcount(made[i]) == 2 and not isinstance(made[i].mglo, InvalidObject):
+                made[i].release()
+                n += 1
+        self.dropped += n
+        return n
 
     def pin(self, items: Iterable[tuple]) -> None:
         """The frame under way touches `items`: make_room does not release them."""
@@ -158,7 +159,8 @@ class MemoryBudget:
             self.evictions[item[0]] = self.evictions.get(item[0], 0) + 1
 
     def _made(self, obj, nbytes: int):
-        self._live.append((next(self._made_count), weakref.ref(obj), int(nbytes)))
+        self._live.append((weakref.ref(obj), int(nbytes)))
+        self._made_now.append(obj)
         return obj
 
 

@@ -238,8 +238,7 @@ class Renderer:
         self.budget.pin({("volume", key)})
         if res.gpu is None:
             # at the level the budget allows; a large volume at a coarse first level, the stored one behind it
-            with self.budget.whole():  # (its first level is not left behind when the stored one cannot fit)
-                res.gpu, res.pending = open_levels(self.ctx, res.volume, self.memory_budget)
+            res.gpu, res.pending = open_levels(self.ctx, res.volume, self.memory_budget)
             res.levels = int(res.pending is not None)
             self._stats.uploads += 1
             if self._persist is not None:
@@ -348,14 +347,18 @@ class Renderer:
                preintegrate: bool = True) -> Frame:
         """One frame; a failure of the GPU is raised as a voxlight.renderer.GpuFault (an
         out-of-memory after releasing every cache, a lost context for the caller to replace
-        this renderer)."""
+        this renderer); one that does not fit in the memory budget as OverBudget, before it is made."""
         try:
             return self._render(key, request, policy, composite, preintegrate)
+        except OverBudget as exc:
+            refused = exc.with_traceback(None)  # its frames held what the frame had half built
         except moderngl.Error as exc:
             fault = self._fault(exc)
             if fault is None:
                 raise
             raise fault from exc
+        self.budget.release_dropped()  # what it had half built, now that nothing holds it
+        raise refused
 
     def _fault(self, exc: Exception):
         text = str(exc)
@@ -646,13 +649,17 @@ class Renderer:
             if res.pending is not None:
                 self._advance_level(key, res, budget_ms)
                 return True
-        state = self._recent
+        state, refused = self._recent, False
         if state is not None:
             try:
                 if self._refine_idle(state, budget_ms):
                     return True
-            except (StateEvicted, OverBudget):  # the budget released it for later frames' states, or its
-                self._recent = None  # next step does not fit (the next frame that asks for it says so)
+            except StateEvicted:  # the memory budget released it for later frames' states
+                self._recent = None
+            except OverBudget:  # its next step does not fit (the next frame that asks for it says so)
+                self._recent, refused = None, True
+        if refused:
+            self.budget.release_dropped()  # what the step had half built
         if not self._averaging_pending():
             return False
         quiet = time.perf_counter() - self._last_frame_end

@@ -1,6 +1,8 @@
 """gpu/memory.py MemoryBudget: one object counts the pools' bytes and releases the least recently
 used parts, never those kept, until the total is within the limit (the first test needs no GL)."""
 
+import weakref
+
 import numpy as np
 import pytest
 
@@ -78,8 +80,7 @@ def test_one_budget_evicts_across_kinds_a_volume_makes_room_for_another_volumes_
 
 class _Recording:
     """The session's GL context, noting the renderer's counted bytes (MemoryBudget.used) at every
-    allocation (what the previous allocations left counted) and after each frame, and holding what
-    it made (so that nothing made and dropped unreleased escapes `unreleased()`)."""
+    allocation (what the previous allocations left counted) and after each frame, and what it made."""
 
     def __init__(self, ctx):
         self.inner, self.renderer, self.counted, self.made = getattr(ctx, "inner", ctx), None, [], []
@@ -91,14 +92,14 @@ class _Recording:
         if self.renderer is not None:
             self.counted.append(self.renderer.budget.used)
         obj = make(*args, **kwargs)
-        self.made.append(obj)
+        self.made.append(weakref.ref(obj))
         return obj
 
     def unreleased(self) -> int:
-        """GPU bytes of what it made and nobody released."""
+        """GPU bytes of what it made that is still held and not released."""
         import moderngl
 
-        live = [o for o in self.made if not isinstance(o.mglo, moderngl.InvalidObject)]
+        live = [o for o in (ref() for ref in self.made) if o is not None and not isinstance(o.mglo, moderngl.InvalidObject)]
         return sum(o.size if isinstance(o, moderngl.Buffer) else
                    int(np.prod(o.size)) * o.components * int(o.dtype[-1]) for o in live)
 
@@ -179,13 +180,46 @@ def test_a_frame_that_cannot_fit_its_bakes_is_cast_without_them_and_one_that_can
     pictures, counted, stats = _sequence(renderer, need + 10_000, frame)
     assert max(counted) <= need + 10_000 and np.array_equal(pictures[0], unbaked[0])
     assert not np.array_equal(pictures[0], baked[0]), "the baked frame differs: the bakes were skipped"
-    with pytest.raises(GpuOutOfMemory, match="VOXLIGHT_GPU_MEMORY_BUDGET") as failed:
-        _sequence(renderer, int(need * 0.8), frame, on_fault=_nothing_half_built)
-    assert isinstance(failed.value, OverBudget)
+    for mode in ("scattering", "lao"):
+        frame = (("b", mode, "CT-AAA"),)
+        _, counted, _ = _sequence(renderer, 1 << 30, frame, bake_illumination=False)
+        # refused at different points of the frame: a volume's upload, a part's build (LAO's at 0.56,
+        # the shadow's surface at 0.2), a probe's tables
+        for share in (0.2, 0.35, 0.5, 0.56, 0.65, 0.8):
+            with pytest.raises(GpuOutOfMemory, match="VOXLIGHT_GPU_MEMORY_BUDGET") as failed:
+                _sequence(renderer, int(max(counted) * share), frame, on_fault=_within_the_budget)
+            assert isinstance(failed.value, OverBudget)
+    assert dropped, "a part was refused half built at some share"
 
 
-def _nothing_half_built(r, ctx) -> None:
+dropped = []  # how many GL objects each refused frame had made and dropped, released after it
+
+
+def _within_the_budget(r, ctx) -> None:
     """A frame that did not fit was refused before its allocation, and left the GPU holding only what
-    the pools count (what could not be finished released what it had made: MemoryBudget.whole)."""
+    the pools count: what it had half built (a part's first textures) was released, not dropped."""
     assert max(ctx.counted) <= r.budget.limit, (max(ctx.counted), r.budget.limit)
     assert ctx.unreleased() == r.budget.used, (ctx.unreleased(), r.budget.used)
+    if r.budget.dropped:
+        dropped.append(r.budget.dropped)
+
+
+def test_what_a_refused_frame_made_and_dropped_is_released_and_what_is_held_stays(renderer):
+    """moderngl frees a GL object only when it is released: MemoryBudget.release_dropped() releases
+    what the frame under way made that nothing holds any more, and nothing that is held."""
+    import moderngl
+
+    from voxlight.gpu.memory import MemoryBudget
+
+    budget = MemoryBudget(1 << 20)
+    ctx = budget.context(renderer.ctx)
+    budget.begin()
+    held = ctx.texture((8, 8), 4)
+    dropped_ref = weakref.ref(ctx.texture((8, 8), 4))
+    assert dropped_ref() is not None, "kept for release_dropped until the next begin()"
+    assert budget.resident == 2 * 8 * 8 * 4
+    assert budget.release_dropped() == 1 and dropped_ref() is None
+    assert not isinstance(held.mglo, moderngl.InvalidObject) and budget.resident == 8 * 8 * 4
+    held.release()
+
+
