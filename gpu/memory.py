@@ -14,7 +14,7 @@ releases the least recently used parts that the frame under way has not touched 
 whatever it `use()`s; `begin()` starts a frame or idle slice with nothing pinned) until the
 allocation fits.  What cannot fit even then is refused with `OverBudget` (a GpuOutOfMemory):
 an optional allocation (a bake) is skipped and the frame cast without it, any other fails the
-frame as a GPU out-of-memory does.  So the GPU holds at most the limit at every allocation, not
+frame as a GPU out-of-memory does, and `release_dropped()` then releases what it had half built.  So the GPU holds at most the limit at every allocation, not
 only after each frame.  `enforce(keep)` still runs after each frame and idle slice.
 
 It is the only eviction: no pool keeps a share of its own, so the least recently used go first

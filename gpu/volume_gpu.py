@@ -227,7 +227,7 @@ class VolumeGPU:
                 n += int(np.prod(self.leap_blocks.grid))
         n += len(self._alpha_tables.get(tf_key, ())) * PREINT_SIZE * PREINT_SIZE * 16
         for t in self._derived.get(tf_key, {}).values():
-            n += t.width * t.height * t.depth * t.components * {"f1": 1, "f2": 2, "f4": 4}.get(t.dtype, 4)
+            n += t.width * t.height * t.depth * t.components * int(t.dtype[-1])  # f1, u1, nu2, f4...: its size
         return n
 
     @property
