@@ -454,6 +454,20 @@ def test_touch_pinch_zooms_and_the_page_fits_a_phone(browser, viewer_server):
         assert 2.5 < zoom < 3.5, f"fingers 60 -> 180 px apart: zoom {zoom}, about 3"
         assert mean_diff(before, v.pixels()) > 1.0
         v.shot("phone-pinched")
+        # a slice alone (its tab): two fingers moved up 80 px scroll to the slices above, one per 8 px
+        page.click("#view-tabs button[data-show=axial]")
+        axial = ".slice[data-plane=axial]"
+        page.wait_for_function(f"document.querySelector('{axial}').dataset.point", timeout=WAIT_MS)
+        box = page.locator(axial).bounding_box()
+        x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+        touch("touchStart", [(x - 40, y), (x + 40, y)])
+        z = float(page.locator(axial).get_attribute("data-point").split(",")[2])  # after the first finger's point
+        for i in range(1, 11):
+            touch("touchMove", [(x - 40, y - 8 * i), (x + 40, y - 8 * i)])
+        touch("touchEnd", [])
+        page.wait_for_function(f"+document.querySelector('{axial}').dataset.point.split(',')[2] > {z} + 15",
+                               timeout=WAIT_MS)  # 10 slices of the demo head's 1.6 mm
+        assert "point=" in page.url
 
 
 # --------------------------------------------------------------------------- 5. export and link

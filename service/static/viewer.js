@@ -853,6 +853,7 @@
     sl.windowText.textContent = `L ${+g.window[0].toFixed(0)} W ${+g.window[1].toFixed(0)}`;
     sl.cell.dataset.point = view.point.map((c) => c.toFixed(2)).join(",");
   }
+  const SCROLL_PX = 8;   // two fingers' travel (CSS px) per slice
   function pointMoved(from) {   // the other planes move to the point; this one's crosshair follows it
     drawSlice(from);
     markPoint();
@@ -866,17 +867,29 @@
       const box = cell.getBoundingClientRect();
       return [e.clientX - box.left - cell.clientLeft, e.clientY - box.top - cell.clientTop];
     };
+    const touches = new Map();   // touch pointer id -> its clientY: two fingers moved up or down scroll
+    const fingersY = () => [...touches.values()].reduce((a, b) => a + b, 0) / touches.size;
     cell.addEventListener("contextmenu", (e) => e.preventDefault());
     cell.addEventListener("pointerdown", (e) => {
       if (!sl.geom) return;
       cell.setPointerCapture(e.pointerId);
       cell.focus();
+      if (e.pointerType === "touch") touches.set(e.pointerId, e.clientY);
+      if (touches.size === 2) { drag = { kind: "scroll", y: fingersY(), moved: 0 }; e.preventDefault(); return; }
       drag = e.button === 2 || e.ctrlKey ? { kind: "window", x: e.clientX, y: e.clientY } : { kind: "point" };
       if (drag.kind === "point") { view.point = clampPoint(toPoint(sl, ...at(e))); pointMoved(sl); }
       e.preventDefault();
     });
     cell.addEventListener("pointermove", (e) => {
+      if (touches.has(e.pointerId)) touches.set(e.pointerId, e.clientY);
       if (!drag || !sl.geom) return;
+      if (drag.kind === "scroll") {   // a slice every SCROLL_PX of the fingers' travel, up: the next one
+        if (touches.size < 2) return;
+        const y = fingersY();
+        drag.moved += y - drag.y; drag.y = y;
+        for (; Math.abs(drag.moved) >= SCROLL_PX; drag.moved -= Math.sign(drag.moved) * SCROLL_PX) scroll(drag.moved < 0 ? 1 : -1);
+        return;
+      }
       if (drag.kind === "point") { view.point = clampPoint(toPoint(sl, ...at(e))); pointMoved(sl); return; }
       // as on the 3D view: horizontal changes the width, vertical the level (down raises it)
       const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
@@ -885,7 +898,10 @@
       view.slice_window = [level + dy * 0.002 * width, clamp(width * Math.exp(dx * 0.005), 1e-3, 1e6)];
       loadSlices();
     });
-    const end = () => { if (drag) { drag = null; history.replaceState(null, "", "?" + viewQuery()); } };
+    const end = (e) => {
+      touches.delete(e.pointerId);
+      if (drag && !(drag.kind === "scroll" && touches.size)) { drag = null; history.replaceState(null, "", "?" + viewQuery()); }
+    };
     cell.addEventListener("pointerup", end);
     cell.addEventListener("pointercancel", end);
     // wheel or arrow keys: the next or previous slice (a voxel along the plane's normal)
