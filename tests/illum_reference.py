@@ -129,7 +129,7 @@ def _smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:
 def surface_point(field: Field, p: np.ndarray, offset_mm: float) -> np.ndarray:
     """shaders/include/surface.glsl surface_point: the outward normal n of the extinction
     (central differences over +-offset_mm) and the largest extinction seen (top); where the
-    extinction falls through top / 2 along n within +-2 offset_mm (the outermost such crossing,
+    extinction falls through top / 2 along n within +-2 offset_mm (the crossing nearest p,
     linear between SURFACE_SEARCH_STEPS + 1 samples), the point offset_mm out from it, mixed
     (by how much of top falls across +-offset_mm about the crossing, smoothstep 0.6..0.9, times
     how opaque the offset's depth beneath it is, its optical depth smoothstep 1..3) with p moved
@@ -157,14 +157,13 @@ def surface_point(field: Field, p: np.ndarray, offset_mm: float) -> np.ndarray:
     dt = 2.0 * reach / SURFACE_SEARCH_STEPS
     level = 0.5 * top
     prev = field.sigma(p - n * reach / field.extent)
-    t = np.zeros(top.shape)
-    found = np.zeros(top.shape, bool)
+    t = np.full(top.shape, 2.0 * reach)
     for k in range(1, SURFACE_SEARCH_STEPS + 1):
         s = field.sigma(p + n * (-reach + k * dt) / field.extent)
-        cross = (prev >= level) & (s < level)
-        t = np.where(cross, -reach + dt * (k - (level - s) / np.maximum(prev - s, 1e-9)), t)
-        found |= cross
+        tk = -reach + dt * (k - (level - s) / np.maximum(prev - s, 1e-9))
+        t = np.where((prev >= level) & (s < level) & (np.abs(tk) < np.abs(t)), tk, t)
         prev = s
+    found = t <= reach
     c = p + n * t[..., None] / field.extent
     out_by = n * offset_mm / field.extent
     drop = (field.sigma(c - out_by) - field.sigma(c + out_by)) / safe_top

@@ -27,12 +27,15 @@ cell l and stores it at `offset + l` (shaders/include/illum_pass.glsl).
   lies in a face, edge or corner neighbour block (the neighbour along every
   axis where the cell is on the apron).  If that block is stored at the same
   strides, the position is one of its interior cell centres and that cell is
-  copied: exact.  Otherwise (the neighbour is empty, outside the volume, or
-  stored at other strides) the block's own nearest interior cell is copied
-  (l clamped to 1..n): constant extrapolation over half a cell, next to
-  transparent tissue or a differently resolved neighbour.  (At the volume's
-  faces at stride 1 that is what the old clamp of the apron position onto the
-  voxel centres gave anyway.)  The apron pass reads interior cells only and
+  copied: exact.  If it is stored at other strides (another level of detail),
+  it is read there trilinearly from its interior cells (the position clamped to
+  them), so that both sides of the face interpolate towards each other's light
+  (a copy of the block's own cell drew a seam where two levels met).  Otherwise
+  (the neighbour is empty or outside the volume) the block's own nearest
+  interior cell is copied (l clamped to 1..n): constant extrapolation over half
+  a cell, next to transparent tissue.  (At the volume's faces at stride 1 that
+  is what the old clamp of the apron position onto the voxel centres gave
+  anyway.)  The apron pass reads interior cells only and
   writes apron cells only, so it is race-free in one dispatch.  The dense
   layout has no apron.
 """

@@ -26,7 +26,7 @@ vec4 sigma_differences(vec3 p_tex, float d_mm) {
     return vec4(xp - xm, yp - ym, zp - zm, max(max(max(xp, xm), max(yp, ym)), max(zp, zm)));
 }
 
-// The outermost point within +-reach_mm of p_tex along the unit mm direction n where the
+// The point nearest p_tex within +-reach_mm along the unit mm direction n where the
 // extinction falls through `level` (linearly between SURFACE_SEARCH_STEPS + 1 samples: a sixth
 // of the offset apart at reach = 2 offsets; 12 left rings of 0.36 grey levels in lao on the
 // sphere phantom where 24 leave 0.28), as a distance along n (positive: outwards); false if
@@ -37,17 +37,17 @@ bool surface_crossing(vec3 p_tex, vec3 n, float level, float reach_mm, out float
     vec3 step_tex = n * dt / u_extent_mm;
     vec3 q = p_tex - n * reach_mm / u_extent_mm;
     float prev = surface_sigma(q);
-    bool found = false;
+    t = 2.0 * reach_mm;
     for (int k = 1; k <= SURFACE_SEARCH_STEPS; ++k) {
         q += step_tex;
         float s = surface_sigma(q);
-        if (prev >= level && s < level) {
-            t = -reach_mm + dt * (float(k) - (level - s) / max(prev - s, 1e-9));
-            found = true;
+        if (prev >= level && s < level) {  // the nearest: not a surface beyond a thin gap
+            float tk = -reach_mm + dt * (float(k) - (level - s) / max(prev - s, 1e-9));
+            if (abs(tk) < abs(t)) t = tk;
         }
         prev = s;
     }
-    return found;
+    return t <= reach_mm;
 }
 
 vec3 surface_point(vec3 p_tex) {
