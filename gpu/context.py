@@ -54,6 +54,13 @@ def describe(ctx: moderngl.Context) -> dict:
     }
 
 
+def release_values(held: dict) -> None:
+    """Release every GL object (anything with a `release()`) a dict holds, and empty it."""
+    for obj in held.values():
+        obj.release()
+    held.clear()
+
+
 def release_fields(owner, *names: str) -> None:
     """Release the GL objects (anything with a `release()`) that `owner` holds in its attributes
     `names`, and set those to None, so that a second release (or an eviction after a close) finds

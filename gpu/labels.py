@@ -34,6 +34,7 @@ import numpy as np
 from ..segmentation import (LabelView, colour_ids, coverage_field, index_map, label_index, label_values,
                             occupied_box, style_table)
 from .blocks import _block_reduce
+from .context import release_values
 
 MAX_OPACITY = 0.999  # an opaque surface's extinction stays finite
 FIELDS_KEPT = 2  # visible sets whose textures are kept (the viewer toggles one label at a time)
@@ -134,9 +135,7 @@ class LabelGPU:
         style_key = hashlib.sha1(table.tobytes()).hexdigest()
         style = self._styles.get(style_key)
         if style is None:
-            for old in self._styles.values():
-                old.release()
-            self._styles.clear()
+            release_values(self._styles)  # one table kept: the latest frame's
             style = self.ctx.texture((table.shape[0], 1), 4, table.tobytes(), dtype="f4")
             style.filter = (moderngl.NEAREST, moderngl.NEAREST)
             self._styles[style_key] = style
@@ -162,9 +161,7 @@ class LabelGPU:
         for entry in self._visible.values():
             self._release(entry)
         self._visible.clear()
-        for tex in self._styles.values():
-            tex.release()
-        self._styles.clear()
+        release_values(self._styles)
 
 
 class LabelledTF:

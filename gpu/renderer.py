@@ -43,7 +43,7 @@ from ..segmentation import LABELS_KEY_SEP, label_colours, labels_key
 from ..request import NO_POLICY, Frame, RefinementState, RefinePolicy, RenderRequest, Shading
 from ..volume import Volume
 from .accumulate import Accumulator, Averaged, pass_request, view_key
-from .context import create_context, describe, release_fields
+from .context import create_context, describe, release_fields, release_values
 from .labels import LabelGPU, LabelledTF
 from . import gradient_opacity
 from .illumination.terms import StateEvicted
@@ -809,9 +809,7 @@ class Renderer:
         for res in self._volumes.values():
             self._unload(res)
         self._volumes.clear()
-        for lab in self._labels.values():
-            lab.release()
-        self._labels.clear()
+        release_values(self._labels)
         self.raycaster.release()
         self._release_idle_target()
         self.programs.release()
