@@ -568,6 +568,7 @@ def test_the_2x2_layout_links_the_slices_and_labels_the_patient_directions(brows
         page.wait_for_function("[...document.querySelectorAll('.slice')].every(c => c.dataset.point)",
                                timeout=WAIT_MS)
         assert edges("3d") == {"left": "RA", "right": "LP", "top": "S", "bottom": "I"}  # azimuth 30, elevation 10
+        assert page.locator("#light-az").is_enabled()  # diffuse reads the light's direction
         cube = lambda: page.locator("#orientation-cube").get_attribute("data-faces")  # noqa: E731
         assert cube() == "A,L,S", cube()  # the faces towards the viewer, the most facing first
         # lettered where a letter fits: not the top, seen nearly edge-on (its letter stuck out of the cube)
@@ -626,6 +627,7 @@ def test_the_2x2_layout_links_the_slices_and_labels_the_patient_directions(brows
         v.wait_converged(after_seq=seq)
         assert page.locator("#frame-label").inner_text().startswith("MIP · CT-MIP")
         assert "light" not in page.locator("#frame-label").inner_text(), "a projection is not lit"
+        assert page.locator("#light-az").is_disabled(), "its light sliders would change nothing"
         v.shot("mip")
         # one view: the tabs pick it
         page.click("#layout")

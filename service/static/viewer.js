@@ -320,8 +320,12 @@
     const tf = (m.tf && m.tf.name) || "edited transfer function";
     const windowed = r.tf_shift || (r.tf_scale !== undefined && r.tf_scale !== 1) ? " (windowed)" : "";
     const gop = m.tf && m.tf.gradient_opacity ? " + gradient opacity" : "";
-    // the light only where the frame's mode reads its direction (not in emission, LAO or a projection)
-    const light = modeLit[r.mode] === false ? "" : ` · light ${Math.round(r.light_azimuth)}°/${Math.round(r.light_elevation)}°`;
+    // the light only where the frame's mode reads its direction (not in emission, LAO or a projection);
+    // its sliders are off there, as they would change nothing
+    const unlit = modeLit[r.mode] === false;
+    const light = unlit ? "" : ` · light ${Math.round(r.light_azimuth)}°/${Math.round(r.light_elevation)}°`;
+    $("light-panel").disabled = unlit;
+    $("light-panel").title = unlit ? `${modeLabels[r.mode] || r.mode} does not use the light's direction` : "";
     $("frame-label").textContent = `${modeLabels[r.mode] || r.mode} · ${tf}${windowed}${gop}${light} · ${volumeName}`;
     orient(m.axes);
     frameView = m.view || null;
