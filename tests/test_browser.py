@@ -382,6 +382,8 @@ def test_the_viewer_opens_on_scattering_and_exposure_brightens_it(browser, viewe
         page = v.page
         v.wait_converged()
         assert page.locator("#frame-label").inner_text().startswith("scattering · CT-Bone")
+        # the preset picked for the modality named first, where the select's width shows it
+        assert page.locator("#preset option:checked").inner_text() == "CT-Bone (modality default)"
         v.shot("converged")
         lit = v.pixels()
         seq = v.seq()

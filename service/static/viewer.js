@@ -442,7 +442,7 @@
         .filter((k) => typeof m.tf[k] === "number").map((k) => [k, m.tf[k]]));
     }
     if (!m.interactive && m.tf && !view.tf && !view.preset) {
-      $("preset").options[0].textContent = `default for modality (${m.tf.name})`;
+      $("preset").options[0].textContent = `${m.tf.name} (modality default)`;   // the name first: the select cuts the end
     }
     for (const input of $("shading").querySelectorAll("input")) {
       const name = input.dataset.name;
