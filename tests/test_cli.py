@@ -71,6 +71,8 @@ def test_a_turntable_into_a_gif_webp_or_mp4_is_one_animation(tmp_path):
     assert not list(tmp_path.glob("turn_*")), "no frame files beside the animation"
     proc = voxlight("render", "demo", "-o", tmp_path / "x.gif", "--size", "32x32", check=False)
     assert proc.returncode == 2 and "--turntable" in proc.stderr, proc.stderr
+    proc = voxlight("render", "demo", "-o", tmp_path / "x.gif", "--turntable", "4", "--fps", "0", check=False)
+    assert proc.returncode == 2 and "--fps" in proc.stderr, proc.stderr  # said before the frames are cast
 
 
 def test_the_cli_renders_the_front_ends_default_view(tmp_path):

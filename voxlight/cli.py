@@ -113,13 +113,16 @@ def frame_values(args: argparse.Namespace) -> dict:
 
 def animation_format(args: argparse.Namespace) -> str | None:
     """gif | webp | mp4 when `render` writes one animation (--turntable N into a .gif, .webp or .mp4),
-    else None; raises EncodeError for a .gif or .mp4 without a turntable."""
+    else None; raises EncodeError for a .gif or .mp4 without a turntable, or --fps under 1 (before
+    any frame is cast)."""
     from .encode import ANIMATION_TYPES, EncodeError
 
     suffix = Path(args.output).suffix.lstrip(".").lower()
     if suffix not in ANIMATION_TYPES:
         return None
     if args.turntable > 1:
+        if args.fps < 1:
+            raise EncodeError(f"--fps must be at least 1 frame a second, got {args.fps}")
         return suffix
     if suffix == "webp":
         return None  # one frame: a still WebP
