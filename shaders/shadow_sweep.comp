@@ -19,9 +19,6 @@ uniform bool u_first_slice;         // the slice nearest the light (no grid slic
 uniform vec3 u_light;          // unit vector towards the light (mm frame)
 uniform float u_step_mm;       // path length from a slice to the next one towards the light
 uniform int u_nsub;            // extinction samples on that path
-uniform usampler3D u_sigma_reach;  // per skip block: distance in blocks to extinction (passes.sigma_reach)
-uniform vec3 u_reach_scale;    // skip blocks per texture unit along each axis
-uniform int u_clear_blocks;    // from this distance on the path reads only zeros (passes.clear_path_blocks)
 
 void main() {
     int a = u_axis == 0 ? 1 : 0, b = u_axis == 2 ? 1 : 2;  // the faster memory axis varies fastest
@@ -43,12 +40,7 @@ void main() {
     c = mix(c, 2.0 * c - 0.5, lessThan(c, vec2(0.5)));
     c = mix(c, 2.0 * c - n_ab + 0.5, greaterThan(c, n_ab - 0.5));
     float t_prev = u_first_slice ? 1.0 : textureLod(u_prev, c / n_ab, 0.0).r;
-    // In air far from any extinction the path's u_nsub fetches would all read 0: one lookup instead.
-    ivec3 block = ivec3(clamp(x, 0.0, 0.99999) * u_reach_scale);
-    bool clear = int(texelFetch(u_sigma_reach, block, 0).r) >= u_clear_blocks;
-    float tau = 0.0;  // (a branch, not a select: a select evaluates the march in every lane)
-    if (!clear) tau = optical_depth(x, u_light, u_step_mm, u_nsub);
-    float t = t_prev * exp(-tau);
+    float t = t_prev * exp(-optical_depth(x, u_light, u_step_mm, u_nsub));
     imageStore(u_out, cell, vec4(t));
     imageStore(u_next, ivec2(cell[a], cell[b]), vec4(t));
 }

@@ -209,40 +209,6 @@ def classified_blocks(vgpu, tf, filter_mm: float) -> np.ndarray:
 
 
 SIGMA_UNIT = 7  # clear of the units the passes bind their own inputs to
-REACH_UNIT = 3  # the shadow sweep's sigma_reach table (units 0-2: value, TF, previous slice)
-
-
-def sigma_reach(programs: ProgramCache, vgpu, tf, filter_mm: float | None = None) -> moderngl.Texture3D:
-    """R8UI per skip block (x, y, z): its distance in blocks (Chebyshev, at most 255) to the nearest
-    block where sigma_volume can hold any extinction (classified_blocks; every block for a
-    segmentation's labels, whose extinction is added anywhere in their box).  The shadow sweep
-    leaves out the extinction of a path whose samples can only read zeros (most of a CT's box is
-    air; the same shadow but for half-float roundings of the marched paths, 53 of the CT head's
-    7.4 M cells one unit apart: bench/shadow_sweep_paired.py), built once per TF."""
-    width = default_filter_mm(vgpu) if filter_mm is None else float(filter_mm)
-
-    def build():
-        from scipy.ndimage import distance_transform_cdt
-
-        blocks = classified_blocks(vgpu, tf, width)
-        if hasattr(tf, "add_extinction"):
-            blocks = np.ones_like(blocks)
-        if blocks.any():
-            reach = np.minimum(distance_transform_cdt(~blocks, metric="chessboard"), 255).astype(np.uint8)
-        else:
-            reach = np.full(blocks.shape, 255, np.uint8)
-        tex = programs.ctx.texture3d(reach.shape[::-1], 1, np.ascontiguousarray(reach).tobytes(), dtype="u1")
-        tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        return tex
-    return vgpu.derived(tf.key, f"sigma_reach:{width:.6g}", build)
-
-
-def clear_path_blocks(vgpu, light: np.ndarray, path_mm: float) -> int:
-    """The sigma_reach distance from which a path of `path_mm` towards `light` starting in a block
-    reads no extinction: its samples lie within ceil(voxels / block) blocks of the start along
-    each axis, their trilinear taps half a voxel further (one voxel counted)."""
-    voxels = float(np.max(np.abs(np.asarray(light, np.float64)) * float(path_mm) / vgpu.spacing)) + 1.0
-    return int(math.ceil(voxels / vgpu.skip_blocks.block)) + 1
 
 
 def _program(programs: ProgramCache, name: str, defines: dict | None = None, medium_box=None):
@@ -477,10 +443,6 @@ class ShadowSweep:
         set_uniform(prog, "u_light", tuple(float(v) for v in self.light))
         set_uniform(prog, "u_step_mm", self.slice_mm)
         set_uniform(prog, "u_nsub", ray_samples(self.slice_mm, self.step_mm))
-        sigma_reach(self.programs, self.vgpu, self.tf, self.filter_mm).use(REACH_UNIT)
-        set_uniform(prog, "u_sigma_reach", REACH_UNIT)
-        set_uniform(prog, "u_reach_scale", tuple(float(n) / self.vgpu.skip_blocks.block for n in self.vgpu.shape))
-        set_uniform(prog, "u_clear_blocks", clear_path_blocks(self.vgpu, self.light, self.slice_mm))
         try:
             for i in range(self.swept, self.swept + n):
                 self._sampler.texture = self._slices[i % 2]
