@@ -117,15 +117,18 @@ def _upload(c: httpx.Client) -> str:
 
 def test_delete_answers_queued_frames_410_and_frees_the_renderer(server):
     with httpx.Client(base_url=server.url, timeout=120) as c:
-        for size in (1024, 32):  # the frame targets of the sizes below exist before, as after
+        for size in (2048, 32):  # the frame targets of the sizes below exist before, as after
             assert c.get("/volumes/demo/render", params={"width": size, "height": size}).status_code == 200
         before = c.get("/stats").json()["renderer"]
         vid = _upload(c)
 
         async def scenario():
             async with httpx.AsyncClient(base_url=server.url, timeout=120) as ac:
+                # The blocker holds the render thread while the six queue: 2048^2 takes about 2 s
+                # here (1024^2 took 0.5 s, and after faster leaping the queue was often served
+                # before the delete came)
                 blocker = asyncio.create_task(ac.get(f"/volumes/{vid}/render", params={
-                    "width": 1024, "height": 1024, "mode": "diffuse", "samples_per_voxel": 4}))
+                    "width": 2048, "height": 2048, "mode": "diffuse", "samples_per_voxel": 4}))
                 await asyncio.sleep(0.5)  # the blocker reaches the render thread
                 queued = [asyncio.create_task(ac.get(f"/volumes/{vid}/render",
                                                      params={**SMALL, "mode": "lao", "azimuth": i}))
