@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import httpx
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,3 +63,11 @@ def _gl_errors_are_loud(request):
 def artifacts() -> Path:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     return ARTIFACTS
+
+
+@pytest.fixture()
+def client(server):
+    """An HTTP client of the module's `server` fixture (a started ServiceProcess); a module with
+    another kind of server declares its own."""
+    with httpx.Client(base_url=server.url, timeout=120) as c:
+        yield c

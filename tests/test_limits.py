@@ -15,7 +15,6 @@ import time
 import zipfile
 from pathlib import Path
 
-import httpx
 import pytest
 
 from service_process import ServiceProcess
@@ -32,12 +31,6 @@ def server(tmp_path_factory):
     s = ServiceProcess(d / "data", d / "server.log", idle_refine="false", max_body_bytes=1 << 20).start()
     yield s
     s.stop()
-
-
-@pytest.fixture()
-def client(server):
-    with httpx.Client(base_url=server.url, timeout=60) as c:
-        yield c
 
 
 def _tf(n: int) -> dict:

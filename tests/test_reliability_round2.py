@@ -57,12 +57,6 @@ def server(tmp_path_factory):
     s.stop()
 
 
-@pytest.fixture()
-def client(server):
-    with httpx.Client(base_url=server.url, timeout=60) as c:
-        yield c
-
-
 def _ball_nifti(n: int = 16) -> bytes:
     import nibabel as nib
 

@@ -60,12 +60,6 @@ def server(tmp_path_factory):
     s.stop()
 
 
-@pytest.fixture()
-def client(server):
-    with httpx.Client(base_url=server.url, timeout=120) as c:
-        yield c
-
-
 def _upload_volume(client) -> str:
     r = client.post("/volumes", files={"file": ("ct.nii.gz", _nifti(_ct()))})
     assert r.status_code == 201, r.text

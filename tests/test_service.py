@@ -49,12 +49,6 @@ def server(tmp_path_factory):
     s.stop()
 
 
-@pytest.fixture()
-def client(server):
-    with httpx.Client(base_url=server.url, timeout=120) as c:
-        yield c
-
-
 def refinement(resp: httpx.Response) -> tuple[int, int, bool]:
     h = resp.headers
     return int(h["x-refinement-step"]), int(h["x-refinement-total"]), h["x-converged"] == "true"

@@ -50,12 +50,6 @@ def server(tmp_path_factory):
     s.stop()
 
 
-@pytest.fixture()
-def client(server):
-    with httpx.Client(base_url=server.url, timeout=120) as c:
-        yield c
-
-
 def test_a_frame_over_the_ray_budget_is_degraded_and_says_so(client):
     ok = client.get("/volumes/demo/render", params={**SMALL, "samples_per_voxel": 8})
     assert ok.status_code == 200 and "x-voxlight-degraded" not in ok.headers
