@@ -125,3 +125,16 @@ class FakeRenderer:
 
     def close(self) -> None:
         self._volumes.clear()
+
+
+def recording_renderer():
+    """A FakeRenderer class that appends every request it renders to a list, and that list: a
+    test's `make_renderer=` for what reached the renderer."""
+    seen: list[RenderRequest] = []
+
+    class Recording(FakeRenderer):
+        def render(self, key, request, *args, **kw):
+            seen.append(request)
+            return super().render(key, request, *args, **kw)
+
+    return Recording, seen

@@ -129,18 +129,12 @@ def test_http_takes_it_in_an_inline_tf_and_says_what_is_wrong(tmp_path):
     422 naming the point and what is wrong with it; the OpenAPI document describes it."""
     from fastapi.testclient import TestClient
 
-    from fake_renderer import FakeRenderer
+    from fake_renderer import recording_renderer
     from voxlight.service.app import create_app
     from voxlight.service.settings import Settings
     from voxlight.volume import Volume
 
-    seen = []
-
-    class Recording(FakeRenderer):
-        def render(self, key, request, *args, **kw):
-            seen.append(request)
-            return super().render(key, request, *args, **kw)
-
+    Recording, seen = recording_renderer()
     app = create_app(Settings(data_dir=tmp_path / "data", demo=False, idle_refine=False), make_renderer=Recording)
     with TestClient(app, raise_server_exceptions=False) as c:
         app.state.voxlight.store.add_demo(Volume(np.full((8, 8, 8), 100, np.int16), (1.0, 1.0, 1.0), "CT"))

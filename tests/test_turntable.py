@@ -13,7 +13,7 @@ import OpenImageIO as oiio
 import pytest
 from fastapi.testclient import TestClient
 
-from fake_renderer import FakeRenderer
+from fake_renderer import FakeRenderer, recording_renderer
 from voxlight.encode import decode_image
 from voxlight.service.app import create_app
 from voxlight.service.settings import Settings
@@ -101,13 +101,7 @@ def test_a_turntable_as_animated_webp_or_mp4(client, tmp_path, fmt, media, magic
 def test_a_posted_turntable_renders_the_body_s_inline_tf(tmp_path):
     """The viewer's edited TF goes in a POST body (a query cannot carry it): every frame of the
     turn is rendered with it, converged."""
-    seen = []
-
-    class Recording(FakeRenderer):
-        def render(self, key, request, *args, **kw):
-            seen.append(request)
-            return super().render(key, request, *args, **kw)
-
+    Recording, seen = recording_renderer()
     app = create_app(Settings(data_dir=tmp_path / "data", demo=False, idle_refine=False), make_renderer=Recording)
     edited = {"points": [[-1000, 0, 0, 0, 0], [300, 1, 0.5, 0.2, 0.4]], "gradient_opacity": [[0, 0], [50, 1]]}
     with TestClient(app, raise_server_exceptions=False) as c:
