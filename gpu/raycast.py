@@ -26,7 +26,7 @@ from .volume_gpu import VolumeGPU
 # frame renders.  The work-group shape is RendererConfig.raycast_local_size.
 
 class GradientPass:
-    """Per-volume gradient texture (RGBA8: normal + magnitude), computed block by block as
+    """Per-volume gradient texture (RGBA16F: -gradient + magnitude, gradient.comp), computed block by block as
     transfer functions need it.
 
     The shading reads the gradient only where a segment has opacity, which is inside the
@@ -39,7 +39,7 @@ class GradientPass:
         self.programs = programs
 
     def create(self, vgpu: VolumeGPU) -> moderngl.Texture3D:
-        tex = self.programs.ctx.texture3d(vgpu.shape, 4, dtype="f1")
+        tex = self.programs.ctx.texture3d(vgpu.shape, 4, dtype="f2")
         tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
         tex.repeat_x = tex.repeat_y = tex.repeat_z = False
         tex.extra = np.zeros(vgpu.skip_blocks.vmin.shape, bool)  # computed, per skip block (z, y, x)

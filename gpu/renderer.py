@@ -125,8 +125,8 @@ def _reads_gradient(request: RenderRequest, composite: str = "dvr") -> bool:
 
 
 def _texture3d_bytes(tex) -> int:
-    """Bytes of an RGBA8 / R32F-sized 3D texture: 4 a voxel (the gradient's format)."""
-    return int(tex.width * tex.height * tex.depth * 4)
+    """Bytes of a 3D texture (the gradient's: RGBA16F, 8 a voxel)."""
+    return int(tex.width * tex.height * tex.depth * tex.components * int(tex.dtype[1:]))
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,10 @@
-// Precomputed gradient texture: central differences in millimetres of the
-// normalised value, encoded as xyz = unit normal * 0.5 + 0.5 (pointing from
-// dense to less dense, i.e. -grad) and w = |grad| * u_magnitude_scale.
+// Precomputed gradient texture (RGBA16F) of the normalised value per millimetre: xyz = -grad
+// (pointing from dense to less dense, not normalised) of the value smoothed by [1 2 1] / 4
+// across each difference's axis (Sobel), w = |grad| * u_magnitude_scale of the plain central
+// differences (clamped to 1).  The ray caster reads it trilinearly and normalises after.  Unit
+// normals in RGBA8 (before) drew concentric rings (quantised normals) and, with the plain
+// differences, a voxel-scale hatching on smooth bone (BENCHMARKS.md 'Normals: hatching and rings
+// in diffuse').
 //
 // Only the blocks a transfer function can show are computed (the shading reads the
 // gradient only where a segment has opacity): the dispatch is BLOCK/LX x BLOCK/LY x
@@ -14,10 +18,25 @@ uniform ivec3 u_volume_size;
 uniform vec3 u_spacing_mm;
 uniform float u_magnitude_scale;
 uniform int u_first_block;
-layout(rgba8, binding = 0) writeonly uniform image3D u_gradient;
+layout(rgba16f, binding = 0) writeonly uniform image3D u_gradient;
 layout(std430, binding = 0) readonly buffer Blocks { ivec4 block_origin[]; };
 
 const int GZ = BLOCK / LZ;  // work groups along z per block
+
+// Central differences of the value smoothed by [1 2 1] / 4 along the two other axes (Sobel).
+vec3 smoothed_gradient(ivec3 p, ivec3 size, vec3 spacing_mm) {
+    ivec3 hi = size - 1;
+    vec3 g = vec3(0.0);
+    for (int dz = -1; dz <= 1; ++dz)
+        for (int dy = -1; dy <= 1; ++dy)
+            for (int dx = -1; dx <= 1; ++dx) {
+                ivec3 d = ivec3(dx, dy, dz);
+                float v = texelFetch(u_volume, clamp(p + d, ivec3(0), hi), 0).r;
+                vec3 w = vec3(2 - abs(d)) / 4.0;  // [1 2 1] / 4 per axis
+                g += vec3(d) * v * vec3(w.y * w.z, w.x * w.z, w.x * w.y);
+            }
+    return g / (2.0 * spacing_mm);
+}
 
 void main() {
     ivec3 group = ivec3(gl_WorkGroupID);
@@ -25,8 +44,7 @@ void main() {
     ivec3 in_block = ivec3(LX, LY, LZ) * ivec3(group.x, group.y, group.z % GZ) + ivec3(gl_LocalInvocationID);
     ivec3 p = block_origin[block].xyz + in_block;
     if (any(greaterThanEqual(p, u_volume_size))) return;
-    vec3 g = voxel_gradient(p, u_volume_size, u_spacing_mm);
-    float m = length(g);
-    vec3 n = m > 1e-9 ? -g / m : vec3(0.0);
-    imageStore(u_gradient, p, vec4(n * 0.5 + 0.5, clamp(m * u_magnitude_scale, 0.0, 1.0)));
+    // The magnitude (gradient opacity, the shading's weight) stays the plain central differences'.
+    float m = length(voxel_gradient(p, u_volume_size, u_spacing_mm));
+    imageStore(u_gradient, p, vec4(-smoothed_gradient(p, u_volume_size, u_spacing_mm), clamp(m * u_magnitude_scale, 0.0, 1.0)));
 }

@@ -74,7 +74,7 @@ def gradient_factors_along_y(volume, tf, samples_per_voxel: float = 1.0) -> np.n
     """The gradient opacity's factor [k, z, x] of each ray segment, as the GPU reads it at the
     segment's midpoint: central differences of the normalised value per mm at the voxels
     (clamped at the faces, gradient.comp), the magnitude stored as |grad| * GRADIENT_SCALE in
-    8 bits (clamped to 1), linear along y, then the factor's table (gpu/gradient_opacity.py)."""
+    a half float (clamped to 1), linear along y, then the factor's table (gpu/gradient_opacity.py)."""
     from voxlight.gpu.gradient_opacity import GRADIENT_SCALE, TABLE_SIZE
 
     t = normalised(volume)  # (z, y, x)
@@ -84,7 +84,7 @@ def gradient_factors_along_y(volume, tf, samples_per_voxel: float = 1.0) -> np.n
         idx = np.arange(n)
         up, down = np.take(t, np.minimum(idx + 1, n - 1), axis=axis), np.take(t, np.maximum(idx - 1, 0), axis=axis)
         grad.append((up - down) / (2 * spacing))
-    stored = np.rint(np.clip(np.sqrt(sum(g * g for g in grad)) * GRADIENT_SCALE, 0, 1) * 255) / 255
+    stored = np.clip(np.sqrt(sum(g * g for g in grad)) * GRADIENT_SCALE, 0, 1).astype(np.float16).astype(np.float64)
     ny, sy = t.shape[1], volume.spacing[1]
     step = min(volume.spacing) / samples_per_voxel
     n = int(np.ceil(ny * sy / step - 0.5 - 1e-9))

@@ -390,24 +390,24 @@ def test_per_step_preintegration_tables_are_bounded_and_accounted(renderer):
 
 
 def _numpy_gradient_texels(vol: Volume) -> np.ndarray:
-    """gradient.comp in numpy: central differences (clamped at the faces) of the normalised
-    value in mm, stored as -g/|g| * 0.5 + 0.5 and |g| * GRADIENT_SCALE, (z, y, x, 4) in 0..1."""
+    """gradient.comp in numpy, (z, y, x, 4): xyz = -grad of the normalised value in mm smoothed by
+    [1 2 1] / 4 across each axis (Sobel; clamped at the faces), w = |grad| of the plain central
+    differences * GRADIENT_SCALE (clamped to 1)."""
+    from scipy import ndimage
+
     from voxlight.gpu.raycast import GRADIENT_SCALE
     vmin, vmax = vol.value_range
     t = (vol.data.astype(np.float64) - vmin) / (vmax - vmin)
     t = np.rint(t * 65535) / 65535  # the R16 texture's values
-    g = []
+    plain, smooth = [], []
     for axis, sp in zip((2, 1, 0), vol.spacing):  # x, y, z
-        pad = [(0, 0)] * 3
-        pad[axis] = (1, 1)
-        p = np.pad(t, pad, mode="edge")
-        hi = np.take(p, range(2, p.shape[axis]), axis=axis)
-        lo = np.take(p, range(0, p.shape[axis] - 2), axis=axis)
-        g.append((hi - lo) / (2 * sp))
-    g = np.stack(g, axis=-1)
-    m = np.linalg.norm(g, axis=-1)
-    n = np.where(m[..., None] > 1e-9, -g / np.maximum(m, 1e-30)[..., None], 0.0)
-    return np.concatenate([n * 0.5 + 0.5, np.clip(m * GRADIENT_SCALE, 0, 1)[..., None]], axis=-1)
+        d = ndimage.correlate1d(t, [-1.0, 0.0, 1.0], axis=axis, mode="nearest") / (2 * sp)
+        plain.append(d)
+        for other in {0, 1, 2} - {axis}:
+            d = ndimage.correlate1d(d, [0.25, 0.5, 0.25], axis=other, mode="nearest")
+        smooth.append(d)
+    m = np.linalg.norm(np.stack(plain, axis=-1), axis=-1)
+    return np.concatenate([-np.stack(smooth, axis=-1), np.clip(m * GRADIENT_SCALE, 0, 1)[..., None]], axis=-1)
 
 
 def test_gradient_is_computed_in_the_blocks_a_tf_shows_and_matches_numpy(renderer):
@@ -426,17 +426,18 @@ def test_gradient_is_computed_in_the_blocks_a_tf_shows_and_matches_numpy(rendere
         assert 0 < occ.sum() < occ.size / 3, "the test TF should show a few blocks only"
         passes.cover(tex, vgpu, occ)
         np.testing.assert_array_equal(tex.extra, dilated(occ))
-        got = np.frombuffer(tex.read(), np.uint8).reshape(vol.data.shape + (4,)) / 255.0
+        assert tex.dtype == "f2", "the gradient is stored in RGBA16F"
+        got = np.frombuffer(tex.read(), np.float16).reshape(vol.data.shape + (4,)).astype(np.float64)
         expected = _numpy_gradient_texels(vol)
         b = vgpu.skip_blocks.block
         covered = np.repeat(np.repeat(np.repeat(tex.extra, b, 0), b, 1), b, 2)[:vol.data.shape[0], :vol.data.shape[1], :vol.data.shape[2]]
         assert covered.any() and not covered.all()
-        np.testing.assert_allclose(got[covered], expected[covered], atol=1.5 / 255)
+        np.testing.assert_allclose(got[covered], expected[covered], rtol=2e-3, atol=1e-5)
         # a TF that shows everything covers the rest; what was done stays done
         passes.cover(tex, vgpu, np.ones_like(occ))
         assert tex.extra.all()
-        got = np.frombuffer(tex.read(), np.uint8).reshape(vol.data.shape + (4,)) / 255.0
-        np.testing.assert_allclose(got, expected, atol=1.5 / 255)
+        got = np.frombuffer(tex.read(), np.float16).reshape(vol.data.shape + (4,)).astype(np.float64)
+        np.testing.assert_allclose(got, expected, rtol=2e-3, atol=1e-5)
     finally:
         tex.release()
         renderer.remove_volume("grad")

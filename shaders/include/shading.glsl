@@ -16,7 +16,7 @@ uniform float u_ambient, u_light_intensity, u_scattering, u_lao_gain;
 // The per-frame rest.
 uniform float u_diffuse, u_specular, u_shininess, u_emission;
 uniform vec3 u_light_world;          // unit vector towards the light
-uniform sampler3D u_gradient;        // xyz = normal * 0.5 + 0.5, w = |grad| (scaled)
+uniform sampler3D u_gradient;        // xyz = -grad (RGBA16F), w = |grad| (scaled; gradient.comp)
 
 vec3 mode_light(vec3 lao, float shadow, float scatter) {
 #if SHADING_MODE == MODE_LAO
@@ -78,7 +78,7 @@ Surface surface_at(vec3 p_tex, vec3 half_dir) {
     // are at each voxel centre the derivative of the Catmull-Rom and of the B-spline curve along
     // the thick axis, so between the centres the normal follows the surface as filtered.
     vec4 g = texture_filtered(u_gradient, p_tex);
-    vec3 n = normalize(g.xyz * 2.0 - 1.0 + 1e-6);
+    vec3 n = normalize(g.xyz + 1e-9);
     Surface s;
     s.weight = smoothstep(0.0, 0.15, g.w);  // no shading in homogeneous tissue
 #ifdef LABELS
