@@ -12,7 +12,8 @@ own sources (the tree's shaders patched in memory): `rgba8` HEAD's before (unit 
 plain central differences in RGBA8), `f16_plain` the plain central differences stored as the
 gradient in RGBA16F, `f16_sobel` the tree's (Sobel-smoothed, RGBA16F), `on_the_fly` the normal
 from the trilinear value field at +-1 voxel (6 fetches) at each shaded sample.  Frame times are
-camera frames (not converged) in the order A B C D D C B A, medians over --frames rounds.
+camera frames (not converged) in the order A B C D D C B A, medians over --frames rounds; the
+gradient pass's over the whole volume (--volume, default the demo head) the same way.
 """
 
 from __future__ import annotations
@@ -80,8 +81,9 @@ def variant_sources(name: str) -> dict[str, str]:
     from voxlight.gpu.shaderlib import shader_dir
 
     tree = {f: (shader_dir() / f).read_text() for f in ("gradient.comp", "include/shading.glsl")}
-    plain = tree["gradient.comp"].replace("vec4(-smoothed_gradient(p, u_volume_size, u_spacing_mm)",
-                                          "vec4(-voxel_gradient(p, u_volume_size, u_spacing_mm)")
+    plain = tree["gradient.comp"].replace("vec3 g = smoothed_gradient(p, u_volume_size, u_spacing_mm, plain);",
+                                          "vec3 g = voxel_gradient(p, u_volume_size, u_spacing_mm);\n    plain = g;")
+    assert plain != tree["gradient.comp"], "gradient.comp changed: update the bench's variants"
     if name == "rgba8":
         grad = plain.replace("layout(rgba16f", "layout(rgba8")
         head = grad[grad.index("    // The magnitude"):grad.rindex("}")]
@@ -135,8 +137,9 @@ def patched(sources: dict[str, str]):
     return cm()
 
 
-def paired(size: int, rounds: int) -> dict:
+def paired(size: int, rounds: int, volume_path: Path | None = None) -> dict:
     from voxlight import phantoms
+    from voxlight.io import load_volume
     from voxlight.gpu.context import create_context
     from voxlight.transfer import preset
 
@@ -144,6 +147,7 @@ def paired(size: int, rounds: int) -> dict:
     vol, req = head_request(size)
     sphere = phantoms.sphere(radius_mm=60.0)
     out, renderers = {}, {}
+    grad_vol = load_volume(str(volume_path)) if volume_path else vol
     for name in VARIANTS:
         r, sources = variant_renderer(name, ctx)
         renderers[name] = (r, sources)
@@ -160,10 +164,13 @@ def paired(size: int, rounds: int) -> dict:
                 fig[f"sphere_{mode}_rings"] = round(s.rings(), 3)
             r.remove_volume("sphere")
             r.render("head", req)  # compiles the camera frame's programs
+            r.add_volume("grad", grad_vol)
+            r.render("grad", dataclasses.replace(req, width=32, height=32))  # the gradient's program and texture
         out[name] = fig
         out[name]["frame"] = rgba
         out[name]["box"] = box
     times = {name: [] for name in VARIANTS}
+    grad_times = {name: [] for name in VARIANTS}
     for k in range(rounds):
         order = VARIANTS if k % 2 == 0 else VARIANTS[::-1]
         for name in order:
@@ -172,9 +179,18 @@ def paired(size: int, rounds: int) -> dict:
             t0 = time.perf_counter()
             r.render("head", dataclasses.replace(req, camera=cam))
             times[name].append(time.perf_counter() - t0)
+            res = r._volumes["grad"]
+            res.gradient.extra[:] = False
+            ctx.finish()
+            t0 = time.perf_counter()
+            r.gradients.cover(res.gradient, res.gpu, np.ones_like(res.gradient.extra))
+            ctx.finish()
+            grad_times[name].append(time.perf_counter() - t0)
     for name in VARIANTS:
         out[name]["frame_ms"] = round(1000 * float(np.median(times[name])), 1)
         out[name]["frame_ratio_to_rgba8"] = round(float(np.median(times[name]) / np.median(times["rgba8"])), 3)
+        out[name]["gradient_pass_ms"] = round(1000 * float(np.median(grad_times[name])), 1)
+        out[name]["gradient_ratio_to_rgba8"] = round(float(np.median(grad_times[name]) / np.median(grad_times["rgba8"])), 3)
         renderers[name][0].close()
     return out
 
@@ -185,12 +201,13 @@ def main(argv=None) -> int:
     p.add_argument("--crop", type=Path, help="the crown's 3x crop (PNG)")
     p.add_argument("--frames", type=int, default=5, help="timed camera frames (not converged)")
     p.add_argument("--paired", action="store_true", help="the estimators side by side (see above)")
+    p.add_argument("--volume", type=Path, help="with --paired: the volume the gradient pass is timed on")
     p.add_argument("--crops", type=Path, help="with --paired: a folder for each estimator's 3x crop")
     args = p.parse_args(argv)
     from PIL import Image
 
     if args.paired:
-        out = paired(args.size, max(args.frames, 2))
+        out = paired(args.size, max(args.frames, 2), args.volume)
         for name, fig in out.items():
             frame, (y0, y1, x0, x1) = fig.pop("frame"), fig.pop("box")
             if args.crops:

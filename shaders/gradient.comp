@@ -23,19 +23,27 @@ layout(std430, binding = 0) readonly buffer Blocks { ivec4 block_origin[]; };
 
 const int GZ = BLOCK / LZ;  // work groups along z per block
 
-// Central differences of the value smoothed by [1 2 1] / 4 along the two other axes (Sobel).
-vec3 smoothed_gradient(ivec3 p, ivec3 size, vec3 spacing_mm) {
+// Central differences of voxel p's value, plain (`plain`, per mm) and smoothed by [1 2 1] / 4
+// along the two other axes (returned: the 3x3x3 Sobel-like estimator), from the 26 neighbours
+// (clamped at the faces).  (8 trilinear fetches at the cell's corners give the same and took as
+// long on llvmpipe.)
+vec3 smoothed_gradient(ivec3 p, ivec3 size, vec3 spacing_mm, out vec3 plain) {
     ivec3 hi = size - 1;
     vec3 g = vec3(0.0);
+    plain = vec3(0.0);
     for (int dz = -1; dz <= 1; ++dz)
         for (int dy = -1; dy <= 1; ++dy)
             for (int dx = -1; dx <= 1; ++dx) {
                 ivec3 d = ivec3(dx, dy, dz);
+                ivec3 a = abs(d);
+                if (a.x + a.y + a.z == 0) continue;
                 float v = texelFetch(u_volume, clamp(p + d, ivec3(0), hi), 0).r;
-                vec3 w = vec3(2 - abs(d)) / 4.0;  // [1 2 1] / 4 per axis
+                vec3 w = vec3(2 - a);  // [1 2 1] per axis
                 g += vec3(d) * v * vec3(w.y * w.z, w.x * w.z, w.x * w.y);
+                if (a.x + a.y + a.z == 1) plain += vec3(d) * v;
             }
-    return g / (2.0 * spacing_mm);
+    plain /= 2.0 * spacing_mm;
+    return g / (32.0 * spacing_mm);
 }
 
 void main() {
@@ -45,6 +53,7 @@ void main() {
     ivec3 p = block_origin[block].xyz + in_block;
     if (any(greaterThanEqual(p, u_volume_size))) return;
     // The magnitude (gradient opacity, the shading's weight) stays the plain central differences'.
-    float m = length(voxel_gradient(p, u_volume_size, u_spacing_mm));
-    imageStore(u_gradient, p, vec4(-smoothed_gradient(p, u_volume_size, u_spacing_mm), clamp(m * u_magnitude_scale, 0.0, 1.0)));
+    vec3 plain;
+    vec3 g = smoothed_gradient(p, u_volume_size, u_spacing_mm, plain);
+    imageStore(u_gradient, p, vec4(-g, clamp(length(plain) * u_magnitude_scale, 0.0, 1.0)));
 }
