@@ -24,7 +24,10 @@ import numpy as np
 from ..illumination_store import LEVEL_OF
 from ..volume import Volume
 
-# value R16 (2) + gradient RGBA8 (4) + one TF's pre-classified extinction R16F (2)
+# value R16 (2) + gradient (4) + one TF's pre-classified extinction R16F (2).  The gradient is
+# RGBA16F (8) since BENCHMARKS.md "Normals: hatching and rings in diffuse", but the level is still
+# sized for 4: at 12 a 512x512x400 CT would be stored halved under the default 2 GiB.  The
+# budget counts the gradient's real bytes (gpu/renderer.py) and evicts other parts for it.
 DENSE_BYTES_PER_VOXEL = 8
 DENSE_SHARE = 0.5
 # A volume stored with more voxels than this opens with a first level of at most this many: its
