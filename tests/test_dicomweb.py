@@ -32,7 +32,7 @@ import pytest
 
 from dicom_series import PHI, series_from_nifti, single_xray, small_stack, synthetic_series, totalseg_series
 from orthanc import FaultProxy, Orthanc, dicomweb_plugin, free_port, orthanc_binary
-from test_service import Server, assert_problem, client  # noqa: F401 (client: a fixture on this module's server)
+from test_service import Server, assert_problem
 
 pytestmark = pytest.mark.http
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
