@@ -131,3 +131,37 @@ def test_a_series_that_is_resampled_is_not_previewed(tmp_path, service):
         assert frame.status_code == 503 and "still being fetched" in frame.json()["detail"]
         pacs.let_go.set()
         assert _frame_until(client, vid, lambda r: r.status_code == 200).headers.get("x-voxlight-degraded") is None
+
+
+def test_the_viewer_socket_shows_the_preview_then_refines_to_the_whole_series(tmp_path, service):
+    """The viewer's WebSocket of a series being fetched answers its still with frames of the preview,
+    marked as such in their status, before the held last instances arrive; once they are in, the same
+    request's next frame is of the complete volume, with no new message from the viewer (fails before:
+    the socket was closed 1008 "not ready (fetching)")."""
+    n = 8
+    pacs, client = service(small_stack(tmp_path / "stack", seed="fetch-preview-ws", n=n))
+    with client:
+        vid = client.post(f"/dicomweb/pacs/studies/{pacs.study}/series/{pacs.series}", params={"wait": 0}).json()["id"]
+        with client.websocket_connect(f"/volumes/{vid}/ws") as ws:
+            ws.send_json({**SMALL, "seq": 1})
+
+            def next_frame():
+                while True:
+                    status = ws.receive_json()
+                    assert status["type"] in ("frame", "waiting", "busy"), status
+                    if status["type"] == "frame":
+                        assert status["seq"] == 1 and ws.receive_bytes()[:4] == b"\x89PNG"
+                        return status
+
+            status = next_frame()
+            while status["preview"]["instances_in"] < n - HELD:  # earlier previews, of fewer instances
+                status = next_frame()
+            assert status["preview"] == {"instances_in": n - HELD, "instances_total": n}
+            assert any("a preview while the series is fetched" in d for d in status["degraded"])
+            assert client.get(f"/volumes/{vid}").json()["state"] == "fetching"  # the last two still held
+
+            pacs.let_go.set()
+            status = next_frame()
+            assert "preview" not in status and not any("preview" in d for d in status.get("degraded", ()))
+            assert client.get(f"/volumes/{vid}").json()["state"] == "ready"
+            assert Recording.added[-1].shape == (48, 48, n) and Recording.added[-1].value_range[1] == 100 + 20 * (n - 1)

@@ -239,7 +239,8 @@ class FetchJob:
         volume, arrived = preview
         note = (f"a preview while the series is fetched: {arrived} of {self.total} instances in, the others "
                 f"empty; repeat the request for the rest")
-        return VolumeRecord(self.id, volume, {"name": volume.label(), "preview": note})
+        return VolumeRecord(self.id, volume, {"name": volume.label(), "preview": note,
+                                              "preview_instances": [arrived, self.total]})
 
     def count(self, nbytes: int) -> None:
         with self._lock:

@@ -19,7 +19,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response, StreamingResponse
 from pydantic import ValidationError
 
-from ..deps import FrameRecordDep, RecordDep, StateDep, find_volume, key_ok
+from ..deps import FrameRecordDep, StateDep, find_volume, key_ok
 from ..dicomweb import DicomwebError
 from ..errors import answer_for
 from ..frames import EncodedFrame, render_frame
@@ -102,7 +102,7 @@ DELETE_POLL_S = 0.25  # how soon an idle socket notices its volume's deletion
 @router.get("/stream", summary="multipart/x-mixed-replace stream of refined frames until converged",
             responses={200: {"content": {f"multipart/x-mixed-replace; boundary={BOUNDARY}": {}}}},
             response_class=StreamingResponse)
-async def stream(record: RecordDep, state: StateDep, request: Request,
+async def stream(record: FrameRecordDep, state: StateDep, request: Request,
                  params: Annotated[RenderParams, Query()]) -> StreamingResponse:
     session = params.session or f"stream-{secrets.token_hex(6)}"
     client = state.streams.client_of(request)
@@ -124,14 +124,21 @@ async def stream(record: RecordDep, state: StateDep, request: Request,
                 .encode() + frame.body + tail.encode())
 
     async def frames():
+        nonlocal record
         try:
             frame, n = first, 1
             yield f"--{BOUNDARY}\r\n".encode()
             while True:
-                done = frame.converged or n >= limit
+                done = (frame.converged and not _is_preview(record)) or n >= limit
                 yield part(frame, done)
                 if done:
                     return
+                if _is_preview(record):  # a fetch's next preview, or its complete volume, refines the stream
+                    try:
+                        record = await _newer(request, state, record, wait=frame.converged)
+                    except Exception:  # noqa: BLE001 - the fetch failed or the volume went: the stream ends
+                        yield f"--{BOUNDARY}--\r\n".encode()
+                        return
                 while True:
                     try:  # the next frames wait behind every client's own requests
                         frame = await _background_frame(state, record, params, session)
@@ -180,9 +187,13 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
     except DicomwebError as exc:  # a passthrough source's PACS refused the caller (?pacs_auth=)
         await websocket.close(code=1008, reason=answer_for(exc, SOCKET).detail[:120])
         return
-    if not isinstance(record, VolumeRecord):
-        await websocket.close(code=1008, reason="unknown volume; GET /volumes lists them" if record is None else
-                              f"volume {volume_id!r} is not ready ({record.state})")
+    if record is not None and not isinstance(record, VolumeRecord):
+        if record.state != "fetching":
+            await websocket.close(code=1008, reason=f"volume {volume_id!r} is not ready ({record.state})")
+            return
+        record = None  # its frames come from the fetch's previews, then its complete volume
+    elif record is None:
+        await websocket.close(code=1008, reason="unknown volume; GET /volumes lists them")
         return
     client = state.streams.client_of(websocket)
     refused = state.streams.acquire(client)
@@ -195,10 +206,14 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
         state.streams.release(client)
 
 
-async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: VolumeRecord) -> None:
+async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: VolumeRecord | None) -> None:
+    """`record` None: a DICOMweb series whose fetch has no preview yet.  While the frames are cast from
+    a fetch's preview, a newer preview or the complete volume renders the last message again, so the
+    picture on screen refines to the whole series without a new request."""
     session = f"ws-{secrets.token_hex(6)}"
     latest: dict = {"raw": None}
     arrived = asyncio.Event()
+    msg: ViewerMessage | None = None
 
     async def reader():
         while True:
@@ -212,15 +227,36 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
         await websocket.send_json({"type": "error", "detail": f"volume {volume_id!r} was deleted"})
         await websocket.close(code=DELETED_CLOSE_CODE)
 
+    async def fetch_failed(exc: Exception) -> None:
+        await _send_error(websocket, exc)
+        await websocket.close(code=1011)
+
     reader_task = asyncio.create_task(reader())
     try:
         while True:
             waiter = asyncio.create_task(arrived.wait())
             done: set = set()
-            while not done:  # between messages: watch for the volume's deletion as well
+            refined = False
+            while not done and not refined:  # between messages: watch for the volume's deletion as well
                 done, _ = await asyncio.wait({waiter, reader_task}, timeout=DELETE_POLL_S,
                                              return_when=asyncio.FIRST_COMPLETED)
-                if not done and not await _still_there(state, record):
+                if done:
+                    break
+                if record is None or _is_preview(record):  # a fetch under way
+                    try:
+                        newer = await _newer(websocket, state, record, wait=False)
+                    except VolumeGone:
+                        waiter.cancel()
+                        await deleted()
+                        return
+                    except Exception as exc:  # noqa: BLE001 - the fetch failed: its error, as HTTP answers it
+                        waiter.cancel()
+                        await fetch_failed(exc)
+                        return
+                    refined = newer is not record
+                    record = newer
+                    refined = refined and msg is not None  # the frame on screen is cast again
+                elif not await _still_there(state, record):
                     waiter.cancel()
                     await deleted()
                     return
@@ -228,16 +264,34 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
                 waiter.cancel()
                 reader_task.result()  # re-raises the disconnect
                 return
-            arrived.clear()
-            try:
-                msg = _message(latest["raw"])
-            except (ParameterError, RequestValidationError) as exc:
-                await _send_error(websocket, exc)
+            if not refined:
+                arrived.clear()
+                try:
+                    msg = _message(latest["raw"])
+                except (ParameterError, RequestValidationError) as exc:
+                    await _send_error(websocket, exc)
+                    continue
+                if record is None or _is_preview(record):  # a fetch under way: its newest preview
+                    try:
+                        record = await _newer(websocket, state, record, wait=False)
+                    except VolumeGone:
+                        await deleted()
+                        return
+                    except Exception as exc:  # noqa: BLE001 - the fetch failed
+                        await fetch_failed(exc)
+                        return
+                else:  # another replica may have deleted it
+                    record = await anyio.to_thread.run_sync(state.store.lookup, record.id)
+                    if record is None:
+                        await deleted()
+                        return
+            else:
+                waiter.cancel()
+            if record is None:  # no instance in yet: the frame follows the first preview
+                await websocket.send_json({"type": "waiting", "seq": msg.seq,
+                                           "detail": "the series is being fetched; the first frame follows "
+                                                     "its first instances"})
                 continue
-            record = await anyio.to_thread.run_sync(state.store.lookup, volume_id)  # another replica may
-            if record is None:                                                        # have deleted it
-                await deleted()
-                return
             first = True
             while True:
                 try:  # a still's refined frames after its first wait behind others' requests
@@ -261,15 +315,47 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
                 status = frame.status()
                 status["interactive"] = msg.interactive
                 status["seq"] = msg.seq
+                if _is_preview(record):  # the viewer labels it (viewer.js label)
+                    status["preview"] = dict(zip(("instances_in", "instances_total"),
+                                                 record.meta["preview_instances"]))
                 await websocket.send_json(status)
                 await websocket.send_bytes(frame.body)
                 state.metrics.requests.labels("ws", "200").inc()
                 if msg.interactive or frame.converged or arrived.is_set():
                     break
+                if _is_preview(record):  # a newer preview refines further than this one's next step
+                    try:
+                        record = await _newer(websocket, state, record, wait=False)
+                    except Exception:  # noqa: BLE001 - seen (and answered) between messages
+                        break
     except WebSocketDisconnect:
         return
     finally:
         reader_task.cancel()
+
+
+def _is_preview(record: VolumeRecord | None) -> bool:
+    return record is not None and "preview" in record.meta
+
+
+async def _newer(conn, state, record: VolumeRecord | None, *, wait: bool) -> VolumeRecord | None:
+    """For the frames of a series being fetched (`record` its preview, or None before the first one):
+    the fetch's newer preview or its complete volume, else `record` itself; with `wait`, polls every
+    DELETE_POLL_S until there is a newer one.  Raises VolumeGone for a volume no longer known, and
+    the fetch's error once it failed."""
+    volume_id = conn.path_params["volume_id"]
+    while True:
+        found = await find_volume(conn, state, volume_id)
+        if found is None:
+            raise VolumeGone(f"volume {volume_id!r} was deleted")
+        current = found if isinstance(found, VolumeRecord) else found.preview_record()
+        if current is None and found.state != "fetching":
+            raise found.error()
+        if current is not None and (record is None or current.volume is not record.volume):
+            return current
+        if not wait:
+            return record
+        await asyncio.sleep(DELETE_POLL_S)
 
 
 async def _still_there(state, record: VolumeRecord) -> bool:
