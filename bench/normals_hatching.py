@@ -81,13 +81,14 @@ def variant_sources(name: str) -> dict[str, str]:
     from voxlight.gpu.shaderlib import shader_dir
 
     tree = {f: (shader_dir() / f).read_text() for f in ("gradient.comp", "include/shading.glsl")}
-    plain = tree["gradient.comp"].replace("vec3 g = smoothed_gradient(p, u_volume_size, u_spacing_mm, plain);",
-                                          "vec3 g = voxel_gradient(p, u_volume_size, u_spacing_mm);\n    plain = g;")
+    plain = tree["gradient.comp"].replace("vec3 g = smoothed_gradient(lo, mid, up, u_spacing_mm, plain);",
+                                          "vec3 g = voxel_gradient(p, u_volume_size, u_spacing_mm);\n        plain = g;")
     assert plain != tree["gradient.comp"], "gradient.comp changed: update the bench's variants"
     if name == "rgba8":
         grad = plain.replace("layout(rgba16f", "layout(rgba8")
-        head = grad[grad.index("    // The magnitude"):grad.rindex("}")]
-        grad = grad.replace(head, "    vec3 g = voxel_gradient(p, u_volume_size, u_spacing_mm);\n" + OLD_GRADIENT + "\n")
+        store = "        imageStore(u_gradient, p, vec4(-g, clamp(length(plain) * u_magnitude_scale, 0.0, 1.0)));"
+        assert store in grad, "gradient.comp changed: update the bench's variants"
+        grad = grad.replace(store, "\n".join("    " + line for line in OLD_GRADIENT.splitlines()))
         shading = tree["include/shading.glsl"].replace("normalize(g.xyz + 1e-9)", "normalize(g.xyz * 2.0 - 1.0 + 1e-6)")
         return {"gradient.comp": grad, "include/shading.glsl": shading}
     if name == "f16_plain":

@@ -35,8 +35,9 @@ class GradientPass:
     yet done, and remembers them in the texture's `extra` (a bool per skip block).  A CT-Bone
     frame of a 512x512x400 CT waited 10 s on llvmpipe for the whole volume's gradient."""
 
-    def __init__(self, programs: ProgramCache):
+    def __init__(self, programs: ProgramCache, run_z: int | None = None):
         self.programs = programs
+        self.run_z = run_z  # voxels along z an invocation computes (gradient.comp); None: a block's
 
     def create(self, vgpu: VolumeGPU) -> moderngl.Texture3D:
         tex = self.programs.ctx.texture3d(vgpu.shape, 4, dtype="f2")
@@ -58,7 +59,8 @@ class GradientPass:
             set_uniform(prog, "u_magnitude_scale", GRADIENT_SCALE)
             tex.bind_to_image(0, read=False, write=True)
 
-        run_on_blocks(self.programs, "gradient.comp", missing, vgpu.skip_blocks.block, bind)
+        run_on_blocks(self.programs, "gradient.comp", missing, vgpu.skip_blocks.block, bind,
+                      run_z=self.run_z or vgpu.skip_blocks.block)
         tex.extra |= missing
 
 

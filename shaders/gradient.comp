@@ -12,6 +12,11 @@
 // u_first_block onwards.  Groups are rows along x (LX = LY = 8, LZ = 1): llvmpipe runs
 // neighbouring invocations in one SIMD vector, and rows keep their fetches together
 // (half the time of 4x4x4 groups).
+//
+// Each invocation runs along z through RUN_Z voxels, keeping the 3x3 neighbourhoods of the slices
+// below, at and above the voxel: 9 fetches a voxel after the first, not 26.  It sums the 26
+// neighbours in the same order as before, so the texture is byte for byte the 26-fetch one's
+// (BENCHMARKS.md 'Gradient pass, tiled (issue 20)').
 layout(local_size_x = LX, local_size_y = LY, local_size_z = LZ) in;
 #include "volume.glsl"
 uniform ivec3 u_volume_size;
@@ -21,27 +26,39 @@ uniform int u_first_block;
 layout(rgba16f, binding = 0) writeonly uniform image3D u_gradient;
 layout(std430, binding = 0) readonly buffer Blocks { ivec4 block_origin[]; };
 
-const int GZ = BLOCK / LZ;  // work groups along z per block
+const int GZ = BLOCK / (LZ * RUN_Z);  // work groups along z per block
 
-// Central differences of voxel p's value, plain (`plain`, per mm) and smoothed by [1 2 1] / 4
-// along the two other axes (returned: the 3x3x3 Sobel-like estimator), from the 26 neighbours
-// (clamped at the faces).  (8 trilinear fetches at the cell's corners give the same and took as
-// long on llvmpipe.)
-vec3 smoothed_gradient(ivec3 p, ivec3 size, vec3 spacing_mm, out vec3 plain) {
-    ivec3 hi = size - 1;
+// The 3 values about p along x (clamped at the faces).
+vec3 row3(ivec3 p, ivec3 hi) {
+    return vec3(texelFetch(u_volume, clamp(p - ivec3(1, 0, 0), ivec3(0), hi), 0).r,
+                texelFetch(u_volume, clamp(p, ivec3(0), hi), 0).r,
+                texelFetch(u_volume, clamp(p + ivec3(1, 0, 0), ivec3(0), hi), 0).r);
+}
+
+// The 3x3 values about (p.x, p.y) in slice p.z: column dy + 1, component dx + 1.
+mat3 slice3(ivec3 p, ivec3 hi) {
+    return mat3(row3(p - ivec3(0, 1, 0), hi), row3(p, hi), row3(p + ivec3(0, 1, 0), hi));
+}
+
+// Neighbour (dx, dy, dz) of value v: its term of the [1 2 1]-smoothed differences and of the plain ones.
+#define W(a) float(2 - abs(a))
+#define TERM(dx, dy, dz, v) \
+    g += vec3(dx, dy, dz) * (v) * vec3(W(dy) * W(dz), W(dx) * W(dz), W(dx) * W(dy)); \
+    if (abs(dx) + abs(dy) + abs(dz) == 1) plain += vec3(dx, dy, dz) * (v);
+#define ROW(dy, dz, r) TERM(-1, dy, dz, r.x) TERM(0, dy, dz, r.y) TERM(1, dy, dz, r.z)
+
+// Central differences of the value at the middle of the 3x3x3 values below, at and above it
+// (`lo`, `mid`, `up`), plain (`plain`, per mm) and smoothed by [1 2 1] / 4 along the two other
+// axes (returned: the 3x3x3 Sobel-like estimator): the 26 terms summed z, y, x from -1 up (the
+// 26-fetch pass's order: byte for byte its sums).  Written out term by term: llvmpipe kept
+// indexed local arrays in memory (twice the time of the 26 fetches).  (8 trilinear fetches at the
+// cell's corners give the same and took as long as 26 texel fetches on llvmpipe.)
+vec3 smoothed_gradient(mat3 lo, mat3 mid, mat3 up, vec3 spacing_mm, out vec3 plain) {
     vec3 g = vec3(0.0);
     plain = vec3(0.0);
-    for (int dz = -1; dz <= 1; ++dz)
-        for (int dy = -1; dy <= 1; ++dy)
-            for (int dx = -1; dx <= 1; ++dx) {
-                ivec3 d = ivec3(dx, dy, dz);
-                ivec3 a = abs(d);
-                if (a.x + a.y + a.z == 0) continue;
-                float v = texelFetch(u_volume, clamp(p + d, ivec3(0), hi), 0).r;
-                vec3 w = vec3(2 - a);  // [1 2 1] per axis
-                g += vec3(d) * v * vec3(w.y * w.z, w.x * w.z, w.x * w.y);
-                if (a.x + a.y + a.z == 1) plain += vec3(d) * v;
-            }
+    ROW(-1, -1, lo[0]) ROW(0, -1, lo[1]) ROW(1, -1, lo[2])
+    ROW(-1, 0, mid[0]) TERM(-1, 0, 0, mid[1].x) TERM(1, 0, 0, mid[1].z) ROW(1, 0, mid[2])
+    ROW(-1, 1, up[0]) ROW(0, 1, up[1]) ROW(1, 1, up[2])
     plain /= 2.0 * spacing_mm;
     return g / (32.0 * spacing_mm);
 }
@@ -49,11 +66,19 @@ vec3 smoothed_gradient(ivec3 p, ivec3 size, vec3 spacing_mm, out vec3 plain) {
 void main() {
     ivec3 group = ivec3(gl_WorkGroupID);
     int block = u_first_block + group.z / GZ;
-    ivec3 in_block = ivec3(LX, LY, LZ) * ivec3(group.x, group.y, group.z % GZ) + ivec3(gl_LocalInvocationID);
+    ivec3 in_block = ivec3(LX, LY, LZ * RUN_Z) * ivec3(group.x, group.y, group.z % GZ)
+                   + ivec3(gl_LocalInvocationID) * ivec3(1, 1, RUN_Z);
     ivec3 p = block_origin[block].xyz + in_block;
     if (any(greaterThanEqual(p, u_volume_size))) return;
-    // The magnitude (gradient opacity, the shading's weight) stays the plain central differences'.
-    vec3 plain;
-    vec3 g = smoothed_gradient(p, u_volume_size, u_spacing_mm, plain);
-    imageStore(u_gradient, p, vec4(-g, clamp(length(plain) * u_magnitude_scale, 0.0, 1.0)));
+    ivec3 hi = u_volume_size - 1;
+    mat3 lo = slice3(p - ivec3(0, 0, 1), hi), mid = slice3(p, hi);
+    for (int k = 0; k < RUN_Z && p.z <= hi.z; ++k, ++p.z) {
+        mat3 up = slice3(p + ivec3(0, 0, 1), hi);
+        // The magnitude (gradient opacity, the shading's weight) stays the plain central differences'.
+        vec3 plain;
+        vec3 g = smoothed_gradient(lo, mid, up, u_spacing_mm, plain);
+        imageStore(u_gradient, p, vec4(-g, clamp(length(plain) * u_magnitude_scale, 0.0, 1.0)));
+        lo = mid;
+        mid = up;
+    }
 }
