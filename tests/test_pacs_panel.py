@@ -120,3 +120,44 @@ def test_a_series_has_the_thumbnail_the_pacs_renders_and_none_where_it_renders_n
         assert not page.locator("#pacs-status.error").count(), page.locator("#pacs-status").text_content()
         assert page.locator("#pacs-status").text_content().startswith("2 series")
         assert not errors, errors
+
+
+def test_a_series_being_fetched_shows_its_labelled_preview_then_the_whole_series(tmp_path):
+    """Opening a series, the panel opens the volume once its first instances are in (issue 20, item 3):
+    the 3D frame appears, labelled "preview · 6 of 8 instances", while the PACS still holds the last
+    two, and the slice cells say "slices after the fetch"; once they arrive the frame on screen is of
+    the whole series and the slices load (fails before: no frame until the last instance)."""
+    import pydicom
+    from dicom_series import small_stack
+    from hostile_pacs import HostilePacs
+    from service_process import ServiceProcess
+    from test_browser import chromium_page
+
+    stack = small_stack(tmp_path / "stack", seed="pacs-panel-preview", n=8)
+    pacs = HostilePacs(stack)
+    pacs.hold_s = 300.0  # released by the test, not by time
+    pacs.held_instances = {str(pydicom.dcmread(str(f), stop_before_pixels=True).SOPInstanceUID)
+                           for f in stack["files"][-2:]}
+    sources = json.dumps({"pacs": {"url": pacs.url}})
+    try:
+        with ServiceProcess(tmp_path / "data", fake_renderer=True, dicomweb_sources=sources, demo="true") as server, \
+                chromium_page(viewport={"width": 1000, "height": 700}) as (page, errors):
+            page.goto(f"{server.url}/?source=pacs&study={pacs.study}&series={pacs.series}&layout=2x2")
+            page.wait_for_function("() => (document.getElementById('frame').dataset.fetchPreview || '')"
+                                   ".startsWith('preview · 6 of 8 instances')", timeout=60_000)
+            assert not pacs.let_go.is_set() and page.evaluate("document.body.dataset.pacsState") == "preview"
+            assert "preview · 6 of 8 instances" in page.locator("#frame-label").text_content()
+            assert page.evaluate("document.getElementById('frame').naturalWidth") > 0
+            assert "slices after the fetch" in page.locator(".slice[data-plane=axial] .slice-label").text_content()
+
+            pacs.let_go.set()
+            page.wait_for_function("() => document.body.dataset.pacsState === 'ready' && "
+                                   "document.getElementById('frame').dataset.fetchPreview === ''", timeout=60_000)
+            assert "preview" not in page.locator("#frame-label").text_content()
+            page.wait_for_function("() => document.querySelector('.slice[data-plane=axial] img').naturalWidth > 0",
+                                   timeout=30_000)
+            assert not page.locator("#pacs-status.error").count(), page.locator("#pacs-status").text_content()
+            assert not errors, errors
+    finally:
+        pacs.let_go.set()
+        pacs.stop()

@@ -2,8 +2,10 @@
 // /?source=NAME&study=UID&series=UID[&preset=&mode=] that a radiology viewer (OHIF) opens.
 //
 // Opening a series POSTs /dicomweb/{source}/studies/{study}/series/{series}; while the answer's
-// state is "fetching" the panel polls GET /volumes/{id} and shows the instances done, then hands the
-// volume to the viewer (viewer.js), which renders it like any other.
+// state is "fetching" the panel polls GET /volumes/{id} and shows the instances done; once the first
+// are in it opens the volume in the viewer (viewer.js), whose 3D frames are then the fetch's previews,
+// labelled "preview · 6 of 8 instances", refining to the whole series when the fetch ends (the slices
+// follow then).
 "use strict";
 
 (() => {
@@ -115,11 +117,19 @@
     V.setStatus(`fetching from ${src}…`);
     const path = `dicomweb/${enc(src)}/studies/${enc(study)}/series/${enc(series)}?wait=0`;
     let rec = await (await V.api(path, { method: "POST" })).json();
+    const fetchingId = rec.state === "fetching" ? rec.id : null;
+    let opened = false;
     while (rec.state === "fetching") {
       const p = rec.progress || {};
       const text = `fetching from ${src}: ${p.instances_done || 0}/${p.instances_total || "?"} images, ` +
         `${((p.bytes || 0) / 1048576).toFixed(1)} MiB`;
       status(text); V.setStatus(text);
+      if (!opened && p.instances_done > 0) {   // the first picture now: the frames of the instances in so far
+        opened = true;
+        document.body.dataset.pacsState = "preview";
+        await V.ready;
+        V.openVolume(rec.id, null, `series ${p.instances_total} images from ${src}`).catch(fail);
+      }
       await sleep(250);
       rec = await (await V.api(`volumes/${enc(rec.id)}`)).json();
     }
@@ -127,7 +137,7 @@
     document.body.dataset.pacsState = "ready";
     status(`${rec.name}: ${rec.shape.join("×")}`);
     await V.ready;   // the mode and preset lists (GET /modes, /presets) that a launch URL's mode= and preset= pick from
-    await V.openVolume(rec.id, rec);
+    await (opened ? V.volumeFetched(fetchingId, rec) : V.openVolume(rec.id, rec));
   }
 
   function fail(err) {

@@ -249,6 +249,7 @@
         const msg = JSON.parse(ev.data);
         if (msg.type === "frame") meta = msg;
         else if (msg.type === "busy") $("busy").hidden = false;
+        else if (msg.type === "waiting") $("progress-text").textContent = msg.detail;
         else if (msg.type === "error") { note(msg.detail, "error"); inFlight = false; pump(); }
         return;
       }
@@ -315,8 +316,11 @@
     const pct = m.converged ? 100 : m.total > 0 ? Math.min(99, Math.floor(100 * m.step / m.total)) : 0;
     $("progress").value = pct;
     $("progress").dataset.kind = kind;
-    $("progress-text").textContent = kind === "preview" ? "drag preview (low resolution)" :
-      kind === "converged" ? "converged" : `refining ${m.step}/${m.total}`;
+    // a DICOMweb series still being fetched: the frame is of the instances in so far (the socket sends
+    // the next preview, then the complete volume, by itself)
+    const fetched = m.preview ? `preview · ${m.preview.instances_in} of ${m.preview.instances_total} instances` : "";
+    $("progress-text").textContent = (fetched ? fetched + " · " : "") + (kind === "preview" ? "drag preview (low resolution)" :
+      kind === "converged" ? "converged" : `refining ${m.step}/${m.total}`);
     const tf = (m.tf && m.tf.name) || "edited transfer function";
     const windowed = r.tf_shift || (r.tf_scale !== undefined && r.tf_scale !== 1) ? " (windowed)" : "";
     const gop = m.tf && m.tf.gradient_opacity ? " + gradient opacity" : "";
@@ -326,13 +330,14 @@
     const light = unlit ? "" : ` · light ${Math.round(r.light_azimuth)}°/${Math.round(r.light_elevation)}°`;
     $("light-panel").disabled = unlit;
     $("light-panel").title = unlit ? `${modeLabels[r.mode] || r.mode} does not use the light's direction` : "";
-    $("frame-label").textContent = `${modeLabels[r.mode] || r.mode} · ${tf}${windowed}${gop}${light} · ${volumeName}`;
+    $("frame-label").textContent = `${modeLabels[r.mode] || r.mode} · ${tf}${windowed}${gop}${light} · ${volumeName}` +
+      (fetched ? ` · ${fetched}` : "");
     orient(m.axes);
     frameView = m.view || null;
     markPoint();
     Object.assign(img.dataset, { frames: String(frameCount), kind, converged: String(kind === "converged"),
                                  step: String(m.step), total: String(m.total), mode: r.mode || "",
-                                 preset: (m.tf && m.tf.name) || "", seq: String(m.seq) });
+                                 preset: (m.tf && m.tf.name) || "", seq: String(m.seq), fetchPreview: fetched });
     $("progress").dataset.converged = img.dataset.converged;
     $("save").disabled = !(kind === "converged" && m.format === "png");
   }
@@ -780,6 +785,7 @@
   async function openSlices(id, rec) {
     volumeInfo = null;
     for (const sl of Object.values(slices)) { sl.geom = null; sl.img.removeAttribute("src"); drawSlice(sl); }
+    if (fetching === id) return;   // "slices after the fetch" (openVolume)
     try {
       volumeInfo = rec && rec.spacing ? rec : await (await api(`volumes/${enc(id)}`)).json();
     } catch (err) {
@@ -832,6 +838,7 @@
     if (!g) {
       for (const e of Object.values(edges)) e.textContent = "";
       sl.label.textContent = sl.windowText.textContent = sl.slabText.textContent = "";
+      if (fetching === view.volume) sl.label.textContent = "slices after the fetch";   // see openVolume
       return;
     }
     const [x, y] = toScreen(sl, view.point);
@@ -1024,7 +1031,13 @@
   // which keeps the link's (a launch /?source=&study=&series= is opened by pacs.js).
   const launching = params.get("source") && params.get("study") && params.get("series");
   let keepLinkView = true, launched = null;
-  async function openVolume(id, rec) {
+  // A DICOMweb series still being fetched (pacs.js) is opened with `fetchingName` and no record: its 3D
+  // frames are the fetch's previews, marked so (label), and refine to the whole series by themselves;
+  // its slices, histogram and segmentations wait for volumeFetched.  Slices are read at full resolution
+  // and across the planes: a preview's slices not in yet are air, which reads as anatomy cut off.
+  let fetching = null;   // the id of the volume opened while its series is fetched
+  async function openVolume(id, rec, fetchingName = null) {
+    fetching = fetchingName ? id : null;
     if (rec && ![...$("volume").options].some((o) => o.value === id)) {   // not listed (a passthrough series)
       $("volume").appendChild(volumeOption(rec));
     }
@@ -1041,7 +1054,7 @@
     $("volume").value = id;
     // the previous volume's picture goes at once: nothing on screen claims to be this volume before it is
     const option = [...$("volume").options].find((o) => o.value === id);
-    volumeName = (rec && rec.name) || (option && option.dataset.name) || id;
+    volumeName = (rec && rec.name) || fetchingName || (option && option.dataset.name) || id;
     const corrected = rec ? correctionNote(rec) : (option && option.dataset.corrected) || "";
     $("volume-note").textContent = corrected;
     $("volume-note").title = corrected && "the loader resampled the acquired slices onto a regular grid";
@@ -1057,6 +1070,20 @@
     $("frame-label").textContent = "";
     syncCrop();
     connect();
+    if (fetching) { openSlices(id, null); return; }   // the slice cells say "slices after the fetch"
+    await Promise.all([loadHistogram(), openSlices(id, rec), segs.open(id)]);
+  }
+
+  // The fetch of the volume opened with openVolume(id, null, name) ended: `rec` is the stored volume.
+  // Its socket has already sent the complete volume's frame; the rest of the view follows.
+  async function volumeFetched(id, rec) {
+    if (fetching !== id || view.volume !== id) return openVolume(rec.id, rec);   // another id, or another view
+    fetching = null;
+    if (![...$("volume").options].some((o) => o.value === rec.id)) $("volume").appendChild(volumeOption(rec));
+    $("volume").value = rec.id;
+    volumeName = rec.name;
+    note(`opened ${rec.name} (${rec.modality}, ${rec.shape.join("×")})`, "done");
+    $("volume-note").textContent = correctionNote(rec);
     await Promise.all([loadHistogram(), openSlices(id, rec), segs.open(id)]);
   }
 
@@ -1221,7 +1248,7 @@
 
   // For pacs.js (the PACS panel and launches from a radiology viewer).
   window.voxlightViewer = {
-    api, openVolume, ready,
+    api, openVolume, volumeFetched, ready,
     setStatus: (text, error = false) => note(text, error ? "error" : "task"),
     setPacsAuth(v) {
       pacsAuth = v || "";
