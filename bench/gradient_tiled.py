@@ -40,6 +40,7 @@ def main(argv=None) -> int:
     p.add_argument("--volume", type=Path, default=None, help="a volume file (default: --synthetic)")
     p.add_argument("--synthetic", default="512,512,400", help="x,y,z of the synthetic volume")
     p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--baseline-run", default="1,1", help="y,z voxels an invocation computes in the baseline (1,1: before the runs)")
     p.add_argument("--run-z", type=int, default=None, help="the tree's voxels an invocation along z (default: the pass's)")
     p.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
@@ -57,7 +58,9 @@ def main(argv=None) -> int:
     read = shaderlib._read
     passes = {}
     for name in ("baseline", "tree"):
-        gp = GradientPass(shaderlib.ProgramCache(ctx), run_z=1 if name == "baseline" else args.run_z)  # before: a voxel each
+        by, bz = (int(v) for v in args.baseline_run.split(","))
+        gp = (GradientPass(shaderlib.ProgramCache(ctx), run_z=bz, run_y=by) if name == "baseline"
+              else GradientPass(shaderlib.ProgramCache(ctx), run_z=args.run_z))
         tex = gp.create(vgpu)
         shaderlib._read = (lambda f: baseline if f == "gradient.comp" else read(f)) if name == "baseline" else read
         try:

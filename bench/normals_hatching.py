@@ -81,14 +81,18 @@ def variant_sources(name: str) -> dict[str, str]:
     from voxlight.gpu.shaderlib import shader_dir
 
     tree = {f: (shader_dir() / f).read_text() for f in ("gradient.comp", "include/shading.glsl")}
-    plain = tree["gradient.comp"].replace("vec3 g = smoothed_gradient(lo, mid, up, u_spacing_mm, plain);",
-                                          "vec3 g = voxel_gradient(p, u_volume_size, u_spacing_mm);\n        plain = g;")
-    assert plain != tree["gradient.comp"], "gradient.comp changed: update the bench's variants"
+    plain = tree["gradient.comp"]
+    for call, voxel in (("vec3 g = smoothed_gradient(rows012(lo), rows012(mid), rows012(up), u_spacing_mm, plain);", "p"),
+                        ("g = smoothed_gradient(rows123(lo), rows123(mid), rows123(up), u_spacing_mm, plain);",
+                         "p + ivec3(0, 1, 0)")):  # an invocation's two rows
+        assert call in plain, "gradient.comp changed: update the bench's variants"
+        plain = plain.replace(call, call.split("=")[0] + f"= voxel_gradient({voxel}, u_volume_size, u_spacing_mm); plain = g;")
     if name == "rgba8":
         grad = plain.replace("layout(rgba16f", "layout(rgba8")
-        store = "        imageStore(u_gradient, p, vec4(-g, clamp(length(plain) * u_magnitude_scale, 0.0, 1.0)));"
-        assert store in grad, "gradient.comp changed: update the bench's variants"
-        grad = grad.replace(store, "\n".join("    " + line for line in OLD_GRADIENT.splitlines()))
+        for voxel in ("p", "p + ivec3(0, 1, 0)"):
+            store = f"imageStore(u_gradient, {voxel}, vec4(-g, clamp(length(plain) * u_magnitude_scale, 0.0, 1.0)));"
+            assert store in grad, "gradient.comp changed: update the bench's variants"
+            grad = grad.replace(store, "{" + " ".join(OLD_GRADIENT.replace("u_gradient, p,", f"u_gradient, {voxel},").split()) + "}")
         shading = tree["include/shading.glsl"].replace("normalize(g.xyz + 1e-9)", "normalize(g.xyz * 2.0 - 1.0 + 1e-6)")
         return {"gradient.comp": grad, "include/shading.glsl": shading}
     if name == "f16_plain":

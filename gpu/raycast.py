@@ -35,8 +35,9 @@ class GradientPass:
     yet done, and remembers them in the texture's `extra` (a bool per skip block).  A CT-Bone
     frame of a 512x512x400 CT waited 10 s on llvmpipe for the whole volume's gradient."""
 
-    def __init__(self, programs: ProgramCache, run_z: int | None = None):
+    def __init__(self, programs: ProgramCache, run_z: int | None = None, run_y: int = 2):
         self.programs = programs
+        self.run_y = run_y  # rows along y an invocation computes: gradient.comp's 2 (1 before, bench/gradient_tiled.py)
         self.run_z = run_z  # voxels along z an invocation computes (gradient.comp); None: a block's
 
     def create(self, vgpu: VolumeGPU) -> moderngl.Texture3D:
@@ -60,7 +61,7 @@ class GradientPass:
             tex.bind_to_image(0, read=False, write=True)
 
         run_on_blocks(self.programs, "gradient.comp", missing, vgpu.skip_blocks.block, bind,
-                      run_z=self.run_z or vgpu.skip_blocks.block)
+                      run_z=self.run_z or vgpu.skip_blocks.block, run_y=self.run_y)
         tex.extra |= missing
 
 

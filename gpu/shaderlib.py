@@ -120,17 +120,18 @@ MAX_WORK_GROUPS = 65535  # per dispatch axis: OpenGL 4.3's guaranteed minimum
 
 
 def run_on_blocks(programs: "ProgramCache", name: str, mask, block: int, bind, defines: dict | None = None,
-                  run_z: int = 1) -> None:
+                  run_z: int = 1, run_y: int = 1) -> None:
     """Run the compute shader `name` on the blocks set in `mask` (bool (z, y, x), `block` voxels
     an edge): the blocks' (x, y, z) voxel origins go to storage buffer 0, one column of work groups
-    of 8x8x1 (BLOCK, LX, LY, LZ, RUN_Z defined) covers a block, each invocation `run_z` voxels along
-    z, `u_first_block` says which block the dispatch starts at.  `bind(prog)` binds the shader's own
+    of 8 x 8/run_y x 1 (BLOCK, LX, LY, LZ, RUN_Z defined) covers a block, each invocation `run_y`
+    voxels along y and `run_z` along z, `u_first_block` says which block the dispatch starts at.  `bind(prog)` binds the shader's own
     textures, images and uniforms; `defines`: the shader's own variant."""
     origins = np.zeros((int(mask.sum()), 4), np.int32)
     origins[:, :3] = np.argwhere(mask)[:, ::-1] * block
     if not len(origins):
         return
-    lx = ly = min(8, block)
+    lx = min(8, block)
+    ly = lx // run_y
     prog = programs.compute(name, {**(defines or {}), "BLOCK": block, "LX": lx, "LY": ly, "LZ": 1, "RUN_Z": run_z})
     buf = programs.ctx.buffer(origins.tobytes())
     try:
@@ -140,7 +141,7 @@ def run_on_blocks(programs: "ProgramCache", name: str, mask, block: int, bind, d
         per_dispatch = MAX_WORK_GROUPS // groups_z
         for first in range(0, len(origins), per_dispatch):
             set_uniform(prog, "u_first_block", first)
-            prog.run(block // lx, block // ly, groups_z * min(per_dispatch, len(origins) - first))
+            prog.run(block // lx, block // (ly * run_y), groups_z * min(per_dispatch, len(origins) - first))
         programs.ctx.memory_barrier()
     finally:
         buf.release()

@@ -7,16 +7,16 @@
 // in diffuse').
 //
 // Only the blocks a transfer function can show are computed (the shading reads the
-// gradient only where a segment has opacity): the dispatch is BLOCK/LX x BLOCK/LY x
-// (n * BLOCK/LZ) work groups for n blocks whose voxel origins are listed in `Blocks`,
-// u_first_block onwards.  Groups are rows along x (LX = LY = 8, LZ = 1): llvmpipe runs
+// gradient only where a segment has opacity): the dispatch is BLOCK/LX x BLOCK/(2 LY) x
+// (n * BLOCK/(LZ RUN_Z)) work groups for n blocks whose voxel origins are listed in `Blocks`,
+// u_first_block onwards.  Groups are rows along x (LX = 8, LY = 4, LZ = 1): llvmpipe runs
 // neighbouring invocations in one SIMD vector, and rows keep their fetches together
 // (half the time of 4x4x4 groups).
 //
-// Each invocation runs along z through RUN_Z voxels, keeping the 3x3 neighbourhoods of the slices
-// below, at and above the voxel: 9 fetches a voxel after the first, not 26.  It sums the 26
-// neighbours in the same order as before, so the texture is byte for byte the 26-fetch one's
-// (BENCHMARKS.md 'Gradient pass, tiled (issue 20)').
+// Each invocation computes two rows along y (a group is LX x 2 LY) and runs along z through
+// RUN_Z voxels, keeping the 3x4 values of the slices below, at and above them: 6 fetches a voxel
+// after the first, not 26.  It sums the 26 neighbours in the same order as before, so the texture
+// is byte for byte the 26-fetch one's (BENCHMARKS.md 'Gradient pass, tiled (issue 20)').
 layout(local_size_x = LX, local_size_y = LY, local_size_z = LZ) in;
 #include "volume.glsl"
 uniform ivec3 u_volume_size;
@@ -35,10 +35,12 @@ vec3 row3(ivec3 p, ivec3 hi) {
                 texelFetch(u_volume, clamp(p + ivec3(1, 0, 0), ivec3(0), hi), 0).r);
 }
 
-// The 3x3 values about (p.x, p.y) in slice p.z: column dy + 1, component dx + 1.
-mat3 slice3(ivec3 p, ivec3 hi) {
-    return mat3(row3(p - ivec3(0, 1, 0), hi), row3(p, hi), row3(p + ivec3(0, 1, 0), hi));
+// The 3x4 values about (p.x, p.y) and (p.x, p.y + 1) in slice p.z: column dy + 1, component dx + 1.
+mat4x3 slice4(ivec3 p, ivec3 hi) {
+    return mat4x3(row3(p - ivec3(0, 1, 0), hi), row3(p, hi), row3(p + ivec3(0, 1, 0), hi), row3(p + ivec3(0, 2, 0), hi));
 }
+mat3 rows012(mat4x3 s) { return mat3(s[0], s[1], s[2]); }
+mat3 rows123(mat4x3 s) { return mat3(s[1], s[2], s[3]); }
 
 // Neighbour (dx, dy, dz) of value v: its term of the [1 2 1]-smoothed differences and of the plain ones.
 #define W(a) float(2 - abs(a))
@@ -66,18 +68,23 @@ vec3 smoothed_gradient(mat3 lo, mat3 mid, mat3 up, vec3 spacing_mm, out vec3 pla
 void main() {
     ivec3 group = ivec3(gl_WorkGroupID);
     int block = u_first_block + group.z / GZ;
-    ivec3 in_block = ivec3(LX, LY, LZ * RUN_Z) * ivec3(group.x, group.y, group.z % GZ)
-                   + ivec3(gl_LocalInvocationID) * ivec3(1, 1, RUN_Z);
+    ivec3 run = ivec3(1, 2, RUN_Z);  // voxels an invocation computes
+    ivec3 in_block = ivec3(LX, LY, LZ) * run * ivec3(group.x, group.y, group.z % GZ) + ivec3(gl_LocalInvocationID) * run;
     ivec3 p = block_origin[block].xyz + in_block;
     if (any(greaterThanEqual(p, u_volume_size))) return;
     ivec3 hi = u_volume_size - 1;
-    mat3 lo = slice3(p - ivec3(0, 0, 1), hi), mid = slice3(p, hi);
+    bool second = p.y < hi.y;  // row p.y + 1 is in the volume
+    mat4x3 lo = slice4(p - ivec3(0, 0, 1), hi), mid = slice4(p, hi);
     for (int k = 0; k < RUN_Z && p.z <= hi.z; ++k, ++p.z) {
-        mat3 up = slice3(p + ivec3(0, 0, 1), hi);
+        mat4x3 up = slice4(p + ivec3(0, 0, 1), hi);
         // The magnitude (gradient opacity, the shading's weight) stays the plain central differences'.
         vec3 plain;
-        vec3 g = smoothed_gradient(lo, mid, up, u_spacing_mm, plain);
+        vec3 g = smoothed_gradient(rows012(lo), rows012(mid), rows012(up), u_spacing_mm, plain);
         imageStore(u_gradient, p, vec4(-g, clamp(length(plain) * u_magnitude_scale, 0.0, 1.0)));
+        if (second) {
+            g = smoothed_gradient(rows123(lo), rows123(mid), rows123(up), u_spacing_mm, plain);
+            imageStore(u_gradient, p + ivec3(0, 1, 0), vec4(-g, clamp(length(plain) * u_magnitude_scale, 0.0, 1.0)));
+        }
         lo = mid;
         mid = up;
     }

@@ -443,6 +443,34 @@ def test_gradient_is_computed_in_the_blocks_a_tf_shows_and_matches_numpy(rendere
         renderer.remove_volume("grad")
 
 
+def test_gradient_of_noise_matches_numpy_at_faces_block_borders_and_odd_sizes(renderer):
+    """gradient.comp's invocations each run along z through a skip block and compute two rows
+    along y from the slices they keep: on random values (every one of the 26 neighbours counts),
+    odd sizes along every axis (partial blocks, partial runs, a lone last row) and anisotropic
+    spacing, the blocks around one occupied block and then all of them give the numpy Sobel
+    estimator, faces and block borders included."""
+    data = np.random.default_rng(7).integers(-1000, 2000, (27, 35, 37)).astype(np.int16)  # z, y, x
+    vol = Volume(data, (0.8, 1.1, 1.7), "CT")
+    renderer.add_volume("grad_noise", vol)
+    vgpu = renderer.gpu("grad_noise")
+    passes = renderer.gradients
+    tex = passes.create(vgpu)
+    try:
+        b = vgpu.skip_blocks.block
+        occupied = np.zeros_like(tex.extra)
+        occupied[0, 2, -1] = True  # at the z = 0 and x = max faces
+        expected = _numpy_gradient_texels(vol)
+        for mask in (occupied, np.ones_like(occupied)):
+            passes.cover(tex, vgpu, mask)
+            got = np.frombuffer(tex.read(), np.float16).reshape(data.shape + (4,)).astype(np.float64)
+            covered = np.repeat(np.repeat(np.repeat(tex.extra, b, 0), b, 1), b, 2)[:data.shape[0], :data.shape[1], :data.shape[2]]
+            np.testing.assert_allclose(got[covered], expected[covered], rtol=2e-3, atol=1e-5)
+        assert covered.all()
+    finally:
+        tex.release()
+        renderer.remove_volume("grad_noise")
+
+
 def test_shaded_frames_are_the_same_with_the_gradient_computed_only_where_the_tf_shows(renderer):
     """A diffuse frame from the block-wise gradient equals one from a gradient computed over
     the whole volume, also with coarse steps and without empty-space skipping."""
