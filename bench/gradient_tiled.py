@@ -1,13 +1,17 @@
 """The gradient pass, tiled (BENCHMARKS.md 'Gradient pass, tiled (issue 20)'): the tree's
-gradient.comp against a baseline source (HEAD's before the tile: 26 texel fetches a voxel), paired
-in one process on one context, each pass over the whole volume (every block) timed alone between
-ctx.finish() calls, in the order A B B A ..., medians over --rounds; then both textures read back
-and compared byte for byte.
+gradient.comp against a baseline source, paired in one process on one context, each pass over
+the whole volume (every block) timed alone between ctx.finish() calls, in the order A B B A ...,
+medians over --rounds; then both textures read back and compared byte for byte (exit 1 if any
+half differs).  --baseline-run y,z: the voxels an invocation of the baseline computes (1,1: the
+26-fetch shader, a voxel each; 1,8: the z runs of 46cd89b).
 
-    git show 264e546~0:shaders/gradient.comp > /tmp/gradient_before.comp   # or any older version
-    .venv/bin/python bench/gradient_tiled.py --baseline-shader /tmp/gradient_before.comp \\
+    git show 46cd89b~1:shaders/gradient.comp > /tmp/gradient_26fetch.comp
+    .venv/bin/python bench/gradient_tiled.py --baseline-shader /tmp/gradient_26fetch.comp \\
+        --volume /work/shared/data/ct_head_cthead/cthead.nii.gz --rounds 8
+    .venv/bin/python bench/gradient_tiled.py --baseline-shader /tmp/gradient_26fetch.comp --synthetic 512,512,400
+    git show 46cd89b:shaders/gradient.comp > /tmp/gradient_zruns.comp
+    .venv/bin/python bench/gradient_tiled.py --baseline-shader /tmp/gradient_zruns.comp --baseline-run 1,8 \\
         --volume /work/shared/data/ct_head_cthead/cthead.nii.gz
-    .venv/bin/python bench/gradient_tiled.py --baseline-shader /tmp/gradient_before.comp --synthetic 512,512,400
 """
 
 from __future__ import annotations
