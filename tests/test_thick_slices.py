@@ -134,10 +134,12 @@ def test_a_cubic_slice_filter_removes_the_terraces_on_a_sphere_of_2_mm_slices(si
     isotropic, mask = lit_face_energy(single_pass, "iso", phantoms.sphere(**SPHERE), "linear")
     thick = phantoms.sphere(spacing=(1, 1, 2), **SPHERE)
     excess = {f: lit_face_energy(single_pass, "thick", thick, f, mask)[0] - isotropic for f in SLICE_FILTERS}
-    # measured (grey levels over the 1 mm isotropic sphere's 1.59): linear +0.37, cubic +0.10,
-    # bspline -0.25.  The gradient filtered as the value counts: with a 1.5 mm edge the B-spline
-    # gave 1.40, and 1.54 with the value alone filtered (linear 2.05)
-    assert excess["linear"] > 0.25, excess
+    # measured (grey levels over the 1 mm isotropic sphere's): linear +0.19, cubic +0.05,
+    # bspline -0.14 with the Sobel gradients of 264e546 (+0.37, +0.10, -0.25 with the RGBA8
+    # unit normals before: the smoothed gradient softens the terraces too).  The gradient filtered
+    # as the value counts: with a 1.5 mm edge the B-spline gave 1.40, and 1.54 with the value
+    # alone filtered (linear 2.05)
+    assert excess["linear"] > 0.12, excess
     assert excess["cubic"] < 0.5 * excess["linear"], excess
     assert excess["bspline"] < 0.0, excess
 
