@@ -85,7 +85,8 @@ def test_frames_come_from_the_instances_in_before_the_last_arrives(tmp_path, ser
         assert np.all(preview.data[n - HELD:] == -1024)  # not in yet: air
         for k in range(n - HELD):
             assert int(preview.data[k, 20, 20]) == 100 + 20 * k and int(preview.data[k, 2, 2]) == -1000
-        assert client.get(f"/volumes/{vid}/slice", params={"plane": "axial"}).status_code == 503  # frames only
+        sliced = client.get(f"/volumes/{vid}/slice", params={"plane": "axial"})  # frames only
+        assert sliced.status_code == 503 and "slices come after the fetch" in sliced.json()["detail"]
 
         pacs.let_go.set()
         last = _frame_until(client, vid, lambda r: r.status_code == 200 and "x-voxlight-degraded" not in r.headers)
@@ -165,3 +166,45 @@ def test_the_viewer_socket_shows_the_preview_then_refines_to_the_whole_series(tm
             assert "preview" not in status and not any("preview" in d for d in status.get("degraded", ()))
             assert client.get(f"/volumes/{vid}").json()["state"] == "ready"
             assert Recording.added[-1].shape == (48, 48, n) and Recording.added[-1].value_range[1] == 100 + 20 * (n - 1)
+
+
+def test_the_stream_of_a_series_being_fetched_goes_on_from_its_preview_to_the_whole_series(tmp_path):
+    """GET .../stream of a series being fetched (a real server: its parts arrive as they are cast):
+    its first parts are previews, one of them of 6 of 8 instances while the PACS holds the last two;
+    after the let-go the stream goes on with the complete volume's frames and ends once converged
+    (fails before: 503 until the last instance)."""
+    import httpx
+
+    from service_process import ServiceProcess
+
+    n = 8
+    stack = small_stack(tmp_path / "stack", seed="fetch-preview-stream", n=n)
+    pacs = HostilePacs(stack)
+    pacs.hold_s = 300.0  # released by the test
+    pacs.held_instances = {str(pydicom.dcmread(str(f), stop_before_pixels=True).SOPInstanceUID)
+                           for f in stack["files"][-HELD:]}
+    sources = json.dumps({"pacs": {"url": pacs.url}})
+    try:
+        with ServiceProcess(tmp_path / "data", fake_renderer=True, dicomweb_sources=sources, demo="false") as server, \
+                httpx.Client(base_url=server.url, timeout=60) as http:
+            vid = http.post(f"/dicomweb/pacs/studies/{pacs.study}/series/{pacs.series}", params={"wait": 0}).json()["id"]
+            end = time.monotonic() + 60
+            while (r := http.get(f"/volumes/{vid}/render", params=SMALL)).status_code == 503:  # no preview yet
+                assert time.monotonic() < end, r.text
+                time.sleep(0.1)
+            note = f"{n - HELD} of {n} instances in".encode()
+            with http.stream("GET", f"/volumes/{vid}/stream", params=SMALL) as stream:
+                assert stream.status_code == 200
+                seen, chunks = b"", stream.iter_bytes()
+                while note not in seen:
+                    seen += next(chunks)
+                assert b"x-voxlight-degraded: a preview while the series is fetched" in seen.lower()
+                assert http.get(f"/volumes/{vid}").json()["state"] == "fetching"
+                pacs.let_go.set()
+                rest = b"".join(chunks)  # to the stream's end
+        parts = rest.split(b"--voxlightframe")
+        last = [p for p in parts if b"Content-Type: image/png" in p][-1].lower()
+        assert rest.endswith(b"--voxlightframe--\r\n") and b"preview" not in last and b"x-converged: true" in last
+    finally:
+        pacs.let_go.set()
+        pacs.stop()

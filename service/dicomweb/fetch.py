@@ -278,8 +278,10 @@ def fetch_error(job) -> DicomwebError:
     has not delivered: 503 + Retry-After while it runs, the fetch's own error once it failed."""
     if job.state == "fetching":
         return DicomwebError(503, f"volume {job.id!r} is still being fetched ({job.done}/{job.total} "
-                                  f"instances); retry after the Retry-After seconds or poll GET /volumes/"
-                                  f"{job.id} until its state is 'ready'", retry_after=1)
+                                  f"instances); its slices come after the fetch (its frames meanwhile from the "
+                                  f"instances in, where the series can be previewed): retry after the "
+                                  f"Retry-After seconds or poll GET /volumes/{job.id} until its state is "
+                                  f"'ready'", retry_after=1)
     return DicomwebError(job.status or 502, f"fetching the series failed: {job.reason}; open it again "
                                             f"(POST /dicomweb/...) to retry")
 
