@@ -300,16 +300,19 @@ def memory_note() -> list[str]:
         "- **upload**: the file in the data directory's work space (at most `VOXLIGHT_MAX_UPLOAD_BYTES`,",
         "  a zip's members at most `VOXLIGHT_MAX_EXTRACTED_BYTES` more), then `volume.npy`: 2 bytes a voxel",
         "  (int16; 4 for float data);",
-        "- **service process**: the voxels of every volume in use, 2 bytes a voxel (4 for float), about",
-        "  twice that while a file is read and converted;",
-        "- **render process**: its own copy of the voxels of the volumes it renders (2 or 4 bytes a voxel)",
-        "  and, on a software rasteriser (Mesa llvmpipe), every GPU texture in its own memory: at most",
+        "- **service process**: the voxels of every volume in use, 2 bytes a voxel (4 for float): a stored",
+        "  volume's `volume.npy` is mapped (page cache, shared with the render process), a fetched series",
+        "  is held in shared memory; about twice the voxels while a file is read and converted;",
+        "- **render process**: reads the same mapping or shared memory (no copy of its own; a volume",
+        "  stored at a coarser level is a copy at that level's size) and, on a software rasteriser",
+        "  (Mesa llvmpipe), every GPU texture in its own memory: at most",
         "  about `VOXLIGHT_GPU_MEMORY_BUDGET` (a large volume's textures are stored at the coarser levels",
         "  that fit it, BENCHMARKS.md \"Large volumes\"), more only while one frame alone needs more.",
         "",
         f"At the defaults (N = {voxels} = 512 x 512 x 2048, a {budget / gib:g} GiB budget) the largest int16 "
-        f"study is {2 * voxels / gib:g} GiB in the service and {2 * voxels / gib:g} GiB in the render process "
-        f"plus its {budget / gib:g} GiB of textures: about {(4 * voxels + budget) / gib:g} GiB besides the "
+        f"study is {2 * voxels / gib:g} GiB of voxels shared by the service and the render process, "
+        f"plus the render process's {budget / gib:g} GiB of textures: about {(2 * voxels + budget) / gib:g} GiB "
+        f"besides the "
         f"processes' own (about 0.3 GiB each). On a smaller machine lower `VOXLIGHT_MAX_VOXELS` and "
         f"`VOXLIGHT_GPU_MEMORY_BUDGET`; the upload limit ({upload} bytes) is 4 bytes a voxel of the default N.",
     ]
