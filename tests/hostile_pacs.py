@@ -96,6 +96,10 @@ class HostilePacs:
         self.url = f"http://127.0.0.1:{self.server.server_address[1]}{ROOT}"
         threading.Thread(target=self.server.serve_forever, name="hostile-pacs", daemon=True).start()
 
+    def hold_last(self, n: int) -> None:
+        """Hold the answers of the series' last `n` instances (in the order of its files) until `let_go`."""
+        self.held_instances = set(list(self.instances)[-n:])
+
     def stop(self) -> None:
         self.server.shutdown()
         self.server.server_close()

@@ -9,7 +9,6 @@ import json
 import time
 
 import numpy as np
-import pydicom
 import pytest
 from fastapi.testclient import TestClient
 
@@ -39,8 +38,7 @@ def service(tmp_path):
 
     def start(stack: dict):
         pacs = HostilePacs(stack)
-        pacs.held_instances = {str(pydicom.dcmread(str(f), stop_before_pixels=True).SOPInstanceUID)
-                               for f in stack["files"][-HELD:]}
+        pacs.hold_last(HELD)
         settings = Settings(data_dir=tmp_path / "data", demo=False, idle_refine=False,
                             dicomweb_sources=json.dumps({"pacs": {"url": pacs.url}}))
         Recording.added = []
@@ -181,8 +179,7 @@ def test_the_stream_of_a_series_being_fetched_goes_on_from_its_preview_to_the_wh
     stack = small_stack(tmp_path / "stack", seed="fetch-preview-stream", n=n)
     pacs = HostilePacs(stack)
     pacs.hold_s = 300.0  # released by the test
-    pacs.held_instances = {str(pydicom.dcmread(str(f), stop_before_pixels=True).SOPInstanceUID)
-                           for f in stack["files"][-HELD:]}
+    pacs.hold_last(HELD)
     sources = json.dumps({"pacs": {"url": pacs.url}})
     try:
         with ServiceProcess(tmp_path / "data", fake_renderer=True, dicomweb_sources=sources, demo="false") as server, \

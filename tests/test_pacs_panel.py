@@ -127,7 +127,6 @@ def test_a_series_being_fetched_shows_its_labelled_preview_then_the_whole_series
     the 3D frame appears, labelled "preview · 6 of 8 instances", while the PACS still holds the last
     two, and the slice cells say "slices after the fetch"; once they arrive the frame on screen is of
     the whole series and the slices load (fails before: no frame until the last instance)."""
-    import pydicom
     from dicom_series import small_stack
     from hostile_pacs import HostilePacs
     from service_process import ServiceProcess
@@ -136,8 +135,7 @@ def test_a_series_being_fetched_shows_its_labelled_preview_then_the_whole_series
     stack = small_stack(tmp_path / "stack", seed="pacs-panel-preview", n=8)
     pacs = HostilePacs(stack)
     pacs.hold_s = 300.0  # released by the test, not by time
-    pacs.held_instances = {str(pydicom.dcmread(str(f), stop_before_pixels=True).SOPInstanceUID)
-                           for f in stack["files"][-2:]}
+    pacs.hold_last(2)
     sources = json.dumps({"pacs": {"url": pacs.url}})
     try:
         with ServiceProcess(tmp_path / "data", fake_renderer=True, dicomweb_sources=sources, demo="true") as server, \
