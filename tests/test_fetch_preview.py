@@ -205,3 +205,21 @@ def test_the_stream_of_a_series_being_fetched_goes_on_from_its_preview_to_the_wh
     finally:
         pacs.let_go.set()
         pacs.stop()
+
+
+def test_the_viewer_socket_waits_for_the_first_instances_then_renders(tmp_path, service):
+    """With every instance held there is no preview yet: the socket answers `waiting` (not a close)
+    and sends the frame by itself once the instances are in."""
+    n = 4
+    pacs, client = service(small_stack(tmp_path / "stack", seed="fetch-preview-wait", n=n))
+    pacs.hold_last(n)
+    with client:
+        vid = client.post(f"/dicomweb/pacs/studies/{pacs.study}/series/{pacs.series}", params={"wait": 0}).json()["id"]
+        with client.websocket_connect(f"/volumes/{vid}/ws") as ws:
+            ws.send_json({**SMALL, "seq": 7})
+            waiting = ws.receive_json()
+            assert waiting["type"] == "waiting" and waiting["seq"] == 7, waiting
+            assert client.get(f"/volumes/{vid}").json()["progress"]["instances_done"] == 0
+            pacs.let_go.set()
+            status = ws.receive_json()
+            assert status["type"] == "frame" and status["seq"] == 7 and ws.receive_bytes()[:4] == b"\x89PNG"
