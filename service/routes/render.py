@@ -173,6 +173,10 @@ async def viewer_socket(websocket: WebSocket, volume_id: str) -> None:
     browser (from the service's own origin), ``Authorization: Bearer`` or ``?api_key=``
     (service/deps.py).
     Deleting the volume closes its sockets with code 4410 (after an error message).
+    A DICOMweb series still being fetched is served from its preview: each frame's status has
+    ``"preview": {"instances_in", "instances_total"}``, and each newer preview, then the complete
+    volume, sends the last request's frame again by itself; before the first preview a request is
+    answered ``{"type": "waiting"}`` and its frame follows; a failed fetch sends its error and closes 1011.
     """
     state = websocket.app.state.voxlight
     # Refusals accept first and then close, so the client sees the close code and reason
