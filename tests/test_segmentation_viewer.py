@@ -117,3 +117,23 @@ def test_the_slices_draw_the_segmentation_too(browser, segmented):  # noqa: F811
         p.shot("segmentation-slices")
         if UPDATE_DOCS:
             shutil.copyfile(ARTIFACTS / "browser-segmentation-slices.png", ROOT / "docs" / "viewer-segmentation-2x2.png")
+
+
+def test_another_volume_opens_without_the_last_one_s_segmentation(browser, segmented):  # noqa: F811
+    """A segmentation belongs to its volume: after switching to the demo volume no frame of it asks
+    for the abdomen's segmentation (the server would answer 404: no such segmentation of the demo),
+    the link drops it, and the demo's frame converges."""
+    server, vid, seg = segmented
+    with Page(browser, viewport={"width": 1400, "height": 950}) as p:
+        sent = []
+        p.page.on("websocket", lambda ws: ws.on("framesent", lambda payload: sent.append((ws.url, str(payload)))))
+        p.open(f"{server.url}/?volume={vid}&mode=diffuse&size={SIZE}&segmentation={seg['id']}")
+        before = p.seq()
+        sent.clear()
+        p.page.select_option("#volume", "demo")
+        p.wait_converged(after_seq=before)
+        demo_frames = [m for url, m in sent if "/volumes/demo/" in url]
+        assert demo_frames and not any(seg["id"] in m for m in demo_frames), (sent[:3], demo_frames[:3])
+        assert "segmentation=" not in p.page.url
+        assert p.page.locator("#seg-pick").input_value() == ""
+        assert not p.errors

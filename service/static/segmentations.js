@@ -89,10 +89,17 @@ window.VoxlightSegmentations = (panel, { api, note, changed, initial }) => {
     }
   }
 
-  async function open(id) {   // a volume was opened: its segmentations (the link's pick kept once)
+  // Another volume: the segmentation picked was the last volume's (a frame of this one asking for it
+  // would be refused), so it goes before this volume's first frame is asked for.
+  function forget(id) {
+    if (volume !== null && volume !== id) { chosen = ""; styles = {}; }
     volume = id;
     records = [];
     drawPick(); drawLabels();
+  }
+
+  async function open(id) {   // a volume was opened: its segmentations (the link's pick kept once)
+    forget(id);
     try {
       records = await (await api(`volumes/${encodeURIComponent(id)}/segmentations`)).json();
     } catch (err) {
@@ -133,5 +140,5 @@ window.VoxlightSegmentations = (panel, { api, note, changed, initial }) => {
     }
   });
 
-  return { open, fields, link };
+  return { open, forget, fields, link };
 };

@@ -1069,6 +1069,7 @@
     $("progress-text").textContent = `loading ${volumeName}…`;
     $("frame-label").textContent = "";
     syncCrop();
+    segs.forget(id);   // the last volume's segmentation is not this one's: before the first frame is asked for
     connect();
     if (fetching) { openSlices(id, null); return; }   // the slice cells say "slices after the fetch"
     await Promise.all([loadHistogram(), openSlices(id, rec), segs.open(id)]);
