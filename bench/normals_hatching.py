@@ -34,6 +34,20 @@ import artifacts  # noqa: E402
 from sphere_shading import Shading  # noqa: E402
 
 
+
+def sphere_rings(r, sphere) -> dict:
+    """The converged sphere's ring residual (bench/sphere_shading.py's Shading) in diffuse and
+    lao_diffuse, CT-AAA at 256^2; `sphere` is added to the renderer `r` as "sphere"."""
+    from voxlight.transfer import preset
+
+    out = {}
+    for mode in ("diffuse", "lao_diffuse"):
+        sreq = artifacts.request(sphere, mode, 256, "CT-AAA", zoom=1.6)
+        s = Shading(r.render("sphere", dataclasses.replace(sreq, converge=True)).rgba, sphere, sreq, 60.0,
+                    preset("CT-AAA").specular_power)
+        out[f"sphere_{mode}_rings"] = round(s.rings(), 3)
+    return out
+
 def head_request(size: int, mode: str = "diffuse"):
     from voxlight.camera import DEFAULT_LIGHT, DEFAULT_VIEW
     from voxlight.demo import demo_volume
@@ -146,7 +160,6 @@ def paired(size: int, rounds: int, volume_path: Path | None = None) -> dict:
     from voxlight import phantoms
     from voxlight.io import load_volume
     from voxlight.gpu.context import create_context
-    from voxlight.transfer import preset
 
     ctx = create_context()
     vol, req = head_request(size)
@@ -162,11 +175,7 @@ def paired(size: int, rounds: int, volume_path: Path | None = None) -> dict:
             head, _, box = crown_residual(rgba)
             fig = {"head_crown_highpass": round(head, 3)}
             r.add_volume("sphere", sphere)
-            for mode in ("diffuse", "lao_diffuse"):
-                sreq = artifacts.request(sphere, mode, 256, "CT-AAA", zoom=1.6)
-                s = Shading(r.render("sphere", dataclasses.replace(sreq, converge=True)).rgba, sphere, sreq, 60.0,
-                            preset("CT-AAA").specular_power)
-                fig[f"sphere_{mode}_rings"] = round(s.rings(), 3)
+            fig.update(sphere_rings(r, sphere))
             r.remove_volume("sphere")
             r.render("head", req)  # compiles the camera frame's programs
             r.add_volume("grad", grad_vol)
@@ -225,7 +234,6 @@ def main(argv=None) -> int:
     from voxlight import phantoms
     from voxlight.camera import Camera
     from voxlight.gpu.renderer import Renderer
-    from voxlight.transfer import preset
 
     r = Renderer()
     vol, req = head_request(args.size)
@@ -242,11 +250,7 @@ def main(argv=None) -> int:
                "head_frame_ms": round(1000 * float(np.median(times[1:])), 1)}
     sphere = phantoms.sphere(radius_mm=60.0)
     r.add_volume("sphere", sphere)
-    for mode in ("diffuse", "lao_diffuse"):
-        sreq = artifacts.request(sphere, mode, 256, "CT-AAA", zoom=1.6)
-        s = Shading(r.render("sphere", dataclasses.replace(sreq, converge=True)).rgba, sphere, sreq, 60.0,
-                    preset("CT-AAA").specular_power)
-        figures[f"sphere_{mode}_rings"] = round(s.rings(), 3)
+    figures.update(sphere_rings(r, sphere))
     r.close()
     print(json.dumps(figures))
     if args.crop:
