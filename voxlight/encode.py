@@ -38,6 +38,19 @@ def _temp_path(ext: str) -> str:
     return os.path.join(_TMP_DIR or tempfile.gettempdir(), f"voxlight-{os.getpid()}-{n}{ext}")
 
 
+@contextmanager
+def _scratch(ext: str):
+    """A temporary file's path in the memory-backed directory, removed afterwards."""
+    path = _temp_path(ext)
+    try:
+        yield path
+    finally:
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            pass
+
+
 def format_of(path: str) -> str:
     """png | jpeg | webp from an output file name (.png, .jpg, .jpeg, .webp; none: png)."""
     suffix = os.path.splitext(str(path))[1].lstrip(".").lower() or "png"
@@ -78,16 +91,10 @@ def encode_image(rgba: np.ndarray, fmt: str = "png", quality: int = 90,
     fmt = fmt.lower()
     if fmt not in FORMATS:
         raise EncodeError(f"unsupported image format {fmt!r}; use png, jpeg or webp")
-    path = _temp_path(FORMATS[fmt])
-    try:
+    with _scratch(FORMATS[fmt]) as path:
         write_image(path, rgba, fmt, quality, text)
         with open(path, "rb") as f:
             return f.read()
-    finally:
-        try:
-            os.unlink(path)
-        except FileNotFoundError:
-            pass
 
 
 def read_text(path: str) -> dict[str, str]:
@@ -111,20 +118,6 @@ def read_image(path: str) -> np.ndarray:
         return np.asarray(inp.read_image(format=oiio.UINT8))
     finally:
         inp.close()
-
-
-
-@contextmanager
-def _scratch(ext: str):
-    """A temporary file's path in the memory-backed directory, removed afterwards."""
-    path = _temp_path(ext)
-    try:
-        yield path
-    finally:
-        try:
-            os.unlink(path)
-        except FileNotFoundError:
-            pass
 
 
 def decode_image(data: bytes, ext: str = ".png") -> np.ndarray:
