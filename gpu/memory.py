@@ -27,6 +27,7 @@ again (a bake of a state's earlier step) it drops at once.
 from __future__ import annotations
 
 import gc
+import math
 import sys
 import weakref
 from dataclasses import dataclass
@@ -36,7 +37,15 @@ from moderngl import InvalidObject
 
 from ..renderer import GpuOutOfMemory
 
-_COMPONENT_BYTES = {"1": 1, "2": 2, "4": 4}  # moderngl dtypes: f1, nu2, u4, ... end in their size
+
+def dtype_bytes(dtype: str) -> int:
+    """Bytes of one component of a moderngl dtype: f1, u1, nu2, f2, f4 ... end in their size."""
+    return int(dtype[-1])
+
+
+def texture_bytes(tex) -> int:
+    """Bytes of a moderngl texture (2D or 3D)."""
+    return math.prod(tex.size) * tex.components * dtype_bytes(tex.dtype)
 
 
 class OverBudget(GpuOutOfMemory):
@@ -180,12 +189,11 @@ class BudgetedContext:
         return self.budget._made(make(*args, **kwargs), nbytes)
 
     def texture(self, size, components, *args, **kwargs):
-        n = int(size[0]) * int(size[1]) * int(components) * _COMPONENT_BYTES[kwargs.get("dtype", "f1")[-1]]
+        n = int(size[0]) * int(size[1]) * int(components) * dtype_bytes(kwargs.get("dtype", "f1"))
         return self._alloc(n, self.inner.texture, size, components, *args, **kwargs)
 
     def texture3d(self, size, components, *args, **kwargs):
-        n = int(size[0]) * int(size[1]) * int(size[2]) * int(components) * \
-            _COMPONENT_BYTES[kwargs.get("dtype", "f1")[-1]]
+        n = int(size[0]) * int(size[1]) * int(size[2]) * int(components) * dtype_bytes(kwargs.get("dtype", "f1"))
         return self._alloc(n, self.inner.texture3d, size, components, *args, **kwargs)
 
     def buffer(self, data=None, reserve=0, dynamic=False):

@@ -48,7 +48,7 @@ from .labels import LabelGPU, LabelledTF
 from . import gradient_opacity
 from .illumination.terms import StateEvicted
 from .levels import LevelUpload, open_levels, probe_sampling
-from .memory import MemoryBudget, OverBudget, Pool
+from .memory import MemoryBudget, OverBudget, Pool, texture_bytes
 from .raycast import GradientPass, RaycastPass, read_rgba
 from .shaderlib import ProgramCache
 from .volume_gpu import VolumeGPU
@@ -111,7 +111,7 @@ class _Resident:
     def nbytes(self) -> int:
         n = self.gpu.nbytes if self.gpu else 0
         if self.gradient is not None:
-            n += _texture3d_bytes(self.gradient)
+            n += texture_bytes(self.gradient)
         if self.pending is not None:
             n += self.pending.nbytes
         return n
@@ -122,11 +122,6 @@ def _reads_gradient(request: RenderRequest, composite: str = "dvr") -> bool:
     TF has a gradient opacity (and it composites, not projects: gpu/variant.py)."""
     composite = MODES[request.mode].composite if composite == "dvr" else composite
     return MODES[request.mode].gradient or gradient_opacity.applies(request.tf, composite)
-
-
-def _texture3d_bytes(tex) -> int:
-    """Bytes of a 3D texture (the gradient's: RGBA16F, 8 a voxel)."""
-    return int(tex.width * tex.height * tex.depth * tex.components * int(tex.dtype[1:]))
 
 
 @dataclass(frozen=True)
@@ -290,7 +285,7 @@ class Renderer:
                 continue
             yield ("volume", key), res.nbytes, lambda r=res: self._evict_volume(r)
             if res.gradient is not None:
-                yield ("gradient", key), _texture3d_bytes(res.gradient), lambda r=res: self._drop_gradient(r)
+                yield ("gradient", key), texture_bytes(res.gradient), lambda r=res: self._drop_gradient(r)
             for tf_key in vgpu.tf_keys():
                 yield ("tf", key, tf_key), vgpu.tf_nbytes(tf_key), lambda r=res, k=tf_key: r.gpu and r.gpu.drop_tf(k)
 

@@ -25,6 +25,7 @@ from ..camera import Framing
 from ..volume import Volume
 from .blocks import BlockTable, empty_radius, leap_block, leap_radius, main_components, refined
 
+from .memory import texture_bytes
 from .shaderlib import COMMON_DEFINES
 
 TF_TABLE_SIZE = COMMON_DEFINES["TF_TABLE_SIZE"]  # the shaders know them as compile-time constants
@@ -227,7 +228,7 @@ class VolumeGPU:
                 n += int(np.prod(self.leap_blocks.grid))
         n += len(self._alpha_tables.get(tf_key, ())) * PREINT_SIZE * PREINT_SIZE * 16
         for t in self._derived.get(tf_key, {}).values():
-            n += t.width * t.height * t.depth * t.components * int(t.dtype[-1])  # f1, u1, nu2, f4...: its size
+            n += texture_bytes(t)
         return n
 
     @property

@@ -37,7 +37,7 @@ import numpy as np
 
 from ...cache_keys import BakedKey
 from ...modes import MODES
-from ..memory import MemoryBudget, OverBudget, Pool
+from ..memory import MemoryBudget, OverBudget, Pool, texture_bytes
 from ..shaderlib import set_uniform
 from ..variant import variant
 from . import passes
@@ -209,10 +209,10 @@ class CombinedIllumination:
 
     def entries(self) -> list[tuple[tuple, int]]:
         """((kind, key), GPU bytes) of every baked texture, the bake under way included."""
-        out = [(("baked", k), _texture_bytes(t)) for k, t in self._baked.items()]
-        out += [(("prelit", k), _texture_bytes(t)) for k, (t, _) in self._prelit.items()]
+        out = [(("baked", k), texture_bytes(t)) for k, t in self._baked.items()]
+        out += [(("prelit", k), texture_bytes(t)) for k, (t, _) in self._prelit.items()]
         if self._pending is not None:
-            out.append((("pending", self._pending[0]), _texture_bytes(self._pending[1])))
+            out.append((("pending", self._pending[0]), texture_bytes(self._pending[1])))
         return out
 
     def _budget_parts(self):
@@ -245,7 +245,7 @@ class CombinedIllumination:
         textures = list(self._baked.values()) + [tex for tex, _ in self._prelit.values()]
         if self._pending is not None:
             textures.append(self._pending[1])
-        return sum(_texture_bytes(t) for t in textures)
+        return sum(texture_bytes(t) for t in textures)
 
     def release(self) -> None:
         for tex in self._baked.values():
@@ -255,8 +255,3 @@ class CombinedIllumination:
         self._baked.clear()
         self._prelit.clear()
         self._drop_pending()
-
-
-def _texture_bytes(tex) -> int:
-    """Bytes of a baked texture: every one has 16-bit components (f2 or nu2)."""
-    return tex.width * tex.height * tex.depth * tex.components * 2

@@ -39,6 +39,7 @@ import numpy as np
 from ...cache_keys import (LIGHT_DECIMALS, CacheKey, PartPlan, PlanValues, capped_shadow_dims, medium_key,
                            register_part, shadow_grid_dims)
 from ...modes import check_terms
+from ..memory import texture_bytes
 from ..shaderlib import set_uniform
 from . import passes
 from .layout import Layout, atlas_layout, dense_layout
@@ -49,11 +50,6 @@ QUICK_SHADOW_EDGE = 64  # the coarse grid that stands in while a finer one is sw
 
 class StateEvicted(RuntimeError):
     """The sub-state was evicted (or its volume dropped); ask the cache again."""
-
-
-def _tex_bytes(tex) -> int:
-    per = {"f1": 1, "u1": 1, "i1": 1, "f2": 2, "u2": 2, "i2": 2, "nu2": 2, "f4": 4, "u4": 4, "i4": 4}[tex.dtype]
-    return int(np.prod(tex.size)) * tex.components * per
 
 
 class StepBudget:
@@ -129,7 +125,7 @@ class Part:
             elif isinstance(obj, moderngl.Buffer):
                 n += obj.size
             else:
-                n += _tex_bytes(obj)
+                n += texture_bytes(obj)
         return n
 
     def check(self):
