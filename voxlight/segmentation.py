@@ -65,9 +65,7 @@ def parse_label_styles(text) -> tuple[LabelStyle, ...]:
             styles[v] = LabelStyle(v, visible=rest == "on")
             continue
         colour, _, opacity = rest.partition(":")
-        h = colour.lstrip("#")
-        rgb = tuple(int(h[i:i + 2], 16) / 255 for i in (0, 2, 4))
-        styles[v] = LabelStyle(v, rgb, float(opacity) if opacity else 1.0)  # type: ignore[arg-type]
+        styles[v] = LabelStyle(v, rgb_of(colour), float(opacity) if opacity else 1.0)
     return tuple(styles[v] for v in sorted(styles))
 
 
@@ -80,8 +78,7 @@ def format_label_styles(styles: tuple[LabelStyle, ...]) -> str:
         elif s.rgb is None:
             out.append(f"{s.value}:on")
         else:
-            hexa = "".join(f"{round(c * 255):02x}" for c in s.rgb)
-            out.append(f"{s.value}:#{hexa}" + ("" if s.opacity == 1.0 else f":{s.opacity:g}"))
+            out.append(f"{s.value}:{hex_colour(s.rgb)}" + ("" if s.opacity == 1.0 else f":{s.opacity:g}"))
     return ",".join(out)
 
 
@@ -122,6 +119,12 @@ def default_colour(value: int) -> tuple[float, float, float]:
 
 def hex_colour(rgb) -> str:
     return "#" + "".join(f"{round(float(c) * 255):02x}" for c in rgb)
+
+
+def rgb_of(hex_text: str) -> tuple[float, float, float]:
+    """'#rrggbb' (or 'rrggbb', already checked) -> (r, g, b) in 0..1: the inverse of hex_colour."""
+    h = hex_text.lstrip("#")
+    return tuple(int(h[i:i + 2], 16) / 255 for i in (0, 2, 4))  # type: ignore[return-value]
 
 
 def label_values(data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -204,8 +207,7 @@ def parse_label_table(text: str) -> dict[int, dict]:
             if "color" in entry:
                 if not isinstance(entry["color"], str) or not re.match(r"^#?[0-9a-fA-F]{6}$", entry["color"]):
                     raise SegmentationError(f"label table: label {key}: color must be #rrggbb")
-                h = entry["color"].lstrip("#")
-                item["color"] = tuple(int(h[i:i + 2], 16) / 255 for i in (0, 2, 4))
+                item["color"] = rgb_of(entry["color"])
             out[int(key)] = item
         return out
     for n, line in enumerate(text.splitlines(), 1):
@@ -275,7 +277,7 @@ def label_colours(header) -> dict[int, tuple[float, float, float]]:
         table = json.loads(dict(header).get(COLOURS_HEADER, "{}"))
     except ValueError:
         return {}
-    return {int(v): tuple(int(h.lstrip("#")[i:i + 2], 16) / 255 for i in (0, 2, 4)) for v, h in table.items()}
+    return {int(v): rgb_of(h) for v, h in table.items()}
 
 
 def label_volume(labels, volume):
