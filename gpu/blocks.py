@@ -237,11 +237,11 @@ class BlockTable:
         occupied or more: a TF change waits for the finest table)."""
         extra = getattr(tf, "occupied_blocks", None)  # blocks a TF occupies besides its values' (gpu/labels.py)
         if within is None:
-            occupied = tf.max_alpha_in(self.vmin.ravel(), self.vmax.ravel(), pad=margin).reshape(self.vmin.shape) > 0
-            return occupied | extra(self.block) if extra is not None else occupied
-        idx = np.flatnonzero(within)
-        occupied = np.zeros(self.vmin.size, bool)
-        occupied[idx] = touches_visible(tf, self.vmin.ravel()[idx], self.vmax.ravel()[idx], margin)
+            occupied = tf.max_alpha_in(self.vmin.ravel(), self.vmax.ravel(), pad=margin) > 0
+        else:
+            idx = np.flatnonzero(within)
+            occupied = np.zeros(self.vmin.size, bool)
+            occupied[idx] = touches_visible(tf, self.vmin.ravel()[idx], self.vmax.ravel()[idx], margin)
         occupied = occupied.reshape(self.vmin.shape)
         return occupied | extra(self.block) if extra is not None else occupied
 
