@@ -231,7 +231,11 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
         await websocket.send_json({"type": "error", "detail": f"volume {volume_id!r} was deleted"})
         await websocket.close(code=DELETED_CLOSE_CODE)
 
-    async def fetch_failed(exc: Exception) -> None:
+    async def fetch_ended(exc: Exception) -> None:
+        """What `_newer` raised: the volume deleted (VolumeGone) or the fetch's error (close 1011)."""
+        if isinstance(exc, VolumeGone):
+            await deleted()
+            return
         await _send_error(websocket, exc)
         await websocket.close(code=1011)
 
@@ -249,17 +253,12 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
                 if record is None or _is_preview(record):  # a fetch under way
                     try:
                         newer = await _newer(websocket, state, record, wait=False)
-                    except VolumeGone:
+                    except Exception as exc:  # noqa: BLE001 - deleted, or the fetch failed
                         waiter.cancel()
-                        await deleted()
+                        await fetch_ended(exc)
                         return
-                    except Exception as exc:  # noqa: BLE001 - the fetch failed: its error, as HTTP answers it
-                        waiter.cancel()
-                        await fetch_failed(exc)
-                        return
-                    refined = newer is not record
+                    refined = newer is not record and msg is not None  # the frame on screen is cast again
                     record = newer
-                    refined = refined and msg is not None  # the frame on screen is cast again
                 elif not await _still_there(state, record):
                     waiter.cancel()
                     await deleted()
@@ -278,11 +277,8 @@ async def _viewer_loop(websocket: WebSocket, state, volume_id: str, record: Volu
                 if record is None or _is_preview(record):  # a fetch under way: its newest preview
                     try:
                         record = await _newer(websocket, state, record, wait=False)
-                    except VolumeGone:
-                        await deleted()
-                        return
-                    except Exception as exc:  # noqa: BLE001 - the fetch failed
-                        await fetch_failed(exc)
+                    except Exception as exc:  # noqa: BLE001 - deleted, or the fetch failed
+                        await fetch_ended(exc)
                         return
                 else:  # another replica may have deleted it
                     record = await anyio.to_thread.run_sync(state.store.lookup, record.id)
