@@ -28,8 +28,8 @@ import numpy as np
 
 _SHARED: "weakref.WeakValueDictionary[int, np.ndarray]" = weakref.WeakValueDictionary()
 """Base arrays made here, by the address of their first byte: how `shared_ref` knows one."""
-_FDS: dict[int, int] = {}
-_OFFSETS: dict[int, int] = {}
+_FILES: dict[int, tuple[int, int]] = {}
+"""(descriptor, offset of the array in its file) of each of them, by the same address."""
 
 
 @dataclass(frozen=True)
@@ -100,15 +100,13 @@ def shared_file(path) -> np.ndarray:
 def _register(arr: np.ndarray, fd: int, offset: int) -> None:
     key = arr.__array_interface__["data"][0]
     _SHARED[key] = arr
-    _FDS[key] = fd
-    _OFFSETS[key] = offset
+    _FILES[key] = (fd, offset)
     weakref.finalize(arr, _release, key, fd)  # the file goes with the last view of it
 
 
 def _release(key: int, fd: int) -> None:
-    if _FDS.get(key) == fd:
-        del _FDS[key]
-        _OFFSETS.pop(key, None)
+    if _FILES.get(key, (None,))[0] == fd:
+        del _FILES[key]
     os.close(fd)
 
 
@@ -117,9 +115,10 @@ def shared_ref(arr: np.ndarray) -> SharedRef | None:
     `shared_file`."""
     key = arr.__array_interface__["data"][0]
     base = _SHARED.get(key)
-    if base is None or key not in _FDS or not arr.flags.c_contiguous or arr.nbytes != base.nbytes:
+    if base is None or key not in _FILES or not arr.flags.c_contiguous or arr.nbytes != base.nbytes:
         return None
-    return SharedRef(os.getpid(), _FDS[key], tuple(arr.shape), arr.dtype.str, _OFFSETS.get(key, 0))
+    fd, offset = _FILES[key]
+    return SharedRef(os.getpid(), fd, tuple(arr.shape), arr.dtype.str, offset)
 
 
 def attach(ref: SharedRef) -> np.ndarray:
@@ -136,7 +135,7 @@ def attach(ref: SharedRef) -> np.ndarray:
 
 
 def _key_of(ref: SharedRef) -> int:
-    for key, fd in _FDS.items():
+    for key, (fd, _) in _FILES.items():
         if fd == ref.fd:
             return key
     return -1
