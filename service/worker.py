@@ -289,11 +289,16 @@ class RenderWorker:
         def _remove(renderer: Renderer) -> None:
             if self._registered.pop(volume_id, None) is not None:
                 renderer.remove_volume(volume_id)  # its segmentations' label maps too
-            for key in [k for k in self._registered if k.startswith(labels_key(volume_id, ""))]:
-                del self._registered[key]
+            self._forget_label_maps(volume_id)
             self._idle_pending = renderer.idle_pending()
 
         return self.call(_remove)
+
+    def _forget_label_maps(self, volume_id: str) -> None:
+        """The volume's label maps are no longer in the renderer (Renderer.remove_volume and
+        add_volume drop them with it); a labelled frame adds its own again."""
+        for key in [k for k in self._registered if k.startswith(labels_key(volume_id, ""))]:
+            del self._registered[key]
 
     def forget_labels(self, volume_id: str, segmentation: str) -> Future:
         """A segmentation was deleted: its label map leaves the renderer."""
@@ -420,6 +425,7 @@ class RenderWorker:
         if self._registered.get(job.volume_id) is not job.volume:
             if job.volume_id in self._registered:
                 renderer.remove_volume(job.volume_id)
+            self._forget_label_maps(job.volume_id)  # the renderer drops them with the volume: added again below
             renderer.add_volume(job.volume_id, job.volume)
             self._registered[job.volume_id] = job.volume
         if job.labels is not None:

@@ -413,3 +413,27 @@ def test_a_slice_draws_the_labels_over_the_grey(client):
     hidden = client.get(f"/volumes/{vid}/slice", params={**q, "segmentation": sid, "labels": "2:off,5:off"})
     assert np.array_equal(np.asarray(Image.open(io.BytesIO(hidden.content)).convert("RGB")), plain)
     assert client.get(f"/volumes/{vid}/slice", params={**q, "segmentation": "nosuch"}).status_code == 404
+
+
+def test_a_labelled_frame_after_its_volume_is_registered_again_still_draws_the_labels():
+    """A volume's record can bring a new Volume of the same id (a fetched series once it is written
+    to disk: store.py persist_fetched maps it from volume.npy); the worker then adds it to the
+    renderer again, which drops the label maps beside it, so the next labelled frame must add its
+    label map again (it raised KeyError 'segmentation ... was not added')."""
+    from voxlight.gpu.renderer import Renderer
+    from voxlight.service.worker import RenderJob, RenderWorker
+
+    def volume():
+        return Volume(np.ascontiguousarray(_ct().transpose(2, 1, 0)), (1.0, 1.0, 1.0), "CT")
+
+    labels = Volume(np.ascontiguousarray(_labels().transpose(2, 1, 0)).astype(np.int16), (1.0, 1.0, 1.0), "SEG")
+    request = RenderRequest(tf=preset("CT-Bone"), mode="diffuse", width=16, height=16,
+                            labels=LabelView(segmentation="s"))
+    worker = RenderWorker(lambda: Renderer(memory_budget_bytes=1 << 28), idle_refine=False)
+    worker.start()
+    try:
+        for _ in range(2):  # the second job's Volume is another object of the same id
+            frame = worker.submit(RenderJob("v", volume(), request, labels=labels)).result(60).frame
+            assert frame.rgba.shape[:2] == (16, 16)
+    finally:
+        worker.stop()
