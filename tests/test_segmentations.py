@@ -416,10 +416,10 @@ def test_a_slice_draws_the_labels_over_the_grey(client):
 
 
 def test_a_labelled_frame_after_its_volume_is_registered_again_still_draws_the_labels():
-    """A volume's record can bring a new Volume of the same id (a fetched series once it is written
-    to disk: store.py persist_fetched maps it from volume.npy); the worker then adds it to the
-    renderer again, which drops the label maps beside it, so the next labelled frame must add its
-    label map again (it raised KeyError 'segmentation ... was not added')."""
+    """A job can bring a new Volume of the same id (a DICOMweb fetch's previews and then its complete
+    series are each another Volume of the one id: service/dicomweb/fetch.py preview_record); the
+    worker then adds it to the renderer again, which drops the label maps beside it, so the next
+    labelled frame must add its label map again (it raised KeyError 'segmentation ... was not added')."""
     from voxlight.gpu.renderer import Renderer
     from voxlight.service.worker import RenderJob, RenderWorker
 
