@@ -407,8 +407,10 @@ class RemoteFetch:
         while self.state == "fetching" and time.monotonic() < end:
             await asyncio.sleep(0.2)
             m = await asyncio.to_thread(self._markers.read, self.id)
-            if m is not None and m.get("state") == "storing":
-                return  # done: the caller looks in the store again
+            if m is None and self._m.get("state") == "storing":
+                return  # removed once the volume is on disk: the caller looks in the store
+            # ("storing": the other replica serves it from memory, its disk copy not yet written --
+            # answering then found no volume on disk, a 202 to a join that asked to wait)
             if m is None:
                 # Gone (stored, or its replica died) -- or read while its owner claimed or
                 # refreshed it: on a loaded machine one read in the middle made a join that
